@@ -1,0 +1,148 @@
+"""One rollout, and the one place that says what a valid rollout is.
+
+An episode holds every observation ``o_0 … o_T`` of one rollout (the last one included), a task string,
+the terminal outcome and the terminal target ``z`` (1.0 success, 0.0 failure, or a soft value in [0, 1)
+for a failure after augmentation). Observations are a dict of named arrays with a leading time axis:
+
+* camera images: ``uint8 [T+1, H, W, 3]``
+* state vectors: ``float32 [T+1, D]``
+
+``frame_skip`` says how many environment steps lie between two stored observations (1 = every step).
+Collection may store only every s-th frame (and always the terminal one) when only the model's stride
+is needed; the window protocol then walks ``stride // frame_skip`` stored frames at a time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+
+class EpisodeError(ValueError):
+    """An episode that breaks the protocol. The message names the episode and the field."""
+
+
+def observation_kind(array: np.ndarray) -> str:
+    """``"image"`` for ``[T+1, H, W, 3]`` arrays, ``"vector"`` for ``[T+1, D]``; anything else is invalid."""
+    if array.ndim == 4:
+        return "image"
+    if array.ndim == 2:
+        return "vector"
+    return "invalid"
+
+
+@dataclasses.dataclass
+class Episode:
+    task: str
+    observations: dict[str, np.ndarray]
+    success: bool
+    target: float | None = None
+    actions: np.ndarray | None = None
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+    frame_skip: int = 1
+    name: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.target is None:
+            self.target = 1.0 if bool(self.success) else 0.0
+        self.validate()
+
+    # ------------------------------------------------------------------ validation
+    def _where(self) -> str:
+        label = self.name or self.meta.get("episode_id") or self.meta.get("seed")
+        return f"episode {label!r}" if label is not None else "episode"
+
+    def _fail(self, field: str, problem: str) -> None:
+        raise EpisodeError(f"{self._where()}: field {field!r}: {problem}")
+
+    def validate(self) -> None:
+        """Raise :class:`EpisodeError` naming the episode and field of the first problem found."""
+        if not isinstance(self.task, str) or not self.task.strip():
+            self._fail("task", "must be a non-empty string")
+        if not isinstance(self.success, (bool, np.bool_)):
+            self._fail("success", f"must be a bool, got {type(self.success).__name__}")
+        self.success = bool(self.success)
+        try:
+            target = float(self.target)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            self._fail("target", f"must be a number in [0, 1], got {self.target!r}")
+        if not math.isfinite(target) or not 0.0 <= target <= 1.0:
+            self._fail("target", f"must be in [0, 1], got {self.target!r}")
+        if self.success and target != 1.0:
+            self._fail("target", f"a successful episode has target 1.0, got {target}")
+        self.target = target
+        if not isinstance(self.frame_skip, (int, np.integer)) or self.frame_skip < 1:
+            self._fail("frame_skip", f"must be a positive integer, got {self.frame_skip!r}")
+        if not isinstance(self.observations, Mapping) or not self.observations:
+            self._fail("observations", "no observations: give at least one camera or state array")
+        length = None
+        for key, value in self.observations.items():
+            field = f"observations[{key!r}]"
+            if not isinstance(key, str) or not key:
+                self._fail("observations", f"keys must be non-empty strings, got {key!r}")
+            if not isinstance(value, np.ndarray):
+                self._fail(field, f"must be a numpy array, got {type(value).__name__}")
+            kind = observation_kind(value)
+            if kind == "image":
+                if value.dtype != np.uint8:
+                    self._fail(field, f"images must be uint8, got {value.dtype}")
+                if value.shape[-1] != 3 or value.shape[1] < 1 or value.shape[2] < 1:
+                    self._fail(field, f"images must be [T+1, H, W, 3], got shape {value.shape}")
+            elif kind == "vector":
+                if value.dtype != np.float32:
+                    self._fail(field, f"state vectors must be float32, got {value.dtype}")
+                if value.shape[1] < 1:
+                    self._fail(field, f"state vectors must be [T+1, D] with D >= 1, got shape {value.shape}")
+                if not np.isfinite(value).all():
+                    bad = int(np.argwhere(~np.isfinite(value))[0][0])
+                    self._fail(field, f"contains NaN or inf (first at frame {bad})")
+            else:
+                self._fail(field, f"must be [T+1, H, W, 3] (image) or [T+1, D] (vector), got shape {value.shape}")
+            if value.shape[0] == 0:
+                self._fail(field, "zero length: an episode has at least one observation")
+            if length is None:
+                length = value.shape[0]
+            elif value.shape[0] != length:
+                first = next(iter(self.observations))
+                self._fail(field, f"has {value.shape[0]} frames but {first!r} has {length}")
+        if self.actions is not None:
+            if not isinstance(self.actions, np.ndarray) or self.actions.ndim != 2:
+                self._fail("actions", "must be a float array [T, A]")
+            if self.actions.dtype != np.float32:
+                self._fail("actions", f"must be float32, got {self.actions.dtype}")
+            if self.frame_skip == 1 and self.actions.shape[0] != length - 1:
+                self._fail("actions", f"has {self.actions.shape[0]} steps but there are {length} observations "
+                           f"(expected {length - 1})")
+            if not np.isfinite(self.actions).all():
+                self._fail("actions", "contains NaN or inf")
+
+    # ------------------------------------------------------------------ accessors
+    @property
+    def num_frames(self) -> int:
+        """Stored observations (``T+1`` when every step is stored)."""
+        return int(next(iter(self.observations.values())).shape[0])
+
+    @property
+    def image_keys(self) -> list[str]:
+        return sorted(k for k, v in self.observations.items() if observation_kind(v) == "image")
+
+    @property
+    def vector_keys(self) -> list[str]:
+        return sorted(k for k, v in self.observations.items() if observation_kind(v) == "vector")
+
+    def spec(self) -> dict[str, dict[str, Any]]:
+        """Observation spec ``{key: {"kind", "shape"}}`` (shape without the time axis)."""
+        return {k: {"kind": observation_kind(v), "shape": list(v.shape[1:])}
+                for k, v in sorted(self.observations.items())}
+
+    def reversed(self) -> Episode:
+        """The same frames presented in reverse time (for VROC)."""
+        return dataclasses.replace(
+            self, observations={k: v[::-1].copy() for k, v in self.observations.items()}, actions=None)
+
+    def with_target(self, target: float) -> Episode:
+        return dataclasses.replace(self, target=float(target))

@@ -1,0 +1,246 @@
+"""An append-only, crash-safe, streaming episode store on disk.
+
+Layout of a store directory::
+
+    evta-store.json          format marker {"format": "evta-store", "version": 1}
+    index.jsonl              one JSON line per completed episode (the commit record)
+    episodes/000000.npz      one compressed npz per episode (no pickles)
+
+An append writes the npz to a temporary name, fsyncs it, renames it into place, then appends one
+line to ``index.jsonl`` and fsyncs that. An episode is visible only once its index line is complete
+and its file's checksum matches, so a writer killed at any moment leaves every previously completed
+episode readable and no half-written one visible. On the next open for writing, a torn last index
+line is cut off and orphaned files are removed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .episode import Episode, EpisodeError
+
+FORMAT = "evta-store"
+VERSION = 1
+PROVENANCE_FIELDS = ("source", "policy", "round", "seed", "task")
+
+
+class StoreError(RuntimeError):
+    """A store that cannot be read or written as asked. The message names the file and episode."""
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a crash leaves either the old file or the new one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def episode_to_bytes(episode: Episode) -> bytes:
+    arrays: dict[str, np.ndarray] = {f"obs/{k}": v for k, v in episode.observations.items()}
+    if episode.actions is not None:
+        arrays["actions"] = episode.actions
+    header = {"task": episode.task, "success": episode.success, "target": episode.target,
+              "frame_skip": episode.frame_skip, "name": episode.name, "meta": episode.meta}
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def episode_from_bytes(data: bytes, where: str) -> Episode:
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            header = json.loads(npz["header"].tobytes().decode())
+            obs = {k[len("obs/"):]: npz[k] for k in npz.files if k.startswith("obs/")}
+            actions = npz["actions"] if "actions" in npz.files else None
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError, json.JSONDecodeError) as exc:
+        raise StoreError(f"{where}: not a readable evta episode file ({type(exc).__name__}: {exc})") from exc
+    try:
+        return Episode(task=header["task"], observations=obs, success=header["success"],
+                       target=header["target"], actions=actions, meta=header.get("meta") or {},
+                       frame_skip=int(header.get("frame_skip", 1)), name=header.get("name"))
+    except (EpisodeError, KeyError) as exc:
+        raise StoreError(f"{where}: invalid episode: {exc}") from exc
+
+
+class EpisodeStore:
+    """Append-only episode store. ``len``, indexing and iteration stream one episode at a time."""
+
+    def __init__(self, root: str | os.PathLike, create: bool = True, verify: bool = True):
+        self.root = Path(root)
+        self.verify = verify
+        marker = self.root / "evta-store.json"
+        if not marker.exists():
+            if not create:
+                raise StoreError(f"{self.root}: not an evta episode store (no evta-store.json)")
+            if self.root.exists() and any(p for p in self.root.iterdir() if not p.name.startswith(".")):
+                raise StoreError(f"{self.root}: directory exists and holds files that are not an evta store; "
+                                 "refusing to write into it")
+            (self.root / "episodes").mkdir(parents=True, exist_ok=True)
+            write_atomic(marker, json.dumps({"format": FORMAT, "version": VERSION}).encode())
+        try:
+            info = json.loads(marker.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise StoreError(f"{marker}: unreadable store marker ({exc})") from exc
+        if info.get("format") != FORMAT or info.get("version") != VERSION:
+            raise StoreError(f"{marker}: unsupported store format {info!r} (this evta reads "
+                             f"{FORMAT} version {VERSION})")
+        self._records: list[dict[str, Any]] = []
+        self._load_index()
+
+    # ------------------------------------------------------------------ index
+    @property
+    def index_path(self) -> Path:
+        return self.root / "index.jsonl"
+
+    def _load_index(self) -> None:
+        self._records = []
+        self._torn_tail = 0
+        if not self.index_path.exists():
+            return
+        raw = self.index_path.read_bytes()
+        lines = raw.split(b"\n")
+        complete, tail = lines[:-1], lines[-1]
+        self._torn_tail = len(tail)  # bytes of a line whose newline never made it to disk
+        for number, line in enumerate(complete, start=1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+                record["file"], record["sha256"]  # noqa: B018 - required fields
+            except (json.JSONDecodeError, KeyError, TypeError) as exc:
+                raise StoreError(f"{self.index_path}: line {number} is corrupted ({exc}); the store index "
+                                 "cannot be trusted") from exc
+            self._records.append(record)
+
+    def _repair_for_append(self) -> None:
+        """Cut a torn index tail and remove files no committed record points to."""
+        if self._torn_tail:
+            size = self.index_path.stat().st_size
+            with open(self.index_path, "r+b") as fh:
+                fh.truncate(size - self._torn_tail)
+                fh.flush()
+                os.fsync(fh.fileno())
+            self._torn_tail = 0
+        known = {r["file"] for r in self._records}
+        for path in (self.root / "episodes").iterdir():
+            if path.name not in known:
+                path.unlink()
+
+    # ------------------------------------------------------------------ writing
+    def append(self, episode: Episode, **provenance: Any) -> int:
+        """Store one episode durably; returns its index. Provenance: source, policy, round, seed, task."""
+        self._load_index()  # another process may have appended
+        self._repair_for_append()
+        number = len(self._records)
+        name = f"{number:06d}.npz"
+        meta = dict(episode.meta)
+        meta.update({k: v for k, v in provenance.items() if v is not None})
+        meta.setdefault("task", episode.task)
+        meta["episode_id"] = number
+        stored = Episode(task=episode.task, observations=episode.observations, success=episode.success,
+                         target=episode.target, actions=episode.actions, meta=meta,
+                         frame_skip=episode.frame_skip, name=episode.name or f"{self.root.name}/{number}")
+        data = episode_to_bytes(stored)
+        write_atomic(self.root / "episodes" / name, data)
+        record = {"id": number, "file": name, "sha256": hashlib.sha256(data).hexdigest(),
+                  "num_frames": stored.num_frames, "task": stored.task, "success": stored.success,
+                  "target": stored.target, "frame_skip": stored.frame_skip,
+                  "provenance": {k: meta.get(k) for k in PROVENANCE_FIELDS}, "spec": stored.spec()}
+        line = (json.dumps(record) + "\n").encode()
+        fd = os.open(self.index_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, line)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        self._records.append(record)
+        return number
+
+    def extend(self, episodes, **provenance: Any) -> list[int]:
+        return [self.append(ep, **provenance) for ep in episodes]
+
+    def set_target(self, index: int, target: float) -> None:
+        """Not supported in place: the store is append-only. Use :func:`copy_with_targets`."""
+        raise StoreError("the store is append-only; write a new store with copy_with_targets()")
+
+    # ------------------------------------------------------------------ reading
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def refresh(self) -> None:
+        self._load_index()
+
+    @property
+    def records(self) -> list[dict[str, Any]]:
+        """Index records (no frames): id, task, success, target, num_frames, provenance, spec."""
+        return list(self._records)
+
+    def lengths(self) -> np.ndarray:
+        return np.array([r["num_frames"] for r in self._records], dtype=np.int64)
+
+    def __getitem__(self, index: int) -> Episode:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"{self.root}: episode {index} out of range (store holds {len(self)})")
+        record = self._records[index]
+        path = self.root / "episodes" / record["file"]
+        where = f"{path} (episode {record['id']})"
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise StoreError(f"{where}: missing or unreadable ({exc})") from exc
+        if self.verify and hashlib.sha256(data).hexdigest() != record["sha256"]:
+            raise StoreError(f"{where}: checksum mismatch, the file is truncated or corrupted")
+        return episode_from_bytes(data, where)
+
+    def __iter__(self) -> Iterator[Episode]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def select(self, **match: Any) -> list[int]:
+        """Indices whose record/provenance matches, e.g. ``select(round=2, task="push")``."""
+        out = []
+        for i, r in enumerate(self._records):
+            fields = {**r.get("provenance", {}), "task": r["task"], "success": r["success"]}
+            if all(fields.get(k) == v for k, v in match.items()):
+                out.append(i)
+        return out
+
+
+def open_store(path: str | os.PathLike) -> EpisodeStore:
+    """Open an existing store for reading (never creates one)."""
+    return EpisodeStore(path, create=False)
+
+
+def copy_with_targets(src: EpisodeStore, dst: str | os.PathLike, targets: dict[int, float]) -> EpisodeStore:
+    """Write a new store with the same episodes and per-episode targets replaced (others unchanged)."""
+    out = EpisodeStore(dst)
+    for i in range(len(out), len(src)):
+        ep = src[i]
+        prov = src.records[i].get("provenance", {})
+        if i in targets:
+            ep = ep.with_target(targets[i])
+        out.append(ep, **{k: v for k, v in prov.items() if k != "task"})
+    return out
