@@ -1,0 +1,65 @@
+"""The ``evta`` command line. Each sub-command lives in its own module, which provides
+``add_arguments(parser)`` and ``run(args) -> int``; this file only dispatches."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help). Modules are imported only when their command runs.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "collect": ("evta.collect", "roll out a policy in MetaWorld and append episodes to a store"),
+    "calibrate": ("evta.envs.calibrate", "measure a per-task noise schedule that gives mixed rollouts"),
+    "train": ("evta.training", "train a reward model (TD, MC or progress) on a store"),
+    "score": ("evta.score", "write per-step success probabilities for every episode of a store"),
+    "augment": ("evta.augment", "assign soft terminal targets to failed episodes (SRPO style)"),
+    "eval": ("evta.evaluate", "evaluate reward quality: VOC, VROC, terminal MSE, Kendall tau_a, calibration"),
+    "demo": ("evta.demo", "the MetaWorld benchmark: collect, augment, train each method, evaluate, report"),
+    "relabel": ("evta.rl.relabel", "write dense rewards r = p - 1 for every stored episode"),
+    "rl": ("evta.rl.run", "fine-tune a policy with a chosen reward and algorithm (one table cell)"),
+    "rler": ("evta.rler", "RL with Evolving Rewards: the closed loop and the fixed-reward baseline"),
+    "import": ("evta.io.cli", "import LeRobot / HDF5 datasets into an episode store"),
+    "export": ("evta.io.cli_export", "export an episode store to the paper's HDF5 layout"),
+    "serve": ("evta.serve", "serve batched scoring over HTTP"),
+}
+
+
+class CLIError(Exception):
+    """A bad command-line argument; printed as one line, exit status 2."""
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="evta", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if only is None or only == name:
+            try:
+                importlib.import_module(module).add_arguments(p)
+            except ModuleNotFoundError as exc:
+                if only == name:
+                    raise CLIError(f"command {name!r} is not available: {exc}") from exc
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)
+    try:
+        if command not in COMMANDS:
+            build_parser(only="").parse_args(argv or ["--help"])
+            return 2
+        parser = build_parser(only=command)
+        args = parser.parse_args(argv)
+        return int(importlib.import_module(COMMANDS[command][0]).run(args) or 0)
+    except CLIError as exc:
+        print(f"evta {command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, RuntimeError, FileNotFoundError, OSError) as exc:
+        print(f"evta {command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

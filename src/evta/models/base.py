@@ -1,0 +1,124 @@
+"""The contract every success-probability model backbone fulfils.
+
+Scoring is split in two so that each frame is encoded once (the per-frame cache) and windows are
+assembled by gathering encoded frames:
+
+* :meth:`encode_frames` maps ``N`` frames (a dict of observation arrays, one entry per key) to
+  per-frame features ``[N, F, d]`` (``F`` tokens per frame: one per camera plus one per vector key for
+  the small backbone, the merged vision tokens for a VLM).
+* :meth:`score_features` maps a batch of windows of encoded frames ``[B, L, F, d]`` with a frame mask
+  ``[B, L]`` (``False`` = left padding) and the tasks to ``p̂ ∈ (0, 1)``, shape ``[B]``.
+
+Training (TD, MC, progress) and scoring, the RL wrapper and the reward server only use these two
+methods, :meth:`make_target` / :meth:`ema_update` for the EMA target network, and the save/load pair.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..episode import Episode
+from ..windows import PAD, compact, eval_anchors, index_stride, window_indices
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be loaded as asked (missing, corrupt, other protocol)."""
+
+
+class SuccessModel(nn.Module):
+    """Base class: subclasses implement the encoders; windows, caching and prediction live here."""
+
+    window: int
+    stride: int
+
+    # ---------------------------------------------------------------- to implement
+    def encode_frames(self, frames: dict[str, torch.Tensor]) -> torch.Tensor:  # [N, F, d]
+        raise NotImplementedError
+
+    def score_features(self, tasks: Sequence[str], features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def make_target(self) -> SuccessModel:
+        """A frozen copy for the EMA target ``θ⁻`` (starts equal to ``θ``)."""
+        import copy
+
+        target = copy.deepcopy(self)
+        for p in target.parameters():
+            p.requires_grad_(False)
+        return target
+
+    @torch.no_grad()
+    def ema_update(self, target: SuccessModel, alpha: float) -> None:
+        """``θ⁻ ← α·θ + (1−α)·θ⁻``."""
+        for p_t, p in zip(target.parameters(), self.parameters()):
+            p_t.mul_(1.0 - alpha).add_(p.detach(), alpha=alpha)
+        for b_t, b in zip(target.buffers(), self.buffers()):
+            b_t.copy_(b)
+
+    # ---------------------------------------------------------------- shared machinery
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def frames_to_tensors(self, observations: dict[str, np.ndarray], frames: np.ndarray) -> dict[str, torch.Tensor]:
+        """Select ``frames`` of an episode's observation arrays as tensors on the model's device."""
+        return {k: torch.from_numpy(np.ascontiguousarray(observations[k][frames])).to(self.device)
+                for k in self.observation_keys}
+
+    @property
+    def observation_keys(self) -> list[str]:
+        raise NotImplementedError
+
+    def windows_from_features(self, features: torch.Tensor, local: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gather ``[B, L, F, d]`` windows (zeros at padding) and the ``[B, L]`` mask from frame features."""
+        idx = torch.from_numpy(local).to(features.device)
+        mask = idx != PAD
+        gathered = features[idx.clamp(min=0)]
+        gathered = gathered * mask[..., None, None].to(gathered.dtype)
+        return gathered, mask
+
+    def score_windows(self, task: str, observations: dict[str, np.ndarray], indices: np.ndarray,
+                      batch_size: int = 256) -> torch.Tensor:
+        """``p̂`` for windows ``indices [B, L]`` of one episode's frames, encoding each frame once."""
+        frames, local = compact(indices)
+        feats = []
+        for start in range(0, len(frames), batch_size):
+            feats.append(self.encode_frames(self.frames_to_tensors(observations, frames[start:start + batch_size])))
+        features = torch.cat(feats) if feats else None
+        out = []
+        for start in range(0, len(indices), batch_size):
+            part = local[start:start + batch_size]
+            windows, mask = self.windows_from_features(features, part)
+            out.append(self.score_features([task] * len(part), windows, mask))
+        return torch.cat(out)
+
+    @torch.no_grad()
+    def predict(self, episode: Episode, anchors: np.ndarray | None = None, batch_size: int = 256) -> np.ndarray:
+        """``p̂`` at every stored observation (shape ``[T+1]``), or at the given anchors."""
+        self.check_episode(episode)
+        was_training = self.training
+        self.eval()
+        try:
+            if anchors is None:
+                anchors = np.arange(episode.num_frames)
+            indices = window_indices(anchors, self.window, index_stride(self.stride, episode.frame_skip))
+            return self.score_windows(episode.task, episode.observations, indices, batch_size).float().cpu().numpy()
+        finally:
+            self.train(was_training)
+
+    @torch.no_grad()
+    def predict_eval(self, episode: Episode, every: int = 5) -> np.ndarray:
+        """``p̂`` at the VOC anchors ``range(k, T, k)``."""
+        return self.predict(episode, eval_anchors(episode.num_frames, every))
+
+    def check_episode(self, episode: Episode) -> None:
+        """Raise a clear error when an episode does not match the observation spec the model was built for."""
+        raise NotImplementedError
+
+    def describe(self) -> dict[str, Any]:
+        return {"class": type(self).__name__, "parameters": sum(p.numel() for p in self.parameters())}
