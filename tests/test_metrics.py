@@ -1,0 +1,158 @@
+"""Metrics against hand-computed values, ties, constants and NaN handling."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from evta import metrics
+from evta.metrics import (
+    brier,
+    expected_calibration_error,
+    kendall_tau_a,
+    kendall_tau_a_per_task,
+    nanmean,
+    reliability_curve,
+    spearman,
+    temporal_consistency_residual,
+    terminal_mse,
+    voc,
+    vroc,
+)
+
+
+def test_voc_monotone_and_reversed():
+    assert voc([0.1, 0.2, 0.3, 0.9]) == pytest.approx(1.0)
+    assert voc([0.9, 0.3, 0.2, 0.1]) == pytest.approx(-1.0)
+    assert vroc([0.9, 0.3, 0.2, 0.1]) == pytest.approx(1.0)
+    assert vroc([0.1, 0.2, 0.3]) == pytest.approx(-1.0)
+
+
+def test_voc_hand_computed_one_swap():
+    # ranks [1, 3, 2] vs [1, 2, 3]: sum d^2 = 2, rho = 1 - 6*2 / (3*(9-1)) = 0.5
+    assert voc([0.1, 0.3, 0.2]) == pytest.approx(0.5)
+
+
+def test_voc_ties_use_average_ranks():
+    # ranks [1.5, 1.5, 3]; centred [-.5, -.5, 1] . [-1, 0, 1] = 1.5; norms 1.5 and 2 -> 1.5 / sqrt(3)
+    assert voc([0.1, 0.1, 0.2]) == pytest.approx(1.5 / math.sqrt(3.0))
+    assert vroc([0.2, 0.1, 0.1]) == pytest.approx(1.5 / math.sqrt(3.0))
+
+
+def test_constant_scores_zero_and_short_is_nan():
+    assert voc([0.4, 0.4, 0.4]) == 0.0
+    assert vroc([0.7] * 5) == 0.0
+    assert math.isnan(voc([0.3]))
+    assert math.isnan(voc([]))
+    assert math.isnan(vroc(np.array([0.2])))
+
+
+def test_nan_prediction_is_an_error():
+    with pytest.raises(ValueError, match="NaN at position 1"):
+        voc([0.1, float("nan"), 0.3])
+    with pytest.raises(ValueError, match="NaN"):
+        terminal_mse([0.1, float("nan")], [0, 1])
+
+
+def test_spearman_matches_scipy_with_ties():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x = rng.integers(0, 4, size=12).astype(float)
+        y = rng.normal(size=12)
+        expected = scipy_stats.spearmanr(x, y).statistic
+        if np.isnan(expected):  # constant x: scipy says NaN, the protocol says 0
+            assert spearman(x, y) == 0.0
+        else:
+            assert spearman(x, y) == pytest.approx(expected)
+
+
+def test_rank_fallback_without_scipy(monkeypatch):
+    monkeypatch.setattr(metrics, "_rankdata", None)
+    assert voc([0.1, 0.1, 0.2]) == pytest.approx(1.5 / math.sqrt(3.0))
+    np.testing.assert_allclose(metrics._average_ranks(np.array([3.0, 1.0, 3.0, 2.0])), [3.5, 1, 3.5, 2])
+
+
+def test_terminal_mse_and_brier():
+    assert terminal_mse([0.9, 0.2], [1.0, 0.0]) == pytest.approx((0.01 + 0.04) / 2)
+    assert brier([0.5, 0.5, 1.0], [1, 0, 1]) == pytest.approx((0.25 + 0.25 + 0) / 3)
+    assert math.isnan(terminal_mse([], []))
+    with pytest.raises(ValueError, match="2 predictions but 1 targets"):
+        terminal_mse([0.1, 0.2], [1.0])
+
+
+def _tau_a_brute(success_preds, failure_preds):
+    c = d = 0
+    for ps, pf in itertools.product(success_preds, failure_preds):
+        c += ps > pf
+        d += ps < pf
+    return (c - d) / (len(success_preds) * len(failure_preds))
+
+
+def test_kendall_tau_a_hand_computed_with_ties():
+    # task A: successes [0.9, 0.5], failures [0.5, 0.1, 0.7]
+    #   0.9 beats all three (3 concordant); 0.5 ties 0.5, beats 0.1, loses to 0.7 (1 c, 1 d)
+    #   -> (4 - 1) / 6 = 0.5 (the tie stays in the denominator)
+    # task B: one success 0.2 below one failure 0.8 -> -1
+    # task C: successes only -> not counted
+    tasks = ["A", "A", "A", "A", "A", "B", "B", "C"]
+    successes = [True, True, False, False, False, True, False, True]
+    preds = [0.9, 0.5, 0.5, 0.1, 0.7, 0.2, 0.8, 0.3]
+    per_task = kendall_tau_a_per_task(tasks, successes, preds)
+    assert per_task["A"] == pytest.approx(0.5)
+    assert per_task["B"] == pytest.approx(-1.0)
+    assert math.isnan(per_task["C"])
+    assert kendall_tau_a(tasks, successes, preds) == pytest.approx((0.5 - 1.0) / 2)
+
+
+def test_kendall_tau_a_matches_brute_force():
+    rng = np.random.default_rng(1)
+    preds = np.round(rng.uniform(size=40), 1)  # rounding makes plenty of ties
+    successes = rng.uniform(size=40) < 0.4
+    tasks = ["t"] * 40
+    expected = _tau_a_brute(preds[successes], preds[~successes])
+    assert kendall_tau_a(tasks, successes, preds) == pytest.approx(expected)
+
+
+def test_kendall_tau_a_none_with_both_outcomes_is_nan():
+    assert math.isnan(kendall_tau_a(["a", "b"], [True, False], [0.9, 0.1]))
+    assert math.isnan(kendall_tau_a([], [], []))
+    with pytest.raises(ValueError, match="same length"):
+        kendall_tau_a(["a"], [True, False], [0.1, 0.2])
+
+
+def test_expected_calibration_error_hand_computed():
+    # bin 0: p .05 vs 0 -> .05 (w .25); bin 1: p .15 vs 1 -> .85 (w .25); bin 9: p .95 vs .5 -> .45 (w .5)
+    ece = expected_calibration_error([0.05, 0.15, 0.95, 0.95], [0, 1, 1, 0], bins=10)
+    assert ece == pytest.approx(0.25 * 0.05 + 0.25 * 0.85 + 0.5 * 0.45)
+    assert expected_calibration_error([0.3, 0.3], [0, 1], bins=1) == pytest.approx(0.2)
+    assert math.isnan(expected_calibration_error([], []))
+
+
+def test_reliability_curve_bins_and_edges():
+    curve = reliability_curve([0.0, 0.25, 0.5, 1.0, 1.0], [0, 0, 1, 1, 0], bins=4)
+    assert curve["edges"] == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert curve["count"] == [1, 1, 1, 2]  # 0.25 opens bin 1; 1.0 closes the last bin
+    assert curve["mean_pred"] == [0.0, 0.25, 0.5, 1.0]
+    assert curve["frac_pos"] == [0.0, 0.0, 1.0, 0.5]
+    empty = reliability_curve([0.1], [1], bins=2)
+    assert empty["mean_pred"][1] is None and empty["frac_pos"][1] is None
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        reliability_curve([1.2], [1])
+
+
+def test_temporal_consistency_residual_pooled():
+    # seq 1 step 2: (.3 - 0) + (.6 - .1); seq 2: (.9 - 1.0); seq 3 too short
+    value = temporal_consistency_residual([[0.0, 0.1, 0.3, 0.6], np.array([1.0, 0.8, 0.9]), [0.5, 0.5]], step=2)
+    assert value == pytest.approx((0.3 + 0.5 - 0.1) / 3)
+    assert temporal_consistency_residual([[0.2, 0.2, 0.2]], step=1) == 0.0
+    assert math.isnan(temporal_consistency_residual([[0.2]], step=1))
+    with pytest.raises(ValueError, match="step"):
+        temporal_consistency_residual([[0.1, 0.2]], step=0)
+
+
+def test_nanmean_skips_nan_and_none():
+    assert nanmean([1.0, float("nan"), None, 3.0]) == 2.0
+    assert math.isnan(nanmean([float("nan")]))
+    assert math.isnan(nanmean([]))
