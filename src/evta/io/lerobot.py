@@ -1,0 +1,416 @@
+"""Stream LeRobot datasets (layouts v2.1 and v3.0) into evta episodes, with pyarrow and PyAV only.
+
+lerobot itself is never imported (it pins a torch this project cannot sit beside). The layouts:
+
+v2.1 (one file per episode)::
+
+    meta/info.json        codebase_version "v2.1", fps, chunks_size, features, data_path, video_path
+    meta/episodes.jsonl   {"episode_index", "tasks": [...], "length", ...} one line per episode
+    meta/tasks.jsonl      {"task_index", "task"}
+    data/chunk-000/episode_000000.parquet
+    videos/chunk-000/<video_key>/episode_000000.mp4
+
+v3.0 (several episodes per file, relational metadata)::
+
+    meta/info.json        codebase_version "v3.0", data_path "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+                          video_path "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    meta/tasks.parquet    task_index, the task string in the (pandas) index or a "task" column
+    meta/episodes/chunk-000/file-000.parquet   episode_index, tasks, length, data/chunk_index, data/file_index,
+                          dataset_from_index, dataset_to_index, videos/<key>/{chunk_index,file_index,
+                          from_timestamp,to_timestamp}, stats/...
+    data/chunk-000/file-000.parquet
+    videos/<video_key>/chunk-000/file-000.mp4
+
+Frames: ``index``, ``episode_index``, ``frame_index``, ``timestamp``, ``task_index``, features such as
+``observation.images.<cam>`` (dtype ``image``: a parquet struct ``{bytes, path}``; dtype ``video``: frames of
+the mp4 at ``from_timestamp + timestamp``), ``observation.state``, ``action``, ``next.done``, ``next.success``.
+
+Observation keys drop the ``observation.images.`` / ``observation.`` prefix (``observation.images.top`` ->
+``top``, ``observation.state`` -> ``state``); ``camera_map`` renames them further. The success label comes from
+``success_field`` — a per-frame column (success if any frame is true; numbers count as true above 0.5) or
+a field of the episode metadata — or ``assume_success`` for demonstration datasets.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..episode import Episode, EpisodeError
+from . import FormatError, require
+
+DEFAULT_SUCCESS_FIELDS = ("next.success", "success", "is_success", "episode_success")
+SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
+
+
+def evta_key(feature: str, camera_map: dict[str, str] | None = None) -> str:
+    """The evta observation key of a LeRobot feature name (``camera_map`` wins, by full or short name)."""
+    camera_map = camera_map or {}
+    short = feature
+    for prefix in ("observation.images.", "observation."):
+        if feature.startswith(prefix):
+            short = feature[len(prefix):]
+            break
+    return camera_map.get(feature, camera_map.get(short, short))
+
+
+def load_info(root: Path) -> dict[str, Any]:
+    path = root / "meta" / "info.json"
+    try:
+        info = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise FormatError(f"{path}: missing; {root} is not a LeRobot dataset") from exc
+    except json.JSONDecodeError as exc:
+        raise FormatError(f"{path}: not valid JSON ({exc})") from exc
+    for field in ("codebase_version", "features", "data_path", "fps"):
+        if field not in info:
+            raise FormatError(f"{path}: field {field!r} missing")
+    if info["codebase_version"] not in SUPPORTED_VERSIONS:
+        raise FormatError(f"{path}: field 'codebase_version': {info['codebase_version']!r} is not one of "
+                          f"{SUPPORTED_VERSIONS}")
+    return info
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    rows = []
+    try:
+        text = path.read_text()
+    except FileNotFoundError as exc:
+        raise FormatError(f"{path}: missing") from exc
+    for number, line in enumerate(text.splitlines(), start=1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise FormatError(f"{path}: line {number} is not valid JSON ({exc})") from exc
+    return rows
+
+
+def observation_features(info: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Features that become observations: camera images/videos and numeric vectors under ``observation.``."""
+    out = {}
+    for name, feature in info["features"].items():
+        if not name.startswith("observation."):
+            continue
+        dtype = feature.get("dtype")
+        numeric = dtype in ("float32", "float64", "float16", "int64", "int32")
+        if dtype in ("image", "video") or (numeric and len(feature.get("shape", [])) == 1):
+            out[name] = feature
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- decoding
+def decode_video_frames(path: Path, timestamps: np.ndarray, tolerance_s: float, where: str) -> np.ndarray:
+    """RGB frames ``uint8 [N, H, W, 3]`` of ``path`` nearest to ``timestamps`` (seconds), each within tolerance."""
+    av = require("av")
+    timestamps = np.asarray(timestamps, dtype=np.float64)
+    if not path.exists():
+        raise FormatError(f"{where}: video file {path} is missing")
+    first, last = float(timestamps.min()), float(timestamps.max())
+    frames: list[np.ndarray] = []
+    times: list[float] = []
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            if first > tolerance_s:
+                # Seek to the keyframe at or before the episode's first frame: a v3 file holds many episodes.
+                container.seek(int((first - tolerance_s) / stream.time_base), stream=stream, backward=True,
+                               any_frame=False)
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                t = float(frame.pts * stream.time_base)
+                if t < first - tolerance_s:
+                    continue
+                if t > last + tolerance_s:
+                    break
+                frames.append(frame.to_ndarray(format="rgb24"))
+                times.append(t)
+    except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
+        raise FormatError(f"{where}: video file {path} cannot be decoded ({exc})") from exc
+    if not frames:
+        raise FormatError(f"{where}: video file {path} has no frames between {first:.4f}s and {last:.4f}s")
+    have = np.asarray(times)
+    nearest = np.abs(have[None, :] - timestamps[:, None]).argmin(axis=1)
+    gap = np.abs(have[nearest] - timestamps)
+    if (gap > tolerance_s).any():
+        bad = int(np.argmax(gap > tolerance_s))
+        raise FormatError(f"{where}: video file {path}: no frame within {tolerance_s:.4f}s of timestamp "
+                          f"{timestamps[bad]:.4f}s (frame {bad}; nearest decoded frame at {have[nearest[bad]]:.4f}s)")
+    return np.stack([frames[j] for j in nearest])
+
+
+def decode_image_column(values: list[Any], root: Path, where: str) -> np.ndarray:
+    """Images stored in parquet (HF ``Image`` feature: a struct ``{bytes, path}``) -> ``uint8 [N, H, W, 3]``."""
+    from PIL import Image
+
+    out = []
+    for i, item in enumerate(values):
+        data = item.get("bytes") if isinstance(item, dict) else item
+        if data is None and isinstance(item, dict) and item.get("path"):
+            try:
+                data = (root / item["path"]).read_bytes()
+            except OSError as exc:
+                raise FormatError(f"{where}: frame {i}: image file {item['path']!r} unreadable ({exc})") from exc
+        if not isinstance(data, (bytes, bytearray)):
+            raise FormatError(f"{where}: frame {i}: image is neither encoded bytes nor a path")
+        try:
+            out.append(np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), dtype=np.uint8))
+        except Exception as exc:  # PIL raises several unrelated types for corrupt data
+            raise FormatError(f"{where}: frame {i}: image bytes cannot be decoded ({exc})") from exc
+    return np.stack(out)
+
+
+def numeric_column(table: Any, name: str, where: str) -> np.ndarray:
+    """A numeric (list or scalar) parquet column -> ``float32 [N, D]``."""
+    import pyarrow as pa
+
+    column = table.column(name).combine_chunks()
+    if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or \
+            pa.types.is_large_list(column.type):
+        if column.null_count:
+            raise FormatError(f"{where}: field {name!r} has {column.null_count} null rows")
+        flat = column.flatten().to_numpy(zero_copy_only=False)
+        if len(column) and flat.size % len(column):
+            raise FormatError(f"{where}: field {name!r}: rows have different lengths")
+        values = flat.reshape(len(column), -1)
+    else:
+        values = column.to_numpy(zero_copy_only=False).reshape(len(column), 1)
+    return np.asarray(values, dtype=np.float32)
+
+
+def _flags(table: Any, name: str, where: str) -> np.ndarray:
+    values = table.column(name).to_numpy(zero_copy_only=False)
+    if values.dtype == object:
+        if any(v is None for v in values):
+            raise FormatError(f"{where}: field {name!r} has null rows")
+        values = values.astype(np.float64)
+    if values.dtype == bool:
+        return values
+    return np.asarray(values, dtype=np.float64) > 0.5
+
+
+# ---------------------------------------------------------------------------------------------- reader
+class LeRobotReader:
+    """Iterate a LeRobot dataset as evta episodes, one at a time.
+
+    ``success_field``: a per-frame column or episode-metadata field holding the outcome (default: the
+    first of ``next.success``, ``success``, ``is_success``, ``episode_success`` that exists).
+    ``assume_success``: every episode is a success (demonstrations). ``truncate_at_success``: end an episode
+    at its first successful frame, as the protocol requires. ``keys``: only these evta keys.
+    """
+
+    def __init__(self, root: str | Path, success_field: str | None = None, assume_success: bool = False,
+                 camera_map: dict[str, str] | None = None, truncate_at_success: bool = True,
+                 episodes: list[int] | None = None, keys: list[str] | None = None,
+                 video_tolerance_s: float | None = None):
+        self.root = Path(root)
+        self.info = load_info(self.root)
+        self.version = self.info["codebase_version"]
+        self.fps = float(self.info["fps"])
+        self.success_field = success_field
+        self.assume_success = assume_success
+        self.camera_map = dict(camera_map or {})
+        self.truncate_at_success = truncate_at_success
+        self.only = set(episodes) if episodes is not None else None
+        self.tolerance = video_tolerance_s if video_tolerance_s is not None else 0.5 / self.fps
+        self.features = observation_features(self.info)
+        if keys is not None:
+            self.features = {k: v for k, v in self.features.items() if evta_key(k, self.camera_map) in keys}
+        if not self.features:
+            raise FormatError(f"{self.root / 'meta' / 'info.json'}: field 'features' has no observation "
+                              "features (observation.images.* / observation.state)")
+        if any(f["dtype"] == "video" for f in self.features.values()) and "video_path" not in self.info:
+            raise FormatError(f"{self.root / 'meta' / 'info.json'}: field 'video_path' missing but features "
+                              "have dtype 'video'")
+        self._table_path: Path | None = None
+        self._table: Any = None
+
+    # -------------------------------------------------------------- metadata
+    def tasks(self) -> dict[int, str]:
+        if self.version.startswith("v2"):
+            rows = _read_jsonl(self.root / "meta" / "tasks.jsonl")
+            return {int(r["task_index"]): str(r["task"]) for r in rows}
+        pq = require("pyarrow.parquet")
+        path = self.root / "meta" / "tasks.parquet"
+        if not path.exists():
+            raise FormatError(f"{path}: missing")
+        table = pq.read_table(path)
+        names = table.column_names
+        task_col = "task" if "task" in names else None
+        if task_col is None:
+            # pandas writes the task-string index as a column named in the schema's pandas metadata.
+            meta = table.schema.metadata or {}
+            pandas_meta = json.loads(meta.get(b"pandas", b"{}"))
+            index_cols = [c for c in pandas_meta.get("index_columns", []) if isinstance(c, str)]
+            task_col = next((c for c in index_cols if c in names), None)
+            if task_col is None and "__index_level_0__" in names:
+                task_col = "__index_level_0__"
+        if task_col is None or "task_index" not in names:
+            raise FormatError(f"{path}: needs columns 'task_index' and the task string (a 'task' column or the "
+                              f"pandas index); found {names}")
+        return dict(zip((int(i) for i in table.column("task_index").to_pylist()),
+                        (str(t) for t in table.column(task_col).to_pylist())))
+
+    def episode_rows(self) -> Iterator[dict[str, Any]]:
+        if self.version.startswith("v2"):
+            rows = _read_jsonl(self.root / "meta" / "episodes.jsonl")
+            yield from sorted(rows, key=lambda r: int(r["episode_index"]))
+            return
+        pq = require("pyarrow.parquet")
+        files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        if not files:
+            raise FormatError(f"{self.root / 'meta' / 'episodes'}: no chunk-*/file-*.parquet episode metadata")
+        for path in files:
+            table = pq.read_table(path)
+            columns = [c for c in table.column_names if not c.startswith("stats/")]
+            for row in table.select(columns).to_pylist():
+                row["_meta_file"] = str(path)
+                yield row
+
+    def __len__(self) -> int:
+        return sum(1 for r in self.episode_rows() if self.only is None or int(r["episode_index"]) in self.only)
+
+    # -------------------------------------------------------------- frames
+    def _data_table(self, path: Path) -> Any:
+        pq = require("pyarrow.parquet")
+        if self._table_path != path:
+            if not path.exists():
+                raise FormatError(f"{path}: data file missing")
+            self._table = pq.read_table(path)
+            self._table_path = path
+        return self._table
+
+    def _frames(self, row: dict[str, Any]) -> tuple[Path, Any]:
+        import pyarrow.compute as pc
+
+        index = int(row["episode_index"])
+        if self.version.startswith("v2"):
+            chunk = index // int(self.info.get("chunks_size", 1000))
+            path = self.root / self.info["data_path"].format(episode_chunk=chunk, episode_index=index)
+        else:
+            for field in ("data/chunk_index", "data/file_index"):
+                if row.get(field) is None:
+                    raise FormatError(f"{row['_meta_file']}: episode {index}: field {field!r} missing")
+            path = self.root / self.info["data_path"].format(chunk_index=int(row["data/chunk_index"]),
+                                                             file_index=int(row["data/file_index"]))
+        table = self._data_table(path)
+        for field in ("episode_index", "frame_index"):
+            if field not in table.column_names:
+                raise FormatError(f"{path}: episode {index}: column {field!r} missing")
+        table = table.filter(pc.equal(table.column("episode_index"), index))
+        if table.num_rows == 0:
+            raise FormatError(f"{path}: episode {index}: no frames with this episode_index")
+        table = table.sort_by("frame_index")
+        return path, table
+
+    def _video(self, key: str, row: dict[str, Any], table: Any, where: str) -> np.ndarray:
+        index = int(row["episode_index"])
+        if self.version.startswith("v2"):
+            chunk = index // int(self.info.get("chunks_size", 1000))
+            path = self.root / self.info["video_path"].format(episode_chunk=chunk, video_key=key,
+                                                              episode_index=index)
+            start = 0.0
+        else:
+            fields = [f"videos/{key}/chunk_index", f"videos/{key}/file_index", f"videos/{key}/from_timestamp"]
+            for field in fields:
+                if row.get(field) is None:
+                    raise FormatError(f"{row['_meta_file']}: episode {index}: field {field!r} missing")
+            path = self.root / self.info["video_path"].format(video_key=key,
+                                                              chunk_index=int(row[fields[0]]),
+                                                              file_index=int(row[fields[1]]))
+            start = float(row[fields[2]])
+        if "timestamp" in table.column_names:
+            ts = table.column("timestamp").to_numpy(zero_copy_only=False).astype(np.float64)
+        else:
+            ts = table.column("frame_index").to_numpy(zero_copy_only=False).astype(np.float64) / self.fps
+        return decode_video_frames(path, start + ts, self.tolerance, f"{where}: field {key!r}")
+
+    def _success(self, row: dict[str, Any], table: Any, where: str, meta_where: str) -> tuple[bool, int | None]:
+        if self.assume_success:
+            return True, None
+        names = [self.success_field] if self.success_field else list(DEFAULT_SUCCESS_FIELDS)
+        for name in names:
+            if name in table.column_names:
+                flags = _flags(table, name, where)
+                if not flags.any():
+                    return False, None
+                first = int(np.argmax(flags))
+                # next.* columns describe the observation after the frame's action: the next frame.
+                return True, first + 1 if name.startswith("next.") else first
+            if name in row:
+                value = row[name]
+                if isinstance(value, (bool, np.bool_)) or (isinstance(value, (int, float)) and value in (0, 1)):
+                    return bool(value), None
+                raise FormatError(f"{meta_where}: episode {row['episode_index']}: field {name!r} must be a "
+                                  f"boolean (or 0/1), got {value!r}")
+        meta_fields = sorted(k for k in row if not k.startswith("_"))
+        raise FormatError(
+            f"{where}: no success label: field {'/'.join(names)!r} is neither a column of the data file "
+            f"(columns: {table.column_names}) nor a field of the episode metadata {meta_where} "
+            f"(fields: {meta_fields}); pass success_field (--success-field NAME) or assume_success "
+            "(--assume-success) for demonstrations")
+
+    def _episode(self, row: dict[str, Any], tasks: dict[int, str]) -> Episode:
+        index = int(row["episode_index"])
+        meta_where = row.get("_meta_file") or str(self.root / "meta" / "episodes.jsonl")
+        path, table = self._frames(row)
+        where = f"{path} episode {index}"
+        if row.get("length") is not None and int(row["length"]) != table.num_rows:
+            raise FormatError(f"{meta_where}: episode {index}: field 'length' says {row['length']} frames but "
+                              f"{path} holds {table.num_rows}")
+        task = None
+        if "task_index" in table.column_names:
+            task_index = int(table.column("task_index")[0].as_py())
+            if task_index not in tasks:
+                raise FormatError(f"{where}: field 'task_index': {task_index} is not in the tasks table")
+            task = tasks[task_index]
+        elif row.get("tasks"):
+            task = str(row["tasks"][0])
+        if not task:
+            raise FormatError(f"{where}: no task: neither a 'task_index' column nor a 'tasks' metadata field")
+        success, first = self._success(row, table, where, meta_where)
+        observations: dict[str, np.ndarray] = {}
+        for name, feature in self.features.items():
+            key = evta_key(name, self.camera_map)
+            if feature["dtype"] == "video":
+                observations[key] = self._video(name, row, table, where)
+            elif name not in table.column_names:
+                raise FormatError(f"{where}: feature {name!r} is declared in info.json but is not a column")
+            elif feature["dtype"] == "image":
+                observations[key] = decode_image_column(table.column(name).to_pylist(), self.root,
+                                                        f"{where}: field {name!r}")
+            else:
+                observations[key] = numeric_column(table, name, where)
+        actions = None
+        if "action" in table.column_names and table.num_rows > 1:
+            # One action per stored frame; the episode keeps the T actions between its T+1 observations.
+            actions = numeric_column(table, "action", where)[:-1]
+        if success and first is not None and self.truncate_at_success:
+            stop = min(first, table.num_rows - 1) + 1
+            observations = {k: v[:stop] for k, v in observations.items()}
+            actions = actions[:stop - 1] if actions is not None else None
+        meta = {"source": "lerobot", "lerobot_version": self.version, "episode_index": index,
+                "fps": self.fps, "dataset": str(self.root)}
+        try:
+            return Episode(task=task, observations=observations, success=success, actions=actions,
+                           meta=meta, name=f"{self.root.name}/episode_{index:06d}")
+        except EpisodeError as exc:
+            raise FormatError(f"{where}: {exc}") from exc
+
+    def __iter__(self) -> Iterator[Episode]:
+        tasks = self.tasks()
+        for row in self.episode_rows():
+            if self.only is not None and int(row["episode_index"]) not in self.only:
+                continue
+            yield self._episode(row, tasks)
+
+
+def read_lerobot(root: str | Path, **options: Any) -> Iterator[Episode]:
+    """Stream episodes of a LeRobot dataset (v2.1 or v3.0); options as :class:`LeRobotReader`."""
+    yield from LeRobotReader(root, **options)
