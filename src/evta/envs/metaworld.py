@@ -1,0 +1,243 @@
+"""MetaWorld v3 as a gymnasium env with dict observations and a fast offscreen renderer.
+
+Observations are ``{"corner": uint8[H,W,3], "gripperPOV": uint8[H,W,3], "state": float32[39]}`` (the
+cameras are configurable; ``cameras=()`` gives the state alone and never touches the renderer).
+
+Why a renderer of our own: gym's ``render_mode="rgb_array"`` uses MuJoCo's defaults (multisampling,
+shadows, reflections) and runs at ~12 frames/s on CPU (Mesa llvmpipe). Switching multisampling and
+shadow maps off before the renderer is made, and the shadow/reflection flags off in its scene, is ten
+times faster (FACTS.md). Some MetaWorld cameras come out upside down; those are flipped upright.
+
+Seeding: ``Meta-World/MT1`` builds 50 object/goal layouts from the ``seed`` given at construction and
+draws one per reset from the env's RNG. ``reset(seed=s)`` re-seeds that RNG, so one episode is a pure
+function of (construction seed, episode seed, actions). MetaWorld itself ignores ``reset(seed=...)``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first mujoco import
+
+from collections.abc import Sequence  # noqa: E402
+from typing import Any  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import metaworld  # noqa: E402, F401  (registers the Meta-World/* ids)
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
+# Cameras whose raw render is upside down (checked by eye on saved frames).
+FLIPPED_CAMERAS = frozenset({"corner", "corner2"})
+STATE_DIM = 39
+MAX_PATH_LENGTH = 500  # MetaWorld raises past this many steps
+
+# One instruction per task: the text the reward model is conditioned on.
+TASK_TEXT: dict[str, str] = {
+    "assembly-v3": "put the ring on the peg",
+    "basketball-v3": "dunk the basketball into the basket",
+    "bin-picking-v3": "move the cube from one bin to the other",
+    "box-close-v3": "put the lid on the box",
+    "button-press-topdown-v3": "press the button from the top",
+    "button-press-topdown-wall-v3": "press the button behind the wall from the top",
+    "button-press-v3": "press the button",
+    "button-press-wall-v3": "press the button behind the wall",
+    "coffee-button-v3": "press the button on the coffee machine",
+    "coffee-pull-v3": "pull the mug away from the coffee machine",
+    "coffee-push-v3": "push the mug under the coffee machine",
+    "dial-turn-v3": "turn the dial",
+    "disassemble-v3": "take the ring off the peg",
+    "door-close-v3": "close the door",
+    "door-lock-v3": "lock the door by turning the lock",
+    "door-open-v3": "open the door",
+    "door-unlock-v3": "unlock the door by turning the lock",
+    "drawer-close-v3": "close the drawer",
+    "drawer-open-v3": "open the drawer",
+    "faucet-close-v3": "turn the faucet handle to close it",
+    "faucet-open-v3": "turn the faucet handle to open it",
+    "hammer-v3": "hammer the nail into the wall",
+    "hand-insert-v3": "insert the gripper into the hole",
+    "handle-press-side-v3": "press the handle down from the side",
+    "handle-press-v3": "press the handle down",
+    "handle-pull-side-v3": "pull the handle up from the side",
+    "handle-pull-v3": "pull the handle up",
+    "lever-pull-v3": "pull the lever up",
+    "peg-insert-side-v3": "insert the peg into the hole from the side",
+    "peg-unplug-side-v3": "unplug the peg from the side",
+    "pick-out-of-hole-v3": "pick the peg out of the hole",
+    "pick-place-v3": "pick up the puck and place it at the goal",
+    "pick-place-wall-v3": "pick up the puck and place it at the goal behind the wall",
+    "plate-slide-back-side-v3": "slide the plate back into the cabinet from the side",
+    "plate-slide-back-v3": "slide the plate back into the cabinet",
+    "plate-slide-side-v3": "slide the plate into the cabinet from the side",
+    "plate-slide-v3": "slide the plate into the cabinet",
+    "push-back-v3": "push the puck back to the goal",
+    "push-v3": "push the puck to the goal",
+    "push-wall-v3": "push the puck to the goal behind the wall",
+    "reach-v3": "reach the goal position",
+    "reach-wall-v3": "reach the goal position behind the wall",
+    "shelf-place-v3": "pick up the puck and place it on the shelf",
+    "soccer-v3": "kick the ball into the goal",
+    "stick-pull-v3": "grasp the stick and pull the box with it",
+    "stick-push-v3": "grasp the stick and push the box with it",
+    "sweep-into-v3": "sweep the puck into the hole",
+    "sweep-v3": "sweep the puck off the table",
+    "window-close-v3": "slide the window closed",
+    "window-open-v3": "slide the window open",
+}
+
+
+def task_text(task: str) -> str:
+    """The instruction for a MetaWorld env name (``"push-v3"`` -> ``"push the puck to the goal"``)."""
+    if task not in TASK_TEXT:
+        raise ValueError(f"unknown MetaWorld task {task!r}; known: {', '.join(sorted(TASK_TEXT))}")
+    return TASK_TEXT[task]
+
+
+class FastRenderer:
+    """Offscreen renderer for one image size with the expensive effects switched off."""
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int):
+        # These must be set before the GL context / framebuffers are created.
+        model.vis.quality.offsamples = 0
+        model.vis.quality.shadowsize = 0
+        self.renderer = mujoco.Renderer(model, height, width)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+    def render_raw(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """The image exactly as MuJoCo renders it (some cameras upside down)."""
+        self.renderer.update_scene(data, camera=camera)
+        return self.renderer.render()
+
+    def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        image = self.render_raw(data, camera)
+        if camera in FLIPPED_CAMERAS:
+            image = image[::-1]
+        return np.ascontiguousarray(image)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+class MetaWorldEnv(gym.Env):
+    """One MetaWorld task with dict observations (camera images + 39-d state).
+
+    ``render_every=k`` renders the cameras only on reset, every k-th step and the terminal step (success
+    or cap); on other steps the image entries are all-zero frames and ``info["rendered"]`` is False.
+    ``terminated`` is True at the first success (episodes end there, see DESIGN.md); ``truncated`` at
+    the cap ``max_steps``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, task: str, cameras: Sequence[str] = ("corner", "gripperPOV"), size: int | tuple[int, int] = 64,
+                 max_steps: int | None = None, seed: int = 0, render_every: int = 1,
+                 terminate_on_success: bool = True):
+        self.task = task
+        self.instruction = task_text(task)
+        self.cameras = tuple(cameras)
+        for cam in self.cameras:
+            if cam not in CAMERAS:
+                raise ValueError(f"MetaWorld task {task!r}: unknown camera {cam!r}; choose from {CAMERAS}")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"MetaWorld task {task!r}: cameras listed twice: {self.cameras}")
+        self.height, self.width = (size, size) if isinstance(size, int) else tuple(size)
+        if self.height < 1 or self.width < 1:
+            raise ValueError(f"MetaWorld task {task!r}: image size must be positive, got {size!r}")
+        if not isinstance(render_every, int) or render_every < 1:
+            raise ValueError(f"MetaWorld task {task!r}: render_every must be a positive int, got {render_every!r}")
+        self.max_steps = int(max_steps) if max_steps is not None else MAX_PATH_LENGTH
+        if not 1 <= self.max_steps <= MAX_PATH_LENGTH:
+            raise ValueError(f"MetaWorld task {task!r}: max_steps must be in [1, {MAX_PATH_LENGTH}], got {max_steps}")
+        self.render_every = render_every
+        self.terminate_on_success = terminate_on_success
+        self.seed_value = int(seed)
+        self._env = gym.make("Meta-World/MT1", env_name=task, seed=self.seed_value,
+                             max_episode_steps=self.max_steps, disable_env_checker=True)
+        self._sim = self._env.unwrapped
+        self._renderer: FastRenderer | None = None
+        self._steps = 0
+
+        spaces: dict[str, gym.Space] = {
+            cam: gym.spaces.Box(0, 255, (self.height, self.width, 3), np.uint8) for cam in self.cameras}
+        spaces["state"] = gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+
+    # ------------------------------------------------------------------ rendering
+    @property
+    def renderer(self) -> FastRenderer:
+        if self._renderer is None:
+            self._renderer = FastRenderer(self._sim.model, self.height, self.width)
+        return self._renderer
+
+    def render_camera(self, camera: str, raw: bool = False) -> np.ndarray:
+        """Render one camera now (``raw=True``: without the upright flip)."""
+        if raw:
+            return self.renderer.render_raw(self._sim.data, camera).copy()
+        return self.renderer.render(self._sim.data, camera)
+
+    def render(self) -> np.ndarray | None:
+        return self.render_camera(self.cameras[0]) if self.cameras else None
+
+    def _observation(self, state: np.ndarray, rendered: bool) -> dict[str, np.ndarray]:
+        obs: dict[str, np.ndarray] = {}
+        for cam in self.cameras:
+            obs[cam] = (self.renderer.render(self._sim.data, cam) if rendered
+                        else np.zeros((self.height, self.width, 3), np.uint8))
+        obs["state"] = np.asarray(state, dtype=np.float32)
+        return obs
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            # MetaWorld ignores reset(seed=...); its layout choice and any reset noise use this RNG.
+            self._sim.seed(int(seed))
+        state, info = self._env.reset()
+        self._steps = 0
+        # MetaWorld's reset moves objects/goals after its last forward pass, so a renderer would see the
+        # previous episode's scene. Done with or without cameras so that state-only rollouts (used for
+        # calibration) follow the same physics as rendered ones, bit for bit.
+        mujoco.mj_forward(self._sim.model, self._sim.data)
+        info = dict(info)
+        info["rendered"] = bool(self.cameras)
+        return self._observation(state, rendered=True), info
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        state, reward, terminated, truncated, info = self._env.step(action)
+        self._steps += 1
+        success = bool(info.get("success", 0.0) >= 1.0)
+        info = dict(info)
+        info["success"] = success
+        if self.terminate_on_success:
+            terminated = terminated or success
+        truncated = bool(truncated or self._steps >= self.max_steps) and not terminated
+        done = bool(terminated or truncated or success)
+        rendered = bool(self.cameras) and (self._steps % self.render_every == 0 or done)
+        info["rendered"] = rendered
+        return self._observation(state, rendered), float(reward), bool(terminated), truncated, info
+
+    @property
+    def steps(self) -> int:
+        return self._steps
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self._env.close()
+
+
+def make_env(task: str, cameras: Sequence[str] = ("corner", "gripperPOV"), size: int = 64,
+             max_steps: int | None = None, seed: int = 0, render_every: int = 1) -> MetaWorldEnv:
+    """A :class:`MetaWorldEnv`; ``max_steps=None`` takes the task's calibrated cap (else 500)."""
+    if max_steps is None:
+        from .policies import load_schedule
+        entry = load_schedule().get(task)
+        max_steps = int(entry["max_steps"]) if entry else None
+    return MetaWorldEnv(task, cameras=cameras, size=size, max_steps=max_steps, seed=seed,
+                        render_every=render_every)

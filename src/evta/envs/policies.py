@@ -1,0 +1,207 @@
+"""Scripted MetaWorld policies (expert, noisy expert) and the rollout that turns one into an Episode.
+
+A noisy expert takes, at every step, a uniform random action with probability ``random_action_prob``
+and otherwise the scripted expert's action plus Gaussian noise of std ``noise_std`` (clipped to the
+action box). ``NoisyExpertPolicy.calibrated(task)`` reads the per-task setting that ``evta calibrate``
+measured to give mixed (~50% success) rollouts, from ``noise_schedule.json`` next to this file.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from ..episode import Episode
+
+SCHEDULE_PATH = Path(__file__).with_name("noise_schedule.json")
+SCHEDULE_FORMAT = "evta-noise-schedule"
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What :func:`rollout` drives: seeded per episode, maps an observation dict to a float32[4] action."""
+
+    name: str
+
+    def reset(self, seed: int) -> None: ...
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
+
+
+def _expert_for(task: str):
+    from metaworld.policies import ENV_POLICY_MAP
+
+    if task not in ENV_POLICY_MAP:
+        raise ValueError(f"no scripted MetaWorld expert for task {task!r}")
+    return ENV_POLICY_MAP[task]()
+
+
+def _state(obs: dict[str, np.ndarray], who: str) -> np.ndarray:
+    if "state" not in obs:
+        raise ValueError(f"{who}: the scripted expert needs obs['state'], got keys {sorted(obs)}")
+    return np.asarray(obs["state"], dtype=np.float64)
+
+
+class ExpertPolicy:
+    """MetaWorld's scripted expert for one task (deterministic given the state)."""
+
+    name = "expert"
+
+    def __init__(self, task: str):
+        self.task = task
+        self._expert = _expert_for(task)
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        action = self._expert.get_action(_state(obs, f"ExpertPolicy({self.task})"))
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def params(self) -> dict[str, Any]:
+        return {"noise_std": 0.0, "random_action_prob": 0.0}
+
+
+class NoisyExpertPolicy:
+    """The scripted expert with random-action and Gaussian-noise corruption."""
+
+    name = "noisy-expert"
+
+    def __init__(self, task: str, noise_std: float = 0.0, random_action_prob: float = 0.0, seed: int = 0):
+        if not np.isfinite(noise_std) or noise_std < 0:
+            raise ValueError(f"NoisyExpertPolicy({task}): noise_std must be >= 0, got {noise_std}")
+        if not 0.0 <= random_action_prob <= 1.0:
+            raise ValueError(f"NoisyExpertPolicy({task}): random_action_prob must be in [0, 1], "
+                             f"got {random_action_prob}")
+        self.task = task
+        self.noise_std = float(noise_std)
+        self.random_action_prob = float(random_action_prob)
+        self._expert = _expert_for(task)
+        self.reset(seed)
+
+    @classmethod
+    def calibrated(cls, task: str, seed: int = 0, path: str | Path | None = None) -> NoisyExpertPolicy:
+        """The noise setting measured by ``evta calibrate`` for ``task``."""
+        entry = schedule_entry(task, path)
+        return cls(task, noise_std=entry["noise_std"], random_action_prob=entry["random_action_prob"], seed=seed)
+
+    def reset(self, seed: int) -> None:
+        # A stream separate from the env's (which is seeded with the same episode seed).
+        self._rng = np.random.default_rng([int(seed), 0x5EED])
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        expert = np.clip(self._expert.get_action(_state(obs, f"NoisyExpertPolicy({self.task})")), -1.0, 1.0)
+        # Draw both random parts every step so the stream does not depend on which branch was taken.
+        coin = self._rng.random()
+        uniform = self._rng.uniform(-1.0, 1.0, size=4)
+        gauss = self._rng.normal(0.0, 1.0, size=4) * self.noise_std
+        action = uniform if coin < self.random_action_prob else np.clip(expert + gauss, -1.0, 1.0)
+        return action.astype(np.float32)
+
+    def params(self) -> dict[str, Any]:
+        return {"noise_std": self.noise_std, "random_action_prob": self.random_action_prob}
+
+
+def make_policy(kind: str, task: str, seed: int = 0) -> ExpertPolicy | NoisyExpertPolicy:
+    """``"expert"`` or ``"noisy"`` (the calibrated noisy expert)."""
+    if kind == "expert":
+        return ExpertPolicy(task)
+    if kind == "noisy":
+        return NoisyExpertPolicy.calibrated(task, seed=seed)
+    raise ValueError(f"unknown policy {kind!r}: choose 'expert' or 'noisy'")
+
+
+# ---------------------------------------------------------------------- schedule
+@lru_cache(maxsize=8)
+def _read_schedule(path: str) -> dict[str, dict[str, Any]]:
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no noise schedule; run `evta calibrate --out {p}`")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: not valid JSON ({exc})") from exc
+    if data.get("format") != SCHEDULE_FORMAT or not isinstance(data.get("tasks"), dict):
+        raise ValueError(f"{p}: not an evta noise schedule (field 'format' must be {SCHEDULE_FORMAT!r}, "
+                         "field 'tasks' a mapping)")
+    for task, entry in data["tasks"].items():
+        for field in ("max_steps", "noise_std", "random_action_prob"):
+            if field not in entry:
+                raise ValueError(f"{p}: task {task!r}: missing field {field!r}")
+    return data["tasks"]
+
+
+def load_schedule(path: str | Path | None = None) -> dict[str, dict[str, Any]]:
+    """``{task: {max_steps, noise_std, random_action_prob, success_rate, ...}}``; {} if there is no file."""
+    p = Path(path) if path is not None else SCHEDULE_PATH
+    if not p.exists():
+        return {}
+    return dict(_read_schedule(str(p.resolve())))
+
+
+def schedule_entry(task: str, path: str | Path | None = None) -> dict[str, Any]:
+    p = Path(path) if path is not None else SCHEDULE_PATH
+    tasks = _read_schedule(str(p.resolve()))
+    if task not in tasks:
+        raise ValueError(f"{p}: no calibrated noise for task {task!r} (have {sorted(tasks)}); "
+                         f"run `evta calibrate --tasks {task}`")
+    return tasks[task]
+
+
+# ---------------------------------------------------------------------- rollout
+def rollout(env, policy: Policy, seed: int, max_steps: int | None = None, frame_skip: int = 1) -> Episode:
+    """Run one episode until the first success or ``max_steps``.
+
+    Every action is recorded (``float32 [T, 4]``); observations are stored at steps 0, k, 2k, ... and
+    always at the terminal step T (k = ``frame_skip``). ``meta["frame_steps"]`` lists the env step of
+    every stored observation.
+    """
+    if not isinstance(frame_skip, int) or frame_skip < 1:
+        raise ValueError(f"rollout: frame_skip must be a positive int, got {frame_skip!r}")
+    render_every = getattr(env, "render_every", 1)
+    if frame_skip % render_every != 0:
+        raise ValueError(f"rollout: frame_skip={frame_skip} stores frames the env does not render "
+                         f"(render_every={render_every}); use a multiple of render_every")
+    cap = getattr(env, "max_steps", None)
+    if max_steps is None:
+        max_steps = cap
+    if max_steps is None or max_steps < 1:
+        raise ValueError(f"rollout: max_steps must be a positive int, got {max_steps!r}")
+    if cap is not None and max_steps > cap:
+        raise ValueError(f"rollout: max_steps={max_steps} exceeds the env's cap of {cap} steps")
+
+    obs, _ = env.reset(seed=int(seed))
+    policy.reset(int(seed))
+    frames: dict[str, list[np.ndarray]] = {k: [v] for k, v in obs.items()}
+    frame_steps = [0]
+    actions: list[np.ndarray] = []
+    success = False
+    for t in range(1, max_steps + 1):
+        action = np.asarray(policy.act(obs), dtype=np.float32)
+        obs, _, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        success = bool(info.get("success", False))
+        done = success or terminated or truncated or t == max_steps
+        if t % frame_skip == 0 or done:
+            for k, v in obs.items():
+                frames[k].append(v)
+            frame_steps.append(t)
+        if done:
+            break
+    steps = len(actions)
+    env_name = getattr(env, "task", getattr(policy, "task", "unknown"))
+    params = policy.params() if hasattr(policy, "params") else {}
+    instruction = getattr(env, "instruction", None)
+    if instruction is None:
+        from .metaworld import task_text
+        instruction = task_text(env_name)
+    meta = {"source": "metaworld", "policy": policy.name, "seed": int(seed), "task": env_name,
+            "env_name": env_name, **params, "steps": steps, "max_steps": int(max_steps),
+            "layout_seed": getattr(env, "seed_value", None), "frame_steps": frame_steps}
+    return Episode(task=instruction, observations={k: np.stack(v) for k, v in frames.items()},
+                   success=success, actions=np.stack(actions).astype(np.float32), meta=meta,
+                   frame_skip=frame_skip, name=f"{env_name}/seed{int(seed)}")
