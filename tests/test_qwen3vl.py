@@ -1,0 +1,153 @@
+"""The Qwen3-VL backbone on a tiny randomly initialised Qwen3-VL built locally (no download)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("transformers")
+pytest.importorskip("peft")
+torch = pytest.importorskip("torch")
+
+from evta.episode import Episode  # noqa: E402
+from evta.models.base import CheckpointError  # noqa: E402
+from evta.windows import compact, window_indices  # noqa: E402
+
+pytestmark = pytest.mark.vlm
+CAMERAS = ("corner", "gripperPOV")
+
+
+@pytest.fixture(scope="module")
+def tiny_base(tmp_path_factory):
+    from evta.models.tiny_qwen import build_tiny_qwen3vl
+
+    torch.set_num_threads(1)
+    return build_tiny_qwen3vl(tmp_path_factory.mktemp("tiny-qwen3vl"), seed=0)
+
+
+def make_model(base, **kw):
+    from evta.models.qwen3vl import Qwen3VLRewardConfig, Qwen3VLRewardModel
+
+    torch.manual_seed(kw.pop("seed", 0))
+    cfg = Qwen3VLRewardConfig(base_model=str(base), local_files_only=True, cameras=CAMERAS, image_size=(64, 64),
+                              **kw)
+    return Qwen3VLRewardModel(cfg)
+
+
+def episode(seed, frames=9, success=True, size=48):
+    rng = np.random.default_rng(seed)
+    obs = {k: rng.integers(0, 256, (frames, size, size, 3), dtype=np.uint8) for k in CAMERAS}
+    return Episode(task="push the puck to the goal" if seed % 2 else "open the drawer", observations=obs,
+                   success=success, name=f"ep{seed}")
+
+
+def test_cached_vision_scoring_equals_the_processor_path(tiny_base):
+    model = make_model(tiny_base).eval()
+    ep = episode(1, frames=12)
+    anchors = np.array([0, 1, 4, 11])  # 1, 1, 3 and 5 valid frames: padding is left out of the sequence
+    idx = window_indices(anchors, model.window, model.stride)
+    frames, local = compact(idx)
+    features = model.encode_frames(model.frames_to_tensors(ep.observations, frames))
+    assert features.shape == (len(frames), 2 * model.tokens_per_image, model.hidden_size * (1 + model.num_deepstack))
+    windows, mask = model.windows_from_features(features, local)
+    with torch.no_grad():
+        cached = model.score_features([ep.task] * len(anchors), windows, mask)
+        windows_images = [[{k: ep.observations[k][j] for k in CAMERAS} for j in row if j >= 0] for row in idx]
+        direct = model.score_direct([ep.task] * len(anchors), windows_images)
+        # The same frames in another order are another input: the comparison can fail.
+        swapped = model.score_direct([ep.task], [windows_images[-1][::-1]])
+    assert torch.allclose(cached, direct, atol=1e-5), (cached, direct)
+    assert cached.std() > 1e-4  # different windows give different p
+    assert abs(float(swapped[0]) - float(direct[-1])) > 1e-5
+    # predict() (per-frame cache over the whole episode) agrees with the direct path at the same anchors
+    assert np.allclose(model.predict(ep, anchors), direct.numpy(), atol=1e-5)
+
+
+def test_full_path_td_step_save_load_identical(tiny_base, tmp_path):
+    from evta.models.qwen3vl import Qwen3VLRewardModel, Qwen3VLTarget
+    from evta.training import TrainConfig, train
+
+    model = make_model(tiny_base)
+    trainable = [n for n, p in model.named_parameters() if p.requires_grad]
+    assert "reward_embedding" in trainable and "head.weight" in trainable
+    assert all(".online." in n for n in trainable if "lora" in n) and not any("visual" in n for n in trainable)
+    assert sum("lora_A.online" in n for n in trainable) == 2 * 7  # 2 layers x (q, k, v, o, gate, up, down)
+    target = model.make_target()
+    assert isinstance(target, Qwen3VLTarget) and list(target.parameters()) == []
+
+    episodes = [episode(s, frames=7, success=s % 2 == 0) for s in range(4)]
+    before = model.predict(episodes[0])
+    before_target = target.predict(episodes[0])
+    assert np.allclose(before, before_target, atol=1e-6)  # θ⁻ starts equal to θ
+    cfg = TrainConfig(method="td", window=5, stride=2, epochs=1, batch_size=8, chunk=4, lr=5e-3, ema_every=1,
+                      ema_alpha=0.5, progress_bar=False, text_encoder="hash")
+    train(episodes, cfg, model=model)
+    after = model.predict(episodes[0])
+    assert np.abs(after - before).max() > 1e-4  # the TD steps changed the model
+    assert np.all((after > 0) & (after < 1))
+
+    model.save_pretrained(tmp_path / "ckpt", include_target=True)
+    names = sorted(p.name for p in (tmp_path / "ckpt").iterdir())
+    assert names == ["adapter.safetensors", "config.json"]
+    from safetensors import safe_open
+
+    with safe_open(str(tmp_path / "ckpt" / "adapter.safetensors"), "pt") as fh:
+        keys = list(fh.keys())
+    assert all(k.startswith(("online.", "target.")) for k in keys) and not any("visual" in k for k in keys)
+    assert sum(fh_k.startswith("online.lora.") for fh_k in keys) == 2 * 2 * 7  # A and B per LoRA layer
+    header = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert header["protocol"]["window"] == 5 and header["protocol"]["cameras"] == list(CAMERAS)
+    assert header["base_model"]["name_or_path"] == str(tiny_base)
+
+    loaded = Qwen3VLRewardModel.from_pretrained(tmp_path / "ckpt", expect={"window": 5, "stride": 2})
+    assert np.array_equal(loaded.predict(episodes[0]), after)
+    # the EMA target adapter came back too
+    t_saved = model.trainable_state("target")
+    t_loaded = loaded.trainable_state("target")
+    assert all(torch.equal(t_saved[k], t_loaded[k]) for k in t_saved)
+
+
+def test_ema_update_moves_target_toward_online(tiny_base):
+    model = make_model(tiny_base)
+    target = model.make_target()
+    with torch.no_grad():
+        model.head.bias.add_(1.0)
+        for p, _ in model._online_target_pairs:
+            p.add_(0.1)
+    old = model.target_head_bias.clone()
+    model.ema_update(target, 0.25)
+    assert torch.allclose(model.target_head_bias, old + 0.25)
+    p, p_t = model._online_target_pairs[0]
+    assert torch.allclose(p_t, p - 0.075, atol=1e-6)
+    assert p.requires_grad and not p_t.requires_grad
+
+
+def test_protocol_and_base_mismatch_raise(tiny_base, tmp_path):
+    from evta.models.qwen3vl import Qwen3VLRewardModel
+    from evta.models.tiny_qwen import build_tiny_qwen3vl
+
+    model = make_model(tiny_base)
+    model.save_pretrained(tmp_path / "ckpt")
+    with pytest.raises(CheckpointError, match="protocol mismatch on 'stride'"):
+        Qwen3VLRewardModel.from_pretrained(tmp_path / "ckpt", expect={"stride": 3})
+    with pytest.raises(CheckpointError, match="cameras"):
+        Qwen3VLRewardModel.from_pretrained(tmp_path / "ckpt", expect={"cameras": ["gripperPOV", "corner"]})
+    other = build_tiny_qwen3vl(tmp_path / "other-base", seed=1)  # same architecture, other weights
+    with pytest.raises(CheckpointError, match="not the model this checkpoint was trained on"):
+        Qwen3VLRewardModel.from_pretrained(tmp_path / "ckpt", base_model=str(other))
+    with pytest.raises(ValueError, match="cannot override"):
+        Qwen3VLRewardModel.from_pretrained(tmp_path / "ckpt", window=3)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "adapter.safetensors").write_bytes(b"\x80\x04not a safetensors file")
+    with pytest.raises(CheckpointError, match="not a readable safetensors"):
+        Qwen3VLRewardModel.from_pretrained(tmp_path / "bad")
+
+
+def test_bad_episode_names_the_field(tiny_base):
+    model = make_model(tiny_base)
+    ep = episode(0)
+    ep.observations.pop("gripperPOV")
+    with pytest.raises(ValueError, match=r"episode 'ep0'.*observations.*gripperPOV"):
+        model.predict(ep)
