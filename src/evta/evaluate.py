@@ -1,0 +1,246 @@
+"""Reward-quality evaluation of a success-probability model: ``evta eval``.
+
+Two kinds of held-out data, each streamed one episode at a time (a list or an
+:class:`~evta.store.EpisodeStore` works):
+
+* **expert demonstrations** → temporal consistency. VOC: ``p̂`` at the anchors
+  ``windows.eval_anchors(T+1, k)`` with forward windows ``[a−8, …, a]``. VROC: the same demonstration
+  presented reversed (``episode.reversed()``) at ``windows.reversed_anchors(T+1, k)`` — a forward
+  window at reversed anchor ``T−a`` covers original frames ``[a+8, …, a]``, zero-padded beyond the end,
+  exactly the protocol's reversed window — with predictions listed in presentation order. Failed
+  demonstrations are skipped (and counted): they do not show progress to completion.
+* **mixed rollouts** → outcome distinction and calibration. ``p̂`` at every stored frame; the terminal
+  prediction is ``p̂`` at the last stored frame. Terminal MSE and Kendall τ_a compare it with the **hard
+  outcome** ``float(success)``, not with ``episode.target``: a held-out rollout's soft target is a
+  training-time construct, and evaluation asks whether the model knows what actually happened.
+  Brier and ECE use ``p̂`` at the VOC anchors plus the terminal frame against the outcome; the temporal
+  residual ``mean(p̂_{t+s} − p̂_t)`` pools every pair of stored frames one model stride apart.
+
+A task is ``episode.meta["env_name"]`` when present, else ``episode.task``. Per-task metrics are
+averaged per suite (``suites`` maps task → suite; else ``episode.meta["suite"]``) and overall as the
+mean over tasks (macro), NaN-skipping. τ_a overall is the macro average over tasks that have both
+outcomes, as in :func:`evta.metrics.kendall_tau_a`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import metrics
+from .episode import Episode
+from .windows import eval_anchors, index_stride, reversed_anchors
+
+__all__ = ["evaluate", "task_key", "add_arguments", "run", "load_model"]
+
+
+def task_key(episode: Episode) -> str:
+    """The name a task is reported under: ``meta["env_name"]`` (e.g. ``push-v3``) or the instruction."""
+    return str(episode.meta.get("env_name") or episode.task)
+
+
+@dataclasses.dataclass
+class _TaskAccumulator:
+    suite: str | None = None
+    voc: list[float] = dataclasses.field(default_factory=list)
+    vroc: list[float] = dataclasses.field(default_factory=list)
+    failed_demos_skipped: int = 0
+    terminal_preds: list[float] = dataclasses.field(default_factory=list)
+    outcomes: list[bool] = dataclasses.field(default_factory=list)
+    anchor_preds: list[np.ndarray] = dataclasses.field(default_factory=list)
+    anchor_outcomes: list[np.ndarray] = dataclasses.field(default_factory=list)
+    residual_sum: float = 0.0
+    residual_count: int = 0
+    demo_curves: list[dict[str, list[float]]] = dataclasses.field(default_factory=list)
+    success_curves: list[list[float]] = dataclasses.field(default_factory=list)
+    failure_curves: list[list[float]] = dataclasses.field(default_factory=list)
+
+    def summary(self, bins: int) -> dict[str, Any]:
+        outcomes = np.asarray(self.outcomes, dtype=bool)
+        preds = np.asarray(self.terminal_preds, dtype=np.float64)
+        anchor_p = np.concatenate(self.anchor_preds) if self.anchor_preds else np.zeros(0)
+        anchor_o = np.concatenate(self.anchor_outcomes) if self.anchor_outcomes else np.zeros(0)
+        n_s, n_f = int(outcomes.sum()), int((~outcomes).sum())
+        tau = (metrics.kendall_tau_a(["t"] * len(preds), outcomes, preds) if n_s and n_f else math.nan)
+        return {
+            "voc": metrics.nanmean(self.voc),
+            "vroc": metrics.nanmean(self.vroc),
+            "mse": metrics.terminal_mse(preds, outcomes.astype(np.float64)),
+            "tau_a": tau,
+            "brier": metrics.brier(anchor_p, anchor_o),
+            "ece": metrics.expected_calibration_error(anchor_p, anchor_o, bins),
+            "residual": self.residual_sum / self.residual_count if self.residual_count else math.nan,
+            "n_demos": len(self.voc),
+            "n_demos_failed_skipped": self.failed_demos_skipped,
+            "n_rollouts": len(preds),
+            "n_success": n_s,
+            "n_failure": n_f,
+            "n_anchors": len(anchor_p),
+            "suite": self.suite,
+        }
+
+
+def _check_prediction(p: np.ndarray, expected: int, episode: Episode, what: str) -> np.ndarray:
+    p = np.asarray(p, dtype=np.float64).reshape(-1)
+    name = episode.name or episode.meta.get("episode_id")
+    if len(p) != expected:
+        raise RuntimeError(f"episode {name!r}: model.predict returned {len(p)} values for {expected} {what}")
+    if not np.isfinite(p).all() or (len(p) and (p.min() < 0.0 or p.max() > 1.0)):
+        raise RuntimeError(f"episode {name!r}: model.predict returned values outside [0, 1] or NaN for {what}")
+    return p
+
+
+def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], every: int = 5,
+             suites: Mapping[str, str] | None = None, max_curves: int = 3, bins: int = 10,
+             skip_failed_demos: bool = True) -> dict[str, Any]:
+    """Evaluate ``model`` (a :class:`~evta.models.base.SuccessModel`: ``predict(episode, anchors)``).
+
+    Returns ``{"average", "tasks", "suites", "reliability", "curves", "config"}`` (see
+    :mod:`evta.report`). ``max_curves`` bounds the kept per-episode curves per task and kind (successful
+    rollouts, failed rollouts, demonstrations), so memory stays flat on large stores.
+    """
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    per_task: dict[str, _TaskAccumulator] = {}
+
+    def acc_for(episode: Episode) -> _TaskAccumulator:
+        key = task_key(episode)
+        if key not in per_task:
+            suite = (suites or {}).get(key) or episode.meta.get("suite")
+            per_task[key] = _TaskAccumulator(suite=str(suite) if suite else None)
+        return per_task[key]
+
+    for demo in demos:
+        acc = acc_for(demo)
+        if skip_failed_demos and not demo.success:
+            acc.failed_demos_skipped += 1
+            continue
+        n = demo.num_frames
+        forward_anchors = eval_anchors(n, every)
+        backward_anchors = reversed_anchors(n, every)
+        forward = _check_prediction(model.predict(demo, forward_anchors), len(forward_anchors), demo, "anchors")
+        backward = _check_prediction(model.predict(demo.reversed(), backward_anchors), len(backward_anchors),
+                                     demo, "reversed anchors")
+        acc.voc.append(metrics.voc(forward))
+        acc.vroc.append(metrics.vroc(backward))
+        if len(acc.demo_curves) < max_curves:
+            acc.demo_curves.append({"forward": forward.tolist(), "reversed": backward.tolist()})
+
+    for rollout in rollouts:
+        acc = acc_for(rollout)
+        n = rollout.num_frames
+        p = _check_prediction(model.predict(rollout), n, rollout, "stored frames")
+        outcome = bool(rollout.success)
+        acc.terminal_preds.append(float(p[-1]))
+        acc.outcomes.append(outcome)
+        anchors = np.unique(np.append(eval_anchors(n, every), n - 1))
+        acc.anchor_preds.append(p[anchors])
+        acc.anchor_outcomes.append(np.full(len(anchors), float(outcome)))
+        step = index_stride(int(model.stride), rollout.frame_skip)
+        if n > step:
+            diff = p[step:] - p[:-step]
+            acc.residual_sum += float(diff.sum())
+            acc.residual_count += len(diff)
+        curves = acc.success_curves if outcome else acc.failure_curves
+        if len(curves) < max_curves:
+            curves.append(p.tolist())
+
+    if not per_task:
+        raise ValueError("evaluate: no demonstrations and no rollouts were given")
+
+    tasks = {name: acc.summary(bins) for name, acc in per_task.items()}
+    metric_keys = ("voc", "vroc", "mse", "tau_a", "brier", "ece", "residual")
+    count_keys = ("n_demos", "n_rollouts", "n_success", "n_failure")
+
+    def average(names: list[str]) -> dict[str, Any]:
+        out: dict[str, Any] = {k: metrics.nanmean(tasks[n][k] for n in names) for k in metric_keys}
+        out.update({k: int(sum(tasks[n][k] for n in names)) for k in count_keys})
+        out["n_tasks"] = len(names)
+        return out
+
+    suite_names: dict[str, list[str]] = {}
+    for name, summary in tasks.items():
+        if summary["suite"]:
+            suite_names.setdefault(summary["suite"], []).append(name)
+    all_anchor_p = [p for acc in per_task.values() for p in acc.anchor_preds]
+    all_anchor_o = [o for acc in per_task.values() for o in acc.anchor_outcomes]
+    reliability = (metrics.reliability_curve(np.concatenate(all_anchor_p), np.concatenate(all_anchor_o), bins)
+                   if all_anchor_p else None)
+    return {
+        "average": average(list(tasks)),
+        "tasks": tasks,
+        "suites": {s: {**average(names), "tasks": names} for s, names in suite_names.items()},
+        "reliability": reliability,
+        "curves": {
+            "rollouts": {n: {"success": a.success_curves, "failure": a.failure_curves}
+                         for n, a in per_task.items() if a.success_curves or a.failure_curves},
+            "demos": {n: a.demo_curves for n, a in per_task.items() if a.demo_curves},
+        },
+        "config": {"every": every, "bins": bins, "window": getattr(model, "window", None),
+                   "stride": getattr(model, "stride", None), "terminal_target": "hard outcome float(success)",
+                   "skip_failed_demos": skip_failed_demos},
+    }
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def load_model(path: str | Path) -> Any:
+    """Load a saved reward model directory (``save_pretrained``) for evaluation."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such model directory")
+    from .models import reward_model  # torch is imported only when a model is needed
+
+    return reward_model.RewardModel.from_pretrained(path)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", required=True, help="directory written by save_pretrained / evta train")
+    parser.add_argument("--demos", required=True, help="episode store of held-out expert demonstrations")
+    parser.add_argument("--rollouts", required=True, help="episode store of held-out mixed-quality rollouts")
+    parser.add_argument("--out", required=True, help="output directory (results.json/.md/.csv, PNG plots)")
+    parser.add_argument("--every", type=int, default=5, help="anchor spacing k in stored frames (default 5)")
+    parser.add_argument("--name", default=None, help="method name in the tables (default: model dir name)")
+    parser.add_argument("--suites", default=None,
+                        help="JSON file mapping task -> suite (default: episode meta 'suite', if any)")
+    parser.add_argument("--bins", type=int, default=10, help="equal-width bins for ECE (default 10)")
+    parser.add_argument("--max-curves", type=int, default=3, help="curves per task and kind kept for plots")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from . import report
+    from .store import open_store
+
+    suites = None
+    if args.suites:
+        try:
+            suites = json.loads(Path(args.suites).read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{args.suites}: no such suites file") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{args.suites}: not valid JSON ({exc})") from exc
+        if not isinstance(suites, dict):
+            raise ValueError(f"{args.suites}: expected a JSON object mapping task -> suite")
+    demos, rollouts = open_store(args.demos), open_store(args.rollouts)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    model = load_model(args.model)
+    name = args.name or Path(args.model).resolve().name
+    results = evaluate(model, demos, rollouts, every=args.every, suites=suites, max_curves=args.max_curves,
+                       bins=args.bins)
+    written = report.write_all({name: results}, args.out)
+    avg = results["average"]
+    print(" ".join(f"{k}={report.format_value(avg[k], digits=3)}" for k in report.METRIC_KEYS)
+          + f"  ({len(results['tasks'])} tasks, {avg['n_demos']} demos, {avg['n_rollouts']} rollouts)")
+    print(f"wrote {written['json'].parent}/results.json, results.md, results.csv and "
+          f"{len(written['plots'])} plots")
+    return 0

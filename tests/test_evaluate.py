@@ -1,0 +1,195 @@
+"""evaluate() and `evta eval` on small real-format episodes.
+
+A tiny model that fulfils the SuccessModel contract exactly (its p̂ is the mean of the first state
+coordinate over the unpadded frames of a window) gives hand-computable answers; the lead's
+RewardModel, trained for a moment on the synthetic random walk, checks the whole path end to end.
+"""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from evta import Episode, EpisodeStore, metrics, report  # noqa: E402
+from evta import evaluate as evaluate_module  # noqa: E402
+from evta.cli import main as cli_main  # noqa: E402
+from evta.evaluate import evaluate  # noqa: E402
+from evta.models.base import SuccessModel  # noqa: E402
+from evta.windows import eval_anchors  # noqa: E402
+
+
+class MeanProgressModel(SuccessModel):
+    """p̂(x_t) = mean over the window's real (unpadded) frames of ``state[0]``."""
+
+    def __init__(self, window: int = 5, stride: int = 2, corrupt: bool = False):
+        super().__init__()
+        self.window, self.stride, self.corrupt = window, stride, corrupt
+        self.gain = torch.nn.Parameter(torch.ones(()))
+
+    @property
+    def observation_keys(self):
+        return ["state"]
+
+    def encode_frames(self, frames):
+        return (frames["state"][:, :1] * self.gain)[:, None, :]  # [N, 1 token, d=1]
+
+    def score_features(self, tasks, features, mask):
+        values = features[:, :, 0, 0]
+        weights = mask.to(values.dtype)
+        p = (values * weights).sum(1) / weights.sum(1)
+        return p + float("nan") if self.corrupt else p
+
+    def check_episode(self, episode):
+        if "state" not in episode.observations:
+            raise ValueError(f"episode {episode.name!r}: field 'observations': needs 'state'")
+
+
+def _walk(final, frames=21, success=True, task="reach the goal", env_name=None, name=None, suite=None):
+    progress = np.linspace(0.0, final, frames, dtype=np.float32)
+    state = np.stack([progress, np.zeros_like(progress)], axis=1)
+    meta = {k: v for k, v in (("env_name", env_name), ("suite", suite)) if v}
+    return Episode(task=task, observations={"state": state}, success=success, meta=meta, name=name)
+
+
+def _data():
+    demos = [_walk(1.0, env_name="A", name=f"demoA{i}", frames=21 + i) for i in range(3)]
+    demos += [_walk(1.0, env_name="B", name="demoB"), _walk(0.5, success=False, env_name="B", name="badB")]
+    rollouts = [_walk(1.0, env_name="A", name="a-s"), _walk(0.3, success=False, env_name="A", name="a-f"),
+                _walk(1.0, env_name="B", name="b-s")]
+    return demos, rollouts
+
+
+def test_hand_computed_metrics():
+    model = MeanProgressModel()
+    demos, rollouts = _data()
+    res = evaluate(model, demos, rollouts, every=5, suites={"A": "easy", "B": "hard"})
+    task_a, task_b = res["tasks"]["A"], res["tasks"]["B"]
+    # a monotone demo: forward p̂ rises, reversed p̂ (windows [a+8..a], padding masked) falls
+    assert task_a["voc"] == pytest.approx(1.0) and task_a["vroc"] == pytest.approx(1.0)
+    assert task_a["n_demos"] == 3 and task_b["n_demos"] == 1 and task_b["n_demos_failed_skipped"] == 1
+    # terminal window of a 21-frame walk: frames 12..20 step 2 -> mean progress 0.8 * final
+    assert task_a["mse"] == pytest.approx(((0.8 - 1.0) ** 2 + (0.8 * 0.3) ** 2) / 2)
+    assert task_a["tau_a"] == pytest.approx(1.0)
+    assert math.isnan(task_b["tau_a"])  # only successes among B's rollouts
+    assert res["average"]["tau_a"] == pytest.approx(1.0)  # macro over tasks with both outcomes
+    assert task_b["mse"] == pytest.approx(0.04)
+    assert res["average"]["mse"] == pytest.approx((task_a["mse"] + 0.04) / 2)
+    assert (task_a["n_rollouts"], task_a["n_success"], task_a["n_failure"]) == (2, 1, 1)
+
+    # Brier/ECE at the VOC anchors plus the terminal frame, against the hard outcome
+    anchors = np.append(eval_anchors(21, 5), 20)
+    p_success = model.predict(rollouts[0], anchors)
+    p_failure = model.predict(rollouts[1], anchors)
+    expected = metrics.brier(np.concatenate([p_success, p_failure]),
+                             np.concatenate([np.ones(len(anchors)), np.zeros(len(anchors))]))
+    assert task_a["brier"] == pytest.approx(expected)
+    assert task_a["n_anchors"] == 2 * len(anchors)
+    full = [model.predict(r) for r in rollouts[:2]]
+    assert task_a["residual"] == pytest.approx(metrics.temporal_consistency_residual(full, 2))
+
+    assert res["suites"]["easy"]["voc"] == pytest.approx(1.0) and res["suites"]["easy"]["tasks"] == ["A"]
+    assert res["suites"]["hard"]["mse"] == pytest.approx(0.04)
+    assert res["average"]["n_rollouts"] == 3 and res["average"]["n_tasks"] == 2
+    assert sum(res["reliability"]["count"]) == 3 * len(anchors)
+
+
+def test_vroc_sees_reversed_presentation_in_order():
+    # a demo that is flat then rises: forward rises (VOC > 0) and reversed falls (VROC > 0)
+    progress = np.concatenate([np.zeros(10), np.linspace(0, 1, 21)]).astype(np.float32)
+    demo = Episode(task="t", observations={"state": np.stack([progress, progress], 1)}, success=True)
+    res = evaluate(MeanProgressModel(), [demo], [], every=3)
+    curve = res["curves"]["demos"]["t"][0]
+    assert np.all(np.diff(curve["forward"]) >= 0) and np.all(np.diff(curve["reversed"]) <= 0)
+    assert res["tasks"]["t"]["vroc"] > 0.9
+    assert math.isnan(res["tasks"]["t"]["mse"])  # no rollouts: NaN, not 0
+
+
+def test_curves_are_bounded_and_streaming_iterables_work():
+    rollouts = (_walk(1.0 if i % 2 else 0.2, success=bool(i % 2), name=f"r{i}") for i in range(10))
+    res = evaluate(MeanProgressModel(), iter([]), rollouts, max_curves=2)
+    groups = res["curves"]["rollouts"]["reach the goal"]
+    assert len(groups["success"]) == 2 and len(groups["failure"]) == 2
+    assert len(groups["success"][0]) == 21
+    assert res["tasks"]["reach the goal"]["n_rollouts"] == 10
+    assert math.isnan(res["average"]["voc"])
+
+
+def test_bad_model_output_and_empty_input_are_errors():
+    with pytest.raises(RuntimeError, match="'a-s'.*NaN"):
+        evaluate(MeanProgressModel(corrupt=True), [], [_walk(1.0, name="a-s")])
+    with pytest.raises(ValueError, match="no demonstrations and no rollouts"):
+        evaluate(MeanProgressModel(), [], [])
+
+
+def _check_outputs(out_dir, method):
+    data = json.loads((out_dir / "results.json").read_text())
+    assert set(data) == {method}
+    assert set(data[method]["average"]) >= set(report.METRIC_KEYS)
+    md = (out_dir / "results.md").read_text()
+    assert f"| {method} |" in md and "VOC" in md and "Per task" in md
+    with open(out_dir / "results.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows[0]["method"] == method and rows[0]["scope"] == "average"
+    for name in (f"rollouts_{method}.png", f"demos_{method}.png", "reliability.png"):
+        blob = (out_dir / name).read_bytes()
+        assert blob[:8] == b"\x89PNG\r\n\x1a\n" and len(blob) > 5000
+    return data[method]
+
+
+def _write_stores(tmp_path, demos, rollouts):
+    demo_store, rollout_store = EpisodeStore(tmp_path / "demos"), EpisodeStore(tmp_path / "rollouts")
+    demo_store.extend(demos, source="test")
+    rollout_store.extend(rollouts, source="test")
+
+
+def test_cli_writes_results_tables_and_plots(tmp_path, monkeypatch, capsys):
+    demos, rollouts = _data()
+    _write_stores(tmp_path, demos, rollouts)
+    (tmp_path / "suites.json").write_text(json.dumps({"A": "easy", "B": "hard"}))
+    monkeypatch.setattr(evaluate_module, "load_model", lambda path: MeanProgressModel())
+    (tmp_path / "model").mkdir()
+    code = cli_main(["eval", "--model", str(tmp_path / "model"), "--demos", str(tmp_path / "demos"),
+                     "--rollouts", str(tmp_path / "rollouts"), "--out", str(tmp_path / "out"),
+                     "--every", "5", "--name", "progress", "--suites", str(tmp_path / "suites.json")])
+    assert code == 0
+    res = _check_outputs(tmp_path / "out", "progress")
+    assert res["tasks"]["A"]["voc"] == pytest.approx(1.0)
+    assert res["suites"]["hard"]["n_rollouts"] == 1
+    assert "voc=1.000" in capsys.readouterr().out
+    bad = cli_main(["eval", "--model", str(tmp_path / "model"), "--demos", str(tmp_path / "nope"),
+                    "--rollouts", str(tmp_path / "rollouts"), "--out", str(tmp_path / "out2")])
+    assert bad == 1
+
+
+def test_real_reward_model_end_to_end(tmp_path):
+    """Train the real RewardModel briefly on the synthetic random walk; evaluate through the CLI."""
+    pytest.importorskip("evta.models.reward_model")
+    synthetic = pytest.importorskip("evta.envs.synthetic")
+    from evta.training import TrainConfig, train
+
+    torch.set_num_threads(1)
+    episodes, _ = synthetic.make_dataset(60, seed=0)
+    train_eps, held_out = episodes[:40], episodes[40:]
+    model = train(train_eps, TrainConfig(method="td", epochs=2, batch_size=32, text_encoder="hash", d_model=32,
+                                         n_layers=1, seed=0, progress_bar=False))
+    demos = [ep for ep in held_out if ep.success]
+    res = evaluate(model, demos, held_out, every=2)
+    task = synthetic.TASK
+    assert set(res["tasks"]) == {task}
+    summary = res["tasks"][task]
+    assert summary["n_rollouts"] == 20 and summary["n_demos"] == len(demos)
+    for key in ("mse", "brier", "ece", "residual"):
+        assert np.isfinite(summary[key]), key
+    assert 0.0 <= summary["mse"] <= 1.0 and -1.0 <= summary["tau_a"] <= 1.0
+
+    model.save_pretrained(tmp_path / "model")
+    _write_stores(tmp_path, demos, held_out)
+    code = cli_main(["eval", "--model", str(tmp_path / "model"), "--demos", str(tmp_path / "demos"),
+                     "--rollouts", str(tmp_path / "rollouts"), "--out", str(tmp_path / "out"), "--every", "2"])
+    assert code == 0
+    from_cli = _check_outputs(tmp_path / "out", "model")
+    assert from_cli["average"]["mse"] == pytest.approx(res["average"]["mse"], abs=1e-5)
