@@ -193,3 +193,60 @@ def test_real_reward_model_end_to_end(tmp_path):
     assert code == 0
     from_cli = _check_outputs(tmp_path / "out", "model")
     assert from_cli["average"]["mse"] == pytest.approx(res["average"]["mse"], abs=1e-5)
+
+
+def _fake_result(voc, mse, tau, task_voc):
+    """A results dict in evaluate()'s format with chosen numbers (for the report helpers)."""
+    tasks = {"A": {"voc": task_voc, "vroc": 0.5, "mse": mse, "tau_a": tau, "brier": 0.1, "ece": 0.05,
+                   "residual": 0.0, "n_demos": 3, "n_rollouts": 4, "n_success": 2, "n_failure": 2, "suite": "easy"}}
+    return {"average": {"voc": voc, "vroc": 0.5, "mse": mse, "tau_a": tau, "brier": 0.1, "ece": 0.05,
+                        "residual": 0.0, "n_demos": 3},
+            "tasks": tasks, "suites": {"easy": {**tasks["A"], "tasks": ["A"]}},
+            "reliability": {"edges": [0, 0.5, 1], "count": [2, 2], "mean_pred": [0.25, 0.75],
+                            "frac_pos": [0.0, 1.0]}}
+
+
+def test_aggregate_seeds_mean_std_and_tables(tmp_path):
+    seeds = [_fake_result(0.8, 0.04, 0.9, 0.8), _fake_result(0.6, 0.06, float("nan"), 0.6),
+             _fake_result(0.7, 0.05, 0.95, float("nan"))]
+    agg = report.aggregate_seeds(seeds)
+    assert agg["n_seeds"] == 3
+    assert agg["average"]["voc"] == pytest.approx(0.7)
+    assert agg["std"]["average"]["voc"] == pytest.approx(0.1)  # sample std of 0.8, 0.6, 0.7
+    assert agg["average"]["tau_a"] == pytest.approx(0.925)  # the NaN seed is skipped
+    assert agg["tasks"]["A"]["voc"] == pytest.approx(0.7) and agg["tasks"]["A"]["suite"] == "easy"
+    assert math.isnan(report.aggregate_seeds(seeds[:1])["std"]["average"]["voc"])
+    assert agg["reliability"]["count"] == [6, 6] and agg["reliability"]["frac_pos"] == [0.0, 1.0]
+
+    table = report.results_table_markdown({"td": agg, "mc": seeds[1]})
+    assert "| td (3 seeds) | 0.70 ± 0.10 |" in table
+    assert "| mc | 0.60 |" in table and "n/a" in table  # mc's tau_a is NaN
+    assert "Per suite" in table and "| easy | td |" in table
+
+    report.write_csv({"td": agg}, tmp_path / "r.csv")
+    with open(tmp_path / "r.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["scope"], r["name"]) for r in rows] == [("average", "all"), ("suite", "easy"), ("task", "A")]
+    assert float(rows[0]["voc_std"]) == pytest.approx(0.1) and rows[2]["suite"] == "easy"
+
+    with pytest.raises(ValueError, match="no results"):
+        report.aggregate_seeds([])
+
+
+def test_method_comparison_and_json_round_trip(tmp_path):
+    measured = {"td": _fake_result(0.9, 0.03, 0.97, 0.9), "mc": _fake_result(0.5, 0.13, 0.7, 0.5)}
+    text = report.method_comparison_markdown(measured)
+    assert "| td | **0.90** |" in text and "| mc | 0.50 |" in text
+    assert "*eVTA₀ — paper" in text and "*0.44*" in text and "not directly comparable" in text
+    custom = report.method_comparison_markdown(measured, paper_row={"label": "ref", "voc": 0.1}, note=None)
+    assert "| *ref* | *0.10* | — |" in custom and "comparable" not in custom
+
+    measured["mc"]["average"]["vroc"] = float("nan")
+    path = report.write_json(measured, tmp_path / "results.json")
+    assert "NaN" not in path.read_text()  # strict JSON: NaN becomes null
+    back = report.load_results(path)
+    assert back["mc"]["average"]["vroc"] is None
+    assert "n/a" in report.results_table_markdown(back)
+    (tmp_path / "bad.json").write_text("[1]")
+    with pytest.raises(ValueError, match="expected"):
+        report.load_results(tmp_path / "bad.json")

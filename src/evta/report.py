@@ -309,7 +309,8 @@ def _figure(n_panels: int, panel_size: tuple[float, float] = (3.6, 2.7), max_col
 
     cols = max(1, min(max_cols, n_panels))
     rows = max(1, math.ceil(n_panels / cols))
-    fig = Figure(figsize=(panel_size[0] * cols, panel_size[1] * rows + 0.6), dpi=110)
+    # a floor on the width keeps the title readable above a single panel
+    fig = Figure(figsize=(max(6.0, panel_size[0] * cols), panel_size[1] * rows + 0.6), dpi=110)
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, cols, squeeze=False)
     for ax in axes.flat[n_panels:]:
@@ -362,9 +363,9 @@ def plot_rollout_curves(results: Mapping[str, Any], path: str | os.PathLike, met
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
-    if handles:
-        fig.legend(handles, labels, loc="upper right", fontsize=8)
-    fig.suptitle(title)
+    if handles:  # inside the first panel: a figure legend would sit on the title
+        axes[0].legend(handles, labels, loc="best", fontsize=7, framealpha=0.8)
+    fig.suptitle(title, fontsize=11)
     return _save(fig, path)
 
 
@@ -394,8 +395,8 @@ def plot_demo_curves(results: Mapping[str, Any], path: str | os.PathLike, method
         ax.tick_params(labelsize=7)
     handles, labels = axes[0].get_legend_handles_labels()
     if handles:
-        fig.legend(handles, labels, loc="upper right", fontsize=8)
-    fig.suptitle(title)
+        axes[0].legend(handles, labels, loc="best", fontsize=7, framealpha=0.8)
+    fig.suptitle(title, fontsize=11)
     return _save(fig, path)
 
 
