@@ -268,3 +268,18 @@ class SuccessRewardVectorWrapper(gym.vector.VectorWrapper):
         info["success_probability"], info["_success_probability"] = p, np.ones(n, bool)
         info["model_reward"], info["_model_reward"] = model_reward, np.ones(n, bool)
         return obs, reward, terminated, truncated, info
+
+
+class StateObservation(gym.ObservationWrapper):
+    """Expose one vector of a dict observation (the policy's state) as a Box, after reward wrappers."""
+
+    def __init__(self, env: gym.Env, key: str = "state"):
+        super().__init__(env)
+        space = env.observation_space
+        if not isinstance(space, gym.spaces.Dict) or key not in space.spaces:
+            raise ValueError(f"StateObservation: the env's observations have no {key!r} entry ({space})")
+        self.key = key
+        self.observation_space = space.spaces[key]
+
+    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.asarray(observation[self.key], dtype=np.float32)

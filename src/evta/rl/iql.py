@@ -1,0 +1,196 @@
+"""Implicit Q-Learning (Kostrikov et al., 2021), compact and tested; offline, from relabelled episodes.
+
+Three objectives, returned by name (the torchrl ``objectives/iql.py`` shape):
+
+* value: ``L_V = E[L₂^τ(min(Q₁', Q₂')(s, a) − V(s))]`` with ``L₂^τ(u) = |τ − 1(u < 0)|·u²``
+  (``Q'``: the target critics, Polyak-averaged with rate ``target_rate``);
+* q: ``L_Q = E[(r + γ(1 − d)V(s') − Q_i(s, a))²]`` for both critics (``d``: a real terminal, i.e. the
+  success step; a time-limit truncation bootstraps);
+* actor (advantage-weighted regression): ``L_π = −E[w·log π(a|s)]``,
+  ``w = min(exp(β·(min Q'(s, a) − V(s))), max_weight)``.
+
+About β: the IQL paper writes the AWR weight ``exp(β(Q − V))`` with β an *inverse* temperature, and its
+official code calls that factor ``temperature``. The eVTA paper's real-world table lists "advantage
+temperature β = 0.3" beside expectile 0.7 and max weight 20; we read it in the IQL paper's sense,
+``exp(0.3·A)`` (0.3 is a strong pull towards behaviour cloning; larger β is greedier), and expose β so
+that a reader with the other reading can pass ``beta = 1/0.3``.
+
+The actor is the BC :class:`~evta.rl.policies.GaussianPolicy` (fine-tuned from its weights).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..episode import Episode
+from .policies import GaussianPolicy
+
+
+@dataclasses.dataclass
+class IQLConfig:
+    expectile: float = 0.7
+    """τ of the value expectile (the paper: 0.7)."""
+    beta: float = 0.3
+    """AWR inverse temperature β in ``exp(β·A)`` (the paper's "advantage temperature" 0.3)."""
+    max_weight: float = 20.0
+    """Cap on the advantage weight (the paper: 20)."""
+    gamma: float = 0.99
+    """Discount (the paper's real-world runs: 1.0)."""
+    target_rate: float = 0.005
+    """Polyak rate of the target critics (the paper: 0.005)."""
+    actor_lr: float = 1e-4
+    critic_lr: float = 3e-4
+    value_lr: float = 3e-4
+    steps: int = 2000
+    """Gradient steps."""
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (256, 256)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.expectile < 1.0:
+            raise ValueError(f"IQLConfig.expectile must be in (0, 1), got {self.expectile}")
+        if self.max_weight <= 0 or self.beta < 0:
+            raise ValueError("IQLConfig: max_weight must be > 0 and beta >= 0")
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """``mean(|τ − 1(u < 0)|·u²)`` of ``u = target − prediction``."""
+    weight = torch.where(diff < 0, 1.0 - expectile, expectile)
+    return (weight * diff.pow(2)).mean()
+
+
+def _mlp(inp: int, hidden: Sequence[int], out: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(inp, h), nn.ReLU()]
+        inp = h
+    layers.append(nn.Linear(inp, out))
+    return nn.Sequential(*layers)
+
+
+@dataclasses.dataclass
+class Transitions:
+    states: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_states: np.ndarray
+    dones: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+
+def episodes_to_transitions(episodes: Sequence[Episode], rewards: Sequence[np.ndarray],
+                            obs_key: str = "state") -> Transitions:
+    """Transitions of stored episodes with their step rewards (``d = 1`` at a success step only)."""
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("s", "a", "r", "s2", "d")}
+    for ep, r in zip(episodes, rewards):
+        if ep.actions is None or ep.frame_skip != 1:
+            raise ValueError(f"{ep._where()}: field 'actions': IQL needs every step and its action stored")
+        r = np.asarray(r, np.float32)
+        if len(r) != len(ep.actions):
+            raise ValueError(f"{ep._where()}: field 'reward': {len(r)} rewards for {len(ep.actions)} steps")
+        s = ep.observations[obs_key]
+        d = np.zeros(len(r), np.float32)
+        if ep.success:
+            d[-1] = 1.0
+        parts["s"].append(s[:-1])
+        parts["s2"].append(s[1:])
+        parts["a"].append(np.clip(ep.actions, -1, 1))
+        parts["r"].append(r)
+        parts["d"].append(d)
+    cat = {k: np.concatenate(v).astype(np.float32) for k, v in parts.items()}
+    return Transitions(cat["s"], cat["a"], cat["r"], cat["s2"], cat["d"])
+
+
+class IQL(nn.Module):
+    def __init__(self, actor: GaussianPolicy, cfg: IQLConfig):
+        super().__init__()
+        self.cfg = cfg
+        torch.manual_seed(cfg.seed)
+        obs_dim, act_dim = actor.config.obs_dim, actor.config.act_dim
+        self.actor = actor.copy()
+        self.q1 = _mlp(obs_dim + act_dim, cfg.hidden, 1)
+        self.q2 = _mlp(obs_dim + act_dim, cfg.hidden, 1)
+        self.value = _mlp(obs_dim, cfg.hidden, 1)
+        import copy
+
+        self.q1_target, self.q2_target = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        for p in list(self.q1_target.parameters()) + list(self.q2_target.parameters()):
+            p.requires_grad_(False)
+        # critics see the same normalised states as the actor
+        self.register_buffer("obs_mean", self.actor.obs_mean.clone())
+        self.register_buffer("obs_std", self.actor.obs_std.clone())
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.q_opt = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=cfg.critic_lr)
+        self.v_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.value_lr)
+
+    def _norm(self, s: torch.Tensor) -> torch.Tensor:
+        return (s - self.obs_mean) / self.obs_std
+
+    def q_values(self, s: torch.Tensor, a: torch.Tensor, target: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([self._norm(s), a], dim=-1)
+        q1, q2 = (self.q1_target, self.q2_target) if target else (self.q1, self.q2)
+        return q1(x).squeeze(-1), q2(x).squeeze(-1)
+
+    def v(self, s: torch.Tensor) -> torch.Tensor:
+        return self.value(self._norm(s)).squeeze(-1)
+
+    def losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The three named losses on one batch (``value``, ``q``, ``actor``) plus diagnostics."""
+        s, a, r, s2, d = batch["s"], batch["a"], batch["r"], batch["s2"], batch["d"]
+        with torch.no_grad():
+            q_target = torch.minimum(*self.q_values(s, a, target=True))
+            next_v = self.v(s2)
+        v = self.v(s)
+        value_loss = expectile_loss(q_target - v, self.cfg.expectile)
+        q_backup = r + self.cfg.gamma * (1.0 - d) * next_v
+        q1, q2 = self.q_values(s, a)
+        q_loss = ((q1 - q_backup) ** 2).mean() + ((q2 - q_backup) ** 2).mean()
+        advantage = (q_target - v.detach())
+        weight = torch.exp(self.cfg.beta * advantage).clamp(max=self.cfg.max_weight)
+        actor_loss = -(weight * self.actor.log_prob(s, a)).mean()
+        return {"value": value_loss, "q": q_loss, "actor": actor_loss,
+                "advantage_mean": advantage.mean().detach(), "weight_mean": weight.mean().detach()}
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        losses = self.losses(batch)
+        for opt in (self.v_opt, self.q_opt, self.actor_opt):
+            opt.zero_grad()
+        (losses["value"] + losses["q"] + losses["actor"]).backward()  # disjoint parameters: one pass
+        for opt in (self.v_opt, self.q_opt, self.actor_opt):
+            opt.step()
+        with torch.no_grad():
+            rate = self.cfg.target_rate
+            for net, tgt in ((self.q1, self.q1_target), (self.q2, self.q2_target)):
+                for p, pt in zip(net.parameters(), tgt.parameters()):
+                    pt.mul_(1 - rate).add_(p, alpha=rate)
+        return {k: float(v) for k, v in losses.items()}
+
+
+def _batch(data: Transitions, idx: np.ndarray) -> dict[str, torch.Tensor]:
+    return {"s": torch.from_numpy(data.states[idx]), "a": torch.from_numpy(data.actions[idx]),
+            "r": torch.from_numpy(data.rewards[idx]), "s2": torch.from_numpy(data.next_states[idx]),
+            "d": torch.from_numpy(data.dones[idx])}
+
+
+def train_iql(data: Transitions, actor: GaussianPolicy, cfg: IQLConfig, log_every: int = 100
+              ) -> tuple[GaussianPolicy, list[dict[str, Any]], IQL]:
+    """Run ``cfg.steps`` IQL updates from the BC actor; returns the new actor, the loss history, the learner."""
+    if len(data) == 0:
+        raise ValueError("IQL: no transitions")
+    learner = IQL(actor, cfg)
+    rng = np.random.default_rng(cfg.seed)
+    history = []
+    for step in range(cfg.steps):
+        stats = learner.update(_batch(data, rng.integers(0, len(data), cfg.batch_size)))
+        if step % log_every == 0 or step == cfg.steps - 1:
+            history.append({"step": step, **stats})
+    return learner.actor, history, learner

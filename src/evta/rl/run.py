@@ -1,0 +1,290 @@
+"""``evta rl``: one cell of the reward comparison — a BC start policy fine-tuned with one reward and one
+algorithm on one MetaWorld task and seed; writes ``metrics.json``, ``curve.json`` and ``curve.png``.
+
+    evta rl --task push-v3 --reward evta --reward-model runs/push/td --algo grpo --episodes 128 --seed 0 --out out/cell
+
+Rewards: ``sparse`` (1 at success), ``recap`` (−1 per step, large negative at failure, normalised),
+and ``mc`` / ``progress`` / ``evta`` (``p̂ − 1`` of a reward model trained with that objective; pass its
+directory). Algorithms: ``ppo`` (SB3, online, reward through the env wrapper), ``grpo`` (online,
+group-relative), ``iql`` (offline: ``--episodes`` BC rollouts are collected once, relabelled, then IQL).
+
+The BC start policy depends only on the task and the BC options, so every cell of a table shares it:
+``--bc-dir`` caches it (trained once, loaded afterwards). Success is measured with deterministic actions
+over fixed evaluation seeds (``--eval-episodes`` seeds from 10000), at the start and along training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..episode import Episode
+from .baseline_rewards import BASELINE_REWARDS, BaselineRewardWrapper, baseline_reward
+from .reward import episode_rewards, success_step_of
+
+REWARDS = ("sparse", "recap", "mc", "progress", "evta")
+ALGOS = ("ppo", "grpo", "iql")
+EVAL_SEED = 10_000
+IQL_DATA_SEED = 2_000_000
+
+# Few-shot BC settings measured to give a start policy that succeeds sometimes (docs/RL.md).
+TASK_PRESETS: dict[str, dict[str, int]] = {
+    "push-v3": {"num_demos": 5, "max_steps": 150},
+    "reach-v3": {"num_demos": 5, "max_steps": 150},
+    "drawer-close-v3": {"num_demos": 3, "max_steps": 150},
+    "button-press-topdown-v3": {"num_demos": 3, "max_steps": 150},
+}
+DEFAULT_PRESET = {"num_demos": 5, "max_steps": 150}
+
+
+@dataclasses.dataclass
+class CellConfig:
+    task: str
+    reward: str
+    algo: str
+    episodes: int = 128
+    seed: int = 0
+    out: str = "out/rl"
+    reward_model: str | None = None
+    num_demos: int | None = None
+    bc_epochs: int = 100
+    max_steps: int | None = None
+    eval_episodes: int = 30
+    curve_points: int = 4
+    bc_dir: str | None = None
+    iql_steps: int = 3000
+    lr: float | None = None
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.reward not in REWARDS:
+            raise ValueError(f"--reward: unknown {self.reward!r}; choose from {REWARDS}")
+        if self.algo not in ALGOS:
+            raise ValueError(f"--algo: unknown {self.algo!r}; choose from {ALGOS}")
+        if self.reward not in BASELINE_REWARDS and not self.reward_model:
+            raise ValueError(f"--reward {self.reward} needs --reward-model DIR (a trained reward model)")
+        if self.reward_model and not Path(self.reward_model).exists():
+            raise FileNotFoundError(f"--reward-model {self.reward_model}: no such directory")
+        if self.episodes < 1 or self.eval_episodes < 1:
+            raise ValueError("--episodes and --eval-episodes must be >= 1")
+        preset = TASK_PRESETS.get(self.task, DEFAULT_PRESET)
+        self.num_demos = self.num_demos or preset["num_demos"]
+        self.max_steps = self.max_steps or preset["max_steps"]
+
+
+class RewardSpec:
+    """One reward, usable per finished episode (GRPO, IQL) and per step (PPO's env wrapper)."""
+
+    def __init__(self, kind: str, max_steps: int, model_dir: str | None = None):
+        self.kind, self.max_steps, self.model = kind, max_steps, None
+        self.cameras: tuple[str, ...] = ()
+        self.size = 64
+        if kind not in BASELINE_REWARDS:
+            from ..models.reward_model import RewardModel
+
+            self.model = RewardModel.from_pretrained(model_dir).eval()
+            self.cameras = tuple(self.model.image_keys)
+            if self.cameras:
+                self.size = int(self.model.config.obs_spec[self.cameras[0]]["shape"][0])
+
+    def episode(self, ep: Episode) -> np.ndarray:
+        if self.model is None:
+            return baseline_reward(self.kind, len(ep.actions), success_step_of(ep), self.max_steps)
+        return episode_rewards(self.model, ep)[1]
+
+    def wrap(self, env: Any) -> Any:
+        from .wrapper import SuccessRewardWrapper
+
+        if self.model is None:
+            return BaselineRewardWrapper(env, self.kind, self.max_steps)
+        return SuccessRewardWrapper(env, self.model)
+
+
+def make_task_env(task: str, cameras: tuple[str, ...] = (), size: int = 64, max_steps: int = 150,
+                  layout_seed: int = 0) -> Any:
+    from ..envs.metaworld import make_env
+
+    return make_env(task, cameras=cameras, size=size, max_steps=max_steps, seed=layout_seed)
+
+
+def load_or_train_bc(cfg: CellConfig) -> tuple[Any, dict[str, Any]]:
+    """The shared start policy (cached in ``bc_dir``) and its evaluation on the fixed seeds."""
+    from .bc import BCConfig, bc_policy
+    from .policies import GaussianPolicy, evaluate_policy
+
+    key = {"task": cfg.task, "num_demos": cfg.num_demos, "bc_epochs": cfg.bc_epochs, "max_steps": cfg.max_steps,
+           "eval_episodes": cfg.eval_episodes}
+    bc_dir = Path(cfg.bc_dir) if cfg.bc_dir else Path(cfg.out) / "bc"
+    meta_path = bc_dir / "bc.json"
+    if meta_path.exists():
+        meta = json.loads(meta_path.read_text())
+        if meta.get("key") == key:
+            return GaussianPolicy.from_pretrained(bc_dir), meta
+    policy, info = bc_policy(cfg.task, cfg.num_demos, BCConfig(epochs=cfg.bc_epochs), max_steps=cfg.max_steps)
+    env = make_task_env(cfg.task, max_steps=cfg.max_steps)
+    result = evaluate_policy(env, policy, eval_seeds(cfg))
+    env.close()
+    meta = {"key": key, "train": info, "eval": {k: v for k, v in result.items() if k != "outcomes"}}
+    policy.save_pretrained(bc_dir, extra={"bc": key})
+    from ..store import write_atomic
+    write_atomic(meta_path, (json.dumps(meta, indent=2) + "\n").encode())
+    return policy, meta
+
+
+def eval_seeds(cfg: CellConfig) -> range:
+    return range(EVAL_SEED, EVAL_SEED + cfg.eval_episodes)
+
+
+def run_cell(cfg: CellConfig) -> dict[str, Any]:
+    """Run one cell; returns (and writes) its metrics."""
+    import torch
+
+    from .policies import evaluate_policy
+
+    torch.set_num_threads(cfg.threads)
+    start = time.time()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bc, bc_meta = load_or_train_bc(cfg)
+    reward = RewardSpec(cfg.reward, cfg.max_steps, cfg.reward_model)
+    eval_env = make_task_env(cfg.task, max_steps=cfg.max_steps)
+
+    def evaluate(policy) -> float:
+        return evaluate_policy(eval_env, policy, eval_seeds(cfg))["success_rate"]
+
+    curve = [{"episodes": 0, "eval_success": bc_meta["eval"]["success_rate"]}]
+    every = max(1, cfg.episodes // max(1, cfg.curve_points))
+
+    def on_eval(episodes: int, policy) -> None:
+        if episodes < cfg.episodes:  # the final point is measured once, below
+            curve.append({"episodes": int(episodes), "eval_success": evaluate(policy)})
+
+    train_env = make_task_env(cfg.task, cameras=reward.cameras, size=reward.size, max_steps=cfg.max_steps)
+    extra: dict[str, Any] = {}
+    if cfg.algo == "grpo":
+        from .grpo import GRPOConfig, train_grpo
+
+        gcfg = GRPOConfig(episodes=cfg.episodes, seed=cfg.seed, **({"lr": cfg.lr} if cfg.lr else {}))
+        per_iter = gcfg.group_size * gcfg.groups
+        marks = {"next": every}
+
+        def on_iteration(row: dict[str, Any], policy) -> None:
+            if row["episodes"] >= marks["next"]:
+                marks["next"] += every
+                on_eval(row["episodes"], policy)
+
+        final, history = train_grpo(train_env, bc, reward.episode, gcfg, on_iteration=on_iteration)
+        extra = {"config": dataclasses.asdict(gcfg), "history": history,
+                 "episodes_used": (cfg.episodes // per_iter) * per_iter}
+    elif cfg.algo == "ppo":
+        from .ppo import PPOConfig, train_ppo
+        from .wrapper import StateObservation
+
+        train_env.close()
+        pcfg = PPOConfig(episodes=cfg.episodes, seed=cfg.seed, **({"lr": cfg.lr} if cfg.lr else {}))
+
+        def env_fn(i: int) -> Callable[[], Any]:
+            return lambda: StateObservation(reward.wrap(make_task_env(
+                cfg.task, cameras=reward.cameras, size=reward.size, max_steps=cfg.max_steps)))
+
+        final, record = train_ppo([env_fn(i) for i in range(pcfg.n_envs)], bc, pcfg, eval_every=every,
+                                  on_eval=on_eval)
+        extra = {"config": dataclasses.asdict(pcfg), **{k: v for k, v in record.items() if k != "train_outcomes"},
+                 "episodes_used": record["episodes"]}
+    else:
+        from .grpo import sample_episode
+        from .iql import IQLConfig, episodes_to_transitions, train_iql
+
+        gen = torch.Generator().manual_seed(cfg.seed)
+        data_seed = IQL_DATA_SEED + cfg.seed * 100_000
+        episodes = [sample_episode(train_env, bc, data_seed + i, gen)[0] for i in range(cfg.episodes)]
+        rewards = [reward.episode(ep) for ep in episodes]
+        data = episodes_to_transitions(episodes, rewards)
+        icfg = IQLConfig(steps=cfg.iql_steps, seed=cfg.seed, **({"actor_lr": cfg.lr} if cfg.lr else {}))
+        final, history, _ = train_iql(data, bc, icfg)
+        checkpoints = [s for s in np.linspace(0, cfg.iql_steps, cfg.curve_points + 1)[1:-1].astype(int)]
+        if checkpoints:  # the curve of an offline run: success after a fraction of the IQL steps
+            for steps in checkpoints:
+                partial, _, _ = train_iql(data, bc, dataclasses.replace(icfg, steps=int(steps)))
+                curve.append({"episodes": cfg.episodes, "iql_steps": int(steps), "eval_success": evaluate(partial)})
+        extra = {"config": dataclasses.asdict(icfg), "history": history, "episodes_used": cfg.episodes,
+                 "data_success": float(np.mean([ep.success for ep in episodes])), "transitions": len(data)}
+    train_env.close()
+
+    final_eval = evaluate_policy(eval_env, final, eval_seeds(cfg))
+    eval_env.close()
+    point = {"episodes": cfg.episodes, "eval_success": final_eval["success_rate"]}
+    if cfg.algo == "iql":
+        point["iql_steps"] = cfg.iql_steps
+    curve.append(point)
+    metrics = {"task": cfg.task, "reward": cfg.reward, "algo": cfg.algo, "seed": cfg.seed,
+               "episodes": cfg.episodes, "reward_model": cfg.reward_model,
+               "bc_success": bc_meta["eval"]["success_rate"], "final_success": final_eval["success_rate"],
+               "final_outcomes": final_eval["outcomes"], "eval_episodes": cfg.eval_episodes,
+               "bc": bc_meta, "curve": curve, "cell": dataclasses.asdict(cfg), "seconds": time.time() - start,
+               **extra}
+    final.save_pretrained(out / "policy", extra={"cell": dataclasses.asdict(cfg)})
+    from ..store import write_atomic
+    write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2, default=float) + "\n").encode())
+    write_atomic(out / "curve.json", (json.dumps(curve, indent=2) + "\n").encode())
+    plot_curves({f"{cfg.reward}/{cfg.algo}": curve}, out / "curve.png", title=f"{cfg.task} seed {cfg.seed}")
+    return metrics
+
+
+def plot_curves(curves: dict[str, list[dict[str, Any]]], path: str | Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for label, curve in curves.items():
+        x = [p.get("iql_steps", p["episodes"]) if "iql_steps" in curve[-1] else p["episodes"] for p in curve]
+        ax.plot(x, [p["eval_success"] for p in curve], marker="o", label=label)
+    ax.set_xlabel("IQL steps" if any("iql_steps" in c[-1] for c in curves.values()) else "interaction episodes")
+    ax.set_ylabel("eval success")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", required=True, help="MetaWorld task, e.g. push-v3")
+    parser.add_argument("--reward", required=True, choices=REWARDS, help="reward to optimise")
+    parser.add_argument("--reward-model", default=None, help="reward model directory (mc / progress / evta)")
+    parser.add_argument("--algo", required=True, choices=ALGOS, help="policy optimiser")
+    parser.add_argument("--episodes", type=int, default=128, help="interaction episodes (the budget)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", required=True, help="output directory of this cell")
+    parser.add_argument("--num-demos", type=int, default=None, help="expert demos for BC (default: task preset)")
+    parser.add_argument("--bc-epochs", type=int, default=100, help="BC epochs")
+    parser.add_argument("--bc-dir", default=None, help="cache of the shared BC start policy (default OUT/bc)")
+    parser.add_argument("--max-steps", type=int, default=None, help="episode cap (default: task preset)")
+    parser.add_argument("--eval-episodes", type=int, default=30, help="fixed evaluation episodes")
+    parser.add_argument("--curve-points", type=int, default=4, help="evaluations along training")
+    parser.add_argument("--iql-steps", type=int, default=3000, help="IQL gradient steps")
+    parser.add_argument("--lr", type=float, default=None, help="policy learning rate (default: per algorithm)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = CellConfig(task=args.task, reward=args.reward, algo=args.algo, episodes=args.episodes, seed=args.seed,
+                     out=args.out, reward_model=args.reward_model, num_demos=args.num_demos,
+                     bc_epochs=args.bc_epochs, max_steps=args.max_steps, eval_episodes=args.eval_episodes,
+                     curve_points=args.curve_points, bc_dir=args.bc_dir, iql_steps=args.iql_steps, lr=args.lr,
+                     threads=args.threads)
+    m = run_cell(cfg)
+    print(f"{cfg.task} {cfg.reward}/{cfg.algo} seed {cfg.seed}: success {m['bc_success']:.2f} (BC) -> "
+          f"{m['final_success']:.2f} after {cfg.episodes} episodes ({m['seconds']:.0f} s); wrote {cfg.out}")
+    return 0
