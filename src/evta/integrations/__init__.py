@@ -1,0 +1,1 @@
+"""Adapters that let other frameworks use evta reward models (:mod:`evta.integrations.rlinf`)."""
