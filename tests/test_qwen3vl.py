@@ -151,3 +151,27 @@ def test_bad_episode_names_the_field(tiny_base):
     ep.observations.pop("gripperPOV")
     with pytest.raises(ValueError, match=r"episode 'ep0'.*observations.*gripperPOV"):
         model.predict(ep)
+
+
+def test_train_accelerate_one_process_with_adapter_target(tiny_base, tmp_path):
+    from evta.distributed import AccelerateConfig, load_model, train_accelerate
+    from evta.presets import PAPER_PRESET
+    from evta.training import TrainConfig
+
+    model = make_model(tiny_base, lora_dropout=0.0)
+    eps = [episode(s, frames=6, success=s % 2 == 0) for s in range(2)]
+    before = model.predict(eps[0])
+    cfg = TrainConfig(method="td", window=5, stride=2, epochs=1, batch_size=4, chunk=2, lr=5e-3, ema_every=1,
+                      progress_bar=False, out_dir=str(tmp_path / "run"))
+    trained = train_accelerate(eps, cfg, model=model, acc=AccelerateConfig(cpu=True, grad_accum=2,
+                                                                           gradient_checkpointing=True))
+    assert np.abs(trained.predict(eps[0]) - before).max() > 1e-4
+    reloaded = load_model(tmp_path / "run" / "model", expect={"window": 5})
+    assert np.allclose(reloaded.predict(eps[0]), trained.predict(eps[0]), atol=1e-6)
+    # the paper preset is the paper's configuration
+    paper = PAPER_PRESET.train_config()
+    assert (paper.window, paper.stride, paper.ema_every, paper.ema_alpha, paper.lr, paper.batch_size,
+            paper.epochs, paper.weight_decay, paper.grad_clip) == (5, 2, 16, 0.1, 1e-5, 32, 5, 0.01, 0.5)
+    mcfg = PAPER_PRESET.model_config(cameras=CAMERAS)
+    assert (mcfg.base_model, mcfg.lora_rank, mcfg.lora_alpha, mcfg.lora_dropout) == \
+        ("Qwen/Qwen3-VL-4B-Instruct", 16, 32, 0.05)

@@ -220,7 +220,7 @@ class Qwen3VLRewardModel(SuccessModel):
         self.peft.set_adapter(ONLINE)  # online adapter trainable, target adapter frozen
         self.qwen = self.peft.base_model.model  # Qwen3VLForConditionalGeneration with LoRA layers injected
         if config.gradient_checkpointing:
-            self.qwen.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+            self.enable_gradient_checkpointing()
 
         hidden = base.config.text_config.hidden_size
         with torch.no_grad():
@@ -249,6 +249,14 @@ class Qwen3VLRewardModel(SuccessModel):
         self._prefix_cache: dict[str, list[int]] = {}
         if device is not None:
             self.to(device)
+
+    def enable_gradient_checkpointing(self) -> None:
+        """Recompute decoder activations in backward (non-reentrant: works with frozen inputs and LoRA)."""
+        kwargs = {"use_reentrant": False}
+        if hasattr(self.qwen, "activation_checkpointing_enable"):
+            self.qwen.activation_checkpointing_enable(activation_checkpointing_kwargs=kwargs)
+        else:  # transformers < 5.x: the older name
+            self.qwen.gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs)
 
     # ---------------------------------------------------------------- construction helpers
     @classmethod

@@ -1,0 +1,277 @@
+"""Training through accelerate: one process, or data parallel over GPUs (DDP; FSDP from an accelerate config).
+
+The objective, the batches and the target rule are :mod:`evta.training`'s (``build_batch``,
+``loss_and_stats``, ``epoch_chunks``): this module only distributes them. Every optimizer step takes the
+same global batch as the single-process loop (``batch_size // chunk`` chunks of consecutive anchors);
+the step's chunks are split into ``grad_accum`` micro-batches and each micro-batch round-robin over the
+processes. Each process scales its loss so that the gradients DDP averages equal the gradient of the
+mean squared error over the whole global batch, whatever the split: a 2-process run follows the
+1-process run (a test checks it on CPU with gloo).
+
+Run on GPUs (see docs/VLM.md)::
+
+    accelerate launch --num_processes 8 -m evta.distributed --store data/rollouts --out runs/paper \\
+        --preset paper --cameras agentview wrist
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .config import add_dataclass_arguments, dataclass_from_args, opt
+from .episode import Episode
+from .models.base import SuccessModel
+from .store import EpisodeStore, open_store, write_atomic
+from .training import (
+    EpisodeSource,
+    TrainConfig,
+    build_batch,
+    build_model,
+    epoch_chunks,
+    loss_and_stats,
+    split_validation,
+)
+
+
+@dataclasses.dataclass
+class AccelerateConfig:
+    mixed_precision: str = opt("auto", "no | bf16 | fp16 | auto (bf16 on GPU, none on CPU)",
+                               choices=["auto", "no", "bf16", "fp16"])
+    grad_accum: int = opt(1, "micro-batches per optimizer step (the global batch stays batch_size)")
+    gradient_checkpointing: bool = opt(False, "recompute activations in the backward pass (VLM backbone)")
+    find_unused_parameters: bool = opt(True, "DDP: allow parameters that get no gradient (the small backbone has "
+                                       "some, e.g. camera embeddings of a state-only model); off is faster "
+                                       "for the VLM, whose trainable weights are all used")
+    cpu: bool = opt(False, "force CPU (gloo between processes)")
+
+    def __post_init__(self) -> None:
+        if self.grad_accum < 1:
+            raise ValueError(f"AccelerateConfig.grad_accum must be >= 1, got {self.grad_accum}")
+
+
+class _Objective(nn.Module):
+    """What DDP wraps: a forward that returns the loss, so gradient sync hooks fire as DDP expects."""
+
+    def __init__(self, model: SuccessModel):
+        super().__init__()
+        self.model = model
+        self.__dict__["target"] = None  # not a submodule: DDP must only see the online parameters
+        self.__dict__["cfg"] = None
+
+    def forward(self, batch: Any, scale: float) -> tuple[torch.Tensor, dict[str, float]]:
+        if batch is None:  # this process got no chunk in this micro-batch: join the all-reduce with zeros
+            zero = sum(p.sum() for p in self.model.parameters() if p.requires_grad) * 0.0
+            return zero, {}
+        loss, stats = loss_and_stats(self.model, self.target, batch, self.cfg)
+        return loss * scale, stats
+
+
+def chunk_windows(source: EpisodeSource, chunk: tuple[int, int], size: int) -> int:
+    """Number of anchors (windows) of one ``(episode, start)`` chunk."""
+    i, start = chunk
+    return min(size, source.meta[i][0] - start)
+
+
+def split_step(chunks: Sequence[tuple[int, int]], world: int, accum: int) -> list[list[list[tuple[int, int]]]]:
+    """``parts[micro][rank]``: contiguous micro-batches, each dealt round-robin over the processes."""
+    per_micro = math.ceil(len(chunks) / accum)
+    micros = [list(chunks[j:j + per_micro]) for j in range(0, len(chunks), per_micro)]
+    return [[micro[r::world] for r in range(world)] for micro in micros]
+
+
+def enable_gradient_checkpointing(model: SuccessModel) -> bool:
+    enable = getattr(model, "enable_gradient_checkpointing", None)
+    if enable is None:
+        return False
+    enable()
+    return True
+
+
+def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfig | None = None,
+                     model: SuccessModel | None = None, acc: AccelerateConfig | None = None) -> SuccessModel:
+    """:func:`evta.training.train`'s objective under accelerate (DDP / FSDP / bf16 / accumulation).
+
+    Launch with ``accelerate launch`` (or ``torchrun``) for several processes; called plainly it runs in
+    one. Returns the trained (unwrapped) model on every process; with ``cfg.out_dir`` the main process
+    writes ``model/`` and ``train_log.json`` there.
+    """
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    cfg = cfg or TrainConfig()
+    acc = acc or AccelerateConfig()
+    if cfg.val_fraction > 0:
+        raise ValueError("train_accelerate: val_fraction > 0 is not supported; hold out data and evaluate "
+                         "with `evta eval`")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    mixed = acc.mixed_precision
+    if mixed == "auto":
+        mixed = "bf16" if torch.cuda.is_available() and not acc.cpu else "no"
+    accelerator = Accelerator(cpu=acc.cpu, mixed_precision=mixed, kwargs_handlers=[
+        DistributedDataParallelKwargs(find_unused_parameters=acc.find_unused_parameters)])
+    world, rank = accelerator.num_processes, accelerator.process_index
+
+    source = EpisodeSource(episodes, cfg.cache_episodes)
+    if len(source) == 0:
+        raise ValueError("train_accelerate: no episodes to train on")
+    train_ids, _ = split_validation(source, 0.0, cfg.seed)
+    if cfg.method == "progress" and not cfg.include_failures:
+        train_ids = [i for i in train_ids if source.meta[i][3]]
+        if not train_ids:
+            raise ValueError("train_accelerate: the progress method needs successful episodes (expert demos)")
+    model = model if model is not None else build_model(source, train_ids, cfg)
+    if (model.window, model.stride) != (cfg.window, cfg.stride):
+        raise ValueError(f"train_accelerate: the model's protocol is w={model.window}, s={model.stride} but the "
+                         f"config asks w={cfg.window}, s={cfg.stride}")
+    if acc.gradient_checkpointing and not enable_gradient_checkpointing(model):
+        accelerator.print("gradient checkpointing: not available for this backbone, ignored")
+    keys = model.observation_keys
+    model.train()
+
+    objective = _Objective(model)
+    objective.__dict__["cfg"] = cfg
+    # FSDP wants the model prepared before the optimizer is built over its (possibly flattened) parameters.
+    wrapped = accelerator.prepare(objective)
+    params = [p for p in wrapped.parameters() if p.requires_grad]
+    optimizer = accelerator.prepare(torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay))
+    inner = accelerator.unwrap_model(wrapped).model
+    target = inner.make_target() if cfg.method == "td" else None
+    objective.__dict__["target"] = target
+
+    per_step = max(1, cfg.batch_size // cfg.chunk)
+    step, history = 0, []
+    for epoch in range(cfg.epochs):
+        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch)
+        steps = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
+        losses = []
+        for step_chunks in steps:
+            if cfg.max_steps and step >= cfg.max_steps:
+                break
+            total = sum(chunk_windows(source, c, cfg.chunk) for c in step_chunks)
+            parts = split_step(step_chunks, world, acc.grad_accum)
+            step_loss = 0.0
+            for m, micro in enumerate(parts):
+                mine = micro[rank]
+                batch = build_batch(source, mine, cfg, keys) if mine else None
+                n_mine = sum(chunk_windows(source, c, cfg.chunk) for c in mine)
+                # DDP averages over processes: scale the local mean so the sum is the global-batch mean.
+                scale = n_mine * world / total
+                sync = m == len(parts) - 1
+                with contextlib.nullcontext() if sync else accelerator.no_sync(wrapped):
+                    loss, _ = wrapped(batch, scale)
+                    accelerator.backward(loss)
+                step_loss += float(loss.detach()) / world
+            if cfg.grad_clip:
+                accelerator.clip_grad_norm_(params, cfg.grad_clip)
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            step += 1
+            if target is not None and step % cfg.ema_every == 0:
+                inner.ema_update(target, cfg.ema_alpha)
+            losses.append(step_loss)
+        # the loss printed is this process's share summed over processes' scaling; gather for the mean
+        mean = accelerator.gather(torch.tensor([sum(losses)], device=accelerator.device)).sum().item()
+        history.append({"epoch": epoch, "step": step, "train_loss": mean / max(len(losses), 1)})
+        accelerator.print(f"epoch {epoch}: step {step}, train loss {history[-1]['train_loss']:.5f}")
+        if cfg.max_steps and step >= cfg.max_steps:
+            break
+    accelerator.wait_for_everyone()
+    inner.eval()
+    inner.training_log = {"config": dataclasses.asdict(cfg), "accelerate": dataclasses.asdict(acc),
+                          "processes": world, "mixed_precision": mixed, "steps": step, "history": history}
+    if cfg.out_dir and accelerator.is_main_process:
+        out = Path(cfg.out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        inner.save_pretrained(out / "model")
+        write_atomic(out / "train_log.json", (json.dumps(inner.training_log, indent=2) + "\n").encode())
+    accelerator.wait_for_everyone()
+    return inner
+
+
+# ---------------------------------------------------------------------------------------------- loading
+def load_model(directory: str | Path, expect: dict[str, Any] | None = None, **kwargs: Any) -> SuccessModel:
+    """Load either backbone's checkpoint from its directory."""
+    from .models.qwen3vl import is_qwen3vl_checkpoint
+
+    if is_qwen3vl_checkpoint(directory):
+        from .models.qwen3vl import Qwen3VLRewardModel
+
+        return Qwen3VLRewardModel.from_pretrained(directory, expect=expect, **kwargs)
+    from .models.reward_model import RewardModel
+
+    return RewardModel.from_pretrained(directory, expect=expect)
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--store", required=True, nargs="+", help="episode store(s) to train on")
+    parser.add_argument("--out", required=True, help="output directory (model/, train_log.json)")
+    parser.add_argument("--init", default=None, help="start from this model directory (either backbone)")
+    parser.add_argument("--preset", default=None, choices=["paper"],
+                        help="paper: Qwen3-VL-4B-Instruct + LoRA and the paper's training settings")
+    parser.add_argument("--base-model", default=None, help="Qwen3-VL id or local path (with --preset)")
+    parser.add_argument("--cameras", nargs="+", default=None,
+                        help="image keys in prompt order, third-person first (with --preset)")
+    parser.add_argument("--image-size", nargs=2, type=int, default=None, help="H W (with --preset)")
+    parser.add_argument("--local-files-only", action="store_true", help="never download the base model")
+    add_dataclass_arguments(parser, TrainConfig, skip=("out_dir",))
+    add_dataclass_arguments(parser, AccelerateConfig)
+
+
+def run(args: argparse.Namespace) -> int:
+    stores = [open_store(p) for p in args.store]
+    episodes: Sequence[Episode] | EpisodeStore = stores[0] if len(stores) == 1 else [e for s in stores for e in s]
+    model: SuccessModel | None = None
+    if args.preset == "paper":
+        from .presets import PAPER_PRESET
+
+        cfg = PAPER_PRESET.train_config(**_explicit_train_fields(args), out_dir=args.out)
+        overrides: dict[str, Any] = {"local_files_only": args.local_files_only,
+                                     "gradient_checkpointing": args.gradient_checkpointing}
+        if args.base_model:
+            overrides["base_model"] = args.base_model
+        if args.cameras:
+            overrides["cameras"] = tuple(args.cameras)
+        if args.image_size:
+            overrides["image_size"] = tuple(args.image_size)
+        if args.init is None:
+            from .models.qwen3vl import Qwen3VLRewardModel
+
+            torch.manual_seed(cfg.seed)
+            model = Qwen3VLRewardModel(PAPER_PRESET.model_config(**overrides))
+    else:
+        cfg = dataclass_from_args(TrainConfig, args, out_dir=args.out)
+    if args.init:
+        model = load_model(args.init, expect={"window": cfg.window, "stride": cfg.stride})
+    acc = dataclass_from_args(AccelerateConfig, args)
+    train_accelerate(episodes, cfg, model=model, acc=acc)
+    print(f"model written to {Path(args.out) / 'model'}")
+    return 0
+
+
+def _explicit_train_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """TrainConfig fields given on the command line (different from the defaults) override the preset."""
+    defaults = TrainConfig()
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+            if hasattr(args, f.name) and f.name != "out_dir" and getattr(args, f.name) != getattr(defaults, f.name)}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m evta.distributed", description=__doc__.split("\n")[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,111 @@
+"""train_accelerate: 2 CPU processes (gloo) follow a 1-process run with the same global batch."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("accelerate")
+torch = pytest.importorskip("torch")
+
+from evta.episode import Episode  # noqa: E402
+from evta.store import EpisodeStore  # noqa: E402
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+
+
+def episodes(n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        frames = int(rng.integers(6, 12))
+        state = np.cumsum(rng.normal(size=(frames, 4)), axis=0).astype(np.float32)
+        out.append(Episode(task="reach the goal" if i % 2 else "push the puck", observations={"state": state},
+                           success=bool(i % 3), name=f"ep{i}"))
+    return out
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+TRAIN_ARGS = ["--method", "td", "--window", "3", "--stride", "2", "--epochs", "2", "--batch-size", "8",
+              "--chunk", "2", "--lr", "0.01", "--ema-every", "1", "--ema-alpha", "0.5", "--text-encoder", "hash",
+              "--threads", "1", "--no-progress-bar"]
+
+
+def launch(nproc, store, init, out, extra=()):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc), "--master_port",
+           str(free_port()), "-m", "evta.distributed", "--store", str(store), "--init", str(init), "--out",
+           str(out), "--cpu", *TRAIN_ARGS, *extra]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": f"{SRC}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out / "model"
+
+
+def small_model(eps):
+    from evta.models.reward_model import ModelConfig, RewardModel
+
+    torch.manual_seed(0)
+    return RewardModel(ModelConfig(obs_spec=eps[0].spec(), window=3, stride=2, text_encoder="hash", d_model=16,
+                                   n_layers=1, n_heads=2))
+
+
+def test_two_processes_match_one_process(tmp_path):
+    from evta.models.reward_model import RewardModel
+
+    eps = episodes()
+    store = EpisodeStore(tmp_path / "store")
+    for i, ep in enumerate(eps):
+        store.append(ep, source="test", policy="random", round=0, seed=i)
+    small_model(eps).save_pretrained(tmp_path / "init")
+
+    from evta.distributed import AccelerateConfig, train_accelerate
+    from evta.training import TrainConfig
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(method="td", window=3, stride=2, epochs=2, batch_size=8, chunk=2, lr=0.01, ema_every=1,
+                      ema_alpha=0.5, text_encoder="hash", progress_bar=False)
+    one = train_accelerate(store, cfg, model=RewardModel.from_pretrained(tmp_path / "init"),
+                           acc=AccelerateConfig(cpu=True))
+    two = RewardModel.from_pretrained(launch(2, tmp_path / "store", tmp_path / "init", tmp_path / "two",
+                                             extra=["--grad-accum", "2"]))
+    init = RewardModel.from_pretrained(tmp_path / "init")
+    for ep in eps:
+        p0, p1, p2 = init.predict(ep), one.predict(ep), two.predict(ep)
+        assert np.abs(p1 - p0).max() > 1e-2  # training moved the predictions ...
+        assert np.allclose(p1, p2, atol=1e-5)  # ... and both runs moved them the same way
+    # Parameters agree loosely only: Adam rescales float-noise gradients of weights whose exact gradient is
+    # zero (attention key biases) to full-size steps; those weights do not change any output.
+    for k, v in one.state_dict().items():
+        assert torch.allclose(v, two.state_dict()[k], atol=1e-3), k
+
+
+def test_one_process_matches_the_plain_training_loop():
+    from evta.distributed import AccelerateConfig, split_step, train_accelerate
+    from evta.training import TrainConfig, train
+
+    torch.set_num_threads(1)
+    eps = episodes(4, seed=1)
+    cfg = TrainConfig(method="td", window=3, stride=2, epochs=1, batch_size=8, chunk=2, lr=0.01, ema_every=1,
+                      ema_alpha=0.5, text_encoder="hash", progress_bar=False)
+    plain = train(eps, cfg, model=small_model(eps))
+    accel = train_accelerate(eps, cfg, model=small_model(eps), acc=AccelerateConfig(cpu=True))
+    for k, v in plain.state_dict().items():
+        assert torch.allclose(v, accel.state_dict()[k], atol=1e-6), k
+    assert accel.training_log["processes"] == 1
+
+    # the split covers every chunk once, whatever the world size and accumulation
+    chunks = [(i, 0) for i in range(7)]
+    parts = split_step(chunks, world=2, accum=3)
+    flat = sorted(c for micro in parts for rank in micro for c in rank)
+    assert flat == chunks and len(parts) == 3
