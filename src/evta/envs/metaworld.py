@@ -102,7 +102,13 @@ class FastRenderer:
         # These must be set before the GL context / framebuffers are created.
         model.vis.quality.offsamples = 0
         model.vis.quality.shadowsize = 0
-        self.renderer = mujoco.Renderer(model, height, width)
+        try:
+            self.renderer = mujoco.Renderer(model, height, width)
+        except Exception as exc:  # mujoco.FatalError, or GLFW's errors without a display
+            raise RuntimeError(
+                f"cannot create an offscreen MuJoCo renderer ({type(exc).__name__}: {exc}); MUJOCO_GL="
+                f"{os.environ.get('MUJOCO_GL')!r}. Set MUJOCO_GL=egl (or osmesa) before anything imports "
+                "mujoco or metaworld, and install libegl1 libgl1-mesa-dri (or libosmesa6)") from exc
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 

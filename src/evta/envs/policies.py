@@ -9,6 +9,7 @@ measured to give mixed (~50% success) rollouts, from ``noise_schedule.json`` nex
 from __future__ import annotations
 
 import json
+import warnings
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -37,6 +38,9 @@ def _expert_for(task: str):
 
     if task not in ENV_POLICY_MAP:
         raise ValueError(f"no scripted MetaWorld expert for task {task!r}")
+    # MetaWorld's experts warn on most steps that their gains exceed the action box; the actions are
+    # clipped to the box below, so the warning says nothing (a narrow, process-wide filter).
+    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
     return ENV_POLICY_MAP[task]()
 
 

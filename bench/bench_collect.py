@@ -1,0 +1,82 @@
+"""Collection throughput, 1 vs N worker processes, measured side by side in one run.
+
+    .venv/bin/python bench/bench_collect.py [--tasks push-v3 drawer-close-v3] [--episodes 6] [--repeats 1]
+
+Observations/s counts stored observations (two cameras at 64x64 + state, every step stored). Two rates:
+``wall`` is everything the user waits for (worker start-up, env construction, compression, writing);
+``steady`` is the rate between the first and the last episode landing in the store (file mtimes), i.e.
+without process start-up. Runs alternate 1, N, 1, N, ... so drift in machine load hits both alike.
+On a shared machine the numbers are noisy: read the ratio, and rerun before relying on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from evta.collect import collect  # noqa: E402
+
+
+def one_run(root: Path, workers: int, args: argparse.Namespace) -> dict:
+    path = root / f"w{workers}-{time.time_ns()}"
+    start = time.perf_counter()
+    store = collect(path, args.tasks, policy="noisy", episodes_per_task=args.episodes, seed=args.seed,
+                    workers=workers, frame_skip=1, cameras=("corner", "gripperPOV"), size=args.size,
+                    progress=False)
+    wall = time.perf_counter() - start
+    frames = [r["num_frames"] for r in store.records]
+    mtimes = [(path / "episodes" / r["file"]).stat().st_mtime for r in store.records]
+    span = max(mtimes) - min(mtimes)
+    steady = sum(frames[1:]) / span if span > 0 else float("nan")
+    return {"workers": workers, "episodes": len(frames), "observations": sum(frames), "wall_s": round(wall, 2),
+            "obs_per_s_wall": round(sum(frames) / wall, 1), "obs_per_s_steady": round(steady, 1)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--tasks", nargs="+", default=["push-v3", "drawer-close-v3"])
+    parser.add_argument("--episodes", type=int, default=6, help="episodes per task per run")
+    parser.add_argument("--workers", type=int, default=2, help="the parallel setting compared with 1")
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_collect.json"))
+    args = parser.parse_args()
+
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(args.repeats):
+            for workers in (1, args.workers):
+                runs.append(one_run(Path(tmp), workers, args))
+                print(runs[-1], flush=True)
+
+    def mean(workers: int, key: str) -> float:
+        vals = [r[key] for r in runs if r["workers"] == workers]
+        return sum(vals) / len(vals)
+
+    summary = {k: round(mean(args.workers, k) / mean(1, k), 2) for k in ("obs_per_s_wall", "obs_per_s_steady")}
+    print(f"\n{'workers':>7s} {'episodes':>8s} {'obs':>6s} {'wall s':>7s} {'obs/s wall':>11s} {'obs/s steady':>13s}")
+    for r in runs:
+        print(f"{r['workers']:7d} {r['episodes']:8d} {r['observations']:6d} {r['wall_s']:7.1f} "
+              f"{r['obs_per_s_wall']:11.1f} {r['obs_per_s_steady']:13.1f}")
+    print(f"speed-up {args.workers} vs 1 worker: wall {summary['obs_per_s_wall']}x, "
+          f"steady {summary['obs_per_s_steady']}x (goal >= 1.9x)")
+    result = {"benchmark": "bench_collect", "tasks": args.tasks, "episodes_per_task": args.episodes,
+              "size": args.size, "cameras": ["corner", "gripperPOV"], "runs": runs, "speedup": summary,
+              "cpu_count": os.cpu_count(), "load_avg_at_end": os.getloadavg(), "python": platform.python_version(),
+              "note": "shared 2-core machine; other jobs were running, numbers are noisy"}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,199 @@
+"""``evta collect``: roll out scripted MetaWorld policies in worker processes and append to a store.
+
+Reproducibility: episode ``i`` of task ``t`` uses the seed ``episode_seed(seed, t, i)`` (a hash, so it
+does not depend on how work is split), and every worker builds its env with the same construction
+seed, so an episode is a pure function of (seed, task, i, policy, cap, cameras, size, frame_skip).
+The parent process is the only writer and appends in (task, i) order whatever order the workers
+finish in, so a store is byte-for-byte the same for any number of workers.
+
+Resuming: episodes whose (task, seed, policy) provenance is already in the store are skipped, so an
+interrupted collection picks up where it stopped (the crash-safe store never shows a half-written one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import multiprocessing as mp
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from .store import EpisodeStore
+
+POLICIES = ("noisy", "expert")
+DEFAULT_EXPERT_CAP = 150  # experts on the preset tasks succeed within ~120 steps
+
+
+def episode_seed(seed: int, task: str, index: int, namespace: str = "collect") -> int:
+    """A seed for episode ``index`` of ``task``: stable across processes, Python versions and runs."""
+    digest = hashlib.sha256(f"evta/{namespace}/{int(seed)}/{task}/{int(index)}".encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+def episode_cap(task: str, policy: str, max_steps: int | None) -> int:
+    """The step cap: as given, else the calibrated one (noisy), else DEFAULT_EXPERT_CAP."""
+    if max_steps is not None:
+        return int(max_steps)
+    from .envs.policies import load_schedule
+
+    entry = load_schedule().get(task)
+    if entry is not None:
+        return int(entry["max_steps"])
+    if policy == "noisy":
+        raise ValueError(f"no calibrated noise schedule for task {task!r}; run `evta calibrate --tasks {task}`")
+    return DEFAULT_EXPERT_CAP
+
+
+# ---------------------------------------------------------------------- worker side
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(config: dict[str, Any]) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import torch  # noqa: F401 - only to keep a stray torch import single-threaded
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+    _WORKER.clear()
+    _WORKER.update(config=config, envs={}, policies={})
+
+
+def _run_one(job: tuple[str, int, int]):
+    """Run one episode in a worker (the env for each task is built once per worker)."""
+    from .envs.metaworld import MetaWorldEnv
+    from .envs.policies import make_policy, rollout
+
+    task, index, seed = job
+    cfg = _WORKER["config"]
+    if task not in _WORKER["envs"]:
+        cap = episode_cap(task, cfg["policy"], cfg["max_steps"])
+        _WORKER["envs"][task] = MetaWorldEnv(task, cameras=cfg["cameras"], size=cfg["size"], max_steps=cap,
+                                             seed=cfg["seed"], render_every=cfg["frame_skip"])
+        _WORKER["policies"][task] = make_policy(cfg["policy"], task, seed=seed)
+    env, policy = _WORKER["envs"][task], _WORKER["policies"][task]
+    episode = rollout(env, policy, seed=seed, frame_skip=cfg["frame_skip"])
+    episode.meta["index"] = index
+    return task, index, episode
+
+
+def _ordered(results: Iterator, order: list[tuple[str, int, int]]) -> Iterator:
+    """Yield results in job order, buffering the ones that finish early."""
+    pending: dict[tuple[str, int], Any] = {}
+    position = 0
+    for task, index, episode in results:
+        pending[(task, index)] = episode
+        while position < len(order) and (order[position][0], order[position][1]) in pending:
+            key = (order[position][0], order[position][1])
+            yield key, pending.pop(key)
+            position += 1
+
+
+# ---------------------------------------------------------------------- parent side
+def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "noisy",
+            episodes_per_task: int = 50, seed: int = 0, workers: int = 2, frame_skip: int = 1,
+            cameras: Sequence[str] = ("corner", "gripperPOV"), size: int = 64, max_steps: int | None = None,
+            round: int | None = None, progress: bool = True) -> EpisodeStore:
+    """Collect ``episodes_per_task`` rollouts of ``policy`` for each task into the store at ``store_path``."""
+    from tqdm import tqdm
+
+    from .envs.metaworld import task_text
+    from .envs.tasks import resolve_tasks
+
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}: choose one of {POLICIES}")
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if frame_skip < 1:
+        raise ValueError(f"frame_skip must be >= 1, got {frame_skip}")
+    tasks = resolve_tasks(list(tasks))
+    for task in tasks:
+        task_text(task)
+        episode_cap(task, policy, max_steps)  # fail before any worker starts
+        if policy == "noisy":
+            from .envs.policies import schedule_entry
+            schedule_entry(task)
+
+    store = EpisodeStore(store_path)
+    policy_name = "noisy-expert" if policy == "noisy" else "expert"
+    done = {(r["provenance"].get("task"), r["provenance"].get("seed"), r["provenance"].get("policy"))
+            for r in store.records}
+    jobs = []
+    for task in tasks:
+        for i in range(episodes_per_task):
+            s = episode_seed(seed, task, i)
+            if (task, s, policy_name) not in done:
+                jobs.append((task, i, s))
+    skipped = len(tasks) * episodes_per_task - len(jobs)
+    config = {"policy": policy, "max_steps": max_steps, "cameras": tuple(cameras), "size": int(size),
+              "seed": int(seed), "frame_skip": int(frame_skip)}
+    bar = tqdm(total=len(jobs), desc=f"collect {policy}", unit="ep", disable=not progress,
+               postfix={"skipped": skipped})
+    successes = frames = 0
+
+    def write(episode) -> None:
+        nonlocal successes, frames
+        store.append(episode, source="metaworld", policy=policy_name, round=round, seed=episode.meta["seed"])
+        successes += int(episode.success)
+        frames += episode.num_frames
+        bar.update(1)
+        bar.set_postfix(success=f"{successes}/{bar.n}", frames=frames, skipped=skipped)
+
+    try:
+        if not jobs:
+            pass
+        elif workers == 1:
+            _worker_init(config)
+            try:
+                for _, episode in _ordered(map(_run_one, jobs), jobs):
+                    write(episode)
+            finally:
+                for env in _WORKER.get("envs", {}).values():
+                    env.close()
+                _WORKER.clear()
+        else:
+            # spawn: forked children would inherit a live EGL context and the parent's RNG state.
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_worker_init, initargs=(config,)) as pool:
+                for _, episode in _ordered(pool.imap_unordered(_run_one, jobs, chunksize=1), jobs):
+                    write(episode)
+    finally:
+        bar.close()
+    return store
+
+
+# ---------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tasks", nargs="+", default=["smoke"],
+                        help="MetaWorld env names (push-v3 ...), presets (smoke, demo, full) or levels (easy ...)")
+    parser.add_argument("--policy", choices=POLICIES, default="noisy",
+                        help="noisy: the calibrated noisy expert (mixed outcomes); expert: the scripted expert")
+    parser.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (results do not depend on it)")
+    parser.add_argument("--seed", type=int, default=0, help="collection seed (episode seeds derive from it)")
+    parser.add_argument("--frame-skip", type=int, default=1,
+                        help="store (and render) every k-th observation plus the terminal one")
+    parser.add_argument("--size", type=int, default=64, help="image height and width")
+    parser.add_argument("--cameras", nargs="*", default=["corner", "gripperPOV"],
+                        help="cameras to render; none for state only")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="episode cap (default: the calibrated cap of each task)")
+    parser.add_argument("--round", type=int, default=None, help="round number recorded in provenance")
+    parser.add_argument("--out", required=True, help="episode store directory (created or resumed)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    store = collect(Path(args.out), args.tasks, policy=args.policy, episodes_per_task=args.episodes,
+                    seed=args.seed, workers=args.workers, frame_skip=args.frame_skip, cameras=args.cameras,
+                    size=args.size, max_steps=args.max_steps, round=args.round, progress=not args.no_progress)
+    records = store.records
+    wins = sum(r["success"] for r in records)
+    print(f"{store.root}: {len(records)} episodes ({wins} successes), "
+          f"{sum(r['num_frames'] for r in records)} stored observations")
+    return 0

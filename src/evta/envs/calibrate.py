@@ -1,0 +1,209 @@
+"""``evta calibrate``: find, per task, an episode cap and a noise setting that give mixed rollouts.
+
+For each task:
+
+1. The scripted expert runs ``episodes`` state-only rollouts with a 500-step cap; the episode cap is
+   1.5x the 90th percentile of its first-success steps, rounded up to 10 and clipped to [50, 200].
+2. Bisection over the per-step random-action chance (Gaussian std 0) on ``episodes`` rollouts per
+   candidate, always on the same episode seeds (common random numbers keep the success curve nearly
+   monotone), until a candidate lands within ``tolerance`` of the target rate. If even a chance of 1
+   leaves success above the band, the Gaussian std is bisected as a second knob on top of it.
+3. The chosen setting is measured again on fresh seeds; that independent measurement is what the
+   schedule records (choosing the best of several noisy estimates would otherwise bias the rate
+   toward the target). If it is not within ``validate_tolerance`` of the target (and inside the band),
+   the setting is nudged from the pooled estimate and measured again on new seeds.
+
+Rollouts are state-only (no rendering). They follow the same physics as rendered ones bit for bit
+(see ``MetaWorldEnv.reset``), so the schedule holds for image collection too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .policies import SCHEDULE_FORMAT, SCHEDULE_PATH, ExpertPolicy, NoisyExpertPolicy, rollout
+
+EXPERT_CAP = 500
+
+
+def _seeds(seed: int, task: str, count: int, namespace: str) -> list[int]:
+    from ..collect import episode_seed
+
+    return [episode_seed(seed, task, i, namespace=namespace) for i in range(count)]
+
+
+def _success_rate(env, policy, seeds: list[int], max_steps: int) -> tuple[float, list[int | None]]:
+    """Success fraction, and the first-success step of each episode (None for a failure)."""
+    steps: list[int | None] = []
+    for s in seeds:
+        ep = rollout(env, policy, seed=s, max_steps=max_steps)
+        steps.append(ep.meta["steps"] if ep.success else None)
+    return sum(x is not None for x in steps) / len(seeds), steps
+
+
+def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float = 0.5,
+                   band: tuple[float, float] = (0.3, 0.7), tolerance: float = 0.1, validate_tolerance: float = 0.15,
+                   max_iters: int = 8,
+                   max_steps: int | None = None, log=print) -> dict[str, Any]:
+    """Measure a schedule entry for one task (see the module docstring)."""
+    from .metaworld import MetaWorldEnv
+
+    started = time.time()
+    env = MetaWorldEnv(task, cameras=(), max_steps=EXPERT_CAP, seed=seed)
+    try:
+        expert_rate, expert_steps = _success_rate(env, ExpertPolicy(task), _seeds(seed, task, episodes, "expert"),
+                                                  EXPERT_CAP)
+        ok = [s for s in expert_steps if s is not None]
+        if expert_rate < band[1]:
+            raise RuntimeError(f"calibrate {task}: the scripted expert succeeds only {expert_rate:.0%} of "
+                               f"{episodes} episodes; a noisy version cannot be tuned to a mixed rate")
+        if max_steps is None:
+            p90 = float(np.percentile(ok, 90))
+            max_steps = int(min(200, max(50, math.ceil(1.5 * p90 / 10) * 10)))
+        log(f"{task}: expert {expert_rate:.0%} success, median {np.median(ok):.0f} steps -> cap {max_steps}")
+
+        search_seeds = _seeds(seed, task, episodes, "search")
+        history: list[dict[str, Any]] = []
+
+        def measure(prob: float, std: float, seeds: list[int], stage: str) -> float:
+            policy = NoisyExpertPolicy(task, noise_std=std, random_action_prob=prob)
+            rate, _ = _success_rate(env, policy, seeds, max_steps)
+            history.append({"stage": stage, "random_action_prob": round(prob, 6), "noise_std": round(std, 6),
+                            "success_rate": rate, "episodes": len(seeds)})
+            log(f"  {stage:9s} random_action_prob={prob:.4f} noise_std={std:.3f}: {rate:.0%}")
+            return rate
+
+        def bisect(knob: str, lo: float, hi: float, fixed_prob: float) -> tuple[float, float, float]:
+            best = None
+            for _ in range(max_iters):
+                mid = 0.5 * (lo + hi)
+                prob, std = (mid, 0.0) if knob == "prob" else (fixed_prob, mid)
+                rate = measure(prob, std, search_seeds, "search")
+                if best is None or abs(rate - target) < abs(best[2] - target):
+                    best = (prob, std, rate)
+                if abs(rate - target) <= tolerance:
+                    break
+                lo, hi = (mid, hi) if rate > target else (lo, mid)
+            assert best is not None
+            return best
+
+        prob, std, rate = bisect("prob", 0.0, 1.0, 0.0)
+        if rate > band[1]:
+            # Random actions alone do not break this task often enough: add Gaussian noise on top.
+            prob, std, rate = bisect("std", 0.0, 5.0, fixed_prob=max(prob, 0.9))
+
+        validation_seeds = _seeds(seed, task, episodes, "validate")
+        pooled_n, pooled_wins = len(search_seeds), rate * len(search_seeds)
+        attempts = 4
+        for attempt in range(attempts):
+            seeds = validation_seeds if attempt == 0 else _seeds(seed, task, episodes, f"validate{attempt}")
+            measured = measure(prob, std, seeds, "validate")
+            # Ask for margin inside the band on all but the last try: a rate of 0.30 on 30 episodes is
+            # as likely to be 0.25 as 0.35 next time.
+            margin = validate_tolerance if attempt < attempts - 1 else max(target - band[0], band[1] - target)
+            if band[0] <= measured <= band[1] and abs(measured - target) <= margin:
+                validation_seeds = seeds
+                break
+            # Nudge the knob that was tuned last, using everything measured at this setting.
+            pooled_wins += measured * len(seeds)
+            pooled_n += len(seeds)
+            pooled = pooled_wins / pooled_n
+            step = 0.5 * (pooled - target)
+            if std > 0:
+                std = max(0.0, std * (1 + step))
+            else:
+                prob = float(np.clip(prob + step * max(prob, 0.05), 0.0, 1.0))
+            pooled_n, pooled_wins = 0, 0.0
+        else:
+            raise RuntimeError(f"calibrate {task}: could not land the noisy expert's success in "
+                               f"[{band[0]}, {band[1]}] (last measured {measured:.0%} at random_action_prob="
+                               f"{prob:.3f}, noise_std={std:.3f})")
+    finally:
+        env.close()
+    return {
+        "max_steps": max_steps, "random_action_prob": round(prob, 6), "noise_std": round(std, 6),
+        "success_rate": measured, "episodes": len(validation_seeds), "validation_seeds": validation_seeds,
+        "expert_success_rate": expert_rate, "expert_median_steps": float(np.median(ok)),
+        "expert_p90_steps": float(np.percentile(ok, 90)), "search": history,
+        "seconds": round(time.time() - started, 1),
+    }
+
+
+def _calibrate_job(job: tuple[str, dict[str, Any]]) -> tuple[str, dict[str, Any], list[str]]:
+    task, kwargs = job
+    lines: list[str] = []
+    entry = calibrate_task(task, log=lines.append, **kwargs)
+    return task, entry, lines
+
+
+def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Path = SCHEDULE_PATH,
+              workers: int = 1, **kwargs: Any) -> dict[str, Any]:
+    """Calibrate each task and merge the entries into the schedule file ``out`` (others are kept)."""
+    from .tasks import resolve_tasks
+
+    tasks = resolve_tasks(tasks)
+    out = Path(out)
+    if out.exists():
+        data = json.loads(out.read_text())
+        if data.get("format") != SCHEDULE_FORMAT:
+            raise ValueError(f"{out}: exists and is not an evta noise schedule; refusing to overwrite it")
+    else:
+        data = {"format": SCHEDULE_FORMAT, "version": 1, "tasks": {}}
+    settings = {"episodes": episodes, "seed": seed, **kwargs}
+    jobs = [(t, settings) for t in tasks]
+    if workers > 1:
+        with mp.get_context("spawn").Pool(min(workers, len(tasks))) as pool:
+            results = pool.imap(_calibrate_job, jobs)
+            for task, entry, lines in results:
+                print("\n".join(lines), flush=True)
+                data["tasks"][task] = entry
+    else:
+        for task, s in jobs:
+            data["tasks"][task] = calibrate_task(task, **s)
+    data["calibration"] = {
+        "method": "bisection over random_action_prob (then noise_std) on state-only rollouts; the recorded "
+                  "success_rate is an independent re-measurement on validation_seeds",
+        "episodes_per_setting": episodes, "seed": seed, "target": kwargs.get("target", 0.5),
+        "band": list(kwargs.get("band", (0.3, 0.7))),
+        "seed_rule": "evta.collect.episode_seed(seed, task, i, namespace) for namespace in expert, search, "
+                     "validate; the env is built with MetaWorld MT1 seed=seed",
+    }
+    data["tasks"] = dict(sorted(data["tasks"].items()))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(data, indent=1) + "\n")
+    from . import policies
+
+    policies._read_schedule.cache_clear()
+    return data
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tasks", nargs="+", default=["full"], help="env names, presets or difficulty levels")
+    parser.add_argument("--episodes", type=int, default=30, help="rollouts per candidate setting")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--target", type=float, default=0.5, help="success rate to aim for")
+    parser.add_argument("--band", type=float, nargs=2, default=(0.3, 0.7), help="acceptable success range")
+    parser.add_argument("--max-steps", type=int, default=None, help="episode cap (default: from the expert)")
+    parser.add_argument("--workers", type=int, default=1, help="tasks calibrated in parallel")
+    parser.add_argument("--out", default=str(SCHEDULE_PATH), help="schedule JSON (merged if it exists)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 0 < args.band[0] < args.target < args.band[1] < 1:
+        raise ValueError(f"--band {args.band} must bracket --target {args.target} inside (0, 1)")
+    data = calibrate(args.tasks, episodes=args.episodes, seed=args.seed, out=args.out, workers=args.workers,
+                     target=args.target, band=tuple(args.band), max_steps=args.max_steps)
+    print(f"{'task':24s} {'cap':>4s} {'p_random':>9s} {'std':>6s} {'success':>8s}")
+    for task, e in data["tasks"].items():
+        print(f"{task:24s} {e['max_steps']:4d} {e['random_action_prob']:9.3f} {e['noise_std']:6.2f} "
+              f"{e['success_rate']:8.0%}")
+    print(f"wrote {args.out}")
+    return 0

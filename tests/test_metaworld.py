@@ -1,0 +1,195 @@
+"""MetaWorld adapter, policies, rollout and the committed noise schedule (real simulator, real renderer)."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (metaworld does)
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+pytest.importorskip("mujoco")
+
+from evta.envs.metaworld import TASK_TEXT, MetaWorldEnv, make_env, task_text  # noqa: E402
+from evta.envs.policies import (  # noqa: E402
+    SCHEDULE_PATH,
+    ExpertPolicy,
+    NoisyExpertPolicy,
+    Policy,
+    load_schedule,
+    rollout,
+)
+from evta.envs.tasks import DIFFICULTY, PRESET_TASKS, difficulty_of, resolve_tasks  # noqa: E402
+
+TASK = "drawer-close-v3"
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = MetaWorldEnv(TASK, cameras=("corner", "gripperPOV"), size=32, max_steps=120, seed=0)
+    yield e
+    e.close()
+
+
+@pytest.mark.metaworld
+def test_observation_shapes_dtypes_and_spaces(env):
+    obs, info = env.reset(seed=1)
+    assert set(obs) == {"corner", "gripperPOV", "state"}
+    assert obs["corner"].shape == (32, 32, 3) and obs["corner"].dtype == np.uint8
+    assert obs["gripperPOV"].shape == (32, 32, 3) and obs["gripperPOV"].dtype == np.uint8
+    assert obs["state"].shape == (39,) and obs["state"].dtype == np.float32
+    assert env.observation_space.contains(obs)
+    assert obs["corner"].std() > 5  # a real scene, not a blank frame
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert env.observation_space.contains(obs)
+    assert isinstance(info["success"], bool) and isinstance(terminated, bool) and isinstance(truncated, bool)
+
+
+@pytest.mark.metaworld
+def test_corner_is_flipped_relative_to_raw_render(env):
+    obs, _ = env.reset(seed=2)
+    raw = env.render_camera("corner", raw=True)
+    assert not np.array_equal(raw, obs["corner"])
+    np.testing.assert_array_equal(raw[::-1], obs["corner"])
+    # gripperPOV is upright as rendered
+    np.testing.assert_array_equal(env.render_camera("gripperPOV", raw=True), obs["gripperPOV"])
+
+
+@pytest.mark.metaworld
+def test_reset_renders_the_new_scene_not_the_previous_one(env):
+    first, _ = env.reset(seed=3)
+    for _ in range(30):
+        env.step(np.array([1.0, 1.0, 1.0, 1.0], np.float32))
+    again, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(first["corner"], again["corner"])
+    np.testing.assert_array_equal(first["state"], again["state"])
+
+
+def test_state_only_env_has_no_images():
+    e = MetaWorldEnv(TASK, cameras=(), max_steps=20, seed=0)
+    obs, _ = e.reset(seed=0)
+    assert set(obs) == {"state"} and set(e.observation_space.spaces) == {"state"}
+    assert e._renderer is None
+    e.step(np.zeros(4, np.float32))
+    assert e._renderer is None  # never built: no rendering cost
+    e.close()
+
+
+def test_bad_arguments_are_rejected_with_the_task_named():
+    with pytest.raises(ValueError, match="unknown camera"):
+        MetaWorldEnv(TASK, cameras=("nope",))
+    with pytest.raises(ValueError, match="max_steps"):
+        MetaWorldEnv(TASK, cameras=(), max_steps=501)
+    with pytest.raises(ValueError, match="unknown MetaWorld task"):
+        task_text("fly-to-the-moon-v3")
+
+
+@pytest.mark.metaworld
+def test_render_every_renders_only_every_kth_and_the_terminal_step():
+    e = MetaWorldEnv(TASK, cameras=("corner",), size=16, max_steps=7, seed=0, render_every=3)
+    obs, info = e.reset(seed=0)
+    assert info["rendered"] and obs["corner"].any()
+    rendered = []
+    for _ in range(7):
+        obs, _, terminated, truncated, info = e.step(np.zeros(4, np.float32))
+        rendered.append(info["rendered"])
+        assert info["rendered"] == bool(obs["corner"].any())
+    assert rendered == [False, False, True, False, False, True, True]  # steps 3, 6 and the cap at 7
+    assert truncated and not terminated
+    e.close()
+
+
+def test_same_seed_gives_identical_episode_and_state_only_matches_rendered():
+    rendered = MetaWorldEnv("push-v3", cameras=("corner",), size=16, max_steps=40, seed=0)
+    state_only = MetaWorldEnv("push-v3", cameras=(), max_steps=40, seed=0)
+    a = rollout(rendered, NoisyExpertPolicy("push-v3", 0.5, 0.3), seed=11)
+    b = rollout(rendered, NoisyExpertPolicy("push-v3", 0.5, 0.3, seed=999), seed=11)  # rollout reseeds
+    c = rollout(state_only, NoisyExpertPolicy("push-v3", 0.5, 0.3), seed=11)
+    d = rollout(rendered, NoisyExpertPolicy("push-v3", 0.5, 0.3), seed=12)
+    for key in a.observations:
+        np.testing.assert_array_equal(a.observations[key], b.observations[key])
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(a.observations["state"], c.observations["state"])
+    assert not np.array_equal(a.actions, d.actions)
+    rendered.close()
+    state_only.close()
+
+
+def test_expert_succeeds_and_the_episode_ends_at_first_success():
+    e = MetaWorldEnv(TASK, cameras=(), max_steps=150, seed=0)
+    policy = ExpertPolicy(TASK)
+    assert isinstance(policy, Policy)
+    for seed in range(3):
+        ep = rollout(e, policy, seed=seed)
+        assert ep.success
+        T = ep.meta["steps"]
+        assert T < 150 and ep.num_frames == T + 1 and ep.actions.shape == (T, 4)
+        assert ep.actions.dtype == np.float32 and np.abs(ep.actions).max() <= 1.0
+        # Replaying the recorded actions: no success before step T, success at T.
+        e.reset(seed=seed)
+        flags = [e.step(a)[4]["success"] for a in ep.actions]
+        assert flags[-1] and not any(flags[:-1])
+        assert ep.task == TASK_TEXT[TASK] and ep.meta["env_name"] == TASK and ep.meta["task"] == TASK
+        assert ep.meta["source"] == "metaworld" and ep.meta["policy"] == "expert" and ep.meta["seed"] == seed
+    e.close()
+
+
+@pytest.mark.metaworld
+def test_frame_skip_stores_every_kth_frame_and_the_terminal():
+    e = MetaWorldEnv(TASK, cameras=("corner",), size=16, max_steps=120, seed=0, render_every=4)
+    ep = rollout(e, ExpertPolicy(TASK), seed=0, frame_skip=4)
+    T = ep.meta["steps"]
+    expected = sorted(set(range(0, T + 1, 4)) | {T})
+    assert ep.meta["frame_steps"] == expected
+    assert ep.frame_skip == 4 and ep.num_frames == len(expected) and ep.actions.shape == (T, 4)
+    assert all(frame.any() for frame in ep.observations["corner"])  # every stored frame was rendered
+    # The stored frames are the env's frames at those steps.
+    full = rollout(MetaWorldEnv(TASK, cameras=("corner",), size=16, max_steps=120, seed=0), ExpertPolicy(TASK), seed=0)
+    np.testing.assert_array_equal(full.observations["corner"][expected], ep.observations["corner"])
+    with pytest.raises(ValueError, match="render_every"):
+        rollout(e, ExpertPolicy(TASK), seed=0, frame_skip=2)
+    e.close()
+
+
+def test_noisy_policy_validates_and_perturbs():
+    with pytest.raises(ValueError, match="random_action_prob"):
+        NoisyExpertPolicy(TASK, random_action_prob=1.5)
+    obs = {"state": np.zeros(39, np.float32)}
+    expert = ExpertPolicy(TASK).act(obs)
+    random_policy = NoisyExpertPolicy(TASK, random_action_prob=1.0, seed=0)
+    acts = np.stack([random_policy.act(obs) for _ in range(50)])
+    assert acts.dtype == np.float32 and acts.shape == (50, 4) and np.abs(acts).max() <= 1
+    assert np.abs(acts - expert).max() > 0.5
+    np.testing.assert_array_equal(NoisyExpertPolicy(TASK).act(obs), expert)  # no noise = expert
+
+
+def test_difficulty_split_and_presets():
+    all_tasks = [t for level in DIFFICULTY.values() for t in level]
+    assert len(all_tasks) == len(set(all_tasks)) == 50 == len(TASK_TEXT)
+    assert [len(DIFFICULTY[k]) for k in ("easy", "medium", "hard", "very_hard")] == [28, 11, 6, 5]
+    levels = [difficulty_of(t) for t in PRESET_TASKS["demo"]]
+    for level, least in {"easy": 2, "medium": 2, "hard": 1, "very_hard": 1}.items():
+        assert levels.count(level) >= least
+    full = [difficulty_of(t) for t in PRESET_TASKS["full"]]
+    assert all(full.count(level) >= 2 for level in DIFFICULTY)
+    assert set(PRESET_TASKS["smoke"]) <= set(DIFFICULTY["easy"])
+    assert resolve_tasks(["smoke", TASK, "push-v3"]) == [TASK, "push-v3"]
+
+
+def test_calibrated_schedule_covers_presets_with_mixed_rates():
+    schedule = load_schedule()
+    raw = json.loads(SCHEDULE_PATH.read_text())
+    assert raw["calibration"]["episodes_per_setting"] >= 20
+    for task in {t for tasks in PRESET_TASKS.values() for t in tasks}:
+        entry = schedule[task]
+        assert 0.3 <= entry["success_rate"] <= 0.7, (task, entry["success_rate"])
+        assert entry["episodes"] >= 20 and len(entry["validation_seeds"]) == entry["episodes"]
+        assert 0 <= entry["random_action_prob"] <= 1 and entry["noise_std"] >= 0
+        assert entry["max_steps"] <= 200
+        policy = NoisyExpertPolicy.calibrated(task)
+        assert policy.random_action_prob == entry["random_action_prob"]
+    assert make_env(TASK, cameras=()).max_steps == schedule[TASK]["max_steps"]
