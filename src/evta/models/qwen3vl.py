@@ -153,6 +153,20 @@ def load_base_vlm(name_or_path: str, *, local_files_only: bool = False, dtype: t
     return model.eval(), image_only_processor(image_processor, tokenizer)
 
 
+def resize_images(images: Sequence[np.ndarray], size: tuple[int, int]) -> list[np.ndarray]:
+    """Bicubic resize (PIL, as Qwen's processor does) of ``[H, W, 3]`` uint8 images to ``size = (H, W)``."""
+    from PIL import Image
+
+    h, w = size
+    out = []
+    for img in images:
+        img = np.asarray(img)
+        if img.shape[:2] != (h, w):
+            img = np.asarray(Image.fromarray(img).resize((w, h), Image.BICUBIC))
+        out.append(img)
+    return out
+
+
 def base_fingerprint(model: Any, tokenizer: Any) -> dict[str, Any]:
     """Identity of a base model: an architecture hash plus weight checksums (robust to dtype casts)."""
     cfg = model.config.to_dict()
@@ -339,16 +353,7 @@ class Qwen3VLRewardModel(SuccessModel):
         return {"size": {"shortest_edge": pixels, "longest_edge": pixels}}
 
     def _resized(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
-        from PIL import Image
-
-        h, w = self.config.image_size
-        out = []
-        for img in images:
-            img = np.asarray(img)
-            if img.shape[:2] != (h, w):
-                img = np.asarray(Image.fromarray(img).resize((w, h), Image.BICUBIC))
-            out.append(img)
-        return out
+        return resize_images(images, self.config.image_size)
 
     # ---------------------------------------------------------------- the contract
     def encode_frames(self, frames: dict[str, torch.Tensor]) -> torch.Tensor:
