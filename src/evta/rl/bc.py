@@ -51,6 +51,10 @@ def train_bc(states: np.ndarray, actions: np.ndarray, cfg: BCConfig | None = Non
              policy: GaussianPolicy | None = None) -> tuple[GaussianPolicy, list[float]]:
     """Fit the policy mean to ``actions``; returns the policy and the per-epoch mean loss."""
     cfg = cfg or BCConfig()
+    states = np.asarray(states, np.float32)
+    actions = np.asarray(actions, np.float32)
+    if states.ndim != 2 or actions.ndim != 2 or len(states) != len(actions):
+        raise ValueError(f"train_bc: need states [N, D] and actions [N, A], got {states.shape} and {actions.shape}")
     torch.manual_seed(cfg.seed)
     if policy is None:
         policy = GaussianPolicy(PolicyConfig(obs_dim=states.shape[1], act_dim=actions.shape[1],
@@ -71,7 +75,7 @@ def train_bc(states: np.ndarray, actions: np.ndarray, cfg: BCConfig | None = Non
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
             count += len(idx)
         history.append(total / count)
     return policy, history

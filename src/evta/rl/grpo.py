@@ -165,7 +165,7 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
                 opt.step()
-                stats["loss"] = float(loss)
+                stats["loss"] = float(loss.detach())
         row = {"iteration": it, "episodes": seen, "train_success": float(np.mean(successes)),
                "train_return": float(np.mean(returns_all)), "steps": int(len(s)),
                "std": float(policy.log_std.exp().mean()), "seconds": time.time() - t0, **stats}

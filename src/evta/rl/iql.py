@@ -172,7 +172,7 @@ class IQL(nn.Module):
             for net, tgt in ((self.q1, self.q1_target), (self.q2, self.q2_target)):
                 for p, pt in zip(net.parameters(), tgt.parameters()):
                     pt.mul_(1 - rate).add_(p, alpha=rate)
-        return {k: float(v) for k, v in losses.items()}
+        return {k: float(v.detach()) for k, v in losses.items()}
 
 
 def _batch(data: Transitions, idx: np.ndarray) -> dict[str, torch.Tensor]:

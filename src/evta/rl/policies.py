@@ -68,6 +68,7 @@ class GaussianPolicy(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The action mean (before clipping)."""
+        obs = obs.to(self.obs_mean.dtype)
         return self.action_net(self.policy_net((obs - self.obs_mean) / self.obs_std))
 
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
