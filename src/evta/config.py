@@ -1,0 +1,49 @@
+"""Typed dataclass configs that are also the command line: each field's ``help`` is its ``--help`` text."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from typing import Any
+
+
+def opt(default: Any, help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors argparse
+    """A dataclass field with help text (and optional argparse ``choices``)."""
+    if isinstance(default, (list, dict, tuple)):
+        value = default
+        return dataclasses.field(default_factory=lambda: type(value)(value), metadata={"help": help, **kwargs})
+    return dataclasses.field(default=default, metadata={"help": help, **kwargs})
+
+
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    hints = typing.get_type_hints(cls)
+    group = parser.add_argument_group(cls.__name__)
+    for f in dataclasses.fields(cls):
+        if f.name in skip or not f.metadata.get("help"):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        hint = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        kwargs: dict[str, Any] = {"default": default, "help": f"{f.metadata['help']} (default: {default})",
+                                  "dest": f.name}
+        if "choices" in f.metadata:
+            kwargs["choices"] = f.metadata["choices"]
+        if hint is bool:
+            parser_action = argparse.BooleanOptionalAction
+            group.add_argument(flag, action=parser_action, **kwargs)
+            continue
+        origin = typing.get_origin(hint)
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if origin in (list, tuple):
+            group.add_argument(flag, nargs="*", type=args[0] if args and args[0] is not Ellipsis else str, **kwargs)
+        elif origin is typing.Union or (args and origin is not None):
+            group.add_argument(flag, type=args[0], **kwargs)
+        else:
+            group.add_argument(flag, type=hint, **kwargs)
+
+
+def dataclass_from_args(cls: type, args: argparse.Namespace, **extra: Any) -> Any:
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)}
+    values.update(extra)
+    return cls(**values)

@@ -1,0 +1,252 @@
+"""The small CPU backbone: ``p̂(success | task, last w frames)``.
+
+Per frame, each camera image goes through one conv encoder shared across cameras (plus a learned
+camera embedding) and each state vector through an MLP, giving ``F`` tokens per frame. A temporal
+transformer reads ``[task, frame tokens (oldest first, padded frames masked out), [REWARD]]`` and a
+small head on the ``[REWARD]`` query's last hidden state gives ``sigmoid(g(h))``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..episode import Episode
+from ..text import TEXT_DIMS, embed_texts
+from .base import CheckpointError, SuccessModel
+
+CHECKPOINT_FORMAT = "evta-reward-model"
+CHECKPOINT_VERSION = 1
+WEIGHTS_NAME = "model.safetensors"
+CONFIG_NAME = "config.json"
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    obs_spec: dict[str, dict[str, Any]]
+    """Observation keys the model reads: ``{key: {"kind": "image"|"vector", "shape": [...]}}``."""
+    window: int = 5
+    """Frames per window ``w``."""
+    stride: int = 2
+    """Environment steps between window frames ``s``."""
+    text_encoder: str = "minilm"
+    """Frozen task-text encoder: ``minilm`` or ``hash``."""
+    d_model: int = 128
+    n_layers: int = 2
+    n_heads: int = 4
+    conv_channels: tuple[int, ...] = (32, 64, 64, 128)
+    dropout: float = 0.0
+    backbone: str = "small"
+
+    def __post_init__(self) -> None:
+        self.conv_channels = tuple(int(c) for c in self.conv_channels)
+        if not self.obs_spec:
+            raise ValueError("ModelConfig.obs_spec is empty: the model needs at least one observation key")
+        for key, spec in self.obs_spec.items():
+            if spec.get("kind") not in ("image", "vector"):
+                raise ValueError(f"ModelConfig.obs_spec[{key!r}]: kind must be 'image' or 'vector', got {spec!r}")
+        if self.text_encoder not in TEXT_DIMS:
+            raise ValueError(f"ModelConfig.text_encoder: unknown {self.text_encoder!r}; choose {sorted(TEXT_DIMS)}")
+        if self.window < 1 or self.stride < 1:
+            raise ValueError(f"ModelConfig: window and stride must be >= 1, got {self.window}, {self.stride}")
+
+    def protocol(self) -> dict[str, Any]:
+        """What a checkpoint must agree on to be used for given data."""
+        return {"window": self.window, "stride": self.stride, "text_encoder": self.text_encoder,
+                "obs_spec": {k: {"kind": v["kind"], "shape": list(v["shape"])} for k, v in self.obs_spec.items()}}
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["conv_channels"] = list(self.conv_channels)
+        return d
+
+
+class ConvEncoder(nn.Module):
+    """Stride-2 conv stack with GroupNorm, then a linear map of the pooled 4x4 grid to ``d_model``."""
+
+    def __init__(self, channels: Sequence[int], d_model: int):
+        super().__init__()
+        layers: list[nn.Module] = []
+        cin = 3
+        for cout in channels:
+            layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8 if cout % 8 == 0 else 1, cout),
+                       nn.SiLU()]
+            cin = cout
+        self.conv = nn.Sequential(*layers)
+        self.pool = nn.AdaptiveAvgPool2d(4)
+        self.proj = nn.Linear(cin * 16, d_model)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:  # uint8 [N, H, W, 3] -> [N, d]
+        x = images.permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+        return self.proj(self.pool(self.conv(x)).flatten(1))
+
+
+class RewardModel(SuccessModel):
+    """Small conv/MLP + temporal transformer success-probability model (the embedded default)."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        self.window, self.stride = config.window, config.stride
+        d = config.d_model
+        self.image_keys = sorted(k for k, v in config.obs_spec.items() if v["kind"] == "image")
+        self.vector_keys = sorted(k for k, v in config.obs_spec.items() if v["kind"] == "vector")
+        self.conv = ConvEncoder(config.conv_channels, d) if self.image_keys else None
+        self.camera_embedding = nn.Parameter(torch.zeros(max(1, len(self.image_keys)), d))
+        self.vector_mlps = nn.ModuleDict({
+            k: nn.Sequential(nn.Linear(int(config.obs_spec[k]["shape"][0]), d), nn.SiLU(), nn.Linear(d, d))
+            for k in self.vector_keys})
+        for k in self.vector_keys:  # input standardisation, fitted on training data (see fit_normalizer)
+            dim = int(config.obs_spec[k]["shape"][0])
+            self.register_buffer(f"mean_{k}", torch.zeros(dim))
+            self.register_buffer(f"std_{k}", torch.ones(dim))
+        self.text_proj = nn.Linear(TEXT_DIMS[config.text_encoder], d)
+        self.frame_position = nn.Parameter(torch.zeros(config.window + 1, d))  # index 0 = newest frame
+        self.reward_query = nn.Parameter(torch.zeros(d))
+        nn.init.normal_(self.frame_position, std=0.02)
+        nn.init.normal_(self.camera_embedding, std=0.02)
+        nn.init.normal_(self.reward_query, std=0.02)
+        layer = nn.TransformerEncoderLayer(d, config.n_heads, 4 * d, config.dropout, activation="gelu",
+                                           batch_first=True, norm_first=True)
+        self.temporal = nn.TransformerEncoder(layer, config.n_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+        self.head = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, 1))
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def for_episodes(cls, episodes: Iterable[Episode], **overrides: Any) -> RewardModel:
+        """Build a model whose encoders match the observation keys of the given episodes."""
+        first = next(iter(episodes))
+        spec = overrides.pop("obs_spec", None) or first.spec()
+        return cls(ModelConfig(obs_spec=spec, **overrides))
+
+    @property
+    def observation_keys(self) -> list[str]:
+        return self.image_keys + self.vector_keys
+
+    @property
+    def frame_tokens(self) -> int:
+        return len(self.image_keys) + len(self.vector_keys)
+
+    @torch.no_grad()
+    def fit_normalizer(self, key: str, mean: np.ndarray, std: np.ndarray) -> None:
+        getattr(self, f"mean_{key}").copy_(torch.as_tensor(mean, dtype=torch.float32))
+        getattr(self, f"std_{key}").copy_(torch.as_tensor(np.maximum(std, 1e-6), dtype=torch.float32))
+
+    # ---------------------------------------------------------------- the contract
+    def encode_frames(self, frames: dict[str, torch.Tensor]) -> torch.Tensor:
+        tokens = []
+        if self.image_keys:
+            n = frames[self.image_keys[0]].shape[0]
+            stacked = torch.cat([frames[k] for k in self.image_keys])  # one conv pass for all cameras
+            feats = self.conv(stacked).view(len(self.image_keys), n, -1)
+            tokens += [feats[i] + self.camera_embedding[i] for i in range(len(self.image_keys))]
+        for k in self.vector_keys:
+            x = (frames[k].float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}")
+            tokens.append(self.vector_mlps[k](x))
+        return torch.stack(tokens, dim=1)  # [N, F, d]
+
+    def task_tokens(self, tasks: Sequence[str]) -> torch.Tensor:
+        emb = torch.from_numpy(embed_texts(list(tasks), self.config.text_encoder)).to(self.device)
+        return self.text_proj(emb)
+
+    def score_features(self, tasks: Sequence[str], features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        b, length, f, d = features.shape
+        # Positions count back from the newest frame, so x_t⁺ (x_t plus o_{t+s}) reads as the window ending
+        # at t+s with one extra, older frame: the online network never sees w+1 frames, only the target does.
+        x = features + self.frame_position[:length].flip(0)[None, :, None, :]
+        x = x.reshape(b, length * f, d)
+        text = self.task_tokens(tasks)[:, None, :]
+        query = self.reward_query.expand(b, 1, d)
+        seq = torch.cat([text, x, query], dim=1)
+        frame_pad = (~mask.bool())[:, :, None].expand(b, length, f).reshape(b, length * f)
+        keep = torch.zeros(b, 1, dtype=torch.bool, device=features.device)
+        pad = torch.cat([keep, frame_pad, keep], dim=1)
+        h = self.temporal(seq, src_key_padding_mask=pad)[:, -1]
+        return torch.sigmoid(self.head(self.norm(h)).squeeze(-1))
+
+    def check_episode(self, episode: Episode) -> None:
+        spec = episode.spec()
+        for key in self.observation_keys:
+            if key not in spec:
+                raise ValueError(f"{episode._where()}: field 'observations': the model reads {key!r}, which the "
+                                 f"episode lacks (it has {sorted(spec)})")
+            want = list(self.config.obs_spec[key]["shape"])
+            if spec[key]["shape"] != want:
+                raise ValueError(f"{episode._where()}: field 'observations[{key!r}]': shape {spec[key]['shape']} "
+                                 f"but the model was trained on {want}")
+
+    # ---------------------------------------------------------------- save / load
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """``model.safetensors`` (weights, with the config in its metadata) + a readable ``config.json``.
+
+        Each file is replaced atomically and the weights file alone is authoritative, so a save killed at
+        any moment leaves the previous checkpoint loadable.
+        """
+        from safetensors.torch import save
+
+        from ..store import write_atomic
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        header = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "class": type(self).__name__,
+                  "config": self.config.to_dict()}
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        write_atomic(directory / WEIGHTS_NAME, save(tensors, metadata={"evta": json.dumps(header)}))
+        write_atomic(directory / CONFIG_NAME, (json.dumps(header, indent=2) + "\n").encode())
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike, expect: dict[str, Any] | None = None,
+                        map_location: str = "cpu") -> RewardModel:
+        """Load a checkpoint. ``expect`` (e.g. ``{"window": 5, "stride": 2}``) must match its protocol."""
+        header, tensors = read_checkpoint(Path(directory) / WEIGHTS_NAME)
+        config = ModelConfig(**header["config"])
+        if expect:
+            check_protocol(config.protocol(), expect, Path(directory))
+        model = cls(config)
+        missing, unexpected = model.load_state_dict(tensors, strict=False)
+        if missing or unexpected:
+            raise CheckpointError(f"{directory}: weights do not match the config (missing {missing[:3]}, "
+                                  f"unexpected {unexpected[:3]})")
+        return model.to(map_location)
+
+
+def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Read a safetensors checkpoint and its evta header; never unpickles."""
+    from safetensors import SafetensorError, safe_open
+
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint file (a model directory holds {WEIGHTS_NAME})")
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata() or {}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a readable safetensors file (truncated, corrupted or a pickle?): "
+                              f"{exc}") from exc
+    try:
+        header = json.loads(meta["evta"])
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{path}: safetensors file without an evta header; not an evta checkpoint") from exc
+    if header.get("format") != CHECKPOINT_FORMAT or header.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format {header.get('format')!r} v{header.get('version')!r} "
+                              f"is not {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION}")
+    return header, tensors
+
+
+def check_protocol(have: dict[str, Any], expect: dict[str, Any], where: Path) -> None:
+    for key, value in expect.items():
+        if key not in have:
+            raise CheckpointError(f"{where}: the checkpoint records no protocol field {key!r}")
+        if have[key] != value:
+            raise CheckpointError(f"{where}: protocol mismatch on {key!r}: the checkpoint was trained with "
+                                  f"{have[key]!r}, but {value!r} was asked for")

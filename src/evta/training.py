@@ -1,0 +1,458 @@
+"""Training a success-probability model: TD bootstrapping (eVTA0), MC regression, progress-from-demos.
+
+One loop for all three objectives. A batch is a few *chunks* of consecutive anchors of one episode;
+the frames a chunk's windows need are encoded once per network (online for ``x_t``, EMA target for
+``x_t⁺``) and the windows are gathered from those features, instead of encoding every window's
+frames separately.
+
+Targets, per anchor ``t`` of an episode with terminal index ``T`` and terminal target ``z``:
+
+* ``td``: ``y_t = d_t·z + (1−d_t)·p̂_θ⁻(x_t⁺)``, ``θ⁻ ← α·θ + (1−α)·θ⁻`` every ``K`` steps.
+* ``mc``: ``y_t = z``.
+* ``progress``: ``y_t = t / T`` on successful episodes (expert demos); failures, when included
+  (e.g. perturbed-action rollouts), get ``y_t = 0``.
+
+Resumable: with ``out_dir`` set, ``checkpoint.safetensors`` holds model, target, optimizer, best
+weights, step and RNG state, written atomically; rerunning the same command continues exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+from collections import OrderedDict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .config import add_dataclass_arguments, dataclass_from_args, opt
+from .episode import Episode
+from .models.base import CheckpointError, SuccessModel
+from .store import EpisodeStore, open_store, write_atomic
+from .windows import compact, index_stride, next_window_indices, window_indices
+
+METHODS = ("td", "mc", "progress")
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    method: str = opt("td", "objective: td (eVTA0), mc (Monte-Carlo regression) or progress (demos)",
+                      choices=list(METHODS))
+    window: int = opt(5, "frames per window w")
+    stride: int = opt(2, "environment steps between window frames s")
+    epochs: int = opt(5, "passes over the training anchors")
+    batch_size: int = opt(32, "windows per optimizer step")
+    chunk: int = opt(8, "consecutive anchors per chunk (frames shared inside a chunk are encoded once)")
+    lr: float = opt(3e-4, "AdamW learning rate")
+    weight_decay: float = opt(0.01, "AdamW weight decay")
+    grad_clip: float = opt(1.0, "gradient-norm clip (0 disables)")
+    ema_every: int = opt(16, "target update interval K, in optimizer steps")
+    ema_alpha: float = opt(0.1, "target update rate alpha")
+    shifted_next: bool = opt(False, "x_t+ as the w-frame window ending at t+s instead of x_t plus one frame")
+    include_failures: bool = opt(False, "progress method: also train on failures with label 0")
+    val_fraction: float = opt(0.0, "fraction of training episodes held out for early stopping (0: none)")
+    seed: int = opt(0, "seed for initialisation, data order and the validation split")
+    text_encoder: str = opt("minilm", "frozen task-text encoder", choices=["minilm", "hash"])
+    d_model: int = opt(128, "model width")
+    n_layers: int = opt(2, "temporal transformer layers")
+    threads: int = opt(0, "torch CPU threads (0: leave torch's default)")
+    checkpoint_every: int = opt(200, "optimizer steps between resumable checkpoints (needs out_dir)")
+    max_steps: int = opt(0, "stop after this many optimizer steps in total (0: no limit)")
+    cache_episodes: int = opt(32, "decoded episodes kept in memory when streaming from a store")
+    progress_bar: bool = opt(True, "show a progress bar")
+    out_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"TrainConfig.method: unknown {self.method!r}; choose one of {METHODS}")
+        if self.batch_size < 1 or self.chunk < 1 or self.epochs < 0:
+            raise ValueError("TrainConfig: batch_size, chunk must be >= 1 and epochs >= 0")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
+        if not 0.0 < self.ema_alpha <= 1.0 or self.ema_every < 1:
+            raise ValueError("TrainConfig: ema_alpha must be in (0, 1] and ema_every >= 1")
+
+    def resume_key(self) -> dict[str, Any]:
+        """Fields a resumed run must share with the run that wrote the checkpoint."""
+        skip = {"progress_bar", "out_dir", "max_steps", "cache_episodes", "checkpoint_every", "threads"}
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
+
+
+class EpisodeSource:
+    """Uniform access to a list of episodes or a store; a store is streamed through a small LRU cache."""
+
+    def __init__(self, episodes: Sequence[Episode] | EpisodeStore, cache: int = 32):
+        self.items = episodes
+        self.is_store = isinstance(episodes, EpisodeStore)
+        self.cache: OrderedDict[int, Episode] = OrderedDict()
+        self.cache_size = max(1, cache)
+        if self.is_store:
+            recs = episodes.records
+            self.meta = [(r["num_frames"], r["task"], float(r["target"]), bool(r["success"]),
+                          int(r.get("frame_skip", 1))) for r in recs]
+        else:
+            self.meta = [(e.num_frames, e.task, float(e.target), e.success, e.frame_skip) for e in episodes]
+
+    def __len__(self) -> int:
+        return len(self.meta)
+
+    def __getitem__(self, i: int) -> Episode:
+        if not self.is_store:
+            return self.items[i]
+        if i in self.cache:
+            self.cache.move_to_end(i)
+            return self.cache[i]
+        ep = self.items[i]
+        self.cache[i] = ep
+        if len(self.cache) > self.cache_size:
+            self.cache.popitem(last=False)
+        return ep
+
+
+# ---------------------------------------------------------------------------------------------- batches
+@dataclasses.dataclass
+class Batch:
+    tasks: list[str]
+    frames: dict[str, torch.Tensor]  # frames for x_t, each once
+    local: np.ndarray  # [B, w] indices into frames (PAD = -1)
+    next_frames: dict[str, torch.Tensor] | None  # frames for x_t⁺, each once (TD only)
+    next_local: np.ndarray | None  # [B, w+1] (or [B, w] shifted)
+    terminal: torch.Tensor  # d_t [B]
+    target: torch.Tensor  # z [B]
+    label: torch.Tensor  # MC / progress label [B]
+
+
+def epoch_chunks(source: EpisodeSource, episodes: Sequence[int], chunk: int, seed: int, epoch: int) -> list:
+    chunks = [(i, start) for i in episodes for start in range(0, source.meta[i][0], chunk)]
+    order = np.random.default_rng([seed, epoch]).permutation(len(chunks))
+    return [chunks[j] for j in order]
+
+
+def _gather(episode_frames: list[tuple[Episode, np.ndarray]], keys: list[str]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.concatenate([ep.observations[k][f] for ep, f in episode_frames])) for k in keys}
+
+
+def _offset(local: np.ndarray, offset: int) -> np.ndarray:
+    return np.where(local >= 0, local + offset, local)
+
+
+def build_batch(source: EpisodeSource, chunks: Sequence[tuple[int, int]], cfg: TrainConfig,
+                keys: list[str]) -> Batch:
+    tasks, locals_, next_locals, frames, next_frames = [], [], [], [], []
+    terminal, target, label = [], [], []
+    n_frames = n_next = 0
+    need_next = cfg.method == "td"
+    for i, start in chunks:
+        ep = source[i]
+        last = ep.num_frames - 1
+        step = index_stride(cfg.stride, ep.frame_skip)
+        anchors = np.arange(start, min(start + cfg.chunk, last + 1))
+        uniq, local = compact(window_indices(anchors, cfg.window, step))
+        frames.append((ep, uniq))
+        locals_.append(_offset(local, n_frames))
+        n_frames += len(uniq)
+        if need_next:
+            uniq_n, local_n = compact(next_window_indices(anchors, last, cfg.window, step, cfg.shifted_next))
+            next_frames.append((ep, uniq_n))
+            next_locals.append(_offset(local_n, n_next))
+            n_next += len(uniq_n)
+        tasks += [ep.task] * len(anchors)
+        terminal.append(anchors == last)
+        target.append(np.full(len(anchors), ep.target))
+        if cfg.method == "progress":
+            label.append(anchors / max(last, 1) if ep.success else np.zeros(len(anchors)))
+        else:
+            label.append(np.full(len(anchors), ep.target))
+    as_t = lambda parts: torch.from_numpy(np.concatenate(parts).astype(np.float32))  # noqa: E731
+    return Batch(tasks=tasks, frames=_gather(frames, keys), local=np.concatenate(locals_),
+                 next_frames=_gather(next_frames, keys) if need_next else None,
+                 next_local=np.concatenate(next_locals) if need_next else None,
+                 terminal=as_t(terminal), target=as_t(target), label=as_t(label))
+
+
+def forward_windows(model: SuccessModel, tasks: list[str], frames: dict[str, torch.Tensor],
+                    local: np.ndarray) -> torch.Tensor:
+    """``p̂`` for windows given as indices into a set of frames that are each encoded once."""
+    frames = {k: v.to(model.device) for k, v in frames.items()}
+    features = model.encode_frames(frames)
+    windows, mask = model.windows_from_features(features, local)
+    return model.score_features(tasks, windows, mask)
+
+
+def regression_targets(batch: Batch, cfg: TrainConfig, target_model: SuccessModel | None) -> torch.Tensor:
+    if cfg.method != "td":
+        return batch.label
+    with torch.no_grad():
+        bootstrap = forward_windows(target_model, batch.tasks, batch.next_frames, batch.next_local).float().cpu()
+    return batch.terminal * batch.target + (1.0 - batch.terminal) * bootstrap
+
+
+def loss_and_stats(model: SuccessModel, target_model: SuccessModel | None, batch: Batch,
+                   cfg: TrainConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """The objective, shared by every training loop (single process here, accelerate in distributed)."""
+    y = regression_targets(batch, cfg, target_model).to(model.device)
+    p = forward_windows(model, batch.tasks, batch.frames, batch.local)
+    loss = torch.mean((p - y) ** 2)
+    return loss, {"loss": float(loss.detach()), "target_mean": float(y.mean()), "pred_mean": float(p.detach().mean())}
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def split_validation(source: EpisodeSource, fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Per (task, outcome), hold out ``fraction`` of episodes (at least one where a group has >= 4)."""
+    if fraction <= 0:
+        return list(range(len(source))), []
+    groups: dict[tuple[str, bool], list[int]] = {}
+    for i, (_, task, _, success, _) in enumerate(source.meta):
+        groups.setdefault((task, success), []).append(i)
+    rng = np.random.default_rng([seed, 7919])
+    val: list[int] = []
+    for key in sorted(groups):
+        members = groups[key]
+        k = int(round(fraction * len(members)))
+        if len(members) >= 4:
+            k = max(k, 1)
+        val += [members[j] for j in rng.permutation(len(members))[:k]]
+    val_set = set(val)
+    return [i for i in range(len(source)) if i not in val_set], sorted(val)
+
+
+def fit_normalizers(model: SuccessModel, source: EpisodeSource, episodes: Sequence[int]) -> None:
+    keys = getattr(model, "vector_keys", [])
+    if not keys:
+        return
+    sums = {k: 0.0 for k in keys}
+    squares = {k: 0.0 for k in keys}
+    count = 0
+    for i in episodes:
+        ep = source[i]
+        for k in keys:
+            x = ep.observations[k].astype(np.float64)
+            sums[k] = sums[k] + x.sum(0)
+            squares[k] = squares[k] + (x ** 2).sum(0)
+        count += ep.num_frames
+    for k in keys:
+        mean = sums[k] / count
+        model.fit_normalizer(k, mean, np.sqrt(np.maximum(squares[k] / count - mean ** 2, 0.0)))
+
+
+@torch.no_grad()
+def validation_score(model: SuccessModel, source: EpisodeSource, episodes: Sequence[int], cfg: TrainConfig) -> float:
+    """Lower is better. TD/MC: Brier score of p̂ at every anchor against the outcome (a proper scoring rule,
+    minimised by the true success probability); progress: MSE against normalised time on successes."""
+    errors = []
+    for i in episodes:
+        ep = source[i]
+        p = model.predict(ep)
+        if cfg.method == "progress":
+            if not ep.success:
+                continue
+            y = np.arange(ep.num_frames) / max(ep.num_frames - 1, 1)
+        else:
+            y = np.full(ep.num_frames, float(ep.success))
+        errors.append(np.mean((p - y) ** 2))
+    return float(np.mean(errors)) if errors else math.nan
+
+
+def build_model(source: EpisodeSource, episodes: Sequence[int], cfg: TrainConfig) -> SuccessModel:
+    from .models.reward_model import ModelConfig, RewardModel
+
+    torch.manual_seed(cfg.seed)
+    first = source[episodes[0]]
+    model = RewardModel(ModelConfig(obs_spec=first.spec(), window=cfg.window, stride=cfg.stride,
+                                    text_encoder=cfg.text_encoder, d_model=cfg.d_model, n_layers=cfg.n_layers))
+    fit_normalizers(model, source, episodes)
+    return model
+
+
+# ---------------------------------------------------------------------------------------------- checkpoint
+def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    state = optimizer.state_dict()
+    tensors = {f"optim.{idx}.{name}": (v if torch.is_tensor(v) else torch.tensor(v)).detach().cpu().contiguous()
+               for idx, slot in state["state"].items() for name, v in slot.items()}
+    return tensors, {"param_groups": state["param_groups"]}
+
+
+def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None, optimizer, best_state,
+                    progress: dict[str, Any], cfg: TrainConfig) -> None:
+    from safetensors.torch import save
+
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    if target is not None:
+        tensors.update({f"target.{k}": v.detach().cpu().contiguous() for k, v in target.state_dict().items()})
+    if best_state is not None:
+        tensors.update({f"best.{k}": v.contiguous() for k, v in best_state.items()})
+    optim_tensors, optim_meta = _optimizer_tensors(optimizer)
+    tensors.update(optim_tensors)
+    tensors["rng.torch"] = torch.get_rng_state()
+    meta = {"evta-train": json.dumps({"version": 1, "train_config": cfg.resume_key(),
+                                      "model_config": model.config.to_dict(), "optimizer": optim_meta,
+                                      "progress": progress})}
+    write_atomic(path, save(tensors, metadata=meta))
+
+
+def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None, optimizer,
+                    cfg: TrainConfig) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            meta = json.loads((fh.metadata() or {})["evta-train"])
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    except (SafetensorError, OSError, KeyError, ValueError) as exc:
+        raise CheckpointError(f"{path}: unreadable training checkpoint ({exc}); delete it to start over") from exc
+    if meta["train_config"] != cfg.resume_key():
+        diff = {k: (meta["train_config"].get(k), v) for k, v in cfg.resume_key().items()
+                if meta["train_config"].get(k) != v}
+        raise CheckpointError(f"{path}: checkpoint was written with a different training config {diff} "
+                              "(checkpoint, now); use another out_dir or delete it")
+    part = lambda prefix: {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}  # noqa: E731
+    model.load_state_dict(part("model."))
+    if target is not None:
+        target.load_state_dict(part("target."))
+    optim_state = {"state": {}, "param_groups": meta["optimizer"]["param_groups"]}
+    for k, v in part("optim.").items():
+        idx, name = k.split(".", 1)
+        optim_state["state"].setdefault(int(idx), {})[name] = v
+    optimizer.load_state_dict(optim_state)
+    torch.set_rng_state(tensors["rng.torch"])
+    best = part("best.") or None
+    return meta["progress"], best
+
+
+# ---------------------------------------------------------------------------------------------- the loop
+def train(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfig | None = None,
+          model: SuccessModel | None = None) -> SuccessModel:
+    """Train (or continue training) a success-probability model on mixed-quality rollouts.
+
+    With ``cfg.val_fraction > 0`` the returned weights are those of the epoch with the best validation
+    score on the held-out part of the training data (never on evaluation data).
+    """
+    cfg = cfg or TrainConfig()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    source = EpisodeSource(episodes, cfg.cache_episodes)
+    if len(source) == 0:
+        raise ValueError("train: no episodes to train on")
+    train_ids, val_ids = split_validation(source, cfg.val_fraction, cfg.seed)
+    if cfg.method == "progress" and not cfg.include_failures:
+        train_ids = [i for i in train_ids if source.meta[i][3]]
+        if not train_ids:
+            raise ValueError("train: the progress method needs successful episodes (expert demos)")
+    model = model if model is not None else build_model(source, train_ids, cfg)
+    if (model.window, model.stride) != (cfg.window, cfg.stride):
+        raise ValueError(f"train: the model's protocol is w={model.window}, s={model.stride} but the config asks "
+                         f"w={cfg.window}, s={cfg.stride}")
+    keys = model.observation_keys
+    model.train()
+    target = model.make_target() if cfg.method == "td" else None
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+    out = Path(cfg.out_dir) if cfg.out_dir else None
+    ckpt = out / "checkpoint.safetensors" if out else None
+    progress = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "best_score": None, "best_epoch": None, "history": []}
+    best_state = None
+    if ckpt is not None and ckpt.exists():
+        progress, best_state = load_checkpoint(ckpt, model, target, optimizer, cfg)
+    writer = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(out / "tensorboard"), purge_step=progress["step"] or None)
+        except ImportError:  # tensorboard is a declared dependency; tolerate its absence for library use
+            writer = None
+
+    per_step = max(1, cfg.batch_size // cfg.chunk)
+    epoch_sizes = [math.ceil(len(epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, 0)) / per_step)]
+    total = epoch_sizes[0] * cfg.epochs
+    if cfg.max_steps:
+        total = min(total, cfg.max_steps)
+    bar = None
+    if cfg.progress_bar:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, initial=min(progress["step"], total), desc=f"train[{cfg.method}]", unit="step")
+    stopped = False
+    for epoch in range(progress["epoch"], cfg.epochs):
+        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch)
+        batches = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
+        for b in range(progress["batch_in_epoch"], len(batches)):
+            if cfg.max_steps and progress["step"] >= cfg.max_steps:
+                stopped = True
+                break
+            batch = build_batch(source, batches[b], cfg, keys)
+            loss, stats = loss_and_stats(model, target, batch, cfg)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            progress["step"] += 1
+            progress["batch_in_epoch"] = b + 1
+            if target is not None and progress["step"] % cfg.ema_every == 0:
+                model.ema_update(target, cfg.ema_alpha)
+            if writer is not None:
+                writer.add_scalar("losses/train", stats["loss"], progress["step"])
+                writer.add_scalar("charts/target_mean", stats["target_mean"], progress["step"])
+                writer.add_scalar("charts/pred_mean", stats["pred_mean"], progress["step"])
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{stats['loss']:.4f}", y=f"{stats['target_mean']:.3f}", ep=epoch)
+            if ckpt is not None and progress["step"] % cfg.checkpoint_every == 0:
+                save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg)
+        if stopped:
+            break
+        record: dict[str, Any] = {"epoch": epoch, "step": progress["step"]}
+        if val_ids:
+            score = validation_score(model, source, val_ids, cfg)
+            model.train()
+            record["val_score"] = score
+            if progress["best_score"] is None or score < progress["best_score"]:
+                progress["best_score"], progress["best_epoch"] = score, epoch
+                best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            if writer is not None:
+                writer.add_scalar("eval/val_score", score, progress["step"])
+        progress["history"].append(record)
+        progress["epoch"], progress["batch_in_epoch"] = epoch + 1, 0
+        if ckpt is not None:
+            save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg)
+    if bar is not None:
+        bar.close()
+    if writer is not None:
+        writer.close()
+    if best_state is not None and not stopped:
+        model.load_state_dict(best_state)
+    model.eval()
+    model.training_log = {"config": dataclasses.asdict(cfg), "train_episodes": len(train_ids),
+                          "val_episodes": len(val_ids), **progress}
+    if out is not None and not stopped:
+        model.save_pretrained(out / "model")
+        write_atomic(out / "train_log.json", (json.dumps(model.training_log, indent=2) + "\n").encode())
+    return model
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--store", required=True, nargs="+", help="episode store(s) to train on")
+    parser.add_argument("--out", required=True, help="output directory (checkpoint, tensorboard, model/)")
+    parser.add_argument("--init", default=None, help="continue from this model directory (e.g. an earlier round)")
+    add_dataclass_arguments(parser, TrainConfig, skip=("out_dir",))
+
+
+def run(args: argparse.Namespace) -> int:
+    from .models.reward_model import RewardModel
+
+    cfg = dataclass_from_args(TrainConfig, args, out_dir=args.out)
+    stores = [open_store(p) for p in args.store]
+    episodes: Sequence[Episode] | EpisodeStore = stores[0] if len(stores) == 1 else [e for s in stores for e in s]
+    init = RewardModel.from_pretrained(args.init, expect={"window": cfg.window, "stride": cfg.stride}) \
+        if args.init else None
+    train(episodes, cfg, model=init)
+    print(f"model written to {Path(args.out) / 'model'}")
+    return 0
