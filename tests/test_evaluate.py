@@ -97,6 +97,19 @@ def test_hand_computed_metrics():
     assert sum(res["reliability"]["count"]) == 3 * len(anchors)
 
 
+def test_reversed_windows_look_backwards_from_the_end():
+    # T = 22 (not a multiple of k): forward anchors [5, 10, 15, 20], reversed anchors [2, 7, 12, 17]
+    demo = _walk(1.0, frames=23)
+    curve = evaluate(MeanProgressModel(), [demo], [], every=5)["curves"]["demos"]["reach the goal"][0]
+    # forward anchor 5: frames [-3, -1, 1, 3, 5] -> mean of 1, 3, 5
+    assert curve["forward"][0] == pytest.approx(3 / 22)
+    # first reversed anchor = original frame 20, window [28, 26, 24, 22, 20]: beyond-the-end frames padded
+    assert curve["reversed"][0] == pytest.approx(21 / 22)
+    # last reversed anchor = original 5: window [13, 11, 9, 7, 5]
+    assert curve["reversed"][-1] == pytest.approx(9 / 22)
+    assert len(curve["reversed"]) == len(curve["forward"]) == 4
+
+
 def test_vroc_sees_reversed_presentation_in_order():
     # a demo that is flat then rises: forward rises (VOC > 0) and reversed falls (VROC > 0)
     progress = np.concatenate([np.zeros(10), np.linspace(0, 1, 21)]).astype(np.float32)

@@ -127,6 +127,8 @@ def test_expected_calibration_error_hand_computed():
     ece = expected_calibration_error([0.05, 0.15, 0.95, 0.95], [0, 1, 1, 0], bins=10)
     assert ece == pytest.approx(0.25 * 0.05 + 0.25 * 0.85 + 0.5 * 0.45)
     assert expected_calibration_error([0.3, 0.3], [0, 1], bins=1) == pytest.approx(0.2)
+    # 0.05 and 0.2 share the bin [0, 0.25): |0.125 - 0.5|; apart they would give 0.575
+    assert expected_calibration_error([0.05, 0.2], [1, 0], bins=4) == pytest.approx(0.375)
     assert math.isnan(expected_calibration_error([], []))
 
 
@@ -136,6 +138,7 @@ def test_reliability_curve_bins_and_edges():
     assert curve["count"] == [1, 1, 1, 2]  # 0.25 opens bin 1; 1.0 closes the last bin
     assert curve["mean_pred"] == [0.0, 0.25, 0.5, 1.0]
     assert curve["frac_pos"] == [0.0, 0.0, 1.0, 0.5]
+    assert reliability_curve([0.05, 0.24, 0.26, 0.74], [0, 0, 1, 1], bins=4)["count"] == [2, 1, 1, 0]
     empty = reliability_curve([0.1], [1], bins=2)
     assert empty["mean_pred"][1] is None and empty["frac_pos"][1] is None
     with pytest.raises(ValueError, match=r"\[0, 1\]"):

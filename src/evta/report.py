@@ -417,10 +417,11 @@ def plot_reliability(results_by_method: Mapping[str, Mapping[str, Any]], path: s
         mean_pred = np.array([_num(v) for v in curve["mean_pred"]])
         frac = np.array([_num(v) for v in curve["frac_pos"]])
         ok = ~np.isnan(mean_pred) & ~np.isnan(frac)
-        ece = _num(results_by_method[method].get("average", {}).get("ece"))
-        label = method + ("" if math.isnan(ece) else f" (ECE {ece:.3f})")
-        line = top.plot(mean_pred[ok], frac[ok], marker="o", lw=1.5, label=label)[0]
         counts = np.asarray(curve["count"], dtype=float)
+        # ECE of the pooled anchors drawn here (the tables' ECE is the mean over tasks)
+        ece = float(np.nansum(counts[ok] * np.abs(mean_pred[ok] - frac[ok])) / counts.sum()) if counts.sum() else math.nan
+        label = method + ("" if math.isnan(ece) else f" (pooled ECE {ece:.3f})")
+        line = top.plot(mean_pred[ok], frac[ok], marker="o", lw=1.5, label=label)[0]
         share = counts / counts.sum() if counts.sum() else counts
         bin_width = edges[1:] - edges[:-1]
         bottom.bar(edges[:-1] + bin_width * width * j, share, width=bin_width * width, align="edge",
