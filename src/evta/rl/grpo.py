@@ -38,8 +38,8 @@ class GRPOConfig:
     """Policy-ratio clipping (the paper: 0.2 / 0.2)."""
     update_epochs: int = 2
     """Passes over each iteration's steps (the paper: 2)."""
-    minibatch: int = 1024
-    lr: float = 1e-4
+    minibatch: int = 256
+    lr: float = 3e-4
     max_grad_norm: float = 1.0
     advantage: str = "episode"
     """``episode`` (group-normalised returns) or ``step`` (group-normalised returns-to-go)."""
