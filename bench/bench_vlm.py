@@ -1,0 +1,145 @@
+"""Throughput of the Qwen3-VL reward model on a randomly initialised config: samples/s and peak memory.
+
+    python bench/bench_vlm.py --size tiny                 # CPU, seconds
+    python bench/bench_vlm.py --size 4b --device cuda     # Qwen3-VL-4B shapes, random weights, bf16
+
+Measures, per window (w=5, two cameras, images at --image-size): a TD training step (online forward +
+backward + AdamW step, target pass on x_t⁺ with w+1 frames, vision tower once per frame of the batch)
+and scoring (per-frame cache). Prints a table and writes bench/out/bench_vlm.json.
+The "4b" config follows the published Qwen3-VL-4B-Instruct config.json shapes as remembered here;
+its weights are random, so only speed and memory mean anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+SIZES = {
+    "tiny": ({}, {}),
+    "small": (dict(hidden_size=256, intermediate_size=768, num_hidden_layers=4, num_attention_heads=4,
+                   num_key_value_heads=2, head_dim=64),
+              dict(depth=4, hidden_size=128, intermediate_size=512, num_heads=4, deepstack_visual_indexes=[1, 2])),
+    "4b": (dict(hidden_size=2560, intermediate_size=9728, num_hidden_layers=36, num_attention_heads=32,
+                num_key_value_heads=8, head_dim=128,
+                rope_parameters={"rope_type": "default", "rope_theta": 5000000.0, "mrope_section": [24, 20, 20],
+                                 "mrope_interleaved": True}),
+           dict(depth=24, hidden_size=1024, intermediate_size=4096, num_heads=16, num_position_embeddings=2304,
+                deepstack_visual_indexes=[5, 11, 17])),
+}
+
+
+def peak_memory_mb(device: str) -> float:
+    if device.startswith("cuda"):
+        return torch.cuda.max_memory_allocated() / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB -> MiB (process peak RSS)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--size", choices=sorted(SIZES), default="tiny")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--batch", type=int, default=8, help="windows per training step")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--gradient-checkpointing", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    from evta.models.qwen3vl import Qwen3VLRewardConfig, Qwen3VLRewardModel
+    from evta.models.tiny_qwen import build_tiny_qwen3vl
+    from evta.windows import compact, next_window_indices, window_indices
+
+    text, vision = SIZES[args.size]
+    dtype = "bfloat16" if args.device.startswith("cuda") else "float32"
+    with tempfile.TemporaryDirectory() as tmp:
+        base = build_tiny_qwen3vl(Path(tmp) / "base", image_size=args.image_size, text=dict(text),
+                                  vision=dict(vision))
+        cfg = Qwen3VLRewardConfig(base_model=str(base), local_files_only=True, cameras=("third", "wrist"),
+                                  image_size=(args.image_size, args.image_size), dtype=dtype,
+                                  gradient_checkpointing=args.gradient_checkpointing)
+        model = Qwen3VLRewardModel(cfg, device=args.device)
+    params = sum(p.numel() for p in model.parameters())
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    target = model.make_target()
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
+    rng = np.random.default_rng(0)
+    frames_total = 40
+    obs = {k: rng.integers(0, 256, (frames_total, args.image_size, args.image_size, 3), dtype=np.uint8)
+           for k in cfg.cameras}
+    anchors = rng.choice(np.arange(frames_total), size=args.batch, replace=False)
+    tasks = ["push the puck to the goal"] * args.batch
+
+    def train_step() -> None:
+        frames, local = compact(window_indices(anchors, 5, 2))
+        nframes, nlocal = compact(next_window_indices(anchors, frames_total - 1, 5, 2))
+        with torch.no_grad():
+            w, m = target.windows_from_features(target.encode_frames(model.frames_to_tensors(obs, nframes)), nlocal)
+            y = target.score_features(tasks, w, m)
+        w, m = model.windows_from_features(model.encode_frames(model.frames_to_tensors(obs, frames)), local)
+        with torch.autocast(device_type=args.device.split(":")[0], dtype=torch.bfloat16,
+                            enabled=args.device.startswith("cuda")):
+            loss = torch.mean((model.score_features(tasks, w, m) - y) ** 2)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    def sync() -> None:
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    model.train()
+    train_step()  # warm-up
+    sync()
+    start = time.perf_counter()
+    for _ in range(args.steps):
+        train_step()
+    sync()
+    train_time = (time.perf_counter() - start) / args.steps
+    train_peak = peak_memory_mb(args.device)
+
+    model.eval()
+    idx = window_indices(np.arange(frames_total), 5, 2)
+    with torch.no_grad():
+        model.score_windows("push the puck to the goal", obs, idx[:4])  # warm-up
+        sync()
+        start = time.perf_counter()
+        model.score_windows("push the puck to the goal", obs, idx)
+        sync()
+    score_time = time.perf_counter() - start
+
+    result = {
+        "size": args.size, "device": args.device,
+        "device_name": torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor()
+        or platform.machine(), "threads": args.threads, "dtype": dtype, "parameters": params,
+        "trainable_parameters": trainable, "image_size": args.image_size, "tokens_per_image": model.tokens_per_image,
+        "batch": args.batch, "train_step_s": train_time, "train_windows_per_s": args.batch / train_time,
+        "score_windows_per_s": frames_total / score_time, "peak_memory_mb": train_peak,
+        "peak_memory_kind": "cuda max_memory_allocated" if args.device.startswith("cuda") else "process peak RSS",
+        "gradient_checkpointing": args.gradient_checkpointing,
+    }
+    print(f"{'metric':<28}{'value':>16}")
+    for key in ("size", "device", "device_name", "parameters", "trainable_parameters", "tokens_per_image", "batch",
+                "train_step_s", "train_windows_per_s", "score_windows_per_s", "peak_memory_mb"):
+        v = result[key]
+        print(f"{key:<28}{(f'{v:.3f}' if isinstance(v, float) else str(v)):>16}")
+    out = Path(__file__).resolve().parent / "out"
+    out.mkdir(exist_ok=True)
+    (out / "bench_vlm.json").write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
