@@ -95,7 +95,9 @@ class EpisodeStore:
         if not marker.exists():
             if not create:
                 raise StoreError(f"{self.root}: not an evta episode store (no evta-store.json)")
-            if self.root.exists() and any(p for p in self.root.iterdir() if not p.name.startswith(".")):
+            # A creation killed between mkdir and the marker leaves only an empty episodes/: that is ours.
+            leftover = [p for p in self.root.iterdir() if not p.name.startswith(".")] if self.root.exists() else []
+            if any(not (p.name == "episodes" and p.is_dir() and not any(p.iterdir())) for p in leftover):
                 raise StoreError(f"{self.root}: directory exists and holds files that are not an evta store; "
                                  "refusing to write into it")
             (self.root / "episodes").mkdir(parents=True, exist_ok=True)
