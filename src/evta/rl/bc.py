@@ -26,7 +26,7 @@ class BCConfig:
     weight_decay: float = 0.0
     seed: int = 0
     hidden: tuple[int, ...] = (256, 256)
-    init_log_std: float = -1.0
+    init_log_std: float = -2.3
     """log σ the fine-tuning algorithms start exploring with (BC itself fits the mean only)."""
 
 
@@ -82,23 +82,27 @@ def train_bc(states: np.ndarray, actions: np.ndarray, cfg: BCConfig | None = Non
 
 
 def collect_demos(task: str, num_demos: int, seed: int = 0, max_steps: int | None = None,
-                  layout_seed: int = 0) -> list[Episode]:
-    """``num_demos`` scripted-expert episodes (state only) on MetaWorld, episode seeds ``seed …``."""
+                  layout_seed: int = 0, env=None) -> list[Episode]:
+    """``num_demos`` scripted-expert episodes (state only) on MetaWorld, episode seeds ``seed …``.
+
+    ``env``: an existing env of that task to use (every episode starts with a seeded reset)."""
     from ..envs.metaworld import make_env
     from ..envs.policies import ExpertPolicy, rollout
 
-    env = make_env(task, cameras=(), max_steps=max_steps, seed=layout_seed)
+    own = env is None
+    env = make_env(task, cameras=(), max_steps=max_steps, seed=layout_seed) if own else env
     try:
         expert = ExpertPolicy(task)
-        return [rollout(env, expert, seed=seed + i) for i in range(num_demos)]
+        return [rollout(env, expert, seed=seed + i, max_steps=max_steps) for i in range(num_demos)]
     finally:
-        env.close()
+        if own:
+            env.close()
 
 
 def bc_policy(task: str, num_demos: int, cfg: BCConfig | None = None, demo_seed: int = 0,
-              max_steps: int | None = None) -> tuple[GaussianPolicy, dict]:
+              max_steps: int | None = None, env=None) -> tuple[GaussianPolicy, dict]:
     """The few-shot start policy for a MetaWorld task, with what it was trained on."""
-    demos = collect_demos(task, num_demos, seed=demo_seed, max_steps=max_steps)
+    demos = collect_demos(task, num_demos, seed=demo_seed, max_steps=max_steps, env=env)
     demos_ok = [d for d in demos if d.success] or demos
     states, actions = transitions(demos_ok)
     policy, history = train_bc(states, actions, cfg)

@@ -33,7 +33,7 @@ class PolicyConfig:
     """Action dimension (4 on MetaWorld)."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layer widths of the tanh MLP."""
-    init_log_std: float = -1.0
+    init_log_std: float = -2.3
     """Initial log standard deviation of the Gaussian (exploration of the fine-tuning algorithms)."""
     obs_key: str = "state"
     """Observation key the policy reads from dict observations."""

@@ -114,7 +114,7 @@ def make_task_env(task: str, cameras: tuple[str, ...] = (), size: int = 64, max_
     return make_env(task, cameras=cameras, size=size, max_steps=max_steps, seed=layout_seed)
 
 
-def load_or_train_bc(cfg: CellConfig) -> tuple[Any, dict[str, Any]]:
+def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, Any]]:
     """The shared start policy (cached in ``bc_dir``) and its evaluation on the fixed seeds."""
     from .bc import BCConfig, bc_policy
     from .policies import GaussianPolicy, evaluate_policy
@@ -127,10 +127,13 @@ def load_or_train_bc(cfg: CellConfig) -> tuple[Any, dict[str, Any]]:
         meta = json.loads(meta_path.read_text())
         if meta.get("key") == key:
             return GaussianPolicy.from_pretrained(bc_dir), meta
-    policy, info = bc_policy(cfg.task, cfg.num_demos, BCConfig(epochs=cfg.bc_epochs), max_steps=cfg.max_steps)
-    env = make_task_env(cfg.task, max_steps=cfg.max_steps)
+    own = env is None
+    env = make_task_env(cfg.task, max_steps=cfg.max_steps) if own else env
+    policy, info = bc_policy(cfg.task, cfg.num_demos, BCConfig(epochs=cfg.bc_epochs), max_steps=cfg.max_steps,
+                             env=env)
     result = evaluate_policy(env, policy, eval_seeds(cfg))
-    env.close()
+    if own:
+        env.close()
     meta = {"key": key, "train": info, "eval": {k: v for k, v in result.items() if k != "outcomes"}}
     policy.save_pretrained(bc_dir, extra={"bc": key})
     from ..store import write_atomic
@@ -152,9 +155,9 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
     start = time.time()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    bc, bc_meta = load_or_train_bc(cfg)
-    reward = RewardSpec(cfg.reward, cfg.max_steps, cfg.reward_model)
     eval_env = make_task_env(cfg.task, max_steps=cfg.max_steps)
+    bc, bc_meta = load_or_train_bc(cfg, eval_env)
+    reward = RewardSpec(cfg.reward, cfg.max_steps, cfg.reward_model)
 
     def evaluate(policy) -> float:
         return evaluate_policy(eval_env, policy, eval_seeds(cfg))["success_rate"]
@@ -166,7 +169,9 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
         if episodes < cfg.episodes:  # the final point is measured once, below
             curve.append({"episodes": int(episodes), "eval_success": evaluate(policy)})
 
-    train_env = make_task_env(cfg.task, cameras=reward.cameras, size=reward.size, max_steps=cfg.max_steps)
+    # every episode starts with a seeded reset, so a state-only reward can share the evaluation env
+    train_env = eval_env if not reward.cameras else make_task_env(
+        cfg.task, cameras=reward.cameras, size=reward.size, max_steps=cfg.max_steps)
     extra: dict[str, Any] = {}
     if cfg.algo == "grpo":
         from .grpo import GRPOConfig, train_grpo
@@ -187,7 +192,6 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
         from .ppo import PPOConfig, train_ppo
         from .wrapper import StateObservation
 
-        train_env.close()
         pcfg = PPOConfig(episodes=cfg.episodes, seed=cfg.seed, **({"lr": cfg.lr} if cfg.lr else {}))
 
         def env_fn(i: int) -> Callable[[], Any]:
@@ -216,7 +220,8 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
                 curve.append({"episodes": cfg.episodes, "iql_steps": int(steps), "eval_success": evaluate(partial)})
         extra = {"config": dataclasses.asdict(icfg), "history": history, "episodes_used": cfg.episodes,
                  "data_success": float(np.mean([ep.success for ep in episodes])), "transitions": len(data)}
-    train_env.close()
+    if train_env is not eval_env:
+        train_env.close()
 
     final_eval = evaluate_policy(eval_env, final, eval_seeds(cfg))
     eval_env.close()
