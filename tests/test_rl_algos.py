@@ -183,3 +183,23 @@ def test_evta_rl_rejects_missing_reward_model(tmp_path):
     from evta.cli import main
 
     assert main(["rl", "--task", "reach-v3", "--reward", "evta", "--algo", "grpo", "--out", str(tmp_path)]) == 1
+
+
+def test_iql_transitions_from_relabelled_store(tmp_path):
+    from evta.rl.iql import transitions_from_store
+    from evta.rl.relabel import relabel_with
+    from evta.store import EpisodeStore
+
+    store = EpisodeStore(tmp_path / "s")
+    episodes, _ = synthetic.make_dataset(4, seed=2)
+    for ep in episodes:
+        store.append(ep)
+    out = relabel_with(store, tmp_path / "r.jsonl",
+                       lambda ep: (None, np.arange(len(ep.actions), dtype=np.float32)), {"model": "count"})
+    data = transitions_from_store(store, out)
+    assert len(data) == sum(len(ep.actions) for ep in episodes)
+    np.testing.assert_array_equal(data.rewards[:len(episodes[0].actions)], np.arange(len(episodes[0].actions)))
+    np.testing.assert_array_equal(data.next_states[0], episodes[0].observations["state"][1])
+    assert data.dones.sum() == sum(ep.success for ep in episodes)
+    with pytest.raises(ValueError, match="no rewards"):
+        transitions_from_store(store, {0: np.zeros(len(episodes[0].actions))})

@@ -194,3 +194,25 @@ def train_iql(data: Transitions, actor: GaussianPolicy, cfg: IQLConfig, log_ever
         if step % log_every == 0 or step == cfg.steps - 1:
             history.append({"step": step, **stats})
     return learner.actor, history, learner
+
+
+def transitions_from_store(store: Any, rewards: dict[int, np.ndarray] | str | Any,
+                           ids: Sequence[int] | None = None, obs_key: str = "state") -> Transitions:
+    """Transitions of stored episodes (streamed one at a time) with rewards from :func:`relabel`
+    (a rewards file path or ``{episode id: rewards}``); ``ids`` selects episodes (default: all)."""
+    from ..store import EpisodeStore, open_store
+    from .relabel import load_rewards
+
+    store = store if isinstance(store, EpisodeStore) else open_store(store)
+    table = rewards if isinstance(rewards, dict) else load_rewards(rewards)
+    ids = range(len(store)) if ids is None else ids
+    parts = []
+    for i in ids:
+        eid = int(store.records[i]["id"])
+        if eid not in table:
+            raise ValueError(f"{store.root}: episode {eid} has no rewards (relabel the store first)")
+        parts.append(episodes_to_transitions([store[i]], [table[eid]], obs_key))
+    if not parts:
+        raise ValueError(f"{store.root}: no episodes selected")
+    return Transitions(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                         ("states", "actions", "rewards", "next_states", "dones")))
