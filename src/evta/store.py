@@ -55,6 +55,18 @@ def write_atomic(path: Path, data: bytes) -> None:
         os.fsync(fh.fileno())
     os.replace(tmp, path)
     _fsync_dir(path.parent)
+    _remove_dead_temps(path)
+
+
+def _remove_dead_temps(path: Path) -> None:
+    """Delete temporaries of ``path`` left by writers that were killed mid-write (their pid is gone)."""
+    for stale in path.parent.glob(f".{path.name}.tmp-*"):
+        try:
+            os.kill(int(stale.name.rsplit("-", 1)[1]), 0)
+        except ProcessLookupError:
+            stale.unlink(missing_ok=True)
+        except (ValueError, PermissionError):  # not our naming, or a live process of another user
+            continue
 
 
 def episode_to_bytes(episode: Episode) -> bytes:
