@@ -5,7 +5,9 @@
 Observations/s counts stored observations (two cameras at 64x64 + state, every step stored). Two rates:
 ``wall`` is everything the user waits for (worker start-up, env construction, compression, writing);
 ``steady`` is the rate between the first and the last episode landing in the store (file mtimes), i.e.
-without process start-up. Runs alternate 1, N, 1, N, ... so drift in machine load hits both alike.
+without process start-up. CPU time per observation (parent + workers) is reported too: it does not
+depend on how busy the machine is, and the parent's share (the single writer compresses every
+episode) bounds the speed-up: with N workers on N cores it is at most total / max(parent, total / N). Runs alternate 1, N, 1, N, ... so drift in machine load hits both alike.
 On a shared machine the numbers are noisy: read the ratio, and rerun before relying on it.
 """
 
@@ -15,6 +17,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -24,19 +27,30 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from evta.collect import collect  # noqa: E402
 
 
+def _cpu() -> tuple[float, float]:
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
+
+
 def one_run(root: Path, workers: int, args: argparse.Namespace) -> dict:
     path = root / f"w{workers}-{time.time_ns()}"
+    cpu_parent0, cpu_children0 = _cpu()
     start = time.perf_counter()
     store = collect(path, args.tasks, policy="noisy", episodes_per_task=args.episodes, seed=args.seed,
                     workers=workers, frame_skip=1, cameras=("corner", "gripperPOV"), size=args.size,
                     progress=False)
     wall = time.perf_counter() - start
+    cpu_parent1, cpu_children1 = _cpu()  # pool workers are joined (reaped) when collect returns
+    parent_cpu, worker_cpu = cpu_parent1 - cpu_parent0, cpu_children1 - cpu_children0
     frames = [r["num_frames"] for r in store.records]
     mtimes = [(path / "episodes" / r["file"]).stat().st_mtime for r in store.records]
     span = max(mtimes) - min(mtimes)
     steady = sum(frames[1:]) / span if span > 0 else float("nan")
     return {"workers": workers, "episodes": len(frames), "observations": sum(frames), "wall_s": round(wall, 2),
-            "obs_per_s_wall": round(sum(frames) / wall, 1), "obs_per_s_steady": round(steady, 1)}
+            "obs_per_s_wall": round(sum(frames) / wall, 1), "obs_per_s_steady": round(steady, 1),
+            "parent_cpu_s": round(parent_cpu, 2), "worker_cpu_s": round(worker_cpu, 2),
+            "cpu_ms_per_obs": round(1000 * (parent_cpu + worker_cpu) / sum(frames), 2),
+            "parent_cpu_ms_per_obs": round(1000 * parent_cpu / sum(frames), 2)}
 
 
 def main() -> None:
@@ -62,12 +76,18 @@ def main() -> None:
         return sum(vals) / len(vals)
 
     summary = {k: round(mean(args.workers, k) / mean(1, k), 2) for k in ("obs_per_s_wall", "obs_per_s_steady")}
-    print(f"\n{'workers':>7s} {'episodes':>8s} {'obs':>6s} {'wall s':>7s} {'obs/s wall':>11s} {'obs/s steady':>13s}")
+    # What the measured CPU costs allow on an idle machine with one core per worker.
+    total_n, parent_n = mean(args.workers, "cpu_ms_per_obs"), mean(args.workers, "parent_cpu_ms_per_obs")
+    summary["projected_idle_cores"] = round(mean(1, "cpu_ms_per_obs") / max(parent_n, total_n / args.workers), 2)
+    print(f"\n{'workers':>7s} {'episodes':>8s} {'obs':>6s} {'wall s':>7s} {'obs/s wall':>11s} {'obs/s steady':>13s} "
+          f"{'cpu ms/obs':>11s} {'parent ms/obs':>14s}")
     for r in runs:
         print(f"{r['workers']:7d} {r['episodes']:8d} {r['observations']:6d} {r['wall_s']:7.1f} "
-              f"{r['obs_per_s_wall']:11.1f} {r['obs_per_s_steady']:13.1f}")
+              f"{r['obs_per_s_wall']:11.1f} {r['obs_per_s_steady']:13.1f} {r['cpu_ms_per_obs']:11.2f} "
+              f"{r['parent_cpu_ms_per_obs']:14.2f}")
     print(f"speed-up {args.workers} vs 1 worker: wall {summary['obs_per_s_wall']}x, "
-          f"steady {summary['obs_per_s_steady']}x (goal >= 1.9x)")
+          f"steady {summary['obs_per_s_steady']}x; from CPU time on {args.workers} idle cores "
+          f"{summary['projected_idle_cores']}x (goal >= 1.9x)")
     result = {"benchmark": "bench_collect", "tasks": args.tasks, "episodes_per_task": args.episodes,
               "size": args.size, "cameras": ["corner", "gripperPOV"], "runs": runs, "speedup": summary,
               "cpu_count": os.cpu_count(), "load_avg_at_end": os.getloadavg(), "python": platform.python_version(),

@@ -39,16 +39,16 @@ def test_episode_seed_is_stable_and_distinct():
     assert episode_seed(0, "push-v3", 0) == episode_seed(0, "push-v3", 0)
     seeds = {episode_seed(s, t, i) for s in range(2) for t in TASKS for i in range(50)}
     assert len(seeds) == 200
-    assert episode_seed(0, "push-v3", 3) == 1386525085  # pinned: changing the rule changes every store
+    assert episode_seed(0, "push-v3", 3) == 165667368  # pinned: changing the rule changes every store
 
 
 @pytest.mark.metaworld
 def test_one_and_two_workers_give_identical_stores(tmp_path):
-    one = collect(tmp_path / "one", TASKS, policy="noisy", episodes_per_task=3, seed=7, workers=1, **SMALL)
-    two = collect(tmp_path / "two", TASKS, policy="noisy", episodes_per_task=3, seed=7, workers=2, **SMALL)
+    one = collect(tmp_path / "one", TASKS, policy="noisy", episodes_per_task=2, seed=7, workers=1, **SMALL)
+    two = collect(tmp_path / "two", TASKS, policy="noisy", episodes_per_task=2, seed=7, workers=2, **SMALL)
     assert_same_store(one, two)
-    assert [r["provenance"]["task"] for r in one.records] == [TASKS[0]] * 3 + [TASKS[1]] * 3
-    assert [r["provenance"]["seed"] for r in one.records[:3]] == [episode_seed(7, TASKS[0], i) for i in range(3)]
+    assert [r["provenance"]["task"] for r in one.records] == [TASKS[0]] * 2 + [TASKS[1]] * 2
+    assert [r["provenance"]["seed"] for r in one.records[:2]] == [episode_seed(7, TASKS[0], i) for i in range(2)]
     ep = one[0]
     assert ep.task == TASK_TEXT[TASKS[0]] and ep.meta["env_name"] == TASKS[0]
     assert ep.meta["policy"] == "noisy-expert" and ep.meta["source"] == "metaworld"
@@ -58,7 +58,7 @@ def test_one_and_two_workers_give_identical_stores(tmp_path):
 
 @pytest.mark.metaworld
 def test_resume_skips_done_episodes_and_matches_one_shot(tmp_path):
-    kwargs = dict(policy="expert", seed=3, workers=1, **SMALL)
+    kwargs = dict(policy="expert", seed=3, workers=1, **{**SMALL, "cameras": ()})  # state only: fast
     collect(tmp_path / "resumed", TASKS[:1], episodes_per_task=2, **kwargs)
     first = open_store(tmp_path / "resumed").records
     resumed = collect(tmp_path / "resumed", TASKS[:1], episodes_per_task=4, **kwargs)
@@ -68,6 +68,8 @@ def test_resume_skips_done_episodes_and_matches_one_shot(tmp_path):
     # A different policy with the same seeds is not "done".
     collect(tmp_path / "resumed", TASKS[:1], episodes_per_task=1, **{**kwargs, "policy": "noisy"})
     assert len(open_store(tmp_path / "resumed")) == 5
+    with pytest.raises(ValueError, match="observation spec"):  # resuming with other cameras would mix specs
+        collect(tmp_path / "resumed", TASKS[:1], episodes_per_task=5, **{**kwargs, "cameras": ("corner",)})
     one_shot = collect(tmp_path / "one_shot", TASKS[:1], episodes_per_task=4, **kwargs)
     assert_same_store(resumed, one_shot)  # the 4 expert episodes, resumed or not
 

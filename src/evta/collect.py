@@ -52,12 +52,9 @@ _WORKER: dict[str, Any] = {}
 
 def _worker_init(config: dict[str, Any]) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
-        import torch  # noqa: F401 - only to keep a stray torch import single-threaded
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
+    # One process per core: keep numeric libraries from each starting a thread per core as well.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     _WORKER.clear()
     _WORKER.update(config=config, envs={}, policies={})
 
@@ -120,6 +117,12 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
             schedule_entry(task)
 
     store = EpisodeStore(store_path)
+    expected = {cam: {"kind": "image", "shape": [int(size), int(size), 3]} for cam in cameras}
+    expected["state"] = {"kind": "vector", "shape": [39]}
+    for r in store.records:
+        if r["provenance"].get("source") == "metaworld" and r["spec"] != dict(sorted(expected.items())):
+            raise ValueError(f"{store.root}: episode {r['id']} has observations {r['spec']}, but this collection "
+                             f"would add {expected}; one store holds one observation spec (use another --out)")
     policy_name = "noisy-expert" if policy == "noisy" else "expert"
     done = {(r["provenance"].get("task"), r["provenance"].get("seed"), r["provenance"].get("policy"))
             for r in store.records}

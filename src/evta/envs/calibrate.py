@@ -174,7 +174,8 @@ def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Pa
         "episodes_per_setting": episodes, "seed": seed, "target": kwargs.get("target", 0.5),
         "band": list(kwargs.get("band", (0.3, 0.7))),
         "seed_rule": "evta.collect.episode_seed(seed, task, i, namespace) for namespace in expert, search, "
-                     "validate; the env is built with MetaWorld MT1 seed=seed",
+                     "validate (validate1, validate2, ... for re-measurements); the env is built with MetaWorld "
+                     "MT1 seed=seed",
     }
     data["tasks"] = dict(sorted(data["tasks"].items()))
     out.parent.mkdir(parents=True, exist_ok=True)
