@@ -1,0 +1,197 @@
+"""Exact resume: a training run stopped or SIGKILLed mid-epoch and resumed ends with bit-identical weights.
+
+Deterministic CPU settings (one thread, ``torch.use_deterministic_algorithms``) make an uninterrupted run
+reproducible to the bit, so any state a checkpoint forgets (optimizer moments, EMA target, data position,
+RNG, normalisers, best weights) shows up as a difference.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from evta.envs.synthetic import make_dataset  # noqa: E402
+from evta.episode import Episode  # noqa: E402
+from evta.models.base import CheckpointError  # noqa: E402
+from evta.training import TrainConfig, train  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def deterministic():
+    threads, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    yield
+    torch.use_deterministic_algorithms(det)
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def walks() -> list[Episode]:
+    return make_dataset(12, seed=3, max_steps=24)[0]
+
+
+@pytest.fixture(scope="module")
+def image_episodes() -> list[Episode]:
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(6):
+        frames = 7 + i % 3
+        success = i % 2 == 0
+        out.append(Episode(task="tiny image task" if i < 3 else "another image task",
+                           observations={"left": rng.integers(0, 256, (frames, 16, 16, 3), dtype=np.uint8),
+                                         "right": rng.integers(0, 256, (frames, 16, 16, 3), dtype=np.uint8),
+                                         "state": rng.standard_normal((frames, 3)).astype(np.float32)},
+                           success=success, target=1.0 if success else 0.3, name=f"img{i}"))
+    return out
+
+
+def config(out: Path | None, **over) -> TrainConfig:
+    base = dict(method="td", window=3, stride=2, epochs=2, batch_size=8, chunk=4, lr=1e-3, text_encoder="hash",
+                d_model=32, n_layers=1, checkpoint_every=3, ema_every=2, progress_bar=False, seed=0,
+                out_dir=str(out) if out else None)
+    base.update(over)
+    return TrainConfig(**base)
+
+
+def state_of(model) -> dict:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def assert_identical(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    different = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not different, f"weights differ after resume: {different[:5]}"
+
+
+def checkpoint_progress(out: Path) -> dict:
+    import json
+
+    from safetensors import safe_open
+
+    with safe_open(str(out / "checkpoint.safetensors"), framework="pt") as fh:
+        return json.loads(fh.metadata()["evta-train"])["progress"]
+
+
+def run_interrupted(episodes, out: Path, stops: list[int], **over):
+    """Stop at each of ``stops`` (total optimizer steps), then run to the end, all in one out_dir."""
+    for stop in stops:
+        train(episodes, config(out, max_steps=stop, **over))
+        progress = checkpoint_progress(out)
+        assert progress["step"] <= stop and not (out / "model").exists()
+    return train(episodes, config(out, **over))
+
+
+@pytest.mark.parametrize("method", ["td", "mc", "progress"])
+def test_resume_mid_epoch_is_bit_identical(walks, tmp_path, method):
+    over = {"method": method, "include_failures": method == "progress"}  # few walks succeed
+    full = train(walks, config(tmp_path / "full", **over))
+    # 7 and 17 are not multiples of checkpoint_every: the resumed run redoes the steps after the last
+    # checkpoint, so the replay itself must be exact too.
+    resumed = run_interrupted(walks, tmp_path / "resumed", [7, 17], **over)
+    progress = checkpoint_progress(tmp_path / "resumed")
+    assert progress["epoch"] == 2 and progress["step"] == full.training_log["step"]
+    assert_identical(state_of(full), state_of(resumed))
+    assert (tmp_path / "full/model/model.safetensors").read_bytes() == \
+        (tmp_path / "resumed/model/model.safetensors").read_bytes()
+
+
+def test_resume_mid_epoch_checkpoint_is_mid_epoch(walks, tmp_path):
+    train(walks, config(tmp_path, max_steps=7))
+    progress = checkpoint_progress(tmp_path)
+    assert progress == {**progress, "step": 6, "epoch": 0, "batch_in_epoch": 6}
+
+
+def test_resume_with_validation_and_best_weights(walks, tmp_path):
+    over = dict(val_fraction=0.25, epochs=3)
+    full = train(walks, config(tmp_path / "full", **over))
+    resumed = run_interrupted(walks, tmp_path / "resumed", [4, 20], **over)
+    assert full.training_log["best_epoch"] == resumed.training_log["best_epoch"]
+    assert full.training_log["history"] == resumed.training_log["history"]
+    assert_identical(state_of(full), state_of(resumed))
+
+
+def test_resume_image_conv_path_is_bit_identical(image_episodes, tmp_path):
+    over = dict(checkpoint_every=2, batch_size=4, chunk=2)
+    full = train(image_episodes, config(tmp_path / "full", **over))
+    assert full.conv is not None
+    resumed = run_interrupted(image_episodes, tmp_path / "resumed", [5], **over)
+    assert_identical(state_of(full), state_of(resumed))
+
+
+KILLED_TRAINER = textwrap.dedent("""
+    import os, sys
+    import torch
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    import evta.training as training
+    from evta.envs.synthetic import make_dataset
+    sys.path.insert(0, {tests!r})
+    from test_resume import config
+
+    save = training.save_checkpoint
+    def reporting_save(path, model, target, optimizer, best, progress, cfg):
+        save(path, model, target, optimizer, best, progress, cfg)
+        os.write(1, f"saved {{progress['step']}} {{progress['epoch']}} {{progress['batch_in_epoch']}}\\n".encode())
+    training.save_checkpoint = reporting_save
+    walks = make_dataset(12, seed=3, max_steps=24)[0]
+    training.train(walks, config(__import__("pathlib").Path({out!r}), epochs=3))
+    os.write(1, b"finished\\n")
+""")
+
+
+def test_resume_after_sigkill_mid_epoch(walks, tmp_path):
+    out = tmp_path / "killed"
+    script = tmp_path / "trainer.py"
+    script.write_text(KILLED_TRAINER.format(tests=str(Path(__file__).parent), out=str(out)))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    seen = []
+    for line in proc.stdout:
+        seen.append(line.strip())
+        _, step, epoch, batch = (line.split() + ["0"] * 4)[:4]
+        if line.startswith("saved") and int(epoch) == 1 and int(batch) > 0:
+            os.kill(proc.pid, signal.SIGKILL)  # mid second epoch; the trainer keeps going until the signal lands
+            break
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, f"trainer was not killed mid-run: {seen[-3:]}"
+    assert not (out / "model").exists()
+
+    resumed = train(walks, config(out, epochs=3))
+    full = train(walks, config(tmp_path / "full", epochs=3))
+    assert_identical(state_of(full), state_of(resumed))
+
+
+@pytest.mark.parametrize("change", [{"lr": 5e-4}, {"method": "mc"}, {"window": 4}, {"seed": 1}, {"chunk": 2}])
+def test_resume_with_a_different_config_is_refused(walks, tmp_path, change):
+    train(walks, config(tmp_path, max_steps=4))
+    before = (tmp_path / "checkpoint.safetensors").read_bytes()
+    field = next(iter(change))
+    with pytest.raises(CheckpointError, match=rf"checkpoint\.safetensors.*different training config.*'{field}'"):
+        train(walks, config(tmp_path, **change))
+    assert (tmp_path / "checkpoint.safetensors").read_bytes() == before
+
+
+def test_resume_from_a_corrupted_checkpoint_is_refused(walks, tmp_path):
+    train(walks, config(tmp_path, max_steps=4))
+    path = tmp_path / "checkpoint.safetensors"
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="checkpoint.safetensors: unreadable training checkpoint"):
+        train(walks, config(tmp_path))
+
+
+def test_settings_outside_the_resume_key_may_change(walks, tmp_path):
+    """Threads, checkpoint interval and step limits are not part of the run's identity."""
+    full = train(walks, config(tmp_path / "full"))
+    train(walks, config(tmp_path / "resumed", max_steps=5))
+    resumed = train(walks, dataclasses.replace(config(tmp_path / "resumed"), checkpoint_every=5))
+    assert_identical(state_of(full), state_of(resumed))
