@@ -203,3 +203,15 @@ def test_iql_transitions_from_relabelled_store(tmp_path):
     assert data.dones.sum() == sum(ep.success for ep in episodes)
     with pytest.raises(ValueError, match="no rewards"):
         transitions_from_store(store, {0: np.zeros(len(episodes[0].actions))})
+
+
+def test_grpo_kl_early_stop_limits_updates():
+    from evta.rl.baseline_rewards import recap_reward
+    from evta.rl.reward import success_step_of
+
+    env = synthetic.RandomWalkEnv(size=6, start=3, max_steps=20)
+    policy = GaussianPolicy(PolicyConfig(obs_dim=2, act_dim=1, hidden=(16,), init_log_std=-0.5))
+    cfg = GRPOConfig(episodes=32, group_size=4, groups=2, lr=1e-1, minibatch=8, target_kl=1e-9, seed=0)
+    _, history = train_grpo(env, policy, lambda ep: recap_reward(len(ep.actions), success_step_of(ep), 20), cfg)
+    # the first minibatch is on-policy (KL 0) and updates; every later one is past the limit
+    assert [h["updates"] for h in history] == [1] * 4

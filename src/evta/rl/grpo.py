@@ -39,8 +39,12 @@ class GRPOConfig:
     update_epochs: int = 2
     """Passes over each iteration's steps (the paper: 2)."""
     minibatch: int = 256
-    lr: float = 3e-4
+    lr: float = 3e-5
+    """Adam step size; with σ ≈ 0.1 a 1e-4 step already exceeds the KL limit (measured on push-v3)."""
     max_grad_norm: float = 1.0
+    target_kl: float | None = 0.02
+    """Stop an iteration's updates once the approximate KL to the rollout policy exceeds 1.5× this
+    (a small exploration σ makes ratios sensitive: without it a few Adam steps collapse the BC policy)."""
     advantage: str = "episode"
     """``episode`` (group-normalised returns) or ``step`` (group-normalised returns-to-go)."""
     gamma: float = 1.0
@@ -156,16 +160,29 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
         with torch.no_grad():
             logp_old = policy.log_prob(s, a)
         stats: dict[str, float] = {}
+        updates, stopped = 0, False
         for _ in range(cfg.update_epochs):
             perm = torch.randperm(len(s), generator=gen)
             for start in range(0, len(s), cfg.minibatch):
                 idx = perm[start:start + cfg.minibatch]
-                loss, stats = clipped_objective(policy.log_prob(s[idx], a[idx]), logp_old[idx], adv_t[idx], cfg.clip)
+                logp = policy.log_prob(s[idx], a[idx])
+                with torch.no_grad():
+                    log_ratio = logp - logp_old[idx]
+                    approx_kl = float(((log_ratio.exp() - 1) - log_ratio).mean())
+                if cfg.target_kl is not None and approx_kl > 1.5 * cfg.target_kl:
+                    stopped = True
+                    break
+                loss, stats = clipped_objective(logp, logp_old[idx], adv_t[idx], cfg.clip)
                 opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
                 opt.step()
+                updates += 1
                 stats["loss"] = float(loss.detach())
+                stats["approx_kl"] = approx_kl
+            if stopped:
+                break
+        stats["updates"] = updates
         row = {"iteration": it, "episodes": seen, "train_success": float(np.mean(successes)),
                "train_return": float(np.mean(returns_all)), "steps": int(len(s)),
                "std": float(policy.log_std.exp().mean()), "seconds": time.time() - t0, **stats}

@@ -29,7 +29,10 @@ class PPOConfig:
     """Steps per env per rollout."""
     batch_size: int = 256
     n_epochs: int = 5
-    lr: float = 1e-4
+    lr: float = 3e-5
+    """Small, as for GRPO: the BC policy explores with σ ≈ 0.1, so ratios move fast."""
+    target_kl: float | None = 0.02
+    """SB3's per-epoch early stop on the approximate KL."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_range: float = 0.2
@@ -45,7 +48,8 @@ def make_ppo(vec_env: Any, policy: GaussianPolicy, cfg: PPOConfig) -> Any:
 
     model = PPO("MlpPolicy", vec_env, learning_rate=cfg.lr, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
                 n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range,
-                ent_coef=cfg.ent_coef, max_grad_norm=cfg.max_grad_norm, seed=cfg.seed, device=cfg.device,
+                ent_coef=cfg.ent_coef, max_grad_norm=cfg.max_grad_norm, target_kl=cfg.target_kl,
+                seed=cfg.seed, device=cfg.device,
                 policy_kwargs=sb3_policy_kwargs(policy.config), verbose=0)
     to_sb3(policy, model.policy)
     return model
