@@ -208,14 +208,22 @@ class RewardModel(SuccessModel):
     def from_pretrained(cls, directory: str | os.PathLike, expect: dict[str, Any] | None = None,
                         map_location: str = "cpu") -> RewardModel:
         """Load a checkpoint. ``expect`` (e.g. ``{"window": 5, "stride": 2}``) must match its protocol."""
-        header, tensors = read_checkpoint(Path(directory) / WEIGHTS_NAME)
-        config = ModelConfig(**header["config"])
+        path = Path(directory) / WEIGHTS_NAME
+        header, tensors = read_checkpoint(path)
+        try:
+            config = ModelConfig(**header["config"])
+        except (TypeError, ValueError, KeyError) as exc:  # a header from another evta version, or edited
+            raise CheckpointError(f"{path}: invalid model config in the checkpoint header: {exc}") from exc
         if expect:
             check_protocol(config.protocol(), expect, Path(directory))
         model = cls(config)
-        missing, unexpected = model.load_state_dict(tensors, strict=False)
+        try:
+            missing, unexpected = model.load_state_dict(tensors, strict=False)
+        except RuntimeError as exc:  # shape mismatches; torch's message spans many lines
+            first = next((line.strip() for line in str(exc).splitlines() if "size mismatch" in line), str(exc))
+            raise CheckpointError(f"{path}: weights do not match the config ({first})") from exc
         if missing or unexpected:
-            raise CheckpointError(f"{directory}: weights do not match the config (missing {missing[:3]}, "
+            raise CheckpointError(f"{path}: weights do not match the config (missing {missing[:3]}, "
                                   f"unexpected {unexpected[:3]})")
         return model.to(map_location)
 
