@@ -70,8 +70,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"TrainConfig.method: unknown {self.method!r}; choose one of {METHODS}")
-        if self.batch_size < 1 or self.chunk < 1 or self.epochs < 0:
-            raise ValueError("TrainConfig: batch_size, chunk must be >= 1 and epochs >= 0")
+        for name, least in (("batch_size", 1), ("chunk", 1), ("epochs", 0)):
+            if getattr(self, name) < least:
+                raise ValueError(f"TrainConfig.{name} must be >= {least}, got {getattr(self, name)}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         if not 0.0 < self.ema_alpha <= 1.0 or self.ema_every < 1:
@@ -258,6 +259,28 @@ def validation_score(model: SuccessModel, source: EpisodeSource, episodes: Seque
     return float(np.mean(errors)) if errors else math.nan
 
 
+def check_observation_specs(model: SuccessModel, source: EpisodeSource, episodes: Sequence[int]) -> None:
+    """Every episode must carry the observations the model reads, in the shapes it was built for (checked
+    up front from the store index or the episodes' specs, so a bad episode fails with its name, not mid-run)."""
+    want = getattr(getattr(model, "config", None), "obs_spec", None)
+    if not want:
+        return
+    for i in episodes:
+        if source.is_store:
+            spec = source.items.records[i]["spec"]
+            where = f"{source.items.root / 'episodes' / source.items.records[i]['file']} (episode {i})"
+        else:
+            spec, label = source.items[i].spec(), source.items[i]._where()
+            where = label if label != "episode" else f"episode {i} of the training list"
+        for key in model.observation_keys:
+            if key not in spec:
+                raise ValueError(f"{where}: field 'observations': the model reads {key!r}, which the episode "
+                                 f"lacks (it has {sorted(spec)})")
+            if list(spec[key]["shape"]) != list(want[key]["shape"]):
+                raise ValueError(f"{where}: field 'observations[{key!r}]': shape {list(spec[key]['shape'])} but "
+                                 f"the model expects {list(want[key]['shape'])}")
+
+
 def build_model(source: EpisodeSource, episodes: Sequence[int], cfg: TrainConfig) -> SuccessModel:
     from .models.reward_model import ModelConfig, RewardModel
 
@@ -347,6 +370,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfig | None = 
     if (model.window, model.stride) != (cfg.window, cfg.stride):
         raise ValueError(f"train: the model's protocol is w={model.window}, s={model.stride} but the config asks "
                          f"w={cfg.window}, s={cfg.stride}")
+    check_observation_specs(model, source, train_ids + val_ids)
     keys = model.observation_keys
     model.train()
     target = model.make_target() if cfg.method == "td" else None
