@@ -181,18 +181,24 @@ def _batch(data: Transitions, idx: np.ndarray) -> dict[str, torch.Tensor]:
             "d": torch.from_numpy(data.dones[idx])}
 
 
-def train_iql(data: Transitions, actor: GaussianPolicy, cfg: IQLConfig, log_every: int = 100
+def train_iql(data: Transitions, actor: GaussianPolicy, cfg: IQLConfig, log_every: int = 100,
+              callback_steps: Sequence[int] = (), callback: Any = None
               ) -> tuple[GaussianPolicy, list[dict[str, Any]], IQL]:
-    """Run ``cfg.steps`` IQL updates from the BC actor; returns the new actor, the loss history, the learner."""
+    """Run ``cfg.steps`` IQL updates from the BC actor; returns the new actor, the loss history, the learner.
+
+    ``callback(steps_done, actor)`` runs after each number of updates listed in ``callback_steps``."""
     if len(data) == 0:
         raise ValueError("IQL: no transitions")
     learner = IQL(actor, cfg)
     rng = np.random.default_rng(cfg.seed)
     history = []
+    marks = set(int(s) for s in callback_steps)
     for step in range(cfg.steps):
         stats = learner.update(_batch(data, rng.integers(0, len(data), cfg.batch_size)))
         if step % log_every == 0 or step == cfg.steps - 1:
             history.append({"step": step, **stats})
+        if callback is not None and step + 1 in marks:
+            callback(step + 1, learner.actor)
     return learner.actor, history, learner
 
 

@@ -212,12 +212,10 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
         rewards = [reward.episode(ep) for ep in episodes]
         data = episodes_to_transitions(episodes, rewards)
         icfg = IQLConfig(steps=cfg.iql_steps, seed=cfg.seed, **({"actor_lr": cfg.lr} if cfg.lr else {}))
-        final, history, _ = train_iql(data, bc, icfg)
-        checkpoints = [s for s in np.linspace(0, cfg.iql_steps, cfg.curve_points + 1)[1:-1].astype(int)]
-        if checkpoints:  # the curve of an offline run: success after a fraction of the IQL steps
-            for steps in checkpoints:
-                partial, _, _ = train_iql(data, bc, dataclasses.replace(icfg, steps=int(steps)))
-                curve.append({"episodes": cfg.episodes, "iql_steps": int(steps), "eval_success": evaluate(partial)})
+        # the curve of an offline run: success after a fraction of the IQL steps
+        checkpoints = [int(s) for s in np.linspace(0, cfg.iql_steps, cfg.curve_points + 1)[1:-1]]
+        final, history, _ = train_iql(data, bc, icfg, callback_steps=checkpoints, callback=lambda steps, actor: (
+            curve.append({"episodes": cfg.episodes, "iql_steps": steps, "eval_success": evaluate(actor)})))
         extra = {"config": dataclasses.asdict(icfg), "history": history, "episodes_used": cfg.episodes,
                  "data_success": float(np.mean([ep.success for ep in episodes])), "transitions": len(data)}
     if train_env is not eval_env:
