@@ -45,6 +45,9 @@ class ModelConfig:
     conv_channels: tuple[int, ...] = (32, 64, 64, 128)
     dropout: float = 0.0
     backbone: str = "small"
+    context: str = "window"
+    """Frames the temporal core reads: ``window`` = the newest ``w`` frames of what it is given (so the
+    ``w+1``-frame ``x_t⁺`` is read as the window ending at ``t+s``), ``all`` = every frame given."""
 
     def __post_init__(self) -> None:
         self.conv_channels = tuple(int(c) for c in self.conv_channels)
@@ -55,6 +58,8 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig.obs_spec[{key!r}]: kind must be 'image' or 'vector', got {spec!r}")
         if self.text_encoder not in TEXT_DIMS:
             raise ValueError(f"ModelConfig.text_encoder: unknown {self.text_encoder!r}; choose {sorted(TEXT_DIMS)}")
+        if self.context not in ("window", "all"):
+            raise ValueError(f"ModelConfig.context must be 'window' or 'all', got {self.context!r}")
         if self.window < 1 or self.stride < 1:
             raise ValueError(f"ModelConfig: window and stride must be >= 1, got {self.window}, {self.stride}")
 
@@ -159,6 +164,11 @@ class RewardModel(SuccessModel):
         return self.text_proj(emb)
 
     def score_features(self, tasks: Sequence[str], features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        if self.config.context == "window" and features.shape[1] > self.window:
+            # A small transformer trained on w-frame windows reads a (w+1)-frame x_t⁺ with a small
+            # systematic shift, which undiscounted bootstrapping accumulates along the trajectory
+            # (docs/DESIGN-NOTES.md, measured on the random walk). Reading the newest w frames avoids it.
+            features, mask = features[:, -self.window:], mask[:, -self.window:]
         b, length, f, d = features.shape
         # Positions count back from the newest frame, so x_t⁺ (x_t plus o_{t+s}) reads as the window ending
         # at t+s with one extra, older frame: the online network never sees w+1 frames, only the target does.
