@@ -152,15 +152,17 @@ def main() -> None:
     parser.add_argument("--rm-demos", type=int, default=20, help="expert demos for the progress reward")
     parser.add_argument("--rm-epochs", type=int, default=8)
     parser.add_argument("--out-dir", default="bench/out/rl_table")
-    parser.add_argument("--background", action="store_true", help="run detached, log to bench/out/rl_table.log")
+    parser.add_argument("--name", default="rl_table", help="output name: bench/out/NAME.json / .md / .log")
+    parser.add_argument("--background", action="store_true", help="run detached, log to bench/out/NAME.log")
     args = parser.parse_args()
 
     if args.background:
         argv = [a for a in sys.argv[1:] if a != "--background"]
-        logf = open(Path("bench/out") / "rl_table.log", "a")  # noqa: SIM115 (handed to the child)
+        Path("bench/out").mkdir(parents=True, exist_ok=True)
+        logf = open(Path("bench/out") / f"{args.name}.log", "a")  # noqa: SIM115 (handed to the child)
         proc = subprocess.Popen([sys.executable, "-W", "ignore", __file__, *argv], stdout=logf, stderr=subprocess.STDOUT,
                                 start_new_session=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-        print(f"started pid {proc.pid}; log bench/out/rl_table.log")
+        print(f"started pid {proc.pid}; log bench/out/{args.name}.log")
         return
 
     import torch
@@ -204,14 +206,15 @@ def main() -> None:
     slim = [{k: c[k] for k in ("task", "reward", "algo", "seed", "bc_success", "final_success", "curve", "seconds")}
             for c in cells]
     Path("bench/out").mkdir(parents=True, exist_ok=True)
-    Path("bench/out/rl_table.json").write_text(json.dumps(
+    Path(f"bench/out/{args.name}.json").write_text(json.dumps(
         {"meta": meta, "summary": summary, "reward_models": rm_info, "cells": slim}, indent=2, default=float) + "\n")
     md = markdown(summary, args.tasks, args.rewards, meta)
-    Path("bench/out/rl_table.md").write_text(md)
+    Path(f"bench/out/{args.name}.md").write_text(md)
+    suffix = "" if args.name == "rl_table" else f"_{args.name}"
     for task in args.tasks:
-        plot_task(cells, task, args.rewards, Path(f"bench/out/rl_curves_{task}.png"))
+        plot_task(cells, task, args.rewards, Path(f"bench/out/rl_curves_{task}{suffix}.png"))
     print(md)
-    log(f"done in {time.time() - started:.0f} s; wrote bench/out/rl_table.json, rl_table.md, rl_curves_*.png")
+    log(f"done in {time.time() - started:.0f} s; wrote bench/out/{args.name}.json, {args.name}.md, rl_curves_*.png")
 
 
 if __name__ == "__main__":
