@@ -186,7 +186,7 @@ def main() -> None:
             rm_info[task] = train_reward_models(task, root, bc_dir, args)
         for seed in args.seeds:
             for reward in args.rewards:
-                cell_dir = root / f"{reward}_{args.algo}_seed{seed}"
+                cell_dir = root / f"{reward}_{args.algo}_e{args.episodes}_seed{seed}"
                 metrics_path = cell_dir / "metrics.json"
                 if metrics_path.exists():
                     cells.append(json.loads(metrics_path.read_text()))
