@@ -1,0 +1,62 @@
+"""Learning tests on the random walk, whose success probability is known in closed form."""
+
+import numpy as np
+import pytest
+import torch
+
+from evta.envs.synthetic import make_dataset
+from evta.training import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def walks():
+    torch.set_num_threads(1)
+    return make_dataset(300, seed=0), make_dataset(80, seed=1)
+
+
+def _mae(model, episodes, truths):
+    return float(np.concatenate([np.abs(model.predict(e) - t) for e, t in zip(episodes, truths)]).mean())
+
+
+def _cfg(method, **kw):
+    settings = dict(method=method, epochs=30, lr=1e-3, text_encoder="hash", d_model=32, n_layers=1,
+                    progress_bar=False)
+    settings.update(kw)
+    return TrainConfig(**settings)
+
+
+def test_td_recovers_the_true_success_probability(walks):
+    (train_eps, _), (test_eps, test_truth) = walks
+    model = train(train_eps, _cfg("td"))
+    mae = _mae(model, test_eps, test_truth)
+    # a constant predictor at the base rate is far off; TD from terminal labels alone gets within a few hundredths
+    base = float(np.mean([e.success for e in train_eps]))
+    baseline = float(np.concatenate([np.abs(base - t) for t in test_truth]).mean())
+    assert baseline > 0.15
+    assert mae < 0.05, f"TD mean absolute error {mae:.3f}"
+
+
+def test_mc_regression_also_learns_on_markov_data(walks):
+    (train_eps, _), (test_eps, test_truth) = walks
+    model = train(train_eps, _cfg("mc", epochs=10))
+    assert _mae(model, test_eps, test_truth) < 0.06
+
+
+def test_progress_method_trains_on_successes_only(walks):
+    (train_eps, _), _ = walks
+    model = train(train_eps, _cfg("progress", epochs=3))
+    assert model.training_log["train_episodes"] == sum(e.success for e in train_eps)
+    ep = next(e for e in train_eps if e.success and e.num_frames > 10)
+    p = model.predict(ep)
+    assert p[-1] > p[0]
+
+
+def test_early_stopping_uses_a_validation_split_of_the_training_data(walks, tmp_path):
+    (train_eps, _), _ = walks
+    model = train(train_eps, _cfg("td", epochs=2, val_fraction=0.2, out_dir=str(tmp_path)))
+    log = model.training_log
+    assert log["val_episodes"] > 0 and log["train_episodes"] + log["val_episodes"] == len(train_eps)
+    assert [h["epoch"] for h in log["history"]] == [0, 1]
+    assert log["best_epoch"] in (0, 1)
+    assert (tmp_path / "model" / "model.safetensors").exists()
+    assert (tmp_path / "train_log.json").exists()
