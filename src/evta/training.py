@@ -85,17 +85,23 @@ class TrainConfig:
 
 
 class EpisodeSource:
-    """Uniform access to a list of episodes or a store; a store is streamed through a small LRU cache."""
+    """Uniform access to a list of episodes, a store, or several stores; stores are streamed through a
+    small LRU cache, so memory does not grow with the amount of stored data."""
 
-    def __init__(self, episodes: Sequence[Episode] | EpisodeStore, cache: int = 32):
+    def __init__(self, episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], cache: int = 32):
+        if isinstance(episodes, EpisodeStore):
+            episodes = [episodes]
+        self.stores = [e for e in episodes if isinstance(e, EpisodeStore)]
+        if self.stores and len(self.stores) != len(episodes):
+            raise TypeError("EpisodeSource: give episodes or stores, not a mix")
+        self.is_store = bool(self.stores)
         self.items = episodes
-        self.is_store = isinstance(episodes, EpisodeStore)
         self.cache: OrderedDict[int, Episode] = OrderedDict()
         self.cache_size = max(1, cache)
         if self.is_store:
-            recs = episodes.records
+            self.locations = [(s, j) for s in self.stores for j in range(len(s))]
             self.meta = [(r["num_frames"], r["task"], float(r["target"]), bool(r["success"]),
-                          int(r.get("frame_skip", 1))) for r in recs]
+                          int(r.get("frame_skip", 1))) for s in self.stores for r in s.records]
         else:
             self.meta = [(e.num_frames, e.task, float(e.target), e.success, e.frame_skip) for e in episodes]
 
@@ -108,7 +114,8 @@ class EpisodeSource:
         if i in self.cache:
             self.cache.move_to_end(i)
             return self.cache[i]
-        ep = self.items[i]
+        store, j = self.locations[i]
+        ep = store[j]
         self.cache[i] = ep
         if len(self.cache) > self.cache_size:
             self.cache.popitem(last=False)
@@ -267,8 +274,9 @@ def check_observation_specs(model: SuccessModel, source: EpisodeSource, episodes
         return
     for i in episodes:
         if source.is_store:
-            spec = source.items.records[i]["spec"]
-            where = f"{source.items.root / 'episodes' / source.items.records[i]['file']} (episode {i})"
+            store, j = source.locations[i]
+            spec = store.records[j]["spec"]
+            where = f"{store.root / 'episodes' / store.records[j]['file']} (episode {j})"
         else:
             spec, label = source.items[i].spec(), source.items[i]._where()
             where = label if label != "episode" else f"episode {i} of the training list"
@@ -348,7 +356,7 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
 
 
 # ---------------------------------------------------------------------------------------------- the loop
-def train(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfig | None = None,
+def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], cfg: TrainConfig | None = None,
           model: SuccessModel | None = None) -> SuccessModel:
     """Train (or continue training) a success-probability model on mixed-quality rollouts.
 
@@ -474,7 +482,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = dataclass_from_args(TrainConfig, args, out_dir=args.out)
     stores = [open_store(p) for p in args.store]
-    episodes: Sequence[Episode] | EpisodeStore = stores[0] if len(stores) == 1 else [e for s in stores for e in s]
+    episodes = stores[0] if len(stores) == 1 else stores
     init = RewardModel.from_pretrained(args.init, expect={"window": cfg.window, "stride": cfg.stride}) \
         if args.init else None
     train(episodes, cfg, model=init)
