@@ -1,4 +1,6 @@
-"""The ``evta`` command line. Each sub-command lives in its own module, which provides
+"""evta: success-probability reward models for robot RL (eVTA0, RLER).
+
+Each sub-command lives in its own module, which provides
 ``add_arguments(parser)`` and ``run(args) -> int``; this file only dispatches."""
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("evta.collect", "roll out a policy in MetaWorld and append episodes to a store"),
     "calibrate": ("evta.envs.calibrate", "measure a per-task noise schedule that gives mixed rollouts"),
     "train": ("evta.training", "train a reward model (TD, MC or progress) on a store"),
+    "train-dist": ("evta.distributed", "train through accelerate (multi-GPU DDP/FSDP, bf16, accumulation)"),
     "score": ("evta.score", "write per-step success probabilities for every episode of a store"),
     "augment": ("evta.augment", "assign soft terminal targets to failed episodes (SRPO style)"),
     "eval": ("evta.evaluate", "evaluate reward quality: VOC, VROC, terminal MSE, Kendall tau_a, calibration"),
