@@ -1,0 +1,123 @@
+"""Peak memory of training as the store grows 10x (goal: flat: episodes are streamed, not loaded).
+
+    .venv/bin/python bench/bench_memory.py [--episodes 30 300] [--frames 33] [--steps 12]
+
+For each size a store of N episodes (two 64x64 cameras + 39-d state, ``--frames`` observations each) is
+written, then a fresh process trains TD on it (``train(open_store(path), ...)``, a fixed number of
+optimizer steps, so the time stays bounded while the chunks are drawn from the whole store) and reports
+its peak RSS (``resource.getrusage(RUSAGE_SELF).ru_maxrss``). A second process only materialises
+``list(store)`` (what a loader that keeps every episode in memory would hold) for contrast. Peak RSS
+includes torch itself (~300 MB); the difference between sizes is what the data adds.
+
+What bounds the flat line: ``TrainConfig.cache_episodes`` decoded episodes (default 32) plus one batch;
+the index (one JSON record per episode) grows linearly but is tiny. Writes bench/out/bench_memory.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+CHILD_TRAIN = """
+import json, resource, sys, torch
+torch.set_num_threads({threads})
+from evta.store import open_store
+from evta.training import TrainConfig, train
+store = open_store(sys.argv[1])
+train(store, TrainConfig(method="td", epochs=1, max_steps={steps}, text_encoder="hash", progress_bar=False,
+                         cache_episodes={cache}))
+print(json.dumps({{"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+"""
+
+CHILD_LOAD_ALL = """
+import json, resource, sys, torch
+from evta.store import open_store
+episodes = list(open_store(sys.argv[1]))
+print(json.dumps({"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "frames": sum(e.num_frames for e in episodes)}))
+"""
+
+
+def write_store(path: Path, n: int, frames: int, size: int) -> float:
+    """A store of ``n`` episodes with smooth (compressible, camera-like) images; returns its size in MB."""
+    from evta.episode import Episode
+    from evta.store import EpisodeStore
+
+    store = EpisodeStore(path)
+    yy, xx = np.mgrid[0:size, 0:size]
+    for i in range(n):
+        rng = np.random.default_rng(i)
+        t = np.arange(frames)[:, None, None]
+        base = (128 + 100 * np.sin((xx[None] + 3 * t + i) / 9.0) * np.cos(yy[None] / 7.0)).astype(np.uint8)
+        cam = np.repeat(base[..., None], 3, axis=-1)
+        noise = rng.integers(0, 8, cam.shape, dtype=np.uint8)
+        store.append(Episode(task=["push the puck", "open the drawer"][i % 2],
+                             observations={"corner": cam, "gripperPOV": cam[:, ::-1] + noise,
+                                           "state": rng.standard_normal((frames, 39)).astype(np.float32)},
+                             success=bool(i % 2)), source="bench", seed=i)
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 2**20
+
+
+def child(code: str, store: Path) -> dict:
+    start = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code, str(store)], capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    result["wall_s"] = round(time.perf_counter() - start, 1)
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, nargs="+", default=[30, 300])
+    parser.add_argument("--frames", type=int, default=33)
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=12, help="optimizer steps per training run")
+    parser.add_argument("--cache", type=int, default=32, help="TrainConfig.cache_episodes")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_memory.json"))
+    args = parser.parse_args()
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.episodes:
+            path = Path(tmp) / f"store{n}"
+            disk = write_store(path, n, args.frames, args.size)
+            raw = n * args.frames * (2 * args.size * args.size * 3 + 39 * 4) / 2**20
+            train = child(CHILD_TRAIN.format(threads=args.threads, steps=args.steps, cache=args.cache), path)
+            load_all = child(CHILD_LOAD_ALL, path)
+            rows.append({"episodes": n, "frames": n * args.frames, "store_mb": round(disk, 1),
+                         "decoded_mb": round(raw, 1), "train_peak_rss_mb": round(train["peak_rss_mb"], 1),
+                         "train_wall_s": train["wall_s"], "load_all_peak_rss_mb": round(load_all["peak_rss_mb"], 1)})
+            print(rows[-1], flush=True)
+
+    print(f"\npeak RSS of TD training ({args.steps} steps, cache_episodes={args.cache}) as the store grows")
+    print(f"{'episodes':>8s} {'frames':>7s} {'store MB':>9s} {'decoded MB':>11s} {'train peak MB':>14s} "
+          f"{'train s':>8s} {'list(store) peak MB':>20s}")
+    for r in rows:
+        print(f"{r['episodes']:>8d} {r['frames']:>7d} {r['store_mb']:>9.1f} {r['decoded_mb']:>11.1f} "
+              f"{r['train_peak_rss_mb']:>14.1f} {r['train_wall_s']:>8.1f} {r['load_all_peak_rss_mb']:>20.1f}")
+    growth = rows[-1]["train_peak_rss_mb"] / rows[0]["train_peak_rss_mb"]
+    data_growth = rows[-1]["decoded_mb"] / rows[0]["decoded_mb"]
+    result = {"benchmark": "bench_memory", "rows": rows, "goal": "train peak RSS flat (< 1.15x) as the store grows 10x",
+              "summary": {"train_peak_growth": round(growth, 3), "data_growth": round(data_growth, 1),
+                          "train_peak_added_mb": round(rows[-1]["train_peak_rss_mb"] - rows[0]["train_peak_rss_mb"], 1)},
+              "goal_met": growth < 1.15, "threads": args.threads, "cpu_count": os.cpu_count(),
+              "load_avg_at_end": list(os.getloadavg()), "python": platform.python_version(),
+              "note": "peak RSS is not timing: it does not depend on machine load"}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    print(f"peak RSS x{growth:.3f} for x{data_growth:.0f} data; goal {result['goal']}: "
+          f"{'met' if result['goal_met'] else 'NOT met'}; wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

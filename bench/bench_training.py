@@ -1,0 +1,151 @@
+"""Training throughput: trajectory chunks (each frame encoded once per network) vs per-window batches.
+
+    .venv/bin/python bench/bench_training.py [--chunks 8 16 32] [--steps 6] [--threads 2]
+
+Data: 6 episodes of 61 stored frames, two 64x64 cameras + a 39-d state, storing every environment step
+(frame_skip 1: a window's frames are every 2nd stored frame, so consecutive anchors share none) or every
+2nd step (frame_skip 2, how ``evta collect`` stores them for s=2: consecutive anchors share w-1 frames); the small RewardModel (d=128,
+2 layers); w=5, s=2; 32 windows per optimizer step. One step = ``training.build_batch`` +
+``loss_and_stats`` + backward + AdamW step, exactly what ``train`` runs.
+
+* ``chunk=C``: a batch is 32/C chunks of C consecutive anchors; the frames a chunk's windows need are
+  encoded once by the online network (for ``x_t``) and once by the EMA target (for ``x_t⁺``, TD only);
+* ``per-window`` (chunk=1): every window's frames are encoded on their own (up to 5 online + 6 target).
+
+The table also gives the frames each network encodes per window, which bounds the ratio: the conv
+encoder (forward + backward online, forward only for the target) is most of a step. Modes alternate
+inside each repeat so machine-load drift hits all alike; rates are best-of-N steps (the least disturbed
+on a shared machine), with the ratio of medians beside them. Read ratios, not absolute rates.
+Writes bench/out/bench_training.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from evta.episode import Episode
+from evta.training import EpisodeSource, TrainConfig, build_batch, build_model, epoch_chunks, loss_and_stats
+
+
+def make_episodes(n: int, frames: int, size: int, frame_skip: int = 1) -> list[Episode]:
+    rng = np.random.default_rng(0)
+    return [Episode(task=["push the puck", "open the drawer"][i % 2], observations={
+        "corner": rng.integers(0, 256, (frames, size, size, 3), dtype=np.uint8),
+        "gripperPOV": rng.integers(0, 256, (frames, size, size, 3), dtype=np.uint8),
+        "state": rng.standard_normal((frames, 39)).astype(np.float32)}, success=i % 2 == 0, name=f"ep{i}",
+        frame_skip=frame_skip) for i in range(n)]
+
+
+class Trainer:
+    """One model + optimizer (+ target) for a method and chunk size, stepping through fixed batches."""
+
+    def __init__(self, episodes, method: str, chunk: int, batch_size: int):
+        self.cfg = TrainConfig(method=method, chunk=chunk, batch_size=batch_size, text_encoder="hash",
+                               progress_bar=False, seed=0)
+        self.source = EpisodeSource(episodes)
+        ids = list(range(len(episodes)))
+        self.model = build_model(self.source, ids, self.cfg).train()
+        self.target = self.model.make_target() if method == "td" else None
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.cfg.lr)
+        chunks = epoch_chunks(self.source, ids, chunk, 0, 0)
+        per_step = max(1, batch_size // chunk)
+        self.batches = [chunks[j:j + per_step] for j in range(0, len(chunks) - per_step + 1, per_step)]
+        self.keys = self.model.observation_keys
+        self.i = 0
+
+    def batch(self):
+        chunks = self.batches[self.i % len(self.batches)]
+        self.i += 1
+        return build_batch(self.source, chunks, self.cfg, self.keys)
+
+    def step(self) -> int:
+        batch = self.batch()
+        loss, _ = loss_and_stats(self.model, self.target, batch, self.cfg)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        self.optimizer.step()
+        return len(batch.tasks)
+
+    def frames_per_window(self) -> tuple[float, float]:
+        online = target = windows = 0
+        for chunks in self.batches:
+            b = build_batch(self.source, chunks, self.cfg, self.keys)
+            windows += len(b.tasks)
+            online += len(next(iter(b.frames.values())))
+            target += len(next(iter(b.next_frames.values()))) if b.next_frames is not None else 0
+        return online / windows, target / windows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--chunks", type=int, nargs="+", default=[8, 16], help="chunk sizes compared with 1")
+    parser.add_argument("--frame-skips", type=int, nargs="+", default=[1, 2],
+                        help="episodes storing every step (1) or every 2nd step (2, as collection stores them)")
+    parser.add_argument("--methods", nargs="+", default=["td", "mc"])
+    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--frames", type=int, default=61)
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--steps", type=int, default=6, help="timed steps per mode per repeat")
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_training.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    rows = []
+    for frame_skip, method in [(f, m) for f in args.frame_skips for m in args.methods]:
+        episodes = make_episodes(args.episodes, args.frames, args.size, frame_skip)
+        modes = [1] + args.chunks
+        trainers = {c: Trainer(episodes, method, c, args.batch_size) for c in modes}
+        for t in trainers.values():
+            t.step()  # warm-up
+        times: dict[int, list[float]] = {c: [] for c in modes}
+        for _ in range(args.repeats):
+            for c in modes:  # alternate modes inside each repeat
+                for _ in range(args.steps):
+                    start = time.perf_counter()
+                    n = trainers[c].step()
+                    times[c].append((time.perf_counter() - start) / n)
+        base, base_median = min(times[1]), statistics.median(times[1])
+        for c in modes:
+            online, target = trainers[c].frames_per_window()
+            per_window = min(times[c])  # best of N: the least-disturbed step on a shared machine
+            rows.append({"frame_skip": frame_skip, "method": method, "chunk": c,
+                         "mode": "per-window" if c == 1 else f"chunk={c}",
+                         "windows_per_s": round(1.0 / per_window, 1), "speedup": round(base / per_window, 2),
+                         "speedup_median": round(base_median / statistics.median(times[c]), 2),
+                         "online_frames_per_window": round(online, 2), "target_frames_per_window": round(target, 2)})
+
+    print(f"\ntraining steps of {args.batch_size} windows, 2 cameras {args.size}x{args.size} + state, w=5 s=2, "
+          f"{args.threads} threads")
+    print(f"{'skip':>4s} {'method':>6s} {'mode':>11s} {'windows/s':>10s} {'vs per-window':>14s} {'(median)':>9s} "
+          f"{'online fr/win':>14s} {'target fr/win':>14s}")
+    for r in rows:
+        print(f"{r['frame_skip']:>4d} {r['method']:>6s} {r['mode']:>11s} {r['windows_per_s']:>10.1f} {r['speedup']:>13.2f}x {r['speedup_median']:>8.2f}x "
+              f"{r['online_frames_per_window']:>14.2f} {r['target_frames_per_window']:>14.2f}")
+    default = {f"{r['method']}/skip{r['frame_skip']}": r["speedup"] for r in rows if r["chunk"] == 8}
+    best = {f"{m}/skip{f}": max(r["speedup"] for r in rows if r["method"] == m and r["frame_skip"] == f)
+            for m in args.methods for f in args.frame_skips}
+    result = {"benchmark": "bench_training", "rows": rows, "goal": "chunked / per-window windows/s >= 3.5",
+              "summary": {"speedup_chunk8": default, "best_speedup": best},
+              "goal_met_at_default_chunk": {m: v >= 3.5 for m, v in default.items()},
+              "threads": args.threads, "cpu_count": os.cpu_count(), "load_avg_at_end": list(os.getloadavg()),
+              "python": platform.python_version(), "torch": torch.__version__,
+              "note": "shared 2-core machine; other jobs were running, numbers are noisy"}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    print(f"goal {result['goal']} at the default chunk=8: {result['goal_met_at_default_chunk']}; wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
