@@ -15,7 +15,9 @@ methods, :meth:`make_target` / :meth:`ema_update` for the EMA target network, an
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,6 +30,41 @@ from ..windows import PAD, compact, eval_anchors, index_stride, window_indices
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be loaded as asked (missing, corrupt, other protocol)."""
+
+
+def read_safetensors_checkpoint(path: Path, fmt: str, version: int,
+                                what: str = "a model directory") -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Read a safetensors checkpoint and the evta header in its metadata; never unpickles."""
+    from safetensors import SafetensorError, safe_open
+
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint file ({what} holds {path.name})")
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata() or {}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open is not iterable)
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a readable safetensors file (truncated, corrupted or a pickle?): "
+                              f"{exc}") from exc
+    try:
+        header = json.loads(meta["evta"])
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{path}: safetensors file without an evta header; not an evta checkpoint") from exc
+    if header.get("format") != fmt or header.get("version") != version:
+        raise CheckpointError(f"{path}: checkpoint format {header.get('format')!r} v{header.get('version')!r} "
+                              f"is not {fmt} v{version}")
+    return header, tensors
+
+
+def check_protocol(have: dict[str, Any], expect: dict[str, Any], where: Path) -> None:
+    """Raise unless every field of ``expect`` equals the checkpoint's recorded protocol."""
+    for key, value in expect.items():
+        if key not in have:
+            raise CheckpointError(f"{where}: the checkpoint records no protocol field {key!r}")
+        want = list(value) if isinstance(value, tuple) else value
+        if have[key] != want:
+            raise CheckpointError(f"{where}: protocol mismatch on {key!r}: the checkpoint was trained with "
+                                  f"{have[key]!r}, but {want!r} was asked for")
 
 
 class SuccessModel(nn.Module):

@@ -42,7 +42,7 @@ import torch
 from torch import nn
 
 from ..episode import Episode
-from .base import CheckpointError, SuccessModel
+from .base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
 
 PAPER_PROMPT = (
     "You are a reward model for robotic manipulation. Given the task instruction and the ordered history of "
@@ -632,35 +632,8 @@ class Qwen3VLTarget(SuccessModel):
 
 def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Read ``adapter.safetensors`` and its evta header; never unpickles."""
-    from safetensors import SafetensorError, safe_open
-
-    if not path.exists():
-        raise CheckpointError(f"{path}: no such checkpoint file (a Qwen3-VL reward model directory holds "
-                              f"{WEIGHTS_NAME})")
-    try:
-        with safe_open(str(path), framework="pt") as fh:
-            meta = fh.metadata() or {}
-            tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open is not iterable)
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path}: not a readable safetensors file (truncated or corrupted?): {exc}") from exc
-    try:
-        header = json.loads(meta["evta"])
-    except (KeyError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{path}: safetensors file without an evta header; not an evta checkpoint") from exc
-    if header.get("format") != CHECKPOINT_FORMAT or header.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format {header.get('format')!r} v{header.get('version')!r} "
-                              f"is not {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION}")
-    return header, tensors
-
-
-def check_protocol(have: dict[str, Any], expect: dict[str, Any], where: Path) -> None:
-    for key, value in expect.items():
-        if key not in have:
-            raise CheckpointError(f"{where}: the checkpoint records no protocol field {key!r}")
-        want = list(value) if isinstance(value, tuple) else value
-        if have[key] != want:
-            raise CheckpointError(f"{where}: protocol mismatch on {key!r}: the checkpoint was trained with "
-                                  f"{have[key]!r}, but {want!r} was asked for")
+    return read_safetensors_checkpoint(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION,
+                                       what="a Qwen3-VL reward model directory")
 
 
 def is_qwen3vl_checkpoint(directory: str | os.PathLike) -> bool:

@@ -21,7 +21,7 @@ from torch import nn
 
 from ..episode import Episode
 from ..text import TEXT_DIMS, embed_texts
-from .base import CheckpointError, SuccessModel
+from .base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
 
 CHECKPOINT_FORMAT = "evta-reward-model"
 CHECKPOINT_VERSION = 1
@@ -239,32 +239,4 @@ class RewardModel(SuccessModel):
 
 
 def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-    """Read a safetensors checkpoint and its evta header; never unpickles."""
-    from safetensors import SafetensorError, safe_open
-
-    if not path.exists():
-        raise CheckpointError(f"{path}: no such checkpoint file (a model directory holds {WEIGHTS_NAME})")
-    try:
-        with safe_open(str(path), framework="pt") as fh:
-            meta = fh.metadata() or {}
-            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path}: not a readable safetensors file (truncated, corrupted or a pickle?): "
-                              f"{exc}") from exc
-    try:
-        header = json.loads(meta["evta"])
-    except (KeyError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{path}: safetensors file without an evta header; not an evta checkpoint") from exc
-    if header.get("format") != CHECKPOINT_FORMAT or header.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format {header.get('format')!r} v{header.get('version')!r} "
-                              f"is not {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION}")
-    return header, tensors
-
-
-def check_protocol(have: dict[str, Any], expect: dict[str, Any], where: Path) -> None:
-    for key, value in expect.items():
-        if key not in have:
-            raise CheckpointError(f"{where}: the checkpoint records no protocol field {key!r}")
-        if have[key] != value:
-            raise CheckpointError(f"{where}: protocol mismatch on {key!r}: the checkpoint was trained with "
-                                  f"{have[key]!r}, but {value!r} was asked for")
+    return read_safetensors_checkpoint(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION)
