@@ -180,3 +180,14 @@ def test_shifted_layouts_move_object_and_goal() -> None:
     finally:
         id_env.close()
         ood_env.close()
+
+
+def test_online_grpo_rounds_and_matched_interaction_budget(tmp_path: Path) -> None:
+    cfg = RLERConfig(out=str(tmp_path / "grpo"), **{**TINY, "algo": "grpo", "policy_episodes": 16,
+                                                   "episodes_per_round": 2, "max_steps": 30})
+    data = run_rler(cfg)
+    state = json.loads((tmp_path / "grpo" / "state.json").read_text())["steps"]
+    assert "skipped" in state["r0.relabel"] and "skipped" in state["fixed.relabel"]
+    per_round = [state[f"r{k}.policy"]["episodes"] for k in range(2)]
+    assert per_round == [16, 16] and state["fixed.policy"]["episodes"] == sum(per_round)
+    assert data["fixed"] is not None and len(data["rounds"]) == 2
