@@ -1,0 +1,553 @@
+"""The MetaWorld reward-quality benchmark: presets, data splits, and the steps of ``evta demo``.
+
+One benchmark run, per seed:
+
+1. **collect** four stores with disjoint episode seeds (``evta.collect``): noisy-expert training
+   rollouts (mixed outcomes), expert training demos (for the progress baseline only), held-out expert
+   demos (VOC/VROC) and held-out noisy-expert rollouts (MSE/τ_a, Brier, ECE). Each split has its own
+   collection seed (:func:`split_seed`), which also seeds the env construction, so held-out episodes
+   come from object/goal layouts drawn independently of the training ones; the split is recorded as
+   the store's ``round`` provenance and disjointness of episode seeds is checked after collection.
+2. **augment** the training rollouts with soft failure targets (``evta.augment``) for ``td_soft``.
+3. **train** each method with the same backbone, window and budget (epochs over its training set),
+   each with early stopping on a validation split of *its own training data* (``val_fraction``).
+4. **evaluate** every method on the same held-out demos and rollouts (``evta.evaluate``).
+
+Every step is resumable: stores skip episodes already collected, training continues from its
+checkpoint, finished models and evaluations are reused when their configuration matches.
+
+Frames: MetaWorld is rendered and stored every ``frame_skip`` = 2 env steps (plus the terminal step),
+and the protocol stride is s = 2 env steps, so a window's 5 frames are 5 consecutive stored frames
+spanning 8 env steps, as in the paper. Evaluation anchors are every ``every`` stored frames
+(default 3 = every 6 env steps; the paper's k = 5 frames is 5 env steps at frame_skip 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from .envs.tasks import difficulty_of, resolve_tasks
+
+# method id -> (name in results.json, label in tables, training objective, training split)
+METHODS: dict[str, tuple[str, str, str, str]] = {
+    "td": ("evta", "eVTA (TD)", "td", "train_rollouts"),
+    "td_soft": ("evta_soft", "eVTA (TD) + soft targets", "td", "train_rollouts_soft"),
+    "mc": ("mc", "MC regression", "mc", "train_rollouts"),
+    "progress": ("progress", "progress from demos", "progress", "train_demos"),
+}
+
+# split -> (policy, offset of its collection seed). Offsets keep every split's seeds apart.
+SPLITS: dict[str, tuple[str, int]] = {
+    "train_rollouts": ("noisy", 0),
+    "train_demos": ("expert", 1),
+    "eval_demos": ("expert", 2),
+    "eval_rollouts": ("noisy", 3),
+}
+
+#: The issue's goals for eVTA (TD) on the demo preset: (metric, comparison, threshold).
+GOALS: tuple[tuple[str, str, float], ...] = (("voc", ">=", 0.85), ("vroc", ">=", 0.80), ("mse", "<=", 0.04),
+                                            ("tau_a", ">=", 0.95))
+
+
+@dataclasses.dataclass
+class BenchmarkConfig:
+    """Sizes are per task and per seed."""
+
+    preset: str = "smoke"
+    tasks: list[str] = dataclasses.field(default_factory=lambda: ["smoke"])
+    seeds: list[int] = dataclasses.field(default_factory=lambda: [0])
+    episodes: int = 8
+    """noisy-expert training rollouts per task"""
+    train_demos: int | None = None
+    """expert demos per task for the progress baseline (default: ``episodes``, the same episode budget)"""
+    demos: int = 4
+    """held-out expert demos per task (VOC/VROC)"""
+    eval_rollouts: int = 6
+    """held-out noisy-expert rollouts per task (MSE, τ_a, Brier, ECE)"""
+    epochs: int = 2
+    methods: list[str] = dataclasses.field(default_factory=lambda: list(METHODS))
+    workers: int = 2
+    threads: int = 2
+    size: int = 64
+    cameras: list[str] = dataclasses.field(default_factory=lambda: ["corner", "gripperPOV"])
+    frame_skip: int = 2
+    window: int = 5
+    stride: int = 2
+    every: int = 3
+    val_fraction: float = 0.15
+    lr: float = 3e-4
+    batch_size: int = 32
+    chunk: int = 8
+    d_model: int = 128
+    n_layers: int = 2
+    text_encoder: str = "minilm"
+    progress_failures: bool = False
+    """progress baseline: also train on the noisy rollouts' failures (perturbed actions) with label 0"""
+    progress_bar: bool = True
+
+    def __post_init__(self) -> None:
+        self.tasks = resolve_tasks(list(self.tasks))
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown method(s) {unknown}: choose from {list(METHODS)}")
+        if not self.methods:
+            raise ValueError("no methods given")
+        if not self.seeds:
+            raise ValueError("no seeds given")
+        for name in ("episodes", "demos", "eval_rollouts", "workers", "frame_skip", "every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.train_demos is not None and self.train_demos < 1:
+            raise ValueError(f"--train-demos must be >= 1, got {self.train_demos}")
+        if self.epochs < 1:
+            raise ValueError(f"--epochs must be >= 1, got {self.epochs}")
+        if self.stride % self.frame_skip:
+            raise ValueError(f"--stride {self.stride} must be a multiple of --frame-skip {self.frame_skip}")
+
+    @property
+    def n_train_demos(self) -> int:
+        return self.train_demos if self.train_demos is not None else self.episodes
+
+    def split_sizes(self) -> dict[str, int]:
+        return {"train_rollouts": self.episodes, "train_demos": self.n_train_demos, "eval_demos": self.demos,
+                "eval_rollouts": self.eval_rollouts}
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+#: Preset sizes (everything is overridable on the command line). Budgets were measured on this
+#: project's 2-core machine; see docs/RESULTS.md.
+PRESETS: dict[str, dict[str, Any]] = {
+    # one task, seconds of training: exercises every step end to end (tests use smaller overrides)
+    "smoke": dict(tasks=["smoke"], seeds=[0], episodes=8, demos=4, eval_rollouts=6, epochs=2, d_model=64),
+    # the main job: 6 tasks across the 4 difficulty levels, ~20 minutes for one seed on 2 idle cores
+    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=5),
+    # hours, in the background: 11 tasks (>= 2 per level), 3 seeds
+    "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=8),
+}
+
+
+def preset_config(name: str, **overrides: Any) -> BenchmarkConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}: choose from {list(PRESETS)}")
+    values = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
+    return BenchmarkConfig(preset=name, **values)
+
+
+def split_seed(seed: int, split: str) -> int:
+    """The collection seed of one split of one benchmark seed (distinct for every (seed, split))."""
+    return 10 * int(seed) + SPLITS[split][1]
+
+
+# ---------------------------------------------------------------------------------------------- timing
+class Timings:
+    """Wall seconds per step in ``DIR/timings.json``; a step skipped on resume keeps its earlier time."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.data: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
+
+    def record(self, key: str, seconds: float) -> None:
+        self.data[key] = round(float(seconds), 2)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text(json.dumps(self.data, indent=1, sort_keys=True) + "\n")
+
+
+def _log(message: str) -> None:
+    print(f"[evta demo {time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+
+# ---------------------------------------------------------------------------------------------- collect
+def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Timings) -> dict[str, Path]:
+    from .collect import collect
+
+    paths = {}
+    for split, (policy, offset) in SPLITS.items():
+        path = data_dir / split
+        paths[split] = path
+        n = cfg.split_sizes()[split]
+        start = time.perf_counter()
+        store = collect(path, cfg.tasks, policy=policy, episodes_per_task=n, seed=split_seed(seed, split),
+                        workers=cfg.workers, frame_skip=cfg.frame_skip, cameras=cfg.cameras, size=cfg.size,
+                        round=offset, progress=cfg.progress_bar)
+        elapsed = time.perf_counter() - start
+        if elapsed > 1.0:  # a resumed, already complete store takes well under a second
+            timings.record(f"seed{seed}/collect/{split}", elapsed)
+        _log(f"seed {seed}: {split}: {len(store)} episodes ({elapsed:.0f} s)")
+    check_disjoint(paths)
+    return paths
+
+
+def check_disjoint(paths: Mapping[str, Path]) -> None:
+    """Raise if two splits share an episode seed for the same task (held-out data must be held out)."""
+    from .store import open_store
+
+    seen: dict[tuple[str, int], str] = {}
+    for split, path in paths.items():
+        for r in open_store(path).records:
+            key = (str(r["provenance"].get("task")), int(r["provenance"].get("seed")))
+            if key in seen and seen[key] != split:
+                raise RuntimeError(f"{path}: episode {r['id']} (task {key[0]}, seed {key[1]}) is also in split "
+                                   f"{seen[key]!r}: held-out and training data must not share episodes")
+            seen[key] = split
+
+
+def data_balance(paths: Mapping[str, Path], tasks: Sequence[str]) -> dict[str, dict[str, dict[str, int]]]:
+    """``{split: {task: {episodes, successes, frames, steps}}}`` from the store indexes."""
+    from .store import open_store
+
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for split, path in paths.items():
+        rows = {t: {"episodes": 0, "successes": 0, "frames": 0} for t in tasks}
+        for r in open_store(path).records:
+            task = str(r["provenance"].get("task"))
+            if task not in rows:
+                continue
+            rows[task]["episodes"] += 1
+            rows[task]["successes"] += int(bool(r["success"]))
+            rows[task]["frames"] += int(r["num_frames"])
+        out[split] = rows
+    return out
+
+
+def augment_split(src: Path, dst: Path) -> bool:
+    """Soft targets for the training rollouts; recomputed when the source store has grown. True if it ran."""
+    from .augment import augment_store
+    from .store import open_store
+
+    report_path = dst / "augment-report.json"
+    n = len(open_store(src))
+    if report_path.exists():
+        report = json.loads(report_path.read_text())
+        if len(report.get("assignments", [])) == n and len(open_store(dst)) == n:
+            return False
+        # derived data inside the benchmark's own directory: rebuild it for the grown source
+        shutil.rmtree(dst)
+    augment_store(src, dst, encoder="pixels")
+    return True
+
+
+# ---------------------------------------------------------------------------------------------- train
+def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
+    from .training import TrainConfig
+
+    objective = METHODS[method][2]
+    return TrainConfig(method=objective, window=cfg.window, stride=cfg.stride, epochs=cfg.epochs,
+                       batch_size=cfg.batch_size, chunk=cfg.chunk, lr=cfg.lr, val_fraction=cfg.val_fraction,
+                       seed=seed, text_encoder=cfg.text_encoder, d_model=cfg.d_model, n_layers=cfg.n_layers,
+                       threads=cfg.threads, include_failures=cfg.progress_failures and objective == "progress",
+                       progress_bar=cfg.progress_bar, out_dir=str(out_dir))
+
+
+def training_data(cfg: BenchmarkConfig, method: str, paths: Mapping[str, Path]):
+    from .store import open_store
+
+    split = METHODS[method][3]
+    store = open_store(paths[split])
+    if method == "progress" and cfg.progress_failures:
+        rollouts = open_store(paths["train_rollouts"])
+        failures = [rollouts[i] for i, r in enumerate(rollouts.records) if not r["success"]]
+        return [*store, *failures], f"{split} + {len(failures)} noisy-rollout failures"
+    return store, split
+
+
+def train_method(cfg: BenchmarkConfig, method: str, seed: int, paths: Mapping[str, Path], run_dir: Path,
+                 timings: Timings):
+    """Train (or resume, or reload) one method; returns the model (best validation epoch)."""
+    from .models.reward_model import RewardModel
+    from .training import train
+
+    out = run_dir / method
+    tcfg = train_config(cfg, method, seed, out)
+    data, described = training_data(cfg, method, paths)
+    fingerprint = {"data": described, "episodes": len(data)}
+    marker = out / "data.json"
+    if marker.exists() and json.loads(marker.read_text()) != fingerprint:
+        raise RuntimeError(f"{marker}: this run was trained on {json.loads(marker.read_text())}, but the "
+                           f"training data is now {fingerprint}; delete {out} (or use another --out) to retrain")
+    log_path = out / "train_log.json"
+    if log_path.exists() and (out / "model" / "model.safetensors").exists():
+        logged = json.loads(log_path.read_text()).get("config", {})
+        if {k: logged.get(k) for k in tcfg.resume_key()} == tcfg.resume_key():
+            return RewardModel.from_pretrained(out / "model")
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps(fingerprint) + "\n")
+    _log(f"seed {seed}: training {method} on {described} ({len(data)} episodes)")
+    start = time.perf_counter()
+    model = train(data, tcfg)
+    timings.record(f"seed{seed}/train/{method}", time.perf_counter() - start)
+    return model
+
+
+# ---------------------------------------------------------------------------------------------- evaluate
+def evaluate_method(cfg: BenchmarkConfig, method: str, seed: int, model, paths: Mapping[str, Path],
+                    run_dir: Path, timings: Timings) -> dict[str, Any]:
+    from . import report
+    from .evaluate import evaluate
+    from .store import open_store
+
+    path = run_dir / method / "eval.json"
+    key = {"every": cfg.every, "train_log_mtime": _mtime(run_dir / method / "train_log.json"),
+           "demos": len(open_store(paths["eval_demos"])), "rollouts": len(open_store(paths["eval_rollouts"]))}
+    if path.exists():
+        cached = json.loads(path.read_text())
+        if cached.get("key") == key:
+            return cached["results"]
+    start = time.perf_counter()
+    results = evaluate(model, open_store(paths["eval_demos"]), open_store(paths["eval_rollouts"]),
+                       every=cfg.every, suites={t: difficulty_of(t) for t in cfg.tasks})
+    timings.record(f"seed{seed}/eval/{method}", time.perf_counter() - start)
+    results = report.jsonable(results)
+    path.write_text(json.dumps({"key": key, "results": results}, allow_nan=False) + "\n")
+    return results
+
+
+def _mtime(path: Path) -> float | None:
+    return path.stat().st_mtime if path.exists() else None
+
+
+# ---------------------------------------------------------------------------------------------- run
+def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "") -> dict[str, Any]:
+    """Every step for every seed; writes ``results.json``, ``benchmark.json``, ``REPORT.md`` and plots."""
+    from . import report
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    timings = Timings(out / "timings.json")
+    wall = time.perf_counter()
+    per_seed: dict[int, dict[str, Any]] = {}
+    balance: dict[int, Any] = {}
+    selected: dict[int, dict[str, Any]] = {}
+    for seed in cfg.seeds:
+        data_dir = out / "data" / f"seed{seed}"
+        run_dir = out / "runs" / f"seed{seed}"
+        paths = collect_splits(cfg, seed, data_dir, timings)
+        if "td_soft" in cfg.methods:
+            start = time.perf_counter()
+            if augment_split(paths["train_rollouts"], data_dir / "train_rollouts_soft"):
+                timings.record(f"seed{seed}/augment", time.perf_counter() - start)
+            paths["train_rollouts_soft"] = data_dir / "train_rollouts_soft"
+        balance[seed] = data_balance({k: v for k, v in paths.items() if k in SPLITS}, cfg.tasks)
+        per_seed[seed], selected[seed] = {}, {}
+        for method in cfg.methods:
+            model = train_method(cfg, method, seed, paths, run_dir, timings)
+            log = model.training_log if hasattr(model, "training_log") else \
+                json.loads((run_dir / method / "train_log.json").read_text())
+            selected[seed][method] = {"best_epoch": log.get("best_epoch"), "best_val_score": log.get("best_score"),
+                                      "train_episodes": log.get("train_episodes"),
+                                      "val_episodes": log.get("val_episodes"), "history": log.get("history")}
+            results = evaluate_method(cfg, method, seed, model, paths, run_dir, timings)
+            per_seed[seed][METHODS[method][0]] = results
+            avg = results["average"]
+            _log(f"seed {seed}: {method}: " + " ".join(
+                f"{k}={report.format_value(avg.get(k), digits=3)}" for k in ("voc", "vroc", "mse", "tau_a")))
+            del model
+    results_by_method = combine_seeds(per_seed, cfg)
+    report.write_json(results_by_method, out / "results.json")
+    for seed, res in per_seed.items():
+        report.write_json(res, out / "runs" / f"seed{seed}" / "results.json")
+    info = {"config": cfg.to_dict(), "command": command, "balance": {str(s): b for s, b in balance.items()},
+            "selection": {str(s): v for s, v in selected.items()},
+            "split_seeds": {str(s): {k: split_seed(s, k) for k in SPLITS} for s in cfg.seeds},
+            "difficulty": {t: difficulty_of(t) for t in cfg.tasks}, "timings": timings.data,
+            "last_wall_s": round(time.perf_counter() - wall, 1)}
+    (out / "benchmark.json").write_text(json.dumps(report.jsonable(info), indent=1) + "\n")
+    write_report(out)
+    return results_by_method
+
+
+def combine_seeds(per_seed: Mapping[int, Mapping[str, Any]], cfg: BenchmarkConfig) -> dict[str, Any]:
+    from . import report
+
+    out: dict[str, Any] = {}
+    for method in cfg.methods:
+        name = METHODS[method][0]
+        runs = [per_seed[s][name] for s in cfg.seeds if name in per_seed.get(s, {})]
+        res = report.aggregate_seeds(runs) if len(runs) > 1 else dict(runs[0], n_seeds=1)
+        res["seeds"] = list(cfg.seeds)
+        out[name] = res
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- report
+def label_of(name: str) -> str:
+    for result_name, label, _, _ in METHODS.values():
+        if result_name == name:
+            return label
+    return name
+
+
+def goal_lines(results_by_method: Mapping[str, Any]) -> list[str]:
+    """The issue's goals for eVTA (TD), checked against the measured averages."""
+    from .report import _num
+
+    evta = results_by_method.get("evta")
+    if evta is None:
+        return ["eVTA (TD) was not run: no goal check."]
+    lines = []
+    for key, op, threshold in GOALS:
+        value = _num(evta["average"].get(key))
+        met = (value >= threshold) if op == ">=" else (value <= threshold)
+        beats = []
+        for other in ("mc", "progress"):
+            if other in results_by_method:
+                o = _num(results_by_method[other]["average"].get(key))
+                better = value > o if op == ">=" else value < o
+                beats.append(f"{'beats' if better else 'does not beat'} {label_of(other)} ({o:.3f})")
+        status = "met" if met else "MISSED"
+        lines.append(f"- {key}: {value:.3f} (goal {op} {threshold}) — {status}" + (f"; {', '.join(beats)}"
+                                                                                 if beats else ""))
+    return lines
+
+
+def balance_markdown(info: Mapping[str, Any]) -> str:
+    lines = ["| seed | task | level | training rollouts: successes / episodes | frames | training demos | "
+             "held-out demos | held-out rollouts: successes / episodes |",
+             "|---|---|---|---:|---:|---:|---:|---:|"]
+    for seed, splits in info["balance"].items():
+        for task in info["config"]["tasks"]:
+            tr = splits["train_rollouts"][task]
+            share = tr["successes"] / tr["episodes"] if tr["episodes"] else math.nan
+            lines.append(f"| {seed} | {task} | {info['difficulty'][task]} | {tr['successes']} / {tr['episodes']} "
+                         f"({share:.0%}) | {tr['frames']} | {splits['train_demos'][task]['episodes']} "
+                         f"({splits['train_demos'][task]['frames']} frames) | "
+                         f"{splits['eval_demos'][task]['successes']} / {splits['eval_demos'][task]['episodes']} | "
+                         f"{splits['eval_rollouts'][task]['successes']} / "
+                         f"{splits['eval_rollouts'][task]['episodes']} |")
+    return "\n".join(lines) + "\n"
+
+
+def selection_markdown(info: Mapping[str, Any]) -> str:
+    lines = ["| seed | method | trained on (episodes) | validation episodes | epochs run | selected epoch | "
+             "validation score |", "|---|---|---:|---:|---:|---:|---:|"]
+    for seed, methods in info["selection"].items():
+        for method, sel in methods.items():
+            score = sel.get("best_val_score")
+            epochs = len(sel.get("history") or [])
+            lines.append(f"| {seed} | {label_of(METHODS[method][0])} | {sel.get('train_episodes')} | "
+                         f"{sel.get('val_episodes')} | {epochs} | {sel.get('best_epoch')} | "
+                         f"{'n/a' if score is None else f'{score:.4f}'} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_methods(results_by_method: Mapping[str, Any], path: Path) -> Path:
+    """Bars of each method's average VOC, VROC, τ_a and 1 − MSE (std over seeds as error bars)."""
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from .report import PAPER_METAWORLD, _num
+
+    keys = [("voc", "VOC"), ("vroc", "VROC"), ("tau_a", "τ_a"), ("mse", "1 − MSE")]
+    fig = Figure(figsize=(7.5, 3.6), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    names = list(results_by_method)
+    width = 0.8 / (len(names) + 1)
+    x = np.arange(len(keys))
+    for j, name in enumerate(names):
+        res = results_by_method[name]
+        vals = [_num(res["average"].get(k)) for k, _ in keys]
+        stds = [_num(res.get("std", {}).get("average", {}).get(k)) for k, _ in keys]
+        vals[3] = 1.0 - vals[3]
+        ax.bar(x + j * width, vals, width, yerr=[0 if math.isnan(s) else s for s in stds], capsize=2,
+               label=label_of(name))
+    paper = [PAPER_METAWORLD["voc"], PAPER_METAWORLD["vroc"], PAPER_METAWORLD["tau_a"], 1 - PAPER_METAWORLD["mse"]]
+    ax.bar(x + len(names) * width, paper, width, color="lightgrey", hatch="//", edgecolor="grey",
+           label="paper eVTA₀ (other tasks/backbone)")
+    ax.set_xticks(x + width * len(names) / 2, [lab for _, lab in keys])
+    ax.set_ylim(min(0.0, np.nanmin([_num(results_by_method[n]["average"].get(k)) for n in names
+                                    for k in ("voc", "vroc", "tau_a")] + [0.0])), 1.05)
+    ax.axhline(0, color="black", lw=0.6)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right", framealpha=0.85)
+    ax.set_title("reward quality, average over tasks (higher is better)", fontsize=10)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    return path
+
+
+def write_report(out: str | os.PathLike) -> Path:
+    """``REPORT.md`` and ``plots/*.png`` from ``results.json`` and ``benchmark.json`` in ``out``."""
+    from . import report
+
+    out = Path(out)
+    results_by_method = report.load_results(out / "results.json")
+    info = json.loads((out / "benchmark.json").read_text())
+    plots_dir = out / "plots"
+    for name, res in results_by_method.items():  # file names by result id, titles by label
+        report.plot_rollout_curves(res, plots_dir / f"rollouts_{name}.png", label_of(name))
+        report.plot_demo_curves(res, plots_dir / f"demos_{name}.png", label_of(name))
+    report.plot_reliability({label_of(n): r for n, r in results_by_method.items()}, plots_dir / "reliability.png")
+    plot_methods(results_by_method, plots_dir / "methods.png")
+    text = report_markdown(results_by_method, info, image_dir="plots")
+    (out / "REPORT.md").write_text(text)
+    return out / "REPORT.md"
+
+
+def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any], image_dir: str = "plots",
+                    heading: str = "#") -> str:
+    from . import report
+
+    cfg = info["config"]
+    labelled = {label_of(n): r for n, r in results_by_method.items()}
+    seeds = cfg["seeds"]
+    timings = info.get("timings", {})
+    total = sum(v for v in timings.values() if isinstance(v, (int, float)))
+    h2 = heading + "#"
+    parts = [
+        f"{heading} MetaWorld reward-quality benchmark — preset `{cfg['preset']}`\n",
+        f"Command: `{info.get('command') or 'evta demo'}`\n",
+        f"Tasks ({len(cfg['tasks'])}): " + ", ".join(f"{t} ({info['difficulty'][t]})" for t in cfg["tasks"])
+        + f". Seeds: {seeds}. Per task and seed: {cfg['episodes']} noisy-expert training rollouts, "
+        f"{cfg['train_demos'] or cfg['episodes']} expert training demos (progress baseline only), "
+        f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out noisy-expert rollouts. "
+        f"Observations: cameras {', '.join(cfg['cameras'])} at {cfg['size']}×{cfg['size']} plus the 39-d state, "
+        f"stored every {cfg['frame_skip']} env steps; window w={cfg['window']}, stride s={cfg['stride']} env "
+        f"steps; evaluation anchors every {cfg['every']} stored frames "
+        f"(= {cfg['every'] * cfg['frame_skip']} env steps).\n",
+        f"Backbone (all methods): small conv encoder + {cfg['n_layers']}-layer temporal transformer, "
+        f"d={cfg['d_model']}, {cfg['text_encoder']} task text; {cfg['epochs']} epochs, batch {cfg['batch_size']}, "
+        f"lr {cfg['lr']}; each method keeps the epoch with the best score on a {cfg['val_fraction']:.0%} "
+        "validation split of its own training episodes (Brier score for TD/MC, time-label MSE for progress) — "
+        "never the evaluation data.\n",
+        f"Wall time of the steps recorded in timings.json: {total / 60:.1f} min in total "
+        "(a shared 2-core machine; other jobs ran alongside, so times are inflated).\n",
+        f"{h2} Average over tasks\n",
+        report.method_comparison_markdown(labelled),
+        "Seeds: " + (f"mean ± sample std over {len(seeds)} seeds." if len(seeds) > 1 else "one seed (no spread)."),
+        "",
+        f"{h2} The issue's goals for eVTA (TD) (set for the `demo` preset)\n",
+        "\n".join(goal_lines(results_by_method)) + "\n",
+        f"{h2} Per difficulty level and per task\n",
+        report.results_table_markdown(labelled),
+        f"{h2} Data: success balance per task\n",
+        balance_markdown(info),
+        f"{h2} Model selection (early stopping on training data)\n",
+        selection_markdown(info),
+        f"{h2} Plots\n",
+        f"![methods]({image_dir}/methods.png)\n",
+        f"![reliability]({image_dir}/reliability.png)\n",
+    ]
+    for name in results_by_method:
+        parts.append(f"![{label_of(name)} rollouts]({image_dir}/rollouts_{name}.png)\n")
+        parts.append(f"![{label_of(name)} demos]({image_dir}/demos_{name}.png)\n")
+    parts.append(f"{h2} Notes\n\n" + report.PAPER_NOTE + " Here the held-out rollouts come from the same "
+                 "calibrated noisy experts as the training rollouts (on independently drawn layouts and seeds), "
+                 "the demonstrations from MetaWorld's scripted experts. Episodes end at the first success. "
+                 "MSE and τ_a compare the terminal p̂ with the hard outcome.\n")
+    return "\n".join(parts)

@@ -1,0 +1,140 @@
+"""`evta demo`: presets and split bookkeeping (fast), and one end-to-end smoke run on MetaWorld (slow).
+
+The smoke run is the real pipeline (rendered MetaWorld rollouts, soft-target augmentation, four trained
+methods, evaluation, report) at a size that only checks the plumbing, not the numbers.
+"""
+
+import json
+import math
+import re
+import time
+
+import numpy as np
+import pytest
+
+from evta import Episode, EpisodeStore
+from evta.benchmark import (
+    METHODS,
+    PRESETS,
+    SPLITS,
+    BenchmarkConfig,
+    check_disjoint,
+    data_balance,
+    preset_config,
+    split_seed,
+)
+from evta.envs.tasks import difficulty_of
+
+
+def test_presets_cover_the_difficulty_levels():
+    demo = preset_config("demo")
+    assert len(demo.tasks) >= 6
+    assert {difficulty_of(t) for t in demo.tasks} == {"easy", "medium", "hard", "very_hard"}
+    assert demo.demos >= 30
+    full = preset_config("full")
+    levels = [difficulty_of(t) for t in full.tasks]
+    assert all(levels.count(level) >= 2 for level in ("easy", "medium", "hard", "very_hard"))
+    assert len(full.seeds) == 3 and full.demos >= 30
+    assert set(PRESETS) == {"smoke", "demo", "full"}
+
+
+def test_overrides_and_validation():
+    cfg = preset_config("demo", tasks=["push-v3"], seeds=[3, 4], episodes=7, epochs=None)
+    assert cfg.tasks == ["push-v3"] and cfg.seeds == [3, 4] and cfg.episodes == 7
+    assert cfg.epochs == PRESETS["demo"]["epochs"]  # None means "keep the preset's"
+    assert cfg.n_train_demos == 7  # the progress baseline gets the same episode budget by default
+    with pytest.raises(ValueError, match="unknown method"):
+        BenchmarkConfig(methods=["td", "ppo"])
+    with pytest.raises(ValueError, match="unknown preset"):
+        preset_config("huge")
+    with pytest.raises(ValueError, match="--episodes"):
+        preset_config("smoke", episodes=0)
+    with pytest.raises(ValueError, match="multiple of --frame-skip"):
+        preset_config("smoke", frame_skip=3)
+
+
+def test_split_seeds_are_distinct():
+    seeds = [split_seed(s, split) for s in range(5) for split in SPLITS]
+    assert len(set(seeds)) == len(seeds)
+
+
+def _episode(task: str, success: bool, seed: int) -> Episode:
+    state = np.zeros((4, 3), np.float32)
+    return Episode(task=task, observations={"state": state}, success=success, meta={"env_name": task})
+
+
+def test_check_disjoint_and_balance(tmp_path):
+    a, b = EpisodeStore(tmp_path / "a"), EpisodeStore(tmp_path / "b")
+    a.append(_episode("push-v3", True, 1), source="metaworld", task="push-v3", seed=1)
+    a.append(_episode("push-v3", False, 2), source="metaworld", task="push-v3", seed=2)
+    b.append(_episode("push-v3", True, 3), source="metaworld", task="push-v3", seed=3)
+    check_disjoint({"train_rollouts": a.root, "eval_rollouts": b.root})
+    balance = data_balance({"train_rollouts": a.root}, ["push-v3"])
+    assert balance["train_rollouts"]["push-v3"] == {"episodes": 2, "successes": 1, "frames": 8}
+    b.append(_episode("push-v3", False, 2), source="metaworld", task="push-v3", seed=2)
+    with pytest.raises(RuntimeError, match="seed 2.*train_rollouts"):
+        check_disjoint({"train_rollouts": a.root, "eval_rollouts": b.root})
+
+
+SMOKE = ["demo", "--preset", "smoke", "--episodes", "4", "--train-demos", "3", "--demos", "2",
+         "--eval-rollouts", "4", "--epochs", "1", "--workers", "1", "--size", "32", "--d-model", "32",
+         "--text-encoder", "hash", "--threads", "2", "--no-progress"]
+
+
+@pytest.mark.metaworld
+@pytest.mark.slow
+def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
+    pytest.importorskip("metaworld")
+    pytest.importorskip("torch")
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    from evta.cli import main
+
+    out = tmp_path / "demo"
+    assert main([*SMOKE, "--out", str(out)]) == 0
+
+    results = json.loads((out / "results.json").read_text())
+    assert set(results) == {name for name, *_ in METHODS.values()}
+    task = "drawer-close-v3"
+    for name, res in results.items():
+        assert set(res) >= {"average", "tasks"}
+        for scope in (res["average"], res["tasks"][task]):
+            for key in ("voc", "vroc", "mse", "brier", "ece"):
+                assert isinstance(scope[key], float) and math.isfinite(scope[key]), (name, key)
+                assert 0.0 <= scope[key] <= 1.0 or key in ("voc", "vroc")
+            assert -1.0 <= scope["voc"] <= 1.0 and -1.0 <= scope["vroc"] <= 1.0
+            # τ_a exists exactly when the held-out rollouts of the task have both outcomes
+            both = res["tasks"][task]["n_success"] > 0 and res["tasks"][task]["n_failure"] > 0
+            assert (scope["tau_a"] is not None) == both, name
+        assert res["tasks"][task]["n_demos"] == 2 and res["tasks"][task]["n_rollouts"] == 4
+
+    info = json.loads((out / "benchmark.json").read_text())
+    balance = info["balance"]["0"]
+    assert balance["train_rollouts"][task]["episodes"] == 4
+    assert balance["train_demos"][task]["episodes"] == 3
+    assert balance["eval_demos"][task] == {"episodes": 2, "successes": 2,
+                                           "frames": balance["eval_demos"][task]["frames"]}
+    for split in SPLITS:  # each split's provenance records its own collection seed as the round
+        records = EpisodeStore(out / "data" / "seed0" / split).records
+        assert {r["provenance"]["round"] for r in records} == {SPLITS[split][1]}
+    # td_soft trains on the augmented copy: failures carry soft targets below 1, successes 1.0
+    soft = EpisodeStore(out / "data" / "seed0" / "train_rollouts_soft").records
+    assert all((r["target"] == 1.0) == r["success"] for r in soft)
+
+    report = (out / "REPORT.md").read_text()
+    assert "0.80" in report and "0.44" in report and "differ" in report  # the paper's row and the caveat
+    assert task in report and "success balance" in report
+    pngs = sorted(p.name for p in (out / "plots").glob("*.png"))
+    assert {"methods.png", "reliability.png", "rollouts_evta.png", "demos_progress.png"} <= set(pngs)
+    assert all((out / "plots" / p).stat().st_size > 2000 for p in pngs)
+    images = re.findall(r"^!\[[^\n]*\]\(([^()\s]+)\)$", report, flags=re.M)
+    assert len(images) == 2 + 2 * len(METHODS)
+    for image in images:
+        assert (out / image).exists(), image
+
+    # Resuming the finished run trains nothing and reproduces the results exactly.
+    timings_before = json.loads((out / "timings.json").read_text())
+    start = time.perf_counter()
+    assert main([*SMOKE, "--out", str(out)]) == 0
+    assert time.perf_counter() - start < 60
+    assert json.loads((out / "results.json").read_text()) == results
+    assert json.loads((out / "timings.json").read_text()) == timings_before
