@@ -13,6 +13,8 @@ Rows:
 * ``td``: as ``train`` runs it (the EMA target is a deep copy left in training mode);
 * ``td, target.eval()``: the same with the target switched to eval mode, which lets torch use its fused
   inference kernel for the transformer layers (identical math here: dropout is 0);
+* ``td, target bf16``: the target pass under ``torch.autocast("cpu", torch.bfloat16)`` (a proposal, not
+  what ``train`` does: this CPU has AMX-bf16; p̂ moves by ~2e-3);
 * ``target pass`` / ``online fwd+bwd``: the two parts of a TD step timed alone.
 
 FLOPs of each part are counted (``FlopCounterMode``), so the ratio can be read free of timing noise too.
@@ -80,6 +82,16 @@ def main() -> None:
         loss.backward()
         optimizer.step()
 
+    def step_bf16_target():
+        """TD with only the target pass under bf16 autocast (oneDNN/AMX kernels where the CPU has them)."""
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = regression_targets(batch, td_cfg, target_eval).float()
+        p = forward_windows(model, batch.tasks, batch.frames, batch.local)
+        loss = torch.mean((p - y) ** 2)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
     def target_pass():
         regression_targets(batch, td_cfg, target)
 
@@ -89,7 +101,7 @@ def main() -> None:
         p.sum().backward()
 
     variants = {"mc": lambda: step(mc_cfg, None), "td": lambda: step(td_cfg, target),
-                "td, target.eval()": lambda: step(td_cfg, target_eval),
+                "td, target.eval()": lambda: step(td_cfg, target_eval), "td, target bf16": step_bf16_target,
                 "target pass": target_pass, "online fwd+bwd": online_pass}
     for fn in variants.values():
         fn()  # warm-up
@@ -108,7 +120,7 @@ def main() -> None:
             fn()
         return counter.get_total_flops()
 
-    counted = {name: flops(fn) for name, fn in variants.items() if name != "td, target.eval()"}
+    counted = {name: flops(fn) for name, fn in variants.items() if name not in ("td, target.eval()", "td, target bf16")}
     best = {k: min(v) for k, v in times.items()}
     med = {k: statistics.median(v) for k, v in times.items()}
     rows = [{"variant": k, "ms_best": round(1000 * best[k], 1), "ms_median": round(1000 * med[k], 1),
@@ -125,6 +137,7 @@ def main() -> None:
     ratio = best["td"] / best["mc"]
     summary = {"td_over_mc": round(ratio, 2), "td_over_mc_median": round(med["td"] / med["mc"], 2),
                "td_target_eval_over_mc": round(best["td, target.eval()"] / best["mc"], 2),
+               "td_target_bf16_over_mc": round(best["td, target bf16"] / best["mc"], 2),
                "flop_td_over_mc": round(counted["td"] / counted["mc"], 3),
                "target_pass_share_of_td": round(best["target pass"] / best["td"], 2)}
     result = {"benchmark": "bench_td_vs_mc", "rows": rows, "summary": summary, "goal": "td / mc <= 1.3",

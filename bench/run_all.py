@@ -25,7 +25,7 @@ OUT = HERE / "out"
 BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "scoring": ("bench_scoring.py", [], ["--windows", "5", "--repeats", "3"]),
     "training": ("bench_training.py", [], ["--steps", "3", "--repeats", "1", "--chunks", "8"]),
-    "td_vs_mc": ("bench_td_vs_mc.py", [], ["--steps", "4", "--repeats", "2"]),
+    "td_vs_mc": ("bench_td_vs_mc.py", [], ["--steps", "3", "--repeats", "2"]),
     "memory": ("bench_memory.py", [], ["--episodes", "10", "100", "--steps", "6"]),
     "flops": ("bench_flops.py", [], ["--steps", "3"]),
     "collect": ("bench_collect.py", [], ["--episodes", "3"]),
