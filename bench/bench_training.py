@@ -96,7 +96,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=61)
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--steps", type=int, default=6, help="timed steps per mode per repeat")
+    parser.add_argument("--steps", type=int, default=4, help="timed steps per mode per repeat")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_training.json"))
