@@ -463,8 +463,8 @@ def plot_methods(results_by_method: Mapping[str, Any], path: Path) -> Path:
         vals = [_num(res["average"].get(k)) for k, _ in keys]
         stds = [_num(res.get("std", {}).get("average", {}).get(k)) for k, _ in keys]
         vals[3] = 1.0 - vals[3]
-        ax.bar(x + j * width, vals, width, yerr=[0 if math.isnan(s) else s for s in stds], capsize=2,
-               label=label_of(name))
+        spread = None if all(math.isnan(s) for s in stds) else [0 if math.isnan(s) else s for s in stds]
+        ax.bar(x + j * width, vals, width, yerr=spread, capsize=2, label=label_of(name))
     paper = [PAPER_METAWORLD["voc"], PAPER_METAWORLD["vroc"], PAPER_METAWORLD["tau_a"], 1 - PAPER_METAWORLD["mse"]]
     ax.bar(x + len(names) * width, paper, width, color="lightgrey", hatch="//", edgecolor="grey",
            label="paper eVTA₀ (other tasks/backbone)")
@@ -551,3 +551,68 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
                  "the demonstrations from MetaWorld's scripted experts. Episodes end at the first success. "
                  "MSE and τ_a compare the terminal p̂ with the hard outcome.\n")
     return "\n".join(parts)
+
+
+# ---------------------------------------------------------------------------------------------- docs
+def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.PathLike,
+                       image_dir: str | os.PathLike, plots: Sequence[str] = ("methods", "reliability", "rollouts_evta",
+                                                                                "demos_evta", "rollouts_mc",
+                                                                                "demos_progress")) -> Path:
+    """Replace the block between ``<!-- measured:NAME:start -->`` and ``<!-- measured:NAME:end -->`` in
+    ``doc`` with the tables of ``run_dir`` (from its results.json / benchmark.json, nothing typed by hand)
+    and copy the named plots to ``image_dir`` as ``NAME_<plot>.png``. Prose outside the block is kept."""
+    from . import report
+
+    doc, run_dir, image_dir = Path(doc), Path(run_dir), Path(image_dir)
+    results_by_method = report.load_results(run_dir / "results.json")
+    info = json.loads((run_dir / "benchmark.json").read_text())
+    image_dir.mkdir(parents=True, exist_ok=True)
+    relative = os.path.relpath(image_dir, doc.parent)
+    for plot in plots:
+        source = run_dir / "plots" / f"{plot}.png"
+        if source.exists():
+            shutil.copyfile(source, image_dir / f"{name}_{plot}.png")
+    body = report_markdown(results_by_method, info, image_dir=relative, heading="###")
+    # point the plot links at the copies; plots that were not copied are dropped from the doc
+    kept = []
+    for line in body.splitlines():
+        if line.startswith("![") and f"]({relative}/" in line:
+            file = line.split(f"]({relative}/", 1)[1].rstrip(")")
+            if Path(file).stem not in plots:
+                continue
+            line = line.replace(f"]({relative}/{file})", f"]({relative}/{name}_{file})")
+        kept.append(line)
+    block = f"<!-- measured:{name}:start -->\n" + "\n".join(kept) + f"\n<!-- measured:{name}:end -->"
+    text = doc.read_text() if doc.exists() else ""
+    start, end = f"<!-- measured:{name}:start -->", f"<!-- measured:{name}:end -->"
+    if start in text and end in text:
+        text = text[:text.index(start)] + block + text[text.index(end) + len(end):]
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    doc.write_text(text)
+    return doc
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m evta.benchmark doc --name demo --run DIR [--doc docs/RESULTS.md] [--images docs/images]``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m evta.benchmark")
+    sub = parser.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("doc", help="write a run's measured tables into a markdown document")
+    d.add_argument("--name", required=True, help="block name, e.g. demo or full")
+    d.add_argument("--run", required=True, help="an `evta demo --out` directory")
+    d.add_argument("--doc", default="docs/RESULTS.md")
+    d.add_argument("--images", default="docs/images")
+    r = sub.add_parser("report", help="rewrite DIR/REPORT.md and DIR/plots from DIR/results.json")
+    r.add_argument("--run", required=True)
+    args = parser.parse_args(argv)
+    if args.command == "doc":
+        print(update_results_doc(args.doc, args.name, args.run, args.images))
+    else:
+        print(write_report(args.run))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
