@@ -7,7 +7,6 @@ methods, evaluation, report) at a size that only checks the plumbing, not the nu
 import json
 import math
 import re
-import time
 
 import numpy as np
 import pytest
@@ -131,10 +130,9 @@ def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
     for image in images:
         assert (out / image).exists(), image
 
-    # Resuming the finished run trains nothing and reproduces the results exactly.
+    # Resuming the finished run collects and trains nothing (no step timing changes) and reproduces the
+    # results exactly.
     timings_before = json.loads((out / "timings.json").read_text())
-    start = time.perf_counter()
     assert main([*SMOKE, "--out", str(out)]) == 0
-    assert time.perf_counter() - start < 60
     assert json.loads((out / "results.json").read_text()) == results
     assert json.loads((out / "timings.json").read_text()) == timings_before
