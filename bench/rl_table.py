@@ -152,6 +152,8 @@ def main() -> None:
     parser.add_argument("--rm-demos", type=int, default=20, help="expert demos for the progress reward")
     parser.add_argument("--rm-epochs", type=int, default=8)
     parser.add_argument("--out-dir", default="bench/out/rl_table")
+    parser.add_argument("--summary-only", action="store_true",
+                        help="write the table from the cells already finished, run nothing")
     parser.add_argument("--name", default="rl_table", help="output name: bench/out/NAME.json / .md / .log")
     parser.add_argument("--background", action="store_true", help="run detached, log to bench/out/NAME.log")
     args = parser.parse_args()
@@ -180,16 +182,22 @@ def main() -> None:
         bc_dir = root / "bc"
         base = CellConfig(task=task, reward="sparse", algo=args.algo, episodes=args.episodes, out=str(root),
                           bc_dir=str(bc_dir), max_steps=args.max_steps, eval_episodes=args.eval_episodes)
-        _, bc_meta = load_or_train_bc(base)
-        log(f"{task}: BC start success {bc_meta['eval']['success_rate']:.2f} ({bc_meta['key']['num_demos']} demos)")
-        if any(r in METHOD_OF for r in args.rewards):
+        if not args.summary_only:
+            _, bc_meta = load_or_train_bc(base)
+            log(f"{task}: BC start success {bc_meta['eval']['success_rate']:.2f} "
+                f"({bc_meta['key']['num_demos']} demos)")
+        if any(r in METHOD_OF for r in args.rewards) and not args.summary_only:
             rm_info[task] = train_reward_models(task, root, bc_dir, args)
+        elif (root / "reward_models.json").exists():
+            rm_info[task] = json.loads((root / "reward_models.json").read_text())
         for seed in args.seeds:
             for reward in args.rewards:
                 cell_dir = root / f"{reward}_{args.algo}_e{args.episodes}_seed{seed}"
                 metrics_path = cell_dir / "metrics.json"
                 if metrics_path.exists():
                     cells.append(json.loads(metrics_path.read_text()))
+                    continue
+                if args.summary_only:
                     continue
                 model_dir = rm_info[task]["models"][reward]["dir"] if reward in METHOD_OF else None
                 cfg = CellConfig(task=task, reward=reward, algo=args.algo, episodes=args.episodes, seed=seed,
