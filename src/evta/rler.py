@@ -39,6 +39,7 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -196,19 +197,24 @@ def store_view(store: EpisodeStore, ids: list[int]) -> EpisodeStore:
     return view
 
 
-def reward_quality(model: Any, episodes: list[Any]) -> dict[str, Any]:
-    """Terminal MSE, τ_a, Brier (every frame against the outcome) and the temporal-consistency residual."""
+def reward_quality(model: Any, episodes: Iterable[Any]) -> dict[str, Any]:
+    """Terminal MSE, τ_a, Brier (every frame against the outcome) and the temporal-consistency residual.
+
+    Streams: one episode in memory at a time (only its predictions are kept)."""
     from .metrics import brier, kendall_tau_a, temporal_consistency_residual, terminal_mse
 
-    if not episodes:
+    preds, tasks, successes, targets = [], [], [], []
+    for ep in episodes:
+        preds.append(model.predict(ep))
+        tasks.append(ep.task)
+        successes.append(bool(ep.success))
+        targets.append(float(ep.target))
+    if not preds:
         return {"n": 0}
-    preds = [model.predict(ep) for ep in episodes]
     terminal = [float(p[-1]) for p in preds]
-    return {"n": len(episodes), "n_success": int(sum(ep.success for ep in episodes)),
-            "mse": terminal_mse(terminal, [float(ep.target) for ep in episodes]),
-            "tau_a": kendall_tau_a([ep.task for ep in episodes], [ep.success for ep in episodes], terminal),
-            "brier": brier(np.concatenate(preds), np.concatenate([np.full(len(p), float(ep.success))
-                                                                  for p, ep in zip(preds, episodes)])),
+    outcomes = np.concatenate([np.full(len(p), float(ok)) for p, ok in zip(preds, successes)])
+    return {"n": len(preds), "n_success": int(sum(successes)), "mse": terminal_mse(terminal, targets),
+            "tau_a": kendall_tau_a(tasks, successes, terminal), "brier": brier(np.concatenate(preds), outcomes),
             "residual": temporal_consistency_residual(preds, step=int(model.stride)),
             "mean_p": float(np.mean(np.concatenate(preds)))}
 
@@ -377,7 +383,7 @@ class RLERRun:
     def reward(self, k: int) -> dict[str, Any]:
         new = self.ids(ROLLOUT, [k])
         previous = self.load_reward(k - 1) if k > 0 else None
-        drift = reward_quality(previous, [self.store[i] for i in new]) if previous is not None else None
+        drift = reward_quality(previous, (self.store[i] for i in new)) if previous is not None else None
         ids = new if self.cfg.reward_data == "new" else self.ids(ROLLOUT, range(k + 1))
         model = self._train_reward(ids, self.reward_dir(k), previous, self.cfg.seed * 1000 + k, self.cfg.reward_epochs)
         return {"train_episodes": len(ids), "train_steps": int(model.training_log["step"]), "drift": drift}
@@ -441,7 +447,7 @@ class RLERRun:
 
     def eval_round(self, k: int) -> dict[str, Any]:
         result = self.evaluate(self.load_policy(k + 1), policy_name(k + 1), k + 1)
-        held_out = [self.store[i] for i in self.ids(EVAL_ID, [k], policy_name(k))]
+        held_out = (self.store[i] for i in self.ids(EVAL_ID, [k], policy_name(k)))
         return {**result, "quality": reward_quality(self.load_reward(k), held_out)}
 
     # ------------------------------------------------------------------ the fixed baseline
@@ -469,8 +475,8 @@ class RLERRun:
     def fixed_eval(self) -> dict[str, Any]:
         result = self.evaluate(self.load_policy("fixed"), "fixed", self.cfg.rounds)
         model = self.load_reward("fixed")
-        start = [self.store[i] for i in self.ids(EVAL_ID, [0], policy_name(0))]
-        final = [self.store[i] for i in self.ids(EVAL_ID, [self.cfg.rounds], "fixed")]
+        start = (self.store[i] for i in self.ids(EVAL_ID, [0], policy_name(0)))
+        final = (self.store[i] for i in self.ids(EVAL_ID, [self.cfg.rounds], "fixed"))
         return {**result, "quality": reward_quality(model, start), "quality_final": reward_quality(model, final)}
 
     # ------------------------------------------------------------------ driver
