@@ -603,6 +603,7 @@ def plot_rounds(data: dict[str, Any], path: Path) -> None:
             for split, marker in (("id", "^"), ("ood", "v")):
                 ax.scatter([x], [data["fixed"][f"success_{split}"]], marker=marker, s=60, zorder=3,
                            label=f"fixed {split.upper()}")
+    ax.set_xticks(range(data["config"]["rounds"] + 1))
     ax.set_xlabel("policy π_k (k = rounds of optimisation)")
     ax.set_ylabel("success")
     ax.set_ylim(-0.02, 1.02)
@@ -613,6 +614,7 @@ def plot_rounds(data: dict[str, Any], path: Path) -> None:
              label="M_k on π_k eval rollouts")
     ax2.plot(xs, [(r.get("drift") or {}).get("residual", math.nan) if r.get("drift") else math.nan for r in rows],
              marker="s", label="M_{k−1} on D_k (drift)")
+    ax2.set_xticks(range(data["config"]["rounds"]))
     ax2.axhline(0.0, color="grey", lw=0.8)
     ax2.set_xlabel("round k")
     ax2.set_ylabel("mean(p̂_{t+s} − p̂_t)")
