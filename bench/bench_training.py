@@ -76,6 +76,15 @@ class Trainer:
         self.optimizer.step()
         return len(batch.tasks)
 
+    def flops_per_window(self) -> float:
+        """Counted FLOPs of one whole step (forward, target pass, backward) per window: the work ratio,
+        free of timing noise."""
+        from torch.utils.flop_counter import FlopCounterMode
+
+        with FlopCounterMode(display=False) as counter:
+            n = self.step()
+        return counter.get_total_flops() / n
+
     def frames_per_window(self) -> tuple[float, float]:
         online = target = windows = 0
         for chunks in self.batches:
@@ -99,6 +108,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=4, help="timed steps per mode per repeat")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--flops-only", action="store_true", help="count FLOPs, skip the timing (fast, noise-free)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_training.json"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -107,37 +117,41 @@ def main() -> None:
         episodes = make_episodes(args.episodes, args.frames, args.size, frame_skip)
         modes = [1] + args.chunks
         trainers = {c: Trainer(episodes, method, c, args.batch_size) for c in modes}
-        for t in trainers.values():
-            t.step()  # warm-up
+        flops = {c: t.flops_per_window() for c, t in trainers.items()}  # also the warm-up step
         times: dict[int, list[float]] = {c: [] for c in modes}
-        for _ in range(args.repeats):
+        for _ in range(0 if args.flops_only else args.repeats):
             for c in modes:  # alternate modes inside each repeat
                 for _ in range(args.steps):
                     start = time.perf_counter()
                     n = trainers[c].step()
                     times[c].append((time.perf_counter() - start) / n)
-        base, base_median = min(times[1]), statistics.median(times[1])
+        nan = float("nan")
+        base = min(times[1], default=nan)
+        base_median = statistics.median(times[1]) if times[1] else nan
         for c in modes:
             online, target = trainers[c].frames_per_window()
-            per_window = min(times[c])  # best of N: the least-disturbed step on a shared machine
+            per_window = min(times[c], default=nan)  # best of N: the least-disturbed step on a shared machine
             rows.append({"frame_skip": frame_skip, "method": method, "chunk": c,
                          "mode": "per-window" if c == 1 else f"chunk={c}",
                          "windows_per_s": round(1.0 / per_window, 1), "speedup": round(base / per_window, 2),
-                         "speedup_median": round(base_median / statistics.median(times[c]), 2),
+                         "speedup_median": round(base_median / statistics.median(times[c]), 2) if times[c] else nan,
+                         "mflop_per_window": round(flops[c] / 1e6, 1), "flop_speedup": round(flops[1] / flops[c], 2),
                          "online_frames_per_window": round(online, 2), "target_frames_per_window": round(target, 2)})
 
     print(f"\ntraining steps of {args.batch_size} windows, 2 cameras {args.size}x{args.size} + state, w=5 s=2, "
           f"{args.threads} threads")
     print(f"{'skip':>4s} {'method':>6s} {'mode':>11s} {'windows/s':>10s} {'vs per-window':>14s} {'(median)':>9s} "
-          f"{'online fr/win':>14s} {'target fr/win':>14s}")
+          f"{'online fr/win':>14s} {'target fr/win':>14s} {'MFLOP/win':>10s} {'FLOP ratio':>11s}")
     for r in rows:
         print(f"{r['frame_skip']:>4d} {r['method']:>6s} {r['mode']:>11s} {r['windows_per_s']:>10.1f} {r['speedup']:>13.2f}x {r['speedup_median']:>8.2f}x "
-              f"{r['online_frames_per_window']:>14.2f} {r['target_frames_per_window']:>14.2f}")
+              f"{r['online_frames_per_window']:>14.2f} {r['target_frames_per_window']:>14.2f} "
+              f"{r['mflop_per_window']:>10.1f} {r['flop_speedup']:>10.2f}x")
     default = {f"{r['method']}/skip{r['frame_skip']}": r["speedup"] for r in rows if r["chunk"] == 8}
     best = {f"{m}/skip{f}": max(r["speedup"] for r in rows if r["method"] == m and r["frame_skip"] == f)
             for m in args.methods for f in args.frame_skips}
+    flop8 = {f"{r['method']}/skip{r['frame_skip']}": r["flop_speedup"] for r in rows if r["chunk"] == 8}
     result = {"benchmark": "bench_training", "rows": rows, "goal": "chunked / per-window windows/s >= 3.5",
-              "summary": {"speedup_chunk8": default, "best_speedup": best},
+              "summary": {"speedup_chunk8": default, "best_speedup": best, "flop_speedup_chunk8": flop8},
               "goal_met_at_default_chunk": {m: v >= 3.5 for m, v in default.items()},
               "threads": args.threads, "cpu_count": os.cpu_count(), "load_avg_at_end": list(os.getloadavg()),
               "python": platform.python_version(), "torch": torch.__version__,

@@ -40,8 +40,9 @@ def headline(name: str, data: dict) -> tuple[str, str, str]:
         s = data["summary"]
         return goal, f"{s['speedup_w5']}x (FLOP ceiling {s['flop_ceiling_w5']}x)", str(data.get("goal_met"))
     if name == "training":
-        s = data["summary"]["speedup_chunk8"]
-        return goal, ", ".join(f"{k} {v}x" for k, v in s.items()), str(data.get("goal_met_at_default_chunk"))
+        s, f = data["summary"]["speedup_chunk8"], data["summary"].get("flop_speedup_chunk8", {})
+        return goal, ", ".join(f"{k} {v}x (FLOPs {f.get(k, '?')}x)" for k, v in s.items()), \
+            str(data.get("goal_met_at_default_chunk"))
     if name == "td_vs_mc":
         s = data["summary"]
         return goal, f"{s['td_over_mc']}x (FLOPs {s['flop_td_over_mc']}x)", str(data.get("goal_met"))
