@@ -529,3 +529,24 @@ def test_the_unpickling_scan_finds_what_it_looks_for():
     sample = ast.parse("import pickle\nimport numpy as np\nnp.load(f)\nnp.load(f, allow_pickle=True)\n"
                        "torch.load(p)\nnp.load(f, allow_pickle=False)\n")
     assert [line for line, _ in _unpickling_calls(sample)] == [1, 3, 4, 5]
+
+
+@pytest.mark.xfail(strict=True, reason="transformers' from_pretrained falls back to torch.load of a "
+                   "pytorch_model.bin (an unpickler, even if restricted) when a directory has no safetensors. "
+                   "Fix: pass use_safetensors=True in models/qwen3vl.py (Qwen3VLForConditionalGeneration."
+                   "from_pretrained) and augment.py (AutoModel.from_pretrained). Reported to the lead.")
+def test_hf_model_loads_refuse_pickled_weights():
+    offenders = []
+    for path in sorted(SRC.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                    and node.func.attr == "from_pretrained"):
+                continue
+            owner = ast.unparse(node.func.value)
+            if not (owner.startswith("Auto") and owner.endswith("Model") or "For" in owner):
+                continue  # tokenizers / processors / evta's own classes read no weights through torch.load
+            kwargs = {k.arg: k.value for k in node.keywords}
+            safe = kwargs.get("use_safetensors")
+            if not (isinstance(safe, ast.Constant) and safe.value is True):
+                offenders.append(f"{path.relative_to(SRC.parent)}:{node.lineno}: {owner}.from_pretrained")
+    assert not offenders, offenders

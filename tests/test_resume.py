@@ -195,3 +195,23 @@ def test_settings_outside_the_resume_key_may_change(walks, tmp_path):
     train(walks, config(tmp_path / "resumed", max_steps=5))
     resumed = train(walks, dataclasses.replace(config(tmp_path / "resumed"), checkpoint_every=5))
     assert_identical(state_of(full), state_of(resumed))
+
+
+@pytest.mark.xfail(strict=True, reason="SuccessModel.make_target returns the deep copy in training mode: with "
+                   "dropout > 0 the bootstrap target is stochastic, and torch's fused inference kernels are off. "
+                   "Fix (models/base.py, make_target): return target.eval(). Reported to the lead.")
+def test_target_network_is_deterministic_with_dropout():
+    from evta.models.reward_model import ModelConfig, RewardModel
+
+    torch.manual_seed(0)
+    model = RewardModel(ModelConfig(obs_spec={"state": {"kind": "vector", "shape": [2]}}, window=3, stride=1,
+                                    text_encoder="hash", d_model=16, n_layers=1, n_heads=2, dropout=0.5)).train()
+    target = model.make_target()
+    ep = make_dataset(1, seed=0, max_steps=10)[0][0]
+    from evta.windows import window_indices
+
+    idx = window_indices(np.arange(ep.num_frames), 3, 1)
+    with torch.no_grad():
+        first = target.score_windows(ep.task, ep.observations, idx)
+        second = target.score_windows(ep.task, ep.observations, idx)
+    assert torch.equal(first, second)
