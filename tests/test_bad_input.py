@@ -531,10 +531,6 @@ def test_the_unpickling_scan_finds_what_it_looks_for():
     assert [line for line, _ in _unpickling_calls(sample)] == [1, 3, 4, 5]
 
 
-@pytest.mark.xfail(strict=True, reason="transformers' from_pretrained falls back to torch.load of a "
-                   "pytorch_model.bin (an unpickler, even if restricted) when a directory has no safetensors. "
-                   "Fix: pass use_safetensors=True in models/qwen3vl.py (Qwen3VLForConditionalGeneration."
-                   "from_pretrained) and augment.py (AutoModel.from_pretrained). Reported to the lead.")
 def test_hf_model_loads_refuse_pickled_weights():
     offenders = []
     for path in sorted(SRC.rglob("*.py")):

@@ -3,8 +3,16 @@
 import numpy as np
 import pytest
 
-from evta.windows import (PAD, compact, eval_anchors, index_stride, next_window_indices, reversed_anchors,
-                          terminal_flags, window_indices)
+from evta.windows import (
+    PAD,
+    compact,
+    eval_anchors,
+    index_stride,
+    next_window_indices,
+    reversed_anchors,
+    terminal_flags,
+    window_indices,
+)
 
 
 def test_window_indices_hand_computed():

@@ -197,9 +197,6 @@ def test_settings_outside_the_resume_key_may_change(walks, tmp_path):
     assert_identical(state_of(full), state_of(resumed))
 
 
-@pytest.mark.xfail(strict=True, reason="SuccessModel.make_target returns the deep copy in training mode: with "
-                   "dropout > 0 the bootstrap target is stochastic, and torch's fused inference kernels are off. "
-                   "Fix (models/base.py, make_target): return target.eval(). Reported to the lead.")
 def test_target_network_is_deterministic_with_dropout():
     from evta.models.reward_model import ModelConfig, RewardModel
 

@@ -117,7 +117,8 @@ class HFVisionEncoder:
             raise RuntimeError(f"encoder 'hf:{source}' needs transformers: pip install 'evta[vlm]' ({exc})") from exc
         try:
             self.processor = AutoImageProcessor.from_pretrained(source, local_files_only=True)
-            self.model = AutoModel.from_pretrained(source, local_files_only=True).to(device).eval()
+            self.model = AutoModel.from_pretrained(source, local_files_only=True,
+                                                   use_safetensors=True).to(device).eval()
         except (OSError, ValueError) as exc:
             raise FileNotFoundError(
                 f"encoder 'hf:{source}': cannot load a vision model and image processor from local files "

@@ -333,7 +333,7 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
     try:
         with safe_open(str(path), framework="pt") as fh:
             meta = json.loads((fh.metadata() or {})["evta-train"])
-            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open is not iterable)
     except (SafetensorError, OSError, KeyError, ValueError) as exc:
         raise CheckpointError(f"{path}: unreadable training checkpoint ({exc}); delete it to start over") from exc
     if meta["train_config"] != cfg.resume_key():

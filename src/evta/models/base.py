@@ -87,7 +87,7 @@ class SuccessModel(nn.Module):
         target = copy.deepcopy(self)
         for p in target.parameters():
             p.requires_grad_(False)
-        return target
+        return target.eval()  # bootstrap targets must not be stochastic (dropout)
 
     @torch.no_grad()
     def ema_update(self, target: SuccessModel, alpha: float) -> None:

@@ -146,7 +146,8 @@ def load_base_vlm(name_or_path: str, *, local_files_only: bool = False, dtype: t
         tokenizer = AutoTokenizer.from_pretrained(name_or_path, local_files_only=local_files_only)
         image_processor = Qwen2VLImageProcessorPil.from_pretrained(name_or_path, local_files_only=local_files_only)
         model = Qwen3VLForConditionalGeneration.from_pretrained(
-            name_or_path, dtype=dtype, local_files_only=local_files_only, attn_implementation=attn_implementation)
+            name_or_path, dtype=dtype, local_files_only=local_files_only, attn_implementation=attn_implementation,
+            use_safetensors=True)  # never fall back to unpickling a pytorch_model.bin
     except OSError as exc:
         raise FileNotFoundError(f"base model {name_or_path!r}: cannot load a Qwen3-VL checkpoint "
                                 f"(local_files_only={local_files_only}): {exc}") from exc
