@@ -130,7 +130,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # one task, seconds of training: exercises every step end to end (tests use smaller overrides)
     "smoke": dict(tasks=["smoke"], seeds=[0], episodes=8, demos=4, eval_rollouts=6, epochs=2, d_model=64),
     # the main job: 6 tasks across the 4 difficulty levels, ~20 minutes for one seed on 2 idle cores
-    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=5),
+    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=3),
     # hours, in the background: 11 tasks (>= 2 per level), 3 seeds
     "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=8),
 }
@@ -157,6 +157,9 @@ class Timings:
         self.data: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
 
     def record(self, key: str, seconds: float) -> None:
+        # merge with what is on disk: several `evta demo --methods ...` processes may share one DIR
+        if self.path.exists():
+            self.data = {**self.data, **json.loads(self.path.read_text())}
         self.data[key] = round(float(seconds), 2)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.path.write_text(json.dumps(self.data, indent=1, sort_keys=True) + "\n")
