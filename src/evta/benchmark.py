@@ -528,8 +528,10 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         f"lr {cfg['lr']}; each method keeps the epoch with the best score on a {cfg['val_fraction']:.0%} "
         "validation split of its own training episodes (Brier score for TD/MC, time-label MSE for progress) — "
         "never the evaluation data.\n",
-        f"Wall time of the steps recorded in timings.json: {total / 60:.1f} min in total "
-        "(a shared 2-core machine; other jobs ran alongside, so times are inflated).\n",
+        f"Step wall times (timings.json) sum to {total / 60:.1f} min: " + ", ".join(
+            f"{k.split('/', 1)[1] if len(seeds) == 1 else k} {v / 60:.1f}" for k, v in sorted(timings.items()) if isinstance(v, (int, float)))
+        + " min. Measured on a shared 2-core machine with other jobs running, so they are inflated; steps "
+        "that run in parallel processes (`--methods` split across two commands) overlap.\n",
         f"{h2} Average over tasks\n",
         report.method_comparison_markdown(labelled),
         "Seeds: " + (f"mean ± sample std over {len(seeds)} seeds." if len(seeds) > 1 else "one seed (no spread)."),
