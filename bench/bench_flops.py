@@ -24,9 +24,9 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 try:
-    from bench_training import Trainer, make_episodes
+    from bench_training import Trainer, counting_mode, make_episodes
 except ImportError:  # run from the repository root
-    from bench.bench_training import Trainer, make_episodes
+    from bench.bench_training import Trainer, counting_mode, make_episodes
 
 
 def matmul_peak(n: int, repeats: int) -> float:
@@ -56,7 +56,7 @@ def main() -> None:
     for method in ("td", "mc"):
         trainer = Trainer(episodes, method, 8, 32)
         trainer.step()
-        with FlopCounterMode(display=False) as counter:
+        with counting_mode(trainer.target), FlopCounterMode(display=False) as counter:
             windows = trainer.step()
         by_op: dict[str, float] = defaultdict(float)
         for _module, ops in counter.get_flop_counts().items():

@@ -10,9 +10,9 @@ is ``loss_and_stats`` + backward + AdamW step, as in ``train``. TD's extra cost 
 Rows:
 
 * ``mc``: online forward + backward;
-* ``td``: as ``train`` runs it (the EMA target is a deep copy left in training mode);
-* ``td, target.eval()``: the same with the target switched to eval mode, which lets torch use its fused
-  inference kernel for the transformer layers (identical math here: dropout is 0);
+* ``td``: as ``train`` runs it (``make_target()``'s copy; in eval mode since commit e29fa53);
+* ``td, target.eval()``: the target explicitly in eval mode, where torch uses its fused inference kernel
+  for the transformer layers (identical math here: dropout is 0; the same as ``td`` once e29fa53 is in);
 * ``td, target bf16``: the target pass under ``torch.autocast("cpu", torch.bfloat16)`` (a proposal, not
   what ``train`` does: this CPU has AMX-bf16; p̂ moves by ~2e-3);
 * ``target pass`` / ``online fwd+bwd``: the two parts of a TD step timed alone.
@@ -46,9 +46,9 @@ from evta.training import (
 )
 
 try:
-    from bench_training import make_episodes
+    from bench_training import counting_mode, make_episodes
 except ImportError:  # run from the repository root
-    from bench.bench_training import make_episodes
+    from bench.bench_training import counting_mode, make_episodes
 
 
 def main() -> None:
@@ -116,7 +116,7 @@ def main() -> None:
     from torch.utils.flop_counter import FlopCounterMode
 
     def flops(fn) -> float:
-        with FlopCounterMode(display=False) as counter:
+        with counting_mode(target), counting_mode(target_eval), FlopCounterMode(display=False) as counter:
             fn()
         return counter.get_total_flops()
 

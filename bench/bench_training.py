@@ -22,6 +22,7 @@ Writes bench/out/bench_training.json.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -43,6 +44,20 @@ def make_episodes(n: int, frames: int, size: int, frame_skip: int = 1) -> list[E
         "gripperPOV": rng.integers(0, 256, (frames, size, size, 3), dtype=np.uint8),
         "state": rng.standard_normal((frames, 39)).astype(np.float32)}, success=i % 2 == 0, name=f"ep{i}",
         frame_skip=frame_skip) for i in range(n)]
+
+
+@contextlib.contextmanager
+def counting_mode(target):
+    """The EMA target runs in eval mode, where torch's fused transformer kernel hides its FLOPs from the
+    counter; count it in train mode (the same math: dropout is 0)."""
+    if target is None:
+        yield
+        return
+    target.train()
+    try:
+        yield
+    finally:
+        target.eval()
 
 
 class Trainer:
@@ -81,7 +96,7 @@ class Trainer:
         free of timing noise."""
         from torch.utils.flop_counter import FlopCounterMode
 
-        with FlopCounterMode(display=False) as counter:
+        with counting_mode(self.target), FlopCounterMode(display=False) as counter:
             n = self.step()
         return counter.get_total_flops() / n
 
