@@ -4,7 +4,7 @@
 
 Data: 6 episodes of 61 stored frames, two 64x64 cameras + a 39-d state, storing every environment step
 (frame_skip 1: a window's frames are every 2nd stored frame, so consecutive anchors share none) or every
-2nd step (frame_skip 2, how ``evta collect`` stores them for s=2: consecutive anchors share w-1 frames); the small RewardModel (d=128,
+2nd step (frame_skip 2, ``evta collect --frame-skip 2``: consecutive anchors share w-1 frames); the small RewardModel (d=128,
 2 layers); w=5, s=2; 32 windows per optimizer step. One step = ``training.build_batch`` +
 ``loss_and_stats`` + backward + AdamW step, exactly what ``train`` runs.
 
