@@ -36,10 +36,9 @@ from .training import (
     EpisodeSource,
     TrainConfig,
     build_batch,
-    build_model,
     epoch_chunks,
     loss_and_stats,
-    split_validation,
+    prepare_training,
 )
 
 
@@ -122,18 +121,7 @@ def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfi
         DistributedDataParallelKwargs(find_unused_parameters=acc.find_unused_parameters)])
     world, rank = accelerator.num_processes, accelerator.process_index
 
-    source = EpisodeSource(episodes, cfg.cache_episodes)
-    if len(source) == 0:
-        raise ValueError("train_accelerate: no episodes to train on")
-    train_ids, _ = split_validation(source, 0.0, cfg.seed)
-    if cfg.method == "progress" and not cfg.include_failures:
-        train_ids = [i for i in train_ids if source.meta[i][3]]
-        if not train_ids:
-            raise ValueError("train_accelerate: the progress method needs successful episodes (expert demos)")
-    model = model if model is not None else build_model(source, train_ids, cfg)
-    if (model.window, model.stride) != (cfg.window, cfg.stride):
-        raise ValueError(f"train_accelerate: the model's protocol is w={model.window}, s={model.stride} but the "
-                         f"config asks w={cfg.window}, s={cfg.stride}")
+    source, train_ids, _, model = prepare_training(episodes, cfg, model, who="train_accelerate", val_fraction=0.0)
     if acc.gradient_checkpointing and not enable_gradient_checkpointing(model):
         accelerator.print("gradient checkpointing: not available for this backbone, ignored")
     keys = model.observation_keys

@@ -356,6 +356,27 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
 
 
 # ---------------------------------------------------------------------------------------------- the loop
+def prepare_training(episodes, cfg: TrainConfig, model: SuccessModel | None, who: str = "train",
+                     val_fraction: float | None = None):
+    """Source, train/validation split, and a model checked against the config and the data: shared by
+    :func:`train` and the accelerate loop. Returns ``(source, train_ids, val_ids, model)``."""
+    source = EpisodeSource(episodes, cfg.cache_episodes)
+    if len(source) == 0:
+        raise ValueError(f"{who}: no episodes to train on")
+    fraction = cfg.val_fraction if val_fraction is None else val_fraction
+    train_ids, val_ids = split_validation(source, fraction, cfg.seed)
+    if cfg.method == "progress" and not cfg.include_failures:
+        train_ids = [i for i in train_ids if source.meta[i][3]]
+        if not train_ids:
+            raise ValueError(f"{who}: the progress method needs successful episodes (expert demos)")
+    model = model if model is not None else build_model(source, train_ids, cfg)
+    if (model.window, model.stride) != (cfg.window, cfg.stride):
+        raise ValueError(f"{who}: the model's protocol is w={model.window}, s={model.stride} but the config asks "
+                         f"w={cfg.window}, s={cfg.stride}")
+    check_observation_specs(model, source, train_ids + val_ids)
+    return source, train_ids, val_ids, model
+
+
 def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], cfg: TrainConfig | None = None,
           model: SuccessModel | None = None) -> SuccessModel:
     """Train (or continue training) a success-probability model on mixed-quality rollouts.
@@ -366,19 +387,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
     cfg = cfg or TrainConfig()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    source = EpisodeSource(episodes, cfg.cache_episodes)
-    if len(source) == 0:
-        raise ValueError("train: no episodes to train on")
-    train_ids, val_ids = split_validation(source, cfg.val_fraction, cfg.seed)
-    if cfg.method == "progress" and not cfg.include_failures:
-        train_ids = [i for i in train_ids if source.meta[i][3]]
-        if not train_ids:
-            raise ValueError("train: the progress method needs successful episodes (expert demos)")
-    model = model if model is not None else build_model(source, train_ids, cfg)
-    if (model.window, model.stride) != (cfg.window, cfg.stride):
-        raise ValueError(f"train: the model's protocol is w={model.window}, s={model.stride} but the config asks "
-                         f"w={cfg.window}, s={cfg.stride}")
-    check_observation_specs(model, source, train_ids + val_ids)
+    source, train_ids, val_ids, model = prepare_training(episodes, cfg, model)
     keys = model.observation_keys
     model.train()
     target = model.make_target() if cfg.method == "td" else None

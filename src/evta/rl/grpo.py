@@ -185,7 +185,7 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
         stats["updates"] = updates
         row = {"iteration": it, "episodes": seen, "train_success": float(np.mean(successes)),
                "train_return": float(np.mean(returns_all)), "steps": int(len(s)),
-               "std": float(policy.log_std.exp().mean()), "seconds": time.time() - t0, **stats}
+               "std": float(policy.log_std.detach().exp().mean()), "seconds": time.time() - t0, **stats}
         history.append(row)
         if on_iteration is not None:
             on_iteration(row, policy)
