@@ -73,7 +73,7 @@ def main() -> None:
     target = model.make_target()
     target_eval = model.make_target().eval()
     optimizer = torch.optim.AdamW(model.parameters(), lr=td_cfg.lr)
-    chunks = epoch_chunks(source, ids, args.chunk, 0, 0)[: max(1, args.batch_size // args.chunk)]
+    chunks = epoch_chunks(source, ids, args.chunk, 0, 0, td_cfg.stride)[: max(1, args.batch_size // args.chunk)]
     batch = build_batch(source, chunks, td_cfg, model.observation_keys)
 
     def step(cfg, tgt):

@@ -71,7 +71,7 @@ class Trainer:
         self.model = build_model(self.source, ids, self.cfg).train()
         self.target = self.model.make_target() if method == "td" else None
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.cfg.lr)
-        chunks = epoch_chunks(self.source, ids, chunk, 0, 0)
+        chunks = epoch_chunks(self.source, ids, chunk, 0, 0, self.cfg.stride)
         per_step = max(1, batch_size // chunk)
         self.batches = [chunks[j:j + per_step] for j in range(0, len(chunks) - per_step + 1, per_step)]
         self.keys = self.model.observation_keys

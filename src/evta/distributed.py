@@ -36,10 +36,12 @@ from .training import (
     EpisodeSource,
     TrainConfig,
     build_batch,
+    chunk_anchors,
     epoch_chunks,
     loss_and_stats,
     prepare_training,
 )
+from .windows import index_stride
 
 
 @dataclasses.dataclass
@@ -75,10 +77,10 @@ class _Objective(nn.Module):
         return loss * scale, stats
 
 
-def chunk_windows(source: EpisodeSource, chunk: tuple[int, int], size: int) -> int:
+def chunk_windows(source: EpisodeSource, chunk: tuple[int, int], size: int, stride: int) -> int:
     """Number of anchors (windows) of one ``(episode, start)`` chunk."""
     i, start = chunk
-    return min(size, source.meta[i][0] - start)
+    return len(chunk_anchors(source.meta[i][0], start, size, index_stride(stride, source.meta[i][4])))
 
 
 def split_step(chunks: Sequence[tuple[int, int]], world: int, accum: int) -> list[list[list[tuple[int, int]]]]:
@@ -140,19 +142,19 @@ def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfi
     per_step = max(1, cfg.batch_size // cfg.chunk)
     step, history = 0, []
     for epoch in range(cfg.epochs):
-        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch)
+        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch, cfg.stride)
         steps = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
         losses = []
         for step_chunks in steps:
             if cfg.max_steps and step >= cfg.max_steps:
                 break
-            total = sum(chunk_windows(source, c, cfg.chunk) for c in step_chunks)
+            total = sum(chunk_windows(source, c, cfg.chunk, cfg.stride) for c in step_chunks)
             parts = split_step(step_chunks, world, acc.grad_accum)
             step_loss = 0.0
             for m, micro in enumerate(parts):
                 mine = micro[rank]
                 batch = build_batch(source, mine, cfg, keys) if mine else None
-                n_mine = sum(chunk_windows(source, c, cfg.chunk) for c in mine)
+                n_mine = sum(chunk_windows(source, c, cfg.chunk, cfg.stride) for c in mine)
                 # DDP averages over processes: scale the local mean so the sum is the global-batch mean.
                 scale = n_mine * world / total
                 sync = m == len(parts) - 1

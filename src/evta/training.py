@@ -135,8 +135,21 @@ class Batch:
     label: torch.Tensor  # MC / progress label [B]
 
 
-def epoch_chunks(source: EpisodeSource, episodes: Sequence[int], chunk: int, seed: int, epoch: int) -> list:
-    chunks = [(i, start) for i in episodes for start in range(0, source.meta[i][0], chunk)]
+def chunk_anchors(num_frames: int, start: int, size: int, step: int) -> np.ndarray:
+    """The anchors of one chunk: ``start, start+step, …`` (at most ``size``), with ``step`` the window's
+    stride in stored frames, so that neighbouring anchors share all but one of their window frames."""
+    return np.arange(start, num_frames, step)[:size]
+
+
+def epoch_chunks(source: EpisodeSource, episodes: Sequence[int], chunk: int, seed: int, epoch: int,
+                 stride: int = 1) -> list[tuple[int, int]]:
+    """Every anchor of every episode once, as ``(episode, start)`` chunks (see :func:`chunk_anchors`),
+    in an order drawn from ``(seed, epoch)``."""
+    chunks = []
+    for i in episodes:
+        num_frames, step = source.meta[i][0], index_stride(stride, source.meta[i][4])
+        for residue in range(min(step, num_frames)):
+            chunks += [(i, start) for start in range(residue, num_frames, step * chunk)]
     order = np.random.default_rng([seed, epoch]).permutation(len(chunks))
     return [chunks[j] for j in order]
 
@@ -159,7 +172,7 @@ def build_batch(source: EpisodeSource, chunks: Sequence[tuple[int, int]], cfg: T
         ep = source[i]
         last = ep.num_frames - 1
         step = index_stride(cfg.stride, ep.frame_skip)
-        anchors = np.arange(start, min(start + cfg.chunk, last + 1))
+        anchors = chunk_anchors(ep.num_frames, start, cfg.chunk, step)
         uniq, local = compact(window_indices(anchors, cfg.window, step))
         frames.append((ep, uniq))
         locals_.append(_offset(local, n_frames))
@@ -410,7 +423,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
             writer = None
 
     per_step = max(1, cfg.batch_size // cfg.chunk)
-    epoch_sizes = [math.ceil(len(epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, 0)) / per_step)]
+    epoch_sizes = [math.ceil(len(epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, 0, cfg.stride)) / per_step)]
     total = epoch_sizes[0] * cfg.epochs
     if cfg.max_steps:
         total = min(total, cfg.max_steps)
@@ -421,7 +434,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         bar = tqdm(total=total, initial=min(progress["step"], total), desc=f"train[{cfg.method}]", unit="step")
     stopped = False
     for epoch in range(progress["epoch"], cfg.epochs):
-        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch)
+        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch, cfg.stride)
         batches = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
         for b in range(progress["batch_in_epoch"], len(batches)):
             if cfg.max_steps and progress["step"] >= cfg.max_steps:
