@@ -172,6 +172,7 @@ def _log(message: str) -> None:
 # ---------------------------------------------------------------------------------------------- collect
 def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Timings) -> dict[str, Path]:
     from .collect import collect
+    from .store import EpisodeStore
 
     paths = {}
     for split, (policy, offset) in SPLITS.items():
@@ -179,11 +180,12 @@ def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Tim
         paths[split] = path
         n = cfg.split_sizes()[split]
         start = time.perf_counter()
+        before = len(EpisodeStore(path)) if (path / "evta-store.json").exists() else 0
         store = collect(path, cfg.tasks, policy=policy, episodes_per_task=n, seed=split_seed(seed, split),
                         workers=cfg.workers, frame_skip=cfg.frame_skip, cameras=cfg.cameras, size=cfg.size,
                         round=offset, progress=cfg.progress_bar)
         elapsed = time.perf_counter() - start
-        if elapsed > 1.0:  # a resumed, already complete store takes well under a second
+        if len(store) > before:  # a resumed, already complete store keeps its earlier time
             timings.record(f"seed{seed}/collect/{split}", elapsed)
         _log(f"seed {seed}: {split}: {len(store)} episodes ({elapsed:.0f} s)")
     check_disjoint(paths)
