@@ -124,12 +124,13 @@ class BenchmarkConfig:
         return dataclasses.asdict(self)
 
 
-#: Preset sizes (everything is overridable on the command line). Budgets were measured on this
-#: project's 2-core machine; see docs/RESULTS.md.
+#: Preset sizes (everything is overridable on the command line).
 PRESETS: dict[str, dict[str, Any]] = {
     # one task, seconds of training: exercises every step end to end (tests use smaller overrides)
     "smoke": dict(tasks=["smoke"], seeds=[0], episodes=8, demos=4, eval_rollouts=6, epochs=2, d_model=64),
-    # the main job: 6 tasks across the 4 difficulty levels, ~20 minutes for one seed on 2 idle cores
+    # the main job: 6 tasks across the 4 difficulty levels. Estimated ~20-25 minutes for one seed on 2 idle
+    # cores from FACTS.md throughputs (~5 min collection, ~1,050 steps per method); under heavy shared
+    # load it took ~70 step-minutes (docs/RESULTS.md). 3 epochs leave TD under-trained: see there.
     "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=3),
     # hours, in the background: 11 tasks (>= 2 per level), 3 seeds
     "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=8),

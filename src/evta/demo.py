@@ -6,7 +6,7 @@ split of its training data) → evaluate all on the same held-out data → ``DIR
 ``DIR/REPORT.md``, ``DIR/plots/*.png``. Rerunning the same command resumes: finished collection,
 training and evaluation are reused. See :mod:`evta.benchmark` for the presets and the protocol.
 
-    evta demo --preset demo --out runs/demo                 # the main job (~20 min for one seed)
+    evta demo --preset demo --out runs/demo                 # the main job (one seed)
     evta demo --preset demo --seeds 0 1 2 --out runs/demo   # mean ± std over 3 seeds
     evta demo --preset smoke --out /tmp/smoke               # a minute or two
 """
