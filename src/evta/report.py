@@ -338,6 +338,16 @@ def _empty_plot(path: str | os.PathLike, title: str, message: str) -> Path:
     return _save(fig, path)
 
 
+def _style_probability_panel(ax, task: str, xlabel: str) -> None:
+    """One task's panel of p̂ curves: the [0, 1] range, the task as title, small labels."""
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_title(_short(task), fontsize=9)
+    ax.set_xlabel(xlabel, fontsize=8)
+    ax.set_ylabel("p̂", fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.tick_params(labelsize=7)
+
+
 def plot_rollout_curves(results: Mapping[str, Any], path: str | os.PathLike, method: str = "") -> Path:
     """p̂ over time on successful (green) vs failed (red) held-out rollouts, one panel per task."""
     curves = results.get("curves", {}).get("rollouts", {})
@@ -351,12 +361,7 @@ def plot_rollout_curves(results: Mapping[str, Any], path: str | os.PathLike, met
                 y = np.asarray([_num(v) for v in curve])
                 ax.plot(np.arange(len(y)), y, color=color, alpha=0.8, lw=1.3,
                         label=("succeeded" if kind == "success" else "failed") if i == 0 else None)
-        ax.set_ylim(-0.03, 1.03)
-        ax.set_title(_short(task), fontsize=9)
-        ax.set_xlabel("stored frame", fontsize=8)
-        ax.set_ylabel("p̂", fontsize=8)
-        ax.grid(alpha=0.3)
-        ax.tick_params(labelsize=7)
+        _style_probability_panel(ax, task, "stored frame")
     handles, labels = axes[0].get_legend_handles_labels()
     for ax in axes[1:]:
         for h, lab in zip(*ax.get_legend_handles_labels()):
@@ -387,12 +392,7 @@ def plot_demo_curves(results: Mapping[str, Any], path: str | os.PathLike, method
                 if len(y):
                     ax.plot(np.arange(len(y)), y, color=color, alpha=0.8, lw=1.3, marker=".", ms=3,
                             label=label if i == 0 else None)
-        ax.set_ylim(-0.03, 1.03)
-        ax.set_title(_short(task), fontsize=9)
-        ax.set_xlabel("anchor (presentation order)", fontsize=8)
-        ax.set_ylabel("p̂", fontsize=8)
-        ax.grid(alpha=0.3)
-        ax.tick_params(labelsize=7)
+        _style_probability_panel(ax, task, "anchor (presentation order)")
     handles, labels = axes[0].get_legend_handles_labels()
     if handles:
         axes[0].legend(handles, labels, loc="best", fontsize=7, framealpha=0.8)

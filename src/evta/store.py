@@ -196,10 +196,6 @@ class EpisodeStore:
     def extend(self, episodes, **provenance: Any) -> list[int]:
         return [self.append(ep, **provenance) for ep in episodes]
 
-    def set_target(self, index: int, target: float) -> None:
-        """Not supported in place: the store is append-only. Use :func:`copy_with_targets`."""
-        raise StoreError("the store is append-only; write a new store with copy_with_targets()")
-
     # ------------------------------------------------------------------ reading
     def __len__(self) -> int:
         return len(self._records)

@@ -156,6 +156,3 @@ class SuccessModel(nn.Module):
     def check_episode(self, episode: Episode) -> None:
         """Raise a clear error when an episode does not match the observation spec the model was built for."""
         raise NotImplementedError
-
-    def describe(self) -> dict[str, Any]:
-        return {"class": type(self).__name__, "parameters": sum(p.numel() for p in self.parameters())}
