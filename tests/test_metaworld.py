@@ -192,4 +192,59 @@ def test_calibrated_schedule_covers_presets_with_mixed_rates():
         assert entry["max_steps"] <= 200
         policy = NoisyExpertPolicy.calibrated(task)
         assert policy.random_action_prob == entry["random_action_prob"]
+        assert policy.fault_prob == entry.get("fault_prob", 0.0) and policy.fault_onset == entry.get("fault_onset", 0)
     assert make_env(TASK, cameras=()).max_steps == schedule[TASK]["max_steps"]
+
+
+def test_perception_fault_shifts_what_the_expert_sees_from_its_onset():
+    with pytest.raises(ValueError, match="fault_prob"):
+        NoisyExpertPolicy(TASK, fault_prob=-0.1)
+    with pytest.raises(ValueError, match="fault_scale"):
+        NoisyExpertPolicy(TASK, fault_scale=float("nan"))
+    state = np.arange(39, dtype=np.float64)
+    faulty = NoisyExpertPolicy(TASK, fault_prob=1.0, fault_scale=0.2, fault_onset=5, seed=3)
+    onset, offset = faulty.fault_step, faulty.fault_offset
+    assert 0 <= onset <= 5 and 0.1 <= np.linalg.norm(offset) <= 0.2 and offset[2] == 0
+    for step in range(8):
+        seen = faulty.perceived(state)
+        if step < onset:
+            np.testing.assert_array_equal(seen, state)
+        else:  # objects and goal move, the hand does not
+            np.testing.assert_allclose(seen[36:39] - state[36:39], offset)
+            np.testing.assert_allclose(seen[4:7] - state[4:7], offset)
+            np.testing.assert_array_equal(seen[:4], state[:4])
+        faulty.act({"state": state.astype(np.float32)})
+    assert NoisyExpertPolicy(TASK, fault_prob=0.0, seed=3).fault_step is None
+    # The fault has its own random stream: per-step noise is the same with and without it (before onset).
+    a = NoisyExpertPolicy(TASK, noise_std=0.3, seed=1)
+    b = NoisyExpertPolicy(TASK, noise_std=0.3, fault_prob=1.0, fault_onset=1000, seed=1)
+    obs = {"state": state.astype(np.float32)}
+    np.testing.assert_array_equal(np.stack([a.act(obs) for _ in range(5)]), np.stack([b.act(obs) for _ in range(5)]))
+
+
+@pytest.mark.metaworld
+def test_a_perception_fault_makes_the_expert_fail_away_from_success():
+    env = MetaWorldEnv("push-v3", cameras=(), max_steps=110, seed=0)
+    clean = rollout(env, NoisyExpertPolicy("push-v3", seed=0), seed=0)
+    faulty = rollout(env, NoisyExpertPolicy("push-v3", fault_prob=1.0, fault_scale=0.2, seed=0), seed=0)
+    assert clean.success and not faulty.success
+    assert faulty.meta["fault_step"] == 0 and clean.meta["fault_step"] is None
+    # It failed by putting the puck somewhere else, not by running short of time next to the goal.
+    puck, goal = faulty.observations["state"][-1][4:7], faulty.observations["state"][-1][36:39]
+    assert np.linalg.norm((puck - goal)[:2]) > 0.08
+    env.close()
+
+
+@pytest.mark.metaworld
+def test_calibrate_fault_mode_tunes_the_fault_chance():
+    from evta.envs.calibrate import FAULT_DEFAULTS, calibrate_task
+
+    entry = calibrate_task("reach-v3", episodes=8, band=(0.2, 0.8), tolerance=0.15, validate_tolerance=0.3,
+                           max_iters=4, log=lambda *_: None)
+    assert entry["mode"] == "fault" and 0.0 < entry["fault_prob"] <= 1.0
+    assert {k: entry[k] for k in FAULT_DEFAULTS} == FAULT_DEFAULTS
+    assert 0 < entry["fault_onset"] <= entry["expert_median_steps"]
+    assert 0.2 <= entry["success_rate"] <= 0.8
+    assert all("fault_prob" in h for h in entry["search"])
+    with pytest.raises(ValueError, match="mode"):
+        calibrate_task("reach-v3", mode="bogus")

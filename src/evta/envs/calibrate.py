@@ -4,10 +4,17 @@ For each task:
 
 1. The scripted expert runs ``episodes`` state-only rollouts with a 500-step cap; the episode cap is
    1.5x the 90th percentile of its first-success steps, rounded up to 10 and clipped to [50, 200].
-2. Bisection over the per-step random-action chance (Gaussian std 0) on ``episodes`` rollouts per
-   candidate, always on the same episode seeds (common random numbers keep the success curve nearly
-   monotone), until a candidate lands within ``tolerance`` of the target rate. If even a chance of 1
-   leaves success above the band, the Gaussian std is bisected as a second knob on top of it.
+2. Bisection over one knob on ``episodes`` rollouts per candidate, always on the same episode seeds
+   (common random numbers keep the success curve nearly monotone), until a candidate lands within
+   ``tolerance`` of the target rate. The knob depends on ``mode``:
+
+   * ``fault`` (default): mild action noise (``random_action_prob`` 0.1, ``noise_std`` 0.1) and the
+     per-episode chance ``fault_prob`` of a perception fault (``evta.envs.policies``) of size
+     ``fault_scale`` = 0.2 m, beginning by ``fault_onset`` = 0.6x the expert's median steps. Failures
+     then end away from success, as a learned policy's do.
+   * ``random``: the per-step random-action chance (Gaussian std 0); if even a chance of 1 leaves
+     success above the band, the Gaussian std is bisected as a second knob on top of it. Failures are
+     then mostly a slowed-down expert running out of time just short of success.
 3. The chosen setting is measured again on fresh seeds; that independent measurement is what the
    schedule records (choosing the best of several noisy estimates would otherwise bias the rate
    toward the target). If it is not within ``validate_tolerance`` of the target (and inside the band),
@@ -32,6 +39,10 @@ import numpy as np
 from .policies import SCHEDULE_FORMAT, SCHEDULE_PATH, ExpertPolicy, NoisyExpertPolicy, rollout
 
 EXPERT_CAP = 500
+MODES = ("fault", "random")
+#: The fixed part of a ``fault``-mode setting (the knob, ``fault_prob``, is calibrated).
+FAULT_DEFAULTS = {"random_action_prob": 0.1, "noise_std": 0.1, "fault_scale": 0.2}
+FAULT_ONSET_FRACTION = 0.6
 
 
 def _seeds(seed: int, task: str, count: int, namespace: str) -> list[int]:
@@ -51,10 +62,13 @@ def _success_rate(env, policy, seeds: list[int], max_steps: int) -> tuple[float,
 
 def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float = 0.5,
                    band: tuple[float, float] = (0.3, 0.7), tolerance: float = 0.1, validate_tolerance: float = 0.15,
-                   max_iters: int = 8,
-                   max_steps: int | None = None, log=print) -> dict[str, Any]:
+                   max_iters: int = 8, max_steps: int | None = None, mode: str = "fault",
+                   log=print) -> dict[str, Any]:
     """Measure a schedule entry for one task (see the module docstring)."""
     from .metaworld import MetaWorldEnv
+
+    if mode not in MODES:
+        raise ValueError(f"calibrate {task}: unknown mode {mode!r}; choose from {MODES}")
 
     started = time.time()
     env = MetaWorldEnv(task, cameras=(), max_steps=EXPERT_CAP, seed=seed)
@@ -72,64 +86,74 @@ def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float =
 
         search_seeds = _seeds(seed, task, episodes, "search")
         history: list[dict[str, Any]] = []
+        if mode == "fault":
+            base = {**FAULT_DEFAULTS, "fault_onset": int(round(FAULT_ONSET_FRACTION * float(np.median(ok))))}
+        else:
+            base = {"random_action_prob": 0.0, "noise_std": 0.0}
 
-        def measure(prob: float, std: float, seeds: list[int], stage: str) -> float:
-            policy = NoisyExpertPolicy(task, noise_std=std, random_action_prob=prob)
+        def measure(setting: dict[str, float], seeds: list[int], stage: str) -> float:
+            policy = NoisyExpertPolicy(task, **setting)
             rate, _ = _success_rate(env, policy, seeds, max_steps)
-            history.append({"stage": stage, "random_action_prob": round(prob, 6), "noise_std": round(std, 6),
+            history.append({"stage": stage, **{k: round(v, 6) for k, v in setting.items()},
                             "success_rate": rate, "episodes": len(seeds)})
-            log(f"  {stage:9s} random_action_prob={prob:.4f} noise_std={std:.3f}: {rate:.0%}")
+            shown = " ".join(f"{k}={v:.4g}" for k, v in setting.items())
+            log(f"  {stage:9s} {shown}: {rate:.0%}")
             return rate
 
-        def bisect(knob: str, lo: float, hi: float, fixed_prob: float) -> tuple[float, float, float]:
+        def bisect(knob: str, lo: float, hi: float, fixed: dict[str, float]) -> tuple[dict[str, float], float]:
             best = None
             for _ in range(max_iters):
-                mid = 0.5 * (lo + hi)
-                prob, std = (mid, 0.0) if knob == "prob" else (fixed_prob, mid)
-                rate = measure(prob, std, search_seeds, "search")
-                if best is None or abs(rate - target) < abs(best[2] - target):
-                    best = (prob, std, rate)
+                setting = {**fixed, knob: 0.5 * (lo + hi)}
+                rate = measure(setting, search_seeds, "search")
+                if best is None or abs(rate - target) < abs(best[1] - target):
+                    best = (setting, rate)
                 if abs(rate - target) <= tolerance:
                     break
-                lo, hi = (mid, hi) if rate > target else (lo, mid)
+                lo, hi = (setting[knob], hi) if rate > target else (lo, setting[knob])
             assert best is not None
             return best
 
-        prob, std, rate = bisect("prob", 0.0, 1.0, 0.0)
-        if rate > band[1]:
-            # Random actions alone do not break this task often enough: add Gaussian noise on top.
-            prob, std, rate = bisect("std", 0.0, 5.0, fixed_prob=max(prob, 0.9))
+        if mode == "fault":
+            knob = "fault_prob"
+            setting, rate = bisect(knob, 0.0, 1.0, base)
+        else:
+            knob = "random_action_prob"
+            setting, rate = bisect(knob, 0.0, 1.0, base)
+            if rate > band[1]:
+                # Random actions alone do not break this task often enough: add Gaussian noise on top.
+                fixed = {**base, "random_action_prob": max(setting[knob], 0.9)}
+                knob = "noise_std"
+                setting, rate = bisect(knob, 0.0, 5.0, fixed)
 
         validation_seeds = _seeds(seed, task, episodes, "validate")
         pooled_n, pooled_wins = len(search_seeds), rate * len(search_seeds)
         attempts = 4
         for attempt in range(attempts):
             seeds = validation_seeds if attempt == 0 else _seeds(seed, task, episodes, f"validate{attempt}")
-            measured = measure(prob, std, seeds, "validate")
+            measured = measure(setting, seeds, "validate")
             # Ask for margin inside the band on all but the last try: a rate of 0.30 on 30 episodes is
             # as likely to be 0.25 as 0.35 next time.
             margin = validate_tolerance if attempt < attempts - 1 else max(target - band[0], band[1] - target)
             if band[0] <= measured <= band[1] and abs(measured - target) <= margin:
                 validation_seeds = seeds
                 break
-            # Nudge the knob that was tuned last, using everything measured at this setting.
+            # Nudge the knob that was tuned last, using everything measured at this setting; every knob
+            # lowers success as it grows.
             pooled_wins += measured * len(seeds)
             pooled_n += len(seeds)
-            pooled = pooled_wins / pooled_n
-            step = 0.5 * (pooled - target)
-            if std > 0:
-                std = max(0.0, std * (1 + step))
-            else:
-                prob = float(np.clip(prob + step * max(prob, 0.05), 0.0, 1.0))
+            step = 0.5 * (pooled_wins / pooled_n - target)
+            value = setting[knob] * (1 + step) if knob == "noise_std" else setting[knob] + step * max(setting[knob], 0.05)
+            setting = {**setting, knob: float(max(0.0, value) if knob == "noise_std" else np.clip(value, 0.0, 1.0))}
             pooled_n, pooled_wins = 0, 0.0
         else:
+            shown = ", ".join(f"{k}={v:.3f}" for k, v in setting.items())
             raise RuntimeError(f"calibrate {task}: could not land the noisy expert's success in "
-                               f"[{band[0]}, {band[1]}] (last measured {measured:.0%} at random_action_prob="
-                               f"{prob:.3f}, noise_std={std:.3f})")
+                               f"[{band[0]}, {band[1]}] (last measured {measured:.0%} at {shown})")
     finally:
         env.close()
     return {
-        "max_steps": max_steps, "random_action_prob": round(prob, 6), "noise_std": round(std, 6),
+        "max_steps": max_steps, "mode": mode,
+        **{k: (round(v, 6) if isinstance(v, float) else v) for k, v in setting.items()},
         "success_rate": measured, "episodes": len(validation_seeds), "validation_seeds": validation_seeds,
         "expert_success_rate": expert_rate, "expert_median_steps": float(np.median(ok)),
         "expert_p90_steps": float(np.percentile(ok, 90)), "search": history,
@@ -169,8 +193,9 @@ def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Pa
         for task, s in jobs:
             data["tasks"][task] = calibrate_task(task, **s)
     data["calibration"] = {
-        "method": "bisection over random_action_prob (then noise_std) on state-only rollouts; the recorded "
-                  "success_rate is an independent re-measurement on validation_seeds",
+        "method": "bisection over fault_prob (mode fault) or random_action_prob then noise_std (mode random) "
+                  "on state-only rollouts; the recorded success_rate is an independent re-measurement on "
+                  "validation_seeds",
         "episodes_per_setting": episodes, "seed": seed, "target": kwargs.get("target", 0.5),
         "band": list(kwargs.get("band", (0.3, 0.7))),
         "seed_rule": "evta.collect.episode_seed(seed, task, i, namespace) for namespace in expert, search, "
@@ -193,6 +218,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--target", type=float, default=0.5, help="success rate to aim for")
     parser.add_argument("--band", type=float, nargs=2, default=(0.3, 0.7), help="acceptable success range")
     parser.add_argument("--max-steps", type=int, default=None, help="episode cap (default: from the expert)")
+    parser.add_argument("--mode", choices=MODES, default="fault",
+                        help="fault: perception faults on a mildly noisy expert; random: random actions")
     parser.add_argument("--workers", type=int, default=1, help="tasks calibrated in parallel")
     parser.add_argument("--out", default=str(SCHEDULE_PATH), help="schedule JSON (merged if it exists)")
 
@@ -201,10 +228,10 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < args.band[0] < args.target < args.band[1] < 1:
         raise ValueError(f"--band {args.band} must bracket --target {args.target} inside (0, 1)")
     data = calibrate(args.tasks, episodes=args.episodes, seed=args.seed, out=args.out, workers=args.workers,
-                     target=args.target, band=tuple(args.band), max_steps=args.max_steps)
-    print(f"{'task':24s} {'cap':>4s} {'p_random':>9s} {'std':>6s} {'success':>8s}")
+                     target=args.target, band=tuple(args.band), max_steps=args.max_steps, mode=args.mode)
+    print(f"{'task':24s} {'cap':>4s} {'p_random':>9s} {'std':>6s} {'p_fault':>8s} {'success':>8s}")
     for task, e in data["tasks"].items():
         print(f"{task:24s} {e['max_steps']:4d} {e['random_action_prob']:9.3f} {e['noise_std']:6.2f} "
-              f"{e['success_rate']:8.0%}")
+              f"{e.get('fault_prob', 0.0):8.3f} {e['success_rate']:8.0%}")
     print(f"wrote {args.out}")
     return 0

@@ -2,8 +2,18 @@
 
 A noisy expert takes, at every step, a uniform random action with probability ``random_action_prob``
 and otherwise the scripted expert's action plus Gaussian noise of std ``noise_std`` (clipped to the
-action box). ``NoisyExpertPolicy.calibrated(task)`` reads the per-task setting that ``evta calibrate``
-measured to give mixed (~50% success) rollouts, from ``noise_schedule.json`` next to this file.
+action box).
+
+It can also suffer a *perception fault*: with probability ``fault_prob`` per episode, from a step drawn
+uniformly in ``[0, fault_onset]`` on, the expert sees every object and goal position shifted by one
+horizontal offset (length uniform in ``[fault_scale/2, fault_scale]`` metres, direction uniform), so it
+goes on acting, confidently, on a wrong picture of the scene: it misses the handle, presses beside the
+button, pushes the puck to the wrong place, drops what it held. Such failures end in a state that
+differs from success, like a learned policy's failures. Action noise alone mostly fails by running out
+of time a little short of success, an outcome the last few frames cannot tell from a late success.
+
+``NoisyExpertPolicy.calibrated(task)`` reads the per-task setting that ``evta calibrate`` measured to
+give mixed (~50% success) rollouts, from ``noise_schedule.json`` next to this file.
 """
 
 from __future__ import annotations
@@ -70,20 +80,33 @@ class ExpertPolicy:
         return {"noise_std": 0.0, "random_action_prob": 0.0}
 
 
+# Where MetaWorld's 39-d state holds object and goal positions (current frame, previous frame, goal):
+# the entries a perception fault shifts. The hand (0:3, 18:21) is perceived correctly.
+POSITION_SLICES = (slice(4, 7), slice(11, 14), slice(22, 25), slice(29, 32), slice(36, 39))
+
+
 class NoisyExpertPolicy:
-    """The scripted expert with random-action and Gaussian-noise corruption."""
+    """The scripted expert with random-action, Gaussian-noise and perception-fault corruption."""
 
     name = "noisy-expert"
 
-    def __init__(self, task: str, noise_std: float = 0.0, random_action_prob: float = 0.0, seed: int = 0):
+    def __init__(self, task: str, noise_std: float = 0.0, random_action_prob: float = 0.0, seed: int = 0,
+                 fault_prob: float = 0.0, fault_scale: float = 0.1, fault_onset: int = 0):
         if not np.isfinite(noise_std) or noise_std < 0:
             raise ValueError(f"NoisyExpertPolicy({task}): noise_std must be >= 0, got {noise_std}")
-        if not 0.0 <= random_action_prob <= 1.0:
-            raise ValueError(f"NoisyExpertPolicy({task}): random_action_prob must be in [0, 1], "
-                             f"got {random_action_prob}")
+        for name, value in (("random_action_prob", random_action_prob), ("fault_prob", fault_prob)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"NoisyExpertPolicy({task}): {name} must be in [0, 1], got {value}")
+        if not np.isfinite(fault_scale) or fault_scale < 0:
+            raise ValueError(f"NoisyExpertPolicy({task}): fault_scale must be >= 0, got {fault_scale}")
+        if int(fault_onset) < 0:
+            raise ValueError(f"NoisyExpertPolicy({task}): fault_onset must be >= 0, got {fault_onset}")
         self.task = task
         self.noise_std = float(noise_std)
         self.random_action_prob = float(random_action_prob)
+        self.fault_prob = float(fault_prob)
+        self.fault_scale = float(fault_scale)
+        self.fault_onset = int(fault_onset)
         self._expert = _expert_for(task)
         self.reset(seed)
 
@@ -91,14 +114,34 @@ class NoisyExpertPolicy:
     def calibrated(cls, task: str, seed: int = 0, path: str | Path | None = None) -> NoisyExpertPolicy:
         """The noise setting measured by ``evta calibrate`` for ``task``."""
         entry = schedule_entry(task, path)
-        return cls(task, noise_std=entry["noise_std"], random_action_prob=entry["random_action_prob"], seed=seed)
+        return cls(task, noise_std=entry["noise_std"], random_action_prob=entry["random_action_prob"], seed=seed,
+                   fault_prob=entry.get("fault_prob", 0.0), fault_scale=entry.get("fault_scale", 0.1),
+                   fault_onset=entry.get("fault_onset", 0))
 
     def reset(self, seed: int) -> None:
-        # A stream separate from the env's (which is seeded with the same episode seed).
+        # Streams separate from the env's (which is seeded with the same episode seed); the fault has its
+        # own, so the per-step noise is the same with and without faults.
         self._rng = np.random.default_rng([int(seed), 0x5EED])
+        fault_rng = np.random.default_rng([int(seed), 0xFA17])
+        draw, onset, length, angle = fault_rng.random(), fault_rng.integers(0, self.fault_onset + 1), \
+            fault_rng.uniform(0.5, 1.0) * self.fault_scale, fault_rng.uniform(0.0, 2 * np.pi)
+        self.fault_step = int(onset) if draw < self.fault_prob else None
+        self.fault_offset = np.array([length * np.cos(angle), length * np.sin(angle), 0.0])
+        self._step = 0
+
+    def perceived(self, state: np.ndarray) -> np.ndarray:
+        """The state as the expert sees it at the current step (shifted once a fault has begun)."""
+        if self.fault_step is None or self._step < self.fault_step:
+            return state
+        state = state.copy()
+        for part in POSITION_SLICES:
+            state[part] += self.fault_offset
+        return state
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        expert = np.clip(self._expert.get_action(_state(obs, f"NoisyExpertPolicy({self.task})")), -1.0, 1.0)
+        state = self.perceived(_state(obs, f"NoisyExpertPolicy({self.task})"))
+        self._step += 1
+        expert = np.clip(self._expert.get_action(state), -1.0, 1.0)
         # Draw both random parts every step so the stream does not depend on which branch was taken.
         coin = self._rng.random()
         uniform = self._rng.uniform(-1.0, 1.0, size=4)
@@ -107,7 +150,9 @@ class NoisyExpertPolicy:
         return action.astype(np.float32)
 
     def params(self) -> dict[str, Any]:
-        return {"noise_std": self.noise_std, "random_action_prob": self.random_action_prob}
+        return {"noise_std": self.noise_std, "random_action_prob": self.random_action_prob,
+                "fault_prob": self.fault_prob, "fault_scale": self.fault_scale, "fault_onset": self.fault_onset,
+                "fault_step": self.fault_step}
 
 
 def make_policy(kind: str, task: str, seed: int = 0) -> ExpertPolicy | NoisyExpertPolicy:
