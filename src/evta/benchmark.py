@@ -76,6 +76,9 @@ class BenchmarkConfig:
     methods: list[str] = dataclasses.field(default_factory=lambda: list(METHODS))
     workers: int = 2
     threads: int = 2
+    jobs: int = 2
+    """methods trained at once, each in its own process with ``threads // jobs`` torch threads (on 2 cores,
+    two 1-thread processes step ~1.5x faster in total than one 2-thread process)"""
     size: int = 64
     cameras: list[str] = dataclasses.field(default_factory=lambda: ["corner", "gripperPOV"])
     frame_skip: int = 2
@@ -91,6 +94,8 @@ class BenchmarkConfig:
     text_encoder: str = "minilm"
     progress_failures: bool = False
     """progress baseline: also train on the noisy rollouts' failures (perturbed actions) with label 0"""
+    cache_episodes: int = 512
+    """decoded training episodes kept in memory (the demo's training set fits: ~1.2 MB an episode)"""
     progress_bar: bool = True
 
     def __post_init__(self) -> None:
@@ -102,7 +107,7 @@ class BenchmarkConfig:
             raise ValueError("no methods given")
         if not self.seeds:
             raise ValueError("no seeds given")
-        for name in ("episodes", "demos", "eval_rollouts", "workers", "frame_skip", "every"):
+        for name in ("episodes", "demos", "eval_rollouts", "workers", "jobs", "frame_skip", "every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.train_demos is not None and self.train_demos < 1:
@@ -128,10 +133,9 @@ class BenchmarkConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     # one task, seconds of training: exercises every step end to end (tests use smaller overrides)
     "smoke": dict(tasks=["smoke"], seeds=[0], episodes=8, demos=4, eval_rollouts=6, epochs=2, d_model=64),
-    # the main job: 6 tasks across the 4 difficulty levels. Estimated ~20-25 minutes for one seed on 2 idle
-    # cores from FACTS.md throughputs (~5 min collection, ~1,050 steps per method); under heavy shared
-    # load it took ~70 step-minutes (docs/RESULTS.md). 3 epochs leave TD under-trained: see there.
-    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=3),
+    # the main job: 6 tasks across the 4 difficulty levels; 10 epochs chosen on the validation split of the
+    # training rollouts (docs/RESULTS.md, "Model selection"). Wall time per seed: docs/RESULTS.md.
+    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=10),
     # hours, in the background: 11 tasks (>= 2 per level), 3 seeds
     "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=8),
 }
@@ -251,7 +255,7 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
                        batch_size=cfg.batch_size, chunk=cfg.chunk, lr=cfg.lr, val_fraction=cfg.val_fraction,
                        seed=seed, text_encoder=cfg.text_encoder, d_model=cfg.d_model, n_layers=cfg.n_layers,
                        threads=cfg.threads, include_failures=cfg.progress_failures and objective == "progress",
-                       progress_bar=cfg.progress_bar, out_dir=str(out_dir))
+                       cache_episodes=cfg.cache_episodes, progress_bar=cfg.progress_bar, out_dir=str(out_dir))
 
 
 def training_data(cfg: BenchmarkConfig, method: str, paths: Mapping[str, Path]):
@@ -292,6 +296,38 @@ def train_method(cfg: BenchmarkConfig, method: str, seed: int, paths: Mapping[st
     model = train(data, tcfg)
     timings.record(f"seed{seed}/train/{method}", time.perf_counter() - start)
     return model
+
+
+class _Recorded:
+    """Stands in for :class:`Timings` in a training process; the parent records what it kept."""
+
+    def __init__(self) -> None:
+        self.data: dict[str, float] = {}
+
+    def record(self, key: str, seconds: float) -> None:
+        self.data[key] = seconds
+
+
+def _train_job(job: tuple[dict[str, Any], str, int, dict[str, str], str]) -> dict[str, float]:
+    values, method, seed, paths, run_dir = job
+    cfg = BenchmarkConfig(**values)
+    recorded = _Recorded()
+    train_method(cfg, method, seed, {k: Path(v) for k, v in paths.items()}, Path(run_dir), recorded)
+    return recorded.data
+
+
+def train_in_parallel(cfg: BenchmarkConfig, seed: int, paths: Mapping[str, Path], run_dir: Path,
+                      timings: Timings) -> None:
+    """Train every method of one seed, ``cfg.jobs`` at a time in spawned processes (the models are then
+    reloaded from their run directories). Each process gets ``cfg.threads // cfg.jobs`` torch threads."""
+    import multiprocessing as mp
+
+    values = {**cfg.to_dict(), "threads": max(1, cfg.threads // cfg.jobs), "jobs": 1}
+    jobs = [(values, method, seed, {k: str(v) for k, v in paths.items()}, str(run_dir)) for method in cfg.methods]
+    with mp.get_context("spawn").Pool(min(cfg.jobs, len(jobs))) as pool:
+        for recorded in pool.imap_unordered(_train_job, jobs):
+            for key, seconds in recorded.items():
+                timings.record(key, seconds)
 
 
 # ---------------------------------------------------------------------------------------------- evaluate
@@ -348,6 +384,8 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
             paths["train_rollouts_soft"] = data_dir / "train_rollouts_soft"
         balance[seed] = data_balance({k: v for k, v in paths.items() if k in SPLITS}, cfg.tasks)
         per_seed[seed], selected[seed] = {}, {}
+        if cfg.jobs > 1 and len(cfg.methods) > 1:
+            train_in_parallel(cfg, seed, paths, run_dir, timings)
         for method in cfg.methods:
             model = train_method(cfg, method, seed, paths, run_dir, timings)
             log = model.training_log if hasattr(model, "training_log") else \

@@ -39,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="td (eVTA), td_soft (eVTA + soft targets), mc (MC regression), progress (from demos)")
     parser.add_argument("--workers", type=int, default=None, help="collection worker processes (default 2)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 2)")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="methods trained at once in separate processes, sharing --threads (default 2)")
     parser.add_argument("--size", type=int, default=None, help="image height and width (default 64)")
     parser.add_argument("--cameras", nargs="*", default=None, help="cameras (default corner gripperPOV)")
     parser.add_argument("--frame-skip", type=int, default=None,
@@ -60,7 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     fields = ("tasks", "seeds", "episodes", "train_demos", "demos", "eval_rollouts", "epochs", "methods", "workers",
-              "threads", "size", "cameras", "frame_skip", "every", "val_fraction", "lr", "batch_size", "chunk",
+              "threads", "jobs", "size", "cameras", "frame_skip", "every", "val_fraction", "lr", "batch_size", "chunk",
               "d_model", "n_layers", "text_encoder", "progress_failures")
     overrides = {f: getattr(args, f) for f in fields}
     cfg = preset_config(args.preset, progress_bar=not args.no_progress, **overrides)
