@@ -107,6 +107,12 @@ def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
         assert res["tasks"][task]["n_demos"] == 2 and res["tasks"][task]["n_rollouts"] == 4
 
     info = json.loads((out / "benchmark.json").read_text())
+    # the methods were trained two at a time in spawned processes (--jobs 2 by default, threads shared),
+    # and each process's training time reached timings.json
+    assert info["config"]["jobs"] == 2
+    assert {f"seed0/train/{m}" for m in METHODS} <= set(json.loads((out / "timings.json").read_text()))
+    for m in METHODS:
+        assert json.loads((out / "runs" / "seed0" / m / "train_log.json").read_text())["config"]["threads"] == 1
     balance = info["balance"]["0"]
     assert balance["train_rollouts"][task]["episodes"] == 4
     assert balance["train_demos"][task]["episodes"] == 3

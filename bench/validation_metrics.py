@@ -1,0 +1,65 @@
+"""Model selection without the evaluation data: terminal MSE, Kendall τ_a and Brier score on the
+validation episodes that ``evta train --val-fraction F --seed S`` held out of the training rollouts.
+
+    .venv/bin/evta train --store DIR/data/seed0/train_rollouts --out runs/sel/td_lr3e-4_e10 \
+        --method td --epochs 10 --lr 3e-4 --val-fraction 0.15
+    .venv/bin/python bench/validation_metrics.py --store DIR/data/seed0/train_rollouts runs/sel/*
+
+Prints a table and writes bench/out/validation_metrics.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from evta.metrics import kendall_tau_a, terminal_mse
+from evta.models.reward_model import RewardModel
+from evta.store import open_store
+from evta.training import EpisodeSource, split_validation
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--store", required=True, help="the training rollouts the runs were trained on")
+    ap.add_argument("--val-fraction", type=float, default=0.15)
+    ap.add_argument("--seed", type=int, default=0, help="the runs' --seed (it draws the validation split)")
+    ap.add_argument("runs", nargs="+", help="evta train --out directories")
+    args = ap.parse_args()
+    source = EpisodeSource(open_store(args.store), cache=512)
+    _, val = split_validation(source, args.val_fraction, args.seed)
+    rows = []
+    for run in args.runs:
+        log = json.loads((Path(run) / "train_log.json").read_text())
+        if log.get("val_episodes") != len(val):
+            raise SystemExit(f"{run}: trained with {log.get('val_episodes')} validation episodes, but --val-fraction "
+                             f"{args.val_fraction} --seed {args.seed} gives {len(val)}")
+        model = RewardModel.from_pretrained(Path(run) / "model").eval()
+        final, outcome, tasks, brier = [], [], [], []
+        for i in val:
+            ep = source[i]
+            p = model.predict(ep)
+            final.append(p[-1])
+            outcome.append(ep.success)
+            tasks.append(ep.task)
+            brier.append(np.mean((p - float(ep.success)) ** 2))
+        cfg = log["config"]
+        rows.append({"run": run, "method": cfg["method"], "lr": cfg["lr"], "epochs": cfg["epochs"],
+                     "best_epoch": log["best_epoch"], "steps": log["step"],
+                     "mse": terminal_mse(final, outcome), "tau_a": kendall_tau_a(tasks, outcome, final),
+                     "brier": float(np.mean(brier))})
+    print(f"{'run':40s} {'method':8s} {'lr':>7s} {'ep':>3s} {'best':>4s} {'MSE':>6s} {'tau_a':>6s} {'Brier':>6s}")
+    for r in rows:
+        print(f"{r['run'][-40:]:40s} {r['method']:8s} {r['lr']:7.0e} {r['epochs']:3d} {r['best_epoch'] + 1:4d} "
+              f"{r['mse']:6.3f} {r['tau_a']:6.3f} {r['brier']:6.3f}")
+    out = Path("bench/out/validation_metrics.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"store": args.store, "validation_episodes": len(val), "runs": rows}, indent=1) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
