@@ -407,7 +407,8 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
             "selection": {str(s): v for s, v in selected.items()},
             "split_seeds": {str(s): {k: split_seed(s, k) for k in SPLITS} for s in cfg.seeds},
             "difficulty": {t: difficulty_of(t) for t in cfg.tasks}, "timings": timings.data,
-            "last_wall_s": round(time.perf_counter() - wall, 1)}
+            "last_wall_s": round(time.perf_counter() - wall, 1), "cpu_count": os.cpu_count(),
+            "load_average": [round(x, 2) for x in os.getloadavg()]}
     (out / "benchmark.json").write_text(json.dumps(report.jsonable(info), indent=1) + "\n")
     write_report(out)
     return results_by_method
@@ -427,6 +428,23 @@ def combine_seeds(per_seed: Mapping[int, Mapping[str, Any]], cfg: BenchmarkConfi
 
 
 # ---------------------------------------------------------------------------------------------- report
+def wall_sentence(info: Mapping[str, Any], cfg: Mapping[str, Any]) -> str:
+    """How long the last invocation took end to end, and on how loaded a machine."""
+    parts = []
+    if info.get("last_wall_s") is not None:
+        parts.append(f"The last invocation of the command ran {info['last_wall_s'] / 60:.1f} min end to end (steps "
+                     "reused from an earlier invocation cost nothing there)")
+    if info.get("load_average"):
+        one, five, fifteen = info["load_average"]
+        parts.append(f"load average {one:.1f} / {five:.1f} / {fifteen:.1f} (1 / 5 / 15 min) at its end on "
+                     f"{info.get('cpu_count')} cores")
+    text = "; ".join(parts) + "." if parts else ""
+    if cfg.get("jobs", 1) > 1:
+        text += (f" With --jobs {cfg['jobs']}, {cfg['jobs']} methods train at once in separate processes, so their "
+                 "training times overlap.")
+    return text.strip()
+
+
 def label_of(name: str) -> str:
     for result_name, label, _, _ in METHODS.values():
         if result_name == name:
@@ -571,8 +589,7 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         "never the evaluation data.\n",
         f"Step wall times (timings.json) sum to {total / 60:.1f} min: " + ", ".join(
             f"{k.split('/', 1)[1] if len(seeds) == 1 else k} {v / 60:.1f}" for k, v in sorted(timings.items()) if isinstance(v, (int, float)))
-        + " min. Measured on a shared 2-core machine with other jobs running, so they are inflated; steps "
-        "that run in parallel processes (`--methods` split across two commands) overlap.\n",
+        + " min. " + wall_sentence(info, cfg) + "\n",
         f"{h2} Average over tasks\n",
         report.method_comparison_markdown(labelled),
         "Seeds: " + (f"mean ± sample std over {len(seeds)} seeds." if len(seeds) > 1 else "one seed (no spread)."),
