@@ -87,6 +87,8 @@ class BenchmarkConfig:
     every: int = 3
     val_fraction: float = 0.15
     lr: float = 3e-4
+    ema_every: int = 16
+    """TD target update interval K (the paper's 16); MC and progress have no target network"""
     batch_size: int = 32
     chunk: int = 8
     d_model: int = 128
@@ -133,9 +135,9 @@ class BenchmarkConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     # one task, seconds of training: exercises every step end to end (tests use smaller overrides)
     "smoke": dict(tasks=["smoke"], seeds=[0], episodes=8, demos=4, eval_rollouts=6, epochs=2, d_model=64),
-    # the main job: 6 tasks across the 4 difficulty levels; 10 epochs chosen on the validation split of the
-    # training rollouts (docs/RESULTS.md, "Model selection"). Wall time per seed: docs/RESULTS.md.
-    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=10),
+    # the main job: 6 tasks across the 4 difficulty levels; 10 epochs and K = 4 chosen on the validation
+    # split of the training rollouts (docs/RESULTS.md, "Model selection"). Wall time per seed: ~20 min.
+    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=10, ema_every=4),
     # hours, in the background: 11 tasks (>= 2 per level), 3 seeds
     "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=8),
 }
@@ -251,7 +253,8 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
     from .training import TrainConfig
 
     objective = METHODS[method][2]
-    return TrainConfig(method=objective, window=cfg.window, stride=cfg.stride, epochs=cfg.epochs,
+    td_only = {"ema_every": cfg.ema_every} if objective == "td" else {}
+    return TrainConfig(method=objective, window=cfg.window, stride=cfg.stride, epochs=cfg.epochs, **td_only,
                        batch_size=cfg.batch_size, chunk=cfg.chunk, lr=cfg.lr, val_fraction=cfg.val_fraction,
                        seed=seed, text_encoder=cfg.text_encoder, d_model=cfg.d_model, n_layers=cfg.n_layers,
                        threads=cfg.threads, include_failures=cfg.progress_failures and objective == "progress",
@@ -584,7 +587,7 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         f"(= {cfg['every'] * cfg['frame_skip']} env steps).\n",
         f"Backbone (all methods): small conv encoder + {cfg['n_layers']}-layer temporal transformer, "
         f"d={cfg['d_model']}, {cfg['text_encoder']} task text; {cfg['epochs']} epochs, batch {cfg['batch_size']}, "
-        f"lr {cfg['lr']}; each method keeps the epoch with the best score on a {cfg['val_fraction']:.0%} "
+        f"lr {cfg['lr']}, TD target update every K={cfg.get('ema_every', 16)} steps; each method keeps the epoch with the best score on a {cfg['val_fraction']:.0%} "
         "validation split of its own training episodes (Brier score for TD/MC, time-label MSE for progress) — "
         "never the evaluation data.\n",
         f"Step wall times (timings.json) sum to {total / 60:.1f} min: " + ", ".join(

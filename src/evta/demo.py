@@ -50,6 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-fraction", type=float, default=None,
                         help="share of each method's training episodes held out for early stopping (0.15)")
     parser.add_argument("--lr", type=float, default=None, help="learning rate (3e-4)")
+    parser.add_argument("--ema-every", type=int, default=None,
+                        help="TD target update interval K in optimizer steps (demo preset 4; the paper's 16)")
     parser.add_argument("--batch-size", type=int, default=None, help="windows per step (32)")
     parser.add_argument("--chunk", type=int, default=None, help="consecutive anchors per chunk (8)")
     parser.add_argument("--d-model", type=int, default=None, help="model width (128; smoke 64)")
@@ -62,7 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     fields = ("tasks", "seeds", "episodes", "train_demos", "demos", "eval_rollouts", "epochs", "methods", "workers",
-              "threads", "jobs", "size", "cameras", "frame_skip", "every", "val_fraction", "lr", "batch_size", "chunk",
+              "threads", "jobs", "size", "cameras", "frame_skip", "every", "val_fraction", "lr", "ema_every",
+              "batch_size", "chunk",
               "d_model", "n_layers", "text_encoder", "progress_failures")
     overrides = {f: getattr(args, f) for f in fields}
     cfg = preset_config(args.preset, progress_bar=not args.no_progress, **overrides)
