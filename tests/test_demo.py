@@ -142,3 +142,21 @@ def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
     assert main([*SMOKE, "--out", str(out)]) == 0
     assert json.loads((out / "results.json").read_text()) == results
     assert json.loads((out / "timings.json").read_text()) == timings_before
+
+    # The docs block: generated from the run, replaced in place (prose outside kept), plots copied;
+    # the compact form has the average table and the goal check only.
+    from evta.benchmark import update_results_doc
+
+    doc = tmp_path / "docs" / "RESULTS.md"
+    doc.parent.mkdir()
+    doc.write_text("intro\n\n<!-- measured:smoke:start -->\nold\n<!-- measured:smoke:end -->\n\nafter\n")
+    update_results_doc(doc, "smoke", out, tmp_path / "docs" / "images")
+    update_results_doc(doc, "smoke_compact", out, tmp_path / "docs" / "images", compact=True)
+    text = doc.read_text()
+    assert text.startswith("intro\n") and "\nafter\n" in text and "\nold\n" not in text
+    assert text.count("<!-- measured:smoke:start -->") == 1 and text.count("<!-- measured:smoke_compact:end -->") == 1
+    full, compact = text.split("<!-- measured:smoke_compact:start -->")
+    assert "Per difficulty level" in full and "images/smoke_methods.png" in full
+    assert (tmp_path / "docs" / "images" / "smoke_methods.png").exists()
+    assert "Average over tasks" in compact and "goals" in compact
+    assert "Per difficulty level" not in compact and "![" not in compact

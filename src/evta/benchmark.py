@@ -623,10 +623,12 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
 def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.PathLike,
                        image_dir: str | os.PathLike, plots: Sequence[str] = ("methods", "reliability", "rollouts_evta",
                                                                                 "demos_evta", "rollouts_mc",
-                                                                                "demos_progress")) -> Path:
+                                                                                "demos_progress"),
+                       compact: bool = False) -> Path:
     """Replace the block between ``<!-- measured:NAME:start -->`` and ``<!-- measured:NAME:end -->`` in
     ``doc`` with the tables of ``run_dir`` (from its results.json / benchmark.json, nothing typed by hand)
-    and copy the named plots to ``image_dir`` as ``NAME_<plot>.png``. Prose outside the block is kept."""
+    and copy the named plots to ``image_dir`` as ``NAME_<plot>.png``. Prose outside the block is kept.
+    ``compact``: only the setup, the average table and the goal check (no per-task tables, no plots)."""
     from . import report
 
     doc, run_dir, image_dir = Path(doc), Path(run_dir), Path(image_dir)
@@ -639,6 +641,9 @@ def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.Path
         if source.exists():
             shutil.copyfile(source, image_dir / f"{name}_{plot}.png")
     body = report_markdown(results_by_method, info, image_dir=relative, heading="###")
+    if compact:
+        plots = ()
+        body = body.split("\n#### Per difficulty level", 1)[0].rstrip()
     # point the plot links at the copies; plots that were not copied are dropped from the doc
     kept = []
     for line in body.splitlines():
@@ -670,11 +675,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     d.add_argument("--run", required=True, help="an `evta demo --out` directory")
     d.add_argument("--doc", default="docs/RESULTS.md")
     d.add_argument("--images", default="docs/images")
+    d.add_argument("--compact", action="store_true", help="only the setup, the average table and the goal check")
     r = sub.add_parser("report", help="rewrite DIR/REPORT.md and DIR/plots from DIR/results.json")
     r.add_argument("--run", required=True)
     args = parser.parse_args(argv)
     if args.command == "doc":
-        print(update_results_doc(args.doc, args.name, args.run, args.images))
+        print(update_results_doc(args.doc, args.name, args.run, args.images, compact=args.compact))
     else:
         print(write_report(args.run))
     return 0
