@@ -77,8 +77,8 @@ class BenchmarkConfig:
     workers: int = 2
     threads: int = 2
     jobs: int = 2
-    """methods trained at once, each in its own process with ``threads // jobs`` torch threads (on 2 cores,
-    two 1-thread processes step ~1.5x faster in total than one 2-thread process)"""
+    """methods trained at once, each in its own process with ``threads // jobs`` torch threads. On 2 cores
+    the demo's two TD models took 8.4-10.5 min side by side, against ~6 min each alone with 2 threads."""
     size: int = 64
     cameras: list[str] = dataclasses.field(default_factory=lambda: ["corner", "gripperPOV"])
     frame_skip: int = 2
