@@ -135,9 +135,9 @@ class BenchmarkConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     # one task, seconds of training: exercises every step end to end (tests use smaller overrides)
     "smoke": dict(tasks=["smoke"], seeds=[0], episodes=8, demos=4, eval_rollouts=6, epochs=2, d_model=64),
-    # the main job: 6 tasks across the 4 difficulty levels; 10 epochs and K = 4 chosen on the validation
-    # split of the training rollouts (docs/RESULTS.md, "Model selection"). Wall time per seed: ~20 min.
-    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=10, ema_every=4),
+    # the main job: 6 tasks across the 4 difficulty levels; 10 epochs chosen on the validation split of the
+    # training rollouts, K = 16 as in the paper (docs/RESULTS.md, "Model selection"). ~20 min per seed.
+    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=10),
     # hours, in the background: 11 tasks (>= 2 per level), 3 seeds
     "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=8),
 }

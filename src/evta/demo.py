@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="share of each method's training episodes held out for early stopping (0.15)")
     parser.add_argument("--lr", type=float, default=None, help="learning rate (3e-4)")
     parser.add_argument("--ema-every", type=int, default=None,
-                        help="TD target update interval K in optimizer steps (demo preset 4; the paper's 16)")
+                        help="TD target update interval K in optimizer steps (16, as in the paper)")
     parser.add_argument("--batch-size", type=int, default=None, help="windows per step (32)")
     parser.add_argument("--chunk", type=int, default=None, help="consecutive anchors per chunk (8)")
     parser.add_argument("--d-model", type=int, default=None, help="model width (128; smoke 64)")
