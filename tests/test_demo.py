@@ -160,3 +160,4 @@ def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
     assert (tmp_path / "docs" / "images" / "smoke_methods.png").exists()
     assert "Average over tasks" in compact and "goals" in compact
     assert "Per difficulty level" not in compact and "![" not in compact
+    assert not list((tmp_path / "docs" / "images").glob("smoke_compact_*"))

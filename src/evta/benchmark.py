@@ -636,13 +636,14 @@ def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.Path
     info = json.loads((run_dir / "benchmark.json").read_text())
     image_dir.mkdir(parents=True, exist_ok=True)
     relative = os.path.relpath(image_dir, doc.parent)
+    if compact:
+        plots = ()
     for plot in plots:
         source = run_dir / "plots" / f"{plot}.png"
         if source.exists():
             shutil.copyfile(source, image_dir / f"{name}_{plot}.png")
     body = report_markdown(results_by_method, info, image_dir=relative, heading="###")
     if compact:
-        plots = ()
         body = body.split("\n#### Per difficulty level", 1)[0].rstrip()
     # point the plot links at the copies; plots that were not copied are dropped from the doc
     kept = []
