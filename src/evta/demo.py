@@ -65,8 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     fields = ("tasks", "seeds", "episodes", "train_demos", "demos", "eval_rollouts", "epochs", "methods", "workers",
               "threads", "jobs", "size", "cameras", "frame_skip", "every", "val_fraction", "lr", "ema_every",
-              "batch_size", "chunk",
-              "d_model", "n_layers", "text_encoder", "progress_failures")
+              "batch_size", "chunk", "d_model", "n_layers", "text_encoder", "progress_failures")
     overrides = {f: getattr(args, f) for f in fields}
     cfg = preset_config(args.preset, progress_bar=not args.no_progress, **overrides)
     command = "evta " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["demo"] else ""

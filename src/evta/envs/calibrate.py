@@ -142,8 +142,11 @@ def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float =
             pooled_wins += measured * len(seeds)
             pooled_n += len(seeds)
             step = 0.5 * (pooled_wins / pooled_n - target)
-            value = setting[knob] * (1 + step) if knob == "noise_std" else setting[knob] + step * max(setting[knob], 0.05)
-            setting = {**setting, knob: float(max(0.0, value) if knob == "noise_std" else np.clip(value, 0.0, 1.0))}
+            if knob == "noise_std":  # unbounded above: scale it
+                value = max(0.0, setting[knob] * (1 + step))
+            else:  # a probability: shift it, at least a little when it is near 0
+                value = float(np.clip(setting[knob] + step * max(setting[knob], 0.05), 0.0, 1.0))
+            setting = {**setting, knob: value}
             pooled_n, pooled_wins = 0, 0.0
         else:
             shown = ", ".join(f"{k}={v:.3f}" for k, v in setting.items())

@@ -123,8 +123,10 @@ class NoisyExpertPolicy:
         # own, so the per-step noise is the same with and without faults.
         self._rng = np.random.default_rng([int(seed), 0x5EED])
         fault_rng = np.random.default_rng([int(seed), 0xFA17])
-        draw, onset, length, angle = fault_rng.random(), fault_rng.integers(0, self.fault_onset + 1), \
-            fault_rng.uniform(0.5, 1.0) * self.fault_scale, fault_rng.uniform(0.0, 2 * np.pi)
+        draw = fault_rng.random()
+        onset = fault_rng.integers(0, self.fault_onset + 1)
+        length = fault_rng.uniform(0.5, 1.0) * self.fault_scale
+        angle = fault_rng.uniform(0.0, 2 * np.pi)
         self.fault_step = int(onset) if draw < self.fault_prob else None
         self.fault_offset = np.array([length * np.cos(angle), length * np.sin(angle), 0.0])
         self._step = 0
