@@ -29,7 +29,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from evta.episode import Episode  # noqa: E402
-from evta.store import EpisodeStore, open_store  # noqa: E402
+from evta.store import EpisodeStore, StoreError, open_store  # noqa: E402
 
 TASK = "crash test"
 STORE_KILLS = 50
@@ -273,6 +273,38 @@ def test_store_repairs_torn_tail_and_orphans(tmp_path):
     assert (path / "index.jsonl").read_bytes().startswith(before)
     assert sorted(p.name for p in (path / "episodes").iterdir()) == [f"{i:06d}.npz" for i in range(4)]
     assert_episode_equal(open_store(path)[3], make_episode(10), "episode after repair")
+
+
+def test_store_append_rereads_the_index_only_when_it_changed(tmp_path, monkeypatch):
+    """Appending many episodes does not re-read the index each time, yet two writers on one store still
+    see each other's episodes (ids stay contiguous, nothing is overwritten)."""
+    path = tmp_path / "store"
+    first, second = EpisodeStore(path), EpisodeStore(path)
+    reads = []
+    original = EpisodeStore._load_index
+    monkeypatch.setattr(EpisodeStore, "_load_index", lambda self: (reads.append(self), original(self))[1])
+    assert first.extend([make_episode(s) for s in range(4)]) == [0, 1, 2, 3]
+    assert reads == []  # the index only grew by first's own writes
+    assert second.append(make_episode(4)) == 4  # second re-reads: the index changed under it
+    assert first.append(make_episode(5)) == 5  # and so does first
+    assert reads == [second, first]
+    reader = open_store(path)
+    assert [r["id"] for r in reader.records] == list(range(6))
+    for i in range(6):
+        assert_episode_equal(reader[i], make_episode(i), f"episode {i}")
+
+
+def test_store_subset_is_a_read_only_view(tmp_path):
+    store = EpisodeStore(tmp_path / "store")
+    store.extend([make_episode(s) for s in range(4)])
+    view = store.subset([3, 1])
+    assert len(view) == 2 and [r["id"] for r in view.records] == [3, 1]
+    assert_episode_equal(view[0], make_episode(3), "view episode 0")
+    with pytest.raises(StoreError, match="read-only subset"):
+        view.append(make_episode(9))
+    with pytest.raises(IndexError, match="outside 0..3"):
+        store.subset([4])
+    assert len(open_store(tmp_path / "store")) == 4 and len(store) == 4
 
 
 def test_store_creation_killed_before_marker(tmp_path):

@@ -263,3 +263,29 @@ def test_method_comparison_and_json_round_trip(tmp_path):
     (tmp_path / "bad.json").write_text("[1]")
     with pytest.raises(ValueError, match="expected"):
         report.load_results(tmp_path / "bad.json")
+
+
+def test_terminal_predictions_and_mse_parts_are_reported(tmp_path):
+    # terminal windows are frames 12..20 of a linear walk: p = final * 16/20
+    rollouts = [_walk(1.0, name="s-hi"), _walk(0.5, name="s-lo"), _walk(0.3, success=False, name="f-lo"),
+                _walk(0.9, success=False, name="f-hi")]
+    res = evaluate(MeanProgressModel(), [], rollouts)
+    rows = res["terminal"]["reach the goal"]
+    assert [r["episode"] for r in rows] == ["s-hi", "s-lo", "f-lo", "f-hi"]
+    assert [r["success"] for r in rows] == [True, True, False, False]
+    assert [r["p"] for r in rows] == pytest.approx([0.8, 0.4, 0.24, 0.72])
+    task = res["tasks"]["reach the goal"]
+    assert task["mse_success_low"] == pytest.approx(0.6 ** 2 / 4)
+    assert task["mse_failure_high"] == pytest.approx(0.72 ** 2 / 4)
+    assert task["n_success_low"] == task["n_failure_high"] == 1
+    parts = sum(task[k] for k in ("mse_success_high", "mse_success_low", "mse_failure_low", "mse_failure_high"))
+    assert parts == pytest.approx(task["mse"])
+    assert res["average"]["n_failure_high"] == 1
+    written = report.write_all({"walk": res}, tmp_path)
+    with open(written["terminal_csv"]) as fh:
+        table = list(csv.DictReader(fh))
+    assert [(r["episode"], r["success"]) for r in table][-1] == ("f-hi", "0")
+    assert float(table[-1]["p_terminal"]) == pytest.approx(0.72)
+    md = (tmp_path / "results.md").read_text()
+    line = next(x for x in md.splitlines() if x.startswith("| walk |") and "ep.)" in x)
+    assert f"{0.72 ** 2 / 4:.3f} (1 ep.)" in line

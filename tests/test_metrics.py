@@ -82,6 +82,25 @@ def test_terminal_mse_and_brier():
         terminal_mse([0.1, 0.2], [1.0])
 
 
+def test_terminal_mse_parts_split_by_outcome_and_side():
+    # successes 0.9 (high, err .01) and 0.3 (low, err .49); failures 0.2 (low, .04), 0.5 (high: ties go
+    # high, .25) and 0.7 (high, .49)
+    preds, outcomes = [0.9, 0.3, 0.2, 0.5, 0.7], [True, True, False, False, False]
+    parts = metrics.terminal_mse_parts(preds, outcomes)
+    assert parts["mse_success_high"] == pytest.approx(0.01 / 5)
+    assert parts["mse_success_low"] == pytest.approx(0.49 / 5)
+    assert parts["mse_failure_low"] == pytest.approx(0.04 / 5)
+    assert parts["mse_failure_high"] == pytest.approx((0.25 + 0.49) / 5)
+    assert (parts["n_success_high"], parts["n_success_low"], parts["n_failure_low"], parts["n_failure_high"]) \
+        == (1, 1, 1, 2)
+    total = sum(parts[k] for k, _, _ in metrics.MSE_PARTS)
+    assert total == pytest.approx(terminal_mse(preds, [float(o) for o in outcomes]))
+    assert metrics.terminal_mse_parts([0.6], [True], threshold=0.7)["n_success_low"] == 1
+    assert math.isnan(metrics.terminal_mse_parts([], [])["mse_failure_high"])
+    with pytest.raises(ValueError, match="2 predictions but 1 outcomes"):
+        metrics.terminal_mse_parts([0.1, 0.2], [True])
+
+
 def _tau_a_brute(success_preds, failure_preds):
     c = d = 0
     for ps, pf in itertools.product(success_preds, failure_preds):

@@ -341,7 +341,7 @@ def evaluate_method(cfg: BenchmarkConfig, method: str, seed: int, model, paths: 
     from .store import open_store
 
     path = run_dir / method / "eval.json"
-    key = {"every": cfg.every, "train_log_mtime": _mtime(run_dir / method / "train_log.json"),
+    key = {"version": 2, "every": cfg.every, "train_log_mtime": _mtime(run_dir / method / "train_log.json"),
            "demos": len(open_store(paths["eval_demos"])), "rollouts": len(open_store(paths["eval_rollouts"]))}
     if path.exists():
         cached = json.loads(path.read_text())
@@ -599,6 +599,8 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         "",
         f"{h2} The issue's goals for eVTA (TD) (set for the `demo` preset)\n",
         "\n".join(goal_lines(results_by_method)) + "\n",
+        f"{h2} Where the terminal MSE comes from\n",
+        report.terminal_breakdown_markdown(labelled) or "Not in these results (written before the split existed).\n",
         f"{h2} Per difficulty level and per task\n",
         report.results_table_markdown(labelled),
         f"{h2} Data: success balance per task\n",

@@ -54,6 +54,7 @@ class _TaskAccumulator:
     failed_demos_skipped: int = 0
     terminal_preds: list[float] = dataclasses.field(default_factory=list)
     outcomes: list[bool] = dataclasses.field(default_factory=list)
+    rollout_names: list[str | None] = dataclasses.field(default_factory=list)
     anchor_preds: list[np.ndarray] = dataclasses.field(default_factory=list)
     anchor_outcomes: list[np.ndarray] = dataclasses.field(default_factory=list)
     residual_sum: float = 0.0
@@ -84,7 +85,12 @@ class _TaskAccumulator:
             "n_failure": n_f,
             "n_anchors": len(anchor_p),
             "suite": self.suite,
+            **metrics.terminal_mse_parts(preds, outcomes),
         }
+
+    def terminal_rows(self) -> list[dict[str, Any]]:
+        return [{"episode": n, "success": o, "p": p}
+                for n, o, p in zip(self.rollout_names, self.outcomes, self.terminal_preds)]
 
 
 def _check_prediction(p: np.ndarray, expected: int, episode: Episode, what: str) -> np.ndarray:
@@ -102,8 +108,9 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
              skip_failed_demos: bool = True) -> dict[str, Any]:
     """Evaluate ``model`` (a :class:`~evta.models.base.SuccessModel`: ``predict(episode, anchors)``).
 
-    Returns ``{"average", "tasks", "suites", "reliability", "curves", "config"}`` (see
-    :mod:`evta.report`). ``max_curves`` bounds the kept per-episode curves per task and kind (successful
+    Returns ``{"average", "tasks", "suites", "reliability", "curves", "terminal", "config"}`` (see
+    :mod:`evta.report`); ``terminal`` lists every rollout's terminal ``p̂`` per task (episode name,
+    outcome, ``p``), for finding the episodes behind the MSE. ``max_curves`` bounds the kept per-episode curves per task and kind (successful
     rollouts, failed rollouts, demonstrations), so memory stays flat on large stores.
     """
     if every < 1:
@@ -140,6 +147,7 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
         outcome = bool(rollout.success)
         acc.terminal_preds.append(float(p[-1]))
         acc.outcomes.append(outcome)
+        acc.rollout_names.append(rollout.name or rollout.meta.get("episode_id"))
         anchors = np.unique(np.append(eval_anchors(n, every), n - 1))
         acc.anchor_preds.append(p[anchors])
         acc.anchor_outcomes.append(np.full(len(anchors), float(outcome)))
@@ -156,8 +164,9 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
         raise ValueError("evaluate: no demonstrations and no rollouts were given")
 
     tasks = {name: acc.summary(bins) for name, acc in per_task.items()}
-    metric_keys = ("voc", "vroc", "mse", "tau_a", "brier", "ece", "residual")
-    count_keys = ("n_demos", "n_rollouts", "n_success", "n_failure")
+    metric_keys = ("voc", "vroc", "mse", "tau_a", "brier", "ece", "residual", *(k for k, _, _ in metrics.MSE_PARTS))
+    count_keys = ("n_demos", "n_rollouts", "n_success", "n_failure",
+                  *("n_" + k[len("mse_"):] for k, _, _ in metrics.MSE_PARTS))
 
     def average(names: list[str]) -> dict[str, Any]:
         out: dict[str, Any] = {k: metrics.nanmean(tasks[n][k] for n in names) for k in metric_keys}
@@ -183,6 +192,7 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
                          for n, a in per_task.items() if a.success_curves or a.failure_curves},
             "demos": {n: a.demo_curves for n, a in per_task.items() if a.demo_curves},
         },
+        "terminal": {n: a.terminal_rows() for n, a in per_task.items() if a.terminal_preds},
         "config": {"every": every, "bins": bins, "window": getattr(model, "window", None),
                    "stride": getattr(model, "stride", None), "terminal_target": "hard outcome float(success)",
                    "skip_failed_demos": skip_failed_demos},
@@ -241,6 +251,6 @@ def run(args: argparse.Namespace) -> int:
     avg = results["average"]
     print(" ".join(f"{k}={report.format_value(avg[k], digits=3)}" for k in report.METRIC_KEYS)
           + f"  ({len(results['tasks'])} tasks, {avg['n_demos']} demos, {avg['n_rollouts']} rollouts)")
-    print(f"wrote {written['json'].parent}/results.json, results.md, results.csv and "
+    print(f"wrote {written['json'].parent}/results.json, results.md, results.csv, terminal.csv and "
           f"{len(written['plots'])} plots")
     return 0

@@ -8,7 +8,8 @@ Temporal consistency on expert demonstrations:
 
 Outcome distinction on mixed rollouts:
 
-* :func:`terminal_mse` — ``mean((p̂(x_T) − z)²)``.
+* :func:`terminal_mse` — ``mean((p̂(x_T) − z)²)``; :func:`terminal_mse_parts` splits it by outcome and
+  by the side of 0.5 the prediction falls on (wrong-side mistakes against under-confident right calls).
 * :func:`kendall_tau_a` — per task, over every (success, failure) pair of terminal predictions,
   ``(concordant − discordant) / (n_s · n_f)`` (ties stay in the denominator), macro-averaged over the
   tasks that have both outcomes.
@@ -35,7 +36,7 @@ except ImportError:  # pragma: no cover - exercised only where scipy is missing
     _rankdata = None
 
 __all__ = [
-    "spearman", "voc", "vroc", "terminal_mse", "kendall_tau_a", "kendall_tau_a_per_task", "brier",
+    "spearman", "voc", "vroc", "terminal_mse", "terminal_mse_parts", "kendall_tau_a", "kendall_tau_a_per_task", "brier",
     "expected_calibration_error", "reliability_curve", "temporal_consistency_residual", "nanmean",
 ]
 
@@ -107,6 +108,38 @@ def terminal_mse(preds: Sequence[float] | np.ndarray, targets: Sequence[float] |
     if len(p) == 0:
         return math.nan
     return float(np.mean((p - z) ** 2))
+
+
+#: The cells of :func:`terminal_mse_parts`: (key, outcome, prediction side of the threshold).
+MSE_PARTS: tuple[tuple[str, bool, str], ...] = (
+    ("mse_success_high", True, "high"),   # successes called successes: only their shortfall from 1
+    ("mse_success_low", True, "low"),     # successes called failures
+    ("mse_failure_low", False, "low"),    # failures called failures: only their excess over 0
+    ("mse_failure_high", False, "high"),  # failures called successes
+)
+
+
+def terminal_mse_parts(preds: Sequence[float] | np.ndarray, outcomes: Sequence[bool] | np.ndarray,
+                       threshold: float = 0.5) -> dict[str, float]:
+    """Terminal MSE against the hard outcome, split into the four cells of :data:`MSE_PARTS`.
+
+    Each ``mse_*`` value is that cell's squared errors summed and divided by the number of *all*
+    episodes, so the four add up to ``terminal_mse(preds, outcomes)`` (and stay additive under the
+    macro average over tasks). ``n_*`` counts the episodes per cell. A prediction equal to the threshold
+    counts as ``high``. NaN (and zero counts) for no episodes.
+    """
+    p = _as_1d(preds, "terminal preds")
+    s = np.asarray([bool(v) for v in outcomes], dtype=bool)
+    if len(p) != len(s):
+        raise ValueError(f"terminal_mse_parts: {len(p)} predictions but {len(s)} outcomes")
+    high = p >= threshold
+    err = (p - s.astype(np.float64)) ** 2
+    out: dict[str, float] = {}
+    for key, outcome, side in MSE_PARTS:
+        sel = (s == outcome) & (high if side == "high" else ~high)
+        out[key] = float(err[sel].sum() / len(p)) if len(p) else math.nan
+        out["n_" + key[len("mse_"):]] = int(sel.sum())
+    return out
 
 
 def _tau_a_one_task(success_preds: np.ndarray, failure_preds: np.ndarray) -> float:

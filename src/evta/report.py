@@ -8,6 +8,7 @@ A *results* dict is what :func:`evta.evaluate.evaluate` returns::
      "reliability": {edges, count, mean_pred, frac_pos},          # pooled over tasks
      "curves": {"rollouts": {task: {"success": [[p̂...]], "failure": [...]}},
                 "demos": {task: [{"forward": [...], "reversed": [...]}]}},
+     "terminal": {task: [{"episode", "success", "p"}]},              # every rollout's terminal p̂
      "config": {...}}
 
 and *results_by_method* maps a method name to one of those. Multi-seed runs go through
@@ -269,6 +270,50 @@ def method_comparison_markdown(results_by_method: Mapping[str, Mapping[str, Any]
     return text
 
 
+def terminal_breakdown_markdown(results_by_method: Mapping[str, Mapping[str, Any]], digits: int = 3) -> str:
+    """Where each method's average terminal MSE comes from (:func:`evta.metrics.terminal_mse_parts`):
+    wrong-side calls (a success below 0.5, a failure at or above it) against the shortfall of right-side
+    calls from the exact 0 or 1. The parts are macro averages over tasks, so they add up to the MSE."""
+    lines = ["| method | MSE | successes called failures | failures called successes | "
+             "right calls short of 0/1 |", "|---|---:|---:|---:|---:|"]
+    for method, res in results_by_method.items():
+        avg = res.get("average", {})
+        if any(avg.get(k) is None for k in ("mse_success_low", "mse_failure_high")):
+            continue  # results written before the split existed
+
+        def part(*keys: str) -> float:
+            return sum(_num(avg.get(k)) for k in keys)
+
+        def cell(key: str) -> str:
+            count = avg.get("n_" + key[len("mse_"):])
+            return f"{format_value(part(key), digits=digits)} ({format_value(count, digits=0)} ep.)"
+
+        label = method + (f" ({res['n_seeds']} seeds)" if res.get("n_seeds", 1) > 1 else "")
+        lines.append(_row([label, format_value(avg.get("mse"), digits=digits), cell("mse_success_low"),
+                           cell("mse_failure_high"),
+                           format_value(part("mse_success_high", "mse_failure_low"), digits=digits)]))
+    if len(lines) == 2:
+        return ""
+    return ("\n".join(lines) + "\n\nEach part is that group's squared terminal errors over all rollouts "
+            "(macro-averaged over tasks, so the parts add up to the MSE); episode counts are totals over tasks"
+            " (per seed, averaged over seeds).\n")
+
+
+def write_terminal_csv(results_by_method: Mapping[str, Mapping[str, Any]], path: str | os.PathLike) -> Path | None:
+    """One row per (method, task, held-out rollout): its outcome and terminal ``p̂``."""
+    rows = [(m, t, r) for m, res in results_by_method.items() for t, rs in res.get("terminal", {}).items()
+            for r in rs]
+    if not rows:
+        return None
+    path = Path(path)
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["method", "task", "episode", "success", "p_terminal"])
+        for m, t, r in rows:
+            writer.writerow([m, t, r.get("episode") or "", int(bool(r["success"])), f"{float(r['p']):.6g}"])
+    return path
+
+
 def write_csv(results_by_method: Mapping[str, Mapping[str, Any]], path: str | os.PathLike) -> Path:
     """Long-form CSV: one row per (method, scope in average/suite/task, name) with every metric and count,
     and ``<metric>_std`` columns for multi-seed results. Missing values are empty cells."""
@@ -453,13 +498,17 @@ def write_plots(results_by_method: Mapping[str, Mapping[str, Any]], out_dir: str
 
 
 def write_all(results_by_method: Mapping[str, Mapping[str, Any]], out_dir: str | os.PathLike) -> dict[str, Any]:
-    """``results.json``, ``results.md``, ``results.csv`` and the PNG plots in ``out_dir``."""
+    """``results.json``, ``results.md``, ``results.csv``, ``terminal.csv`` (every held-out rollout's terminal
+    ``p̂``) and the PNG plots in ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = {"json": write_json(results_by_method, out_dir / "results.json")}
     md = out_dir / "results.md"
-    md.write_text("# Reward quality\n\n" + results_table_markdown(results_by_method))
+    breakdown = terminal_breakdown_markdown(results_by_method)
+    md.write_text("# Reward quality\n\n" + results_table_markdown(results_by_method)
+                  + (f"\n## Where the terminal MSE comes from\n\n{breakdown}" if breakdown else ""))
     written["markdown"] = md
     written["csv"] = write_csv(results_by_method, out_dir / "results.csv")
+    written["terminal_csv"] = write_terminal_csv(results_by_method, out_dir / "terminal.csv")
     written["plots"] = write_plots(results_by_method, out_dir)
     return written

@@ -34,7 +34,6 @@ along x (beyond the range the start policy saw), ``layouts:S`` uses the 50 layou
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import json
 import math
@@ -187,14 +186,6 @@ def make_split_env(cfg: RLERConfig, split: str, cameras: tuple[str, ...] = ()) -
     if kind == "layouts":
         return make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=int(value))
     return shift_layouts(make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=0), value)
-
-
-def store_view(store: EpisodeStore, ids: list[int]) -> EpisodeStore:
-    """A read-only subset of a store that streams like the store itself (for ``train`` and ``relabel``,
-    which take a whole store): same files, only the selected index records."""
-    view = copy.copy(store)
-    view._records = [store.records[i] for i in ids]
-    return view
 
 
 def reward_quality(model: Any, episodes: Iterable[Any]) -> dict[str, Any]:
@@ -376,7 +367,7 @@ class RLERRun:
                            epochs=epochs, lr=self.cfg.reward_lr, seed=seed, text_encoder=self.cfg.text_encoder,
                            d_model=self.cfg.d_model, n_layers=self.cfg.n_layers, max_steps=max_steps,
                            progress_bar=False, out_dir=str(out_dir))
-        model = train(store_view(self.store, ids), tcfg, model=init)
+        model = train(self.store.subset(ids), tcfg, model=init)
         model.save_pretrained(out_dir / "model")  # also when stopped at max_steps (train saves only full runs)
         return model
 
@@ -391,7 +382,7 @@ class RLERRun:
     def _relabel(self, model_key: int | str, ids: list[int], path: Path) -> dict[str, Any]:
         from .rl.relabel import relabel
 
-        relabel(self.load_reward(model_key), store_view(self.store, ids), path,
+        relabel(self.load_reward(model_key), self.store.subset(ids), path,
                 model_name=str(self.reward_dir(model_key).resolve()))
         return {"episodes": len(ids), "rewards": str(path.relative_to(self.out))}
 

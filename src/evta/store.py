@@ -15,12 +15,13 @@ line is cut off and orphaned files are removed.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 import json
 import os
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -122,6 +123,7 @@ class EpisodeStore:
             raise StoreError(f"{marker}: unsupported store format {info!r} (this evta reads "
                              f"{FORMAT} version {VERSION})")
         self._records: list[dict[str, Any]] = []
+        self._view_of: Path | None = None  # set on read-only subsets (see subset)
         self._load_index()
 
     # ------------------------------------------------------------------ index
@@ -132,9 +134,12 @@ class EpisodeStore:
     def _load_index(self) -> None:
         self._records = []
         self._torn_tail = 0
+        self._index_size = 0  # bytes of the index this object has read (or written) so far
+        self._repaired = False
         if not self.index_path.exists():
             return
         raw = self.index_path.read_bytes()
+        self._index_size = len(raw)
         lines = raw.split(b"\n")
         complete, tail = lines[:-1], lines[-1]
         self._torn_tail = len(tail)  # bytes of a line whose newline never made it to disk
@@ -157,17 +162,30 @@ class EpisodeStore:
                 fh.truncate(size - self._torn_tail)
                 fh.flush()
                 os.fsync(fh.fileno())
+            self._index_size -= self._torn_tail
             self._torn_tail = 0
         known = {r["file"] for r in self._records}
         for path in (self.root / "episodes").iterdir():
             if path.name not in known:
                 path.unlink()
+        self._repaired = True
+
+    def _sync_for_append(self) -> None:
+        """Before writing: re-read the index only if it changed on disk since this object last read or
+        wrote it (another process appended, or a crash tore its tail), and repair once after each read.
+        Appending many episodes thus costs one ``stat`` each, not a re-read of the whole index."""
+        if self._view_of is not None:
+            raise StoreError(f"{self.root}: a read-only subset of the store cannot be appended to")
+        size = self.index_path.stat().st_size if self.index_path.exists() else 0
+        if size != self._index_size:
+            self._load_index()
+        if not self._repaired:
+            self._repair_for_append()
 
     # ------------------------------------------------------------------ writing
     def append(self, episode: Episode, **provenance: Any) -> int:
         """Store one episode durably; returns its index. Provenance: source, policy, round, seed, task."""
-        self._load_index()  # another process may have appended
-        self._repair_for_append()
+        self._sync_for_append()
         number = len(self._records)
         name = f"{number:06d}.npz"
         meta = dict(episode.meta)
@@ -191,6 +209,7 @@ class EpisodeStore:
         finally:
             os.close(fd)
         self._records.append(record)
+        self._index_size += len(line)
         return number
 
     def extend(self, episodes, **provenance: Any) -> list[int]:
@@ -201,7 +220,21 @@ class EpisodeStore:
         return len(self._records)
 
     def refresh(self) -> None:
+        """Re-read the index (episodes another process appended become visible)."""
+        if self._view_of is not None:
+            raise StoreError(f"{self.root}: a read-only subset of the store cannot be refreshed")
         self._load_index()
+
+    def subset(self, ids: Sequence[int]) -> EpisodeStore:
+        """A read-only view of the episodes ``ids`` (in that order): same files and checks, only those index
+        records, so it streams like a store wherever one is taken (``train``, ``relabel``)."""
+        view = copy.copy(self)
+        try:
+            view._records = [self._records[i] for i in ids]
+        except IndexError:
+            raise IndexError(f"{self.root}: subset asks for episodes outside 0..{len(self) - 1}") from None
+        view._view_of = self.root
+        return view
 
     @property
     def records(self) -> list[dict[str, Any]]:
