@@ -270,6 +270,11 @@ def method_comparison_markdown(results_by_method: Mapping[str, Mapping[str, Any]
     return text
 
 
+def _part_cell(avg: Mapping[str, Any], key: str, digits: int) -> str:
+    count = avg.get("n_" + key[len("mse_"):])
+    return f"{format_value(avg.get(key), digits=digits)} ({format_value(count, digits=0)} ep.)"
+
+
 def terminal_breakdown_markdown(results_by_method: Mapping[str, Mapping[str, Any]], digits: int = 3) -> str:
     """Where each method's average terminal MSE comes from (:func:`evta.metrics.terminal_mse_parts`):
     wrong-side calls (a success below 0.5, a failure at or above it) against the shortfall of right-side
@@ -280,18 +285,10 @@ def terminal_breakdown_markdown(results_by_method: Mapping[str, Mapping[str, Any
         avg = res.get("average", {})
         if any(avg.get(k) is None for k in ("mse_success_low", "mse_failure_high")):
             continue  # results written before the split existed
-
-        def part(*keys: str) -> float:
-            return sum(_num(avg.get(k)) for k in keys)
-
-        def cell(key: str) -> str:
-            count = avg.get("n_" + key[len("mse_"):])
-            return f"{format_value(part(key), digits=digits)} ({format_value(count, digits=0)} ep.)"
-
         label = method + (f" ({res['n_seeds']} seeds)" if res.get("n_seeds", 1) > 1 else "")
-        lines.append(_row([label, format_value(avg.get("mse"), digits=digits), cell("mse_success_low"),
-                           cell("mse_failure_high"),
-                           format_value(part("mse_success_high", "mse_failure_low"), digits=digits)]))
+        right = _num(avg.get("mse_success_high")) + _num(avg.get("mse_failure_low"))
+        lines.append(_row([label, format_value(avg.get("mse"), digits=digits), _part_cell(avg, "mse_success_low", digits),
+                           _part_cell(avg, "mse_failure_high", digits), format_value(right, digits=digits)]))
     if len(lines) == 2:
         return ""
     return ("\n".join(lines) + "\n\nEach part is that group's squared terminal errors over all rollouts "
