@@ -140,8 +140,8 @@ KILLED_TRAINER = textwrap.dedent("""
     from test_resume import config
 
     save = training.save_checkpoint
-    def reporting_save(path, model, target, optimizer, best, progress, cfg):
-        save(path, model, target, optimizer, best, progress, cfg)
+    def reporting_save(path, model, target, optimizer, best, progress, cfg, data=None):
+        save(path, model, target, optimizer, best, progress, cfg, data=data)
         os.write(1, f"saved {{progress['step']}} {{progress['epoch']}} {{progress['batch_in_epoch']}}\\n".encode())
     training.save_checkpoint = reporting_save
     walks = make_dataset(12, seed=3, max_steps=24)[0]
@@ -179,6 +179,27 @@ def test_resume_with_a_different_config_is_refused(walks, tmp_path, change):
     with pytest.raises(CheckpointError, match=rf"checkpoint\.safetensors.*different training config.*'{field}'"):
         train(walks, config(tmp_path, **change))
     assert (tmp_path / "checkpoint.safetensors").read_bytes() == before
+
+
+def test_resume_on_other_data_is_refused(walks, tmp_path):
+    """Same config, different episodes (one dropped; one relabelled; a store with another episode set):
+    the checkpoint's step and epoch position would mean something else, so resuming is refused."""
+    from evta.store import EpisodeStore
+
+    train(walks, config(tmp_path / "list", max_steps=4))
+    with pytest.raises(CheckpointError, match="other training data"):
+        train(walks[:-1], config(tmp_path / "list"))
+    relabelled = [*walks[:-1], dataclasses.replace(walks[-1], target=0.3, success=False)]
+    with pytest.raises(CheckpointError, match="other training data"):
+        train(relabelled, config(tmp_path / "list"))
+    store = EpisodeStore(tmp_path / "store")
+    store.extend(walks)
+    train(store.subset(range(len(walks) - 1)), config(tmp_path / "stored", max_steps=4))
+    before = (tmp_path / "stored" / "checkpoint.safetensors").read_bytes()
+    with pytest.raises(CheckpointError, match=rf"episodes:fingerprint {len(walks) - 1}:.*now {len(walks)}:"):
+        train(store, config(tmp_path / "stored"))
+    assert (tmp_path / "stored" / "checkpoint.safetensors").read_bytes() == before
+    train(store.subset(range(len(walks) - 1)), config(tmp_path / "stored"))  # the same data resumes
 
 
 def test_resume_from_a_corrupted_checkpoint_is_refused(walks, tmp_path):

@@ -13,13 +13,15 @@ Targets, per anchor ``t`` of an episode with terminal index ``T`` and terminal t
   (e.g. perturbed-action rollouts), get ``y_t = 0``.
 
 Resumable: with ``out_dir`` set, ``checkpoint.safetensors`` holds model, target, optimizer, best
-weights, step and RNG state, written atomically; rerunning the same command continues exactly.
+weights, step and RNG state, written atomically; rerunning the same command continues exactly. A
+checkpoint written with another config or for other training data (:func:`data_fingerprint`) is refused.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 from collections import OrderedDict
@@ -321,8 +323,22 @@ def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torc
     return tensors, {"param_groups": state["param_groups"]}
 
 
+def data_fingerprint(source: EpisodeSource) -> str:
+    """What a resumed run must train on: the stored episodes' checksums in order (a store, several stores or
+    a subset), or, for in-memory episodes, each one's length, task, target, outcome and frame skip."""
+    digest = hashlib.sha256()
+    if source.is_store:
+        for store in source.stores:
+            for record in store.records:
+                digest.update(record["sha256"].encode() + b"\n")
+    else:
+        for meta in source.meta:
+            digest.update(json.dumps(list(meta)).encode() + b"\n")
+    return f"{len(source)}:{digest.hexdigest()[:16]}"
+
+
 def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None, optimizer, best_state,
-                    progress: dict[str, Any], cfg: TrainConfig) -> None:
+                    progress: dict[str, Any], cfg: TrainConfig, data: str | None = None) -> None:
     from safetensors.torch import save
 
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
@@ -333,14 +349,14 @@ def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
     optim_tensors, optim_meta = _optimizer_tensors(optimizer)
     tensors.update(optim_tensors)
     tensors["rng.torch"] = torch.get_rng_state()
-    meta = {"evta-train": json.dumps({"version": 1, "train_config": cfg.resume_key(),
+    meta = {"evta-train": json.dumps({"version": 1, "train_config": cfg.resume_key(), "data": data,
                                       "model_config": model.config.to_dict(), "optimizer": optim_meta,
                                       "progress": progress})}
     write_atomic(path, save(tensors, metadata=meta))
 
 
 def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None, optimizer,
-                    cfg: TrainConfig) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
+                    cfg: TrainConfig, data: str | None = None) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
     from safetensors import SafetensorError, safe_open
 
     try:
@@ -354,6 +370,9 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
                 if meta["train_config"].get(k) != v}
         raise CheckpointError(f"{path}: checkpoint was written with a different training config {diff} "
                               "(checkpoint, now); use another out_dir or delete it")
+    if data is not None and meta.get("data") not in (None, data):
+        raise CheckpointError(f"{path}: checkpoint was written for other training data (episodes:fingerprint "
+                              f"{meta['data']}, now {data}); use another out_dir or delete it")
     part = lambda prefix: {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}  # noqa: E731
     model.load_state_dict(part("model."))
     if target is not None:
@@ -408,10 +427,11 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
 
     out = Path(cfg.out_dir) if cfg.out_dir else None
     ckpt = out / "checkpoint.safetensors" if out else None
+    fingerprint = data_fingerprint(source) if ckpt is not None else None
     progress = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "best_score": None, "best_epoch": None, "history": []}
     best_state = None
     if ckpt is not None and ckpt.exists():
-        progress, best_state = load_checkpoint(ckpt, model, target, optimizer, cfg)
+        progress, best_state = load_checkpoint(ckpt, model, target, optimizer, cfg, data=fingerprint)
     writer = None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -459,7 +479,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
                 bar.update(1)
                 bar.set_postfix(loss=f"{stats['loss']:.4f}", y=f"{stats['target_mean']:.3f}", ep=epoch)
             if ckpt is not None and progress["step"] % cfg.checkpoint_every == 0:
-                save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg)
+                save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg, data=fingerprint)
         if stopped:
             break
         record: dict[str, Any] = {"epoch": epoch, "step": progress["step"]}
@@ -475,7 +495,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         progress["history"].append(record)
         progress["epoch"], progress["batch_in_epoch"] = epoch + 1, 0
         if ckpt is not None:
-            save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg)
+            save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg, data=fingerprint)
     if bar is not None:
         bar.close()
     if writer is not None:
