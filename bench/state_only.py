@@ -5,7 +5,7 @@
 
 Trains with the preset's settings (10 epochs, lr 3e-4, 15% validation split, K as given), evaluates on
 the run's held-out demos and rollouts (every 3 stored frames, as the preset) and on its own training
-rollouts, prints one JSON line and writes bench/out/state_only_<method>_seed<S>.json. Compare with the
+rollouts, prints one JSON line and writes bench/out/state_only_<method>_e<epochs>_seed<S>.json. Compare with the
 run's camera + state model in its REPORT.md.
 """
 
@@ -51,7 +51,7 @@ def main() -> None:
            "held_out": {k: held_out["average"][k] for k in KEYS},
            "train_rollouts": {k: fit["average"][k] for k in KEYS if k not in ("voc", "vroc")}}
     print(json.dumps(row))
-    out = Path(f"bench/out/state_only_{args.method}_seed{args.seed}.json")
+    out = Path(f"bench/out/state_only_{args.method}_e{args.epochs}_seed{args.seed}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(row, indent=1) + "\n")
 
