@@ -110,8 +110,9 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
 
     Returns ``{"average", "tasks", "suites", "reliability", "curves", "terminal", "config"}`` (see
     :mod:`evta.report`); ``terminal`` lists every rollout's terminal ``p̂`` per task (episode name,
-    outcome, ``p``), for finding the episodes behind the MSE. ``max_curves`` bounds the kept per-episode curves per task and kind (successful
-    rollouts, failed rollouts, demonstrations), so memory stays flat on large stores.
+    outcome, ``p``), for finding the episodes behind the MSE. ``max_curves`` bounds the kept
+    per-episode curves per task and kind (successful rollouts, failed rollouts, demonstrations), so
+    memory stays flat on large stores.
     """
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")

@@ -287,8 +287,9 @@ def terminal_breakdown_markdown(results_by_method: Mapping[str, Mapping[str, Any
             continue  # results written before the split existed
         label = method + (f" ({res['n_seeds']} seeds)" if res.get("n_seeds", 1) > 1 else "")
         right = _num(avg.get("mse_success_high")) + _num(avg.get("mse_failure_low"))
-        lines.append(_row([label, format_value(avg.get("mse"), digits=digits), _part_cell(avg, "mse_success_low", digits),
-                           _part_cell(avg, "mse_failure_high", digits), format_value(right, digits=digits)]))
+        lines.append(_row([label, format_value(avg.get("mse"), digits=digits),
+                           _part_cell(avg, "mse_success_low", digits), _part_cell(avg, "mse_failure_high", digits),
+                           format_value(right, digits=digits)]))
     if len(lines) == 2:
         return ""
     return ("\n".join(lines) + "\n\nEach part is that group's squared terminal errors over all rollouts "
