@@ -21,7 +21,8 @@ from evta.evaluate import evaluate
 from evta.store import open_store
 from evta.training import TrainConfig, train
 
-KEYS = ("voc", "vroc", "mse", "tau_a", "mse_failure_high", "mse_success_low", "mse_failure_low", "mse_success_high")
+KEYS = ("voc", "vroc", "mse", "tau_a",
+        "mse_failure_high", "mse_success_low", "mse_failure_low", "mse_success_high")
 
 
 def state_only(path: Path) -> list:

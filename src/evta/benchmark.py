@@ -600,7 +600,8 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         f"{h2} The issue's goals for eVTA (TD) (set for the `demo` preset)\n",
         "\n".join(goal_lines(results_by_method)) + "\n",
         f"{h2} Where the terminal MSE comes from\n",
-        report.terminal_breakdown_markdown(labelled) or "Not in these results (written before the split existed).\n",
+        report.terminal_breakdown_markdown(labelled)
+        or "Not in these results (written before the split existed).\n",
         f"{h2} Per difficulty level and per task\n",
         report.results_table_markdown(labelled),
         f"{h2} Data: success balance per task\n",

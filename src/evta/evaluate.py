@@ -165,7 +165,8 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
         raise ValueError("evaluate: no demonstrations and no rollouts were given")
 
     tasks = {name: acc.summary(bins) for name, acc in per_task.items()}
-    metric_keys = ("voc", "vroc", "mse", "tau_a", "brier", "ece", "residual", *(k for k, _, _ in metrics.MSE_PARTS))
+    metric_keys = ("voc", "vroc", "mse", "tau_a", "brier", "ece", "residual",
+                   *(k for k, _, _ in metrics.MSE_PARTS))
     count_keys = ("n_demos", "n_rollouts", "n_success", "n_failure",
                   *("n_" + k[len("mse_"):] for k, _, _ in metrics.MSE_PARTS))
 

@@ -36,7 +36,8 @@ except ImportError:  # pragma: no cover - exercised only where scipy is missing
     _rankdata = None
 
 __all__ = [
-    "spearman", "voc", "vroc", "terminal_mse", "terminal_mse_parts", "kendall_tau_a", "kendall_tau_a_per_task", "brier",
+    "spearman", "voc", "vroc", "terminal_mse", "terminal_mse_parts", "kendall_tau_a", "kendall_tau_a_per_task",
+    "brier",
     "expected_calibration_error", "reliability_curve", "temporal_consistency_residual", "nanmean",
 ]
 

@@ -297,7 +297,8 @@ def terminal_breakdown_markdown(results_by_method: Mapping[str, Mapping[str, Any
             " (per seed, averaged over seeds).\n")
 
 
-def write_terminal_csv(results_by_method: Mapping[str, Mapping[str, Any]], path: str | os.PathLike) -> Path | None:
+def write_terminal_csv(results_by_method: Mapping[str, Mapping[str, Any]],
+                       path: str | os.PathLike) -> Path | None:
     """One row per (method, task, held-out rollout): its outcome and terminal ``p̂``."""
     rows = [(m, t, r) for m, res in results_by_method.items() for t, rs in res.get("terminal", {}).items()
             for r in rs]

@@ -356,7 +356,8 @@ def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
 
 
 def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None, optimizer,
-                    cfg: TrainConfig, data: str | None = None) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
+                    cfg: TrainConfig, data: str | None = None
+                    ) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
     from safetensors import SafetensorError, safe_open
 
     try:
