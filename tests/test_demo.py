@@ -128,6 +128,13 @@ def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
     report = (out / "REPORT.md").read_text()
     assert "0.80" in report and "0.44" in report and "differ" in report  # the paper's row and the caveat
     assert task in report and "success balance" in report
+    # the terminal-MSE split: one row per method, and its parts add up to the method's MSE
+    split = report.split("Where the terminal MSE comes from", 1)[1].split("\n#", 1)[0]
+    assert sum(line.startswith("| eVTA (TD) |") for line in split.splitlines()) == 1
+    for name, res in results.items():
+        avg = res["average"]
+        total = sum(avg[k] for k in ("mse_success_high", "mse_success_low", "mse_failure_low", "mse_failure_high"))
+        assert total == pytest.approx(avg["mse"]), name
     pngs = sorted(p.name for p in (out / "plots").glob("*.png"))
     assert {"methods.png", "reliability.png", "rollouts_evta.png", "demos_progress.png"} <= set(pngs)
     assert all((out / "plots" / p).stat().st_size > 2000 for p in pngs)
