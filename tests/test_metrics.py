@@ -93,7 +93,7 @@ def test_terminal_mse_parts_split_by_outcome_and_side():
     assert parts["mse_failure_high"] == pytest.approx((0.25 + 0.49) / 5)
     assert (parts["n_success_high"], parts["n_success_low"], parts["n_failure_low"], parts["n_failure_high"]) \
         == (1, 1, 1, 2)
-    total = sum(parts[k] for k, _, _ in metrics.MSE_PARTS)
+    total = sum(parts[k] for k, *_ in metrics.MSE_PARTS)
     assert total == pytest.approx(terminal_mse(preds, [float(o) for o in outcomes]))
     assert metrics.terminal_mse_parts([0.6], [True], threshold=0.7)["n_success_low"] == 1
     assert math.isnan(metrics.terminal_mse_parts([], [])["mse_failure_high"])

@@ -166,9 +166,9 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
 
     tasks = {name: acc.summary(bins) for name, acc in per_task.items()}
     metric_keys = ("voc", "vroc", "mse", "tau_a", "brier", "ece", "residual",
-                   *(k for k, _, _ in metrics.MSE_PARTS))
+                   *(key for key, *_ in metrics.MSE_PARTS))
     count_keys = ("n_demos", "n_rollouts", "n_success", "n_failure",
-                  *("n_" + k[len("mse_"):] for k, _, _ in metrics.MSE_PARTS))
+                  *(count_key for _, count_key, *_ in metrics.MSE_PARTS))
 
     def average(names: list[str]) -> dict[str, Any]:
         out: dict[str, Any] = {k: metrics.nanmean(tasks[n][k] for n in names) for k in metric_keys}

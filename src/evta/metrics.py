@@ -111,12 +111,12 @@ def terminal_mse(preds: Sequence[float] | np.ndarray, targets: Sequence[float] |
     return float(np.mean((p - z) ** 2))
 
 
-#: The cells of :func:`terminal_mse_parts`: (key, outcome, prediction side of the threshold).
-MSE_PARTS: tuple[tuple[str, bool, str], ...] = (
-    ("mse_success_high", True, "high"),   # successes called successes: only their shortfall from 1
-    ("mse_success_low", True, "low"),     # successes called failures
-    ("mse_failure_low", False, "low"),    # failures called failures: only their excess over 0
-    ("mse_failure_high", False, "high"),  # failures called successes
+#: The cells of :func:`terminal_mse_parts`: (MSE key, count key, outcome, prediction side of the threshold).
+MSE_PARTS: tuple[tuple[str, str, bool, str], ...] = (
+    ("mse_success_high", "n_success_high", True, "high"),   # successes called successes: shortfall from 1
+    ("mse_success_low", "n_success_low", True, "low"),      # successes called failures
+    ("mse_failure_low", "n_failure_low", False, "low"),     # failures called failures: excess over 0
+    ("mse_failure_high", "n_failure_high", False, "high"),  # failures called successes
 )
 
 
@@ -136,10 +136,10 @@ def terminal_mse_parts(preds: Sequence[float] | np.ndarray, outcomes: Sequence[b
     high = p >= threshold
     err = (p - s.astype(np.float64)) ** 2
     out: dict[str, float] = {}
-    for key, outcome, side in MSE_PARTS:
+    for key, count_key, outcome, side in MSE_PARTS:
         sel = (s == outcome) & (high if side == "high" else ~high)
         out[key] = float(err[sel].sum() / len(p)) if len(p) else math.nan
-        out["n_" + key[len("mse_"):]] = int(sel.sum())
+        out[count_key] = int(sel.sum())
     return out
 
 

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from .metrics import MSE_PARTS
+
 # (key, column header, better): the order of every table
 METRICS: tuple[tuple[str, str, str], ...] = (
     ("voc", "VOC ↑", "high"),
@@ -270,8 +272,11 @@ def method_comparison_markdown(results_by_method: Mapping[str, Mapping[str, Any]
     return text
 
 
+_PART_COUNT = {key: count_key for key, count_key, *_ in MSE_PARTS}
+
+
 def _part_cell(avg: Mapping[str, Any], key: str, digits: int) -> str:
-    count = avg.get("n_" + key[len("mse_"):])
+    count = avg.get(_PART_COUNT[key])
     return f"{format_value(avg.get(key), digits=digits)} ({format_value(count, digits=0)} ep.)"
 
 
