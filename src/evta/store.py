@@ -123,7 +123,7 @@ class EpisodeStore:
             raise StoreError(f"{marker}: unsupported store format {info!r} (this evta reads "
                              f"{FORMAT} version {VERSION})")
         self._records: list[dict[str, Any]] = []
-        self._view_of: Path | None = None  # set on read-only subsets (see subset)
+        self._read_only = False  # True on subsets (see subset)
         self._load_index()
 
     # ------------------------------------------------------------------ index
@@ -174,8 +174,7 @@ class EpisodeStore:
         """Before writing: re-read the index only if it changed on disk since this object last read or
         wrote it (another process appended, or a crash tore its tail), and repair once after each read.
         Appending many episodes thus costs one ``stat`` each, not a re-read of the whole index."""
-        if self._view_of is not None:
-            raise StoreError(f"{self.root}: a read-only subset of the store cannot be appended to")
+        self._refuse_if_read_only("appended to")
         size = self.index_path.stat().st_size if self.index_path.exists() else 0
         if size != self._index_size:
             self._load_index()
@@ -221,8 +220,7 @@ class EpisodeStore:
 
     def refresh(self) -> None:
         """Re-read the index (episodes another process appended become visible)."""
-        if self._view_of is not None:
-            raise StoreError(f"{self.root}: a read-only subset of the store cannot be refreshed")
+        self._refuse_if_read_only("refreshed")
         self._load_index()
 
     def subset(self, ids: Sequence[int]) -> EpisodeStore:
@@ -233,8 +231,12 @@ class EpisodeStore:
             view._records = [self._records[i] for i in ids]
         except IndexError:
             raise IndexError(f"{self.root}: subset asks for episodes outside 0..{len(self) - 1}") from None
-        view._view_of = self.root
+        view._read_only = True
         return view
+
+    def _refuse_if_read_only(self, action: str) -> None:
+        if self._read_only:
+            raise StoreError(f"{self.root}: a read-only subset of the store cannot be {action}")
 
     @property
     def records(self) -> list[dict[str, Any]]:
