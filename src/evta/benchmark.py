@@ -565,7 +565,8 @@ def write_report(out: str | os.PathLike) -> Path:
 
 
 def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any], image_dir: str = "plots",
-                    heading: str = "#") -> str:
+                    heading: str = "#", compact: bool = False) -> str:
+    """The report. ``compact``: only the setup, the average table, the goal check and the MSE split."""
     from . import report
 
     cfg = info["config"]
@@ -602,6 +603,10 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         f"{h2} Where the terminal MSE comes from\n",
         report.terminal_breakdown_markdown(labelled)
         or "Not in these results (written before the split existed).\n",
+    ]
+    if compact:
+        return "\n".join(parts).rstrip()
+    parts += [
         f"{h2} Per difficulty level and per task\n",
         report.results_table_markdown(labelled),
         f"{h2} Data: success balance per task\n",
@@ -631,7 +636,8 @@ def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.Path
     """Replace the block between ``<!-- measured:NAME:start -->`` and ``<!-- measured:NAME:end -->`` in
     ``doc`` with the tables of ``run_dir`` (from its results.json / benchmark.json, nothing typed by hand)
     and copy the named plots to ``image_dir`` as ``NAME_<plot>.png``. Prose outside the block is kept.
-    ``compact``: only the setup, the average table and the goal check (no per-task tables, no plots)."""
+    ``compact``: only the setup, the average table, the goal check and the MSE split (no per-task tables,
+    no plots)."""
     from . import report
 
     doc, run_dir, image_dir = Path(doc), Path(run_dir), Path(image_dir)
@@ -645,9 +651,7 @@ def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.Path
         source = run_dir / "plots" / f"{plot}.png"
         if source.exists():
             shutil.copyfile(source, image_dir / f"{name}_{plot}.png")
-    body = report_markdown(results_by_method, info, image_dir=relative, heading="###")
-    if compact:
-        body = body.split("\n#### Per difficulty level", 1)[0].rstrip()
+    body = report_markdown(results_by_method, info, image_dir=relative, heading="###", compact=compact)
     # point the plot links at the copies; plots that were not copied are dropped from the doc
     kept = []
     for line in body.splitlines():
@@ -679,7 +683,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     d.add_argument("--run", required=True, help="an `evta demo --out` directory")
     d.add_argument("--doc", default="docs/RESULTS.md")
     d.add_argument("--images", default="docs/images")
-    d.add_argument("--compact", action="store_true", help="only the setup, the average table and the goal check")
+    d.add_argument("--compact", action="store_true", help="only the setup, the average table, the goal check and the MSE split")
     r = sub.add_parser("report", help="rewrite DIR/REPORT.md and DIR/plots from DIR/results.json")
     r.add_argument("--run", required=True)
     args = parser.parse_args(argv)
