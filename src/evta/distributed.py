@@ -33,15 +33,14 @@ from .episode import Episode
 from .models.base import SuccessModel
 from .store import EpisodeStore, open_store, write_atomic
 from .training import (
-    EpisodeSource,
+    Chunk,
     TrainConfig,
     build_batch,
-    chunk_anchors,
+    chunks_per_step,
     epoch_chunks,
     loss_and_stats,
     prepare_training,
 )
-from .windows import index_stride
 
 
 @dataclasses.dataclass
@@ -77,13 +76,7 @@ class _Objective(nn.Module):
         return loss * scale, stats
 
 
-def chunk_windows(source: EpisodeSource, chunk: tuple[int, int], size: int, stride: int) -> int:
-    """Number of anchors (windows) of one ``(episode, start)`` chunk."""
-    i, start = chunk
-    return len(chunk_anchors(source.meta[i][0], start, size, index_stride(stride, source.meta[i][4])))
-
-
-def split_step(chunks: Sequence[tuple[int, int]], world: int, accum: int) -> list[list[list[tuple[int, int]]]]:
+def split_step(chunks: Sequence[Chunk], world: int, accum: int) -> list[list[list[Chunk]]]:
     """``parts[micro][rank]``: contiguous micro-batches, each dealt round-robin over the processes."""
     per_micro = math.ceil(len(chunks) / accum)
     micros = [list(chunks[j:j + per_micro]) for j in range(0, len(chunks), per_micro)]
@@ -139,22 +132,23 @@ def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfi
     target = inner.make_target() if cfg.method == "td" else None
     objective.__dict__["target"] = target
 
-    per_step = max(1, cfg.batch_size // cfg.chunk)
+    per_step = chunks_per_step(cfg)
     step, history = 0, []
     for epoch in range(cfg.epochs):
-        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch, cfg.stride)
+        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch, cfg.stride, cfg.anchor_every,
+                              cfg.long_windows)
         steps = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
         losses = []
         for step_chunks in steps:
             if cfg.max_steps and step >= cfg.max_steps:
                 break
-            total = sum(chunk_windows(source, c, cfg.chunk, cfg.stride) for c in step_chunks)
+            total = sum(len(c.anchors) for c in step_chunks)
             parts = split_step(step_chunks, world, acc.grad_accum)
             step_loss = 0.0
             for m, micro in enumerate(parts):
                 mine = micro[rank]
                 batch = build_batch(source, mine, cfg, keys) if mine else None
-                n_mine = sum(chunk_windows(source, c, cfg.chunk, cfg.stride) for c in mine)
+                n_mine = sum(len(c.anchors) for c in mine)
                 # DDP averages over processes: scale the local mean so the sum is the global-batch mean.
                 scale = n_mine * world / total
                 sync = m == len(parts) - 1

@@ -27,7 +27,7 @@ import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -35,8 +35,9 @@ import torch
 from .config import add_dataclass_arguments, dataclass_from_args, opt
 from .episode import Episode
 from .models.base import CheckpointError, SuccessModel
+from .observations import DEFAULT_OBS_SET, OBS_SETS, missing_key_error, select_spec
 from .store import EpisodeStore, open_store, write_atomic
-from .windows import compact, index_stride, next_window_indices, window_indices
+from .windows import PAD, compact, index_stride, next_window_indices, window_indices
 
 METHODS = ("td", "mc", "progress")
 
@@ -56,10 +57,23 @@ class TrainConfig:
     ema_every: int = opt(16, "target update interval K, in optimizer steps")
     ema_alpha: float = opt(0.1, "target update rate alpha")
     shifted_next: bool = opt(False, "x_t+ as the w-frame window ending at t+s instead of x_t plus one frame")
+    anchor_every: int = opt(0, "anchors every k environment steps (a random phase per episode and epoch) plus "
+                               "the terminal frame, each tuple drawn on its own as in the authors' release; "
+                               "0: every stored frame, in chunks of consecutive anchors")
+    terminal_weight: float = opt(1.0, "loss weight of terminal tuples (d_t = 1) against the others")
+    long_windows: float = opt(0.0, "share of chunks whose online windows hold w+1 frames, so that a model "
+                                   "reading all of x_t+ (context 'all') is trained on both lengths")
+    context: str = opt("window", "frames the temporal core reads: window (the newest w of what it is "
+                                 "given) or all (x_t+ read whole)", choices=["window", "all"])
+    patience: int = opt(0, "early stopping: stop after this many epochs without a better validation "
+                           "score (needs val_fraction > 0; 0: run every epoch)")
     include_failures: bool = opt(False, "progress method: also train on failures with label 0")
     val_fraction: float = opt(0.0, "fraction of training episodes held out for early stopping (0: none)")
     seed: int = opt(0, "seed for initialisation, data order and the validation split")
     text_encoder: str = opt("minilm", "frozen task-text encoder", choices=["minilm", "hash"])
+    obs_set: str = opt(DEFAULT_OBS_SET, "observations the model reads: cameras+proprio (cameras + the robot's own "
+                       "'proprio' state), cameras, or privileged (every stored key, simulator state included)",
+                       choices=list(OBS_SETS))
     d_model: int = opt(128, "model width")
     n_layers: int = opt(2, "temporal transformer layers")
     threads: int = opt(0, "torch CPU threads (0: leave torch's default)")
@@ -79,6 +93,17 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         if not 0.0 < self.ema_alpha <= 1.0 or self.ema_every < 1:
             raise ValueError("TrainConfig: ema_alpha must be in (0, 1] and ema_every >= 1")
+        for name in ("anchor_every", "patience"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.terminal_weight <= 0:
+            raise ValueError(f"TrainConfig.terminal_weight must be > 0, got {self.terminal_weight}")
+        if not 0.0 <= self.long_windows <= 1.0:
+            raise ValueError(f"TrainConfig.long_windows must be in [0, 1], got {self.long_windows}")
+        if self.context not in ("window", "all"):
+            raise ValueError(f"TrainConfig.context must be 'window' or 'all', got {self.context!r}")
+        if self.patience and self.val_fraction <= 0:
+            raise ValueError("TrainConfig.patience needs a validation split (val_fraction > 0)")
 
     def resume_key(self) -> dict[str, Any]:
         """Fields a resumed run must share with the run that wrote the checkpoint."""
@@ -137,23 +162,68 @@ class Batch:
     label: torch.Tensor  # MC / progress label [B]
 
 
+class Chunk(NamedTuple):
+    """Anchors of one episode that go into a batch together; ``long``: their online windows hold
+    ``w+1`` frames (see ``TrainConfig.long_windows``)."""
+
+    episode: int
+    anchors: tuple[int, ...]
+    long: bool = False
+
+
 def chunk_anchors(num_frames: int, start: int, size: int, step: int) -> np.ndarray:
     """The anchors of one chunk: ``start, start+step, …`` (at most ``size``), with ``step`` the window's
     stride in stored frames, so that neighbouring anchors share all but one of their window frames."""
     return np.arange(start, num_frames, step)[:size]
 
 
+def sampled_anchors(num_frames: int, every: int, phase: int) -> np.ndarray:
+    """Anchors ``phase, phase+every, …`` plus the terminal frame (``every`` in stored frames)."""
+    last = num_frames - 1
+    anchors = np.arange(min(phase, last), last, every)
+    return np.append(anchors, last)
+
+
+def anchor_every_frames(anchor_every: int, frame_skip: int) -> int:
+    """``TrainConfig.anchor_every`` (environment steps) in stored frames."""
+    if anchor_every % frame_skip:
+        raise ValueError(f"anchor_every {anchor_every} is not a multiple of the episode's frame_skip {frame_skip}")
+    return anchor_every // frame_skip
+
+
 def epoch_chunks(source: EpisodeSource, episodes: Sequence[int], chunk: int, seed: int, epoch: int,
-                 stride: int = 1) -> list[tuple[int, int]]:
-    """Every anchor of every episode once, as ``(episode, start)`` chunks (see :func:`chunk_anchors`),
-    in an order drawn from ``(seed, epoch)``."""
-    chunks = []
+                 stride: int = 1, anchor_every: int = 0, long_windows: float = 0.0) -> list[Chunk]:
+    """One epoch's chunks, in an order drawn from ``(seed, epoch)``.
+
+    ``anchor_every = 0``: every anchor of every episode once, in chunks of up to ``chunk`` consecutive
+    anchors (see :func:`chunk_anchors`). ``anchor_every = k``: every k-th environment step from a phase
+    drawn per episode and epoch, plus the terminal frame, one anchor per chunk (tuples are drawn on their
+    own across episodes, as in the authors' release). ``long_windows`` of the chunks, drawn from the same
+    stream, get ``w+1``-frame online windows.
+    """
+    rng = np.random.default_rng([seed, epoch])
+    chunks: list[Chunk] = []
     for i in episodes:
-        num_frames, step = source.meta[i][0], index_stride(stride, source.meta[i][4])
+        num_frames, skip = source.meta[i][0], source.meta[i][4]
+        if anchor_every:
+            every = anchor_every_frames(anchor_every, skip)
+            anchors = sampled_anchors(num_frames, every, int(rng.integers(every)))
+            chunks += [Chunk(i, (int(a),)) for a in anchors]
+            continue
+        step = index_stride(stride, skip)
         for residue in range(min(step, num_frames)):
-            chunks += [(i, start) for start in range(residue, num_frames, step * chunk)]
-    order = np.random.default_rng([seed, epoch]).permutation(len(chunks))
+            chunks += [Chunk(i, tuple(int(a) for a in chunk_anchors(num_frames, start, chunk, step)))
+                       for start in range(residue, num_frames, step * chunk)]
+    if long_windows > 0:
+        flags = rng.random(len(chunks)) < long_windows
+        chunks = [c._replace(long=bool(f)) for c, f in zip(chunks, flags)]
+    order = rng.permutation(len(chunks))
     return [chunks[j] for j in order]
+
+
+def chunks_per_step(cfg: TrainConfig) -> int:
+    """Chunks in one optimizer step: ``batch_size`` windows."""
+    return cfg.batch_size if cfg.anchor_every else max(1, cfg.batch_size // cfg.chunk)
 
 
 def _gather(episode_frames: list[tuple[Episode, np.ndarray]], keys: list[str]) -> dict[str, torch.Tensor]:
@@ -164,18 +234,23 @@ def _offset(local: np.ndarray, offset: int) -> np.ndarray:
     return np.where(local >= 0, local + offset, local)
 
 
-def build_batch(source: EpisodeSource, chunks: Sequence[tuple[int, int]], cfg: TrainConfig,
-                keys: list[str]) -> Batch:
+def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig, keys: list[str]) -> Batch:
     tasks, locals_, next_locals, frames, next_frames = [], [], [], [], []
     terminal, target, label = [], [], []
     n_frames = n_next = 0
     need_next = cfg.method == "td"
-    for i, start in chunks:
+    # With long windows in the batch every online window has w+1 slots; a w-frame one is left-padded
+    # (a masked slot, which the temporal core ignores).
+    width = cfg.window + (1 if any(c.long for c in chunks) else 0)
+    for i, chunk_anchor_ids, long in chunks:
         ep = source[i]
         last = ep.num_frames - 1
         step = index_stride(cfg.stride, ep.frame_skip)
-        anchors = chunk_anchors(ep.num_frames, start, cfg.chunk, step)
-        uniq, local = compact(window_indices(anchors, cfg.window, step))
+        anchors = np.asarray(chunk_anchor_ids, dtype=np.int64)
+        windows = window_indices(anchors, cfg.window + int(long), step)
+        if windows.shape[1] < width:
+            windows = np.concatenate([np.full((len(anchors), width - windows.shape[1]), PAD), windows], axis=1)
+        uniq, local = compact(windows)
         frames.append((ep, uniq))
         locals_.append(_offset(local, n_frames))
         n_frames += len(uniq)
@@ -220,7 +295,11 @@ def loss_and_stats(model: SuccessModel, target_model: SuccessModel | None, batch
     """The objective, shared by every training loop (single process here, accelerate in distributed)."""
     y = regression_targets(batch, cfg, target_model).to(model.device)
     p = forward_windows(model, batch.tasks, batch.frames, batch.local)
-    loss = torch.mean((p - y) ** 2)
+    if cfg.terminal_weight != 1.0:
+        weight = (1.0 + (cfg.terminal_weight - 1.0) * batch.terminal).to(p.device)
+        loss = torch.sum(weight * (p - y) ** 2) / torch.sum(weight)
+    else:
+        loss = torch.mean((p - y) ** 2)
     return loss, {"loss": float(loss.detach()), "target_mean": float(y.mean()), "pred_mean": float(p.detach().mean())}
 
 
@@ -281,36 +360,42 @@ def validation_score(model: SuccessModel, source: EpisodeSource, episodes: Seque
     return float(np.mean(errors)) if errors else math.nan
 
 
+def _spec_and_where(source: EpisodeSource, i: int) -> tuple[dict[str, Any], str]:
+    """Episode ``i``'s observation spec (from the store index when streaming) and how errors name it."""
+    if source.is_store:
+        store, j = source.locations[i]
+        return store.records[j]["spec"], f"{store.root / 'episodes' / store.records[j]['file']} (episode {j})"
+    label = source.items[i]._where()
+    return source.items[i].spec(), label if label != "episode" else f"episode {i} of the training list"
+
+
 def check_observation_specs(model: SuccessModel, source: EpisodeSource, episodes: Sequence[int]) -> None:
-    """Every episode must carry the observations the model reads, in the shapes it was built for (checked
-    up front from the store index or the episodes' specs, so a bad episode fails with its name, not mid-run)."""
-    want = getattr(getattr(model, "config", None), "obs_spec", None)
+    """Every episode must carry the observations the model reads (its observation set; other keys are
+    ignored), in the shapes it was built for (checked up front from the store index or the episodes'
+    specs, so a bad episode fails with its name, not mid-run)."""
+    config = getattr(model, "config", None)
+    want = getattr(config, "obs_spec", None)
     if not want:
         return
     for i in episodes:
-        if source.is_store:
-            store, j = source.locations[i]
-            spec = store.records[j]["spec"]
-            where = f"{store.root / 'episodes' / store.records[j]['file']} (episode {j})"
-        else:
-            spec, label = source.items[i].spec(), source.items[i]._where()
-            where = label if label != "episode" else f"episode {i} of the training list"
+        spec, where = _spec_and_where(source, i)
         for key in model.observation_keys:
             if key not in spec:
-                raise ValueError(f"{where}: field 'observations': the model reads {key!r}, which the episode "
-                                 f"lacks (it has {sorted(spec)})")
+                raise missing_key_error(where, key, spec, getattr(config, "obs_set", None))
             if list(spec[key]["shape"]) != list(want[key]["shape"]):
                 raise ValueError(f"{where}: field 'observations[{key!r}]': shape {list(spec[key]['shape'])} but "
                                  f"the model expects {list(want[key]['shape'])}")
 
 
 def build_model(source: EpisodeSource, episodes: Sequence[int], cfg: TrainConfig) -> SuccessModel:
+    """A small-backbone model for the keys ``cfg.obs_set`` selects from the first training episode."""
     from .models.reward_model import ModelConfig, RewardModel
 
     torch.manual_seed(cfg.seed)
-    first = source[episodes[0]]
-    model = RewardModel(ModelConfig(obs_spec=first.spec(), window=cfg.window, stride=cfg.stride,
-                                    text_encoder=cfg.text_encoder, d_model=cfg.d_model, n_layers=cfg.n_layers))
+    spec, where = _spec_and_where(source, episodes[0])
+    model = RewardModel(ModelConfig(obs_spec=select_spec(spec, cfg.obs_set, where), obs_set=cfg.obs_set,
+                                    window=cfg.window, stride=cfg.stride, text_encoder=cfg.text_encoder,
+                                    d_model=cfg.d_model, n_layers=cfg.n_layers))
     fit_normalizers(model, source, episodes)
     return model
 
@@ -389,6 +474,10 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
 
 
 # ---------------------------------------------------------------------------------------------- the loop
+def _epoch_chunks(source: EpisodeSource, ids: Sequence[int], cfg: TrainConfig, epoch: int) -> list[Chunk]:
+    return epoch_chunks(source, ids, cfg.chunk, cfg.seed, epoch, cfg.stride, cfg.anchor_every, cfg.long_windows)
+
+
 def prepare_training(episodes, cfg: TrainConfig, model: SuccessModel | None, who: str = "train",
                      val_fraction: float | None = None):
     """Source, train/validation split, and a model checked against the config and the data: shared by
@@ -443,8 +532,8 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         except ImportError:  # tensorboard is a declared dependency; tolerate its absence for library use
             writer = None
 
-    per_step = max(1, cfg.batch_size // cfg.chunk)
-    epoch_sizes = [math.ceil(len(epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, 0, cfg.stride)) / per_step)]
+    per_step = chunks_per_step(cfg)
+    epoch_sizes = [math.ceil(len(_epoch_chunks(source, train_ids, cfg, 0)) / per_step)]
     total = epoch_sizes[0] * cfg.epochs
     if cfg.max_steps:
         total = min(total, cfg.max_steps)
@@ -455,7 +544,9 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         bar = tqdm(total=total, initial=min(progress["step"], total), desc=f"train[{cfg.method}]", unit="step")
     stopped = False
     for epoch in range(progress["epoch"], cfg.epochs):
-        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch, cfg.stride)
+        if progress.get("stopped_early"):
+            break
+        chunks = _epoch_chunks(source, train_ids, cfg, epoch)
         batches = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
         for b in range(progress["batch_in_epoch"], len(batches)):
             if cfg.max_steps and progress["step"] >= cfg.max_steps:
@@ -491,6 +582,8 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
             if progress["best_score"] is None or score < progress["best_score"]:
                 progress["best_score"], progress["best_epoch"] = score, epoch
                 best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            elif cfg.patience and epoch - progress["best_epoch"] >= cfg.patience:
+                progress["stopped_early"] = True
             if writer is not None:
                 writer.add_scalar("eval/val_score", score, progress["step"])
         progress["history"].append(record)

@@ -1,0 +1,145 @@
+"""Anchor sampling, the terminal-tuple weight, windows of both lengths and early stopping with patience."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from evta.envs.synthetic import make_dataset
+from evta.training import (
+    EpisodeSource,
+    TrainConfig,
+    build_batch,
+    build_model,
+    epoch_chunks,
+    loss_and_stats,
+    sampled_anchors,
+    train,
+)
+from evta.windows import PAD
+
+
+def _cfg(**kw):
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    settings = dict(method="td", epochs=2, lr=1e-3, text_encoder="hash", d_model=32, n_layers=1, progress_bar=False)
+    if "obs_set" in fields:  # the random walk's state carries its clock: a privileged input
+        settings["obs_set"] = "privileged"
+    settings.update(kw)
+    return TrainConfig(**settings)
+
+
+@pytest.fixture(scope="module")
+def walks():
+    torch.set_num_threads(1)
+    return make_dataset(60, seed=3)[0]
+
+
+def test_sampled_anchors_take_every_kth_frame_and_the_terminal_one():
+    assert sampled_anchors(20, 5, 2).tolist() == [2, 7, 12, 17, 19]
+    assert sampled_anchors(20, 5, 4).tolist() == [4, 9, 14, 19]  # the terminal frame only once
+    assert sampled_anchors(3, 5, 4).tolist() == [2]  # shorter than the phase: the terminal frame alone
+
+
+def test_anchor_sampling_gives_one_tuple_per_chunk_and_every_terminal_frame(walks):
+    source = EpisodeSource(walks)
+    ids = list(range(len(walks)))
+    for epoch in (0, 1):
+        chunks = epoch_chunks(source, ids, 8, 0, epoch, stride=2, anchor_every=4)
+        assert all(len(c.anchors) == 1 for c in chunks)
+        per_episode: dict[int, list[int]] = {}
+        for c in chunks:
+            per_episode.setdefault(c.episode, []).append(c.anchors[0])
+        assert sorted(per_episode) == ids
+        for i, anchors in per_episode.items():
+            anchors = sorted(anchors)
+            last = walks[i].num_frames - 1
+            assert anchors[-1] == last
+            gaps = np.diff(anchors[:-1])
+            assert (gaps == 4).all()
+        # the same (seed, epoch) draws the same chunks; another epoch draws other phases
+        assert chunks == epoch_chunks(source, ids, 8, 0, epoch, stride=2, anchor_every=4)
+    a = epoch_chunks(source, ids, 8, 0, 0, stride=2, anchor_every=4)
+    b = epoch_chunks(source, ids, 8, 0, 1, stride=2, anchor_every=4)
+    assert sorted(a) != sorted(b)
+    # far more terminal tuples than with every stored frame as an anchor
+    every = epoch_chunks(source, ids, 8, 0, 0, stride=2)
+    n_every = sum(len(c.anchors) for c in every)
+    assert len(ids) / len(a) > 2 * len(ids) / n_every
+
+
+def test_anchor_every_must_match_the_stored_frames(walks):
+    source = EpisodeSource([walks[0]])
+    source.meta[0] = (*source.meta[0][:4], 2)  # as if every 2nd env step were stored
+    with pytest.raises(ValueError, match="anchor_every 3 is not a multiple"):
+        epoch_chunks(source, [0], 8, 0, 0, stride=2, anchor_every=3)
+
+
+def test_terminal_weight_reweights_the_squared_errors(walks):
+    cfg = _cfg(anchor_every=2)
+    source = EpisodeSource(walks)
+    ids = list(range(len(walks)))
+    model = build_model(source, ids, cfg)
+    target = model.make_target()
+    chunks = epoch_chunks(source, ids, 8, 0, 0, stride=2, anchor_every=2)[:64]
+    batch = build_batch(source, chunks, cfg, model.observation_keys)
+    assert 0 < float(batch.terminal.sum()) < len(chunks)
+    plain, _ = loss_and_stats(model, target, batch, cfg)
+    heavy, _ = loss_and_stats(model, target, batch, dataclasses.replace(cfg, terminal_weight=5.0))
+    with torch.no_grad():
+        from evta.training import forward_windows, regression_targets
+
+        err = (forward_windows(model, batch.tasks, batch.frames, batch.local) - regression_targets(batch, cfg, target)) ** 2
+        w = 1 + 4 * batch.terminal
+    assert float(plain.detach()) == pytest.approx(float(err.mean()), rel=1e-5)
+    assert float(heavy.detach()) == pytest.approx(float((w * err).sum() / w.sum()), rel=1e-5)
+    assert float(heavy.detach()) != pytest.approx(float(plain.detach()), rel=1e-3)
+
+
+def test_long_windows_pad_short_ones_and_a_padded_slot_changes_nothing(walks):
+    cfg = _cfg(long_windows=0.5, context="all")
+    source = EpisodeSource(walks)
+    ids = list(range(len(walks)))
+    chunks = epoch_chunks(source, ids, 4, 0, 0, stride=2, long_windows=0.5)
+    longs = [c for c in chunks if c.long]
+    assert 0.3 < len(longs) / len(chunks) < 0.7
+    mixed = [c for c in chunks if c.long][:2] + [c for c in chunks if not c.long][:2]
+    batch = build_batch(source, mixed, cfg, ["state"])
+    assert batch.local.shape[1] == cfg.window + 1
+    n_long = sum(len(c.anchors) for c in mixed[:2])
+    short = batch.local[n_long:]
+    assert (short[:, 0] == PAD).all()
+    # a w-frame window left-padded to w+1 reads as the w-frame window itself
+    model = build_model(source, ids, cfg).eval()
+    assert model.config.context == "all"
+    ep = walks[mixed[2].episode]
+    anchors = np.asarray(mixed[2].anchors)
+    from evta.windows import window_indices
+
+    idx = window_indices(anchors, cfg.window, 2)
+    padded = np.concatenate([np.full((len(anchors), 1), PAD), idx], axis=1)
+    with torch.no_grad():
+        a = model.score_windows(ep.task, ep.observations, idx)
+        b = model.score_windows(ep.task, ep.observations, padded)
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_patience_stops_training_and_keeps_the_best_epoch(walks, tmp_path):
+    # a learning rate this high makes the validation score stop improving within a few epochs
+    cfg = _cfg(epochs=30, val_fraction=0.25, patience=2, lr=0.05, out_dir=str(tmp_path))
+    model = train(walks, cfg)
+    log = model.training_log
+    assert log["stopped_early"]
+    epochs = [h["epoch"] for h in log["history"]]
+    assert len(epochs) < 30
+    assert epochs[-1] - log["best_epoch"] == 2
+    scores = [h["val_score"] for h in log["history"]]
+    assert log["best_score"] == min(scores)
+    # rerunning the finished command resumes the checkpoint and trains no further
+    again = train(walks, cfg).training_log
+    assert [h["epoch"] for h in again["history"]] == epochs
+
+
+def test_patience_needs_a_validation_split():
+    with pytest.raises(ValueError, match="patience needs a validation split"):
+        _cfg(patience=3)
