@@ -4,6 +4,10 @@ Per frame, each camera image goes through one conv encoder shared across cameras
 camera embedding) and each state vector through an MLP, giving ``F`` tokens per frame. A temporal
 transformer reads ``[task, frame tokens (oldest first, padded frames masked out), [REWARD]]`` and a
 small head on the ``[REWARD]`` query's last hidden state gives ``sigmoid(g(h))``.
+
+The keys it reads are those of its observation set (``ModelConfig.obs_set``, :mod:`evta.observations`);
+an episode may carry more keys, which are ignored. There is no clock: the only position the model sees
+is a frame's place inside its window, never the step, the time or the episode's length.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ import torch
 from torch import nn
 
 from ..episode import Episode
+from ..observations import (DEFAULT_OBS_SET, check_obs_set, check_spec_matches, infer_obs_set, missing_key_error,
+                            select_spec)
 from ..text import TEXT_DIMS, embed_texts
 from .base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
 
@@ -33,6 +39,11 @@ CONFIG_NAME = "config.json"
 class ModelConfig:
     obs_spec: dict[str, dict[str, Any]]
     """Observation keys the model reads: ``{key: {"kind": "image"|"vector", "shape": [...]}}``."""
+    obs_set: str | None = None
+    """The observation set ``obs_spec`` was selected with (:mod:`evta.observations`): ``cameras+proprio``,
+    ``cameras`` or ``privileged``; it must read exactly ``obs_spec``'s keys. ``None`` (also a checkpoint
+    written before sets were recorded) is inferred from ``obs_spec``: ``cameras`` for images only,
+    ``cameras+proprio`` for images plus ``proprio``, ``privileged`` for anything else (e.g. ``state``)."""
     window: int = 5
     """Frames per window ``w``."""
     stride: int = 2
@@ -56,6 +67,10 @@ class ModelConfig:
         for key, spec in self.obs_spec.items():
             if spec.get("kind") not in ("image", "vector"):
                 raise ValueError(f"ModelConfig.obs_spec[{key!r}]: kind must be 'image' or 'vector', got {spec!r}")
+        if self.obs_set is None:
+            self.obs_set = infer_obs_set(self.obs_spec)
+        check_obs_set(self.obs_set, "ModelConfig.obs_set")
+        check_spec_matches(self.obs_spec, self.obs_set, "ModelConfig.obs_spec")
         if self.text_encoder not in TEXT_DIMS:
             raise ValueError(f"ModelConfig.text_encoder: unknown {self.text_encoder!r}; choose {sorted(TEXT_DIMS)}")
         if self.context not in ("window", "all"):
@@ -66,6 +81,7 @@ class ModelConfig:
     def protocol(self) -> dict[str, Any]:
         """What a checkpoint must agree on to be used for given data."""
         return {"window": self.window, "stride": self.stride, "text_encoder": self.text_encoder,
+                "obs_set": self.obs_set,
                 "obs_spec": {k: {"kind": v["kind"], "shape": list(v["shape"])} for k, v in self.obs_spec.items()}}
 
     def to_dict(self) -> dict[str, Any]:
@@ -127,11 +143,12 @@ class RewardModel(SuccessModel):
 
     # ---------------------------------------------------------------- construction
     @classmethod
-    def for_episodes(cls, episodes: Iterable[Episode], **overrides: Any) -> RewardModel:
-        """Build a model whose encoders match the observation keys of the given episodes."""
+    def for_episodes(cls, episodes: Iterable[Episode], obs_set: str = DEFAULT_OBS_SET,
+                     **overrides: Any) -> RewardModel:
+        """Build a model for the keys ``obs_set`` reads from the first episode (the others may carry more)."""
         first = next(iter(episodes))
-        spec = overrides.pop("obs_spec", None) or first.spec()
-        return cls(ModelConfig(obs_spec=spec, **overrides))
+        spec = overrides.pop("obs_spec", None) or select_spec(first.spec(), obs_set, first._where())
+        return cls(ModelConfig(obs_spec=spec, obs_set=obs_set, **overrides))
 
     @property
     def observation_keys(self) -> list[str]:
@@ -184,11 +201,10 @@ class RewardModel(SuccessModel):
         return torch.sigmoid(self.head(self.norm(h)).squeeze(-1))
 
     def check_episode(self, episode: Episode) -> None:
-        spec = episode.spec()
+        spec = episode.spec()  # keys the model does not read are ignored
         for key in self.observation_keys:
             if key not in spec:
-                raise ValueError(f"{episode._where()}: field 'observations': the model reads {key!r}, which the "
-                                 f"episode lacks (it has {sorted(spec)})")
+                raise missing_key_error(episode._where(), key, spec, self.config.obs_set)
             want = list(self.config.obs_spec[key]["shape"])
             if spec[key]["shape"] != want:
                 raise ValueError(f"{episode._where()}: field 'observations[{key!r}]': shape {spec[key]['shape']} "
@@ -217,7 +233,9 @@ class RewardModel(SuccessModel):
     @classmethod
     def from_pretrained(cls, directory: str | os.PathLike, expect: dict[str, Any] | None = None,
                         map_location: str = "cpu") -> RewardModel:
-        """Load a checkpoint. ``expect`` (e.g. ``{"window": 5, "stride": 2}``) must match its protocol."""
+        """Load a checkpoint. ``expect`` (e.g. ``{"window": 5, "stride": 2, "obs_set": "cameras+proprio"}``) must
+        match its protocol. A checkpoint without a recorded ``obs_set`` gets the one its ``obs_spec`` implies
+        (:class:`ModelConfig`): one that read ``state`` loads as ``privileged``."""
         path = Path(directory) / WEIGHTS_NAME
         header, tensors = read_checkpoint(path)
         try:
