@@ -27,6 +27,7 @@ def main() -> None:
     ap.add_argument("--store", required=True, help="the training rollouts the runs were trained on")
     ap.add_argument("--val-fraction", type=float, default=0.15)
     ap.add_argument("--seed", type=int, default=0, help="the runs' --seed (it draws the validation split)")
+    ap.add_argument("--out", default="bench/out/validation_metrics.json", help="JSON written here")
     ap.add_argument("runs", nargs="+", help="evta train --out directories")
     args = ap.parse_args()
     source = EpisodeSource(open_store(args.store), cache=512)
@@ -47,15 +48,19 @@ def main() -> None:
             tasks.append(ep.task)
             brier.append(np.mean((p - float(ep.success)) ** 2))
         cfg = log["config"]
-        rows.append({"run": run, "method": cfg["method"], "lr": cfg["lr"], "epochs": cfg["epochs"],
+        rows.append({"run": run, "method": cfg["method"], "lr": cfg["lr"], "epochs": len(log["history"]),
+                     "anchor_every": cfg.get("anchor_every", 0), "terminal_weight": cfg.get("terminal_weight", 1.0),
+                     "context": cfg.get("context", "window"), "long_windows": cfg.get("long_windows", 0.0),
                      "best_epoch": log["best_epoch"], "steps": log["step"],
                      "mse": terminal_mse(final, outcome), "tau_a": kendall_tau_a(tasks, outcome, final),
                      "brier": float(np.mean(brier))})
-    print(f"{'run':40s} {'method':8s} {'lr':>7s} {'ep':>3s} {'best':>4s} {'MSE':>6s} {'tau_a':>6s} {'Brier':>6s}")
+    print(f"{'run':32s} {'method':6s} {'lr':>7s} {'k':>3s} {'w_T':>4s} {'context':7s} {'long':>4s} {'ep':>3s} "
+          f"{'best':>4s} {'steps':>6s} {'MSE':>6s} {'tau_a':>6s} {'Brier':>6s}")
     for r in rows:
-        print(f"{r['run'][-40:]:40s} {r['method']:8s} {r['lr']:7.0e} {r['epochs']:3d} {r['best_epoch'] + 1:4d} "
-              f"{r['mse']:6.3f} {r['tau_a']:6.3f} {r['brier']:6.3f}")
-    out = Path("bench/out/validation_metrics.json")
+        print(f"{r['run'][-32:]:32s} {r['method']:6s} {r['lr']:7.0e} {r['anchor_every']:3d} "
+              f"{r['terminal_weight']:4.1f} {r['context']:7s} {r['long_windows']:4.2f} {r['epochs']:3d} "
+              f"{r['best_epoch'] + 1:4d} {r['steps']:6d} {r['mse']:6.3f} {r['tau_a']:6.3f} {r['brier']:6.3f}")
+    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"store": args.store, "validation_episodes": len(val), "runs": rows}, indent=1) + "\n")
     print(f"wrote {out}")
