@@ -1,7 +1,9 @@
-"""`evta collect`: worker-count independence, resume, provenance, CLI (real MetaWorld, tiny budgets)."""
+"""`evta collect`: worker-count independence, resume, provenance, versions, schedules, CLI (real
+MetaWorld, tiny budgets)."""
 
 from __future__ import annotations
 
+import json
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (metaworld does)
@@ -13,9 +15,10 @@ pytest.importorskip("metaworld")
 pytest.importorskip("mujoco")
 
 from evta.cli import main  # noqa: E402
-from evta.collect import collect, episode_seed  # noqa: E402
-from evta.envs.metaworld import TASK_TEXT  # noqa: E402
-from evta.store import open_store  # noqa: E402
+from evta.collect import COLLECTION_VERSION, collect, episode_seed  # noqa: E402
+from evta.envs.metaworld import TASK_TEXT, MetaWorldEnv  # noqa: E402
+from evta.envs.policies import SCHEDULE_PATH, ExpertPolicy, rollout  # noqa: E402
+from evta.store import EpisodeStore, open_store  # noqa: E402
 
 TASKS = ["drawer-close-v3", "button-press-v3"]
 SMALL = {"cameras": ("corner", "gripperPOV"), "size": 16, "frame_skip": 2, "max_steps": 40, "progress": False}
@@ -84,7 +87,90 @@ def test_cli_collect_state_only_and_bad_input(tmp_path, capsys):
     store = open_store(out)
     assert len(store) == 2 and all(r["success"] for r in store.records)
     assert store.records[0]["provenance"]["round"] == 1 and store.records[0]["spec"] == {
-        "state": {"kind": "vector", "shape": [39]}}
+        "proprio": {"kind": "vector", "shape": [4]}, "state": {"kind": "vector", "shape": [39]}}
+    assert store[0].meta["collection_version"] == COLLECTION_VERSION
     assert "2 episodes (2 successes)" in capsys.readouterr().out
     assert main(["collect", "--tasks", "no-such-task-v3", "--out", str(tmp_path / "bad")]) == 1
     assert "no-such-task-v3" in capsys.readouterr().err
+
+
+def _old_store(path):
+    """A store holding one MetaWorld episode written the way collection did before versions."""
+    env = MetaWorldEnv("reach-v3", cameras=(), max_steps=20, seed=0)
+    episode = rollout(env, ExpertPolicy("reach-v3"), seed=0)
+    env.close()
+    episode.observations.pop("proprio")
+    EpisodeStore(path).append(episode, source="metaworld", policy="expert", seed=0)
+    return path
+
+
+@pytest.mark.metaworld
+def test_appending_to_a_store_of_older_episodes_is_refused(tmp_path):
+    kwargs = dict(policy="expert", episodes_per_task=1, workers=1, cameras=(), max_steps=20, progress=False)
+    with pytest.raises(ValueError, match=r"old: episode 0 has no collection version.*version 2"):
+        collect(_old_store(tmp_path / "old"), ["reach-v3"], **kwargs)
+    assert len(open_store(tmp_path / "old")) == 1
+    # A store of current episodes resumes, whatever else it holds (an imported episode has no version).
+    new = collect(tmp_path / "new", ["reach-v3"], **kwargs)
+    assert new[0].meta["collection_version"] == COLLECTION_VERSION
+    assert len(collect(tmp_path / "new", ["reach-v3"], **{**kwargs, "episodes_per_task": 2})) == 2
+
+
+@pytest.mark.metaworld
+def test_the_benchmark_refuses_data_collected_before_the_change(tmp_path):
+    from evta.benchmark import Timings, collect_splits, preset_config
+
+    cfg = preset_config("smoke", tasks=["reach-v3"], cameras=[], progress_bar=False)
+    data_dir = tmp_path / "out" / "data" / "seed0"
+    _old_store(data_dir / "eval_demos")
+    with pytest.raises(RuntimeError, match=r"eval_demos predates.*use a new --out"):
+        collect_splits(cfg, 0, data_dir, Timings(tmp_path / "timings.json"))
+    assert not (data_dir / "train_rollouts").exists()  # refused before collecting any split
+
+
+def _user_schedule(path, tasks):
+    data = json.loads(SCHEDULE_PATH.read_text())
+    data["tasks"] = {t: data["tasks"][t] for t in tasks}
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.metaworld
+def test_a_user_schedule_is_used_and_a_task_missing_from_it_is_named(tmp_path, capsys):
+    schedule = _user_schedule(tmp_path / "mine.json", ["reach-v3"])
+    data = json.loads(schedule.read_text())
+    data["tasks"]["reach-v3"]["max_steps"] = 30  # only this file says so
+    schedule.write_text(json.dumps(data))
+    store = collect(tmp_path / "s", ["reach-v3"], episodes_per_task=1, workers=1, cameras=(), progress=False,
+                    schedule=schedule)
+    assert store[0].meta["max_steps"] == 30
+    args = ["collect", "--tasks", "push-v3", "--episodes", "1", "--workers", "1", "--cameras", "--no-progress",
+            "--schedule", str(schedule), "--out", str(tmp_path / "c")]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert str(schedule) in err and "'push-v3'" in err and "evta calibrate --tasks push-v3" in err
+    assert main([*args[:-2], "--schedule", str(tmp_path / "none.json"), "--out", str(tmp_path / "c")]) == 1
+    assert "none.json: no noise schedule file" in capsys.readouterr().err
+    # evta demo passes it through BenchmarkConfig to collection, which fails before rolling anything out.
+    assert main(["demo", "--preset", "smoke", "--tasks", "push-v3", "--cameras", "--schedule", str(schedule),
+                 "--no-progress", "--out", str(tmp_path / "demo")]) == 1
+    assert str(schedule) in capsys.readouterr().err
+    assert not (tmp_path / "demo" / "data" / "seed0" / "train_rollouts").exists()
+
+
+def test_calibrate_writes_to_the_current_directory_not_the_package(tmp_path, monkeypatch):
+    from evta.envs import calibrate as calibrate_module
+
+    packaged = SCHEDULE_PATH.read_bytes()
+    entry = {"max_steps": 90, "noise_std": 0.1, "random_action_prob": 0.1, "fault_prob": 0.4, "success_rate": 0.5}
+    monkeypatch.setattr(calibrate_module, "calibrate_task", lambda task, **_: dict(entry))
+    monkeypatch.chdir(tmp_path)
+    assert main(["calibrate", "--tasks", "reach-v3"]) == 0
+    written = json.loads((tmp_path / "noise_schedule.json").read_text())
+    assert list(written["tasks"]) == ["reach-v3"] and written["calibration"]["frame_skip"] == 2
+    # --schedule starts from another file (here the packaged one) and keeps its other tasks.
+    assert main(["calibrate", "--tasks", "reach-v3", "--schedule", str(SCHEDULE_PATH), "--out", "ext.json"]) == 0
+    extended = json.loads((tmp_path / "ext.json").read_text())["tasks"]
+    assert set(extended) == set(json.loads(packaged)["tasks"]) and extended["reach-v3"]["fault_prob"] == 0.4
+    assert SCHEDULE_PATH.read_bytes() == packaged
+    assert "noise_schedule.json" in calibrate_module.DEFAULT_OUT

@@ -14,6 +14,7 @@ import pytest
 pytest.importorskip("metaworld")
 pytest.importorskip("mujoco")
 
+from evta.envs.calibrate import DEFAULT_FRAME_SKIP  # noqa: E402
 from evta.envs.metaworld import TASK_TEXT, MetaWorldEnv, make_env, task_text  # noqa: E402
 from evta.envs.policies import (  # noqa: E402
     SCHEDULE_PATH,
@@ -38,10 +39,13 @@ def env():
 @pytest.mark.metaworld
 def test_observation_shapes_dtypes_and_spaces(env):
     obs, info = env.reset(seed=1)
-    assert set(obs) == {"corner", "gripperPOV", "state"}
+    assert set(obs) == {"corner", "gripperPOV", "proprio", "state"} == set(env.observation_space.spaces)
     assert obs["corner"].shape == (32, 32, 3) and obs["corner"].dtype == np.uint8
     assert obs["gripperPOV"].shape == (32, 32, 3) and obs["gripperPOV"].dtype == np.uint8
     assert obs["state"].shape == (39,) and obs["state"].dtype == np.float32
+    # proprio: the robot's own senses (hand xyz, gripper opening), a copy of the state's first entries
+    assert obs["proprio"].shape == (4,) and obs["proprio"].dtype == np.float32
+    np.testing.assert_array_equal(obs["proprio"], obs["state"][:4])
     assert env.observation_space.contains(obs)
     assert obs["corner"].std() > 5  # a real scene, not a blank frame
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
@@ -72,7 +76,7 @@ def test_reset_renders_the_new_scene_not_the_previous_one(env):
 def test_state_only_env_has_no_images():
     e = MetaWorldEnv(TASK, cameras=(), max_steps=20, seed=0)
     obs, _ = e.reset(seed=0)
-    assert set(obs) == {"state"} and set(e.observation_space.spaces) == {"state"}
+    assert set(obs) == {"proprio", "state"} == set(e.observation_space.spaces)
     assert e._renderer is None
     e.step(np.zeros(4, np.float32))
     assert e._renderer is None  # never built: no rendering cost
@@ -127,7 +131,7 @@ def test_expert_succeeds_and_the_episode_ends_at_first_success():
         ep = rollout(e, policy, seed=seed)
         assert ep.success
         T = ep.meta["steps"]
-        assert T < 150 and ep.num_frames == T + 1 and ep.actions.shape == (T, 4)
+        assert T < 150 and ep.num_frames == T + 1 and ep.actions.shape == (T, 4) and ep.meta["success_step"] == T
         assert ep.actions.dtype == np.float32 and np.abs(ep.actions).max() <= 1.0
         # Replaying the recorded actions: no success before step T, success at T.
         e.reset(seed=seed)
@@ -139,19 +143,50 @@ def test_expert_succeeds_and_the_episode_ends_at_first_success():
 
 
 @pytest.mark.metaworld
-def test_frame_skip_stores_every_kth_frame_and_the_terminal():
+def test_frame_skip_stores_every_kth_frame_and_runs_a_success_on_to_the_next():
     e = MetaWorldEnv(TASK, cameras=("corner",), size=16, max_steps=120, seed=0, render_every=4)
     ep = rollout(e, ExpertPolicy(TASK), seed=0, frame_skip=4)
-    T = ep.meta["steps"]
-    expected = sorted(set(range(0, T + 1, 4)) | {T})
+    T, first = ep.meta["steps"], ep.meta["success_step"]
+    expected = list(range(0, T + 1, 4))
+    assert ep.success and T % 4 == 0 and first <= T < first + 4
+    assert first % 4  # this seed succeeds between two stored steps: the run-on is exercised
     assert ep.meta["frame_steps"] == expected
     assert ep.frame_skip == 4 and ep.num_frames == len(expected) and ep.actions.shape == (T, 4)
     assert all(frame.any() for frame in ep.observations["corner"])  # every stored frame was rendered
-    # The stored frames are the env's frames at those steps.
-    full = rollout(MetaWorldEnv(TASK, cameras=("corner",), size=16, max_steps=120, seed=0), ExpertPolicy(TASK), seed=0)
-    np.testing.assert_array_equal(full.observations["corner"][expected], ep.observations["corner"])
+    # The stored frames are the env's frames at those steps (replaying the actions, rendering every step).
+    every = MetaWorldEnv(TASK, cameras=("corner",), size=16, max_steps=120, seed=0)
+    frames = [every.reset(seed=0)[0]["corner"]] + [every.step(a)[0]["corner"] for a in ep.actions]
+    np.testing.assert_array_equal(np.stack(frames)[expected], ep.observations["corner"])
+    # Up to the first success it is the episode that stores every step.
+    full = rollout(every, ExpertPolicy(TASK), seed=0)
+    assert full.meta["steps"] == first and full.success
+    np.testing.assert_array_equal(full.actions, ep.actions[:first])
+    every.close()
     with pytest.raises(ValueError, match="render_every"):
         rollout(e, ExpertPolicy(TASK), seed=0, frame_skip=2)
+    e.close()
+
+
+@pytest.mark.metaworld
+def test_stepping_on_after_the_first_success():
+    """The gym view of the run-on: terminated from the first success on, renders on the grid only."""
+    e = MetaWorldEnv(TASK, cameras=("corner",), size=16, max_steps=120, seed=0, render_every=4)
+    ep = rollout(MetaWorldEnv(TASK, cameras=(), max_steps=120, seed=0), ExpertPolicy(TASK), seed=0)
+    first = ep.meta["success_step"]
+    assert first % 4
+    e.reset(seed=0)
+    for action in ep.actions[:-1]:
+        _, _, terminated, truncated, info = e.step(action)
+        assert not terminated and not truncated and e.success_step is None
+    _, _, terminated, truncated, info = e.step(ep.actions[-1])
+    assert terminated and not truncated and e.success_step == first
+    assert info["success"] and info["rendered"]  # the first success renders: a gym episode ends there
+    for t in range(first + 1, first + 9):
+        obs, _, terminated, truncated, info = e.step(np.zeros(4, np.float32))
+        assert terminated and not truncated and e.success_step == first
+        assert info["rendered"] == (t % 4 == 0) == bool(obs["corner"].any())
+    e.reset(seed=0)
+    assert e.success_step is None
     e.close()
 
 
@@ -190,6 +225,7 @@ def test_calibrated_schedule_covers_presets_with_mixed_rates():
         assert entry["episodes"] >= 20 and len(entry["validation_seeds"]) == entry["episodes"]
         assert 0 <= entry["random_action_prob"] <= 1 and entry["noise_std"] >= 0
         assert entry["max_steps"] <= 200
+        assert entry["max_steps"] % DEFAULT_FRAME_SKIP == 0  # the benchmark's frame skip: episodes end on a stored step
         policy = NoisyExpertPolicy.calibrated(task)
         assert policy.random_action_prob == entry["random_action_prob"]
         assert policy.fault_prob == entry.get("fault_prob", 0.0) and policy.fault_onset == entry.get("fault_onset", 0)

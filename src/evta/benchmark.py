@@ -96,6 +96,8 @@ class BenchmarkConfig:
     text_encoder: str = "minilm"
     progress_failures: bool = False
     """progress baseline: also train on the noisy rollouts' failures (perturbed actions) with label 0"""
+    schedule: str | None = None
+    """noise schedule JSON from ``evta calibrate`` for caps and noisy-expert settings (default: the packaged one)"""
     cache_episodes: int = 512
     """decoded training episodes kept in memory (the demo's training set fits: ~1.2 MB an episode)"""
     progress_bar: bool = True
@@ -178,8 +180,22 @@ def _log(message: str) -> None:
 
 # ---------------------------------------------------------------------------------------------- collect
 def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Timings) -> dict[str, Path]:
-    from .collect import collect
+    """Collect (or resume) every split of one seed; refuses data collected under older rules."""
+    from .collect import COLLECTION_VERSION, collect, describe_version, outdated_episode
     from .store import EpisodeStore
+
+    for split in SPLITS:  # all of them before collecting any: a run must not mix old and new data
+        path = data_dir / split
+        if not (path / "evta-store.json").exists():
+            continue
+        outdated = outdated_episode(EpisodeStore(path))
+        if outdated is not None:
+            record, version = outdated
+            raise RuntimeError(
+                f"{data_dir}: the store {path} predates this evta's collection rules (episode {record['id']} has "
+                f"{describe_version(version)}, this evta collects version {COLLECTION_VERSION}: successes run on to "
+                "the next stored frame, observations carry proprio). Its data, and the models trained on it, are "
+                "not comparable with new runs: use a new --out, or delete this output directory and rerun")
 
     paths = {}
     for split, (policy, offset) in SPLITS.items():
@@ -190,7 +206,7 @@ def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Tim
         before = len(EpisodeStore(path)) if (path / "evta-store.json").exists() else 0
         store = collect(path, cfg.tasks, policy=policy, episodes_per_task=n, seed=split_seed(seed, split),
                         workers=cfg.workers, frame_skip=cfg.frame_skip, cameras=cfg.cameras, size=cfg.size,
-                        round=offset, progress=cfg.progress_bar)
+                        round=offset, progress=cfg.progress_bar, schedule=cfg.schedule)
         elapsed = time.perf_counter() - start
         if len(store) > before:  # a resumed, already complete store keeps its earlier time
             timings.record(f"seed{seed}/collect/{split}", elapsed)

@@ -8,22 +8,36 @@ finish in, so a store is byte-for-byte the same for any number of workers.
 
 Resuming: episodes whose (task, seed, policy) provenance is already in the store are skipped, so an
 interrupted collection picks up where it stopped (the crash-safe store never shows a half-written one).
+
+Versions: every episode records ``collection_version`` (:data:`COLLECTION_VERSION`) in its provenance,
+and appending to a store that holds MetaWorld episodes of another (or no) version is refused: episodes
+collected under different rules must not be mixed in one training set.
+
+Schedules: the noisy expert's setting and every task's cap come from a noise schedule file, the
+packaged one unless ``--schedule PATH`` names one made by ``evta calibrate``.
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import multiprocessing as mp
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .store import EpisodeStore
 
 POLICIES = ("noisy", "expert")
 DEFAULT_EXPERT_CAP = 150  # experts on the preset tasks succeed within ~120 steps
+#: The rules MetaWorld episodes are collected by, recorded in each one's provenance. 2: a success between
+#: two stored steps runs on to the next one (stored timing says nothing of the outcome) and observations
+#: carry ``proprio``. Episodes without the field predate it (version 1).
+COLLECTION_VERSION = 2
 
 
 def episode_seed(seed: int, task: str, index: int, namespace: str = "collect") -> int:
@@ -32,18 +46,47 @@ def episode_seed(seed: int, task: str, index: int, namespace: str = "collect") -
     return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
 
 
-def episode_cap(task: str, policy: str, max_steps: int | None) -> int:
-    """The step cap: as given, else the calibrated one (noisy), else DEFAULT_EXPERT_CAP."""
+def episode_cap(task: str, policy: str, max_steps: int | None, schedule: str | os.PathLike | None = None) -> int:
+    """The step cap: as given, else the one calibrated in ``schedule`` (default: the packaged schedule),
+    else DEFAULT_EXPERT_CAP (the expert only; the noisy expert needs a calibrated entry)."""
     if max_steps is not None:
         return int(max_steps)
-    from .envs.policies import load_schedule
+    from .envs.policies import load_schedule, schedule_entry
 
-    entry = load_schedule().get(task)
-    if entry is not None:
-        return int(entry["max_steps"])
     if policy == "noisy":
-        raise ValueError(f"no calibrated noise schedule for task {task!r}; run `evta calibrate --tasks {task}`")
-    return DEFAULT_EXPERT_CAP
+        return int(schedule_entry(task, schedule)["max_steps"])
+    entry = load_schedule(schedule).get(task)
+    return int(entry["max_steps"]) if entry is not None else DEFAULT_EXPERT_CAP
+
+
+def collection_version(store: EpisodeStore, record: dict[str, Any]) -> int | None:
+    """The collection version of one stored episode (None: collected before versions were recorded)."""
+    provenance = record.get("provenance") or {}
+    if "collection_version" in provenance:
+        return provenance["collection_version"]
+    # The index keeps a fixed set of provenance fields; the episode file's header holds all of its meta.
+    # Read only that member: decoding the frames of every stored episode would be slow.
+    with np.load(store.root / "episodes" / record["file"], allow_pickle=False) as npz:
+        header = json.loads(npz["header"].tobytes().decode())
+    return (header.get("meta") or {}).get("collection_version")
+
+
+def outdated_episode(store: EpisodeStore) -> tuple[dict[str, Any], int | None] | None:
+    """The first MetaWorld episode of ``store`` not collected under :data:`COLLECTION_VERSION`, with its
+    version; None if there is none."""
+    for record in store.records:
+        if (record.get("provenance") or {}).get("source") != "metaworld":
+            continue
+        version = collection_version(store, record)
+        if version != COLLECTION_VERSION:
+            return record, version
+    return None
+
+
+def describe_version(version: int | None) -> str:
+    if version is None:
+        return "no collection version (collected before versions were recorded)"
+    return f"collection version {version}"
 
 
 # ---------------------------------------------------------------------- worker side
@@ -67,10 +110,10 @@ def _run_one(job: tuple[str, int, int]):
     task, index, seed = job
     cfg = _WORKER["config"]
     if task not in _WORKER["envs"]:
-        cap = episode_cap(task, cfg["policy"], cfg["max_steps"])
+        cap = episode_cap(task, cfg["policy"], cfg["max_steps"], cfg["schedule"])
         _WORKER["envs"][task] = MetaWorldEnv(task, cameras=cfg["cameras"], size=cfg["size"], max_steps=cap,
                                              seed=cfg["seed"], render_every=cfg["frame_skip"])
-        _WORKER["policies"][task] = make_policy(cfg["policy"], task, seed=seed)
+        _WORKER["policies"][task] = make_policy(cfg["policy"], task, seed=seed, schedule=cfg["schedule"])
     env, policy = _WORKER["envs"][task], _WORKER["policies"][task]
     episode = rollout(env, policy, seed=seed, frame_skip=cfg["frame_skip"])
     episode.meta["index"] = index
@@ -93,8 +136,12 @@ def _ordered(results: Iterator, order: list[tuple[str, int, int]]) -> Iterator:
 def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "noisy",
             episodes_per_task: int = 50, seed: int = 0, workers: int = 2, frame_skip: int = 1,
             cameras: Sequence[str] = ("corner", "gripperPOV"), size: int = 64, max_steps: int | None = None,
-            round: int | None = None, progress: bool = True) -> EpisodeStore:
-    """Collect ``episodes_per_task`` rollouts of ``policy`` for each task into the store at ``store_path``."""
+            round: int | None = None, progress: bool = True,
+            schedule: str | os.PathLike | None = None) -> EpisodeStore:
+    """Collect ``episodes_per_task`` rollouts of ``policy`` for each task into the store at ``store_path``.
+
+    Caps and noise settings come from the noise schedule file ``schedule`` (default: the packaged one).
+    """
     from tqdm import tqdm
 
     from .envs.metaworld import task_text
@@ -109,16 +156,32 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     if frame_skip < 1:
         raise ValueError(f"frame_skip must be >= 1, got {frame_skip}")
     tasks = resolve_tasks(list(tasks))
-    for task in tasks:
+    schedule = str(schedule) if schedule is not None else None
+    for task in tasks:  # fail before any worker starts
         task_text(task)
-        episode_cap(task, policy, max_steps)  # fail before any worker starts
+        cap = episode_cap(task, policy, max_steps, schedule)
+        if cap % frame_skip:
+            source = "given as max_steps" if max_steps is not None else "from the noise schedule"
+            raise ValueError(f"task {task}: the episode cap {cap} ({source}) is not a multiple of frame_skip "
+                             f"{frame_skip}: failures would end with a short last gap that successes never have, "
+                             f"so the stored timing would give the outcome away; give a cap that is a multiple of "
+                             f"{frame_skip} (--max-steps) or calibrate with `evta calibrate --frame-skip {frame_skip}`")
         if policy == "noisy":
             from .envs.policies import schedule_entry
-            schedule_entry(task)
+            schedule_entry(task, schedule)
 
     store = EpisodeStore(store_path)
+    outdated = outdated_episode(store)
+    if outdated is not None:
+        record, version = outdated
+        raise ValueError(f"{store.root}: episode {record['id']} has {describe_version(version)}, but this evta "
+                         f"collects version {COLLECTION_VERSION}; episodes collected under different rules must not "
+                         "be mixed in one store (use another --out)")
+    from .envs.metaworld import PROPRIO_DIM, STATE_DIM
+
     expected = {cam: {"kind": "image", "shape": [int(size), int(size), 3]} for cam in cameras}
-    expected["state"] = {"kind": "vector", "shape": [39]}
+    expected["proprio"] = {"kind": "vector", "shape": [PROPRIO_DIM]}
+    expected["state"] = {"kind": "vector", "shape": [STATE_DIM]}
     for r in store.records:
         if r["provenance"].get("source") == "metaworld" and r["spec"] != dict(sorted(expected.items())):
             raise ValueError(f"{store.root}: episode {r['id']} has observations {r['spec']}, but this collection "
@@ -134,14 +197,15 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
                 jobs.append((task, i, s))
     skipped = len(tasks) * episodes_per_task - len(jobs)
     config = {"policy": policy, "max_steps": max_steps, "cameras": tuple(cameras), "size": int(size),
-              "seed": int(seed), "frame_skip": int(frame_skip)}
+              "seed": int(seed), "frame_skip": int(frame_skip), "schedule": schedule}
     bar = tqdm(total=len(jobs), desc=f"collect {policy}", unit="ep", disable=not progress,
                postfix={"skipped": skipped})
     successes = frames = 0
 
     def write(episode) -> None:
         nonlocal successes, frames
-        store.append(episode, source="metaworld", policy=policy_name, round=round, seed=episode.meta["seed"])
+        store.append(episode, source="metaworld", policy=policy_name, round=round, seed=episode.meta["seed"],
+                     collection_version=COLLECTION_VERSION)
         successes += int(episode.success)
         frames += episode.num_frames
         bar.update(1)
@@ -180,12 +244,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="worker processes (results do not depend on it)")
     parser.add_argument("--seed", type=int, default=0, help="collection seed (episode seeds derive from it)")
     parser.add_argument("--frame-skip", type=int, default=1,
-                        help="store (and render) every k-th observation plus the terminal one")
+                        help="store (and render) every k-th env step; episodes end on a stored step (a success "
+                             "between two runs on to the next), so the cap must be a multiple of k")
     parser.add_argument("--size", type=int, default=64, help="image height and width")
     parser.add_argument("--cameras", nargs="*", default=["corner", "gripperPOV"],
                         help="cameras to render; none for state only")
     parser.add_argument("--max-steps", type=int, default=None,
-                        help="episode cap (default: the calibrated cap of each task)")
+                        help="episode cap, a multiple of --frame-skip (default: the calibrated cap of each task)")
+    parser.add_argument("--schedule", default=None, metavar="PATH",
+                        help="noise schedule JSON from `evta calibrate` (default: the one packaged with evta)")
     parser.add_argument("--round", type=int, default=None, help="round number recorded in provenance")
     parser.add_argument("--out", required=True, help="episode store directory (created or resumed)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -194,7 +261,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     store = collect(Path(args.out), args.tasks, policy=args.policy, episodes_per_task=args.episodes,
                     seed=args.seed, workers=args.workers, frame_skip=args.frame_skip, cameras=args.cameras,
-                    size=args.size, max_steps=args.max_steps, round=args.round, progress=not args.no_progress)
+                    size=args.size, max_steps=args.max_steps, round=args.round, progress=not args.no_progress,
+                    schedule=args.schedule)
     records = store.records
     wins = sum(r["success"] for r in records)
     print(f"{store.root}: {len(records)} episodes ({wins} successes), "

@@ -59,13 +59,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--text-encoder", choices=["minilm", "hash"], default=None, help="task-text encoder")
     parser.add_argument("--progress-failures", action="store_true", default=None,
                         help="progress baseline: also train on noisy-rollout failures with label 0")
+    parser.add_argument("--schedule", default=None, metavar="PATH",
+                        help="noise schedule JSON from `evta calibrate` (default: the one packaged with evta)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (for logs)")
 
 
 def run(args: argparse.Namespace) -> int:
     fields = ("tasks", "seeds", "episodes", "train_demos", "demos", "eval_rollouts", "epochs", "methods", "workers",
               "threads", "jobs", "size", "cameras", "frame_skip", "every", "val_fraction", "lr", "ema_every",
-              "batch_size", "chunk", "d_model", "n_layers", "text_encoder", "progress_failures")
+              "batch_size", "chunk", "d_model", "n_layers", "text_encoder", "progress_failures", "schedule")
     overrides = {f: getattr(args, f) for f in fields}
     cfg = preset_config(args.preset, progress_bar=not args.no_progress, **overrides)
     command = "evta " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["demo"] else ""

@@ -3,7 +3,9 @@
 For each task:
 
 1. The scripted expert runs ``episodes`` state-only rollouts with a 500-step cap; the episode cap is
-   1.5x the 90th percentile of its first-success steps, rounded up to 10 and clipped to [50, 200].
+   1.5x the 90th percentile of its first-success steps, rounded up to 10 and clipped to [50, 200], then
+   rounded up to a multiple of ``frame_skip`` (the one collection will store frames at, 2 for the
+   benchmark): ``rollout`` refuses other caps, so that every episode ends on a stored step.
 2. Bisection over one knob on ``episodes`` rollouts per candidate, always on the same episode seeds
    (common random numbers keep the success curve nearly monotone), until a candidate lands within
    ``tolerance`` of the target rate. The knob depends on ``mode``:
@@ -21,7 +23,12 @@ For each task:
    the setting is nudged from the pooled estimate and measured again on new seeds.
 
 Rollouts are state-only (no rendering). They follow the same physics as rendered ones bit for bit
-(see ``MetaWorldEnv.reset``), so the schedule holds for image collection too.
+(see ``MetaWorldEnv.reset``), so the schedule holds for image collection too. They store every step:
+the outcome is decided at the first success, so it does not depend on the frame skip.
+
+Output: ``evta calibrate`` writes ``noise_schedule.json`` in the current directory unless ``--out``
+says otherwise, never the packaged schedule unless asked to by name; ``--schedule`` names a schedule
+to start from (its other tasks are kept), e.g. the packaged one, to extend it with new tasks.
 """
 
 from __future__ import annotations
@@ -38,6 +45,10 @@ import numpy as np
 
 from .policies import SCHEDULE_FORMAT, SCHEDULE_PATH, ExpertPolicy, NoisyExpertPolicy, rollout
 
+#: Where ``evta calibrate`` writes by default: the current directory, never the installed package.
+DEFAULT_OUT = "noise_schedule.json"
+#: The frame skip caps are made a multiple of by default: the benchmark's (``BenchmarkConfig.frame_skip``).
+DEFAULT_FRAME_SKIP = 2
 EXPERT_CAP = 500
 MODES = ("fault", "random")
 #: The fixed part of a ``fault``-mode setting (the knob, ``fault_prob``, is calibrated).
@@ -56,19 +67,21 @@ def _success_rate(env, policy, seeds: list[int], max_steps: int) -> tuple[float,
     steps: list[int | None] = []
     for s in seeds:
         ep = rollout(env, policy, seed=s, max_steps=max_steps)
-        steps.append(ep.meta["steps"] if ep.success else None)
+        steps.append(ep.meta["success_step"])
     return sum(x is not None for x in steps) / len(seeds), steps
 
 
 def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float = 0.5,
                    band: tuple[float, float] = (0.3, 0.7), tolerance: float = 0.1, validate_tolerance: float = 0.15,
                    max_iters: int = 8, max_steps: int | None = None, mode: str = "fault",
-                   log=print) -> dict[str, Any]:
-    """Measure a schedule entry for one task (see the module docstring)."""
+                   frame_skip: int = DEFAULT_FRAME_SKIP, log=print) -> dict[str, Any]:
+    """Measure a schedule entry for one task (see the module docstring); its cap is a multiple of
+    ``frame_skip``."""
     from .metaworld import MetaWorldEnv
 
     if mode not in MODES:
         raise ValueError(f"calibrate {task}: unknown mode {mode!r}; choose from {MODES}")
+    check_cap(task, max_steps, frame_skip)
 
     started = time.time()
     env = MetaWorldEnv(task, cameras=(), max_steps=EXPERT_CAP, seed=seed)
@@ -82,6 +95,7 @@ def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float =
         if max_steps is None:
             p90 = float(np.percentile(ok, 90))
             max_steps = int(min(200, max(50, math.ceil(1.5 * p90 / 10) * 10)))
+            max_steps = math.ceil(max_steps / frame_skip) * frame_skip
         log(f"{task}: expert {expert_rate:.0%} success, median {np.median(ok):.0f} steps -> cap {max_steps}")
 
         search_seeds = _seeds(seed, task, episodes, "search")
@@ -155,13 +169,23 @@ def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float =
     finally:
         env.close()
     return {
-        "max_steps": max_steps, "mode": mode,
+        "max_steps": max_steps, "frame_skip": frame_skip, "mode": mode,
         **{k: (round(v, 6) if isinstance(v, float) else v) for k, v in setting.items()},
         "success_rate": measured, "episodes": len(validation_seeds), "validation_seeds": validation_seeds,
         "expert_success_rate": expert_rate, "expert_median_steps": float(np.median(ok)),
         "expert_p90_steps": float(np.percentile(ok, 90)), "search": history,
         "seconds": round(time.time() - started, 1),
     }
+
+
+def check_cap(task: str, max_steps: int | None, frame_skip: int) -> None:
+    """Refuse a frame skip that is not a positive int, or a given cap that is not a multiple of it."""
+    if not isinstance(frame_skip, int) or frame_skip < 1:
+        raise ValueError(f"calibrate {task}: frame_skip must be a positive int, got {frame_skip!r}")
+    if max_steps is not None and max_steps % frame_skip:
+        raise ValueError(f"calibrate {task}: the cap --max-steps {max_steps} is not a multiple of --frame-skip "
+                         f"{frame_skip}; collection with that frame skip would refuse it (episodes must end on "
+                         "a stored step). Give a multiple, or the frame skip collection will use")
 
 
 def _calibrate_job(job: tuple[str, dict[str, Any]]) -> tuple[str, dict[str, Any], list[str]]:
@@ -171,18 +195,35 @@ def _calibrate_job(job: tuple[str, dict[str, Any]]) -> tuple[str, dict[str, Any]
     return task, entry, lines
 
 
-def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Path = SCHEDULE_PATH,
-              workers: int = 1, **kwargs: Any) -> dict[str, Any]:
-    """Calibrate each task and merge the entries into the schedule file ``out`` (others are kept)."""
+def _read_start(path: Path, role: str) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} ({role}): not valid JSON ({exc}); refusing to overwrite it") from exc
+    if data.get("format") != SCHEDULE_FORMAT or not isinstance(data.get("tasks"), dict):
+        raise ValueError(f"{path} ({role}): exists and is not an evta noise schedule; refusing to overwrite it")
+    return data
+
+
+def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Path = DEFAULT_OUT,
+              workers: int = 1, schedule: str | Path | None = None, **kwargs: Any) -> dict[str, Any]:
+    """Calibrate each task and write the schedule file ``out``: the entries of ``schedule`` (default:
+    ``out`` itself if it exists; an existing ``out`` is replaced when ``schedule`` is given) with these
+    tasks' entries added or replaced."""
     from .tasks import resolve_tasks
 
     tasks = resolve_tasks(tasks)
+    for task in tasks:  # before hours of rollouts
+        check_cap(task, kwargs.get("max_steps"), kwargs.get("frame_skip", DEFAULT_FRAME_SKIP))
     out = Path(out)
     if out.exists():
-        data = json.loads(out.read_text())
-        if data.get("format") != SCHEDULE_FORMAT:
-            raise ValueError(f"{out}: exists and is not an evta noise schedule; refusing to overwrite it")
-    else:
+        data = _read_start(out, "--out")
+    if schedule is not None:
+        start = Path(schedule)
+        if not start.exists():
+            raise FileNotFoundError(f"{start}: no such noise schedule to start from (--schedule)")
+        data = _read_start(start, "--schedule")
+    elif not out.exists():
         data = {"format": SCHEDULE_FORMAT, "version": 1, "tasks": {}}
     settings = {"episodes": episodes, "seed": seed, **kwargs}
     jobs = [(t, settings) for t in tasks]
@@ -201,6 +242,7 @@ def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Pa
                   "validation_seeds",
         "episodes_per_setting": episodes, "seed": seed, "target": kwargs.get("target", 0.5),
         "band": list(kwargs.get("band", (0.3, 0.7))),
+        "frame_skip": kwargs.get("frame_skip", DEFAULT_FRAME_SKIP),
         "seed_rule": "evta.collect.episode_seed(seed, task, i, namespace) for namespace in expert, search, "
                      "validate (validate1, validate2, ... for re-measurements); the env is built with MetaWorld "
                      "MT1 seed=seed",
@@ -220,18 +262,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--target", type=float, default=0.5, help="success rate to aim for")
     parser.add_argument("--band", type=float, nargs=2, default=(0.3, 0.7), help="acceptable success range")
-    parser.add_argument("--max-steps", type=int, default=None, help="episode cap (default: from the expert)")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="episode cap, a multiple of --frame-skip (default: from the expert)")
+    parser.add_argument("--frame-skip", type=int, default=DEFAULT_FRAME_SKIP,
+                        help="the frame skip collection will use: caps are made a multiple of it "
+                             f"(default {DEFAULT_FRAME_SKIP}, the benchmark's)")
     parser.add_argument("--mode", choices=MODES, default="fault",
                         help="fault: perception faults on a mildly noisy expert; random: random actions")
     parser.add_argument("--workers", type=int, default=1, help="tasks calibrated in parallel")
-    parser.add_argument("--out", default=str(SCHEDULE_PATH), help="schedule JSON (merged if it exists)")
+    parser.add_argument("--out", default=DEFAULT_OUT,
+                        help=f"schedule JSON to write (default: ./{DEFAULT_OUT}; merged into if it exists). The "
+                             "packaged schedule is written only if named here")
+    parser.add_argument("--schedule", default=None, metavar="PATH",
+                        help="schedule to start from: its entries for other tasks are kept (default: --out if "
+                             f"it exists, else none). To extend the packaged one: --schedule {SCHEDULE_PATH}")
 
 
 def run(args: argparse.Namespace) -> int:
     if not 0 < args.band[0] < args.target < args.band[1] < 1:
         raise ValueError(f"--band {args.band} must bracket --target {args.target} inside (0, 1)")
     data = calibrate(args.tasks, episodes=args.episodes, seed=args.seed, out=args.out, workers=args.workers,
-                     target=args.target, band=tuple(args.band), max_steps=args.max_steps, mode=args.mode)
+                     schedule=args.schedule, target=args.target, band=tuple(args.band), max_steps=args.max_steps,
+                     mode=args.mode, frame_skip=args.frame_skip)
     print(f"{'task':24s} {'cap':>4s} {'p_random':>9s} {'std':>6s} {'p_fault':>8s} {'success':>8s}")
     for task, e in data["tasks"].items():
         print(f"{task:24s} {e['max_steps']:4d} {e['random_action_prob']:9.3f} {e['noise_std']:6.2f} "

@@ -1,7 +1,10 @@
 """MetaWorld v3 as a gymnasium env with dict observations and a fast offscreen renderer.
 
-Observations are ``{"corner": uint8[H,W,3], "gripperPOV": uint8[H,W,3], "state": float32[39]}`` (the
-cameras are configurable; ``cameras=()`` gives the state alone and never touches the renderer).
+Observations are ``{"corner": uint8[H,W,3], "gripperPOV": uint8[H,W,3], "proprio": float32[4],
+"state": float32[39]}`` (the cameras are configurable; ``cameras=()`` gives the vectors alone and never
+touches the renderer). ``proprio`` is what the robot senses of itself, ``state[0:4]``: hand position and
+gripper opening. ``state`` is MetaWorld's full, privileged state: besides the hand it holds object and
+goal poses, and in ``state[18:36]`` the previous step's ``state[0:18]``.
 
 Why a renderer of our own: gym's ``render_mode="rgb_array"`` uses MuJoCo's defaults (multisampling,
 shadows, reflections) and runs at ~12 frames/s on CPU (Mesa llvmpipe). Switching multisampling and
@@ -31,6 +34,8 @@ CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper"
 # Cameras whose raw render is upside down (checked by eye on saved frames).
 FLIPPED_CAMERAS = frozenset({"corner", "corner2"})
 STATE_DIM = 39
+PROPRIO = slice(0, 4)  # hand xyz + gripper opening: the robot's own senses
+PROPRIO_DIM = 4
 MAX_PATH_LENGTH = 500  # MetaWorld raises past this many steps
 
 # One instruction per task: the text the reward model is conditioned on.
@@ -128,12 +133,16 @@ class FastRenderer:
 
 
 class MetaWorldEnv(gym.Env):
-    """One MetaWorld task with dict observations (camera images + 39-d state).
+    """One MetaWorld task with dict observations (camera images, 4-d proprio, 39-d state).
 
-    ``render_every=k`` renders the cameras only on reset, every k-th step and the terminal step (success
-    or cap); on other steps the image entries are all-zero frames and ``info["rendered"]`` is False.
-    ``terminated`` is True at the first success (episodes end there, see DESIGN.md); ``truncated`` at
-    the cap ``max_steps``.
+    ``render_every=k`` renders the cameras only on reset, every k-th step and the steps an episode can
+    end on (its first success, the cap); on other steps the image entries are all-zero frames and
+    ``info["rendered"]`` is False. ``terminated`` is True from the first success on (episodes end there,
+    see DESIGN.md); ``truncated`` at the cap ``max_steps`` (unless already terminated).
+
+    Stepping on after the first success is allowed up to the cap (``rollout`` does so to reach its next
+    stored step): ``terminated`` stays True, ``info["success"]`` is the current step's flag, and those
+    steps render only on multiples of ``render_every``. :attr:`success_step` is the first success's step.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -165,9 +174,11 @@ class MetaWorldEnv(gym.Env):
         self._sim = self._env.unwrapped
         self._renderer: FastRenderer | None = None
         self._steps = 0
+        self._success_step: int | None = None
 
         spaces: dict[str, gym.Space] = {
             cam: gym.spaces.Box(0, 255, (self.height, self.width, 3), np.uint8) for cam in self.cameras}
+        spaces["proprio"] = gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32)
         spaces["state"] = gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
@@ -193,7 +204,9 @@ class MetaWorldEnv(gym.Env):
         for cam in self.cameras:
             obs[cam] = (self.renderer.render(self._sim.data, cam) if rendered
                         else np.zeros((self.height, self.width, 3), np.uint8))
-        obs["state"] = np.asarray(state, dtype=np.float32)
+        state = np.asarray(state, dtype=np.float32)
+        obs["proprio"] = state[PROPRIO].copy()
+        obs["state"] = state
         return obs
 
     # ------------------------------------------------------------------ gym API
@@ -204,6 +217,7 @@ class MetaWorldEnv(gym.Env):
             self._sim.seed(int(seed))
         state, info = self._env.reset()
         self._steps = 0
+        self._success_step = None
         # MetaWorld's reset moves objects/goals after its last forward pass, so a renderer would see the
         # previous episode's scene. Done with or without cameras so that state-only rollouts (used for
         # calibration) follow the same physics as rendered ones, bit for bit.
@@ -217,19 +231,29 @@ class MetaWorldEnv(gym.Env):
         state, reward, terminated, truncated, info = self._env.step(action)
         self._steps += 1
         success = bool(info.get("success", 0.0) >= 1.0)
+        first_success = success and self._success_step is None
+        if first_success:
+            self._success_step = self._steps
         info = dict(info)
         info["success"] = success
         if self.terminate_on_success:
-            terminated = terminated or success
-        truncated = bool(truncated or self._steps >= self.max_steps) and not terminated
-        done = bool(terminated or truncated or success)
-        rendered = bool(self.cameras) and (self._steps % self.render_every == 0 or done)
+            terminated = terminated or self._success_step is not None
+        at_cap = self._steps >= self.max_steps
+        truncated = bool(truncated or at_cap) and not terminated
+        # Steps after the first success render on the regular grid only: a rollout running on to its next
+        # stored step keeps that one, not the ones in between.
+        rendered = bool(self.cameras) and (self._steps % self.render_every == 0 or first_success or at_cap)
         info["rendered"] = rendered
         return self._observation(state, rendered), float(reward), bool(terminated), truncated, info
 
     @property
     def steps(self) -> int:
         return self._steps
+
+    @property
+    def success_step(self) -> int | None:
+        """The step of this episode's first success (None before it)."""
+        return self._success_step
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -239,11 +263,13 @@ class MetaWorldEnv(gym.Env):
 
 
 def make_env(task: str, cameras: Sequence[str] = ("corner", "gripperPOV"), size: int = 64,
-             max_steps: int | None = None, seed: int = 0, render_every: int = 1) -> MetaWorldEnv:
-    """A :class:`MetaWorldEnv`; ``max_steps=None`` takes the task's calibrated cap (else 500)."""
+             max_steps: int | None = None, seed: int = 0, render_every: int = 1,
+             schedule: str | os.PathLike | None = None) -> MetaWorldEnv:
+    """A :class:`MetaWorldEnv`; ``max_steps=None`` takes the task's calibrated cap from ``schedule``
+    (default: the packaged schedule), else 500."""
     if max_steps is None:
         from .policies import load_schedule
-        entry = load_schedule().get(task)
+        entry = load_schedule(schedule).get(task)
         max_steps = int(entry["max_steps"]) if entry else None
     return MetaWorldEnv(task, cameras=cameras, size=size, max_steps=max_steps, seed=seed,
                         render_every=render_every)

@@ -13,7 +13,8 @@ differs from success, like a learned policy's failures. Action noise alone mostl
 of time a little short of success, an outcome the last few frames cannot tell from a late success.
 
 ``NoisyExpertPolicy.calibrated(task)`` reads the per-task setting that ``evta calibrate`` measured to
-give mixed (~50% success) rollouts, from ``noise_schedule.json`` next to this file.
+give mixed (~50% success) rollouts, from a schedule file: by default the packaged ``noise_schedule.json``
+next to this file, or one a user calibrated (``--schedule PATH`` on the command line).
 """
 
 from __future__ import annotations
@@ -112,7 +113,8 @@ class NoisyExpertPolicy:
 
     @classmethod
     def calibrated(cls, task: str, seed: int = 0, path: str | Path | None = None) -> NoisyExpertPolicy:
-        """The noise setting measured by ``evta calibrate`` for ``task``."""
+        """The noise setting measured by ``evta calibrate`` for ``task`` (in schedule ``path``, default
+        the packaged one)."""
         entry = schedule_entry(task, path)
         return cls(task, noise_std=entry["noise_std"], random_action_prob=entry["random_action_prob"], seed=seed,
                    fault_prob=entry.get("fault_prob", 0.0), fault_scale=entry.get("fault_scale", 0.1),
@@ -157,12 +159,13 @@ class NoisyExpertPolicy:
                 "fault_step": self.fault_step}
 
 
-def make_policy(kind: str, task: str, seed: int = 0) -> ExpertPolicy | NoisyExpertPolicy:
-    """``"expert"`` or ``"noisy"`` (the calibrated noisy expert)."""
+def make_policy(kind: str, task: str, seed: int = 0,
+                schedule: str | Path | None = None) -> ExpertPolicy | NoisyExpertPolicy:
+    """``"expert"`` or ``"noisy"`` (the noisy expert calibrated in ``schedule``, default the packaged one)."""
     if kind == "expert":
         return ExpertPolicy(task)
     if kind == "noisy":
-        return NoisyExpertPolicy.calibrated(task, seed=seed)
+        return NoisyExpertPolicy.calibrated(task, seed=seed, path=schedule)
     raise ValueError(f"unknown policy {kind!r}: choose 'expert' or 'noisy'")
 
 
@@ -171,7 +174,8 @@ def make_policy(kind: str, task: str, seed: int = 0) -> ExpertPolicy | NoisyExpe
 def _read_schedule(path: str) -> dict[str, dict[str, Any]]:
     p = Path(path)
     if not p.exists():
-        raise FileNotFoundError(f"{p}: no noise schedule; run `evta calibrate --out {p}`")
+        raise FileNotFoundError(f"{p}: no noise schedule file; run `evta calibrate --tasks TASK ... --out {p}` "
+                                "to make one")
     try:
         data = json.loads(p.read_text())
     except json.JSONDecodeError as exc:
@@ -187,29 +191,49 @@ def _read_schedule(path: str) -> dict[str, dict[str, Any]]:
 
 
 def load_schedule(path: str | Path | None = None) -> dict[str, dict[str, Any]]:
-    """``{task: {max_steps, noise_std, random_action_prob, success_rate, ...}}``; {} if there is no file."""
+    """``{task: {max_steps, noise_std, random_action_prob, success_rate, ...}}`` from the schedule file
+    ``path`` (an error if it does not exist), or from the packaged one ({} if it is missing)."""
+    if path is None:
+        if not SCHEDULE_PATH.exists():
+            return {}
+        path = SCHEDULE_PATH
+    return dict(_read_schedule(str(Path(path).resolve())))
+
+
+def calibrate_hint(task: str, path: str | Path | None = None) -> str:
+    """The command that adds ``task`` to schedule ``path`` (the packaged one: to a user copy of it)."""
     p = Path(path) if path is not None else SCHEDULE_PATH
-    if not p.exists():
-        return {}
-    return dict(_read_schedule(str(p.resolve())))
+    if p.resolve() == SCHEDULE_PATH.resolve():
+        return (f"run `evta calibrate --tasks {task} --schedule {SCHEDULE_PATH} --out noise_schedule.json` and "
+                "pass `--schedule noise_schedule.json` to collect/demo")
+    return f"run `evta calibrate --tasks {task} --out {p}` (it merges into the file)"
 
 
 def schedule_entry(task: str, path: str | Path | None = None) -> dict[str, Any]:
+    """The calibrated entry of ``task`` in schedule ``path`` (default the packaged one)."""
     p = Path(path) if path is not None else SCHEDULE_PATH
     tasks = _read_schedule(str(p.resolve()))
     if task not in tasks:
-        raise ValueError(f"{p}: no calibrated noise for task {task!r} (have {sorted(tasks)}); "
-                         f"run `evta calibrate --tasks {task}`")
+        raise ValueError(f"noise schedule {p}: no calibrated entry for task {task!r} (it has "
+                         f"{', '.join(sorted(tasks)) or 'none'}); {calibrate_hint(task, p)}")
     return tasks[task]
 
 
 # ---------------------------------------------------------------------- rollout
 def rollout(env, policy: Policy, seed: int, max_steps: int | None = None, frame_skip: int = 1) -> Episode:
-    """Run one episode until the first success or ``max_steps``.
+    """Run one episode until its first success (then on to the next stored step) or ``max_steps``.
 
-    Every action is recorded (``float32 [T, 4]``); observations are stored at steps 0, k, 2k, ... and
-    always at the terminal step T (k = ``frame_skip``). ``meta["frame_steps"]`` lists the env step of
-    every stored observation.
+    Every action is recorded (``float32 [T, 4]``); observations are stored at steps 0, k, 2k, ...
+    (k = ``frame_skip``). ``max_steps`` must be a multiple of k, so a failure ends on a stored step; an
+    episode that first succeeds between two stored steps runs on (the policy keeps acting) to the next
+    one, so every episode's stored frames are evenly spaced whatever its outcome. Without the run-on a
+    success would end with a short last gap, and MetaWorld's state, which repeats the previous step's
+    positions in ``state[18:36]``, would show that gap in the last frame: a label in the timing
+    (docs/DESIGN-NOTES.md). The outcome is still decided at the first success.
+
+    ``meta["frame_steps"]`` lists the env step of every stored observation, ``meta["steps"]`` the steps
+    run (run-on included), ``meta["success_step"]`` the first success's step (None for a failure). An env
+    that ends an episode on its own (terminated without success, truncated) ends it at that step.
     """
     if not isinstance(frame_skip, int) or frame_skip < 1:
         raise ValueError(f"rollout: frame_skip must be a positive int, got {frame_skip!r}")
@@ -224,19 +248,29 @@ def rollout(env, policy: Policy, seed: int, max_steps: int | None = None, frame_
         raise ValueError(f"rollout: max_steps must be a positive int, got {max_steps!r}")
     if cap is not None and max_steps > cap:
         raise ValueError(f"rollout: max_steps={max_steps} exceeds the env's cap of {cap} steps")
+    if max_steps % frame_skip != 0:
+        task = getattr(env, "task", getattr(policy, "task", "unknown"))
+        raise ValueError(f"rollout({task}): the cap max_steps={max_steps} is not a multiple of frame_skip="
+                         f"{frame_skip}; failures would end between stored steps (a short last gap, unlike "
+                         f"successes). Use a cap that is a multiple of {frame_skip}")
 
     obs, _ = env.reset(seed=int(seed))
     policy.reset(int(seed))
     frames: dict[str, list[np.ndarray]] = {k: [v] for k, v in obs.items()}
     frame_steps = [0]
     actions: list[np.ndarray] = []
-    success = False
+    success_step: int | None = None
     for t in range(1, max_steps + 1):
         action = np.asarray(policy.act(obs), dtype=np.float32)
         obs, _, terminated, truncated, info = env.step(action)
         actions.append(action)
-        success = bool(info.get("success", False))
-        done = success or terminated or truncated or t == max_steps
+        if success_step is None and info.get("success", False):
+            success_step = t
+        if success_step is not None:
+            # Run on to the next stored step (never past the cap: it is a multiple of frame_skip).
+            done = t % frame_skip == 0 or truncated
+        else:
+            done = terminated or truncated or t == max_steps
         if t % frame_skip == 0 or done:
             for k, v in obs.items():
                 frames[k].append(v)
@@ -244,6 +278,7 @@ def rollout(env, policy: Policy, seed: int, max_steps: int | None = None, frame_
         if done:
             break
     steps = len(actions)
+    success = success_step is not None
     env_name = getattr(env, "task", getattr(policy, "task", "unknown"))
     params = policy.params() if hasattr(policy, "params") else {}
     instruction = getattr(env, "instruction", None)
@@ -252,7 +287,8 @@ def rollout(env, policy: Policy, seed: int, max_steps: int | None = None, frame_
         instruction = task_text(env_name)
     meta = {"source": "metaworld", "policy": policy.name, "seed": int(seed), "task": env_name,
             "env_name": env_name, **params, "steps": steps, "max_steps": int(max_steps),
-            "layout_seed": getattr(env, "seed_value", None), "frame_steps": frame_steps}
+            "layout_seed": getattr(env, "seed_value", None), "frame_steps": frame_steps,
+            "success_step": success_step}
     return Episode(task=instruction, observations={k: np.stack(v) for k, v in frames.items()},
                    success=success, actions=np.stack(actions).astype(np.float32), meta=meta,
                    frame_skip=frame_skip, name=f"{env_name}/seed{int(seed)}")
