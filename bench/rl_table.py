@@ -1,8 +1,10 @@
 """The reward comparison table: rewards × MetaWorld tasks × seeds, same BC start, same budget.
 
-For each task: the few-shot BC start policy (shared by every cell); reward models trained once on
-state-only data — ``evta`` (TD) and ``mc`` on rollouts of the BC policy itself (stochastic, the
-"rollouts of the SFT policy" of the paper), ``progress`` on expert demonstrations — then one
+For each task: the few-shot BC start policy (shared by every cell); reward models trained once on the
+``--obs-set`` observations (default cameras+proprio; ``privileged`` renders no cameras and reads the
+simulator state, as the earlier state-only tables did) — ``evta`` (TD) and ``mc`` on rollouts of the BC
+policy itself (stochastic, the "rollouts of the SFT policy" of the paper), ``progress`` on expert
+demonstrations — then one
 ``evta rl`` cell per (reward, seed): the same algorithm, the same number of interaction episodes, and
 success over the same fixed evaluation episodes. Cells already finished are skipped (rerun to resume).
 
@@ -25,7 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from evta.observations import DEFAULT_OBS_SET, OBS_SETS
+
 REWARDS = ("sparse", "recap", "mc", "progress", "evta")
+CAMERAS = ("corner", "gripperPOV")
 METHOD_OF = {"evta": "td", "mc": "mc", "progress": "progress"}
 
 
@@ -46,20 +51,26 @@ def train_reward_models(task: str, root: Path, bc_dir: Path, args: argparse.Name
 
     info_path = root / "reward_models.json"
     if info_path.exists():
-        return json.loads(info_path.read_text())
+        info = json.loads(info_path.read_text())
+        if info.get("obs_set", "privileged") != args.obs_set:  # tables before --obs-set were state-only
+            raise SystemExit(f"{info_path}: reward models of obs set {info.get('obs_set', 'privileged')!r}, but "
+                             f"--obs-set {args.obs_set}: use another --out-dir")
+        return info
     policy = GaussianPolicy.from_pretrained(bc_dir)
-    env = make_task_env(task, max_steps=args.max_steps)
+    cameras = CAMERAS if args.obs_set != "privileged" else ()  # the policy reads the state either way
+    env = make_task_env(task, cameras=cameras, max_steps=args.max_steps)
     gen = torch.Generator().manual_seed(12345)
     rollouts = [sample_episode(env, policy, 3_000_000 + i, gen)[0] for i in range(args.rm_rollouts)]
     held_out = [sample_episode(env, policy, 4_000_000 + i, gen)[0] for i in range(args.rm_heldout)]
+    demos = collect_demos(task, args.rm_demos, seed=5_000_000, max_steps=args.max_steps, env=env)
     env.close()
-    demos = collect_demos(task, args.rm_demos, seed=5_000_000, max_steps=args.max_steps)
-    info: dict[str, Any] = {"rollouts": len(rollouts), "rollout_success": float(np.mean([e.success for e in rollouts])),
+    info: dict[str, Any] = {"obs_set": args.obs_set, "rollouts": len(rollouts),
+                            "rollout_success": float(np.mean([e.success for e in rollouts])),
                             "demos": len(demos), "models": {}}
     for reward, method in METHOD_OF.items():
         data = demos if method == "progress" else rollouts
-        cfg = TrainConfig(method=method, epochs=args.rm_epochs, text_encoder="hash", seed=0, progress_bar=False,
-                          threads=1)
+        cfg = TrainConfig(method=method, epochs=args.rm_epochs, text_encoder="hash", obs_set=args.obs_set, seed=0,
+                          progress_bar=False, threads=1)
         t0 = time.time()
         model = train(data, cfg)
         model.save_pretrained(root / f"rm_{reward}")
@@ -97,7 +108,7 @@ def markdown(summary: dict[str, Any], tasks: list[str], rewards: list[str], meta
     cols = ["bc", *rewards]
     lines = [f"Success rate after {meta['episodes']} interaction episodes ({meta['algo']}), "
              f"{meta['eval_episodes']} fixed evaluation episodes per task, mean ± std over seeds {meta['seeds']}; "
-             "`bc` = the shared few-shot start policy.", "",
+             f"`bc` = the shared few-shot start policy; reward models read `{meta.get('obs_set', 'privileged')}`.", "",
              "| task | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for task in tasks:
         row = summary["per_task"].get(task, {})
@@ -151,6 +162,8 @@ def main() -> None:
     parser.add_argument("--rm-heldout", type=int, default=20, help="held-out BC rollouts for the reward check")
     parser.add_argument("--rm-demos", type=int, default=20, help="expert demos for the progress reward")
     parser.add_argument("--rm-epochs", type=int, default=8)
+    parser.add_argument("--obs-set", choices=list(OBS_SETS), default=DEFAULT_OBS_SET,
+                        help="what the reward models read (privileged: no cameras, the simulator state)")
     parser.add_argument("--out-dir", default="bench/out/rl_table")
     parser.add_argument("--summary-only", action="store_true",
                         help="write the table from the cells already finished, run nothing")
@@ -201,7 +214,8 @@ def main() -> None:
                     continue
                 model_dir = rm_info[task]["models"][reward]["dir"] if reward in METHOD_OF else None
                 cfg = CellConfig(task=task, reward=reward, algo=args.algo, episodes=args.episodes, seed=seed,
-                                 out=str(cell_dir), reward_model=model_dir, bc_dir=str(bc_dir),
+                                 out=str(cell_dir), reward_model=model_dir, obs_set=args.obs_set if model_dir else None,
+                                 bc_dir=str(bc_dir),
                                  max_steps=args.max_steps, eval_episodes=args.eval_episodes)
                 m = run_cell(cfg)
                 cells.append(m)
@@ -209,7 +223,7 @@ def main() -> None:
                     f"({m['seconds']:.0f} s)")
     summary = summarise(cells, args.tasks, args.rewards)
     meta = {"algo": args.algo, "episodes": args.episodes, "eval_episodes": args.eval_episodes, "seeds": args.seeds,
-            "tasks": args.tasks, "rewards": args.rewards, "max_steps": args.max_steps,
+            "tasks": args.tasks, "rewards": args.rewards, "max_steps": args.max_steps, "obs_set": args.obs_set,
             "command": " ".join(["bench/rl_table.py", *sys.argv[1:]]), "seconds": time.time() - started}
     slim = [{k: c[k] for k in ("task", "reward", "algo", "seed", "bc_success", "final_success", "curve", "seconds")}
             for c in cells]

@@ -15,10 +15,11 @@ pytest.importorskip("sklearn")
 
 
 def _episode(centre, success, task="reach", frames=6, seed=0, camera=True, env_name=None):
-    """An episode whose state hovers around ``centre``; the camera shows a brightness that follows it."""
+    """An episode whose hand position (the robot's own state, ``proprio``) hovers around ``centre``; the
+    camera shows a brightness that follows it."""
     rng = np.random.default_rng(seed)
     state = (np.asarray(centre, np.float32) + 0.01 * rng.standard_normal((frames, 2))).astype(np.float32)
-    obs = {"state": state}
+    obs = {"proprio": state}
     if camera:
         level = np.clip(128 + 60 * state[:, :1], 0, 255).astype(np.uint8)
         obs["corner"] = np.broadcast_to(level[:, :, None, None], (frames, 16, 16, 3)).copy()
@@ -140,8 +141,8 @@ def test_augment_store_writes_new_store_and_report(tmp_path):
     assert [r["provenance"]["seed"] for r in out.records] == [0, 1, 2, 10, 11, 12, 13]
 
     saved = json.loads((tmp_path / "dst" / "augment-report.json").read_text())
-    assert saved["options"] == {"encoder": "pixels:8", "eps": 0.5, "min_samples": 2, "scale": 0.6,
-                                "temperature": 10.0, "center": 0.5}
+    assert saved["options"] == {"encoder": "pixels:8", "obs_set": "cameras+proprio", "eps": 0.5, "min_samples": 2,
+                                "scale": 0.6, "temperature": 10.0, "center": 0.5}
     rows = saved["assignments"]
     assert [r["id"] for r in rows] == list(range(7))
     assert rows[3]["task"] == "reach-v3" and rows[3]["normalised_distance"] == pytest.approx(0.0)

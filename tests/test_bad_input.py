@@ -175,7 +175,7 @@ def _train_mixed_sizes(tmp, good):
     obs = observations(seed=1)
     obs["cam"] = np.zeros((6, 24, 24, 3), np.uint8)
     eps = [episode(0), episode(1, observations=obs)]
-    cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False)
+    cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False, obs_set="privileged")
     return (lambda: train(eps, cfg)), []
 
 
@@ -185,7 +185,7 @@ def _train_missing_camera(tmp, good):
     obs = observations(seed=1)
     obs["front"] = obs.pop("cam")
     eps = [episode(0), episode(1, observations=obs)]
-    cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False)
+    cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False, obs_set="privileged")
     return (lambda: train(eps, cfg)), []
 
 
@@ -254,8 +254,23 @@ def _train_on_corrupt_store(tmp, good):
     store = copy_of(good["store"], tmp / "s")
     path = store / "episodes" / "000002.npz"
     path.write_bytes(path.read_bytes()[:-10])
-    cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False)
+    cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False, obs_set="privileged")
     return (lambda: train(open_store(store), cfg)), [store]
+
+
+def _train_state_only_default_set(tmp, good):
+    from evta.training import TrainConfig, train
+
+    eps = [episode(0, observations={"state": observations()["state"]})]
+    cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False)
+    return (lambda: train(eps, cfg)), []
+
+
+def _train_store_without_proprio(tmp, good):
+    from evta.training import TrainConfig, train
+
+    cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False)
+    return (lambda: train(open_store(good["store"]), cfg)), [good["store"]]
 
 
 def _wrong_protocol(tmp, good):
@@ -380,6 +395,12 @@ CASES = [
     Case("unreadable store marker", _unreadable_marker, StoreError, r"evta-store\.json: unreadable store marker"),
     Case("training on a store with a corrupt episode", _train_on_corrupt_store, StoreError,
          r"000002\.npz \(episode 2\): checksum mismatch"),
+    Case("training state-only episodes with the default observation set", _train_state_only_default_set,
+         ValueError, r"'ep0'.*obs_set 'cameras\+proprio' cannot be read.*\[state \(vector \[3\]\)\].*"
+                     r"obs_set='privileged'.*'proprio' vector"),
+    Case("training on a store without proprio with the default observation set", _train_store_without_proprio,
+         ValueError, r"000000\.npz \(episode 0\).*'proprio'.*has \[cam .*state .*obs_set='cameras'.*"
+                     r"obs_set='privileged'"),
     Case("wrong protocol (window)", _wrong_protocol, CheckpointError,
          r"protocol mismatch on 'window'.*trained with 5, but 3 was asked for"),
     Case("wrong protocol (observations)", _wrong_observation_protocol, CheckpointError,
@@ -432,6 +453,9 @@ CLI_CASES: list[tuple[str, Callable[[Path, dict[str, Path]], list[str]], str]] =
     ("train with an unknown method",
      lambda t, g: ["train", "--store", str(g["store"]), "--out", str(t / "o"), "--method", "bogus"],
      r"argument --method: invalid choice: 'bogus'"),
+    ("train with an unknown observation set",
+     lambda t, g: ["train", "--store", str(g["store"]), "--out", str(t / "o"), "--obs-set", "state"],
+     r"argument --obs-set: invalid choice: 'state'"),
     ("train with a non-integer batch size",
      lambda t, g: ["train", "--store", str(g["store"]), "--out", str(t / "o"), "--batch-size", "many"],
      r"argument --batch-size: invalid int value: 'many'"),

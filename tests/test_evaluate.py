@@ -188,7 +188,8 @@ def test_real_reward_model_end_to_end(tmp_path):
     episodes, _ = synthetic.make_dataset(60, seed=0)
     train_eps, held_out = episodes[:40], episodes[40:]
     model = train(train_eps, TrainConfig(method="td", epochs=2, batch_size=32, text_encoder="hash", d_model=32,
-                                         n_layers=1, seed=0, progress_bar=False))
+                                         n_layers=1, seed=0, progress_bar=False,
+                                         obs_set="privileged"))  # the walk's state holds its clock
     demos = [ep for ep in held_out if ep.success]
     res = evaluate(model, demos, held_out, every=2)
     task = synthetic.TASK

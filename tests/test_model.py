@@ -11,11 +11,13 @@ from evta.windows import index_stride, window_indices
 
 
 def _episode(frames=23, size=32, seed=0, frame_skip=1):
+    """MetaWorld-like: two cameras, the full state and its first four values as ``proprio``."""
     rng = np.random.default_rng(seed)
+    state = rng.normal(size=(frames, 39)).astype(np.float32)
     return Episode(task="push the puck to the goal", frame_skip=frame_skip, success=bool(seed % 2),
                    observations={"corner": rng.integers(0, 255, (frames, size, size, 3), dtype=np.uint8),
                                  "gripperPOV": rng.integers(0, 255, (frames, size, size, 3), dtype=np.uint8),
-                                 "state": rng.normal(size=(frames, 39)).astype(np.float32)})
+                                 "state": state, "proprio": state[:, :4].copy()})
 
 
 @pytest.fixture(scope="module")

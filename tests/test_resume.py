@@ -59,6 +59,7 @@ def image_episodes() -> list[Episode]:
 def config(out: Path | None, **over) -> TrainConfig:
     base = dict(method="td", window=3, stride=2, epochs=2, batch_size=8, chunk=4, lr=1e-3, text_encoder="hash",
                 d_model=32, n_layers=1, checkpoint_every=3, ema_every=2, progress_bar=False, seed=0,
+                obs_set="privileged",  # the walks' state (with its time feature) and the images' state vector
                 out_dir=str(out) if out else None)
     base.update(over)
     return TrainConfig(**base)

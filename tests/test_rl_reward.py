@@ -61,7 +61,8 @@ def tiny_model():
     from evta.models.reward_model import RewardModel
     torch.manual_seed(0)
     ep, _ = synthetic.rollout(synthetic.RandomWalkEnv(), seed=0)
-    model = RewardModel.for_episodes([ep], text_encoder="hash", d_model=32, n_layers=1, n_heads=2)
+    model = RewardModel.for_episodes([ep], obs_set="privileged", text_encoder="hash", d_model=32, n_layers=1,
+                                     n_heads=2)
     model.fit_normalizer("state", np.array([0.5, 0.5]), np.array([0.2, 0.3]))
     return model.eval()
 

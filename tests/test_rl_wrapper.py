@@ -47,8 +47,8 @@ class OracleModel(SuccessModel):
 def small_model(seed=0, window=5, stride=2):
     torch.manual_seed(seed)
     ep, _ = synthetic.rollout(synthetic.RandomWalkEnv(), seed=0)
-    model = reward_model.RewardModel.for_episodes([ep], window=window, stride=stride, text_encoder="hash",
-                                                  d_model=32, n_layers=1, n_heads=2)
+    model = reward_model.RewardModel.for_episodes([ep], obs_set="privileged", window=window, stride=stride,
+                                                  text_encoder="hash", d_model=32, n_layers=1, n_heads=2)
     model.fit_normalizer("state", np.array([0.5, 0.5]), np.array([0.2, 0.3]))
     return model.eval()
 

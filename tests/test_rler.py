@@ -1,6 +1,6 @@
-"""RLER: a tiny closed loop on MetaWorld state observations, its store provenance, report, resume after
-a stop and after a SIGKILL (no episode twice, same final state as an uninterrupted run), and the fixed
-baseline's matched budgets."""
+"""RLER: a tiny closed loop on MetaWorld state observations (``obs="privileged"``), its store provenance,
+report, resume after a stop and after a SIGKILL (no episode twice, same final state as an uninterrupted
+run), and the fixed baseline's matched budgets."""
 
 from __future__ import annotations
 
@@ -24,10 +24,11 @@ from evta.store import open_store  # noqa: E402
 
 TINY = dict(task="push-v3", rounds=2, episodes_per_round=3, eval_episodes=2, num_demos=1, bc_epochs=5,
             max_steps=40, reward_epochs=1, d_model=32, n_layers=1, iql_steps=20, iql_batch=64, seed=3,
-            baseline="fixed")
+            baseline="fixed", obs="privileged")
 CLI_ARGS = ["--task", "push-v3", "--rounds", "2", "--episodes-per-round", "3", "--eval-episodes", "2",
             "--num-demos", "1", "--bc-epochs", "5", "--max-steps", "40", "--reward-epochs", "1", "--d-model", "32",
-            "--n-layers", "1", "--iql-steps", "20", "--iql-batch", "64", "--seed", "3", "--baseline", "fixed"]
+            "--n-layers", "1", "--iql-steps", "20", "--iql-batch", "64", "--seed", "3", "--baseline", "fixed",
+            "--obs", "privileged"]
 
 
 def _without_times(obj):
@@ -153,6 +154,13 @@ def test_other_config_is_refused_and_bad_options(reference: Path) -> None:
         RLERConfig(out="x", **{**TINY, "reward_data": "some"})
     with pytest.raises(ValueError, match="--stop-after"):
         RLERConfig(out="x", **{**TINY, "stop_after": "r9.eval"})
+    for old, new in (("state", "privileged"), ("images", "cameras")):  # the values before observation sets
+        with pytest.raises(ValueError, match=f"--obs '{old}' was renamed: use --obs {new}"):
+            RLERConfig(out="x", **{**TINY, "obs": old})
+    with pytest.raises(ValueError, match="--obs"):
+        RLERConfig(out="x", **{**TINY, "obs": "everything"})
+    assert RLERConfig(out="x", **{**TINY, "obs": "cameras"}).env_cameras == ("corner", "gripperPOV")
+    assert RLERConfig(out="x", **TINY).env_cameras == ()
     assert parse_ood("shift-x:0.05") == ("shift-x", 0.05) and parse_ood("layouts:7") == ("layouts", 7.0)
 
 
@@ -165,6 +173,7 @@ def test_cli_help_lists_the_options() -> None:
 
     cfg = config_from_args(args)
     assert (cfg.algo, cfg.reward_data, cfg.policy_data, cfg.baseline) == ("grpo", "all", "all", "none")
+    assert cfg.obs == "cameras+proprio"  # the default observation set; the policy reads the state either way
 
 
 def test_shifted_layouts_move_object_and_goal() -> None:

@@ -19,8 +19,9 @@ def _mae(model, episodes, truths):
 
 
 def _cfg(method, **kw):
+    # the random walk's state holds its time feature (its success probability depends on it): privileged
     settings = dict(method=method, epochs=30, lr=1e-3, text_encoder="hash", d_model=32, n_layers=1,
-                    progress_bar=False)
+                    progress_bar=False, obs_set="privileged")
     settings.update(kw)
     return TrainConfig(**settings)
 

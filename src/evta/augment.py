@@ -24,15 +24,19 @@ the same result as augmenting the original. The source store is only read; the r
 Note: the paper's text describes normalising distances by mean and standard deviation; DESIGN.md
 pins the released code's min-max normalisation, which is what this module does.
 
+What is embedded is the observation set the reward model will read (``--obs-set``, default
+``cameras+proprio``; :mod:`evta.observations`): the encoder sees only those keys of each episode, so
+with the default set MetaWorld's privileged ``state`` (object and goal poses) never shapes a target.
+
 Encoders (``--encoder``):
 
 * ``pixels`` (default) / ``pixels:N``: per frame, each camera as an ``N×N`` (default 8) block-averaged
-  grayscale thumbnail in [0, 1], concatenated with the raw state vectors. No weights, deterministic,
+  grayscale thumbnail in [0, 1], concatenated with the raw state vectors of the set. No weights, deterministic,
   identical on every machine and fast on CPU; a trajectory's mean thumbnail and mean state say where
   the arm and objects spent the episode, which is what separates near-misses from far failures in
   fixed-camera scenes. A frozen random conv net was the alternative; it adds a seed- and
   version-dependent projection without adding information at this resolution.
-* ``state``: the state vectors only.
+* ``state``: the state vectors of the set only (``proprio`` with the default set).
 * ``hf:<local dir or cached id>``: a transformers vision model (``AutoModel`` + ``AutoImageProcessor``,
   local files only; nothing is downloaded): per camera the pooled output (or mean-pooled last hidden
   state) of up to ``max_frames`` evenly spaced frames, averaged over frames, cameras concatenated.
@@ -51,6 +55,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from .episode import Episode
+from .observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, select_observations
 from .store import EpisodeStore, copy_with_targets, open_store, write_atomic
 
 __all__ = ["TrajectoryEncoder", "PixelEncoder", "HFVisionEncoder", "ENCODERS", "register_encoder",
@@ -289,14 +294,18 @@ def _task_key(episode: Episode) -> str:
 def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,
                   encoder: str | TrajectoryEncoder = "pixels", eps: float = 0.5, min_samples: int = 2,
                   scale: float = 0.6, temperature: float = 10.0, center: float = 0.5,
-                  report_path: str | os.PathLike | None = None, max_frames: int = 16) -> dict[str, Any]:
+                  report_path: str | os.PathLike | None = None, max_frames: int = 16,
+                  obs_set: str = DEFAULT_OBS_SET) -> dict[str, Any]:
     """Write a NEW store at ``dst`` with soft targets for failures; ``src`` is only read.
+
+    Each trajectory is embedded from the keys of ``obs_set`` only (the store keeps every key).
 
     The report (returned, and written to ``report_path`` or ``dst/augment-report.json``) holds the
     options, a per-task summary and one entry per episode: ``id`` (index in the store), ``name``, ``task``,
     ``success``, ``distance``, ``normalised_distance``, ``target`` and ``clusters``.
     """
     _check_options(eps, min_samples, scale, temperature)
+    check_obs_set(obs_set)
     source = src if isinstance(src, EpisodeStore) else open_store(src)
     dst = Path(dst)
     if dst.resolve() == source.root.resolve():
@@ -309,8 +318,9 @@ def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,
     enc = get_encoder(encoder, max_frames=max_frames)
     embeddings, tasks, successes, names = [], [], [], []
     for i in range(len(source)):
+        where = f"{source.root / 'episodes' / source.records[i]['file']} (episode {i})"
         episode = source[i]  # streamed: one episode in memory at a time
-        vector = np.asarray(enc(episode), dtype=np.float64).reshape(-1)
+        vector = np.asarray(enc(select_observations(episode, obs_set, where)), dtype=np.float64).reshape(-1)
         if embeddings and vector.shape != embeddings[0].shape:
             raise ValueError(f"{source.root} episode {i}: embedding has {vector.size} values but episode 0's has "
                              f"{embeddings[0].size}: all episodes need the same observation keys and shapes")
@@ -325,7 +335,7 @@ def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,
     copy_with_targets(source, dst, new_targets)
     report = {
         "source": str(source.root), "output": str(dst),
-        "options": {"encoder": enc.name, "eps": eps, "min_samples": min_samples, "scale": scale,
+        "options": {"encoder": enc.name, "obs_set": obs_set, "eps": eps, "min_samples": min_samples, "scale": scale,
                     "temperature": temperature, "center": center},
         "tasks": summary,
         "assignments": [{"id": i, "name": names[i], "task": tasks[i], "success": bool(successes[i]), **details[i]}
@@ -345,6 +355,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report", default=None, help="JSON report path (default: OUT/augment-report.json)")
     parser.add_argument("--encoder", default="pixels",
                         help="trajectory encoder: pixels[:N] (default, N=8), state, hf:<local model dir or cached id>")
+    parser.add_argument("--obs-set", choices=list(OBS_SETS), default=DEFAULT_OBS_SET,
+                        help=f"observations embedded: those the reward model will read ({DEFAULT_OBS_SET})")
     parser.add_argument("--eps", type=float, default=0.5, help="DBSCAN eps on standardised embeddings (0.5)")
     parser.add_argument("--min-samples", type=int, default=2, help="DBSCAN min_samples (2)")
     parser.add_argument("--scale", type=float, default=0.6, help="z = scale*sigmoid(temperature*(center-d)) (0.6)")
@@ -356,7 +368,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     report = augment_store(args.store, args.out, encoder=args.encoder, eps=args.eps, min_samples=args.min_samples,
                            scale=args.scale, temperature=args.temperature, center=args.center,
-                           report_path=args.report, max_frames=args.max_frames)
+                           report_path=args.report, max_frames=args.max_frames, obs_set=args.obs_set)
     failures = [a for a in report["assignments"] if not a["success"]]
     soft = [a["target"] for a in failures if a["distance"] is not None]
     print(f"{len(report['assignments'])} episodes, {len(failures)} failures "

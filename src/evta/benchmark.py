@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from .envs.tasks import difficulty_of, resolve_tasks
+from .observations import DEFAULT_OBS_SET
 
 # method id -> (name in results.json, label in tables, training objective, training split)
 METHODS: dict[str, tuple[str, str, str, str]] = {
@@ -94,6 +95,8 @@ class BenchmarkConfig:
     d_model: int = 128
     n_layers: int = 2
     text_encoder: str = "minilm"
+    obs_set: str = DEFAULT_OBS_SET
+    """what every method's model reads (and soft targets embed): cameras+proprio, cameras or privileged"""
     progress_failures: bool = False
     """progress baseline: also train on the noisy rollouts' failures (perturbed actions) with label 0"""
     schedule: str | None = None
@@ -247,8 +250,9 @@ def data_balance(paths: Mapping[str, Path], tasks: Sequence[str]) -> dict[str, d
     return out
 
 
-def augment_split(src: Path, dst: Path) -> bool:
-    """Soft targets for the training rollouts; recomputed when the source store has grown. True if it ran."""
+def augment_split(src: Path, dst: Path, obs_set: str = DEFAULT_OBS_SET) -> bool:
+    """Soft targets for the training rollouts, embedded from ``obs_set``'s keys; recomputed when the source
+    store has grown or the set changed. True if it ran."""
     from .augment import augment_store
     from .store import open_store
 
@@ -256,11 +260,12 @@ def augment_split(src: Path, dst: Path) -> bool:
     n = len(open_store(src))
     if report_path.exists():
         report = json.loads(report_path.read_text())
-        if len(report.get("assignments", [])) == n and len(open_store(dst)) == n:
+        same_set = report.get("options", {}).get("obs_set", "privileged") == obs_set  # unrecorded: every key
+        if same_set and len(report.get("assignments", [])) == n and len(open_store(dst)) == n:
             return False
         # derived data inside the benchmark's own directory: rebuild it for the grown source
         shutil.rmtree(dst)
-    augment_store(src, dst, encoder="pixels")
+    augment_store(src, dst, encoder="pixels", obs_set=obs_set)
     return True
 
 
@@ -272,8 +277,9 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
     td_only = {"ema_every": cfg.ema_every} if objective == "td" else {}
     return TrainConfig(method=objective, window=cfg.window, stride=cfg.stride, epochs=cfg.epochs, **td_only,
                        batch_size=cfg.batch_size, chunk=cfg.chunk, lr=cfg.lr, val_fraction=cfg.val_fraction,
-                       seed=seed, text_encoder=cfg.text_encoder, d_model=cfg.d_model, n_layers=cfg.n_layers,
-                       threads=cfg.threads, include_failures=cfg.progress_failures and objective == "progress",
+                       seed=seed, text_encoder=cfg.text_encoder, obs_set=cfg.obs_set, d_model=cfg.d_model,
+                       n_layers=cfg.n_layers, threads=cfg.threads,
+                       include_failures=cfg.progress_failures and objective == "progress",
                        cache_episodes=cfg.cache_episodes, progress_bar=cfg.progress_bar, out_dir=str(out_dir))
 
 
@@ -398,7 +404,7 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
         paths = collect_splits(cfg, seed, data_dir, timings)
         if "td_soft" in cfg.methods:
             start = time.perf_counter()
-            if augment_split(paths["train_rollouts"], data_dir / "train_rollouts_soft"):
+            if augment_split(paths["train_rollouts"], data_dir / "train_rollouts_soft", cfg.obs_set):
                 timings.record(f"seed{seed}/augment", time.perf_counter() - start)
             paths["train_rollouts_soft"] = data_dir / "train_rollouts_soft"
         balance[seed] = data_balance({k: v for k, v in paths.items() if k in SPLITS}, cfg.tasks)

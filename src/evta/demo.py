@@ -18,6 +18,7 @@ import shlex
 import sys
 
 from .benchmark import METHODS, PRESETS, preset_config, run_benchmark
+from .observations import DEFAULT_OBS_SET, OBS_SETS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,6 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--d-model", type=int, default=None, help="model width (128; smoke 64)")
     parser.add_argument("--n-layers", type=int, default=None, help="temporal transformer layers (2)")
     parser.add_argument("--text-encoder", choices=["minilm", "hash"], default=None, help="task-text encoder")
+    parser.add_argument("--obs-set", choices=list(OBS_SETS), default=None,
+                        help="what every model reads: cameras+proprio (cameras + hand position and gripper), "
+                             "cameras, or privileged (MetaWorld's full 39-d state too: a reference row) "
+                             f"(default {DEFAULT_OBS_SET})")
     parser.add_argument("--progress-failures", action="store_true", default=None,
                         help="progress baseline: also train on noisy-rollout failures with label 0")
     parser.add_argument("--schedule", default=None, metavar="PATH",
@@ -67,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     fields = ("tasks", "seeds", "episodes", "train_demos", "demos", "eval_rollouts", "epochs", "methods", "workers",
               "threads", "jobs", "size", "cameras", "frame_skip", "every", "val_fraction", "lr", "ema_every",
-              "batch_size", "chunk", "d_model", "n_layers", "text_encoder", "progress_failures", "schedule")
+              "batch_size", "chunk", "d_model", "n_layers", "text_encoder", "obs_set", "progress_failures", "schedule")
     overrides = {f: getattr(args, f) for f in fields}
     cfg = preset_config(args.preset, progress_bar=not args.no_progress, **overrides)
     command = "evta " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["demo"] else ""

@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from .observations import DEFAULT_OBS_SET, OBS_SETS
 from .store import EpisodeStore, write_atomic
 
 STATE_FORMAT = "evta-rler-state"
@@ -53,6 +54,7 @@ ROLLOUT, EVAL_ID, EVAL_OOD = "rollout", "eval-id", "eval-ood"
 EVAL_SEED = 10_000
 STEPS = ("collect", "reward", "relabel", "policy", "eval")
 FIXED_STEPS = ("reward", "relabel", "policy", "eval")
+RENAMED_OBS = {"state": "privileged", "images": "cameras"}  # --obs values before observation sets had names
 
 
 class StopRequested(RuntimeError):
@@ -76,8 +78,10 @@ class RLERConfig:
     policy_data: str = "all"
     """IQL data: all (accumulated rollouts) or new (this round's)."""
     seed: int = 0
-    obs: str = "state"
-    """Reward-model observations: state (39-d vector) or images (corner + gripperPOV cameras)."""
+    obs: str = DEFAULT_OBS_SET
+    """Reward-model observation set: cameras+proprio (the cameras + the hand/gripper ``proprio``), cameras, or
+    privileged (no cameras are rendered; every stored vector, the 39-d simulator state included). The policy
+    reads the state either way."""
     cameras: tuple[str, ...] = ("corner", "gripperPOV")
     size: int = 64
     max_steps: int | None = None
@@ -114,8 +118,11 @@ class RLERConfig:
         from .rl.run import DEFAULT_PRESET, TASK_PRESETS
 
         self.cameras = tuple(self.cameras)
+        if self.obs in RENAMED_OBS:
+            raise ValueError(f"--obs {self.obs!r} was renamed: use --obs {RENAMED_OBS[self.obs]} (observation sets are "
+                             f"{', '.join(OBS_SETS)}; the default {DEFAULT_OBS_SET} reads the cameras and proprio)")
         choices = {"algo": ALGOS, "reward_data": ("new", "all"), "policy_data": ("new", "all"),
-                   "obs": ("state", "images"), "baseline": ("none", "fixed"), "reward_method": ("td", "mc")}
+                   "obs": OBS_SETS, "baseline": ("none", "fixed"), "reward_method": ("td", "mc")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{name.replace('_', '-')}: unknown {getattr(self, name)!r}; choose from {allowed}")
@@ -124,8 +131,8 @@ class RLERConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.reward_epochs < 1:
             raise ValueError(f"--reward-epochs must be >= 1, got {self.reward_epochs}")
-        if self.obs == "images" and not self.cameras:
-            raise ValueError("--obs images needs at least one camera (--cameras)")
+        if self.obs != "privileged" and not self.cameras:
+            raise ValueError(f"--obs {self.obs} reads cameras: give at least one (--cameras)")
         parse_ood(self.ood)
         preset = TASK_PRESETS.get(self.task, DEFAULT_PRESET)
         self.num_demos = self.num_demos or preset["num_demos"]
@@ -145,7 +152,7 @@ class RLERConfig:
 
     @property
     def env_cameras(self) -> tuple[str, ...]:
-        return self.cameras if self.obs == "images" else ()
+        return self.cameras if self.obs != "privileged" else ()
 
 
 def parse_ood(spec: str) -> tuple[str, float]:
@@ -293,8 +300,8 @@ class RLERRun:
     def load_reward(self, k: int | str) -> Any:
         from .models.reward_model import RewardModel
 
-        return RewardModel.from_pretrained(self.reward_dir(k) / "model",
-                                           expect={"window": self.cfg.window, "stride": self.cfg.stride}).eval()
+        return RewardModel.from_pretrained(self.reward_dir(k) / "model", expect={
+            "window": self.cfg.window, "stride": self.cfg.stride, "obs_set": self.cfg.obs}).eval()
 
     def ids(self, source: str, rounds: range | list[int] | None = None, policy: str | None = None) -> list[int]:
         self.store.refresh()
@@ -354,19 +361,13 @@ class RLERRun:
 
     def _train_reward(self, ids: list[int], out_dir: Path, init: Any, seed: int, epochs: int,
                       max_steps: int = 0) -> Any:
-        from .models.reward_model import ModelConfig, RewardModel
         from .training import TrainConfig, train
 
-        if init is None and self.cfg.obs == "images":
-            # the policy needs the state in every observation; the reward model reads the cameras only
-            spec = {k: v for k, v in self.store.records[ids[0]]["spec"].items() if k in self.cfg.cameras}
-            init = RewardModel(ModelConfig(obs_spec=spec, window=self.cfg.window, stride=self.cfg.stride,
-                                           text_encoder=self.cfg.text_encoder, d_model=self.cfg.d_model,
-                                           n_layers=self.cfg.n_layers))
+        # the policy needs the state in every stored observation; the reward model reads its set's keys only
         tcfg = TrainConfig(method=self.cfg.reward_method, window=self.cfg.window, stride=self.cfg.stride,
                            epochs=epochs, lr=self.cfg.reward_lr, seed=seed, text_encoder=self.cfg.text_encoder,
-                           d_model=self.cfg.d_model, n_layers=self.cfg.n_layers, max_steps=max_steps,
-                           progress_bar=False, out_dir=str(out_dir))
+                           obs_set=self.cfg.obs, d_model=self.cfg.d_model, n_layers=self.cfg.n_layers,
+                           max_steps=max_steps, progress_bar=False, out_dir=str(out_dir))
         model = train(self.store.subset(ids), tcfg, model=init)
         model.save_pretrained(out_dir / "model")  # also when stopped at max_steps (train saves only full runs)
         return model
@@ -633,9 +634,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baseline", choices=("none", "fixed"), default=d.baseline,
                         help="fixed: also run the matched fixed-reward baseline after the loop")
     parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--obs", choices=("state", "images"), default=d.obs, help="reward-model observations")
-    parser.add_argument("--cameras", nargs="+", default=list(d.cameras), help="cameras for --obs images")
-    parser.add_argument("--size", type=int, default=d.size, help="image size for --obs images")
+    parser.add_argument("--obs", default=d.obs, metavar="OBS_SET",
+                        help=f"reward-model observation set: {', '.join(OBS_SETS)} (default {d.obs}; privileged "
+                             "renders no cameras and reads the simulator state)")
+    parser.add_argument("--cameras", nargs="+", default=list(d.cameras), help="cameras rendered for the reward model")
+    parser.add_argument("--size", type=int, default=d.size, help="image size of the cameras")
     parser.add_argument("--max-steps", type=int, default=None, help="episode cap (default: task preset)")
     parser.add_argument("--num-demos", type=int, default=None, help="expert demos for BC (default: task preset)")
     parser.add_argument("--bc-epochs", type=int, default=d.bc_epochs)

@@ -71,7 +71,8 @@ class RequestError(Exception):
 
 
 def model_spec(model: Any) -> dict[str, dict[str, Any]]:
-    """``{key: {"kind", "shape"}}`` of the observations a model reads."""
+    """``{key: {"kind", "shape"}}`` of the observations a model reads (its observation set's keys; a request
+    may carry other keys, which are ignored)."""
     spec = getattr(getattr(model, "config", None), "obs_spec", None) or getattr(model, "obs_spec", None)
     if not spec:
         raise RuntimeError(f"{type(model).__name__}: no observation spec (model.config.obs_spec)")
@@ -106,13 +107,15 @@ class Scorer:
         self.model = model.eval()
         self.config = config
         self.spec = model_spec(model)
+        self.obs_set = getattr(getattr(model, "config", None), "obs_set", None)
         self.window = int(model.window)
         self.stride = int(model.stride)
 
     def info(self) -> dict[str, Any]:
         return {"model": type(self.model).__name__, "window": self.window, "stride": self.stride,
-                "obs_spec": self.spec, "max_batch": self.config.max_batch, "max_bytes": self.config.max_bytes,
-                "max_windows": self.config.max_windows, "max_frames": self.config.max_frames}
+                "obs_set": self.obs_set, "obs_spec": self.spec, "max_batch": self.config.max_batch,
+                "max_bytes": self.config.max_bytes, "max_windows": self.config.max_windows,
+                "max_frames": self.config.max_frames}
 
     # ------------------------------------------------------------------ validation
     def parse(self, payload: Any) -> ScoreJob:
@@ -126,7 +129,8 @@ class Scorer:
             raise RequestError(400, "field 'observations': must be an object {key: {dtype, shape, data}}")
         missing = [k for k in self.spec if k not in obs]
         if missing:
-            raise RequestError(400, f"field 'observations': missing {missing}; the model reads {sorted(self.spec)}")
+            raise RequestError(400, f"field 'observations': missing {missing}; the model reads {sorted(self.spec)} "
+                                    f"(obs_set {self.obs_set!r}; other keys are ignored)")
         arrays: dict[str, np.ndarray] = {}
         frames = None
         for key, spec in self.spec.items():

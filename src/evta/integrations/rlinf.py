@@ -20,7 +20,9 @@ list of that environment's recent frames — plus ``task_descriptions``, ``dones
 Config keys (under ``reward.model``): ``model_type: evta``, ``model_path`` (an evta checkpoint directory),
 ``history_buffers`` (RLinf's; ``history_size`` must cover ``(w−1)·s+1`` frames), ``history_buffer_name``
 (default: the first), ``obs_key_map`` (RLinf key -> evta key; default ``main_images -> main``,
-``wrist_images -> wrist``, ``states -> state``), ``success_anchoring`` (default true), ``resize_images``
+``wrist_images -> wrist``, ``states -> state``, or ``states -> proprio`` for a checkpoint that reads the
+robot's own state as ``proprio`` (observation set ``cameras+proprio``); only the keys the checkpoint reads are
+mapped, the others are ignored), ``success_anchoring`` (default true), ``resize_images``
 (default false: a frame size other than the checkpoint's is an error), ``device``.
 See ``examples/rlinf/evta_reward.yaml``.
 """
@@ -35,6 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..observations import PROPRIO_KEY
 from ..rl.reward import step_reward
 from ..serve import ScoreJob, Scorer, ServeConfig, model_spec
 from ..windows import window_indices
@@ -129,12 +132,16 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         self.spec = model_spec(model)
         self.window, self.stride = int(model.window), int(model.stride)
         self.history_frames = (self.window - 1) * self.stride + 1
-        key_map = {**DEFAULT_KEY_MAP, **(_plain(_get(cfg, "obs_key_map")) or {})}
+        defaults = dict(DEFAULT_KEY_MAP)
+        if PROPRIO_KEY in self.spec and "state" not in self.spec:  # RLinf's states: the robot's own state
+            defaults["states"] = PROPRIO_KEY
+        key_map = {**defaults, **(_plain(_get(cfg, "obs_key_map")) or {})}
         self.key_map = {src: dst for src, dst in key_map.items() if dst in self.spec}
         missing = sorted(set(self.spec) - set(self.key_map.values()))
         if missing:
+            obs_set = getattr(getattr(model, "config", None), "obs_set", None)
             raise ValueError(f"reward.model.obs_key_map: no RLinf observation maps to the model's keys {missing} "
-                             f"(map is {key_map})")
+                             f"(map is {key_map}; the checkpoint's obs_set is {obs_set!r})")
         self.success_anchoring = bool(_get(cfg, "success_anchoring", True))
         self.resize_images = bool(_get(cfg, "resize_images", False))
         buffers = _plain(_get(cfg, "history_buffers")) or {}

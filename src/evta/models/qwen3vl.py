@@ -80,6 +80,10 @@ class Qwen3VLRewardConfig:
     """Hugging Face id or local directory of the base Qwen3-VL checkpoint."""
     cameras: tuple[str, ...] = ("corner", "gripperPOV")
     """Image observation keys in prompt order: the third-person camera, then the wrist camera."""
+    obs_set: str = "cameras"
+    """The observation set (:mod:`evta.observations`): the VLM reads camera images only, so ``cameras``
+    is the one value; recorded in the protocol (a checkpoint written before it was recorded loads as
+    ``cameras``). Other keys of an episode are ignored."""
     window: int = 5
     stride: int = 2
     image_size: tuple[int, int] = (256, 256)
@@ -104,6 +108,9 @@ class Qwen3VLRewardConfig:
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
         if not self.cameras:
             raise ValueError("Qwen3VLRewardConfig.cameras is empty: the VLM reads at least one camera")
+        if self.obs_set != "cameras":
+            raise ValueError(f"Qwen3VLRewardConfig.obs_set: the qwen3-vl backbone reads camera images only, so its "
+                             f"observation set is 'cameras', not {self.obs_set!r} (the small backbone reads the others)")
         if any(s % 32 for s in self.image_size):
             raise ValueError(f"Qwen3VLRewardConfig.image_size {self.image_size}: both sides must be multiples "
                              "of 32 (patch 16 x merge 2)")
@@ -116,7 +123,7 @@ class Qwen3VLRewardConfig:
     def protocol(self) -> dict[str, Any]:
         """What a checkpoint must agree on to be used for given data."""
         return {"window": self.window, "stride": self.stride, "prompt": self.prompt, "cameras": list(self.cameras),
-                "image_size": list(self.image_size), "template_version": TEMPLATE_VERSION,
+                "obs_set": self.obs_set, "image_size": list(self.image_size), "template_version": TEMPLATE_VERSION,
                 "reward_token": REWARD_TOKEN}
 
     def to_dict(self) -> dict[str, Any]:
@@ -442,9 +449,10 @@ class Qwen3VLRewardModel(SuccessModel):
 
     def check_episode(self, episode: Episode) -> None:
         for key in self.config.cameras:
-            if key not in episode.observations:
+            if key not in episode.observations:  # keys the model does not read are ignored
                 raise ValueError(f"{episode._where()}: field 'observations': the model reads camera {key!r}, "
-                                 f"which the episode lacks (it has {sorted(episode.observations)})")
+                                 f"which the episode lacks (it has {sorted(episode.observations)}; obs_set "
+                                 f"{self.config.obs_set!r}, cameras {list(self.config.cameras)})")
             arr = episode.observations[key]
             if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
                 raise ValueError(f"{episode._where()}: field 'observations[{key!r}]': expected uint8 "
@@ -548,6 +556,7 @@ class Qwen3VLRewardModel(SuccessModel):
         """
         directory = Path(directory)
         header, tensors = read_checkpoint(directory / WEIGHTS_NAME)
+        header["protocol"].setdefault("obs_set", "cameras")  # written before the set was recorded: cameras
         if expect:
             check_protocol(header["protocol"], expect, directory)
         runtime = {"dtype", "gradient_checkpointing", "score_batch_size", "attn_implementation", "lora_dropout"}

@@ -23,9 +23,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .. import observations
 from ..episode import Episode
-from ..observations import (DEFAULT_OBS_SET, check_obs_set, check_spec_matches, infer_obs_set, missing_key_error,
-                            select_spec)
 from ..text import TEXT_DIMS, embed_texts
 from .base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
 
@@ -68,9 +67,9 @@ class ModelConfig:
             if spec.get("kind") not in ("image", "vector"):
                 raise ValueError(f"ModelConfig.obs_spec[{key!r}]: kind must be 'image' or 'vector', got {spec!r}")
         if self.obs_set is None:
-            self.obs_set = infer_obs_set(self.obs_spec)
-        check_obs_set(self.obs_set, "ModelConfig.obs_set")
-        check_spec_matches(self.obs_spec, self.obs_set, "ModelConfig.obs_spec")
+            self.obs_set = observations.infer_obs_set(self.obs_spec)
+        observations.check_obs_set(self.obs_set, "ModelConfig.obs_set")
+        observations.check_spec_matches(self.obs_spec, self.obs_set, "ModelConfig.obs_spec")
         if self.text_encoder not in TEXT_DIMS:
             raise ValueError(f"ModelConfig.text_encoder: unknown {self.text_encoder!r}; choose {sorted(TEXT_DIMS)}")
         if self.context not in ("window", "all"):
@@ -143,11 +142,11 @@ class RewardModel(SuccessModel):
 
     # ---------------------------------------------------------------- construction
     @classmethod
-    def for_episodes(cls, episodes: Iterable[Episode], obs_set: str = DEFAULT_OBS_SET,
+    def for_episodes(cls, episodes: Iterable[Episode], obs_set: str = observations.DEFAULT_OBS_SET,
                      **overrides: Any) -> RewardModel:
         """Build a model for the keys ``obs_set`` reads from the first episode (the others may carry more)."""
         first = next(iter(episodes))
-        spec = overrides.pop("obs_spec", None) or select_spec(first.spec(), obs_set, first._where())
+        spec = overrides.pop("obs_spec", None) or observations.select_spec(first.spec(), obs_set, first._where())
         return cls(ModelConfig(obs_spec=spec, obs_set=obs_set, **overrides))
 
     @property
@@ -204,7 +203,7 @@ class RewardModel(SuccessModel):
         spec = episode.spec()  # keys the model does not read are ignored
         for key in self.observation_keys:
             if key not in spec:
-                raise missing_key_error(episode._where(), key, spec, self.config.obs_set)
+                raise observations.missing_key_error(episode._where(), key, spec, self.config.obs_set)
             want = list(self.config.obs_spec[key]["shape"])
             if spec[key]["shape"] != want:
                 raise ValueError(f"{episode._where()}: field 'observations[{key!r}]': shape {spec[key]['shape']} "

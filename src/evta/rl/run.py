@@ -5,7 +5,8 @@ algorithm on one MetaWorld task and seed; writes ``metrics.json``, ``curve.json`
 
 Rewards: ``sparse`` (1 at success), ``recap`` (−1 per step, large negative at failure, normalised),
 and ``mc`` / ``progress`` / ``evta`` (``p̂ − 1`` of a reward model trained with that objective; pass its
-directory). Algorithms: ``ppo`` (SB3, online, reward through the env wrapper), ``grpo`` (online,
+directory; the model reads its own observation set, which ``--obs-set`` checks, and the env renders the
+cameras it needs). Algorithms: ``ppo`` (SB3, online, reward through the env wrapper), ``grpo`` (online,
 group-relative), ``iql`` (offline: ``--episodes`` BC rollouts are collected once, relabelled, then IQL).
 
 The BC start policy depends only on the task and the BC options, so every cell of a table shares it:
@@ -26,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..episode import Episode
+from ..observations import OBS_SETS, check_obs_set
 from .baseline_rewards import BASELINE_REWARDS, BaselineRewardWrapper, baseline_reward
 from .reward import episode_rewards, success_step_of
 
@@ -53,6 +55,8 @@ class CellConfig:
     seed: int = 0
     out: str = "out/rl"
     reward_model: str | None = None
+    obs_set: str | None = None
+    """the reward model's observation set, checked against its checkpoint (None: whatever it recorded)"""
     num_demos: int | None = None
     bc_epochs: int = 100
     max_steps: int | None = None
@@ -72,6 +76,8 @@ class CellConfig:
             raise ValueError(f"--reward {self.reward} needs --reward-model DIR (a trained reward model)")
         if self.reward_model and not Path(self.reward_model).exists():
             raise FileNotFoundError(f"--reward-model {self.reward_model}: no such directory")
+        if self.obs_set is not None:
+            check_obs_set(self.obs_set, "--obs-set")
         if self.episodes < 1 or self.eval_episodes < 1:
             raise ValueError("--episodes and --eval-episodes must be >= 1")
         preset = TASK_PRESETS.get(self.task, DEFAULT_PRESET)
@@ -82,14 +88,18 @@ class CellConfig:
 class RewardSpec:
     """One reward, usable per finished episode (GRPO, IQL) and per step (PPO's env wrapper)."""
 
-    def __init__(self, kind: str, max_steps: int, model_dir: str | None = None):
+    def __init__(self, kind: str, max_steps: int, model_dir: str | None = None, obs_set: str | None = None):
         self.kind, self.max_steps, self.model = kind, max_steps, None
         self.cameras: tuple[str, ...] = ()
         self.size = 64
+        self.obs_set: str | None = None
         if kind not in BASELINE_REWARDS:
             from ..models.reward_model import RewardModel
 
-            self.model = RewardModel.from_pretrained(model_dir).eval()
+            # the model reads its own observation set; the env renders its cameras (the policy reads the state)
+            expect = {"obs_set": obs_set} if obs_set else None
+            self.model = RewardModel.from_pretrained(model_dir, expect=expect).eval()
+            self.obs_set = self.model.config.obs_set
             self.cameras = tuple(self.model.image_keys)
             if self.cameras:
                 self.size = int(self.model.config.obs_spec[self.cameras[0]]["shape"][0])
@@ -157,7 +167,7 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     eval_env = make_task_env(cfg.task, max_steps=cfg.max_steps)
     bc, bc_meta = load_or_train_bc(cfg, eval_env)
-    reward = RewardSpec(cfg.reward, cfg.max_steps, cfg.reward_model)
+    reward = RewardSpec(cfg.reward, cfg.max_steps, cfg.reward_model, cfg.obs_set)
 
     def evaluate(policy) -> float:
         return evaluate_policy(eval_env, policy, eval_seeds(cfg))["success_rate"]
@@ -228,7 +238,7 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
         point["iql_steps"] = cfg.iql_steps
     curve.append(point)
     metrics = {"task": cfg.task, "reward": cfg.reward, "algo": cfg.algo, "seed": cfg.seed,
-               "episodes": cfg.episodes, "reward_model": cfg.reward_model,
+               "episodes": cfg.episodes, "reward_model": cfg.reward_model, "reward_obs_set": reward.obs_set,
                "bc_success": bc_meta["eval"]["success_rate"], "final_success": final_eval["success_rate"],
                "final_outcomes": final_eval["outcomes"], "eval_episodes": cfg.eval_episodes,
                "bc": bc_meta, "curve": curve, "cell": dataclasses.asdict(cfg), "seconds": time.time() - start,
@@ -266,6 +276,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", required=True, help="MetaWorld task, e.g. push-v3")
     parser.add_argument("--reward", required=True, choices=REWARDS, help="reward to optimise")
     parser.add_argument("--reward-model", default=None, help="reward model directory (mc / progress / evta)")
+    parser.add_argument("--obs-set", choices=list(OBS_SETS), default=None,
+                        help="the reward model's observation set, checked against its checkpoint (default: as recorded)")
     parser.add_argument("--algo", required=True, choices=ALGOS, help="policy optimiser")
     parser.add_argument("--episodes", type=int, default=128, help="interaction episodes (the budget)")
     parser.add_argument("--seed", type=int, default=0)
@@ -283,7 +295,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = CellConfig(task=args.task, reward=args.reward, algo=args.algo, episodes=args.episodes, seed=args.seed,
-                     out=args.out, reward_model=args.reward_model, num_demos=args.num_demos,
+                     out=args.out, reward_model=args.reward_model, obs_set=args.obs_set, num_demos=args.num_demos,
                      bc_epochs=args.bc_epochs, max_steps=args.max_steps, eval_episodes=args.eval_episodes,
                      curve_points=args.curve_points, bc_dir=args.bc_dir, iql_steps=args.iql_steps, lr=args.lr,
                      threads=args.threads)

@@ -65,10 +65,11 @@ class OnlineScorer:
 
     def _tensors(self, frames: dict[str, np.ndarray], n: int) -> dict[str, torch.Tensor]:
         out = {}
-        for key in self.keys:
+        for key in self.keys:  # the model's observation set; other keys of the observation are ignored
             if key not in frames:
-                raise ValueError(f"observation has no key {key!r} the reward model needs "
-                                 f"(model keys {self.keys}, observation keys {sorted(frames)})")
+                obs_set = getattr(getattr(self.model, "config", None), "obs_set", None)
+                raise ValueError(f"observation has no key {key!r} the reward model needs (model keys {self.keys}, "
+                                 f"obs_set {obs_set!r}; observation keys {sorted(frames)})")
             arr = np.asarray(frames[key])
             if arr.shape[0] != n:
                 raise ValueError(f"observation[{key!r}]: expected {n} frames, got shape {arr.shape}")
