@@ -1,5 +1,6 @@
-"""TD on the random walk with the small backbone reading the newest w frames of x_t⁺ (context=window,
-the default) vs all w+1 frames (context=all), and the shifted-window x_t⁺ variant for reference.
+"""TD on the random walk with the small backbone reading the newest w frames of x_t⁺ (context=window)
+vs all w+1 frames (context=all), with the online network trained on w-frame windows only or on both
+lengths (``long_windows``), and the shifted-window x_t⁺ variant for reference.
 
     .venv/bin/python bench/context_ablation.py [--episodes 300] [--epochs 30] [--seeds 0 1]
 
@@ -21,8 +22,12 @@ from evta.envs.synthetic import make_dataset
 from evta.models.reward_model import ModelConfig, RewardModel
 from evta.training import EpisodeSource, TrainConfig, fit_normalizers, train
 
-VARIANTS = {"window (default)": ("window", False), "all w+1 frames": ("all", False),
-            "shifted x_t+": ("window", True)}
+VARIANTS = {  # name: (context, shifted_next, long_windows)
+    "newest w frames": ("window", False, 0.0),
+    "all w+1 frames, online on w": ("all", False, 0.0),
+    "all w+1 frames, online on both lengths": ("all", False, 0.5),
+    "shifted x_t+": ("window", True, 0.0),
+}
 
 
 def main() -> None:
@@ -36,21 +41,23 @@ def main() -> None:
     train_eps, _ = make_dataset(args.episodes, seed=0)
     test_eps, truth = make_dataset(100, seed=1)
     rows = []
-    for name, (context, shifted) in VARIANTS.items():
+    for name, (context, shifted, long_windows) in VARIANTS.items():
         errors = []
         for seed in args.seeds:
             cfg = TrainConfig(method="td", epochs=args.epochs, lr=1e-3, text_encoder="hash", d_model=32, n_layers=1,
-                              progress_bar=False, seed=seed, shifted_next=shifted)
+                              progress_bar=False, seed=seed, shifted_next=shifted,
+                              long_windows=long_windows, context=context, obs_set="privileged")
             torch.manual_seed(seed)
             model = RewardModel(ModelConfig(obs_spec=train_eps[0].spec(), text_encoder="hash", d_model=32,
-                                            n_layers=1, context=context))
+                                            n_layers=1, context=context, obs_set="privileged"))
             fit_normalizers(model, EpisodeSource(train_eps), range(len(train_eps)))
             start = time.perf_counter()
             model = train(train_eps, cfg, model=model)
             err = np.concatenate([np.abs(model.predict(e) - t) for e, t in zip(test_eps, truth)])
             errors.append(float(err.mean()))
-            print(f"{name:18s} seed {seed}: MAE {errors[-1]:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
-        rows.append({"variant": name, "context": context, "shifted_next": shifted, "mae": errors,
+            print(f"{name:40s} seed {seed}: MAE {errors[-1]:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
+        rows.append({"variant": name, "context": context, "shifted_next": shifted, "long_windows": long_windows,
+                     "mae": errors,
                      "mae_mean": float(np.mean(errors))})
     print("\n| x_t+ read as | MAE vs true p (mean over seeds) | per seed |\n|---|---|---|")
     for r in rows:
