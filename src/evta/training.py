@@ -395,7 +395,7 @@ def build_model(source: EpisodeSource, episodes: Sequence[int], cfg: TrainConfig
     spec, where = _spec_and_where(source, episodes[0])
     model = RewardModel(ModelConfig(obs_spec=select_spec(spec, cfg.obs_set, where), obs_set=cfg.obs_set,
                                     window=cfg.window, stride=cfg.stride, text_encoder=cfg.text_encoder,
-                                    d_model=cfg.d_model, n_layers=cfg.n_layers))
+                                    d_model=cfg.d_model, n_layers=cfg.n_layers, context=cfg.context))
     fit_normalizers(model, source, episodes)
     return model
 
