@@ -55,6 +55,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="TD target update interval K in optimizer steps (16, as in the paper)")
     parser.add_argument("--batch-size", type=int, default=None, help="windows per step (32)")
     parser.add_argument("--chunk", type=int, default=None, help="consecutive anchors per chunk (8)")
+    parser.add_argument("--anchor-every", type=int, default=None,
+                        help="training anchors every k env steps plus the terminal frame (0: every stored frame)")
+    parser.add_argument("--terminal-weight", type=float, default=None, help="loss weight of terminal tuples")
+    parser.add_argument("--context", choices=["window", "all"], default=None,
+                        help="frames the temporal core reads: window (newest w of x_t+) or all (x_t+ whole)")
+    parser.add_argument("--long-windows", type=float, default=None,
+                        help="share of chunks trained on w+1-frame windows (with --context all)")
+    parser.add_argument("--patience", type=int, default=None,
+                        help="stop a method after this many epochs without a better validation score (0: never)")
     parser.add_argument("--d-model", type=int, default=None, help="model width (128; smoke 64)")
     parser.add_argument("--n-layers", type=int, default=None, help="temporal transformer layers (2)")
     parser.add_argument("--text-encoder", choices=["minilm", "hash"], default=None, help="task-text encoder")
@@ -72,7 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     fields = ("tasks", "seeds", "episodes", "train_demos", "demos", "eval_rollouts", "epochs", "methods", "workers",
               "threads", "jobs", "size", "cameras", "frame_skip", "every", "val_fraction", "lr", "ema_every",
-              "batch_size", "chunk", "d_model", "n_layers", "text_encoder", "obs_set", "progress_failures", "schedule")
+              "batch_size", "chunk", "anchor_every", "terminal_weight", "context", "long_windows", "patience",
+              "d_model", "n_layers", "text_encoder", "obs_set", "progress_failures", "schedule")
     overrides = {f: getattr(args, f) for f in fields}
     cfg = preset_config(args.preset, progress_bar=not args.no_progress, **overrides)
     command = "evta " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["demo"] else ""
