@@ -143,3 +143,39 @@ def test_patience_stops_training_and_keeps_the_best_epoch(walks, tmp_path):
 def test_patience_needs_a_validation_split():
     with pytest.raises(ValueError, match="patience needs a validation split"):
         _cfg(patience=3)
+
+
+def test_lambda_returns_inside_chunks():
+    from evta.training import lambda_returns
+
+    bootstrap = torch.tensor([0.5, 0.4, 0.3, 0.0, 0.9, 0.8, 0.7])
+    terminal = torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    target = torch.tensor([0.0] * 4 + [1.0] * 3)
+    one_step = terminal * target + (1 - terminal) * bootstrap
+    segments = (4, 3)  # a chunk ending at a failed episode's terminal frame, and one cut short
+    assert torch.equal(lambda_returns(one_step, bootstrap, terminal, segments, 0.0), one_step)
+    full = lambda_returns(one_step, bootstrap, terminal, segments, 1.0)
+    # λ = 1: the whole first chunk takes the outcome; the second the bootstrap at its end
+    assert full.tolist() == pytest.approx([0.0, 0.0, 0.0, 0.0, 0.7, 0.7, 0.7])
+    half = lambda_returns(one_step, bootstrap, terminal, segments, 0.5)
+    assert float(half[2]) == pytest.approx(0.5 * 0.3 + 0.5 * 0.0)
+    assert float(half[1]) == pytest.approx(0.5 * 0.4 + 0.5 * float(half[2]))
+    assert float(half[6]) == pytest.approx(0.7)
+
+
+def test_td_lambda_targets_come_from_consecutive_anchors(walks):
+    cfg = _cfg(td_lambda=0.8, chunk=4)
+    source = EpisodeSource(walks)
+    ids = list(range(len(walks)))
+    chunks = epoch_chunks(source, ids, 4, 0, 0, stride=2)
+    assert all(np.all(np.diff(c.anchors) == 2) for c in chunks)
+    model = build_model(source, ids, cfg)
+    batch = build_batch(source, chunks[:8], cfg, model.observation_keys)
+    assert sum(batch.segments) == len(batch.tasks)
+    from evta.training import regression_targets
+
+    y = regression_targets(batch, cfg, model.make_target())
+    y0 = regression_targets(batch, dataclasses.replace(cfg, td_lambda=0.0), model.make_target())
+    last = np.cumsum(batch.segments) - 1
+    assert torch.allclose(y[last], y0[last])  # the chunk's last anchor keeps its one-step target
+    assert torch.all((y >= 0) & (y <= 1))

@@ -65,6 +65,8 @@ class TrainConfig:
                                    "reading all of x_t+ (context 'all') is trained on both lengths")
     context: str = opt("window", "frames the temporal core reads: window (the newest w of what it is "
                                  "given) or all (x_t+ read whole)", choices=["window", "all"])
+    td_lambda: float = opt(0.0, "TD(lambda) inside each chunk of consecutive anchors: the truncated "
+                                "lambda-return, bootstrapped at the chunk's end (0: one-step TD)")
     patience: int = opt(0, "early stopping: stop after this many epochs without a better validation "
                            "score (needs val_fraction > 0; 0: run every epoch)")
     include_failures: bool = opt(False, "progress method: also train on failures with label 0")
@@ -86,6 +88,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"TrainConfig.method: unknown {self.method!r}; choose one of {METHODS}")
+        from .observations import check_obs_set
+
+        check_obs_set(self.obs_set, "TrainConfig.obs_set")  # before any data is read
         for name, least in (("batch_size", 1), ("chunk", 1), ("epochs", 0)):
             if getattr(self, name) < least:
                 raise ValueError(f"TrainConfig.{name} must be >= {least}, got {getattr(self, name)}")
@@ -98,6 +103,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.terminal_weight <= 0:
             raise ValueError(f"TrainConfig.terminal_weight must be > 0, got {self.terminal_weight}")
+        if not 0.0 <= self.td_lambda <= 1.0:
+            raise ValueError(f"TrainConfig.td_lambda must be in [0, 1], got {self.td_lambda}")
         if not 0.0 <= self.long_windows <= 1.0:
             raise ValueError(f"TrainConfig.long_windows must be in [0, 1], got {self.long_windows}")
         if self.context not in ("window", "all"):
@@ -160,6 +167,7 @@ class Batch:
     terminal: torch.Tensor  # d_t [B]
     target: torch.Tensor  # z [B]
     label: torch.Tensor  # MC / progress label [B]
+    segments: tuple[int, ...] = ()  # windows per chunk, in order (consecutive anchors inside each)
 
 
 class Chunk(NamedTuple):
@@ -270,7 +278,8 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
     return Batch(tasks=tasks, frames=_gather(frames, keys), local=np.concatenate(locals_),
                  next_frames=_gather(next_frames, keys) if need_next else None,
                  next_local=np.concatenate(next_locals) if need_next else None,
-                 terminal=as_t(terminal), target=as_t(target), label=as_t(label))
+                 terminal=as_t(terminal), target=as_t(target), label=as_t(label),
+                 segments=tuple(len(c.anchors) for c in chunks))
 
 
 def forward_windows(model: SuccessModel, tasks: list[str], frames: dict[str, torch.Tensor],
@@ -287,7 +296,23 @@ def regression_targets(batch: Batch, cfg: TrainConfig, target_model: SuccessMode
         return batch.label
     with torch.no_grad():
         bootstrap = forward_windows(target_model, batch.tasks, batch.next_frames, batch.next_local).float().cpu()
-    return batch.terminal * batch.target + (1.0 - batch.terminal) * bootstrap
+    y = batch.terminal * batch.target + (1.0 - batch.terminal) * bootstrap
+    return lambda_returns(y, bootstrap, batch.terminal, batch.segments, cfg.td_lambda) if cfg.td_lambda else y
+
+
+def lambda_returns(one_step: torch.Tensor, bootstrap: torch.Tensor, terminal: torch.Tensor,
+                   segments: Sequence[int], lam: float) -> torch.Tensor:
+    """Truncated λ-returns inside each chunk of consecutive anchors (no reward, no discount):
+    ``G_j = (1−λ)·p̂⁻(x_j⁺) + λ·G_{j+1}``, ``G = z`` at the terminal anchor and the one-step target at the
+    chunk's last anchor. Anchor ``j+1`` of a chunk is the anchor whose window is ``x_j⁺``'s newest w frames."""
+    out = one_step.clone()
+    start = 0
+    for n in segments:
+        for k in range(start + n - 2, start - 1, -1):
+            if not terminal[k]:
+                out[k] = (1.0 - lam) * bootstrap[k] + lam * out[k + 1]
+        start += n
+    return out
 
 
 def loss_and_stats(model: SuccessModel, target_model: SuccessModel | None, batch: Batch,
@@ -482,6 +507,11 @@ def prepare_training(episodes, cfg: TrainConfig, model: SuccessModel | None, who
                      val_fraction: float | None = None):
     """Source, train/validation split, and a model checked against the config and the data: shared by
     :func:`train` and the accelerate loop. Returns ``(source, train_ids, val_ids, model)``."""
+    model_set = getattr(getattr(model, "config", None), "obs_set", None)
+    if model_set is not None and model_set != cfg.obs_set:
+        raise ValueError(f"{who}: the model passed in reads obs_set {model_set!r} but the config asks obs_set "
+                         f"{cfg.obs_set!r}; train it with obs_set={model_set!r} (--obs-set {model_set}) or start "
+                         f"a new model")
     source = EpisodeSource(episodes, cfg.cache_episodes)
     if len(source) == 0:
         raise ValueError(f"{who}: no episodes to train on")
