@@ -22,40 +22,53 @@ from evta.collect import COLLECTION_VERSION, collect, episode_seed  # noqa: E402
 from evta.envs.metaworld import MetaWorldEnv  # noqa: E402
 from evta.envs.policies import ExpertPolicy, NoisyExpertPolicy, load_schedule, rollout  # noqa: E402
 from evta.episode import Episode  # noqa: E402
-
-PREVIOUS = slice(18, 36)  # MetaWorld: the previous step's state[0:18]
-CURRENT = slice(0, 18)
-
-
-def previous_block_matches(states: np.ndarray) -> bool:
-    """Whether the last stored state's previous-step block equals the previous stored frame's current
-    block, i.e. whether the last two stored frames are one env step apart (as read off the state)."""
-    return bool(np.array_equal(states[-1][PREVIOUS], states[-2][CURRENT]))
+from evta.leakage import (  # noqa: E402
+    cross_validated_auc,
+    previous_block_matches,
+    stored_the_old_way,
+    timing_features,
+)
 
 
-def timing_features(frame_steps: list[int], states: np.ndarray, frame_skip: int) -> list[float]:
-    """Timing-only features of one episode: last gap, stored frames mod k, steps mod k, the equality."""
-    steps = frame_steps[-1]
-    return [float(frame_steps[-1] - frame_steps[-2]), float(len(frame_steps) % frame_skip),
-            float(steps % frame_skip), float(previous_block_matches(states))]
+# ---------------------------------------------------------------------- the helpers, by hand
+def metaworld_like_states(steps: int) -> np.ndarray:
+    """``[steps+1, 39]`` states whose previous-step block repeats the previous step's current block."""
+    states = np.zeros((steps + 1, 39), dtype=np.float32)
+    for t in range(steps + 1):
+        states[t, 0:18] = t + np.arange(18) / 100
+        states[t, 18:36] = states[t - 1, 0:18] if t else states[0, 0:18]
+    return states
 
 
-def cross_validated_auc(features: np.ndarray, outcomes: np.ndarray) -> float:
-    from sklearn.linear_model import LogisticRegression
-    from sklearn.metrics import roc_auc_score
-    from sklearn.model_selection import StratifiedKFold, cross_val_predict
+def test_timing_features_by_hand():
+    states = metaworld_like_states(5)
+    # A success at step 5 stored the old way at k=2: steps 0, 2, 4, 5 (a one-step last gap).
+    assert timing_features([0, 2, 4, 5], states[[0, 2, 4, 5]], 2) == [1.0, 0.0, 1.0, 1.0]
+    # Run on to step 6: the gap is k and the previous block no longer lines up.
+    states = metaworld_like_states(6)
+    assert timing_features([0, 2, 4, 6], states[[0, 2, 4, 6]], 2) == [2.0, 0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="39-d state"):
+        previous_block_matches(states[:2, :20])
 
-    folds = StratifiedKFold(n_splits=5, shuffle=True, random_state=0)
-    scores = cross_val_predict(LogisticRegression(), features, outcomes, cv=folds, method="predict_proba")[:, 1]
-    return float(roc_auc_score(outcomes, scores))
+
+def test_stored_the_old_way_by_hand():
+    full = Episode(task="t", observations={"state": metaworld_like_states(5)}, success=True,
+                   actions=np.zeros((5, 4), dtype=np.float32))
+    steps, states = stored_the_old_way(full, 2)
+    assert steps == [0, 2, 4, 5]
+    np.testing.assert_array_equal(states, full.observations["state"][[0, 2, 4, 5]])
+    assert stored_the_old_way(full, 5)[0] == [0, 5]
+    skipped = Episode(task="t", observations={"state": metaworld_like_states(2)}, success=True, frame_skip=2)
+    with pytest.raises(ValueError, match="frame_skip=1"):
+        stored_the_old_way(skipped, 2)
 
 
-def stored_the_old_way(full: Episode, frame_skip: int) -> tuple[list[int], np.ndarray]:
-    """What collection stored before the run-on: steps 0, k, 2k, ... and the terminal step, from an episode
-    that stores every step and ends at its first success (or its cap)."""
-    T = full.num_frames - 1
-    steps = sorted(set(range(0, T + 1, frame_skip)) | {T})
-    return steps, full.observations["state"][steps]
+def test_cross_validated_auc_by_hand():
+    outcomes = np.array([True, False] * 10)
+    assert cross_validated_auc(outcomes[:, None].astype(float), outcomes) == 1.0  # the label itself
+    assert cross_validated_auc(-outcomes[:, None].astype(float), outcomes) == 1.0  # its sign is learned
+    with pytest.raises(ValueError, match="needs >= 5 episodes of each outcome"):
+        cross_validated_auc(np.zeros((8, 1)), np.array([True] * 4 + [False] * 4))
 
 
 # ---------------------------------------------------------------------- the feature itself
