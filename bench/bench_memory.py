@@ -1,10 +1,11 @@
 """Peak memory of training as the store grows 10x (goal: flat: episodes are streamed, not loaded).
 
-    .venv/bin/python bench/bench_memory.py [--episodes 30 300] [--frames 33] [--steps 12]
+    .venv/bin/python bench/bench_memory.py [--episodes 30 300] [--frames 33] [--steps 12] [--obs-set cameras]
 
-For each size a store of N episodes (two 64x64 cameras + 39-d state, ``--frames`` observations each) is
-written, then a fresh process trains TD on it (``train(open_store(path), ...)``, a fixed number of
-optimizer steps, so the time stays bounded while the chunks are drawn from the whole store) and reports
+For each size a store of N episodes (two 64x64 cameras, a 39-d state and ``proprio`` = its first 4 values,
+``--frames`` observations each) is written, then a fresh process trains TD on it (``train(open_store(path),
+...)`` reading ``--obs-set``, default ``cameras+proprio``; a fixed number of optimizer steps, so the time
+stays bounded while the chunks are drawn from the whole store) and reports
 its peak RSS (``resource.getrusage(RUSAGE_SELF).ru_maxrss``). A second process only materialises
 ``list(store)`` (what a loader that keeps every episode in memory would hold) for contrast. Peak RSS
 includes torch itself (~300 MB); the difference between sizes is what the data adds.
@@ -27,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from evta.observations import DEFAULT_OBS_SET, OBS_SETS
+
 CHILD_TRAIN = """
 import json, resource, sys, torch
 torch.set_num_threads({threads})
@@ -34,7 +37,7 @@ from evta.store import open_store
 from evta.training import TrainConfig, train
 store = open_store(sys.argv[1])
 train(store, TrainConfig(method="td", epochs=1, max_steps={steps}, text_encoder="hash", progress_bar=False,
-                         cache_episodes={cache}))
+                         cache_episodes={cache}, obs_set={obs_set!r}))
 print(json.dumps({{"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
 """
 
@@ -56,13 +59,14 @@ def write_store(path: Path, n: int, frames: int, size: int) -> float:
     yy, xx = np.mgrid[0:size, 0:size]
     for i in range(n):
         rng = np.random.default_rng(i)
+        state = rng.standard_normal((frames, 39)).astype(np.float32)
         t = np.arange(frames)[:, None, None]
         base = (128 + 100 * np.sin((xx[None] + 3 * t + i) / 9.0) * np.cos(yy[None] / 7.0)).astype(np.uint8)
         cam = np.repeat(base[..., None], 3, axis=-1)
         noise = rng.integers(0, 8, cam.shape, dtype=np.uint8)
         store.append(Episode(task=["push the puck", "open the drawer"][i % 2],
                              observations={"corner": cam, "gripperPOV": cam[:, ::-1] + noise,
-                                           "state": rng.standard_normal((frames, 39)).astype(np.float32)},
+                                           "state": state, "proprio": state[:, :4].copy()},
                              success=bool(i % 2)), source="bench", seed=i)
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 2**20
 
@@ -83,6 +87,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=12, help="optimizer steps per training run")
     parser.add_argument("--cache", type=int, default=32, help="TrainConfig.cache_episodes")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_memory.json"))
     args = parser.parse_args()
 
@@ -91,8 +96,9 @@ def main() -> None:
         for n in args.episodes:
             path = Path(tmp) / f"store{n}"
             disk = write_store(path, n, args.frames, args.size)
-            raw = n * args.frames * (2 * args.size * args.size * 3 + 39 * 4) / 2**20
-            train = child(CHILD_TRAIN.format(threads=args.threads, steps=args.steps, cache=args.cache), path)
+            raw = n * args.frames * (2 * args.size * args.size * 3 + (39 + 4) * 4) / 2**20
+            train = child(CHILD_TRAIN.format(threads=args.threads, steps=args.steps, cache=args.cache,
+                                             obs_set=args.obs_set), path)
             load_all = child(CHILD_LOAD_ALL, path)
             rows.append({"episodes": n, "frames": n * args.frames, "store_mb": round(disk, 1),
                          "decoded_mb": round(raw, 1), "train_peak_rss_mb": round(train["peak_rss_mb"], 1),
@@ -110,7 +116,7 @@ def main() -> None:
     result = {"benchmark": "bench_memory", "rows": rows, "goal": "train peak RSS flat (< 1.15x) as the store grows 10x",
               "summary": {"train_peak_growth": round(growth, 3), "data_growth": round(data_growth, 1),
                           "train_peak_added_mb": round(rows[-1]["train_peak_rss_mb"] - rows[0]["train_peak_rss_mb"], 1)},
-              "goal_met": growth < 1.15, "threads": args.threads, "cpu_count": os.cpu_count(),
+              "goal_met": growth < 1.15, "obs_set": args.obs_set, "threads": args.threads, "cpu_count": os.cpu_count(),
               "load_avg_at_end": list(os.getloadavg()), "python": platform.python_version(),
               "note": "peak RSS is not timing: it does not depend on machine load"}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -1,8 +1,9 @@
 """One TD training step vs one MC step on the same batch (goal: TD / MC <= 1.3).
 
-    .venv/bin/python bench/bench_td_vs_mc.py [--steps 8] [--repeats 3] [--threads 2] [--frame-skip 2]
+    .venv/bin/python bench/bench_td_vs_mc.py [--steps 8] [--repeats 3] [--threads 2] [--frame-skip 2] [--obs-set cameras]
 
-A batch of 32 windows (4 chunks of 8 anchors; two 64x64 cameras + 39-d state; w=5, s=2) is built once
+A batch of 32 windows (4 chunks of 8 anchors; the episodes of ``bench_training``: two 64x64 cameras, a 39-d
+state and ``proprio``, read as ``--obs-set`` says, default ``cameras+proprio``; w=5, s=2) is built once
 with ``training.build_batch`` for TD (it carries the ``x_t⁺`` frames too); MC uses the same batch. A step
 is ``loss_and_stats`` + backward + AdamW step, as in ``train``. TD's extra cost is the target pass:
 ``p̂_θ⁻(x_t⁺)`` under no_grad, over the ``x_t⁺`` frames (one more per chunk than ``x_t``).
@@ -34,6 +35,7 @@ from pathlib import Path
 
 import torch
 
+from evta.observations import DEFAULT_OBS_SET, OBS_SETS
 from evta.training import (
     EpisodeSource,
     TrainConfig,
@@ -59,13 +61,14 @@ def main() -> None:
     parser.add_argument("--frame-skip", type=int, default=2)
     parser.add_argument("--chunk", type=int, default=8)
     parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_td_vs_mc.json"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
     episodes = make_episodes(6, 61, 64, args.frame_skip)
     td_cfg = TrainConfig(method="td", chunk=args.chunk, batch_size=args.batch_size, text_encoder="hash",
-                         progress_bar=False)
+                         progress_bar=False, obs_set=args.obs_set)
     mc_cfg = dataclasses.replace(td_cfg, method="mc")
     source = EpisodeSource(episodes)
     ids = list(range(len(episodes)))
@@ -129,7 +132,7 @@ def main() -> None:
     online_frames = len(next(iter(batch.frames.values())))
     target_frames = len(next(iter(batch.next_frames.values())))
     print(f"\none step on {len(batch.tasks)} windows (chunk {args.chunk}, frame_skip {args.frame_skip}); "
-          f"x_t frames {online_frames}, x_t+ frames {target_frames}; {args.threads} threads")
+          f"x_t frames {online_frames}, x_t+ frames {target_frames}; obs set {args.obs_set}; {args.threads} threads")
     print(f"{'variant':>18s} {'ms (best)':>10s} {'ms (median)':>12s} {'vs mc':>7s} {'GFLOP':>7s}")
     for r in rows:
         gflop = f"{r['gflop']:.3f}" if r["gflop"] is not None else "same"
@@ -142,7 +145,8 @@ def main() -> None:
                "target_pass_share_of_td": round(best["target pass"] / best["td"], 2)}
     result = {"benchmark": "bench_td_vs_mc", "rows": rows, "summary": summary, "goal": "td / mc <= 1.3",
               "goal_met": ratio <= 1.3, "x_t_frames": online_frames, "x_t_plus_frames": target_frames,
-              "threads": args.threads, "cpu_count": os.cpu_count(), "load_avg_at_end": list(os.getloadavg()),
+              "obs_set": args.obs_set, "threads": args.threads, "cpu_count": os.cpu_count(),
+              "load_avg_at_end": list(os.getloadavg()),
               "python": platform.python_version(), "torch": torch.__version__,
               "note": "shared 2-core machine; other jobs were running, numbers are noisy"}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

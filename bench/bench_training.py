@@ -1,11 +1,13 @@
 """Training throughput: trajectory chunks (each frame encoded once per network) vs per-window batches.
 
-    .venv/bin/python bench/bench_training.py [--chunks 8 16 32] [--steps 6] [--threads 2]
+    .venv/bin/python bench/bench_training.py [--chunks 8 16 32] [--steps 6] [--threads 2] [--obs-set cameras]
 
-Data: 6 episodes of 61 stored frames, two 64x64 cameras + a 39-d state, storing every environment step
+Data: 6 episodes of 61 stored frames, two 64x64 cameras, a 39-d state and ``proprio`` (its first 4 values,
+as MetaWorld stores them), storing every environment step
 (frame_skip 1: a window's frames are every 2nd stored frame, so consecutive anchors share none) or every
 2nd step (frame_skip 2, ``evta collect --frame-skip 2``: consecutive anchors share w-1 frames); the small RewardModel (d=128,
-2 layers); w=5, s=2; 32 windows per optimizer step. One step = ``training.build_batch`` +
+2 layers) reading ``--obs-set`` (default ``cameras+proprio``; the cameras are most of a step's cost under every
+set); w=5, s=2; 32 windows per optimizer step. One step = ``training.build_batch`` +
 ``loss_and_stats`` + backward + AdamW step, exactly what ``train`` runs.
 
 * ``chunk=C``: a batch is 32/C chunks of C consecutive anchors; the frames a chunk's windows need are
@@ -34,16 +36,22 @@ import numpy as np
 import torch
 
 from evta.episode import Episode
+from evta.observations import DEFAULT_OBS_SET, OBS_SETS
 from evta.training import EpisodeSource, TrainConfig, build_batch, build_model, epoch_chunks, loss_and_stats
 
 
 def make_episodes(n: int, frames: int, size: int, frame_skip: int = 1) -> list[Episode]:
+    """Random MetaWorld-like episodes: two cameras, the 39-d state and ``proprio`` = state[:, :4]."""
     rng = np.random.default_rng(0)
-    return [Episode(task=["push the puck", "open the drawer"][i % 2], observations={
-        "corner": rng.integers(0, 256, (frames, size, size, 3), dtype=np.uint8),
-        "gripperPOV": rng.integers(0, 256, (frames, size, size, 3), dtype=np.uint8),
-        "state": rng.standard_normal((frames, 39)).astype(np.float32)}, success=i % 2 == 0, name=f"ep{i}",
-        frame_skip=frame_skip) for i in range(n)]
+    episodes = []
+    for i in range(n):
+        state = rng.standard_normal((frames, 39)).astype(np.float32)
+        episodes.append(Episode(task=["push the puck", "open the drawer"][i % 2], observations={
+            "corner": rng.integers(0, 256, (frames, size, size, 3), dtype=np.uint8),
+            "gripperPOV": rng.integers(0, 256, (frames, size, size, 3), dtype=np.uint8),
+            "state": state, "proprio": state[:, :4].copy()}, success=i % 2 == 0, name=f"ep{i}",
+            frame_skip=frame_skip))
+    return episodes
 
 
 @contextlib.contextmanager
@@ -63,9 +71,9 @@ def counting_mode(target):
 class Trainer:
     """One model + optimizer (+ target) for a method and chunk size, stepping through fixed batches."""
 
-    def __init__(self, episodes, method: str, chunk: int, batch_size: int):
+    def __init__(self, episodes, method: str, chunk: int, batch_size: int, obs_set: str = DEFAULT_OBS_SET):
         self.cfg = TrainConfig(method=method, chunk=chunk, batch_size=batch_size, text_encoder="hash",
-                               progress_bar=False, seed=0)
+                               progress_bar=False, seed=0, obs_set=obs_set)
         self.source = EpisodeSource(episodes)
         ids = list(range(len(episodes)))
         self.model = build_model(self.source, ids, self.cfg).train()
@@ -123,6 +131,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=4, help="timed steps per mode per repeat")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
     parser.add_argument("--flops-only", action="store_true", help="count FLOPs, skip the timing (fast, noise-free)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_training.json"))
     args = parser.parse_args()
@@ -131,7 +140,7 @@ def main() -> None:
     for frame_skip, method in [(f, m) for f in args.frame_skips for m in args.methods]:
         episodes = make_episodes(args.episodes, args.frames, args.size, frame_skip)
         modes = [1] + args.chunks
-        trainers = {c: Trainer(episodes, method, c, args.batch_size) for c in modes}
+        trainers = {c: Trainer(episodes, method, c, args.batch_size, args.obs_set) for c in modes}
         flops = {c: t.flops_per_window() for c, t in trainers.items()}  # also the warm-up step
         times: dict[int, list[float]] = {c: [] for c in modes}
         for _ in range(0 if args.flops_only else args.repeats):
@@ -153,8 +162,8 @@ def main() -> None:
                          "mflop_per_window": round(flops[c] / 1e6, 1), "flop_speedup": round(flops[1] / flops[c], 2),
                          "online_frames_per_window": round(online, 2), "target_frames_per_window": round(target, 2)})
 
-    print(f"\ntraining steps of {args.batch_size} windows, 2 cameras {args.size}x{args.size} + state, w=5 s=2, "
-          f"{args.threads} threads")
+    print(f"\ntraining steps of {args.batch_size} windows, obs set {args.obs_set} (2 cameras {args.size}x{args.size}), "
+          f"w=5 s=2, {args.threads} threads")
     print(f"{'skip':>4s} {'method':>6s} {'mode':>11s} {'windows/s':>10s} {'vs per-window':>14s} {'(median)':>9s} "
           f"{'online fr/win':>14s} {'target fr/win':>14s} {'MFLOP/win':>10s} {'FLOP ratio':>11s}")
     for r in rows:
@@ -168,9 +177,9 @@ def main() -> None:
     result = {"benchmark": "bench_training", "rows": rows, "goal": "chunked / per-window windows/s >= 3.5",
               "summary": {"speedup_chunk8": default, "best_speedup": best, "flop_speedup_chunk8": flop8},
               "goal_met_at_default_chunk": {m: v >= 3.5 for m, v in default.items()},
-              "threads": args.threads, "cpu_count": os.cpu_count(), "load_avg_at_end": list(os.getloadavg()),
-              "python": platform.python_version(), "torch": torch.__version__,
-              "note": "shared 2-core machine; other jobs were running, numbers are noisy"}
+              "obs_set": args.obs_set, "threads": args.threads, "cpu_count": os.cpu_count(),
+              "load_avg_at_end": list(os.getloadavg()), "python": platform.python_version(),
+              "torch": torch.__version__, "note": "shared 2-core machine; other jobs were running, numbers are noisy"}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(f"goal {result['goal']} at the default chunk=8: {result['goal_met_at_default_chunk']}; wrote {args.out}")

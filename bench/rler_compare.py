@@ -4,8 +4,9 @@
     .venv/bin/python bench/rler_compare.py ... --background      # nohup, log in bench/out/rler_compare.log
 
 Each seed is one ``evta rler ... --baseline fixed --out bench/out/rler_compare/<task>/seed<S>`` run
-(resumable: rerunning this command continues every unfinished run). Prints a table and writes
-``bench/out/rler_compare.json`` and ``bench/out/rler_compare.md``.
+(resumable: rerunning this command continues every unfinished run); the reward models read the simulator
+state (``--obs privileged``). Prints a table and writes ``bench/out/rler_compare.json`` and
+``bench/out/rler_compare.md``.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def rler_command(args: argparse.Namespace, seed: int) -> list[str]:
             "--reward-data", args.reward_data, "--eval-episodes", str(args.eval_episodes),
             "--reward-epochs", str(args.reward_epochs), "--iql-steps", str(args.iql_steps),
             "--policy-episodes", str(args.policy_episodes), "--ood", args.ood, "--seed", str(seed),
-            "--baseline", "fixed", "--threads", "1", "--out", str(run_dir(args, seed))]
+            "--baseline", "fixed", "--obs", "privileged", "--threads", "1", "--out", str(run_dir(args, seed))]
 
 
 def run_dir(args: argparse.Namespace, seed: int) -> Path:

@@ -5,8 +5,9 @@
 
 Trains with the preset's settings (10 epochs, lr 3e-4, 15% validation split, K as given), evaluates on
 the run's held-out demos and rollouts (every 3 stored frames, as the preset) and on its own training
-rollouts, prints one JSON line and writes bench/out/state_only_<method>_e<epochs>_seed<S>.json. Compare with the
-run's camera + state model in its REPORT.md.
+rollouts, prints one JSON line and writes bench/out/state_only_<method>_e<epochs>_seed<S>.json. The model reads
+observation set ``privileged`` (the only key left, the simulator's full state); compare with the run's own
+model in its REPORT.md (its observation set is ``config.obs_set`` in the run's benchmark.json).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def main() -> None:
     start = time.perf_counter()
     model = train(train_eps, TrainConfig(method=args.method, epochs=args.epochs, lr=3e-4, val_fraction=0.15,
                                          seed=args.seed, ema_every=args.ema_every, threads=args.threads,
-                                         progress_bar=False))
+                                         obs_set="privileged", progress_bar=False))
     seconds = time.perf_counter() - start
     held_out = evaluate(model, state_only(data / "eval_demos"), state_only(data / "eval_rollouts"), every=3)
     fit = evaluate(model, [], train_eps)

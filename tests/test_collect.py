@@ -89,9 +89,32 @@ def test_cli_collect_state_only_and_bad_input(tmp_path, capsys):
     assert store.records[0]["provenance"]["round"] == 1 and store.records[0]["spec"] == {
         "proprio": {"kind": "vector", "shape": [4]}, "state": {"kind": "vector", "shape": [39]}}
     assert store[0].meta["collection_version"] == COLLECTION_VERSION
+    assert store.records[0]["provenance"]["collection_version"] == COLLECTION_VERSION  # in the index too
     assert "2 episodes (2 successes)" in capsys.readouterr().out
     assert main(["collect", "--tasks", "no-such-task-v3", "--out", str(tmp_path / "bad")]) == 1
     assert "no-such-task-v3" in capsys.readouterr().err
+
+
+def test_collection_version_is_read_from_the_index_and_from_older_records_headers(tmp_path):
+    from evta.collect import collection_version
+    from evta.episode import Episode
+
+    store = EpisodeStore(tmp_path / "store")
+    episode = Episode(task="reach", observations={"proprio": np.zeros((3, 4), np.float32)}, success=True)
+    store.append(episode, source="metaworld", seed=0, collection_version=COLLECTION_VERSION)
+    store.append(episode, source="import:hdf5", seed=1)
+    store = open_store(tmp_path / "store")
+    assert [r["provenance"]["collection_version"] for r in store.records] == [COLLECTION_VERSION, None]
+    assert store.select(collection_version=COLLECTION_VERSION) == [0]
+    first = store.records[0]
+    (store.root / "episodes" / first["file"]).unlink()  # the index alone answers: no episode file is read
+    assert collection_version(store, first) == COLLECTION_VERSION
+    assert collection_version(store, store.records[1]) is None
+    # an index record written before the field was indexed: the episode file's header answers
+    older = EpisodeStore(tmp_path / "older")
+    older.append(episode, source="metaworld", seed=1, collection_version=1)
+    record = {**older.records[0], "provenance": {"source": "metaworld", "seed": 1}}
+    assert collection_version(older, record) == 1
 
 
 def _old_store(path):

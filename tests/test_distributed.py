@@ -39,7 +39,7 @@ def free_port():
 
 TRAIN_ARGS = ["--method", "td", "--window", "3", "--stride", "2", "--epochs", "2", "--batch-size", "8",
               "--chunk", "2", "--lr", "0.01", "--ema-every", "1", "--ema-alpha", "0.5", "--text-encoder", "hash",
-              "--threads", "1", "--no-progress-bar"]
+              "--threads", "1", "--no-progress-bar", "--obs-set", "privileged"]  # state-only episodes
 
 
 def launch(nproc, store, init, out, extra=()):
@@ -74,7 +74,7 @@ def test_two_processes_match_one_process(tmp_path):
 
     torch.set_num_threads(1)
     cfg = TrainConfig(method="td", window=3, stride=2, epochs=2, batch_size=8, chunk=2, lr=0.01, ema_every=1,
-                      ema_alpha=0.5, text_encoder="hash", progress_bar=False)
+                      ema_alpha=0.5, text_encoder="hash", progress_bar=False, obs_set="privileged")
     one = train_accelerate(store, cfg, model=RewardModel.from_pretrained(tmp_path / "init"),
                            acc=AccelerateConfig(cpu=True))
     two = RewardModel.from_pretrained(launch(2, tmp_path / "store", tmp_path / "init", tmp_path / "two",
@@ -97,7 +97,7 @@ def test_one_process_matches_the_plain_training_loop():
     torch.set_num_threads(1)
     eps = episodes(4, seed=1)
     cfg = TrainConfig(method="td", window=3, stride=2, epochs=1, batch_size=8, chunk=2, lr=0.01, ema_every=1,
-                      ema_alpha=0.5, text_encoder="hash", progress_bar=False)
+                      ema_alpha=0.5, text_encoder="hash", progress_bar=False, obs_set="privileged")
     plain = train(eps, cfg, model=small_model(eps))
     accel = train_accelerate(eps, cfg, model=small_model(eps), acc=AccelerateConfig(cpu=True))
     for k, v in plain.state_dict().items():
@@ -109,3 +109,26 @@ def test_one_process_matches_the_plain_training_loop():
     parts = split_step(chunks, world=2, accum=3)
     flat = sorted(c for micro in parts for rank in micro for c in rank)
     assert flat == chunks and len(parts) == 3
+
+
+def test_the_paper_preset_builds_its_config_with_the_cameras_set(tmp_path):
+    import argparse
+
+    from evta.distributed import _explicit_train_fields, add_arguments, main
+    from evta.presets import PAPER_PRESET
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--store", "s", "--out", "o", "--preset", "paper", "--epochs", "2"])
+    cfg = PAPER_PRESET.train_config(**_explicit_train_fields(args), out_dir=args.out)
+    assert cfg.obs_set == "cameras" == PAPER_PRESET.model_config().obs_set  # the paper's model sees images only
+    assert (cfg.epochs, cfg.lr, cfg.chunk, cfg.grad_clip) == (2, 1e-5, 1, 0.5)
+    # a model of another set is refused before any training, naming both sets
+    eps = episodes(2)
+    store = EpisodeStore(tmp_path / "store")
+    for i, ep in enumerate(eps):
+        store.append(ep, source="test", seed=i)
+    small_model(eps).save_pretrained(tmp_path / "init")
+    with pytest.raises(ValueError, match=r"reads obs_set 'privileged' but the config asks obs_set 'cameras'"):
+        main(["--store", str(tmp_path / "store"), "--out", str(tmp_path / "out"), "--preset", "paper",
+              "--init", str(tmp_path / "init"), "--window", "3", "--cpu", "--no-progress-bar"])

@@ -46,17 +46,49 @@ def raw_obs(rng):
 def test_map_observation():
     raw = raw_obs(np.random.default_rng(0))
     obs = libero.map_observation(raw)
-    assert set(obs) == {"main", "wrist", "state"}
+    assert set(obs) == {"main", "wrist", "state", "proprio"}
     np.testing.assert_array_equal(obs["main"], raw["agentview_image"][::-1, ::-1])
     np.testing.assert_array_equal(obs["wrist"], raw["robot0_eye_in_hand_image"][::-1, ::-1])
     assert obs["state"].dtype == np.float32 and obs["state"].shape == (8,)
     np.testing.assert_allclose(obs["state"], [0.1, -0.2, 1.0, 0, 0, 0, 0.04, -0.04], atol=1e-6)
+    np.testing.assert_array_equal(obs["proprio"], obs["state"])  # all of it is the robot's own state
+    assert obs["proprio"].dtype == np.float32 and not np.shares_memory(obs["proprio"], obs["state"])
     np.testing.assert_array_equal(libero.map_observation(raw, flip=False)["main"], raw["agentview_image"])
     stacked = libero.stack_observations([obs, obs])
     assert stacked["main"].shape == (2, 128, 128, 3) and stacked["state"].shape == (2, 8)
+    assert stacked["proprio"].shape == (2, 8)
     del raw["robot0_eef_quat"]
     with pytest.raises(KeyError, match="robot0_eef_quat"):
         libero.map_observation(raw)
+
+
+class FakeLiberoEnv:
+    """What :func:`libero.rollout` uses of a LiberoEnv, over raw observations as LIBERO returns them."""
+
+    suite, task_id, seed, task = "libero_goal", 3, 0, "put the bowl on the plate"
+
+    def __init__(self, steps=4):
+        self.rng, self.steps, self.t = np.random.default_rng(1), steps, 0
+
+    def reset(self, init_index=0):
+        self.t = 0
+        return libero.map_observation(raw_obs(self.rng))
+
+    def step(self, action):
+        self.t += 1
+        return libero.map_observation(raw_obs(self.rng)), self.t == self.steps, self.t == self.steps
+
+
+def test_rollout_episodes_are_read_by_every_observation_set():
+    from evta.observations import select_keys
+
+    episode = libero.rollout(FakeLiberoEnv(), lambda obs, task: np.zeros(7))
+    assert episode.success and episode.num_frames == 5
+    spec = episode.spec()
+    assert spec["proprio"] == {"kind": "vector", "shape": [8]}
+    assert select_keys(spec) == ["main", "proprio", "wrist"]  # the default, cameras+proprio
+    assert select_keys(spec, "cameras") == ["main", "wrist"]
+    assert select_keys(spec, "privileged") == ["main", "proprio", "state", "wrist"]
 
 
 def test_config_written_so_import_never_prompts(tmp_path, monkeypatch):

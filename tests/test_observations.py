@@ -261,3 +261,40 @@ def test_train_cli_offers_the_sets() -> None:
 
     args = build_parser(only="train").parse_args(["train", "--store", "s", "--out", "o", "--obs-set", "cameras"])
     assert args.obs_set == "cameras" and TrainConfig().obs_set == DEFAULT_OBS_SET
+
+
+def test_train_config_refuses_an_unknown_set_before_reading_data() -> None:
+    with pytest.raises(ValueError, match=r"TrainConfig\.obs_set: unknown observation set 'images' \('images' is now "
+                                         r"'cameras'\).*'cameras\+proprio', 'cameras', 'privileged'"):
+        TrainConfig(obs_set="images")
+    with pytest.raises(ValueError, match=r"TrainConfig\.obs_set: unknown observation set 'pixels'"):
+        tiny_cfg(obs_set="pixels")
+
+
+def test_a_model_passed_in_must_read_the_configs_set(default_model: RewardModel, tmp_path: Path) -> None:
+    episodes = [metaworld_like(i) for i in range(2)]
+    for obs_set in ("cameras", "privileged"):
+        with pytest.raises(ValueError, match=rf"train: the model passed in reads obs_set 'cameras\+proprio' but the "
+                                             rf"config asks obs_set '{obs_set}'.*--obs-set cameras\+proprio"):
+            train(episodes, tiny_cfg(obs_set=obs_set), model=default_model)
+    from evta.distributed import AccelerateConfig, train_accelerate
+
+    with pytest.raises(ValueError, match=r"train_accelerate: the model passed in reads obs_set 'cameras\+proprio'"):
+        train_accelerate(episodes, tiny_cfg(obs_set="cameras"), model=default_model, acc=AccelerateConfig(cpu=True))
+
+
+def test_train_cli_refuses_an_init_model_of_another_set(default_model: RewardModel, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    from evta.cli import main
+
+    store = EpisodeStore(tmp_path / "store")
+    for i in range(2):
+        store.append(metaworld_like(i), source="test", seed=i)
+    default_model.save_pretrained(tmp_path / "init")
+    common = ["--store", str(tmp_path / "store"), "--out", str(tmp_path / "out"), "--init", str(tmp_path / "init"),
+              "--epochs", "1", "--text-encoder", "hash", "--no-progress-bar"]
+    assert main(["train", *common, "--obs-set", "privileged"]) == 1
+    err = capsys.readouterr().err
+    assert "reads obs_set 'cameras+proprio' but the config asks obs_set 'privileged'" in err
+    assert not (tmp_path / "out" / "model").exists()
+    assert main(["train", *common, "--max-steps", "1"]) == 0  # the default set: the model's own

@@ -82,7 +82,7 @@ def test_full_path_td_step_save_load_identical(tiny_base, tmp_path):
     before_target = target.predict(episodes[0])
     assert np.allclose(before, before_target, atol=1e-6)  # θ⁻ starts equal to θ
     cfg = TrainConfig(method="td", window=5, stride=2, epochs=1, batch_size=8, chunk=4, lr=5e-3, ema_every=1,
-                      ema_alpha=0.5, progress_bar=False, text_encoder="hash")
+                      ema_alpha=0.5, progress_bar=False, text_encoder="hash", obs_set="cameras")
     train(episodes, cfg, model=model)
     after = model.predict(episodes[0])
     assert np.abs(after - before).max() > 1e-4  # the TD steps changed the model
@@ -162,7 +162,7 @@ def test_train_accelerate_one_process_with_adapter_target(tiny_base, tmp_path):
     eps = [episode(s, frames=6, success=s % 2 == 0) for s in range(2)]
     before = model.predict(eps[0])
     cfg = TrainConfig(method="td", window=5, stride=2, epochs=1, batch_size=4, chunk=2, lr=5e-3, ema_every=1,
-                      progress_bar=False, out_dir=str(tmp_path / "run"))
+                      progress_bar=False, out_dir=str(tmp_path / "run"), obs_set="cameras")
     trained = train_accelerate(eps, cfg, model=model, acc=AccelerateConfig(cpu=True, grad_accum=2,
                                                                            gradient_checkpointing=True))
     assert np.abs(trained.predict(eps[0]) - before).max() > 1e-4
@@ -172,6 +172,7 @@ def test_train_accelerate_one_process_with_adapter_target(tiny_base, tmp_path):
     paper = PAPER_PRESET.train_config()
     assert (paper.window, paper.stride, paper.ema_every, paper.ema_alpha, paper.lr, paper.batch_size,
             paper.epochs, paper.weight_decay, paper.grad_clip) == (5, 2, 16, 0.1, 1e-5, 32, 5, 0.01, 0.5)
+    assert paper.obs_set == "cameras"  # images only, as the paper's model
     mcfg = PAPER_PRESET.model_config(cameras=CAMERAS)
     assert (mcfg.base_model, mcfg.lora_rank, mcfg.lora_alpha, mcfg.lora_dropout) == \
         ("Qwen/Qwen3-VL-4B-Instruct", 16, 32, 0.05)

@@ -16,10 +16,12 @@ One benchmark run, per seed:
 Every step is resumable: stores skip episodes already collected, training continues from its
 checkpoint, finished models and evaluations are reused when their configuration matches.
 
-Frames: MetaWorld is rendered and stored every ``frame_skip`` = 2 env steps (plus the terminal step),
-and the protocol stride is s = 2 env steps, so a window's 5 frames are 5 consecutive stored frames
-spanning 8 env steps, as in the paper. Evaluation anchors are every ``every`` stored frames
-(default 3 = every 6 env steps; the paper's k = 5 frames is 5 env steps at frame_skip 1).
+Frames: MetaWorld is rendered and stored every ``frame_skip`` = 2 env steps (an episode that first
+succeeds between two stored steps runs on to the next stored step, and caps are multiples of 2, so every
+gap is 2 steps whatever the outcome), and the protocol stride is s = 2 env steps, so a window's 5 frames
+are 5 consecutive stored frames spanning 8 env steps, as in the paper. Evaluation anchors are every
+``every`` stored frames (default 3 = every 6 env steps; the paper's k = 5 frames is 5 env steps at
+frame_skip 1).
 """
 
 from __future__ import annotations

@@ -64,8 +64,8 @@ def collection_version(store: EpisodeStore, record: dict[str, Any]) -> int | Non
     provenance = record.get("provenance") or {}
     if "collection_version" in provenance:
         return provenance["collection_version"]
-    # The index keeps a fixed set of provenance fields; the episode file's header holds all of its meta.
-    # Read only that member: decoding the frames of every stored episode would be slow.
+    # Index records written before collection_version joined store.PROVENANCE_FIELDS lack the key; the
+    # episode file's header holds all of its meta. Read only that member: decoding frames would be slow.
     with np.load(store.root / "episodes" / record["file"], allow_pickle=False) as npz:
         header = json.loads(npz["header"].tobytes().decode())
     return (header.get("meta") or {}).get("collection_version")

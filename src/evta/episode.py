@@ -8,8 +8,10 @@ for a failure after augmentation). Observations are a dict of named arrays with 
 * state vectors: ``float32 [T+1, D]``
 
 ``frame_skip`` says how many environment steps lie between two stored observations (1 = every step).
-Collection may store only every s-th frame (and always the terminal one) when only the model's stride
-is needed; the window protocol then walks ``stride // frame_skip`` stored frames at a time.
+Collection may store only every k-th step when only the model's stride is needed; the window protocol
+then walks ``stride // frame_skip`` stored frames at a time. The gaps do not depend on the outcome: a
+failure at the step cap ends on a stored step (the cap is a multiple of k), and an episode that first
+succeeds between two stored steps runs on to the next stored step, which is its last frame.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """Named configurations. ``PAPER_PRESET`` is the paper's eVTA0 setup (appendix C, "Implementation of eVTA0").
 
 From the paper: Qwen3-VL-4B-Instruct, LoRA rank 16 (α 32, dropout 0.05 on the attention and MLP
-projections), the appendix-B instruction prompt, a third-person and a wrist image per frame, window 5,
+projections), the appendix-B instruction prompt, a third-person and a wrist image per frame and nothing
+else (observation set ``cameras``: no robot state), window 5,
 stride 2, 5 epochs, batch 32, learning rate 1e-5, target update every K = 16 steps with α = 0.1, weight
 decay 0.01 and gradient clipping 0.5 (the last two are listed in its real-world table).
 
@@ -43,7 +44,7 @@ class Preset:
 PAPER_PRESET = Preset(
     name="paper",
     train=dict(method="td", window=5, stride=2, epochs=5, batch_size=32, chunk=1, lr=1e-5, weight_decay=0.01,
-               grad_clip=0.5, ema_every=16, ema_alpha=0.1, seed=0),
+               grad_clip=0.5, ema_every=16, ema_alpha=0.1, seed=0, obs_set="cameras"),
     model=dict(base_model="Qwen/Qwen3-VL-4B-Instruct", window=5, stride=2, lora_rank=16, lora_alpha=32,
                lora_dropout=0.05, image_size=(256, 256), dtype="auto"),
     accelerate=dict(mixed_precision="auto", grad_accum=1),

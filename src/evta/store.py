@@ -31,7 +31,8 @@ from .episode import Episode, EpisodeError
 
 FORMAT = "evta-store"
 VERSION = 1
-PROVENANCE_FIELDS = ("source", "policy", "round", "seed", "task")
+PROVENANCE_FIELDS = ("source", "policy", "round", "seed", "task", "collection_version")
+"""Meta fields every index record carries under ``provenance`` (None where the episode has none)."""
 
 
 class StoreError(RuntimeError):
@@ -183,7 +184,8 @@ class EpisodeStore:
 
     # ------------------------------------------------------------------ writing
     def append(self, episode: Episode, **provenance: Any) -> int:
-        """Store one episode durably; returns its index. Provenance: source, policy, round, seed, task."""
+        """Store one episode durably; returns its index. Provenance (:data:`PROVENANCE_FIELDS`): source,
+        policy, round, seed, task, collection_version; any other keyword goes to the episode's meta only."""
         self._sync_for_append()
         number = len(self._records)
         name = f"{number:06d}.npz"

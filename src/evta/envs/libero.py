@@ -10,6 +10,8 @@ Observations follow what LIBERO policies (OpenVLA, openpi, RLinf) feed their mod
 * ``main``  — ``agentview_image`` rotated by 180° (LIBERO renders upside down and mirrored)
 * ``wrist`` — ``robot0_eye_in_hand_image`` rotated by 180°
 * ``state`` — ``[eef_pos (3), eef axis-angle (3), gripper_qpos (2)]``, float32 [8]
+* ``proprio`` — the same 8 values: all of ``state`` is the robot's own state, so the default observation
+  set (``cameras+proprio``) reads it; ``privileged`` reads both keys and learns nothing more from them
 
 Importing LIBERO asks a question on stdin when ``$LIBERO_CONFIG_PATH/config.yaml`` is missing; the adapter
 writes that file first (pointing at the installed package), so import never blocks.
@@ -27,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..episode import Episode
+from ..observations import PROPRIO_KEY
 
 # Maximum episode lengths of the paper's RL and evaluation configurations (Tables policy-training-config
 # and policy-eval-config): LIBERO-Spatial / Object / Goal / Long.
@@ -75,7 +78,8 @@ def quat2axisangle(quat: np.ndarray) -> np.ndarray:
 
 
 def map_observation(raw: dict[str, Any], flip: bool = True) -> dict[str, np.ndarray]:
-    """One raw LIBERO observation -> ``{"main", "wrist": uint8 [H, W, 3], "state": float32 [8]}``."""
+    """One raw LIBERO observation -> ``{"main", "wrist": uint8 [H, W, 3], "state", "proprio": float32 [8]}``
+    (``proprio`` is a copy of ``state``)."""
     out = {}
     for raw_key, key in CAMERA_KEYS.items():
         if raw_key not in raw:
@@ -91,6 +95,7 @@ def map_observation(raw: dict[str, Any], flip: bool = True) -> dict[str, np.ndar
     out["state"] = np.concatenate([np.asarray(raw["robot0_eef_pos"], np.float32),
                                    quat2axisangle(raw["robot0_eef_quat"]),
                                    np.asarray(raw["robot0_gripper_qpos"], np.float32)]).astype(np.float32)
+    out[PROPRIO_KEY] = out["state"].copy()
     return out
 
 
