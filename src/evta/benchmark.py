@@ -94,13 +94,13 @@ class BenchmarkConfig:
     """TD target update interval K (the paper's 16); MC and progress have no target network"""
     batch_size: int = 32
     chunk: int = 8
-    anchor_every: int = 0
+    anchor_every: int = 16
     """training anchors every k env steps plus the terminal frame (0: every stored frame, in chunks)"""
     terminal_weight: float = 1.0
     """loss weight of terminal tuples"""
-    context: str = "window"
+    context: str = "all"
     """frames the temporal core reads: ``window`` (newest w of x_t⁺) or ``all`` (x_t⁺ whole)"""
-    long_windows: float = 0.0
+    long_windows: float = 0.5
     """share of chunks trained on w+1-frame windows (with ``context="all"``)"""
     patience: int = 0
     """early stopping after this many epochs without a better validation score (0: every epoch)"""
@@ -152,11 +152,12 @@ class BenchmarkConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     # one task, seconds of training: exercises every step end to end (tests use smaller overrides)
     "smoke": dict(tasks=["smoke"], seeds=[0], episodes=8, demos=4, eval_rollouts=6, epochs=2, d_model=64),
-    # the main job: 6 tasks across the 4 difficulty levels; 10 epochs chosen on the validation split of the
-    # training rollouts, K = 16 as in the paper (docs/RESULTS.md, "Model selection"). ~20 min per seed.
-    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=10),
+    # the main job: 6 tasks across the 4 difficulty levels; anchors every 16 env steps plus the terminal frame,
+    # x_t+ read whole, at most 30 epochs with patience 5 (chosen on the validation split of seed 0's training
+    # rollouts: docs/DESIGN-NOTES.md, "Training anchors"), K = 16 as in the paper
+    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=30, patience=5),
     # hours, in the background: 11 tasks (>= 2 per level), 3 seeds
-    "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=8),
+    "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=30, patience=5),
 }
 
 

@@ -57,13 +57,13 @@ class TrainConfig:
     ema_every: int = opt(16, "target update interval K, in optimizer steps")
     ema_alpha: float = opt(0.1, "target update rate alpha")
     shifted_next: bool = opt(False, "x_t+ as the w-frame window ending at t+s instead of x_t plus one frame")
-    anchor_every: int = opt(0, "anchors every k environment steps (a random phase per episode and epoch) plus "
+    anchor_every: int = opt(16, "anchors every k environment steps (a random phase per episode and epoch) plus "
                                "the terminal frame, each tuple drawn on its own as in the authors' release; "
                                "0: every stored frame, in chunks of consecutive anchors")
     terminal_weight: float = opt(1.0, "loss weight of terminal tuples (d_t = 1) against the others")
-    long_windows: float = opt(0.0, "share of chunks whose online windows hold w+1 frames, so that a model "
+    long_windows: float = opt(0.5, "share of chunks whose online windows hold w+1 frames, so that a model "
                                    "reading all of x_t+ (context 'all') is trained on both lengths")
-    context: str = opt("window", "frames the temporal core reads: window (the newest w of what it is "
+    context: str = opt("all", "frames the temporal core reads: window (the newest w of what it is "
                                  "given) or all (x_t+ read whole)", choices=["window", "all"])
     td_lambda: float = opt(0.0, "TD(lambda) inside each chunk of consecutive anchors: the truncated "
                                 "lambda-return, bootstrapped at the chunk's end (0: one-step TD)")
