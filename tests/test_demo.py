@@ -165,6 +165,6 @@ def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
     full, compact = text.split("<!-- measured:smoke_compact:start -->")
     assert "Per difficulty level" in full and "images/smoke_methods.png" in full
     assert (tmp_path / "docs" / "images" / "smoke_methods.png").exists()
-    assert "Average over tasks" in compact and "goals" in compact
+    assert "Average over tasks" in compact and "Goals for eVTA" in compact
     assert "Per difficulty level" not in compact and "![" not in compact
     assert not list((tmp_path / "docs" / "images").glob("smoke_compact_*"))
