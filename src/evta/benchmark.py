@@ -533,15 +533,26 @@ def balance_markdown(info: Mapping[str, Any]) -> str:
 
 
 def selection_markdown(info: Mapping[str, Any]) -> str:
-    lines = ["| seed | method | trained on (episodes) | validation episodes | epochs run | selected epoch | "
-             "validation score |", "|---|---|---:|---:|---:|---:|---:|"]
+    max_epochs = info.get("config", {}).get("epochs")
+    lines = ["| seed | method | trained on (episodes) | validation episodes | epochs run | optimizer steps | "
+             "selected epoch | validation score | stopped by |", "|---|---|---:|---:|---:|---:|---:|---:|---|"]
     for seed, methods in info["selection"].items():
         for method, sel in methods.items():
             score = sel.get("best_val_score")
-            epochs = len(sel.get("history") or [])
+            history = sel.get("history") or []
+            epochs = len(history)
+            steps = history[-1].get("step") if history else None
+            best = sel.get("best_epoch")
+            if not history or best is None:
+                stopped = "n/a"
+            elif max_epochs is not None and epochs < max_epochs:
+                stopped = "patience"
+            else:
+                stopped = "epoch cap" + (" (best epoch = last: not converged)" if best == history[-1]["epoch"] else "")
             lines.append(f"| {seed} | {label_of(METHODS[method][0])} | {sel.get('train_episodes')} | "
-                         f"{sel.get('val_episodes')} | {epochs} | {sel.get('best_epoch')} | "
-                         f"{'n/a' if score is None else f'{score:.4f}'} |")
+                         f"{sel.get('val_episodes')} | {epochs} | {steps if steps is not None else 'n/a'} | "
+                         f"{'n/a' if best is None else best + 1} | {'n/a' if score is None else f'{score:.4f}'} | "
+                         f"{stopped} |")
     return "\n".join(lines) + "\n"
 
 
