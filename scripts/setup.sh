@@ -25,4 +25,9 @@ fi
 # download a CUDA build. Install it first so later requirements are already met.
 .venv/bin/python -m pip install -q "torch==2.13.0"
 .venv/bin/python -m pip install -q -e ".[${EXTRAS}]"
+# The RLinf plug-in's tests run on RLinf's own reward-model and history classes. The rlinf wheel declares
+# Ray, wandb, triton and more; those modules need only torch, numpy and omegaconf (in the extra): no deps.
+case ",${EXTRAS}," in
+  *,dev,*|*,rlinf,*) .venv/bin/python -m pip install -q --no-deps "rlinf==0.3.0" ;;
+esac
 echo "evta set up in .venv (extras: ${EXTRAS})"

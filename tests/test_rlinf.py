@@ -1,7 +1,13 @@
-"""The RLinf reward model against RLinf's interface, with reward inputs in the shapes its worker sends."""
+"""The RLinf reward model against RLinf's interface, with reward inputs in the shapes its worker sends, and
+against RLinf's own classes (``pip install 'evta[rlinf]'``; see ``real_rlinf``): its ``BaseRewardModel``,
+its ``reward_model_registry`` / ``get_reward_model_class`` and the ``HistoryManager`` of its env worker,
+driven with action chunks of 1, 4 and 10 env steps, p̂ checked against ``model.predict`` on the same
+env-step window."""
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import inspect
 import sys
 import types
@@ -35,6 +41,7 @@ def checkpoint(tmp_path_factory):
 def example_cfg(path):
     cfg = yaml.safe_load(EXAMPLE.read_text())["reward"]["model"]
     cfg.update(model_path=str(path), device="cpu", num_envs=3)  # RLinf's worker injects num_envs
+    cfg["steps_per_history_entry"] = 1  # these inputs hold one entry per env step
     return cfg
 
 
@@ -123,7 +130,7 @@ def test_config_errors_name_the_key(checkpoint):
     path, _ = checkpoint
     cfg = example_cfg(path)
     cfg["history_buffers"]["history_window"]["history_size"] = 4
-    with pytest.raises(ValueError, match=r"history_buffers\.history_window\.history_size: 4 frames"):
+    with pytest.raises(ValueError, match=r"history_buffers\.history_window\.history_size: 4 entries"):
         rlinf.EvtaRewardModel(cfg)
     cfg = example_cfg(path)
     cfg["history_buffers"]["history_window"]["history_keys"] = ["main_images"]
@@ -142,18 +149,214 @@ def test_config_errors_name_the_key(checkpoint):
         rm(torch.zeros(1))
 
 
-@pytest.mark.parametrize("lazy", [True, False])
-def test_register_with_rlinf_registry_shapes(monkeypatch, lazy):
-    # Stand-ins for rlinf.models.embodiment.reward's registry, in both of its released shapes.
-    registry = {"resnet": ("rlinf.models.embodiment.reward.resnet_reward_model", "ResNetRewardModel")} if lazy \
-        else {"resnet": object}
-    package = types.ModuleType("rlinf.models.embodiment.reward")
-    package.reward_model_registry = registry
-    for name in ("rlinf", "rlinf.models", "rlinf.models.embodiment"):
-        monkeypatch.setitem(sys.modules, name, types.ModuleType(name))
-    monkeypatch.setitem(sys.modules, "rlinf.models.embodiment.reward", package)
-    sys.modules["rlinf.models.embodiment"].reward = package
-    sys.modules["rlinf.models"].embodiment = sys.modules["rlinf.models.embodiment"]
-    sys.modules["rlinf"].models = sys.modules["rlinf.models"]
+# ---------------------------------------------------------------------------------------------- RLinf itself
+def _package(monkeypatch, name: str, path: Path) -> types.ModuleType:
+    module = types.ModuleType(name)
+    module.__path__ = [str(path)]
+    monkeypatch.setitem(sys.modules, name, module)
+    return module
+
+
+def _light_reward_package(monkeypatch, root: Path) -> types.ModuleType:
+    """RLinf's real ``rlinf/models/embodiment/reward/__init__.py`` and ``base_reward_model.py`` in an install
+    without RLinf's heavy dependencies: ``rlinf.models``' own ``__init__`` (it needs Ray) is skipped, and the
+    ResNet / VLM reward models (torchvision, transformers) are stand-ins under their RLinf names."""
+    _package(monkeypatch, "rlinf.models", root / "models")
+    _package(monkeypatch, "rlinf.models.embodiment", root / "models" / "embodiment")
+    for module, classes in (("resnet_reward_model", ["ResNetRewardModel"]),
+                            ("vlm_reward_model", ["VLMRewardModel", "HistoryVLMRewardModel"])):
+        stand_in = types.ModuleType(f"rlinf.models.embodiment.reward.{module}")
+        for cls in classes:
+            setattr(stand_in, cls, type(cls, (), {}))
+        monkeypatch.setitem(sys.modules, stand_in.__name__, stand_in)
+    name = "rlinf.models.embodiment.reward"
+    folder = root / "models" / "embodiment" / "reward"
+    spec = importlib.util.spec_from_file_location(name, folder / "__init__.py",
+                                                  submodule_search_locations=[str(folder)])
+    package = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, name, package)
+    spec.loader.exec_module(package)
+    return package
+
+
+@pytest.fixture(scope="module")
+def real_rlinf():
+    """RLinf's reward package and HistoryManager, and the plug-in re-imported on RLinf's BaseRewardModel."""
+    pytest.importorskip("omegaconf")
+    rlinf_pkg = pytest.importorskip("rlinf", reason="RLinf is not installed (pip install 'evta[rlinf]')")
+    history = importlib.import_module("rlinf.workers.env.history_manager")
+    before = set(sys.modules)
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        try:
+            reward = importlib.import_module("rlinf.models.embodiment.reward")
+        except ImportError:  # RLinf installed without Ray / torchvision / transformers
+            reward = _light_reward_package(monkeypatch, Path(rlinf_pkg.__file__).parent)
+        importlib.reload(rlinf)
+        try:
+            yield types.SimpleNamespace(reward=reward, HistoryManager=history.HistoryManager)
+        finally:
+            for name in set(sys.modules) - before:
+                if name.startswith("rlinf.models"):
+                    del sys.modules[name]
+    importlib.reload(rlinf)  # back on whatever base this environment gives
+
+
+def make_checkpoint(tmp_path_factory, window, stride, name):
+    torch.manual_seed(1)
+    model = reward_model.RewardModel(reward_model.ModelConfig(
+        obs_spec=SPEC, window=window, stride=stride, text_encoder="hash", d_model=32, n_layers=1, n_heads=2,
+        conv_channels=(8, 16))).eval()
+    path = tmp_path_factory.mktemp("ckpt") / name
+    model.save_pretrained(path)
+    return path, model
+
+
+@pytest.fixture(scope="module")
+def long_stride_checkpoint(tmp_path_factory):
+    """w=3, s=20 env steps: a stride that one-entry-per-chunk histories of 1, 4 and 10 steps all hold."""
+    return make_checkpoint(tmp_path_factory, 3, 20, "w3s20")
+
+
+def rlinf_config(path, chunk, history_size, **model_keys):
+    """The reward model's section of a whole RLinf config, as EmbodiedRewardWorker hands it over."""
+    from omegaconf import OmegaConf, open_dict
+
+    reward = yaml.safe_load(EXAMPLE.read_text())["reward"]
+    reward["model"].update(model_path=str(path), device="cpu", **model_keys)
+    reward["model"]["history_buffers"]["history_window"]["history_size"] = history_size
+    cfg = OmegaConf.create({"actor": {"model": {"num_action_chunks": chunk}}, "reward": reward})
+    model_cfg = cfg.reward.model
+    with open_dict(model_cfg):
+        model_cfg.num_envs = 2
+    return cfg, model_cfg
+
+
+def test_plugin_subclasses_rlinfs_base_and_builds_through_its_registry(real_rlinf, checkpoint):
+    base = real_rlinf.reward.BaseRewardModel
+    assert base.__module__ == "rlinf.models.embodiment.reward.base_reward_model"
+    assert issubclass(rlinf.EvtaRewardModel, base)
+    assert rlinf.register_with_rlinf() is rlinf.EvtaRewardModel
+    registry = real_rlinf.reward.reward_model_registry
+    try:
+        assert registry["evta"] is rlinf.EvtaRewardModel  # the class itself: RLinf calls reward_cls(cfg)
+        path, _ = checkpoint
+        _, model_cfg = rlinf_config(path, chunk=1, history_size=9)
+        built = real_rlinf.reward.get_reward_model_class(model_cfg.model_type)(model_cfg)
+        assert isinstance(built, base) and built.steps_per_entry == 1
+        assert rlinf.register_with_rlinf() is rlinf.EvtaRewardModel  # again: a no-op
+        registry["taken"] = object
+        with pytest.raises(ValueError, match="already maps 'taken'"):
+            rlinf.register_with_rlinf("taken")
+    finally:
+        registry.pop("evta", None), registry.pop("taken", None)
+
+
+def test_register_with_a_read_only_registry(real_rlinf, monkeypatch):
+    reward = real_rlinf.reward
+    builtin = dict(reward.reward_model_registry)
+    monkeypatch.setattr(reward, "reward_model_registry", types.MappingProxyType(builtin))
+    monkeypatch.setattr(reward, "get_reward_model_class", reward.get_reward_model_class)  # undone after
     rlinf.register_with_rlinf()
-    assert registry["evta"] == (("evta.integrations.rlinf", "EvtaRewardModel") if lazy else rlinf.EvtaRewardModel)
+    rlinf.register_with_rlinf("evta_v2")
+    assert "evta" not in reward.reward_model_registry
+    assert reward.get_reward_model_class("evta") is rlinf.EvtaRewardModel
+    assert reward.get_reward_model_class("evta_v2") is rlinf.EvtaRewardModel
+    assert reward.get_reward_model_class("resnet") is builtin["resnet"]
+    with pytest.raises(ValueError, match="Unsupported reward model type"):
+        reward.get_reward_model_class("nope")
+
+
+def _episodes(rng, steps):
+    """Per env, its episodes' frames at env steps 1..L (RLinf never puts the reset observation in a history)."""
+    return [[{"main": frames(rng, n), "wrist": frames(rng, n)} for n in lengths] for lengths in steps]
+
+
+@pytest.mark.parametrize("mode,chunk,ckpt", [
+    ("chunk", 1, "w5s2"), ("chunk", 4, "w3s20"), ("chunk", 10, "w3s20"),   # stock RLinf: one entry per chunk
+    ("frame", 1, "w5s2"), ("frame", 4, "w5s2"), ("frame", 10, "w5s2"),     # the overlay: every frame kept
+    ("per_step", 4, "w3s20"),                                              # no history_input: our own buffer
+])
+def test_p_equals_predict_on_the_env_step_window(real_rlinf, checkpoint, long_stride_checkpoint, mode, chunk,
+                                                 ckpt):
+    """Two envs through RLinf's HistoryManager as its env worker drives it, one call per action chunk; env 1's
+    first episode ends mid-run (dones), so its history restarts. p̂ of every call is the model's own
+    prediction at that env step, over the episode's env-step frames."""
+    path, model = checkpoint if ckpt == "w5s2" else long_stride_checkpoint
+    per_frame = mode == "frame"
+    entries = (model.window - 1) * (model.stride // (1 if per_frame else chunk)) + 1
+    cfg, model_cfg = rlinf_config(path, chunk, history_size=entries,
+                                  **({"per_frame_history": True} if per_frame else {}))
+    if mode == "per_step":
+        from omegaconf import open_dict
+
+        with open_dict(model_cfg):
+            del model_cfg["history_buffers"], model_cfg["history_buffer_name"]
+    rm = rlinf.EvtaRewardModel(model_cfg)
+    assert rm.steps_per_entry == (1 if per_frame else chunk)
+    history = None if mode == "per_step" else real_rlinf.HistoryManager(cfg.reward, num_envs=2)
+    chunks = 60 // chunk
+    half = chunks // 2 * chunk
+    episodes = _episodes(np.random.default_rng(chunk), [[chunks * chunk], [half, chunks * chunk - half]])
+    tasks = ["put the bowl on the plate", "open the drawer"]
+    expected = [[model.predict(Episode(task=tasks[env], observations=ep, success=False)) for ep in eps]
+                for env, eps in enumerate(episodes)]
+    position = [[0, 0], [0, 0]]  # per env: (episode, env steps done in it)
+    scored = 0
+    for _ in range(chunks):
+        step_frames, dones, want = [], torch.zeros(2, dtype=torch.bool), np.zeros(2)
+        for env in range(2):
+            ep, t = position[env]
+            step_frames.append([{k: v[t + i] for k, v in episodes[env][ep].items()} for i in range(chunk)])
+            t += chunk
+            want[env] = expected[env][ep][t - 1]
+            if t == len(episodes[env][ep]["main"]):
+                dones[env] = True
+                ep, t = ep + 1, 0
+            position[env] = [ep, t]
+
+        def batched(i, step_frames=step_frames):
+            return {f"{k}_images": torch.from_numpy(np.stack([step_frames[e][i][k] for e in range(2)]))
+                    for k in ("main", "wrist")}
+        if mode == "frame":  # the overlay's env worker appends every frame of the chunk
+            for i in range(chunk):
+                history.append_to_history_entries(batched(i))
+        elif history is not None:
+            history.append_to_history_entries(batched(chunk - 1))  # stock: the chunk's last frame
+        reward_input = {**batched(chunk - 1), "task_descriptions": tasks, "dones": dones}
+        if history is not None:
+            reward_input["history_input"], _ = history.build_history_input(dones=dones)
+        rewards = rm.compute_reward(reward_input)
+        np.testing.assert_allclose(rm.last_success_probability, want, atol=2e-5)
+        np.testing.assert_allclose(rewards.numpy(), want - 1.0, atol=2e-5)
+        scored += 1
+    assert scored == chunks and position == [[1, 0], [2, 0]]
+
+
+def test_strides_a_chunk_history_cannot_hold_are_refused(real_rlinf, checkpoint):
+    """The issue's case: w=5, s=2 on stock RLinf with 4- and 10-step chunks would read a window over 8 / 20
+    chunks (32 / 80 env steps): refused, naming the keys and the way out."""
+    path, _ = checkpoint
+    for chunk in (4, 10):
+        _, model_cfg = rlinf_config(path, chunk, history_size=9)
+        with pytest.raises(ValueError, match=rf"actor\.model\.num_action_chunks: {chunk} env steps between "
+                                             r"history entries.*per_frame_history: true"):
+            rlinf.EvtaRewardModel(model_cfg)
+    _, model_cfg = rlinf_config(path, 10, history_size=9, steps_per_history_entry=4)
+    with pytest.raises(ValueError, match=r"reward\.model\.steps_per_history_entry: 4 env steps"):
+        rlinf.EvtaRewardModel(model_cfg)
+    _, model_cfg = rlinf_config(path, 10, history_size=9, steps_per_history_entry=2)
+    assert rlinf.EvtaRewardModel(model_cfg).entry_stride == 1  # the explicit key wins over the chunk length
+    _, model_cfg = rlinf_config(path, 10, history_size=8, per_frame_history=True)
+    with pytest.raises(ValueError, match=r"history_size: 8 entries, but a window \(w=5, s=2 env steps\) "
+                                         r"spans 9 entries"):
+        rlinf.EvtaRewardModel(model_cfg)
+    _, model_cfg = rlinf_config(path, 10, history_size=9, per_frame_history=True, steps_per_history_entry=10)
+    with pytest.raises(ValueError, match="contradicts reward.model.per_frame_history"):
+        rlinf.EvtaRewardModel(model_cfg)
+    with pytest.raises(ValueError, match=r"steps_per_history_entry: not set.*actor\.model\.num_action_chunks"):
+        rlinf.EvtaRewardModel({k: v for k, v in example_cfg(path).items() if k != "steps_per_history_entry"})
+    cfg = {**example_cfg(path), "history_buffers": {"history_window": {
+        "history_size": 9, "input_interval": 2, "input_on_done": True, "history_keys": ["main_images",
+                                                                                        "wrist_images"]}}}
+    with pytest.raises(ValueError, match="input_on_done: with input_interval 2"):
+        rlinf.EvtaRewardModel(cfg)

@@ -1,30 +1,42 @@
 """An RLinf embodied reward model backed by an evta checkpoint.
 
-RLinf (``rlinf.models.embodiment.reward``) builds reward models as ``cls(cfg.reward.model)`` from a registry
-keyed by ``reward.model.model_type``; its ``EmbodiedRewardWorker`` calls ``model.compute_reward(reward_input)``
-with the batched observation dict of all environments and expects a float tensor ``[B]``. With
-``reward.reward_mode: history_buffer`` the dict carries ``history_input[<buffer>][<obs key>][env]`` — the
-list of that environment's recent frames — plus ``task_descriptions``, ``dones`` and ``env_infos``.
+RLinf (``rlinf.models.embodiment.reward``) builds reward models as ``cls(cfg.reward.model)`` from
+``reward_model_registry`` (model type -> class) keyed by ``reward.model.model_type``; its
+``EmbodiedRewardWorker`` calls ``model.compute_reward(reward_input)`` with the batched observation dict of all
+environments and expects a float tensor ``[B]``. With ``reward.reward_mode: history_buffer`` the dict
+carries ``history_input[<buffer>][<obs key>][env]`` — that environment's recent history entries, oldest
+first — plus ``task_descriptions``, ``dones`` and ``env_infos``.
+
+**Timescale.** evta windows are in environment steps: ``x_t = [o_{t-(w-1)s}, …, o_t]``. Stock RLinf's env
+worker runs one action chunk per call and keeps one history entry per chunk (the chunk's last frame), so
+consecutive entries lie ``c = actor.model.num_action_chunks`` env steps apart. The plug-in walks
+``s / c`` entries at a time; a stride that is not a multiple of ``c`` cannot be served from such a history
+and is refused. ``per_frame_history: true`` declares an env worker that appends every frame of a chunk as
+its own entry (the paper authors' RLinf overlay does this), so entries are env steps and any stride works.
 
 :class:`EvtaRewardModel` subclasses RLinf's ``BaseRewardModel`` when RLinf is importable (a plain
 ``nn.Module`` with the same constructor otherwise) and, per environment:
 
-1. takes the window ``x_t = [o_{t-(w-1)s}, …, o_t]`` from the end of the history buffer (frames before the
-   episode's start are left padding); without ``history_input`` it keeps its own per-env buffer of the
-   current frames (``main_images``, ``wrist_images``, ``states``), reset at ``dones``;
+1. takes the window from the end of the history (entries before the first one — RLinf never stores the
+   reset observation — are left padding); without ``history_input`` (``reward_mode: per_step``) it keeps
+   its own buffer of the entries it is sent (``main_images``, ``wrist_images``, ``states``), reset at
+   ``dones``;
 2. scores every environment's window in one model call: ``p̂``;
 3. returns ``r = p̂ − 1``, anchored at terminal success: the step at which an environment first reports
    success gets 0 (the environment's outcome under ``p − 1``) and its later steps get 0, until ``dones``
    resets it (:func:`evta.rl.reward.step_reward`).
 
 Config keys (under ``reward.model``): ``model_type: evta``, ``model_path`` (an evta checkpoint directory),
-``history_buffers`` (RLinf's; ``history_size`` must cover ``(w−1)·s+1`` frames), ``history_buffer_name``
+``steps_per_history_entry`` (env steps between two history entries; default: RLinf's
+``actor.model.num_action_chunks``, read from the config the reward model's section belongs to),
+``per_frame_history`` (default false; true: entries are env steps), ``history_buffers`` (RLinf's;
+``history_size`` counts entries and must cover ``(w−1)·s/c+1`` of them), ``history_buffer_name``
 (default: the first), ``obs_key_map`` (RLinf key -> evta key; default ``main_images -> main``,
 ``wrist_images -> wrist``, ``states -> state``, or ``states -> proprio`` for a checkpoint that reads the
 robot's own state as ``proprio`` (observation set ``cameras+proprio``); only the keys the checkpoint reads are
 mapped, the others are ignored), ``success_anchoring`` (default true), ``resize_images``
 (default false: a frame size other than the checkpoint's is an error), ``device``.
-See ``examples/rlinf/evta_reward.yaml``.
+See ``examples/rlinf/evta_reward.yaml`` and docs/INTEROP.md.
 """
 
 from __future__ import annotations
@@ -44,6 +56,9 @@ from ..windows import window_indices
 
 DEFAULT_KEY_MAP = {"main_images": "main", "wrist_images": "wrist", "states": "state"}
 SUCCESS_KEYS = ("success", "success_once", "success_at_end")
+# Where RLinf's config holds the policy's action-chunk length (the env worker reads actor.model, or
+# rollout.model when it only evaluates): one history entry per chunk.
+CHUNK_LENGTH_KEYS = ("actor.model.num_action_chunks", "rollout.model.num_action_chunks")
 
 
 def _rlinf_base() -> type[nn.Module]:
@@ -72,6 +87,44 @@ def _plain(value: Any) -> Any:
     if isinstance(value, (list, tuple)) or type(value).__name__ == "ListConfig":
         return [_plain(v) for v in value]
     return value
+
+
+def _from_full_config(cfg: Any, dotted: str) -> Any:
+    """``dotted`` in the whole RLinf config that ``cfg`` (its ``reward.model`` node) belongs to, else None."""
+    root = cfg._get_root() if hasattr(cfg, "_get_root") else None
+    if root is None or root is cfg:
+        return None
+    from omegaconf import OmegaConf
+
+    return OmegaConf.select(root, dotted, default=None)
+
+
+def _positive_int(value: Any, key: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{key}: must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def steps_per_history_entry(cfg: Any) -> tuple[int | None, str]:
+    """Env steps between two of RLinf's history entries, and the config key it came from.
+
+    ``per_frame_history: true`` -> 1; else ``reward.model.steps_per_history_entry``; else RLinf's action-chunk
+    length (:data:`CHUNK_LENGTH_KEYS`) from the full config; else ``(None, "")``.
+    """
+    explicit = _get(cfg, "steps_per_history_entry")
+    if bool(_get(cfg, "per_frame_history", False)):
+        if explicit is not None and explicit != 1:
+            raise ValueError(f"reward.model.steps_per_history_entry: {explicit!r} contradicts "
+                             "reward.model.per_frame_history: true (one entry per env step)")
+        return 1, "reward.model.per_frame_history"
+    if explicit is not None:
+        key = "reward.model.steps_per_history_entry"
+        return _positive_int(explicit, key), key
+    for key in CHUNK_LENGTH_KEYS:
+        value = _from_full_config(cfg, key)
+        if value is not None:
+            return _positive_int(value, key), key
+    return None, ""
 
 
 def to_numpy_frame(frame: Any, kind: str) -> np.ndarray:
@@ -131,7 +184,9 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         self.model = model.eval()
         self.spec = model_spec(model)
         self.window, self.stride = int(model.window), int(model.stride)
-        self.history_frames = (self.window - 1) * self.stride + 1
+        self.steps_per_entry, source = self._entry_spacing(cfg)
+        self.entry_stride = self.stride // self.steps_per_entry  # the window's stride in history entries
+        self.history_entries = (self.window - 1) * self.entry_stride + 1
         defaults = dict(DEFAULT_KEY_MAP)
         if PROPRIO_KEY in self.spec and "state" not in self.spec:  # RLinf's states: the robot's own state
             defaults["states"] = PROPRIO_KEY
@@ -147,23 +202,51 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         buffers = _plain(_get(cfg, "history_buffers")) or {}
         self.buffer_name = _get(cfg, "history_buffer_name") or next(iter(buffers), None)
         if self.buffer_name is not None:
-            buffer = buffers.get(self.buffer_name)
-            if buffer is None:
-                raise ValueError(f"reward.model.history_buffer_name: {self.buffer_name!r} is not one of "
-                                 f"history_buffers {sorted(buffers)}")
-            size = buffer.get("history_size")
-            if size is not None and int(size) < self.history_frames:
-                raise ValueError(f"reward.model.history_buffers.{self.buffer_name}.history_size: {size} frames, but "
-                                 f"a window (w={self.window}, s={self.stride}) spans {self.history_frames}")
-            keys = buffer.get("history_keys")
-            if keys is not None:
-                absent = sorted(k for k in self.key_map if k not in keys)
-                if absent:
-                    raise ValueError(f"reward.model.history_buffers.{self.buffer_name}.history_keys: add {absent} "
-                                     f"(the model reads {sorted(self.spec)})")
+            self._check_buffer(buffers, source)
         self.scorer = Scorer(self.model, ServeConfig(max_batch=int(_get(cfg, "max_batch", 256))))
         self._succeeded: np.ndarray | None = None
         self._own_history: dict[int, collections.deque] = {}
+
+    def _entry_spacing(self, cfg: Any) -> tuple[int, str]:
+        steps, source = steps_per_history_entry(cfg)
+        if self.window == 1:
+            return 1, source or "window 1"  # a one-frame window has no timescale
+        if steps is None:
+            raise ValueError(
+                "reward.model.steps_per_history_entry: not set, and the config has no "
+                f"{' / '.join(CHUNK_LENGTH_KEYS)}. RLinf keeps one history entry per action chunk: set it to the "
+                "policy's chunk length (e.g. steps_per_history_entry: ${actor.model.num_action_chunks}), or "
+                "per_frame_history: true for an env worker that keeps every frame")
+        if self.stride % steps:
+            raise ValueError(
+                f"{source}: {steps} env steps between history entries, but the checkpoint's window "
+                f"(w={self.window}, s={self.stride}) needs a frame every {self.stride} env steps; a history of "
+                f"one entry per {steps} steps does not hold them. Use an env worker that keeps every frame "
+                "(reward.model.per_frame_history: true, as the paper authors' RLinf overlay does) or a "
+                f"checkpoint whose stride is a multiple of {steps}")
+        return steps, source
+
+    def _check_buffer(self, buffers: dict[str, Any], source: str) -> None:
+        key = f"reward.model.history_buffers.{self.buffer_name}"
+        buffer = buffers.get(self.buffer_name)
+        if buffer is None:
+            raise ValueError(f"reward.model.history_buffer_name: {self.buffer_name!r} is not one of "
+                             f"history_buffers {sorted(buffers)}")
+        size = buffer.get("history_size")
+        if size is not None and int(size) < self.history_entries:
+            per = f"{self.steps_per_entry} env steps each ({source})" if self.steps_per_entry > 1 else "one per step"
+            raise ValueError(f"{key}.history_size: {size} entries, but a window (w={self.window}, s={self.stride} "
+                             f"env steps) spans {self.history_entries} entries of {per}")
+        interval = int(buffer.get("input_interval") or 1)
+        if interval > 1 and buffer.get("input_on_done"):
+            raise ValueError(f"{key}.input_on_done: with input_interval {interval}, RLinf sends at done only the "
+                             "entries since the last scored one, fewer than a window; use input_interval: 1 or "
+                             "input_on_done: false")
+        keys = buffer.get("history_keys")
+        if keys is not None:
+            absent = sorted(k for k in self.key_map if k not in keys)
+            if absent:
+                raise ValueError(f"{key}.history_keys: add {absent} (the model reads {sorted(self.spec)})")
 
     def forward(self, input_data: Any, labels: Any = None) -> dict[str, Any]:
         raise NotImplementedError("EvtaRewardModel is inference-only inside RLinf; train with `evta train` "
@@ -189,6 +272,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         return array
 
     def _histories(self, reward_input: Mapping[str, Any]) -> tuple[list[dict[str, list[Any]] | None], int]:
+        """Per env: the window's history entries (oldest first) for each RLinf key, or None before the first."""
         history_input = reward_input.get("history_input")
         if history_input is not None and self.buffer_name is not None:
             buffer = history_input.get(self.buffer_name)
@@ -203,11 +287,11 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
                     if src not in buffer:
                         raise ValueError(f"reward_input['history_input'][{self.buffer_name!r}]: key {src!r} missing "
                                          f"(have {sorted(buffer)})")
-                    per_env[src] = list(buffer[src][env])
+                    per_env[src] = list(buffer[src][env])[-self.history_entries:]
                 lengths = {len(v) for v in per_env.values()}
                 out.append(per_env if lengths and min(lengths) > 0 else None)
             return out, batch
-        # No history from RLinf (per-step mode): keep the last frames of each env ourselves.
+        # No history from RLinf (per-step mode): keep the entries of each env ourselves (one per call).
         current = {src: reward_input[src] for src in self.key_map if src in reward_input}
         absent = sorted(set(self.key_map) - set(current))
         if absent:
@@ -215,7 +299,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         batch = len(next(iter(current.values())))
         out = []
         for env in range(batch):
-            queue = self._own_history.setdefault(env, collections.deque(maxlen=self.history_frames))
+            queue = self._own_history.setdefault(env, collections.deque(maxlen=self.history_entries))
             queue.append({src: value[env] for src, value in current.items()})
             out.append({src: [frame[src] for frame in queue] for src in self.key_map})
         return out, batch
@@ -237,7 +321,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
                    for src, frames in history.items()}
             last = len(next(iter(obs.values()))) - 1
             jobs.append(ScoreJob(task=str(tasks[env]), observations=obs,
-                                 indices=window_indices([last], self.window, self.stride)))
+                                 indices=window_indices([last], self.window, self.entry_stride)))
             valid.append(env)
         p = np.full(batch, np.nan, dtype=np.float32)
         for env, result in zip(valid, self.scorer.score(jobs) if jobs else []):
@@ -260,17 +344,45 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         return torch.from_numpy(rewards)
 
 
-def register_with_rlinf(name: str = "evta") -> None:
-    """Add :class:`EvtaRewardModel` to RLinf's reward-model registry under ``model_type: <name>``.
+def register_with_rlinf(name: str = "evta") -> type[EvtaRewardModel]:
+    """Make RLinf's ``get_reward_model_class(name)`` return :class:`EvtaRewardModel`; returns the class.
 
-    Call it in the process that builds the reward worker's model (RLinf's workers are separate Ray
-    processes), or add the same entry to ``reward_model_registry`` in ``rlinf/models/embodiment/reward``.
+    RLinf's ``reward_model_registry`` maps a model type to the class itself (the worker calls
+    ``reward_cls(cfg.reward.model)``). A registry that cannot be written (a read-only mapping) is left as it
+    is and ``get_reward_model_class`` is wrapped instead, in RLinf's reward package and in its reward worker
+    module if that is already imported. Call it in the process that builds the reward worker's model (RLinf's
+    workers are separate Ray processes), or add ``"evta": EvtaRewardModel`` to the registry in
+    ``rlinf/models/embodiment/reward/__init__.py``.
     """
+    import sys
+
     try:
         import rlinf.models.embodiment.reward as rlinf_reward
     except ImportError as exc:
-        raise RuntimeError("RLinf is not installed (https://github.com/RLinf/RLinf)") from exc
+        raise RuntimeError(f"RLinf's reward package cannot be imported ({exc}): install RLinf "
+                           "(https://github.com/RLinf/RLinf)") from exc
     registry = rlinf_reward.reward_model_registry
-    lazy = any(isinstance(v, tuple) for v in registry.values())
-    # Newer RLinf stores (module, class) pairs it imports on demand; older RLinf stores classes.
-    registry[name] = (__name__, "EvtaRewardModel") if lazy else EvtaRewardModel
+    present = registry.get(name)
+    if present is not None and present is not EvtaRewardModel:
+        raise ValueError(f"RLinf's reward_model_registry already maps {name!r} to {present!r}; pick another name")
+    try:
+        registry[name] = EvtaRewardModel
+        return EvtaRewardModel
+    except TypeError:  # e.g. a MappingProxyType: resolve our name before RLinf's lookup instead
+        pass
+    lookup = rlinf_reward.get_reward_model_class
+    if getattr(lookup, "_evta_names", None) is not None:
+        lookup._evta_names.add(name)
+        return EvtaRewardModel
+
+    def get_reward_model_class(reward_model_type: str):
+        if reward_model_type in get_reward_model_class._evta_names:
+            return EvtaRewardModel
+        return lookup(reward_model_type)
+
+    get_reward_model_class._evta_names = {name}
+    rlinf_reward.get_reward_model_class = get_reward_model_class
+    worker = sys.modules.get("rlinf.workers.reward.reward_worker")  # it imported the function by name
+    if worker is not None and getattr(worker, "get_reward_model_class", None) is lookup:
+        worker.get_reward_model_class = get_reward_model_class
+    return EvtaRewardModel
