@@ -5,17 +5,28 @@ Layout of a store directory::
     evta-store.json          format marker {"format": "evta-store", "version": 1}
     index.jsonl              one JSON line per completed episode (the commit record)
     episodes/000000.npz      one compressed npz per episode (no pickles)
+    .evta-store.lock         the writers' lock (empty)
 
 An append writes the npz to a temporary name, fsyncs it, renames it into place, then appends one
 line to ``index.jsonl`` and fsyncs that. An episode is visible only once its index line is complete
 and its file's checksum matches, so a writer killed at any moment leaves every previously completed
-episode readable and no half-written one visible. On the next open for writing, a torn last index
-line is cut off and orphaned files are removed.
+episode readable and no half-written one visible. Before its next append a writer cuts a torn last
+index line and removes orphaned files.
+
+Several processes may append to one store at once: each append — re-reading the index if another
+writer grew it, repair, claiming the next file name, writing and fsyncing the file, appending and
+fsyncing the index line — runs holding an exclusive ``fcntl.flock`` on ``.evta-store.lock``, as does
+creating the store. Writers create temporary and not-yet-indexed files only while holding the lock, so
+the repair (also under the lock) only ever removes what a killed writer left. The kernel drops a
+killed writer's lock. ``flock`` is POSIX (Linux, macOS); on network file systems it is only as good as
+their lock support. Readers take no lock: they see an episode once its index line is complete.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import fcntl
 import hashlib
 import io
 import json
@@ -33,6 +44,7 @@ FORMAT = "evta-store"
 VERSION = 1
 PROVENANCE_FIELDS = ("source", "policy", "round", "seed", "task", "collection_version")
 """Meta fields every index record carries under ``provenance`` (None where the episode has none)."""
+LOCK_NAME = ".evta-store.lock"
 
 
 class StoreError(RuntimeError):
@@ -45,6 +57,17 @@ def _fsync_dir(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+@contextlib.contextmanager
+def store_lock(root: Path) -> Iterator[None]:
+    """Hold the exclusive writers' lock of the store at ``root`` (blocks until it is free)."""
+    fd = os.open(Path(root) / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing the only descriptor releases the lock
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -109,13 +132,7 @@ class EpisodeStore:
         if not marker.exists():
             if not create:
                 raise StoreError(f"{self.root}: not an evta episode store (no evta-store.json)")
-            # A creation killed between mkdir and the marker leaves only an empty episodes/: that is ours.
-            leftover = [p for p in self.root.iterdir() if not p.name.startswith(".")] if self.root.exists() else []
-            if any(not (p.name == "episodes" and p.is_dir() and not any(p.iterdir())) for p in leftover):
-                raise StoreError(f"{self.root}: directory exists and holds files that are not an evta store; "
-                                 "refusing to write into it")
-            (self.root / "episodes").mkdir(parents=True, exist_ok=True)
-            write_atomic(marker, json.dumps({"format": FORMAT, "version": VERSION}).encode())
+            self._create(marker)
         try:
             info = json.loads(marker.read_text())
         except (OSError, json.JSONDecodeError) as exc:
@@ -126,6 +143,21 @@ class EpisodeStore:
         self._records: list[dict[str, Any]] = []
         self._read_only = False  # True on subsets (see subset)
         self._load_index()
+
+    def _create(self, marker: Path) -> None:
+        """Make ``root`` a store, under the writers' lock: writers starting together create it once."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        with store_lock(self.root):
+            if marker.exists():  # another writer created it while this one waited
+                return
+            # A creation killed between mkdir and the marker leaves only an empty episodes/: that is ours.
+            leftover = [p for p in self.root.iterdir() if not p.name.startswith(".")]
+            if any(not (p.name == "episodes" and p.is_dir() and not any(p.iterdir())) for p in leftover):
+                raise StoreError(f"{self.root}: directory exists and holds files that are not an evta store; "
+                                 "refusing to write into it")
+            (self.root / "episodes").mkdir(exist_ok=True)
+            write_atomic(marker, json.dumps({"format": FORMAT, "version": VERSION}).encode())  # fsyncs root
+            _fsync_dir(self.root.parent)
 
     # ------------------------------------------------------------------ index
     @property
@@ -156,7 +188,8 @@ class EpisodeStore:
             self._records.append(record)
 
     def _repair_for_append(self) -> None:
-        """Cut a torn index tail and remove files no committed record points to."""
+        """Cut a torn index tail and remove files no committed record points to. Runs under the writers'
+        lock: no live writer has a temporary or unindexed file then, so everything removed is a dead one's."""
         if self._torn_tail:
             size = self.index_path.stat().st_size
             with open(self.index_path, "r+b") as fh:
@@ -172,10 +205,10 @@ class EpisodeStore:
         self._repaired = True
 
     def _sync_for_append(self) -> None:
-        """Before writing: re-read the index only if it changed on disk since this object last read or
-        wrote it (another process appended, or a crash tore its tail), and repair once after each read.
-        Appending many episodes thus costs one ``stat`` each, not a re-read of the whole index."""
-        self._refuse_if_read_only("appended to")
+        """Before writing, under the lock: re-read the index only if it changed on disk since this object
+        last read or wrote it (another process appended, or a crash tore its tail), and repair once after
+        each read. Appending many episodes thus costs one ``stat`` each, not a re-read of the whole index
+        (the index only grows, and only a torn tail is ever cut, so an unchanged size is unchanged content)."""
         size = self.index_path.stat().st_size if self.index_path.exists() else 0
         if size != self._index_size:
             self._load_index()
@@ -185,7 +218,13 @@ class EpisodeStore:
     # ------------------------------------------------------------------ writing
     def append(self, episode: Episode, **provenance: Any) -> int:
         """Store one episode durably; returns its index. Provenance (:data:`PROVENANCE_FIELDS`): source,
-        policy, round, seed, task, collection_version; any other keyword goes to the episode's meta only."""
+        policy, round, seed, task, collection_version; any other keyword goes to the episode's meta only.
+        Safe with other processes appending to the same store (see the module docstring)."""
+        self._refuse_if_read_only("appended to")
+        with store_lock(self.root):
+            return self._append_locked(episode, provenance)
+
+    def _append_locked(self, episode: Episode, provenance: dict[str, Any]) -> int:
         self._sync_for_append()
         number = len(self._records)
         name = f"{number:06d}.npz"
@@ -203,12 +242,16 @@ class EpisodeStore:
                   "target": stored.target, "frame_skip": stored.frame_skip,
                   "provenance": {k: meta.get(k) for k in PROVENANCE_FIELDS}, "spec": stored.spec()}
         line = (json.dumps(record) + "\n").encode()
+        created = not self.index_path.exists()
         fd = os.open(self.index_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
-            os.write(fd, line)
+            if os.write(fd, line) != len(line):
+                raise StoreError(f"{self.index_path}: short write appending episode {number}")
             os.fsync(fd)
         finally:
             os.close(fd)
+        if created:  # the new index's directory entry must reach the disk too
+            _fsync_dir(self.root)
         self._records.append(record)
         self._index_size += len(line)
         return number
