@@ -20,8 +20,10 @@ def _mae(model, episodes, truths):
 
 def _cfg(method, **kw):
     # the random walk's state holds its time feature (its success probability depends on it): privileged
+    # walks are ~22 steps long: anchors every 2 env steps (not the MetaWorld default of 16) give each
+    # walk ~11 tuples an epoch
     settings = dict(method=method, epochs=30, lr=1e-3, text_encoder="hash", d_model=32, n_layers=1,
-                    progress_bar=False, obs_set="privileged")
+                    progress_bar=False, obs_set="privileged", anchor_every=2)
     settings.update(kw)
     return TrainConfig(**settings)
 
