@@ -227,3 +227,53 @@ def test_cli_import_export_round_trip(tmp_path):
     assert len(back) == 2 and all(e.success for e in back)
     np.testing.assert_array_equal(back[0].observations["main"], s[3].observations["main"])
     assert main(["export", "--store", str(tmp_path / "nostore"), "--out", str(out)]) == 1
+
+
+def test_export_refuses_what_the_authors_loader_misreads(tmp_path):
+    """One camera -> KeyError obs_wrist_images there, state only -> obs_main_images, frame_skip 2 -> windows
+    twice as long in time: refused with the reason, nothing written (an old file stays), unless overridden."""
+    from evta.io.hdf5 import IncompatibleExport
+
+    good = make_episodes()
+    n = 5
+    one_camera = Episode(task="push", observations={"corner": rng.integers(0, 256, (n, 12, 12, 3), dtype=np.uint8)},
+                         success=True, name="one-cam")
+    state_only = Episode(task="push", observations={"state": rng.normal(size=(n, 3)).astype(np.float32)},
+                         success=False, target=0.0)
+    skipped = Episode(task="push", observations=dict(good[0].observations), success=True, frame_skip=2)
+    path = tmp_path / "out.hdf5"
+    path.write_bytes(b"an older export")
+    cases = [(one_camera, r"no camera is written as obs_wrist_images .*\['corner'\] are written as "
+                          r"\['obs_main_images'\]"),
+             (state_only, r"no camera is written as obs_main_images or obs_wrist_images"),
+             (skipped, r"frame_skip 2: one frame every 2 env steps.*2x the time")]
+    for episode, reason in cases:
+        with pytest.raises(IncompatibleExport, match=r"episode 2 .*the paper authors' loader would misread out\.hdf5: "
+                                                     + reason + r".*allow_incompatible=True"):
+            write_paper_hdf5([*good[:2], episode], path)
+        assert path.read_bytes() == b"an older export"
+        assert [p.name for p in tmp_path.iterdir()] == ["out.hdf5"]  # no temp file left either
+    # the override writes them for evta's reader, which restores its own keys and frame_skip
+    write_paper_hdf5([one_camera], path, allow_incompatible=True)
+    with h5py.File(path) as f:
+        assert set(f["traj_0"]) == {"obs_main_images", "rewards", "dones"}
+    assert list(read_paper_hdf5(path))[0].observations.keys() == {"corner"}
+    assert write_paper_hdf5([*good, skipped], path, allow_incompatible=True) == 4
+    back = list(read_paper_hdf5(path))
+    assert back[3].frame_skip == 2 and [e.frame_skip for e in back[:3]] == [1, 1, 1]
+    with pytest.raises(IncompatibleExport, match="obs_wrist_images"):
+        write_paper_hdf5(good, path, key_map={"corner": "main"})  # gripperPOV is not named wrist
+
+
+def test_cli_export_refusal_and_override(tmp_path, capsys):
+    from evta.cli import main
+    from evta.store import EpisodeStore
+
+    store = tmp_path / "store"
+    EpisodeStore(store).append(Episode(task="push", success=True, observations={
+        "corner": rng.integers(0, 256, (4, 8, 8, 3), dtype=np.uint8)}))
+    out = tmp_path / "export.hdf5"
+    assert main(["export", "--store", str(store), "--out", str(out)]) == 1
+    assert "obs_wrist_images" in capsys.readouterr().err and not out.exists()
+    assert main(["export", "--store", str(store), "--out", str(out), "--allow-incompatible"]) == 0
+    assert len(list(read_paper_hdf5(out))) == 1

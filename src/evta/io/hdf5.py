@@ -17,6 +17,13 @@ its own key names; ``camera_map`` overrides either way. The layout stores one ac
 :class:`Episode` keeps the ``T-1`` actions between its ``T`` observations, and the writer pads the last row
 with zeros.
 
+The paper authors' loader reads ``obs_main_images`` and ``obs_wrist_images`` of every group and takes
+consecutive frames as consecutive env steps. The writer therefore refuses (before any file is in place) an
+episode without a camera for either name, or stored every ``frame_skip > 1`` steps — that loader would
+raise ``KeyError`` on the first and read the second's windows over ``frame_skip`` times the time — unless
+``allow_incompatible=True`` (``evta export --allow-incompatible``): such files are for evta's own reader,
+which reads the ``frame_skip`` attribute and any set of cameras.
+
 LIBERO / robomimic demonstrations::
 
     data/                          attrs: env_args (JSON), problem_info (JSON, LIBERO: language_instruction)
@@ -204,12 +211,38 @@ def default_export_map(keys: Iterable[str]) -> dict[str, str]:
     return out
 
 
+class IncompatibleExport(ValueError):
+    """An episode the paper authors' HDF5 loader would fail on or misread. The message says why and how to
+    write it anyway."""
+
+
+def paper_loader_problems(episode: Episode, mapping: dict[str, str]) -> list[str]:
+    """Why the paper authors' loader would fail on or misread ``episode`` written with ``mapping`` (evta key
+    -> layout name); empty when it reads it as evta does."""
+    images = sorted(k for k, v in episode.observations.items() if observation_kind(v) == "image")
+    written = [f"obs_{mapping.get(k, k)}_images" for k in images]
+    problems = []
+    missing = [f"obs_{name}_images" for name in PAPER_CAMERAS if f"obs_{name}_images" not in written]
+    if missing:
+        problems.append(f"no camera is written as {' or '.join(missing)} (the authors' loader reads "
+                        "obs_main_images and obs_wrist_images and raises KeyError without either; this episode's "
+                        f"cameras {images} are written as {written}; name them with key_map / --camera-map "
+                        "EVTA=main EVTA=wrist)")
+    if episode.frame_skip != 1:
+        problems.append(f"frame_skip {episode.frame_skip}: one frame every {episode.frame_skip} env steps, but the "
+                        "authors' loader takes consecutive frames as consecutive steps, so its windows would span "
+                        f"{episode.frame_skip}x the time (the frame_skip attribute is evta's alone)")
+    return problems
+
+
 def write_paper_hdf5(episodes: Iterable[Episode], path: str | os.PathLike, key_map: dict[str, str] | None = None,
-                     compression: str | None = "gzip") -> int:
+                     compression: str | None = "gzip", allow_incompatible: bool = False) -> int:
     """Write episodes as ``traj_<i>`` groups of one file (atomically: a temp file renamed into place).
 
     ``key_map``: evta key -> layout name (``corner -> main`` writes ``obs_main_images``); by default the
     preferred third-person and wrist keys (see :func:`default_export_map`). Returns the episode count.
+    Raises :class:`IncompatibleExport` (and leaves no file) for an episode the paper authors' loader would
+    fail on or misread (:func:`paper_loader_problems`), unless ``allow_incompatible``.
     """
     h5py = require("h5py")
     path = Path(path)
@@ -221,6 +254,13 @@ def write_paper_hdf5(episodes: Iterable[Episode], path: str | os.PathLike, key_m
         with h5py.File(tmp, "w") as handle:
             for count, episode in enumerate(episodes, start=1):  # noqa: B007 - count is the result
                 mapping = key_map if key_map is not None else default_export_map(episode.observations)
+                problems = [] if allow_incompatible else paper_loader_problems(episode, mapping)
+                if problems:
+                    raise IncompatibleExport(
+                        f"episode {count - 1} ({episode.name or episode.task!r}): the paper authors' loader would "
+                        f"misread {path.name}: " + "; ".join(problems) + ". No file was written (an existing "
+                        "one is left as it was). To write it anyway, for evta's own reader, pass "
+                        "allow_incompatible=True (evta export --allow-incompatible)")
                 group = handle.create_group(f"traj_{count - 1}")
                 used: dict[str, str] = {}
                 for key, value in sorted(episode.observations.items()):
