@@ -227,6 +227,14 @@ def test_cli_import_export_round_trip(tmp_path):
     assert len(back) == 2 and all(e.success for e in back)
     np.testing.assert_array_equal(back[0].observations["main"], s[3].observations["main"])
     assert main(["export", "--store", str(tmp_path / "nostore"), "--out", str(out)]) == 1
+    # importing the same files again adds nothing; a source that fails leaves no store
+    assert main(["import", "--format", "hdf5", str(src), "--out", str(store)]) == 0
+    assert main(["import", "--format", "robomimic", str(tmp_path / "demo.hdf5"), "--out", str(store),
+                 "--keys", "main", "wrist"]) == 0
+    assert len(open_store(store)) == 5
+    (tmp_path / "empty.hdf5").write_bytes(b"")
+    assert main(["import", "--format", "hdf5", str(tmp_path / "empty.hdf5"), "--out", str(tmp_path / "s2")]) == 1
+    assert not (tmp_path / "s2").exists()
 
 
 def test_export_refuses_what_the_authors_loader_misreads(tmp_path):

@@ -274,3 +274,22 @@ def test_cli_import_lerobot(tmp_path, capsys):
     assert main(["import", "--format", "lerobot", str(root), "--out", str(tmp_path / "s2"),
                  "--success-field", "nope"]) == 1
     assert "nope" in capsys.readouterr().err
+    assert not (tmp_path / "s2").exists()  # a failed import leaves no (empty) store behind
+
+
+def test_cli_import_lerobot_twice_adds_each_episode_once(tmp_path, capsys):
+    from evta.cli import main
+    from evta.store import open_store
+
+    root = make_v30(tmp_path / "ds")
+    out = tmp_path / "store"
+    args = ["import", "--format", "lerobot", str(root), "--out", str(out), "--success-field", "success"]
+    assert main([*args, "--limit", "2"]) == 0  # as if the first import had stopped halfway
+    assert len(open_store(out)) == 2
+    assert main(args) == 0
+    assert main(args) == 0
+    store = open_store(out)
+    assert len(store) == 3 and [e.meta["episode_index"] for e in store] == [0, 1, 2]
+    origins = [r["provenance"]["origin"] for r in store.records]
+    assert origins == [f"lerobot:{root.resolve()}#episode_{i}" for i in range(3)]
+    assert "imported 0 episodes" in capsys.readouterr().out.splitlines()[-1]

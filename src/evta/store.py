@@ -42,8 +42,9 @@ from .episode import Episode, EpisodeError
 
 FORMAT = "evta-store"
 VERSION = 1
-PROVENANCE_FIELDS = ("source", "policy", "round", "seed", "task", "collection_version")
-"""Meta fields every index record carries under ``provenance`` (None where the episode has none)."""
+PROVENANCE_FIELDS = ("source", "policy", "round", "seed", "task", "collection_version", "origin")
+"""Meta fields every index record carries under ``provenance`` (None where the episode has none; records
+written before a field joined lack it). ``origin``: the source episode an imported one was read from."""
 LOCK_NAME = ".evta-store.lock"
 
 
@@ -218,7 +219,7 @@ class EpisodeStore:
     # ------------------------------------------------------------------ writing
     def append(self, episode: Episode, **provenance: Any) -> int:
         """Store one episode durably; returns its index. Provenance (:data:`PROVENANCE_FIELDS`): source,
-        policy, round, seed, task, collection_version; any other keyword goes to the episode's meta only.
+        policy, round, seed, task, collection_version, origin; any other keyword goes to the episode's meta only.
         Safe with other processes appending to the same store (see the module docstring)."""
         self._refuse_if_read_only("appended to")
         with store_lock(self.root):

@@ -1,9 +1,17 @@
-"""``evta import``: read a LeRobot dataset or HDF5 rollouts/demos and append them to an episode store."""
+"""``evta import``: read a LeRobot dataset or HDF5 rollouts/demos and append them to an episode store.
+
+Importing is idempotent: each episode records its ``origin`` (format, resolved file or dataset root, and the
+episode's key there) in its provenance, and an episode whose origin the store already holds is skipped, so
+importing a dataset twice, or again after an import that failed halfway, adds each episode once. The store
+is created only once the first episode has been read, so an import that fails at once leaves no store.
+"""
 
 from __future__ import annotations
 
 import argparse
+import itertools
 from collections.abc import Iterator
+from pathlib import Path
 
 from ..episode import Episode
 from . import parse_key_map
@@ -30,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flip", choices=("auto", "yes", "no"), default="auto",
                         help="robomimic: rotate images 180 degrees (auto: yes for LIBERO files)")
     parser.add_argument("--task", default=None, help="robomimic: task string overriding the file's instruction")
-    parser.add_argument("--limit", type=int, default=None, help="stop after this many episodes")
+    parser.add_argument("--limit", type=int, default=None, help="stop after adding this many episodes")
     parser.add_argument("--round", type=int, default=None, help="provenance: RLER round of these episodes")
 
 
@@ -50,18 +58,38 @@ def episodes_from(args: argparse.Namespace) -> Iterator[Episode]:
                           truncate_at_success=truncate)
 
 
+def origin(args: argparse.Namespace, episode: Episode) -> str:
+    """Where an imported episode came from: ``<format>:<file or dataset root>#<episode key>``."""
+    meta = episode.meta
+    if args.format == "lerobot":
+        return f"lerobot:{Path(args.src).resolve()}#episode_{int(meta['episode_index'])}"
+    key = meta.get("traj_key") if args.format == "hdf5" else meta.get("demo_key")
+    return f"{args.format}:{Path(meta['file']).resolve()}#{key}"
+
+
 def run(args: argparse.Namespace) -> int:
     from ..store import EpisodeStore
 
+    episodes = iter(episodes_from(args))
+    first = next(episodes, None)  # read before the store exists: a source that fails at once leaves none
+    if first is None:
+        print(f"no episodes in {args.src}; {args.out} left as it was")
+        return 0
     store = EpisodeStore(args.out)
     before = len(store)
-    successes = 0
-    for count, episode in enumerate(episodes_from(args), start=1):
-        store.append(episode, source=f"import:{args.format}", round=args.round)
+    seen = {(r.get("provenance") or {}).get("origin") for r in store.records}
+    added = successes = skipped = 0
+    for episode in itertools.chain([first], episodes):
+        key = origin(args, episode)
+        if key in seen:
+            skipped += 1
+            continue
+        store.append(episode, source=f"import:{args.format}", round=args.round, origin=key)
+        seen.add(key)
+        added += 1
         successes += episode.success
-        if args.limit is not None and count >= args.limit:
+        if args.limit is not None and added >= args.limit:
             break
-    added = len(store) - before
-    print(f"imported {added} episodes ({successes} successes) from {args.src} into {args.out} "
-          f"(store holds {len(store)})")
+    print(f"imported {len(store) - before} episodes ({successes} successes) from {args.src} into {args.out} "
+          f"(store holds {len(store)}" + (f"; {skipped} already there, skipped)" if skipped else ")"))
     return 0
