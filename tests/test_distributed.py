@@ -123,6 +123,12 @@ def test_the_paper_preset_builds_its_config_with_the_cameras_set(tmp_path):
     cfg = PAPER_PRESET.train_config(**_explicit_train_fields(args), out_dir=args.out)
     assert cfg.obs_set == "cameras" == PAPER_PRESET.model_config().obs_set  # the paper's model sees images only
     assert (cfg.epochs, cfg.lr, cfg.chunk, cfg.grad_clip) == (2, 1e-5, 1, 0.5)
+    # an explicit flag wins over the preset even when it equals the flag's own default
+    args = parser.parse_args(["--store", "s", "--out", "o", "--preset", "paper", "--chunk", "8", "--grad-clip", "1.0",
+                              "--lr", "3e-4", "--no-progress-bar"])
+    cfg = PAPER_PRESET.train_config(**_explicit_train_fields(args), out_dir=args.out)
+    assert (cfg.chunk, cfg.grad_clip, cfg.lr, cfg.progress_bar) == (8, 1.0, 3e-4, False)
+    assert cfg.epochs == PAPER_PRESET.train["epochs"] and cfg.ema_every == PAPER_PRESET.train["ema_every"]
     # a model of another set is refused before any training, naming both sets
     eps = episodes(2)
     store = EpisodeStore(tmp_path / "store")

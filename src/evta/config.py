@@ -16,6 +16,35 @@ def opt(default: Any, help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors 
     return dataclasses.field(default=default, metadata={"help": help, **kwargs})
 
 
+EXPLICIT = "_explicit_options"
+"""Namespace attribute holding the ``dest`` of every option given on the command line."""
+
+
+def _remember(namespace: argparse.Namespace, dest: str) -> None:
+    given = set(getattr(namespace, EXPLICIT, ()))
+    given.add(dest)
+    setattr(namespace, EXPLICIT, given)
+
+
+class _Store(argparse._StoreAction):
+    def __call__(self, parser, namespace, values, option_string=None):  # noqa: ANN001
+        super().__call__(parser, namespace, values, option_string)
+        _remember(namespace, self.dest)
+
+
+class _Bool(argparse.BooleanOptionalAction):
+    def __call__(self, parser, namespace, values, option_string=None):  # noqa: ANN001
+        super().__call__(parser, namespace, values, option_string)
+        _remember(namespace, self.dest)
+
+
+def explicit_fields(cls: type, args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The fields of ``cls`` given on the command line, whatever their value (a flag equal to its default
+    still counts, so it overrides a preset)."""
+    given = getattr(args, EXPLICIT, set())
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if f.name in given and f.name not in skip}
+
+
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
     hints = typing.get_type_hints(cls)
     group = parser.add_argument_group(cls.__name__)
@@ -30,17 +59,17 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
         if "choices" in f.metadata:
             kwargs["choices"] = f.metadata["choices"]
         if hint is bool:
-            parser_action = argparse.BooleanOptionalAction
-            group.add_argument(flag, action=parser_action, **kwargs)
+            group.add_argument(flag, action=_Bool, **kwargs)
             continue
         origin = typing.get_origin(hint)
         args = [a for a in typing.get_args(hint) if a is not type(None)]
         if origin in (list, tuple):
-            group.add_argument(flag, nargs="*", type=args[0] if args and args[0] is not Ellipsis else str, **kwargs)
+            group.add_argument(flag, nargs="*", type=args[0] if args and args[0] is not Ellipsis else str,
+                               action=_Store, **kwargs)
         elif origin is typing.Union or (args and origin is not None):
-            group.add_argument(flag, type=args[0], **kwargs)
+            group.add_argument(flag, type=args[0], action=_Store, **kwargs)
         else:
-            group.add_argument(flag, type=hint, **kwargs)
+            group.add_argument(flag, type=hint, action=_Store, **kwargs)
 
 
 def dataclass_from_args(cls: type, args: argparse.Namespace, **extra: Any) -> Any:

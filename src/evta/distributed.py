@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .config import add_dataclass_arguments, dataclass_from_args, opt
+from .config import add_dataclass_arguments, dataclass_from_args, explicit_fields, opt
 from .episode import Episode
 from .models.base import SuccessModel
 from .store import EpisodeStore, open_store, write_atomic
@@ -245,10 +245,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _explicit_train_fields(args: argparse.Namespace) -> dict[str, Any]:
-    """TrainConfig fields given on the command line (different from the defaults) override the preset."""
-    defaults = TrainConfig()
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
-            if hasattr(args, f.name) and f.name != "out_dir" and getattr(args, f.name) != getattr(defaults, f.name)}
+    """TrainConfig fields given on the command line override the preset, even when equal to the default."""
+    return explicit_fields(TrainConfig, args, skip=("out_dir",))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
