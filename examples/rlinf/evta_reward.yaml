@@ -5,11 +5,16 @@
 #    (main = third-person camera, wrist = wrist camera):
 #      evta import --format hdf5 rollouts/ --out store/        # or --format lerobot / robomimic
 #      evta train --store store/ --out ckpt/ ...
-# 2. Register the model type in the reward worker's process: add
-#      "evta": ("evta.integrations.rlinf", "EvtaRewardModel"),
-#    to reward_model_registry in rlinf/models/embodiment/reward/__init__.py
-#    (or call evta.integrations.rlinf.register_with_rlinf() where that module is imported).
+# 2. Register the model type in the reward worker's process: call
+#      from evta.integrations.rlinf import register_with_rlinf; register_with_rlinf()
+#    or add the class itself to reward_model_registry in rlinf/models/embodiment/reward/__init__.py:
+#      from evta.integrations.rlinf import EvtaRewardModel
+#      reward_model_registry = {..., "evta": EvtaRewardModel}
 # 3. Merge this section into the RLinf config; everything else stays as in the base config.
+#    Windows are in env steps. Stock RLinf keeps one history entry per action chunk
+#    (actor.model.num_action_chunks env steps apart), so a w=5, s=2 checkpoint needs 1-step chunks or
+#    an env worker that keeps every frame (the paper authors' overlay), declared below with
+#    per_frame_history: True. Without it the plug-in refuses a stride the chunk length cannot serve.
 
 cluster:
   component_placement:
@@ -28,13 +33,15 @@ reward:
     success_anchoring: True         # first-success step and later steps get 0 (until dones reset the env)
     resize_images: False            # True: resize frames to the checkpoint's image size
     max_batch: 256                  # windows per model call
+    per_frame_history: True         # the env worker keeps every frame (the authors' overlay); with stock
+                                    # RLinf set False and use num_action_chunks that divide the stride
     obs_key_map:                    # RLinf observation key -> evta observation key
       main_images: main
       wrist_images: wrist
     history_buffer_name: history_window
     history_buffers:
       history_window:
-        history_size: 9             # >= (window - 1) * stride + 1 = 9 for w=5, s=2
+        history_size: 9             # entries: >= (w - 1) * s / c + 1 = 9 for w=5, s=2 per frame
         input_interval: 1           # score every step
         history_keys: [main_images, wrist_images]
         input_on_done: True         # score the terminal step too
