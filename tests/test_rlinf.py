@@ -41,6 +41,7 @@ def checkpoint(tmp_path_factory):
 def example_cfg(path):
     cfg = yaml.safe_load(EXAMPLE.read_text())["reward"]["model"]
     cfg.update(model_path=str(path), device="cpu", num_envs=3)  # RLinf's worker injects num_envs
+    cfg.pop("per_frame_history", None)  # each test says how its history is kept
     cfg["steps_per_history_entry"] = 1  # these inputs hold one entry per env step
     return cfg
 
@@ -222,6 +223,7 @@ def rlinf_config(path, chunk, history_size, **model_keys):
     from omegaconf import OmegaConf, open_dict
 
     reward = yaml.safe_load(EXAMPLE.read_text())["reward"]
+    reward["model"].pop("per_frame_history", None)  # each test says how its history is kept
     reward["model"].update(model_path=str(path), device="cpu", **model_keys)
     reward["model"]["history_buffers"]["history_window"]["history_size"] = history_size
     cfg = OmegaConf.create({"actor": {"model": {"num_action_chunks": chunk}}, "reward": reward})
@@ -360,3 +362,11 @@ def test_strides_a_chunk_history_cannot_hold_are_refused(real_rlinf, checkpoint)
                                                                                         "wrist_images"]}}}
     with pytest.raises(ValueError, match="input_on_done: with input_interval 2"):
         rlinf.EvtaRewardModel(cfg)
+
+
+def test_the_shipped_example_builds_for_a_w5_s2_checkpoint(checkpoint):
+    path, _ = checkpoint
+    cfg = yaml.safe_load(EXAMPLE.read_text())["reward"]["model"]
+    cfg.update(model_path=str(path), device="cpu", num_envs=2)
+    rm = rlinf.EvtaRewardModel(cfg)
+    assert rm.steps_per_entry == 1  # per-frame history: entries are env steps
