@@ -12,6 +12,9 @@ def __getattr__(name):  # lazy: importing evta must not pay for torch until a mo
     if name in ("RewardModel", "ModelConfig"):
         from .models import reward_model
         return getattr(reward_model, name)
+    if name in ("load_model", "CheckpointError", "SuccessModel"):
+        from . import models
+        return getattr(models, name)
     if name in ("TrainConfig", "train"):
         from . import training
         return getattr(training, name)

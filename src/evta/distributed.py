@@ -31,6 +31,7 @@ from torch import nn
 from .config import add_dataclass_arguments, dataclass_from_args, explicit_fields, opt
 from .episode import Episode
 from .models.base import SuccessModel
+from .models.factory import load_model  # also importable from here, as before
 from .store import EpisodeStore, open_store, write_atomic
 from .training import (
     Chunk,
@@ -181,20 +182,6 @@ def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfi
         write_atomic(out / "train_log.json", (json.dumps(inner.training_log, indent=2) + "\n").encode())
     accelerator.wait_for_everyone()
     return inner
-
-
-# ---------------------------------------------------------------------------------------------- loading
-def load_model(directory: str | Path, expect: dict[str, Any] | None = None, **kwargs: Any) -> SuccessModel:
-    """Load either backbone's checkpoint from its directory."""
-    from .models.qwen3vl import is_qwen3vl_checkpoint
-
-    if is_qwen3vl_checkpoint(directory):
-        from .models.qwen3vl import Qwen3VLRewardModel
-
-        return Qwen3VLRewardModel.from_pretrained(directory, expect=expect, **kwargs)
-    from .models.reward_model import RewardModel
-
-    return RewardModel.from_pretrained(directory, expect=expect)
 
 
 # ---------------------------------------------------------------------------------------------- CLI

@@ -36,6 +36,7 @@ import numpy as np
 
 from . import metrics
 from .episode import Episode
+from .models.factory import load_model  # either backbone's directory; imports torch only when it loads
 from .windows import eval_anchors, index_stride, reversed_anchors
 
 __all__ = ["evaluate", "task_key", "add_arguments", "run", "load_model"]
@@ -202,18 +203,10 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-def load_model(path: str | Path) -> Any:
-    """Load a saved reward model directory (``save_pretrained``) for evaluation."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such model directory")
-    from .models import reward_model  # torch is imported only when a model is needed
-
-    return reward_model.RewardModel.from_pretrained(path)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="directory written by save_pretrained / evta train")
+    parser.add_argument("--model", required=True,
+                        help="model directory written by save_pretrained / evta train / evta train-dist "
+                             "(either backbone)")
     parser.add_argument("--demos", required=True, help="episode store of held-out expert demonstrations")
     parser.add_argument("--rollouts", required=True, help="episode store of held-out mixed-quality rollouts")
     parser.add_argument("--out", required=True, help="output directory (results.json/.md/.csv, PNG plots)")

@@ -298,10 +298,10 @@ class RLERRun:
         return GaussianPolicy.from_pretrained(self.policy_dir(k))
 
     def load_reward(self, k: int | str) -> Any:
-        from .models.reward_model import RewardModel
+        from .models.factory import load_model
 
-        return RewardModel.from_pretrained(self.reward_dir(k) / "model", expect={
-            "window": self.cfg.window, "stride": self.cfg.stride, "obs_set": self.cfg.obs}).eval()
+        return load_model(self.reward_dir(k) / "model", expect={
+            "window": self.cfg.window, "stride": self.cfg.stride, "obs_set": self.cfg.obs})
 
     def ids(self, source: str, rounds: range | list[int] | None = None, policy: str | None = None) -> list[int]:
         self.store.refresh()
@@ -405,8 +405,10 @@ class RLERRun:
                              **({"actor_lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
             policy, history, _ = train_iql(data, start, icfg)
             return policy, {"algo": "iql", "transitions": len(data), "updates": iql_steps, "history": history[-3:]}
+        from .models.factory import observation_spec
+
         model = self.load_reward(model_key)
-        cameras = tuple(model.image_keys)
+        cameras = tuple(k for k, v in observation_spec(model).items() if v["kind"] == "image")
         from .rl.run import make_task_env
 
         if self.cfg.algo == "grpo":

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from .models.factory import load_model
 from .store import open_store
 
 
@@ -45,7 +46,7 @@ def score_store(model, store, out_path: str | os.PathLike, progress: bool = True
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="model directory (save_pretrained output)")
+    parser.add_argument("--model", required=True, help="model directory (save_pretrained output; either backbone)")
     parser.add_argument("--store", required=True, help="episode store to score")
     parser.add_argument("--out", required=True, help="output JSONL path")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -53,12 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .models.reward_model import RewardModel
-
     if args.threads:
         torch.set_num_threads(args.threads)
     store = open_store(args.store)
-    model = RewardModel.from_pretrained(args.model)
+    model = load_model(args.model)
     stats = score_store(model, store, args.out, progress=not args.no_progress)
     print(f"scored {stats['episodes']} episodes ({stats['frames']} frames, "
           f"{stats['frames_per_second']:.0f} frames/s) -> {args.out}")

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from .models.factory import load_model, observation_spec
 from .windows import PAD, compact, index_stride, window_indices
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
@@ -72,12 +73,8 @@ class RequestError(Exception):
 
 def model_spec(model: Any) -> dict[str, dict[str, Any]]:
     """``{key: {"kind", "shape"}}`` of the observations a model reads (its observation set's keys; a request
-    may carry other keys, which are ignored)."""
-    spec = getattr(getattr(model, "config", None), "obs_spec", None) or getattr(model, "obs_spec", None)
-    if not spec:
-        raise RuntimeError(f"{type(model).__name__}: no observation spec (model.config.obs_spec)")
-    return {k: {"kind": v["kind"], "shape": [int(s) for s in v["shape"]]} for k, v in spec.items()
-            if k in model.observation_keys}
+    may carry other keys, which are ignored). ``None`` in a shape: any size (the Qwen3-VL backbone resizes)."""
+    return observation_spec(model)
 
 
 def encode_array(array: np.ndarray) -> dict[str, Any]:
@@ -180,9 +177,10 @@ class Scorer:
         if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
                                                   for s in shape):
             raise RequestError(400, f"field {field!r}: shape must be a list of non-negative integers")
-        if shape[1:] != spec["shape"]:
+        if len(shape) != len(spec["shape"]) + 1 or any(want is not None and have != want
+                                                      for have, want in zip(shape[1:], spec["shape"])):
             raise RequestError(400, f"field {field!r}: shape {shape} but the model reads [N, "
-                                    f"{', '.join(map(str, spec['shape']))}]")
+                                    f"{', '.join('any' if s is None else str(s) for s in spec['shape'])}]")
         if shape[0] > self.config.max_frames:
             raise RequestError(413, f"field {field!r}: {shape[0]} frames exceed the limit {self.config.max_frames}")
         if not isinstance(entry["data"], str):
@@ -226,28 +224,21 @@ class Scorer:
 
     # ------------------------------------------------------------------ scoring
     def score(self, jobs: list[ScoreJob]) -> list[np.ndarray]:
-        """``p̂`` for every job's windows, the frames of all jobs encoded in one pass."""
+        """``p̂`` for every job's windows, the frames of all jobs encoded in one pass (one pass per image
+        size when a model that reads any size gets several)."""
         torch = self.torch
-        frame_batches: dict[str, list[np.ndarray]] = {k: [] for k in self.spec}
-        locals_, tasks, offset = [], [], 0
+        frames_of, locals_, tasks, offset = [], [], [], 0
         for job in jobs:
             frames, local = compact(job.indices)
-            for key in self.spec:
-                frame_batches[key].append(job.observations[key][frames])
+            frames_of.append({key: job.observations[key][frames] for key in self.spec})
             locals_.append(np.where(local == PAD, PAD, local + offset))
             tasks += [job.task] * job.num_windows
             offset += len(frames)
         local = np.concatenate(locals_) if locals_ else np.zeros((0, self.window), np.int64)
         out = np.zeros(len(local), dtype=np.float32)
         if len(local):
-            device = self.model.device
             with torch.no_grad():
-                feats = []
-                for start in range(0, offset, 256):
-                    batch = {k: torch.from_numpy(np.ascontiguousarray(np.concatenate(v)[start:start + 256]))
-                             .to(device) for k, v in frame_batches.items()}
-                    feats.append(self.model.encode_frames(batch))
-                features = torch.cat(feats)
+                features = self._encode(frames_of)
                 step = max(1, self.config.max_batch)
                 for start in range(0, len(local), step):
                     windows, mask = self.model.windows_from_features(features, local[start:start + step])
@@ -258,6 +249,28 @@ class Scorer:
             results.append(out[start:start + job.num_windows])
             start += job.num_windows
         return results
+
+    def _encode(self, frames_of: list[dict[str, np.ndarray]]) -> Any:
+        """Features ``[N, F, d]`` of every job's frames in job order; jobs of one frame shape share passes."""
+        torch = self.torch
+        groups: dict[tuple, list[int]] = {}
+        for j, frames in enumerate(frames_of):
+            groups.setdefault(tuple(frames[k].shape[1:] for k in self.spec), []).append(j)
+        per_job: list[Any] = [None] * len(frames_of)
+        for members in groups.values():
+            arrays = {k: np.concatenate([frames_of[j][k] for j in members]) for k in self.spec}
+            total = len(next(iter(arrays.values())))
+            feats = []
+            for start in range(0, total, 256):
+                batch = {k: torch.from_numpy(np.ascontiguousarray(v[start:start + 256])).to(self.model.device)
+                         for k, v in arrays.items()}
+                feats.append(self.model.encode_frames(batch))
+            features, at = torch.cat(feats), 0
+            for j in members:
+                n = len(next(iter(frames_of[j].values())))
+                per_job[j] = features[at:at + n]
+                at += n
+        return torch.cat(per_job)
 
 
 class Metrics:
@@ -499,7 +512,7 @@ def read_token(path: str | Path) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="checkpoint directory (save_pretrained)")
+    parser.add_argument("--model", required=True, help="checkpoint directory (save_pretrained; either backbone)")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
     parser.add_argument("--port", type=int, default=8000)
     parser.add_argument("--token-file", default=None,
@@ -515,12 +528,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .models.reward_model import RewardModel
-
     token = read_token(args.token_file) if args.token_file else None
     if token is None and args.host not in LOOPBACK:
         raise ValueError(f"--host {args.host}: serving beyond loopback needs --token-file")
-    model = RewardModel.from_pretrained(args.model, map_location=args.device)
+    model = load_model(args.model, device=args.device)
     config = ServeConfig(max_batch=args.max_batch, max_bytes=args.max_bytes, max_windows=args.max_windows,
                          max_frames=args.max_frames, batch_wait_ms=args.batch_wait_ms)
     server = RewardServer(model, args.host, args.port, token=token, config=config, verbose=args.verbose)

@@ -644,13 +644,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .models.reward_model import RewardModel
+    from .models.factory import QWEN3VL, checkpoint_kind, load_model
 
     cfg = dataclass_from_args(TrainConfig, args, out_dir=args.out)
     stores = [open_store(p) for p in args.store]
     episodes = stores[0] if len(stores) == 1 else stores
-    init = RewardModel.from_pretrained(args.init, expect={"window": cfg.window, "stride": cfg.stride}) \
-        if args.init else None
-    train(episodes, cfg, model=init)
+    init = load_model(args.init, expect={"window": cfg.window, "stride": cfg.stride}) if args.init else None
+    if init is not None and checkpoint_kind(args.init) == QWEN3VL:
+        # This loop's resumable checkpoints hold the whole state_dict, the frozen base model included; the
+        # accelerate loop runs the same objective on the same batches and saves the adapter only.
+        from .distributed import train_accelerate
+
+        print("evta train: --init holds a Qwen3-VL checkpoint: training in one process through "
+              "evta.distributed.train_accelerate (the same objective; writes the adapter; does not resume)")
+        train_accelerate(episodes, cfg, model=init)
+    else:
+        train(episodes, cfg, model=init)
     print(f"model written to {Path(args.out) / 'model'}")
     return 0

@@ -153,7 +153,7 @@ def load_rewards(path: str | os.PathLike) -> dict[int, np.ndarray]:
 
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="reward model directory (save_pretrained)")
+    parser.add_argument("--model", required=True, help="reward model directory (save_pretrained; either backbone)")
     parser.add_argument("--store", required=True, help="episode store to relabel")
     parser.add_argument("--out", required=True, help="rewards file to write (JSONL, resumable)")
     parser.add_argument("--batch-size", type=int, default=256, help="windows per scoring batch")
@@ -161,11 +161,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..models.reward_model import RewardModel
+    from ..models.factory import load_model
 
-    if not Path(args.model).exists():
-        raise FileNotFoundError(f"{args.model}: no reward model directory")
-    model = RewardModel.from_pretrained(args.model).eval()
+    model = load_model(args.model)
     out = relabel(model, args.store, args.out, batch_size=args.batch_size, overwrite=args.overwrite,
                   model_name=str(Path(args.model).resolve()), progress=True)
     n = sum(1 for _ in read_rewards(out))

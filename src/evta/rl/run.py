@@ -94,15 +94,18 @@ class RewardSpec:
         self.size = 64
         self.obs_set: str | None = None
         if kind not in BASELINE_REWARDS:
-            from ..models.reward_model import RewardModel
+            from ..models.factory import load_model, observation_spec
 
             # the model reads its own observation set; the env renders its cameras (the policy reads the state)
             expect = {"obs_set": obs_set} if obs_set else None
-            self.model = RewardModel.from_pretrained(model_dir, expect=expect).eval()
-            self.obs_set = self.model.config.obs_set
-            self.cameras = tuple(self.model.image_keys)
+            self.model = load_model(model_dir, expect=expect)
+            self.obs_set = self.model.config.obs_set  # both backbones record it
+            spec = observation_spec(self.model)
+            self.cameras = tuple(k for k, v in spec.items() if v["kind"] == "image")
             if self.cameras:
-                self.size = int(self.model.config.obs_spec[self.cameras[0]]["shape"][0])
+                height = spec[self.cameras[0]]["shape"][0]
+                # a model that reads any size (the VLM) resizes to its image_size: render at that size
+                self.size = int(height if height is not None else self.model.config.image_size[0])
 
     def episode(self, ep: Episode) -> np.ndarray:
         if self.model is None:
