@@ -148,17 +148,23 @@ class EpisodeStore:
     def _create(self, marker: Path) -> None:
         """Make ``root`` a store, under the writers' lock: writers starting together create it once."""
         self.root.mkdir(parents=True, exist_ok=True)
+        self._refuse_foreign_files(marker)  # before the lock file is made: a foreign directory stays untouched
         with store_lock(self.root):
             if marker.exists():  # another writer created it while this one waited
                 return
-            # A creation killed between mkdir and the marker leaves only an empty episodes/: that is ours.
-            leftover = [p for p in self.root.iterdir() if not p.name.startswith(".")]
-            if any(not (p.name == "episodes" and p.is_dir() and not any(p.iterdir())) for p in leftover):
-                raise StoreError(f"{self.root}: directory exists and holds files that are not an evta store; "
-                                 "refusing to write into it")
+            self._refuse_foreign_files(marker)
             (self.root / "episodes").mkdir(exist_ok=True)
             write_atomic(marker, json.dumps({"format": FORMAT, "version": VERSION}).encode())  # fsyncs root
             _fsync_dir(self.root.parent)
+
+    def _refuse_foreign_files(self, marker: Path) -> None:
+        if marker.exists():
+            return
+        # A creation killed between mkdir and the marker leaves only an empty episodes/: that is ours.
+        leftover = [p for p in self.root.iterdir() if not p.name.startswith(".")]
+        if any(not (p.name == "episodes" and p.is_dir() and not any(p.iterdir())) for p in leftover):
+            raise StoreError(f"{self.root}: directory exists and holds files that are not an evta store; "
+                             "refusing to write into it")
 
     # ------------------------------------------------------------------ index
     @property
