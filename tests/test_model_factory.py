@@ -253,3 +253,22 @@ def test_scorer_batches_vlm_requests_of_different_image_sizes(vlm_dir):
     flat = {k: encode_array(v[..., 0]) for k, v in small.observations.items()}  # [N, H, W]: not an image
     with pytest.raises(RequestError, match=r"shape \[4, 32, 32\] but the model reads \[N, any, any, 3\]"):
         scorer.parse({"task": "x", "observations": flat})
+
+
+def test_the_rlinf_plugin_loads_a_vlm_checkpoint_and_scores_as_predict(vlm_dir):
+    pytest.importorskip("omegaconf")
+    from evta.integrations import rlinf
+
+    directory, model = vlm_dir
+    cfg = {"model_path": str(directory), "device": "cpu", "num_envs": 1, "per_frame_history": True,
+           "obs_key_map": {"main_images": "corner", "wrist_images": "gripperPOV"},
+           "history_buffer_name": "history_window",
+           "history_buffers": {"history_window": {"history_size": 9, "input_interval": 1,
+                                                  "history_keys": ["main_images", "wrist_images"]}}}
+    rm = rlinf.EvtaRewardModel(cfg)
+    ep = episode(7, frames=9, success=False)
+    history = {"history_window": {"main_images": [[torch.from_numpy(f) for f in ep.observations["corner"]]],
+                                  "wrist_images": [[torch.from_numpy(f) for f in ep.observations["gripperPOV"]]]}}
+    reward = rm.compute_reward({"history_input": history, "task_descriptions": [ep.task]})
+    expected = float(model.predict(ep, anchors=np.array([ep.num_frames - 1]))[0]) - 1.0
+    assert float(reward[0]) == pytest.approx(expected, abs=1e-4)

@@ -177,10 +177,10 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
             path = _get(cfg, "model_path")
             if not path:
                 raise ValueError("reward.model.model_path: set it to an evta checkpoint directory "
-                                 "(RewardModel.save_pretrained)")
-            from ..models.reward_model import RewardModel
+                                 "(either backbone's save_pretrained)")
+            from ..models.factory import load_model
 
-            model = RewardModel.from_pretrained(path, map_location=str(_get(cfg, "device", "cpu")))
+            model = load_model(path, device=str(_get(cfg, "device", "cpu")))
         self.model = model.eval()
         self.spec = model_spec(model)
         self.window, self.stride = int(model.window), int(model.stride)
@@ -260,8 +260,9 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
     def _frames(self, frames: list[Any], key: str, where: str) -> np.ndarray:
         spec = self.spec[key]
         array = np.stack([to_numpy_frame(f, spec["kind"]) for f in frames])
-        if list(array.shape[1:]) != spec["shape"]:
-            if spec["kind"] == "image" and self.resize_images:
+        want = spec["shape"]
+        if any(w is not None and w != h for w, h in zip(want, array.shape[1:])) or len(want) != array.ndim - 1:
+            if spec["kind"] == "image" and self.resize_images and None not in want[:2]:
                 tensor = torch.from_numpy(array).permute(0, 3, 1, 2).float()
                 tensor = nn.functional.interpolate(tensor, size=tuple(spec["shape"][:2]), mode="bilinear",
                                                    antialias=True, align_corners=False)
