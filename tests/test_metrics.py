@@ -19,6 +19,8 @@ from evta.metrics import (
     terminal_mse,
     voc,
     vroc,
+    within_group_closeness_spearman,
+    within_group_tau_a,
 )
 
 
@@ -178,3 +180,90 @@ def test_nanmean_skips_nan_and_none():
     assert nanmean([1.0, float("nan"), None, 3.0]) == 2.0
     assert math.isnan(nanmean([float("nan")]))
     assert math.isnan(nanmean([]))
+
+
+# ---------------------------------------------------------------------- within-group metrics
+def test_within_group_tau_a_hand_computed():
+    # group A: successes [-1, -3], failures [-2, -5]: -1 beats both, -3 loses to -2 and beats -5 -> (3 - 1) / 4
+    # group B: successes only -> skipped; group C: one tie -> 0 (the tie stays in the denominator)
+    groups = ["A", "A", "A", "A", "B", "B", "C", "C"]
+    returns = [-1.0, -3.0, -2.0, -5.0, -4.0, -9.0, 0.0, 0.0]
+    successes = [True, True, False, False, True, True, True, False]
+    score = within_group_tau_a(groups, returns, successes)
+    assert score == (pytest.approx(0.25), 2)
+    assert score.value == pytest.approx((0.5 + 0.0) / 2) and score.groups == 2
+
+
+def test_within_group_tau_a_properties():
+    rng = np.random.default_rng(0)
+    groups = np.repeat(np.arange(12), 8)
+    successes = rng.uniform(size=96) < 0.4
+    successes[:8] = True  # group 0: one outcome only, never counted
+    returns = rng.normal(size=96) + 1.5 * successes
+    score = within_group_tau_a(groups, returns, successes)
+    mixed = [g for g in range(12) if 0 < successes[groups == g].sum() < 8]
+    assert score.groups == len(mixed) and 0 not in mixed
+    # the brute-force pair count per group, averaged
+    expected = np.mean([_tau_a_brute(returns[(groups == g) & successes], returns[(groups == g) & ~successes])
+                        for g in mixed])
+    assert score.value == pytest.approx(expected)
+    # within-group: an offset per group (one layout easier than another) changes nothing, unlike pooled τ_a
+    offsets = rng.normal(scale=50.0, size=12)[groups]
+    assert within_group_tau_a(groups, returns + offsets, successes).value == pytest.approx(score.value)
+    # invariant to any increasing transform of the returns; reversing them flips the sign
+    assert within_group_tau_a(groups, np.exp(returns) * 40, successes).value == pytest.approx(score.value)
+    assert within_group_tau_a(groups, -returns, successes).value == pytest.approx(-score.value)
+    # a reward that separates outcomes inside every group scores 1
+    assert within_group_tau_a(groups, successes.astype(float) + offsets, successes) == (1.0, len(mixed))
+
+
+def test_within_group_tau_a_nothing_to_rank():
+    score = within_group_tau_a([0, 0, 1], [1.0, 2.0, 3.0], [True, True, False])
+    assert math.isnan(score.value) and score.groups == 0
+    assert within_group_tau_a([], [], []).groups == 0
+    with pytest.raises(ValueError, match="group ids"):
+        within_group_tau_a([0, 0], [1.0], [True, False])
+    with pytest.raises(ValueError, match="NaN"):
+        within_group_tau_a([0, 0], [1.0, float("nan")], [True, False])
+
+
+def test_within_group_closeness_spearman_hand_computed():
+    # closeness: larger = closer (a negated distance). Group A: failures' returns [-3, -2, -1] against
+    # closeness [-0.3, -0.2, -0.1] -> 1; its success (any return) is ignored. Group B: one swap among three
+    # -> 0.5. Group C: one failure -> skipped. Group D: all failures at the same closeness -> skipped.
+    # Group E: the reward gives every failure the same return -> 0 (counted: it cannot tell them apart).
+    groups = ["A"] * 4 + ["B"] * 3 + ["C"] * 2 + ["D"] * 2 + ["E"] * 2
+    returns = [-3, -2, -1, 99, -1, -3, -2, -1, 5, -1, -2, -4, -4]
+    successes = [False] * 3 + [True] + [False] * 3 + [False, True] + [False] * 4
+    closeness = [-0.3, -0.2, -0.1, 0.0, -0.1, -0.2, -0.3, -0.5, 0.0, -0.2, -0.2, -0.1, -0.7]
+    score = within_group_closeness_spearman(groups, returns, successes, closeness)
+    # group B: returns [-1, -3, -2] ranks [3, 1, 2]; closeness [-.1, -.2, -.3] ranks [3, 2, 1] -> 0.5
+    assert score.groups == 3
+    assert score.value == pytest.approx((1.0 + 0.5 + 0.0) / 3)
+
+
+def test_within_group_closeness_spearman_properties():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(3)
+    groups = np.repeat(np.arange(10), 6)
+    successes = rng.uniform(size=60) < 0.3
+    closeness = -rng.uniform(0.0, 0.3, size=60)  # −obj_to_target
+    returns = 10 * closeness + rng.normal(scale=0.5, size=60)
+    score = within_group_closeness_spearman(groups, returns, successes, closeness)
+    counted = [g for g in range(10) if (~successes[groups == g]).sum() >= 2]
+    expected = np.mean([scipy_stats.spearmanr(returns[(groups == g) & ~successes],
+                                              closeness[(groups == g) & ~successes]).statistic for g in counted])
+    assert score.groups == len(counted) and score.value == pytest.approx(expected)
+    assert score.value > 0.5
+    # the successes' returns and closeness do not enter; per-group offsets and increasing transforms neither
+    other = np.where(successes, rng.normal(size=60) * 100, returns)
+    assert within_group_closeness_spearman(groups, other, successes, closeness).value == pytest.approx(score.value)
+    shifted = returns + rng.normal(scale=30.0, size=10)[groups]
+    assert within_group_closeness_spearman(groups, shifted, successes, closeness).value == pytest.approx(score.value)
+    assert within_group_closeness_spearman(groups, -returns, successes, closeness).value == pytest.approx(-score.value)
+    # no group with two failures: nothing counted
+    none = within_group_closeness_spearman([0, 0, 1, 1], [1.0, 2.0, 3.0, 4.0], [True, False, True, True],
+                                           [0.1, 0.2, 0.3, 0.4])
+    assert math.isnan(none.value) and none.groups == 0
+    with pytest.raises(ValueError, match="group ids"):
+        within_group_closeness_spearman([0, 0], [1.0, 2.0], [False, False], [0.1])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -53,10 +54,78 @@ def test_group_advantages_hand_computed():
     adv = group_advantages(returns)
     np.testing.assert_allclose(adv[0], expected0, atol=1e-6)
     np.testing.assert_array_equal(adv[1], 0.0)  # all-equal returns carry no signal
-    # step mode: returns-to-go [2, 1] and [0] pooled: mean 1, std sqrt(2/3)
-    step = step_group_advantages([np.array([1.0, 1.0]), np.array([0.0])])
-    np.testing.assert_allclose(step[0], np.array([1.0, 0.0]) / np.sqrt(2 / 3), atol=1e-6)
-    np.testing.assert_allclose(step[1], np.array([-1.0]) / np.sqrt(2 / 3), atol=1e-6)
+
+
+def test_step_group_advantages_hand_computed():
+    # returns-to-go [2, 1], [0], [0, 1, 1]; padded with 0 after an episode ends:
+    #   [[2, 1, 0], [0, 0, 0], [0, 1, 1]]; episode returns [2, 0, 0]: population std sqrt(8/9)
+    # leave-one-out means per step: for 0 [0, .5, .5], for 1 [1, 1, .5], for 2 [1, .5, 0]
+    step = step_group_advantages([np.array([1.0, 1.0]), np.array([0.0]), np.array([-1.0, 0.0, 1.0])])
+    std = np.sqrt(8 / 9)
+    np.testing.assert_allclose(step[0], np.array([2.0, 0.5]) / std, atol=1e-6)
+    np.testing.assert_allclose(step[1], np.array([-1.0]) / std, atol=1e-6)
+    np.testing.assert_allclose(step[2], np.array([-1.0, 0.5, 1.0]) / std, atol=1e-6)
+    # equal episode returns: nothing to rank, even where the returns-to-go differ
+    flat = step_group_advantages([np.array([1.0, 0.0]), np.array([0.0, 1.0])])
+    assert all((a == 0).all() for a in flat)
+    # invariant to the reward's scale
+    rewards = [np.array([-0.5, -0.2]), np.array([-0.9, -0.9, -0.1]), np.array([0.0])]
+    for a, b in zip(step_group_advantages(rewards), step_group_advantages([40 * r for r in rewards])):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+    with pytest.raises(ValueError, match="at least 2"):
+        step_group_advantages([np.array([1.0])])
+
+
+def _pooled_step_advantages(rewards):
+    """The former step mode: returns-to-go normalised by their statistics pooled over the group's steps."""
+    from evta.rl.grpo import returns_to_go
+
+    rtg = [returns_to_go(r) for r in rewards]
+    pooled = np.concatenate(rtg)
+    return [(x - pooled.mean()) / pooled.std() for x in rtg]
+
+
+def _constant_in_time_batch(seed=0, groups=16, group_size=8, horizon=50, success_rate=0.0):
+    """Groups of rollouts whose per-step reward is constant in time (``p − 1``, one p per rollout); a
+    fraction succeed early (0 at the success step, as the dense transform anchors it)."""
+    rng = np.random.default_rng(seed)
+    batch = []
+    for _ in range(groups):
+        group = []
+        for _ in range(group_size):
+            p = rng.uniform(0.1, 0.4)
+            if rng.uniform() < success_rate:
+                r = np.full(int(rng.integers(10, horizon)), p - 1.0)
+                r[-1] = 0.0
+            else:
+                r = np.full(horizon, p - 1.0)
+            group.append(r)
+        batch.append(group)
+    return batch
+
+
+def _corr_with_t(batch, estimator):
+    t = np.concatenate([np.arange(len(r)) for group in batch for r in group])
+    adv = np.concatenate([a for group in batch for a in estimator(group)])
+    return float(np.corrcoef(adv, t)[0, 1])
+
+
+def test_step_advantages_do_not_encode_the_time_step():
+    """The goal: on a fixed batch, a reward constant in time gives step-level advantages uncorrelated with t
+    (the pooled estimator they replace was a clock)."""
+    batch = _constant_in_time_batch()
+    assert _corr_with_t(batch, _pooled_step_advantages) > 0.9
+    # every rollout the same length: exactly 0 (the leave-one-out deviations sum to 0 at every step)
+    assert abs(_corr_with_t(batch, step_group_advantages)) < 1e-9
+    # early successes (shorter episodes, 0 to go afterwards) still leave no clock
+    mixed = _constant_in_time_batch(success_rate=0.25)
+    assert abs(_corr_with_t(mixed, step_group_advantages)) < 0.1
+    # what is left is the reward's own ranking: the best rollout of a group is ahead at every step, the
+    # worst behind
+    for group in batch:
+        adv = step_group_advantages(group)
+        per_step = [r[0] for r in group]
+        assert (adv[int(np.argmax(per_step))] > 0).all() and (adv[int(np.argmin(per_step))] < 0).all()
 
 
 def test_clipped_objective_hand_computed():
@@ -104,7 +173,10 @@ def tiny_transitions(n=64, seed=0):
 def test_iql_step_reduces_loss_and_caps_weights():
     data = tiny_transitions()
     actor = GaussianPolicy(PolicyConfig(obs_dim=3, act_dim=2, hidden=(16,)))
-    learner = IQL(actor, IQLConfig(hidden=(16,), critic_lr=1e-2, value_lr=1e-2, actor_lr=1e-2))
+    # raw advantages of fresh critics are ≈ 0, so the weights hardly move in one step and the actor losses
+    # before and after compare the same objective (standardised advantages reshuffle the weights)
+    learner = IQL(actor, IQLConfig(hidden=(16,), critic_lr=1e-2, value_lr=1e-2, actor_lr=1e-2,
+                                   advantage_scale="none"))
     batch = _batch(data, np.arange(len(data)))
     before = {k: float(v) for k, v in learner.losses(batch).items()}
     learner.update(batch)
@@ -130,6 +202,81 @@ def test_iql_prefers_high_advantage_actions():
     assert history[-1]["q"] < history[0]["q"]
 
 
+def test_iql_weights_do_not_depend_on_the_reward_units():
+    """AWR weights of advantages multiplied by a constant (what critics fitted to a scaled reward give) are
+    unchanged with standardised advantages; raw, RECAP-sized advantages leave every weight at ≈ 1 (BC)."""
+    advantage = torch.from_numpy(np.random.default_rng(0).normal(-0.5, 1.0, size=256).astype(np.float32))
+    learner = IQL(GaussianPolicy(PolicyConfig(obs_dim=3, act_dim=2, hidden=(16,))), IQLConfig(hidden=(16,)))
+    recap_sized, model_sized = learner.awr_weights(0.01 * advantage), learner.awr_weights(40.0 * advantage)
+    torch.testing.assert_close(recap_sized, model_sized, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(recap_sized, torch.exp(0.3 * advantage / advantage.std()), rtol=1e-4, atol=1e-6)
+    assert float(recap_sized.max() / recap_sized.min()) > 3.0  # a real tilt, whatever the units
+    raw = IQL(learner.actor, IQLConfig(hidden=(16,), advantage_scale="none")).awr_weights(0.01 * advantage)
+    assert float(raw.max() / raw.min()) < 1.03
+    with pytest.raises(ValueError, match="advantage_scale"):
+        IQLConfig(advantage_scale="rank")
+
+
+def test_iql_return_scale_hand_computed():
+    from evta.rl.iql import return_scale
+
+    # two episodes, γ 0.5: rewards [1, 2] -> returns-to-go [2, 2]; [4] -> [4]: std of [2, 2, 4]
+    data = Transitions(*(np.zeros((3, 1), np.float32) for _ in range(2)), np.array([1.0, 2.0, 4.0], np.float32),
+                       np.zeros((3, 1), np.float32), np.zeros(3, np.float32), np.array([0, 0, 1]))
+    assert return_scale(data, 0.5) == pytest.approx(np.std([2.0, 2.0, 4.0]))
+    assert return_scale(dataclasses.replace(data, episodes=None), 0.5) == pytest.approx(np.std([1.0, 2.0, 4.0]))
+    assert return_scale(dataclasses.replace(data, rewards=np.zeros(3, np.float32)), 0.5) == 1.0
+
+
+def test_iql_run_does_not_depend_on_the_reward_units():
+    """RECAP-sized rewards (hundredths) and ``p̂ − 1``-sized ones (tens) give the same IQL run, and with
+    the default β it leaves behaviour cloning for the better action."""
+    data = tiny_transitions(n=512, seed=1)
+    cfg = IQLConfig(steps=100, hidden=(32,), gamma=0.0, actor_lr=3e-3, critic_lr=3e-3, value_lr=3e-3)
+    actors = []
+    for scale in (0.01, 40.0):
+        torch.manual_seed(0)
+        actor = GaussianPolicy(PolicyConfig(obs_dim=3, act_dim=2, hidden=(32,)))
+        tuned, history, learner = train_iql(dataclasses.replace(data, rewards=data.rewards * scale), actor, cfg)
+        assert learner.reward_scale == history[0]["reward_scale"] > 0
+        actors.append(tuned(torch.from_numpy(data.states)).detach().numpy()[:, 0])
+    np.testing.assert_allclose(actors[0], actors[1], atol=1e-4)
+    assert actors[0].mean() > data.actions[:, 0].mean() + 0.1  # towards the best action 0.5
+
+
+def test_grpo_arms_share_layouts_and_noise():
+    """Two GRPO runs that differ only in the reward see the same layouts and, in their first iteration
+    (the same start policy), the same rollouts; ``first_group`` continues the stream."""
+    from evta.rl.baseline_rewards import recap_reward, sparse_reward
+    from evta.rl.grpo import group_seeds
+    from evta.rl.reward import success_step_of
+
+    env = synthetic.RandomWalkEnv(size=6, start=3, max_steps=15)
+    policy = GaussianPolicy(PolicyConfig(obs_dim=2, act_dim=1, hidden=(8,), init_log_std=-0.5))
+    cfg = GRPOConfig(episodes=16, group_size=4, groups=2, lr=1e-2, seed=0)
+
+    def recorded(reward):
+        seen = []
+
+        def fn(ep):
+            seen.append((ep.meta["seed"], ep.actions.copy()))
+            return reward(len(ep.actions), success_step_of(ep))
+        return seen, fn
+
+    sparse_seen, sparse_fn = recorded(sparse_reward)
+    recap_seen, recap_fn = recorded(lambda n, s: recap_reward(n, s, 15))
+    _, history = train_grpo(env, policy, sparse_fn, cfg)
+    train_grpo(env, policy, recap_fn, cfg)
+    assert [s for s, _ in sparse_seen] == [s for s, _ in recap_seen] == [x for x in group_seeds(cfg) for _ in range(4)]
+    for (_, a), (_, b) in zip(sparse_seen[:8], recap_seen[:8]):  # iteration 0: the same policy
+        np.testing.assert_array_equal(a, b)
+    later = dataclasses.replace(cfg, first_group=2, seed=7, layout_seed=0)
+    assert group_seeds(later)[:2] == group_seeds(cfg)[2:]
+    # each row says how the reward ranked the groups
+    assert all("group_tau_a" in row and "group_tau_a_groups" in row for row in history)
+    assert all(row["group_tau_a"] in (None, 1.0) for row in history)  # sparse: successes always above
+
+
 def test_ppo_starts_from_bc_weights_exactly():
     pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -151,6 +298,108 @@ def test_ppo_starts_from_bc_weights_exactly():
     torch.testing.assert_close(model.policy.log_std.detach(), policy.log_std.detach())
     back = from_sb3(model.policy, policy.config)
     torch.testing.assert_close(back(torch.from_numpy(obs)), policy(torch.from_numpy(obs)), atol=1e-5, rtol=1e-5)
+
+
+class _WalkReward:
+    """A model-like reward on the random walk, ``scale · (x/size − 1)`` (≤ 0), or a constant ``scale · −1``."""
+
+    def __init__(self, scale, constant=False):
+        self.scale, self.constant = scale, constant
+
+    def __call__(self, env):
+        import gymnasium as gym
+
+        scale, constant = self.scale, self.constant
+
+        class Reward(gym.Wrapper):
+            def step(self, action):
+                obs, _, terminated, truncated, info = self.env.step(action)
+                base = self.env.unwrapped
+                r = -1.0 if constant else base.position / base.size - 1.0
+                return obs, scale * r, terminated, truncated, info
+
+        return Reward(env)
+
+
+def _ppo_after_one_rollout(scale, cfg, legacy=False, constant=False, max_steps=20):
+    """An SB3 PPO from a fixed start after one rollout and one ``train()`` (the same seed each call)."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from evta.rl.policies import sb3_policy_kwargs, to_sb3
+    from evta.rl.ppo import make_ppo, make_vec_env
+    from evta.rl.wrapper import StateObservation
+
+    torch.manual_seed(0)
+    policy = GaussianPolicy(PolicyConfig(obs_dim=2, act_dim=1, hidden=(16, 16), init_log_std=-1.0))
+    wrap = _WalkReward(scale, constant)
+    fns = [lambda: StateObservation(wrap(synthetic.RandomWalkEnv(size=6, start=3, max_steps=max_steps)))
+           for _ in range(cfg.n_envs)]
+    if legacy:  # SB3 as it comes: one Adam, one clipped norm, raw rewards, bootstrapped time limits
+        vec = DummyVecEnv(fns)
+        vec.seed(cfg.seed)
+        model = PPO("MlpPolicy", vec, learning_rate=cfg.lr, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
+                    n_epochs=cfg.n_epochs, max_grad_norm=0.5, target_kl=None, seed=cfg.seed,
+                    policy_kwargs=sb3_policy_kwargs(policy.config))
+        to_sb3(policy, model.policy)
+    else:
+        model = make_ppo(make_vec_env(fns, cfg), policy, cfg)
+    obs = torch.from_numpy(np.random.default_rng(0).uniform(0, 1, size=(64, 2)).astype(np.float32))
+    before = from_sb3(model.policy, policy.config)(obs).detach()
+    model.learn(total_timesteps=cfg.n_steps * cfg.n_envs)
+    return model, (from_sb3(model.policy, policy.config)(obs).detach() - before).numpy().ravel()
+
+
+def test_ppo_actor_update_does_not_depend_on_the_reward_scale():
+    """The goal: the change of the actor's action mean on a fixed batch after one PPO update is the same
+    when the reward is multiplied by 40 (SB3 as it comes moves it by a third more or less)."""
+    pytest.importorskip("stable_baselines3")
+    from evta.rl.ppo import ActorCriticOptimizer, PPOConfig
+
+    cfg = PPOConfig(n_envs=2, n_steps=128, batch_size=64, n_epochs=2, lr=1e-3, target_kl=None)
+    model, small = _ppo_after_one_rollout(1.0, cfg)
+    _, large = _ppo_after_one_rollout(40.0, cfg)
+    assert isinstance(model.policy.optimizer, ActorCriticOptimizer)
+    assert np.abs(small).max() > 1e-3  # the actor did move
+    np.testing.assert_allclose(large, small, atol=1e-3 * np.abs(small).max())
+    _, legacy_small = _ppo_after_one_rollout(1.0, cfg, legacy=True)
+    _, legacy_large = _ppo_after_one_rollout(40.0, cfg, legacy=True)
+    assert np.abs(legacy_large - legacy_small).max() > 0.1 * np.abs(legacy_small).max()
+
+
+def test_ppo_actor_and_critic_are_stepped_apart():
+    pytest.importorskip("stable_baselines3")
+    from evta.rl.ppo import CRITIC_PREFIXES, PPOConfig
+
+    cfg = PPOConfig(n_envs=1, n_steps=32, batch_size=32, n_epochs=1, lr=1e-4, critic_lr=1e-2, target_kl=None,
+                    normalize_reward=False)
+    model, _ = _ppo_after_one_rollout(40.0, cfg)
+    opt = model.policy.optimizer
+    named = dict(model.policy.named_parameters())
+    critic = {n for n in named if n.startswith(CRITIC_PREFIXES)}
+    assert critic and {id(p) for p in opt.critic_params} == {id(named[n]) for n in critic}
+    assert len(opt.actor_params) + len(opt.critic_params) == len(named)
+    assert opt.param_groups[0]["lr"] == 1e-4 and opt.critic.param_groups[0]["lr"] == 1e-2  # SB3's schedule
+    actor_norm, critic_norm = opt.last_grad_norms
+    assert critic_norm > 100 * actor_norm  # raw returns of ≈ −40·T: the critic's gradient dwarfs the actor's
+
+
+@pytest.mark.parametrize("bootstrap", [False, True])
+def test_ppo_time_limit_is_terminal_for_every_reward(bootstrap):
+    """A constant −1 reward on walks that always hit the cap: with the cap terminal the rollout buffer holds
+    exactly the env's rewards; SB3's bootstrap adds γ·V(s_T) at every truncation."""
+    pytest.importorskip("stable_baselines3")
+    from evta.rl.ppo import PPOConfig
+
+    cfg = PPOConfig(n_envs=2, n_steps=24, batch_size=24, n_epochs=1, lr=1e-4, target_kl=None,
+                    normalize_reward=False, bootstrap_time_limit=bootstrap)
+    model, _ = _ppo_after_one_rollout(1.0, cfg, constant=True, max_steps=2)  # 2 steps from 3 never reach 0 or 6
+    rewards = model.rollout_buffer.rewards
+    if bootstrap:
+        assert (np.abs(rewards + 1.0) > 1e-6).sum() >= 10  # every second step is a truncation
+    else:
+        np.testing.assert_array_equal(rewards, -1.0)
+        assert model.rollout_buffer.episode_starts.sum() >= 20  # and each cap ended the episode
 
 
 # ---------------------------------------------------------------------- evta rl on MetaWorld (state only)
@@ -177,6 +426,8 @@ def test_evta_rl_smoke(tmp_path, reward, algo):
     assert metrics["curve"][0]["eval_success"] == metrics["bc_success"]
     assert (tmp_path / "cell" / "curve.png").stat().st_size > 0
     assert (tmp_path / "cell" / "policy" / "policy.safetensors").exists()
+    if algo == "grpo":  # MetaWorld reports obj_to_target: each row ranks the groups' failures by it
+        assert all("group_tau_a" in row and "group_closeness_groups" in row for row in metrics["history"])
 
 
 def test_evta_rl_rejects_missing_reward_model(tmp_path):

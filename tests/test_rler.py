@@ -200,3 +200,38 @@ def test_online_grpo_rounds_and_matched_interaction_budget(tmp_path: Path) -> No
     per_round = [state[f"r{k}.policy"]["episodes"] for k in range(2)]
     assert per_round == [16, 16] and state["fixed.policy"]["episodes"] == sum(per_round)
     assert data["fixed"] is not None and len(data["rounds"]) == 2
+
+
+def test_fixed_arm_shares_the_loops_seeds(tmp_path: Path, monkeypatch) -> None:
+    """The fixed baseline optimises with the seeds of the loop's round 0 and, for GRPO, on the same layouts
+    in the same order as the loop's rounds 0 … R−1 (nothing is trained: train_grpo is recorded)."""
+    import types
+
+    import evta.models.factory as factory
+    import evta.rl.grpo as grpo
+    import evta.rl.run as rl_run
+    from evta.rler import RLERRun
+
+    configs = []
+
+    class Saved:
+        def save_pretrained(self, *args, **kwargs):
+            return None
+
+    def fake_train_grpo(env, start, reward_fn, cfg):
+        configs.append(cfg)
+        return Saved(), [{"episodes": cfg.episodes}]
+
+    monkeypatch.setattr(grpo, "train_grpo", fake_train_grpo)
+    monkeypatch.setattr(rl_run, "make_task_env", lambda *a, **k: types.SimpleNamespace(close=lambda: None))
+    monkeypatch.setattr(factory, "observation_spec", lambda model: {})
+    run = RLERRun(RLERConfig(out=str(tmp_path / "seeds"), **{**TINY, "algo": "grpo", "policy_episodes": 32}))
+    monkeypatch.setattr(run, "load_reward", lambda k: None)
+    monkeypatch.setattr(run, "load_policy", lambda k: Saved())
+    run.policy(0)
+    run.policy(1)
+    run.fixed_policy()
+    round0, round1, fixed = configs
+    assert fixed.seed == round0.seed and fixed.episodes == round0.episodes + round1.episodes
+    assert grpo.group_seeds(fixed) == grpo.group_seeds(round0) + grpo.group_seeds(round1)
+    assert not set(grpo.group_seeds(round0)) & set(grpo.group_seeds(round1))  # each round sees new layouts

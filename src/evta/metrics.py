@@ -14,6 +14,14 @@ Outcome distinction on mixed rollouts:
   ``(concordant − discordant) / (n_s · n_f)`` (ties stay in the denominator), macro-averaged over the
   tasks that have both outcomes.
 
+Within a group of rollouts from the same initial layout (what GRPO ranks), :class:`GroupScore` results:
+
+* :func:`within_group_tau_a` — τ_a between each rollout's episode return under the reward and its outcome,
+  averaged over the groups with both outcomes;
+* :func:`within_group_closeness_spearman` — among a group's failures, Spearman of the return with the
+  environment's own closeness signal (e.g. MetaWorld's final ``obj_to_target``, negated), averaged over
+  the groups with at least two failures.
+
 Beyond the paper: :func:`brier`, :func:`expected_calibration_error` (+ :func:`reliability_curve` for the
 plot) and :func:`temporal_consistency_residual` ``mean(p̂_{t+s} − p̂_t)``, whose expectation is 0 for a
 model calibrated to the rollout policy (Theorem 1).
@@ -25,8 +33,8 @@ emits NaN is broken, and silently dropping its outputs would flatter it.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
-from typing import Any
+from collections.abc import Hashable, Iterable, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -37,7 +45,7 @@ except ImportError:  # pragma: no cover - exercised only where scipy is missing
 
 __all__ = [
     "spearman", "voc", "vroc", "terminal_mse", "terminal_mse_parts", "kendall_tau_a", "kendall_tau_a_per_task",
-    "brier",
+    "GroupScore", "within_group_tau_a", "within_group_closeness_spearman", "brier",
     "expected_calibration_error", "reliability_curve", "temporal_consistency_residual", "nanmean",
 ]
 
@@ -174,6 +182,66 @@ def kendall_tau_a_per_task(tasks: Sequence[str], successes: Sequence[bool],
 def kendall_tau_a(tasks: Sequence[str], successes: Sequence[bool], preds: Sequence[float] | np.ndarray) -> float:
     """Macro-average of per-task τ_a over the tasks that have both outcomes; NaN if none has."""
     return nanmean(kendall_tau_a_per_task(tasks, successes, preds).values())
+
+
+class GroupScore(NamedTuple):
+    """A metric averaged over groups of rollouts: its mean over the groups that counted (NaN if none) and
+    how many groups that was."""
+
+    value: float
+    groups: int
+
+
+def _groups(group_ids: Sequence[Hashable], *columns: np.ndarray) -> dict[Hashable, np.ndarray]:
+    ids = list(group_ids)
+    if any(len(c) != len(ids) for c in columns):
+        raise ValueError(f"within-group metrics: {len(ids)} group ids but columns of lengths "
+                         f"{[len(c) for c in columns]}")
+    index: dict[Hashable, list[int]] = {}
+    for i, g in enumerate(ids):  # first-seen order
+        index.setdefault(g, []).append(i)
+    return {g: np.asarray(rows) for g, rows in index.items()}
+
+
+def within_group_tau_a(group_ids: Sequence[Hashable], returns: Sequence[float] | np.ndarray,
+                       successes: Sequence[bool]) -> GroupScore:
+    """Per group (rollouts sharing ``group_ids[i]``, e.g. the layout seed): τ_a between the episode returns
+    under a reward and the outcomes, ``(concordant − discordant) / (n_s · n_f)`` over every (success,
+    failure) pair (a tie counts in the denominator), averaged over the groups with both outcomes.
+
+    A group whose outcomes are all equal gives GRPO nothing to rank by outcome and is skipped. 1 means
+    that within every such group the reward ranks each success above each failure.
+    """
+    r = _as_1d(returns, "within-group returns")
+    s = np.asarray([bool(v) for v in successes], dtype=bool)
+    scores = []
+    for rows in _groups(group_ids, r, s).values():
+        rs, rf = r[rows][s[rows]], r[rows][~s[rows]]
+        if len(rs) and len(rf):
+            scores.append(_tau_a_one_task(rs, rf))
+    return GroupScore(nanmean(scores), len(scores))
+
+
+def within_group_closeness_spearman(group_ids: Sequence[Hashable], returns: Sequence[float] | np.ndarray,
+                                    successes: Sequence[bool],
+                                    closeness: Sequence[float] | np.ndarray) -> GroupScore:
+    """Among each group's failures, tie-aware Spearman of the episode return with the environment's own
+    closeness signal (larger = closer to success: pass ``−obj_to_target`` for a distance, or MetaWorld's
+    ``in_place_reward``), averaged over the groups that counted.
+
+    A group counts when it has at least two failures whose closeness is not all equal (otherwise there
+    is no order to match). Returns that are all equal score 0 (a reward that cannot tell near misses from
+    far ones), as :func:`spearman` scores a constant side.
+    """
+    r = _as_1d(returns, "within-group returns")
+    c = _as_1d(closeness, "within-group closeness")
+    s = np.asarray([bool(v) for v in successes], dtype=bool)
+    scores = []
+    for rows in _groups(group_ids, r, s, c).values():
+        failed = rows[~s[rows]]
+        if len(failed) >= 2 and np.ptp(c[failed]) > 0:
+            scores.append(spearman(r[failed], c[failed]))
+    return GroupScore(nanmean(scores), len(scores))
 
 
 def brier(preds: Sequence[float] | np.ndarray, outcomes: Sequence[float] | np.ndarray) -> float:

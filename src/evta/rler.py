@@ -396,7 +396,9 @@ class RLERRun:
         return self._relabel(k, self.policy_ids(k), self.out / f"rounds/{k}/rewards.jsonl")
 
     def _optimise(self, start: Any, model_key: int | str, ids: list[int], rewards: Path | None, seed: int,
-                  iql_steps: int, episodes: int) -> tuple[Any, dict[str, Any]]:
+                  iql_steps: int, episodes: int, first_round: int = 0) -> tuple[Any, dict[str, Any]]:
+        """``first_round``: where the run's GRPO layouts start in the one stream every arm shares (round k
+        of the loop continues after rounds 0 … k−1; the fixed arm covers them all from round 0)."""
         if self.cfg.algo == "iql":
             from .rl.iql import IQLConfig, train_iql, transitions_from_store
 
@@ -415,7 +417,10 @@ class RLERRun:
             from .rl.grpo import GRPOConfig, train_grpo
             from .rl.reward import episode_rewards
 
-            gcfg = GRPOConfig(episodes=episodes, seed=seed, **({"lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
+            gcfg = GRPOConfig(episodes=episodes, seed=seed, layout_seed=self.cfg.seed,
+                              **({"lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
+            per_iter = gcfg.group_size * gcfg.groups
+            gcfg.first_group = first_round * max(1, self.cfg.policy_episodes // per_iter) * gcfg.groups
             env = make_task_env(self.cfg.task, cameras=cameras, size=self.cfg.size, max_steps=self.cfg.max_steps)
             try:
                 policy, history = train_grpo(env, start, lambda ep: episode_rewards(model, ep)[1], gcfg)
@@ -435,7 +440,7 @@ class RLERRun:
     def policy(self, k: int) -> dict[str, Any]:
         policy, info = self._optimise(self.load_policy(k), k, self.policy_ids(k),
                                       self.out / f"rounds/{k}/rewards.jsonl", self.cfg.seed * 1000 + k,
-                                      self.cfg.iql_steps, self.cfg.policy_episodes)
+                                      self.cfg.iql_steps, self.cfg.policy_episodes, first_round=k)
         policy.save_pretrained(self.policy_dir(k + 1), extra={"rler": {"round": k, "from": f"p{k}"}})
         return info
 
@@ -448,8 +453,9 @@ class RLERRun:
     def fixed_reward(self) -> dict[str, Any]:
         budget = sum(self.result(f"r{k}.reward")["train_steps"] for k in range(self.cfg.rounds))
         ids = self.ids(ROLLOUT, range(self.cfg.rounds))
-        # as many epochs as the budget could need; training stops at exactly the loop's total step count
-        model = self._train_reward(ids, self.reward_dir("fixed"), None, self.cfg.seed * 1000 + 999,
+        # as many epochs as the budget could need; training stops at exactly the loop's total step count.
+        # Round 0's seed: the fixed model starts from the initialisation the loop's first model had.
+        model = self._train_reward(ids, self.reward_dir("fixed"), None, self.cfg.seed * 1000,
                                    epochs=10_000, max_steps=budget)
         return {"train_episodes": len(ids), "train_steps": int(model.training_log["step"]), "budget": budget}
 
@@ -460,9 +466,11 @@ class RLERRun:
 
     def fixed_policy(self) -> dict[str, Any]:
         r = self.cfg.rounds
+        # the seeds of the loop's round 0 (shared across arms): the same start, and for GRPO the same
+        # layouts, in the same order, as the loop's rounds 0 … R−1
         policy, info = self._optimise(self.load_policy(0), "fixed", self.ids(ROLLOUT, range(r)),
-                                      self.out / "fixed/rewards.jsonl", self.cfg.seed * 1000 + 999,
-                                      r * self.cfg.iql_steps, r * self.cfg.policy_episodes)
+                                      self.out / "fixed/rewards.jsonl", self.cfg.seed * 1000,
+                                      r * self.cfg.iql_steps, r * self.cfg.policy_episodes, first_round=0)
         policy.save_pretrained(self.policy_dir("fixed"), extra={"rler": {"baseline": "fixed", "from": "p0"}})
         return info
 

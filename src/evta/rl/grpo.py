@@ -5,9 +5,19 @@ and rolls the stochastic policy out ``group_size`` times from each. An episode's
 chosen reward (``reward_fn(episode) -> [T]``; any reward of :mod:`evta.rl`) is compared with the other
 rollouts from the same initial state: ``A = (R − mean_group) / (std_group + ε)`` (0 for a group whose
 returns are all equal), and every step of the episode carries its episode's advantage ("episode"
-mode, as in GRPO). ``advantage="step"`` instead normalises each step's return-to-go by the group's
-return-to-go statistics. The policy then takes ``update_epochs`` passes of the PPO-clipped objective
+mode, the default: what RLinf's embodied GRPO does). ``advantage="step"`` gives step ``t`` of rollout
+``i`` ``A_i(t) = (G_i(t) − mean_{j≠i} G_j(t)) / (std_j R_j + ε)``: its return-to-go against the
+leave-one-out mean of the other rollouts' returns-to-go *at the same step* (a rollout that already
+ended has 0 to go), scaled by the spread of the group's episode returns ``R_j = G_j(0)``. A per-step
+baseline removes what every rollout of the group collects at step ``t`` alike, so a reward that is
+negative on every step no longer makes the advantage a clock (pooling returns-to-go over all steps
+gave ``corr(A, t) ≈ 1``). The policy then takes ``update_epochs`` passes of the PPO-clipped objective
 ``−mean(min(ρA, clip(ρ, 1−ε, 1+ε)A))`` with ``ρ = π(a|s) / π_old(a|s)`` over all steps, no critic.
+
+Seeds are shared across arms: group ``n`` of a run (counted over iterations, from ``first_group``)
+resets with ``seed_offset + layout_seed·100000 + n`` and rollout ``k`` of it draws its exploration noise
+from a generator seeded by that episode seed and ``k``, so two runs that differ only in the reward see
+the same layouts and, while their policies agree, the same rollouts.
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ from ..episode import Episode
 from .policies import GaussianPolicy
 
 RewardFn = Callable[[Episode], np.ndarray]
+CLOSENESS_KEYS = ("obj_to_target", "in_place_reward")
 
 
 @dataclasses.dataclass
@@ -46,19 +57,34 @@ class GRPOConfig:
     """Stop an iteration's updates once the approximate KL to the rollout policy exceeds 1.5× this
     (a small exploration σ makes ratios sensitive: without it a few Adam steps collapse the BC policy)."""
     advantage: str = "episode"
-    """``episode`` (group-normalised returns) or ``step`` (group-normalised returns-to-go)."""
+    """``episode`` (group-normalised episode returns, the default) or ``step`` (returns-to-go against the
+    leave-one-out per-step group baseline, scaled by the spread of episode returns)."""
     gamma: float = 1.0
     """Discount of returns-to-go in ``step`` mode."""
     learn_log_std: bool = True
     seed: int = 0
+    """Initialisation and minibatch order; also the layout stream unless ``layout_seed`` is given."""
+    layout_seed: int | None = None
+    """The stream of training layouts (and exploration noise); None: ``seed``."""
+    first_group: int = 0
+    """Index of the run's first group in that stream (RLER's rounds continue one stream)."""
     seed_offset: int = 1_000_000
     """Training episodes use seeds ``seed_offset + …``, apart from evaluation seeds."""
 
     def __post_init__(self) -> None:
         if self.advantage not in ("episode", "step"):
             raise ValueError(f"GRPOConfig.advantage: 'episode' or 'step', got {self.advantage!r}")
-        if self.group_size < 2:
-            raise ValueError("GRPOConfig.group_size must be >= 2 for group-relative advantages")
+        if not 2 <= self.group_size <= 1000:
+            raise ValueError("GRPOConfig.group_size must be in [2, 1000] (group-relative advantages; "
+                             "rollout k's noise seed is episode_seed·1000 + k)")
+
+
+def group_seeds(cfg: GRPOConfig) -> list[int]:
+    """The episode seed of each group of a run, in order (every rollout of a group resets with it)."""
+    layout_seed = cfg.seed if cfg.layout_seed is None else cfg.layout_seed
+    iterations = max(1, cfg.episodes // (cfg.group_size * cfg.groups))
+    first = cfg.seed_offset + layout_seed * 100_000 + cfg.first_group
+    return [first + n for n in range(iterations * cfg.groups)]
 
 
 def group_advantages(returns: np.ndarray, eps: float = 1e-8) -> np.ndarray:
@@ -80,13 +106,27 @@ def returns_to_go(rewards: np.ndarray, gamma: float = 1.0) -> np.ndarray:
 
 
 def step_group_advantages(rewards: list[np.ndarray], gamma: float = 1.0, eps: float = 1e-8) -> list[np.ndarray]:
-    """Returns-to-go of each rollout of one group, normalised by the group's pooled statistics."""
-    rtg = [returns_to_go(r, gamma) for r in rewards]
-    pooled = np.concatenate(rtg)
-    std = pooled.std()
+    """Step-level advantages of one group's rollouts (lists of ``[T_i]`` rewards; lengths may differ).
+
+    ``A_i(t) = (G_i(t) − mean_{j≠i} G_j(t)) / (std_j G_j(0) + eps)``: each step's return-to-go against the
+    leave-one-out mean of the other rollouts' returns-to-go at the same step (0 for a rollout that already
+    ended: nothing is left to collect), scaled by the population std of the episode returns. A group whose
+    episode returns are all equal gives 0 everywhere (as in episode mode).
+    """
+    if len(rewards) < 2:
+        raise ValueError("step_group_advantages: a leave-one-out baseline needs at least 2 rollouts")
+    rtg = [returns_to_go(np.asarray(r, np.float64), gamma) for r in rewards]
+    horizon = max(len(x) for x in rtg)
+    padded = np.zeros((len(rtg), horizon))
+    for i, x in enumerate(rtg):
+        padded[i, :len(x)] = x
+    episode_returns = padded[:, 0]
+    std = episode_returns.std()
     if std <= eps:
         return [np.zeros_like(x) for x in rtg]
-    return [(x - pooled.mean()) / (std + eps) for x in rtg]
+    others = (padded.sum(axis=0, keepdims=True) - padded) / (len(rtg) - 1)  # leave-one-out mean per step
+    adv = (padded - others) / (std + eps)
+    return [adv[i, :len(x)] for i, x in enumerate(rtg)]
 
 
 def clipped_objective(logp_new: torch.Tensor, logp_old: torch.Tensor, advantages: torch.Tensor,
@@ -116,30 +156,56 @@ def sample_episode(env: Any, policy: GaussianPolicy, seed: int, generator: torch
         done = terminated or truncated or success
     raw_actions = np.asarray(raw_actions, np.float32)
     task = getattr(env.unwrapped, "instruction", None) or getattr(env.unwrapped, "task", "task")
+    meta: dict[str, Any] = {"seed": int(seed), "policy": "grpo"}
+    if raw_actions.size:  # the env's own closeness signals at the end (MetaWorld), for within-group metrics
+        meta.update({k: float(info[k]) for k in CLOSENESS_KEYS if k in info})
     episode = Episode(task=task, observations={k: np.stack(v) for k, v in frames.items()}, success=success,
-                      actions=np.clip(raw_actions, -1, 1), meta={"seed": int(seed), "policy": "grpo"})
+                      actions=np.clip(raw_actions, -1, 1), meta=meta)
     return episode, raw_actions
+
+
+def closeness_of(episode: Episode) -> float | None:
+    """The env's closeness at an episode's end, larger = closer: ``−obj_to_target`` (MetaWorld), else
+    ``in_place_reward``; None when the env reports neither."""
+    if "obj_to_target" in episode.meta:
+        return -float(episode.meta["obj_to_target"])
+    if "in_place_reward" in episode.meta:
+        return float(episode.meta["in_place_reward"])
+    return None
 
 
 def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOConfig,
                on_iteration: Callable[[dict[str, Any], GaussianPolicy], None] | None = None
                ) -> tuple[GaussianPolicy, list[dict[str, Any]]]:
-    """Fine-tune ``policy`` (a copy) for ``cfg.episodes`` interaction episodes; returns it and the history."""
+    """Fine-tune ``policy`` (a copy) for ``cfg.episodes`` interaction episodes; returns it and the history.
+
+    Each history row also says how the reward ranked the iteration's groups (what GRPO acts on):
+    ``group_tau_a`` (:func:`evta.metrics.within_group_tau_a` of returns against outcomes) and, where the env
+    reports a closeness signal, ``group_closeness_spearman`` among each group's failures, with the number
+    of groups that counted (None where no group counted)."""
+    from ..metrics import within_group_closeness_spearman, within_group_tau_a
+
     torch.manual_seed(cfg.seed)
     policy = policy.copy()
     params = [p for n, p in policy.named_parameters() if cfg.learn_log_std or n != "log_std"]
     opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.95), eps=1e-8)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    order = torch.Generator().manual_seed(cfg.seed)  # minibatch order
+    noise = torch.Generator()  # reseeded per rollout (shared across arms)
+    seeds = group_seeds(cfg)
     per_iter = cfg.group_size * cfg.groups
-    iterations = max(1, cfg.episodes // per_iter)
+    iterations = len(seeds) // cfg.groups
     history, seen = [], 0
     key = policy.config.obs_key
     for it in range(iterations):
         t0 = time.time()
         states, actions, advs, successes, returns_all = [], [], [], [], []
+        group_ids, closeness = [], []
         for g in range(cfg.groups):
-            seed = cfg.seed_offset + cfg.seed * 100_000 + it * cfg.groups + g
-            group = [sample_episode(env, policy, seed, gen) for _ in range(cfg.group_size)]
+            seed = seeds[it * cfg.groups + g]
+            group = []
+            for k in range(cfg.group_size):
+                noise.manual_seed(seed * 1_000 + k)
+                group.append(sample_episode(env, policy, seed, noise))
             rewards = [np.asarray(reward_fn(ep), np.float64) for ep, _ in group]
             returns = np.array([r.sum() for r in rewards])
             if cfg.advantage == "episode":
@@ -152,6 +218,8 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
                 actions.append(raw)
                 advs.append(a)
                 successes.append(ep.success)
+                group_ids.append(seed)
+                closeness.append(closeness_of(ep))
             returns_all.extend(returns.tolist())
         seen += per_iter
         s = torch.as_tensor(np.concatenate(states), dtype=torch.float32)
@@ -162,7 +230,7 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
         stats: dict[str, float] = {}
         updates, stopped = 0, False
         for _ in range(cfg.update_epochs):
-            perm = torch.randperm(len(s), generator=gen)
+            perm = torch.randperm(len(s), generator=order)
             for start in range(0, len(s), cfg.minibatch):
                 idx = perm[start:start + cfg.minibatch]
                 logp = policy.log_prob(s[idx], a[idx])
@@ -183,9 +251,14 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
             if stopped:
                 break
         stats["updates"] = updates
+        tau = within_group_tau_a(group_ids, returns_all, successes)
         row = {"iteration": it, "episodes": seen, "train_success": float(np.mean(successes)),
                "train_return": float(np.mean(returns_all)), "steps": int(len(s)),
-               "std": float(policy.log_std.detach().exp().mean()), "seconds": time.time() - t0, **stats}
+               "std": float(policy.log_std.detach().exp().mean()), "seconds": time.time() - t0,
+               "group_tau_a": tau.value if tau.groups else None, "group_tau_a_groups": tau.groups, **stats}
+        if all(c is not None for c in closeness):
+            rho = within_group_closeness_spearman(group_ids, returns_all, successes, closeness)
+            row.update(group_closeness_spearman=rho.value if rho.groups else None, group_closeness_groups=rho.groups)
         history.append(row)
         if on_iteration is not None:
             on_iteration(row, policy)

@@ -7,13 +7,25 @@ Three objectives, returned by name (the torchrl ``objectives/iql.py`` shape):
 * q: ``L_Q = E[(r + γ(1 − d)V(s') − Q_i(s, a))²]`` for both critics (``d``: a real terminal, i.e. the
   success step; a time-limit truncation bootstraps);
 * actor (advantage-weighted regression): ``L_π = −E[w·log π(a|s)]``,
-  ``w = min(exp(β·(min Q'(s, a) − V(s))), max_weight)``.
+  ``w = min(exp(β·A / σ_A), max_weight)`` with ``A = min Q'(s, a) − V(s)`` and ``σ_A`` the std of ``A``
+  over the batch (detached; ``advantage_scale="std"``, the default).
+
+About the scale of ``A``: raw advantages carry the reward's units, so one β means different things for
+different rewards: RECAP's returns lie in [−1, 0] and its advantages are hundredths, so ``exp(0.3·A) ≈ 1``
+and IQL is behaviour cloning, while ``p̂ − 1`` at γ 0.99 has returns near −40. Dividing by ``σ_A``
+puts β in units of the batch's advantage spread, the same for every reward (critics fitted to a reward
+multiplied by a constant give ``A`` and ``σ_A`` multiplied by it: the weights do not change). Standardising
+``A`` alone is not enough: critics that start at outputs of ≈ 0.1 fit RECAP's hundredths no better than
+their own initial noise, which σ_A then amplifies. So :func:`train_iql` also divides the rewards by the std
+of the data's discounted returns-to-go (``reward_scale="returns"``): every reward reaches the critics with
+unit spread, and a reward multiplied by a constant gives the same run. ``advantage_scale="none"`` and
+``reward_scale="none"`` are the IQL paper's raw form.
 
 About β: the IQL paper writes the AWR weight ``exp(β(Q − V))`` with β an *inverse* temperature, and its
 official code calls that factor ``temperature``. The eVTA paper's real-world table lists "advantage
 temperature β = 0.3" beside expectile 0.7 and max weight 20; we read it in the IQL paper's sense,
-``exp(0.3·A)`` (0.3 is a strong pull towards behaviour cloning; larger β is greedier), and expose β so
-that a reader with the other reading can pass ``beta = 1/0.3``.
+``exp(0.3·A/σ_A)`` (a mild tilt away from behaviour cloning: ±1 σ_A weighs 1.35 / 0.74; larger β is
+greedier), and expose β so that a reader with the other reading can pass ``beta = 1/0.3``.
 
 The actor is the BC :class:`~evta.rl.policies.GaussianPolicy` (fine-tuned from its weights).
 """
@@ -31,13 +43,20 @@ from torch import nn
 from ..episode import Episode
 from .policies import GaussianPolicy
 
+ADVANTAGE_STD_FLOOR = 1e-8  # guards the division only; a batch of equal advantages is degenerate anyway
+
 
 @dataclasses.dataclass
 class IQLConfig:
     expectile: float = 0.7
     """τ of the value expectile (the paper: 0.7)."""
     beta: float = 0.3
-    """AWR inverse temperature β in ``exp(β·A)`` (the paper's "advantage temperature" 0.3)."""
+    """AWR inverse temperature β in ``exp(β·A/σ_A)`` (the paper's "advantage temperature" 0.3)."""
+    advantage_scale: str = "std"
+    """``std``: divide advantages by their batch std (β independent of the reward's units); ``none``: raw."""
+    reward_scale: str = "returns"
+    """``returns``: divide rewards by the std of the data's discounted returns-to-go, so the critics fit
+    targets of unit spread whatever the reward's units; ``none``: raw rewards."""
     max_weight: float = 20.0
     """Cap on the advantage weight (the paper: 20)."""
     gamma: float = 0.99
@@ -58,6 +77,10 @@ class IQLConfig:
             raise ValueError(f"IQLConfig.expectile must be in (0, 1), got {self.expectile}")
         if self.max_weight <= 0 or self.beta < 0:
             raise ValueError("IQLConfig: max_weight must be > 0 and beta >= 0")
+        if self.advantage_scale not in ("std", "none"):
+            raise ValueError(f"IQLConfig.advantage_scale: 'std' or 'none', got {self.advantage_scale!r}")
+        if self.reward_scale not in ("returns", "none"):
+            raise ValueError(f"IQLConfig.reward_scale: 'returns' or 'none', got {self.reward_scale!r}")
 
 
 def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
@@ -82,16 +105,33 @@ class Transitions:
     rewards: np.ndarray
     next_states: np.ndarray
     dones: np.ndarray
+    episodes: np.ndarray | None = None
+    """Index of each transition's episode (transitions of an episode contiguous, in order); None: unknown."""
 
     def __len__(self) -> int:
         return len(self.states)
 
 
+def return_scale(data: Transitions, gamma: float) -> float:
+    """The std of the discounted returns-to-go of every transition, within its episode (without episode
+    indices each transition is its own episode); 1.0 for a reward that never varies."""
+    rewards = np.asarray(data.rewards, np.float64)
+    episodes = data.episodes if data.episodes is not None else np.arange(len(rewards))
+    returns = np.empty_like(rewards)
+    running = 0.0
+    for i in range(len(rewards) - 1, -1, -1):
+        same_episode = i + 1 < len(rewards) and episodes[i + 1] == episodes[i]
+        running = rewards[i] + (gamma * running if same_episode else 0.0)
+        returns[i] = running
+    std = float(returns.std()) if len(returns) else 0.0
+    return std if std > 1e-8 else 1.0
+
+
 def episodes_to_transitions(episodes: Sequence[Episode], rewards: Sequence[np.ndarray],
                             obs_key: str = "state") -> Transitions:
     """Transitions of stored episodes with their step rewards (``d = 1`` at a success step only)."""
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("s", "a", "r", "s2", "d")}
-    for ep, r in zip(episodes, rewards):
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("s", "a", "r", "s2", "d", "e")}
+    for index, (ep, r) in enumerate(zip(episodes, rewards)):
         if ep.actions is None or ep.frame_skip != 1:
             raise ValueError(f"{ep._where()}: field 'actions': IQL needs every step and its action stored")
         r = np.asarray(r, np.float32)
@@ -106,14 +146,16 @@ def episodes_to_transitions(episodes: Sequence[Episode], rewards: Sequence[np.nd
         parts["a"].append(np.clip(ep.actions, -1, 1))
         parts["r"].append(r)
         parts["d"].append(d)
-    cat = {k: np.concatenate(v).astype(np.float32) for k, v in parts.items()}
-    return Transitions(cat["s"], cat["a"], cat["r"], cat["s2"], cat["d"])
+        parts["e"].append(np.full(len(r), index, np.int64))
+    cat = {k: np.concatenate(v).astype(np.int64 if k == "e" else np.float32) for k, v in parts.items()}
+    return Transitions(cat["s"], cat["a"], cat["r"], cat["s2"], cat["d"], cat["e"])
 
 
 class IQL(nn.Module):
     def __init__(self, actor: GaussianPolicy, cfg: IQLConfig):
         super().__init__()
         self.cfg = cfg
+        self.reward_scale = 1.0  # what train_iql divided the rewards by
         torch.manual_seed(cfg.seed)
         obs_dim, act_dim = actor.config.obs_dim, actor.config.act_dim
         self.actor = actor.copy()
@@ -143,6 +185,13 @@ class IQL(nn.Module):
     def v(self, s: torch.Tensor) -> torch.Tensor:
         return self.value(self._norm(s)).squeeze(-1)
 
+    def awr_weights(self, advantage: torch.Tensor) -> torch.Tensor:
+        """``min(exp(β·A/σ_A), max_weight)`` of a batch of advantages (σ_A = 1 for ``advantage_scale="none"``)."""
+        scale = advantage.new_ones(())
+        if self.cfg.advantage_scale == "std" and len(advantage) > 1:
+            scale = advantage.std().clamp_min(ADVANTAGE_STD_FLOOR)
+        return torch.exp(self.cfg.beta * advantage / scale).clamp(max=self.cfg.max_weight)
+
     def losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The three named losses on one batch (``value``, ``q``, ``actor``) plus diagnostics."""
         s, a, r, s2, d = batch["s"], batch["a"], batch["r"], batch["s2"], batch["d"]
@@ -155,10 +204,11 @@ class IQL(nn.Module):
         q1, q2 = self.q_values(s, a)
         q_loss = ((q1 - q_backup) ** 2).mean() + ((q2 - q_backup) ** 2).mean()
         advantage = (q_target - v.detach())
-        weight = torch.exp(self.cfg.beta * advantage).clamp(max=self.cfg.max_weight)
+        weight = self.awr_weights(advantage)
         actor_loss = -(weight * self.actor.log_prob(s, a)).mean()
         return {"value": value_loss, "q": q_loss, "actor": actor_loss,
-                "advantage_mean": advantage.mean().detach(), "weight_mean": weight.mean().detach()}
+                "advantage_mean": advantage.mean().detach(), "advantage_std": advantage.std().detach(),
+                "weight_mean": weight.mean().detach()}
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         losses = self.losses(batch)
@@ -186,17 +236,24 @@ def train_iql(data: Transitions, actor: GaussianPolicy, cfg: IQLConfig, log_ever
               ) -> tuple[GaussianPolicy, list[dict[str, Any]], IQL]:
     """Run ``cfg.steps`` IQL updates from the BC actor; returns the new actor, the loss history, the learner.
 
+    With ``cfg.reward_scale="returns"`` the rewards are first divided by :func:`return_scale` (recorded as
+    ``learner.reward_scale`` and in the history; the critics' values are in those units).
+
     ``callback(steps_done, actor)`` runs after each number of updates listed in ``callback_steps``."""
     if len(data) == 0:
         raise ValueError("IQL: no transitions")
+    scale = return_scale(data, cfg.gamma) if cfg.reward_scale == "returns" else 1.0
+    if scale != 1.0:
+        data = dataclasses.replace(data, rewards=(data.rewards / scale).astype(np.float32))
     learner = IQL(actor, cfg)
+    learner.reward_scale = scale
     rng = np.random.default_rng(cfg.seed)
     history = []
     marks = set(int(s) for s in callback_steps)
     for step in range(cfg.steps):
         stats = learner.update(_batch(data, rng.integers(0, len(data), cfg.batch_size)))
         if step % log_every == 0 or step == cfg.steps - 1:
-            history.append({"step": step, **stats})
+            history.append({"step": step, **stats, "reward_scale": scale})
         if callback is not None and step + 1 in marks:
             callback(step + 1, learner.actor)
     return learner.actor, history, learner
@@ -213,12 +270,14 @@ def transitions_from_store(store: Any, rewards: dict[int, np.ndarray] | str | An
     table = rewards if isinstance(rewards, dict) else load_rewards(rewards)
     ids = range(len(store)) if ids is None else ids
     parts = []
-    for i in ids:
+    for index, i in enumerate(ids):
         eid = int(store.records[i]["id"])
         if eid not in table:
             raise ValueError(f"{store.root}: episode {eid} has no rewards (relabel the store first)")
-        parts.append(episodes_to_transitions([store[i]], [table[eid]], obs_key))
+        part = episodes_to_transitions([store[i]], [table[eid]], obs_key)
+        part.episodes = np.full(len(part), index, np.int64)
+        parts.append(part)
     if not parts:
         raise ValueError(f"{store.root}: no episodes selected")
     return Transitions(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                         ("states", "actions", "rewards", "next_states", "dones")))
+                         ("states", "actions", "rewards", "next_states", "dones", "episodes")))
