@@ -46,6 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cameras", nargs="*", default=None, help="cameras (default corner gripperPOV)")
     parser.add_argument("--frame-skip", type=int, default=None,
                         help="store every k-th env step (default 2; the stride must be a multiple)")
+    parser.add_argument("--window", type=int, default=None, help="frames per window w (5)")
     parser.add_argument("--every", type=int, default=None,
                         help="evaluation anchor spacing in stored frames (default 3 = 6 env steps)")
     parser.add_argument("--val-fraction", type=float, default=None,
@@ -80,7 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     fields = ("tasks", "seeds", "episodes", "train_demos", "demos", "eval_rollouts", "epochs", "methods", "workers",
-              "threads", "jobs", "size", "cameras", "frame_skip", "every", "val_fraction", "lr", "ema_every",
+              "threads", "jobs", "size", "cameras", "frame_skip", "window", "every", "val_fraction", "lr", "ema_every",
               "batch_size", "chunk", "anchor_every", "terminal_weight", "context", "long_windows", "patience",
               "d_model", "n_layers", "text_encoder", "obs_set", "progress_failures", "schedule")
     overrides = {f: getattr(args, f) for f in fields}
