@@ -38,7 +38,8 @@ def free_port():
 
 
 TRAIN_ARGS = ["--method", "td", "--window", "3", "--stride", "2", "--epochs", "2", "--batch-size", "8",
-              "--chunk", "2", "--lr", "0.01", "--ema-every", "1", "--ema-alpha", "0.5", "--text-encoder", "hash",
+              "--chunk", "2", "--anchor-every", "0", "--lr", "0.01", "--ema-every", "1", "--ema-alpha", "0.5",
+              "--text-encoder", "hash",
               "--threads", "1", "--no-progress-bar", "--obs-set", "privileged"]  # state-only episodes
 
 
@@ -73,7 +74,7 @@ def test_two_processes_match_one_process(tmp_path):
     from evta.training import TrainConfig
 
     torch.set_num_threads(1)
-    cfg = TrainConfig(method="td", window=3, stride=2, epochs=2, batch_size=8, chunk=2, lr=0.01, ema_every=1,
+    cfg = TrainConfig(method="td", window=3, stride=2, epochs=2, batch_size=8, chunk=2, anchor_every=0, lr=0.01, ema_every=1,
                       ema_alpha=0.5, text_encoder="hash", progress_bar=False, obs_set="privileged")
     one = train_accelerate(store, cfg, model=RewardModel.from_pretrained(tmp_path / "init"),
                            acc=AccelerateConfig(cpu=True))

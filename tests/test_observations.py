@@ -234,7 +234,7 @@ def test_online_wrapper_and_rlinf_read_the_model_keys(default_model: RewardModel
     spec = {"main": METAWORLD_SPEC["corner"], "wrist": METAWORLD_SPEC["gripperPOV"], "proprio": METAWORLD_SPEC["proprio"]}
     model = RewardModel(ModelConfig(obs_spec=spec, obs_set="cameras+proprio", text_encoder="hash", d_model=16,
                                     n_layers=1, conv_channels=(8, 8))).eval()
-    adapter = EvtaRewardModel({"device": "cpu"}, model=model)
+    adapter = EvtaRewardModel({"device": "cpu", "per_frame_history": True}, model=model)
     assert adapter.key_map == {"main_images": "main", "wrist_images": "wrist", "states": "proprio"}
     obs = {"main_images": torch.from_numpy(ep.observations["corner"][:2]),
            "wrist_images": torch.from_numpy(ep.observations["gripperPOV"][:2]),

@@ -59,6 +59,7 @@ def image_episodes() -> list[Episode]:
 def config(out: Path | None, **over) -> TrainConfig:
     base = dict(method="td", window=3, stride=2, epochs=2, batch_size=8, chunk=4, lr=1e-3, text_encoder="hash",
                 d_model=32, n_layers=1, checkpoint_every=3, ema_every=2, progress_bar=False, seed=0,
+                anchor_every=0,  # every stored frame, in chunks: epochs of several steps to stop inside
                 obs_set="privileged",  # the walks' state (with its time feature) and the images' state vector
                 out_dir=str(out) if out else None)
     base.update(over)
@@ -234,3 +235,12 @@ def test_target_network_is_deterministic_with_dropout():
         first = target.score_windows(ep.task, ep.observations, idx)
         second = target.score_windows(ep.task, ep.observations, idx)
     assert torch.equal(first, second)
+
+
+def test_resume_with_sampled_anchors_and_long_windows_is_bit_identical(walks, tmp_path):
+    # the default anchoring (every k env steps from a phase drawn per epoch) with both window lengths
+    over = {"anchor_every": 2, "batch_size": 4, "context": "all", "long_windows": 0.5}
+    full = train(walks, config(tmp_path / "full", **over))
+    assert full.training_log["step"] > 17
+    resumed = run_interrupted(walks, tmp_path / "resumed", [7, 17], **over)
+    assert_identical(state_of(full), state_of(resumed))
