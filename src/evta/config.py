@@ -26,16 +26,20 @@ def _remember(namespace: argparse.Namespace, dest: str) -> None:
     setattr(namespace, EXPLICIT, given)
 
 
-class _Store(argparse._StoreAction):
+class _Recorded(argparse.Action):
+    """Mixed into an argparse action: also record that the option was given."""
+
     def __call__(self, parser, namespace, values, option_string=None):  # noqa: ANN001
         super().__call__(parser, namespace, values, option_string)
         _remember(namespace, self.dest)
 
 
-class _Bool(argparse.BooleanOptionalAction):
-    def __call__(self, parser, namespace, values, option_string=None):  # noqa: ANN001
-        super().__call__(parser, namespace, values, option_string)
-        _remember(namespace, self.dest)
+class _Store(_Recorded, argparse._StoreAction):
+    pass
+
+
+class _Bool(_Recorded, argparse.BooleanOptionalAction):
+    pass
 
 
 def explicit_fields(cls: type, args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[str, Any]:

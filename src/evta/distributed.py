@@ -38,7 +38,7 @@ from .training import (
     TrainConfig,
     build_batch,
     chunks_per_step,
-    epoch_chunks,
+    config_epoch_chunks,
     loss_and_stats,
     prepare_training,
 )
@@ -136,8 +136,7 @@ def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfi
     per_step = chunks_per_step(cfg)
     step, history = 0, []
     for epoch in range(cfg.epochs):
-        chunks = epoch_chunks(source, train_ids, cfg.chunk, cfg.seed, epoch, cfg.stride, cfg.anchor_every,
-                              cfg.long_windows)
+        chunks = config_epoch_chunks(source, train_ids, cfg, epoch)
         steps = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
         losses = []
         for step_chunks in steps:

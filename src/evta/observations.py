@@ -22,6 +22,8 @@ from typing import Any
 
 OBS_SETS = ("cameras+proprio", "cameras", "privileged")
 DEFAULT_OBS_SET = "cameras+proprio"
+RENAMED = {"state": "privileged", "images": "cameras"}
+"""Names ``evta rler --obs`` took before observation sets had names, and the set each is now."""
 PROPRIO_KEY = "proprio"
 """The vector key of the robot's own state (proprioception) that ``cameras+proprio`` reads."""
 
@@ -32,8 +34,8 @@ def check_obs_set(name: str, field: str = "obs_set") -> str:
     """``name`` if it is a known observation set; a ValueError naming ``field`` otherwise."""
     if name not in OBS_SETS:
         hint = ""
-        if name in ("state", "images"):  # evta rler's values before observation sets had names
-            hint = f" ({name!r} is now {'privileged' if name == 'state' else 'cameras'!r})"
+        if name in RENAMED:
+            hint = f" ({name!r} is now {RENAMED[name]!r})"
         raise ValueError(f"{field}: unknown observation set {name!r}{hint}; choose one of {list(OBS_SETS)}")
     return name
 

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from .observations import DEFAULT_OBS_SET, OBS_SETS
+from .observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
 from .store import EpisodeStore, write_atomic
 
 STATE_FORMAT = "evta-rler-state"
@@ -54,7 +54,6 @@ ROLLOUT, EVAL_ID, EVAL_OOD = "rollout", "eval-id", "eval-ood"
 EVAL_SEED = 10_000
 STEPS = ("collect", "reward", "relabel", "policy", "eval")
 FIXED_STEPS = ("reward", "relabel", "policy", "eval")
-RENAMED_OBS = {"state": "privileged", "images": "cameras"}  # --obs values before observation sets had names
 
 
 class StopRequested(RuntimeError):
@@ -118,8 +117,8 @@ class RLERConfig:
         from .rl.run import DEFAULT_PRESET, TASK_PRESETS
 
         self.cameras = tuple(self.cameras)
-        if self.obs in RENAMED_OBS:
-            raise ValueError(f"--obs {self.obs!r} was renamed: use --obs {RENAMED_OBS[self.obs]} (observation sets are "
+        if self.obs in RENAMED:
+            raise ValueError(f"--obs {self.obs!r} was renamed: use --obs {RENAMED[self.obs]} (observation sets are "
                              f"{', '.join(OBS_SETS)}; the default {DEFAULT_OBS_SET} reads the cameras and proprio)")
         choices = {"algo": ALGOS, "reward_data": ("new", "all"), "policy_data": ("new", "all"),
                    "obs": OBS_SETS, "baseline": ("none", "fixed"), "reward_method": ("td", "mc")}

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from .models.factory import load_model, observation_spec
+from .models.factory import load_model, observation_spec, shape_fits
 from .windows import PAD, compact, index_stride, window_indices
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
@@ -71,12 +71,6 @@ class RequestError(Exception):
         self.status = status
 
 
-def model_spec(model: Any) -> dict[str, dict[str, Any]]:
-    """``{key: {"kind", "shape"}}`` of the observations a model reads (its observation set's keys; a request
-    may carry other keys, which are ignored). ``None`` in a shape: any size (the Qwen3-VL backbone resizes)."""
-    return observation_spec(model)
-
-
 def encode_array(array: np.ndarray) -> dict[str, Any]:
     """The wire form of one observation array (also used by the client)."""
     array = np.ascontiguousarray(array)
@@ -103,7 +97,7 @@ class Scorer:
         self.torch = torch
         self.model = model.eval()
         self.config = config
-        self.spec = model_spec(model)
+        self.spec = observation_spec(model)  # a request's other keys are ignored
         self.obs_set = getattr(getattr(model, "config", None), "obs_set", None)
         self.window = int(model.window)
         self.stride = int(model.stride)
@@ -177,8 +171,7 @@ class Scorer:
         if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
                                                   for s in shape):
             raise RequestError(400, f"field {field!r}: shape must be a list of non-negative integers")
-        if len(shape) != len(spec["shape"]) + 1 or any(want is not None and have != want
-                                                      for have, want in zip(shape[1:], spec["shape"])):
+        if not shape_fits(shape[1:], spec["shape"]):
             raise RequestError(400, f"field {field!r}: shape {shape} but the model reads [N, "
                                     f"{', '.join('any' if s is None else str(s) for s in spec['shape'])}]")
         if shape[0] > self.config.max_frames:

@@ -35,7 +35,7 @@ import torch
 from .config import add_dataclass_arguments, dataclass_from_args, opt
 from .episode import Episode
 from .models.base import CheckpointError, SuccessModel
-from .observations import DEFAULT_OBS_SET, OBS_SETS, missing_key_error, select_spec
+from .observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, missing_key_error, select_spec
 from .store import EpisodeStore, open_store, write_atomic
 from .windows import PAD, compact, index_stride, next_window_indices, window_indices
 
@@ -88,8 +88,6 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"TrainConfig.method: unknown {self.method!r}; choose one of {METHODS}")
-        from .observations import check_obs_set
-
         check_obs_set(self.obs_set, "TrainConfig.obs_set")  # before any data is read
         for name, least in (("batch_size", 1), ("chunk", 1), ("epochs", 0)):
             if getattr(self, name) < least:
@@ -499,7 +497,8 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
 
 
 # ---------------------------------------------------------------------------------------------- the loop
-def _epoch_chunks(source: EpisodeSource, ids: Sequence[int], cfg: TrainConfig, epoch: int) -> list[Chunk]:
+def config_epoch_chunks(source: EpisodeSource, ids: Sequence[int], cfg: TrainConfig, epoch: int) -> list[Chunk]:
+    """:func:`epoch_chunks` with ``cfg``'s chunking, anchors and window lengths (every training loop's call)."""
     return epoch_chunks(source, ids, cfg.chunk, cfg.seed, epoch, cfg.stride, cfg.anchor_every, cfg.long_windows)
 
 
@@ -563,7 +562,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
             writer = None
 
     per_step = chunks_per_step(cfg)
-    epoch_sizes = [math.ceil(len(_epoch_chunks(source, train_ids, cfg, 0)) / per_step)]
+    epoch_sizes = [math.ceil(len(config_epoch_chunks(source, train_ids, cfg, 0)) / per_step)]
     total = epoch_sizes[0] * cfg.epochs
     if cfg.max_steps:
         total = min(total, cfg.max_steps)
@@ -576,7 +575,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
     for epoch in range(progress["epoch"], cfg.epochs):
         if progress.get("stopped_early"):
             break
-        chunks = _epoch_chunks(source, train_ids, cfg, epoch)
+        chunks = config_epoch_chunks(source, train_ids, cfg, epoch)
         batches = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
         for b in range(progress["batch_in_epoch"], len(batches)):
             if cfg.max_steps and progress["step"] >= cfg.max_steps:

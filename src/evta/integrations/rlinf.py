@@ -49,9 +49,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..models.factory import observation_spec, shape_fits
 from ..observations import PROPRIO_KEY
 from ..rl.reward import step_reward
-from ..serve import ScoreJob, Scorer, ServeConfig, model_spec
+from ..serve import ScoreJob, Scorer, ServeConfig
 from ..windows import window_indices
 
 DEFAULT_KEY_MAP = {"main_images": "main", "wrist_images": "wrist", "states": "state"}
@@ -182,7 +183,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
 
             model = load_model(path, device=str(_get(cfg, "device", "cpu")))
         self.model = model.eval()
-        self.spec = model_spec(model)
+        self.spec = observation_spec(model)
         self.window, self.stride = int(model.window), int(model.stride)
         self.steps_per_entry, source = self._entry_spacing(cfg)
         self.entry_stride = self.stride // self.steps_per_entry  # the window's stride in history entries
@@ -260,9 +261,8 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
     def _frames(self, frames: list[Any], key: str, where: str) -> np.ndarray:
         spec = self.spec[key]
         array = np.stack([to_numpy_frame(f, spec["kind"]) for f in frames])
-        want = spec["shape"]
-        if any(w is not None and w != h for w, h in zip(want, array.shape[1:])) or len(want) != array.ndim - 1:
-            if spec["kind"] == "image" and self.resize_images and None not in want[:2]:
+        if not shape_fits(array.shape[1:], spec["shape"]):
+            if spec["kind"] == "image" and self.resize_images and None not in spec["shape"][:2]:
                 tensor = torch.from_numpy(array).permute(0, 3, 1, 2).float()
                 tensor = nn.functional.interpolate(tensor, size=tuple(spec["shape"][:2]), mode="bilinear",
                                                    antialias=True, align_corners=False)

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from .base import SuccessModel
 
-__all__ = ["SMALL", "QWEN3VL", "checkpoint_kind", "load_model", "observation_spec"]
+__all__ = ["SMALL", "QWEN3VL", "checkpoint_kind", "load_model", "observation_spec", "shape_fits"]
 
 SMALL, QWEN3VL = "small", "qwen3-vl"
 # kind -> (weights file, checkpoint format in its header and config.json); the loaders define both.
@@ -96,6 +97,12 @@ def load_model(directory: str | os.PathLike, expect: dict[str, Any] | None = Non
     from .reward_model import RewardModel
 
     return RewardModel.from_pretrained(directory, expect=expect, map_location=device or "cpu").eval()
+
+
+def shape_fits(shape: Sequence[int], want: Sequence[int | None]) -> bool:
+    """Whether one frame's ``shape`` is what an :func:`observation_spec` entry's ``want`` reads (``None``: any
+    size)."""
+    return len(shape) == len(want) and all(w is None or w == s for s, w in zip(shape, want))
 
 
 def observation_spec(model: Any) -> dict[str, dict[str, Any]]:
