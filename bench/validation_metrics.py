@@ -5,6 +5,9 @@ validation episodes that ``evta train --val-fraction F --seed S`` held out of th
         --method td --epochs 10 --lr 3e-4 --val-fraction 0.15
     .venv/bin/python bench/validation_metrics.py --store DIR/data/seed0/train_rollouts runs/sel/*
 
+A run stopped before it finished (no ``train_log.json`` yet) is read from its resumable
+``checkpoint.safetensors``: the best-validation weights so far, and the epochs and steps run until then.
+
 Prints a table and writes bench/out/validation_metrics.json.
 """
 
@@ -17,9 +20,27 @@ from pathlib import Path
 import numpy as np
 
 from evta.metrics import kendall_tau_a, terminal_mse
-from evta.models.reward_model import RewardModel
+from evta.models.reward_model import ModelConfig, RewardModel
 from evta.store import open_store
 from evta.training import EpisodeSource, split_validation
+
+
+def from_checkpoint(run: Path, val_fraction: float, seed: int) -> tuple[dict, RewardModel]:
+    """The log and the best-validation model of a run stopped before it wrote ``model/``."""
+    from safetensors import safe_open
+
+    with safe_open(str(run / "checkpoint.safetensors"), framework="pt") as fh:
+        meta = json.loads(fh.metadata()["evta-train"])
+        best = {k[len("best."):]: fh.get_tensor(k) for k in fh.keys() if k.startswith("best.")}  # noqa: SIM118
+    cfg = meta["train_config"]
+    if (cfg["val_fraction"], cfg["seed"]) != (val_fraction, seed):
+        raise SystemExit(f"{run}: trained with --val-fraction {cfg['val_fraction']} --seed {cfg['seed']}, not "
+                         f"{val_fraction} / {seed}")
+    if not best:
+        raise SystemExit(f"{run}: its checkpoint holds no validated epoch yet")
+    model = RewardModel(ModelConfig(**meta["model_config"]))
+    model.load_state_dict(best)
+    return {"config": cfg, **meta["progress"]}, model
 
 
 def main() -> None:
@@ -34,11 +55,15 @@ def main() -> None:
     _, val = split_validation(source, args.val_fraction, args.seed)
     rows = []
     for run in args.runs:
-        log = json.loads((Path(run) / "train_log.json").read_text())
-        if log.get("val_episodes") != len(val):
-            raise SystemExit(f"{run}: trained with {log.get('val_episodes')} validation episodes, but --val-fraction "
-                             f"{args.val_fraction} --seed {args.seed} gives {len(val)}")
-        model = RewardModel.from_pretrained(Path(run) / "model").eval()
+        if not (Path(run) / "train_log.json").exists():
+            log, model = from_checkpoint(Path(run), args.val_fraction, args.seed)
+        else:
+            log = json.loads((Path(run) / "train_log.json").read_text())
+            if log.get("val_episodes") != len(val):
+                raise SystemExit(f"{run}: trained with {log.get('val_episodes')} validation episodes, but "
+                                 f"--val-fraction {args.val_fraction} --seed {args.seed} gives {len(val)}")
+            model = RewardModel.from_pretrained(Path(run) / "model")
+        model.eval()
         final, outcome, tasks, brier = [], [], [], []
         for i in val:
             ep = source[i]
