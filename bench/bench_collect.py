@@ -2,13 +2,15 @@
 
     .venv/bin/python bench/bench_collect.py [--tasks push-v3 drawer-close-v3] [--episodes 6] [--repeats 1]
 
-Observations/s counts stored observations (two cameras at 64x64 + state, every step stored). Two rates:
+Observations/s counts stored observations (two cameras at 64x64 + state, every ``--frame-skip``-th step stored
+and rendered, 2 as in the main job). Two rates:
 ``wall`` is everything the user waits for (worker start-up, env construction, compression, writing);
 ``steady`` is the rate between the first and the last episode landing in the store (file mtimes), i.e.
 without process start-up. CPU time per observation (parent + workers) is reported too: it does not
 depend on how busy the machine is, and the parent's share (the single writer compresses every
-episode) bounds the speed-up: with N workers on N cores it is at most total / max(parent, total / N). Runs alternate 1, N, 1, N, ... so drift in machine load hits both alike.
-On a shared machine the numbers are noisy: read the ratio, and rerun before relying on it.
+episode) bounds the speed-up: with N workers on N cores it is at most total / max(parent, total / N). ``1st ep s``
+is the time to the first stored episode (worker start-up, env construction, one episode). Runs alternate
+1, N, 1, N, ... The benchmark refuses to time on a busy machine (``--busy-ok`` overrides).
 """
 
 from __future__ import annotations
@@ -21,6 +23,11 @@ import resource
 import tempfile
 import time
 from pathlib import Path
+
+try:
+    from _common import add_idle_argument, require_idle
+except ImportError:  # imported as bench.bench_collect
+    from bench._common import add_idle_argument, require_idle
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -35,9 +42,9 @@ def _cpu() -> tuple[float, float]:
 def one_run(root: Path, workers: int, args: argparse.Namespace) -> dict:
     path = root / f"w{workers}-{time.time_ns()}"
     cpu_parent0, cpu_children0 = _cpu()
-    start = time.perf_counter()
+    start, wall_start = time.perf_counter(), time.time()
     store = collect(path, args.tasks, policy="noisy", episodes_per_task=args.episodes, seed=args.seed,
-                    workers=workers, frame_skip=1, cameras=("corner", "gripperPOV"), size=args.size,
+                    workers=workers, frame_skip=args.frame_skip, cameras=("corner", "gripperPOV"), size=args.size,
                     progress=False)
     wall = time.perf_counter() - start
     cpu_parent1, cpu_children1 = _cpu()  # pool workers are joined (reaped) when collect returns
@@ -45,9 +52,10 @@ def one_run(root: Path, workers: int, args: argparse.Namespace) -> dict:
     frames = [r["num_frames"] for r in store.records]
     mtimes = [(path / "episodes" / r["file"]).stat().st_mtime for r in store.records]
     span = max(mtimes) - min(mtimes)
+    first = min(mtimes) - wall_start  # worker start-up, env construction and the first episode
     steady = sum(frames[1:]) / span if span > 0 else float("nan")
     return {"workers": workers, "episodes": len(frames), "observations": sum(frames), "wall_s": round(wall, 2),
-            "obs_per_s_wall": round(sum(frames) / wall, 1), "obs_per_s_steady": round(steady, 1),
+            "first_episode_s": round(first, 2), "obs_per_s_wall": round(sum(frames) / wall, 1), "obs_per_s_steady": round(steady, 1),
             "parent_cpu_s": round(parent_cpu, 2), "worker_cpu_s": round(worker_cpu, 2),
             "cpu_ms_per_obs": round(1000 * (parent_cpu + worker_cpu) / sum(frames), 2),
             "parent_cpu_ms_per_obs": round(1000 * parent_cpu / sum(frames), 2)}
@@ -59,10 +67,13 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=6, help="episodes per task per run")
     parser.add_argument("--workers", type=int, default=2, help="the parallel setting compared with 1")
     parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--frame-skip", type=int, default=2, help="store (and render) every k-th step (the main job: 2)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_collect.json"))
+    add_idle_argument(parser)
     args = parser.parse_args()
+    load_at_start = require_idle(args, 'bench_collect')
 
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -79,19 +90,18 @@ def main() -> None:
     # What the measured CPU costs allow on an idle machine with one core per worker.
     total_n, parent_n = mean(args.workers, "cpu_ms_per_obs"), mean(args.workers, "parent_cpu_ms_per_obs")
     summary["projected_idle_cores"] = round(mean(1, "cpu_ms_per_obs") / max(parent_n, total_n / args.workers), 2)
-    print(f"\n{'workers':>7s} {'episodes':>8s} {'obs':>6s} {'wall s':>7s} {'obs/s wall':>11s} {'obs/s steady':>13s} "
+    print(f"\n{'workers':>7s} {'episodes':>8s} {'obs':>6s} {'wall s':>7s} {'1st ep s':>8s} {'obs/s wall':>11s} {'obs/s steady':>13s} "
           f"{'cpu ms/obs':>11s} {'parent ms/obs':>14s}")
     for r in runs:
-        print(f"{r['workers']:7d} {r['episodes']:8d} {r['observations']:6d} {r['wall_s']:7.1f} "
+        print(f"{r['workers']:7d} {r['episodes']:8d} {r['observations']:6d} {r['wall_s']:7.1f} {r['first_episode_s']:8.1f} "
               f"{r['obs_per_s_wall']:11.1f} {r['obs_per_s_steady']:13.1f} {r['cpu_ms_per_obs']:11.2f} "
               f"{r['parent_cpu_ms_per_obs']:14.2f}")
     print(f"speed-up {args.workers} vs 1 worker: wall {summary['obs_per_s_wall']}x, "
           f"steady {summary['obs_per_s_steady']}x; from CPU time on {args.workers} idle cores "
           f"{summary['projected_idle_cores']}x (goal >= 1.9x)")
     result = {"benchmark": "bench_collect", "tasks": args.tasks, "episodes_per_task": args.episodes,
-              "size": args.size, "cameras": ["corner", "gripperPOV"], "runs": runs, "speedup": summary,
-              "cpu_count": os.cpu_count(), "load_avg_at_end": os.getloadavg(), "python": platform.python_version(),
-              "note": "shared 2-core machine; other jobs were running, numbers are noisy"}
+              "size": args.size, "frame_skip": args.frame_skip, "cameras": ["corner", "gripperPOV"], "runs": runs, "speedup": summary,
+              "cpu_count": os.cpu_count(), "load_avg_at_end": os.getloadavg(), "python": platform.python_version(), "load_at_start": load_at_start}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")

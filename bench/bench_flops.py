@@ -20,6 +20,11 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+try:
+    from _common import add_idle_argument, require_idle
+except ImportError:  # imported as bench.bench_flops
+    from bench._common import add_idle_argument, require_idle
+
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -47,7 +52,9 @@ def main() -> None:
     parser.add_argument("--matmul", type=int, default=1024)
     parser.add_argument("--frame-skip", type=int, default=2)
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_flops.json"))
+    add_idle_argument(parser)
     args = parser.parse_args()
+    load_at_start = require_idle(args, 'bench_flops')
     torch.set_num_threads(args.threads)
 
     peak = matmul_peak(args.matmul, 10)
@@ -85,8 +92,7 @@ def main() -> None:
     result = {"benchmark": "bench_flops", "matmul_peak_gflops": round(peak / 1e9, 2), "matmul_n": args.matmul,
               "rows": rows, "summary": {r["method"]: r["fraction_of_peak"] for r in rows},
               "threads": args.threads, "cpu_count": os.cpu_count(), "load_avg_at_end": list(os.getloadavg()),
-              "python": platform.python_version(), "torch": torch.__version__,
-              "note": "shared 2-core machine; other jobs were running, numbers are noisy (peak and step alike)"}
+              "python": platform.python_version(), "torch": torch.__version__, "load_at_start": load_at_start}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")

@@ -89,6 +89,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_memory.json"))
+    parser.add_argument("--busy-ok", action="store_true", help="accepted for run_all.py: peak RSS does not "
+                        "depend on machine load, so this benchmark never refuses")
     args = parser.parse_args()
 
     rows = []

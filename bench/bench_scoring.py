@@ -23,9 +23,7 @@ Writes bench/out/bench_scoring.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -33,6 +31,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+try:
+    from _common import add_idle_argument, machine, require_idle, write_json
+except ImportError:  # imported as bench.bench_scoring
+    from bench._common import add_idle_argument, machine, require_idle, write_json
 from evta.episode import Episode
 from evta.models.reward_model import ModelConfig, RewardModel
 from evta.windows import PAD, window_indices
@@ -108,11 +110,12 @@ def component_flops(model: RewardModel, ep: Episode) -> tuple[float, float]:
     return enc, counter.get_total_flops() / len(frames)
 
 
-def run_one(window: int, args: argparse.Namespace) -> dict:
+def run_one(window: int, row_only: bool, args: argparse.Namespace) -> dict:
     ep = make_episode(args.frames, args.size)
     torch.manual_seed(0)
     model = RewardModel(ModelConfig(obs_spec=ep.spec(), window=window, stride=args.stride,
                                     text_encoder="hash")).eval()
+    model.reward_row_only = row_only
     cached = model.predict(ep)
     naive = score_per_window(model, ep, args.batch)
     max_diff = float(np.abs(cached - naive).max())
@@ -129,7 +132,7 @@ def run_one(window: int, args: argparse.Namespace) -> dict:
     ceiling = (per_window * enc + score) / (enc + score)
     flop_enc, flop_score = component_flops(model, ep)
     flop_ceiling = (per_window * flop_enc + flop_score) / (flop_enc + flop_score)
-    return {"window": window, "stride": args.stride, "frames": ep.num_frames, "windows": ep.num_frames,
+    return {"window": window, "last_layer": "reward row" if row_only else "all rows", "stride": args.stride, "frames": ep.num_frames, "windows": ep.num_frames,
             "cached_s": round(c, 4), "per_window_s": round(n, 4),
             "cached_windows_per_s": round(ep.num_frames / c, 1), "per_window_windows_per_s": round(ep.num_frames / n, 1),
             "speedup": round(n / c, 2), "speedup_median": round(statistics.median(t_naive) / statistics.median(t_cached), 2), "frames_per_window": round(per_window, 2),
@@ -148,31 +151,37 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64, help="windows per batch for per-window scoring")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--last-layer", choices=["both", "reward-row", "all-rows"], default="both",
+                        help="the last transformer layer at the [REWARD] row only (as shipped), at every row, or both")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_scoring.json"))
+    add_idle_argument(parser)
     args = parser.parse_args()
+    load = require_idle(args, "bench_scoring")
     torch.set_num_threads(args.threads)
 
-    rows = [run_one(w, args) for w in args.windows]
+    modes = {"both": [False, True], "reward-row": [True], "all-rows": [False]}[args.last_layer]
+    rows = [run_one(w, row_only, args) for w in args.windows for row_only in modes]
     print(f"\nscoring a {args.frames}-frame trajectory, 2 cameras {args.size}x{args.size} + state, "
           f"s={args.stride}, {args.threads} threads")
-    print(f"{'w':>3s} {'cached win/s':>13s} {'per-window win/s':>17s} {'speedup':>8s} {'(median)':>9s} {'frames/win':>11s} "
+    print(f"{'w':>3s} {'last layer':>10s} {'cached win/s':>13s} {'per-window win/s':>17s} {'speedup':>8s} {'(median)':>9s} {'frames/win':>11s} "
           f"{'E ms/frame':>11s} {'S ms/win':>9s} {'ceiling':>8s} {'MFLOP E/S':>10s} {'FLOP ceiling':>13s}")
     for r in rows:
-        print(f"{r['window']:>3d} {r['cached_windows_per_s']:>13.1f} {r['per_window_windows_per_s']:>17.1f} "
+        print(f"{r['window']:>3d} {r['last_layer']:>10s} {r['cached_windows_per_s']:>13.1f} {r['per_window_windows_per_s']:>17.1f} "
               f"{r['speedup']:>7.2f}x {r['speedup_median']:>8.2f}x {r['frames_per_window']:>11.2f} {r['encode_ms_per_frame']:>11.3f} "
               f"{r['score_ms_per_window']:>9.3f} {r['ceiling']:>7.2f}x "
               f"{r['mflop_per_frame']:>5.1f}/{r['mflop_per_window']:<4.1f} {r['flop_ceiling']:>12.2f}x")
-    main_row = next((r for r in rows if r["window"] == 5), rows[0])
-    result = {"benchmark": "bench_scoring", "rows": rows, "goal": "speedup >= 5 at w=5",
+    main_row = next((r for r in rows if r["window"] == 5 and r["last_layer"] == "reward row"),
+                    next((r for r in rows if r["window"] == 5), rows[0]))
+    of_ceiling = round(main_row["speedup"] / main_row["flop_ceiling"], 3)
+    result = {"benchmark": "bench_scoring", "rows": rows, "goal": "cached speedup >= 0.95 of its FLOP ceiling at w=5",
               "summary": {"speedup_w5": main_row["speedup"], "ceiling_w5": main_row["ceiling"],
-                          "flop_ceiling_w5": main_row["flop_ceiling"]},
-              "goal_met": main_row["speedup"] >= 5.0, "threads": args.threads,
-              "cpu_count": os.cpu_count(), "load_avg_at_end": list(os.getloadavg()),
-              "python": platform.python_version(), "torch": torch.__version__,
-              "note": "shared 2-core machine; other jobs were running, numbers are noisy"}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"goal {result['goal']}: {'met' if result['goal_met'] else 'NOT met'}; wrote {args.out}")
+                          "flop_ceiling_w5": main_row["flop_ceiling"], "of_flop_ceiling_w5": of_ceiling},
+              "goal_met": of_ceiling >= 0.95, "threads": args.threads, "load_at_start": load,
+              "load_avg_at_end": list(os.getloadavg()), **machine()}
+    write_json(result, args.out)
+    print(f"load {load} at the start, {os.getloadavg()[0]:.2f} at the end")
+    print(f"goal {result['goal']}: {of_ceiling} of the ceiling, {'met' if result['goal_met'] else 'NOT met'}; "
+          f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/bench_td_vs_mc.py [--steps 8] [--repeats 3] [--threads 2] [--frame-skip 2] [--obs-set cameras]
 
-A batch of 32 windows (4 chunks of 8 anchors; the episodes of ``bench_training``: two 64x64 cameras, a 39-d
+A batch of 32 windows (as training draws them by default: anchors every 16 env steps, one tuple per chunk;
+``--anchor-every 0`` gives 4 chunks of 8 consecutive anchors; the episodes of ``bench_training``: two 64x64 cameras, a 39-d
 state and ``proprio``, read as ``--obs-set`` says, default ``cameras+proprio``; w=5, s=2) is built once
 with ``training.build_batch`` for TD (it carries the ``x_t⁺`` frames too); MC uses the same batch. A step
 is ``loss_and_stats`` + backward + AdamW step, as in ``train``. TD's extra cost is the target pass:
@@ -10,25 +11,24 @@ is ``loss_and_stats`` + backward + AdamW step, as in ``train``. TD's extra cost 
 
 Rows:
 
-* ``mc``: online forward + backward;
-* ``td``: as ``train`` runs it (``make_target()``'s copy; in eval mode since commit e29fa53);
-* ``td, target.eval()``: the target explicitly in eval mode, where torch uses its fused inference kernel
-  for the transformer layers (identical math here: dropout is 0; the same as ``td`` once e29fa53 is in);
-* ``td, target bf16``: the target pass under ``torch.autocast("cpu", torch.bfloat16)`` (a proposal, not
-  what ``train`` does: this CPU has AMX-bf16; p̂ moves by ~2e-3);
+* ``mc``: online forward + backward, as ``train`` runs it;
+* ``td``: as ``train`` runs it (the EMA target in eval mode);
+* ``mc, all rows`` / ``td, all rows``: the last transformer layer computed at every row, not only at the
+  ``[REWARD]`` query (the same numbers; ``RewardModel.reward_row_only = False``);
+* ``td, bf16-target`` / ``td, bf16`` / ``mc, bf16``: ``TrainConfig.precision`` (bf16 autocast for the
+  target pass, or for every forward pass); bf16 pays only on CPUs with AMX or AVX-512-bf16 (the JSON
+  records whether this one has them);
 * ``target pass`` / ``online fwd+bwd``: the two parts of a TD step timed alone.
 
 FLOPs of each part are counted (``FlopCounterMode``), so the ratio can be read free of timing noise too.
-Times are best of N interleaved steps on a shared machine. Writes bench/out/bench_td_vs_mc.json.
+Times are best of N interleaved steps; the benchmark refuses to time on a busy machine (``--busy-ok`` overrides). Writes bench/out/bench_td_vs_mc.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -41,15 +41,18 @@ from evta.training import (
     TrainConfig,
     build_batch,
     build_model,
-    epoch_chunks,
+    chunks_per_step,
+    config_epoch_chunks,
     forward_windows,
     loss_and_stats,
     regression_targets,
 )
 
 try:
+    from _common import add_idle_argument, cpu_has_bf16, machine, require_idle, write_json
     from bench_training import counting_mode, make_episodes
 except ImportError:  # run from the repository root
+    from bench._common import add_idle_argument, cpu_has_bf16, machine, require_idle, write_json
     from bench.bench_training import counting_mode, make_episodes
 
 
@@ -59,41 +62,40 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--frame-skip", type=int, default=2)
-    parser.add_argument("--chunk", type=int, default=8)
+    parser.add_argument("--chunk", type=int, default=8, help="consecutive anchors per chunk (with --anchor-every 0)")
+    parser.add_argument("--anchor-every", type=int, default=TrainConfig.anchor_every,
+                        help="anchors every k env steps, one tuple per chunk, as training does by default "
+                             "(0: chunks of --chunk consecutive anchors)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_td_vs_mc.json"))
+    add_idle_argument(parser)
     args = parser.parse_args()
+    load = require_idle(args, "bench_td_vs_mc")
     torch.set_num_threads(args.threads)
 
     episodes = make_episodes(6, 61, 64, args.frame_skip)
-    td_cfg = TrainConfig(method="td", chunk=args.chunk, batch_size=args.batch_size, text_encoder="hash",
+    td_cfg = TrainConfig(method="td", chunk=args.chunk, anchor_every=args.anchor_every,
+                         batch_size=args.batch_size, text_encoder="hash",
                          progress_bar=False, obs_set=args.obs_set)
     mc_cfg = dataclasses.replace(td_cfg, method="mc")
     source = EpisodeSource(episodes)
     ids = list(range(len(episodes)))
     model = build_model(source, ids, td_cfg).train()
     target = model.make_target()
-    target_eval = model.make_target().eval()
     optimizer = torch.optim.AdamW(model.parameters(), lr=td_cfg.lr)
-    chunks = epoch_chunks(source, ids, args.chunk, 0, 0, td_cfg.stride)[: max(1, args.batch_size // args.chunk)]
+    chunks = config_epoch_chunks(source, ids, td_cfg, 0)[: chunks_per_step(td_cfg)]
     batch = build_batch(source, chunks, td_cfg, model.observation_keys)
 
-    def step(cfg, tgt):
-        loss, _ = loss_and_stats(model, tgt, batch, cfg)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-
-    def step_bf16_target():
-        """TD with only the target pass under bf16 autocast (oneDNN/AMX kernels where the CPU has them)."""
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            y = regression_targets(batch, td_cfg, target_eval).float()
-        p = forward_windows(model, batch.tasks, batch.frames, batch.local)
-        loss = torch.mean((p - y) ** 2)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+    def step(cfg, tgt, row_only=True):
+        model.reward_row_only = target.reward_row_only = row_only
+        try:
+            loss, _ = loss_and_stats(model, tgt, batch, cfg)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+        finally:
+            model.reward_row_only = target.reward_row_only = True
 
     def target_pass():
         regression_targets(batch, td_cfg, target)
@@ -104,7 +106,11 @@ def main() -> None:
         p.sum().backward()
 
     variants = {"mc": lambda: step(mc_cfg, None), "td": lambda: step(td_cfg, target),
-                "td, target.eval()": lambda: step(td_cfg, target_eval), "td, target bf16": step_bf16_target,
+                "mc, all rows": lambda: step(mc_cfg, None, row_only=False),
+                "td, all rows": lambda: step(td_cfg, target, row_only=False),
+                "td, bf16-target": lambda: step(dataclasses.replace(td_cfg, precision="bf16-target"), target),
+                "td, bf16": lambda: step(dataclasses.replace(td_cfg, precision="bf16"), target),
+                "mc, bf16": lambda: step(dataclasses.replace(mc_cfg, precision="bf16"), None),
                 "target pass": target_pass, "online fwd+bwd": online_pass}
     for fn in variants.values():
         fn()  # warm-up
@@ -119,11 +125,11 @@ def main() -> None:
     from torch.utils.flop_counter import FlopCounterMode
 
     def flops(fn) -> float:
-        with counting_mode(target), counting_mode(target_eval), FlopCounterMode(display=False) as counter:
+        with counting_mode(target), FlopCounterMode(display=False) as counter:
             fn()
         return counter.get_total_flops()
 
-    counted = {name: flops(fn) for name, fn in variants.items() if name not in ("td, target.eval()", "td, target bf16")}
+    counted = {name: flops(fn) for name, fn in variants.items() if "bf16" not in name}
     best = {k: min(v) for k, v in times.items()}
     med = {k: statistics.median(v) for k, v in times.items()}
     rows = [{"variant": k, "ms_best": round(1000 * best[k], 1), "ms_median": round(1000 * med[k], 1),
@@ -131,7 +137,8 @@ def main() -> None:
             for k in variants]
     online_frames = len(next(iter(batch.frames.values())))
     target_frames = len(next(iter(batch.next_frames.values())))
-    print(f"\none step on {len(batch.tasks)} windows (chunk {args.chunk}, frame_skip {args.frame_skip}); "
+    layout = f"anchors every {args.anchor_every} env steps" if args.anchor_every else f"chunk {args.chunk}"
+    print(f"\none step on {len(batch.tasks)} windows ({layout}, frame_skip {args.frame_skip}); "
           f"x_t frames {online_frames}, x_t+ frames {target_frames}; obs set {args.obs_set}; {args.threads} threads")
     print(f"{'variant':>18s} {'ms (best)':>10s} {'ms (median)':>12s} {'vs mc':>7s} {'GFLOP':>7s}")
     for r in rows:
@@ -139,18 +146,19 @@ def main() -> None:
         print(f"{r['variant']:>18s} {r['ms_best']:>10.1f} {r['ms_median']:>12.1f} {r['vs_mc']:>6.2f}x {gflop:>7s}")
     ratio = best["td"] / best["mc"]
     summary = {"td_over_mc": round(ratio, 2), "td_over_mc_median": round(med["td"] / med["mc"], 2),
-               "td_target_eval_over_mc": round(best["td, target.eval()"] / best["mc"], 2),
-               "td_target_bf16_over_mc": round(best["td, target bf16"] / best["mc"], 2),
                "flop_td_over_mc": round(counted["td"] / counted["mc"], 3),
+               "td_all_rows_over_td": round(best["td, all rows"] / best["td"], 2),
+               "flop_td_all_rows_over_td": round(counted["td, all rows"] / counted["td"], 3),
+               "td_bf16_target_over_td": round(best["td, bf16-target"] / best["td"], 2),
+               "td_bf16_over_td": round(best["td, bf16"] / best["td"], 2),
                "target_pass_share_of_td": round(best["target pass"] / best["td"], 2)}
     result = {"benchmark": "bench_td_vs_mc", "rows": rows, "summary": summary, "goal": "td / mc <= 1.3",
+              "anchor_every": args.anchor_every, "chunk": args.chunk, "frame_skip": args.frame_skip,
               "goal_met": ratio <= 1.3, "x_t_frames": online_frames, "x_t_plus_frames": target_frames,
-              "obs_set": args.obs_set, "threads": args.threads, "cpu_count": os.cpu_count(),
-              "load_avg_at_end": list(os.getloadavg()),
-              "python": platform.python_version(), "torch": torch.__version__,
-              "note": "shared 2-core machine; other jobs were running, numbers are noisy"}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+              "obs_set": args.obs_set, "threads": args.threads, "load_at_start": load,
+              "load_avg_at_end": list(os.getloadavg()), "cpu_has_native_bf16": cpu_has_bf16(), **machine()}
+    write_json(result, args.out)
+    print(f"load {load} at the start, {os.getloadavg()[0]:.2f} at the end")
     print(f"TD/MC {summary['td_over_mc']}x (FLOPs {summary['flop_td_over_mc']}x); goal {result['goal']}: "
           f"{'met' if result['goal_met'] else 'NOT met'}; wrote {args.out}")
 

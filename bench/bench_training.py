@@ -32,6 +32,11 @@ import statistics
 import time
 from pathlib import Path
 
+try:
+    from _common import add_idle_argument, require_idle
+except ImportError:  # imported as bench.bench_training
+    from bench._common import add_idle_argument, require_idle
+
 import numpy as np
 import torch
 
@@ -134,7 +139,9 @@ def main() -> None:
     parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
     parser.add_argument("--flops-only", action="store_true", help="count FLOPs, skip the timing (fast, noise-free)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_training.json"))
+    add_idle_argument(parser)
     args = parser.parse_args()
+    load_at_start = require_idle(args, 'bench_training')
     torch.set_num_threads(args.threads)
     rows = []
     for frame_skip, method in [(f, m) for f in args.frame_skips for m in args.methods]:
@@ -179,7 +186,7 @@ def main() -> None:
               "goal_met_at_default_chunk": {m: v >= 3.5 for m, v in default.items()},
               "obs_set": args.obs_set, "threads": args.threads, "cpu_count": os.cpu_count(),
               "load_avg_at_end": list(os.getloadavg()), "python": platform.python_version(),
-              "torch": torch.__version__, "note": "shared 2-core machine; other jobs were running, numbers are noisy"}
+              "torch": torch.__version__, "load_at_start": load_at_start}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(f"goal {result['goal']} at the default chunk=8: {result['goal_met_at_default_chunk']}; wrote {args.out}")

@@ -20,6 +20,11 @@ import json
 import time
 from pathlib import Path
 
+try:
+    from _common import add_idle_argument, require_idle
+except ImportError:  # imported as bench.bench_wrapper
+    from bench._common import add_idle_argument, require_idle
+
 import numpy as np
 import torch
 
@@ -56,7 +61,9 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="bench/out/bench_wrapper.json")
+    add_idle_argument(parser)
     args = parser.parse_args()
+    load_at_start = require_idle(args, 'bench_wrapper')
     torch.set_num_threads(args.threads)
 
     from evta.models.reward_model import ModelConfig, RewardModel
@@ -95,6 +102,7 @@ def main() -> None:
                 (("encode", encode_all), ("wrapper", wrapper_all), ("rescore", rescore_all))}
     ratio = per_step["wrapper"] / per_step["encode"]
     result = {"envs": args.envs, "steps": args.steps, "size": args.size, "threads": args.threads,
+              "load_at_start": load_at_start,
               "cameras": ["corner", "gripperPOV"], "window": model.window, "stride": model.stride,
               "ms_per_step": {k: 1000 * v for k, v in per_step.items()},
               "wrapper_over_encode": ratio, "rescore_over_wrapper": per_step["rescore"] / per_step["wrapper"],

@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+from _common import add_idle_argument, require_idle
+
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "out"
 
@@ -68,7 +70,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smaller sizes: a smoke run")
     parser.add_argument("--only", nargs="+", choices=list(BENCHES), default=None)
     parser.add_argument("--skip", nargs="+", choices=list(BENCHES), default=[])
+    add_idle_argument(parser)
     args = parser.parse_args()
+    load_at_start = require_idle(args, "run_all")
 
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
     env.setdefault("MUJOCO_GL", "egl")
@@ -85,7 +89,10 @@ def main() -> None:
         print(f"== {name}: {script} {' '.join(quick if args.quick else full)}", flush=True)
         start = time.perf_counter()
         before = out.stat().st_mtime if out.exists() else 0.0
-        rc = subprocess.call([sys.executable, str(path), *(quick if args.quick else full)], env=env, cwd=HERE.parent)
+        # this run checked the load once; the benchmarks run one after the other and each records its own
+        # start (the previous one is still in the 1-minute average, so it would refuse on its own)
+        rc = subprocess.call([sys.executable, str(path), *(quick if args.quick else full), "--busy-ok"], env=env,
+                             cwd=HERE.parent)
         wall = time.perf_counter() - start
         row = {"name": name, "script": script, "rc": rc, "wall_s": round(wall, 1)}
         if rc == 0 and out.exists() and out.stat().st_mtime > before:
@@ -105,7 +112,7 @@ def main() -> None:
         print(f"{r['name']:>10s} {r['rc']:>3d} {r['wall_s']:>7.1f}  {r.get('met', r.get('status', '?')):>8s}  "
               f"{r.get('measured', '')}  [{r.get('goal', '')}]")
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "run_all.json").write_text(json.dumps({"quick": args.quick, "results": results,
+    (OUT / "run_all.json").write_text(json.dumps({"quick": args.quick, "results": results, "load_at_start": load_at_start,
                                                   "load_avg_at_end": list(os.getloadavg())}, indent=1) + "\n")
     print(f"wrote {OUT / 'run_all.json'}")
     sys.exit(1 if any(r.get("rc") for r in results) else 0)

@@ -102,6 +102,8 @@ class BenchmarkConfig:
     """frames the temporal core reads: ``window`` (newest w of x_t⁺) or ``all`` (x_t⁺ whole)"""
     long_windows: float = 0.5
     """share of chunks trained on w+1-frame windows (with ``context="all"``)"""
+    precision: str = "fp32"
+    """arithmetic of the training step: ``fp32``, ``bf16-target`` (TD target pass) or ``bf16``"""
     patience: int = 0
     """early stopping after this many epochs without a better validation score (0: every epoch)"""
     d_model: int = 128
@@ -291,7 +293,7 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
     return TrainConfig(method=objective, window=cfg.window, stride=cfg.stride, epochs=cfg.epochs, **td_only,
                        batch_size=cfg.batch_size, chunk=cfg.chunk, anchor_every=cfg.anchor_every,
                        terminal_weight=cfg.terminal_weight, context=cfg.context, long_windows=cfg.long_windows,
-                       patience=cfg.patience, lr=cfg.lr, val_fraction=cfg.val_fraction,
+                       patience=cfg.patience, precision=cfg.precision, lr=cfg.lr, val_fraction=cfg.val_fraction,
                        seed=seed, text_encoder=cfg.text_encoder, obs_set=cfg.obs_set, d_model=cfg.d_model,
                        n_layers=cfg.n_layers, threads=cfg.threads,
                        include_failures=cfg.progress_failures and objective == "progress",

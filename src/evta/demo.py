@@ -65,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="share of chunks trained on w+1-frame windows (with --context all)")
     parser.add_argument("--patience", type=int, default=None,
                         help="stop a method after this many epochs without a better validation score (0: never)")
+    parser.add_argument("--precision", choices=["fp32", "bf16-target", "bf16"], default=None,
+                        help="training arithmetic: fp32 (default), bf16-target (TD target pass under bf16 autocast) "
+                             "or bf16 (the whole forward pass); pays only on CPUs with AMX/AVX-512-bf16 and GPUs")
     parser.add_argument("--d-model", type=int, default=None, help="model width (128; smoke 64)")
     parser.add_argument("--n-layers", type=int, default=None, help="temporal transformer layers (2)")
     parser.add_argument("--text-encoder", choices=["minilm", "hash"], default=None, help="task-text encoder")
@@ -83,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     fields = ("tasks", "seeds", "episodes", "train_demos", "demos", "eval_rollouts", "epochs", "methods", "workers",
               "threads", "jobs", "size", "cameras", "frame_skip", "window", "every", "val_fraction", "lr", "ema_every",
               "batch_size", "chunk", "anchor_every", "terminal_weight", "context", "long_windows", "patience",
-              "d_model", "n_layers", "text_encoder", "obs_set", "progress_failures", "schedule")
+              "precision", "d_model", "n_layers", "text_encoder", "obs_set", "progress_failures", "schedule")
     overrides = {f: getattr(args, f) for f in fields}
     cfg = preset_config(args.preset, progress_bar=not args.no_progress, **overrides)
     command = "evta " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["demo"] else ""

@@ -40,6 +40,7 @@ from .store import EpisodeStore, open_store, write_atomic
 from .windows import PAD, compact, index_stride, next_window_indices, window_indices
 
 METHODS = ("td", "mc", "progress")
+PRECISIONS = ("fp32", "bf16-target", "bf16")
 
 
 @dataclasses.dataclass
@@ -67,6 +68,9 @@ class TrainConfig:
                                  "given) or all (x_t+ read whole)", choices=["window", "all"])
     td_lambda: float = opt(0.0, "TD(lambda) inside each chunk of consecutive anchors: the truncated "
                                 "lambda-return, bootstrapped at the chunk's end (0: one-step TD)")
+    precision: str = opt("fp32", "arithmetic of the training step: fp32, bf16-target (the TD target pass under "
+                              "bf16 autocast) or bf16 (the whole forward pass too); bf16 pays only on CPUs "
+                              "with AMX or AVX-512-bf16 and on GPUs", choices=list(PRECISIONS))
     patience: int = opt(0, "early stopping: stop after this many epochs without a better validation "
                            "score (needs val_fraction > 0; 0: run every epoch)")
     include_failures: bool = opt(False, "progress method: also train on failures with label 0")
@@ -107,6 +111,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.long_windows must be in [0, 1], got {self.long_windows}")
         if self.context not in ("window", "all"):
             raise ValueError(f"TrainConfig.context must be 'window' or 'all', got {self.context!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.patience and self.val_fraction <= 0:
             raise ValueError("TrainConfig.patience needs a validation split (val_fraction > 0)")
 
@@ -289,10 +295,15 @@ def forward_windows(model: SuccessModel, tasks: list[str], frames: dict[str, tor
     return model.score_features(tasks, windows, mask)
 
 
+def bf16_autocast(model: SuccessModel, enabled: bool):
+    """bf16 autocast on the model's device (a no-op context when not enabled)."""
+    return torch.autocast(model.device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
 def regression_targets(batch: Batch, cfg: TrainConfig, target_model: SuccessModel | None) -> torch.Tensor:
     if cfg.method != "td":
         return batch.label
-    with torch.no_grad():
+    with torch.no_grad(), bf16_autocast(target_model, cfg.precision != "fp32"):
         bootstrap = forward_windows(target_model, batch.tasks, batch.next_frames, batch.next_local).float().cpu()
     y = batch.terminal * batch.target + (1.0 - batch.terminal) * bootstrap
     return lambda_returns(y, bootstrap, batch.terminal, batch.segments, cfg.td_lambda) if cfg.td_lambda else y
@@ -317,7 +328,8 @@ def loss_and_stats(model: SuccessModel, target_model: SuccessModel | None, batch
                    cfg: TrainConfig) -> tuple[torch.Tensor, dict[str, float]]:
     """The objective, shared by every training loop (single process here, accelerate in distributed)."""
     y = regression_targets(batch, cfg, target_model).to(model.device)
-    p = forward_windows(model, batch.tasks, batch.frames, batch.local)
+    with bf16_autocast(model, cfg.precision == "bf16"):
+        p = forward_windows(model, batch.tasks, batch.frames, batch.local).float()
     if cfg.terminal_weight != 1.0:
         weight = (1.0 + (cfg.terminal_weight - 1.0) * batch.terminal).to(p.device)
         loss = torch.sum(weight * (p - y) ** 2) / torch.sum(weight)

@@ -105,15 +105,25 @@ class ConvEncoder(nn.Module):
         self.proj = nn.Linear(cin * 16, d_model)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:  # uint8 [N, H, W, 3] -> [N, d]
+        # NHWC uint8 permuted to NCHW is channels-last in memory, the layout oneDNN's convolutions run fastest in
         x = images.permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
-        return self.proj(self.pool(self.conv(x)).flatten(1))
+        h = self.conv(x)
+        if h.shape[-2:] != (4, 4):  # 64x64 through 4 stride-2 layers is already 4x4: pooling would be the identity
+            h = self.pool(h)
+        return self.proj(h.flatten(1))
 
 
 class RewardModel(SuccessModel):
     """Small conv/MLP + temporal transformer success-probability model (the embedded default)."""
 
+    reward_row_only: bool = True
+    """Compute the last transformer layer at the ``[REWARD]`` row only (the same output, less work)."""
+    cache_task_embeddings: bool = True
+    """Keep each task's frozen text embedding on the model's device after its first use."""
+
     def __init__(self, config: ModelConfig):
         super().__init__()
+        self._task_embeddings: dict[str, torch.Tensor] = {}
         self.config = config
         self.window, self.stride = config.window, config.stride
         d = config.d_model
@@ -176,8 +186,50 @@ class RewardModel(SuccessModel):
         return torch.stack(tokens, dim=1)  # [N, F, d]
 
     def task_tokens(self, tasks: Sequence[str]) -> torch.Tensor:
-        emb = torch.from_numpy(embed_texts(list(tasks), self.config.text_encoder)).to(self.device)
-        return self.text_proj(emb)
+        """``[B, d]`` task tokens: the frozen embedding of each distinct task is looked up once per model (kept
+        on the device) and projected once per call, then gathered for the ``B`` windows."""
+        order: dict[str, int] = {}
+        index = [order.setdefault(t, len(order)) for t in tasks]
+        if self.cache_task_embeddings:
+            cache = self._task_embeddings
+            missing = [t for t in order if t not in cache]
+            if missing:
+                for t, e in zip(missing, embed_texts(missing, self.config.text_encoder)):
+                    cache[t] = torch.from_numpy(e).to(self.device)
+            emb = torch.stack([cache[t] for t in order])
+        else:  # the plain path (kept for the benchmark that measures the cache)
+            emb = torch.from_numpy(embed_texts(list(order), self.config.text_encoder)).to(self.device)
+        projected = self.text_proj(emb)
+        if len(order) == 1:
+            return projected.expand(len(index), -1)
+        return projected[torch.as_tensor(index, device=projected.device)]
+
+    def _apply(self, fn, recurse: bool = True):  # .to(device) / .half() etc.: drop the cached embeddings
+        self._task_embeddings = {}
+        return super()._apply(fn, recurse)
+
+    def _temporal_reward_row(self, seq: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+        """The temporal core's hidden state at the ``[REWARD]`` query (the last token), ``[B, d]``.
+
+        Every layer but the last runs on the whole sequence; the last one is needed only at the query row, so
+        its attention takes that row as the only query (keys and values: every token) and its feed-forward
+        block runs on that row alone. The same numbers as the full stack's last row, for less work."""
+        layers = self.temporal.layers
+        if not self.reward_row_only:
+            return self.temporal(seq, src_key_padding_mask=pad)[:, -1]
+        for layer in layers[:-1]:
+            seq = layer(seq, src_key_padding_mask=pad)
+        last = layers[-1]
+        if last.norm_first:
+            kv = last.norm1(seq)
+            attn = last.self_attn(kv[:, -1:], kv, kv, key_padding_mask=pad, need_weights=False)[0]
+            row = seq[:, -1:] + last.dropout1(attn)
+            row = row + last._ff_block(last.norm2(row))
+        else:
+            attn = last.self_attn(seq[:, -1:], seq, seq, key_padding_mask=pad, need_weights=False)[0]
+            row = last.norm1(seq[:, -1:] + last.dropout1(attn))
+            row = last.norm2(row + last._ff_block(row))
+        return row[:, 0]
 
     def score_features(self, tasks: Sequence[str], features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         if self.config.context == "window" and features.shape[1] > self.window:
@@ -196,7 +248,7 @@ class RewardModel(SuccessModel):
         frame_pad = (~mask.bool())[:, :, None].expand(b, length, f).reshape(b, length * f)
         keep = torch.zeros(b, 1, dtype=torch.bool, device=features.device)
         pad = torch.cat([keep, frame_pad, keep], dim=1)
-        h = self.temporal(seq, src_key_padding_mask=pad)[:, -1]
+        h = self._temporal_reward_row(seq, pad)
         return torch.sigmoid(self.head(self.norm(h)).squeeze(-1))
 
     def check_episode(self, episode: Episode) -> None:

@@ -1,0 +1,98 @@
+"""What every timing benchmark shares: the idle-machine check, the load it ran under, and writing its JSON.
+
+Timings taken while other work runs on the same cores measure the other work. A timing benchmark
+calls :func:`require_idle` first: below a load average of ``IDLE_LOAD`` it goes on, above it refuses
+unless ``--busy-ok`` was given, in which case every figure it writes carries the load beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+IDLE_LOAD = 0.5
+OUT_DIR = Path(__file__).parent / "out"
+
+
+def load_average() -> float:
+    """The 1-minute load average."""
+    return round(os.getloadavg()[0], 2)
+
+
+def add_idle_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--busy-ok", action="store_true",
+                        help=f"time even when the 1-minute load average is above {IDLE_LOAD} (figures are then "
+                             "noisy; the load is recorded beside them)")
+
+
+def busy_cores(seconds: float = 1.0) -> float | None:
+    """CPU cores kept busy by everything on the machine over the next ``seconds`` (from /proc/stat): unlike
+    the 1-minute load average it does not remember a benchmark that just finished."""
+    def sample() -> tuple[int, int]:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
+        return sum(fields[:8]), idle
+
+    try:
+        total0, idle0 = sample()
+        time.sleep(seconds)
+        total1, idle1 = sample()
+    except (OSError, ValueError, IndexError):
+        return None
+    if total1 == total0:
+        return 0.0
+    return round((1.0 - (idle1 - idle0) / (total1 - total0)) * (os.cpu_count() or 1), 2)
+
+
+def require_idle(args: argparse.Namespace, what: str) -> float:
+    """Refuse to time on a busy machine unless ``--busy-ok``; returns (and prints) the load average.
+
+    ``run_all.py`` checks the load once and passes ``--busy-ok`` to the benchmarks it runs one after the
+    other (each one's start would otherwise see the previous one in the 1-minute average); the cores busy
+    at each start are printed, so a figure taken beside other work shows it."""
+    load = load_average()
+    busy = busy_cores()
+    if load >= IDLE_LOAD and not getattr(args, "busy_ok", False):
+        sys.exit(f"{what}: the 1-minute load average is {load} (>= {IDLE_LOAD}): other work is running and "
+                 "the timings would measure it. Wait until the machine is idle, or pass --busy-ok to time anyway.")
+    print(f"{what}: load average {load}, {busy} of {os.cpu_count()} cores busy at the start", flush=True)
+    return load
+
+
+def machine() -> dict[str, Any]:
+    import torch
+
+    return {"cpu_count": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "processor": _cpu_name()}
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU has native bf16 arithmetic (AMX or AVX-512-bf16) for autocast to pay off."""
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
+    except (OSError, StopIteration):
+        return False
+    return any(f in flags.split() for f in ("amx_bf16", "avx512_bf16"))
+
+
+def write_json(result: dict[str, Any], path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    return path

@@ -1,0 +1,71 @@
+"""The shared benchmark helpers: refusing to time on a busy machine, and the time-to-quality table's arithmetic."""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+import _common  # noqa: E402
+import time_to_quality  # noqa: E402
+
+
+def test_busy_machine_is_refused_unless_told(monkeypatch, capsys):
+    monkeypatch.setattr(_common.os, "getloadavg", lambda: (3.2, 2.0, 1.0))
+    with pytest.raises(SystemExit, match="load average is 3.2"):
+        _common.require_idle(argparse.Namespace(busy_ok=False), "bench_x")
+    assert _common.require_idle(argparse.Namespace(busy_ok=True), "bench_x") == 3.2
+    assert "load average 3.2" in capsys.readouterr().out
+    monkeypatch.setattr(_common.os, "getloadavg", lambda: (0.1, 0.2, 0.3))
+    assert _common.require_idle(argparse.Namespace(busy_ok=False), "bench_x") == 0.1
+
+
+def test_busy_cores_is_a_fraction_of_the_machine():
+    busy = _common.busy_cores(0.2)
+    assert busy is None or 0.0 <= busy <= (_common.os.cpu_count() or 1) + 1e-6
+
+
+def _fake_run(tmp_path: Path) -> Path:
+    run = tmp_path / "baseline"
+    run.mkdir()
+    (run / "timings.json").write_text(json.dumps({
+        "seed0/collect/train_rollouts": 100.0, "seed0/collect/eval_demos": 20.0, "seed0/augment": 5.0,
+        "seed0/train/td": 300.0, "seed0/train/td_soft": 250.0, "seed0/train/mc": 120.0,
+        "seed0/train/progress": 200.0, "seed0/eval/td": 10.0, "seed0/eval/mc": 12.0,
+        "seed1/train/td": 999.0}))
+    avg = {"voc": 0.8, "vroc": 0.9, "mse": 0.05, "tau_a": 0.95}
+    (run / "results.json").write_text(json.dumps({time_to_quality.results_key("td"): {"average": avg},
+                                                  time_to_quality.results_key("mc"): {"average": {**avg, "voc": 0.7}}}))
+    (run / "benchmark.json").write_text(json.dumps({
+        "config": {"methods": ["td", "td_soft", "mc", "progress"], "jobs": 2},
+        "selection": {"0": {"td": {"best_val_score": 0.1, "best_epoch": 7, "history": [{}] * 12}}}}))
+    return run
+
+
+def test_time_to_quality_stages_follow_the_parallel_training(tmp_path):
+    from evta.benchmark import METHODS
+
+    row = time_to_quality.read_run(_fake_run(tmp_path), seed=0)
+    stages = row["stages"]
+    assert stages["collect_s"] == 120.0 and stages["augment_s"] == 5.0 and stages["eval_s"] == 22.0
+    # methods train two at a time in the configured order: (td, td_soft), then (mc, progress)
+    assert stages["train_wall_s"] == 300.0 + 200.0
+    assert stages["stages_total_s"] == 120.0 + 5.0 + 500.0 + 22.0
+    td = row["methods"]["td"]
+    assert td["voc"] == 0.8 and td["best_epoch"] == 7 and td["epochs_run"] == 12 and td["train_s"] == 300.0
+    assert row["methods"]["mc"]["voc"] == 0.7
+    assert row["methods"]["progress"]["voc"] is None  # not in results.json: reported as missing, not invented
+    assert time_to_quality.results_key("td") == METHODS["td"][0]
+
+
+def test_spread_check_marks_only_metrics_worse_by_more_than_the_spread(tmp_path):
+    base = {"variant": "baseline", "methods": {"td": {"voc": 0.80, "vroc": 0.90, "mse": 0.050, "tau_a": 0.95}}}
+    other = {"variant": "x", "methods": {"td": {"voc": 0.70, "vroc": 0.89, "mse": 0.052, "tau_a": 0.99}}}
+    spread = tmp_path / "results.json"
+    spread.write_text(json.dumps({time_to_quality.results_key("td"): {
+        "std": {"average": {"voc": 0.05, "vroc": 0.05, "mse": 0.01, "tau_a": 0.02}}}}))
+    time_to_quality.within_spread([base, other], spread)
+    assert other["methods"]["td"]["holds_within_spread"] == {"voc": False, "vroc": True, "mse": True, "tau_a": True}
