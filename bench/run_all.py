@@ -32,6 +32,8 @@ BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "flops": ("bench_flops.py", [], ["--steps", "3"]),
     "collect": ("bench_collect.py", [], ["--episodes", "3"]),
     "wrapper": ("bench_wrapper.py", [], ["--steps", "20"]),
+    "render": ("bench_render.py", [], ["--renders", "20"]),
+    "encoder": ("bench_encoder.py", [], ["--images", "64", "--repeats", "2"]),
 }
 
 
@@ -62,6 +64,11 @@ def headline(name: str, data: dict) -> tuple[str, str, str]:
     if name == "wrapper":
         return str(data.get("goal", "")), f"{round(data.get('wrapper_over_encode', float('nan')), 2)}x", \
             str(data.get("goal_met"))
+    if name == "render":
+        return "report", f"{data['ms_render_per_observation']} ms rendering per stored observation", "-"
+    if name == "encoder":
+        r = data["rows"][0]
+        return "report", f"fwd+bwd {r['fwd_bwd_s']} s / {data['images']} images", "-"
     return goal, "?", "?"
 
 

@@ -126,3 +126,19 @@ def test_encoder_skips_only_an_identity_pool(size):
     x = images.permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
     expected = enc.proj(enc.pool(enc.conv(x)).flatten(1))
     torch.testing.assert_close(enc(images), expected)
+
+
+def test_encoder_micro_batches_change_no_result():
+    from evta.models.reward_model import ConvEncoder
+
+    torch.manual_seed(0)
+    enc = ConvEncoder((8, 16, 16, 16), 16)
+    images = torch.randint(0, 255, (37, 64, 64, 3), dtype=torch.uint8)
+    enc.micro_batch = 0
+    whole = enc(images)
+    (gw,) = torch.autograd.grad(whole.square().sum(), enc.conv[0].weight)
+    enc.micro_batch = 8  # 5 calls, the last one of 5 images
+    parts = enc(images)
+    (gp,) = torch.autograd.grad(parts.square().sum(), enc.conv[0].weight)
+    torch.testing.assert_close(parts, whole, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(gp, gw, rtol=1e-3, atol=1e-4)  # the batch sum runs in another order

@@ -104,7 +104,18 @@ class ConvEncoder(nn.Module):
         self.pool = nn.AdaptiveAvgPool2d(4)
         self.proj = nn.Linear(cin * 16, d_model)
 
+    micro_batch: int = 64
+    """Images per convolution call. Every image is encoded on its own (GroupNorm is per image), so splitting
+    a batch changes no result; on CPU, feature maps of ~64 images stay small enough to be reused from the
+    allocator's heap and the caches, which made forward + backward ~1.4x faster than one call over the
+    ~350 images of a training step (bench/bench_encoder.py). 0: one call."""
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:  # uint8 [N, H, W, 3] -> [N, d]
+        if self.micro_batch and images.shape[0] > self.micro_batch:
+            return torch.cat([self._encode(part) for part in images.split(self.micro_batch)])
+        return self._encode(images)
+
+    def _encode(self, images: torch.Tensor) -> torch.Tensor:
         # NHWC uint8 permuted to NCHW is channels-last in memory, the layout oneDNN's convolutions run fastest in
         x = images.permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
         h = self.conv(x)

@@ -1,0 +1,121 @@
+"""Where a training step's encoder time goes, by operator, and what the layout and compiler levers give.
+
+    .venv/bin/python bench/bench_encoder.py [--images 352] [--threads 1] [--compile]
+
+The conv encoder (4 stride-2 3x3 convs with GroupNorm and SiLU, 64x64 RGB) is most of a training step:
+a TD step of the main job encodes ~352 images with gradients (32 windows x ~5.5 frames x 2 cameras) and
+~384 without (the target's x_t⁺). This times forward + backward over ``--images`` images as the model
+runs it (micro-batches of ``ConvEncoder.micro_batch`` images; NHWC uint8 permuted, i.e. channels-last in
+memory), as one call over all images, with a contiguous NCHW input, and, with
+``--compile``, under ``torch.compile`` (the compile time is reported too), then profiles the
+as-shipped path by operator. One thread by default: the main job trains two methods at once, one
+thread each. Writes bench/out/bench_encoder.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import torch
+
+try:
+    from _common import add_idle_argument, machine, require_idle, write_json
+except ImportError:  # imported as bench.bench_encoder
+    from bench._common import add_idle_argument, machine, require_idle, write_json
+
+from evta.models.reward_model import ConvEncoder
+
+
+class _NCHW(torch.nn.Module):
+    """The same encoder fed a contiguous NCHW float tensor (the usual PyTorch layout)."""
+
+    def __init__(self, enc: ConvEncoder):
+        super().__init__()
+        self.enc = enc
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.permute(0, 3, 1, 2).float().div(255.0).sub(0.5).contiguous()
+        return self.enc.proj(self.enc.conv(x).flatten(1))
+
+
+def best_time(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--images", type=int, default=352)
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile (minutes to compile)")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_encoder.json"))
+    add_idle_argument(parser)
+    args = parser.parse_args()
+    load = require_idle(args, "bench_encoder")
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    enc = ConvEncoder((32, 64, 64, 128), 128)
+    images = torch.randint(0, 255, (args.images, args.size, args.size, 3), dtype=torch.uint8)
+
+    def fwd_bwd(module):
+        return lambda: module(images).sum().backward()
+
+    def fwd(module):
+        def run():
+            with torch.no_grad():
+                module(images)
+        return run
+
+    shipped = enc.micro_batch
+    rows = [{"variant": f"as shipped (micro-batches of {shipped})", "fwd_bwd_s": best_time(fwd_bwd(enc), args.repeats),
+             "fwd_s": best_time(fwd(enc), args.repeats)}]
+    enc.micro_batch = 0
+    rows += [{"variant": "one call over all images", "fwd_bwd_s": best_time(fwd_bwd(enc), args.repeats),
+              "fwd_s": best_time(fwd(enc), args.repeats)},
+             {"variant": "one call, contiguous NCHW", "fwd_bwd_s": best_time(fwd_bwd(_NCHW(enc)), args.repeats),
+              "fwd_s": best_time(fwd(_NCHW(enc)), args.repeats)}]
+    enc.micro_batch = shipped
+    if args.compile:
+        start = time.perf_counter()
+        compiled = torch.compile(enc, dynamic=True)
+        compiled(images).sum().backward()
+        compile_s = time.perf_counter() - start
+        rows.append({"variant": "torch.compile", "fwd_bwd_s": best_time(fwd_bwd(compiled), args.repeats),
+                     "fwd_s": best_time(fwd(compiled), args.repeats), "compile_s": round(compile_s, 1)})
+    for r in rows:
+        r["fwd_bwd_s"], r["fwd_s"] = round(r["fwd_bwd_s"], 3), round(r["fwd_s"], 3)
+
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(3):
+            enc(images).sum().backward()
+    ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in ops)
+    by_op = [{"op": e.key, "share": round(e.self_cpu_time_total / total, 3)} for e in ops[:8]]
+
+    print(f"\nencoder forward+backward over {args.images} {args.size}x{args.size} images, {args.threads} thread(s)")
+    print(f"{'variant':>28s} {'fwd+bwd s':>10s} {'fwd s':>7s} {'compile s':>10s}")
+    for r in rows:
+        print(f"{r['variant']:>28s} {r['fwd_bwd_s']:>10.3f} {r['fwd_s']:>7.3f} {r.get('compile_s', '-'):>10}")
+    print("time by operator (as shipped, forward+backward): "
+          + ", ".join(f"{o['op']} {100 * o['share']:.0f}%" for o in by_op))
+    result = {"benchmark": "bench_encoder", "images": args.images, "size": args.size, "threads": args.threads,
+              "rows": rows, "time_by_operator": by_op, "load_at_start": load,
+              "load_avg_at_end": list(os.getloadavg()), **machine()}
+    write_json(result, args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
