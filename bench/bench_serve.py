@@ -1,27 +1,67 @@
-"""Load test of ``evta serve`` on loopback: throughput and latency, with bad requests mixed in.
+"""Load test of ``evta serve`` on loopback: good clients' throughput, latency and answers, with hostile clients mixed in.
 
-Bounded: a fixed number of requests per workload and a wall-clock cap. Two workloads:
+Bounded: a fixed number of requests per workload, a fixed number of hostile clients of each kind, and
+wall-clock caps (``--time-cap`` for the good load, ``--hostile-cap`` for each hostile client). Two
+workloads of good clients:
 
 * ``online`` — what an RL worker sends each step: the last ``(w-1)s+1`` frames of one environment and
   the one anchor at the newest frame (1 window per request); many workers at once.
 * ``episode`` — a whole episode scored at every frame (relabelling over HTTP).
 
-Alongside the good requests, a share of malformed (bad JSON, wrong shape) and unauthenticated requests
-is sent; the run checks each was refused (400/401) and that every good answer equals the model's own
-prediction. Prints a table and writes ``bench/out/bench_serve.json``.
+Alongside the good requests, every ``--bad-every``-th request is malformed (bad JSON, wrong shape) or
+unauthenticated and must be refused (400/401); and during each workload ``--hostile`` clients of each
+hostile kind run:
 
-    .venv/bin/python bench/bench_serve.py [--requests 300] [--concurrency 8] [--time-cap 90]
+* ``slow_headers`` — sends a request's headers one byte every ``--trickle-s`` seconds;
+* ``slow_body`` — complete headers with the token, then the body one byte at a time;
+* ``unauth_large`` — no token, ``Content-Length`` of ``--large-mib`` MiB, the body as fast as the server takes it;
+* ``nested_json`` — a body of 100,000 nested ``[``;
+* ``huge_task`` — a valid request whose ``task`` string is 7 MiB.
+
+Reported: per hostile kind how each was refused (``HTTP <status>``, ``closed``, ``reset``, or ``open at
+cap``) and how fast; the server's resident memory (``VmRSS``; peak ``VmHWM``) before and after; the good
+requests' throughput, p50/p99 latency, wrong answers and errors. Prints tables and writes
+``bench/out/bench_serve.json``.
+
+Which server:
+
+* default: this tree's server, in this process (its memory then includes the load generator's);
+* ``--server-src DIR``: ``evta serve`` run from ``DIR`` (a ``src`` folder) in its own process, on the
+  bench's model, so the same load can be aimed at another version of the server, e.g. the previous
+  commit's from a git worktree::
+
+      git worktree add /tmp/evta-prev HEAD~1
+      .venv/bin/python bench/bench_serve.py --server-src /tmp/evta-prev/src --out bench/out/bench_serve_prev.json
+      .venv/bin/python bench/bench_serve.py --server-src src --server-args="--header-timeout 5 --body-timeout 10"
+
+* ``--url URL``: a server already running, started on the model that ``--write-model DIR`` writes (with
+  ``DIR/token`` as its ``--token-file``); ``--server-pid`` lets the bench read its memory.
+
+    .venv/bin/python bench/bench_serve.py [--requests 300] [--concurrency 8] [--time-cap 90] [--hostile 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import http.client
 import json
+import os
 import platform
+import select
+import socket
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
+from urllib.parse import urlsplit
+
+try:
+    from _common import add_idle_argument, require_idle
+except ImportError:  # imported as bench.bench_serve
+    from bench._common import add_idle_argument, require_idle
 
 import numpy as np
 import torch
@@ -29,9 +69,10 @@ import torch
 from evta import Episode
 from evta.client import RewardClient
 from evta.models.reward_model import ModelConfig, RewardModel
-from evta.serve import RewardServer, ServeConfig, encode_array
+from evta.serve import encode_array
 
 TOKEN = "bench-token-0123456789abcdef"
+HOSTILE_KINDS = ("slow_headers", "slow_body", "unauth_large", "nested_json", "huge_task")
 
 
 def build_model(size: int, text_encoder: str) -> RewardModel:
@@ -48,47 +89,243 @@ def observations(n: int, size: int, seed: int) -> dict[str, np.ndarray]:
             "state": rng.normal(size=(n, 8)).astype(np.float32)}
 
 
-def bad_request(server: RewardServer, kind: int, size: int) -> int:
-    conn = http.client.HTTPConnection(*server.httpd.server_address[:2], timeout=30)
+def memory_mb(pid: int | str = "self") -> dict[str, float | None]:
+    """Resident memory (``VmRSS``) and its peak (``VmHWM``) in MB, from ``/proc/<pid>/status``."""
+    out: dict[str, float | None] = {"rss_mb": None, "peak_mb": None}
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key in ("VmRSS", "VmHWM"):
+                out["rss_mb" if key == "VmRSS" else "peak_mb"] = int(value.split()[0]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- servers
+class Target:
+    """Where the load goes: ``url``, the server's ``pid`` (for its memory, when known), and ``close()``."""
+
+    def __init__(self, url: str, pid: int | str | None, close=lambda: None, log: Path | None = None):
+        parts = urlsplit(url)
+        self.url, self.pid, self.close, self.log = url, pid, close, log
+        self.address = (parts.hostname, parts.port)
+
+    def memory(self) -> dict[str, float | None]:
+        return memory_mb(self.pid) if self.pid is not None else {"rss_mb": None, "peak_mb": None}
+
+
+def in_process_server(model: RewardModel, args: argparse.Namespace) -> Target:
+    from evta.serve import RewardServer, ServeConfig
+
+    config = ServeConfig(max_batch=args.max_batch, batch_wait_ms=2.0, header_timeout_s=args.header_timeout,
+                         body_timeout_s=args.body_timeout)
+    server = RewardServer(model, "127.0.0.1", 0, token=TOKEN, config=config).start()
+    return Target(server.url, "self", server.stop)
+
+
+def write_model(model: RewardModel, directory: Path) -> Path:
+    """The bench's model as a checkpoint, and ``directory/token`` for the server's ``--token-file``."""
+    model.save_pretrained(directory)
+    (directory / "token").write_text(TOKEN + "\n")
+    return directory
+
+
+def subprocess_server(model: RewardModel, args: argparse.Namespace, workdir: Path) -> Target:
+    """``evta serve`` from ``args.server_src`` in its own process; its log goes to a file (a server that
+    logs a traceback per dropped client must not block on a full pipe)."""
+    directory = write_model(model, workdir / "model")
+    log = workdir / "server.log"
+    src = str(Path(args.server_src).resolve())
+    command = [sys.executable, "-c", "import sys; from evta.cli import main; sys.exit(main())", "serve",
+               "--model", str(directory), "--port", "0", "--token-file", str(directory / "token"),
+               "--max-batch", str(args.max_batch), "--batch-wait-ms", "2", *args.server_args.split()]
+    env = {**os.environ, "PYTHONPATH": src}
+    with open(log, "w") as handle:
+        proc = subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, env=env)
+    deadline = time.monotonic() + 120
+    url = None
+    while url is None and time.monotonic() < deadline and proc.poll() is None:
+        for line in log.read_text().splitlines():
+            if line.startswith("evta serve:") and " on " in line:
+                url = line.split(" on ")[1].split(" ")[0]
+        time.sleep(0.2)
+    if url is None:
+        proc.kill()
+        raise SystemExit(f"bench_serve: the server from {src} did not start:\n{log.read_text()[-2000:]}")
+
+    def close() -> None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+    return Target(url, proc.pid, close, log)
+
+
+# ---------------------------------------------------------------------------------------------- clients
+def post(target: Target, body: bytes, token: str | None = TOKEN, timeout: float = 30) -> int:
+    conn = http.client.HTTPConnection(*target.address, timeout=timeout)
+    headers = {"Content-Type": "application/json", "Content-Length": str(len(body))}
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    try:
+        conn.request("POST", "/score", body=body, headers=headers)
+        return conn.getresponse().status
+    finally:
+        conn.close()
+
+
+def bad_request(target: Target, kind: int, size: int) -> int:
     good = {"task": "t", "observations": {k: encode_array(v) for k, v in observations(9, size, 0).items()}}
     if kind == 0:
-        body, headers = b"{broken", {"Authorization": f"Bearer {TOKEN}"}
-    elif kind == 1:
+        return post(target, b"{broken")
+    if kind == 1:
         good["observations"]["main"]["shape"] = [9, size // 2, size, 3]
-        body, headers = json.dumps(good).encode(), {"Authorization": f"Bearer {TOKEN}"}
-    else:
-        body, headers = json.dumps(good).encode(), {}
-    conn.request("POST", "/score", body=body, headers={**headers, "Content-Length": str(len(body))})
-    status = conn.getresponse().status
-    conn.close()
-    return status
+        return post(target, json.dumps(good).encode())
+    return post(target, json.dumps(good).encode(), token=None)
 
 
-def run_workload(server: RewardServer, model: RewardModel, name: str, frames: int, anchors: list[int] | None,
-                 requests: int, concurrency: int, size: int, bad_every: int, time_cap: float) -> dict:
+def request_head(length: int | None, token: str | None) -> bytes:
+    lines = ["POST /score HTTP/1.1", "Host: bench", "Content-Type: application/json"]
+    if length is not None:
+        lines.append(f"Content-Length: {length}")
+    if token:
+        lines.append(f"Authorization: Bearer {token}")
+    return ("\r\n".join(lines) + "\r\n\r\n").encode()
+
+
+def watch(sock: socket.socket, started: float, cap: float, trickle: bytes = b"",
+          every: float = 0.5) -> tuple[str, float]:
+    """Read until the server answers or closes (sending ``trickle`` every ``every`` s meanwhile):
+    ``(outcome, seconds since started)``; the outcome is ``HTTP <status>``, ``closed``, ``reset`` or
+    ``open at cap``."""
+    received = b""
+    try:
+        while time.monotonic() - started < cap:
+            if trickle:
+                sock.sendall(trickle)
+            if select.select([sock], [], [], every if trickle else min(every, 0.1))[0]:
+                data = sock.recv(65536)
+                if not data:
+                    break
+                received += data
+                if b"\r\n" in received:
+                    break
+        else:
+            return "open at cap", time.monotonic() - started
+    except OSError:
+        if not received:
+            return "reset", time.monotonic() - started
+    elapsed = time.monotonic() - started
+    if received.startswith(b"HTTP/"):
+        return f"HTTP {received.split()[1].decode(errors='replace')}", elapsed
+    return "closed", elapsed
+
+
+def hostile_client(target: Target, kind: str, args: argparse.Namespace, huge_body: bytes) -> dict:
+    started = time.monotonic()
+    cap = args.hostile_cap
+    extra: dict = {}
+    try:
+        sock = socket.create_connection(target.address, timeout=cap)
+    except OSError as exc:
+        return {"outcome": f"connect failed ({type(exc).__name__})", "seconds": time.monotonic() - started}
+    try:
+        if kind == "slow_headers":
+            sock.sendall(b"POST /score HTTP/1.1\r\nHost: bench\r\n")
+            outcome, seconds = watch(sock, started, cap, trickle=b"X", every=args.trickle_s)
+        elif kind == "slow_body":
+            sock.sendall(request_head(100_000, TOKEN) + b"{")
+            outcome, seconds = watch(sock, started, cap, trickle=b" ", every=args.trickle_s)
+        elif kind == "unauth_large":
+            total = args.large_mib * 1024 * 1024
+            sent = [0]
+
+            def send_body() -> None:  # as fast as the server takes it
+                chunk = b" " * (1024 * 1024)
+                try:
+                    while sent[0] < total and time.monotonic() - started < cap:
+                        sock.sendall(chunk)
+                        sent[0] += len(chunk)
+                except OSError:
+                    pass
+
+            sock.sendall(request_head(total, None))
+            sender = threading.Thread(target=send_body, daemon=True)
+            sender.start()
+            outcome, seconds = watch(sock, started, cap)
+            with contextlib.suppress(OSError):  # stops the sender
+                sock.shutdown(socket.SHUT_RDWR)
+            sender.join(timeout=cap)
+            extra["body_mib_sent"] = round(sent[0] / 2**20, 1)
+        elif kind == "nested_json":
+            body = b"[" * 100_000
+            sock.sendall(request_head(len(body), TOKEN) + body)
+            outcome, seconds = watch(sock, started, cap)
+        elif kind == "huge_task":
+            sock.sendall(request_head(len(huge_body), TOKEN) + huge_body)
+            outcome, seconds = watch(sock, started, cap)
+        else:
+            raise ValueError(kind)
+    except OSError as exc:
+        outcome, seconds = f"reset ({type(exc).__name__})", time.monotonic() - started
+    finally:
+        sock.close()
+    return {"outcome": outcome, "seconds": seconds, **extra}
+
+
+REFUSED = {"slow_headers": ("closed", "reset", "HTTP 408"), "slow_body": ("closed", "reset", "HTTP 408"),
+           "unauth_large": ("HTTP 401", "HTTP 413", "closed", "reset"),
+           "nested_json": ("HTTP 400", "HTTP 413"), "huge_task": ("HTTP 400", "HTTP 413")}
+
+
+def summarise_hostile(kind: str, runs: list[dict]) -> dict:
+    outcomes: dict[str, int] = {}
+    for run in runs:
+        outcomes[run["outcome"]] = outcomes.get(run["outcome"], 0) + 1
+    seconds = np.asarray([run["seconds"] for run in runs])
+    refused = sum(any(run["outcome"].startswith(r) for r in REFUSED[kind]) for run in runs)
+    row = {"kind": kind, "count": len(runs), "refused": refused, "outcomes": outcomes,
+           "seconds_p50": float(np.median(seconds)) if seconds.size else None,
+           "seconds_max": float(seconds.max()) if seconds.size else None}
+    sent = [run["body_mib_sent"] for run in runs if "body_mib_sent" in run]
+    if sent:
+        row["body_mib_sent_max"] = max(sent)
+    return row
+
+
+def run_workload(target: Target, model: RewardModel, name: str, frames: int, anchors: list[int] | None,
+                 requests: int, concurrency: int, args: argparse.Namespace) -> dict:
+    size = args.image_size
     inputs = [observations(frames, size, 1000 + i) for i in range(16)]
     tasks = [f"task {i}" for i in range(4)]
     latencies: list[float] = []
     errors: list[str] = []
+    wrong: list[str] = []
     bad_status: list[int] = []
     checked = [0]
     lock = threading.Lock()
     counter = iter(range(requests))
-    deadline = time.monotonic() + time_cap
+    deadline = time.monotonic() + args.time_cap
     expected = {}
     for i in range(4):  # reference answers, computed directly by the model
         ep = Episode(task=tasks[i % 4], observations=inputs[i], success=False)
         expected[i] = model.predict(ep, anchors=None if anchors is None else np.asarray(anchors))
 
-    def worker(seed: int) -> None:
-        client = RewardClient(server.url, TOKEN, timeout=60)
+    def worker() -> None:
+        client = RewardClient(target.url, TOKEN, timeout=60)
         while time.monotonic() < deadline:
             with lock:
                 i = next(counter, None)
             if i is None:
                 return
-            if bad_every and i % bad_every == bad_every - 1:
-                status = bad_request(server, i % 3, size)
+            if args.bad_every and i % args.bad_every == args.bad_every - 1:
+                try:
+                    status = bad_request(target, i % 3, size)
+                except OSError:
+                    status = -1
                 with lock:
                     bad_status.append(status)
                 continue
@@ -104,18 +341,36 @@ def run_workload(server: RewardServer, model: RewardModel, name: str, frames: in
                 latencies.append(latency)
                 if i % 16 < 4:
                     if not np.allclose(p, expected[i % 16], atol=1e-4):
-                        errors.append(f"request {i}: answer differs from the model's prediction")
+                        wrong.append(f"request {i}: answer differs from the model's prediction")
                     checked[0] += 1
 
-    before = server.metrics.snapshot()
+    huge = {"task": "x" * (7 * 1024 * 1024),
+            "observations": {k: encode_array(v) for k, v in observations(9, size, 1).items()}}
+    huge_body = json.dumps(huge).encode()
+    hostile_runs: dict[str, list[dict]] = {kind: [] for kind in HOSTILE_KINDS}
+
+    def hostile(kind: str, delay: float) -> None:
+        time.sleep(delay)
+        result = hostile_client(target, kind, args, huge_body)
+        with lock:
+            hostile_runs[kind].append(result)
+
+    client = RewardClient(target.url, TOKEN, timeout=60)
+    before = client.metrics()
+    memory_before = target.memory()
     started = time.perf_counter()
-    threads = [threading.Thread(target=worker, args=(s,)) for s in range(concurrency)]
-    for t in threads:
+    threads = [threading.Thread(target=worker) for _ in range(concurrency)]
+    hostiles = [threading.Thread(target=hostile, args=(kind, 0.2 * j), daemon=True)
+                for j in range(args.hostile) for kind in HOSTILE_KINDS]
+    for t in threads + hostiles:
         t.start()
     for t in threads:
         t.join()
     wall = time.perf_counter() - started
-    after = server.metrics.snapshot()
+    for t in hostiles:
+        t.join(timeout=args.hostile_cap + 30)
+    memory_after = target.memory()
+    after = client.metrics()
     calls = after["model_calls"] - before["model_calls"]
     windows = after["windows_scored"] - before["windows_scored"]
     lat = np.asarray(latencies) * 1000.0
@@ -126,8 +381,14 @@ def run_workload(server: RewardServer, model: RewardModel, name: str, frames: in
             "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
             "model_calls": calls, "mean_requests_per_call": (len(latencies) / calls) if calls else None,
             "bad_requests": len(bad_status), "bad_refused": sum(s in (400, 401) for s in bad_status),
-            "answers_checked": checked[0], "errors": errors[:5], "error_count": len(errors),
-            "hit_time_cap": time.monotonic() >= deadline}
+            "answers_checked": checked[0], "wrong_answers": len(wrong), "errors": errors[:5],
+            "error_count": len(errors), "hit_time_cap": time.monotonic() >= deadline,
+            "memory_before": memory_before, "memory_after": memory_after,
+            "hostile": [summarise_hostile(kind, hostile_runs[kind]) for kind in HOSTILE_KINDS]}
+
+
+def fmt(value: float | None, spec: str = ".1f") -> str:
+    return "-" if value is None else format(value, spec)
 
 
 def main() -> int:
@@ -140,34 +401,83 @@ def main() -> int:
     parser.add_argument("--max-batch", type=int, default=64)
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--bad-every", type=int, default=10, help="every n-th request is malformed/unauthenticated")
+    parser.add_argument("--hostile", type=int, default=2, help="hostile clients of each kind per workload")
+    parser.add_argument("--hostile-cap", type=float, default=20.0, help="seconds a hostile client waits at most")
+    parser.add_argument("--trickle-s", type=float, default=0.5, help="seconds between a slow client's bytes")
+    parser.add_argument("--large-mib", type=int, default=60, help="declared body size of unauth_large")
+    parser.add_argument("--header-timeout", type=float, default=5.0, help="in-process server's header timeout")
+    parser.add_argument("--body-timeout", type=float, default=10.0, help="in-process server's body timeout")
+    parser.add_argument("--server-src", default=None,
+                        help="run `evta serve` from this src folder in its own process (e.g. an earlier commit's)")
+    parser.add_argument("--server-args", default="", help="extra `evta serve` flags for --server-src")
+    parser.add_argument("--url", default=None, help="aim at a server already running (see --write-model)")
+    parser.add_argument("--server-pid", type=int, default=None, help="with --url: the server's pid, for its memory")
+    parser.add_argument("--write-model", default=None,
+                        help="write the bench's model and token to this folder for a server started by hand, and exit")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_serve.json"))
+    add_idle_argument(parser)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = build_model(args.image_size, args.text_encoder)
-    config = ServeConfig(max_batch=args.max_batch, batch_wait_ms=2.0)
-    rows = []
-    with RewardServer(model, "127.0.0.1", 0, token=TOKEN, config=config) as server:
-        history = (model.window - 1) * model.stride + 1
-        rows.append(run_workload(server, model, "online", history, [history - 1], args.requests, args.concurrency,
-                                 args.image_size, args.bad_every, args.time_cap))
-        rows.append(run_workload(server, model, "episode", 50, None, max(args.requests // 5, 10),
-                                 min(args.concurrency, 4), args.image_size, args.bad_every, args.time_cap))
+    if args.write_model:
+        directory = write_model(model, Path(args.write_model))
+        print(f"wrote {directory}: evta serve --model {directory} --token-file {directory / 'token'}")
+        return 0
+    load_at_start = require_idle(args, 'bench_serve')
+    with tempfile.TemporaryDirectory(prefix="bench-serve-") as workdir:
+        if args.url:
+            target, server = Target(args.url, args.server_pid), f"url {args.url}"
+        elif args.server_src:
+            target, server = subprocess_server(model, args, Path(workdir)), f"subprocess from {args.server_src}"
+        else:
+            target, server = in_process_server(model, args), "in-process"
+        rows = []
+        try:
+            history = (model.window - 1) * model.stride + 1
+            rows.append(run_workload(target, model, "online", history, [history - 1], args.requests,
+                                     args.concurrency, args))
+            rows.append(run_workload(target, model, "episode", 50, None, max(args.requests // 5, 10),
+                                     min(args.concurrency, 4), args))
+            log_lines = tracebacks = None
+            if target.log is not None:
+                text = target.log.read_text(errors="replace")
+                log_lines, tracebacks = text.count("\n"), text.count("Traceback")
+        finally:
+            target.close()
+    print(f"server: {server}")
     header = f"{'workload':<9} {'conc':>4} {'req':>5} {'req/s':>8} {'win/s':>8} {'p50 ms':>8} {'p99 ms':>8} " \
-             f"{'req/call':>8} {'bad refused':>11} {'errors':>6}"
+             f"{'req/call':>8} {'bad refused':>11} {'wrong':>5} {'errors':>6} {'RSS MB before/after':>20}"
     print(header)
     for r in rows:
+        rss = f"{fmt(r['memory_before']['rss_mb'], '.0f')}/{fmt(r['memory_after']['rss_mb'], '.0f')}"
         print(f"{r['workload']:<9} {r['concurrency']:>4} {r['good_requests']:>5} {r['throughput_rps']:>8.1f} "
-              f"{r['windows_per_s']:>8.1f} {r['latency_ms_p50']:>8.1f} {r['latency_ms_p99']:>8.1f} "
+              f"{r['windows_per_s']:>8.1f} {fmt(r['latency_ms_p50']):>8} {fmt(r['latency_ms_p99']):>8} "
               f"{r['mean_requests_per_call'] or 0:>8.2f} {r['bad_refused']:>5}/{r['bad_requests']:<5} "
-              f"{r['error_count']:>6}")
+              f"{r['wrong_answers']:>5} {r['error_count']:>6} {rss:>20}")
+    print(f"\n{'workload':<9} {'hostile kind':<13} {'refused':>7} {'p50 s':>6} {'max s':>6}  outcomes")
+    for r in rows:
+        for h in r["hostile"]:
+            outcomes = ", ".join(f"{k} x{v}" for k, v in sorted(h["outcomes"].items()))
+            sent = f" (body sent: at most {h['body_mib_sent_max']} MiB)" if "body_mib_sent_max" in h else ""
+            print(f"{r['workload']:<9} {h['kind']:<13} {h['refused']:>3}/{h['count']:<3} {fmt(h['seconds_p50'], '.2f'):>6} "
+                  f"{fmt(h['seconds_max'], '.2f'):>6}  {outcomes}{sent}")
+    if log_lines is not None:
+        print(f"\nserver log: {log_lines} lines, {tracebacks} tracebacks")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"image_size": args.image_size, "text_encoder": args.text_encoder, "torch_threads": args.threads,
-            "max_batch": args.max_batch, "machine": platform.machine(), "python": platform.python_version(),
-            "torch": torch.__version__, "cpus": __import__("os").cpu_count()}
+    meta = {"server": server, "image_size": args.image_size, "text_encoder": args.text_encoder,
+            "torch_threads": args.threads, "load_at_start": load_at_start, "max_batch": args.max_batch,
+            "hostile_per_kind": args.hostile, "hostile_cap_s": args.hostile_cap, "trickle_s": args.trickle_s,
+            "large_mib": args.large_mib, "server_args": args.server_args,
+            "in_process_timeouts_s": None if (args.url or args.server_src) else
+            {"header": args.header_timeout, "body": args.body_timeout},
+            "server_log_lines": log_lines, "server_log_tracebacks": tracebacks,
+            "machine": platform.machine(), "python": platform.python_version(),
+            "torch": torch.__version__, "cpus": os.cpu_count()}
     out.write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
     print(f"wrote {out}")
-    ok = all(r["error_count"] == 0 and r["bad_refused"] == r["bad_requests"] for r in rows)
+    ok = all(r["error_count"] == 0 and r["wrong_answers"] == 0 and r["bad_refused"] == r["bad_requests"]
+             for r in rows)
     return 0 if ok else 1
 
 

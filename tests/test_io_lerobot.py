@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 from fractions import Fraction
@@ -292,4 +293,113 @@ def test_cli_import_lerobot_twice_adds_each_episode_once(tmp_path, capsys):
     assert len(store) == 3 and [e.meta["episode_index"] for e in store] == [0, 1, 2]
     origins = [r["provenance"]["origin"] for r in store.records]
     assert origins == [f"lerobot:{root.resolve()}#episode_{i}" for i in range(3)]
-    assert "imported 0 episodes" in capsys.readouterr().out.splitlines()[-1]
+    last_run = capsys.readouterr().out.splitlines()[-2:]
+    assert "imported 0 episodes" in last_run[0] and "skipped 3 episodes already in" in last_run[1]
+    # each episode records the dataset's identity: its resolved root and the sha256 of its info.json
+    digest = hashlib.sha256((root / "meta" / "info.json").read_bytes()).hexdigest()
+    assert all(e.meta["dataset"] == str(root.resolve()) and e.meta["dataset_info_sha256"] == digest
+               for e in store)
+
+
+def test_cli_reimport_of_a_changed_dataset_says_so(tmp_path, capsys):
+    from evta.cli import main
+    from evta.store import open_store
+
+    root = make_v30(tmp_path / "ds")
+    out = tmp_path / "store"
+    args = ["import", "--format", "lerobot", str(root), "--out", str(out), "--success-field", "success"]
+    assert main(args) == 0
+    info = json.loads((root / "meta/info.json").read_text())
+    info["robot_type"] = "another robot"
+    (root / "meta/info.json").write_text(json.dumps(info))
+    capsys.readouterr()
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "imported 0 episodes" in printed and "changed since its episodes were first imported" in printed
+    assert len(open_store(out)) == 3
+
+
+def test_cli_failed_import_leaves_nothing_behind(tmp_path, capsys):
+    from evta.cli import main
+    from evta.store import open_store
+
+    root = make_v30(tmp_path / "ds")
+    (root / f"videos/{CAM}/chunk-000/file-001.mp4").unlink()  # episode 2 cannot be read
+    new = tmp_path / "new" / "store"
+    args = ["import", "--format", "lerobot", str(root), "--success-field", "success", "--out"]
+    assert main([*args, str(new)]) == 1
+    assert "file-001.mp4" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()  # neither the store nor the directory made for it
+    # into an existing store: episodes 0 and 1 were read before episode 2 failed; none of them is added
+    out = tmp_path / "store"
+    assert main([*args, str(out), "--limit", "1"]) == 0
+    assert main([*args, str(out)]) == 1
+    assert len(open_store(out)) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "store"]  # no staging store left
+
+
+def rewrite_column(path: Path, name: str, values: list, type_=None) -> None:
+    table = pq.read_table(path)
+    column = table.schema.get_field_index(name)
+    pq.write_table(table.set_column(column, name, pa.array(values, type_ or table.schema.field(name).type)), path)
+
+
+def test_episode_with_several_tasks_is_refused(tmp_path):
+    root = make_v30(tmp_path / "ds")
+    path = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    episode = table.column("episode_index").to_pylist()
+    task = table.column("task_index").to_pylist()
+    half = [i for i, e in enumerate(episode) if e == 1][:4]
+    rewrite_column(path, "task_index", [0 if i in half else t for i, t in enumerate(task)])
+    it = read_lerobot(root, success_field="success")
+    next(it)
+    with pytest.raises(FormatError, match=r"file-000\.parquet episode 1: field 'task_index': the frames carry 2 "
+                                          r"different tasks \(0: 'push the puck', 1: 'open the drawer'\)"):
+        next(it)
+
+
+def test_v21_episode_listing_several_tasks_without_task_index_is_refused(tmp_path):
+    root = make_v21(tmp_path / "ds")
+    path = root / "data/chunk-000/episode_000000.parquet"
+    table = pq.read_table(path)
+    pq.write_table(table.drop(["task_index"]), path)
+    lines = (root / "meta/episodes.jsonl").read_text().splitlines()
+    row = json.loads(lines[0])
+    row["tasks"] = TASKS
+    lines[0] = json.dumps(row)
+    (root / "meta/episodes.jsonl").write_text("\n".join(lines) + "\n")
+    with pytest.raises(FormatError, match=r"episodes\.jsonl: episode 0: field 'tasks' lists 2 different tasks"):
+        next(read_lerobot(root))
+
+
+def test_bad_input_names_file_episode_and_field(tmp_path):
+    root = make_v30(tmp_path / "ds")
+    rewrite_column(root / "data/chunk-000/file-000.parquet", "task_index", [0] * 12 + [None] * 9, pa.int64())
+    it = read_lerobot(root, success_field="success")
+    next(it)
+    with pytest.raises(FormatError, match=r"file-000\.parquet episode 1: field 'task_index' has 9 null rows"):
+        next(it)
+
+    root = make_v30(tmp_path / "ds2")
+    (root / "meta/tasks.parquet").write_bytes(b"not parquet")
+    with pytest.raises(FormatError, match=r"tasks\.parquet: task table is not a readable parquet file"):
+        next(read_lerobot(root, success_field="success"))
+
+    root = make_v30(tmp_path / "ds3")
+    info = json.loads((root / "meta/info.json").read_text())
+    info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"  # a v2.1 template
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(FormatError, match=r"info\.json: field 'data_path': template .* cannot be filled"):
+        next(read_lerobot(root, success_field="success"))
+    info["fps"] = "ten"
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(FormatError, match=r"info\.json: field 'fps': expected a positive number"):
+        next(read_lerobot(root, success_field="success"))
+
+    root = make_v30(tmp_path / "ds4")
+    rewrite_column(root / "meta/episodes/chunk-000/file-000.parquet", "length", [12, 9, 5])
+    it = read_lerobot(root, success_field="success")
+    next(it), next(it)
+    with pytest.raises(FormatError, match=r"episodes/chunk-000/file-000\.parquet: episode 2: field 'length' says 5"):
+        next(it)

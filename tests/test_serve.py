@@ -1,13 +1,19 @@
-"""The reward server on loopback: scores match the model, concurrent requests batch, bad requests are refused."""
+"""The reward server on loopback: scores match the model, concurrent requests batch, bad requests are refused,
+and hostile clients (slow, oversized, deeply nested, unauthenticated) are cut off without harm to the others."""
 
 from __future__ import annotations
 
 import base64
 import http.client
 import json
+import logging
+import select
+import socket
+import struct
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +21,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 reward_model = pytest.importorskip("evta.models.reward_model")
+pytest.importorskip("uvicorn")  # the serve extra: pip install 'evta[serve]'
+pytest.importorskip("starlette")
 
 from evta import Episode  # noqa: E402
+from evta import text as text_module  # noqa: E402
 from evta.client import RewardClient, RewardServerError  # noqa: E402
-from evta.serve import RewardServer, ServeConfig, encode_array  # noqa: E402
+from evta.serve import RewardServer, ServeConfig, encode_array, json_nesting  # noqa: E402
 
 TOKEN = "test-token-0123456789abcdef"
 SPEC = {"main": {"kind": "image", "shape": [16, 16, 3]}, "state": {"kind": "vector", "shape": [3]}}
@@ -61,7 +70,7 @@ def expected(model, task, obs, anchors=None):
 
 
 def raw_post(server, body: bytes, token=TOKEN, path="/score"):
-    conn = http.client.HTTPConnection(*server.httpd.server_address[:2], timeout=20)
+    conn = http.client.HTTPConnection(*server.address, timeout=20)
     headers = {"Content-Type": "application/json", "Content-Length": str(len(body))}
     if token:
         headers["Authorization"] = f"Bearer {token}"
@@ -198,3 +207,281 @@ def test_cli_serve_subprocess(tmp_path, model):
     finally:
         proc.terminate()
         proc.wait(timeout=20)
+
+
+# ---------------------------------------------------------------------------------------------- hostile clients
+# A server with short limits, so each case is decided in about a second.
+FAST = dict(max_batch=64, max_bytes=300_000, max_windows=200, batch_wait_ms=5, max_task_chars=256, task_cache=4,
+            header_timeout_s=1.0, body_timeout_s=1.0, keep_alive_s=1.0, max_connections=64)
+
+
+@pytest.fixture(scope="module")
+def guarded():
+    srv = RewardServer(tiny_model(), "127.0.0.1", 0, token=TOKEN, config=ServeConfig(**FAST))
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def connect(server) -> socket.socket:
+    return socket.create_connection(server.address, timeout=5)
+
+
+def until_closed(sock: socket.socket, trickle: bytes = b"", every: float = 0.1, cap: float = 6.0):
+    """``(seconds until the server closed the connection or None if still open at cap, bytes received)``,
+    sending ``trickle`` every ``every`` seconds meanwhile."""
+    started, received = time.monotonic(), b""
+    try:
+        while time.monotonic() - started < cap:
+            if trickle:
+                sock.sendall(trickle)
+            readable, _, _ = select.select([sock], [], [], every)
+            if readable:
+                data = sock.recv(65536)
+                if not data:
+                    return time.monotonic() - started, received
+                received += data
+    except OSError:  # reset: closed as well
+        return time.monotonic() - started, received
+    finally:
+        sock.close()
+    return None, received
+
+
+def head(length: int | None = None, token: str | None = TOKEN, extra: str = "") -> bytes:
+    lines = ["POST /score HTTP/1.1", "Host: test", "Content-Type: application/json"]
+    if length is not None:
+        lines.append(f"Content-Length: {length}")
+    if token:
+        lines.append(f"Authorization: Bearer {token}")
+    return ("\r\n".join(lines) + "\r\n" + extra + "\r\n").encode()
+
+
+def good_body(task="t", n=4, seed=1) -> dict:
+    return {"task": task, "observations": {k: encode_array(v) for k, v in observations(n, seed).items()}}
+
+
+def test_slow_headers_are_cut_off(guarded):
+    sock = connect(guarded)
+    sock.sendall(b"POST /score HTTP/1.1\r\nHost: test\r\n")
+    elapsed, _ = until_closed(sock, trickle=b"X", cap=6)  # one more header byte every 0.1 s
+    assert elapsed is not None and elapsed < FAST["header_timeout_s"] + 1.5, elapsed
+    elapsed, _ = until_closed(connect(guarded), cap=6)  # connected, sends nothing
+    assert elapsed is not None and 0.5 < elapsed < FAST["header_timeout_s"] + 1.5, elapsed
+    assert client(guarded).metrics()["connections"]["header_timeout"] >= 2
+
+
+def test_slow_body_is_cut_off(guarded):
+    before = client(guarded).metrics()["requests"].get("/score 408", 0)
+    sock = connect(guarded)
+    sock.sendall(head(5000) + b"{")
+    elapsed, received = until_closed(sock, trickle=b" ", cap=6)  # a byte every 0.1 s of 5000
+    assert elapsed is not None and elapsed < FAST["body_timeout_s"] + 2.0, elapsed
+    assert not received or received.startswith(b"HTTP/1.1 408")
+    assert client(guarded).metrics()["requests"]["/score 408"] == before + 1
+
+
+@pytest.mark.parametrize("token, status", [(None, 401), ("wrong-token-0123456789abcdef", 401), (TOKEN, 413)])
+def test_large_body_is_refused_from_its_headers(guarded, token, status):
+    total = 60 * 1024 * 1024
+    sock = connect(guarded)
+    sent = [0]
+
+    def send_body():  # as fast as the server lets it: it stops reading, so this fails early
+        chunk = b" " * (1024 * 1024)
+        try:
+            while sent[0] < total:
+                sock.sendall(chunk)
+                sent[0] += len(chunk)
+        except OSError:
+            pass
+
+    started = time.monotonic()
+    sock.sendall(head(total, token))
+    sender = threading.Thread(target=send_body)
+    sender.start()
+    response = b""
+    try:
+        while b"\r\n\r\n" not in response:
+            data = sock.recv(65536)
+            if not data:
+                break
+            response += data
+    except OSError:
+        pass
+    answered = time.monotonic() - started
+    sender.join(timeout=20)
+    sock.close()
+    assert response.startswith(f"HTTP/1.1 {status}".encode()), response[:200]
+    assert b"connection: close" in response.lower()
+    assert answered < 2.0, answered
+    assert sent[0] < total // 2  # the server read (at most) what the socket buffers hold
+
+
+def test_large_body_refused_without_a_body_sent(guarded):
+    for token, status in ((None, 401), (TOKEN, 413)):
+        elapsed, received = until_closed_after(guarded, head(60 * 1024 * 1024, token))
+        assert received.startswith(f"HTTP/1.1 {status}".encode()) and elapsed < 2.0, (elapsed, received[:200])
+
+
+def until_closed_after(server, data: bytes):
+    sock = connect(server)
+    sock.sendall(data)
+    started = time.monotonic()
+    elapsed, received = until_closed(sock, cap=5)
+    return (elapsed if elapsed is not None else time.monotonic() - started), received
+
+
+def test_chunked_body_is_counted_as_it_streams(guarded):
+    before = client(guarded).metrics()["requests"].get("/score 413", 0)
+    sock = connect(guarded)
+    sock.sendall(head(None, TOKEN, "Transfer-Encoding: chunked\r\n"))
+    chunk = b" " * 65536
+    frame = b"%x\r\n" % len(chunk) + chunk + b"\r\n"
+    received = b""
+    try:
+        for _ in range(40):  # 2.5 MB, over the 300 kB limit
+            sock.sendall(frame)
+            if select.select([sock], [], [], 0.02)[0]:
+                received = sock.recv(65536)
+                break
+    except OSError:
+        pass
+    sock.close()
+    assert not received or received.startswith(b"HTTP/1.1 413")
+    assert client(guarded).metrics()["requests"]["/score 413"] == before + 1
+
+
+def test_small_refused_body_still_gets_its_answer(guarded):
+    body = json.dumps(good_body(n=200)).encode()  # ~180 kB, read and discarded: the client reads the 401
+    assert len(body) > 100_000
+    status, reply = raw_post(guarded, body, token=None)
+    assert status == 401 and "token" in reply["error"]
+
+
+def test_nested_json_is_refused(guarded, model):
+    status, reply = raw_post(guarded, b"[" * 100_000)
+    assert status == 400 and "levels deep" in reply["error"]
+    status, reply = raw_post(guarded, b'{"task": ' + b"[" * 40 + b"]" * 40 + b"}")
+    assert status == 400 and "levels deep" in reply["error"]
+    status, reply = raw_post(guarded, b"[" + b"[]," * 5000 + b"[]]")  # shallow, but many arrays
+    assert status == 413 and "arrays" in reply["error"]
+    # brackets and escaped quotes inside strings are text, not nesting
+    task = "[" * 60 + '"quoted" \\' + "{" * 60
+    obs = observations(5, 4)
+    status, reply = raw_post(guarded, json.dumps({**good_body(task, 5, 4), "anchors": [4]}).encode())
+    assert status == 200, reply
+    np.testing.assert_allclose(reply["p"], expected(model, task, obs, np.array([4])), atol=1e-5)
+    assert client(guarded).health() == {"status": "ok"}
+
+
+def test_json_nesting():
+    assert json_nesting(b"{}") == (1, 1)
+    assert json_nesting(b'{"a": [[1, 2], {"b": "[[[["}]}') == (3, 4)
+    assert json_nesting(b'["\\"[", "\\\\", []]') == (2, 2)
+    assert json_nesting(b"123") == (0, 0)
+    assert json_nesting(b"[" * 1000, max_containers=10) == (22, 11)  # counted over the first 22 brackets
+
+
+def test_huge_task_is_refused_before_the_model(guarded, model):
+    calls = client(guarded).metrics()["model_calls"]
+    status, reply = raw_post(guarded, json.dumps(good_body("x" * 200_000)).encode())
+    assert status == 413 and "'task'" in reply["error"] and "256" in reply["error"]
+    assert raw_post(guarded, json.dumps(good_body("y" * 257)).encode())[0] == 413
+    assert client(guarded).metrics()["model_calls"] == calls  # refused before it reached the model
+    obs = observations(4, 1)
+    np.testing.assert_allclose(client(guarded).score("z" * 256, obs), expected(model, "z" * 256, obs), atol=1e-5)
+
+
+def test_task_cache_is_bounded(guarded, model):
+    obs = observations(4, 9)
+    for i in range(10):
+        client(guarded).score(f"bounded task {i}", obs)
+    assert len(guarded.scorer.tasks) <= FAST["task_cache"]
+    assert len(guarded.scorer.model._task_embeddings) <= FAST["task_cache"]
+    assert ("hash", "bounded task 0") not in text_module._CACHE
+    assert ("hash", "bounded task 9") in text_module._CACHE
+    # a task dropped from the cache scores as before when it comes back
+    np.testing.assert_allclose(client(guarded).score("bounded task 0", obs), expected(model, "bounded task 0", obs),
+                               atol=1e-5)
+
+
+def test_unknown_paths_share_one_metrics_key(guarded):
+    for i in range(30):
+        conn = http.client.HTTPConnection(*guarded.address, timeout=10)
+        conn.request("GET" if i % 2 else "POST", f"/no/such/path/{i}?q={i}", body=b"{}" if i % 2 == 0 else None)
+        response = conn.getresponse()
+        assert response.status == 404 and "no such endpoint" in json.loads(response.read())["error"]
+        conn.close()
+    conn = http.client.HTTPConnection(*guarded.address, timeout=10)
+    conn.request("GET", "/score")
+    response = conn.getresponse()
+    assert response.status == 405 and response.getheader("Allow") == "POST"
+    assert "takes POST" in json.loads(response.read())["error"]
+    conn.close()
+    requests = client(guarded).metrics()["requests"]
+    assert requests["other 404"] >= 30 and requests["/score 405"] >= 1
+    assert not [key for key in requests if "no/such" in key]
+
+
+def test_client_disconnects_are_quiet(guarded, caplog):
+    caplog.set_level(logging.DEBUG)
+    gone = client(guarded).metrics()["connections"].get("client_gone", 0)
+    body = json.dumps(good_body(n=6)).encode()
+    sock = connect(guarded)  # headers and part of the body, then gone
+    sock.sendall(head(len(body)) + body[:100])
+    time.sleep(0.2)
+    sock.close()
+    sock = connect(guarded)  # the whole request, gone before the answer
+    sock.sendall(head(len(body)) + body)
+    sock.close()
+    sock = connect(guarded)  # reset mid-body
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+    sock.sendall(head(len(body)) + body[:100])
+    time.sleep(0.2)
+    sock.close()
+    time.sleep(0.5)
+    assert client(guarded).health() == {"status": "ok"}
+    assert client(guarded).metrics()["connections"]["client_gone"] >= gone + 2
+    loud = [r for r in caplog.records if r.levelno >= logging.WARNING or r.exc_info]
+    assert not loud, [r.getMessage() for r in loud]
+
+
+def test_connection_cap(model):
+    config = ServeConfig(max_connections=3, header_timeout_s=20, keep_alive_s=20)
+    with RewardServer(model, "127.0.0.1", 0, token=TOKEN, config=config) as srv:
+        held = [socket.create_connection(srv.address, timeout=5) for _ in range(3)]
+        time.sleep(0.3)  # accepted by the server
+        elapsed, received = until_closed_after(srv, b"")
+        assert received.startswith(b"HTTP/1.1 503") and b"too many open connections" in received, received
+        assert elapsed < 2.0
+        for sock in held:
+            sock.close()
+        time.sleep(0.3)
+        c = RewardClient(srv.url, TOKEN, timeout=10)
+        assert c.health() == {"status": "ok"}
+        assert c.metrics()["connections"]["refused"] == 1
+
+
+def test_ipv6_loopback(model):
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:
+        pytest.skip("this machine has no IPv6 loopback")
+    with RewardServer(model, "::1", 0, token=TOKEN) as srv:
+        assert srv.url.startswith("http://[::1]:")
+        obs = observations(6, 11)
+        p = RewardClient(srv.url, TOKEN, timeout=20).score("ipv6 task", obs)
+        np.testing.assert_allclose(p, expected(model, "ipv6 task", obs), atol=1e-5)
+
+
+def test_serve_without_the_extra_says_how_to_install(monkeypatch, capsys):
+    from evta import serve
+    from evta.cli import main
+
+    monkeypatch.setitem(sys.modules, "uvicorn", None)
+    with pytest.raises(RuntimeError, match=r"pip install 'evta\[serve\]'"):
+        serve.serve_packages()
+    assert main(["serve", "--model", "no-such-dir"]) == 1
+    assert "pip install 'evta[serve]'" in capsys.readouterr().err

@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "rl": ("evta.rl.run", "fine-tune a policy with a chosen reward and algorithm (one table cell)"),
     "rler": ("evta.rler", "RL with Evolving Rewards: the closed loop and the fixed-reward baseline"),
     "import": ("evta.io.cli", "import LeRobot / HDF5 datasets into an episode store"),
-    "export": ("evta.io.cli_export", "export an episode store to the paper's HDF5 layout"),
+    "export": ("evta.io.cli_export", "export an episode store to the paper's HDF5 layout or a LeRobot v3.0 dataset"),
     "serve": ("evta.serve", "serve batched scoring over HTTP"),
 }
 

@@ -1,41 +1,76 @@
 """``evta serve``: batched success-probability scoring over HTTP, for RL workers on other machines.
 
-Only the standard library serves (``http.server.ThreadingHTTPServer``): one thread per connection parses
-and validates a request, then hands it to a micro-batcher, which scores every request waiting at that
-moment in one model call (one ``encode_frames`` over all their frames, ``score_features`` in chunks of
-``max_batch`` windows) and wakes each request with its own answer.
+The HTTP layer is Starlette on uvicorn (``pip install 'evta[serve]'``). Each request is read and
+validated on the event loop and a worker thread, then handed to a micro-batcher, which scores every
+request waiting at that moment in one model call (one ``encode_frames`` over all their frames,
+``score_features`` in chunks of ``max_batch`` windows) and wakes each request with its own answer. An
+answer equals the model's own ``predict`` on the same frames.
 
 Endpoints (JSON in and out):
 
 * ``GET /health`` — ``{"status": "ok"}``, no token needed (for load balancers).
-* ``GET /info`` — the model's protocol: window, stride, observation spec.
-* ``GET /metrics`` — request counts by status, latency p50/p99, batch sizes.
+* ``GET /info`` — the model's protocol: window, stride, observation spec, and the server's limits.
+* ``GET /metrics`` — request counts by endpoint and status (every path that is not an endpoint counts
+  under ``other``), ``/score`` latency p50/p99, batch sizes, and connection events (refused over the cap,
+  closed by a read timeout, client gone mid-request).
 * ``POST /score`` — ``{"task": str, "observations": {key: {"dtype": "uint8"|"float32", "shape": [N, ...],
   "data": base64}}, "anchors": [t, ...] | "indices": [[i, ...], ...], "frame_skip": 1}`` ->
-  ``{"p": [...]}``. ``anchors`` score the protocol windows ending at those frames; ``indices`` are windows
-  of ``w`` frame indices into the sent frames (``-1`` = left padding); neither scores every frame.
+  ``{"p": [...], "windows": n}``. ``anchors`` score the protocol windows ending at those frames;
+  ``indices`` are windows of ``w`` frame indices into the sent frames (``-1`` = left padding); neither
+  scores every frame.
 
-Every endpoint but ``/health`` needs ``Authorization: Bearer <token>`` (401 otherwise). A body larger than
-``max_bytes`` or asking for more than ``max_windows`` windows / ``max_frames`` frames gets 413, bad JSON or a
-request that does not match the model's spec 400 (the message names the field).
+Every endpoint but ``/health`` needs ``Authorization: Bearer <token>`` (401 otherwise; compared in
+constant time). Refusals, each with a JSON ``{"error": ...}`` naming the field or the limit:
+
+* From the headers alone, before any of the body is read: a missing or wrong token (401), a
+  ``Content-Length`` over ``max_bytes`` (413), a POST with neither ``Content-Length`` nor chunked
+  encoding (411). A refused body of at most 1 MiB is discarded as it arrives, so the client reads the
+  answer; a larger one is not read at all: the connection closes after the answer.
+* While the body streams: a chunked body is counted as it arrives (413 past ``max_bytes``); a body not
+  complete ``body_timeout_s`` after its headers gets 408 and the connection closes.
+* Before JSON parsing: nesting deeper than ``max_json_depth``, or more arrays/objects than a request can
+  need, gets 400/413 (no recursion on hostile input).
+* Then the request itself: bad JSON or a request that does not match the model's spec gets 400; more
+  than ``max_windows`` windows, ``max_frames`` frames or a ``task`` longer than ``max_task_chars``
+  characters gets 413.
+
+Connections: the request line and headers must arrive within ``header_timeout_s`` of the connection
+opening (or of the previous answer on a kept-alive connection), else the connection closes; an idle
+kept-alive connection closes after ``keep_alive_s``; past ``max_connections`` open connections a new
+one is answered 503 at once and closed. A client that goes away mid-request is counted, not logged.
+The server keeps the task-text embeddings of at most ``task_cache`` distinct task strings (least
+recently used first out), including the text encoder's own cache of those strings.
+
+Why uvicorn: it is the most widely deployed ASGI server, runs on the standard asyncio loop (no thread
+per connection), binds IPv6, shuts down gracefully, and stops reading a request body that the
+application has not asked for (past 64 KiB), so a refused body is not buffered. What it lacks is a
+deadline for a request whose headers or body never finish: its keep-alive timeout starts only after an
+answer. That is added here by a small subclass of its h11 protocol (``GuardedH11Protocol``), which
+hooks the ``asyncio.Protocol`` callbacks and uvicorn's ``on_response_complete`` and reads h11's public
+connection state (``their_state``), so it leans on little of uvicorn's internals. Hypercorn, the
+alternative with built-in read timeouts, applies its timeout to each read, so a client that sends one
+byte every few seconds is never cut off; and it has no connection cap.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import base64
 import binascii
 import collections
+import contextlib
 import dataclasses
 import hmac
 import json
+import logging
 import queue
+import re
+import socket
 import sys
 import threading
 import time
 from concurrent.futures import Future
-from concurrent.futures import TimeoutError as FutureTimeout
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +80,14 @@ from .models.factory import load_model, observation_spec, shape_fits
 from .windows import PAD, compact, index_stride, window_indices
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+ENDPOINTS = {"/health": ("GET",), "/info": ("GET",), "/metrics": ("GET",), "/score": ("POST",)}
+OTHER_PATHS = "other"
+"""The one metrics key under which requests to paths that are not endpoints are counted."""
+DRAIN_BYTES = 1024 * 1024
+"""A body refused from its headers is discarded as it arrives up to this size; above it, not read."""
+BODY_GRACE_S = 1.0
+"""The connection-level body deadline trails the application's (which answers 408) by this much."""
+SERVE_EXTRA = "pip install 'evta[serve]'"
 
 
 @dataclasses.dataclass
@@ -61,6 +104,23 @@ class ServeConfig:
     """How long the batcher waits for more requests once one is queued."""
     request_timeout_s: float = 120.0
     """A request whose scoring takes longer gets 503."""
+    max_task_chars: int = 1024
+    """Longest ``task`` string accepted (413 above), checked before the model sees it."""
+    task_cache: int = 1024
+    """Distinct task strings whose text embeddings are kept (least recently used dropped first)."""
+    max_json_depth: int = 32
+    """Deepest JSON nesting accepted (400 above); a request needs 4 levels."""
+    header_timeout_s: float = 10.0
+    """The request line and headers must arrive within this long of the connection opening (or of
+    the previous answer on a kept-alive connection); else the connection closes."""
+    body_timeout_s: float = 30.0
+    """The whole body must arrive within this long of the headers (408 and close otherwise)."""
+    keep_alive_s: float = 5.0
+    """An idle kept-alive connection closes after this long."""
+    max_connections: int = 256
+    """Most open connections; one more is answered 503 and closed."""
+    shutdown_timeout_s: float = 5.0
+    """How long ``stop()`` waits for requests in flight before cancelling them."""
 
 
 class RequestError(Exception):
@@ -75,6 +135,44 @@ def encode_array(array: np.ndarray) -> dict[str, Any]:
     """The wire form of one observation array (also used by the client)."""
     array = np.ascontiguousarray(array)
     return {"dtype": str(array.dtype), "shape": list(array.shape), "data": base64.b64encode(array.tobytes()).decode()}
+
+
+# A JSON string (escapes included) and every byte that is not a bracket: what json_nesting strips.
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
+_NOT_BRACKETS = bytes(sorted(set(range(256)) - set(b"[]{}")))
+
+
+def json_nesting(body: bytes | bytearray, max_containers: int | None = None) -> tuple[int, int]:
+    """``(deepest nesting, number of arrays and objects)`` of a JSON text, brackets inside strings not
+    counted. Runs in regular expressions and numpy, without recursion, so it can measure a hostile body
+    before ``json.loads`` (which recurses once per level) reads it. Past ``max_containers`` it stops
+    counting: the count is then ``max_containers + 1`` and the depth that of the brackets counted."""
+    structure = _JSON_STRING.sub(b"", body).translate(None, _NOT_BRACKETS)
+    if not structure:
+        return 0, 0
+    cut = max_containers is not None and len(structure) > 2 * max_containers + 2
+    if cut:  # the depth of the first brackets still tells a deep nest from a long flat list
+        structure = structure[:2 * max_containers + 2]
+    codes = np.frombuffer(bytes(structure), dtype=np.uint8)
+    opens = (codes == ord("[")) | (codes == ord("{"))
+    depth = np.cumsum(np.where(opens, 1, -1), dtype=np.int64)
+    return int(depth.max()), (max_containers + 1 if cut else int(opens.sum()))
+
+
+def forget_task(model: Any, task: str) -> None:
+    """Drop what the model and the text encoder keep for one task string (it is recomputed, to the same
+    value, if the task comes back)."""
+    for holder in (model, getattr(model, "online", None)):
+        for name in ("_task_embeddings", "_prefix_cache"):
+            cache = getattr(holder, name, None) if holder is not None else None
+            if isinstance(cache, dict):
+                cache.pop(task, None)
+    from . import text
+
+    # text.py keeps one module-wide cache per (encoder, string); the server bounds its share of it.
+    with text._LOCK:
+        for encoder in text.TEXT_DIMS:
+            text._CACHE.pop((encoder, task), None)
 
 
 @dataclasses.dataclass
@@ -101,20 +199,45 @@ class Scorer:
         self.obs_set = getattr(getattr(model, "config", None), "obs_set", None)
         self.window = int(model.window)
         self.stride = int(model.stride)
+        self.tasks: collections.OrderedDict[str, None] = collections.OrderedDict()
+        """The task strings whose embeddings are kept, least recently scored first."""
 
     def info(self) -> dict[str, Any]:
         return {"model": type(self.model).__name__, "window": self.window, "stride": self.stride,
                 "obs_set": self.obs_set, "obs_spec": self.spec, "max_batch": self.config.max_batch,
                 "max_bytes": self.config.max_bytes, "max_windows": self.config.max_windows,
-                "max_frames": self.config.max_frames}
+                "max_frames": self.config.max_frames, "max_task_chars": self.config.max_task_chars}
 
     # ------------------------------------------------------------------ validation
+    def parse_body(self, body: bytes | bytearray) -> ScoreJob:
+        """A request body (JSON bytes) to a job; its nesting is measured before ``json.loads`` reads it."""
+        depth_limit = self.config.max_json_depth
+        if body.count(b"[") + body.count(b"{") > depth_limit:  # else neither limit can be reached
+            most = self.config.max_windows + 256  # one array per window of 'indices', and a few
+            depth, containers = json_nesting(body, most)
+            if depth > depth_limit:
+                more = "+" if containers > most else ""  # counted over the first brackets only
+                raise RequestError(400, f"body nests JSON {depth}{more} levels deep; the limit is {depth_limit}")
+            if containers > most:
+                raise RequestError(413, f"body holds more than {most} JSON arrays/objects; a request needs "
+                                        f"one per window of 'indices' and a few more")
+        try:
+            payload = json.loads(body)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise RequestError(400, f"body is not valid JSON ({exc})") from None
+        except RecursionError:  # not reached after json_nesting; kept as a backstop
+            raise RequestError(400, "body nests JSON too deeply") from None
+        return self.parse(payload)
+
     def parse(self, payload: Any) -> ScoreJob:
         if not isinstance(payload, dict):
             raise RequestError(400, "request body must be a JSON object")
         task = payload.get("task")
         if not isinstance(task, str) or not task.strip():
             raise RequestError(400, "field 'task': must be a non-empty string")
+        if len(task) > self.config.max_task_chars:
+            raise RequestError(413, f"field 'task': {len(task)} characters exceed the limit "
+                                    f"{self.config.max_task_chars}")
         obs = payload.get("observations")
         if not isinstance(obs, dict):
             raise RequestError(400, "field 'observations': must be an object {key: {dtype, shape, data}}")
@@ -227,16 +350,22 @@ class Scorer:
             locals_.append(np.where(local == PAD, PAD, local + offset))
             tasks += [job.task] * job.num_windows
             offset += len(frames)
+            self.tasks[job.task] = None
+            self.tasks.move_to_end(job.task)
         local = np.concatenate(locals_) if locals_ else np.zeros((0, self.window), np.int64)
         out = np.zeros(len(local), dtype=np.float32)
-        if len(local):
-            with torch.no_grad():
-                features = self._encode(frames_of)
-                step = max(1, self.config.max_batch)
-                for start in range(0, len(local), step):
-                    windows, mask = self.model.windows_from_features(features, local[start:start + step])
-                    p = self.model.score_features(tasks[start:start + step], windows, mask)
-                    out[start:start + step] = p.float().cpu().numpy()
+        try:
+            if len(local):
+                with torch.no_grad():
+                    features = self._encode(frames_of)
+                    step = max(1, self.config.max_batch)
+                    for start in range(0, len(local), step):
+                        windows, mask = self.model.windows_from_features(features, local[start:start + step])
+                        p = self.model.score_features(tasks[start:start + step], windows, mask)
+                        out[start:start + step] = p.float().cpu().numpy()
+        finally:  # after the call, so a batch with more distinct tasks than the cache holds still scores
+            while len(self.tasks) > max(1, self.config.task_cache):
+                forget_task(self.model, self.tasks.popitem(last=False)[0])
         results, start = [], 0
         for job in jobs:
             results.append(out[start:start + job.num_windows])
@@ -273,6 +402,7 @@ class Metrics:
         self.lock = threading.Lock()
         self.started = time.time()
         self.requests: collections.Counter[str] = collections.Counter()
+        self.connections: collections.Counter[str] = collections.Counter()
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=keep)
         self.batch_windows: collections.deque[int] = collections.deque(maxlen=keep)
         self.batch_requests: collections.deque[int] = collections.deque(maxlen=keep)
@@ -281,10 +411,17 @@ class Metrics:
         self.windows_scored = 0
 
     def request(self, path: str, status: int, latency_s: float) -> None:
+        """Count one answer; ``path`` is an endpoint or :data:`OTHER_PATHS` (the caller maps it)."""
         with self.lock:
             self.requests[f"{path} {status}"] += 1
             if path == "/score" and status == 200:
                 self.latency_ms.append(latency_s * 1000.0)
+
+    def connection(self, event: str) -> None:
+        """Count a connection event: ``refused`` (over the cap), ``header_timeout``, ``body_timeout``,
+        ``client_gone`` (the client left mid-request)."""
+        with self.lock:
+            self.connections[event] += 1
 
     def batch(self, requests: int, windows: int, seconds: float) -> None:
         with self.lock:
@@ -294,12 +431,14 @@ class Metrics:
             self.batch_windows.append(windows)
             self.model_ms.append(seconds * 1000.0)
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self, open_connections: int | None = None) -> dict[str, Any]:
         def pct(values: Any, q: float) -> float | None:
             return float(np.percentile(np.asarray(values), q)) if values else None
 
         with self.lock:
+            connections: dict[str, Any] = {"open": open_connections, **self.connections}
             return {"uptime_s": time.time() - self.started, "requests": dict(self.requests),
+                    "connections": connections,
                     "score_latency_ms": {"p50": pct(self.latency_ms, 50), "p99": pct(self.latency_ms, 99),
                                          "count": len(self.latency_ms)},
                     "model_calls": self.model_calls, "windows_scored": self.windows_scored,
@@ -348,18 +487,146 @@ class MicroBatcher:
                     break
                 batch.append(nxt)
                 windows += nxt[0].num_windows
+            batch = [(job, future) for job, future in batch if future.set_running_or_notify_cancel()]
+            windows = sum(job.num_windows for job, _ in batch)
             started = time.perf_counter()
             try:
-                results = self.scorer.score([job for job, _ in batch])
+                results = self.scorer.score([job for job, _ in batch]) if batch else []
             except Exception as exc:  # a model failure answers every request of the batch with 500
                 for _, future in batch:
                     future.set_exception(exc)
             else:
-                self.metrics.batch(len(batch), windows, time.perf_counter() - started)
+                if batch:
+                    self.metrics.batch(len(batch), windows, time.perf_counter() - started)
                 for (_, future), result in zip(batch, results):
                     future.set_result(result)
             if stop:
                 return
+
+
+# ---------------------------------------------------------------------------------------------- HTTP
+def serve_packages() -> tuple[Any, Any]:
+    """``(uvicorn, starlette)``, or a RuntimeError that says how to install them."""
+    try:
+        import starlette
+        import uvicorn
+    except ImportError as exc:
+        raise RuntimeError(f"evta serve needs uvicorn and starlette ({exc.name or exc} is not installed): "
+                           f"{SERVE_EXTRA}") from None
+    return uvicorn, starlette
+
+
+def bind_socket(host: str, port: int, backlog: int = 2048) -> socket.socket:
+    """A listening TCP socket on ``host`` (an IPv4 or IPv6 address or a name) and ``port`` (0: any free)."""
+    family, kind, proto, _, address = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM,
+                                                         flags=socket.AI_PASSIVE)[0]
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(address)
+        sock.listen(backlog)
+    except OSError as exc:
+        sock.close()
+        raise OSError(f"cannot listen on {host} port {port}: {exc.strerror or exc}") from exc
+    sock.setblocking(False)
+    return sock
+
+
+def _busy_answer() -> bytes:
+    body = json.dumps({"error": "too many open connections; try again shortly"}).encode()
+    head = ("HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\n"
+            f"content-length: {len(body)}\r\nretry-after: 1\r\nconnection: close\r\n\r\n")
+    return head.encode() + body
+
+
+def guarded_protocol(config: ServeConfig, metrics: Metrics) -> type:
+    """uvicorn's h11 protocol with a connection cap and deadlines for the headers and the body.
+
+    h11's ``their_state`` tells the phase: ``IDLE`` (waiting for a request's headers), ``SEND_BODY``
+    (the headers are in, the body is arriving), anything else (the request is in; no read deadline).
+    Each change of phase restarts one timer; when it fires, the connection closes."""
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    deadlines = {h11.IDLE: ("header_timeout", config.header_timeout_s),
+                 h11.SEND_BODY: ("body_timeout", config.body_timeout_s + BODY_GRACE_S)}
+    busy = _busy_answer()
+
+    class GuardedH11Protocol(H11Protocol):
+        _read_phase: str | None = None
+        _read_timer: asyncio.TimerHandle | None = None
+
+        def connection_made(self, transport: Any) -> None:
+            super().connection_made(transport)
+            if len(self.connections) > config.max_connections:
+                metrics.connection("refused")
+                transport.write(busy)
+                transport.close()
+                return
+            self._watch_reads()
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            self._watch_reads()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self._watch_reads()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._stop_read_timer()
+            super().connection_lost(exc)
+
+        def _watch_reads(self) -> None:
+            deadline = None if self.transport.is_closing() else deadlines.get(self.conn.their_state)
+            phase = deadline[0] if deadline else None
+            if phase == self._read_phase:
+                return
+            self._stop_read_timer()
+            self._read_phase = phase
+            if deadline is not None:
+                self._read_timer = self.loop.call_later(deadline[1], self._read_timed_out)
+
+        def _stop_read_timer(self) -> None:
+            if self._read_timer is not None:
+                self._read_timer.cancel()
+                self._read_timer = None
+
+        def _read_timed_out(self) -> None:
+            self._read_timer = None
+            if not self.transport.is_closing():
+                metrics.connection(self._read_phase or "read_timeout")
+                self.transport.close()
+
+    return GuardedH11Protocol
+
+
+class _OncePerMinute(logging.Filter):
+    """Lets each distinct warning through once a minute: a client can make uvicorn warn on every request
+    (malformed HTTP, unsupported upgrades), which must not flood the log. Errors always pass."""
+
+    def __init__(self, every_s: float = 60.0):
+        super().__init__()
+        self.every_s = every_s
+        self.lock = threading.Lock()
+        self.last: dict[str, float] = {}
+        self.suppressed: collections.Counter[str] = collections.Counter()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.ERROR:
+            return True
+        key, now = str(record.msg)[:200], time.monotonic()
+        with self.lock:
+            if now - self.last.get(key, float("-inf")) < self.every_s:
+                self.suppressed[key] += 1
+                return False
+            if len(self.last) > 256:
+                self.last.clear()
+            self.last[key] = now
+            more = self.suppressed.pop(key, 0)
+        if more:
+            record.msg = f"{record.msg} ({more} more like it in the last {self.every_s:.0f} s)"
+        return True
 
 
 class RewardServer:
@@ -367,32 +634,55 @@ class RewardServer:
 
     def __init__(self, model: Any, host: str = "127.0.0.1", port: int = 8000, token: str | None = None,
                  config: ServeConfig | None = None, verbose: bool = False):
+        uvicorn, _ = serve_packages()
         self.config = config or ServeConfig()
         self.token = token
+        self.verbose = verbose
         self.metrics = Metrics()
         self.scorer = Scorer(model, self.config)
+        self.socket = bind_socket(host, port)
+        self.address: tuple[str, int] = tuple(self.socket.getsockname()[:2])  # type: ignore[assignment]
         self.batcher = MicroBatcher(self.scorer, self.metrics, self.config)
-        self.verbose = verbose
-        self.httpd = ThreadingHTTPServer((host, port), self._handler_class())
-        self.httpd.daemon_threads = True
+        c = self.config
+        self._uvicorn = uvicorn.Server(uvicorn.Config(
+            self._app(), http=guarded_protocol(c, self.metrics), lifespan="off", log_config=None,
+            access_log=False, proxy_headers=False, server_header=False, headers=[("server", "evta-serve/1")],
+            timeout_keep_alive=c.keep_alive_s, timeout_graceful_shutdown=c.shutdown_timeout_s,
+            limit_concurrency=2 * c.max_connections + 1))  # in-flight tasks; connections are capped above
+        self._log_filter = _OncePerMinute()
         self._thread: threading.Thread | None = None
+        self._failure: BaseException | None = None
 
     @property
     def url(self) -> str:
-        host, port = self.httpd.server_address[:2]
-        return f"http://{host}:{port}"
+        host, port = self.address
+        return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
 
     def start(self) -> RewardServer:
-        self._thread = threading.Thread(target=self.httpd.serve_forever, name="evta-serve", daemon=True)
+        """Serve in a background thread; returns once the server accepts connections."""
+        self._thread = threading.Thread(target=self._serve_in_thread, name="evta-serve", daemon=True)
         self._thread.start()
+        deadline = time.monotonic() + 30
+        while not self._uvicorn.started and self._thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if not self._uvicorn.started:
+            raise RuntimeError(f"evta serve did not start on {self.url}: {self._failure!r}")
         return self
 
     def serve_forever(self) -> None:
-        self.httpd.serve_forever()
+        """Serve in this thread until SIGINT/SIGTERM (answers in flight are finished first)."""
+        self._quiet(True)
+        try:
+            asyncio.run(self._uvicorn.serve(sockets=[self.socket]))
+        finally:
+            self._quiet(False)
 
     def stop(self) -> None:
-        self.httpd.shutdown()
-        self.httpd.server_close()
+        self._uvicorn.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout=self.config.shutdown_timeout_s + 10)
+            self._thread = None
+        self.socket.close()
         self.batcher.close()
 
     def __enter__(self) -> RewardServer:
@@ -401,96 +691,175 @@ class RewardServer:
     def __exit__(self, *exc: Any) -> None:
         self.stop()
 
-    def _handler_class(self) -> type[BaseHTTPRequestHandler]:
-        server = self
+    def _serve_in_thread(self) -> None:
+        self._quiet(True)
+        try:
+            asyncio.run(self._uvicorn.serve(sockets=[self.socket]))
+        except BaseException as exc:  # reported by start(); a thread cannot raise to its caller
+            self._failure = exc
+        finally:
+            self._quiet(False)
 
-        class Handler(BaseHTTPRequestHandler):
-            protocol_version = "HTTP/1.1"
-            server_version = "evta-serve/1"
+    def _quiet(self, on: bool) -> None:
+        logger = logging.getLogger("uvicorn.error")
+        if on:
+            logger.addFilter(self._log_filter)
+        else:
+            logger.removeFilter(self._log_filter)
 
-            def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - BaseHTTPRequestHandler's name
-                if server.verbose:
-                    super().log_message(format, *args)
+    # ------------------------------------------------------------------ the application
+    def _app(self) -> Any:
+        from starlette.applications import Starlette
+        from starlette.exceptions import HTTPException
+        from starlette.routing import Route
 
-            def _send(self, status: int, body: dict[str, Any], started: float) -> None:
-                data = json.dumps(body).encode()
-                # Counted before the answer leaves, so a client that reads /metrics next sees its request.
-                server.metrics.request(self.path.split("?")[0], status, time.perf_counter() - started)
-                self.send_response(status)
-                self.send_header("Content-Type", "application/json")
-                self.send_header("Content-Length", str(len(data)))
-                if status == 401:
-                    self.send_header("WWW-Authenticate", 'Bearer realm="evta"')
-                if self.close_connection:
-                    self.send_header("Connection", "close")
-                self.end_headers()
-                self.wfile.write(data)
+        routes = [Route(path, getattr(self, "_" + path.strip("/")), methods=list(methods))
+                  for path, methods in ENDPOINTS.items()]
+        return Starlette(routes=routes, exception_handlers={HTTPException: self._not_routed})
 
-            def _authorised(self) -> bool:
-                if server.token is None:
-                    return True
-                header = self.headers.get("Authorization", "")
-                scheme, _, supplied = header.partition(" ")
-                return scheme.lower() == "bearer" and hmac.compare_digest(supplied.strip().encode(),
-                                                                          server.token.encode())
+    def _answer(self, request: Any, status: int, body: dict[str, Any], started: float, close: bool = False,
+                headers: dict[str, str] | None = None) -> Any:
+        from starlette.responses import Response
 
-            def _refuse_body(self, length: int) -> None:
-                # Drain a moderately oversized body so the client reads our answer; drop the connection else.
-                if 0 < length <= server.config.max_bytes + 1024 * 1024:
-                    self.rfile.read(length)
-                else:
-                    self.close_connection = True
+        path = request.scope["path"]
+        key = path if path in ENDPOINTS else OTHER_PATHS
+        data = json.dumps(body).encode()
+        # Counted before the answer leaves, so a client that reads /metrics next sees its request.
+        self.metrics.request(key, status, time.perf_counter() - started)
+        headers = dict(headers or {})
+        if status == 401:
+            headers["WWW-Authenticate"] = 'Bearer realm="evta"'
+        if close:
+            headers["Connection"] = "close"
+        if self.verbose:
+            client = request.client.host if request.client else "-"
+            print(f'{client} - "{request.method} {path[:200]}" {status} '
+                  f'{(time.perf_counter() - started) * 1000:.1f} ms', file=sys.stderr, flush=True)
+        return Response(data, status_code=status, media_type="application/json", headers=headers)
 
-            def do_GET(self) -> None:  # noqa: N802 - http.server's name
-                started = time.perf_counter()
-                path = self.path.split("?")[0]
-                if path == "/health":
-                    return self._send(200, {"status": "ok"}, started)
-                if path not in ("/metrics", "/info"):
-                    return self._send(404, {"error": f"no such endpoint {path!r}"}, started)
-                if not self._authorised():
-                    return self._send(401, {"error": "missing or wrong bearer token"}, started)
-                body = server.metrics.snapshot() if path == "/metrics" else server.scorer.info()
-                return self._send(200, body, started)
+    def _authorised(self, request: Any) -> bool:
+        if self.token is None:
+            return True
+        scheme, _, supplied = request.headers.get("authorization", "").partition(" ")
+        return scheme.lower() == "bearer" and hmac.compare_digest(supplied.strip().encode(), self.token.encode())
 
-            def do_POST(self) -> None:  # noqa: N802 - http.server's name
-                started = time.perf_counter()
-                path = self.path.split("?")[0]
-                try:
-                    length = int(self.headers.get("Content-Length", "-1"))
-                except ValueError:
-                    length = -1
-                if path != "/score":
-                    self._refuse_body(length)
-                    return self._send(404, {"error": f"no such endpoint {path!r}"}, started)
-                if not self._authorised():
-                    self._refuse_body(length)
-                    return self._send(401, {"error": "missing or wrong bearer token"}, started)
-                if length < 0:
-                    self.close_connection = True
-                    return self._send(411, {"error": "Content-Length required"}, started)
-                if length > server.config.max_bytes:
-                    self._refuse_body(length)
-                    return self._send(413, {"error": f"body of {length} bytes exceeds the limit "
-                                                     f"{server.config.max_bytes}"}, started)
-                try:
-                    payload = json.loads(self.rfile.read(length))
-                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                    return self._send(400, {"error": f"body is not valid JSON ({exc})"}, started)
-                try:
-                    job = server.scorer.parse(payload)
-                except RequestError as exc:
-                    return self._send(exc.status, {"error": str(exc)}, started)
-                future = server.batcher.submit(job)
-                try:
-                    p = future.result(timeout=server.config.request_timeout_s)
-                except FutureTimeout:
-                    return self._send(503, {"error": "scoring timed out"}, started)
-                except Exception as exc:  # the model raised: report it, keep serving
-                    return self._send(500, {"error": f"scoring failed: {type(exc).__name__}: {exc}"}, started)
-                return self._send(200, {"p": p.tolist(), "windows": int(len(p))}, started)
+    @staticmethod
+    def _body_framing(request: Any) -> tuple[int | None, bool]:
+        """``(Content-Length or None, chunked)`` from the headers."""
+        chunked = "chunked" in request.headers.get("transfer-encoding", "").lower()
+        try:
+            length = int(request.headers["content-length"])
+        except (KeyError, ValueError):
+            length = None
+        return length, chunked
 
-        return Handler
+    def _close_unread(self, request: Any) -> bool:
+        """Whether answering without reading the body must also close the connection: a small refused
+        body is discarded as it arrives (so the client reads the answer); a large or chunked one is not."""
+        length, chunked = self._body_framing(request)
+        return chunked or (length is not None and length > DRAIN_BYTES)
+
+    async def _not_routed(self, request: Any, exc: Any) -> Any:
+        started = time.perf_counter()
+        path = request.scope["path"]
+        if exc.status_code == 405 and path in ENDPOINTS:
+            allowed = ", ".join(ENDPOINTS[path])
+            return self._answer(request, 405, {"error": f"{path} takes {allowed}, not {request.method}"}, started,
+                                close=self._close_unread(request), headers={"Allow": allowed})
+        if exc.status_code == 404:
+            return self._answer(request, 404, {"error": f"no such endpoint {path[:200]!r}"}, started,
+                                close=self._close_unread(request))
+        return self._answer(request, exc.status_code, {"error": str(exc.detail)}, started,
+                            close=self._close_unread(request))
+
+    async def _health(self, request: Any) -> Any:
+        return self._answer(request, 200, {"status": "ok"}, time.perf_counter())
+
+    async def _info(self, request: Any) -> Any:
+        started = time.perf_counter()
+        if not self._authorised(request):
+            return self._answer(request, 401, {"error": "missing or wrong bearer token"}, started)
+        return self._answer(request, 200, self.scorer.info(), started)
+
+    async def _metrics(self, request: Any) -> Any:
+        started = time.perf_counter()
+        if not self._authorised(request):
+            return self._answer(request, 401, {"error": "missing or wrong bearer token"}, started)
+        connections = getattr(self._uvicorn, "server_state", None)
+        open_now = len(connections.connections) if connections is not None else None
+        return self._answer(request, 200, self.metrics.snapshot(open_now), started)
+
+    async def _score(self, request: Any) -> Any:
+        from starlette.concurrency import run_in_threadpool
+        from starlette.requests import ClientDisconnect
+        from starlette.responses import Response
+
+        started = time.perf_counter()
+        c = self.config
+        length, chunked = self._body_framing(request)
+        # Everything up to the body read is decided from the headers alone.
+        if not self._authorised(request):
+            return self._answer(request, 401, {"error": "missing or wrong bearer token"}, started,
+                                close=self._close_unread(request))
+        if length is None and not chunked:
+            return self._answer(request, 411, {"error": "Content-Length required"}, started)
+        if length is not None and length > c.max_bytes:
+            return self._answer(request, 413, {"error": f"body of {length} bytes exceeds the limit {c.max_bytes}"},
+                                started, close=self._close_unread(request))
+        try:
+            body = await asyncio.wait_for(self._read_body(request, c.max_bytes), timeout=c.body_timeout_s)
+            job = await run_in_threadpool(self.scorer.parse_body, body)
+            del body
+        except RequestError as exc:  # a 413 mid-stream leaves the rest of a chunked body unread: close
+            return self._answer(request, exc.status, {"error": str(exc)}, started, close=exc.status == 413 and chunked)
+        except asyncio.TimeoutError:
+            return self._answer(request, 408, {"error": f"body not received within {c.body_timeout_s:g} s"},
+                                started, close=True)
+        except ClientDisconnect:  # nobody to answer; counted, not logged
+            self.metrics.connection("client_gone")
+            return Response(status_code=400)
+        except Exception as exc:  # a request the checks above did not foresee: answer it, keep serving
+            return self._answer(request, 400, {"error": f"request not readable: {type(exc).__name__}: {exc}"},
+                                started, close=True)
+        try:
+            p = await self._result(self.batcher.submit(job), c.request_timeout_s)
+        except asyncio.TimeoutError:
+            return self._answer(request, 503, {"error": "scoring timed out"}, started)
+        except Exception as exc:  # the model raised: report it, keep serving
+            return self._answer(request, 500, {"error": f"scoring failed: {type(exc).__name__}: {exc}"}, started)
+        return self._answer(request, 200, {"p": p.tolist(), "windows": int(len(p))}, started)
+
+    @staticmethod
+    async def _read_body(request: Any, limit: int) -> bytearray:
+        body = bytearray()
+        async for chunk in request.stream():
+            if len(body) + len(chunk) > limit:
+                raise RequestError(413, f"body exceeds the limit {limit} bytes")
+            body += chunk
+        return body
+
+    @staticmethod
+    async def _result(future: Future, timeout: float) -> Any:
+        """The batcher's answer, awaited without blocking the event loop; on timeout the job still runs,
+        its answer is dropped."""
+        loop = asyncio.get_running_loop()
+        waiter = loop.create_future()
+
+        def transfer(done: Future) -> None:
+            if waiter.done():
+                return
+            exc = done.exception()
+            if exc is not None:
+                waiter.set_exception(exc)
+            else:
+                waiter.set_result(done.result())
+
+        def on_done(done: Future) -> None:
+            with contextlib.suppress(RuntimeError):  # the loop has closed: nobody waits any more
+                loop.call_soon_threadsafe(transfer, done)
+
+        future.add_done_callback(on_done)
+        return await asyncio.wait_for(waiter, timeout)
 
 
 # ---------------------------------------------------------------------------------------------- CLI
@@ -505,28 +874,49 @@ def read_token(path: str | Path) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = ServeConfig()
     parser.add_argument("--model", required=True, help="checkpoint directory (save_pretrained; either backbone)")
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to bind, IPv4 or IPv6 (default loopback only; ::1 for IPv6 loopback)")
     parser.add_argument("--port", type=int, default=8000)
     parser.add_argument("--token-file", default=None,
                         help="file holding the bearer token clients must send; required off loopback")
-    parser.add_argument("--max-batch", type=int, default=64, help="most windows per model call")
-    parser.add_argument("--max-bytes", type=int, default=64 * 1024 * 1024, help="largest request body")
-    parser.add_argument("--max-windows", type=int, default=4096, help="most windows per request")
-    parser.add_argument("--max-frames", type=int, default=4096, help="most frames per request")
-    parser.add_argument("--batch-wait-ms", type=float, default=2.0,
+    parser.add_argument("--max-batch", type=int, default=d.max_batch, help="most windows per model call")
+    parser.add_argument("--max-bytes", type=int, default=d.max_bytes, help="largest request body")
+    parser.add_argument("--max-windows", type=int, default=d.max_windows, help="most windows per request")
+    parser.add_argument("--max-frames", type=int, default=d.max_frames, help="most frames per request")
+    parser.add_argument("--batch-wait-ms", type=float, default=d.batch_wait_ms,
                         help="how long to wait for concurrent requests to join a batch")
+    parser.add_argument("--max-task-chars", type=int, default=d.max_task_chars, help="longest task string")
+    parser.add_argument("--task-cache", type=int, default=d.task_cache,
+                        help="distinct task strings whose text embeddings are kept")
+    parser.add_argument("--max-connections", type=int, default=d.max_connections,
+                        help="most open connections (one more is answered 503)")
+    parser.add_argument("--header-timeout", type=float, default=d.header_timeout_s,
+                        help="seconds for a request's headers to arrive")
+    parser.add_argument("--body-timeout", type=float, default=d.body_timeout_s,
+                        help="seconds for a request's body to arrive after its headers")
+    parser.add_argument("--keep-alive", type=float, default=d.keep_alive_s,
+                        help="seconds an idle connection is kept open")
     parser.add_argument("--device", default="cpu", help="torch device for the model")
     parser.add_argument("--verbose", action="store_true", help="log every request")
 
 
 def run(args: argparse.Namespace) -> int:
+    serve_packages()  # a missing extra is reported before the model loads
     token = read_token(args.token_file) if args.token_file else None
     if token is None and args.host not in LOOPBACK:
         raise ValueError(f"--host {args.host}: serving beyond loopback needs --token-file")
     model = load_model(args.model, device=args.device)
+    d = ServeConfig()
     config = ServeConfig(max_batch=args.max_batch, max_bytes=args.max_bytes, max_windows=args.max_windows,
-                         max_frames=args.max_frames, batch_wait_ms=args.batch_wait_ms)
+                         max_frames=args.max_frames, batch_wait_ms=args.batch_wait_ms,
+                         max_task_chars=getattr(args, "max_task_chars", d.max_task_chars),
+                         task_cache=getattr(args, "task_cache", d.task_cache),
+                         max_connections=getattr(args, "max_connections", d.max_connections),
+                         header_timeout_s=getattr(args, "header_timeout", d.header_timeout_s),
+                         body_timeout_s=getattr(args, "body_timeout", d.body_timeout_s),
+                         keep_alive_s=getattr(args, "keep_alive", d.keep_alive_s))
     server = RewardServer(model, args.host, args.port, token=token, config=config, verbose=args.verbose)
     print(f"evta serve: {args.model} on {server.url} (token {'required' if token else 'NOT required'}, "
           f"max batch {config.max_batch})", file=sys.stderr, flush=True)

@@ -1,22 +1,32 @@
 """``evta import``: read a LeRobot dataset or HDF5 rollouts/demos and append them to an episode store.
 
 Importing is idempotent: each episode records its ``origin`` (format, resolved file or dataset root, and the
-episode's key there) in its provenance, and an episode whose origin the store already holds is skipped, so
-importing a dataset twice, or again after an import that failed halfway, adds each episode once. The store
-is created only once the first episode has been read, so an import that fails at once leaves no store.
+episode's key there) in its provenance, and an episode whose origin the store already holds is skipped with
+a message, so importing a dataset twice adds each episode once. LeRobot episodes also record the dataset's
+identity in their metadata: ``dataset`` (its resolved root) and ``dataset_info_sha256`` (the sha256 of its
+``meta/info.json``); re-importing a dataset whose ``info.json`` changed since says so.
+
+An import is all or nothing: episodes are first written to a staging store beside ``--out``
+(``.<name>.import-<pid>``), and only once every episode has been read does that store become ``--out`` (a
+rename, when ``--out`` does not exist yet) or get appended to it. A failed import leaves ``--out`` as it was
+(no store is created, no episode added) and removes the staging store.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import os
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from ..episode import Episode
 from . import parse_key_map
 
 FORMATS = ("lerobot", "hdf5", "robomimic")
+STORE_MARKER = "evta-store.json"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="episode store to append to (created if absent)")
     parser.add_argument("--success-field", default=None,
                         help="lerobot: per-frame column or episode-metadata field holding the outcome "
-                             "(default: next.success, success, is_success, episode_success)")
+                             "(default: evta/success, next.success, success, is_success, episode_success)")
     parser.add_argument("--assume-success", action="store_true",
                         help="lerobot: every episode is a success (demonstration datasets)")
     parser.add_argument("--camera-map", nargs="*", default=[], metavar="SRC=DST",
@@ -67,29 +77,137 @@ def origin(args: argparse.Namespace, episode: Episode) -> str:
     return f"{args.format}:{Path(meta['file']).resolve()}#{key}"
 
 
-def run(args: argparse.Namespace) -> int:
-    from ..store import EpisodeStore
+def _origins(store: Any) -> dict[str, int]:
+    """origin -> index of the stored episode that has it."""
+    out: dict[str, int] = {}
+    for i, record in enumerate(store.records if store is not None else []):
+        key = (record.get("provenance") or {}).get("origin")
+        if key is not None:
+            out.setdefault(key, i)
+    return out
 
+
+def _remove_dead_staging(out: Path) -> None:
+    """Remove staging stores beside ``out`` left by imports that were killed (their process is gone)."""
+    if not out.parent.is_dir():
+        return
+    for path in out.parent.glob(f".{out.name}.import-*"):
+        try:
+            os.kill(int(path.name.rsplit("-", 1)[1]), 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+        except (ValueError, PermissionError):  # not our naming, or a live process of another user
+            continue
+
+
+def _changed_dataset_note(args: argparse.Namespace, target: Any, index: int, episode: Episode) -> str | None:
+    """A note when a skipped LeRobot episode was imported from a different ``info.json`` than today's."""
+    if args.format != "lerobot":
+        return None
+    try:
+        before = target[index].meta.get("dataset_info_sha256")
+    except Exception:  # noqa: BLE001 - a note only; the skip itself stands
+        return None
+    now = episode.meta.get("dataset_info_sha256")
+    if before and now and before != now:
+        return (f"note: {Path(args.src) / 'meta' / 'info.json'} changed since its episodes were first imported "
+                f"(sha256 {before[:12]}… then, {now[:12]}… now); the episodes already in {args.out} were kept as "
+                "they were and only new episode indices were added. To import the changed dataset afresh, "
+                "import it into a new store")
+    return None
+
+
+def _merge(stage: Any, target: Any) -> tuple[int, int]:
+    """Append the staged episodes to ``target`` (skipping origins it gained meanwhile): (added, skipped)."""
+    target.refresh()
+    have = set(_origins(target))
+    added = skipped = 0
+    for i, record in enumerate(stage.records):
+        provenance = dict(record.get("provenance") or {})
+        if provenance.get("origin") in have:
+            skipped += 1
+            continue
+        target.append(stage[i], **{k: v for k, v in provenance.items() if k != "task" and v is not None})
+        added += 1
+    return added, skipped
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..store import EpisodeStore, StoreError
+
+    out = Path(args.out).resolve()
+    target = None
+    if (out / STORE_MARKER).exists():
+        target = EpisodeStore(out, create=False)
+    elif out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise StoreError(f"{out}: exists and is not an evta episode store (no {STORE_MARKER}); refusing to "
+                         "import into it")
+    seen = _origins(target)
     episodes = iter(episodes_from(args))
-    first = next(episodes, None)  # read before the store exists: a source that fails at once leaves none
+    first = next(episodes, None)  # read before anything is written: a source that fails at once leaves nothing
     if first is None:
         print(f"no episodes in {args.src}; {args.out} left as it was")
         return 0
-    store = EpisodeStore(args.out)
-    before = len(store)
-    seen = {(r.get("provenance") or {}).get("origin") for r in store.records}
+    _remove_dead_staging(out)
+    missing_parents = []  # directories above --out that this import creates, deepest first
+    parent = out.parent
+    while not parent.exists():
+        missing_parents.append(parent)
+        parent = parent.parent
+    staging = out.with_name(f".{out.name}.import-{os.getpid()}")
     added = successes = skipped = 0
-    for episode in itertools.chain([first], episodes):
-        key = origin(args, episode)
-        if key in seen:
-            skipped += 1
-            continue
-        store.append(episode, source=f"import:{args.format}", round=args.round, origin=key)
-        seen.add(key)
-        added += 1
-        successes += episode.success
-        if args.limit is not None and added >= args.limit:
-            break
-    print(f"imported {len(store) - before} episodes ({successes} successes) from {args.src} into {args.out} "
-          f"(store holds {len(store)}" + (f"; {skipped} already there, skipped)" if skipped else ")"))
+    note = None
+    try:
+        if staging.exists():
+            shutil.rmtree(staging)
+        stage = EpisodeStore(staging)
+        staged: set[str] = set()
+        for episode in itertools.chain([first], episodes):
+            key = origin(args, episode)
+            if key in seen or key in staged:
+                if key in seen and note is None and not skipped:
+                    note = _changed_dataset_note(args, target, seen[key], episode)
+                skipped += 1
+                continue
+            stage.append(episode, source=f"import:{args.format}", round=args.round, origin=key)
+            staged.add(key)
+            added += 1
+            successes += episode.success
+            if args.limit is not None and added >= args.limit:
+                break
+        # Every episode has been read: now, and only now, --out changes.
+        if added and target is None:
+            try:
+                os.replace(staging, out)  # a new store appears whole (an empty --out directory is replaced)
+            except OSError:
+                if not (out / STORE_MARKER).exists():
+                    raise
+                target = EpisodeStore(out, create=False)  # another import created it meanwhile
+        if added and target is not None:
+            added, raced = _merge(stage, target)
+            skipped += raced
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        _remove_empty(missing_parents)
+        raise
+    shutil.rmtree(staging, ignore_errors=True)
+    if not (out / STORE_MARKER).exists():
+        _remove_empty(missing_parents)
+    total = len(EpisodeStore(out, create=False)) if (out / STORE_MARKER).exists() else 0
+    print(f"imported {added} episodes ({successes} successes) from {args.src} into {args.out} "
+          f"(store holds {total})")
+    if skipped:
+        print(f"skipped {skipped} episodes already in {args.out} (same origin: {args.format} source "
+              f"{Path(args.src).resolve()} and episode key)")
+    if note:
+        print(note)
     return 0
+
+
+def _remove_empty(directories: list[Path]) -> None:
+    """Remove these directories (deepest first) while they are empty."""
+    for path in directories:
+        try:
+            path.rmdir()
+        except OSError:
+            break

@@ -29,10 +29,21 @@ Observation keys drop the ``observation.images.`` / ``observation.`` prefix (``o
 ``top``, ``observation.state`` -> ``state``); ``camera_map`` renames them further. The success label comes from
 ``success_field`` — a per-frame column (success if any frame is true; numbers count as true above 0.5) or
 a field of the episode metadata — or ``assume_success`` for demonstration datasets.
+
+Datasets written by evta (:mod:`evta.io.lerobot_export`) carry evta's own episode fields in
+``meta/episodes``: ``evta/success`` (the outcome, read first by default), ``evta/target`` (the terminal
+target), ``evta/frame_skip``, ``evta/name`` and ``evta/meta`` (JSON); they come back exactly, and such an
+episode is not cut at its first success (it already ends where it was stored to end).
+
+An evta episode has one task: an episode whose frames carry several ``task_index`` values (or whose
+``tasks`` metadata lists several tasks and whose frames have no ``task_index``) is refused, naming the file,
+the episode and the field. Every imported episode records the dataset it came from: ``meta["dataset"]``
+(the resolved root) and ``meta["dataset_info_sha256"]`` (the sha256 of its ``meta/info.json``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 from collections.abc import Iterator
@@ -44,7 +55,9 @@ import numpy as np
 from ..episode import Episode, EpisodeError
 from . import FormatError, require
 
-DEFAULT_SUCCESS_FIELDS = ("next.success", "success", "is_success", "episode_success")
+EVTA_SUCCESS, EVTA_TARGET, EVTA_FRAME_SKIP, EVTA_NAME, EVTA_META = (
+    "evta/success", "evta/target", "evta/frame_skip", "evta/name", "evta/meta")
+DEFAULT_SUCCESS_FIELDS = (EVTA_SUCCESS, "next.success", "success", "is_success", "episode_success")
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 
 
@@ -67,13 +80,45 @@ def load_info(root: Path) -> dict[str, Any]:
         raise FormatError(f"{path}: missing; {root} is not a LeRobot dataset") from exc
     except json.JSONDecodeError as exc:
         raise FormatError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(info, dict):
+        raise FormatError(f"{path}: expected a JSON object, got {type(info).__name__}")
     for field in ("codebase_version", "features", "data_path", "fps"):
         if field not in info:
             raise FormatError(f"{path}: field {field!r} missing")
     if info["codebase_version"] not in SUPPORTED_VERSIONS:
         raise FormatError(f"{path}: field 'codebase_version': {info['codebase_version']!r} is not one of "
                           f"{SUPPORTED_VERSIONS}")
+    fps = info["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+        raise FormatError(f"{path}: field 'fps': expected a positive number, got {fps!r}")
+    if not isinstance(info["features"], dict) or \
+            not all(isinstance(f, dict) and "dtype" in f for f in info["features"].values()):
+        raise FormatError(f"{path}: field 'features': expected {{name: {{'dtype', 'shape', ...}}}}")
+    for field in ("data_path", "video_path"):
+        if info.get(field) is not None and not isinstance(info[field], str):
+            raise FormatError(f"{path}: field {field!r}: expected a path template string, got {info[field]!r}")
     return info
+
+
+def info_sha256(root: str | Path) -> str:
+    """sha256 of a dataset's ``meta/info.json``: with its resolved root, the identity imports record."""
+    path = Path(root) / "meta" / "info.json"
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError as exc:
+        raise FormatError(f"{path}: unreadable ({exc})") from exc
+
+
+def read_parquet(path: Path, what: str = "file") -> Any:
+    """A parquet file as a pyarrow table, or a :class:`FormatError` naming the file."""
+    pa = require("pyarrow")
+    pq = require("pyarrow.parquet")
+    if not path.exists():
+        raise FormatError(f"{path}: {what} missing")
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        raise FormatError(f"{path}: {what} is not a readable parquet file ({exc})") from exc
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -169,19 +214,28 @@ def decode_image_column(values: list[Any], root: Path, where: str) -> np.ndarray
 def numeric_column(table: Any, name: str, where: str) -> np.ndarray:
     """A numeric (list or scalar) parquet column -> ``float32 [N, D]``."""
     import pyarrow as pa
+    import pyarrow.compute as pc
 
     column = table.column(name).combine_chunks()
+    if column.null_count:
+        raise FormatError(f"{where}: field {name!r} has {column.null_count} null rows")
     if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or \
             pa.types.is_large_list(column.type):
-        if column.null_count:
-            raise FormatError(f"{where}: field {name!r} has {column.null_count} null rows")
-        flat = column.flatten().to_numpy(zero_copy_only=False)
-        if len(column) and flat.size % len(column):
-            raise FormatError(f"{where}: field {name!r}: rows have different lengths")
-        values = flat.reshape(len(column), -1)
+        lengths = np.asarray(pc.list_value_length(column).to_numpy(zero_copy_only=False))
+        if len(column) and (lengths != lengths[0]).any():
+            bad = int(np.argmax(lengths != lengths[0]))
+            raise FormatError(f"{where}: field {name!r}: rows have different lengths (frame 0 has {lengths[0]}, "
+                              f"frame {bad} has {lengths[bad]})")
+        flat = column.flatten()
+        if flat.null_count:
+            raise FormatError(f"{where}: field {name!r} has null entries inside its rows")
+        values = flat.to_numpy(zero_copy_only=False).reshape(len(column), -1)
     else:
         values = column.to_numpy(zero_copy_only=False).reshape(len(column), 1)
-    return np.asarray(values, dtype=np.float32)
+    try:
+        return np.asarray(values, dtype=np.float32)
+    except (TypeError, ValueError) as exc:
+        raise FormatError(f"{where}: field {name!r}: expected numbers, got parquet type {column.type}") from exc
 
 
 def _flags(table: Any, name: str, where: str) -> np.ndarray:
@@ -200,7 +254,7 @@ class LeRobotReader:
     """Iterate a LeRobot dataset as evta episodes, one at a time.
 
     ``success_field``: a per-frame column or episode-metadata field holding the outcome (default: the
-    first of ``next.success``, ``success``, ``is_success``, ``episode_success`` that exists).
+    first of ``evta/success``, ``next.success``, ``success``, ``is_success``, ``episode_success`` that exists).
     ``assume_success``: every episode is a success (demonstrations). ``truncate_at_success``: end an episode
     at its first successful frame, as the protocol requires. ``keys``: only these evta keys.
     """
@@ -210,7 +264,9 @@ class LeRobotReader:
                  episodes: list[int] | None = None, keys: list[str] | None = None,
                  video_tolerance_s: float | None = None):
         self.root = Path(root)
+        self.info_path = self.root / "meta" / "info.json"
         self.info = load_info(self.root)
+        self.info_sha256 = info_sha256(self.root)
         self.version = self.info["codebase_version"]
         self.fps = float(self.info["fps"])
         self.success_field = success_field
@@ -223,30 +279,43 @@ class LeRobotReader:
         if keys is not None:
             self.features = {k: v for k, v in self.features.items() if evta_key(k, self.camera_map) in keys}
         if not self.features:
-            raise FormatError(f"{self.root / 'meta' / 'info.json'}: field 'features' has no observation "
+            raise FormatError(f"{self.info_path}: field 'features' has no observation "
                               "features (observation.images.* / observation.state)")
-        if any(f["dtype"] == "video" for f in self.features.values()) and "video_path" not in self.info:
-            raise FormatError(f"{self.root / 'meta' / 'info.json'}: field 'video_path' missing but features "
-                              "have dtype 'video'")
+        if any(f["dtype"] == "video" for f in self.features.values()) and not self.info.get("video_path"):
+            raise FormatError(f"{self.info_path}: field 'video_path' missing but features have dtype 'video'")
         self._table_path: Path | None = None
         self._table: Any = None
 
     # -------------------------------------------------------------- metadata
+    def _path(self, field: str, **values: Any) -> Path:
+        """Fill the info.json path template ``field`` (data_path / video_path)."""
+        template = self.info[field]
+        try:
+            return self.root / template.format(**values)
+        except (KeyError, IndexError, ValueError) as exc:
+            raise FormatError(f"{self.info_path}: field {field!r}: template {template!r} cannot be filled with "
+                              f"{sorted(values)} (codebase_version {self.version}; {exc!r})") from exc
+
     def tasks(self) -> dict[int, str]:
         if self.version.startswith("v2"):
-            rows = _read_jsonl(self.root / "meta" / "tasks.jsonl")
-            return {int(r["task_index"]): str(r["task"]) for r in rows}
-        pq = require("pyarrow.parquet")
+            path = self.root / "meta" / "tasks.jsonl"
+            out = {}
+            for number, r in enumerate(_read_jsonl(path), start=1):
+                if not isinstance(r, dict) or "task_index" not in r or "task" not in r:
+                    raise FormatError(f"{path}: line {number}: fields 'task_index' and 'task' required, got {r!r}")
+                out[_as_int(r["task_index"], f"{path}: line {number}: field 'task_index'")] = str(r["task"])
+            return out
         path = self.root / "meta" / "tasks.parquet"
-        if not path.exists():
-            raise FormatError(f"{path}: missing")
-        table = pq.read_table(path)
+        table = read_parquet(path, "task table")
         names = table.column_names
         task_col = "task" if "task" in names else None
         if task_col is None:
             # pandas writes the task-string index as a column named in the schema's pandas metadata.
             meta = table.schema.metadata or {}
-            pandas_meta = json.loads(meta.get(b"pandas", b"{}"))
+            try:
+                pandas_meta = json.loads(meta.get(b"pandas", b"{}"))
+            except json.JSONDecodeError:
+                pandas_meta = {}
             index_cols = [c for c in pandas_meta.get("index_columns", []) if isinstance(c, str)]
             task_col = next((c for c in index_cols if c in names), None)
             if task_col is None and "__index_level_0__" in names:
@@ -254,22 +323,35 @@ class LeRobotReader:
         if task_col is None or "task_index" not in names:
             raise FormatError(f"{path}: needs columns 'task_index' and the task string (a 'task' column or the "
                               f"pandas index); found {names}")
-        return dict(zip((int(i) for i in table.column("task_index").to_pylist()),
+        indices = table.column("task_index").to_pylist()
+        if any(i is None for i in indices):
+            raise FormatError(f"{path}: field 'task_index' has null rows")
+        return dict(zip((_as_int(i, f"{path}: field 'task_index'") for i in indices),
                         (str(t) for t in table.column(task_col).to_pylist())))
 
     def episode_rows(self) -> Iterator[dict[str, Any]]:
         if self.version.startswith("v2"):
-            rows = _read_jsonl(self.root / "meta" / "episodes.jsonl")
-            yield from sorted(rows, key=lambda r: int(r["episode_index"]))
+            path = self.root / "meta" / "episodes.jsonl"
+            rows = _read_jsonl(path)
+            for number, row in enumerate(rows, start=1):
+                if not isinstance(row, dict) or row.get("episode_index") is None:
+                    raise FormatError(f"{path}: line {number}: field 'episode_index' missing")
+                row["episode_index"] = _as_int(row["episode_index"], f"{path}: line {number}: field 'episode_index'")
+                row["_meta_file"] = str(path)
+            yield from sorted(rows, key=lambda r: r["episode_index"])
             return
-        pq = require("pyarrow.parquet")
         files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not files:
             raise FormatError(f"{self.root / 'meta' / 'episodes'}: no chunk-*/file-*.parquet episode metadata")
         for path in files:
-            table = pq.read_table(path)
+            table = read_parquet(path, "episode metadata")
+            if "episode_index" not in table.column_names:
+                raise FormatError(f"{path}: field 'episode_index' missing (columns: {table.column_names})")
             columns = [c for c in table.column_names if not c.startswith("stats/")]
-            for row in table.select(columns).to_pylist():
+            for number, row in enumerate(table.select(columns).to_pylist()):
+                if row["episode_index"] is None:
+                    raise FormatError(f"{path}: row {number}: field 'episode_index' is null")
+                row["episode_index"] = _as_int(row["episode_index"], f"{path}: row {number}: field 'episode_index'")
                 row["_meta_file"] = str(path)
                 yield row
 
@@ -278,11 +360,8 @@ class LeRobotReader:
 
     # -------------------------------------------------------------- frames
     def _data_table(self, path: Path) -> Any:
-        pq = require("pyarrow.parquet")
         if self._table_path != path:
-            if not path.exists():
-                raise FormatError(f"{path}: data file missing")
-            self._table = pq.read_table(path)
+            self._table = read_parquet(path, "data file")
             self._table_path = path
         return self._table
 
@@ -292,13 +371,15 @@ class LeRobotReader:
         index = int(row["episode_index"])
         if self.version.startswith("v2"):
             chunk = index // int(self.info.get("chunks_size", 1000))
-            path = self.root / self.info["data_path"].format(episode_chunk=chunk, episode_index=index)
+            path = self._path("data_path", episode_chunk=chunk, episode_index=index)
         else:
+            refs = {}
             for field in ("data/chunk_index", "data/file_index"):
                 if row.get(field) is None:
                     raise FormatError(f"{row['_meta_file']}: episode {index}: field {field!r} missing")
-            path = self.root / self.info["data_path"].format(chunk_index=int(row["data/chunk_index"]),
-                                                             file_index=int(row["data/file_index"]))
+                refs[field] = _as_int(row[field], f"{row['_meta_file']}: episode {index}: field {field!r}")
+            path = self._path("data_path", chunk_index=refs["data/chunk_index"],
+                              file_index=refs["data/file_index"])
         table = self._data_table(path)
         for field in ("episode_index", "frame_index"):
             if field not in table.column_names:
@@ -313,40 +394,46 @@ class LeRobotReader:
         index = int(row["episode_index"])
         if self.version.startswith("v2"):
             chunk = index // int(self.info.get("chunks_size", 1000))
-            path = self.root / self.info["video_path"].format(episode_chunk=chunk, video_key=key,
-                                                              episode_index=index)
+            path = self._path("video_path", episode_chunk=chunk, video_key=key, episode_index=index)
             start = 0.0
         else:
             fields = [f"videos/{key}/chunk_index", f"videos/{key}/file_index", f"videos/{key}/from_timestamp"]
             for field in fields:
                 if row.get(field) is None:
                     raise FormatError(f"{row['_meta_file']}: episode {index}: field {field!r} missing")
-            path = self.root / self.info["video_path"].format(video_key=key,
-                                                              chunk_index=int(row[fields[0]]),
-                                                              file_index=int(row[fields[1]]))
-            start = float(row[fields[2]])
+            meta_where = f"{row['_meta_file']}: episode {index}"
+            path = self._path("video_path", video_key=key,
+                              chunk_index=_as_int(row[fields[0]], f"{meta_where}: field {fields[0]!r}"),
+                              file_index=_as_int(row[fields[1]], f"{meta_where}: field {fields[1]!r}"))
+            try:
+                start = float(row[fields[2]])
+            except (TypeError, ValueError) as exc:
+                raise FormatError(f"{meta_where}: field {fields[2]!r}: expected seconds, got "
+                                  f"{row[fields[2]]!r}") from exc
         if "timestamp" in table.column_names:
-            ts = table.column("timestamp").to_numpy(zero_copy_only=False).astype(np.float64)
+            ts = numeric_column(table, "timestamp", where)[:, 0].astype(np.float64)
         else:
             ts = table.column("frame_index").to_numpy(zero_copy_only=False).astype(np.float64) / self.fps
         return decode_video_frames(path, start + ts, self.tolerance, f"{where}: field {key!r}")
 
-    def _success(self, row: dict[str, Any], table: Any, where: str, meta_where: str) -> tuple[bool, int | None]:
+    def _success(self, row: dict[str, Any], table: Any, where: str,
+                 meta_where: str) -> tuple[bool, int | None, str | None]:
+        """(success, first successful frame or None, the field it came from)."""
         if self.assume_success:
-            return True, None
+            return True, None, None
         names = [self.success_field] if self.success_field else list(DEFAULT_SUCCESS_FIELDS)
         for name in names:
             if name in table.column_names:
                 flags = _flags(table, name, where)
                 if not flags.any():
-                    return False, None
+                    return False, None, name
                 first = int(np.argmax(flags))
                 # next.* columns describe the observation after the frame's action: the next frame.
-                return True, first + 1 if name.startswith("next.") else first
-            if name in row:
+                return True, first + 1 if name.startswith("next.") else first, name
+            if row.get(name) is not None:
                 value = row[name]
                 if isinstance(value, (bool, np.bool_)) or (isinstance(value, (int, float)) and value in (0, 1)):
-                    return bool(value), None
+                    return bool(value), None, name
                 raise FormatError(f"{meta_where}: episode {row['episode_index']}: field {name!r} must be a "
                                   f"boolean (or 0/1), got {value!r}")
         meta_fields = sorted(k for k in row if not k.startswith("_"))
@@ -356,37 +443,89 @@ class LeRobotReader:
             f"(fields: {meta_fields}); pass success_field (--success-field NAME) or assume_success "
             "(--assume-success) for demonstrations")
 
+    def _task(self, row: dict[str, Any], table: Any, tasks: dict[int, str], where: str, meta_where: str) -> str:
+        """The episode's one task; several (per frame or in its metadata) are refused."""
+        import pyarrow.compute as pc
+
+        index = row["episode_index"]
+        if "task_index" in table.column_names:
+            column = table.column("task_index")
+            if column.null_count:
+                raise FormatError(f"{where}: field 'task_index' has {column.null_count} null rows")
+            values = sorted({_as_int(v, f"{where}: field 'task_index'") for v in pc.unique(column).to_pylist()})
+            for value in values:
+                if value not in tasks:
+                    raise FormatError(f"{where}: field 'task_index': {value} is not in the tasks table")
+            if len(values) > 1:
+                listed = ", ".join(f"{v}: {tasks[v]!r}" for v in values)
+                raise FormatError(f"{where}: field 'task_index': the frames carry {len(values)} different tasks "
+                                  f"({listed}), but an evta episode has one task string. Split the episode where "
+                                  "its task changes, or import the other episodes only (episodes=[...])")
+            return tasks[values[0]]
+        listed = row.get("tasks")
+        if isinstance(listed, str):
+            listed = [listed]
+        if listed:
+            distinct = list(dict.fromkeys(str(t) for t in listed))
+            if len(distinct) > 1:
+                raise FormatError(f"{meta_where}: episode {index}: field 'tasks' lists {len(distinct)} different "
+                                  f"tasks {distinct} and {where} has no 'task_index' column saying which frame "
+                                  "has which; an evta episode has one task string")
+            return distinct[0]
+        raise FormatError(f"{where}: no task: neither a 'task_index' column nor a 'tasks' metadata field")
+
+    def _evta_fields(self, row: dict[str, Any], success_from: str | None,
+                     meta_where: str) -> tuple[float | None, int, str | None, dict[str, Any]]:
+        """evta's own episode fields (datasets evta wrote): target, frame_skip, name, meta."""
+        where = f"{meta_where}: episode {row['episode_index']}"
+        target = None
+        if success_from == EVTA_SUCCESS and row.get(EVTA_TARGET) is not None:
+            value = row[EVTA_TARGET]
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise FormatError(f"{where}: field {EVTA_TARGET!r}: expected a number in [0, 1], got {value!r}")
+            target = float(value)
+        frame_skip = 1
+        if row.get(EVTA_FRAME_SKIP) is not None:
+            frame_skip = _as_int(row[EVTA_FRAME_SKIP], f"{where}: field {EVTA_FRAME_SKIP!r}")
+            if frame_skip < 1:
+                raise FormatError(f"{where}: field {EVTA_FRAME_SKIP!r}: must be >= 1, got {frame_skip}")
+        name = row.get(EVTA_NAME) or None
+        meta: dict[str, Any] = {}
+        if row.get(EVTA_META):
+            try:
+                meta = json.loads(row[EVTA_META])
+            except (TypeError, json.JSONDecodeError) as exc:
+                raise FormatError(f"{where}: field {EVTA_META!r} is not valid JSON ({exc})") from exc
+            if not isinstance(meta, dict):
+                raise FormatError(f"{where}: field {EVTA_META!r}: expected a JSON object, got "
+                                  f"{type(meta).__name__}")
+        return target, frame_skip, name, meta
+
     def _episode(self, row: dict[str, Any], tasks: dict[int, str]) -> Episode:
         index = int(row["episode_index"])
         meta_where = row.get("_meta_file") or str(self.root / "meta" / "episodes.jsonl")
         path, table = self._frames(row)
         where = f"{path} episode {index}"
-        if row.get("length") is not None and int(row["length"]) != table.num_rows:
-            raise FormatError(f"{meta_where}: episode {index}: field 'length' says {row['length']} frames but "
-                              f"{path} holds {table.num_rows}")
-        task = None
-        if "task_index" in table.column_names:
-            task_index = int(table.column("task_index")[0].as_py())
-            if task_index not in tasks:
-                raise FormatError(f"{where}: field 'task_index': {task_index} is not in the tasks table")
-            task = tasks[task_index]
-        elif row.get("tasks"):
-            task = str(row["tasks"][0])
-        if not task:
-            raise FormatError(f"{where}: no task: neither a 'task_index' column nor a 'tasks' metadata field")
-        success, first = self._success(row, table, where, meta_where)
+        if row.get("length") is not None:
+            length = _as_int(row["length"], f"{meta_where}: episode {index}: field 'length'")
+            if length != table.num_rows:
+                raise FormatError(f"{meta_where}: episode {index}: field 'length' says {row['length']} frames but "
+                                  f"{path} holds {table.num_rows}")
+        task = self._task(row, table, tasks, where, meta_where)
+        success, first, success_from = self._success(row, table, where, meta_where)
+        target, frame_skip, name, exported_meta = self._evta_fields(row, success_from, meta_where)
         observations: dict[str, np.ndarray] = {}
-        for name, feature in self.features.items():
-            key = evta_key(name, self.camera_map)
+        for feature_name, feature in self.features.items():
+            key = evta_key(feature_name, self.camera_map)
             if feature["dtype"] == "video":
-                observations[key] = self._video(name, row, table, where)
-            elif name not in table.column_names:
-                raise FormatError(f"{where}: feature {name!r} is declared in info.json but is not a column")
+                observations[key] = self._video(feature_name, row, table, where)
+            elif feature_name not in table.column_names:
+                raise FormatError(f"{where}: feature {feature_name!r} is declared in info.json but is not a column")
             elif feature["dtype"] == "image":
-                observations[key] = decode_image_column(table.column(name).to_pylist(), self.root,
-                                                        f"{where}: field {name!r}")
+                observations[key] = decode_image_column(table.column(feature_name).to_pylist(), self.root,
+                                                        f"{where}: field {feature_name!r}")
             else:
-                observations[key] = numeric_column(table, name, where)
+                observations[key] = numeric_column(table, feature_name, where)
         actions = None
         if "action" in table.column_names and table.num_rows > 1:
             # One action per stored frame; the episode keeps the T actions between its T+1 observations.
@@ -395,11 +534,11 @@ class LeRobotReader:
             stop = min(first, table.num_rows - 1) + 1
             observations = {k: v[:stop] for k, v in observations.items()}
             actions = actions[:stop - 1] if actions is not None else None
-        meta = {"source": "lerobot", "lerobot_version": self.version, "episode_index": index,
-                "fps": self.fps, "dataset": str(self.root)}
+        meta = {**exported_meta, "source": "lerobot", "lerobot_version": self.version, "episode_index": index,
+                "fps": self.fps, "dataset": str(self.root.resolve()), "dataset_info_sha256": self.info_sha256}
         try:
-            return Episode(task=task, observations=observations, success=success, actions=actions,
-                           meta=meta, name=f"{self.root.name}/episode_{index:06d}")
+            return Episode(task=task, observations=observations, success=success, target=target, actions=actions,
+                           meta=meta, frame_skip=frame_skip, name=name or f"{self.root.name}/episode_{index:06d}")
         except EpisodeError as exc:
             raise FormatError(f"{where}: {exc}") from exc
 
@@ -409,6 +548,19 @@ class LeRobotReader:
             if self.only is not None and int(row["episode_index"]) not in self.only:
                 continue
             yield self._episode(row, tasks)
+
+
+def _as_int(value: Any, where: str) -> int:
+    """An integer field (ints, or floats and strings holding one), or a FormatError naming ``where``."""
+    if isinstance(value, bool):
+        raise FormatError(f"{where}: expected an integer, got {value!r}")
+    try:
+        number = float(value)
+        if number.is_integer():
+            return int(number)
+    except (TypeError, ValueError, OverflowError):
+        pass
+    raise FormatError(f"{where}: expected an integer, got {value!r}")
 
 
 def read_lerobot(root: str | Path, **options: Any) -> Iterator[Episode]:

@@ -1,0 +1,657 @@
+"""Write evta episodes as a LeRobot v3.0 dataset, with pyarrow and PyAV only (lerobot is never imported).
+
+The layout (``evta export --format lerobot``)::
+
+    meta/info.json        codebase_version "v3.0", fps, features, chunks_size, data_files_size_in_mb,
+                          video_files_size_in_mb, data_path, video_path, totals, splits
+    meta/stats.json       per feature: min, max, mean, std, count, q01, q10, q50, q90, q99
+    meta/tasks.parquet    task_index and the task string (the pandas index, as LeRobot writes it)
+    meta/episodes/chunk-000/file-000.parquet
+                          one row per episode: episode_index, tasks, length, data/chunk_index,
+                          data/file_index, dataset_from_index, dataset_to_index,
+                          videos/<key>/{chunk_index,file_index,from_timestamp,to_timestamp},
+                          stats/<feature>/<stat>, meta/episodes/{chunk_index,file_index},
+                          evta/success, evta/target, evta/frame_skip, evta/name, evta/meta
+    data/chunk-000/file-000.parquet
+                          one row per frame: observation.<vector key>, action, next.success, next.done,
+                          timestamp, frame_index, episode_index, index, task_index
+    videos/observation.images.<camera>/chunk-000/file-000.mp4
+                          every camera as a video feature; several episodes per file, episode e at
+                          ``videos/<key>/from_timestamp`` + the frame's ``timestamp``
+
+Keys: an image observation ``<cam>`` becomes ``observation.images.<cam>``, the vector ``state`` becomes
+``observation.state`` and any other vector ``<name>`` becomes ``observation.<name>`` (``key_map`` renames
+first), which is exactly what :mod:`evta.io.lerobot` strips again on import.
+
+The outcome lives in two places. ``evta/success``, ``evta/target`` (the terminal target z: 1.0, 0.0 or a
+soft value after augmentation) and ``evta/frame_skip`` are columns of ``meta/episodes``: evta's import
+reads them first. For other LeRobot tools the data files carry the usual per-frame ``next.done`` (true on
+each episode's last frame) and ``next.success`` (true on the last frame of a successful episode).
+``evta/meta`` holds the episode's evta metadata as JSON and ``evta/name`` its name.
+
+An evta episode has ``T+1`` observations and ``T`` actions; LeRobot stores one action per frame, so the
+last frame's action is a zero row (the import drops it again). Episodes stored every ``frame_skip > 1``
+env steps usually keep an action per env step, which has no per-frame place: their actions are left out
+(``actions=None`` decides from the first episode; see :func:`write_lerobot`).
+
+Frames are encoded once (H.264 through libx264, full chroma ``yuv444p``, where this PyAV build has it, else
+AV1 ``yuv420p``) with a keyframe every ``gop`` frames and no B-frames, so each frame's presentation time is
+exactly ``index / fps``; the codec is lossy, everything else is written exactly. The dataset is built in a
+temporary directory beside ``root`` and renamed into place at the end, so a failed export leaves nothing
+behind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from collections.abc import Iterable
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..episode import Episode, observation_kind
+from . import require
+from .lerobot import EVTA_FRAME_SKIP, EVTA_META, EVTA_NAME, EVTA_SUCCESS, EVTA_TARGET  # read back there
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000                     # files per chunk directory (LeRobot's default)
+DATA_FILES_SIZE_IN_MB = 100            # a data parquet file is closed once it holds this much
+VIDEO_FILES_SIZE_IN_MB = 200           # an mp4 file is closed once it holds this much
+DEFAULT_FPS = 10
+DEFAULT_CRF = 18
+DEFAULT_GOP = 2
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+# Encoders in order of preference, per codec family (names as av.codecs_available lists them).
+ENCODERS = {"h264": ("libx264",), "av1": ("libsvtav1", "libaom-av1")}
+
+
+class ExportError(ValueError):
+    """Episodes that cannot be written as one LeRobot dataset. The message names the episode and field."""
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def video_encoder(vcodec: str = "auto") -> str:
+    """The PyAV encoder for ``vcodec`` (``auto``: H.264 if this build can encode it, else AV1)."""
+    av = require("av")
+    families = {"auto": ("h264", "av1"), "h264": ("h264",), "av1": ("av1",)}
+    if vcodec not in families:
+        raise ValueError(f"vcodec {vcodec!r}: expected one of {sorted(families)}")
+    available = set(av.codecs_available)
+    for family in families[vcodec]:
+        for name in ENCODERS[family]:
+            if name not in available:
+                continue
+            try:
+                av.Codec(name, "w")
+            except Exception:  # noqa: BLE001 - listed, but only as a decoder in this build
+                continue
+            return name
+    wanted = [n for f in families[vcodec] for n in ENCODERS[f]]
+    raise RuntimeError(f"this PyAV build has none of the video encoders {wanted}; install a PyAV wheel that "
+                       "bundles libx264 or SVT-AV1")
+
+
+def feature_names(episode: Episode, key_map: dict[str, str] | None) -> dict[str, str]:
+    """evta key -> LeRobot feature name for one episode's observations."""
+    key_map = key_map or {}
+    out: dict[str, str] = {}
+    for key, value in sorted(episode.observations.items()):
+        name = key_map.get(key, key)
+        if "/" in name or not name:
+            raise ExportError(f"observation {key!r}: LeRobot feature names cannot contain '/' or be empty "
+                              f"(got {name!r}); rename it with key_map / --camera-map {key}=NAME")
+        out[key] = f"observation.images.{name}" if observation_kind(value) == "image" else f"observation.{name}"
+    taken: dict[str, str] = {}
+    for key, name in out.items():
+        if name in taken:
+            raise ExportError(f"observations {taken[name]!r} and {key!r} both become LeRobot feature {name!r}")
+        taken[name] = key
+    return out
+
+
+def _next_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
+    """The file after (chunk, file): ``chunks_size`` files per chunk directory."""
+    return (chunk + 1, 0) if file + 1 >= chunks_size else (chunk, file + 1)
+
+
+def _sample_indices(n: int) -> np.ndarray:
+    """Frames an image feature's statistics are computed on: all of a short episode, evenly spaced otherwise."""
+    if n <= 100:
+        return np.arange(n)
+    k = min(max(100, int(n ** 0.75)), 10_000)
+    return np.unique(np.round(np.linspace(0, n - 1, k)).astype(np.int64))
+
+
+def feature_stats(values: np.ndarray) -> dict[str, np.ndarray]:
+    """LeRobot per-feature statistics of ``[N, D]`` values (one row per frame): min, max, mean, std, count
+    (N) and the quantiles q01 … q99, each of shape ``(D,)``."""
+    flat = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+    stats = {"min": flat.min(axis=0), "max": flat.max(axis=0), "mean": flat.mean(axis=0),
+             "std": flat.std(axis=0)}
+    for q, value in zip(QUANTILES, np.quantile(flat, QUANTILES, axis=0)):
+        stats[f"q{round(q * 100):02d}"] = value
+    stats["count"] = np.array([len(values)], dtype=np.int64)
+    return stats
+
+
+def image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
+    """LeRobot statistics of camera frames ``uint8 [N, H, W, C]``: per channel over all pixels, scaled to
+    [0, 1] and shaped ``(C, 1, 1)``; count is N. Computed from each channel's 256-bin histogram, which gives
+    the same values as sorting every pixel (quantiles interpolated linearly between order statistics)."""
+    channels = frames.shape[-1]
+    levels = np.arange(256, dtype=np.float64)
+    out: dict[str, list[float]] = {k: [] for k in ("min", "max", "mean", "std")}
+    out.update({f"q{round(q * 100):02d}": [] for q in QUANTILES})
+    for c in range(channels):
+        counts = np.bincount(np.ascontiguousarray(frames[..., c]).reshape(-1), minlength=256).astype(np.float64)
+        total = counts.sum()
+        nonzero = np.flatnonzero(counts)
+        mean = float((levels * counts).sum() / total)
+        out["min"].append(float(nonzero[0]))
+        out["max"].append(float(nonzero[-1]))
+        out["mean"].append(mean)
+        out["std"].append(float(np.sqrt((counts * (levels - mean) ** 2).sum() / total)))
+        cumulative = np.cumsum(counts)
+        for q in QUANTILES:
+            position = q * (total - 1)
+            below = np.floor(position)
+            low = float(np.searchsorted(cumulative, below, side="right"))
+            high = float(np.searchsorted(cumulative, min(below + 1, total - 1), side="right"))
+            out[f"q{round(q * 100):02d}"].append(low + (position - below) * (high - low))
+    stats = {k: (np.asarray(v) / 255.0).reshape(channels, 1, 1) for k, v in out.items()}
+    stats["count"] = np.array([len(frames)], dtype=np.int64)
+    return stats
+
+
+def aggregate_stats(per_episode: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Dataset statistics of one feature from its episodes': exact min, max, mean and std (count-weighted,
+    parallel variance); quantiles from summaries are bounds across episodes (the smallest lower and the
+    largest upper quantile), as LeRobot aggregates them."""
+    counts = np.array([float(s["count"][0]) for s in per_episode])
+    total = counts.sum()
+    means = np.stack([s["mean"] for s in per_episode])
+    weights = counts.reshape(-1, *([1] * (means.ndim - 1)))
+    mean = (means * weights).sum(axis=0) / total
+    variances = np.stack([s["std"] ** 2 for s in per_episode])
+    variance = ((variances + (means - mean) ** 2) * weights).sum(axis=0) / total
+    out = {"min": np.min(np.stack([s["min"] for s in per_episode]), axis=0),
+           "max": np.max(np.stack([s["max"] for s in per_episode]), axis=0),
+           "mean": mean, "std": np.sqrt(variance), "count": np.array([int(total)], dtype=np.int64)}
+    for q in QUANTILES:
+        key = f"q{round(q * 100):02d}"
+        stacked = np.stack([s[key] for s in per_episode])
+        out[key] = stacked.min(axis=0) if q <= 0.5 else stacked.max(axis=0)
+    return out
+
+
+def _jsonable(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, Any]]:
+    return {f: {k: v.tolist() for k, v in s.items()} for f, s in stats.items()}
+
+
+def tasks_table(tasks: list[str]) -> Any:
+    """``meta/tasks.parquet`` as pandas writes LeRobot's task frame: a ``task_index`` column and the task
+    strings as the index (a ``task`` column named in the schema's pandas metadata)."""
+    pa = require("pyarrow")
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+                            "metadata": {"encoding": "UTF-8"}}],
+        "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                     "numpy_type": "int64", "metadata": None},
+                    {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
+                     "metadata": None}],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+
+
+# ---------------------------------------------------------------------------------------------- writers
+class _ParquetFiles:
+    """Parquet files ``template`` (chunk/file numbered): tables go to the current file until it holds
+    ``limit_mb`` (in memory), then to the next. ``batch`` tables are written as one row group."""
+
+    def __init__(self, root: Path, template: str, limit_mb: float, chunks_size: int, batch: int = 1):
+        self.root, self.template = root, template
+        self.limit = limit_mb * 1024 * 1024
+        self.chunks_size, self.batch = chunks_size, batch
+        self.chunk = self.file = 0
+        self.bytes = 0
+        self.pending: list[Any] = []
+        self.writer: Any = None
+
+    def place(self, nbytes: int) -> tuple[int, int]:
+        """(chunk, file) the next table of ``nbytes`` goes to; closes the current file first when it is full."""
+        if (self.writer is not None or self.pending) and self.bytes + nbytes > self.limit:
+            self.close()
+            self.chunk, self.file = _next_file(self.chunk, self.file, self.chunks_size)
+        return self.chunk, self.file
+
+    def append(self, table: Any) -> None:
+        """Add ``table`` to the current file (call :meth:`place` first)."""
+        self.pending.append(table)
+        self.bytes += table.nbytes
+        if len(self.pending) >= self.batch:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self.pending:
+            return
+        pa = require("pyarrow")
+        pq = require("pyarrow.parquet")
+        if self.writer is None:
+            path = self.root / self.template.format(chunk_index=self.chunk, file_index=self.file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = pq.ParquetWriter(path, self.pending[0].schema, compression="snappy")
+        schema = self.writer.schema
+        self.writer.write_table(pa.concat_tables([t.cast(schema) for t in self.pending]))
+        self.pending = []
+
+    def close(self) -> None:
+        self._flush()
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        self.bytes = 0
+
+    def abandon(self) -> None:
+        self.pending = []
+        if self.writer is not None:
+            try:
+                self.writer.close()
+            finally:
+                self.writer = None
+
+
+class _VideoFiles:
+    """The mp4 files of one camera: episodes appended frame after frame, a new file once one holds
+    ``limit_mb``. Frame ``i`` of a file has presentation time exactly ``i / fps``."""
+
+    def __init__(self, root: Path, video_key: str, shape: tuple[int, int], fps: int, encoder: str,
+                 pix_fmt: str, crf: int, gop: int, limit_mb: float, chunks_size: int):
+        self.root, self.key, self.fps = root, video_key, fps
+        self.height, self.width = shape
+        self.encoder, self.pix_fmt, self.crf, self.gop = encoder, pix_fmt, crf, gop
+        self.limit = limit_mb * 1024 * 1024
+        self.chunks_size = chunks_size
+        self.chunk = self.file = 0
+        self.container: Any = None
+        self.stream: Any = None
+        self.frames = self.packets = 0
+        self.bytes = 0
+
+    def _options(self) -> dict[str, str]:
+        options = {"g": str(self.gop), "crf": str(self.crf)}
+        if self.encoder == "libx264":
+            options["bf"] = "0"  # no B-frames: decode order is presentation order, every pts exact
+        elif self.encoder == "libsvtav1":
+            options["preset"] = "12"
+        elif self.encoder == "libaom-av1":
+            options["cpu-used"] = "8"
+        return options
+
+    def _open(self) -> None:
+        av = require("av")
+        path = self.root / VIDEO_PATH.format(video_key=self.key, chunk_index=self.chunk, file_index=self.file)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.container = av.open(str(path), "w")
+        self.stream = self.container.add_stream(self.encoder, rate=self.fps, options=self._options())
+        self.stream.width, self.stream.height, self.stream.pix_fmt = self.width, self.height, self.pix_fmt
+        self.frames = self.bytes = self.packets = 0
+
+    def _mux(self, packets: Any) -> None:
+        for packet in packets:
+            self.bytes += packet.size
+            self.packets += 1
+            self.container.mux(packet)
+
+    def size_estimate(self) -> float:
+        """Bytes of the current file: what was muxed, plus the frames the encoder still holds (its lookahead)
+        at the average size so far (or a 20:1 compression guess before the first packet)."""
+        held = self.frames - self.packets
+        per_frame = self.bytes / self.packets if self.packets else self.width * self.height * 3 / 20
+        return self.bytes + held * per_frame
+
+    def append(self, frames: np.ndarray) -> tuple[int, int, float, float]:
+        """Encode one episode's frames; returns (chunk, file, from_timestamp, to_timestamp)."""
+        av = require("av")
+        if self.container is not None and self.size_estimate() >= self.limit:
+            self.close()
+            self.chunk, self.file = _next_file(self.chunk, self.file, self.chunks_size)
+        if self.container is None:
+            self._open()
+        start = self.frames
+        time_base = Fraction(1, self.fps)
+        for image in frames:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+            frame.pts, frame.time_base = self.frames, time_base
+            self._mux(self.stream.encode(frame))
+            self.frames += 1
+        return self.chunk, self.file, start / self.fps, self.frames / self.fps
+
+    def close(self) -> None:
+        if self.container is not None:
+            self._mux(self.stream.encode())
+            self.container.close()
+            self.container = None
+
+    def abandon(self) -> None:
+        """Close without flushing (the export failed; its temporary directory is removed)."""
+        if self.container is not None:
+            try:
+                self.container.close()
+            except Exception:  # noqa: BLE001 - the export is failing already; the file is discarded
+                pass
+            finally:
+                self.container = None
+
+
+@dataclasses.dataclass
+class ExportSummary:
+    """What :func:`write_lerobot` wrote."""
+
+    root: Path
+    episodes: int
+    frames: int
+    tasks: int
+    video_keys: list[str]
+    vector_keys: list[str]
+    actions: bool
+    actions_left_out: int    # episodes that had actions the layout could not hold (see write_lerobot)
+    encoder: str | None
+
+
+class _Schema:
+    """The features every episode of the dataset must have, fixed by the first episode."""
+
+    def __init__(self, first: Episode, key_map: dict[str, str] | None, actions: bool | None, fps: int,
+                 encoder: str, pix_fmt: str | None):
+        self.key_map = key_map
+        self.names = feature_names(first, key_map)
+        self.images = {k: tuple(v.shape[1:]) for k, v in sorted(first.observations.items())
+                       if observation_kind(v) == "image"}
+        self.vectors = {k: int(v.shape[1]) for k, v in sorted(first.observations.items())
+                        if observation_kind(v) == "vector"}
+        aligned = first.actions is not None and len(first.actions) == first.num_frames - 1
+        if actions is None:
+            actions = aligned
+        if actions and first.actions is None:
+            raise ExportError(f"{label(0, first)}: field 'actions': none stored, but actions were asked for")
+        self.actions = bool(actions)
+        self.action_dim = int(first.actions.shape[1]) if self.actions else 0
+        self.pix_fmt: dict[str, str] = {}
+        for key, (h, w, _) in self.images.items():
+            # H.264 keeps full chroma (yuv444p): 4:2:0 halves colour resolution, which costs small frames
+            # their colour edges (see docs/INTEROP.md); AV1 encoders here write 4:2:0 only.
+            fmt = pix_fmt or ("yuv444p" if encoder == "libx264" else "yuv420p")
+            if fmt != "yuv444p" and (h % 2 or w % 2):
+                raise ExportError(f"{label(0, first)}: field 'observations[{key!r}]': {h}x{w} images cannot be "
+                                  f"encoded as {fmt} (it needs even sizes); use H.264 with yuv444p")
+            if encoder != "libx264" and fmt != "yuv420p":
+                raise ExportError(f"{label(0, first)}: field 'observations[{key!r}]': the AV1 encoder {encoder} "
+                                  f"writes yuv420p only (got pix_fmt {fmt!r}, images {h}x{w}); use H.264 for "
+                                  "yuv444p")
+            self.pix_fmt[key] = fmt
+        self.features = self._features(fps, encoder)
+
+    def _features(self, fps: int, encoder: str) -> dict[str, dict[str, Any]]:
+        av = require("av")
+        codec = av.Codec(encoder, "w").canonical_name if self.images else None
+        features: dict[str, dict[str, Any]] = {}
+        for key, (h, w, c) in self.images.items():
+            features[self.names[key]] = {
+                "dtype": "video", "shape": [h, w, c], "names": ["height", "width", "channels"],
+                "info": {"video.height": h, "video.width": w, "video.codec": codec,
+                         "video.pix_fmt": self.pix_fmt[key], "video.is_depth_map": False, "video.fps": fps,
+                         "video.channels": c, "has_audio": False}}
+        for key, dim in self.vectors.items():
+            short = self.names[key].removeprefix("observation.")
+            features[self.names[key]] = {"dtype": "float32", "shape": [dim],
+                                         "names": [f"{short}_{i}" for i in range(dim)]}
+        if self.actions:
+            features["action"] = {"dtype": "float32", "shape": [self.action_dim],
+                                  "names": [f"action_{i}" for i in range(self.action_dim)]}
+        features["next.success"] = {"dtype": "bool", "shape": [1], "names": None}
+        features["next.done"] = {"dtype": "bool", "shape": [1], "names": None}
+        features["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
+        for name in ("frame_index", "episode_index", "index", "task_index"):
+            features[name] = {"dtype": "int64", "shape": [1], "names": None}
+        return features
+
+    def check(self, index: int, episode: Episode) -> None:
+        where = label(index, episode)
+        keys = set(episode.observations)
+        expected = set(self.images) | set(self.vectors)
+        if keys != expected:
+            missing, extra = sorted(expected - keys), sorted(keys - expected)
+            field = f"observations[{(missing or extra)[0]!r}]"
+            raise ExportError(f"{where}: field {field!r}: one LeRobot dataset has one set of features, fixed by "
+                              f"the first episode ({sorted(expected)}); this episode "
+                              + (f"lacks {missing}" if missing else "") + (" and " if missing and extra else "")
+                              + (f"adds {extra}" if extra else "") + ". Export such episodes separately "
+                              "(--task / --round select them)")
+        for key, shape in self.images.items():
+            value = episode.observations[key]
+            if observation_kind(value) != "image" or tuple(value.shape[1:]) != shape:
+                raise ExportError(f"{where}: field 'observations[{key!r}]': shape {list(value.shape[1:])}, but the "
+                                  f"dataset's video feature {self.names[key]!r} is {list(shape)}")
+        for key, dim in self.vectors.items():
+            value = episode.observations[key]
+            if observation_kind(value) != "vector" or value.shape[1] != dim:
+                raise ExportError(f"{where}: field 'observations[{key!r}]': shape {list(value.shape[1:])}, but the "
+                                  f"dataset's feature {self.names[key]!r} is [{dim}]")
+        if self.actions:
+            acts = episode.actions
+            if acts is None or len(acts) != episode.num_frames - 1 or acts.shape[1] != self.action_dim:
+                got = "none" if acts is None else f"{list(acts.shape)}"
+                raise ExportError(f"{where}: field 'actions': {got}, but the dataset has an 'action' feature "
+                                  f"[{self.action_dim}] with one action between consecutive frames (expected "
+                                  f"[{episode.num_frames - 1}, {self.action_dim}]); export without actions "
+                                  "(--no-actions)")
+
+
+def label(index: int, episode: Episode) -> str:
+    return f"episode {index} ({episode.name or episode.task!r})"
+
+
+def _frames_table(schema: _Schema, episode: Episode, episode_index: int, start: int, task_index: int,
+                  fps: int) -> tuple[Any, dict[str, np.ndarray]]:
+    """One episode's rows of the data file, and the per-frame values its statistics are computed on."""
+    pa = require("pyarrow")
+    n = episode.num_frames
+    columns: dict[str, Any] = {}
+    values: dict[str, np.ndarray] = {}
+
+    def vector(name: str, array: np.ndarray) -> None:
+        array = np.ascontiguousarray(array, dtype=np.float32)
+        columns[name] = pa.FixedSizeListArray.from_arrays(pa.array(array.reshape(-1), pa.float32()),
+                                                          array.shape[1])
+        values[name] = array
+
+    for key in schema.vectors:
+        vector(schema.names[key], episode.observations[key])
+    if schema.actions:
+        actions = np.zeros((n, schema.action_dim), np.float32)
+        actions[: n - 1] = episode.actions
+        vector("action", actions)
+    last = np.arange(n) == n - 1
+    scalars = {
+        "next.success": last & bool(episode.success),
+        "next.done": last,
+        "timestamp": (np.arange(n, dtype=np.float64) / fps).astype(np.float32),
+        "frame_index": np.arange(n, dtype=np.int64),
+        "episode_index": np.full(n, episode_index, np.int64),
+        "index": np.arange(start, start + n, dtype=np.int64),
+        "task_index": np.full(n, task_index, np.int64),
+    }
+    for name, array in scalars.items():
+        columns[name] = pa.array(array)
+        values[name] = array.reshape(n, 1)
+    fields = [pa.field(name, columns[name].type) for name in schema.features if name in columns]
+    return pa.Table.from_arrays([columns[f.name] for f in fields], schema=pa.schema(fields)), values
+
+
+# ---------------------------------------------------------------------------------------------- writer
+def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int | None = None,
+                  key_map: dict[str, str] | None = None, vcodec: str = "auto", crf: int = DEFAULT_CRF,
+                  pix_fmt: str | None = None, gop: int = DEFAULT_GOP, actions: bool | None = None,
+                  robot_type: str | None = None, overwrite: bool = False, chunks_size: int = CHUNKS_SIZE,
+                  data_files_size_in_mb: float = DATA_FILES_SIZE_IN_MB,
+                  video_files_size_in_mb: float = VIDEO_FILES_SIZE_IN_MB) -> ExportSummary:
+    """Write ``episodes`` as the LeRobot v3.0 dataset ``root`` (see the module docstring for the layout).
+
+    ``fps``: the dataset's frame rate (timestamps are ``frame_index / fps``); by default the first episode's
+    ``meta["fps"]`` when it is a whole number, else 10. ``key_map``: evta key -> LeRobot name (``corner ->
+    top`` writes ``observation.images.top``). ``vcodec``: ``auto`` / ``h264`` / ``av1``; ``crf`` its quality
+    (lower is better), ``pix_fmt`` (default ``yuv444p`` for H.264, ``yuv420p`` for AV1), ``gop`` the
+    keyframe interval. ``actions``: write the ``action`` feature (True: every episode must have one action
+    between consecutive frames; False: never; None: when the first episode has such actions, and later
+    episodes without them are refused). ``overwrite``: replace an existing dataset at ``root``.
+
+    Every episode must have the first episode's observation keys and shapes. The dataset is assembled in a
+    temporary directory beside ``root`` and renamed into place once complete: on any error nothing is left.
+    """
+    root = Path(root).resolve()
+    if root.exists() and not (root.is_dir() and not any(root.iterdir())) and not overwrite:
+        raise ExportError(f"{root}: already exists; choose a new directory or pass overwrite=True (--overwrite)")
+    if int(chunks_size) < 1 or data_files_size_in_mb <= 0 or video_files_size_in_mb <= 0:
+        raise ValueError("chunks_size, data_files_size_in_mb and video_files_size_in_mb must be positive")
+    if fps is not None and (int(fps) != fps or fps <= 0):
+        raise ValueError(f"fps must be a positive whole number (LeRobot stores an integer), got {fps!r}")
+    iterator = iter(episodes)
+    first = next(iterator, None)
+    if first is None:
+        raise ExportError("no episodes to export; nothing was written")
+    if fps is None:
+        meta_fps = first.meta.get("fps")
+        fps = int(meta_fps) if isinstance(meta_fps, (int, float)) and not isinstance(meta_fps, bool) and \
+            meta_fps > 0 and float(meta_fps).is_integer() else DEFAULT_FPS
+    fps = int(fps)
+    encoder = video_encoder(vcodec) if first.image_keys else None
+    schema = _Schema(first, key_map, actions, fps, encoder or "libx264", pix_fmt)
+
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = root.with_name(f".{root.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    data = _ParquetFiles(tmp, DATA_PATH, data_files_size_in_mb, chunks_size)
+    meta_files = _ParquetFiles(tmp, EPISODES_PATH, data_files_size_in_mb, chunks_size, batch=256)
+    videos = {key: _VideoFiles(tmp, schema.names[key], shape[:2], fps, encoder or "", schema.pix_fmt[key], crf, gop,
+                               video_files_size_in_mb, chunks_size) for key, shape in schema.images.items()}
+    tasks: dict[str, int] = {}
+    stats: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in schema.features}
+    frames = count = left_out = 0
+    try:
+        pa = require("pyarrow")
+        av = require("av")
+        for index, episode in enumerate(_chain(first, iterator)):
+            if not schema.actions and episode.actions is not None:
+                left_out += 1
+            schema.check(index, episode)
+            task_index = tasks.setdefault(episode.task, len(tasks))
+            table, values = _frames_table(schema, episode, index, frames, task_index, fps)
+            chunk, file = data.place(table.nbytes)
+            data.append(table)
+            row: dict[str, Any] = {"episode_index": index, "tasks": [episode.task], "length": episode.num_frames,
+                                   "data/chunk_index": chunk, "data/file_index": file,
+                                   "dataset_from_index": frames, "dataset_to_index": frames + episode.num_frames}
+            ep_stats: dict[str, dict[str, np.ndarray]] = {}
+            for key, writer in videos.items():
+                name = schema.names[key]
+                frames_in = episode.observations[key]
+                try:
+                    v_chunk, v_file, start, stop = writer.append(frames_in)
+                except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
+                    raise ExportError(f"{label(index, episode)}: field 'observations[{key!r}]': the {writer.encoder} "
+                                      f"encoder failed ({exc})") from exc
+                row.update({f"videos/{name}/chunk_index": v_chunk, f"videos/{name}/file_index": v_file,
+                            f"videos/{name}/from_timestamp": float(start), f"videos/{name}/to_timestamp": float(stop)})
+                ep_stats[name] = image_stats(frames_in[_sample_indices(len(frames_in))])
+            for name, array in values.items():
+                ep_stats[name] = feature_stats(array)
+            for name in schema.features:
+                stats[name].append(ep_stats[name])
+                for stat, value in ep_stats[name].items():
+                    row[f"stats/{name}/{stat}"] = value.tolist()
+            row.update({EVTA_SUCCESS: bool(episode.success), EVTA_TARGET: float(episode.target),
+                        EVTA_FRAME_SKIP: int(episode.frame_skip), EVTA_NAME: episode.name or "",
+                        EVTA_META: json.dumps(episode.meta, default=str, sort_keys=True)})
+            # meta/episodes/{chunk,file}_index: the file this row lands in (placed before it is written).
+            probe = pa.Table.from_pylist([row])
+            m_chunk, m_file = meta_files.place(probe.nbytes)
+            row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = m_chunk, m_file
+            meta_files.append(pa.Table.from_pylist([_reorder(row)]))
+            frames += episode.num_frames
+            count += 1
+        data.close()
+        meta_files.close()
+        for writer in videos.values():
+            writer.close()
+        info = {
+            "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": count,
+            "total_frames": frames, "total_tasks": len(tasks), "chunks_size": int(chunks_size),
+            "data_files_size_in_mb": data_files_size_in_mb, "video_files_size_in_mb": video_files_size_in_mb,
+            "fps": fps, "splits": {"train": f"0:{count}"}, "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if videos else None, "features": schema.features,
+        }
+        pq = require("pyarrow.parquet")
+        pq.write_table(tasks_table(list(tasks)), tmp / "meta" / "tasks.parquet")
+        (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
+        dataset_stats = {name: aggregate_stats(per) for name, per in stats.items()}
+        (tmp / "meta" / "stats.json").write_text(json.dumps(_jsonable(dataset_stats), indent=4) + "\n")
+        _replace_dir(tmp, root)
+    finally:
+        for writer in videos.values():
+            writer.abandon()
+        for files in (data, meta_files):
+            files.abandon()
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return ExportSummary(root=root, episodes=count, frames=frames, tasks=len(tasks),
+                         video_keys=[schema.names[k] for k in schema.images],
+                         vector_keys=[schema.names[k] for k in schema.vectors], actions=schema.actions,
+                         actions_left_out=left_out, encoder=encoder)
+
+
+def _chain(first: Episode, rest: Iterable[Episode]) -> Iterable[Episode]:
+    yield first
+    yield from rest
+
+
+def _reorder(row: dict[str, Any]) -> dict[str, Any]:
+    """Column order of LeRobot's episode rows: references, then stats, then meta/episodes, then evta's."""
+    head = [k for k in row if not k.startswith(("stats/", "meta/", "evta/"))]
+    tail = [k for k in row if k.startswith("stats/")] + [k for k in row if k.startswith("meta/")] + \
+        [k for k in row if k.startswith("evta/")]
+    return {k: row[k] for k in head + tail}
+
+
+def _replace_dir(tmp: Path, root: Path) -> None:
+    """Move the finished dataset ``tmp`` to ``root`` (an existing ``root`` is replaced only at the end)."""
+    old = None
+    if root.exists():
+        if root.is_dir() and not any(root.iterdir()):
+            root.rmdir()
+        else:
+            old = root.with_name(f".{root.name}.old-{os.getpid()}")
+            os.replace(root, old)
+    os.replace(tmp, root)
+    if old is not None:
+        if old.is_dir():
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            old.unlink(missing_ok=True)
+
+
+__all__ = ["ExportError", "ExportSummary", "write_lerobot", "video_encoder", "feature_stats", "image_stats",
+           "aggregate_stats", "tasks_table"]
