@@ -57,13 +57,15 @@ def default_variants() -> list[str]:
 
 
 def link_data(src: Path, dst: Path, seed: int) -> None:
-    """Let ``dst`` use ``src``'s collected data of ``seed`` (a symlink) and its collection times."""
+    """Let ``dst`` use ``src``'s collected data of ``seed`` (a symlink) and its collection and augmentation times."""
     data = dst / "data" / f"seed{seed}"
     if not data.exists():
         data.parent.mkdir(parents=True, exist_ok=True)
         data.symlink_to((src / "data" / f"seed{seed}").resolve(), target_is_directory=True)
     timings = json.loads((src / "timings.json").read_text()) if (src / "timings.json").exists() else {}
-    collected = {k: v for k, v in timings.items() if k.startswith(f"seed{seed}/collect/")}
+    # the soft-target stores are part of the lent data too (augment reuses a finished one)
+    collected = {k: v for k, v in timings.items()
+                 if k.startswith(f"seed{seed}/collect/") or k == f"seed{seed}/augment"}
     path = dst / "timings.json"
     mine = json.loads(path.read_text()) if path.exists() else {}
     path.write_text(json.dumps({**collected, **mine}, indent=1, sort_keys=True) + "\n")
