@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import time
 from pathlib import Path
 
@@ -41,22 +42,12 @@ class _NCHW(torch.nn.Module):
         return self.enc.proj(self.enc.conv(x).flatten(1))
 
 
-def best_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--images", type=int, default=352)
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=8, help="interleaved rounds over the variants")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile (minutes to compile)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_encoder.json"))
     add_idle_argument(parser)
@@ -67,33 +58,47 @@ def main() -> None:
     enc = ConvEncoder((32, 64, 64, 128), 128)
     images = torch.randint(0, 255, (args.images, args.size, args.size, 3), dtype=torch.uint8)
 
-    def fwd_bwd(module):
-        return lambda: module(images).sum().backward()
-
-    def fwd(module):
+    def fwd_bwd(module, micro_batch):
         def run():
+            enc.micro_batch = micro_batch
+            enc.zero_grad(set_to_none=True)
+            module(images).sum().backward()
+        return run
+
+    def fwd(module, micro_batch):
+        def run():
+            enc.micro_batch = micro_batch
             with torch.no_grad():
                 module(images)
         return run
 
     shipped = enc.micro_batch
-    rows = [{"variant": f"as shipped (micro-batches of {shipped})", "fwd_bwd_s": best_time(fwd_bwd(enc), args.repeats),
-             "fwd_s": best_time(fwd(enc), args.repeats)}]
-    enc.micro_batch = 0
-    rows += [{"variant": "one call over all images", "fwd_bwd_s": best_time(fwd_bwd(enc), args.repeats),
-              "fwd_s": best_time(fwd(enc), args.repeats)},
-             {"variant": "one call, contiguous NCHW", "fwd_bwd_s": best_time(fwd_bwd(_NCHW(enc)), args.repeats),
-              "fwd_s": best_time(fwd(_NCHW(enc)), args.repeats)}]
-    enc.micro_batch = shipped
+    variants = {f"as shipped (micro-batches of {shipped})": (enc, shipped), "one call over all images": (enc, 0),
+                "one call, contiguous NCHW": (_NCHW(enc), 0)}
     if args.compile:
         start = time.perf_counter()
         compiled = torch.compile(enc, dynamic=True)
-        compiled(images).sum().backward()
+        fwd_bwd(compiled, shipped)()
         compile_s = time.perf_counter() - start
-        rows.append({"variant": "torch.compile", "fwd_bwd_s": best_time(fwd_bwd(compiled), args.repeats),
-                     "fwd_s": best_time(fwd(compiled), args.repeats), "compile_s": round(compile_s, 1)})
-    for r in rows:
-        r["fwd_bwd_s"], r["fwd_s"] = round(r["fwd_bwd_s"], 3), round(r["fwd_s"], 3)
+        variants["torch.compile"] = (compiled, shipped)
+    timed: dict[str, dict[str, list[float]]] = {name: {"fwd_bwd": [], "fwd": []} for name in variants}
+    for module, mb in variants.values():  # warm-up
+        fwd_bwd(module, mb)()
+        fwd(module, mb)()
+    for _ in range(args.repeats):  # interleaved, so drift in the machine's speed hits every variant alike
+        for name, (module, mb) in variants.items():
+            for part, make in (("fwd_bwd", fwd_bwd), ("fwd", fwd)):
+                start = time.perf_counter()
+                make(module, mb)()
+                timed[name][part].append(time.perf_counter() - start)
+    enc.micro_batch = shipped
+    rows = []
+    for name, parts in timed.items():
+        row = {"variant": name, "fwd_bwd_s": min(parts["fwd_bwd"]), "fwd_bwd_median_s": statistics.median(parts["fwd_bwd"]),
+               "fwd_s": min(parts["fwd"]), "fwd_median_s": statistics.median(parts["fwd"])}
+        if name == "torch.compile":
+            row["compile_s"] = round(compile_s, 1)
+        rows.append({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()})
 
     from torch.profiler import ProfilerActivity, profile
 
@@ -105,9 +110,10 @@ def main() -> None:
     by_op = [{"op": e.key, "share": round(e.self_cpu_time_total / total, 3)} for e in ops[:8]]
 
     print(f"\nencoder forward+backward over {args.images} {args.size}x{args.size} images, {args.threads} thread(s)")
-    print(f"{'variant':>28s} {'fwd+bwd s':>10s} {'fwd s':>7s} {'compile s':>10s}")
+    print(f"{'variant':>34s} {'fwd+bwd s':>10s} {'(median)':>9s} {'fwd s':>7s} {'(median)':>9s} {'compile s':>10s}")
     for r in rows:
-        print(f"{r['variant']:>28s} {r['fwd_bwd_s']:>10.3f} {r['fwd_s']:>7.3f} {r.get('compile_s', '-'):>10}")
+        print(f"{r['variant']:>34s} {r['fwd_bwd_s']:>10.3f} {r['fwd_bwd_median_s']:>9.3f} {r['fwd_s']:>7.3f} "
+              f"{r['fwd_median_s']:>9.3f} {r.get('compile_s', '-'):>10}")
     print("time by operator (as shipped, forward+backward): "
           + ", ".join(f"{o['op']} {100 * o['share']:.0f}%" for o in by_op))
     result = {"benchmark": "bench_encoder", "images": args.images, "size": args.size, "threads": args.threads,

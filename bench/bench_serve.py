@@ -356,12 +356,14 @@ def run_workload(target: Target, model: RewardModel, name: str, frames: int, anc
             hostile_runs[kind].append(result)
 
     client = RewardClient(target.url, TOKEN, timeout=60)
+    for i in range(args.warmup):  # the first answers grow the model's and the allocator's buffers: not counted
+        client.score(tasks[i % 4], inputs[i % 16], anchors=anchors)
     before = client.metrics()
     memory_before = target.memory()
     started = time.perf_counter()
     threads = [threading.Thread(target=worker) for _ in range(concurrency)]
     hostiles = [threading.Thread(target=hostile, args=(kind, 0.2 * j), daemon=True)
-                for j in range(args.hostile) for kind in HOSTILE_KINDS]
+                for j in range(args.hostile) for kind in args.hostile_kinds]
     for t in threads + hostiles:
         t.start()
     for t in threads:
@@ -402,6 +404,10 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--bad-every", type=int, default=10, help="every n-th request is malformed/unauthenticated")
     parser.add_argument("--hostile", type=int, default=2, help="hostile clients of each kind per workload")
+    parser.add_argument("--hostile-kinds", nargs="+", choices=HOSTILE_KINDS, default=list(HOSTILE_KINDS),
+                        help="which hostile kinds run (e.g. only unauth_large, to read the memory they cost)")
+    parser.add_argument("--warmup", type=int, default=16,
+                        help="good requests sent one by one before the workload (and its memory reading) starts")
     parser.add_argument("--hostile-cap", type=float, default=20.0, help="seconds a hostile client waits at most")
     parser.add_argument("--trickle-s", type=float, default=0.5, help="seconds between a slow client's bytes")
     parser.add_argument("--large-mib", type=int, default=60, help="declared body size of unauth_large")

@@ -15,6 +15,8 @@ Rows:
 * ``td``: as ``train`` runs it (the EMA target in eval mode);
 * ``mc, all rows`` / ``td, all rows``: the last transformer layer computed at every row, not only at the
   ``[REWARD]`` query (the same numbers; ``RewardModel.reward_row_only = False``);
+* ``mc, one encoder call`` / ``td, one encoder call``: every frame of a pass through the conv encoder in one
+  call instead of micro-batches of ``ConvEncoder.micro_batch`` images (the same numbers);
 * ``td, bf16-target`` / ``td, bf16`` / ``mc, bf16``: ``TrainConfig.precision`` (bf16 autocast for the
   target pass, or for every forward pass); bf16 pays only on CPUs with AMX or AVX-512-bf16 (the JSON
   records whether this one has them);
@@ -87,8 +89,11 @@ def main() -> None:
     chunks = config_epoch_chunks(source, ids, td_cfg, 0)[: chunks_per_step(td_cfg)]
     batch = build_batch(source, chunks, td_cfg, model.observation_keys)
 
-    def step(cfg, tgt, row_only=True):
+    micro = model.conv.micro_batch
+
+    def step(cfg, tgt, row_only=True, micro_batch=micro):
         model.reward_row_only = target.reward_row_only = row_only
+        model.conv.micro_batch = target.conv.micro_batch = micro_batch
         try:
             loss, _ = loss_and_stats(model, tgt, batch, cfg)
             optimizer.zero_grad(set_to_none=True)
@@ -96,6 +101,7 @@ def main() -> None:
             optimizer.step()
         finally:
             model.reward_row_only = target.reward_row_only = True
+            model.conv.micro_batch = target.conv.micro_batch = micro
 
     def target_pass():
         regression_targets(batch, td_cfg, target)
@@ -108,6 +114,8 @@ def main() -> None:
     variants = {"mc": lambda: step(mc_cfg, None), "td": lambda: step(td_cfg, target),
                 "mc, all rows": lambda: step(mc_cfg, None, row_only=False),
                 "td, all rows": lambda: step(td_cfg, target, row_only=False),
+                "mc, one encoder call": lambda: step(mc_cfg, None, micro_batch=0),
+                "td, one encoder call": lambda: step(td_cfg, target, micro_batch=0),
                 "td, bf16-target": lambda: step(dataclasses.replace(td_cfg, precision="bf16-target"), target),
                 "td, bf16": lambda: step(dataclasses.replace(td_cfg, precision="bf16"), target),
                 "mc, bf16": lambda: step(dataclasses.replace(mc_cfg, precision="bf16"), None),
@@ -149,6 +157,8 @@ def main() -> None:
                "flop_td_over_mc": round(counted["td"] / counted["mc"], 3),
                "td_all_rows_over_td": round(best["td, all rows"] / best["td"], 2),
                "flop_td_all_rows_over_td": round(counted["td, all rows"] / counted["td"], 3),
+               "td_one_call_over_td": round(best["td, one encoder call"] / best["td"], 2),
+               "mc_one_call_over_mc": round(best["mc, one encoder call"] / best["mc"], 2),
                "td_bf16_target_over_td": round(best["td, bf16-target"] / best["td"], 2),
                "td_bf16_over_td": round(best["td, bf16"] / best["td"], 2),
                "target_pass_share_of_td": round(best["target pass"] / best["td"], 2)}

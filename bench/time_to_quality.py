@@ -97,7 +97,16 @@ def run_variant(name: str, out: Path, args: argparse.Namespace, data_from: Path 
         record = {"command": shlex.join(cmd), "wall_s": round(time.perf_counter() - start, 1),
                   "load_before": load_before, "load_after": load_average()}
         record_path.write_text(json.dumps(record, indent=1) + "\n")
-    return {"variant": name, "changes": what, **record, **read_run(vdir, args.seed)}
+    lent = data_from is not None and not own_data
+    row = {"variant": name, "changes": what, **record, **read_run(vdir, args.seed), "data_lent": lent}
+    stages = row["stages"]
+    # Methods train `jobs` at a time from a queue, so the training stage's wall time is what the process took
+    # beyond its other stages (start-up included); lent data was collected and augmented by another process.
+    own = 0.0 if lent else stages["collect_s"] + stages["augment_s"]
+    stages["train_wall_s"] = round(max(0.0, row["wall_s"] - own - stages["eval_s"]), 1)
+    stages["main_job_s"] = round(row["wall_s"] + (stages["collect_s"] + stages["augment_s"] if lent else 0.0), 1)
+    stages.pop("stages_total_s", None)
+    return row
 
 
 def read_run(vdir: Path, seed: int) -> dict[str, Any]:
@@ -108,10 +117,6 @@ def read_run(vdir: Path, seed: int) -> dict[str, Any]:
     stage = lambda part: {k[len(key) + len(part):]: v for k, v in timings.items() if k.startswith(key + part)}  # noqa: E731
     train, evals = stage("train/"), stage("eval/")
     methods = bench["config"]["methods"]
-    jobs = max(1, int(bench["config"].get("jobs", 1)))
-    # methods train `jobs` at a time: the stage's wall time is the sum over groups of each group's slowest
-    ordered = [train.get(m, 0.0) for m in methods]
-    train_wall = sum(max(ordered[i:i + jobs]) for i in range(0, len(ordered), jobs))
     per_method = {}
     selection = bench.get("selection", {}).get(str(seed), {})
     for method in methods:
@@ -122,8 +127,7 @@ def read_run(vdir: Path, seed: int) -> dict[str, Any]:
                               "epochs_run": len(sel.get("history") or []), "train_s": train.get(method),
                               "eval_s": evals.get(method)}
     stages = {"collect_s": round(sum(stage("collect/").values()), 1), "augment_s": timings.get(key + "augment", 0.0),
-              "train_wall_s": round(train_wall, 1), "eval_s": round(sum(evals.values()), 1)}
-    stages["stages_total_s"] = round(sum(stages.values()), 1)
+              "train_sum_s": round(sum(train.values()), 1), "eval_s": round(sum(evals.values()), 1)}
     return {"stages": stages, "methods": per_method}
 
 
@@ -154,13 +158,16 @@ def within_spread(rows: list[dict[str, Any]], spread_path: Path | None) -> None:
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
-    print(f"\n{'variant':>12s} {'load':>9s} {'wall min':>8s} {'collect':>7s} {'augment':>7s} {'train':>7s} "
-          f"{'eval':>6s}   (stage minutes)")
+    print(f"\n{'variant':>12s} {'load':>9s} {'main job':>8s} {'collect':>7s} {'augment':>7s} {'train':>7s} "
+          f"{'(sum)':>7s} {'eval':>6s}   (minutes; train = wall time of the training stage, sum = its methods')")
     for r in rows:
         s = r["stages"]
-        print(f"{r['variant']:>12s} {r['load_before']:>4.2f}/{r['load_after']:<4.2f} {r['wall_s'] / 60:>8.1f} "
-              f"{s['collect_s'] / 60:>7.1f} {s['augment_s'] / 60:>7.1f} {s['train_wall_s'] / 60:>7.1f} "
-              f"{s['eval_s'] / 60:>6.1f}")
+        lent = "*" if r.get("data_lent") else " "
+        print(f"{r['variant']:>12s} {r['load_before']:>4.2f}/{r['load_after']:<4.2f} {s['main_job_s'] / 60:>8.1f} "
+              f"{s['collect_s'] / 60:>6.1f}{lent} {s['augment_s'] / 60:>6.1f}{lent} {s['train_wall_s'] / 60:>7.1f} "
+              f"{s['train_sum_s'] / 60:>7.1f} {s['eval_s'] / 60:>6.1f}")
+    if any(r.get("data_lent") for r in rows):
+        print("* collected (and augmented) by the run that lent its data (--data-from), timed there")
     print(f"\n{'variant':>12s} {'method':>9s} {'train min':>9s} {'epochs':>7s} {'val Brier':>9s} "
           + " ".join(f"{m:>6s}" for m in METRICS))
     for r in rows:

@@ -45,15 +45,13 @@ def _fake_run(tmp_path: Path) -> Path:
     return run
 
 
-def test_time_to_quality_stages_follow_the_parallel_training(tmp_path):
+def test_time_to_quality_reads_a_run_stage_by_stage(tmp_path):
     from evta.benchmark import METHODS
 
     row = time_to_quality.read_run(_fake_run(tmp_path), seed=0)
     stages = row["stages"]
     assert stages["collect_s"] == 120.0 and stages["augment_s"] == 5.0 and stages["eval_s"] == 22.0
-    # methods train two at a time in the configured order: (td, td_soft), then (mc, progress)
-    assert stages["train_wall_s"] == 300.0 + 200.0
-    assert stages["stages_total_s"] == 120.0 + 5.0 + 500.0 + 22.0
+    assert stages["train_sum_s"] == 300.0 + 250.0 + 120.0 + 200.0  # seed 1's entry is not seed 0's
     td = row["methods"]["td"]
     assert td["voc"] == 0.8 and td["best_epoch"] == 7 and td["epochs_run"] == 12 and td["train_s"] == 300.0
     assert row["methods"]["mc"]["voc"] == 0.7
@@ -69,3 +67,28 @@ def test_spread_check_marks_only_metrics_worse_by_more_than_the_spread(tmp_path)
         "std": {"average": {"voc": 0.05, "vroc": 0.05, "mse": 0.01, "tau_a": 0.02}}}}))
     time_to_quality.within_spread([base, other], spread)
     assert other["methods"]["td"]["holds_within_spread"] == {"voc": False, "vroc": True, "mse": True, "tau_a": True}
+
+
+def test_main_job_time_counts_lent_collection_once(tmp_path, monkeypatch):
+    import subprocess
+
+    src = _fake_run(tmp_path)  # the run that lends its data
+    (src / "data" / "seed0").mkdir(parents=True)
+    out = tmp_path / "ttq"
+    (out / "baseline").mkdir(parents=True)
+    for name in ("results.json", "benchmark.json"):
+        (out / "baseline" / name).write_text((src / name).read_text())
+    # the variant's own process trained and evaluated for 700 s; its timings are the trained methods'
+    (out / "baseline" / "timings.json").write_text(json.dumps({"seed0/train/td": 650.0, "seed0/eval/td": 10.0,
+                                                               "seed0/eval/mc": 12.0}))
+    monkeypatch.setattr(subprocess, "call", lambda *a, **k: 0)
+    args = argparse.Namespace(seed=0, preset="demo", demo_args=[])
+    ticks = iter([100.0, 800.0])
+    monkeypatch.setattr(time_to_quality.time, "perf_counter", lambda: next(ticks))
+    row = time_to_quality.run_variant("baseline", out, args, data_from=src)
+    stages = row["stages"]
+    assert row["data_lent"] and row["wall_s"] == 700.0
+    assert stages["collect_s"] == 120.0 and stages["augment_s"] == 5.0  # the lender's times
+    assert stages["train_wall_s"] == 700.0 - 22.0
+    assert stages["main_job_s"] == 700.0 + 120.0 + 5.0
+    assert (out / "baseline" / "data" / "seed0").is_symlink()

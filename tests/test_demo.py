@@ -52,6 +52,38 @@ def test_overrides_and_validation():
         preset_config("smoke", frame_skip=3)
 
 
+def _demo_cli(argv):
+    import argparse
+
+    from evta import demo
+    from evta.config import explicit_fields
+
+    parser = argparse.ArgumentParser()
+    demo.add_arguments(parser)
+    args = parser.parse_args(["--out", "x", *argv])
+    return args, preset_config(args.preset, **explicit_fields(BenchmarkConfig, args, skip=("preset", "progress_bar")))
+
+
+def test_every_demo_option_comes_from_the_config_and_an_explicit_flag_beats_the_preset():
+    import dataclasses
+
+    # every field is an option: the config is the one place options, defaults and help live
+    args, cfg = _demo_cli([])
+    for field in dataclasses.fields(BenchmarkConfig):
+        if field.name not in ("preset", "progress_bar"):
+            assert hasattr(args, field.name), field.name
+    assert cfg.epochs == PRESETS["demo"]["epochs"] and cfg.patience == PRESETS["demo"]["patience"]
+    # a flag equal to the dataclass default still overrides the preset's value
+    default_epochs = BenchmarkConfig.__dataclass_fields__["epochs"].default
+    assert default_epochs != PRESETS["demo"]["epochs"]
+    _, cfg = _demo_cli(["--epochs", str(default_epochs), "--patience", "0", "--seed", "4", "5"])
+    assert cfg.epochs == default_epochs and cfg.patience == 0 and cfg.seeds == [4, 5]
+    _, cfg = _demo_cli(["--preset", "smoke", "--methods", "td", "mc", "--progress-failures", "--stride", "4",
+                        "--precision", "bf16-target"])
+    assert cfg.methods == ["td", "mc"] and cfg.progress_failures and cfg.stride == 4
+    assert cfg.precision == "bf16-target" and cfg.tasks == preset_config("smoke").tasks
+
+
 def test_split_seeds_are_distinct():
     seeds = [split_seed(s, split) for s in range(5) for split in SPLITS]
     assert len(set(seeds)) == len(seeds)

@@ -36,8 +36,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from .config import opt
 from .envs.tasks import difficulty_of, resolve_tasks
-from .observations import DEFAULT_OBS_SET
+from .observations import DEFAULT_OBS_SET, OBS_SETS
+from .store import write_atomic
 
 # method id -> (name in results.json, label in tables, training objective, training split)
 METHODS: dict[str, tuple[str, str, str, str]] = {
@@ -62,61 +64,58 @@ GOALS: tuple[tuple[str, str, float], ...] = (("voc", ">=", 0.90), ("vroc", ">=",
 
 @dataclasses.dataclass
 class BenchmarkConfig:
-    """Sizes are per task and per seed."""
+    """Every option of ``evta demo``: its fields are the command line (``--name``), sizes are per task and per
+    seed, and a preset (:data:`PRESETS`) only sets fields the command line did not give."""
 
     preset: str = "smoke"
-    tasks: list[str] = dataclasses.field(default_factory=lambda: ["smoke"])
-    seeds: list[int] = dataclasses.field(default_factory=lambda: [0])
-    episodes: int = 8
-    """noisy-expert training rollouts per task"""
-    train_demos: int | None = None
-    """expert demos per task for the progress baseline (default: ``episodes``, the same episode budget)"""
-    demos: int = 4
-    """held-out expert demos per task (VOC/VROC)"""
-    eval_rollouts: int = 6
-    """held-out noisy-expert rollouts per task (MSE, τ_a, Brier, ECE)"""
-    epochs: int = 2
-    methods: list[str] = dataclasses.field(default_factory=lambda: list(METHODS))
-    workers: int = 2
-    threads: int = 2
-    jobs: int = 2
-    """methods trained at once, each in its own process with ``threads // jobs`` torch threads. On 2 cores
-    the demo's two TD models took 8.4-10.5 min side by side, against ~6 min each alone with 2 threads."""
-    size: int = 64
-    cameras: list[str] = dataclasses.field(default_factory=lambda: ["corner", "gripperPOV"])
-    frame_skip: int = 2
-    window: int = 5
-    stride: int = 2
-    every: int = 3
-    val_fraction: float = 0.15
-    lr: float = 3e-4
-    ema_every: int = 16
-    """TD target update interval K (the paper's 16); MC and progress have no target network"""
-    batch_size: int = 32
-    chunk: int = 8
-    anchor_every: int = 16
-    """training anchors every k env steps plus the terminal frame (0: every stored frame, in chunks)"""
-    terminal_weight: float = 1.0
-    """loss weight of terminal tuples"""
-    context: str = "all"
-    """frames the temporal core reads: ``window`` (newest w of x_t⁺) or ``all`` (x_t⁺ whole)"""
-    long_windows: float = 0.5
-    """share of chunks trained on w+1-frame windows (with ``context="all"``)"""
-    precision: str = "fp32"
-    """arithmetic of the training step: ``fp32``, ``bf16-target`` (TD target pass) or ``bf16``"""
-    patience: int = 0
-    """early stopping after this many epochs without a better validation score (0: every epoch)"""
-    d_model: int = 128
-    n_layers: int = 2
-    text_encoder: str = "minilm"
-    obs_set: str = DEFAULT_OBS_SET
-    """what every method's model reads (and soft targets embed): cameras+proprio, cameras or privileged"""
-    progress_failures: bool = False
-    """progress baseline: also train on the noisy rollouts' failures (perturbed actions) with label 0"""
-    schedule: str | None = None
-    """noise schedule JSON from ``evta calibrate`` for caps and noisy-expert settings (default: the packaged one)"""
-    cache_episodes: int = 512
-    """decoded training episodes kept in memory (the demo's training set fits: ~1.2 MB an episode)"""
+    tasks: list[str] = opt(["smoke"], "MetaWorld env names, presets (smoke, demo, full) or levels (easy, medium, "
+                                      "hard, very_hard)")
+    seeds: list[int] = opt([0], "benchmark seeds (each gets its own data, training and evaluation)",
+                           aliases=["--seed"])
+    episodes: int = opt(8, "noisy-expert training rollouts per task")
+    train_demos: int | None = opt(None, "expert training demos per task for the progress baseline (default: "
+                                        "--episodes, the same episode budget)")
+    demos: int = opt(4, "held-out expert demos per task (VOC/VROC)")
+    eval_rollouts: int = opt(6, "held-out noisy-expert rollouts per task (MSE, tau_a, Brier, ECE)")
+    epochs: int = opt(2, "training epochs for every method (at most, with --patience)")
+    methods: list[str] = opt(list(METHODS), "td (eVTA), td_soft (eVTA + soft targets), mc (MC regression), "
+                                            "progress (from demos)", choices=list(METHODS))
+    workers: int = opt(2, "collection worker processes")
+    threads: int = opt(2, "torch CPU threads")
+    jobs: int = opt(2, "methods trained at once, each in its own process with threads // jobs torch threads")
+    size: int = opt(64, "image height and width")
+    cameras: list[str] = opt(["corner", "gripperPOV"], "cameras to render")
+    frame_skip: int = opt(2, "store every k-th env step (the stride must be a multiple)")
+    window: int = opt(5, "frames per window w")
+    stride: int = opt(2, "environment steps between window frames s")
+    every: int = opt(3, "evaluation anchor spacing in stored frames (3 = 6 env steps)")
+    val_fraction: float = opt(0.15, "share of each method's training episodes held out for early stopping")
+    lr: float = opt(3e-4, "learning rate")
+    ema_every: int = opt(16, "TD target update interval K in optimizer steps (16, as in the paper; MC and "
+                             "progress have no target network)")
+    batch_size: int = opt(32, "windows per step")
+    chunk: int = opt(8, "consecutive anchors per chunk (with --anchor-every 0)")
+    anchor_every: int = opt(16, "training anchors every k env steps plus the terminal frame (0: every stored "
+                                "frame, in chunks)")
+    terminal_weight: float = opt(1.0, "loss weight of terminal tuples")
+    context: str = opt("all", "frames the temporal core reads: window (newest w of x_t+) or all (x_t+ whole)",
+                       choices=["window", "all"])
+    long_windows: float = opt(0.5, "share of chunks trained on w+1-frame windows (with --context all)")
+    precision: str = opt("fp32", "training arithmetic: fp32, bf16-target (TD target pass under bf16 autocast) or "
+                                 "bf16 (the whole forward pass); pays only on CPUs with AMX/AVX-512-bf16 and GPUs",
+                         choices=["fp32", "bf16-target", "bf16"])
+    patience: int = opt(0, "stop a method after this many epochs without a better validation score (0: never)")
+    d_model: int = opt(128, "model width")
+    n_layers: int = opt(2, "temporal transformer layers")
+    text_encoder: str = opt("minilm", "task-text encoder", choices=["minilm", "hash"])
+    obs_set: str = opt(DEFAULT_OBS_SET, "what every model reads: cameras+proprio (cameras + hand position and "
+                                        "gripper), cameras, or privileged (MetaWorld's full 39-d state too: a "
+                                        "reference row)", choices=list(OBS_SETS))
+    progress_failures: bool = opt(False, "progress baseline: also train on noisy-rollout failures with label 0")
+    schedule: str | None = opt(None, "noise schedule JSON from `evta calibrate` (default: the one packaged "
+                                     "with evta)")
+    cache_episodes: int = opt(512, "decoded training episodes kept in memory (the demo's training set fits: "
+                                   "~1.2 MB an episode)")
     progress_bar: bool = True
 
     def __post_init__(self) -> None:
@@ -189,7 +188,7 @@ class Timings:
             self.data = {**self.data, **json.loads(self.path.read_text())}
         self.data[key] = round(float(seconds), 2)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.path.write_text(json.dumps(self.data, indent=1, sort_keys=True) + "\n")
+        write_atomic(self.path, (json.dumps(self.data, indent=1, sort_keys=True) + "\n").encode())
 
 
 def _log(message: str) -> None:

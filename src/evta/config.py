@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import types
 import typing
 from typing import Any
 
@@ -49,31 +50,43 @@ def explicit_fields(cls: type, args: argparse.Namespace, skip: tuple[str, ...] =
     return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if f.name in given and f.name not in skip}
 
 
-def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+def _show(value: Any) -> str:
+    return " ".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+
+
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (),
+                            presets: dict[str, dict[str, Any]] | None = None) -> None:
+    """One ``--field-name`` option per field of ``cls`` that has help text (:func:`opt`): its type, default,
+    choices and help come from the field. ``presets`` (name -> field values) are listed in each field's help
+    where they set it. A field's ``aliases`` metadata adds more option strings."""
     hints = typing.get_type_hints(cls)
     group = parser.add_argument_group(cls.__name__)
     for f in dataclasses.fields(cls):
         if f.name in skip or not f.metadata.get("help"):
             continue
-        flag = "--" + f.name.replace("_", "-")
+        flags = ["--" + f.name.replace("_", "-"), *f.metadata.get("aliases", ())]
         hint = hints[f.name]
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        kwargs: dict[str, Any] = {"default": default, "help": f"{f.metadata['help']} (default: {default})",
+        shown = f"default: {_show(default)}"
+        set_by = [f"{name} {_show(values[f.name])}" for name, values in (presets or {}).items() if f.name in values]
+        if set_by:
+            shown += "; presets: " + ", ".join(set_by)
+        kwargs: dict[str, Any] = {"default": default, "help": f"{f.metadata['help']} ({shown})".replace("%", "%%"),
                                   "dest": f.name}
         if "choices" in f.metadata:
             kwargs["choices"] = f.metadata["choices"]
         if hint is bool:
-            group.add_argument(flag, action=_Bool, **kwargs)
+            group.add_argument(*flags, action=_Bool, **kwargs)
             continue
         origin = typing.get_origin(hint)
         args = [a for a in typing.get_args(hint) if a is not type(None)]
         if origin in (list, tuple):
-            group.add_argument(flag, nargs="*", type=args[0] if args and args[0] is not Ellipsis else str,
+            group.add_argument(*flags, nargs="*", type=args[0] if args and args[0] is not Ellipsis else str,
                                action=_Store, **kwargs)
-        elif origin is typing.Union or (args and origin is not None):
-            group.add_argument(flag, type=args[0], action=_Store, **kwargs)
+        elif origin is typing.Union or origin is types.UnionType or (args and origin is not None):
+            group.add_argument(*flags, type=args[0], action=_Store, **kwargs)
         else:
-            group.add_argument(flag, type=hint, action=_Store, **kwargs)
+            group.add_argument(*flags, type=hint, action=_Store, **kwargs)
 
 
 def dataclass_from_args(cls: type, args: argparse.Namespace, **extra: Any) -> Any:

@@ -45,13 +45,12 @@ from typing import Any
 import numpy as np
 
 from .observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
+from .rl.run import ALGOS, EVAL_SEED
 from .store import EpisodeStore, write_atomic
 
 STATE_FORMAT = "evta-rler-state"
 STATE_VERSION = 1
-ALGOS = ("iql", "ppo", "grpo")
 ROLLOUT, EVAL_ID, EVAL_OOD = "rollout", "eval-id", "eval-ood"
-EVAL_SEED = 10_000
 STEPS = ("collect", "reward", "relabel", "policy", "eval")
 FIXED_STEPS = ("reward", "relabel", "policy", "eval")
 
