@@ -174,7 +174,8 @@ def print_table(rows: list[dict[str, Any]]) -> None:
         for method, v in r["methods"].items():
             cells = " ".join(f"{v[m]:>6.3f}" if v[m] is not None else f"{'n/a':>6s}" for m in METRICS)
             val = f"{v['best_val_score']:.4f}" if v["best_val_score"] is not None else "n/a"
-            epochs = f"{v['best_epoch']}/{v['epochs_run']}" if v["best_epoch"] is not None else "n/a"
+            # best epoch counted from 1, of the epochs run
+            epochs = f"{v['best_epoch'] + 1}/{v['epochs_run']}" if v["best_epoch"] is not None else "n/a"
             held = v.get("holds_within_spread")
             tail = "" if held is None else "  worse than 1 seed-spread: " + (
                 ", ".join(m for m, ok in held.items() if not ok) or "none")
