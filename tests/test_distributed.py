@@ -85,10 +85,15 @@ def test_two_processes_match_one_process(tmp_path):
         p0, p1, p2 = init.predict(ep), one.predict(ep), two.predict(ep)
         assert np.abs(p1 - p0).max() > 1e-2  # training moved the predictions ...
         assert np.allclose(p1, p2, atol=1e-5)  # ... and both runs moved them the same way
-    # Parameters agree loosely only: Adam rescales float-noise gradients of weights whose exact gradient is
-    # zero (attention key biases) to full-size steps; those weights do not change any output.
+    # Parameters agree loosely only, and the attention key biases not at all: their exact gradient is zero
+    # (a bias added to every key shifts all of a query's logits alike), so Adam rescales float noise to
+    # full-size steps; they do not change any output (checked above).
     for k, v in one.state_dict().items():
-        assert torch.allclose(v, two.state_dict()[k], atol=1e-3), k
+        w = two.state_dict()[k]
+        if k.endswith("self_attn.in_proj_bias"):  # [query; key; value] biases: leave out the key third
+            d = v.shape[0] // 3
+            v, w = torch.cat([v[:d], v[2 * d:]]), torch.cat([w[:d], w[2 * d:]])
+        assert torch.allclose(v, w, atol=1e-3), k
 
 
 def test_one_process_matches_the_plain_training_loop():
