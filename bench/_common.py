@@ -65,6 +65,14 @@ def require_idle(args: argparse.Namespace, what: str) -> float:
     return load
 
 
+def parse_timing_args(parser: argparse.ArgumentParser, what: str) -> tuple[argparse.Namespace, float]:
+    """A timing benchmark's arguments (``--busy-ok`` added) and the load average it starts at; refuses a busy
+    machine (:func:`require_idle`)."""
+    add_idle_argument(parser)
+    args = parser.parse_args()
+    return args, require_idle(args, what)
+
+
 def machine() -> dict[str, Any]:
     import torch
 

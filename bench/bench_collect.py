@@ -25,9 +25,9 @@ import time
 from pathlib import Path
 
 try:
-    from _common import add_idle_argument, require_idle
+    from _common import parse_timing_args
 except ImportError:  # imported as bench.bench_collect
-    from bench._common import add_idle_argument, require_idle
+    from bench._common import parse_timing_args
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -71,9 +71,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_collect.json"))
-    add_idle_argument(parser)
-    args = parser.parse_args()
-    load_at_start = require_idle(args, 'bench_collect')
+    args, load_at_start = parse_timing_args(parser, "bench_collect")
 
     runs = []
     with tempfile.TemporaryDirectory() as tmp:

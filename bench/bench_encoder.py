@@ -23,9 +23,9 @@ from pathlib import Path
 import torch
 
 try:
-    from _common import add_idle_argument, machine, require_idle, write_json
+    from _common import machine, parse_timing_args, write_json
 except ImportError:  # imported as bench.bench_encoder
-    from bench._common import add_idle_argument, machine, require_idle, write_json
+    from bench._common import machine, parse_timing_args, write_json
 
 from evta.models.reward_model import ConvEncoder
 
@@ -50,9 +50,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=8, help="interleaved rounds over the variants")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile (minutes to compile)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_encoder.json"))
-    add_idle_argument(parser)
-    args = parser.parse_args()
-    load = require_idle(args, "bench_encoder")
+    args, load = parse_timing_args(parser, "bench_encoder")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     enc = ConvEncoder((32, 64, 64, 128), 128)

@@ -21,9 +21,9 @@ from collections import defaultdict
 from pathlib import Path
 
 try:
-    from _common import add_idle_argument, require_idle
+    from _common import parse_timing_args
 except ImportError:  # imported as bench.bench_flops
-    from bench._common import add_idle_argument, require_idle
+    from bench._common import parse_timing_args
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -52,9 +52,7 @@ def main() -> None:
     parser.add_argument("--matmul", type=int, default=1024)
     parser.add_argument("--frame-skip", type=int, default=2)
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_flops.json"))
-    add_idle_argument(parser)
-    args = parser.parse_args()
-    load_at_start = require_idle(args, 'bench_flops')
+    args, load_at_start = parse_timing_args(parser, "bench_flops")
     torch.set_num_threads(args.threads)
 
     peak = matmul_peak(args.matmul, 10)

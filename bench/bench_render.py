@@ -21,9 +21,9 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 try:
-    from _common import add_idle_argument, machine, require_idle, write_json
+    from _common import machine, parse_timing_args, write_json
 except ImportError:  # imported as bench.bench_render
-    from bench._common import add_idle_argument, machine, require_idle, write_json
+    from bench._common import machine, parse_timing_args, write_json
 
 
 def main() -> None:
@@ -33,9 +33,7 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--renders", type=int, default=100, help="renders per measurement (best of 3 blocks)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_render.json"))
-    add_idle_argument(parser)
-    args = parser.parse_args()
-    load = require_idle(args, "bench_render")
+    args, load = parse_timing_args(parser, "bench_render")
 
     import mujoco
     import numpy as np

@@ -32,9 +32,9 @@ import numpy as np
 import torch
 
 try:
-    from _common import add_idle_argument, machine, require_idle, write_json
+    from _common import machine, parse_timing_args, write_json
 except ImportError:  # imported as bench.bench_scoring
-    from bench._common import add_idle_argument, machine, require_idle, write_json
+    from bench._common import machine, parse_timing_args, write_json
 from evta.episode import Episode
 from evta.models.reward_model import ModelConfig, RewardModel
 from evta.windows import PAD, window_indices
@@ -154,9 +154,7 @@ def main() -> None:
     parser.add_argument("--last-layer", choices=["both", "reward-row", "all-rows"], default="both",
                         help="the last transformer layer at the [REWARD] row only (as shipped), at every row, or both")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_scoring.json"))
-    add_idle_argument(parser)
-    args = parser.parse_args()
-    load = require_idle(args, "bench_scoring")
+    args, load = parse_timing_args(parser, "bench_scoring")
     torch.set_num_threads(args.threads)
 
     modes = {"both": [False, True], "reward-row": [True], "all-rows": [False]}[args.last_layer]

@@ -51,10 +51,10 @@ from evta.training import (
 )
 
 try:
-    from _common import add_idle_argument, cpu_has_bf16, machine, require_idle, write_json
+    from _common import cpu_has_bf16, machine, parse_timing_args, write_json
     from bench_training import counting_mode, make_episodes
 except ImportError:  # run from the repository root
-    from bench._common import add_idle_argument, cpu_has_bf16, machine, require_idle, write_json
+    from bench._common import cpu_has_bf16, machine, parse_timing_args, write_json
     from bench.bench_training import counting_mode, make_episodes
 
 
@@ -71,9 +71,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_td_vs_mc.json"))
-    add_idle_argument(parser)
-    args = parser.parse_args()
-    load = require_idle(args, "bench_td_vs_mc")
+    args, load = parse_timing_args(parser, "bench_td_vs_mc")
     torch.set_num_threads(args.threads)
 
     episodes = make_episodes(6, 61, 64, args.frame_skip)

@@ -33,9 +33,9 @@ import time
 from pathlib import Path
 
 try:
-    from _common import add_idle_argument, require_idle
+    from _common import parse_timing_args
 except ImportError:  # imported as bench.bench_training
-    from bench._common import add_idle_argument, require_idle
+    from bench._common import parse_timing_args
 
 import numpy as np
 import torch
@@ -139,9 +139,7 @@ def main() -> None:
     parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
     parser.add_argument("--flops-only", action="store_true", help="count FLOPs, skip the timing (fast, noise-free)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_training.json"))
-    add_idle_argument(parser)
-    args = parser.parse_args()
-    load_at_start = require_idle(args, 'bench_training')
+    args, load_at_start = parse_timing_args(parser, "bench_training")
     torch.set_num_threads(args.threads)
     rows = []
     for frame_skip, method in [(f, m) for f in args.frame_skips for m in args.methods]:

@@ -21,9 +21,9 @@ import time
 from pathlib import Path
 
 try:
-    from _common import add_idle_argument, require_idle
+    from _common import parse_timing_args
 except ImportError:  # imported as bench.bench_wrapper
-    from bench._common import add_idle_argument, require_idle
+    from bench._common import parse_timing_args
 
 import numpy as np
 import torch
@@ -61,9 +61,7 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="bench/out/bench_wrapper.json")
-    add_idle_argument(parser)
-    args = parser.parse_args()
-    load_at_start = require_idle(args, 'bench_wrapper')
+    args, load_at_start = parse_timing_args(parser, "bench_wrapper")
     torch.set_num_threads(args.threads)
 
     from evta.models.reward_model import ModelConfig, RewardModel

@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from _common import add_idle_argument, require_idle
+from _common import parse_timing_args
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "out"
@@ -77,9 +77,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smaller sizes: a smoke run")
     parser.add_argument("--only", nargs="+", choices=list(BENCHES), default=None)
     parser.add_argument("--skip", nargs="+", choices=list(BENCHES), default=[])
-    add_idle_argument(parser)
-    args = parser.parse_args()
-    load_at_start = require_idle(args, "run_all")
+    args, load_at_start = parse_timing_args(parser, "run_all")
 
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
     env.setdefault("MUJOCO_GL", "egl")

@@ -105,7 +105,6 @@ def run_variant(name: str, out: Path, args: argparse.Namespace, data_from: Path 
     own = 0.0 if lent else stages["collect_s"] + stages["augment_s"]
     stages["train_wall_s"] = round(max(0.0, row["wall_s"] - own - stages["eval_s"]), 1)
     stages["main_job_s"] = round(row["wall_s"] + (stages["collect_s"] + stages["augment_s"] if lent else 0.0), 1)
-    stages.pop("stages_total_s", None)
     return row
 
 

@@ -63,9 +63,9 @@ def test_row_only_is_less_work():
 def test_task_embeddings_are_cached_per_task_and_give_the_same_tokens():
     torch.manual_seed(0)
     model = RewardModel.for_episodes([_episode()], text_encoder="hash", d_model=32, n_layers=1)
-    model.cache_task_embeddings = False
-    plain = model.task_tokens(TASKS).detach()
-    model.cache_task_embeddings = True
+    from evta.text import embed_texts
+
+    plain = model.text_proj(torch.from_numpy(embed_texts(TASKS, "hash"))).detach()  # one embedding per window
     cached = model.task_tokens(TASKS).detach()
     torch.testing.assert_close(plain, cached)
     assert set(model._task_embeddings) == set(TASKS)  # one entry per distinct task

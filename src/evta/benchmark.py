@@ -40,6 +40,7 @@ from .config import opt
 from .envs.tasks import difficulty_of, resolve_tasks
 from .observations import DEFAULT_OBS_SET, OBS_SETS
 from .store import write_atomic
+from .training import PRECISIONS
 
 # method id -> (name in results.json, label in tables, training objective, training split)
 METHODS: dict[str, tuple[str, str, str, str]] = {
@@ -103,7 +104,7 @@ class BenchmarkConfig:
     long_windows: float = opt(0.5, "share of chunks trained on w+1-frame windows (with --context all)")
     precision: str = opt("fp32", "training arithmetic: fp32, bf16-target (TD target pass under bf16 autocast) or "
                                  "bf16 (the whole forward pass); pays only on CPUs with AMX/AVX-512-bf16 and GPUs",
-                         choices=["fp32", "bf16-target", "bf16"])
+                         choices=list(PRECISIONS))
     patience: int = opt(0, "stop a method after this many epochs without a better validation score (0: never)")
     d_model: int = opt(128, "model width")
     n_layers: int = opt(2, "temporal transformer layers")

@@ -106,9 +106,8 @@ class ConvEncoder(nn.Module):
 
     micro_batch: int = 64
     """Images per convolution call. Every image is encoded on its own (GroupNorm is per image), so splitting
-    a batch changes no result; on CPU, feature maps of ~64 images stay small enough to be reused from the
-    allocator's heap and the caches, which made forward + backward ~1.4x faster than one call over the
-    ~350 images of a training step (bench/bench_encoder.py). 0: one call."""
+    a batch changes no result; on CPU it made a training step 1.18x (TD) and 1.32x (MC) faster than one call
+    over its ~350 images (``bench/bench_td_vs_mc.py``, the ``one encoder call`` rows). 0: one call."""
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:  # uint8 [N, H, W, 3] -> [N, d]
         if self.micro_batch and images.shape[0] > self.micro_batch:
@@ -129,8 +128,6 @@ class RewardModel(SuccessModel):
 
     reward_row_only: bool = True
     """Compute the last transformer layer at the ``[REWARD]`` row only (the same output, less work)."""
-    cache_task_embeddings: bool = True
-    """Keep each task's frozen text embedding on the model's device after its first use."""
 
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -201,16 +198,12 @@ class RewardModel(SuccessModel):
         on the device) and projected once per call, then gathered for the ``B`` windows."""
         order: dict[str, int] = {}
         index = [order.setdefault(t, len(order)) for t in tasks]
-        if self.cache_task_embeddings:
-            cache = self._task_embeddings
-            missing = [t for t in order if t not in cache]
-            if missing:
-                for t, e in zip(missing, embed_texts(missing, self.config.text_encoder)):
-                    cache[t] = torch.from_numpy(e).to(self.device)
-            emb = torch.stack([cache[t] for t in order])
-        else:  # the plain path (kept for the benchmark that measures the cache)
-            emb = torch.from_numpy(embed_texts(list(order), self.config.text_encoder)).to(self.device)
-        projected = self.text_proj(emb)
+        cache = self._task_embeddings
+        missing = [t for t in order if t not in cache]
+        if missing:
+            for t, e in zip(missing, embed_texts(missing, self.config.text_encoder)):
+                cache[t] = torch.from_numpy(e).to(self.device)
+        projected = self.text_proj(torch.stack([cache[t] for t in order]))
         if len(order) == 1:
             return projected.expand(len(index), -1)
         return projected[torch.as_tensor(index, device=projected.device)]
