@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -90,6 +91,15 @@ class GaussianPolicy(nn.Module):
             return mean.numpy()
         noise = torch.randn(mean.shape, generator=generator)
         return (mean + noise * self.log_std.exp()).numpy()
+
+    def with_std(self, sigma: float) -> GaussianPolicy:
+        """A copy exploring with standard deviation ``sigma`` on every action dimension (the mean unchanged)."""
+        if not (math.isfinite(sigma) and sigma > 0):
+            raise ValueError(f"exploration sigma must be a positive number, got {sigma!r}")
+        policy = self.copy()
+        with torch.no_grad():
+            policy.log_std.fill_(math.log(sigma))
+        return policy
 
     def as_env_policy(self, deterministic: bool = True, name: str = "bc") -> EnvPolicy:
         return EnvPolicy(self, deterministic=deterministic, name=name)

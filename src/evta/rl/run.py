@@ -4,7 +4,7 @@ algorithm on one MetaWorld task and seed; writes ``metrics.json``, ``curve.json`
     evta rl --task push-v3 --reward evta --reward-model runs/push/td --algo grpo --episodes 128 --seed 0 --out out/cell
 
 Rewards: ``sparse`` (1 at success), ``recap`` (−1 per step, large negative at failure, normalised),
-and ``mc`` / ``progress`` / ``evta`` (``p̂ − 1`` of a reward model trained with that objective; pass its
+and ``mc`` / ``progress`` / ``evta`` / ``evta_soft`` (``p̂ − 1`` of a reward model trained with that objective; pass its
 directory; the model reads its own observation set, which ``--obs-set`` checks, and the env renders the
 cameras it needs). Algorithms: ``ppo`` (SB3, online, reward through the env wrapper), ``grpo`` (online,
 group-relative), ``iql`` (offline: ``--episodes`` BC rollouts are collected once, relabelled, then IQL).
@@ -31,7 +31,7 @@ from ..observations import OBS_SETS, check_obs_set
 from .baseline_rewards import BASELINE_REWARDS, BaselineRewardWrapper, baseline_reward
 from .reward import episode_rewards, success_step_of
 
-REWARDS = ("sparse", "recap", "mc", "progress", "evta")
+REWARDS = ("sparse", "recap", "mc", "progress", "evta", "evta_soft")
 ALGOS = ("ppo", "grpo", "iql")
 EVAL_SEED = 10_000
 IQL_DATA_SEED = 2_000_000
@@ -62,6 +62,10 @@ class CellConfig:
     max_steps: int | None = None
     eval_episodes: int = 30
     curve_points: int = 4
+    curve_eval_episodes: int | None = None
+    """evaluation episodes per point along training (the first of the fixed seeds; None: ``eval_episodes``)"""
+    sigma: float | None = None
+    """exploration standard deviation of the fine-tuning (None: the BC policy's own, σ ≈ 0.1)"""
     bc_dir: str | None = None
     iql_steps: int = 3000
     lr: float | None = None
@@ -80,6 +84,10 @@ class CellConfig:
             check_obs_set(self.obs_set, "--obs-set")
         if self.episodes < 1 or self.eval_episodes < 1:
             raise ValueError("--episodes and --eval-episodes must be >= 1")
+        if self.curve_eval_episodes is not None and not 1 <= self.curve_eval_episodes <= self.eval_episodes:
+            raise ValueError("--curve-eval-episodes must be in [1, --eval-episodes]")
+        if self.sigma is not None and not self.sigma > 0:
+            raise ValueError(f"--sigma must be > 0, got {self.sigma}")
         preset = TASK_PRESETS.get(self.task, DEFAULT_PRESET)
         self.num_demos = self.num_demos or preset["num_demos"]
         self.max_steps = self.max_steps or preset["max_steps"]
@@ -170,10 +178,13 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     eval_env = make_task_env(cfg.task, max_steps=cfg.max_steps)
     bc, bc_meta = load_or_train_bc(cfg, eval_env)
+    if cfg.sigma is not None:  # evaluation is deterministic: σ only shapes the exploration
+        bc = bc.with_std(cfg.sigma)
     reward = RewardSpec(cfg.reward, cfg.max_steps, cfg.reward_model, cfg.obs_set)
+    curve_seeds = eval_seeds(cfg)[:cfg.curve_eval_episodes or cfg.eval_episodes]
 
     def evaluate(policy) -> float:
-        return evaluate_policy(eval_env, policy, eval_seeds(cfg))["success_rate"]
+        return evaluate_policy(eval_env, policy, curve_seeds)["success_rate"]
 
     curve = [{"episodes": 0, "eval_success": bc_meta["eval"]["success_rate"]}]
     every = max(1, cfg.episodes // max(1, cfg.curve_points))
@@ -291,6 +302,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=None, help="episode cap (default: task preset)")
     parser.add_argument("--eval-episodes", type=int, default=30, help="fixed evaluation episodes")
     parser.add_argument("--curve-points", type=int, default=4, help="evaluations along training")
+    parser.add_argument("--curve-eval-episodes", type=int, default=None,
+                        help="evaluation episodes per point along training (default: --eval-episodes)")
+    parser.add_argument("--sigma", type=float, default=None,
+                        help="exploration std of the fine-tuning (default: the BC policy's, about 0.1)")
     parser.add_argument("--iql-steps", type=int, default=3000, help="IQL gradient steps")
     parser.add_argument("--lr", type=float, default=None, help="policy learning rate (default: per algorithm)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -300,7 +315,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = CellConfig(task=args.task, reward=args.reward, algo=args.algo, episodes=args.episodes, seed=args.seed,
                      out=args.out, reward_model=args.reward_model, obs_set=args.obs_set, num_demos=args.num_demos,
                      bc_epochs=args.bc_epochs, max_steps=args.max_steps, eval_episodes=args.eval_episodes,
-                     curve_points=args.curve_points, bc_dir=args.bc_dir, iql_steps=args.iql_steps, lr=args.lr,
+                     curve_points=args.curve_points, curve_eval_episodes=args.curve_eval_episodes,
+                     sigma=args.sigma, bc_dir=args.bc_dir, iql_steps=args.iql_steps, lr=args.lr,
                      threads=args.threads)
     m = run_cell(cfg)
     print(f"{cfg.task} {cfg.reward}/{cfg.algo} seed {cfg.seed}: success {m['bc_success']:.2f} (BC) -> "
