@@ -1,128 +1,428 @@
-"""The reward comparison table: rewards × MetaWorld tasks × seeds, same BC start, same budget.
+"""The reward comparison table: six rewards × MetaWorld tasks × seeds, same BC start, same budget, paired.
 
-For each task: the few-shot BC start policy (shared by every cell); reward models trained once on the
-``--obs-set`` observations (default cameras+proprio; ``privileged`` renders no cameras and reads the
-simulator state, as the earlier state-only tables did) — ``evta`` (TD) and ``mc`` on rollouts of the BC
-policy itself (stochastic, the "rollouts of the SFT policy" of the paper), ``progress`` on expert
-demonstrations — then one
-``evta rl`` cell per (reward, seed): the same algorithm, the same number of interaction episodes, and
-success over the same fixed evaluation episodes. Cells already finished are skipped (rerun to resume).
+Per task (prepared once, shared by every cell of the task):
 
-    .venv/bin/python bench/rl_table.py --tasks push-v3 reach-v3 drawer-close-v3 --seeds 0 1 --episodes 128
-    .venv/bin/python bench/rl_table.py ... --background     # detached; log in bench/out/rl_table.log
+1. the few-shot BC start policy (``evta rl``'s cache), evaluated on the fixed evaluation episodes;
+2. a **gate set**: ``--gate-groups`` initial layouts × ``--group-size`` stochastic rollouts of the BC start
+   at the exploration ``--sigma`` of the RL runs. It measures the fraction of groups with mixed outcomes
+   (what GRPO can learn from) and every reward's quality on the policy's own data: held-out τ_a of the
+   terminal p̂ against the outcome, and the within-group τ_a and closeness Spearman of episode returns
+   (:mod:`evta.metrics`);
+3. reward models trained on ``--rm-layouts`` × ``--group-size`` further rollouts of the same policy at the
+   same σ (``progress`` on expert demonstrations): ``mc``, ``evta`` (TD) and ``evta_soft`` (TD on soft
+   targets from :func:`evta.augment.soft_target_episodes`), each with early stopping on a validation split
+   of its training rollouts (``--rm-epochs`` cap, ``--rm-patience``). A model whose held-out τ_a is below
+   ``--gate`` is reported as missing the gate; its cells are run and marked, never silently pooled.
 
-Writes bench/out/rl_table.json, bench/out/rl_table.md and bench/out/rl_curves_<task>.png.
+Then one ``evta rl`` cell per (task, reward, seed): episode-level GRPO for ``--episodes`` interaction
+episodes from the BC start at σ, success on ``--eval-episodes`` fixed evaluation episodes at the end and
+``--curve-eval-episodes`` at each curve point. Every cell of a seed sees the same training layouts and
+exploration noise. The summary pairs cells over (task, seed): ``evta − X`` for every other reward and the
+BC start, with the sign-flip test, Holm's correction over the family, and 95 % t intervals (:mod:`evta.stats`).
+
+An extra set of cells (``--extra-task``) trains the ``evta`` and ``mc`` reward models on
+``--extra-obs-set`` (default the cameras plus proprioception) instead of the privileged simulator state
+of the main cells, on the same rollouts (the policy reads the state; rendering does not change them).
+
+Everything lands under ``--out-dir`` (relative paths); finished pieces are skipped on a rerun, so a killed
+run resumes where it stopped. ``--workers`` processes run tasks' preparation and cells side by side.
+
+    .venv/bin/python bench/rl_table.py --pilot --tasks push-v3 coffee-push-v3 hammer-v3 plate-slide-v3
+    .venv/bin/python bench/rl_table.py --background        # the full table, detached; log in OUT/table.log
+    .venv/bin/python bench/rl_table.py --summary-only      # the table from the cells finished so far
+
+Writes OUT/table.json, OUT/table.md and OUT/curves_<task>.png.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import json
+import multiprocessing as mp
 import os
 import subprocess
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from evta.observations import DEFAULT_OBS_SET, OBS_SETS
-
-REWARDS = ("sparse", "recap", "mc", "progress", "evta")
+REWARDS = ("sparse", "recap", "mc", "progress", "evta", "evta_soft")
+MODEL_METHOD = {"mc": "mc", "progress": "progress", "evta": "td", "evta_soft": "td"}
 CAMERAS = ("corner", "gripperPOV")
-METHOD_OF = {"evta": "td", "mc": "mc", "progress": "progress"}
+GATE_SEED, RM_SEED, DEMO_SEED = 4_000_000, 3_000_000, 5_000_000
+REFERENCE = "evta"
 
 
 def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def train_reward_models(task: str, root: Path, bc_dir: Path, args: argparse.Namespace) -> dict[str, Any]:
-    """Train the mc / progress / evta models of one task (skipped when already there)."""
+def write_json(path: Path, obj: Any) -> None:
+    from evta.store import write_atomic
+
+    write_atomic(path, (json.dumps(obj, indent=2, default=float) + "\n").encode())
+
+
+def task_root(args: argparse.Namespace, task: str) -> Path:
+    return Path(args.out_dir) / task
+
+
+def obs_root(args: argparse.Namespace, task: str, obs_set: str) -> Path:
+    return task_root(args, task) / f"obs-{obs_set}"
+
+
+def base_cell(args: argparse.Namespace, task: str):
+    from evta.rl.run import CellConfig
+
+    return CellConfig(task=task, reward="sparse", algo="grpo", episodes=args.episodes, out=str(task_root(args, task)),
+                      bc_dir=str(task_root(args, task) / "bc"), max_steps=args.max_steps,
+                      eval_episodes=args.eval_episodes, sigma=args.sigma)
+
+
+# ----------------------------------------------------------------------------------- rollout sets
+def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ...], first_seed: int, groups: int,
+                     group_size: int, max_steps: int) -> list:
+    """``groups`` layouts × ``group_size`` stochastic rollouts, kept in a store (resumed by count).
+
+    Rollout ``k`` of layout seed ``s`` draws its noise from a generator seeded ``s·1000 + k`` (as GRPO),
+    so the same set can be re-collected with other cameras and gives the same trajectories."""
     import torch
 
-    from evta.metrics import kendall_tau_a
-    from evta.rl.bc import collect_demos
     from evta.rl.grpo import sample_episode
-    from evta.rl.policies import GaussianPolicy
     from evta.rl.run import make_task_env
+    from evta.store import EpisodeStore
+
+    store = EpisodeStore(store_path)
+    total = groups * group_size
+    if len(store) < total:
+        env = make_task_env(task, cameras=cameras, max_steps=max_steps)
+        gen = torch.Generator()
+        for n in range(len(store), total):
+            seed, k = first_seed + n // group_size, n % group_size
+            gen.manual_seed(seed * 1000 + k)
+            episode, _ = sample_episode(env, policy, seed, gen)
+            store.append(episode, source="rollout", policy="bc-sigma", seed=seed, rollout=k)
+        env.close()
+    return [store[i] for i in range(total)]
+
+
+# ----------------------------------------------------------------------------------- reward quality
+def reward_quality(spec, episodes: list, max_steps: int) -> dict[str, Any]:
+    """How a reward reads the gate set: terminal quality (model rewards) and within-group ranking."""
+    from evta.metrics import kendall_tau_a, terminal_mse, within_group_closeness_spearman, within_group_tau_a
+    from evta.rl.grpo import closeness_of
+
+    groups = [ep.meta["seed"] for ep in episodes]
+    outcomes = [bool(ep.success) for ep in episodes]
+    returns = [float(np.sum(spec.episode(ep))) for ep in episodes]
+    tau = within_group_tau_a(groups, returns, outcomes)
+    out: dict[str, Any] = {"group_tau_a": tau.value if tau.groups else None, "group_tau_a_groups": tau.groups}
+    closeness = [closeness_of(ep) for ep in episodes]
+    if all(c is not None for c in closeness):
+        rho = within_group_closeness_spearman(groups, returns, outcomes, closeness)
+        out.update(group_closeness_spearman=rho.value if rho.groups else None, group_closeness_groups=rho.groups)
+    if spec.model is not None:
+        finals = [float(spec.model.predict(ep, anchors=np.array([ep.num_frames - 1]))[0]) for ep in episodes]
+        out.update(heldout_tau_a=kendall_tau_a([ep.task for ep in episodes], outcomes, finals),
+                   heldout_mse=terminal_mse(finals, [float(o) for o in outcomes]))
+    return out
+
+
+def mixed_fraction(episodes: list) -> dict[str, Any]:
+    by_group: dict[int, list[bool]] = {}
+    for ep in episodes:
+        by_group.setdefault(int(ep.meta["seed"]), []).append(bool(ep.success))
+    mixed = [0 < sum(v) < len(v) for v in by_group.values()]
+    return {"groups": len(mixed), "mixed_fraction": float(np.mean(mixed)),
+            "stochastic_success": float(np.mean([ep.success for ep in episodes]))}
+
+
+def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argparse.Namespace) -> dict[str, Any]:
+    from evta.models.factory import load_model
     from evta.training import TrainConfig, train
 
-    info_path = root / "reward_models.json"
-    if info_path.exists():
-        info = json.loads(info_path.read_text())
-        if info.get("obs_set", "privileged") != args.obs_set:  # tables before --obs-set were state-only
-            raise SystemExit(f"{info_path}: reward models of obs set {info.get('obs_set', 'privileged')!r}, but "
-                             f"--obs-set {args.obs_set}: use another --out-dir")
-        return info
-    policy = GaussianPolicy.from_pretrained(bc_dir)
-    cameras = CAMERAS if args.obs_set != "privileged" else ()  # the policy reads the state either way
-    env = make_task_env(task, cameras=cameras, max_steps=args.max_steps)
-    gen = torch.Generator().manual_seed(12345)
-    rollouts = [sample_episode(env, policy, 3_000_000 + i, gen)[0] for i in range(args.rm_rollouts)]
-    held_out = [sample_episode(env, policy, 4_000_000 + i, gen)[0] for i in range(args.rm_heldout)]
-    demos = collect_demos(task, args.rm_demos, seed=5_000_000, max_steps=args.max_steps, env=env)
-    env.close()
-    info: dict[str, Any] = {"obs_set": args.obs_set, "rollouts": len(rollouts),
-                            "rollout_success": float(np.mean([e.success for e in rollouts])),
-                            "demos": len(demos), "models": {}}
-    for reward, method in METHOD_OF.items():
-        data = demos if method == "progress" else rollouts
-        cfg = TrainConfig(method=method, epochs=args.rm_epochs, text_encoder="hash", obs_set=args.obs_set, seed=0,
-                          progress_bar=False, threads=1)
-        t0 = time.time()
-        model = train(data, cfg)
-        model.save_pretrained(root / f"rm_{reward}")
-        finals = [float(model.predict(ep, anchors=np.array([ep.num_frames - 1]))[0]) for ep in held_out]
-        outcomes = [ep.success for ep in held_out]
-        tau = kendall_tau_a([task] * len(held_out), outcomes, finals)
-        info["models"][reward] = {"method": method, "dir": str(root / f"rm_{reward}"), "seconds": time.time() - t0,
-                                  "heldout_tau_a": tau, "heldout_success": float(np.mean(outcomes))}
-        log(f"{task}: reward model {reward} ({method}) trained in {time.time() - t0:.0f} s, held-out tau_a {tau:.2f}")
-    info_path.write_text(json.dumps(info, indent=2) + "\n")
+    log_path = out.parent / f"{out.name}.train.json"  # written after the model: its presence means done
+    if log_path.exists():
+        return json.loads(log_path.read_text())
+    cfg = TrainConfig(method=MODEL_METHOD[reward], epochs=args.rm_epochs, patience=args.rm_patience,
+                      val_fraction=args.rm_val_fraction, text_encoder="hash", obs_set=obs_set, seed=0,
+                      progress_bar=False, threads=1)
+    t0 = time.time()
+    model = train(data, cfg)
+    model.save_pretrained(out)
+    load_model(out)  # fails here, not in a cell, if the checkpoint does not load
+    log_ = model.training_log
+    info = {"method": cfg.method, "seconds": time.time() - t0, "epochs_run": log_["epoch"],
+            "best_epoch": None if log_["best_epoch"] is None else log_["best_epoch"] + 1,
+            "stopped_early": bool(log_.get("stopped_early", False)), "epoch_cap": args.rm_epochs,
+            "train_episodes": log_["train_episodes"], "val_episodes": log_["val_episodes"]}
+    write_json(log_path, info)
     return info
 
 
-def summarise(cells: list[dict[str, Any]], tasks: list[str], rewards: list[str]) -> dict[str, Any]:
-    table: dict[str, Any] = {}
+def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespace) -> dict[str, Any]:
+    """BC start, gate set, reward models and their gate results for one task and observation set."""
+    import torch
+
+    from evta.augment import soft_target_episodes
+    from evta.rl.bc import collect_demos
+    from evta.rl.run import RewardSpec, load_or_train_bc
+
+    torch.set_num_threads(1)
+    root = obs_root(args, task, obs_set)
+    info_path = root / "prepared.json"
+    if info_path.exists():
+        return json.loads(info_path.read_text())
+    root.mkdir(parents=True, exist_ok=True)
+    bc, bc_meta = load_or_train_bc(base_cell(args, task))
+    explore = bc.with_std(args.sigma)
+    cameras = () if obs_set == "privileged" else CAMERAS
+    t0 = time.time()
+    gate = grouped_rollouts(root / "gate", task, explore, cameras, GATE_SEED, args.gate_groups, args.group_size,
+                            args.max_steps)
+    info: dict[str, Any] = {"task": task, "obs_set": obs_set, "sigma": args.sigma,
+                            "bc_success": bc_meta["eval"]["success_rate"], "bc_num_demos": bc_meta["key"]["num_demos"],
+                            **mixed_fraction(gate), "gate_threshold": args.gate, "rewards": {}}
+    log(f"{task} [{obs_set}]: BC {info['bc_success']:.2f}, at sigma {args.sigma} stochastic success "
+        f"{info['stochastic_success']:.2f}, mixed groups {info['mixed_fraction']:.2f} ({time.time() - t0:.0f} s)")
+    model_rewards = [r for r in rewards if r in MODEL_METHOD]
+    if model_rewards:
+        rollouts = grouped_rollouts(root / "rm_rollouts", task, explore, cameras, RM_SEED, args.rm_layouts,
+                                    args.group_size, args.max_steps)
+        info["rm_rollouts"] = len(rollouts)
+        info["rm_rollout_success"] = float(np.mean([ep.success for ep in rollouts]))
+    for reward in rewards:
+        model_dir = None
+        entry: dict[str, Any] = {}
+        if reward in MODEL_METHOD:
+            if reward == "progress":
+                from evta.envs.metaworld import make_env
+
+                env = make_env(task, cameras=cameras, max_steps=args.max_steps)
+                data = collect_demos(task, args.rm_demos, seed=DEMO_SEED, max_steps=args.max_steps, env=env)
+                env.close()
+            elif reward == "evta_soft":
+                data, summary = soft_target_episodes(rollouts, "pixels", obs_set)
+                entry["soft_targets"] = summary
+            else:
+                data = rollouts
+            model_dir = root / f"rm_{reward}"
+            entry.update(train_reward(reward, data, obs_set, model_dir, args))
+            entry["dir"] = str(model_dir)
+        spec = RewardSpec(reward, args.max_steps, str(model_dir) if model_dir else None,
+                          obs_set if model_dir else None)
+        entry.update(reward_quality(spec, gate, args.max_steps))
+        if "heldout_tau_a" in entry:
+            entry["gate_pass"] = bool(entry["heldout_tau_a"] >= args.gate)
+        info["rewards"][reward] = entry
+        log(f"{task} [{obs_set}] {reward}: " + ", ".join(
+            f"{k} {v:.2f}" for k, v in entry.items() if isinstance(v, float) and k != "seconds"))
+    info["seconds"] = time.time() - t0
+    if rewards:  # a pilot (no rewards) leaves the task to be prepared in full later
+        write_json(info_path, info)
+    return info
+
+
+# ----------------------------------------------------------------------------------- cells
+def cell_dir(args: argparse.Namespace, task: str, obs_set: str, reward: str, seed: int) -> Path:
+    return obs_root(args, task, obs_set) / f"{reward}_grpo_e{args.episodes}_seed{seed}"
+
+
+def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
+    import torch
+
+    from evta.rl.run import CellConfig, run_cell
+
+    torch.set_num_threads(1)
+    out = cell_dir(args, task, obs_set, reward, seed)
+    if (out / "metrics.json").exists():
+        return json.loads((out / "metrics.json").read_text())
+    model_dir = obs_root(args, task, obs_set) / f"rm_{reward}" if reward in MODEL_METHOD else None
+    cfg = CellConfig(task=task, reward=reward, algo="grpo", episodes=args.episodes, seed=seed, out=str(out),
+                     reward_model=str(model_dir) if model_dir else None, obs_set=obs_set if model_dir else None,
+                     bc_dir=str(task_root(args, task) / "bc"), max_steps=args.max_steps,
+                     eval_episodes=args.eval_episodes, curve_points=args.curve_points,
+                     curve_eval_episodes=args.curve_eval_episodes, sigma=args.sigma)
+    return run_cell(cfg)
+
+
+def _pool(workers: int) -> cf.Executor:
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+
+
+def run_jobs(jobs: list[tuple[str, tuple]], workers: int) -> dict[tuple, Any]:
+    """Run ``(kind, args)`` jobs on ``workers`` processes; a failed job is logged, the others go on."""
+    funcs = {"prepare": prepare, "cell": run_one_cell}
+    results: dict[tuple, Any] = {}
+    if not jobs:
+        return results
+    with _pool(workers) as pool:
+        futures = {pool.submit(funcs[kind], *a): (kind, *[x for x in a[:-1] if not isinstance(x, list)])
+                   for kind, a in jobs}
+        for fut in cf.as_completed(futures):
+            key = futures[fut]
+            try:
+                results[key] = fut.result()
+            except Exception:  # noqa: BLE001 - one broken cell must not stop the table
+                log(f"FAILED {key}:\n{traceback.format_exc()}")
+                continue
+            if key[0] == "cell":
+                m = results[key]
+                log(f"{key[1]} [{key[2]}] {key[3]} seed {key[4]}: {m['bc_success']:.2f} -> {m['final_success']:.2f} "
+                    f"({m['seconds']:.0f} s)")
+    return results
+
+
+# ----------------------------------------------------------------------------------- summary
+def load_cells(args: argparse.Namespace, sets: list[tuple[str, str, list[str]]]) -> list[dict[str, Any]]:
+    cells = []
+    for task, obs_set, rewards in sets:
+        for reward in rewards:
+            for seed in args.seeds:
+                path = cell_dir(args, task, obs_set, reward, seed) / "metrics.json"
+                if path.exists():
+                    m = json.loads(path.read_text())
+                    cells.append({"task": task, "obs_set": obs_set, "reward": reward, "seed": seed,
+                                  "bc_success": m["bc_success"], "final_success": m["final_success"],
+                                  "curve": m["curve"], "seconds": m["seconds"]})
+    return cells
+
+
+def comparisons(cells: list[dict[str, Any]], rewards: list[str]) -> dict[str, Any]:
+    from evta.stats import compare_arms
+
+    arms: dict[str, dict[tuple, float]] = {r: {} for r in rewards}
+    arms["bc"] = {}
+    for c in cells:
+        arms[c["reward"]][(c["task"], c["seed"])] = c["final_success"]
+        arms["bc"][(c["task"], c["seed"])] = c["bc_success"]
+    if REFERENCE not in rewards or not arms[REFERENCE]:
+        return {}
+    return compare_arms(arms, REFERENCE, [r for r in [*rewards, "bc"] if r != REFERENCE])
+
+
+def summarise(args: argparse.Namespace, prepared: dict[tuple, Any], cells: list[dict[str, Any]],
+              tasks: list[str], rewards: list[str]) -> dict[str, Any]:
+    from evta.stats import binomial_se
+
+    per_task: dict[str, Any] = {}
     for task in tasks:
-        row = {}
+        row: dict[str, Any] = {}
         for reward in rewards:
             finals = [c["final_success"] for c in cells if c["task"] == task and c["reward"] == reward]
             if finals:
-                row[reward] = {"mean": float(np.mean(finals)), "std": float(np.std(finals)), "n": len(finals)}
-        bc = [c["bc_success"] for c in cells if c["task"] == task]
-        if bc:
-            row["bc"] = {"mean": float(bc[0]), "std": 0.0, "n": 1}
-        table[task] = row
-    averages = {}
+                row[reward] = {"mean": float(np.mean(finals)), "std": float(np.std(finals, ddof=1)) if len(finals) > 1
+                               else 0.0, "n": len(finals)}
+        prep = prepared.get((task, args.obs_set))
+        if prep:
+            row["bc"] = {"mean": prep["bc_success"], "std": 0.0, "n": 1}
+        per_task[task] = row
+    average = {}
     for reward in [*rewards, "bc"]:
-        vals = [table[t][reward]["mean"] for t in tasks if reward in table.get(t, {})]
-        if vals:
-            averages[reward] = float(np.mean(vals))
-    return {"per_task": table, "average": averages}
+        vals = [per_task[t][reward]["mean"] for t in tasks if reward in per_task[t]]
+        if len(vals) == len(tasks) and vals:
+            average[reward] = float(np.mean(vals))
+    finals = [c["final_success"] for c in cells]
+    noise = {"eval_episodes": args.eval_episodes,
+             "cell_binomial_se_max": binomial_se(0.5, args.eval_episodes),
+             "cell_binomial_se_mean": float(np.mean([binomial_se(f, args.eval_episodes) for f in finals]))
+             if finals else None}
+    return {"per_task": per_task, "average": average, "paired": comparisons(cells, rewards), "noise": noise}
 
 
-def markdown(summary: dict[str, Any], tasks: list[str], rewards: list[str], meta: dict[str, Any]) -> str:
+def fmt(v: float | None, digits: int = 2) -> str:
+    return "—" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+
+
+def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[tuple, Any], extra: dict[str, Any],
+             tasks: list[str], rewards: list[str], meta: dict[str, Any]) -> str:
     cols = ["bc", *rewards]
-    lines = [f"Success rate after {meta['episodes']} interaction episodes ({meta['algo']}), "
-             f"{meta['eval_episodes']} fixed evaluation episodes per task, mean ± std over seeds {meta['seeds']}; "
-             f"`bc` = the shared few-shot start policy; reward models read `{meta.get('obs_set', 'privileged')}`.", "",
-             "| task | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    lines = [f"Success after {args.episodes} interaction episodes of episode-level GRPO (groups of {args.group_size}) "
+             f"from the few-shot BC start explored at σ {args.sigma}; {args.eval_episodes} fixed evaluation episodes "
+             f"per policy (deterministic actions); mean ± std over seeds {args.seeds}. Reward models read "
+             f"`{args.obs_set}`. † = reward model missed the gate (held-out τ_a < {args.gate}).", "",
+             "| task | mixed groups | " + " | ".join(cols) + " |", "|---" * (len(cols) + 2) + "|"]
     for task in tasks:
+        prep = prepared.get((task, args.obs_set), {})
         row = summary["per_task"].get(task, {})
         cells = []
         for c in cols:
             v = row.get(c)
-            cells.append("—" if v is None else (f"{v['mean']:.2f}" if c == "bc" else f"{v['mean']:.2f} ± {v['std']:.2f}"))
-        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+            mark = "†" if prep.get("rewards", {}).get(c, {}).get("gate_pass") is False else ""
+            cells.append("—" if v is None else (f"{v['mean']:.2f}" if c == "bc" else
+                                                 f"{v['mean']:.2f} ± {v['std']:.2f} (n={v['n']}){mark}"))
+        lines.append(f"| {task} | {fmt(prep.get('mixed_fraction'))} | " + " | ".join(cells) + " |")
     avg = summary["average"]
-    lines.append("| **average** | " + " | ".join(f"**{avg[c]:.2f}**" if c in avg else "—" for c in cols) + " |")
+    lines.append("| **average** | | " + " | ".join(f"**{avg[c]:.2f}**" if c in avg else "—" for c in cols) + " |")
+    noise = summary["noise"]
+    lines += ["", f"Evaluation noise of one cell: binomial standard error ≤ {noise['cell_binomial_se_max']:.3f} "
+              f"({args.eval_episodes} episodes; mean over cells {fmt(noise['cell_binomial_se_mean'], 3)})."]
+    paired = summary["paired"]
+    if paired:
+        lines += ["", f"Paired differences `{REFERENCE} − X` over (task, seed), sign-flip test, Holm-corrected "
+                  "over the family, 95 % t interval:", "",
+                  "| X | pairs | mean diff | 95 % CI | wins / ties / losses | p | p (Holm) | significant |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for other, v in paired.items():
+            lines.append(f"| {other} | {v['n']} | {v['mean']:+.3f} | [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}] | "
+                         f"{v['wins']} / {v['ties']} / {v['losses']} | {v['p']:.4f} | {v['p_holm']:.4f} | "
+                         f"{'yes' if v['significant'] else 'no'} |")
+    lines += ["", "Reward quality on the gate set (the BC start's rollouts at the RL σ, grouped by layout):", "",
+              "| task | obs set | reward | held-out τ_a | held-out MSE | within-group τ_a | closeness ρ (failures) | "
+              "epochs (best / run / cap) | gate |", "|---" * 9 + "|"]
+    for (task, obs_set), prep in sorted(prepared.items()):
+        for reward, e in prep.get("rewards", {}).items():
+            epochs = (f"{e['best_epoch']} / {e['epochs_run']} / {e['epoch_cap']}" if e.get("epochs_run") is not None
+                      else "—")
+            gate = {True: "pass", False: "**missed**", None: "—"}[e.get("gate_pass")]
+            lines.append(f"| {task} | {obs_set} | {reward} | {fmt(e.get('heldout_tau_a'))} | {fmt(e.get('heldout_mse'), 3)} | "
+                         f"{fmt(e.get('group_tau_a'))} (n={e.get('group_tau_a_groups', 0)}) | "
+                         f"{fmt(e.get('group_closeness_spearman'))} (n={e.get('group_closeness_groups', 0)}) | "
+                         f"{epochs} | {gate} |")
+    if extra:
+        lines += ["", f"Reward models reading `{extra['obs_set']}` on {extra['task']} (same seeds, same rollouts):", "",
+                  "| reward | obs set | final success | pairs |", "|---|---|---|---|"]
+        for row in extra["rows"]:
+            lines.append(f"| {row['reward']} | {row['obs_set']} | {row['mean']:.2f} ± {row['std']:.2f} | {row['n']} |")
+        for name, v in extra.get("paired", {}).items():
+            lines.append(f"\n`{name}`: {v['mean']:+.3f} [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], p {v['p']:.4f} "
+                         f"({v['n']} pairs)")
+    lines += ["", f"Wall time of the runs so far: {meta['wall_seconds'] / 3600:.2f} h with {args.workers} processes; "
+              f"command: `{meta['command']}`."]
     return "\n".join(lines) + "\n"
 
 
-def plot_task(cells: list[dict[str, Any]], task: str, rewards: list[str], path: Path) -> None:
+def extra_summary(args: argparse.Namespace, cells: list[dict[str, Any]]) -> dict[str, Any]:
+    from evta.stats import paired_comparison
+
+    if not args.extra_task:
+        return {}
+    rows, by = [], {}
+    for obs_set in (args.obs_set, args.extra_obs_set):
+        for reward in args.extra_rewards:
+            vals = {c["seed"]: c["final_success"] for c in cells if c["task"] == args.extra_task
+                    and c["reward"] == reward and c["obs_set"] == obs_set}
+            by[(reward, obs_set)] = vals
+            if vals:
+                v = list(vals.values())
+                rows.append({"reward": reward, "obs_set": obs_set, "mean": float(np.mean(v)),
+                             "std": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, "n": len(v)})
+    paired = {}
+    pairs = [((args.extra_rewards[0], args.extra_obs_set), (args.extra_rewards[-1], args.extra_obs_set))]
+    pairs += [((r, args.extra_obs_set), (r, args.obs_set)) for r in args.extra_rewards]
+    for a, b in pairs:
+        shared = sorted(set(by.get(a, {})) & set(by.get(b, {})))
+        if a != b and len(shared) >= 2:
+            paired[f"{a[0]}[{a[1]}] − {b[0]}[{b[1]}]"] = paired_comparison([by[a][s] for s in shared],
+                                                                             [by[b][s] for s in shared])
+    return {"task": args.extra_task, "obs_set": args.extra_obs_set, "rows": rows, "paired": paired}
+
+
+def plot_task(cells: list[dict[str, Any]], task: str, obs_set: str, rewards: list[str], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -130,113 +430,123 @@ def plot_task(cells: list[dict[str, Any]], task: str, rewards: list[str], path: 
 
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     for reward in rewards:
-        curves = [c["curve"] for c in cells if c["task"] == task and c["reward"] == reward]
+        curves = [c["curve"] for c in cells if c["task"] == task and c["reward"] == reward and c["obs_set"] == obs_set]
         if not curves:
             continue
         n = min(len(c) for c in curves)
         x = [curves[0][i]["episodes"] for i in range(n)]
         y = np.array([[c[i]["eval_success"] for i in range(n)] for c in curves])
-        ax.plot(x, y.mean(0), marker="o", label=reward)
+        ax.plot(x, y.mean(0), marker="o", label=f"{reward} (n={len(curves)})")
         if len(curves) > 1:
-            ax.fill_between(x, y.min(0), y.max(0), alpha=0.15)
+            ax.fill_between(x, y.min(0), y.max(0), alpha=0.12)
     ax.set_xlabel("interaction episodes")
     ax.set_ylabel("eval success")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title(task)
-    ax.legend(fontsize=8)
+    ax.set_title(f"{task} (reward models: {obs_set})")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
+# ----------------------------------------------------------------------------------- pilot
+def pilot(args: argparse.Namespace) -> None:
+    """BC start and mixed-group fraction at σ for candidate tasks (nothing else is trained)."""
+    jobs = [("prepare", (task, "privileged", [], args)) for task in args.tasks]
+    results = run_jobs(jobs, args.workers)
+    print("| task | BC demos | BC success | stochastic success at σ | mixed groups |\n|---|---|---|---|---|")
+    for task in args.tasks:
+        r = results.get(("prepare", task, "privileged"))
+        if r:
+            print(f"| {task} | {r['bc_num_demos']} | {r['bc_success']:.2f} | {r['stochastic_success']:.2f} | "
+                  f"{r['mixed_fraction']:.2f} ({r['groups']} groups) |")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="+", default=["push-v3", "reach-v3", "drawer-close-v3"])
+    from evta.observations import OBS_SETS
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["push-v3", "coffee-push-v3", "hammer-v3"])
     parser.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=REWARDS)
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
-    parser.add_argument("--algo", default="grpo", choices=["grpo", "ppo", "iql"])
-    parser.add_argument("--episodes", type=int, default=128, help="interaction episodes per cell")
-    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3])
+    parser.add_argument("--episodes", type=int, default=256, help="interaction episodes per cell")
+    parser.add_argument("--sigma", type=float, default=0.2, help="exploration std of the RL runs and reward data")
+    parser.add_argument("--group-size", type=int, default=8, help="rollouts per layout (GRPO and the reward data)")
+    parser.add_argument("--eval-episodes", type=int, default=100, help="fixed evaluation episodes of a final policy")
+    parser.add_argument("--curve-points", type=int, default=4)
+    parser.add_argument("--curve-eval-episodes", type=int, default=20, help="evaluation episodes per curve point")
     parser.add_argument("--max-steps", type=int, default=150)
-    parser.add_argument("--rm-rollouts", type=int, default=60, help="BC rollouts to train mc/evta on")
-    parser.add_argument("--rm-heldout", type=int, default=20, help="held-out BC rollouts for the reward check")
+    parser.add_argument("--gate-groups", type=int, default=16, help="layouts of the gate set")
+    parser.add_argument("--gate", type=float, default=0.8, help="least held-out tau_a a reward model must reach")
+    parser.add_argument("--rm-layouts", type=int, default=32, help="layouts of the reward models' training rollouts")
     parser.add_argument("--rm-demos", type=int, default=20, help="expert demos for the progress reward")
-    parser.add_argument("--rm-epochs", type=int, default=8)
-    parser.add_argument("--obs-set", choices=list(OBS_SETS), default=DEFAULT_OBS_SET,
-                        help="what the reward models read (privileged: no cameras, the simulator state)")
-    parser.add_argument("--out-dir", default="bench/out/rl_table")
-    parser.add_argument("--summary-only", action="store_true",
-                        help="write the table from the cells already finished, run nothing")
-    parser.add_argument("--name", default="rl_table", help="output name: bench/out/NAME.json / .md / .log")
-    parser.add_argument("--background", action="store_true", help="run detached, log to bench/out/NAME.log")
+    parser.add_argument("--rm-epochs", type=int, default=60, help="epoch cap of reward-model training")
+    parser.add_argument("--rm-patience", type=int, default=8, help="early-stopping patience (epochs)")
+    parser.add_argument("--rm-val-fraction", type=float, default=0.2)
+    parser.add_argument("--obs-set", choices=list(OBS_SETS), default="privileged",
+                        help="what the main cells' reward models read")
+    parser.add_argument("--extra-task", default="push-v3", help="task of the extra cells ('' for none)")
+    parser.add_argument("--extra-obs-set", choices=list(OBS_SETS), default="cameras+proprio")
+    parser.add_argument("--extra-rewards", nargs="+", default=["evta", "mc"], choices=list(MODEL_METHOD))
+    parser.add_argument("--workers", type=int, default=2, help="processes side by side")
+    parser.add_argument("--out-dir", default="runs/rl_table")
+    parser.add_argument("--pilot", action="store_true", help="only the BC starts and mixed-group fractions")
+    parser.add_argument("--summary-only", action="store_true", help="write the table from what is finished")
+    parser.add_argument("--background", action="store_true", help="run detached; log in OUT/table.log")
     args = parser.parse_args()
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
 
     if args.background:
         argv = [a for a in sys.argv[1:] if a != "--background"]
-        Path("bench/out").mkdir(parents=True, exist_ok=True)
-        logf = open(Path("bench/out") / f"{args.name}.log", "a")  # noqa: SIM115 (handed to the child)
-        proc = subprocess.Popen([sys.executable, "-W", "ignore", __file__, *argv], stdout=logf, stderr=subprocess.STDOUT,
-                                start_new_session=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-        print(f"started pid {proc.pid}; log bench/out/{args.name}.log")
+        logf = open(out_dir / "table.log", "a")  # noqa: SIM115 (handed to the child)
+        proc = subprocess.Popen([sys.executable, "-W", "ignore", __file__, *argv], stdout=logf,
+                                stderr=subprocess.STDOUT, start_new_session=True,
+                                env={**os.environ, "OMP_NUM_THREADS": "1"})
+        print(f"started pid {proc.pid}; log {out_dir / 'table.log'}")
+        return
+    if args.pilot:
+        pilot(args)
         return
 
-    import torch
-
-    from evta.rl.run import CellConfig, load_or_train_bc, run_cell
-
-    torch.set_num_threads(1)
-    out_dir = Path(args.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     started = time.time()
-    cells: list[dict[str, Any]] = []
-    rm_info: dict[str, Any] = {}
-    for task in args.tasks:
-        root = out_dir / task
-        bc_dir = root / "bc"
-        base = CellConfig(task=task, reward="sparse", algo=args.algo, episodes=args.episodes, out=str(root),
-                          bc_dir=str(bc_dir), max_steps=args.max_steps, eval_episodes=args.eval_episodes)
-        if not args.summary_only:
-            _, bc_meta = load_or_train_bc(base)
-            log(f"{task}: BC start success {bc_meta['eval']['success_rate']:.2f} "
-                f"({bc_meta['key']['num_demos']} demos)")
-        if any(r in METHOD_OF for r in args.rewards) and not args.summary_only:
-            rm_info[task] = train_reward_models(task, root, bc_dir, args)
-        elif (root / "reward_models.json").exists():
-            rm_info[task] = json.loads((root / "reward_models.json").read_text())
-        for seed in args.seeds:
-            for reward in args.rewards:
-                cell_dir = root / f"{reward}_{args.algo}_e{args.episodes}_seed{seed}"
-                metrics_path = cell_dir / "metrics.json"
-                if metrics_path.exists():
-                    cells.append(json.loads(metrics_path.read_text()))
-                    continue
-                if args.summary_only:
-                    continue
-                model_dir = rm_info[task]["models"][reward]["dir"] if reward in METHOD_OF else None
-                cfg = CellConfig(task=task, reward=reward, algo=args.algo, episodes=args.episodes, seed=seed,
-                                 out=str(cell_dir), reward_model=model_dir, obs_set=args.obs_set if model_dir else None,
-                                 bc_dir=str(bc_dir),
-                                 max_steps=args.max_steps, eval_episodes=args.eval_episodes)
-                m = run_cell(cfg)
-                cells.append(m)
-                log(f"{task} {reward} seed {seed}: {m['bc_success']:.2f} -> {m['final_success']:.2f} "
-                    f"({m['seconds']:.0f} s)")
-    summary = summarise(cells, args.tasks, args.rewards)
-    meta = {"algo": args.algo, "episodes": args.episodes, "eval_episodes": args.eval_episodes, "seeds": args.seeds,
-            "tasks": args.tasks, "rewards": args.rewards, "max_steps": args.max_steps, "obs_set": args.obs_set,
-            "command": " ".join(["bench/rl_table.py", *sys.argv[1:]]), "seconds": time.time() - started}
-    slim = [{k: c[k] for k in ("task", "reward", "algo", "seed", "bc_success", "final_success", "curve", "seconds")}
-            for c in cells]
-    Path("bench/out").mkdir(parents=True, exist_ok=True)
-    Path(f"bench/out/{args.name}.json").write_text(json.dumps(
-        {"meta": meta, "summary": summary, "reward_models": rm_info, "cells": slim}, indent=2, default=float) + "\n")
-    md = markdown(summary, args.tasks, args.rewards, meta)
-    Path(f"bench/out/{args.name}.md").write_text(md)
-    suffix = "" if args.name == "rl_table" else f"_{args.name}"
-    for task in args.tasks:
-        plot_task(cells, task, args.rewards, Path(f"bench/out/rl_curves_{task}{suffix}.png"))
+    sets = [(task, args.obs_set, list(args.rewards)) for task in args.tasks]
+    if args.extra_task:
+        sets.append((args.extra_task, args.extra_obs_set, list(args.extra_rewards)))
+    if not args.summary_only:
+        main_sets, extra_sets = sets[:len(args.tasks)], sets[len(args.tasks):]
+
+        def cells_of(some: list) -> list:  # seeds outermost: a table stopped early has every reward on the same seeds
+            return [("cell", (t, o, r, s, args)) for s in args.seeds for t, o, rewards in some for r in rewards]
+
+        run_jobs([("prepare", (t, o, r, args)) for t, o, r in main_sets], args.workers)
+        # the extra set's (slower, rendered) preparation runs beside the main cells; its cells come last
+        run_jobs([("prepare", (t, o, r, args)) for t, o, r in extra_sets] + cells_of(main_sets), args.workers)
+        run_jobs(cells_of(extra_sets), args.workers)
+    prepared = {(t, o): json.loads((obs_root(args, t, o) / "prepared.json").read_text())
+                for t, o, _ in sets if (obs_root(args, t, o) / "prepared.json").exists()}
+    cells = load_cells(args, sets)
+    main_cells = [c for c in cells if c["obs_set"] == args.obs_set and c["task"] in args.tasks]
+    summary = summarise(args, prepared, main_cells, args.tasks, list(args.rewards))
+    extra = extra_summary(args, cells)
+    runs_path = out_dir / "runs.json"
+    runs = json.loads(runs_path.read_text()) if runs_path.exists() else []
+    if not args.summary_only:
+        runs.append({"started": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(started)),
+                     "seconds": time.time() - started})
+        write_json(runs_path, runs)
+    meta = {"args": {k: v for k, v in vars(args).items() if k not in ("background", "summary_only", "pilot")},
+            "command": " ".join(["bench/rl_table.py", *[a for a in sys.argv[1:] if a != "--summary-only"]]),
+            "wall_seconds": float(sum(r["seconds"] for r in runs)), "cell_seconds": float(sum(c["seconds"] for c in cells))}
+    write_json(out_dir / "table.json", {"meta": meta, "summary": summary, "extra": extra,
+                                        "prepared": {f"{t}/{o}": v for (t, o), v in prepared.items()}, "cells": cells})
+    md = markdown(args, summary, prepared, extra, args.tasks, list(args.rewards), meta)
+    (out_dir / "table.md").write_text(md)
+    for task, obs_set, rewards in sets:
+        plot_task(cells, task, obs_set, rewards, out_dir / f"curves_{task}_{obs_set}.png")
     print(md)
-    log(f"done in {time.time() - started:.0f} s; wrote bench/out/{args.name}.json, {args.name}.md, rl_curves_*.png")
+    log(f"wrote {out_dir / 'table.json'}, {out_dir / 'table.md'} and the curves")
 
 
 if __name__ == "__main__":

@@ -1,12 +1,29 @@
-"""RLER vs the fixed-reward baseline at matched data and budgets, on MetaWorld state observations.
+"""RLER against fixed and sparse rewards, arms with shared seeds, paired tests across seeds; resumable.
 
-    .venv/bin/python bench/rler_compare.py --task push-v3 --seeds 0 1 --rounds 2 --episodes-per-round 40
-    .venv/bin/python bench/rler_compare.py ... --background      # nohup, log in bench/out/rler_compare.log
+    .venv/bin/python bench/rler_compare.py --pilot --pilot-tasks plate-slide-v3 hammer-v3 push-v3
+    .venv/bin/python bench/rler_compare.py --task plate-slide-v3 --seeds 0 1 2 3 --background
 
-Each seed is one ``evta rler ... --baseline fixed --out bench/out/rler_compare/<task>/seed<S>`` run
-(resumable: rerunning this command continues every unfinished run); the reward models read the simulator
-state (``--obs privileged``). Prints a table and writes ``bench/out/rler_compare.json`` and
-``bench/out/rler_compare.md``.
+Arms (every arm of a seed starts from the same BC policy and sees the same GRPO layouts and exploration
+noise, the same held-out and evaluation episodes, and the same interaction budget):
+
+* ``A`` RLER: the reward model fine-tuned every round on the new policy's rollouts
+  (``evta rler --reward-schedule evolve``);
+* ``B`` frozen: round 0's reward model held fixed for the whole budget (``--reward-schedule frozen``);
+* ``C`` matched fixed: one model trained on arm A's pooled reward data with arm A's total optimizer
+  steps, then the start policy optimised once with the whole budget (``--baseline fixed`` of arm A's run);
+* ``D`` sparse: 1 at success, no model (``--reward-schedule sparse``).
+
+Each (seed, arm) is one ``evta rler`` run in ``OUT/<task>-<algo>/seed<S>/<A|B|D>`` (C lives in A's
+directory); a rerun of this command resumes every unfinished run and skips finished ones, so it can be
+stopped at any time. After each run finishes, the summary is rewritten: ``OUT/<task>-<algo>/summary.json``,
+``summary.md`` and ``curves.png`` (success of every arm along the budget, mean over seeds). Paired tests
+(``evta.stats.compare_arms``: sign-flip test over seeds, Holm-adjusted over the family A−B, A−C, A−D,
+Student-t interval) are on the final policies' success, per split.
+
+``--pilot`` instead runs a short sparse-reward GRPO round on each ``--pilot-tasks`` task and reports the
+training-success gain (mean training success over the last quarter of the budget minus the first
+quarter), to choose a task on which the policy improves at all. Anything after ``--`` is passed to every
+``evta rler`` command verbatim (e.g. ``-- --num-demos 3 --max-steps 120``).
 """
 
 from __future__ import annotations
@@ -19,122 +36,357 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-OUT = ROOT / "bench" / "out"
+DEFAULT_OUT = ROOT / "bench" / "out" / "rler_arms"
+ARMS = ("A", "B", "C", "D")
+ARM_NAMES = {"A": "RLER (evolving reward)", "B": "round-0 reward, frozen", "C": "matched fixed reward",
+             "D": "sparse reward"}
+SCHEDULE = {"A": "evolve", "B": "frozen", "D": "sparse"}
+PILOT_GAIN = 0.15
 
 
-def rler_command(args: argparse.Namespace, seed: int) -> list[str]:
-    return [sys.executable, "-m", "evta.cli", "rler", "--task", args.task, "--rounds", str(args.rounds),
-            "--episodes-per-round", str(args.episodes_per_round), "--algo", args.algo,
-            "--reward-data", args.reward_data, "--eval-episodes", str(args.eval_episodes),
-            "--reward-epochs", str(args.reward_epochs), "--iql-steps", str(args.iql_steps),
-            "--policy-episodes", str(args.policy_episodes), "--ood", args.ood, "--seed", str(seed),
-            "--baseline", "fixed", "--obs", "privileged", "--threads", "1", "--out", str(run_dir(args, seed))]
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def run_dir(args: argparse.Namespace, seed: int) -> Path:
-    return OUT / "rler_compare" / f"{args.task}-{args.algo}-{args.reward_data}" / f"seed{seed}"
+# ---------------------------------------------------------------------- commands
+def common_args(args: argparse.Namespace) -> list[str]:
+    out = ["--rounds", str(args.rounds), "--algo", args.algo, "--episodes-per-round", str(args.episodes_per_round),
+           "--collect-group-size", str(args.collect_group_size), "--group-size", str(args.group_size),
+           "--heldout-episodes", str(args.heldout_episodes), "--eval-episodes", str(args.eval_episodes),
+           "--reward-epochs", str(args.reward_epochs), "--reward-data", args.reward_data,
+           "--policy-episodes", str(args.policy_episodes), "--iql-steps", str(args.iql_steps),
+           "--iql-beta", str(args.iql_beta), "--obs", args.obs, "--ood", args.ood, "--threads", "1"]
+    if args.sigma is not None:
+        out += ["--sigma", str(args.sigma)]
+    return out + list(args.rler_args)
 
 
-def _mean_std(values: list[float]) -> tuple[float, float]:
+def experiment_dir(args: argparse.Namespace) -> Path:
+    return Path(args.out_dir) / f"{args.task}-{args.algo}"
+
+
+def run_dir(args: argparse.Namespace, seed: int, job: str) -> Path:
+    return experiment_dir(args) / f"seed{seed}" / job
+
+
+def jobs(args: argparse.Namespace) -> list[tuple[int, str]]:
+    """(seed, run) pairs, seed-major so that whole seeds finish first; arm C runs inside arm A's run."""
+    runs = [a for a in ("A", "B", "D") if a in args.arms or (a == "A" and "C" in args.arms)]
+    return [(seed, run) for seed in args.seeds for run in runs]
+
+
+def rler_command(args: argparse.Namespace, seed: int, job: str) -> list[str]:
+    cmd = [sys.executable, "-m", "evta.cli", "rler", "--task", args.task, "--seed", str(seed),
+           "--reward-schedule", SCHEDULE[job], *common_args(args), "--out", str(run_dir(args, seed, job))]
+    if job == "A" and "C" in args.arms:
+        cmd += ["--baseline", "fixed"]
+    return cmd
+
+
+def pilot_dir(args: argparse.Namespace, task: str) -> Path:
+    return Path(args.out_dir) / "pilot" / f"{task}-seed{args.pilot_seed}"
+
+
+def pilot_command(args: argparse.Namespace, task: str) -> list[str]:
+    return [sys.executable, "-m", "evta.cli", "rler", "--task", task, "--seed", str(args.pilot_seed),
+            "--reward-schedule", "sparse", "--algo", "grpo", "--rounds", "1", "--episodes-per-round", "1",
+            "--group-size", str(args.group_size), "--policy-episodes", str(args.pilot_episodes),
+            "--eval-episodes", str(args.pilot_eval_episodes), "--obs", "privileged", "--threads", "1",
+            *(["--sigma", str(args.sigma)] if args.sigma is not None else []), *args.rler_args,
+            "--out", str(pilot_dir(args, task))]
+
+
+def run_all(commands: dict[Any, list[str]], parallel: int, on_done: Any = None) -> list[Any]:
+    """Run the commands, ``parallel`` at a time; returns the keys whose command failed."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT / "src")}
+    pending, running, failed = list(commands), {}, []
+    start = time.time()
+    while pending or running:
+        while pending and len(running) < parallel:
+            key = pending.pop(0)
+            log(f"{key}: {' '.join(commands[key])}")
+            running[key] = subprocess.Popen(commands[key], env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
+        time.sleep(1)
+        for key, proc in list(running.items()):
+            if proc.poll() is not None:
+                del running[key]
+                log(f"{key}: exit {proc.returncode} ({time.time() - start:.0f} s since start)")
+                if proc.returncode:
+                    failed.append(key)
+                elif on_done is not None:
+                    on_done()
+    return failed
+
+
+# ---------------------------------------------------------------------- results
+def load_rounds(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads((path / "rounds.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def arm_results(args: argparse.Namespace) -> dict[str, dict[int, dict[str, Any]]]:
+    """``{arm: {seed: {"final": {"id", "ood"}, "curve": [...], "rounds": [...]}}}`` for every finished run."""
+    out: dict[str, dict[int, dict[str, Any]]] = {a: {} for a in args.arms}
+    for seed in args.seeds:
+        for arm in args.arms:
+            data = load_rounds(run_dir(args, seed, "A" if arm == "C" else arm))
+            if data is None:
+                continue
+            if arm == "C":
+                if not data.get("fixed"):
+                    continue
+                curve = data["fixed"]["curve"]
+            else:
+                if len(data["rounds"]) != args.rounds or "success_id" not in data["rounds"][-1]:
+                    continue
+                curve = data["curve"]
+            out[arm][seed] = {"final": {"id": curve[-1]["success_id"], "ood": curve[-1]["success_ood"]},
+                              "curve": curve, "rounds": data["rounds"] if arm != "C" else None,
+                              "budget_unit": data["budget_unit"]}
+    return out
+
+
+def mean_sd(values: list[float]) -> tuple[float, float]:
     values = [v for v in values if v is not None and not math.isnan(v)]
     if not values:
         return math.nan, math.nan
-    mean = sum(values) / len(values)
-    return mean, (sum((v - mean) ** 2 for v in values) / len(values)) ** 0.5
+    m = sum(values) / len(values)
+    return m, (sum((v - m) ** 2 for v in values) / max(1, len(values) - 1)) ** 0.5
 
 
-def table(args: argparse.Namespace, results: dict[int, dict]) -> str:
-    seeds = sorted(results)
-    rows: list[tuple[str, str]] = [("BC start (π_0)", "start")]
-    rows += [(f"RLER after round {k} (π_{k + 1})", f"r{k}") for k in range(args.rounds)]
-    rows += [("fixed reward, matched (π_fixed)", "fixed")]
+def paired_tests(results: dict[str, dict[int, dict[str, Any]]]) -> dict[str, Any]:
+    from evta.stats import compare_arms
 
-    def value(data: dict, where: str, split: str) -> float:
-        if where == "start":
-            return data["start"][f"success_{split}"]
-        if where == "fixed":
-            return data["fixed"][f"success_{split}"] if data.get("fixed") else math.nan
-        row = data["rounds"][int(where[1:])]
-        return row.get(f"success_{split}", math.nan)
-
-    lines = [f"{args.task}, {args.rounds} rounds × {args.episodes_per_round} rollouts, policy {args.algo}, reward "
-             f"adapted on {args.reward_data} data; success over {args.eval_episodes} fixed episodes per split "
-             f"(OOD: {args.ood}); mean ± std over seeds {seeds}.", "",
-             "| policy | success ID | success OOD | overall | per seed (ID / OOD) |", "|---|---|---|---|---|"]
-    for label, where in rows:
-        ids = [value(results[s], where, "id") for s in seeds]
-        oods = [value(results[s], where, "ood") for s in seeds]
-        overall = [(a + b) / 2 for a, b in zip(ids, oods)]
-        cells = [f"{m:.2f} ± {sd:.2f}" for m, sd in (_mean_std(ids), _mean_std(oods), _mean_std(overall))]
-        per_seed = ", ".join(f"{a:.2f} / {b:.2f}" for a, b in zip(ids, oods))
-        lines.append(f"| {label} | {' | '.join(cells)} | {per_seed} |")
-    lines += ["", "Reward model per round (on π_k's evaluation rollouts) and drift (M_{k−1} on the new rollouts D_k):",
-              "", "| round | M_k MSE | M_k τ_a | M_k residual | drift residual | drift MSE |", "|---|---|---|---|---|---|"]
-    for k in range(args.rounds):
-        def stat(part: str, key: str, k: int = k) -> str:
-            m, sd = _mean_std([((results[s]["rounds"][k].get(part) or {}).get(key, math.nan)) for s in seeds])
-            return "n/a" if math.isnan(m) else f"{m:.3f} ± {sd:.3f}"
-        lines.append(f"| {k} | {stat('quality', 'mse')} | {stat('quality', 'tau_a')} | {stat('quality', 'residual')} "
-                     f"| {stat('drift', 'residual')} | {stat('drift', 'mse')} |")
-    return "\n".join(lines) + "\n"
+    tests: dict[str, Any] = {}
+    others = [a for a in results if a != "A"]
+    for split in ("id", "ood", "mean"):
+        table = {arm: {seed: (r["final"]["id"] + r["final"]["ood"]) / 2 if split == "mean" else r["final"][split]
+                       for seed, r in per_seed.items()} for arm, per_seed in results.items()}
+        if "A" in table and table["A"] and others:
+            tests[split] = compare_arms(table, "A", others)
+    return tests
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--task", default="push-v3")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--rounds", type=int, default=2)
-    parser.add_argument("--episodes-per-round", type=int, default=40)
-    parser.add_argument("--algo", default="iql", choices=["iql", "ppo", "grpo"])
-    parser.add_argument("--reward-data", default="new", choices=["new", "all"])
-    parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--reward-epochs", type=int, default=5)
-    parser.add_argument("--iql-steps", type=int, default=2000)
-    parser.add_argument("--policy-episodes", type=int, default=64)
-    parser.add_argument("--ood", default="shift-x:0.1")
-    parser.add_argument("--parallel", type=int, default=1, help="seeds run at once (one process each)")
-    parser.add_argument("--background", action="store_true", help="rerun this command under nohup and return")
-    args = parser.parse_args()
-    OUT.mkdir(parents=True, exist_ok=True)
-    if args.background:
-        argv = [a for a in sys.argv[1:] if a != "--background"]
-        with open(OUT / "rler_compare.log", "ab") as log:
-            proc = subprocess.Popen(["nohup", sys.executable, "-W", "ignore", __file__, *argv], stdout=log,
-                                    stderr=subprocess.STDOUT, start_new_session=True)
-        print(f"running in the background (pid {proc.pid}); log: {OUT / 'rler_compare.log'}")
-        return 0
+def drift_summary(results: dict[str, dict[int, dict[str, Any]]], rounds: int) -> list[dict[str, Any]]:
+    """Per round, over seeds: the previous model (before) and the adapted model (after) on π_k's held-out
+    rollouts in arm A, how many seeds had drift present, and arm B's frozen model against itself."""
+    rows = []
+    for k in range(1, rounds):
+        row: dict[str, Any] = {"round": k}
+        for arm in ("A", "B"):
+            per_seed = [r["rounds"][k] for r in results.get(arm, {}).values()]
+            if not per_seed:
+                continue
+            for which in ("heldout_before", "heldout_after"):
+                for metric in ("mse", "group_tau_a"):
+                    row[f"{arm}_{which}_{metric}"] = mean_sd([(r.get(which) or {}).get(metric, math.nan)
+                                                              for r in per_seed])[0]
+            row[f"{arm}_drift_present"] = sum(bool(r.get("drift_present")) for r in per_seed)
+            row[f"{arm}_previous_degraded"] = sum(bool(r.get("previous_degraded")) for r in per_seed)
+            row[f"{arm}_seeds"] = len(per_seed)
+        rows.append(row)
+    return rows
 
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT / "src")}
-    pending = list(args.seeds)
-    running: dict[int, subprocess.Popen] = {}
-    start = time.time()
-    failed = []
-    while pending or running:
-        while pending and len(running) < args.parallel:
-            seed = pending.pop(0)
-            print(f"[{time.strftime('%H:%M:%S')}] seed {seed}: {' '.join(rler_command(args, seed))}", flush=True)
-            running[seed] = subprocess.Popen(rler_command(args, seed), env=env, cwd=ROOT)
-        time.sleep(2)
-        for seed, proc in list(running.items()):
-            if proc.poll() is not None:
-                del running[seed]
-                print(f"[{time.strftime('%H:%M:%S')}] seed {seed}: exit {proc.returncode} "
-                      f"({time.time() - start:.0f} s since start)", flush=True)
-                if proc.returncode:
-                    failed.append(seed)
-    results = {s: json.loads((run_dir(args, s) / "rounds.json").read_text()) for s in args.seeds if s not in failed}
-    if not results:
-        print("every run failed", file=sys.stderr)
-        return 1
-    text = table(args, results)
+
+def _cell(v: float, digits: int = 3) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def markdown(args: argparse.Namespace, results: dict[str, Any], tests: dict[str, Any], drift: list[dict[str, Any]],
+             failed: list[Any]) -> str:
+    seeds = sorted({s for per_seed in results.values() for s in per_seed})
+    lines = [f"# RLER arms on {args.task} ({args.algo}, {args.rounds} rounds)", "",
+             f"Seeds {seeds}; {args.eval_episodes} ID and {args.eval_episodes} OOD evaluation episodes per policy "
+             f"(OOD: {args.ood}), deterministic actions; exploration σ {args.sigma}; reward models on "
+             f"`{args.obs}`; {args.heldout_episodes} held-out rollouts per round ({args.group_size} per layout).", "",
+             "| arm | seeds | success ID | success OOD | per seed (ID / OOD) |", "|---|---|---|---|---|"]
+    for arm, per_seed in results.items():
+        ids = [per_seed[s]["final"]["id"] for s in sorted(per_seed)]
+        oods = [per_seed[s]["final"]["ood"] for s in sorted(per_seed)]
+        (mi, si), (mo, so) = mean_sd(ids), mean_sd(oods)
+        pairs = ", ".join(f"{a:.2f} / {b:.2f}" for a, b in zip(ids, oods))
+        lines.append(f"| {arm}: {ARM_NAMES[arm]} | {len(per_seed)} | {_cell(mi, 2)} ± {_cell(si, 2)} "
+                     f"| {_cell(mo, 2)} ± {_cell(so, 2)} | {pairs} |")
+    drift_rounds = [r["round"] for r in drift if r.get("A_drift_present")]
+    lines += ["", "Paired tests, A − other arm over seeds (sign-flip p, Holm over the family, 95% t interval):", "",
+              "| split | other arm | n | mean A − other | 95% CI | p | p (Holm) | wins / losses / ties |",
+              "|---|---|---|---|---|---|---|---|"]
+    for split, family in tests.items():
+        for other, t in family.items():
+            lines.append(f"| {split} | {other} | {t['n']} | {t['mean']:+.3f} | [{t['ci_low']:+.3f}, {t['ci_high']:+.3f}] "
+                         f"| {t['p']:.3f} | {t['p_holm']:.3f}{' *' if t['significant'] else ''} "
+                         f"| {t['wins']} / {t['losses']} / {t['ties']} |")
+    if not drift_rounds:
+        lines += ["", "**No drift was measured in arm A in any round** (previous model's terminal MSE never "
+                  "≥ 0.03 above the adapted one's, within-group τ_a never ≥ 0.1 below, on any seed): the "
+                  "comparison of arms above is one of rounds without drift."]
+    lines += ["", "Drift per round (mean over seeds, π_k's held-out rollouts; before = M_{k−1}, after = M_k; "
+              "drift present: seeds passing the gate; previous degraded: M_{k−1} worse on π_k than on π_{k−1}):",
+              "", "| round | A MSE before | A MSE after | A group τ_a before | A group τ_a after | A drift present "
+              "| A previous degraded | B previous degraded |", "|---|---|---|---|---|---|---|---|"]
+    for r in drift:
+        lines.append(f"| {r['round']} | {_cell(r.get('A_heldout_before_mse'))} | {_cell(r.get('A_heldout_after_mse'))} "
+                     f"| {_cell(r.get('A_heldout_before_group_tau_a'))} | {_cell(r.get('A_heldout_after_group_tau_a'))} "
+                     f"| {r.get('A_drift_present', 'n/a')}/{r.get('A_seeds', 0)} "
+                     f"| {r.get('A_previous_degraded', 'n/a')}/{r.get('A_seeds', 0)} "
+                     f"| {r.get('B_previous_degraded', 'n/a')}/{r.get('B_seeds', 0)} |")
+    if failed:
+        lines += ["", f"Failed runs (rerun this command to retry): {failed}"]
+    lines += ["", "![curves](curves.png)", ""]
+    return "\n".join(lines)
+
+
+def plot_curves(results: dict[str, Any], path: Path, title: str) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(9, 3.4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2, sharey=True)
+    unit = "budget"
+    for arm, per_seed in results.items():
+        if not per_seed:
+            continue
+        curves = [r["curve"] for r in per_seed.values()]
+        unit = next(iter(per_seed.values()))["budget_unit"]
+        n = min(len(c) for c in curves)
+        xs = [curves[0][i]["budget"] for i in range(n)]
+        for ax, split in zip(axes, ("id", "ood")):
+            stats = [mean_sd([c[i][f"success_{split}"] for c in curves]) for i in range(n)]
+            means = [m for m, _ in stats]
+            ax.plot(xs, means, marker="o", label=f"{arm}: {ARM_NAMES[arm]}")
+            if len(curves) > 1:
+                ax.fill_between(xs, [m - s / len(curves) ** 0.5 for m, s in stats],
+                                [m + s / len(curves) ** 0.5 for m, s in stats], alpha=0.15)
+    for ax, split in zip(axes, ("in distribution", "out of distribution")):
+        ax.set_title(f"success, {split}")
+        ax.set_xlabel(unit)
+        ax.set_ylim(-0.02, 1.02)
+    axes[0].set_ylabel("success (mean ± s.e. over seeds)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def write_summary(args: argparse.Namespace, failed: list[Any], seconds: float) -> dict[str, Any]:
+    results = arm_results(args)
+    tests = paired_tests(results)
+    drift = drift_summary(results, args.rounds)
+    out = experiment_dir(args)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"args": {k: v for k, v in vars(args).items() if k != "background"},
+               "commands": {f"seed{s}/{j}": rler_command(args, s, j) for s, j in jobs(args)},
+               "results": results, "paired_tests": tests, "drift": drift,
+               "drift_in_any_round": any(r.get("A_drift_present") for r in drift),
+               "failed": [list(f) for f in failed], "seconds": seconds}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    (out / "summary.md").write_text(markdown(args, results, tests, drift, failed))
+    plot_curves(results, out / "curves.png", f"{args.task}, {args.algo}, seeds {sorted(args.seeds)}")
+    return summary
+
+
+def training_gain(train_success: list[float]) -> dict[str, float]:
+    """Mean training success over the last quarter of the iterations minus the first quarter (≥ 1 each)."""
+    n = len(train_success)
+    q = max(1, n // 4)
+    first, last = sum(train_success[:q]) / q, sum(train_success[-q:]) / q
+    return {"first": first, "last": last, "gain": last - first, "iterations": n}
+
+
+def pilot(args: argparse.Namespace) -> int:
+    commands = {task: pilot_command(args, task) for task in args.pilot_tasks}
+    failed = run_all(commands, args.parallel)
+    rows = []
+    for task in args.pilot_tasks:
+        state_path = pilot_dir(args, task) / "state.json"
+        if task in failed or not state_path.exists():
+            rows.append({"task": task, "failed": True})
+            continue
+        steps = json.loads(state_path.read_text())["steps"]
+        gain = training_gain(steps["r0.policy"]["train_success"])
+        rows.append({"task": task, **gain, "bc_success_id": steps["start"]["success_id"],
+                     "final_success_id": steps["r0.eval"]["success_id"], "improves": gain["gain"] >= PILOT_GAIN})
+    lines = [f"# Sparse-GRPO pilot: {args.pilot_episodes} episodes, σ {args.sigma}, seed {args.pilot_seed}", "",
+             "| task | train success, first quarter | last quarter | gain | BC eval ID | final eval ID | "
+             f"gain ≥ {PILOT_GAIN} |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r.get("failed"):
+            lines.append(f"| {r['task']} | failed | | | | | |")
+        else:
+            lines.append(f"| {r['task']} | {r['first']:.2f} | {r['last']:.2f} | {r['gain']:+.2f} "
+                         f"| {r['bc_success_id']:.2f} | {r['final_success_id']:.2f} | {'yes' if r['improves'] else 'no'} |")
+    text = "\n".join(lines) + "\n"
+    out = Path(args.out_dir) / "pilot"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "pilot.md").write_text(text)
+    (out / "pilot.json").write_text(json.dumps({"args": vars(args), "commands": commands, "tasks": rows},
+                                               indent=2, default=float) + "\n")
     print(text)
-    (OUT / "rler_compare.md").write_text(text)
-    (OUT / "rler_compare.json").write_text(json.dumps(
-        {"args": vars(args), "commands": {s: rler_command(args, s) for s in args.seeds}, "results": results,
-         "failed_seeds": failed, "seconds": time.time() - start}, indent=2, default=float) + "\n")
     return 1 if failed else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     epilog="arguments after -- go to every evta rler command")
+    parser.add_argument("--task", default="plate-slide-v3")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
+    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--algo", default="grpo", choices=["iql", "grpo"])
+    parser.add_argument("--policy-episodes", type=int, default=128, help="GRPO interaction episodes per round")
+    parser.add_argument("--episodes-per-round", type=int, default=48,
+                        help="collected rollouts per round (GRPO: round 0 only; later rounds train on GRPO's)")
+    parser.add_argument("--collect-group-size", type=int, default=8, help="collected rollouts per layout")
+    parser.add_argument("--group-size", type=int, default=8, help="GRPO's and the held-out rollouts per layout")
+    parser.add_argument("--heldout-episodes", type=int, default=48, help="held-out rollouts per round's policy")
+    parser.add_argument("--sigma", type=float, default=0.2, help="exploration std (collection, held-out, GRPO)")
+    parser.add_argument("--eval-episodes", type=int, default=100, help="evaluation episodes per split and policy")
+    parser.add_argument("--reward-epochs", type=int, default=5)
+    parser.add_argument("--reward-data", default="new", choices=["new", "all"])
+    parser.add_argument("--iql-steps", type=int, default=2000)
+    parser.add_argument("--iql-beta", type=float, default=0.3)
+    parser.add_argument("--obs", default="privileged", help="reward-model observation set")
+    parser.add_argument("--ood", default="shift-x:0.1")
+    parser.add_argument("--parallel", type=int, default=2, help="runs at once (one process each)")
+    parser.add_argument("--out-dir", default=str(DEFAULT_OUT))
+    parser.add_argument("--pilot", action="store_true", help="run the sparse-GRPO task pilot instead")
+    parser.add_argument("--pilot-tasks", nargs="+", default=["plate-slide-v3", "hammer-v3", "push-v3"])
+    parser.add_argument("--pilot-episodes", type=int, default=256)
+    parser.add_argument("--pilot-eval-episodes", type=int, default=30)
+    parser.add_argument("--pilot-seed", type=int, default=0)
+    parser.add_argument("--background", action="store_true", help="rerun this command under nohup and return")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    own, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    args = build_parser().parse_args(own)
+    args.rler_args = extra
+    args.arms = [a for a in ARMS if a in args.arms]
+    if args.background:
+        log_path = Path(args.out_dir) / ("pilot.log" if args.pilot else f"{args.task}-{args.algo}.log")
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        rest = [a for a in own if a != "--background"] + (["--", *extra] if extra else [])
+        with open(log_path, "ab") as fh:
+            proc = subprocess.Popen(["nohup", sys.executable, "-W", "ignore", __file__, *rest], stdout=fh,
+                                    stderr=subprocess.STDOUT, start_new_session=True)
+        print(f"running in the background (pid {proc.pid}); log: {log_path}")
+        return 0
+    if args.pilot:
+        return pilot(args)
+    start = time.time()
+    commands = {key: rler_command(args, *key) for key in jobs(args)}
+    failed = run_all(commands, args.parallel, on_done=lambda: write_summary(args, [], time.time() - start))
+    summary = write_summary(args, failed, time.time() - start)
+    print((experiment_dir(args) / "summary.md").read_text())
+    return 1 if failed or not summary["results"].get("A") else 0
 
 
 if __name__ == "__main__":

@@ -466,3 +466,27 @@ def test_grpo_kl_early_stop_limits_updates():
     _, history = train_grpo(env, policy, lambda ep: recap_reward(len(ep.actions), success_step_of(ep), 20), cfg)
     # the first minibatch is on-policy (KL 0) and updates; every later one is past the limit
     assert [h["updates"] for h in history] == [1] * 4
+
+
+def test_every_rl_cell_option_comes_from_its_config():
+    import argparse
+    import dataclasses
+
+    import pytest as _pytest
+
+    from evta.rl import run as rl_run
+
+    parser = argparse.ArgumentParser()
+    rl_run.add_arguments(parser)
+    given = ["--task", "push-v3", "--reward", "sparse", "--algo", "grpo", "--out", "x", "--sigma", "0.2",
+             "--curve-eval-episodes", "5", "--eval-episodes", "10"]
+    args = parser.parse_args(given)
+    cfg = rl_run.dataclass_from_args(rl_run.CellConfig, args)
+    for field in dataclasses.fields(rl_run.CellConfig):
+        assert hasattr(args, field.name), field.name  # every field is an option
+    assert (cfg.sigma, cfg.curve_eval_episodes, cfg.eval_episodes) == (0.2, 5, 10)
+    assert cfg.num_demos == rl_run.TASK_PRESETS["push-v3"]["num_demos"]  # None -> the task preset
+    with _pytest.raises(SystemExit):  # required options stay required
+        parser.parse_args(["--task", "push-v3"])
+    with _pytest.raises(ValueError, match="curve-eval-episodes"):
+        rl_run.CellConfig(task="push-v3", reward="sparse", algo="grpo", out="x", eval_episodes=4, curve_eval_episodes=5)

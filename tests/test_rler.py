@@ -33,7 +33,7 @@ CLI_ARGS = ["--task", "push-v3", "--rounds", "2", "--episodes-per-round", "3", "
 
 def _without_times(obj):
     if isinstance(obj, dict):
-        return {k: _without_times(v) for k, v in obj.items() if k not in ("finished", "out")}
+        return {k: _without_times(v) for k, v in obj.items() if k not in ("finished", "out", "seconds")}
     if isinstance(obj, list):
         return [_without_times(v) for v in obj]
     return obj
@@ -218,9 +218,9 @@ def test_fixed_arm_shares_the_loops_seeds(tmp_path: Path, monkeypatch) -> None:
         def save_pretrained(self, *args, **kwargs):
             return None
 
-    def fake_train_grpo(env, start, reward_fn, cfg):
+    def fake_train_grpo(env, start, reward_fn, cfg, on_iteration=None, on_group=None):
         configs.append(cfg)
-        return Saved(), [{"episodes": cfg.episodes}]
+        return Saved(), [{"episodes": cfg.episodes, "train_success": 0.0, "group_tau_a": None}]
 
     monkeypatch.setattr(grpo, "train_grpo", fake_train_grpo)
     monkeypatch.setattr(rl_run, "make_task_env", lambda *a, **k: types.SimpleNamespace(close=lambda: None))
@@ -228,6 +228,7 @@ def test_fixed_arm_shares_the_loops_seeds(tmp_path: Path, monkeypatch) -> None:
     run = RLERRun(RLERConfig(out=str(tmp_path / "seeds"), **{**TINY, "algo": "grpo", "policy_episodes": 32}))
     monkeypatch.setattr(run, "load_reward", lambda k: None)
     monkeypatch.setattr(run, "load_policy", lambda k: Saved())
+    monkeypatch.setattr(run, "explorer", lambda policy: policy)
     run.policy(0)
     run.policy(1)
     run.fixed_policy()
@@ -235,3 +236,214 @@ def test_fixed_arm_shares_the_loops_seeds(tmp_path: Path, monkeypatch) -> None:
     assert fixed.seed == round0.seed and fixed.episodes == round0.episodes + round1.episodes
     assert grpo.group_seeds(fixed) == grpo.group_seeds(round0) + grpo.group_seeds(round1)
     assert not set(grpo.group_seeds(round0)) & set(grpo.group_seeds(round1))  # each round sees new layouts
+
+
+# ---------------------------------------------------------------------- arms with shared seeds (GRPO rounds)
+GRPO_TINY = {**{k: v for k, v in TINY.items() if k != "baseline"}, "algo": "grpo", "policy_episodes": 8,
+             "episodes_per_round": 4, "collect_group_size": 2, "group_size": 2, "heldout_episodes": 4,
+             "sigma": 0.2, "max_steps": 30}
+DRIVER_ARGS = ["--task", "push-v3", "--seeds", "3", "--rounds", "2", "--algo", "grpo", "--policy-episodes", "8",
+               "--episodes-per-round", "4", "--collect-group-size", "2", "--group-size", "2",
+               "--heldout-episodes", "4", "--sigma", "0.2", "--eval-episodes", "2", "--reward-epochs", "1"]
+DRIVER_EXTRA = ["--num-demos", "1", "--bc-epochs", "5", "--max-steps", "30", "--d-model", "32", "--n-layers", "1",
+                "--iql-batch", "64", "--iql-steps", "20"]
+ARM_RUNS = {"A": {"reward_schedule": "evolve", "baseline": "fixed"}, "B": {"reward_schedule": "frozen"},
+            "D": {"reward_schedule": "sparse"}}
+
+
+def _driver():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rler_compare", Path(__file__).parents[1] / "bench/rler_compare.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def arms(tmp_path_factory) -> Path:
+    """Arms A (+ C), B and D of one seed, where the driver puts them (``OUT/push-v3-grpo/seed3/<arm>``)."""
+    root = tmp_path_factory.mktemp("arms")
+    for arm, extra in ARM_RUNS.items():
+        run_rler(RLERConfig(out=str(root / "push-v3-grpo" / "seed3" / arm), **{**GRPO_TINY, **extra}))
+    return root
+
+
+def _prov(out: Path) -> list[dict]:
+    return [r["provenance"] for r in open_store(out / "store").records]
+
+
+def test_grpo_rounds_keep_grouped_rollouts_and_measure_drift(arms: Path) -> None:
+    out = arms / "push-v3-grpo/seed3/A"
+    store = open_store(out / "store")
+    prov = _prov(out)
+    counts = Counter((p["source"], p["round"], p["policy"]) for p in prov if p["source"] != "eval-id"
+                     and p["source"] != "eval-ood")
+    assert counts == {("rollout", 0, "bc"): 4, ("heldout", 0, "bc"): 4, ("heldout", 1, "rler-1"): 4,
+                      ("grpo", 0, "grpo-0"): 8, ("grpo", 1, "grpo-1"): 8}
+    keys = [(p["source"], p["seed"], p["policy"]) for p in prov]
+    assert len(keys) == len(set(keys)), "an episode was stored twice"
+    # grouped: every GRPO / held-out rollout names its layout, and each layout has group_size rollouts
+    for source in ("grpo", "heldout", "rollout"):
+        ids = [i for i, p in enumerate(prov) if p["source"] == source]
+        groups = Counter((prov[i]["policy"], store[i].meta["group"]) for i in ids)
+        assert set(groups.values()) == {2}
+        assert all(prov[i]["seed"] == store[i].meta["group"] * 1000 + store[i].meta["rollout"] for i in ids)
+    # the held-out rollouts of every round share layouts and noise seeds: only the policy differs
+    held = {k: {p["seed"] for p in prov if p["source"] == "heldout" and p["round"] == k} for k in (0, 1)}
+    assert held[0] == held[1]
+
+    state = json.loads((out / "state.json").read_text())["steps"]
+    assert state["r0.reward"]["train_episodes"] == 4  # round 0: the collection
+    assert state["r1.reward"]["train_episodes"] == 8  # round 1: round 0's GRPO rollouts
+    assert "skipped" in state["r1.collect"] and state["r1.collect"]["heldout"] == 4
+    r1 = state["r1.reward"]
+    assert r1["heldout_before"]["n"] == r1["heldout_after"]["n"] == 4 and r1["drift"]["n"] == 8
+    assert "group_tau_a" in r1["heldout_after"] and r1["heldout_after"]["groups"] == 2
+    assert set(r1["drift_gate"]) == {"mse_up", "group_tau_a_down", "present"}
+    assert r1["drift_gate"]["mse_up"] == pytest.approx(r1["heldout_before"]["mse"] - r1["heldout_after"]["mse"])
+    assert "shift_gate" in r1 and "drift_gate" not in state["r0.reward"]
+    # exploration at σ = 0.2, every round
+    for k in (0, 1):
+        assert state[f"r{k}.policy"]["history"][0]["std"] == pytest.approx(0.2, abs=0.02)
+        assert state[f"r{k}.policy"]["stored_rollouts"] == 8 and len(state[f"r{k}.policy"]["train_success"]) == 2
+
+    # arm C: the loop's pooled reward data, its total steps, the whole interaction budget, a curve
+    assert state["fixed.reward"]["train_episodes"] == 12
+    assert state["fixed.reward"]["train_steps"] == state["r0.reward"]["train_steps"] + r1["train_steps"]
+    assert state["fixed.policy"]["episodes"] == 16
+    assert (out / "policies/fixed-1/policy.safetensors").exists()
+    data = json.loads((out / "rounds.json").read_text())
+    assert [c["budget"] for c in data["curve"]] == [0, 8, 16] == [c["budget"] for c in data["fixed"]["curve"]]
+    assert data["rounds"][1]["drift_present"] in (True, False)
+    assert "drift present" in (out / "REPORT.md").read_text()
+
+
+def test_arms_share_start_layouts_and_noise(arms: Path) -> None:
+    base = arms / "push-v3-grpo/seed3"
+    p0 = {arm: _weights(base / arm / "policies/p0/policy.safetensors") for arm in ARM_RUNS}
+    assert all(np.array_equal(p0["A"][k], p0[arm][k]) for arm in "BD" for k in p0["A"])
+    grpo_seeds = {arm: [p["seed"] for p in _prov(base / arm) if p["source"] == "grpo"] for arm in ARM_RUNS}
+    assert grpo_seeds["A"] == grpo_seeds["B"] == grpo_seeds["D"]  # the same layouts and noise, in order
+    evals = {arm: [(p["source"], p["seed"]) for p in _prov(base / arm) if p["source"].startswith("eval")]
+             for arm in ARM_RUNS}
+    assert set(evals["A"]) == set(evals["B"]) == set(evals["D"])
+    # A and B differ only from round 1 on: round 0 (M_0, then GRPO) is bit-identical
+    a1, b1 = _weights(base / "A/policies/p1/policy.safetensors"), _weights(base / "B/policies/p1/policy.safetensors")
+    assert all(np.array_equal(a1[k], b1[k]) for k in a1)
+
+    frozen = json.loads((base / "B/state.json").read_text())["steps"]["r1.reward"]
+    assert frozen["frozen"] and frozen["train_steps"] == 0 and not (base / "B/rounds/1/reward").exists()
+    assert frozen["heldout_before"] == frozen["heldout_after"]  # M_0 on both sides
+    sparse = json.loads((base / "D/state.json").read_text())["steps"]
+    assert "skipped" in sparse["r0.reward"] and not (base / "D/rounds/0/reward").exists()
+    assert sparse["r1.policy"]["episodes"] == 8
+
+
+def test_grpo_round_rerun_after_kill_duplicates_nothing(arms: Path, tmp_path: Path) -> None:
+    """A kill during round 1's GRPO leaves its rollouts stored and the step unfinished: the rerun redoes the
+    step, stores no rollout twice and ends where the uninterrupted run ended."""
+    import shutil
+
+    done = arms / "push-v3-grpo/seed3/D"
+    out = tmp_path / "D"
+    shutil.copytree(done, out)
+    state = json.loads((out / "state.json").read_text())
+    for step in ("r1.policy", "r1.eval"):
+        del state["steps"][step]
+    (out / "state.json").write_text(json.dumps(state))
+    shutil.rmtree(out / "policies/p2")
+    run_rler(RLERConfig(out=str(out), **{**GRPO_TINY, **ARM_RUNS["D"]}))
+    assert len(open_store(out / "store")) == len(open_store(done / "store"))
+    assert _final(out) == _final(done)
+    a, b = _weights(out / "policies/p2/policy.safetensors"), _weights(done / "policies/p2/policy.safetensors")
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
+    from evta.cli import build_parser
+    from evta.rler import config_from_args
+
+    driver = _driver()
+    args = driver.build_parser().parse_args(DRIVER_ARGS + ["--out-dir", str(arms)])
+    args.rler_args, args.arms = DRIVER_EXTRA, list(driver.ARMS)
+    # the driver's commands are exactly the runs above (a rerun of the driver resumes them)
+    for arm, extra in ARM_RUNS.items():
+        cmd = driver.rler_command(args, 3, arm)
+        cfg = config_from_args(build_parser(only="rler").parse_args(cmd[3:]))
+        assert cfg.key() == RLERConfig(out="x", **{**GRPO_TINY, **extra}).key()
+        assert cfg.baseline == extra.get("baseline", "none")
+    assert [job for _, job in driver.jobs(args)] == ["A", "B", "D"]
+    summary = driver.write_summary(args, [], 1.0)
+    assert set(summary["results"]) == set("ABCD") and all(3 in r for r in summary["results"].values())
+    for split in ("id", "ood", "mean"):
+        assert set(summary["paired_tests"][split]) == set("BCD")
+        assert all("p_holm" in t for t in summary["paired_tests"][split].values())
+    assert summary["drift"][0]["A_seeds"] == 1 and isinstance(summary["drift_in_any_round"], bool)
+    exp = arms / "push-v3-grpo"
+    assert "| A: RLER" in (exp / "summary.md").read_text()
+    assert (exp / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    pilot = driver.pilot_command(args, "plate-slide-v3")
+    cfg = config_from_args(build_parser(only="rler").parse_args(pilot[3:]))
+    assert (cfg.reward_schedule, cfg.algo, cfg.rounds, cfg.sigma) == ("sparse", "grpo", 1, 0.2)
+    gain = driver.training_gain([0.0, 0.25, 0.25, 0.5, 0.5, 0.5, 0.75, 1.0])
+    assert gain["first"] == pytest.approx(0.125) and gain["last"] == pytest.approx(0.875)
+    assert gain["gain"] == pytest.approx(0.75)
+
+
+def test_drift_gate_and_within_group_quality() -> None:
+    import types
+
+    from evta.rler import drift_verdict, reward_quality
+
+    assert drift_verdict({"mse": 0.20, "group_tau_a": 0.5}, {"mse": 0.17, "group_tau_a": 0.5})["present"]
+    gate = drift_verdict({"mse": 0.20, "group_tau_a": 0.4}, {"mse": 0.19, "group_tau_a": 0.5})
+    assert gate["present"] and gate["group_tau_a_down"] == pytest.approx(0.1)
+    assert not drift_verdict({"mse": 0.20, "group_tau_a": 0.45}, {"mse": 0.18, "group_tau_a": 0.5})["present"]
+    assert not drift_verdict({"mse": 0.2, "group_tau_a": float("nan")}, {"mse": 0.2, "group_tau_a": 0.9})["present"]
+
+    class Model:
+        stride = 1
+
+        def predict(self, ep):
+            return np.asarray(ep.meta["p"])
+
+    def ep(group, success, last):
+        return types.SimpleNamespace(task="t", success=success, target=float(success), num_frames=3, frame_skip=1,
+                                     meta={"group": group, "p": [0.5, 0.5, last], "obj_to_target": 1.0 - last})
+
+    # layout 1 ranks its success above its failure by the terminal p̂, layout 2 the other way round
+    q = reward_quality(Model(), [ep(1, True, 0.9), ep(1, False, 0.2), ep(2, True, 0.3), ep(2, False, 0.6)])
+    assert q["group_tau_a"] == pytest.approx(0.0) and q["group_tau_a_groups"] == 2 and q["groups"] == 2
+    # returns under p̂ − 1 (success step anchored at 0): −0.5 / −1.3 and −0.5 / −0.9, so both layouts rank right
+    assert q["group_tau_a_return"] == pytest.approx(1.0)
+    assert q["mse"] == pytest.approx(np.mean([0.01, 0.04, 0.49, 0.36]))
+
+
+def test_iql_beta_and_sparse_relabel(reference: Path, tmp_path: Path, monkeypatch) -> None:
+    import evta.rl.iql as iql
+    from evta.rl.relabel import load_rewards
+    from evta.rler import RLERRun
+
+    seen = []
+    monkeypatch.setattr(iql, "transitions_from_store", lambda *a, **k: [])
+    monkeypatch.setattr(iql, "train_iql", lambda data, start, cfg, **k: (seen.append(cfg) or start, [], None))
+    run = RLERRun(RLERConfig(out=str(tmp_path / "beta"), **{**TINY, "iql_beta": 1 / 0.3}))
+    _, info = run._optimise(None, 0, [], None, 0, 5, 0)
+    assert seen[0].beta == pytest.approx(1 / 0.3) and info["beta"] == pytest.approx(1 / 0.3)
+
+    sparse = RLERRun(RLERConfig(out=str(tmp_path / "sparse"), **{**TINY, "baseline": "none",
+                                                                 "reward_schedule": "sparse"}))
+    sparse.store = open_store(reference / "store")
+    ids = [i for i, r in enumerate(sparse.store.records) if r["provenance"]["source"] == "rollout"]
+    sparse._relabel(0, ids, tmp_path / "sparse" / "rewards.jsonl")
+    rewards = load_rewards(tmp_path / "sparse" / "rewards.jsonl")
+    for i in ids:
+        rec = sparse.store.records[i]
+        r = rewards[int(rec["id"])]
+        assert r.sum() == float(rec["success"]) and (not rec["success"] or r[-1] == 1.0)
+    with pytest.raises(ValueError, match="--baseline fixed"):
+        RLERConfig(out="x", **{**TINY, "reward_schedule": "frozen"})
+    with pytest.raises(ValueError, match="--heldout-episodes"):
+        RLERConfig(out="x", **{**GRPO_TINY, "heldout_episodes": 3})

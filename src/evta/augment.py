@@ -45,6 +45,7 @@ Encoders (``--encoder``):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -289,6 +290,22 @@ def soft_targets(embeddings: np.ndarray, tasks: Sequence[str], successes: Sequen
 
 def _task_key(episode: Episode) -> str:
     return str(episode.meta.get("env_name") or episode.task)
+
+
+def soft_target_episodes(episodes: Sequence[Episode], encoder: str | TrajectoryEncoder = "pixels",
+                         obs_set: str = DEFAULT_OBS_SET, **options: Any) -> tuple[list[Episode], dict[str, Any]]:
+    """In-memory :func:`augment_store`: copies of ``episodes`` whose failures carry soft targets, and the
+    per-task summary. ``options``: ``eps``, ``min_samples``, ``scale``, ``temperature``, ``center``."""
+    check_obs_set(obs_set)
+    if not episodes:
+        raise ValueError("soft_target_episodes: no episodes given")
+    enc = get_encoder(encoder)
+    embeddings = np.stack([np.asarray(enc(select_observations(ep, obs_set)), np.float64).reshape(-1)
+                           for ep in episodes])
+    targets, _, summary = soft_targets(embeddings, [_task_key(ep) for ep in episodes],
+                                       [ep.success for ep in episodes], **options)
+    out = [ep if ep.success else dataclasses.replace(ep, target=float(t)) for ep, t in zip(episodes, targets)]
+    return out, summary
 
 
 def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,

@@ -17,6 +17,11 @@ def opt(default: Any, help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors 
     return dataclasses.field(default=default, metadata={"help": help, **kwargs})
 
 
+def required(help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors argparse
+    """A dataclass field without a default: a required option on the command line."""
+    return dataclasses.field(metadata={"help": help, **kwargs})
+
+
 EXPLICIT = "_explicit_options"
 """Namespace attribute holding the ``dest`` of every option given on the command line."""
 
@@ -66,13 +71,20 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
             continue
         flags = ["--" + f.name.replace("_", "-"), *f.metadata.get("aliases", ())]
         hint = hints[f.name]
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        shown = f"default: {_show(default)}"
+        needed = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        default = None if needed else (f.default if f.default is not dataclasses.MISSING
+                                       else f.default_factory())  # type: ignore[misc]
+        shown = "required" if needed else f"default: {_show(default)}"
         set_by = [f"{name} {_show(values[f.name])}" for name, values in (presets or {}).items() if f.name in values]
         if set_by:
             shown += "; presets: " + ", ".join(set_by)
-        kwargs: dict[str, Any] = {"default": default, "help": f"{f.metadata['help']} ({shown})".replace("%", "%%"),
+        text = f.metadata["help"]
+        if not (default is None and not needed and "(default" in text):  # the help says what None means
+            text += f" ({shown})"
+        kwargs: dict[str, Any] = {"default": default, "help": text.replace("%", "%%"),
                                   "dest": f.name}
+        if needed:
+            kwargs["required"] = True
         if "choices" in f.metadata:
             kwargs["choices"] = f.metadata["choices"]
         if hint is bool:

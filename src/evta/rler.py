@@ -1,26 +1,39 @@
-"""``evta rler``: RL with Evolving Rewards — the closed loop, and the fixed-reward baseline at matched budgets.
+"""``evta rler``: RL with Evolving Rewards — the closed loop, its reference arms, and the fixed-reward
+baseline at matched budgets.
 
     evta rler --task push-v3 --rounds 2 --episodes-per-round 50 --algo iql --reward-data new --out runs/rler
     evta rler ... --baseline fixed        # then the matched fixed-reward baseline on the same rollouts
+    evta rler ... --algo grpo --sigma 0.2 --heldout-episodes 48 --reward-schedule frozen   # reference arm
 
 The loop (policy ``π_0`` = few-shot BC from expert demos; round ``k = 0 … R−1``):
 
-1. ``collect``: ``N`` stochastic rollouts of ``π_k`` (the data ``D_k``), appended to the run's store
-   with provenance ``source="rollout", round=k, policy=name(π_k)``;
+1. ``collect``: ``N`` stochastic rollouts of ``π_k`` (the data ``D_k``; ``--collect-group-size G`` of them
+   per initial layout), appended to the run's store with provenance ``source="rollout", round=k,
+   policy=name(π_k)``; with ``--heldout-episodes H`` also ``H`` held-out rollouts of ``π_k`` (groups of
+   ``--group-size`` per layout, ``source="heldout"``) that no model is trained on. With ``--algo grpo`` the
+   rounds after the first collect no ``D_k``: the previous round's GRPO rollouts are the new data;
 2. ``reward``: the reward model ``M_k`` = ``M_{k−1}`` trained further (fresh for ``k = 0``) on ``D_k``
-   (``--reward-data new``) or ``D_0 … D_k`` (``all``); before that, ``M_{k−1}`` is scored on ``D_k``
-   (the *drift*: how the previous model reads the new policy's behaviour);
+   (``--reward-data new``) or ``D_0 … D_k`` (``all``). Before that, the *drift*: ``M_{k−1}`` is scored on
+   ``D_k`` and on ``π_k``'s held-out rollouts, and after it ``M_k`` on the same held-out rollouts;
 3. ``relabel``: step rewards ``p̂ − 1`` of ``M_k`` on the policy's training data (IQL only);
 4. ``policy``: ``π_{k+1}`` = ``π_k`` improved with ``M_k``'s reward: IQL offline on ``D_0 … D_k``
-   (``--policy-data all``, default) or ``D_k``; or PPO / GRPO online for ``--policy-episodes``;
+   (``--policy-data all``, default) or ``D_k``; or PPO / GRPO online for ``--policy-episodes``. GRPO's
+   rollouts (``--group-size`` per layout) are kept in the store (``source="grpo", policy="grpo-k"``);
 5. ``eval``: ``π_{k+1}`` on fixed in-distribution and out-of-distribution episodes (deterministic
-   actions), stored too (``source="eval-id"`` / ``"eval-ood"``); ``M_k`` is scored on ``π_k``'s
-   evaluation rollouts (held out from its training data).
+   actions), stored too (``source="eval-id"`` / ``"eval-ood"``); without held-out rollouts, ``M_k`` is
+   scored on ``π_k``'s evaluation rollouts instead.
+
+``--reward-schedule`` picks the reward the rounds optimise: ``evolve`` (RLER, the loop above), ``frozen``
+(``M_0``, trained in round 0, held fixed for every round; the drift is still measured) or ``sparse`` (1
+at success, no model). Every schedule runs the same steps with the same seeds, so runs that differ only
+in the schedule share their start policy, collection, GRPO layouts and exploration noise.
 
 The fixed baseline (the paper's matched comparison, appendix "real-world evaluation"): one reward model
-trained once, from scratch, on the same rollouts ``D_0 … D_{R−1}`` with the same number of optimizer
-steps the loop's reward models took in total; then ``π_0`` optimised once with the same policy budget
-(``R`` × the per-round IQL steps, or ``R`` × the per-round interaction episodes).
+trained once, from scratch, on the loop's reward data (the union of every round's ``D_k``) with the same
+number of optimizer steps the loop's reward models took in total; then ``π_0`` optimised once with the
+same policy budget (``R`` × the per-round IQL steps, or ``R`` × the per-round interaction episodes, on the
+layouts and noise of the loop's rounds ``0 … R−1`` in order); its policy is also saved and evaluated at
+each round boundary of that budget (``fixed-1 … fixed-{R−1}``), so it has a curve like the loop's.
 
 Resumable: ``DIR/state.json`` records every finished step (written atomically); a rerun of the same
 command skips finished steps, the store is append-only and collection/evaluation skip the episodes whose
@@ -50,7 +63,15 @@ from .store import EpisodeStore, write_atomic
 
 STATE_FORMAT = "evta-rler-state"
 STATE_VERSION = 1
-ROLLOUT, EVAL_ID, EVAL_OOD = "rollout", "eval-id", "eval-ood"
+ROLLOUT, HELDOUT, GRPO_ROLLOUT = "rollout", "heldout", "grpo"
+EVAL_ID, EVAL_OOD = "eval-id", "eval-ood"
+SCHEDULES = ("evolve", "frozen", "sparse")
+HELDOUT_SEED = 3_000_000  # held-out layouts: apart from evaluation (10 000 …) and GRPO (1 000 000 …) seeds
+COLLECT_SEED = 4_000_000  # grouped collection layouts
+DRIFT_MSE = 0.03
+"""Drift gate: the previous model's terminal MSE on the new policy's held-out rollouts above the new one's by this."""
+DRIFT_GROUP_TAU = 0.1
+"""… or its within-group τ_a (terminal p̂ against outcome, per layout) below the new one's by this."""
 STEPS = ("collect", "reward", "relabel", "policy", "eval")
 FIXED_STEPS = ("reward", "relabel", "policy", "eval")
 
@@ -100,15 +121,31 @@ class RLERConfig:
     text_encoder: str = "hash"
     d_model: int = 128
     n_layers: int = 2
+    reward_schedule: str = "evolve"
+    """The reward the rounds optimise: evolve (RLER: adapted every round), frozen (round 0's model for
+    every round) or sparse (1 at success, no model)."""
+    sigma: float | None = None
+    """Exploration standard deviation of collection, held-out rollouts and GRPO/PPO (None: the policy's own,
+    σ ≈ 0.1 for the BC start); every round starts exploring at it. Evaluation is deterministic."""
+    heldout_episodes: int = 0
+    """Held-out rollouts of each round's policy (at the exploration σ, ``group_size`` per layout), never
+    trained on: where the drift is measured. 0: none (the reward model is then scored on evaluation rollouts)."""
+    group_size: int = 8
+    """Rollouts per initial layout of GRPO and of the held-out rollouts."""
+    collect_group_size: int = 1
+    """Rollouts per initial layout of each round's collection (1: one per layout)."""
     iql_steps: int = 2000
     """IQL gradient steps per round (the fixed baseline gets R times as many)."""
     iql_batch: int = 256
+    iql_beta: float = 0.3
+    """IQL's advantage inverse temperature β in exp(β·A/σ_A): larger leaves the behaviour data further
+    (0.3: the paper's value read as an inverse temperature; 1/0.3 ≈ 3.3: read as a temperature)."""
     policy_episodes: int = 64
     """Online (ppo/grpo) interaction episodes per round (the fixed baseline gets R times as many)."""
     policy_lr: float | None = None
     threads: int = 1
     baseline: str = "none"
-    """none, or fixed: after the loop, run the matched fixed-reward baseline."""
+    """none, or fixed: after the loop, run the matched fixed-reward baseline (needs --reward-schedule evolve)."""
     stop_after: str | None = None
     """Stop after this step, e.g. r0.reward or fixed.policy (for stepping through a run, and tests)."""
 
@@ -120,7 +157,8 @@ class RLERConfig:
             raise ValueError(f"--obs {self.obs!r} was renamed: use --obs {RENAMED[self.obs]} (observation sets are "
                              f"{', '.join(OBS_SETS)}; the default {DEFAULT_OBS_SET} reads the cameras and proprio)")
         choices = {"algo": ALGOS, "reward_data": ("new", "all"), "policy_data": ("new", "all"),
-                   "obs": OBS_SETS, "baseline": ("none", "fixed"), "reward_method": ("td", "mc")}
+                   "obs": OBS_SETS, "baseline": ("none", "fixed"), "reward_method": ("td", "mc"),
+                   "reward_schedule": SCHEDULES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{name.replace('_', '-')}: unknown {getattr(self, name)!r}; choose from {allowed}")
@@ -129,6 +167,21 @@ class RLERConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.reward_epochs < 1:
             raise ValueError(f"--reward-epochs must be >= 1, got {self.reward_epochs}")
+        if self.sigma is not None and not (math.isfinite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"--sigma must be a positive number, got {self.sigma}")
+        if not 0 <= self.iql_beta < math.inf:
+            raise ValueError(f"--iql-beta must be >= 0, got {self.iql_beta}")
+        if not 2 <= self.group_size <= 1000:
+            raise ValueError(f"--group-size must be in [2, 1000], got {self.group_size}")
+        if self.collect_group_size < 1 or self.episodes_per_round % self.collect_group_size:
+            raise ValueError(f"--collect-group-size {self.collect_group_size} must be >= 1 and divide "
+                             f"--episodes-per-round {self.episodes_per_round}")
+        if self.heldout_episodes < 0 or self.heldout_episodes % self.group_size:
+            raise ValueError(f"--heldout-episodes {self.heldout_episodes} must be a multiple of --group-size "
+                             f"{self.group_size} (whole groups per layout)")
+        if self.baseline == "fixed" and self.reward_schedule != "evolve":
+            raise ValueError("--baseline fixed is matched to the evolving loop's reward training: use it with "
+                             f"--reward-schedule evolve, not {self.reward_schedule}")
         if self.obs != "privileged" and not self.cameras:
             raise ValueError(f"--obs {self.obs} reads cameras: give at least one (--cameras)")
         parse_ood(self.ood)
@@ -147,6 +200,10 @@ class RLERConfig:
         skip = {"out", "threads", "baseline", "stop_after"}
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()
                 if k not in skip}
+
+    @property
+    def uses_model(self) -> bool:
+        return self.reward_schedule != "sparse"
 
     @property
     def env_cameras(self) -> tuple[str, ...]:
@@ -194,25 +251,68 @@ def make_split_env(cfg: RLERConfig, split: str, cameras: tuple[str, ...] = ()) -
 
 
 def reward_quality(model: Any, episodes: Iterable[Any]) -> dict[str, Any]:
-    """Terminal MSE, τ_a, Brier (every frame against the outcome) and the temporal-consistency residual.
+    """Terminal MSE, τ_a, Brier (every frame against the outcome), the temporal-consistency residual and,
+    for rollouts stored in groups (``meta["group"]``: the layout), the within-group metrics: τ_a of the
+    terminal p̂ against the outcome inside each layout (``group_tau_a``), the same of the episode return
+    under the model's reward ``p̂ − 1`` (``group_tau_a_return``, what GRPO ranks), and among each layout's
+    failures the Spearman of the terminal p̂ with the env's closeness (``group_closeness_spearman``).
 
     Streams: one episode in memory at a time (only its predictions are kept)."""
-    from .metrics import brier, kendall_tau_a, temporal_consistency_residual, terminal_mse
+    from .metrics import (
+        brier,
+        kendall_tau_a,
+        temporal_consistency_residual,
+        terminal_mse,
+        within_group_closeness_spearman,
+        within_group_tau_a,
+    )
+    from .rl.grpo import closeness_of
+    from .rl.reward import dense_reward, success_step_of
 
-    preds, tasks, successes, targets = [], [], [], []
+    preds, tasks, successes, targets, groups, returns, closeness = [], [], [], [], [], [], []
     for ep in episodes:
-        preds.append(model.predict(ep))
+        p = model.predict(ep)
+        preds.append(p)
         tasks.append(ep.task)
         successes.append(bool(ep.success))
         targets.append(float(ep.target))
+        groups.append(ep.meta.get("group"))
+        returns.append(float(dense_reward(p[1:], success_step_of(ep)).sum()) if len(p) > 1 else math.nan)
+        closeness.append(closeness_of(ep))
     if not preds:
         return {"n": 0}
     terminal = [float(p[-1]) for p in preds]
     outcomes = np.concatenate([np.full(len(p), float(ok)) for p, ok in zip(preds, successes)])
-    return {"n": len(preds), "n_success": int(sum(successes)), "mse": terminal_mse(terminal, targets),
-            "tau_a": kendall_tau_a(tasks, successes, terminal), "brier": brier(np.concatenate(preds), outcomes),
-            "residual": temporal_consistency_residual(preds, step=int(model.stride)),
-            "mean_p": float(np.mean(np.concatenate(preds)))}
+    out = {"n": len(preds), "n_success": int(sum(successes)), "mse": terminal_mse(terminal, targets),
+           "tau_a": kendall_tau_a(tasks, successes, terminal), "brier": brier(np.concatenate(preds), outcomes),
+           "residual": temporal_consistency_residual(preds, step=int(model.stride)),
+           "mean_p": float(np.mean(np.concatenate(preds)))}
+    if all(g is not None for g in groups):
+        tau = within_group_tau_a(groups, terminal, successes)
+        tau_return = within_group_tau_a(groups, returns, successes)
+        out.update(group_tau_a=tau.value, group_tau_a_return=tau_return.value, group_tau_a_groups=tau.groups,
+                   groups=len(set(groups)))
+        if all(c is not None for c in closeness):
+            rho = within_group_closeness_spearman(groups, terminal, successes, closeness)
+            out.update(group_closeness_spearman=rho.value, group_closeness_groups=rho.groups)
+    return out
+
+
+def _gap(worse: float | None, better: float | None) -> float | None:
+    if worse is None or better is None or not (math.isfinite(worse) and math.isfinite(better)):
+        return None
+    return float(worse - better)
+
+
+def drift_verdict(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """Whether ``before`` (a model's scores) is worse than ``after`` by the drift gate: terminal MSE up by
+    at least :data:`DRIFT_MSE`, or within-group τ_a down by at least :data:`DRIFT_GROUP_TAU` (a criterion
+    that cannot be computed, e.g. no layout with both outcomes, does not count)."""
+    mse_up = _gap(before.get("mse"), after.get("mse"))
+    tau_down = _gap(after.get("group_tau_a"), before.get("group_tau_a"))
+    present = bool((mse_up is not None and mse_up >= DRIFT_MSE - 1e-12)
+                   or (tau_down is not None and tau_down >= DRIFT_GROUP_TAU - 1e-12))
+    return {"mse_up": mse_up, "group_tau_a_down": tau_down, "present": present}
 
 
 def policy_name(k: int) -> str:
@@ -245,8 +345,11 @@ class RLERRun:
             raise ValueError(f"{self.state_path}: unreadable RLER state ({exc}); delete the run directory") from exc
         if state.get("format") != STATE_FORMAT or state.get("version") != STATE_VERSION:
             raise ValueError(f"{self.state_path}: not an RLER state file of version {STATE_VERSION}")
-        if state["config"] != self.cfg.key():
-            diff = {k: (state["config"].get(k), v) for k, v in self.cfg.key().items() if state["config"].get(k) != v}
+        # a state written before an option existed matches a run that leaves that option at its default
+        defaults = {f.name: f.default for f in dataclasses.fields(RLERConfig)}
+        stored = {**{k: defaults[k] for k in self.cfg.key() if k not in state["config"]}, **state["config"]}
+        if stored != self.cfg.key():
+            diff = {k: (stored.get(k), v) for k, v in self.cfg.key().items() if stored.get(k) != v}
             raise ValueError(f"{self.state_path}: this run was started with another configuration "
                              f"{diff} (then, now); use another --out")
         return state
@@ -274,15 +377,26 @@ class RLERRun:
         return self.result(name)
 
     # ------------------------------------------------------------------ helpers
-    def env(self, split: str) -> Any:
-        if split not in self._envs:
-            self._envs[split] = make_split_env(self.cfg, split, self.cfg.env_cameras)
-        return self._envs[split]
+    def env(self, split: str, cameras: tuple[str, ...] | None = None) -> Any:
+        cameras = self.cfg.env_cameras if cameras is None else tuple(cameras)
+        if (split, cameras) not in self._envs:
+            self._envs[(split, cameras)] = make_split_env(self.cfg, split, cameras)
+        return self._envs[(split, cameras)]
+
+    @property
+    def eval_cameras(self) -> tuple[str, ...]:
+        # with held-out rollouts the reward models are scored there, so evaluation renders no cameras
+        # (the policy reads the state)
+        return () if self.cfg.heldout_episodes else self.cfg.env_cameras
 
     def close(self) -> None:
         for env in self._envs.values():
             env.close()
         self._envs.clear()
+
+    def explorer(self, policy: Any) -> Any:
+        """The policy exploring at ``--sigma`` (unchanged without it)."""
+        return policy if self.cfg.sigma is None else policy.with_std(self.cfg.sigma)
 
     def policy_dir(self, k: int | str) -> Path:
         return self.out / "policies" / (f"p{k}" if isinstance(k, int) else str(k))
@@ -296,8 +410,13 @@ class RLERRun:
         return GaussianPolicy.from_pretrained(self.policy_dir(k))
 
     def load_reward(self, k: int | str) -> Any:
+        """``M_k`` (``frozen``: round 0's model for every round; ``sparse``: None)."""
         from .models.factory import load_model
 
+        if not self.cfg.uses_model:
+            return None
+        if self.cfg.reward_schedule == "frozen" and isinstance(k, int):
+            k = 0
         return load_model(self.reward_dir(k) / "model", expect={
             "window": self.cfg.window, "stride": self.cfg.stride, "obs_set": self.cfg.obs})
 
@@ -312,12 +431,15 @@ class RLERRun:
                 out.append(i)
         return out
 
+    def _stored(self) -> dict[tuple[Any, Any, Any], int]:
+        return {(r["provenance"].get("source"), r["provenance"].get("seed"), r["provenance"].get("policy")): i
+                for i, r in enumerate(self.store.records)}
+
     def _rollouts(self, env: Any, actor: Any, seeds: list[int], source: str, name: str, round_: int) -> list[int]:
         """Roll ``actor`` out on ``seeds`` into the store, skipping seeds already stored (resume)."""
         from .envs.policies import rollout
 
-        have = {(r["provenance"].get("source"), r["provenance"].get("seed"), r["provenance"].get("policy")): i
-                for i, r in enumerate(self.store.records)}
+        have = self._stored()
         ids = []
         for seed in seeds:
             key = (source, int(seed), name)
@@ -327,35 +449,90 @@ class RLERRun:
             ids.append(have[key])
         return ids
 
+    def _store_rollout(self, have: dict, layout: int, j: int, ep: Any, source: str, name: str, round_: int) -> int:
+        """Rollout ``j`` of a group (its noise drawn from ``layout·1000 + j``, GRPO's convention): stored with
+        that noise seed as its seed and ``meta["group"]`` = the layout; one already stored is kept."""
+        key = (source, int(layout) * 1000 + j, name)
+        if key not in have:
+            have[key] = self.store.append(ep, source=source, policy=name, round=round_, seed=key[1],
+                                          group=int(layout), rollout=j)
+        return have[key]
+
+    def _group_rollouts(self, env: Any, policy: Any, layouts: list[int], source: str, name: str,
+                        round_: int, group_size: int) -> list[int]:
+        """``group_size`` stochastic rollouts of ``policy`` from each layout into the store (resumable)."""
+        import torch
+
+        from .rl.grpo import sample_episode
+
+        have = self._stored()
+        noise = torch.Generator()
+        ids = []
+        for layout in layouts:
+            for j in range(group_size):
+                if (source, int(layout) * 1000 + j, name) not in have:
+                    noise.manual_seed(int(layout) * 1000 + j)
+                    self._store_rollout(have, layout, j, sample_episode(env, policy, int(layout), noise)[0],
+                                        source, name, round_)
+                ids.append(have[(source, int(layout) * 1000 + j, name)])
+        return ids
+
+    def layouts(self, namespace: str, count: int) -> list[int]:
+        from .collect import episode_seed
+
+        return [episode_seed(self.cfg.seed, self.cfg.task, i, namespace=f"rler/{namespace}") for i in range(count)]
+
     # ------------------------------------------------------------------ steps
     def start(self) -> dict[str, Any]:
         from .rl.bc import BCConfig, bc_policy
 
         policy, info = bc_policy(self.cfg.task, self.cfg.num_demos, BCConfig(epochs=self.cfg.bc_epochs),
-                                 max_steps=self.cfg.max_steps, env=self.env("id"))
+                                 max_steps=self.cfg.max_steps, env=self.env("id", self.eval_cameras))
         policy.save_pretrained(self.policy_dir(0), extra={"rler": {"round": 0, "bc": info}})
         return {"bc": info, **self.evaluate(policy, policy_name(0), 0)}
 
     def evaluate(self, policy: Any, name: str, round_: int) -> dict[str, Any]:
         seeds = list(range(EVAL_SEED, EVAL_SEED + self.cfg.eval_episodes))
         out: dict[str, Any] = {}
-        for split, source in (("id", "eval-id"), ("ood", "eval-ood")):
-            ids = self._rollouts(self.env(split), policy.as_env_policy(deterministic=True, name=name), seeds,
-                                 source, name, round_)
+        for split, source in (("id", EVAL_ID), ("ood", EVAL_OOD)):
+            ids = self._rollouts(self.env(split, self.eval_cameras),
+                                 policy.as_env_policy(deterministic=True, name=name), seeds, source, name, round_)
             outcomes = [bool(self.store.records[i]["success"]) for i in ids]
             out[f"success_{split}"] = float(np.mean(outcomes))
             out[f"outcomes_{split}"] = outcomes
         return out
 
+    def collects(self, k: int) -> bool:
+        """Whether round ``k`` collects new data (GRPO's later rounds train on the previous GRPO rollouts)."""
+        return self.cfg.algo != "grpo" or k == 0
+
     def collect(self, k: int) -> dict[str, Any]:
         from .collect import episode_seed
 
         name = policy_name(k)
-        seeds = [episode_seed(self.cfg.seed, self.cfg.task, i, namespace=f"rler/{k}")
-                 for i in range(self.cfg.episodes_per_round)]
-        actor = self.load_policy(k).as_env_policy(deterministic=False, name=name)
-        ids = self._rollouts(self.env("id"), actor, seeds, ROLLOUT, name, k)
-        return {"episodes": len(ids), "data_success": float(np.mean([self.store.records[i]["success"] for i in ids]))}
+        policy = self.explorer(self.load_policy(k))
+        out: dict[str, Any] = {}
+        if not self.collects(k):
+            out["skipped"] = f"the new data are round {k - 1}'s GRPO rollouts"
+        elif self.cfg.collect_group_size == 1:
+            seeds = [episode_seed(self.cfg.seed, self.cfg.task, i, namespace=f"rler/{k}")
+                     for i in range(self.cfg.episodes_per_round)]
+            ids = self._rollouts(self.env("id"), policy.as_env_policy(deterministic=False, name=name), seeds,
+                                 ROLLOUT, name, k)
+        else:
+            g = self.cfg.collect_group_size
+            ids = self._group_rollouts(self.env("id"), policy, self.layouts(f"{k}/groups", self.cfg.episodes_per_round // g),
+                                       ROLLOUT, name, k, g)
+        if self.collects(k):
+            out.update(episodes=len(ids), data_success=float(np.mean([self.store.records[i]["success"] for i in ids])))
+        if self.cfg.heldout_episodes:
+            # the same layouts and noise seeds every round (and in every run of this seed): only the policy differs
+            held = self._group_rollouts(self.env("id"), policy,
+                                        self.layouts("heldout", self.cfg.heldout_episodes // self.cfg.group_size),
+                                        HELDOUT, name, k, self.cfg.group_size)
+            out.update(heldout=len(held),
+                       heldout_success=float(np.mean([self.store.records[i]["success"] for i in held])))
+        return out
 
     def _train_reward(self, ids: list[int], out_dir: Path, init: Any, seed: int, epochs: int,
                       max_steps: int = 0) -> Any:
@@ -370,19 +547,58 @@ class RLERRun:
         model.save_pretrained(out_dir / "model")  # also when stopped at max_steps (train saves only full runs)
         return model
 
+    def reward_ids(self, k: int, which: str) -> list[int]:
+        """Round ``k``'s reward data: ``D_k`` (``which="new"``) or ``D_0 … D_k`` (``"all"``). With GRPO,
+        ``D_0`` is round 0's collection and ``D_k`` (``k ≥ 1``) round ``k − 1``'s GRPO rollouts."""
+        rounds = [k] if which == "new" else list(range(k + 1))
+        if self.cfg.algo != "grpo":
+            return self.ids(ROLLOUT, rounds)
+        ids: list[int] = []
+        for j in rounds:
+            ids += self.ids(ROLLOUT, [0]) if j == 0 else self.ids(GRPO_ROLLOUT, [j - 1])
+        return ids
+
     def reward(self, k: int) -> dict[str, Any]:
-        new = self.ids(ROLLOUT, [k])
+        if not self.cfg.uses_model:
+            return {"skipped": "sparse reward: no model", "train_episodes": 0, "train_steps": 0, "drift": None}
         previous = self.load_reward(k - 1) if k > 0 else None
-        drift = reward_quality(previous, (self.store[i] for i in new)) if previous is not None else None
-        ids = new if self.cfg.reward_data == "new" else self.ids(ROLLOUT, range(k + 1))
-        model = self._train_reward(ids, self.reward_dir(k), previous, self.cfg.seed * 1000 + k, self.cfg.reward_epochs)
-        return {"train_episodes": len(ids), "train_steps": int(model.training_log["step"]), "drift": drift}
+        new = self.reward_ids(k, "new")
+        out: dict[str, Any] = {
+            "drift": reward_quality(previous, (self.store[i] for i in new)) if previous is not None else None}
+        held = self.ids(HELDOUT, [k], policy_name(k))
+        before = reward_quality(previous, (self.store[i] for i in held)) if previous is not None and held else None
+        if self.cfg.reward_schedule == "frozen" and k > 0:
+            model = previous
+            out.update(train_episodes=0, train_steps=0, frozen=True)
+        else:
+            ids = self.reward_ids(k, self.cfg.reward_data)
+            model = self._train_reward(ids, self.reward_dir(k), previous, self.cfg.seed * 1000 + k,
+                                       self.cfg.reward_epochs)
+            out.update(train_episodes=len(ids), train_steps=int(model.training_log["step"]))
+        if held:
+            after = reward_quality(model, (self.store[i] for i in held))
+            out.update(heldout_before=before, heldout_after=after)
+            if before is not None:
+                # drift before it is corrected: the previous model against the new one on π_k's held-out rollouts
+                out["drift_gate"] = drift_verdict(before, after)
+                # and the previous model on the new policy against itself on its own policy's held-out rollouts
+                own = self.result(f"r{k - 1}.reward").get("heldout_after")
+                if own:
+                    out["shift_gate"] = drift_verdict(before, own)
+        return out
 
     def _relabel(self, model_key: int | str, ids: list[int], path: Path) -> dict[str, Any]:
-        from .rl.relabel import relabel
+        from .rl.relabel import relabel, relabel_with
 
-        relabel(self.load_reward(model_key), self.store.subset(ids), path,
-                model_name=str(self.reward_dir(model_key).resolve()))
+        if not self.cfg.uses_model:
+            from .rl.baseline_rewards import sparse_reward
+            from .rl.reward import success_step_of
+
+            relabel_with(self.store.subset(ids), path,
+                         lambda ep: (None, sparse_reward(len(ep.actions), success_step_of(ep))), {"reward": "sparse"})
+        else:
+            relabel(self.load_reward(model_key), self.store.subset(ids), path,
+                    model_name=str(self.reward_dir(model_key).resolve()))
         return {"episodes": len(ids), "rewards": str(path.relative_to(self.out))}
 
     def policy_ids(self, k: int) -> list[int]:
@@ -393,64 +609,119 @@ class RLERRun:
             return {"skipped": f"{self.cfg.algo} is online: the reward enters per step"}
         return self._relabel(k, self.policy_ids(k), self.out / f"rounds/{k}/rewards.jsonl")
 
+    def grpo_config(self, episodes: int, seed: int, first_round: int) -> Any:
+        from .rl.grpo import GRPOConfig
+
+        gcfg = GRPOConfig(episodes=episodes, seed=seed, layout_seed=self.cfg.seed, group_size=self.cfg.group_size,
+                          **({"lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
+        gcfg.first_group = first_round * self.grpo_round_iterations(gcfg) * gcfg.groups
+        return gcfg
+
+    def grpo_round_iterations(self, gcfg: Any) -> int:
+        return max(1, self.cfg.policy_episodes // (gcfg.group_size * gcfg.groups))
+
+    def round_budget(self) -> int:
+        """What one round's policy optimisation uses: IQL updates, or interaction episodes (whole GRPO iterations)."""
+        if self.cfg.algo == "iql":
+            return self.cfg.iql_steps
+        if self.cfg.algo == "grpo":
+            gcfg = self.grpo_config(self.cfg.policy_episodes, 0, 0)
+            return self.grpo_round_iterations(gcfg) * gcfg.group_size * gcfg.groups
+        return self.cfg.policy_episodes
+
     def _optimise(self, start: Any, model_key: int | str, ids: list[int], rewards: Path | None, seed: int,
-                  iql_steps: int, episodes: int, first_round: int = 0) -> tuple[Any, dict[str, Any]]:
+                  iql_steps: int, episodes: int, first_round: int = 0, on_group: Any = None,
+                  checkpoints: dict[int, Path] | None = None) -> tuple[Any, dict[str, Any]]:
         """``first_round``: where the run's GRPO layouts start in the one stream every arm shares (round k
-        of the loop continues after rounds 0 … k−1; the fixed arm covers them all from round 0)."""
+        of the loop continues after rounds 0 … k−1; the fixed arm covers them all from round 0).
+        ``checkpoints``: ``{IQL updates or GRPO episodes: directory}`` where the policy is saved on the way."""
+        checkpoints = checkpoints or {}
         if self.cfg.algo == "iql":
             from .rl.iql import IQLConfig, train_iql, transitions_from_store
 
             data = transitions_from_store(self.store, str(rewards), ids=ids)
-            icfg = IQLConfig(steps=iql_steps, seed=seed, batch_size=self.cfg.iql_batch,
+            icfg = IQLConfig(steps=iql_steps, seed=seed, batch_size=self.cfg.iql_batch, beta=self.cfg.iql_beta,
                              **({"actor_lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
-            policy, history, _ = train_iql(data, start, icfg)
-            return policy, {"algo": "iql", "transitions": len(data), "updates": iql_steps, "history": history[-3:]}
+            policy, history, _ = train_iql(data, start, icfg, callback_steps=sorted(checkpoints),
+                                           callback=lambda steps, actor: actor.save_pretrained(checkpoints[steps]))
+            return policy, {"algo": "iql", "transitions": len(data), "updates": iql_steps, "beta": icfg.beta,
+                            "history": history[-3:]}
         from .models.factory import observation_spec
-
-        model = self.load_reward(model_key)
-        cameras = tuple(k for k, v in observation_spec(model).items() if v["kind"] == "image")
+        from .rl.baseline_rewards import BaselineRewardWrapper, sparse_reward
+        from .rl.reward import episode_rewards, success_step_of
         from .rl.run import make_task_env
 
+        model = self.load_reward(model_key)
+        cameras = () if model is None else tuple(k for k, v in observation_spec(model).items() if v["kind"] == "image")
+        start = self.explorer(start)
         if self.cfg.algo == "grpo":
-            from .rl.grpo import GRPOConfig, train_grpo
-            from .rl.reward import episode_rewards
+            from .rl.grpo import train_grpo
 
-            gcfg = GRPOConfig(episodes=episodes, seed=seed, layout_seed=self.cfg.seed,
-                              **({"lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
-            per_iter = gcfg.group_size * gcfg.groups
-            gcfg.first_group = first_round * max(1, self.cfg.policy_episodes // per_iter) * gcfg.groups
+            def reward_fn(ep: Any) -> np.ndarray:
+                if model is None:
+                    return sparse_reward(len(ep.actions), success_step_of(ep))
+                return episode_rewards(model, ep)[1]
+
+            def on_iteration(row: dict[str, Any], policy: Any) -> None:
+                if row["episodes"] in checkpoints:
+                    policy.save_pretrained(checkpoints[row["episodes"]])
+
+            gcfg = self.grpo_config(episodes, seed, first_round)
             env = make_task_env(self.cfg.task, cameras=cameras, size=self.cfg.size, max_steps=self.cfg.max_steps)
             try:
-                policy, history = train_grpo(env, start, lambda ep: episode_rewards(model, ep)[1], gcfg)
+                policy, history = train_grpo(env, start, reward_fn, gcfg, on_iteration=on_iteration,
+                                             on_group=on_group)
             finally:
                 env.close()
-            return policy, {"algo": "grpo", "episodes": history[-1]["episodes"], "history": history[-3:]}
+            return policy, {"algo": "grpo", "episodes": history[-1]["episodes"],
+                            "train_success": [row["train_success"] for row in history],
+                            "group_tau_a": [row["group_tau_a"] for row in history], "history": history[-3:]}
         from .rl.ppo import PPOConfig, train_ppo
         from .rl.wrapper import StateObservation, SuccessRewardWrapper
 
+        def reward_env() -> Any:
+            env = make_task_env(self.cfg.task, cameras=cameras, size=self.cfg.size, max_steps=self.cfg.max_steps)
+            if model is None:
+                return BaselineRewardWrapper(env, "sparse", self.cfg.max_steps)
+            return SuccessRewardWrapper(env, model)
+
         pcfg = PPOConfig(episodes=episodes, seed=seed, **({"lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
-        env_fns = [lambda: StateObservation(SuccessRewardWrapper(make_task_env(
-            self.cfg.task, cameras=cameras, size=self.cfg.size, max_steps=self.cfg.max_steps), model))
-            for _ in range(pcfg.n_envs)]
-        policy, record = train_ppo(env_fns, start, pcfg)
+        policy, record = train_ppo([lambda: StateObservation(reward_env()) for _ in range(pcfg.n_envs)], start, pcfg)
         return policy, {"algo": "ppo", "episodes": record["episodes"], "timesteps": record["timesteps"]}
 
     def policy(self, k: int) -> dict[str, Any]:
-        policy, info = self._optimise(self.load_policy(k), k, self.policy_ids(k),
+        on_group, stored = None, []
+        if self.cfg.algo == "grpo":
+            # GRPO's rollouts are kept: the next round's reward data (rerun after a kill: stored ones are skipped)
+            have = self._stored()
+
+            def on_group(layout: int, episodes: list[Any]) -> None:
+                stored.extend(self._store_rollout(have, layout, j, ep, GRPO_ROLLOUT, f"grpo-{k}", k)
+                              for j, ep in enumerate(episodes))
+
+        policy, info = self._optimise(self.load_policy(k), k, self.policy_ids(k) if self.cfg.algo == "iql" else [],
                                       self.out / f"rounds/{k}/rewards.jsonl", self.cfg.seed * 1000 + k,
-                                      self.cfg.iql_steps, self.cfg.policy_episodes, first_round=k)
+                                      self.cfg.iql_steps, self.cfg.policy_episodes, first_round=k, on_group=on_group)
+        if on_group is not None:
+            info["stored_rollouts"] = len(stored)
         policy.save_pretrained(self.policy_dir(k + 1), extra={"rler": {"round": k, "from": f"p{k}"}})
         return info
 
     def eval_round(self, k: int) -> dict[str, Any]:
         result = self.evaluate(self.load_policy(k + 1), policy_name(k + 1), k + 1)
+        if self.cfg.heldout_episodes or not self.cfg.uses_model:
+            return result  # the reward step scored M_k on π_k's held-out rollouts
         held_out = (self.store[i] for i in self.ids(EVAL_ID, [k], policy_name(k)))
         return {**result, "quality": reward_quality(self.load_reward(k), held_out)}
 
     # ------------------------------------------------------------------ the fixed baseline
+    def fixed_reward_ids(self) -> list[int]:
+        """The loop's reward data: every round's new data ``D_k``."""
+        return sorted({i for k in range(self.cfg.rounds) for i in self.reward_ids(k, "new")})
+
     def fixed_reward(self) -> dict[str, Any]:
         budget = sum(self.result(f"r{k}.reward")["train_steps"] for k in range(self.cfg.rounds))
-        ids = self.ids(ROLLOUT, range(self.cfg.rounds))
+        ids = self.fixed_reward_ids()
         # as many epochs as the budget could need; training stops at exactly the loop's total step count.
         # Round 0's seed: the fixed model starts from the initialisation the loop's first model had.
         model = self._train_reward(ids, self.reward_dir("fixed"), None, self.cfg.seed * 1000,
@@ -464,20 +735,36 @@ class RLERRun:
 
     def fixed_policy(self) -> dict[str, Any]:
         r = self.cfg.rounds
+        per_round = self.round_budget()
+        checkpoints = {j * per_round: self.policy_dir(f"fixed-{j}") for j in range(1, r)}
         # the seeds of the loop's round 0 (shared across arms): the same start, and for GRPO the same
-        # layouts, in the same order, as the loop's rounds 0 … R−1
+        # layouts and exploration noise, in the same order, as the loop's rounds 0 … R−1
         policy, info = self._optimise(self.load_policy(0), "fixed", self.ids(ROLLOUT, range(r)),
                                       self.out / "fixed/rewards.jsonl", self.cfg.seed * 1000,
-                                      r * self.cfg.iql_steps, r * self.cfg.policy_episodes, first_round=0)
+                                      r * self.cfg.iql_steps, r * self.cfg.policy_episodes, first_round=0,
+                                      checkpoints=checkpoints if self.cfg.algo != "ppo" else None)
         policy.save_pretrained(self.policy_dir("fixed"), extra={"rler": {"baseline": "fixed", "from": "p0"}})
         return info
 
     def fixed_eval(self) -> dict[str, Any]:
-        result = self.evaluate(self.load_policy("fixed"), "fixed", self.cfg.rounds)
+        r = self.cfg.rounds
+        curve = []
+        for j in range(1, r):
+            if self.policy_dir(f"fixed-{j}").exists():
+                ev = self.evaluate(self.load_policy(f"fixed-{j}"), f"fixed-{j}", j)
+                curve.append({"round": j, "success_id": ev["success_id"], "success_ood": ev["success_ood"]})
+        result = self.evaluate(self.load_policy("fixed"), "fixed", r)
+        curve.append({"round": r, "success_id": result["success_id"], "success_ood": result["success_ood"]})
         model = self.load_reward("fixed")
+        if self.cfg.heldout_episodes:
+            per_round = {k: reward_quality(model, (self.store[i] for i in self.ids(HELDOUT, [k], policy_name(k))))
+                         for k in range(r)}
+            return {**result, "curve": curve, "quality": per_round[0], "quality_final": None,
+                    "quality_heldout": per_round}
         start = (self.store[i] for i in self.ids(EVAL_ID, [0], policy_name(0)))
-        final = (self.store[i] for i in self.ids(EVAL_ID, [self.cfg.rounds], "fixed"))
-        return {**result, "quality": reward_quality(model, start), "quality_final": reward_quality(model, final)}
+        final = (self.store[i] for i in self.ids(EVAL_ID, [r], "fixed"))
+        return {**result, "curve": curve, "quality": reward_quality(model, start),
+                "quality_final": reward_quality(model, final)}
 
     # ------------------------------------------------------------------ driver
     def run(self) -> dict[str, Any]:
@@ -506,33 +793,58 @@ def run_rler(cfg: RLERConfig) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- report
+def _policy_update(result: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in result.items() if k not in ("history", "finished")}
+
+
 def summary(run: RLERRun) -> dict[str, Any]:
     cfg, get = run.cfg, run.state["steps"].get
     start = get("start")
+    budget = run.round_budget()
     rows = []
     for k in range(cfg.rounds):
-        row: dict[str, Any] = {"round": k, "data_policy": policy_name(k), "policy": policy_name(k + 1)}
+        row: dict[str, Any] = {"round": k, "data_policy": policy_name(k), "policy": policy_name(k + 1),
+                               "budget": (k + 1) * budget}
         if get(f"r{k}.collect"):
-            row["data_success"] = get(f"r{k}.collect")["data_success"]
+            co = get(f"r{k}.collect")
+            row.update({key: co[key] for key in ("data_success", "heldout_success") if key in co})
         if get(f"r{k}.reward"):
             rw = get(f"r{k}.reward")
             row.update(reward_train_episodes=rw["train_episodes"], reward_train_steps=rw["train_steps"],
                        drift=rw["drift"])
+            for key in ("heldout_before", "heldout_after", "drift_gate", "shift_gate"):
+                if key in rw:
+                    row[key] = rw[key]
+            row["drift_present"] = rw["drift_gate"]["present"] if "drift_gate" in rw else None
+            row["previous_degraded"] = rw["shift_gate"]["present"] if "shift_gate" in rw else None
         if get(f"r{k}.policy"):
-            row["policy_update"] = {k2: v for k2, v in get(f"r{k}.policy").items() if k2 not in ("history", "finished")}
+            row["policy_update"] = _policy_update(get(f"r{k}.policy"))
         if get(f"r{k}.eval"):
             ev = get(f"r{k}.eval")
-            row.update(success_id=ev["success_id"], success_ood=ev["success_ood"], quality=ev["quality"])
+            row.update(success_id=ev["success_id"], success_ood=ev["success_ood"],
+                       quality=row.get("heldout_after", ev.get("quality")))
         rows.append(row)
+    curve = []
+    if start is not None:
+        curve.append({"budget": 0, "policy": policy_name(0), "success_id": start["success_id"],
+                      "success_ood": start["success_ood"]})
+        curve += [{"budget": r["budget"], "policy": r["policy"], "success_id": r["success_id"],
+                   "success_ood": r["success_ood"]} for r in rows if "success_id" in r]
     fixed = None
     if get("fixed.eval"):
         ev = get("fixed.eval")
         fixed = {"success_id": ev["success_id"], "success_ood": ev["success_ood"], "quality": ev["quality"],
                  "quality_final": ev["quality_final"], "reward_train_steps": get("fixed.reward")["train_steps"],
-                 "policy_update": {k2: v for k2, v in get("fixed.policy").items() if k2 not in ("history", "finished")}}
+                 "policy_update": _policy_update(get("fixed.policy")),
+                 "curve": curve[:1] + [{"budget": c["round"] * budget, "policy": "fixed" if c["round"] == cfg.rounds
+                                        else f"fixed-{c['round']}", "success_id": c["success_id"],
+                                        "success_ood": c["success_ood"]} for c in ev.get("curve", [])]}
+        if "quality_heldout" in ev:
+            fixed["quality_heldout"] = ev["quality_heldout"]
     return {"config": dataclasses.asdict(cfg), "start": None if start is None else {
         "success_id": start["success_id"], "success_ood": start["success_ood"], "bc": start["bc"]},
-        "rounds": rows, "fixed": fixed, "store_episodes": len(run.store)}
+        "budget_unit": "IQL updates" if cfg.algo == "iql" else "interaction episodes", "round_budget": budget,
+        "rounds": rows, "curve": curve, "fixed": fixed, "store_episodes": len(run.store)}
 
 
 def _f(value: Any, digits: int = 2) -> str:
@@ -541,44 +853,57 @@ def _f(value: Any, digits: int = 2) -> str:
     return f"{value:.{digits}f}"
 
 
+def _yes(value: bool | None) -> str:
+    return "n/a" if value is None else ("yes" if value else "no")
+
+
 def write_report(run: RLERRun) -> dict[str, Any]:
     data = summary(run)
     out = run.out
     write_atomic(out / "rounds.json", (json.dumps(data, indent=2, default=float) + "\n").encode())
     cfg = run.cfg
-    lines = [f"# RLER on {cfg.task} (seed {cfg.seed})", "",
-             f"{cfg.rounds} rounds × {cfg.episodes_per_round} rollouts, policy: {cfg.algo} "
-             f"({'IQL steps ' + str(cfg.iql_steps) if cfg.algo == 'iql' else str(cfg.policy_episodes) + ' episodes'}"
-             f" per round, data {cfg.policy_data}), reward: {cfg.reward_method} on {cfg.obs}, adapted on "
-             f"{cfg.reward_data} data, {cfg.reward_epochs} epochs per round. Success over {cfg.eval_episodes} fixed "
-             f"episodes per split (OOD: {cfg.ood}), deterministic actions.", "",
-             "| policy | trained in | success ID | success OOD | data success | M_k MSE ↓ | M_k τ_a ↑ | "
-             "M_k residual →0 | drift residual (M_{k−1} on D_k) | drift MSE |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    reward = {"evolve": f"{cfg.reward_method} on {cfg.obs}, adapted on {cfg.reward_data} data, {cfg.reward_epochs} "
+                        "epochs per round",
+              "frozen": f"{cfg.reward_method} on {cfg.obs}, round 0's model for every round",
+              "sparse": "sparse (1 at success)"}[cfg.reward_schedule]
+    lines = [f"# RLER on {cfg.task} (seed {cfg.seed}, reward schedule {cfg.reward_schedule})", "",
+             f"{cfg.rounds} rounds, policy: {cfg.algo} "
+             f"({'IQL steps ' + str(cfg.iql_steps) + f', β {cfg.iql_beta}' if cfg.algo == 'iql' else str(data['round_budget']) + ' episodes'}"
+             f" per round{', data ' + cfg.policy_data if cfg.algo == 'iql' else ''}), exploration σ "
+             f"{'of the policy' if cfg.sigma is None else cfg.sigma}, reward: {reward}. Success over "
+             f"{cfg.eval_episodes} fixed episodes per split (OOD: {cfg.ood}), deterministic actions.", "",
+             "| policy | trained in | success ID | success OOD | data success | held-out success | M_k MSE ↓ | "
+             "M_k τ_a ↑ | M_k group τ_a ↑ | M_k residual →0 | M_{k−1} MSE | M_{k−1} group τ_a | drift present |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     if data["start"]:
         lines.append(f"| bc (π_0) | start | {_f(data['start']['success_id'])} | {_f(data['start']['success_ood'])} "
-                     "| | | | | | |")
+                     "| | | | | | | | | |")
     for row in data["rounds"]:
-        q, d = row.get("quality") or {}, row.get("drift") or {}
+        q, b = row.get("quality") or {}, row.get("heldout_before") or row.get("drift") or {}
         lines.append(f"| {row['policy']} (π_{row['round'] + 1}) | round {row['round']} | {_f(row.get('success_id'))} "
-                     f"| {_f(row.get('success_ood'))} | {_f(row.get('data_success'))} | {_f(q.get('mse'), 3)} "
-                     f"| {_f(q.get('tau_a'))} | {_f(q.get('residual'), 4)} | {_f(d.get('residual'), 4)} "
-                     f"| {_f(d.get('mse'), 3)} |")
+                     f"| {_f(row.get('success_ood'))} | {_f(row.get('data_success'))} "
+                     f"| {_f(row.get('heldout_success'))} | {_f(q.get('mse'), 3)} | {_f(q.get('tau_a'))} "
+                     f"| {_f(q.get('group_tau_a'))} | {_f(q.get('residual'), 4)} | {_f(b.get('mse'), 3)} "
+                     f"| {_f(b.get('group_tau_a'))} | {_yes(row.get('drift_present'))} |")
     if data["fixed"]:
         fx = data["fixed"]
-        q = fx["quality"]
-        lines.append(f"| fixed (matched) | once | {_f(fx['success_id'])} | {_f(fx['success_ood'])} | | "
-                     f"{_f(q.get('mse'), 3)} | {_f(q.get('tau_a'))} | {_f(q.get('residual'), 4)} | | |")
-    lines += ["", "M_k: round k's reward model scored on π_k's evaluation rollouts (held out; π_k generated its "
-              "new training data). Drift: the previous round's model M_{k−1} on the new policy's rollouts D_k, "
-              "before adaptation (Theorem 1: the residual mean(p̂_{t+s} − p̂_t) is 0 in expectation for a model "
-              "calibrated to the rollout policy). The fixed row's reward columns: its model on π_0's evaluation "
-              "rollouts.", ""]
+        q = fx["quality"] or {}
+        lines.append(f"| fixed (matched) | once | {_f(fx['success_id'])} | {_f(fx['success_ood'])} | | | "
+                     f"{_f(q.get('mse'), 3)} | {_f(q.get('tau_a'))} | {_f(q.get('group_tau_a'))} "
+                     f"| {_f(q.get('residual'), 4)} | | | |")
+    held = "held-out rollouts (at the exploration σ, grouped by layout)" if cfg.heldout_episodes else \
+        "evaluation rollouts"
+    lines += ["", f"M_k: round k's reward model on π_k's {held}; M_{{k−1}}: the previous model on the same "
+              f"rollouts{' ' if cfg.heldout_episodes else ' (here: on the new training data D_k) '}before "
+              f"adaptation. Drift present: M_{{k−1}}'s terminal MSE above M_k's by ≥ {DRIFT_MSE} or its "
+              f"within-group τ_a below M_k's by ≥ {DRIFT_GROUP_TAU} (needs held-out rollouts). Theorem 1 puts "
+              "the residual mean(p̂_{t+s} − p̂_t) at 0 for a model calibrated to the rollout policy. The fixed "
+              "row's reward columns: its model on π_0's rollouts.", ""]
     if data["fixed"]:
         fx = data["fixed"]
         lines.append(f"Matched budgets: fixed reward model {fx['reward_train_steps']} optimizer steps (the loop's "
                      f"total: {sum(r.get('reward_train_steps', 0) for r in data['rounds'])}); policy "
-                     f"{fx['policy_update']}.")
+                     f"{ {k: v for k, v in fx['policy_update'].items() if k not in ('train_success', 'group_tau_a')} }.")
     lines += ["", "![rounds](rounds.png)", ""]
     write_atomic(out / "REPORT.md", "\n".join(lines).encode())
     plot_rounds(data, out / "rounds.png")
@@ -592,33 +917,36 @@ def plot_rounds(data: dict[str, Any], path: Path) -> None:
     fig = Figure(figsize=(9, 3.4))
     FigureCanvasAgg(fig)
     ax, ax2 = fig.subplots(1, 2)
-    rows = [r for r in data["rounds"] if "success_id" in r]
-    if data["start"]:
-        xs = [0] + [r["round"] + 1 for r in rows]
-        for split, marker in (("id", "o"), ("ood", "s")):
-            ax.plot(xs, [data["start"][f"success_{split}"]] + [r[f"success_{split}"] for r in rows], marker=marker,
-                    label=f"RLER {split.upper()}")
-        if data["fixed"]:
-            x = data["config"]["rounds"]
-            for split, marker in (("id", "^"), ("ood", "v")):
-                ax.scatter([x], [data["fixed"][f"success_{split}"]], marker=marker, s=60, zorder=3,
-                           label=f"fixed {split.upper()}")
-    ax.set_xticks(range(data["config"]["rounds"] + 1))
-    ax.set_xlabel("policy π_k (k = rounds of optimisation)")
+    for label, curve, markers in (("loop", data["curve"], ("o", "s")),
+                                  ("fixed", (data["fixed"] or {}).get("curve", []), ("^", "v"))):
+        for split, marker in zip(("id", "ood"), markers):
+            if curve:
+                ax.plot([c["budget"] for c in curve], [c[f"success_{split}"] for c in curve], marker=marker,
+                        label=f"{label} {split.upper()}")
+    ax.set_xlabel(data["budget_unit"])
     ax.set_ylabel("success")
     ax.set_ylim(-0.02, 1.02)
     ax.legend(fontsize=7)
     ax.set_title("policy success")
+    rows = [r for r in data["rounds"] if "success_id" in r]
     xs = [r["round"] for r in rows]
-    ax2.plot(xs, [(r.get("quality") or {}).get("residual", math.nan) for r in rows], marker="o",
-             label="M_k on π_k eval rollouts")
-    ax2.plot(xs, [(r.get("drift") or {}).get("residual", math.nan) if r.get("drift") else math.nan for r in rows],
-             marker="s", label="M_{k−1} on D_k (drift)")
+    if any("heldout_after" in r for r in rows):
+        ax2.plot(xs, [(r.get("heldout_after") or {}).get("mse", math.nan) for r in rows], marker="o",
+                 label="M_k (adapted)")
+        ax2.plot(xs, [(r.get("heldout_before") or {}).get("mse", math.nan) for r in rows], marker="s",
+                 label="M_{k−1} (before adaptation)")
+        ax2.set_ylabel("terminal MSE on π_k's held-out rollouts")
+        ax2.set_title("drift")
+    else:
+        ax2.plot(xs, [(r.get("quality") or {}).get("residual", math.nan) for r in rows], marker="o",
+                 label="M_k on π_k eval rollouts")
+        ax2.plot(xs, [(r.get("drift") or {}).get("residual", math.nan) for r in rows], marker="s",
+                 label="M_{k−1} on D_k (drift)")
+        ax2.axhline(0.0, color="grey", lw=0.8)
+        ax2.set_ylabel("mean(p̂_{t+s} − p̂_t)")
+        ax2.set_title("temporal-consistency residual")
     ax2.set_xticks(range(data["config"]["rounds"]))
-    ax2.axhline(0.0, color="grey", lw=0.8)
     ax2.set_xlabel("round k")
-    ax2.set_ylabel("mean(p̂_{t+s} − p̂_t)")
-    ax2.set_title("temporal-consistency residual")
     ax2.legend(fontsize=7)
     fig.tight_layout()
     buf = __import__("io").BytesIO()
@@ -641,6 +969,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="IQL on this round's rollouts or on all so far")
     parser.add_argument("--baseline", choices=("none", "fixed"), default=d.baseline,
                         help="fixed: also run the matched fixed-reward baseline after the loop")
+    parser.add_argument("--reward-schedule", choices=SCHEDULES, default=d.reward_schedule,
+                        help="evolve: adapt the reward model every round (RLER); frozen: round 0's model for "
+                             "every round; sparse: 1 at success, no model")
+    parser.add_argument("--sigma", type=float, default=None,
+                        help="exploration std of collection, held-out rollouts and GRPO/PPO (default: the "
+                             "policy's own); every round starts exploring at it")
+    parser.add_argument("--heldout-episodes", type=int, default=d.heldout_episodes,
+                        help="held-out rollouts of each round's policy at the exploration std, where the drift "
+                             "is measured (a multiple of --group-size; 0: none)")
+    parser.add_argument("--group-size", type=int, default=d.group_size,
+                        help="rollouts per initial layout of GRPO and of the held-out rollouts")
+    parser.add_argument("--collect-group-size", type=int, default=d.collect_group_size,
+                        help="rollouts per initial layout of each round's collection")
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--obs", default=d.obs, metavar="OBS_SET",
                         help=f"reward-model observation set: {', '.join(OBS_SETS)} (default {d.obs}; privileged "
@@ -660,6 +1001,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-layers", type=int, default=d.n_layers)
     parser.add_argument("--iql-steps", type=int, default=d.iql_steps, help="IQL gradient steps per round")
     parser.add_argument("--iql-batch", type=int, default=d.iql_batch)
+    parser.add_argument("--iql-beta", type=float, default=d.iql_beta,
+                        help="IQL advantage inverse temperature β in exp(β·A/σ_A); larger leaves the behaviour "
+                             "data further (1/0.3 ≈ 3.3 reads the paper's 0.3 as a temperature)")
     parser.add_argument("--policy-episodes", type=int, default=d.policy_episodes,
                         help="ppo/grpo interaction episodes per round")
     parser.add_argument("--policy-lr", type=float, default=None, help="policy learning rate (default: per algorithm)")

@@ -175,9 +175,13 @@ def closeness_of(episode: Episode) -> float | None:
 
 
 def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOConfig,
-               on_iteration: Callable[[dict[str, Any], GaussianPolicy], None] | None = None
+               on_iteration: Callable[[dict[str, Any], GaussianPolicy], None] | None = None,
+               on_group: Callable[[int, list[Episode]], None] | None = None
                ) -> tuple[GaussianPolicy, list[dict[str, Any]]]:
     """Fine-tune ``policy`` (a copy) for ``cfg.episodes`` interaction episodes; returns it and the history.
+
+    ``on_group(seed, episodes)`` sees each group's rollouts as soon as they are sampled (rollout ``k`` drew
+    its noise from ``seed·1000 + k``), e.g. to keep them as reward-model data.
 
     Each history row also says how the reward ranked the iteration's groups (what GRPO acts on):
     ``group_tau_a`` (:func:`evta.metrics.within_group_tau_a` of returns against outcomes) and, where the env
@@ -206,6 +210,8 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
             for k in range(cfg.group_size):
                 noise.manual_seed(seed * 1_000 + k)
                 group.append(sample_episode(env, policy, seed, noise))
+            if on_group is not None:
+                on_group(seed, [ep for ep, _ in group])
             rewards = [np.asarray(reward_fn(ep), np.float64) for ep, _ in group]
             returns = np.array([r.sum() for r in rewards])
             if cfg.advantage == "episode":

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import add_dataclass_arguments, dataclass_from_args, opt, required
 from ..episode import Episode
 from ..observations import OBS_SETS, check_obs_set
 from .baseline_rewards import BASELINE_REWARDS, BaselineRewardWrapper, baseline_reward
@@ -42,34 +43,37 @@ TASK_PRESETS: dict[str, dict[str, int]] = {
     "reach-v3": {"num_demos": 5, "max_steps": 150},
     "drawer-close-v3": {"num_demos": 3, "max_steps": 150},
     "button-press-topdown-v3": {"num_demos": 3, "max_steps": 150},
+    # measured at exploration sigma 0.2 (40 fixed evaluation seeds; 12 layouts x 8 rollouts):
+    # coffee-push 30% deterministic, 67% of groups mixed; hammer 18%, 92% mixed (docs/RL.md)
+    "coffee-push-v3": {"num_demos": 5, "max_steps": 150},
+    "hammer-v3": {"num_demos": 5, "max_steps": 150},
 }
 DEFAULT_PRESET = {"num_demos": 5, "max_steps": 150}
 
 
 @dataclasses.dataclass
 class CellConfig:
-    task: str
-    reward: str
-    algo: str
-    episodes: int = 128
-    seed: int = 0
-    out: str = "out/rl"
-    reward_model: str | None = None
-    obs_set: str | None = None
-    """the reward model's observation set, checked against its checkpoint (None: whatever it recorded)"""
-    num_demos: int | None = None
-    bc_epochs: int = 100
-    max_steps: int | None = None
-    eval_episodes: int = 30
-    curve_points: int = 4
-    curve_eval_episodes: int | None = None
-    """evaluation episodes per point along training (the first of the fixed seeds; None: ``eval_episodes``)"""
-    sigma: float | None = None
-    """exploration standard deviation of the fine-tuning (None: the BC policy's own, σ ≈ 0.1)"""
-    bc_dir: str | None = None
-    iql_steps: int = 3000
-    lr: float | None = None
-    threads: int = 1
+    task: str = required("MetaWorld task, e.g. push-v3")
+    reward: str = required("reward to optimise", choices=list(REWARDS))
+    algo: str = required("policy optimiser", choices=list(ALGOS))
+    out: str = required("output directory of this cell")
+    episodes: int = opt(128, "interaction episodes (the budget)")
+    seed: int = opt(0, "seed of the policy optimiser, its training layouts and exploration noise")
+    reward_model: str | None = opt(None, "reward model directory (mc / progress / evta / evta_soft)")
+    obs_set: str | None = opt(None, "the reward model's observation set, checked against its checkpoint "
+                                    "(default: as recorded)", choices=list(OBS_SETS))
+    num_demos: int | None = opt(None, "expert demos for BC (default: task preset)")
+    bc_epochs: int = opt(100, "BC epochs")
+    max_steps: int | None = opt(None, "episode cap (default: task preset)")
+    eval_episodes: int = opt(30, "fixed evaluation episodes")
+    curve_points: int = opt(4, "evaluations along training")
+    curve_eval_episodes: int | None = opt(None, "evaluation episodes per point along training, the first of the "
+                                                "fixed seeds (default: --eval-episodes)")
+    sigma: float | None = opt(None, "exploration std of the fine-tuning (default: the BC policy's, about 0.1)")
+    bc_dir: str | None = opt(None, "cache of the shared BC start policy (default OUT/bc)")
+    iql_steps: int = opt(3000, "IQL gradient steps")
+    lr: float | None = opt(None, "policy learning rate (default: per algorithm)")
+    threads: int = opt(1, "torch CPU threads")
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
@@ -287,37 +291,11 @@ def plot_curves(curves: dict[str, list[dict[str, Any]]], path: str | Path, title
 
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", required=True, help="MetaWorld task, e.g. push-v3")
-    parser.add_argument("--reward", required=True, choices=REWARDS, help="reward to optimise")
-    parser.add_argument("--reward-model", default=None, help="reward model directory (mc / progress / evta)")
-    parser.add_argument("--obs-set", choices=list(OBS_SETS), default=None,
-                        help="the reward model's observation set, checked against its checkpoint (default: as recorded)")
-    parser.add_argument("--algo", required=True, choices=ALGOS, help="policy optimiser")
-    parser.add_argument("--episodes", type=int, default=128, help="interaction episodes (the budget)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", required=True, help="output directory of this cell")
-    parser.add_argument("--num-demos", type=int, default=None, help="expert demos for BC (default: task preset)")
-    parser.add_argument("--bc-epochs", type=int, default=100, help="BC epochs")
-    parser.add_argument("--bc-dir", default=None, help="cache of the shared BC start policy (default OUT/bc)")
-    parser.add_argument("--max-steps", type=int, default=None, help="episode cap (default: task preset)")
-    parser.add_argument("--eval-episodes", type=int, default=30, help="fixed evaluation episodes")
-    parser.add_argument("--curve-points", type=int, default=4, help="evaluations along training")
-    parser.add_argument("--curve-eval-episodes", type=int, default=None,
-                        help="evaluation episodes per point along training (default: --eval-episodes)")
-    parser.add_argument("--sigma", type=float, default=None,
-                        help="exploration std of the fine-tuning (default: the BC policy's, about 0.1)")
-    parser.add_argument("--iql-steps", type=int, default=3000, help="IQL gradient steps")
-    parser.add_argument("--lr", type=float, default=None, help="policy learning rate (default: per algorithm)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    add_dataclass_arguments(parser, CellConfig)
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = CellConfig(task=args.task, reward=args.reward, algo=args.algo, episodes=args.episodes, seed=args.seed,
-                     out=args.out, reward_model=args.reward_model, obs_set=args.obs_set, num_demos=args.num_demos,
-                     bc_epochs=args.bc_epochs, max_steps=args.max_steps, eval_episodes=args.eval_episodes,
-                     curve_points=args.curve_points, curve_eval_episodes=args.curve_eval_episodes,
-                     sigma=args.sigma, bc_dir=args.bc_dir, iql_steps=args.iql_steps, lr=args.lr,
-                     threads=args.threads)
+    cfg = dataclass_from_args(CellConfig, args)
     m = run_cell(cfg)
     print(f"{cfg.task} {cfg.reward}/{cfg.algo} seed {cfg.seed}: success {m['bc_success']:.2f} (BC) -> "
           f"{m['final_success']:.2f} after {cfg.episodes} episodes ({m['seconds']:.0f} s); wrote {cfg.out}")
