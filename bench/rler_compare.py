@@ -1,7 +1,7 @@
 """RLER against fixed and sparse rewards, arms with shared seeds, paired tests across seeds; resumable.
 
-    .venv/bin/python bench/rler_compare.py --pilot --pilot-tasks plate-slide-v3 hammer-v3 push-v3
-    .venv/bin/python bench/rler_compare.py --task plate-slide-v3 --seeds 0 1 2 3 --background
+    .venv/bin/python bench/rler_compare.py --pilot --pilot-tasks hammer-v3 coffee-push-v3 plate-slide-v3
+    .venv/bin/python bench/rler_compare.py --task hammer-v3 --seeds 0 1 2 3 --background
 
 Arms (every arm of a seed starts from the same BC policy and sees the same GRPO layouts and exploration
 noise, the same held-out and evaluation episodes, and the same interaction budget):
@@ -334,7 +334,7 @@ def pilot(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                      epilog="arguments after -- go to every evta rler command")
-    parser.add_argument("--task", default="plate-slide-v3")
+    parser.add_argument("--task", help="MetaWorld task (required unless --pilot; choose it with the pilot)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
     parser.add_argument("--rounds", type=int, default=3)
@@ -351,12 +351,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--reward-data", default="new", choices=["new", "all"])
     parser.add_argument("--iql-steps", type=int, default=2000)
     parser.add_argument("--iql-beta", type=float, default=0.3)
-    parser.add_argument("--obs", default="privileged", help="reward-model observation set")
+    parser.add_argument("--obs", default="privileged",
+                        help="reward-model observation set (default: the simulator state, as the RL table's main cells)")
     parser.add_argument("--ood", default="shift-x:0.1")
     parser.add_argument("--parallel", type=int, default=2, help="runs at once (one process each)")
     parser.add_argument("--out-dir", default=str(DEFAULT_OUT))
     parser.add_argument("--pilot", action="store_true", help="run the sparse-GRPO task pilot instead")
-    parser.add_argument("--pilot-tasks", nargs="+", default=["plate-slide-v3", "hammer-v3", "push-v3"])
+    parser.add_argument("--pilot-tasks", nargs="+", default=["hammer-v3", "coffee-push-v3", "plate-slide-v3"])
     parser.add_argument("--pilot-episodes", type=int, default=256)
     parser.add_argument("--pilot-eval-episodes", type=int, default=30)
     parser.add_argument("--pilot-seed", type=int, default=0)
@@ -367,7 +368,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     own, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
-    args = build_parser().parse_args(own)
+    parser = build_parser()
+    args = parser.parse_args(own)
+    if not args.pilot and not args.task:
+        parser.error("--task is required (run --pilot first to choose one)")
     args.rler_args = extra
     args.arms = [a for a in ARMS if a in args.arms]
     if args.background:
