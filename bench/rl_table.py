@@ -467,7 +467,7 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=["push-v3", "coffee-push-v3", "hammer-v3"])
+    parser.add_argument("--tasks", nargs="+", default=["coffee-push-v3", "hammer-v3", "drawer-close-v3"])
     parser.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=REWARDS)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3])
     parser.add_argument("--episodes", type=int, default=256, help="interaction episodes per cell")
@@ -486,7 +486,7 @@ def main() -> None:
     parser.add_argument("--rm-val-fraction", type=float, default=0.2)
     parser.add_argument("--obs-set", choices=list(OBS_SETS), default="privileged",
                         help="what the main cells' reward models read")
-    parser.add_argument("--extra-task", default="push-v3", help="task of the extra cells ('' for none)")
+    parser.add_argument("--extra-task", default="coffee-push-v3", help="task of the extra cells ('' for none)")
     parser.add_argument("--extra-obs-set", choices=list(OBS_SETS), default="cameras+proprio")
     parser.add_argument("--extra-rewards", nargs="+", default=["evta", "mc"], choices=list(MODEL_METHOD))
     parser.add_argument("--workers", type=int, default=2, help="processes side by side")

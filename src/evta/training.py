@@ -34,6 +34,7 @@ import torch
 
 from .config import add_dataclass_arguments, dataclass_from_args, opt
 from .episode import Episode
+from .models import scoring
 from .models.base import CheckpointError, SuccessModel
 from .observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, missing_key_error, select_spec
 from .store import EpisodeStore, open_store, write_atomic
@@ -289,10 +290,7 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
 def forward_windows(model: SuccessModel, tasks: list[str], frames: dict[str, torch.Tensor],
                     local: np.ndarray) -> torch.Tensor:
     """``p̂`` for windows given as indices into a set of frames that are each encoded once."""
-    frames = {k: v.to(model.device) for k, v in frames.items()}
-    features = model.encode_frames(frames)
-    windows, mask = model.windows_from_features(features, local)
-    return model.score_features(tasks, windows, mask)
+    return scoring.score_local(model, tasks, scoring.encode(model, frames, batch_size=None), local)
 
 
 def bf16_autocast(model: SuccessModel, enabled: bool):

@@ -25,7 +25,8 @@ import torch
 from torch import nn
 
 from ..episode import Episode
-from ..windows import PAD, compact, eval_anchors, index_stride, window_indices
+from ..windows import eval_anchors, index_stride, window_indices
+from . import scoring
 
 
 class CheckpointError(RuntimeError):
@@ -104,8 +105,7 @@ class SuccessModel(nn.Module):
 
     def frames_to_tensors(self, observations: dict[str, np.ndarray], frames: np.ndarray) -> dict[str, torch.Tensor]:
         """Select ``frames`` of an episode's observation arrays as tensors on the model's device."""
-        return {k: torch.from_numpy(np.ascontiguousarray(observations[k][frames])).to(self.device)
-                for k in self.observation_keys}
+        return scoring.as_tensors(self, {k: observations[k][frames] for k in self.observation_keys})
 
     @property
     def observation_keys(self) -> list[str]:
@@ -113,26 +113,12 @@ class SuccessModel(nn.Module):
 
     def windows_from_features(self, features: torch.Tensor, local: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """Gather ``[B, L, F, d]`` windows (zeros at padding) and the ``[B, L]`` mask from frame features."""
-        idx = torch.from_numpy(local).to(features.device)
-        mask = idx != PAD
-        gathered = features[idx.clamp(min=0)]
-        gathered = gathered * mask[..., None, None].to(gathered.dtype)
-        return gathered, mask
+        return scoring.gather(features, local)
 
     def score_windows(self, task: str, observations: dict[str, np.ndarray], indices: np.ndarray,
                       batch_size: int = 256) -> torch.Tensor:
         """``p̂`` for windows ``indices [B, L]`` of one episode's frames, encoding each frame once."""
-        frames, local = compact(indices)
-        feats = []
-        for start in range(0, len(frames), batch_size):
-            feats.append(self.encode_frames(self.frames_to_tensors(observations, frames[start:start + batch_size])))
-        features = torch.cat(feats) if feats else None
-        out = []
-        for start in range(0, len(indices), batch_size):
-            part = local[start:start + batch_size]
-            windows, mask = self.windows_from_features(features, part)
-            out.append(self.score_features([task] * len(part), windows, mask))
-        return torch.cat(out)
+        return scoring.score_episode(self, task, observations, indices, batch_size)
 
     @torch.no_grad()
     def predict(self, episode: Episode, anchors: np.ndarray | None = None, batch_size: int = 256) -> np.ndarray:

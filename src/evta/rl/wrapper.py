@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode
 
+from ..models import scoring
 from ..models.base import SuccessModel
 from ..windows import PAD, window_indices
 from .reward import step_reward
@@ -64,19 +65,10 @@ class OnlineScorer:
         self._features: torch.Tensor | None = None  # [num_envs, span, F, d], slot = frame % span
 
     def _tensors(self, frames: dict[str, np.ndarray], n: int) -> dict[str, torch.Tensor]:
-        out = {}
-        for key in self.keys:  # the model's observation set; other keys of the observation are ignored
-            if key not in frames:
-                obs_set = getattr(getattr(self.model, "config", None), "obs_set", None)
-                raise ValueError(f"observation has no key {key!r} the reward model needs (model keys {self.keys}, "
-                                 f"obs_set {obs_set!r}; observation keys {sorted(frames)})")
-            arr = np.asarray(frames[key])
-            if arr.shape[0] != n:
-                raise ValueError(f"observation[{key!r}]: expected {n} frames, got shape {arr.shape}")
-            if arr.dtype != np.uint8:  # episodes store state vectors as float32; score what is stored
-                arr = arr.astype(np.float32)
-            out[key] = torch.from_numpy(np.ascontiguousarray(arr)).to(self.model.device)
-        return out
+        for key in self.keys:
+            if key in frames and np.shape(frames[key])[0] != n:
+                raise ValueError(f"observation[{key!r}]: expected {n} frames, got shape {np.shape(frames[key])}")
+        return scoring.as_tensors(self.model, frames)
 
     @torch.no_grad()
     def observe(self, frames: dict[str, np.ndarray], new_episode: np.ndarray | Sequence[bool],
@@ -111,8 +103,7 @@ class OnlineScorer:
         rows = torch.from_numpy(ids).to(dev)[:, None]
         windows = self._features[rows, torch.from_numpy(slots).to(dev)]
         mask_t = torch.from_numpy(mask).to(dev)
-        windows = windows * mask_t[..., None, None].to(windows.dtype)
-        p = self.model.score_features([self.tasks[i] for i in ids], windows, mask_t)
+        p = self.model.score_features([self.tasks[i] for i in ids], scoring.masked(windows, mask_t), mask_t)
         return p.float().cpu().numpy()
 
 
