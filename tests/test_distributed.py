@@ -144,3 +144,37 @@ def test_the_paper_preset_builds_its_config_with_the_cameras_set(tmp_path):
     with pytest.raises(ValueError, match=r"reads obs_set 'privileged' but the config asks obs_set 'cameras'"):
         main(["--store", str(tmp_path / "store"), "--out", str(tmp_path / "out"), "--preset", "paper",
               "--init", str(tmp_path / "init"), "--window", "3", "--cpu", "--no-progress-bar"])
+
+
+def test_every_config_field_is_a_flag_and_an_explicit_default_beats_the_preset(monkeypatch):
+    import argparse
+    import dataclasses
+
+    from evta import distributed
+    from evta.distributed import AccelerateConfig, add_arguments
+    from evta.presets import PAPER_PRESET
+    from evta.training import TrainConfig
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    dests = {a.dest for a in parser._actions}
+    assert {f.name for f in dataclasses.fields(TrainConfig)} - {"out_dir"} <= dests  # out_dir is --out
+    assert {f.name for f in dataclasses.fields(AccelerateConfig)} <= dests
+    # through run(): what train_accelerate receives, with no data, model or training
+    seen = {}
+    monkeypatch.setattr(distributed, "open_store", lambda path: [])
+    monkeypatch.setattr(distributed, "load_model", lambda path, expect=None: "model")
+    monkeypatch.setattr(distributed, "train_accelerate", lambda episodes, cfg, model=None, acc=None:
+                        seen.update(cfg=cfg, acc=acc))
+    defaults = TrainConfig()
+    assert (defaults.chunk, defaults.grad_clip, defaults.lr) == (8, 1.0, 3e-4)  # each the preset changes
+    assert {"chunk", "grad_clip", "lr"} <= set(PAPER_PRESET.train)
+    distributed.main(["--store", "s", "--out", "o", "--preset", "paper", "--init", "i", "--chunk", "8",
+                      "--grad-clip", "1.0", "--lr", "3e-4", "--grad-accum", "2"])
+    cfg, acc = seen["cfg"], seen["acc"]
+    assert (cfg.chunk, cfg.grad_clip, cfg.lr, cfg.out_dir) == (8, 1.0, 3e-4, "o")
+    assert (cfg.epochs, cfg.obs_set, cfg.ema_every) == (5, "cameras", 16)  # the rest from the preset
+    assert acc.grad_accum == 2
+    distributed.main(["--store", "s", "--out", "o", "--preset", "paper", "--init", "i"])
+    assert (seen["cfg"].chunk, seen["cfg"].grad_clip, seen["cfg"].lr) == (1, 0.5, 1e-5)
+    assert seen["acc"] == PAPER_PRESET.accelerate_config()

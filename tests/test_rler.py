@@ -176,6 +176,34 @@ def test_cli_help_lists_the_options() -> None:
     assert cfg.obs == "cameras+proprio"  # the default observation set; the policy reads the state either way
 
 
+def test_every_config_field_is_a_flag_and_parses_to_the_config() -> None:
+    import argparse
+    import dataclasses
+
+    from evta.rler import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert {a.dest for a in parser._actions} - {"help"} == {f.name for f in dataclasses.fields(RLERConfig)}
+    # every field set away from its default, through the CLI, gives the config built directly
+    values = dict(task="reach-v3", out="o", rounds=3, episodes_per_round=12, algo="grpo", reward_data="all",
+                  policy_data="new", seed=5, obs="cameras", cameras=("corner",), size=32, max_steps=80, num_demos=2,
+                  bc_epochs=7, eval_episodes=4, ood="layouts:3", reward_method="mc", reward_epochs=2, reward_lr=1e-3,
+                  window=3, stride=1, text_encoder="minilm", d_model=32, n_layers=1, reward_schedule="frozen",
+                  sigma=0.2, heldout_episodes=8, group_size=4, collect_group_size=3, iql_steps=10, iql_batch=16,
+                  iql_beta=1.0, policy_episodes=8, policy_lr=1e-4, threads=2, baseline="none", stop_after="r1.policy")
+    assert set(values) == {f.name for f in dataclasses.fields(RLERConfig)}
+    argv = []
+    for name, value in values.items():
+        argv += ["--" + name.replace("_", "-"), *(map(str, value) if isinstance(value, tuple) else [str(value)])]
+    cfg = config_from_args(parser.parse_args(argv))
+    assert cfg == RLERConfig(**values) and cfg.cameras == ("corner",)
+    assert config_from_args(parser.parse_args(["--task", "push-v3", "--out", "o", "--baseline", "fixed",
+                                               "--cameras", "corner", "topview"])).cameras == ("corner", "topview")
+    with pytest.raises(ValueError, match="--obs 'state' was renamed"):  # the old names get their hint, not argparse's
+        config_from_args(parser.parse_args(["--task", "push-v3", "--out", "o", "--obs", "state"]))
+
+
 def test_shifted_layouts_move_object_and_goal() -> None:
     from evta.rler import make_split_env
 

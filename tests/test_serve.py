@@ -485,3 +485,33 @@ def test_serve_without_the_extra_says_how_to_install(monkeypatch, capsys):
         serve.serve_packages()
     assert main(["serve", "--model", "no-such-dir"]) == 1
     assert "pip install 'evta[serve]'" in capsys.readouterr().err
+
+
+def test_every_config_field_is_a_flag_and_the_old_names_still_parse():
+    import argparse
+    import dataclasses
+
+    from evta import serve
+    from evta.config import dataclass_from_args
+
+    parser = argparse.ArgumentParser()
+    serve.add_arguments(parser)
+    fields = {f.name for f in dataclasses.fields(ServeConfig)}
+    assert fields <= {a.dest for a in parser._actions}
+    values = dict(max_batch=8, max_bytes=1000, max_windows=9, max_frames=10, batch_wait_ms=0.5, request_timeout_s=7.0,
+                  max_task_chars=11, task_cache=3, max_json_depth=6, header_timeout_s=1.5, body_timeout_s=2.5,
+                  keep_alive_s=3.5, max_connections=4, shutdown_timeout_s=0.25)
+    assert set(values) == fields
+    argv = ["--model", "m"]
+    for name, value in values.items():
+        argv += ["--" + name.replace("_", "-"), str(value)]
+    assert dataclass_from_args(ServeConfig, parser.parse_args(argv)) == ServeConfig(**values)
+    old = parser.parse_args(["--model", "m", "--header-timeout", "4", "--body-timeout", "5", "--keep-alive", "6",
+                             "--request-timeout", "7", "--shutdown-timeout", "8"])
+    config = dataclass_from_args(ServeConfig, old)
+    assert (config.header_timeout_s, config.body_timeout_s, config.keep_alive_s, config.request_timeout_s,
+            config.shutdown_timeout_s) == (4, 5, 6, 7, 8)
+    assert dataclass_from_args(ServeConfig, parser.parse_args(["--model", "m"])) == ServeConfig()
+    for bad in (["--max-batch", "0"], ["--request-timeout-s", "0"], ["--max-json-depth", "3"], ["--batch-wait-ms", "-1"]):
+        with pytest.raises(ValueError, match=bad[0]):
+            dataclass_from_args(ServeConfig, parser.parse_args(["--model", "m", *bad]))

@@ -10,7 +10,7 @@ from typing import Any
 
 
 def opt(default: Any, help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors argparse
-    """A dataclass field with help text (and optional argparse ``choices``)."""
+    """A dataclass field with help text (and optional argparse ``choices``, ``metavar``, ``aliases``)."""
     if isinstance(default, (list, dict, tuple)):
         value = default
         return dataclasses.field(default_factory=lambda: type(value)(value), metadata={"help": help, **kwargs})
@@ -52,7 +52,15 @@ def explicit_fields(cls: type, args: argparse.Namespace, skip: tuple[str, ...] =
     """The fields of ``cls`` given on the command line, whatever their value (a flag equal to its default
     still counts, so it overrides a preset)."""
     given = getattr(args, EXPLICIT, set())
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if f.name in given and f.name not in skip}
+    return {f.name: _field_value(cls, f.name, getattr(args, f.name))
+            for f in dataclasses.fields(cls) if f.name in given and f.name not in skip}
+
+
+def _field_value(cls: type, name: str, value: Any) -> Any:
+    """``value`` as parsed, a list made a tuple where the field is one (argparse gives lists)."""
+    if isinstance(value, list) and typing.get_origin(typing.get_type_hints(cls)[name]) is tuple:
+        return tuple(value)
+    return value
 
 
 def _show(value: Any) -> str:
@@ -85,8 +93,9 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
                                   "dest": f.name}
         if needed:
             kwargs["required"] = True
-        if "choices" in f.metadata:
-            kwargs["choices"] = f.metadata["choices"]
+        for key in ("choices", "metavar"):
+            if key in f.metadata:
+                kwargs[key] = f.metadata[key]
         if hint is bool:
             group.add_argument(*flags, action=_Bool, **kwargs)
             continue
@@ -102,6 +111,7 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
 
 
 def dataclass_from_args(cls: type, args: argparse.Namespace, **extra: Any) -> Any:
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)}
+    values = {f.name: _field_value(cls, f.name, getattr(args, f.name))
+              for f in dataclasses.fields(cls) if hasattr(args, f.name)}
     values.update(extra)
     return cls(**values)

@@ -32,6 +32,7 @@ from .config import add_dataclass_arguments, dataclass_from_args, explicit_field
 from .episode import Episode
 from .models.base import SuccessModel
 from .models.factory import load_model  # also importable from here, as before
+from .presets import PAPER_PRESET, PRESETS
 from .store import EpisodeStore, open_store, write_atomic
 from .training import (
     Chunk,
@@ -188,15 +189,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", required=True, nargs="+", help="episode store(s) to train on")
     parser.add_argument("--out", required=True, help="output directory (model/, train_log.json)")
     parser.add_argument("--init", default=None, help="start from this model directory (either backbone)")
-    parser.add_argument("--preset", default=None, choices=["paper"],
-                        help="paper: Qwen3-VL-4B-Instruct + LoRA and the paper's training settings")
+    parser.add_argument("--preset", default=None, choices=list(PRESETS),
+                        help="paper: Qwen3-VL-4B-Instruct + LoRA and the paper's training settings; a flag "
+                             "given on the command line always wins over the preset")
     parser.add_argument("--base-model", default=None, help="Qwen3-VL id or local path (with --preset)")
     parser.add_argument("--cameras", nargs="+", default=None,
                         help="image keys in prompt order, third-person first (with --preset)")
     parser.add_argument("--image-size", nargs=2, type=int, default=None, help="H W (with --preset)")
     parser.add_argument("--local-files-only", action="store_true", help="never download the base model")
-    add_dataclass_arguments(parser, TrainConfig, skip=("out_dir",))
-    add_dataclass_arguments(parser, AccelerateConfig)
+    add_dataclass_arguments(parser, TrainConfig, skip=("out_dir",),
+                            presets={name: preset.train for name, preset in PRESETS.items()})
+    add_dataclass_arguments(parser, AccelerateConfig,
+                            presets={name: preset.accelerate for name, preset in PRESETS.items()})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -204,11 +208,10 @@ def run(args: argparse.Namespace) -> int:
     episodes: Sequence[Episode] | EpisodeStore = stores[0] if len(stores) == 1 else [e for s in stores for e in s]
     model: SuccessModel | None = None
     if args.preset == "paper":
-        from .presets import PAPER_PRESET
-
         cfg = PAPER_PRESET.train_config(**_explicit_train_fields(args), out_dir=args.out)
+        acc = PAPER_PRESET.accelerate_config(**explicit_fields(AccelerateConfig, args))
         overrides: dict[str, Any] = {"local_files_only": args.local_files_only,
-                                     "gradient_checkpointing": args.gradient_checkpointing}
+                                     "gradient_checkpointing": acc.gradient_checkpointing}
         if args.base_model:
             overrides["base_model"] = args.base_model
         if args.cameras:
@@ -222,9 +225,9 @@ def run(args: argparse.Namespace) -> int:
             model = Qwen3VLRewardModel(PAPER_PRESET.model_config(**overrides))
     else:
         cfg = dataclass_from_args(TrainConfig, args, out_dir=args.out)
+        acc = dataclass_from_args(AccelerateConfig, args)
     if args.init:
         model = load_model(args.init, expect={"window": cfg.window, "stride": cfg.stride})
-    acc = dataclass_from_args(AccelerateConfig, args)
     train_accelerate(episodes, cfg, model=model, acc=acc)
     print(f"model written to {Path(args.out) / 'model'}")
     return 0

@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from .config import add_dataclass_arguments, dataclass_from_args, opt, required
 from .observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
 from .rl.run import ALGOS, EVAL_SEED
 from .store import EpisodeStore, write_atomic
@@ -82,72 +83,59 @@ class StopRequested(RuntimeError):
 
 @dataclasses.dataclass
 class RLERConfig:
-    task: str
-    """MetaWorld task, e.g. push-v3."""
-    out: str
-    """Run directory (store, checkpoints, state.json, REPORT.md)."""
-    rounds: int = 2
-    """Reward/policy rounds R."""
-    episodes_per_round: int = 50
-    """Rollouts collected from the current policy each round (N)."""
-    algo: str = "iql"
-    """Policy optimiser: iql (offline, default), ppo or grpo (online)."""
-    reward_data: str = "new"
-    """Reward adaptation data: new (this round's rollouts) or all (every round so far)."""
-    policy_data: str = "all"
-    """IQL data: all (accumulated rollouts) or new (this round's)."""
-    seed: int = 0
-    obs: str = DEFAULT_OBS_SET
-    """Reward-model observation set: cameras+proprio (the cameras + the hand/gripper ``proprio``), cameras, or
-    privileged (no cameras are rendered; every stored vector, the 39-d simulator state included). The policy
-    reads the state either way."""
-    cameras: tuple[str, ...] = ("corner", "gripperPOV")
-    size: int = 64
-    max_steps: int | None = None
-    """Episode cap (default: the task preset of ``evta rl``)."""
-    num_demos: int | None = None
-    """Expert demos for the BC start (default: the task preset)."""
-    bc_epochs: int = 100
-    eval_episodes: int = 20
-    """Fixed evaluation episodes, per split (in and out of distribution)."""
-    ood: str = "shift-x:0.1"
-    """Out-of-distribution variant: shift-x:D or layouts:S."""
-    reward_method: str = "td"
-    reward_epochs: int = 5
-    """Epochs of each round's reward adaptation."""
-    reward_lr: float = 3e-4
-    window: int = 5
-    stride: int = 2
-    text_encoder: str = "hash"
-    d_model: int = 128
-    n_layers: int = 2
-    reward_schedule: str = "evolve"
-    """The reward the rounds optimise: evolve (RLER: adapted every round), frozen (round 0's model for
-    every round) or sparse (1 at success, no model)."""
-    sigma: float | None = None
-    """Exploration standard deviation of collection, held-out rollouts and GRPO/PPO (None: the policy's own,
-    σ ≈ 0.1 for the BC start); every round starts exploring at it. Evaluation is deterministic."""
-    heldout_episodes: int = 0
-    """Held-out rollouts of each round's policy (at the exploration σ, ``group_size`` per layout), never
-    trained on: where the drift is measured. 0: none (the reward model is then scored on evaluation rollouts)."""
-    group_size: int = 8
-    """Rollouts per initial layout of GRPO and of the held-out rollouts."""
-    collect_group_size: int = 1
-    """Rollouts per initial layout of each round's collection (1: one per layout)."""
-    iql_steps: int = 2000
-    """IQL gradient steps per round (the fixed baseline gets R times as many)."""
-    iql_batch: int = 256
-    iql_beta: float = 0.3
-    """IQL's advantage inverse temperature β in exp(β·A/σ_A): larger leaves the behaviour data further
-    (0.3: the paper's value read as an inverse temperature; 1/0.3 ≈ 3.3: read as a temperature)."""
-    policy_episodes: int = 64
-    """Online (ppo/grpo) interaction episodes per round (the fixed baseline gets R times as many)."""
-    policy_lr: float | None = None
-    threads: int = 1
-    baseline: str = "none"
-    """none, or fixed: after the loop, run the matched fixed-reward baseline (needs --reward-schedule evolve)."""
-    stop_after: str | None = None
-    """Stop after this step, e.g. r0.reward or fixed.policy (for stepping through a run, and tests)."""
+    task: str = required("MetaWorld task, e.g. push-v3")
+    out: str = required("run directory, created or resumed (store, checkpoints, state.json, REPORT.md)")
+    rounds: int = opt(2, "reward/policy rounds R")
+    episodes_per_round: int = opt(50, "rollouts collected from the current policy each round (N)")
+    algo: str = opt("iql", "policy optimiser: iql (offline), ppo or grpo (online)", choices=ALGOS)
+    reward_data: str = opt("new", "reward adaptation data: new (this round's rollouts) or all (every round so far)",
+                           choices=("new", "all"))
+    policy_data: str = opt("all", "IQL data: all (accumulated rollouts) or new (this round's)", choices=("new", "all"))
+    seed: int = opt(0, "seed of the rollout layouts, the exploration noise and the reward and policy training")
+    obs: str = opt(DEFAULT_OBS_SET, "reward-model observation set: cameras+proprio (the cameras + the hand/gripper "
+                                    "proprio), cameras, or privileged (no cameras are rendered; every stored "
+                                    "vector, the 39-d simulator state included); the policy reads the state "
+                                    "either way", metavar="OBS_SET")
+    cameras: tuple[str, ...] = opt(("corner", "gripperPOV"), "cameras rendered for the reward model")
+    size: int = opt(64, "image size of the cameras")
+    max_steps: int | None = opt(None, "episode cap (default: the task preset of evta rl)")
+    num_demos: int | None = opt(None, "expert demos for the BC start (default: the task preset)")
+    bc_epochs: int = opt(100, "epochs of the BC start policy")
+    eval_episodes: int = opt(20, "fixed evaluation episodes, per split (in and out of distribution)")
+    ood: str = opt("shift-x:0.1", "out-of-distribution variant: shift-x:D or layouts:S")
+    reward_method: str = opt("td", "reward-model objective: td (eVTA) or mc (Monte-Carlo regression)",
+                             choices=("td", "mc"))
+    reward_epochs: int = opt(5, "epochs of each round's reward adaptation")
+    reward_lr: float = opt(3e-4, "reward-model learning rate")
+    window: int = opt(5, "reward-model frames per window")
+    stride: int = opt(2, "reward-model environment steps between the frames of a window")
+    text_encoder: str = opt("hash", "reward-model text encoder of the task string", choices=("hash", "minilm"))
+    d_model: int = opt(128, "reward-model width")
+    n_layers: int = opt(2, "reward-model temporal transformer layers")
+    reward_schedule: str = opt("evolve", "the reward the rounds optimise: evolve (RLER: adapted every round), "
+                                         "frozen (round 0's model for every round) or sparse (1 at success, no "
+                                         "model)", choices=SCHEDULES)
+    sigma: float | None = opt(None, "exploration standard deviation of collection, held-out rollouts and GRPO/PPO; "
+                                    "every round starts exploring at it; evaluation is deterministic (default: "
+                                    "the policy's own, about 0.1 for the BC start)")
+    heldout_episodes: int = opt(0, "held-out rollouts of each round's policy (at the exploration std, --group-size "
+                                   "per layout), never trained on: where the drift is measured; 0: none (the "
+                                   "reward model is then scored on evaluation rollouts)")
+    group_size: int = opt(8, "rollouts per initial layout of GRPO and of the held-out rollouts")
+    collect_group_size: int = opt(1, "rollouts per initial layout of each round's collection (1: one per layout)")
+    iql_steps: int = opt(2000, "IQL gradient steps per round (the fixed baseline gets R times as many)")
+    iql_batch: int = opt(256, "IQL batch size")
+    iql_beta: float = opt(0.3, "IQL's advantage inverse temperature β in exp(β·A/σ_A): larger leaves the behaviour "
+                               "data further (0.3: the paper's value read as an inverse temperature; 1/0.3 ≈ 3.3: "
+                               "read as a temperature)")
+    policy_episodes: int = opt(64, "online (ppo/grpo) interaction episodes per round (the fixed baseline gets R "
+                                   "times as many)")
+    policy_lr: float | None = opt(None, "policy learning rate (default: per algorithm)")
+    threads: int = opt(1, "torch CPU threads")
+    baseline: str = opt("none", "none, or fixed: after the loop, run the matched fixed-reward baseline (needs "
+                                "--reward-schedule evolve)", choices=("none", "fixed"))
+    stop_after: str | None = opt(None, "stop after this step, e.g. r0.reward or fixed.policy, for stepping through "
+                                       "a run (default: run to the end)")
 
     def __post_init__(self) -> None:
         from .rl.run import DEFAULT_PRESET, TASK_PRESETS
@@ -956,66 +944,11 @@ def plot_rounds(data: dict[str, Any], path: Path) -> None:
 
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    d = RLERConfig(task="push-v3", out="")
-    parser.add_argument("--task", required=True, help="MetaWorld task, e.g. push-v3")
-    parser.add_argument("--out", required=True, help="run directory (created, or resumed)")
-    parser.add_argument("--rounds", type=int, default=d.rounds, help="reward/policy rounds R")
-    parser.add_argument("--episodes-per-round", type=int, default=d.episodes_per_round,
-                        help="rollouts collected from the current policy each round")
-    parser.add_argument("--algo", choices=ALGOS, default=d.algo, help="policy optimiser (iql: offline)")
-    parser.add_argument("--reward-data", choices=("new", "all"), default=d.reward_data,
-                        help="adapt the reward model on this round's rollouts or on all so far")
-    parser.add_argument("--policy-data", choices=("new", "all"), default=d.policy_data,
-                        help="IQL on this round's rollouts or on all so far")
-    parser.add_argument("--baseline", choices=("none", "fixed"), default=d.baseline,
-                        help="fixed: also run the matched fixed-reward baseline after the loop")
-    parser.add_argument("--reward-schedule", choices=SCHEDULES, default=d.reward_schedule,
-                        help="evolve: adapt the reward model every round (RLER); frozen: round 0's model for "
-                             "every round; sparse: 1 at success, no model")
-    parser.add_argument("--sigma", type=float, default=None,
-                        help="exploration std of collection, held-out rollouts and GRPO/PPO (default: the "
-                             "policy's own); every round starts exploring at it")
-    parser.add_argument("--heldout-episodes", type=int, default=d.heldout_episodes,
-                        help="held-out rollouts of each round's policy at the exploration std, where the drift "
-                             "is measured (a multiple of --group-size; 0: none)")
-    parser.add_argument("--group-size", type=int, default=d.group_size,
-                        help="rollouts per initial layout of GRPO and of the held-out rollouts")
-    parser.add_argument("--collect-group-size", type=int, default=d.collect_group_size,
-                        help="rollouts per initial layout of each round's collection")
-    parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--obs", default=d.obs, metavar="OBS_SET",
-                        help=f"reward-model observation set: {', '.join(OBS_SETS)} (default {d.obs}; privileged "
-                             "renders no cameras and reads the simulator state)")
-    parser.add_argument("--cameras", nargs="+", default=list(d.cameras), help="cameras rendered for the reward model")
-    parser.add_argument("--size", type=int, default=d.size, help="image size of the cameras")
-    parser.add_argument("--max-steps", type=int, default=None, help="episode cap (default: task preset)")
-    parser.add_argument("--num-demos", type=int, default=None, help="expert demos for BC (default: task preset)")
-    parser.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
-    parser.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="evaluation episodes per split")
-    parser.add_argument("--ood", default=d.ood, help="out-of-distribution variant: shift-x:D or layouts:S")
-    parser.add_argument("--reward-method", choices=("td", "mc"), default=d.reward_method)
-    parser.add_argument("--reward-epochs", type=int, default=d.reward_epochs, help="reward epochs per round")
-    parser.add_argument("--reward-lr", type=float, default=d.reward_lr)
-    parser.add_argument("--text-encoder", choices=("hash", "minilm"), default=d.text_encoder)
-    parser.add_argument("--d-model", type=int, default=d.d_model)
-    parser.add_argument("--n-layers", type=int, default=d.n_layers)
-    parser.add_argument("--iql-steps", type=int, default=d.iql_steps, help="IQL gradient steps per round")
-    parser.add_argument("--iql-batch", type=int, default=d.iql_batch)
-    parser.add_argument("--iql-beta", type=float, default=d.iql_beta,
-                        help="IQL advantage inverse temperature β in exp(β·A/σ_A); larger leaves the behaviour "
-                             "data further (1/0.3 ≈ 3.3 reads the paper's 0.3 as a temperature)")
-    parser.add_argument("--policy-episodes", type=int, default=d.policy_episodes,
-                        help="ppo/grpo interaction episodes per round")
-    parser.add_argument("--policy-lr", type=float, default=None, help="policy learning rate (default: per algorithm)")
-    parser.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads")
-    parser.add_argument("--stop-after", default=None, help="stop after this step (e.g. r0.reward, fixed.policy)")
+    add_dataclass_arguments(parser, RLERConfig)
 
 
 def config_from_args(args: argparse.Namespace) -> RLERConfig:
-    names = {f.name for f in dataclasses.fields(RLERConfig)}
-    values = {k: v for k, v in vars(args).items() if k in names}
-    values["cameras"] = tuple(values["cameras"])
-    return RLERConfig(**values)
+    return dataclass_from_args(RLERConfig, args)
 
 
 def run(args: argparse.Namespace) -> int:

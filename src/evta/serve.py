@@ -64,6 +64,7 @@ import dataclasses
 import hmac
 import json
 import logging
+import math
 import queue
 import re
 import socket
@@ -76,6 +77,7 @@ from typing import Any
 
 import numpy as np
 
+from .config import add_dataclass_arguments, dataclass_from_args, opt
 from .models.factory import load_model, observation_spec, shape_fits
 from .windows import PAD, compact, index_stride, window_indices
 
@@ -92,35 +94,42 @@ SERVE_EXTRA = "pip install 'evta[serve]'"
 
 @dataclasses.dataclass
 class ServeConfig:
-    max_batch: int = 64
-    """Most windows per model call; concurrent requests are merged up to this size."""
-    max_bytes: int = 64 * 1024 * 1024
-    """Largest request body accepted (413 above)."""
-    max_windows: int = 4096
-    """Most windows one request may ask for (413 above)."""
-    max_frames: int = 4096
-    """Most frames one request may send (413 above)."""
-    batch_wait_ms: float = 2.0
-    """How long the batcher waits for more requests once one is queued."""
-    request_timeout_s: float = 120.0
-    """A request whose scoring takes longer gets 503."""
-    max_task_chars: int = 1024
-    """Longest ``task`` string accepted (413 above), checked before the model sees it."""
-    task_cache: int = 1024
-    """Distinct task strings whose text embeddings are kept (least recently used dropped first)."""
-    max_json_depth: int = 32
-    """Deepest JSON nesting accepted (400 above); a request needs 4 levels."""
-    header_timeout_s: float = 10.0
-    """The request line and headers must arrive within this long of the connection opening (or of
-    the previous answer on a kept-alive connection); else the connection closes."""
-    body_timeout_s: float = 30.0
-    """The whole body must arrive within this long of the headers (408 and close otherwise)."""
-    keep_alive_s: float = 5.0
-    """An idle kept-alive connection closes after this long."""
-    max_connections: int = 256
-    """Most open connections; one more is answered 503 and closed."""
-    shutdown_timeout_s: float = 5.0
-    """How long ``stop()`` waits for requests in flight before cancelling them."""
+    max_batch: int = opt(64, "most windows per model call; concurrent requests are merged up to this size")
+    max_bytes: int = opt(64 * 1024 * 1024, "largest request body accepted, in bytes (413 above)")
+    max_windows: int = opt(4096, "most windows one request may ask for (413 above)")
+    max_frames: int = opt(4096, "most frames one request may send (413 above)")
+    batch_wait_ms: float = opt(2.0, "how long the batcher waits for more requests once one is queued, in ms")
+    request_timeout_s: float = opt(120.0, "seconds a request's scoring may take; longer gets 503",
+                                   aliases=("--request-timeout",))
+    max_task_chars: int = opt(1024, "longest task string accepted (413 above), checked before the model sees it")
+    task_cache: int = opt(1024, "distinct task strings whose text embeddings are kept (least recently used "
+                                "dropped first)")
+    max_json_depth: int = opt(32, "deepest JSON nesting accepted (400 above); a request needs 4 levels")
+    header_timeout_s: float = opt(10.0, "seconds for the request line and headers to arrive after the connection "
+                                        "opens (or after the previous answer on a kept-alive connection); else "
+                                        "the connection closes", aliases=("--header-timeout",))
+    body_timeout_s: float = opt(30.0, "seconds for the whole body to arrive after the headers (408 and close "
+                                      "otherwise)", aliases=("--body-timeout",))
+    keep_alive_s: float = opt(5.0, "seconds after which an idle kept-alive connection closes",
+                              aliases=("--keep-alive",))
+    max_connections: int = opt(256, "most open connections; one more is answered 503 and closed")
+    shutdown_timeout_s: float = opt(5.0, "seconds the server waits at shutdown for requests in flight before "
+                                         "cancelling them", aliases=("--shutdown-timeout",))
+
+    def __post_init__(self) -> None:
+        for name in ("max_batch", "max_bytes", "max_windows", "max_frames", "max_task_chars", "task_cache",
+                     "max_connections"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.max_json_depth < 4:
+            raise ValueError(f"--max-json-depth must be >= 4 (a request nests 4 levels), got {self.max_json_depth}")
+        for name in ("request_timeout_s", "header_timeout_s", "body_timeout_s", "keep_alive_s"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"--{name.replace('_', '-')} must be a positive number of seconds, "
+                                 f"got {getattr(self, name)}")
+        for name in ("batch_wait_ms", "shutdown_timeout_s"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
 
 class RequestError(Exception):
@@ -874,32 +883,15 @@ def read_token(path: str | Path) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    d = ServeConfig()
     parser.add_argument("--model", required=True, help="checkpoint directory (save_pretrained; either backbone)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to bind, IPv4 or IPv6 (default loopback only; ::1 for IPv6 loopback)")
-    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--port", type=int, default=8000, help="port to bind (0: any free port)")
     parser.add_argument("--token-file", default=None,
                         help="file holding the bearer token clients must send; required off loopback")
-    parser.add_argument("--max-batch", type=int, default=d.max_batch, help="most windows per model call")
-    parser.add_argument("--max-bytes", type=int, default=d.max_bytes, help="largest request body")
-    parser.add_argument("--max-windows", type=int, default=d.max_windows, help="most windows per request")
-    parser.add_argument("--max-frames", type=int, default=d.max_frames, help="most frames per request")
-    parser.add_argument("--batch-wait-ms", type=float, default=d.batch_wait_ms,
-                        help="how long to wait for concurrent requests to join a batch")
-    parser.add_argument("--max-task-chars", type=int, default=d.max_task_chars, help="longest task string")
-    parser.add_argument("--task-cache", type=int, default=d.task_cache,
-                        help="distinct task strings whose text embeddings are kept")
-    parser.add_argument("--max-connections", type=int, default=d.max_connections,
-                        help="most open connections (one more is answered 503)")
-    parser.add_argument("--header-timeout", type=float, default=d.header_timeout_s,
-                        help="seconds for a request's headers to arrive")
-    parser.add_argument("--body-timeout", type=float, default=d.body_timeout_s,
-                        help="seconds for a request's body to arrive after its headers")
-    parser.add_argument("--keep-alive", type=float, default=d.keep_alive_s,
-                        help="seconds an idle connection is kept open")
     parser.add_argument("--device", default="cpu", help="torch device for the model")
     parser.add_argument("--verbose", action="store_true", help="log every request")
+    add_dataclass_arguments(parser, ServeConfig)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -907,16 +899,8 @@ def run(args: argparse.Namespace) -> int:
     token = read_token(args.token_file) if args.token_file else None
     if token is None and args.host not in LOOPBACK:
         raise ValueError(f"--host {args.host}: serving beyond loopback needs --token-file")
+    config = dataclass_from_args(ServeConfig, args)  # a bad limit is refused before the model loads
     model = load_model(args.model, device=args.device)
-    d = ServeConfig()
-    config = ServeConfig(max_batch=args.max_batch, max_bytes=args.max_bytes, max_windows=args.max_windows,
-                         max_frames=args.max_frames, batch_wait_ms=args.batch_wait_ms,
-                         max_task_chars=getattr(args, "max_task_chars", d.max_task_chars),
-                         task_cache=getattr(args, "task_cache", d.task_cache),
-                         max_connections=getattr(args, "max_connections", d.max_connections),
-                         header_timeout_s=getattr(args, "header_timeout", d.header_timeout_s),
-                         body_timeout_s=getattr(args, "body_timeout", d.body_timeout_s),
-                         keep_alive_s=getattr(args, "keep_alive", d.keep_alive_s))
     server = RewardServer(model, args.host, args.port, token=token, config=config, verbose=args.verbose)
     print(f"evta serve: {args.model} on {server.url} (token {'required' if token else 'NOT required'}, "
           f"max batch {config.max_batch})", file=sys.stderr, flush=True)
