@@ -397,7 +397,7 @@ def test_task_cache_is_bounded(guarded, model):
     obs = observations(4, 9)
     for i in range(10):
         client(guarded).score(f"bounded task {i}", obs)
-    assert len(guarded.scorer.tasks) <= FAST["task_cache"]
+    assert len(guarded.scorer.engine.tasks) <= FAST["task_cache"]
     assert len(guarded.scorer.model._task_embeddings) <= FAST["task_cache"]
     assert ("hash", "bounded task 0") not in text_module._CACHE
     assert ("hash", "bounded task 9") in text_module._CACHE

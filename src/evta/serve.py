@@ -79,7 +79,8 @@ import numpy as np
 
 from .config import add_dataclass_arguments, dataclass_from_args, opt
 from .models.factory import load_model, observation_spec, shape_fits
-from .windows import PAD, compact, index_stride, window_indices
+from .windows import PAD, index_stride, window_indices
+from .windows import WindowJob as ScoreJob  # one request's windows
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 ENDPOINTS = {"/health": ("GET",), "/info": ("GET",), "/metrics": ("GET",), "/score": ("POST",)}
@@ -168,48 +169,19 @@ def json_nesting(body: bytes | bytearray, max_containers: int | None = None) -> 
     return int(depth.max()), (max_containers + 1 if cut else int(opens.sum()))
 
 
-def forget_task(model: Any, task: str) -> None:
-    """Drop what the model and the text encoder keep for one task string (it is recomputed, to the same
-    value, if the task comes back)."""
-    for holder in (model, getattr(model, "online", None)):
-        for name in ("_task_embeddings", "_prefix_cache"):
-            cache = getattr(holder, name, None) if holder is not None else None
-            if isinstance(cache, dict):
-                cache.pop(task, None)
-    from . import text
-
-    # text.py keeps one module-wide cache per (encoder, string); the server bounds its share of it.
-    with text._LOCK:
-        for encoder in text.TEXT_DIMS:
-            text._CACHE.pop((encoder, task), None)
-
-
-@dataclasses.dataclass
-class ScoreJob:
-    task: str
-    observations: dict[str, np.ndarray]
-    indices: np.ndarray  # [B, w]
-
-    @property
-    def num_windows(self) -> int:
-        return int(self.indices.shape[0])
-
-
 class Scorer:
     """Validates requests against a model's spec and scores several requests in one model call."""
 
     def __init__(self, model: Any, config: ServeConfig):
-        import torch
+        from .models import scoring  # torch: not needed by the client, which imports encode_array from here
 
-        self.torch = torch
         self.model = model.eval()
         self.config = config
         self.spec = observation_spec(model)  # a request's other keys are ignored
         self.obs_set = getattr(getattr(model, "config", None), "obs_set", None)
         self.window = int(model.window)
         self.stride = int(model.stride)
-        self.tasks: collections.OrderedDict[str, None] = collections.OrderedDict()
-        """The task strings whose embeddings are kept, least recently scored first."""
+        self.engine = scoring.BatchScorer(self.model, config.max_batch, config.task_cache)
 
     def info(self) -> dict[str, Any]:
         return {"model": type(self.model).__name__, "window": self.window, "stride": self.stride,
@@ -350,58 +322,8 @@ class Scorer:
     # ------------------------------------------------------------------ scoring
     def score(self, jobs: list[ScoreJob]) -> list[np.ndarray]:
         """``p̂`` for every job's windows, the frames of all jobs encoded in one pass (one pass per image
-        size when a model that reads any size gets several)."""
-        torch = self.torch
-        frames_of, locals_, tasks, offset = [], [], [], 0
-        for job in jobs:
-            frames, local = compact(job.indices)
-            frames_of.append({key: job.observations[key][frames] for key in self.spec})
-            locals_.append(np.where(local == PAD, PAD, local + offset))
-            tasks += [job.task] * job.num_windows
-            offset += len(frames)
-            self.tasks[job.task] = None
-            self.tasks.move_to_end(job.task)
-        local = np.concatenate(locals_) if locals_ else np.zeros((0, self.window), np.int64)
-        out = np.zeros(len(local), dtype=np.float32)
-        try:
-            if len(local):
-                with torch.no_grad():
-                    features = self._encode(frames_of)
-                    step = max(1, self.config.max_batch)
-                    for start in range(0, len(local), step):
-                        windows, mask = self.model.windows_from_features(features, local[start:start + step])
-                        p = self.model.score_features(tasks[start:start + step], windows, mask)
-                        out[start:start + step] = p.float().cpu().numpy()
-        finally:  # after the call, so a batch with more distinct tasks than the cache holds still scores
-            while len(self.tasks) > max(1, self.config.task_cache):
-                forget_task(self.model, self.tasks.popitem(last=False)[0])
-        results, start = [], 0
-        for job in jobs:
-            results.append(out[start:start + job.num_windows])
-            start += job.num_windows
-        return results
-
-    def _encode(self, frames_of: list[dict[str, np.ndarray]]) -> Any:
-        """Features ``[N, F, d]`` of every job's frames in job order; jobs of one frame shape share passes."""
-        torch = self.torch
-        groups: dict[tuple, list[int]] = {}
-        for j, frames in enumerate(frames_of):
-            groups.setdefault(tuple(frames[k].shape[1:] for k in self.spec), []).append(j)
-        per_job: list[Any] = [None] * len(frames_of)
-        for members in groups.values():
-            arrays = {k: np.concatenate([frames_of[j][k] for j in members]) for k in self.spec}
-            total = len(next(iter(arrays.values())))
-            feats = []
-            for start in range(0, total, 256):
-                batch = {k: torch.from_numpy(np.ascontiguousarray(v[start:start + 256])).to(self.model.device)
-                         for k, v in arrays.items()}
-                feats.append(self.model.encode_frames(batch))
-            features, at = torch.cat(feats), 0
-            for j in members:
-                n = len(next(iter(frames_of[j].values())))
-                per_job[j] = features[at:at + n]
-                at += n
-        return torch.cat(per_job)
+        size when a model that reads any size gets several): :class:`evta.models.scoring.BatchScorer`."""
+        return self.engine.score(jobs)
 
 
 class Metrics:

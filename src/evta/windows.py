@@ -11,9 +11,26 @@ every k-th environment step.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
+
 import numpy as np
 
 PAD = -1
+
+
+@dataclasses.dataclass
+class WindowJob:
+    """Windows of one episode to score: its task, its observation arrays (``[T+1, ...]`` per key) and
+    ``indices [B, w]`` into those frames (what :func:`evta.models.scoring.score_jobs` takes)."""
+
+    task: str
+    observations: Mapping[str, np.ndarray]
+    indices: np.ndarray
+
+    @property
+    def num_windows(self) -> int:
+        return int(self.indices.shape[0])
 
 
 def index_stride(stride: int, frame_skip: int) -> int:

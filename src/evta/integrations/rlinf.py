@@ -50,9 +50,9 @@ import torch
 from torch import nn
 
 from ..models.factory import observation_spec, shape_fits
+from ..models.scoring import BatchScorer, Job
 from ..observations import PROPRIO_KEY
 from ..rl.reward import step_reward
-from ..serve import ScoreJob, Scorer, ServeConfig
 from ..windows import window_indices
 
 DEFAULT_KEY_MAP = {"main_images": "main", "wrist_images": "wrist", "states": "state"}
@@ -204,7 +204,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         self.buffer_name = _get(cfg, "history_buffer_name") or next(iter(buffers), None)
         if self.buffer_name is not None:
             self._check_buffer(buffers, source)
-        self.scorer = Scorer(self.model, ServeConfig(max_batch=int(_get(cfg, "max_batch", 256))))
+        self.scorer = BatchScorer(self.model, max_batch=int(_get(cfg, "max_batch", 256)))
         self._succeeded: np.ndarray | None = None
         self._own_history: dict[int, collections.deque] = {}
 
@@ -321,7 +321,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
             obs = {self.key_map[src]: self._frames(frames, self.key_map[src], f"env {env}: {src!r}")
                    for src, frames in history.items()}
             last = len(next(iter(obs.values()))) - 1
-            jobs.append(ScoreJob(task=str(tasks[env]), observations=obs,
+            jobs.append(Job(task=str(tasks[env]), observations=obs,
                                  indices=window_indices([last], self.window, self.entry_stride)))
             valid.append(env)
         p = np.full(batch, np.nan, dtype=np.float32)

@@ -11,18 +11,21 @@ the HTTP server, the online gym wrappers and the RLinf plug-in all go through th
 * :func:`score_local` — ``p̂`` of windows given as indices into encoded frames;
 * :func:`score_episode` — ``p̂`` of windows of one episode's observation arrays;
 * :func:`score_jobs` — many episodes' windows at once: every job's frames in one encoding pass (one per
-  frame shape, for a model that reads any image size), the windows in chunks.
+  frame shape, for a model that reads any image size), the windows in chunks;
+* :class:`BatchScorer` — :func:`score_jobs` for a long-lived caller (the server, the RLinf plug-in) that
+  sees unbounded task strings: it keeps the per-task caches of the ``task_cache`` most recent ones.
 """
 
 from __future__ import annotations
 
+import collections
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from ..windows import PAD, compact
+from ..windows import PAD, WindowJob, compact
 
 if TYPE_CHECKING:  # pragma: no cover
     from .base import SuccessModel
@@ -30,12 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover
 ENCODE_BATCH = 256
 
 
-class Job(NamedTuple):
-    """Windows of one episode: its task, its observation arrays (``[T+1, ...]`` per key) and ``indices [B, L]``."""
-
-    task: str
-    observations: Mapping[str, np.ndarray]
-    indices: np.ndarray
+Job = WindowJob  # windows of one episode: task, observation arrays, indices
 
 
 def as_tensors(model: SuccessModel, arrays: Mapping[str, np.ndarray | torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -135,3 +133,40 @@ def _encode_by_shape(model: SuccessModel, frames_of: list[dict[str, np.ndarray]]
             per_job[j] = features[at:at + n]
             at += n
     return torch.cat(per_job)  # type: ignore[arg-type]
+
+
+def forget_task(model: Any, task: str) -> None:
+    """Drop what the model and the text encoder keep for one task string (it is recomputed, to the same
+    value, if the task comes back)."""
+    from .. import text
+
+    for holder in (model, getattr(model, "online", None)):
+        for name in ("_task_embeddings", "_prefix_cache"):
+            cache = getattr(holder, name, None) if holder is not None else None
+            if isinstance(cache, dict):
+                cache.pop(task, None)
+    # text.py keeps one module-wide cache per (encoder, string); a long-lived scorer bounds its share of it.
+    with text._LOCK:
+        for encoder in text.TEXT_DIMS:
+            text._CACHE.pop((encoder, task), None)
+
+
+class BatchScorer:
+    """:func:`score_jobs` with the per-task caches bounded to the ``task_cache`` most recently scored tasks."""
+
+    def __init__(self, model: SuccessModel, max_batch: int = ENCODE_BATCH, task_cache: int = 1024):
+        self.model = model.eval()
+        self.max_batch, self.task_cache = int(max_batch), int(task_cache)
+        self.tasks: collections.OrderedDict[str, None] = collections.OrderedDict()
+        """The task strings whose embeddings are kept, least recently scored first."""
+
+    def score(self, jobs: Sequence[Job]) -> list[np.ndarray]:
+        for job in jobs:
+            self.tasks[job.task] = None
+            self.tasks.move_to_end(job.task)
+        try:
+            with torch.no_grad():
+                return score_jobs(self.model, jobs, self.max_batch)
+        finally:  # after the call, so a batch with more distinct tasks than the cache holds still scores
+            while len(self.tasks) > max(1, self.task_cache):
+                forget_task(self.model, self.tasks.popitem(last=False)[0])
