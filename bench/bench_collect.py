@@ -31,7 +31,7 @@ except ImportError:  # imported as bench.bench_collect
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from evta.collect import collect  # noqa: E402
+from evta.data.collect import collect  # noqa: E402
 
 
 def _cpu() -> tuple[float, float]:

@@ -28,13 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from evta.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
 
 CHILD_TRAIN = """
 import json, resource, sys, torch
 torch.set_num_threads({threads})
-from evta.store import open_store
-from evta.training import TrainConfig, train
+from evta.data.store import open_store
+from evta.training.loop import TrainConfig, train
 store = open_store(sys.argv[1])
 train(store, TrainConfig(method="td", epochs=1, max_steps={steps}, text_encoder="hash", progress_bar=False,
                          cache_episodes={cache}, obs_set={obs_set!r}))
@@ -43,7 +43,7 @@ print(json.dumps({{"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_ma
 
 CHILD_LOAD_ALL = """
 import json, resource, sys, torch
-from evta.store import open_store
+from evta.data.store import open_store
 episodes = list(open_store(sys.argv[1]))
 print(json.dumps({"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "frames": sum(e.num_frames for e in episodes)}))
@@ -52,8 +52,8 @@ print(json.dumps({"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_max
 
 def write_store(path: Path, n: int, frames: int, size: int) -> float:
     """A store of ``n`` episodes with smooth (compressible, camera-like) images; returns its size in MB."""
-    from evta.episode import Episode
-    from evta.store import EpisodeStore
+    from evta.data.episode import Episode
+    from evta.data.store import EpisodeStore
 
     store = EpisodeStore(path)
     yy, xx = np.mgrid[0:size, 0:size]

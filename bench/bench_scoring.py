@@ -35,9 +35,9 @@ try:
     from _common import machine, parse_timing_args, write_json
 except ImportError:  # imported as bench.bench_scoring
     from bench._common import machine, parse_timing_args, write_json
-from evta.episode import Episode
+from evta.data.episode import Episode
+from evta.data.windows import PAD, window_indices
 from evta.models.reward_model import ModelConfig, RewardModel
-from evta.windows import PAD, window_indices
 
 TASK = "push the puck to the goal"
 

@@ -67,9 +67,9 @@ import numpy as np
 import torch
 
 from evta import Episode
-from evta.client import RewardClient
 from evta.models.reward_model import ModelConfig, RewardModel
-from evta.serve import encode_array
+from evta.serve.client import RewardClient
+from evta.serve.server import encode_array
 
 TOKEN = "bench-token-0123456789abcdef"
 HOSTILE_KINDS = ("slow_headers", "slow_body", "unauth_large", "nested_json", "huge_task")
@@ -116,7 +116,7 @@ class Target:
 
 
 def in_process_server(model: RewardModel, args: argparse.Namespace) -> Target:
-    from evta.serve import RewardServer, ServeConfig
+    from evta.serve.server import RewardServer, ServeConfig
 
     config = ServeConfig(max_batch=args.max_batch, batch_wait_ms=2.0, header_timeout_s=args.header_timeout,
                          body_timeout_s=args.body_timeout)

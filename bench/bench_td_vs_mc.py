@@ -37,8 +37,8 @@ from pathlib import Path
 
 import torch
 
-from evta.observations import DEFAULT_OBS_SET, OBS_SETS
-from evta.training import (
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.training.loop import (
     EpisodeSource,
     TrainConfig,
     build_batch,

@@ -40,9 +40,16 @@ except ImportError:  # imported as bench.bench_training
 import numpy as np
 import torch
 
-from evta.episode import Episode
-from evta.observations import DEFAULT_OBS_SET, OBS_SETS
-from evta.training import EpisodeSource, TrainConfig, build_batch, build_model, epoch_chunks, loss_and_stats
+from evta.data.episode import Episode
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.training.loop import (
+    EpisodeSource,
+    TrainConfig,
+    build_batch,
+    build_model,
+    epoch_chunks,
+    loss_and_stats,
+)
 
 
 def make_episodes(n: int, frames: int, size: int, frame_skip: int = 1) -> list[Episode]:

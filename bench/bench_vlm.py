@@ -58,9 +58,9 @@ def main() -> int:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
+    from evta.data.windows import compact, next_window_indices, window_indices
     from evta.models.qwen3vl import Qwen3VLRewardConfig, Qwen3VLRewardModel
     from evta.models.tiny_qwen import build_tiny_qwen3vl
-    from evta.windows import compact, next_window_indices, window_indices
 
     text, vision = SIZES[args.size]
     dtype = "bfloat16" if args.device.startswith("cuda") else "float32"

@@ -64,9 +64,9 @@ def main() -> None:
     args, load_at_start = parse_timing_args(parser, "bench_wrapper")
     torch.set_num_threads(args.threads)
 
+    from evta.data.windows import window_indices
     from evta.models.reward_model import ModelConfig, RewardModel
     from evta.rl.wrapper import OnlineScorer
-    from evta.windows import window_indices
 
     batches = collect_frames(args.envs, args.steps, args.size)
     spec = {"corner": {"kind": "image", "shape": [args.size, args.size, 3]},

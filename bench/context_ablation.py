@@ -20,7 +20,7 @@ import torch
 
 from evta.envs.synthetic import make_dataset
 from evta.models.reward_model import ModelConfig, RewardModel
-from evta.training import EpisodeSource, TrainConfig, fit_normalizers, train
+from evta.training.loop import EpisodeSource, TrainConfig, fit_normalizers, train
 
 VARIANTS = {  # name: (context, shifted_next, long_windows)
     "newest w frames": ("window", False, 0.0),

@@ -7,10 +7,10 @@ Per task (prepared once, shared by every cell of the task):
    at the exploration ``--sigma`` of the RL runs. It measures the fraction of groups with mixed outcomes
    (what GRPO can learn from) and every reward's quality on the policy's own data: held-out τ_a of the
    terminal p̂ against the outcome, and the within-group τ_a and closeness Spearman of episode returns
-   (:mod:`evta.metrics`);
+   (:mod:`evta.eval.metrics`);
 3. reward models trained on ``--rm-layouts`` × ``--group-size`` further rollouts of the same policy at the
    same σ (``progress`` on expert demonstrations): ``mc``, ``evta`` (TD) and ``evta_soft`` (TD on soft
-   targets from :func:`evta.augment.soft_target_episodes`), each with early stopping on a validation split
+   targets from :func:`evta.training.augment.soft_target_episodes`), each with early stopping on a validation split
    of its training rollouts (``--rm-epochs`` cap, ``--rm-patience``). A model whose held-out τ_a is below
    ``--gate`` is reported as missing the gate; its cells are run and marked, never silently pooled.
 
@@ -18,7 +18,7 @@ Then one ``evta rl`` cell per (task, reward, seed): episode-level GRPO for ``--e
 episodes from the BC start at σ, success on ``--eval-episodes`` fixed evaluation episodes at the end and
 ``--curve-eval-episodes`` at each curve point. Every cell of a seed sees the same training layouts and
 exploration noise. The summary pairs cells over (task, seed): ``evta − X`` for every other reward and the
-BC start, with the sign-flip test, Holm's correction over the family, and 95 % t intervals (:mod:`evta.stats`).
+BC start, with the sign-flip test, Holm's correction over the family, and 95 % t intervals (:mod:`evta.eval.stats`).
 
 An extra set of cells (``--extra-task``) trains the ``evta`` and ``mc`` reward models on
 ``--extra-obs-set`` (default the cameras plus proprioception) instead of the privileged simulator state
@@ -62,7 +62,7 @@ def log(msg: str) -> None:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    from evta.store import write_atomic
+    from evta.data.store import write_atomic
 
     write_atomic(path, (json.dumps(obj, indent=2, default=float) + "\n").encode())
 
@@ -92,9 +92,9 @@ def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ..
     so the same set can be re-collected with other cameras and gives the same trajectories."""
     import torch
 
+    from evta.data.store import EpisodeStore
     from evta.rl.grpo import sample_episode
     from evta.rl.run import make_task_env
-    from evta.store import EpisodeStore
 
     store = EpisodeStore(store_path)
     total = groups * group_size
@@ -113,7 +113,12 @@ def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ..
 # ----------------------------------------------------------------------------------- reward quality
 def reward_quality(spec, episodes: list, max_steps: int) -> dict[str, Any]:
     """How a reward reads the gate set: terminal quality (model rewards) and within-group ranking."""
-    from evta.metrics import kendall_tau_a, terminal_mse, within_group_closeness_spearman, within_group_tau_a
+    from evta.eval.metrics import (
+        kendall_tau_a,
+        terminal_mse,
+        within_group_closeness_spearman,
+        within_group_tau_a,
+    )
     from evta.rl.grpo import closeness_of
 
     groups = [ep.meta["seed"] for ep in episodes]
@@ -143,7 +148,7 @@ def mixed_fraction(episodes: list) -> dict[str, Any]:
 
 def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argparse.Namespace) -> dict[str, Any]:
     from evta.models.factory import load_model
-    from evta.training import TrainConfig, train
+    from evta.training.loop import TrainConfig, train
 
     log_path = out.parent / f"{out.name}.train.json"  # written after the model: its presence means done
     if log_path.exists():
@@ -168,9 +173,9 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespac
     """BC start, gate set, reward models and their gate results for one task and observation set."""
     import torch
 
-    from evta.augment import soft_target_episodes
     from evta.rl.bc import collect_demos
     from evta.rl.run import RewardSpec, load_or_train_bc
+    from evta.training.augment import soft_target_episodes
 
     torch.set_num_threads(1)
     root = obs_root(args, task, obs_set)
@@ -293,7 +298,7 @@ def load_cells(args: argparse.Namespace, sets: list[tuple[str, str, list[str]]])
 
 
 def comparisons(cells: list[dict[str, Any]], rewards: list[str]) -> dict[str, Any]:
-    from evta.stats import compare_arms
+    from evta.eval.stats import compare_arms
 
     arms: dict[str, dict[tuple, float]] = {r: {} for r in rewards}
     arms["bc"] = {}
@@ -307,7 +312,7 @@ def comparisons(cells: list[dict[str, Any]], rewards: list[str]) -> dict[str, An
 
 def summarise(args: argparse.Namespace, prepared: dict[tuple, Any], cells: list[dict[str, Any]],
               tasks: list[str], rewards: list[str]) -> dict[str, Any]:
-    from evta.stats import binomial_se
+    from evta.eval.stats import binomial_se
 
     per_task: dict[str, Any] = {}
     for task in tasks:
@@ -397,7 +402,7 @@ def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[t
 
 
 def extra_summary(args: argparse.Namespace, cells: list[dict[str, Any]]) -> dict[str, Any]:
-    from evta.stats import paired_comparison
+    from evta.eval.stats import paired_comparison
 
     if not args.extra_task:
         return {}
@@ -463,7 +468,7 @@ def pilot(args: argparse.Namespace) -> None:
 
 
 def main() -> None:
-    from evta.observations import OBS_SETS
+    from evta.data.observations import OBS_SETS
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -17,7 +17,7 @@ Each (seed, arm) is one ``evta rler`` run in ``OUT/<task>-<algo>/seed<S>/<A|B|D>
 directory); a rerun of this command resumes every unfinished run and skips finished ones, so it can be
 stopped at any time. After each run finishes, the summary is rewritten: ``OUT/<task>-<algo>/summary.json``,
 ``summary.md`` and ``curves.png`` (success of every arm along the budget, mean over seeds). Paired tests
-(``evta.stats.compare_arms``: sign-flip test over seeds, Holm-adjusted over the family A−B, A−C, A−D,
+(``evta.eval.stats.compare_arms``: sign-flip test over seeds, Holm-adjusted over the family A−B, A−C, A−D,
 Student-t interval) are on the final policies' success, per split.
 
 ``--pilot`` instead runs a short sparse-reward GRPO round on each ``--pilot-tasks`` task and reports the
@@ -160,7 +160,7 @@ def mean_sd(values: list[float]) -> tuple[float, float]:
 
 
 def paired_tests(results: dict[str, dict[int, dict[str, Any]]]) -> dict[str, Any]:
-    from evta.stats import compare_arms
+    from evta.eval.stats import compare_arms
 
     tests: dict[str, Any] = {}
     others = [a for a in results if a != "A"]

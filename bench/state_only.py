@@ -18,9 +18,9 @@ import json
 import time
 from pathlib import Path
 
-from evta.evaluate import evaluate
-from evta.store import open_store
-from evta.training import TrainConfig, train
+from evta.data.store import open_store
+from evta.eval.evaluate import evaluate
+from evta.training.loop import TrainConfig, train
 
 KEYS = ("voc", "vroc", "mse", "tau_a",
         "mse_failure_high", "mse_success_low", "mse_failure_low", "mse_success_high")

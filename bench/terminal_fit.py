@@ -3,7 +3,7 @@ rollouts a method was trained on and on the held-out ones.
 
 For each run directory of ``evta demo`` (``RUN/data/seedS``, ``RUN/runs/seedS/METHOD/model``) and each
 seed, the method's model is evaluated on its own training rollouts and on the held-out rollouts, and the
-terminal MSE is split by :func:`evta.metrics.terminal_mse_parts`: wrong-side calls (a success below 0.5,
+terminal MSE is split by :func:`evta.eval.metrics.terminal_mse_parts`: wrong-side calls (a success below 0.5,
 a failure at or above it) against the shortfall of right-side calls from exactly 0 or 1.
 
 A method that leaves failures on a plateau above 0 shows a large right-side part on its *training*
@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from evta.evaluate import evaluate, load_model
-from evta.store import open_store
+from evta.data.store import open_store
+from evta.eval.evaluate import evaluate, load_model
 
 
 def split_parts(average: dict) -> dict:

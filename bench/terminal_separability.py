@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from sklearn.ensemble import GradientBoostingClassifier
 
-from evta.store import open_store
+from evta.data.store import open_store
 
 
 def terminal_states(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

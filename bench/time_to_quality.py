@@ -132,7 +132,7 @@ def read_run(vdir: Path, seed: int) -> dict[str, Any]:
 
 def results_key(method: str) -> str:
     """The key results.json files a method under (``td`` -> ``evta``)."""
-    from evta.benchmark import METHODS
+    from evta.pipelines.benchmark import METHODS
 
     return METHODS[method][0]
 

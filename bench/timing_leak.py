@@ -9,7 +9,7 @@ Per task, N state-only episodes (seeds ``episode_seed(seed, task, i, namespace="
 calibrated noisy expert) are run once storing every step, from which what the old collection stored at
 frame skip k (steps 0, k, 2k, ... and the terminal step) is derived, and once more with the same seeds
 at frame skip k, as collection stores them now. A task whose calibrated cap is not a multiple of k is
-left out at that k (collection refuses it; noted in the output). The features (``evta.leakage``): the
+left out at that k (collection refuses it; noted in the output). The features (``evta.eval.leakage``): the
 last gap, stored frames mod k, steps mod k, and whether the last state's previous-step block
 (``state[18:36]``) equals the previous stored frame's ``state[0:18]``, i.e. whether the last two stored
 frames are one step apart. The AUC is a logistic regression's, 5-fold cross-validated over all the
@@ -40,7 +40,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (met
 
 import numpy as np
 
-from evta.leakage import TIMING_FEATURES, cross_validated_auc, stored_the_old_way, timing_features
+from evta.eval.leakage import TIMING_FEATURES, cross_validated_auc, stored_the_old_way, timing_features
 
 FOLDS = 5
 # What the last stored frames show (a windowed model can see these); the other two features count the
@@ -71,7 +71,7 @@ def summarize(features: list[list[float]], outcomes: list[bool], frame_skip: int
 # ---------------------------------------------------------------------- simulated, old vs new
 def simulate(tasks: list[str], episodes: int, frame_skips: list[int], seed: int,
              schedule: str | None) -> tuple[list[dict[str, Any]], list[str]]:
-    from evta.collect import episode_seed
+    from evta.data.collect import episode_seed
     from evta.envs.metaworld import MetaWorldEnv
     from evta.envs.policies import make_policy, rollout, schedule_entry
 
@@ -124,7 +124,7 @@ def simulate(tasks: list[str], episodes: int, frame_skips: list[int], seed: int,
 
 # ---------------------------------------------------------------------- an existing store
 def from_store(path: str) -> list[dict[str, Any]]:
-    from evta.store import open_store
+    from evta.data.store import open_store
 
     store = open_store(path)
     # by_skip[k][task] = (features, outcomes)

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from evta.metrics import kendall_tau_a, terminal_mse
+from evta.data.store import open_store
+from evta.eval.metrics import kendall_tau_a, terminal_mse
 from evta.models.reward_model import ModelConfig, RewardModel
-from evta.store import open_store
-from evta.training import EpisodeSource, split_validation
+from evta.training.loop import EpisodeSource, split_validation
 
 
 def from_checkpoint(run: Path, val_fraction: float, seed: int) -> tuple[dict, RewardModel]:

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from evta.data.windows import PAD
 from evta.envs.synthetic import make_dataset
-from evta.training import (
+from evta.training.loop import (
     EpisodeSource,
     TrainConfig,
     build_batch,
@@ -17,7 +18,6 @@ from evta.training import (
     sampled_anchors,
     train,
 )
-from evta.windows import PAD
 
 
 def _cfg(**kw):
@@ -87,7 +87,7 @@ def test_terminal_weight_reweights_the_squared_errors(walks):
     plain, _ = loss_and_stats(model, target, batch, cfg)
     heavy, _ = loss_and_stats(model, target, batch, dataclasses.replace(cfg, terminal_weight=5.0))
     with torch.no_grad():
-        from evta.training import forward_windows, regression_targets
+        from evta.training.loop import forward_windows, regression_targets
 
         err = (forward_windows(model, batch.tasks, batch.frames, batch.local) - regression_targets(batch, cfg, target)) ** 2
         w = 1 + 4 * batch.terminal
@@ -114,7 +114,7 @@ def test_long_windows_pad_short_ones_and_a_padded_slot_changes_nothing(walks):
     assert model.config.context == "all"
     ep = walks[mixed[2].episode]
     anchors = np.asarray(mixed[2].anchors)
-    from evta.windows import window_indices
+    from evta.data.windows import window_indices
 
     idx = window_indices(anchors, cfg.window, 2)
     padded = np.concatenate([np.full((len(anchors), 1), PAD), idx], axis=1)
@@ -146,7 +146,7 @@ def test_patience_needs_a_validation_split():
 
 
 def test_lambda_returns_inside_chunks():
-    from evta.training import lambda_returns
+    from evta.training.loop import lambda_returns
 
     bootstrap = torch.tensor([0.5, 0.4, 0.3, 0.0, 0.9, 0.8, 0.7])
     terminal = torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
@@ -172,7 +172,7 @@ def test_td_lambda_targets_come_from_consecutive_anchors(walks):
     model = build_model(source, ids, cfg)
     batch = build_batch(source, chunks[:8], cfg, model.observation_keys)
     assert sum(batch.segments) == len(batch.tasks)
-    from evta.training import regression_targets
+    from evta.training.loop import regression_targets
 
     y = regression_targets(batch, cfg, model.make_target())
     y0 = regression_targets(batch, dataclasses.replace(cfg, td_lambda=0.0), model.make_target())

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from evta import Episode, EpisodeStore, open_store
-from evta.augment import PixelEncoder, _block_mean, augment_store, get_encoder, soft_targets
 from evta.cli import main as cli_main
+from evta.training.augment import PixelEncoder, _block_mean, augment_store, get_encoder, soft_targets
 
 pytest.importorskip("sklearn")
 

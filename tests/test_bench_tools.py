@@ -46,7 +46,7 @@ def _fake_run(tmp_path: Path) -> Path:
 
 
 def test_time_to_quality_reads_a_run_stage_by_stage(tmp_path):
-    from evta.benchmark import METHODS
+    from evta.pipelines.benchmark import METHODS
 
     row = time_to_quality.read_run(_fake_run(tmp_path), seed=0)
     stages = row["stages"]

@@ -15,10 +15,10 @@ pytest.importorskip("metaworld")
 pytest.importorskip("mujoco")
 
 from evta.cli import main  # noqa: E402
-from evta.collect import COLLECTION_VERSION, collect, episode_seed  # noqa: E402
+from evta.data.collect import COLLECTION_VERSION, collect, episode_seed  # noqa: E402
+from evta.data.store import EpisodeStore, open_store  # noqa: E402
 from evta.envs.metaworld import TASK_TEXT, MetaWorldEnv  # noqa: E402
 from evta.envs.policies import SCHEDULE_PATH, ExpertPolicy, rollout  # noqa: E402
-from evta.store import EpisodeStore, open_store  # noqa: E402
 
 TASKS = ["drawer-close-v3", "button-press-v3"]
 SMALL = {"cameras": ("corner", "gripperPOV"), "size": 16, "frame_skip": 2, "max_steps": 40, "progress": False}
@@ -96,8 +96,8 @@ def test_cli_collect_state_only_and_bad_input(tmp_path, capsys):
 
 
 def test_collection_version_is_read_from_the_index_and_from_older_records_headers(tmp_path):
-    from evta.collect import collection_version
-    from evta.episode import Episode
+    from evta.data.collect import collection_version
+    from evta.data.episode import Episode
 
     store = EpisodeStore(tmp_path / "store")
     episode = Episode(task="reach", observations={"proprio": np.zeros((3, 4), np.float32)}, success=True)
@@ -141,7 +141,7 @@ def test_appending_to_a_store_of_older_episodes_is_refused(tmp_path):
 
 @pytest.mark.metaworld
 def test_the_benchmark_refuses_data_collected_before_the_change(tmp_path):
-    from evta.benchmark import Timings, collect_splits, preset_config
+    from evta.pipelines.benchmark import Timings, collect_splits, preset_config
 
     cfg = preset_config("smoke", tasks=["reach-v3"], cameras=[], progress_bar=False)
     data_dir = tmp_path / "out" / "data" / "seed0"

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from evta import Episode, EpisodeStore
-from evta.benchmark import (
+from evta.envs.tasks import difficulty_of
+from evta.pipelines.benchmark import (
     METHODS,
     PRESETS,
     SPLITS,
@@ -22,7 +23,6 @@ from evta.benchmark import (
     preset_config,
     split_seed,
 )
-from evta.envs.tasks import difficulty_of
 
 
 def test_presets_cover_the_difficulty_levels():
@@ -55,8 +55,8 @@ def test_overrides_and_validation():
 def _demo_cli(argv):
     import argparse
 
-    from evta import demo
     from evta.config import explicit_fields
+    from evta.pipelines import demo
 
     parser = argparse.ArgumentParser()
     demo.add_arguments(parser)
@@ -184,7 +184,7 @@ def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
 
     # The docs block: generated from the run, replaced in place (prose outside kept), plots copied;
     # the compact form has the average table and the goal check only.
-    from evta.benchmark import update_results_doc
+    from evta.pipelines.benchmark import update_results_doc
 
     doc = tmp_path / "docs" / "RESULTS.md"
     doc.parent.mkdir()

@@ -14,8 +14,8 @@ import pytest
 pytest.importorskip("accelerate")
 torch = pytest.importorskip("torch")
 
-from evta.episode import Episode  # noqa: E402
-from evta.store import EpisodeStore  # noqa: E402
+from evta.data.episode import Episode  # noqa: E402
+from evta.data.store import EpisodeStore  # noqa: E402
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 
@@ -45,7 +45,7 @@ TRAIN_ARGS = ["--method", "td", "--window", "3", "--stride", "2", "--epochs", "2
 
 def launch(nproc, store, init, out, extra=()):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc), "--master_port",
-           str(free_port()), "-m", "evta.distributed", "--store", str(store), "--init", str(init), "--out",
+           str(free_port()), "-m", "evta.training.distributed", "--store", str(store), "--init", str(init), "--out",
            str(out), "--cpu", *TRAIN_ARGS, *extra]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": f"{SRC}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
@@ -70,8 +70,8 @@ def test_two_processes_match_one_process(tmp_path):
         store.append(ep, source="test", policy="random", round=0, seed=i)
     small_model(eps).save_pretrained(tmp_path / "init")
 
-    from evta.distributed import AccelerateConfig, train_accelerate
-    from evta.training import TrainConfig
+    from evta.training.distributed import AccelerateConfig, train_accelerate
+    from evta.training.loop import TrainConfig
 
     torch.set_num_threads(1)
     cfg = TrainConfig(method="td", window=3, stride=2, epochs=2, batch_size=8, chunk=2, anchor_every=0, lr=0.01, ema_every=1,
@@ -97,8 +97,8 @@ def test_two_processes_match_one_process(tmp_path):
 
 
 def test_one_process_matches_the_plain_training_loop():
-    from evta.distributed import AccelerateConfig, split_step, train_accelerate
-    from evta.training import TrainConfig, train
+    from evta.training.distributed import AccelerateConfig, split_step, train_accelerate
+    from evta.training.loop import TrainConfig, train
 
     torch.set_num_threads(1)
     eps = episodes(4, seed=1)
@@ -120,8 +120,8 @@ def test_one_process_matches_the_plain_training_loop():
 def test_the_paper_preset_builds_its_config_with_the_cameras_set(tmp_path):
     import argparse
 
-    from evta.distributed import _explicit_train_fields, add_arguments, main
-    from evta.presets import PAPER_PRESET
+    from evta.training.distributed import _explicit_train_fields, add_arguments, main
+    from evta.training.presets import PAPER_PRESET
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -150,10 +150,10 @@ def test_every_config_field_is_a_flag_and_an_explicit_default_beats_the_preset(m
     import argparse
     import dataclasses
 
-    from evta import distributed
-    from evta.distributed import AccelerateConfig, add_arguments
-    from evta.presets import PAPER_PRESET
-    from evta.training import TrainConfig
+    from evta.training import distributed
+    from evta.training.distributed import AccelerateConfig, add_arguments
+    from evta.training.loop import TrainConfig
+    from evta.training.presets import PAPER_PRESET
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)

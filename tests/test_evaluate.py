@@ -14,12 +14,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from evta import Episode, EpisodeStore, metrics, report  # noqa: E402
-from evta import evaluate as evaluate_module  # noqa: E402
+from evta import Episode, EpisodeStore  # noqa: E402
 from evta.cli import main as cli_main  # noqa: E402
-from evta.evaluate import evaluate  # noqa: E402
+from evta.data.windows import eval_anchors  # noqa: E402
+from evta.eval import evaluate as evaluate_module  # noqa: E402
+from evta.eval import metrics, report  # noqa: E402
+from evta.eval.evaluate import evaluate  # noqa: E402
 from evta.models.base import SuccessModel  # noqa: E402
-from evta.windows import eval_anchors  # noqa: E402
 
 
 class MeanProgressModel(SuccessModel):
@@ -182,7 +183,7 @@ def test_real_reward_model_end_to_end(tmp_path):
     """Train the real RewardModel briefly on the synthetic random walk; evaluate through the CLI."""
     pytest.importorskip("evta.models.reward_model")
     synthetic = pytest.importorskip("evta.envs.synthetic")
-    from evta.training import TrainConfig, train
+    from evta.training.loop import TrainConfig, train
 
     torch.set_num_threads(1)
     episodes, _ = synthetic.make_dataset(60, seed=0)

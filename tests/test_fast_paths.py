@@ -8,7 +8,14 @@ import pytest
 import torch
 
 from evta.models.reward_model import RewardModel
-from evta.training import EpisodeSource, TrainConfig, build_batch, build_model, epoch_chunks, loss_and_stats
+from evta.training.loop import (
+    EpisodeSource,
+    TrainConfig,
+    build_batch,
+    build_model,
+    epoch_chunks,
+    loss_and_stats,
+)
 from test_model import _episode
 
 TASKS = ["push the puck to the goal", "open the drawer", "push the puck to the goal", "close the door"]
@@ -63,7 +70,7 @@ def test_row_only_is_less_work():
 def test_task_embeddings_are_cached_per_task_and_give_the_same_tokens():
     torch.manual_seed(0)
     model = RewardModel.for_episodes([_episode()], text_encoder="hash", d_model=32, n_layers=1)
-    from evta.text import embed_texts
+    from evta.models.text import embed_texts
 
     plain = model.text_proj(torch.from_numpy(embed_texts(TASKS, "hash"))).detach()  # one embedding per window
     cached = model.task_tokens(TASKS).detach()

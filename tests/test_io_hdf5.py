@@ -10,8 +10,8 @@ import pytest
 h5py = pytest.importorskip("h5py")
 
 from evta import Episode  # noqa: E402
-from evta.io import FormatError  # noqa: E402
-from evta.io.hdf5 import read_paper_hdf5, read_robomimic, write_paper_hdf5  # noqa: E402
+from evta.data.io import FormatError  # noqa: E402
+from evta.data.io.hdf5 import read_paper_hdf5, read_robomimic, write_paper_hdf5  # noqa: E402
 
 rng = np.random.default_rng(0)
 
@@ -210,7 +210,7 @@ def test_robomimic_next_obs_closes_episode(tmp_path):
 
 def test_cli_import_export_round_trip(tmp_path):
     from evta.cli import main
-    from evta.store import open_store
+    from evta.data.store import open_store
 
     src = tmp_path / "rollouts.hdf5"
     paper_file(src)
@@ -240,7 +240,7 @@ def test_cli_import_export_round_trip(tmp_path):
 def test_export_refuses_what_the_authors_loader_misreads(tmp_path):
     """One camera -> KeyError obs_wrist_images there, state only -> obs_main_images, frame_skip 2 -> windows
     twice as long in time: refused with the reason, nothing written (an old file stays), unless overridden."""
-    from evta.io.hdf5 import IncompatibleExport
+    from evta.data.io.hdf5 import IncompatibleExport
 
     good = make_episodes()
     n = 5
@@ -275,7 +275,7 @@ def test_export_refuses_what_the_authors_loader_misreads(tmp_path):
 
 def test_cli_export_refusal_and_override(tmp_path, capsys):
     from evta.cli import main
-    from evta.store import EpisodeStore
+    from evta.data.store import EpisodeStore
 
     store = tmp_path / "store"
     EpisodeStore(store).append(Episode(task="push", success=True, observations={

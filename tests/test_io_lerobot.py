@@ -15,8 +15,8 @@ pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 av = pytest.importorskip("av")
 
-from evta.io import FormatError  # noqa: E402
-from evta.io.lerobot import LeRobotReader, read_lerobot  # noqa: E402
+from evta.data.io import FormatError  # noqa: E402
+from evta.data.io.lerobot import LeRobotReader, read_lerobot  # noqa: E402
 
 FPS = 10
 H = W = 32
@@ -262,7 +262,7 @@ def test_malformed_files_name_file_episode_field(tmp_path):
 
 def test_cli_import_lerobot(tmp_path, capsys):
     from evta.cli import main
-    from evta.store import open_store
+    from evta.data.store import open_store
 
     root = make_v30(tmp_path / "ds")
     out = tmp_path / "store"
@@ -280,7 +280,7 @@ def test_cli_import_lerobot(tmp_path, capsys):
 
 def test_cli_import_lerobot_twice_adds_each_episode_once(tmp_path, capsys):
     from evta.cli import main
-    from evta.store import open_store
+    from evta.data.store import open_store
 
     root = make_v30(tmp_path / "ds")
     out = tmp_path / "store"
@@ -303,7 +303,7 @@ def test_cli_import_lerobot_twice_adds_each_episode_once(tmp_path, capsys):
 
 def test_cli_reimport_of_a_changed_dataset_says_so(tmp_path, capsys):
     from evta.cli import main
-    from evta.store import open_store
+    from evta.data.store import open_store
 
     root = make_v30(tmp_path / "ds")
     out = tmp_path / "store"
@@ -321,7 +321,7 @@ def test_cli_reimport_of_a_changed_dataset_says_so(tmp_path, capsys):
 
 def test_cli_failed_import_leaves_nothing_behind(tmp_path, capsys):
     from evta.cli import main
-    from evta.store import open_store
+    from evta.data.store import open_store
 
     root = make_v30(tmp_path / "ds")
     (root / f"videos/{CAM}/chunk-000/file-001.mp4").unlink()  # episode 2 cannot be read

@@ -15,11 +15,11 @@ pq = pytest.importorskip("pyarrow.parquet")
 pc = pytest.importorskip("pyarrow.compute")
 av = pytest.importorskip("av")
 
-from evta.episode import Episode  # noqa: E402
-from evta.io import FormatError  # noqa: E402
-from evta.io.lerobot import read_lerobot  # noqa: E402
-from evta.io.lerobot_export import ExportError, write_lerobot  # noqa: E402
-from evta.store import EpisodeStore, open_store  # noqa: E402
+from evta.data.episode import Episode  # noqa: E402
+from evta.data.io import FormatError  # noqa: E402
+from evta.data.io.lerobot import read_lerobot  # noqa: E402
+from evta.data.io.lerobot_export import ExportError, write_lerobot  # noqa: E402
+from evta.data.store import EpisodeStore, open_store  # noqa: E402
 
 H = W = 32
 FPS = 10
@@ -451,7 +451,7 @@ def test_import_reads_back_evta_fields_and_rejects_bad_ones(tmp_path):
 
 def test_image_stats_equal_sorting_every_pixel():
     """compute_stats.py get_feature_stats on images: per-channel min/max/mean/std/quantiles of pixels / 255."""
-    from evta.io.lerobot_export import QUANTILES, image_stats
+    from evta.data.io.lerobot_export import QUANTILES, image_stats
 
     rng = np.random.default_rng(0)
     frames = np.minimum(rng.exponential(40.0, size=(6, 5, 7, 3)), 255).astype(np.uint8)

@@ -80,7 +80,7 @@ class FakeLiberoEnv:
 
 
 def test_rollout_episodes_are_read_by_every_observation_set():
-    from evta.observations import select_keys
+    from evta.data.observations import select_keys
 
     episode = libero.rollout(FakeLiberoEnv(), lambda obs, task: np.zeros(7))
     assert episode.success and episode.num_frames == 5

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from evta import metrics
-from evta.metrics import (
+from evta.eval import metrics
+from evta.eval.metrics import (
     brier,
     expected_calibration_error,
     kendall_tau_a,

@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from evta import Episode
+from evta.data.windows import index_stride, window_indices
 from evta.models.base import CheckpointError
 from evta.models.reward_model import ModelConfig, RewardModel
-from evta.windows import index_stride, window_indices
 
 
 def _episode(frames=23, size=32, seed=0, frame_skip=1):

@@ -84,11 +84,11 @@ def test_loads_the_small_backbone(tmp_path):
 
 def test_one_loader_everywhere():
     import evta
-    import evta.distributed
-    import evta.evaluate
+    import evta.eval.evaluate
     import evta.models
+    import evta.training.distributed
 
-    assert evta.load_model is evta.models.load_model is evta.distributed.load_model is evta.evaluate.load_model \
+    assert evta.load_model is evta.models.load_model is evta.training.distributed.load_model is evta.eval.evaluate.load_model \
         is load_model
     assert evta.CheckpointError is CheckpointError
     # the factory names the files and formats the loaders write (it does not import them, to stay torch-free)
@@ -187,7 +187,7 @@ def test_train_init_from_a_vlm_directory(vlm_dir, stores, tmp_path, capsys):
     assert cli_main(["train", "--store", str(rollouts.root), "--out", str(tmp_path / "t"), "--init", str(directory),
                      "--obs-set", "cameras", "--epochs", "1", "--batch-size", "4", "--chunk", "2", "--max-steps", "1",
                      "--lr", "5e-3", "--no-progress-bar"]) == 0
-    assert "through evta.distributed.train_accelerate" in capsys.readouterr().out
+    assert "through evta.training.distributed.train_accelerate" in capsys.readouterr().out
     assert json.loads((tmp_path / "t" / "train_log.json").read_text())["steps"] == 1
     trained = load_model(tmp_path / "t" / "model")
     assert isinstance(trained, Qwen3VLRewardModel)
@@ -196,8 +196,8 @@ def test_train_init_from_a_vlm_directory(vlm_dir, stores, tmp_path, capsys):
 
 
 def test_serve_on_a_vlm_directory(vlm_dir, monkeypatch, capsys):
-    from evta import serve
-    from evta.client import RewardClient
+    from evta.serve import server as serve
+    from evta.serve.client import RewardClient
 
     directory, model = vlm_dir
     ep = episode(6, frames=5)
@@ -238,7 +238,7 @@ def test_rl_reward_spec_reads_either_backbone(vlm_dir, tmp_path):
 
 
 def test_scorer_batches_vlm_requests_of_different_image_sizes(vlm_dir):
-    from evta.serve import RequestError, Scorer, ServeConfig, encode_array
+    from evta.serve.server import RequestError, Scorer, ServeConfig, encode_array
 
     _, model = vlm_dir
     scorer = Scorer(model, ServeConfig())

@@ -12,16 +12,16 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from evta import Episode, EpisodeStore  # noqa: E402
-from evta.models.base import CheckpointError  # noqa: E402
-from evta.models.reward_model import ModelConfig, RewardModel  # noqa: E402
-from evta.observations import (  # noqa: E402
+from evta.data.observations import (  # noqa: E402
     DEFAULT_OBS_SET,
     OBS_SETS,
     infer_obs_set,
     select_keys,
     select_observations,
 )
-from evta.training import TrainConfig, train  # noqa: E402
+from evta.models.base import CheckpointError  # noqa: E402
+from evta.models.reward_model import ModelConfig, RewardModel  # noqa: E402
+from evta.training.loop import TrainConfig, train  # noqa: E402
 
 H = 16
 CAMERAS = ["corner", "gripperPOV"]
@@ -179,7 +179,7 @@ def test_no_clock_reaches_the_model(default_model: RewardModel) -> None:
 # ---------------------------------------------------------------------------------------------- other readers
 def test_augment_with_the_default_set_ignores_state(tmp_path: Path) -> None:
     pytest.importorskip("sklearn")
-    from evta.augment import augment_store
+    from evta.training.augment import augment_store
 
     def store(path: Path, state: list[float]) -> Path:
         s = EpisodeStore(path)
@@ -206,7 +206,7 @@ def test_augment_with_the_default_set_ignores_state(tmp_path: Path) -> None:
 
 
 def test_scoring_server_reads_its_keys_and_ignores_others(default_model: RewardModel) -> None:
-    from evta.serve import Scorer, ServeConfig, encode_array
+    from evta.serve.server import Scorer, ServeConfig, encode_array
 
     scorer = Scorer(default_model, ServeConfig())
     assert scorer.info()["obs_set"] == "cameras+proprio" and sorted(scorer.spec) == default_model.observation_keys
@@ -277,7 +277,7 @@ def test_a_model_passed_in_must_read_the_configs_set(default_model: RewardModel,
         with pytest.raises(ValueError, match=rf"train: the model passed in reads obs_set 'cameras\+proprio' but the "
                                              rf"config asks obs_set '{obs_set}'.*--obs-set cameras\+proprio"):
             train(episodes, tiny_cfg(obs_set=obs_set), model=default_model)
-    from evta.distributed import AccelerateConfig, train_accelerate
+    from evta.training.distributed import AccelerateConfig, train_accelerate
 
     with pytest.raises(ValueError, match=r"train_accelerate: the model passed in reads obs_set 'cameras\+proprio'"):
         train_accelerate(episodes, tiny_cfg(obs_set="cameras"), model=default_model, acc=AccelerateConfig(cpu=True))

@@ -18,9 +18,9 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from evta.episode import Episode, EpisodeError  # noqa: E402
-from evta.store import episode_from_bytes, episode_to_bytes  # noqa: E402
-from evta.windows import (  # noqa: E402
+from evta.data.episode import Episode, EpisodeError  # noqa: E402
+from evta.data.store import episode_from_bytes, episode_to_bytes  # noqa: E402
+from evta.data.windows import (  # noqa: E402
     PAD,
     compact,
     eval_anchors,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from evta.windows import (
+from evta.data.windows import (
     PAD,
     compact,
     eval_anchors,

@@ -11,9 +11,9 @@ pytest.importorskip("transformers")
 pytest.importorskip("peft")
 torch = pytest.importorskip("torch")
 
-from evta.episode import Episode  # noqa: E402
+from evta.data.episode import Episode  # noqa: E402
+from evta.data.windows import compact, window_indices  # noqa: E402
 from evta.models.base import CheckpointError  # noqa: E402
-from evta.windows import compact, window_indices  # noqa: E402
 
 pytestmark = pytest.mark.vlm
 CAMERAS = ("corner", "gripperPOV")
@@ -67,7 +67,7 @@ def test_cached_vision_scoring_equals_the_processor_path(tiny_base):
 
 def test_full_path_td_step_save_load_identical(tiny_base, tmp_path):
     from evta.models.qwen3vl import Qwen3VLRewardModel, Qwen3VLTarget
-    from evta.training import TrainConfig, train
+    from evta.training.loop import TrainConfig, train
 
     model = make_model(tiny_base)
     trainable = [n for n, p in model.named_parameters() if p.requires_grad]
@@ -154,9 +154,9 @@ def test_bad_episode_names_the_field(tiny_base):
 
 
 def test_train_accelerate_one_process_with_adapter_target(tiny_base, tmp_path):
-    from evta.distributed import AccelerateConfig, load_model, train_accelerate
-    from evta.presets import PAPER_PRESET
-    from evta.training import TrainConfig
+    from evta.training.distributed import AccelerateConfig, load_model, train_accelerate
+    from evta.training.loop import TrainConfig
+    from evta.training.presets import PAPER_PRESET
 
     model = make_model(tiny_base, lora_dropout=0.0)
     eps = [episode(s, frames=6, success=s % 2 == 0) for s in range(2)]

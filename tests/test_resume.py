@@ -20,10 +20,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from evta.data.episode import Episode  # noqa: E402
 from evta.envs.synthetic import make_dataset  # noqa: E402
-from evta.episode import Episode  # noqa: E402
 from evta.models.base import CheckpointError  # noqa: E402
-from evta.training import TrainConfig, train  # noqa: E402
+from evta.training.loop import TrainConfig, train  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -136,7 +136,7 @@ KILLED_TRAINER = textwrap.dedent("""
     import torch
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
-    import evta.training as training
+    import evta.training.loop as training
     from evta.envs.synthetic import make_dataset
     sys.path.insert(0, {tests!r})
     from test_resume import config
@@ -186,7 +186,7 @@ def test_resume_with_a_different_config_is_refused(walks, tmp_path, change):
 def test_resume_on_other_data_is_refused(walks, tmp_path):
     """Same config, different episodes (one dropped; one relabelled; a store with another episode set):
     the checkpoint's step and epoch position would mean something else, so resuming is refused."""
-    from evta.store import EpisodeStore
+    from evta.data.store import EpisodeStore
 
     train(walks, config(tmp_path / "list", max_steps=4))
     with pytest.raises(CheckpointError, match="other training data"):
@@ -228,7 +228,7 @@ def test_target_network_is_deterministic_with_dropout():
                                     text_encoder="hash", d_model=16, n_layers=1, n_heads=2, dropout=0.5)).train()
     target = model.make_target()
     ep = make_dataset(1, seed=0, max_steps=10)[0][0]
-    from evta.windows import window_indices
+    from evta.data.windows import window_indices
 
     idx = window_indices(np.arange(ep.num_frames), 3, 1)
     with torch.no_grad():

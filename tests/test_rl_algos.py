@@ -437,9 +437,9 @@ def test_evta_rl_rejects_missing_reward_model(tmp_path):
 
 
 def test_iql_transitions_from_relabelled_store(tmp_path):
+    from evta.data.store import EpisodeStore
     from evta.rl.iql import transitions_from_store
     from evta.rl.relabel import relabel_with
-    from evta.store import EpisodeStore
 
     store = EpisodeStore(tmp_path / "s")
     episodes, _ = synthetic.make_dataset(4, seed=2)

@@ -9,10 +9,10 @@ import weakref
 import numpy as np
 import pytest
 
+from evta.data.store import EpisodeStore
 from evta.rl.baseline_rewards import BaselineRewardWrapper, recap_reward, sparse_reward
 from evta.rl.relabel import load_rewards, read_rewards, relabel, relabel_with
 from evta.rl.reward import dense_reward, step_reward
-from evta.store import EpisodeStore
 
 synthetic = pytest.importorskip("evta.envs.synthetic")
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 from gymnasium.vector import AutoresetMode
 
-from evta.episode import Episode
+from evta.data.episode import Episode
 from evta.models.base import SuccessModel
 from evta.rl.reward import dense_reward, success_step_of
 from evta.rl.wrapper import OnlineScorer, SuccessRewardVectorWrapper, SuccessRewardWrapper

@@ -19,8 +19,8 @@ import pytest
 pytest.importorskip("metaworld")
 pytest.importorskip("torch")
 
-from evta.rler import RLERConfig, StopRequested, parse_ood, run_rler  # noqa: E402
-from evta.store import open_store  # noqa: E402
+from evta.data.store import open_store  # noqa: E402
+from evta.pipelines.rler import RLERConfig, StopRequested, parse_ood, run_rler  # noqa: E402
 
 TINY = dict(task="push-v3", rounds=2, episodes_per_round=3, eval_episodes=2, num_demos=1, bc_epochs=5,
             max_steps=40, reward_epochs=1, d_model=32, n_layers=1, iql_steps=20, iql_batch=64, seed=3,
@@ -169,7 +169,7 @@ def test_cli_help_lists_the_options() -> None:
 
     parser = build_parser(only="rler")
     args = parser.parse_args(["rler", "--task", "push-v3", "--out", "o", "--algo", "grpo", "--reward-data", "all"])
-    from evta.rler import config_from_args
+    from evta.pipelines.rler import config_from_args
 
     cfg = config_from_args(args)
     assert (cfg.algo, cfg.reward_data, cfg.policy_data, cfg.baseline) == ("grpo", "all", "all", "none")
@@ -180,7 +180,7 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config() -> None:
     import argparse
     import dataclasses
 
-    from evta.rler import add_arguments, config_from_args
+    from evta.pipelines.rler import add_arguments, config_from_args
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -205,7 +205,7 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config() -> None:
 
 
 def test_shifted_layouts_move_object_and_goal() -> None:
-    from evta.rler import make_split_env
+    from evta.pipelines.rler import make_split_env
 
     cfg = RLERConfig(out="x", **{**TINY, "ood": "shift-x:0.1"})
     id_env, ood_env = make_split_env(cfg, "id"), make_split_env(cfg, "ood")
@@ -238,7 +238,7 @@ def test_fixed_arm_shares_the_loops_seeds(tmp_path: Path, monkeypatch) -> None:
     import evta.models.factory as factory
     import evta.rl.grpo as grpo
     import evta.rl.run as rl_run
-    from evta.rler import RLERRun
+    from evta.pipelines.rler import RLERRun
 
     configs = []
 
@@ -390,7 +390,7 @@ def test_grpo_round_rerun_after_kill_duplicates_nothing(arms: Path, tmp_path: Pa
 
 def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
     from evta.cli import build_parser
-    from evta.rler import config_from_args
+    from evta.pipelines.rler import config_from_args
 
     driver = _driver()
     args = driver.build_parser().parse_args(DRIVER_ARGS + ["--out-dir", str(arms)])
@@ -423,7 +423,7 @@ def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
 def test_drift_gate_and_within_group_quality() -> None:
     import types
 
-    from evta.rler import drift_verdict, reward_quality
+    from evta.pipelines.rler import drift_verdict, reward_quality
 
     assert drift_verdict({"mse": 0.20, "group_tau_a": 0.5}, {"mse": 0.17, "group_tau_a": 0.5})["present"]
     gate = drift_verdict({"mse": 0.20, "group_tau_a": 0.4}, {"mse": 0.19, "group_tau_a": 0.5})
@@ -451,8 +451,8 @@ def test_drift_gate_and_within_group_quality() -> None:
 
 def test_iql_beta_and_sparse_relabel(reference: Path, tmp_path: Path, monkeypatch) -> None:
     import evta.rl.iql as iql
+    from evta.pipelines.rler import RLERRun
     from evta.rl.relabel import load_rewards
-    from evta.rler import RLERRun
 
     seen = []
     monkeypatch.setattr(iql, "transitions_from_store", lambda *a, **k: [])

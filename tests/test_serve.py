@@ -25,9 +25,9 @@ pytest.importorskip("uvicorn")  # the serve extra: pip install 'evta[serve]'
 pytest.importorskip("starlette")
 
 from evta import Episode  # noqa: E402
-from evta import text as text_module  # noqa: E402
-from evta.client import RewardClient, RewardServerError  # noqa: E402
-from evta.serve import RewardServer, ServeConfig, encode_array, json_nesting  # noqa: E402
+from evta.models import text as text_module  # noqa: E402
+from evta.serve.client import RewardClient, RewardServerError  # noqa: E402
+from evta.serve.server import RewardServer, ServeConfig, encode_array, json_nesting  # noqa: E402
 
 TOKEN = "test-token-0123456789abcdef"
 SPEC = {"main": {"kind": "image", "shape": [16, 16, 3]}, "state": {"kind": "vector", "shape": [3]}}
@@ -477,8 +477,8 @@ def test_ipv6_loopback(model):
 
 
 def test_serve_without_the_extra_says_how_to_install(monkeypatch, capsys):
-    from evta import serve
     from evta.cli import main
+    from evta.serve import server as serve
 
     monkeypatch.setitem(sys.modules, "uvicorn", None)
     with pytest.raises(RuntimeError, match=r"pip install 'evta\[serve\]'"):
@@ -491,8 +491,8 @@ def test_every_config_field_is_a_flag_and_the_old_names_still_parse():
     import argparse
     import dataclasses
 
-    from evta import serve
     from evta.config import dataclass_from_args
+    from evta.serve import server as serve
 
     parser = argparse.ArgumentParser()
     serve.add_arguments(parser)

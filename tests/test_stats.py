@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.stats import ttest_1samp
 
-from evta.stats import binomial_se, compare_arms, holm, mean_ci, paired_comparison, sign_flip_test
+from evta.eval.stats import binomial_se, compare_arms, holm, mean_ci, paired_comparison, sign_flip_test
 
 
 def test_sign_flip_exact_values():

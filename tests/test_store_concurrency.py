@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evta.episode import Episode
-from evta.store import EpisodeStore, open_store
+from evta.data.episode import Episode
+from evta.data.store import EpisodeStore, open_store
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork (POSIX)")
 

@@ -18,11 +18,11 @@ import pytest
 pytest.importorskip("metaworld")
 pytest.importorskip("mujoco")
 
-from evta.collect import COLLECTION_VERSION, collect, episode_seed  # noqa: E402
+from evta.data.collect import COLLECTION_VERSION, collect, episode_seed  # noqa: E402
+from evta.data.episode import Episode  # noqa: E402
 from evta.envs.metaworld import MetaWorldEnv  # noqa: E402
 from evta.envs.policies import ExpertPolicy, NoisyExpertPolicy, load_schedule, rollout  # noqa: E402
-from evta.episode import Episode  # noqa: E402
-from evta.leakage import (  # noqa: E402
+from evta.eval.leakage import (  # noqa: E402
     cross_validated_auc,
     previous_block_matches,
     stored_the_old_way,

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from evta.envs.synthetic import make_dataset
-from evta.training import TrainConfig, train
+from evta.training.loop import TrainConfig, train
 
 
 @pytest.fixture(scope="module")

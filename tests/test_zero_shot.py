@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evta.zero_shot import fill_missing, parse_percentages, subsample
+from evta.eval.zero_shot import fill_missing, parse_percentages, subsample
 
 
 def test_parse_percentages_is_robust():
@@ -35,7 +35,7 @@ def tiny(tmp_path_factory):
 
 
 def episode():
-    from evta.episode import Episode
+    from evta.data.episode import Episode
 
     rng = np.random.default_rng(0)
     return Episode(task="push the puck to the goal", success=True, name="demo",
@@ -44,7 +44,7 @@ def episode():
 
 @vlm
 def test_gvl_plumbing_unshuffles_parsed_answers(tiny):
-    from evta.zero_shot import GVLBaseline
+    from evta.eval.zero_shot import GVLBaseline
 
     model, processor = tiny
     gvl = GVLBaseline(model, processor, camera="corner", image_size=(64, 64), max_frames=4, max_new_tokens=6)
@@ -61,7 +61,7 @@ def test_gvl_plumbing_unshuffles_parsed_answers(tiny):
 
     frames = np.zeros((5, 8, 8, 3), dtype=np.uint8)
     frames[:, 0, 0, 0] = [0, 10, 20, 30, 40]  # each frame carries its own "true" percentage
-    from evta.episode import Episode
+    from evta.data.episode import Episode
 
     ep2 = Episode(task="t", observations={"corner": frames}, success=True)
     s = Scripted(model, processor, camera="corner", image_size=(64, 64), max_frames=5, seed=3)
@@ -71,7 +71,7 @@ def test_gvl_plumbing_unshuffles_parsed_answers(tiny):
 
 @vlm
 def test_topreward_plumbing(tiny):
-    from evta.zero_shot import TOPRewardBaseline
+    from evta.eval.zero_shot import TOPRewardBaseline
 
     model, processor = tiny
     ep = episode()

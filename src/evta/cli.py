@@ -11,20 +11,20 @@ import sys
 
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "collect": ("evta.collect", "roll out a policy in MetaWorld and append episodes to a store"),
+    "collect": ("evta.data.collect", "roll out a policy in MetaWorld and append episodes to a store"),
     "calibrate": ("evta.envs.calibrate", "measure a per-task noise schedule that gives mixed rollouts"),
-    "train": ("evta.training", "train a reward model (TD, MC or progress) on a store"),
-    "train-dist": ("evta.distributed", "train through accelerate (multi-GPU DDP/FSDP, bf16, accumulation)"),
-    "score": ("evta.score", "write per-step success probabilities for every episode of a store"),
-    "augment": ("evta.augment", "assign soft terminal targets to failed episodes (SRPO style)"),
-    "eval": ("evta.evaluate", "evaluate reward quality: VOC, VROC, terminal MSE, Kendall tau_a, calibration"),
-    "demo": ("evta.demo", "the MetaWorld benchmark: collect, augment, train each method, evaluate, report"),
+    "train": ("evta.training.loop", "train a reward model (TD, MC or progress) on a store"),
+    "train-dist": ("evta.training.distributed", "train through accelerate (multi-GPU DDP/FSDP, bf16, accumulation)"),
+    "score": ("evta.eval.score", "write per-step success probabilities for every episode of a store"),
+    "augment": ("evta.training.augment", "assign soft terminal targets to failed episodes (SRPO style)"),
+    "eval": ("evta.eval.evaluate", "evaluate reward quality: VOC, VROC, terminal MSE, Kendall tau_a, calibration"),
+    "demo": ("evta.pipelines.demo", "the MetaWorld benchmark: collect, augment, train each method, evaluate, report"),
     "relabel": ("evta.rl.relabel", "write dense rewards r = p - 1 for every stored episode"),
     "rl": ("evta.rl.run", "fine-tune a policy with a chosen reward and algorithm (one table cell)"),
-    "rler": ("evta.rler", "RL with Evolving Rewards: the closed loop and the fixed-reward baseline"),
-    "import": ("evta.io.cli", "import LeRobot / HDF5 datasets into an episode store"),
-    "export": ("evta.io.cli_export", "export an episode store to the paper's HDF5 layout or a LeRobot v3.0 dataset"),
-    "serve": ("evta.serve", "serve batched scoring over HTTP"),
+    "rler": ("evta.pipelines.rler", "RL with Evolving Rewards: the closed loop and the fixed-reward baseline"),
+    "import": ("evta.data.io.cli", "import LeRobot / HDF5 datasets into an episode store"),
+    "export": ("evta.data.io.cli_export", "export an episode store to the paper's HDF5 layout or a LeRobot v3.0 dataset"),
+    "serve": ("evta.serve.server", "serve batched scoring over HTTP"),
 }
 
 

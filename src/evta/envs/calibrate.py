@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from .policies import SCHEDULE_FORMAT, SCHEDULE_PATH, ExpertPolicy, NoisyExpertPolicy, rollout
+from evta.envs.policies import SCHEDULE_FORMAT, SCHEDULE_PATH, ExpertPolicy, NoisyExpertPolicy, rollout
 
 #: Where ``evta calibrate`` writes by default: the current directory, never the installed package.
 DEFAULT_OUT = "noise_schedule.json"
@@ -57,7 +57,7 @@ FAULT_ONSET_FRACTION = 0.6
 
 
 def _seeds(seed: int, task: str, count: int, namespace: str) -> list[int]:
-    from ..collect import episode_seed
+    from evta.data.collect import episode_seed
 
     return [episode_seed(seed, task, i, namespace=namespace) for i in range(count)]
 
@@ -77,7 +77,7 @@ def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float =
                    frame_skip: int = DEFAULT_FRAME_SKIP, log=print) -> dict[str, Any]:
     """Measure a schedule entry for one task (see the module docstring); its cap is a multiple of
     ``frame_skip``."""
-    from .metaworld import MetaWorldEnv
+    from evta.envs.metaworld import MetaWorldEnv
 
     if mode not in MODES:
         raise ValueError(f"calibrate {task}: unknown mode {mode!r}; choose from {MODES}")
@@ -210,7 +210,7 @@ def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Pa
     """Calibrate each task and write the schedule file ``out``: the entries of ``schedule`` (default:
     ``out`` itself if it exists; an existing ``out`` is replaced when ``schedule`` is given) with these
     tasks' entries added or replaced."""
-    from .tasks import resolve_tasks
+    from evta.envs.tasks import resolve_tasks
 
     tasks = resolve_tasks(tasks)
     for task in tasks:  # before hours of rollouts
@@ -243,14 +243,14 @@ def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Pa
         "episodes_per_setting": episodes, "seed": seed, "target": kwargs.get("target", 0.5),
         "band": list(kwargs.get("band", (0.3, 0.7))),
         "frame_skip": kwargs.get("frame_skip", DEFAULT_FRAME_SKIP),
-        "seed_rule": "evta.collect.episode_seed(seed, task, i, namespace) for namespace in expert, search, "
+        "seed_rule": "evta.data.collect.episode_seed(seed, task, i, namespace) for namespace in expert, search, "
                      "validate (validate1, validate2, ... for re-measurements); the env is built with MetaWorld "
                      "MT1 seed=seed",
     }
     data["tasks"] = dict(sorted(data["tasks"].items()))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(data, indent=1) + "\n")
-    from . import policies
+    from evta.envs import policies
 
     policies._read_schedule.cache_clear()
     return data

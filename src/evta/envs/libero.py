@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from ..episode import Episode
-from ..observations import PROPRIO_KEY
+from evta.data.episode import Episode
+from evta.data.observations import PROPRIO_KEY
 
 # Maximum episode lengths of the paper's RL and evaluation configurations (Tables policy-training-config
 # and policy-eval-config): LIBERO-Spatial / Object / Goal / Long.

@@ -268,7 +268,7 @@ def make_env(task: str, cameras: Sequence[str] = ("corner", "gripperPOV"), size:
     """A :class:`MetaWorldEnv`; ``max_steps=None`` takes the task's calibrated cap from ``schedule``
     (default: the packaged schedule), else 500."""
     if max_steps is None:
-        from .policies import load_schedule
+        from evta.envs.policies import load_schedule
         entry = load_schedule(schedule).get(task)
         max_steps = int(entry["max_steps"]) if entry else None
     return MetaWorldEnv(task, cameras=cameras, size=size, max_steps=max_steps, seed=seed,

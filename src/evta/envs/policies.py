@@ -27,7 +27,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..episode import Episode
+from evta.data.episode import Episode
 
 SCHEDULE_PATH = Path(__file__).with_name("noise_schedule.json")
 SCHEDULE_FORMAT = "evta-noise-schedule"
@@ -283,7 +283,7 @@ def rollout(env, policy: Policy, seed: int, max_steps: int | None = None, frame_
     params = policy.params() if hasattr(policy, "params") else {}
     instruction = getattr(env, "instruction", None)
     if instruction is None:
-        from .metaworld import task_text
+        from evta.envs.metaworld import task_text
         instruction = task_text(env_name)
     meta = {"source": "metaworld", "policy": policy.name, "seed": int(seed), "task": env_name,
             "env_name": env_name, **params, "steps": steps, "max_steps": int(max_steps),

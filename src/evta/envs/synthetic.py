@@ -17,7 +17,7 @@ import functools
 import gymnasium as gym
 import numpy as np
 
-from ..episode import Episode
+from evta.data.episode import Episode
 
 TASK = "walk to the right end"
 

@@ -49,11 +49,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..models.factory import observation_spec, shape_fits
-from ..models.scoring import BatchScorer, Job
-from ..observations import PROPRIO_KEY
-from ..rl.reward import step_reward
-from ..windows import window_indices
+from evta.data.observations import PROPRIO_KEY
+from evta.data.windows import window_indices
+from evta.models.factory import observation_spec, shape_fits
+from evta.models.scoring import BatchScorer, Job
+from evta.rl.reward import step_reward
 
 DEFAULT_KEY_MAP = {"main_images": "main", "wrist_images": "wrist", "states": "state"}
 SUCCESS_KEYS = ("success", "success_once", "success_at_end")
@@ -179,7 +179,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
             if not path:
                 raise ValueError("reward.model.model_path: set it to an evta checkpoint directory "
                                  "(either backbone's save_pretrained)")
-            from ..models.factory import load_model
+            from evta.models.factory import load_model
 
             model = load_model(path, device=str(_get(cfg, "device", "cpu")))
         self.model = model.eval()
@@ -251,7 +251,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
 
     def forward(self, input_data: Any, labels: Any = None) -> dict[str, Any]:
         raise NotImplementedError("EvtaRewardModel is inference-only inside RLinf; train with `evta train` "
-                                  "(or evta.training.train) and point model_path at the checkpoint")
+                                  "(or evta.training.loop.train) and point model_path at the checkpoint")
 
     @property
     def model_type(self) -> str:

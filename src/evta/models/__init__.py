@@ -1,13 +1,13 @@
 """Success-probability models: the contract (:mod:`.base`), the small CPU backbone (:mod:`.reward_model`),
 Qwen3-VL + LoRA (:mod:`.qwen3vl`), and :func:`load_model` for a directory written by either."""
 
-from .factory import checkpoint_kind, load_model, observation_spec
+from evta.models.factory import checkpoint_kind, load_model, observation_spec
 
 __all__ = ["CheckpointError", "SuccessModel", "checkpoint_kind", "load_model", "observation_spec"]
 
 
 def __getattr__(name):  # lazy: the factory imports no torch until it loads something
     if name in ("CheckpointError", "SuccessModel"):
-        from . import base
+        from evta.models import base
         return getattr(base, name)
     raise AttributeError(f"module 'evta.models' has no attribute {name!r}")

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..episode import Episode
-from ..windows import eval_anchors, index_stride, window_indices
-from . import scoring
+from evta.data.episode import Episode
+from evta.data.windows import eval_anchors, index_stride, window_indices
+from evta.models import scoring
 
 
 class CheckpointError(RuntimeError):

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from .base import SuccessModel
+    from evta.models.base import SuccessModel
 
 __all__ = ["SMALL", "QWEN3VL", "checkpoint_kind", "load_model", "observation_spec", "shape_fits"]
 
@@ -32,7 +32,7 @@ _DESCRIPTION = {SMALL: "the small backbone", QWEN3VL: "Qwen3-VL + LoRA"}
 
 
 def _error(message: str) -> Exception:
-    from .base import CheckpointError  # torch is imported only when something is loaded
+    from evta.models.base import CheckpointError  # torch is imported only when something is loaded
 
     return CheckpointError(message)
 
@@ -88,13 +88,13 @@ def load_model(directory: str | os.PathLike, expect: dict[str, Any] | None = Non
     kind = checkpoint_kind(directory)
     kwargs = {k: v for k, v in kwargs.items() if v is not None}
     if kind == QWEN3VL:
-        from .qwen3vl import Qwen3VLRewardModel
+        from evta.models.qwen3vl import Qwen3VLRewardModel
 
         return Qwen3VLRewardModel.from_pretrained(directory, expect=expect, device=device, **kwargs).eval()
     if kwargs:
         raise TypeError(f"{directory}: holds a small-backbone checkpoint; {sorted(kwargs)} are Qwen3-VL "
                         "loading options")
-    from .reward_model import RewardModel
+    from evta.models.reward_model import RewardModel
 
     return RewardModel.from_pretrained(directory, expect=expect, map_location=device or "cpu").eval()
 

@@ -41,8 +41,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..episode import Episode
-from .base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
+from evta.data.episode import Episode
+from evta.models.base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
 
 PAPER_PROMPT = (
     "You are a reward model for robotic manipulation. Given the task instruction and the ordered history of "
@@ -81,7 +81,7 @@ class Qwen3VLRewardConfig:
     cameras: tuple[str, ...] = ("corner", "gripperPOV")
     """Image observation keys in prompt order: the third-person camera, then the wrist camera."""
     obs_set: str = "cameras"
-    """The observation set (:mod:`evta.observations`): the VLM reads camera images only, so ``cameras``
+    """The observation set (:mod:`evta.data.observations`): the VLM reads camera images only, so ``cameras``
     is the one value; recorded in the protocol (a checkpoint written before it was recorded loads as
     ``cameras``). Other keys of an episode are ignored."""
     window: int = 5
@@ -147,7 +147,7 @@ def load_base_vlm(name_or_path: str, *, local_files_only: bool = False, dtype: t
     from transformers import AutoTokenizer, Qwen3VLForConditionalGeneration
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-    from .tiny_qwen import image_only_processor
+    from evta.models.tiny_qwen import image_only_processor
 
     try:
         tokenizer = AutoTokenizer.from_pretrained(name_or_path, local_files_only=local_files_only)
@@ -532,7 +532,7 @@ class Qwen3VLRewardModel(SuccessModel):
         """``adapter.safetensors`` (LoRA + ``[REWARD]`` + head; the header in its metadata) + ``config.json``."""
         from safetensors.torch import save
 
-        from ..store import write_atomic
+        from evta.data.store import write_atomic
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@ camera embedding) and each state vector through an MLP, giving ``F`` tokens per 
 transformer reads ``[task, frame tokens (oldest first, padded frames masked out), [REWARD]]`` and a
 small head on the ``[REWARD]`` query's last hidden state gives ``sigmoid(g(h))``.
 
-The keys it reads are those of its observation set (``ModelConfig.obs_set``, :mod:`evta.observations`);
+The keys it reads are those of its observation set (``ModelConfig.obs_set``, :mod:`evta.data.observations`);
 an episode may carry more keys, which are ignored. There is no clock: the only position the model sees
 is a frame's place inside its window, never the step, the time or the episode's length.
 """
@@ -23,10 +23,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from .. import observations
-from ..episode import Episode
-from ..text import TEXT_DIMS, embed_texts
-from .base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
+from evta.data import observations
+from evta.data.episode import Episode
+from evta.models.base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
+from evta.models.text import TEXT_DIMS, embed_texts
 
 CHECKPOINT_FORMAT = "evta-reward-model"
 CHECKPOINT_VERSION = 1
@@ -39,7 +39,7 @@ class ModelConfig:
     obs_spec: dict[str, dict[str, Any]]
     """Observation keys the model reads: ``{key: {"kind": "image"|"vector", "shape": [...]}}``."""
     obs_set: str | None = None
-    """The observation set ``obs_spec`` was selected with (:mod:`evta.observations`): ``cameras+proprio``,
+    """The observation set ``obs_spec`` was selected with (:mod:`evta.data.observations`): ``cameras+proprio``,
     ``cameras`` or ``privileged``; it must read exactly ``obs_spec``'s keys. ``None`` (also a checkpoint
     written before sets were recorded) is inferred from ``obs_spec``: ``cameras`` for images only,
     ``cameras+proprio`` for images plus ``proprio``, ``privileged`` for anything else (e.g. ``state``)."""
@@ -274,7 +274,7 @@ class RewardModel(SuccessModel):
         """
         from safetensors.torch import save
 
-        from ..store import write_atomic
+        from evta.data.store import write_atomic
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)

@@ -25,10 +25,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from ..windows import PAD, WindowJob, compact
+from evta.data.windows import PAD, WindowJob, compact
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .base import SuccessModel
+    from evta.models.base import SuccessModel
 
 ENCODE_BATCH = 256
 
@@ -138,7 +138,7 @@ def _encode_by_shape(model: SuccessModel, frames_of: list[dict[str, np.ndarray]]
 def forget_task(model: Any, task: str) -> None:
     """Drop what the model and the text encoder keep for one task string (it is recomputed, to the same
     value, if the task comes back)."""
-    from .. import text
+    from evta.models import text
 
     for holder in (model, getattr(model, "online", None)):
         for name in ("_task_embeddings", "_prefix_cache"):

@@ -5,6 +5,6 @@ Submodules import torch / stable-baselines3 only when used; import what you need
 ``from evta.rl.reward import dense_reward`` or ``from evta.rl.wrapper import SuccessRewardWrapper``.
 """
 
-from .reward import dense_reward, episode_rewards, step_reward, success_step_of
+from evta.rl.reward import dense_reward, episode_rewards, step_reward, success_step_of
 
 __all__ = ["dense_reward", "episode_rewards", "step_reward", "success_step_of"]

@@ -13,8 +13,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ..episode import Episode
-from .policies import GaussianPolicy, PolicyConfig
+from evta.data.episode import Episode
+from evta.rl.policies import GaussianPolicy, PolicyConfig
 
 
 @dataclasses.dataclass
@@ -86,8 +86,8 @@ def collect_demos(task: str, num_demos: int, seed: int = 0, max_steps: int | Non
     """``num_demos`` scripted-expert episodes (state only) on MetaWorld, episode seeds ``seed …``.
 
     ``env``: an existing env of that task to use (every episode starts with a seeded reset)."""
-    from ..envs.metaworld import make_env
-    from ..envs.policies import ExpertPolicy, rollout
+    from evta.envs.metaworld import make_env
+    from evta.envs.policies import ExpertPolicy, rollout
 
     own = env is None
     env = make_env(task, cameras=(), max_steps=max_steps, seed=layout_seed) if own else env

@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..episode import Episode
-from .policies import GaussianPolicy
+from evta.data.episode import Episode
+from evta.rl.policies import GaussianPolicy
 
 RewardFn = Callable[[Episode], np.ndarray]
 CLOSENESS_KEYS = ("obj_to_target", "in_place_reward")
@@ -184,10 +184,10 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
     its noise from ``seed·1000 + k``), e.g. to keep them as reward-model data.
 
     Each history row also says how the reward ranked the iteration's groups (what GRPO acts on):
-    ``group_tau_a`` (:func:`evta.metrics.within_group_tau_a` of returns against outcomes) and, where the env
+    ``group_tau_a`` (:func:`evta.eval.metrics.within_group_tau_a` of returns against outcomes) and, where the env
     reports a closeness signal, ``group_closeness_spearman`` among each group's failures, with the number
     of groups that counted (None where no group counted)."""
-    from ..metrics import within_group_closeness_spearman, within_group_tau_a
+    from evta.eval.metrics import within_group_closeness_spearman, within_group_tau_a
 
     torch.manual_seed(cfg.seed)
     policy = policy.copy()

@@ -40,8 +40,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..episode import Episode
-from .policies import GaussianPolicy
+from evta.data.episode import Episode
+from evta.rl.policies import GaussianPolicy
 
 ADVANTAGE_STD_FLOOR = 1e-8  # guards the division only; a batch of equal advantages is degenerate anyway
 
@@ -263,8 +263,8 @@ def transitions_from_store(store: Any, rewards: dict[int, np.ndarray] | str | An
                            ids: Sequence[int] | None = None, obs_key: str = "state") -> Transitions:
     """Transitions of stored episodes (streamed one at a time) with rewards from :func:`relabel`
     (a rewards file path or ``{episode id: rewards}``); ``ids`` selects episodes (default: all)."""
-    from ..store import EpisodeStore, open_store
-    from .relabel import load_rewards
+    from evta.data.store import EpisodeStore, open_store
+    from evta.rl.relabel import load_rewards
 
     store = store if isinstance(store, EpisodeStore) else open_store(store)
     table = rewards if isinstance(rewards, dict) else load_rewards(rewards)

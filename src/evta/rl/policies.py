@@ -108,7 +108,7 @@ class GaussianPolicy(nn.Module):
     def save_pretrained(self, directory: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
         from safetensors.torch import save
 
-        from ..store import write_atomic
+        from evta.data.store import write_atomic
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
@@ -207,7 +207,7 @@ def from_sb3(sb3_policy: Any, config: PolicyConfig) -> GaussianPolicy:
 def evaluate_policy(env: Any, policy: GaussianPolicy, seeds: list[int] | range, deterministic: bool = True
                     ) -> dict[str, Any]:
     """Success rate of ``policy`` over fixed episode seeds (an episode ends at its first success)."""
-    from ..envs.policies import rollout
+    from evta.envs.policies import rollout
 
     actor = policy.as_env_policy(deterministic=deterministic, name="eval")
     outcomes, lengths = [], []

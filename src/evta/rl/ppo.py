@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .policies import GaussianPolicy, PolicyConfig, from_sb3, sb3_policy_kwargs, to_sb3
+from evta.rl.policies import GaussianPolicy, PolicyConfig, from_sb3, sb3_policy_kwargs, to_sb3
 
 CRITIC_PREFIXES = ("mlp_extractor.value_net.", "value_net.")  # SB3 ActorCriticPolicy's critic
 

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from ..episode import Episode
-from ..store import EpisodeStore, open_store
+from evta.data.episode import Episode
+from evta.data.store import EpisodeStore, open_store
 
 FORMAT = "evta-rewards"
 VERSION = 1
@@ -110,7 +110,7 @@ def relabel(model: Any, store: EpisodeStore | str | os.PathLike, out_path: str |
             batch_size: int = 256, overwrite: bool = False, model_name: str | None = None,
             progress: bool = False) -> Path:
     """Per-step rewards ``p̂ − 1`` of ``model`` for every episode of ``store``, written to ``out_path``."""
-    from .reward import episode_rewards
+    from evta.rl.reward import episode_rewards
 
     header = {"model": model_name or type(model).__name__,
               "protocol": {"window": int(model.window), "stride": int(model.stride),
@@ -161,7 +161,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..models.factory import load_model
+    from evta.models.factory import load_model
 
     model = load_model(args.model)
     out = relabel(model, args.store, args.out, batch_size=args.batch_size, overwrite=args.overwrite,

@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ..episode import Episode
-    from ..models.base import SuccessModel
+    from evta.data.episode import Episode
+    from evta.models.base import SuccessModel
 
 SUCCESS_OUTCOME = 1.0  # the environment's outcome at a success, z = 1
 

@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from ..config import add_dataclass_arguments, dataclass_from_args, opt, required
-from ..episode import Episode
-from ..observations import OBS_SETS, check_obs_set
-from .baseline_rewards import BASELINE_REWARDS, BaselineRewardWrapper, baseline_reward
-from .reward import episode_rewards, success_step_of
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
+from evta.data.episode import Episode
+from evta.data.observations import OBS_SETS, check_obs_set
+from evta.rl.baseline_rewards import BASELINE_REWARDS, BaselineRewardWrapper, baseline_reward
+from evta.rl.reward import episode_rewards, success_step_of
 
 REWARDS = ("sparse", "recap", "mc", "progress", "evta", "evta_soft")
 ALGOS = ("ppo", "grpo", "iql")
@@ -106,7 +106,7 @@ class RewardSpec:
         self.size = 64
         self.obs_set: str | None = None
         if kind not in BASELINE_REWARDS:
-            from ..models.factory import load_model, observation_spec
+            from evta.models.factory import load_model, observation_spec
 
             # the model reads its own observation set; the env renders its cameras (the policy reads the state)
             expect = {"obs_set": obs_set} if obs_set else None
@@ -125,7 +125,7 @@ class RewardSpec:
         return episode_rewards(self.model, ep)[1]
 
     def wrap(self, env: Any) -> Any:
-        from .wrapper import SuccessRewardWrapper
+        from evta.rl.wrapper import SuccessRewardWrapper
 
         if self.model is None:
             return BaselineRewardWrapper(env, self.kind, self.max_steps)
@@ -134,15 +134,15 @@ class RewardSpec:
 
 def make_task_env(task: str, cameras: tuple[str, ...] = (), size: int = 64, max_steps: int = 150,
                   layout_seed: int = 0) -> Any:
-    from ..envs.metaworld import make_env
+    from evta.envs.metaworld import make_env
 
     return make_env(task, cameras=cameras, size=size, max_steps=max_steps, seed=layout_seed)
 
 
 def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, Any]]:
     """The shared start policy (cached in ``bc_dir``) and its evaluation on the fixed seeds."""
-    from .bc import BCConfig, bc_policy
-    from .policies import GaussianPolicy, evaluate_policy
+    from evta.rl.bc import BCConfig, bc_policy
+    from evta.rl.policies import GaussianPolicy, evaluate_policy
 
     key = {"task": cfg.task, "num_demos": cfg.num_demos, "bc_epochs": cfg.bc_epochs, "max_steps": cfg.max_steps,
            "eval_episodes": cfg.eval_episodes}
@@ -161,7 +161,7 @@ def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, A
         env.close()
     meta = {"key": key, "train": info, "eval": {k: v for k, v in result.items() if k != "outcomes"}}
     policy.save_pretrained(bc_dir, extra={"bc": key})
-    from ..store import write_atomic
+    from evta.data.store import write_atomic
     write_atomic(meta_path, (json.dumps(meta, indent=2) + "\n").encode())
     return policy, meta
 
@@ -174,7 +174,7 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
     """Run one cell; returns (and writes) its metrics."""
     import torch
 
-    from .policies import evaluate_policy
+    from evta.rl.policies import evaluate_policy
 
     torch.set_num_threads(cfg.threads)
     start = time.time()
@@ -202,7 +202,7 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
         cfg.task, cameras=reward.cameras, size=reward.size, max_steps=cfg.max_steps)
     extra: dict[str, Any] = {}
     if cfg.algo == "grpo":
-        from .grpo import GRPOConfig, train_grpo
+        from evta.rl.grpo import GRPOConfig, train_grpo
 
         gcfg = GRPOConfig(episodes=cfg.episodes, seed=cfg.seed, **({"lr": cfg.lr} if cfg.lr else {}))
         per_iter = gcfg.group_size * gcfg.groups
@@ -217,8 +217,8 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
         extra = {"config": dataclasses.asdict(gcfg), "history": history,
                  "episodes_used": (cfg.episodes // per_iter) * per_iter}
     elif cfg.algo == "ppo":
-        from .ppo import PPOConfig, train_ppo
-        from .wrapper import StateObservation
+        from evta.rl.ppo import PPOConfig, train_ppo
+        from evta.rl.wrapper import StateObservation
 
         pcfg = PPOConfig(episodes=cfg.episodes, seed=cfg.seed, **({"lr": cfg.lr} if cfg.lr else {}))
 
@@ -231,8 +231,8 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
         extra = {"config": dataclasses.asdict(pcfg), **{k: v for k, v in record.items() if k != "train_outcomes"},
                  "episodes_used": record["episodes"]}
     else:
-        from .grpo import sample_episode
-        from .iql import IQLConfig, episodes_to_transitions, train_iql
+        from evta.rl.grpo import sample_episode
+        from evta.rl.iql import IQLConfig, episodes_to_transitions, train_iql
 
         gen = torch.Generator().manual_seed(cfg.seed)
         data_seed = IQL_DATA_SEED + cfg.seed * 100_000
@@ -262,7 +262,7 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
                "bc": bc_meta, "curve": curve, "cell": dataclasses.asdict(cfg), "seconds": time.time() - start,
                **extra}
     final.save_pretrained(out / "policy", extra={"cell": dataclasses.asdict(cfg)})
-    from ..store import write_atomic
+    from evta.data.store import write_atomic
     write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2, default=float) + "\n").encode())
     write_atomic(out / "curve.json", (json.dumps(curve, indent=2) + "\n").encode())
     plot_curves({f"{cfg.reward}/{cfg.algo}": curve}, out / "curve.png", title=f"{cfg.task} seed {cfg.seed}")

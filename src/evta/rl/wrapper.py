@@ -3,7 +3,7 @@
 Each environment keeps the encoded features of its current episode's recent frames (never raw frames):
 per step only the newest observation of every environment is encoded (one ``encode_frames`` batch)
 and all windows are scored in one ``score_features`` batch. Windows follow the protocol
-(:func:`evta.windows.window_indices` with the model's window and stride, in environment steps), so the
+(:func:`evta.data.windows.window_indices` with the model's window and stride, in environment steps), so the
 reward of a rollout equals ``model.predict(episode) − 1`` on the same rollout stored offline; the first
 step of an episode sees only the reset observation, left-padded.
 
@@ -28,10 +28,10 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode
 
-from ..models import scoring
-from ..models.base import SuccessModel
-from ..windows import PAD, window_indices
-from .reward import step_reward
+from evta.data.windows import PAD, window_indices
+from evta.models import scoring
+from evta.models.base import SuccessModel
+from evta.rl.reward import step_reward
 
 
 def task_of(env: gym.Env) -> str:

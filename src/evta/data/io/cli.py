@@ -22,8 +22,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from ..episode import Episode
-from . import parse_key_map
+from evta.data.episode import Episode
+from evta.data.io import parse_key_map
 
 FORMATS = ("lerobot", "hdf5", "robomimic")
 STORE_MARKER = "evta-store.json"
@@ -56,13 +56,13 @@ def episodes_from(args: argparse.Namespace) -> Iterator[Episode]:
     camera_map = parse_key_map(args.camera_map)
     truncate = not args.no_truncate
     if args.format == "lerobot":
-        from .lerobot import read_lerobot
+        from evta.data.io.lerobot import read_lerobot
         return read_lerobot(args.src, success_field=args.success_field, assume_success=args.assume_success,
                             camera_map=camera_map, truncate_at_success=truncate, keys=args.keys)
     if args.format == "hdf5":
-        from .hdf5 import read_paper_hdf5
+        from evta.data.io.hdf5 import read_paper_hdf5
         return read_paper_hdf5(args.src, camera_map=camera_map, keys=args.keys)
-    from .hdf5 import read_robomimic
+    from evta.data.io.hdf5 import read_robomimic
     flip = {"auto": "auto", "yes": True, "no": False}[args.flip]
     return read_robomimic(args.src, camera_map=camera_map, flip=flip, task=args.task, keys=args.keys,
                           truncate_at_success=truncate)
@@ -133,7 +133,7 @@ def _merge(stage: Any, target: Any) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..store import EpisodeStore, StoreError
+    from evta.data.store import EpisodeStore, StoreError
 
     out = Path(args.out).resolve()
     target = None

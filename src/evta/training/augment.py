@@ -19,13 +19,13 @@ Edge cases (per task):
 
 Every failure's target is recomputed from the data, so augmenting an already augmented store gives
 the same result as augmenting the original. The source store is only read; the result is a new store
-(:func:`evta.store.copy_with_targets`) plus a JSON report of every assignment.
+(:func:`evta.data.store.copy_with_targets`) plus a JSON report of every assignment.
 
 Note: the paper's text describes normalising distances by mean and standard deviation; DESIGN.md
 pins the released code's min-max normalisation, which is what this module does.
 
 What is embedded is the observation set the reward model will read (``--obs-set``, default
-``cameras+proprio``; :mod:`evta.observations`): the encoder sees only those keys of each episode, so
+``cameras+proprio``; :mod:`evta.data.observations`): the encoder sees only those keys of each episode, so
 with the default set MetaWorld's privileged ``state`` (object and goal poses) never shapes a target.
 
 Encoders (``--encoder``):
@@ -55,9 +55,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .episode import Episode
-from .observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, select_observations
-from .store import EpisodeStore, copy_with_targets, open_store, write_atomic
+from evta.data.episode import Episode
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, select_observations
+from evta.data.store import EpisodeStore, copy_with_targets, open_store, write_atomic
 
 __all__ = ["TrajectoryEncoder", "PixelEncoder", "HFVisionEncoder", "ENCODERS", "register_encoder",
            "get_encoder", "soft_targets", "augment_store", "add_arguments", "run"]

@@ -1,7 +1,7 @@
 """Reward-quality evaluation of a success-probability model: ``evta eval``.
 
 Two kinds of held-out data, each streamed one episode at a time (a list or an
-:class:`~evta.store.EpisodeStore` works):
+:class:`~evta.data.store.EpisodeStore` works):
 
 * **expert demonstrations** → temporal consistency. VOC: ``p̂`` at the anchors
   ``windows.eval_anchors(T+1, k)`` with forward windows ``[a−8, …, a]``. VROC: the same demonstration
@@ -19,7 +19,7 @@ Two kinds of held-out data, each streamed one episode at a time (a list or an
 A task is ``episode.meta["env_name"]`` when present, else ``episode.task``. Per-task metrics are
 averaged per suite (``suites`` maps task → suite; else ``episode.meta["suite"]``) and overall as the
 mean over tasks (macro), NaN-skipping. τ_a overall is the macro average over tasks that have both
-outcomes, as in :func:`evta.metrics.kendall_tau_a`.
+outcomes, as in :func:`evta.eval.metrics.kendall_tau_a`.
 """
 
 from __future__ import annotations
@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 
-from . import metrics
-from .episode import Episode
-from .models.factory import load_model  # either backbone's directory; imports torch only when it loads
-from .windows import eval_anchors, index_stride, reversed_anchors
+from evta.data.episode import Episode
+from evta.data.windows import eval_anchors, index_stride, reversed_anchors
+from evta.eval import metrics
+from evta.models.factory import load_model  # either backbone's directory; imports torch only when it loads
 
 __all__ = ["evaluate", "task_key", "add_arguments", "run", "load_model"]
 
@@ -110,7 +110,7 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
     """Evaluate ``model`` (a :class:`~evta.models.base.SuccessModel`: ``predict(episode, anchors)``).
 
     Returns ``{"average", "tasks", "suites", "reliability", "curves", "terminal", "config"}`` (see
-    :mod:`evta.report`); ``terminal`` lists every rollout's terminal ``p̂`` per task (episode name,
+    :mod:`evta.eval.report`); ``terminal`` lists every rollout's terminal ``p̂`` per task (episode name,
     outcome, ``p``), for finding the episodes behind the MSE. ``max_curves`` bounds the kept
     per-episode curves per task and kind (successful rollouts, failed rollouts, demonstrations), so
     memory stays flat on large stores.
@@ -220,8 +220,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import report
-    from .store import open_store
+    from evta.data.store import open_store
+    from evta.eval import report
 
     suites = None
     if args.suites:

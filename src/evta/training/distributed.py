@@ -1,6 +1,6 @@
 """Training through accelerate: one process, or data parallel over GPUs (DDP; FSDP from an accelerate config).
 
-The objective, the batches and the target rule are :mod:`evta.training`'s (``build_batch``,
+The objective, the batches and the target rule are :mod:`evta.training.loop`'s (``build_batch``,
 ``loss_and_stats``, ``epoch_chunks``): this module only distributes them. Every optimizer step takes the
 same global batch as the single-process loop (``batch_size // chunk`` chunks of consecutive anchors);
 the step's chunks are split into ``grad_accum`` micro-batches and each micro-batch round-robin over the
@@ -10,7 +10,7 @@ mean squared error over the whole global batch, whatever the split: a 2-process 
 
 Run on GPUs (see docs/VLM.md)::
 
-    accelerate launch --num_processes 8 -m evta.distributed --store data/rollouts --out runs/paper \\
+    accelerate launch --num_processes 8 -m evta.training.distributed --store data/rollouts --out runs/paper \\
         --preset paper --cameras agentview wrist
 """
 
@@ -28,13 +28,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from .config import add_dataclass_arguments, dataclass_from_args, explicit_fields, opt
-from .episode import Episode
-from .models.base import SuccessModel
-from .models.factory import load_model  # also importable from here, as before
-from .presets import PAPER_PRESET, PRESETS
-from .store import EpisodeStore, open_store, write_atomic
-from .training import (
+from evta.config import add_dataclass_arguments, dataclass_from_args, explicit_fields, opt
+from evta.data.episode import Episode
+from evta.data.store import EpisodeStore, open_store, write_atomic
+from evta.models.base import SuccessModel
+from evta.models.factory import load_model  # also importable from here, as before
+from evta.training.loop import (
     Chunk,
     TrainConfig,
     build_batch,
@@ -43,6 +42,7 @@ from .training import (
     loss_and_stats,
     prepare_training,
 )
+from evta.training.presets import PAPER_PRESET, PRESETS
 
 
 @dataclasses.dataclass
@@ -95,7 +95,7 @@ def enable_gradient_checkpointing(model: SuccessModel) -> bool:
 
 def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfig | None = None,
                      model: SuccessModel | None = None, acc: AccelerateConfig | None = None) -> SuccessModel:
-    """:func:`evta.training.train`'s objective under accelerate (DDP / FSDP / bf16 / accumulation).
+    """:func:`evta.training.loop.train`'s objective under accelerate (DDP / FSDP / bf16 / accumulation).
 
     Launch with ``accelerate launch`` (or ``torchrun``) for several processes; called plainly it runs in
     one. Returns the trained (unwrapped) model on every process; with ``cfg.out_dir`` the main process
@@ -219,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
         if args.image_size:
             overrides["image_size"] = tuple(args.image_size)
         if args.init is None:
-            from .models.qwen3vl import Qwen3VLRewardModel
+            from evta.models.qwen3vl import Qwen3VLRewardModel
 
             torch.manual_seed(cfg.seed)
             model = Qwen3VLRewardModel(PAPER_PRESET.model_config(**overrides))
@@ -239,7 +239,7 @@ def _explicit_train_fields(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evta.distributed", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m evta.training.distributed", description=__doc__.split("\n")[0])
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

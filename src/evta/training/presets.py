@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from .training import TrainConfig
+from evta.training.loop import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,12 +31,12 @@ class Preset:
         return TrainConfig(**{**self.train, **overrides})
 
     def model_config(self, **overrides: Any):
-        from .models.qwen3vl import Qwen3VLRewardConfig
+        from evta.models.qwen3vl import Qwen3VLRewardConfig
 
         return Qwen3VLRewardConfig(**{**self.model, **overrides})
 
     def accelerate_config(self, **overrides: Any):
-        from .distributed import AccelerateConfig
+        from evta.training.distributed import AccelerateConfig
 
         return AccelerateConfig(**{**self.accelerate, **overrides})
 

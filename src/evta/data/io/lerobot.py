@@ -30,7 +30,7 @@ Observation keys drop the ``observation.images.`` / ``observation.`` prefix (``o
 ``success_field`` — a per-frame column (success if any frame is true; numbers count as true above 0.5) or
 a field of the episode metadata — or ``assume_success`` for demonstration datasets.
 
-Datasets written by evta (:mod:`evta.io.lerobot_export`) carry evta's own episode fields in
+Datasets written by evta (:mod:`evta.data.io.lerobot_export`) carry evta's own episode fields in
 ``meta/episodes``: ``evta/success`` (the outcome, read first by default), ``evta/target`` (the terminal
 target), ``evta/frame_skip``, ``evta/name`` and ``evta/meta`` (JSON); they come back exactly, and such an
 episode is not cut at its first success (it already ends where it was stored to end).
@@ -52,8 +52,8 @@ from typing import Any
 
 import numpy as np
 
-from ..episode import Episode, EpisodeError
-from . import FormatError, require
+from evta.data.episode import Episode, EpisodeError
+from evta.data.io import FormatError, require
 
 EVTA_SUCCESS, EVTA_TARGET, EVTA_FRAME_SKIP, EVTA_NAME, EVTA_META = (
     "evta/success", "evta/target", "evta/frame_skip", "evta/name", "evta/meta")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from . import parse_key_map
+from evta.data.io import parse_key_map
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,7 +60,7 @@ def _refuse_foreign_options(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..store import open_store
+    from evta.data.store import open_store
 
     _refuse_foreign_options(args)
     store = open_store(args.store)
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     key_map = parse_key_map(args.camera_map) if args.camera_map is not None else None
     episodes = (store[i] for i in indices)
     if args.format == "lerobot":
-        from .lerobot_export import DEFAULT_CRF, write_lerobot
+        from evta.data.io.lerobot_export import DEFAULT_CRF, write_lerobot
 
         summary = write_lerobot(episodes, args.out, fps=args.fps, key_map=key_map, vcodec=args.vcodec,
                                 crf=DEFAULT_CRF if args.crf is None else args.crf, pix_fmt=args.pix_fmt,
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                      "the first episode has no one-action-per-frame sequence (episodes stored every frame_skip > 1 "
                      "env steps keep an action per env step), so the dataset has no action feature"))
         return 0
-    from .hdf5 import write_paper_hdf5
+    from evta.data.io.hdf5 import write_paper_hdf5
 
     count = write_paper_hdf5(episodes, args.out, key_map=key_map,
                              compression=None if args.no_compression else "gzip",

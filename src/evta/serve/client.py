@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .serve import encode_array
+from evta.serve.server import encode_array
 
 
 class RewardServerError(RuntimeError):

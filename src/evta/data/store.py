@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from .episode import Episode, EpisodeError
+from evta.data.episode import Episode, EpisodeError
 
 FORMAT = "evta-store"
 VERSION = 1

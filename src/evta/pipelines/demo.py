@@ -4,7 +4,7 @@ collect (calibrated noisy experts, expert demos, held-out splits with disjoint s
 failure targets) → train each method with the same backbone and budget (early stopping on a validation
 split of its training data) → evaluate all on the same held-out data → ``DIR/results.json``,
 ``DIR/REPORT.md``, ``DIR/plots/*.png``. Rerunning the same command resumes: finished collection,
-training and evaluation are reused. See :mod:`evta.benchmark` for the presets and the protocol.
+training and evaluation are reused. See :mod:`evta.pipelines.benchmark` for the presets and the protocol.
 
     evta demo --preset demo --out runs/demo                 # the main job (one seed)
     evta demo --preset demo --seeds 0 1 2 --out runs/demo   # mean ± std over 3 seeds
@@ -17,8 +17,8 @@ import argparse
 import shlex
 import sys
 
-from .benchmark import PRESETS, BenchmarkConfig, preset_config, run_benchmark
-from .config import add_dataclass_arguments, explicit_fields
+from evta.config import add_dataclass_arguments, explicit_fields
+from evta.pipelines.benchmark import PRESETS, BenchmarkConfig, preset_config, run_benchmark
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

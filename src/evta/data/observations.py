@@ -9,7 +9,7 @@ training says which of those keys a model reads, and is recorded in the model's 
 * ``privileged``: every stored key, e.g. MetaWorld's 39-d ``"state"`` with object and goal poses that a
   real robot does not observe — a reference setting, never the default.
 
-A spec is ``{key: {"kind": "image"|"vector", "shape": [...]}}`` as :meth:`evta.episode.Episode.spec`
+A spec is ``{key: {"kind": "image"|"vector", "shape": [...]}}`` as :meth:`evta.data.episode.Episode.spec`
 and the store index give it. No set adds a clock: no step counter, time or episode length reaches a
 model from here (a key that carries one, like the synthetic random walk's time feature, is the data's).
 """

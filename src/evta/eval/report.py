@@ -1,6 +1,6 @@
 """Tables (markdown, CSV, JSON) and plots (PNG) of reward-quality results.
 
-A *results* dict is what :func:`evta.evaluate.evaluate` returns::
+A *results* dict is what :func:`evta.eval.evaluate.evaluate` returns::
 
     {"average": {voc, vroc, mse, tau_a, brier, ece, residual, ...},
      "tasks":   {task: {voc, ..., n_demos, n_rollouts, n_success, n_failure, suite}},
@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from .metrics import MSE_PARTS
+from evta.eval.metrics import MSE_PARTS
 
 # (key, column header, better): the order of every table
 METRICS: tuple[tuple[str, str, str], ...] = (
@@ -281,7 +281,7 @@ def _part_cell(avg: Mapping[str, Any], key: str, digits: int) -> str:
 
 
 def terminal_breakdown_markdown(results_by_method: Mapping[str, Mapping[str, Any]], digits: int = 3) -> str:
-    """Where each method's average terminal MSE comes from (:func:`evta.metrics.terminal_mse_parts`):
+    """Where each method's average terminal MSE comes from (:func:`evta.eval.metrics.terminal_mse_parts`):
     wrong-side calls (a success below 0.5, a failure at or above it) against the shortfall of right-side
     calls from the exact 0 or 1. The parts are macro averages over tasks, so they add up to the MSE."""
     lines = ["| method | MSE | successes called failures | failures called successes | "

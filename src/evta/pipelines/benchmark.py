@@ -2,16 +2,16 @@
 
 One benchmark run, per seed:
 
-1. **collect** four stores with disjoint episode seeds (``evta.collect``): noisy-expert training
+1. **collect** four stores with disjoint episode seeds (``evta.data.collect``): noisy-expert training
    rollouts (mixed outcomes), expert training demos (for the progress baseline only), held-out expert
    demos (VOC/VROC) and held-out noisy-expert rollouts (MSE/τ_a, Brier, ECE). Each split has its own
    collection seed (:func:`split_seed`), which also seeds the env construction, so held-out episodes
    come from object/goal layouts drawn independently of the training ones; the split is recorded as
    the store's ``round`` provenance and disjointness of episode seeds is checked after collection.
-2. **augment** the training rollouts with soft failure targets (``evta.augment``) for ``td_soft``.
+2. **augment** the training rollouts with soft failure targets (``evta.training.augment``) for ``td_soft``.
 3. **train** each method with the same backbone, window and budget (epochs over its training set),
    each with early stopping on a validation split of *its own training data* (``val_fraction``).
-4. **evaluate** every method on the same held-out demos and rollouts (``evta.evaluate``).
+4. **evaluate** every method on the same held-out demos and rollouts (``evta.eval.evaluate``).
 
 Every step is resumable: stores skip episodes already collected, training continues from its
 checkpoint, finished models and evaluations are reused when their configuration matches.
@@ -36,11 +36,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from .config import opt
-from .envs.tasks import difficulty_of, resolve_tasks
-from .observations import DEFAULT_OBS_SET, OBS_SETS
-from .store import write_atomic
-from .training import PRECISIONS
+from evta.config import opt
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.data.store import write_atomic
+from evta.envs.tasks import difficulty_of, resolve_tasks
+from evta.training.loop import PRECISIONS
 
 # method id -> (name in results.json, label in tables, training objective, training split)
 METHODS: dict[str, tuple[str, str, str, str]] = {
@@ -199,8 +199,8 @@ def _log(message: str) -> None:
 # ---------------------------------------------------------------------------------------------- collect
 def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Timings) -> dict[str, Path]:
     """Collect (or resume) every split of one seed; refuses data collected under older rules."""
-    from .collect import COLLECTION_VERSION, collect, describe_version, outdated_episode
-    from .store import EpisodeStore
+    from evta.data.collect import COLLECTION_VERSION, collect, describe_version, outdated_episode
+    from evta.data.store import EpisodeStore
 
     for split in SPLITS:  # all of them before collecting any: a run must not mix old and new data
         path = data_dir / split
@@ -235,7 +235,7 @@ def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Tim
 
 def check_disjoint(paths: Mapping[str, Path]) -> None:
     """Raise if two splits share an episode seed for the same task (held-out data must be held out)."""
-    from .store import open_store
+    from evta.data.store import open_store
 
     seen: dict[tuple[str, int], str] = {}
     for split, path in paths.items():
@@ -249,7 +249,7 @@ def check_disjoint(paths: Mapping[str, Path]) -> None:
 
 def data_balance(paths: Mapping[str, Path], tasks: Sequence[str]) -> dict[str, dict[str, dict[str, int]]]:
     """``{split: {task: {episodes, successes, frames, steps}}}`` from the store indexes."""
-    from .store import open_store
+    from evta.data.store import open_store
 
     out: dict[str, dict[str, dict[str, int]]] = {}
     for split, path in paths.items():
@@ -268,8 +268,8 @@ def data_balance(paths: Mapping[str, Path], tasks: Sequence[str]) -> dict[str, d
 def augment_split(src: Path, dst: Path, obs_set: str = DEFAULT_OBS_SET) -> bool:
     """Soft targets for the training rollouts, embedded from ``obs_set``'s keys; recomputed when the source
     store has grown or the set changed. True if it ran."""
-    from .augment import augment_store
-    from .store import open_store
+    from evta.data.store import open_store
+    from evta.training.augment import augment_store
 
     report_path = dst / "augment-report.json"
     n = len(open_store(src))
@@ -286,7 +286,7 @@ def augment_split(src: Path, dst: Path, obs_set: str = DEFAULT_OBS_SET) -> bool:
 
 # ---------------------------------------------------------------------------------------------- train
 def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
-    from .training import TrainConfig
+    from evta.training.loop import TrainConfig
 
     objective = METHODS[method][2]
     td_only = {"ema_every": cfg.ema_every} if objective == "td" else {}
@@ -301,7 +301,7 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
 
 
 def training_data(cfg: BenchmarkConfig, method: str, paths: Mapping[str, Path]):
-    from .store import open_store
+    from evta.data.store import open_store
 
     split = METHODS[method][3]
     store = open_store(paths[split])
@@ -315,8 +315,8 @@ def training_data(cfg: BenchmarkConfig, method: str, paths: Mapping[str, Path]):
 def train_method(cfg: BenchmarkConfig, method: str, seed: int, paths: Mapping[str, Path], run_dir: Path,
                  timings: Timings):
     """Train (or resume, or reload) one method; returns the model (best validation epoch)."""
-    from .models.reward_model import RewardModel
-    from .training import train
+    from evta.models.reward_model import RewardModel
+    from evta.training.loop import train
 
     out = run_dir / method
     tcfg = train_config(cfg, method, seed, out)
@@ -375,9 +375,9 @@ def train_in_parallel(cfg: BenchmarkConfig, seed: int, paths: Mapping[str, Path]
 # ---------------------------------------------------------------------------------------------- evaluate
 def evaluate_method(cfg: BenchmarkConfig, method: str, seed: int, model, paths: Mapping[str, Path],
                     run_dir: Path, timings: Timings) -> dict[str, Any]:
-    from . import report
-    from .evaluate import evaluate
-    from .store import open_store
+    from evta.data.store import open_store
+    from evta.eval import report
+    from evta.eval.evaluate import evaluate
 
     path = run_dir / method / "eval.json"
     key = {"version": 2, "every": cfg.every, "train_log_mtime": _mtime(run_dir / method / "train_log.json"),
@@ -402,7 +402,7 @@ def _mtime(path: Path) -> float | None:
 # ---------------------------------------------------------------------------------------------- run
 def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "") -> dict[str, Any]:
     """Every step for every seed; writes ``results.json``, ``benchmark.json``, ``REPORT.md`` and plots."""
-    from . import report
+    from evta.eval import report
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -457,7 +457,7 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
 
 
 def combine_seeds(per_seed: Mapping[int, Mapping[str, Any]], cfg: BenchmarkConfig) -> dict[str, Any]:
-    from . import report
+    from evta.eval import report
 
     out: dict[str, Any] = {}
     for method in cfg.methods:
@@ -496,7 +496,7 @@ def label_of(name: str) -> str:
 
 def goal_lines(results_by_method: Mapping[str, Any]) -> list[str]:
     """The goals for eVTA (TD), checked against the measured averages."""
-    from .report import _num
+    from evta.eval.report import _num
 
     evta = results_by_method.get("evta")
     if evta is None:
@@ -564,7 +564,7 @@ def plot_methods(results_by_method: Mapping[str, Any], path: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from .report import PAPER_METAWORLD, _num
+    from evta.eval.report import PAPER_METAWORLD, _num
 
     keys = [("voc", "VOC"), ("vroc", "VROC"), ("tau_a", "τ_a"), ("mse", "1 − MSE")]
     fig = Figure(figsize=(7.5, 3.6), dpi=110)
@@ -598,7 +598,7 @@ def plot_methods(results_by_method: Mapping[str, Any], path: Path) -> Path:
 
 def write_report(out: str | os.PathLike) -> Path:
     """``REPORT.md`` and ``plots/*.png`` from ``results.json`` and ``benchmark.json`` in ``out``."""
-    from . import report
+    from evta.eval import report
 
     out = Path(out)
     results_by_method = report.load_results(out / "results.json")
@@ -617,7 +617,7 @@ def write_report(out: str | os.PathLike) -> Path:
 def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any], image_dir: str = "plots",
                     heading: str = "#", compact: bool = False) -> str:
     """The report. ``compact``: only the setup, the average table, the goal check and the MSE split."""
-    from . import report
+    from evta.eval import report
 
     cfg = info["config"]
     labelled = {label_of(n): r for n, r in results_by_method.items()}
@@ -697,7 +697,7 @@ def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.Path
     and copy the named plots to ``image_dir`` as ``NAME_<plot>.png``. Prose outside the block is kept.
     ``compact``: only the setup, the average table, the goal check and the MSE split (no per-task tables,
     no plots)."""
-    from . import report
+    from evta.eval import report
 
     doc, run_dir, image_dir = Path(doc), Path(run_dir), Path(image_dir)
     results_by_method = report.load_results(run_dir / "results.json")
@@ -732,10 +732,10 @@ def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.Path
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m evta.benchmark doc --name demo --run DIR [--doc docs/RESULTS.md] [--images docs/images]``."""
+    """``python -m evta.pipelines.benchmark doc --name demo --run DIR [--doc docs/RESULTS.md] [--images docs/images]``."""
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m evta.benchmark")
+    parser = argparse.ArgumentParser(prog="python -m evta.pipelines.benchmark")
     sub = parser.add_subparsers(dest="command", required=True)
     d = sub.add_parser("doc", help="write a run's measured tables into a markdown document")
     d.add_argument("--name", required=True, help="block name, e.g. demo or full")

@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from .episode import Episode
-from .windows import eval_anchors
+from evta.data.episode import Episode
+from evta.data.windows import eval_anchors
 
 _FRAME_LINE = re.compile(r"frame\s*#?\s*(\d+)\s*(?:[:=\-–>]|is|\))?\s*(-?\d+(?:\.\d+)?)\s*%?", re.IGNORECASE)
 _NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
@@ -85,7 +85,7 @@ class _VLMBaseline:
     @classmethod
     def from_pretrained(cls, name_or_path: str, camera: str, local_files_only: bool = False,
                         device: str | None = None, dtype: str = "auto", **kwargs: Any):
-        from .models.qwen3vl import load_base_vlm, resolve_dtype
+        from evta.models.qwen3vl import load_base_vlm, resolve_dtype
 
         model, processor = load_base_vlm(name_or_path, local_files_only=local_files_only,
                                          dtype=resolve_dtype(dtype, device))
@@ -98,7 +98,7 @@ class _VLMBaseline:
         return next(self.model.parameters()).device
 
     def _inputs(self, text: str, images: Sequence[np.ndarray]) -> dict[str, torch.Tensor]:
-        from .models.qwen3vl import resize_images
+        from evta.models.qwen3vl import resize_images
 
         pixels = self.image_size[0] * self.image_size[1]
         inputs = self.processor(text=[text], images=resize_images(images, self.image_size), return_tensors="pt",

@@ -1,10 +1,10 @@
 """Readers and writers between evta episodes and the formats users already have.
 
-* :mod:`evta.io.lerobot` — LeRobot datasets, layouts v2.1 and v3.0 (pyarrow + PyAV, no lerobot import)
-* :mod:`evta.io.hdf5` — the paper's released rollout layout (``traj_<i>`` groups; read and write) and
+* :mod:`evta.data.io.lerobot` — LeRobot datasets, layouts v2.1 and v3.0 (pyarrow + PyAV, no lerobot import)
+* :mod:`evta.data.io.hdf5` — the paper's released rollout layout (``traj_<i>`` groups; read and write) and
   LIBERO / robomimic demonstrations (``data/demo_<i>``; read)
 
-Every reader streams: it yields one :class:`~evta.episode.Episode` at a time. Heavy dependencies
+Every reader streams: it yields one :class:`~evta.data.episode.Episode` at a time. Heavy dependencies
 (pyarrow, av, h5py: the ``io`` extra) are imported only when a reader runs.
 """
 

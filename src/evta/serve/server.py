@@ -77,10 +77,10 @@ from typing import Any
 
 import numpy as np
 
-from .config import add_dataclass_arguments, dataclass_from_args, opt
-from .models.factory import load_model, observation_spec, shape_fits
-from .windows import PAD, index_stride, window_indices
-from .windows import WindowJob as ScoreJob  # one request's windows
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt
+from evta.data.windows import PAD, index_stride, window_indices
+from evta.data.windows import WindowJob as ScoreJob  # one request's windows
+from evta.models.factory import load_model, observation_spec, shape_fits
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 ENDPOINTS = {"/health": ("GET",), "/info": ("GET",), "/metrics": ("GET",), "/score": ("POST",)}
@@ -173,7 +173,9 @@ class Scorer:
     """Validates requests against a model's spec and scores several requests in one model call."""
 
     def __init__(self, model: Any, config: ServeConfig):
-        from .models import scoring  # torch: not needed by the client, which imports encode_array from here
+        from evta.models import (
+            scoring,  # torch: not needed by the client, which imports encode_array from here
+        )
 
         self.model = model.eval()
         self.config = config

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .episode import Episode
+from evta.data.episode import Episode
 
 PREVIOUS_BLOCK = slice(18, 36)  # MetaWorld: the previous step's state[0:18]
 CURRENT_BLOCK = slice(0, 18)

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import torch
 
-from .models.factory import load_model
-from .store import open_store
+from evta.data.store import open_store
+from evta.models.factory import load_model
 
 
 def score_store(model, store, out_path: str | os.PathLike, progress: bool = True) -> dict:

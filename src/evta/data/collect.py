@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .store import EpisodeStore
+from evta.data.store import EpisodeStore
 
 POLICIES = ("noisy", "expert")
 DEFAULT_EXPERT_CAP = 150  # experts on the preset tasks succeed within ~120 steps
@@ -51,7 +51,7 @@ def episode_cap(task: str, policy: str, max_steps: int | None, schedule: str | o
     else DEFAULT_EXPERT_CAP (the expert only; the noisy expert needs a calibrated entry)."""
     if max_steps is not None:
         return int(max_steps)
-    from .envs.policies import load_schedule, schedule_entry
+    from evta.envs.policies import load_schedule, schedule_entry
 
     if policy == "noisy":
         return int(schedule_entry(task, schedule)["max_steps"])
@@ -104,8 +104,8 @@ def _worker_init(config: dict[str, Any]) -> None:
 
 def _run_one(job: tuple[str, int, int]):
     """Run one episode in a worker (the env for each task is built once per worker)."""
-    from .envs.metaworld import MetaWorldEnv
-    from .envs.policies import make_policy, rollout
+    from evta.envs.metaworld import MetaWorldEnv
+    from evta.envs.policies import make_policy, rollout
 
     task, index, seed = job
     cfg = _WORKER["config"]
@@ -144,8 +144,8 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     """
     from tqdm import tqdm
 
-    from .envs.metaworld import task_text
-    from .envs.tasks import resolve_tasks
+    from evta.envs.metaworld import task_text
+    from evta.envs.tasks import resolve_tasks
 
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}: choose one of {POLICIES}")
@@ -167,7 +167,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
                              f"so the stored timing would give the outcome away; give a cap that is a multiple of "
                              f"{frame_skip} (--max-steps) or calibrate with `evta calibrate --frame-skip {frame_skip}`")
         if policy == "noisy":
-            from .envs.policies import schedule_entry
+            from evta.envs.policies import schedule_entry
             schedule_entry(task, schedule)
 
     store = EpisodeStore(store_path)
@@ -177,7 +177,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
         raise ValueError(f"{store.root}: episode {record['id']} has {describe_version(version)}, but this evta "
                          f"collects version {COLLECTION_VERSION}; episodes collected under different rules must not "
                          "be mixed in one store (use another --out)")
-    from .envs.metaworld import PROPRIO_DIM, STATE_DIM
+    from evta.envs.metaworld import PROPRIO_DIM, STATE_DIM
 
     expected = {cam: {"kind": "image", "shape": [int(size), int(size), 3]} for cam in cameras}
     expected["proprio"] = {"kind": "vector", "shape": [PROPRIO_DIM]}

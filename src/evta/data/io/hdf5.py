@@ -46,8 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from ..episode import Episode, EpisodeError, observation_kind
-from . import FormatError, require
+from evta.data.episode import Episode, EpisodeError, observation_kind
+from evta.data.io import FormatError, require
 
 PAPER_CAMERAS = ("main", "wrist")
 ROBOMIMIC_CAMERA_MAP = {

@@ -21,7 +21,7 @@ The layout (``evta export --format lerobot``)::
 
 Keys: an image observation ``<cam>`` becomes ``observation.images.<cam>``, the vector ``state`` becomes
 ``observation.state`` and any other vector ``<name>`` becomes ``observation.<name>`` (``key_map`` renames
-first), which is exactly what :mod:`evta.io.lerobot` strips again on import.
+first), which is exactly what :mod:`evta.data.io.lerobot` strips again on import.
 
 The outcome lives in two places. ``evta/success``, ``evta/target`` (the terminal target z: 1.0, 0.0 or a
 soft value after augmentation) and ``evta/frame_skip`` are columns of ``meta/episodes``: evta's import
@@ -54,9 +54,15 @@ from typing import Any
 
 import numpy as np
 
-from ..episode import Episode, observation_kind
-from . import require
-from .lerobot import EVTA_FRAME_SKIP, EVTA_META, EVTA_NAME, EVTA_SUCCESS, EVTA_TARGET  # read back there
+from evta.data.episode import Episode, observation_kind
+from evta.data.io import require
+from evta.data.io.lerobot import (  # read back there
+    EVTA_FRAME_SKIP,
+    EVTA_META,
+    EVTA_NAME,
+    EVTA_SUCCESS,
+    EVTA_TARGET,
+)
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000                     # files per chunk directory (LeRobot's default)

@@ -57,10 +57,10 @@ from typing import Any
 
 import numpy as np
 
-from .config import add_dataclass_arguments, dataclass_from_args, opt, required
-from .observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
-from .rl.run import ALGOS, EVAL_SEED
-from .store import EpisodeStore, write_atomic
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
+from evta.data.store import EpisodeStore, write_atomic
+from evta.rl.run import ALGOS, EVAL_SEED
 
 STATE_FORMAT = "evta-rler-state"
 STATE_VERSION = 1
@@ -138,7 +138,7 @@ class RLERConfig:
                                        "a run (default: run to the end)")
 
     def __post_init__(self) -> None:
-        from .rl.run import DEFAULT_PRESET, TASK_PRESETS
+        from evta.rl.run import DEFAULT_PRESET, TASK_PRESETS
 
         self.cameras = tuple(self.cameras)
         if self.obs in RENAMED:
@@ -228,7 +228,7 @@ def shift_layouts(env: Any, dx: float) -> Any:
 
 
 def make_split_env(cfg: RLERConfig, split: str, cameras: tuple[str, ...] = ()) -> Any:
-    from .envs.metaworld import make_env
+    from evta.envs.metaworld import make_env
 
     if split == "id":
         return make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=0)
@@ -246,7 +246,7 @@ def reward_quality(model: Any, episodes: Iterable[Any]) -> dict[str, Any]:
     failures the Spearman of the terminal p̂ with the env's closeness (``group_closeness_spearman``).
 
     Streams: one episode in memory at a time (only its predictions are kept)."""
-    from .metrics import (
+    from evta.eval.metrics import (
         brier,
         kendall_tau_a,
         temporal_consistency_residual,
@@ -254,8 +254,8 @@ def reward_quality(model: Any, episodes: Iterable[Any]) -> dict[str, Any]:
         within_group_closeness_spearman,
         within_group_tau_a,
     )
-    from .rl.grpo import closeness_of
-    from .rl.reward import dense_reward, success_step_of
+    from evta.rl.grpo import closeness_of
+    from evta.rl.reward import dense_reward, success_step_of
 
     preds, tasks, successes, targets, groups, returns, closeness = [], [], [], [], [], [], []
     for ep in episodes:
@@ -393,13 +393,13 @@ class RLERRun:
         return self.out / ("fixed" if k == "fixed" else f"rounds/{k}") / "reward"
 
     def load_policy(self, k: int | str) -> Any:
-        from .rl.policies import GaussianPolicy
+        from evta.rl.policies import GaussianPolicy
 
         return GaussianPolicy.from_pretrained(self.policy_dir(k))
 
     def load_reward(self, k: int | str) -> Any:
         """``M_k`` (``frozen``: round 0's model for every round; ``sparse``: None)."""
-        from .models.factory import load_model
+        from evta.models.factory import load_model
 
         if not self.cfg.uses_model:
             return None
@@ -425,7 +425,7 @@ class RLERRun:
 
     def _rollouts(self, env: Any, actor: Any, seeds: list[int], source: str, name: str, round_: int) -> list[int]:
         """Roll ``actor`` out on ``seeds`` into the store, skipping seeds already stored (resume)."""
-        from .envs.policies import rollout
+        from evta.envs.policies import rollout
 
         have = self._stored()
         ids = []
@@ -451,7 +451,7 @@ class RLERRun:
         """``group_size`` stochastic rollouts of ``policy`` from each layout into the store (resumable)."""
         import torch
 
-        from .rl.grpo import sample_episode
+        from evta.rl.grpo import sample_episode
 
         have = self._stored()
         noise = torch.Generator()
@@ -466,13 +466,13 @@ class RLERRun:
         return ids
 
     def layouts(self, namespace: str, count: int) -> list[int]:
-        from .collect import episode_seed
+        from evta.data.collect import episode_seed
 
         return [episode_seed(self.cfg.seed, self.cfg.task, i, namespace=f"rler/{namespace}") for i in range(count)]
 
     # ------------------------------------------------------------------ steps
     def start(self) -> dict[str, Any]:
-        from .rl.bc import BCConfig, bc_policy
+        from evta.rl.bc import BCConfig, bc_policy
 
         policy, info = bc_policy(self.cfg.task, self.cfg.num_demos, BCConfig(epochs=self.cfg.bc_epochs),
                                  max_steps=self.cfg.max_steps, env=self.env("id", self.eval_cameras))
@@ -495,7 +495,7 @@ class RLERRun:
         return self.cfg.algo != "grpo" or k == 0
 
     def collect(self, k: int) -> dict[str, Any]:
-        from .collect import episode_seed
+        from evta.data.collect import episode_seed
 
         name = policy_name(k)
         policy = self.explorer(self.load_policy(k))
@@ -524,7 +524,7 @@ class RLERRun:
 
     def _train_reward(self, ids: list[int], out_dir: Path, init: Any, seed: int, epochs: int,
                       max_steps: int = 0) -> Any:
-        from .training import TrainConfig, train
+        from evta.training.loop import TrainConfig, train
 
         # the policy needs the state in every stored observation; the reward model reads its set's keys only
         tcfg = TrainConfig(method=self.cfg.reward_method, window=self.cfg.window, stride=self.cfg.stride,
@@ -576,11 +576,11 @@ class RLERRun:
         return out
 
     def _relabel(self, model_key: int | str, ids: list[int], path: Path) -> dict[str, Any]:
-        from .rl.relabel import relabel, relabel_with
+        from evta.rl.relabel import relabel, relabel_with
 
         if not self.cfg.uses_model:
-            from .rl.baseline_rewards import sparse_reward
-            from .rl.reward import success_step_of
+            from evta.rl.baseline_rewards import sparse_reward
+            from evta.rl.reward import success_step_of
 
             relabel_with(self.store.subset(ids), path,
                          lambda ep: (None, sparse_reward(len(ep.actions), success_step_of(ep))), {"reward": "sparse"})
@@ -598,7 +598,7 @@ class RLERRun:
         return self._relabel(k, self.policy_ids(k), self.out / f"rounds/{k}/rewards.jsonl")
 
     def grpo_config(self, episodes: int, seed: int, first_round: int) -> Any:
-        from .rl.grpo import GRPOConfig
+        from evta.rl.grpo import GRPOConfig
 
         gcfg = GRPOConfig(episodes=episodes, seed=seed, layout_seed=self.cfg.seed, group_size=self.cfg.group_size,
                           **({"lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
@@ -625,7 +625,7 @@ class RLERRun:
         ``checkpoints``: ``{IQL updates or GRPO episodes: directory}`` where the policy is saved on the way."""
         checkpoints = checkpoints or {}
         if self.cfg.algo == "iql":
-            from .rl.iql import IQLConfig, train_iql, transitions_from_store
+            from evta.rl.iql import IQLConfig, train_iql, transitions_from_store
 
             data = transitions_from_store(self.store, str(rewards), ids=ids)
             icfg = IQLConfig(steps=iql_steps, seed=seed, batch_size=self.cfg.iql_batch, beta=self.cfg.iql_beta,
@@ -634,16 +634,16 @@ class RLERRun:
                                            callback=lambda steps, actor: actor.save_pretrained(checkpoints[steps]))
             return policy, {"algo": "iql", "transitions": len(data), "updates": iql_steps, "beta": icfg.beta,
                             "history": history[-3:]}
-        from .models.factory import observation_spec
-        from .rl.baseline_rewards import BaselineRewardWrapper, sparse_reward
-        from .rl.reward import episode_rewards, success_step_of
-        from .rl.run import make_task_env
+        from evta.models.factory import observation_spec
+        from evta.rl.baseline_rewards import BaselineRewardWrapper, sparse_reward
+        from evta.rl.reward import episode_rewards, success_step_of
+        from evta.rl.run import make_task_env
 
         model = self.load_reward(model_key)
         cameras = () if model is None else tuple(k for k, v in observation_spec(model).items() if v["kind"] == "image")
         start = self.explorer(start)
         if self.cfg.algo == "grpo":
-            from .rl.grpo import train_grpo
+            from evta.rl.grpo import train_grpo
 
             def reward_fn(ep: Any) -> np.ndarray:
                 if model is None:
@@ -664,8 +664,8 @@ class RLERRun:
             return policy, {"algo": "grpo", "episodes": history[-1]["episodes"],
                             "train_success": [row["train_success"] for row in history],
                             "group_tau_a": [row["group_tau_a"] for row in history], "history": history[-3:]}
-        from .rl.ppo import PPOConfig, train_ppo
-        from .rl.wrapper import StateObservation, SuccessRewardWrapper
+        from evta.rl.ppo import PPOConfig, train_ppo
+        from evta.rl.wrapper import StateObservation, SuccessRewardWrapper
 
         def reward_env() -> Any:
             env = make_task_env(self.cfg.task, cameras=cameras, size=self.cfg.size, max_steps=self.cfg.max_steps)

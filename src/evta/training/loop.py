@@ -32,13 +32,13 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from .config import add_dataclass_arguments, dataclass_from_args, opt
-from .episode import Episode
-from .models import scoring
-from .models.base import CheckpointError, SuccessModel
-from .observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, missing_key_error, select_spec
-from .store import EpisodeStore, open_store, write_atomic
-from .windows import PAD, compact, index_stride, next_window_indices, window_indices
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt
+from evta.data.episode import Episode
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, missing_key_error, select_spec
+from evta.data.store import EpisodeStore, open_store, write_atomic
+from evta.data.windows import PAD, compact, index_stride, next_window_indices, window_indices
+from evta.models import scoring
+from evta.models.base import CheckpointError, SuccessModel
 
 METHODS = ("td", "mc", "progress")
 PRECISIONS = ("fp32", "bf16-target", "bf16")
@@ -422,7 +422,7 @@ def check_observation_specs(model: SuccessModel, source: EpisodeSource, episodes
 
 def build_model(source: EpisodeSource, episodes: Sequence[int], cfg: TrainConfig) -> SuccessModel:
     """A small-backbone model for the keys ``cfg.obs_set`` selects from the first training episode."""
-    from .models.reward_model import ModelConfig, RewardModel
+    from evta.models.reward_model import ModelConfig, RewardModel
 
     torch.manual_seed(cfg.seed)
     spec, where = _spec_and_where(source, episodes[0])
@@ -653,7 +653,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .models.factory import QWEN3VL, checkpoint_kind, load_model
+    from evta.models.factory import QWEN3VL, checkpoint_kind, load_model
 
     cfg = dataclass_from_args(TrainConfig, args, out_dir=args.out)
     stores = [open_store(p) for p in args.store]
@@ -662,10 +662,10 @@ def run(args: argparse.Namespace) -> int:
     if init is not None and checkpoint_kind(args.init) == QWEN3VL:
         # This loop's resumable checkpoints hold the whole state_dict, the frozen base model included; the
         # accelerate loop runs the same objective on the same batches and saves the adapter only.
-        from .distributed import train_accelerate
+        from evta.training.distributed import train_accelerate
 
         print("evta train: --init holds a Qwen3-VL checkpoint: training in one process through "
-              "evta.distributed.train_accelerate (the same objective; writes the adapter; does not resume)")
+              "evta.training.distributed.train_accelerate (the same objective; writes the adapter; does not resume)")
         train_accelerate(episodes, cfg, model=init)
     else:
         train(episodes, cfg, model=init)

@@ -1,0 +1,2 @@
+"""Episodes and where they live: the episode record, the append-only store, the window protocol, the
+observation sets, collection from MetaWorld, and import/export (:mod:`evta.data.io`)."""
