@@ -17,6 +17,20 @@ def opt(default: Any, help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors 
     return dataclasses.field(default=default, metadata={"help": help, **kwargs})
 
 
+def same_as(cls: type, name: str, **override: Any) -> Any:
+    """A field with the default, help and choices of ``cls``'s field ``name``, any of them overridden
+    (``default=...``, ``help=...``): an option two commands share is written once."""
+    field = cls.__dataclass_fields__[name]
+    meta = {**field.metadata, **{k: v for k, v in override.items() if k != "default"}}
+    if "default" in override:
+        default = override["default"]
+    elif field.default is not dataclasses.MISSING:
+        default = field.default
+    else:
+        default = field.default_factory()  # type: ignore[misc]
+    return opt(default, meta.pop("help"), **meta)
+
+
 def required(help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors argparse
     """A dataclass field without a default: a required option on the command line."""
     return dataclasses.field(metadata={"help": help, **kwargs})

@@ -36,11 +36,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from evta.config import opt
-from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.config import opt, same_as
+from evta.data.observations import DEFAULT_OBS_SET
 from evta.data.store import write_atomic
 from evta.envs.tasks import difficulty_of, resolve_tasks
-from evta.training.loop import PRECISIONS
+from evta.training.loop import TrainConfig
 
 # method id -> (name in results.json, label in tables, training objective, training split)
 METHODS: dict[str, tuple[str, str, str, str]] = {
@@ -78,45 +78,37 @@ class BenchmarkConfig:
                                         "--episodes, the same episode budget)")
     demos: int = opt(4, "held-out expert demos per task (VOC/VROC)")
     eval_rollouts: int = opt(6, "held-out noisy-expert rollouts per task (MSE, tau_a, Brier, ECE)")
-    epochs: int = opt(2, "training epochs for every method (at most, with --patience)")
+    epochs: int = same_as(TrainConfig, "epochs", default=2)
     methods: list[str] = opt(list(METHODS), "td (eVTA), td_soft (eVTA + soft targets), mc (MC regression), "
                                             "progress (from demos)", choices=list(METHODS))
     workers: int = opt(2, "collection worker processes")
-    threads: int = opt(2, "torch CPU threads")
+    threads: int = same_as(TrainConfig, "threads", default=2)
     jobs: int = opt(2, "methods trained at once, each in its own process with threads // jobs torch threads")
     size: int = opt(64, "image height and width")
     cameras: list[str] = opt(["corner", "gripperPOV"], "cameras to render")
     frame_skip: int = opt(2, "store every k-th env step (the stride must be a multiple)")
-    window: int = opt(5, "frames per window w")
-    stride: int = opt(2, "environment steps between window frames s")
+    window: int = same_as(TrainConfig, "window")
+    stride: int = same_as(TrainConfig, "stride")
     every: int = opt(3, "evaluation anchor spacing in stored frames (3 = 6 env steps)")
-    val_fraction: float = opt(0.15, "share of each method's training episodes held out for early stopping")
-    lr: float = opt(3e-4, "learning rate")
-    ema_every: int = opt(16, "TD target update interval K in optimizer steps (16, as in the paper; MC and "
-                             "progress have no target network)")
-    batch_size: int = opt(32, "windows per step")
-    chunk: int = opt(8, "consecutive anchors per chunk (with --anchor-every 0)")
-    anchor_every: int = opt(16, "training anchors every k env steps plus the terminal frame (0: every stored "
-                                "frame, in chunks)")
-    terminal_weight: float = opt(1.0, "loss weight of terminal tuples")
-    context: str = opt("all", "frames the temporal core reads: window (newest w of x_t+) or all (x_t+ whole)",
-                       choices=["window", "all"])
-    long_windows: float = opt(0.5, "share of chunks trained on w+1-frame windows (with --context all)")
-    precision: str = opt("fp32", "training arithmetic: fp32, bf16-target (TD target pass under bf16 autocast) or "
-                                 "bf16 (the whole forward pass); pays only on CPUs with AMX/AVX-512-bf16 and GPUs",
-                         choices=list(PRECISIONS))
-    patience: int = opt(0, "stop a method after this many epochs without a better validation score (0: never)")
-    d_model: int = opt(128, "model width")
-    n_layers: int = opt(2, "temporal transformer layers")
-    text_encoder: str = opt("minilm", "task-text encoder", choices=["minilm", "hash"])
-    obs_set: str = opt(DEFAULT_OBS_SET, "what every model reads: cameras+proprio (cameras + hand position and "
-                                        "gripper), cameras, or privileged (MetaWorld's full 39-d state too: a "
-                                        "reference row)", choices=list(OBS_SETS))
+    val_fraction: float = same_as(TrainConfig, "val_fraction", default=0.15)
+    lr: float = same_as(TrainConfig, "lr")
+    ema_every: int = same_as(TrainConfig, "ema_every")
+    batch_size: int = same_as(TrainConfig, "batch_size")
+    chunk: int = same_as(TrainConfig, "chunk")
+    anchor_every: int = same_as(TrainConfig, "anchor_every")
+    terminal_weight: float = same_as(TrainConfig, "terminal_weight")
+    context: str = same_as(TrainConfig, "context")
+    long_windows: float = same_as(TrainConfig, "long_windows")
+    precision: str = same_as(TrainConfig, "precision")
+    patience: int = same_as(TrainConfig, "patience")
+    d_model: int = same_as(TrainConfig, "d_model")
+    n_layers: int = same_as(TrainConfig, "n_layers")
+    text_encoder: str = same_as(TrainConfig, "text_encoder")
+    obs_set: str = same_as(TrainConfig, "obs_set")
     progress_failures: bool = opt(False, "progress baseline: also train on noisy-rollout failures with label 0")
     schedule: str | None = opt(None, "noise schedule JSON from `evta calibrate` (default: the one packaged "
                                      "with evta)")
-    cache_episodes: int = opt(512, "decoded training episodes kept in memory (the demo's training set fits: "
-                                   "~1.2 MB an episode)")
+    cache_episodes: int = same_as(TrainConfig, "cache_episodes", default=512)
     progress_bar: bool = True
 
     def __post_init__(self) -> None:
