@@ -5,6 +5,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -92,3 +93,29 @@ def test_main_job_time_counts_lent_collection_once(tmp_path, monkeypatch):
     assert stages["train_wall_s"] == 700.0 - 22.0
     assert stages["main_job_s"] == 700.0 + 120.0 + 5.0
     assert (out / "baseline" / "data" / "seed0").is_symlink()
+
+
+def test_rl_table_pairs_cells_and_counts_mixed_groups():
+    import rl_table
+    from evta import Episode
+
+    def ep(seed, success):
+        return Episode(task="t", observations={"state": np.zeros((3, 2), np.float32)}, success=success,
+                       meta={"seed": seed})
+
+    gate = [ep(1, True), ep(1, False), ep(2, False), ep(2, False), ep(3, True), ep(3, True), ep(4, True), ep(4, False)]
+    mixed = rl_table.mixed_fraction(gate)
+    assert mixed["groups"] == 4 and mixed["mixed_fraction"] == 0.5 and mixed["stochastic_success"] == 0.5
+    cells = []
+    for task in ("a", "b"):
+        for seed in range(3):
+            for reward, gain in (("evta", 0.2), ("sparse", 0.05), ("mc", 0.2)):
+                cells.append({"task": task, "seed": seed, "reward": reward, "bc_success": 0.3,
+                              "final_success": 0.3 + gain + 0.01 * seed, "obs_set": "privileged"})
+    paired = rl_table.comparisons(cells, ["sparse", "mc", "evta"])
+    assert set(paired) == {"sparse", "mc", "bc"}
+    assert paired["sparse"]["mean"] == pytest.approx(0.15) and paired["sparse"]["wins"] == 6
+    assert paired["sparse"]["p"] == pytest.approx(2 / 64)  # 6 pairs, all positive: exact sign-flip p
+    assert paired["mc"]["mean"] == pytest.approx(0.0) and paired["mc"]["ties"] == 6
+    assert paired["bc"]["mean"] == pytest.approx(0.21)
+    assert paired["sparse"]["p_holm"] >= paired["sparse"]["p"]
