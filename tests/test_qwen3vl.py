@@ -176,3 +176,20 @@ def test_train_accelerate_one_process_with_adapter_target(tiny_base, tmp_path):
     mcfg = PAPER_PRESET.model_config(cameras=CAMERAS)
     assert (mcfg.base_model, mcfg.lora_rank, mcfg.lora_alpha, mcfg.lora_dropout) == \
         ("Qwen/Qwen3-VL-4B-Instruct", 16, 32, 0.05)
+
+
+def test_every_trainable_weight_gets_a_gradient(tiny_base):
+    """What lets DDP skip its unused-parameter search for this backbone (``all_trainable_weights_used``)."""
+    model = make_model(tiny_base).train()
+    assert model.all_trainable_weights_used
+    ep = episode(3, frames=6)
+    idx = window_indices(np.array([1, 5]), model.window, model.stride)
+    frames, local = compact(idx)
+    features = model.encode_frames(model.frames_to_tensors(ep.observations, frames))
+    windows, mask = model.windows_from_features(features, local)
+    model.score_features([ep.task] * 2, windows, mask).sum().backward()
+    trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    assert trainable
+    # in the graph (LoRA's A weights get an exact zero gradient while B is still at its zero init)
+    missing = [n for n, p in trainable if p.grad is None]
+    assert not missing, missing

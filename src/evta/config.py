@@ -110,11 +110,11 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
         for key in ("choices", "metavar"):
             if key in f.metadata:
                 kwargs[key] = f.metadata[key]
-        if hint is bool:
-            group.add_argument(*flags, action=_Bool, **kwargs)
-            continue
         origin = typing.get_origin(hint)
         args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if hint is bool or args == [bool]:  # bool | None: --flag / --no-flag, None when neither is given
+            group.add_argument(*flags, action=_Bool, **kwargs)
+            continue
         if origin in (list, tuple):
             group.add_argument(*flags, nargs="*", type=args[0] if args and args[0] is not Ellipsis else str,
                                action=_Store, **kwargs)

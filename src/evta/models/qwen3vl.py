@@ -209,6 +209,10 @@ def _fingerprint_mismatch(have: dict[str, Any], want: dict[str, Any]) -> str | N
 class Qwen3VLRewardModel(SuccessModel):
     """``p̂(success | prompt, task, last w frames)`` from Qwen3-VL with LoRA and a ``[REWARD]`` token."""
 
+    all_trainable_weights_used = True
+    """Every trainable weight (LoRA, the head) gets a gradient from every step (tested): DDP needs no
+    unused-parameter search."""
+
     def __init__(self, config: Qwen3VLRewardConfig, base: Any | None = None, processor: Any | None = None,
                  device: str | torch.device | None = None):
         super().__init__()

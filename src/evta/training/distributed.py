@@ -51,9 +51,10 @@ class AccelerateConfig:
                                choices=["auto", "no", "bf16", "fp16"])
     grad_accum: int = opt(1, "micro-batches per optimizer step (the global batch stays batch_size)")
     gradient_checkpointing: bool = opt(False, "recompute activations in the backward pass (VLM backbone)")
-    find_unused_parameters: bool = opt(True, "DDP: allow parameters that get no gradient (the small backbone has "
-                                       "some, e.g. camera embeddings of a state-only model); off is faster "
-                                       "for the VLM, whose trainable weights are all used")
+    find_unused_parameters: bool | None = opt(None, "DDP: search for parameters that get no gradient (default: "
+                                                "on for the small backbone, which has some, e.g. camera embeddings "
+                                                "of a state-only model; off for the VLM, whose trainable LoRA "
+                                                "weights and head are all used)")
     cpu: bool = opt(False, "force CPU (gloo between processes)")
 
     def __post_init__(self) -> None:
@@ -114,8 +115,11 @@ def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfi
     mixed = acc.mixed_precision
     if mixed == "auto":
         mixed = "bf16" if torch.cuda.is_available() and not acc.cpu else "no"
+    find_unused = acc.find_unused_parameters
+    if find_unused is None:  # a backbone whose trainable weights all get gradients says so
+        find_unused = not getattr(model, "all_trainable_weights_used", False)
     accelerator = Accelerator(cpu=acc.cpu, mixed_precision=mixed, kwargs_handlers=[
-        DistributedDataParallelKwargs(find_unused_parameters=acc.find_unused_parameters)])
+        DistributedDataParallelKwargs(find_unused_parameters=find_unused)])
     world, rank = accelerator.num_processes, accelerator.process_index
 
     source, train_ids, _, model = prepare_training(episodes, cfg, model, who="train_accelerate", val_fraction=0.0)
