@@ -45,7 +45,7 @@ def one_run(root: Path, workers: int, args: argparse.Namespace) -> dict:
     start, wall_start = time.perf_counter(), time.time()
     store = collect(path, args.tasks, policy="noisy", episodes_per_task=args.episodes, seed=args.seed,
                     workers=workers, frame_skip=args.frame_skip, cameras=("corner", "gripperPOV"), size=args.size,
-                    progress=False)
+                    max_steps=args.max_steps, progress=False)
     wall = time.perf_counter() - start
     cpu_parent1, cpu_children1 = _cpu()  # pool workers are joined (reaped) when collect returns
     parent_cpu, worker_cpu = cpu_parent1 - cpu_parent0, cpu_children1 - cpu_children0
@@ -70,6 +70,8 @@ def main() -> None:
     parser.add_argument("--frame-skip", type=int, default=2, help="store (and render) every k-th step (the main job: 2)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="episode cap (default: the noise schedule's per task; a small cap is a smoke run)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_collect.json"))
     args, load_at_start = parse_timing_args(parser, "bench_collect")
 

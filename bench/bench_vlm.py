@@ -55,6 +55,7 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--gradient-checkpointing", action="store_true")
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "out" / "bench_vlm.json"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -135,9 +136,9 @@ def main() -> int:
                 "train_step_s", "train_windows_per_s", "score_windows_per_s", "peak_memory_mb"):
         v = result[key]
         print(f"{key:<28}{(f'{v:.3f}' if isinstance(v, float) else str(v)):>16}")
-    out = Path(__file__).resolve().parent / "out"
-    out.mkdir(exist_ok=True)
-    (out / "bench_vlm.json").write_text(json.dumps(result, indent=2) + "\n")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 

@@ -38,12 +38,17 @@ def main() -> None:
     ap.add_argument("--ema-every", type=int, default=16)
     ap.add_argument("--epochs", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--text-encoder", default="minilm", choices=["minilm", "hash"],
+                    help="task-text encoder (the preset's: minilm; hash for a quick smoke run)")
+    ap.add_argument("--out", default=None,
+                    help="JSON output (default bench/out/state_only_<method>_e<epochs>_seed<S>.json)")
     args = ap.parse_args()
     data = Path(args.run) / "data" / f"seed{args.seed}"
     train_eps = state_only(data / "train_rollouts")
     start = time.perf_counter()
     model = train(train_eps, TrainConfig(method=args.method, epochs=args.epochs, lr=3e-4, val_fraction=0.15,
                                          seed=args.seed, ema_every=args.ema_every, threads=args.threads,
+                                         text_encoder=args.text_encoder,
                                          obs_set="privileged", progress_bar=False))
     seconds = time.perf_counter() - start
     held_out = evaluate(model, state_only(data / "eval_demos"), state_only(data / "eval_rollouts"), every=3)
@@ -53,7 +58,7 @@ def main() -> None:
            "held_out": {k: held_out["average"][k] for k in KEYS},
            "train_rollouts": {k: fit["average"][k] for k in KEYS if k not in ("voc", "vroc")}}
     print(json.dumps(row))
-    out = Path(f"bench/out/state_only_{args.method}_e{args.epochs}_seed{args.seed}.json")
+    out = Path(args.out or f"bench/out/state_only_{args.method}_e{args.epochs}_seed{args.seed}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(row, indent=1) + "\n")
 

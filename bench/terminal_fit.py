@@ -40,6 +40,7 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--method", default="td", help="run subdirectory (td, mc, td_soft, progress)")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    ap.add_argument("--out", default="bench/out/terminal_fit.json", help="JSON written here")
     args = ap.parse_args()
     if args.threads:
         import torch
@@ -65,7 +66,7 @@ def main() -> None:
         print(f"{r['run'][-28:]:28s} {r['K']:3d} {r['seed']:4d} {r['split'][:14]:14s} {r['mse']:6.3f} "
               f"{r['wrong_side']:6.3f} {r['right_side_short']:6.3f} {r['failures_called_successes']:5d} "
               f"{r['successes_called_failures']:5d} {r['median_failure_p']:10.3f}")
-    out = Path("bench/out/terminal_fit.json")
+    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"method": args.method, "rows": rows}, indent=1) + "\n")
     print(f"wrote {out}")

@@ -38,6 +38,7 @@ def main() -> None:
     ap.add_argument("--test", required=True, help="store of held-out rollouts")
     ap.add_argument("--name", default="run", help="label for the output file")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="JSON output (default bench/out/terminal_separability_<name>.json)")
     args = ap.parse_args()
     x, y, tasks = terminal_states(args.train)
     xt, yt, tasks_t = terminal_states(args.test)
@@ -58,7 +59,7 @@ def main() -> None:
     for r in scored:
         print(f"{r['task']:24s} {r['train']:5d} {r['test']:5d} {r['test_success']:8.2f} {r['mse']:6.3f} {r['accuracy']:5.2f}")
     print(f"{'mean':24s} {'':5s} {'':5s} {'':8s} {mean['mse']:6.3f} {mean['accuracy']:5.2f}")
-    out = Path("bench/out") / f"terminal_separability_{args.name}.json"
+    out = Path(args.out or f"bench/out/terminal_separability_{args.name}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"train": args.train, "test": args.test, "tasks": rows, "mean": mean}, indent=1) + "\n")
     print(f"wrote {out}")

@@ -23,10 +23,10 @@ from evta.data.store import open_store  # noqa: E402
 from evta.pipelines.rler import RLERConfig, StopRequested, parse_ood, run_rler  # noqa: E402
 
 TINY = dict(task="push-v3", rounds=2, episodes_per_round=3, eval_episodes=2, num_demos=1, bc_epochs=5,
-            max_steps=40, reward_epochs=1, d_model=32, n_layers=1, iql_steps=20, iql_batch=64, seed=3,
+            max_steps=20, reward_epochs=1, d_model=32, n_layers=1, iql_steps=20, iql_batch=64, seed=3,
             baseline="fixed", obs="privileged")
 CLI_ARGS = ["--task", "push-v3", "--rounds", "2", "--episodes-per-round", "3", "--eval-episodes", "2",
-            "--num-demos", "1", "--bc-epochs", "5", "--max-steps", "40", "--reward-epochs", "1", "--d-model", "32",
+            "--num-demos", "1", "--bc-epochs", "5", "--max-steps", "20", "--reward-epochs", "1", "--d-model", "32",
             "--n-layers", "1", "--iql-steps", "20", "--iql-batch", "64", "--seed", "3", "--baseline", "fixed",
             "--obs", "privileged"]
 
@@ -219,14 +219,15 @@ def test_shifted_layouts_move_object_and_goal() -> None:
         ood_env.close()
 
 
-def test_online_grpo_rounds_and_matched_interaction_budget(tmp_path: Path) -> None:
-    cfg = RLERConfig(out=str(tmp_path / "grpo"), **{**TINY, "algo": "grpo", "policy_episodes": 16,
-                                                   "episodes_per_round": 2, "max_steps": 30})
-    data = run_rler(cfg)
-    state = json.loads((tmp_path / "grpo" / "state.json").read_text())["steps"]
+def test_online_grpo_rounds_and_matched_interaction_budget(arms: Path) -> None:
+    """GRPO scores its rollouts online (no relabel pass), and the fixed arm gets the rounds' whole interaction
+    budget (arm A of ``arms``: GRPO rounds with ``--baseline fixed``)."""
+    out = arms / "push-v3-grpo/seed3/A"
+    data = json.loads((out / "rounds.json").read_text())
+    state = json.loads((out / "state.json").read_text())["steps"]
     assert "skipped" in state["r0.relabel"] and "skipped" in state["fixed.relabel"]
     per_round = [state[f"r{k}.policy"]["episodes"] for k in range(2)]
-    assert per_round == [16, 16] and state["fixed.policy"]["episodes"] == sum(per_round)
+    assert per_round == [GRPO_TINY["policy_episodes"]] * 2 and state["fixed.policy"]["episodes"] == sum(per_round)
     assert data["fixed"] is not None and len(data["rounds"]) == 2
 
 
@@ -269,11 +270,11 @@ def test_fixed_arm_shares_the_loops_seeds(tmp_path: Path, monkeypatch) -> None:
 # ---------------------------------------------------------------------- arms with shared seeds (GRPO rounds)
 GRPO_TINY = {**{k: v for k, v in TINY.items() if k != "baseline"}, "algo": "grpo", "policy_episodes": 8,
              "episodes_per_round": 4, "collect_group_size": 2, "group_size": 2, "heldout_episodes": 4,
-             "sigma": 0.2, "max_steps": 30}
+             "sigma": 0.2, "max_steps": 20}
 DRIVER_ARGS = ["--task", "push-v3", "--seeds", "3", "--rounds", "2", "--algo", "grpo", "--policy-episodes", "8",
                "--episodes-per-round", "4", "--collect-group-size", "2", "--group-size", "2",
                "--heldout-episodes", "4", "--sigma", "0.2", "--eval-episodes", "2", "--reward-epochs", "1"]
-DRIVER_EXTRA = ["--num-demos", "1", "--bc-epochs", "5", "--max-steps", "30", "--d-model", "32", "--n-layers", "1",
+DRIVER_EXTRA = ["--num-demos", "1", "--bc-epochs", "5", "--max-steps", "20", "--d-model", "32", "--n-layers", "1",
                 "--iql-batch", "64", "--iql-steps", "20"]
 ARM_RUNS = {"A": {"reward_schedule": "evolve", "baseline": "fixed"}, "B": {"reward_schedule": "frozen"},
             "D": {"reward_schedule": "sparse"}}
