@@ -43,8 +43,8 @@ TASK_PRESETS: dict[str, dict[str, int]] = {
     "reach-v3": {"num_demos": 5, "max_steps": 150},
     "drawer-close-v3": {"num_demos": 3, "max_steps": 150},
     "button-press-topdown-v3": {"num_demos": 3, "max_steps": 150},
-    # measured at exploration sigma 0.2 (40 fixed evaluation seeds; 12 layouts x 8 rollouts):
-    # coffee-push 30% deterministic, 67% of groups mixed; hammer 18%, 92% mixed (docs/RL.md)
+    # at exploration sigma 0.2, `bench/rl_table.py` gate sets (16 layouts x 8 rollouts; 100 evaluation
+    # episodes): coffee-push BC 0.26, 69% of groups mixed; hammer BC 0.27, 81% mixed (docs/RL.md)
     "coffee-push-v3": {"num_demos": 5, "max_steps": 150},
     "hammer-v3": {"num_demos": 5, "max_steps": 150},
 }
