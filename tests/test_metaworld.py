@@ -123,6 +123,43 @@ def test_same_seed_gives_identical_episode_and_state_only_matches_rendered():
     state_only.close()
 
 
+def test_the_cached_layouts_build_the_env_gym_make_builds():
+    """make_mt1 (layouts built once per process) against gym.make: same wrappers, same layout per
+    episode seed, same states and rewards step by step, and a second env reuses the layouts."""
+    import gymnasium as gym
+
+    from evta.envs.metaworld import _mt1_layouts, make_mt1
+
+    def chain(env):
+        names = []
+        while hasattr(env, "env"):
+            names.append(type(env).__name__)
+            env = env.env
+        return names + [type(env).__name__]
+
+    reference = gym.make("Meta-World/MT1", env_name="hammer-v3", seed=3, max_episode_steps=30,
+                         disable_env_checker=True)
+    ours = make_mt1("hammer-v3", 3, 30)
+    assert chain(ours) == chain(reference)
+    rng = np.random.default_rng(0)
+    for episode_seed in (0, 7):
+        a, _ = reference.reset(seed=episode_seed)
+        b, _ = ours.reset(seed=episode_seed)
+        np.testing.assert_array_equal(a, b)
+        for _ in range(30):
+            action = rng.uniform(-1, 1, 4).astype(np.float32)
+            ra, rb = reference.step(action), ours.step(action)
+            np.testing.assert_array_equal(ra[0], rb[0])
+            assert ra[1:4] == rb[1:4]
+            if ra[2] or ra[3]:
+                break
+        assert ra[3], "the outer TimeLimit ends the episode at max_episode_steps"
+    hits = _mt1_layouts.cache_info().hits
+    make_mt1("hammer-v3", 3, 30)
+    assert _mt1_layouts.cache_info().hits == hits + 1
+    assert make_mt1("hammer-v3", 4, 30).reset(seed=0)[0].tolist() != ours.reset(seed=0)[0].tolist()
+
+
 def test_expert_succeeds_and_the_episode_ends_at_first_success():
     e = MetaWorldEnv(TASK, cameras=(), max_steps=150, seed=0)
     policy = ExpertPolicy(TASK)

@@ -18,6 +18,7 @@ function of (construction seed, episode seed, actions). MetaWorld itself ignores
 
 from __future__ import annotations
 
+import functools
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first mujoco import
@@ -29,6 +30,7 @@ import gymnasium as gym  # noqa: E402
 import metaworld  # noqa: E402, F401  (registers the Meta-World/* ids)
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
 
 CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
 # Cameras whose raw render is upside down (checked by eye on saved frames).
@@ -100,6 +102,26 @@ def task_text(task: str) -> str:
     return TASK_TEXT[task]
 
 
+@functools.lru_cache(maxsize=32)
+def _mt1_layouts(task: str, seed: int) -> tuple:
+    """MT1's 50 object/goal layouts for ``(task, seed)``: building them resets a fresh env 50 times
+    (~90 % of an env's construction time), and they depend on nothing else, so a process builds them once."""
+    return tuple(metaworld.MT1(task, seed=seed).train_tasks)
+
+
+def make_mt1(task: str, seed: int, max_steps: int) -> gym.Env:
+    """The env ``gym.make("Meta-World/MT1", env_name=task, seed=seed, max_episode_steps=max_steps)`` builds,
+    wrapper for wrapper, with its layouts built once per process (a test compares the two step by step).
+    Falls back to ``gym.make`` if MetaWorld's env builder is not where this expects it."""
+    init_env = getattr(metaworld, "_init_each_env", None)
+    if init_env is None or task not in ALL_V3_ENVIRONMENTS:
+        return gym.make("Meta-World/MT1", env_name=task, seed=seed, max_episode_steps=max_steps,
+                        disable_env_checker=True)
+    env = init_env(env_cls=ALL_V3_ENVIRONMENTS[task], tasks=list(_mt1_layouts(task, seed)), seed=seed,
+                   num_tasks=1)
+    return gym.wrappers.TimeLimit(gym.wrappers.OrderEnforcing(env), max_steps)
+
+
 class FastRenderer:
     """Offscreen renderer for one image size with the expensive effects switched off."""
 
@@ -169,8 +191,7 @@ class MetaWorldEnv(gym.Env):
         self.render_every = render_every
         self.terminate_on_success = terminate_on_success
         self.seed_value = int(seed)
-        self._env = gym.make("Meta-World/MT1", env_name=task, seed=self.seed_value,
-                             max_episode_steps=self.max_steps, disable_env_checker=True)
+        self._env = make_mt1(task, self.seed_value, self.max_steps)
         self._sim = self._env.unwrapped
         self._renderer: FastRenderer | None = None
         self._steps = 0
