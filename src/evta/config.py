@@ -10,7 +10,8 @@ from typing import Any
 
 
 def opt(default: Any, help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors argparse
-    """A dataclass field with help text (and optional argparse ``choices``, ``metavar``, ``aliases``)."""
+    """A dataclass field with help text (and optional argparse ``choices``, ``metavar``, ``nargs``; ``aliases``:
+    more option strings; ``positional=True``: a positional argument named after the field, not an option)."""
     if isinstance(default, (list, dict, tuple)):
         value = default
         return dataclasses.field(default_factory=lambda: type(value)(value), metadata={"help": help, **kwargs})
@@ -26,8 +27,10 @@ def same_as(cls: type, name: str, **override: Any) -> Any:
         default = override["default"]
     elif field.default is not dataclasses.MISSING:
         default = field.default
-    else:
-        default = field.default_factory()  # type: ignore[misc]
+    elif field.default_factory is not dataclasses.MISSING:
+        default = field.default_factory()
+    else:  # a required field stays required
+        return required(meta.pop("help"), **meta)
     return opt(default, meta.pop("help"), **meta)
 
 
@@ -72,20 +75,32 @@ def explicit_fields(cls: type, args: argparse.Namespace, skip: tuple[str, ...] =
 
 def _field_value(cls: type, name: str, value: Any) -> Any:
     """``value`` as parsed, a list made a tuple where the field is one (argparse gives lists)."""
-    if isinstance(value, list) and typing.get_origin(typing.get_type_hints(cls)[name]) is tuple:
+    if isinstance(value, list) and typing.get_origin(_unwrap_optional(typing.get_type_hints(cls)[name])) is tuple:
         return tuple(value)
     return value
 
 
+def _unwrap_optional(hint: Any) -> Any:
+    """``X`` for ``X | None`` (or ``Optional[X]``); any other hint as it is."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return hint
+
+
 def _show(value: Any) -> str:
-    return " ".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+    if isinstance(value, (list, tuple)):
+        return " ".join(map(str, value)) if value else "none"
+    return str(value)
 
 
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (),
                             presets: dict[str, dict[str, Any]] | None = None) -> None:
     """One ``--field-name`` option per field of ``cls`` that has help text (:func:`opt`): its type, default,
     choices and help come from the field. ``presets`` (name -> field values) are listed in each field's help
-    where they set it. A field's ``aliases`` metadata adds more option strings."""
+    where they set it. A field's ``aliases`` metadata adds more option strings, ``nargs`` overrides a list's
+    ``*`` (``+``: at least one, ``2``: exactly two), ``positional`` makes it a positional argument."""
     hints = typing.get_type_hints(cls)
     group = parser.add_argument_group(cls.__name__)
     for f in dataclasses.fields(cls):
@@ -101,13 +116,18 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
         if set_by:
             shown += "; presets: " + ", ".join(set_by)
         text = f.metadata["help"]
-        if not (default is None and not needed and "(default" in text):  # the help says what None means
-            text += f" ({shown})"
+        positional = f.metadata.get("positional", False)
+        if not (default is None and not needed and "(default" in text) and not (positional and needed):
+            text += f" ({shown})"  # unless the help says what None means, or a positional is needed anyway
         kwargs: dict[str, Any] = {"default": default, "help": text.replace("%", "%%"),
                                   "dest": f.name}
         if needed:
             kwargs["required"] = True
-        for key in ("choices", "metavar"):
+        if positional:  # argparse names a positional by its dest and never calls it required
+            flags = [kwargs.pop("dest")]
+            if not kwargs.pop("required", False):
+                kwargs["nargs"] = "?"  # a positional with a default may be left out
+        for key in ("choices", "metavar", "nargs"):
             if key in f.metadata:
                 kwargs[key] = f.metadata[key]
         origin = typing.get_origin(hint)
@@ -115,9 +135,11 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
         if hint is bool or args == [bool]:  # bool | None: --flag / --no-flag, None when neither is given
             group.add_argument(*flags, action=_Bool, **kwargs)
             continue
-        if origin in (list, tuple):
-            group.add_argument(*flags, nargs="*", type=args[0] if args and args[0] is not Ellipsis else str,
-                               action=_Store, **kwargs)
+        inner = _unwrap_optional(hint)  # list[X] | None: a list option whose default is None
+        if typing.get_origin(inner) in (list, tuple):
+            items = [a for a in typing.get_args(inner) if a is not Ellipsis]
+            kwargs.setdefault("nargs", "*")
+            group.add_argument(*flags, type=items[0] if items else str, action=_Store, **kwargs)
         elif origin is typing.Union or origin is types.UnionType or (args and origin is not None):
             group.add_argument(*flags, type=args[0], action=_Store, **kwargs)
         else:

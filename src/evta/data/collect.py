@@ -20,6 +20,7 @@ packaged one unless ``--schedule PATH`` names one made by ``evta calibrate``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import multiprocessing as mp
@@ -30,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
 from evta.data.store import EpisodeStore
 
 POLICIES = ("noisy", "expert")
@@ -235,34 +237,43 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
 
 
 # ---------------------------------------------------------------------- CLI
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tasks", nargs="+", default=["smoke"],
-                        help="MetaWorld env names (push-v3 ...), presets (smoke, demo, full) or levels (easy ...)")
-    parser.add_argument("--policy", choices=POLICIES, default="noisy",
-                        help="noisy: the calibrated noisy expert (mixed outcomes); expert: the scripted expert")
-    parser.add_argument("--episodes", type=int, default=50, help="episodes per task")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes (results do not depend on it)")
-    parser.add_argument("--seed", type=int, default=0, help="collection seed (episode seeds derive from it)")
-    parser.add_argument("--frame-skip", type=int, default=1,
-                        help="store (and render) every k-th env step; episodes end on a stored step (a success "
+@dataclasses.dataclass
+class CollectConfig:
+    """Every option of ``evta collect``."""
+
+    out: str = required("episode store directory (created or resumed)")
+    tasks: list[str] = opt(["smoke"], "MetaWorld env names (push-v3 ...), presets (smoke, demo, full) or levels "
+                                      "(easy ...)", nargs="+")
+    policy: str = opt("noisy", "noisy: the calibrated noisy expert (mixed outcomes); expert: the scripted expert",
+                      choices=list(POLICIES))
+    episodes: int = opt(50, "episodes per task")
+    workers: int = opt(2, "worker processes (results do not depend on it)")
+    seed: int = opt(0, "collection seed (episode seeds derive from it)")
+    frame_skip: int = opt(1, "store (and render) every k-th env step; episodes end on a stored step (a success "
                              "between two runs on to the next), so the cap must be a multiple of k")
-    parser.add_argument("--size", type=int, default=64, help="image height and width")
-    parser.add_argument("--cameras", nargs="*", default=["corner", "gripperPOV"],
-                        help="cameras to render; none for state only")
-    parser.add_argument("--max-steps", type=int, default=None,
-                        help="episode cap, a multiple of --frame-skip (default: the calibrated cap of each task)")
-    parser.add_argument("--schedule", default=None, metavar="PATH",
-                        help="noise schedule JSON from `evta calibrate` (default: the one packaged with evta)")
-    parser.add_argument("--round", type=int, default=None, help="round number recorded in provenance")
-    parser.add_argument("--out", required=True, help="episode store directory (created or resumed)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    size: int = opt(64, "image height and width")
+    cameras: list[str] = opt(["corner", "gripperPOV"], "cameras to render; none for state only")
+    max_steps: int | None = opt(None, "episode cap, a multiple of --frame-skip (default: the calibrated cap of each "
+                                      "task)")
+    schedule: str | None = opt(None, "noise schedule JSON from `evta calibrate` (default: the one packaged with "
+                                     "evta)", metavar="PATH")
+    round: int | None = opt(None, "round number recorded in provenance")
+    progress: bool = opt(True, "show a progress bar (--no-progress: none, for logs)")
+
+
+CONFIGS = (CollectConfig,)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_dataclass_arguments(parser, CollectConfig)
 
 
 def run(args: argparse.Namespace) -> int:
-    store = collect(Path(args.out), args.tasks, policy=args.policy, episodes_per_task=args.episodes,
-                    seed=args.seed, workers=args.workers, frame_skip=args.frame_skip, cameras=args.cameras,
-                    size=args.size, max_steps=args.max_steps, round=args.round, progress=not args.no_progress,
-                    schedule=args.schedule)
+    cfg = dataclass_from_args(CollectConfig, args)
+    store = collect(Path(cfg.out), cfg.tasks, policy=cfg.policy, episodes_per_task=cfg.episodes,
+                    seed=cfg.seed, workers=cfg.workers, frame_skip=cfg.frame_skip, cameras=cfg.cameras,
+                    size=cfg.size, max_steps=cfg.max_steps, round=cfg.round, progress=cfg.progress,
+                    schedule=cfg.schedule)
     records = store.records
     wins = sum(r["success"] for r in records)
     print(f"{store.root}: {len(records)} episodes ({wins} successes), "

@@ -34,6 +34,7 @@ to start from (its other tasks are kept), e.g. the packaged one, to extend it wi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import multiprocessing as mp
@@ -43,6 +44,8 @@ from typing import Any
 
 import numpy as np
 
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, same_as
+from evta.data.collect import CollectConfig
 from evta.envs.policies import SCHEDULE_FORMAT, SCHEDULE_PATH, ExpertPolicy, NoisyExpertPolicy, rollout
 
 #: Where ``evta calibrate`` writes by default: the current directory, never the installed package.
@@ -256,37 +259,48 @@ def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Pa
     return data
 
 
+@dataclasses.dataclass
+class CalibrateConfig:
+    """Every option of ``evta calibrate``."""
+
+    tasks: list[str] = same_as(CollectConfig, "tasks", default=["full"])
+    episodes: int = opt(30, "rollouts per candidate setting")
+    seed: int = opt(0, "calibration seed: the episode seeds of every phase derive from it, and the env is built "
+                       "with it")
+    target: float = opt(0.5, "success rate to aim for")
+    band: tuple[float, float] = opt((0.3, 0.7), "acceptable success range", nargs=2)
+    max_steps: int | None = opt(None, "episode cap, a multiple of --frame-skip (default: from the expert)")
+    frame_skip: int = opt(DEFAULT_FRAME_SKIP, "the frame skip collection will use: caps are made a multiple of it "
+                                              "(the default is the benchmark's)")
+    mode: str = opt("fault", "fault: perception faults on a mildly noisy expert; random: random actions",
+                    choices=list(MODES))
+    workers: int = opt(1, "tasks calibrated in parallel")
+    out: str = opt(DEFAULT_OUT, "schedule JSON to write, merged into if it exists (by default in the current "
+                                "directory); the packaged schedule is written only if named here")
+    schedule: str | None = opt(None, "schedule to start from: its entries for other tasks are kept (default: --out "
+                                     f"if it exists, else none). To extend the packaged one: --schedule "
+                                     f"{SCHEDULE_PATH}", metavar="PATH")
+
+    def __post_init__(self) -> None:
+        if not 0 < self.band[0] < self.target < self.band[1] < 1:
+            raise ValueError(f"--band {list(self.band)} must bracket --target {self.target} inside (0, 1)")
+
+
+CONFIGS = (CalibrateConfig,)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tasks", nargs="+", default=["full"], help="env names, presets or difficulty levels")
-    parser.add_argument("--episodes", type=int, default=30, help="rollouts per candidate setting")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--target", type=float, default=0.5, help="success rate to aim for")
-    parser.add_argument("--band", type=float, nargs=2, default=(0.3, 0.7), help="acceptable success range")
-    parser.add_argument("--max-steps", type=int, default=None,
-                        help="episode cap, a multiple of --frame-skip (default: from the expert)")
-    parser.add_argument("--frame-skip", type=int, default=DEFAULT_FRAME_SKIP,
-                        help="the frame skip collection will use: caps are made a multiple of it "
-                             f"(default {DEFAULT_FRAME_SKIP}, the benchmark's)")
-    parser.add_argument("--mode", choices=MODES, default="fault",
-                        help="fault: perception faults on a mildly noisy expert; random: random actions")
-    parser.add_argument("--workers", type=int, default=1, help="tasks calibrated in parallel")
-    parser.add_argument("--out", default=DEFAULT_OUT,
-                        help=f"schedule JSON to write (default: ./{DEFAULT_OUT}; merged into if it exists). The "
-                             "packaged schedule is written only if named here")
-    parser.add_argument("--schedule", default=None, metavar="PATH",
-                        help="schedule to start from: its entries for other tasks are kept (default: --out if "
-                             f"it exists, else none). To extend the packaged one: --schedule {SCHEDULE_PATH}")
+    add_dataclass_arguments(parser, CalibrateConfig)
 
 
 def run(args: argparse.Namespace) -> int:
-    if not 0 < args.band[0] < args.target < args.band[1] < 1:
-        raise ValueError(f"--band {args.band} must bracket --target {args.target} inside (0, 1)")
-    data = calibrate(args.tasks, episodes=args.episodes, seed=args.seed, out=args.out, workers=args.workers,
-                     schedule=args.schedule, target=args.target, band=tuple(args.band), max_steps=args.max_steps,
-                     mode=args.mode, frame_skip=args.frame_skip)
+    cfg = dataclass_from_args(CalibrateConfig, args)
+    data = calibrate(cfg.tasks, episodes=cfg.episodes, seed=cfg.seed, out=cfg.out, workers=cfg.workers,
+                     schedule=cfg.schedule, target=cfg.target, band=tuple(cfg.band), max_steps=cfg.max_steps,
+                     mode=cfg.mode, frame_skip=cfg.frame_skip)
     print(f"{'task':24s} {'cap':>4s} {'p_random':>9s} {'std':>6s} {'p_fault':>8s} {'success':>8s}")
     for task, e in data["tasks"].items():
         print(f"{task:24s} {e['max_steps']:4d} {e['random_action_prob']:9.3f} {e['noise_std']:6.2f} "
               f"{e.get('fault_prob', 0.0):8.3f} {e['success_rate']:8.0%}")
-    print(f"wrote {args.out}")
+    print(f"wrote {cfg.out}")
     return 0

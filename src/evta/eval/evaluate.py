@@ -34,9 +34,11 @@ from typing import Any
 
 import numpy as np
 
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
 from evta.data.episode import Episode
 from evta.data.windows import eval_anchors, index_stride, reversed_anchors
 from evta.eval import metrics
+from evta.eval.score import ScoreConfig
 from evta.models.factory import load_model  # either backbone's directory; imports torch only when it loads
 
 __all__ = ["evaluate", "task_key", "add_arguments", "run", "load_model"]
@@ -203,46 +205,54 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
 
 
 # ---------------------------------------------------------------------------------------------- CLI
+@dataclasses.dataclass
+class EvalConfig:
+    """Every option of ``evta eval``."""
+
+    model: str = same_as(ScoreConfig, "model")
+    demos: str = required("episode store of held-out expert demonstrations")
+    rollouts: str = required("episode store of held-out mixed-quality rollouts")
+    out: str = required("output directory (results.json/.md/.csv, PNG plots)")
+    every: int = opt(5, "anchor spacing k in stored frames")
+    name: str | None = opt(None, "method name in the tables (default: model dir name)")
+    suites: str | None = opt(None, "JSON file mapping task -> suite (default: episode meta 'suite', if any)")
+    bins: int = opt(10, "equal-width bins for ECE")
+    max_curves: int = opt(3, "curves per task and kind kept for plots")
+    threads: int | None = opt(None, "torch CPU threads (default: torch's)")
+
+
+CONFIGS = (EvalConfig,)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True,
-                        help="model directory written by save_pretrained / evta train / evta train-dist "
-                             "(either backbone)")
-    parser.add_argument("--demos", required=True, help="episode store of held-out expert demonstrations")
-    parser.add_argument("--rollouts", required=True, help="episode store of held-out mixed-quality rollouts")
-    parser.add_argument("--out", required=True, help="output directory (results.json/.md/.csv, PNG plots)")
-    parser.add_argument("--every", type=int, default=5, help="anchor spacing k in stored frames (default 5)")
-    parser.add_argument("--name", default=None, help="method name in the tables (default: model dir name)")
-    parser.add_argument("--suites", default=None,
-                        help="JSON file mapping task -> suite (default: episode meta 'suite', if any)")
-    parser.add_argument("--bins", type=int, default=10, help="equal-width bins for ECE (default 10)")
-    parser.add_argument("--max-curves", type=int, default=3, help="curves per task and kind kept for plots")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    add_dataclass_arguments(parser, EvalConfig)
 
 
 def run(args: argparse.Namespace) -> int:
     from evta.data.store import open_store
     from evta.eval import report
 
+    cfg = dataclass_from_args(EvalConfig, args)
     suites = None
-    if args.suites:
+    if cfg.suites:
         try:
-            suites = json.loads(Path(args.suites).read_text())
+            suites = json.loads(Path(cfg.suites).read_text())
         except FileNotFoundError:
-            raise FileNotFoundError(f"{args.suites}: no such suites file") from None
+            raise FileNotFoundError(f"{cfg.suites}: no such suites file") from None
         except json.JSONDecodeError as exc:
-            raise ValueError(f"{args.suites}: not valid JSON ({exc})") from exc
+            raise ValueError(f"{cfg.suites}: not valid JSON ({exc})") from exc
         if not isinstance(suites, dict):
-            raise ValueError(f"{args.suites}: expected a JSON object mapping task -> suite")
-    demos, rollouts = open_store(args.demos), open_store(args.rollouts)
-    if args.threads:
+            raise ValueError(f"{cfg.suites}: expected a JSON object mapping task -> suite")
+    demos, rollouts = open_store(cfg.demos), open_store(cfg.rollouts)
+    if cfg.threads:
         import torch
 
-        torch.set_num_threads(args.threads)
-    model = load_model(args.model)
-    name = args.name or Path(args.model).resolve().name
-    results = evaluate(model, demos, rollouts, every=args.every, suites=suites, max_curves=args.max_curves,
-                       bins=args.bins)
-    written = report.write_all({name: results}, args.out)
+        torch.set_num_threads(cfg.threads)
+    model = load_model(cfg.model)
+    name = cfg.name or Path(cfg.model).resolve().name
+    results = evaluate(model, demos, rollouts, every=cfg.every, suites=suites, max_curves=cfg.max_curves,
+                       bins=cfg.bins)
+    written = report.write_all({name: results}, cfg.out)
     avg = results["average"]
     print(" ".join(f"{k}={report.format_value(avg[k], digits=3)}" for k in report.METRIC_KEYS)
           + f"  ({len(results['tasks'])} tasks, {avg['n_demos']} demos, {avg['n_rollouts']} rollouts)")

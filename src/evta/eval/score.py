@@ -8,13 +8,14 @@ under the final name.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
 from pathlib import Path
 
-import torch
-
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
+from evta.data.collect import CollectConfig
 from evta.data.store import open_store
 from evta.models.factory import load_model
 
@@ -45,20 +46,34 @@ def score_store(model, store, out_path: str | os.PathLike, progress: bool = True
     return {"episodes": len(store), "frames": frames, "seconds": seconds, "frames_per_second": frames / seconds}
 
 
+@dataclasses.dataclass
+class ScoreConfig:
+    """Every option of ``evta score``."""
+
+    model: str = required("model directory written by save_pretrained / evta train / evta train-dist (either "
+                          "backbone)")
+    store: str = required("episode store to score")
+    out: str = required("output JSONL path")
+    threads: int = opt(0, "torch CPU threads (0: torch's default)")
+    progress: bool = same_as(CollectConfig, "progress")
+
+
+CONFIGS = (ScoreConfig,)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="model directory (save_pretrained output; either backbone)")
-    parser.add_argument("--store", required=True, help="episode store to score")
-    parser.add_argument("--out", required=True, help="output JSONL path")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_dataclass_arguments(parser, ScoreConfig)
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    store = open_store(args.store)
-    model = load_model(args.model)
-    stats = score_store(model, store, args.out, progress=not args.no_progress)
+    cfg = dataclass_from_args(ScoreConfig, args)
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    store = open_store(cfg.store)
+    model = load_model(cfg.model)
+    stats = score_store(model, store, cfg.out, progress=cfg.progress)
     print(f"scored {stats['episodes']} episodes ({stats['frames']} frames, "
-          f"{stats['frames_per_second']:.0f} frames/s) -> {args.out}")
+          f"{stats['frames_per_second']:.0f} frames/s) -> {cfg.out}")
     return 0

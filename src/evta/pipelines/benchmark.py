@@ -36,7 +36,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from evta.config import opt, same_as
+from evta.config import opt, required, same_as
 from evta.data.observations import DEFAULT_OBS_SET
 from evta.data.store import write_atomic
 from evta.envs.tasks import difficulty_of, resolve_tasks
@@ -723,25 +723,43 @@ def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.Path
     return doc
 
 
+@dataclasses.dataclass
+class DocConfig:
+    """``python -m evta.pipelines.benchmark doc``: write a run's measured tables into a markdown document."""
+
+    name: str = required("block name, e.g. demo or full")
+    run: str = required("an `evta demo --out` directory")
+    doc: str = opt("docs/RESULTS.md", "markdown document to write the block into")
+    images: str = opt("docs/images", "directory the block's plots are copied to")
+    compact: bool = opt(False, "only the setup, the average table, the goal check and the MSE split")
+
+
+@dataclasses.dataclass
+class ReportConfig:
+    """``python -m evta.pipelines.benchmark report``: rewrite DIR/REPORT.md and DIR/plots from DIR/results.json."""
+
+    run: str = required("an `evta demo --out` directory")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m evta.pipelines.benchmark doc --name demo --run DIR [--doc docs/RESULTS.md] [--images docs/images]``."""
     import argparse
 
+    from evta.config import add_dataclass_arguments, dataclass_from_args
+
     parser = argparse.ArgumentParser(prog="python -m evta.pipelines.benchmark")
+    # sub-commands: the dataclass generator makes options, not sub-parsers; each one's options are a config
     sub = parser.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("doc", help="write a run's measured tables into a markdown document")
-    d.add_argument("--name", required=True, help="block name, e.g. demo or full")
-    d.add_argument("--run", required=True, help="an `evta demo --out` directory")
-    d.add_argument("--doc", default="docs/RESULTS.md")
-    d.add_argument("--images", default="docs/images")
-    d.add_argument("--compact", action="store_true", help="only the setup, the average table, the goal check and the MSE split")
-    r = sub.add_parser("report", help="rewrite DIR/REPORT.md and DIR/plots from DIR/results.json")
-    r.add_argument("--run", required=True)
+    add_dataclass_arguments(sub.add_parser("doc", help="write a run's measured tables into a markdown document"),
+                            DocConfig)
+    add_dataclass_arguments(sub.add_parser("report", help="rewrite DIR/REPORT.md and DIR/plots from "
+                                                          "DIR/results.json"), ReportConfig)
     args = parser.parse_args(argv)
     if args.command == "doc":
-        print(update_results_doc(args.doc, args.name, args.run, args.images, compact=args.compact))
+        cfg = dataclass_from_args(DocConfig, args)
+        print(update_results_doc(cfg.doc, cfg.name, cfg.run, cfg.images, compact=cfg.compact))
     else:
-        print(write_report(args.run))
+        print(write_report(dataclass_from_args(ReportConfig, args).run))
     return 0
 
 

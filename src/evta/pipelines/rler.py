@@ -943,6 +943,9 @@ def plot_rounds(data: dict[str, Any], path: Path) -> None:
 
 
 # ---------------------------------------------------------------------- CLI
+CONFIGS = (RLERConfig,)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataclass_arguments(parser, RLERConfig)
 

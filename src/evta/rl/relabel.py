@@ -18,6 +18,7 @@ work. A different model or store for an existing file is refused (``overwrite=Tr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 from collections.abc import Callable, Iterator
@@ -26,8 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
 from evta.data.episode import Episode
 from evta.data.store import EpisodeStore, open_store
+from evta.eval.score import ScoreConfig
 
 FORMAT = "evta-rewards"
 VERSION = 1
@@ -152,20 +155,32 @@ def load_rewards(path: str | os.PathLike) -> dict[int, np.ndarray]:
 
 
 # ---------------------------------------------------------------------- CLI
+@dataclasses.dataclass
+class RelabelConfig:
+    """Every option of ``evta relabel``."""
+
+    model: str = same_as(ScoreConfig, "model", help="reward model directory written by save_pretrained / evta "
+                                                    "train / evta train-dist (either backbone)")
+    store: str = required("episode store to relabel")
+    out: str = required("rewards file to write (JSONL, resumable)")
+    batch_size: int = opt(256, "windows per scoring batch")
+    overwrite: bool = opt(False, "start afresh instead of resuming")
+
+
+CONFIGS = (RelabelConfig,)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="reward model directory (save_pretrained; either backbone)")
-    parser.add_argument("--store", required=True, help="episode store to relabel")
-    parser.add_argument("--out", required=True, help="rewards file to write (JSONL, resumable)")
-    parser.add_argument("--batch-size", type=int, default=256, help="windows per scoring batch")
-    parser.add_argument("--overwrite", action="store_true", help="start afresh instead of resuming")
+    add_dataclass_arguments(parser, RelabelConfig)
 
 
 def run(args: argparse.Namespace) -> int:
     from evta.models.factory import load_model
 
-    model = load_model(args.model)
-    out = relabel(model, args.store, args.out, batch_size=args.batch_size, overwrite=args.overwrite,
-                  model_name=str(Path(args.model).resolve()), progress=True)
+    cfg = dataclass_from_args(RelabelConfig, args)
+    model = load_model(cfg.model)
+    out = relabel(model, cfg.store, cfg.out, batch_size=cfg.batch_size, overwrite=cfg.overwrite,
+                  model_name=str(Path(cfg.model).resolve()), progress=True)
     n = sum(1 for _ in read_rewards(out))
     print(f"wrote rewards for {n} episodes to {out}")
     return 0

@@ -290,6 +290,9 @@ def plot_curves(curves: dict[str, list[dict[str, Any]]], path: str | Path, title
 
 
 # ---------------------------------------------------------------------- CLI
+CONFIGS = (CellConfig,)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataclass_arguments(parser, CellConfig)
 

@@ -55,12 +55,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
 from evta.data.episode import Episode
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, select_observations
 from evta.data.store import EpisodeStore, copy_with_targets, open_store, write_atomic
 
 __all__ = ["TrajectoryEncoder", "PixelEncoder", "HFVisionEncoder", "ENCODERS", "register_encoder",
-           "get_encoder", "soft_targets", "augment_store", "add_arguments", "run"]
+           "get_encoder", "soft_targets", "augment_store", "AugmentConfig", "CONFIGS", "add_arguments", "run"]
 
 
 # ---------------------------------------------------------------------------------------------- encoders
@@ -366,31 +367,42 @@ def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,
 
 
 # ---------------------------------------------------------------------------------------------- CLI
+@dataclasses.dataclass
+class AugmentConfig:
+    """Every option of ``evta augment``."""
+
+    store: str = required("source episode store (only read)")
+    out: str = required("new episode store to write, with soft failure targets")
+    report: str | None = opt(None, "JSON report path (default: OUT/augment-report.json)")
+    encoder: str = opt("pixels", "trajectory encoder: pixels[:N] (N=8 when left out), state, hf:<local model dir "
+                                 "or cached id>")
+    obs_set: str = opt(DEFAULT_OBS_SET, "observations embedded: those the reward model will read",
+                       choices=list(OBS_SETS))
+    eps: float = opt(0.5, "DBSCAN eps on standardised embeddings")
+    min_samples: int = opt(2, "DBSCAN min_samples")
+    scale: float = opt(0.6, "z = scale*sigmoid(temperature*(center-d))")
+    temperature: float = opt(10.0, "sigmoid temperature")
+    center: float = opt(0.5, "normalised distance mapped to scale/2")
+    max_frames: int = opt(16, "frames per episode for hf: encoders")
+
+
+CONFIGS = (AugmentConfig,)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--store", required=True, help="source episode store (only read)")
-    parser.add_argument("--out", required=True, help="new episode store to write, with soft failure targets")
-    parser.add_argument("--report", default=None, help="JSON report path (default: OUT/augment-report.json)")
-    parser.add_argument("--encoder", default="pixels",
-                        help="trajectory encoder: pixels[:N] (default, N=8), state, hf:<local model dir or cached id>")
-    parser.add_argument("--obs-set", choices=list(OBS_SETS), default=DEFAULT_OBS_SET,
-                        help=f"observations embedded: those the reward model will read ({DEFAULT_OBS_SET})")
-    parser.add_argument("--eps", type=float, default=0.5, help="DBSCAN eps on standardised embeddings (0.5)")
-    parser.add_argument("--min-samples", type=int, default=2, help="DBSCAN min_samples (2)")
-    parser.add_argument("--scale", type=float, default=0.6, help="z = scale*sigmoid(temperature*(center-d)) (0.6)")
-    parser.add_argument("--temperature", type=float, default=10.0, help="sigmoid temperature (10)")
-    parser.add_argument("--center", type=float, default=0.5, help="normalised distance mapped to scale/2 (0.5)")
-    parser.add_argument("--max-frames", type=int, default=16, help="frames per episode for hf: encoders (16)")
+    add_dataclass_arguments(parser, AugmentConfig)
 
 
 def run(args: argparse.Namespace) -> int:
-    report = augment_store(args.store, args.out, encoder=args.encoder, eps=args.eps, min_samples=args.min_samples,
-                           scale=args.scale, temperature=args.temperature, center=args.center,
-                           report_path=args.report, max_frames=args.max_frames, obs_set=args.obs_set)
+    cfg = dataclass_from_args(AugmentConfig, args)
+    report = augment_store(cfg.store, cfg.out, encoder=cfg.encoder, eps=cfg.eps, min_samples=cfg.min_samples,
+                           scale=cfg.scale, temperature=cfg.temperature, center=cfg.center,
+                           report_path=cfg.report, max_frames=cfg.max_frames, obs_set=cfg.obs_set)
     failures = [a for a in report["assignments"] if not a["success"]]
     soft = [a["target"] for a in failures if a["distance"] is not None]
     print(f"{len(report['assignments'])} episodes, {len(failures)} failures "
           f"({len(soft)} with soft targets, mean {np.mean(soft) if soft else math.nan:.3f}) "
-          f"across {len(report['tasks'])} tasks -> {args.out}; report {report['report_path']}")
+          f"across {len(report['tasks'])} tasks -> {cfg.out}; report {report['report_path']}")
     for task, info in report["tasks"].items():
         if info["note"]:
             print(f"  {task}: {info['note']}")

@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, explicit_fields, opt
+from evta.config import add_dataclass_arguments, dataclass_from_args, explicit_fields, opt, same_as
 from evta.data.episode import Episode
 from evta.data.store import EpisodeStore, open_store, write_atomic
 from evta.models.base import SuccessModel
@@ -36,6 +36,7 @@ from evta.models.factory import load_model  # also importable from here, as befo
 from evta.training.loop import (
     Chunk,
     TrainConfig,
+    TrainRunConfig,
     build_batch,
     chunks_per_step,
     config_epoch_chunks,
@@ -189,51 +190,73 @@ def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfi
 
 
 # ---------------------------------------------------------------------------------------------- CLI
+@dataclasses.dataclass
+class TrainDistConfig:
+    """The options of ``evta train-dist`` beyond the training (:class:`TrainConfig`) and accelerate
+    (:class:`AccelerateConfig`) settings: data, output, preset and the preset model's overrides."""
+
+    store: list[str] = same_as(TrainRunConfig, "store")
+    out: str = same_as(TrainRunConfig, "out", help="output directory (model/, train_log.json)")
+    init: str | None = same_as(TrainRunConfig, "init", help="start from this model directory (either backbone)")
+    preset: str | None = opt(None, "paper: Qwen3-VL-4B-Instruct + LoRA and the paper's training settings; a flag "
+                                   "given on the command line always wins over the preset", choices=list(PRESETS))
+    base_model: str | None = opt(None, "Qwen3-VL id or local path (with --preset)")
+    cameras: list[str] | None = opt(None, "image keys in prompt order, third-person first (with --preset)",
+                                    nargs="+")
+    image_size: tuple[int, int] | None = opt(None, "image height and width (with --preset)", nargs=2,
+                                             metavar=("H", "W"))
+    local_files_only: bool = opt(False, "never download the base model")
+
+
+CONFIGS = (TrainDistConfig, TrainConfig, AccelerateConfig)
+#: What each preset sets, per config class (shown in ``--help``; a flag given on the command line wins).
+CONFIG_PRESETS: dict[str, dict[type, dict[str, Any]]] = {
+    name: {TrainDistConfig: preset.model, TrainConfig: preset.train, AccelerateConfig: preset.accelerate}
+    for name, preset in PRESETS.items()}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--store", required=True, nargs="+", help="episode store(s) to train on")
-    parser.add_argument("--out", required=True, help="output directory (model/, train_log.json)")
-    parser.add_argument("--init", default=None, help="start from this model directory (either backbone)")
-    parser.add_argument("--preset", default=None, choices=list(PRESETS),
-                        help="paper: Qwen3-VL-4B-Instruct + LoRA and the paper's training settings; a flag "
-                             "given on the command line always wins over the preset")
-    parser.add_argument("--base-model", default=None, help="Qwen3-VL id or local path (with --preset)")
-    parser.add_argument("--cameras", nargs="+", default=None,
-                        help="image keys in prompt order, third-person first (with --preset)")
-    parser.add_argument("--image-size", nargs=2, type=int, default=None, help="H W (with --preset)")
-    parser.add_argument("--local-files-only", action="store_true", help="never download the base model")
-    add_dataclass_arguments(parser, TrainConfig, skip=("out_dir",),
-                            presets={name: preset.train for name, preset in PRESETS.items()})
-    add_dataclass_arguments(parser, AccelerateConfig,
-                            presets={name: preset.accelerate for name, preset in PRESETS.items()})
+    for cls in CONFIGS:
+        add_dataclass_arguments(parser, cls, skip=("out_dir",),  # TrainConfig.out_dir is --out
+                                presets={name: values[cls] for name, values in CONFIG_PRESETS.items()})
+
+
+def configs_from_args(args: argparse.Namespace) -> dict[type, Any]:
+    """Each config of :data:`CONFIGS` as the command line gives it, a preset's values under the flags given."""
+    opts = dataclass_from_args(TrainDistConfig, args)
+    if opts.preset == "paper":
+        cfg = PAPER_PRESET.train_config(**_explicit_train_fields(args), out_dir=opts.out)
+        acc = PAPER_PRESET.accelerate_config(**explicit_fields(AccelerateConfig, args))
+    else:
+        cfg = dataclass_from_args(TrainConfig, args, out_dir=opts.out)
+        acc = dataclass_from_args(AccelerateConfig, args)
+    return {TrainDistConfig: opts, TrainConfig: cfg, AccelerateConfig: acc}
 
 
 def run(args: argparse.Namespace) -> int:
-    stores = [open_store(p) for p in args.store]
+    configs = configs_from_args(args)
+    opts, cfg, acc = configs[TrainDistConfig], configs[TrainConfig], configs[AccelerateConfig]
+    stores = [open_store(p) for p in opts.store]
     episodes: Sequence[Episode] | EpisodeStore = stores[0] if len(stores) == 1 else [e for s in stores for e in s]
     model: SuccessModel | None = None
-    if args.preset == "paper":
-        cfg = PAPER_PRESET.train_config(**_explicit_train_fields(args), out_dir=args.out)
-        acc = PAPER_PRESET.accelerate_config(**explicit_fields(AccelerateConfig, args))
-        overrides: dict[str, Any] = {"local_files_only": args.local_files_only,
+    if opts.preset == "paper":
+        overrides: dict[str, Any] = {"local_files_only": opts.local_files_only,
                                      "gradient_checkpointing": acc.gradient_checkpointing}
-        if args.base_model:
-            overrides["base_model"] = args.base_model
-        if args.cameras:
-            overrides["cameras"] = tuple(args.cameras)
-        if args.image_size:
-            overrides["image_size"] = tuple(args.image_size)
-        if args.init is None:
+        if opts.base_model:
+            overrides["base_model"] = opts.base_model
+        if opts.cameras:
+            overrides["cameras"] = tuple(opts.cameras)
+        if opts.image_size:
+            overrides["image_size"] = tuple(opts.image_size)
+        if opts.init is None:
             from evta.models.qwen3vl import Qwen3VLRewardModel
 
             torch.manual_seed(cfg.seed)
             model = Qwen3VLRewardModel(PAPER_PRESET.model_config(**overrides))
-    else:
-        cfg = dataclass_from_args(TrainConfig, args, out_dir=args.out)
-        acc = dataclass_from_args(AccelerateConfig, args)
-    if args.init:
-        model = load_model(args.init, expect={"window": cfg.window, "stride": cfg.stride})
+    if opts.init:
+        model = load_model(opts.init, expect={"window": cfg.window, "stride": cfg.stride})
     train_accelerate(episodes, cfg, model=model, acc=acc)
-    print(f"model written to {Path(args.out) / 'model'}")
+    print(f"model written to {Path(opts.out) / 'model'}")
     return 0
 
 

@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
 from evta.data.episode import Episode
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, missing_key_error, select_spec
 from evta.data.store import EpisodeStore, open_store, write_atomic
@@ -645,21 +645,32 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
 
 
 # ---------------------------------------------------------------------------------------------- CLI
+@dataclasses.dataclass
+class TrainRunConfig:
+    """The options of ``evta train`` beyond the training settings (:class:`TrainConfig`): its data and output."""
+
+    store: list[str] = required("episode store(s) to train on", nargs="+")
+    out: str = required("output directory (checkpoint, tensorboard, model/)")
+    init: str | None = opt(None, "continue from this model directory (e.g. an earlier round)")
+
+
+CONFIGS = (TrainRunConfig, TrainConfig)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--store", required=True, nargs="+", help="episode store(s) to train on")
-    parser.add_argument("--out", required=True, help="output directory (checkpoint, tensorboard, model/)")
-    parser.add_argument("--init", default=None, help="continue from this model directory (e.g. an earlier round)")
-    add_dataclass_arguments(parser, TrainConfig, skip=("out_dir",))
+    add_dataclass_arguments(parser, TrainRunConfig)
+    add_dataclass_arguments(parser, TrainConfig, skip=("out_dir",))  # out_dir is --out
 
 
 def run(args: argparse.Namespace) -> int:
     from evta.models.factory import QWEN3VL, checkpoint_kind, load_model
 
-    cfg = dataclass_from_args(TrainConfig, args, out_dir=args.out)
-    stores = [open_store(p) for p in args.store]
+    opts = dataclass_from_args(TrainRunConfig, args)
+    cfg = dataclass_from_args(TrainConfig, args, out_dir=opts.out)
+    stores = [open_store(p) for p in opts.store]
     episodes = stores[0] if len(stores) == 1 else stores
-    init = load_model(args.init, expect={"window": cfg.window, "stride": cfg.stride}) if args.init else None
-    if init is not None and checkpoint_kind(args.init) == QWEN3VL:
+    init = load_model(opts.init, expect={"window": cfg.window, "stride": cfg.stride}) if opts.init else None
+    if init is not None and checkpoint_kind(opts.init) == QWEN3VL:
         # This loop's resumable checkpoints hold the whole state_dict, the frozen base model included; the
         # accelerate loop runs the same objective on the same batches and saves the adapter only.
         from evta.training.distributed import train_accelerate
@@ -669,5 +680,5 @@ def run(args: argparse.Namespace) -> int:
         train_accelerate(episodes, cfg, model=init)
     else:
         train(episodes, cfg, model=init)
-    print(f"model written to {Path(args.out) / 'model'}")
+    print(f"model written to {Path(opts.out) / 'model'}")
     return 0

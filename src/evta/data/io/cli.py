@@ -15,6 +15,7 @@ rename, when ``--out`` does not exist yet) or get appended to it. A failed impor
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import os
 import shutil
@@ -22,6 +23,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
+from evta.data.collect import CollectConfig
 from evta.data.episode import Episode
 from evta.data.io import parse_key_map
 
@@ -29,52 +32,60 @@ FORMATS = ("lerobot", "hdf5", "robomimic")
 STORE_MARKER = "evta-store.json"
 
 
+@dataclasses.dataclass
+class ImportConfig:
+    """Every option of ``evta import``."""
+
+    src: str = required("dataset root (LeRobot), or an .hdf5 file / a directory of them", positional=True)
+    format: str = required("lerobot: LeRobot v2.1/v3.0; hdf5: the paper's traj_<i> rollouts; robomimic: "
+                           "LIBERO/robomimic data/demo_<i> demonstrations (all successes)", choices=list(FORMATS))
+    out: str = required("episode store to append to (created if absent)")
+    success_field: str | None = opt(None, "lerobot: per-frame column or episode-metadata field holding the outcome "
+                                          "(default: evta/success, next.success, success, is_success, "
+                                          "episode_success)")
+    assume_success: bool = opt(False, "lerobot: every episode is a success (demonstration datasets)")
+    camera_map: list[str] = opt([], "rename observation keys, e.g. top=corner main=corner agentview_rgb=main",
+                                metavar="SRC=DST")
+    keys: list[str] | None = opt(None, "import only these evta observation keys (default: all)")
+    truncate: bool = opt(True, "end each episode at its first success, as the protocol does (--no-truncate: keep "
+                               "the frames after it)")
+    flip: str = opt("auto", "robomimic: rotate images 180 degrees (auto: yes for LIBERO files)",
+                    choices=["auto", "yes", "no"])
+    task: str | None = opt(None, "robomimic: task string overriding the file's instruction")
+    limit: int | None = opt(None, "stop after adding this many episodes")
+    round: int | None = same_as(CollectConfig, "round")
+
+
+CONFIGS = (ImportConfig,)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("src", help="dataset root (LeRobot), or an .hdf5 file / a directory of them")
-    parser.add_argument("--format", required=True, choices=FORMATS,
-                        help="lerobot: LeRobot v2.1/v3.0; hdf5: the paper's traj_<i> rollouts; "
-                             "robomimic: LIBERO/robomimic data/demo_<i> demonstrations (all successes)")
-    parser.add_argument("--out", required=True, help="episode store to append to (created if absent)")
-    parser.add_argument("--success-field", default=None,
-                        help="lerobot: per-frame column or episode-metadata field holding the outcome "
-                             "(default: evta/success, next.success, success, is_success, episode_success)")
-    parser.add_argument("--assume-success", action="store_true",
-                        help="lerobot: every episode is a success (demonstration datasets)")
-    parser.add_argument("--camera-map", nargs="*", default=[], metavar="SRC=DST",
-                        help="rename observation keys, e.g. top=corner main=corner agentview_rgb=main")
-    parser.add_argument("--keys", nargs="*", default=None, help="import only these evta observation keys")
-    parser.add_argument("--no-truncate", action="store_true",
-                        help="keep frames after the first success (the protocol ends episodes there)")
-    parser.add_argument("--flip", choices=("auto", "yes", "no"), default="auto",
-                        help="robomimic: rotate images 180 degrees (auto: yes for LIBERO files)")
-    parser.add_argument("--task", default=None, help="robomimic: task string overriding the file's instruction")
-    parser.add_argument("--limit", type=int, default=None, help="stop after adding this many episodes")
-    parser.add_argument("--round", type=int, default=None, help="provenance: RLER round of these episodes")
+    add_dataclass_arguments(parser, ImportConfig)
 
 
-def episodes_from(args: argparse.Namespace) -> Iterator[Episode]:
-    camera_map = parse_key_map(args.camera_map)
-    truncate = not args.no_truncate
-    if args.format == "lerobot":
+def episodes_from(cfg: ImportConfig) -> Iterator[Episode]:
+    camera_map = parse_key_map(cfg.camera_map)
+    truncate = cfg.truncate
+    if cfg.format == "lerobot":
         from evta.data.io.lerobot import read_lerobot
-        return read_lerobot(args.src, success_field=args.success_field, assume_success=args.assume_success,
-                            camera_map=camera_map, truncate_at_success=truncate, keys=args.keys)
-    if args.format == "hdf5":
+        return read_lerobot(cfg.src, success_field=cfg.success_field, assume_success=cfg.assume_success,
+                            camera_map=camera_map, truncate_at_success=truncate, keys=cfg.keys)
+    if cfg.format == "hdf5":
         from evta.data.io.hdf5 import read_paper_hdf5
-        return read_paper_hdf5(args.src, camera_map=camera_map, keys=args.keys)
+        return read_paper_hdf5(cfg.src, camera_map=camera_map, keys=cfg.keys)
     from evta.data.io.hdf5 import read_robomimic
-    flip = {"auto": "auto", "yes": True, "no": False}[args.flip]
-    return read_robomimic(args.src, camera_map=camera_map, flip=flip, task=args.task, keys=args.keys,
+    flip = {"auto": "auto", "yes": True, "no": False}[cfg.flip]
+    return read_robomimic(cfg.src, camera_map=camera_map, flip=flip, task=cfg.task, keys=cfg.keys,
                           truncate_at_success=truncate)
 
 
-def origin(args: argparse.Namespace, episode: Episode) -> str:
+def origin(cfg: ImportConfig, episode: Episode) -> str:
     """Where an imported episode came from: ``<format>:<file or dataset root>#<episode key>``."""
     meta = episode.meta
-    if args.format == "lerobot":
-        return f"lerobot:{Path(args.src).resolve()}#episode_{int(meta['episode_index'])}"
-    key = meta.get("traj_key") if args.format == "hdf5" else meta.get("demo_key")
-    return f"{args.format}:{Path(meta['file']).resolve()}#{key}"
+    if cfg.format == "lerobot":
+        return f"lerobot:{Path(cfg.src).resolve()}#episode_{int(meta['episode_index'])}"
+    key = meta.get("traj_key") if cfg.format == "hdf5" else meta.get("demo_key")
+    return f"{cfg.format}:{Path(meta['file']).resolve()}#{key}"
 
 
 def _origins(store: Any) -> dict[str, int]:
@@ -100,9 +111,9 @@ def _remove_dead_staging(out: Path) -> None:
             continue
 
 
-def _changed_dataset_note(args: argparse.Namespace, target: Any, index: int, episode: Episode) -> str | None:
+def _changed_dataset_note(cfg: ImportConfig, target: Any, index: int, episode: Episode) -> str | None:
     """A note when a skipped LeRobot episode was imported from a different ``info.json`` than today's."""
-    if args.format != "lerobot":
+    if cfg.format != "lerobot":
         return None
     try:
         before = target[index].meta.get("dataset_info_sha256")
@@ -110,8 +121,8 @@ def _changed_dataset_note(args: argparse.Namespace, target: Any, index: int, epi
         return None
     now = episode.meta.get("dataset_info_sha256")
     if before and now and before != now:
-        return (f"note: {Path(args.src) / 'meta' / 'info.json'} changed since its episodes were first imported "
-                f"(sha256 {before[:12]}… then, {now[:12]}… now); the episodes already in {args.out} were kept as "
+        return (f"note: {Path(cfg.src) / 'meta' / 'info.json'} changed since its episodes were first imported "
+                f"(sha256 {before[:12]}… then, {now[:12]}… now); the episodes already in {cfg.out} were kept as "
                 "they were and only new episode indices were added. To import the changed dataset afresh, "
                 "import it into a new store")
     return None
@@ -135,7 +146,8 @@ def _merge(stage: Any, target: Any) -> tuple[int, int]:
 def run(args: argparse.Namespace) -> int:
     from evta.data.store import EpisodeStore, StoreError
 
-    out = Path(args.out).resolve()
+    cfg = dataclass_from_args(ImportConfig, args)
+    out = Path(cfg.out).resolve()
     target = None
     if (out / STORE_MARKER).exists():
         target = EpisodeStore(out, create=False)
@@ -143,10 +155,10 @@ def run(args: argparse.Namespace) -> int:
         raise StoreError(f"{out}: exists and is not an evta episode store (no {STORE_MARKER}); refusing to "
                          "import into it")
     seen = _origins(target)
-    episodes = iter(episodes_from(args))
+    episodes = iter(episodes_from(cfg))
     first = next(episodes, None)  # read before anything is written: a source that fails at once leaves nothing
     if first is None:
-        print(f"no episodes in {args.src}; {args.out} left as it was")
+        print(f"no episodes in {cfg.src}; {cfg.out} left as it was")
         return 0
     _remove_dead_staging(out)
     missing_parents = []  # directories above --out that this import creates, deepest first
@@ -163,17 +175,17 @@ def run(args: argparse.Namespace) -> int:
         stage = EpisodeStore(staging)
         staged: set[str] = set()
         for episode in itertools.chain([first], episodes):
-            key = origin(args, episode)
+            key = origin(cfg, episode)
             if key in seen or key in staged:
                 if key in seen and note is None and not skipped:
-                    note = _changed_dataset_note(args, target, seen[key], episode)
+                    note = _changed_dataset_note(cfg, target, seen[key], episode)
                 skipped += 1
                 continue
-            stage.append(episode, source=f"import:{args.format}", round=args.round, origin=key)
+            stage.append(episode, source=f"import:{cfg.format}", round=cfg.round, origin=key)
             staged.add(key)
             added += 1
             successes += episode.success
-            if args.limit is not None and added >= args.limit:
+            if cfg.limit is not None and added >= cfg.limit:
                 break
         # Every episode has been read: now, and only now, --out changes.
         if added and target is None:
@@ -194,11 +206,11 @@ def run(args: argparse.Namespace) -> int:
     if not (out / STORE_MARKER).exists():
         _remove_empty(missing_parents)
     total = len(EpisodeStore(out, create=False)) if (out / STORE_MARKER).exists() else 0
-    print(f"imported {added} episodes ({successes} successes) from {args.src} into {args.out} "
+    print(f"imported {added} episodes ({successes} successes) from {cfg.src} into {cfg.out} "
           f"(store holds {total})")
     if skipped:
-        print(f"skipped {skipped} episodes already in {args.out} (same origin: {args.format} source "
-              f"{Path(args.src).resolve()} and episode key)")
+        print(f"skipped {skipped} episodes already in {cfg.out} (same origin: {cfg.format} source "
+              f"{Path(cfg.src).resolve()} and episode key)")
     if note:
         print(note)
     return 0

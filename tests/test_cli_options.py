@@ -1,0 +1,187 @@
+"""Every ``evta`` sub-command's options come from its config dataclasses (``CONFIGS`` of its module): each field
+with help is an option of the command, the command has no option that is not a field, and where a command has
+presets (``CONFIG_PRESETS``) a flag given on the command line beats the preset even when it equals the default.
+Also the shapes the generator in :mod:`evta.config` makes beyond ``--name VALUE``."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+
+import pytest
+
+from evta.cli import COMMANDS
+from evta.config import add_dataclass_arguments, dataclass_from_args, explicit_fields, opt, required, same_as
+
+
+def _module(command: str):
+    try:
+        return importlib.import_module(COMMANDS[command][0])
+    except ModuleNotFoundError as exc:  # an optional extra this environment lacks
+        pytest.skip(f"{command}: {exc}")
+
+
+def _parser(command: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=f"evta {command}")
+    _module(command).add_arguments(parser)
+    return parser
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _fields(module) -> dict[str, dataclasses.Field]:
+    """The fields of the module's configs with help, by name (a field without help is not an option)."""
+    return {f.name: f for cls in module.CONFIGS for f in dataclasses.fields(cls) if f.metadata.get("help")}
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_the_command_module_names_its_configs(command):
+    module = _module(command)
+    configs = getattr(module, "CONFIGS", None)
+    assert isinstance(configs, tuple) and configs, f"{COMMANDS[command][0]} has no CONFIGS"
+    assert all(dataclasses.is_dataclass(cls) and isinstance(cls, type) for cls in configs)
+    if "preset" in _fields(module):  # a command with presets says what they set, and how its configs are built
+        assert callable(module.configs_from_args) and module.CONFIG_PRESETS
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_every_config_field_is_an_option_and_every_option_a_field(command):
+    module = _module(command)
+    parser = _parser(command)
+    for cls in module.CONFIGS:
+        for field in dataclasses.fields(cls):
+            if not field.metadata.get("help"):
+                continue
+            if field.metadata.get("positional"):
+                assert any(a.dest == field.name and not a.option_strings for a in parser._actions), field.name
+            else:
+                action = parser._option_string_actions.get(_flag(field.name))
+                assert action is not None and action.dest == field.name, f"{cls.__name__}.{field.name}"
+    fields = _fields(module)
+    for action in parser._actions:
+        if isinstance(action, argparse._HelpAction):
+            continue
+        field = fields.get(action.dest)
+        assert field is not None, f"{action.option_strings or action.dest}: not a config field"
+        # and only the option strings the field makes: --name (--no-name for a bool) and its aliases
+        names = [_flag(field.name), *field.metadata.get("aliases", ())]
+        allowed = set(names) | {"--no-" + n[2:] for n in names}
+        assert set(action.option_strings) <= allowed, action.option_strings
+
+
+def _preset_commands() -> list[str]:
+    names = []
+    for command, (module_name, _) in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError:
+            continue
+        if hasattr(module, "CONFIG_PRESETS"):
+            names.append(command)
+    return names
+
+
+def _required_argv(parser: argparse.ArgumentParser) -> list[str]:
+    """Placeholder values for the required options and positionals."""
+    argv: list[str] = []
+    for action in parser._actions:
+        if not action.required:
+            continue
+        value = str(action.choices[0]) if action.choices else ("1" if action.type in (int, float) else "x")
+        values = [value] * (action.nargs if isinstance(action.nargs, int) else 1)
+        argv += [action.option_strings[0], *values] if action.option_strings else values
+    return argv
+
+
+def _explicit(parser: argparse.ArgumentParser, dest: str, value) -> list[str] | None:
+    """The command line that gives option ``dest`` the value ``value``; None where none can (not an option, None,
+    an empty list)."""
+    action = next((a for a in parser._actions if a.dest == dest and a.option_strings), None)
+    if action is None or value is None:
+        return None
+    flag = action.option_strings[0]
+    if isinstance(action, argparse.BooleanOptionalAction):
+        return [flag if value else "--no-" + flag[2:]]
+    if isinstance(value, (list, tuple)):
+        return [flag, *map(str, value)] if value else None
+    return [flag, str(value)]
+
+
+def test_the_preset_commands():
+    assert {"demo", "train-dist"} <= set(_preset_commands())
+
+
+@pytest.mark.parametrize("command", _preset_commands())
+def test_an_explicit_flag_equal_to_its_default_beats_the_preset(command):
+    module = _module(command)
+    parser = _parser(command)
+    base = _required_argv(parser)
+    checked = 0
+    for preset, per_class in module.CONFIG_PRESETS.items():
+        plain = module.configs_from_args(parser.parse_args([*base, "--preset", preset]))
+        for cls, values in per_class.items():
+            fields = {f.name for f in dataclasses.fields(cls)}
+            for name, value in values.items():
+                if name not in fields:  # e.g. a model setting of the preset that no option of this class sets
+                    continue
+                default = parser.get_default(name)
+                argv = _explicit(parser, name, default)
+                if argv is None or default == value:  # not an option, or no explicit default to give
+                    continue
+                at_default = dataclasses.replace(plain[cls], **{name: default})
+                assert getattr(plain[cls], name) != getattr(at_default, name), f"{preset} does not set {name}"
+                given = module.configs_from_args(parser.parse_args([*base, "--preset", preset, *argv]))
+                assert given[cls] == at_default, f"--preset {preset} {' '.join(argv)}"
+                checked += 1
+    assert checked, f"{command}: no preset value that an explicit default could override"
+
+
+# ---------------------------------------------------------------------- generator shapes
+@dataclasses.dataclass
+class _Shapes:
+    src: str = required("input", positional=True)
+    stores: list[str] = required("one or more", nargs="+")
+    size: tuple[int, int] | None = opt(None, "exactly two", nargs=2, metavar=("H", "W"))
+    keys: list[str] | None = opt(None, "optional list (default: all)")
+    band: tuple[float, float] = opt((0.3, 0.7), "two floats", nargs=2)
+    truncate: bool = opt(True, "--no-truncate turns it off")
+
+
+@dataclasses.dataclass
+class _Shared:
+    stores: list[str] = same_as(_Shapes, "stores")
+    band: tuple[float, float] = same_as(_Shapes, "band", help="other help")
+
+
+def _shapes(argv: list[str]) -> _Shapes:
+    parser = argparse.ArgumentParser()
+    add_dataclass_arguments(parser, _Shapes)
+    return dataclass_from_args(_Shapes, parser.parse_args(argv))
+
+
+def test_the_generator_makes_positionals_nargs_and_optional_lists():
+    cfg = _shapes(["in", "--stores", "a", "b"])
+    assert (cfg.src, cfg.stores, cfg.size, cfg.keys, cfg.band, cfg.truncate) == ("in", ["a", "b"], None, None,
+                                                                                  (0.3, 0.7), True)
+    cfg = _shapes(["--stores", "a", "--size", "3", "4", "--keys", "k", "--band", "0.1", "0.9", "--no-truncate",
+                   "in"])
+    assert (cfg.size, cfg.keys, cfg.band, cfg.truncate) == ((3, 4), ["k"], (0.1, 0.9), False)
+    assert _shapes(["in", "--stores", "a", "--keys"]).keys == []
+    for bad in (["--stores", "a"], ["in", "--stores"], ["in", "--stores", "a", "--size", "3"]):
+        with pytest.raises(SystemExit):
+            _shapes(bad)
+
+
+def test_same_as_keeps_a_required_field_required():
+    parser = argparse.ArgumentParser()
+    add_dataclass_arguments(parser, _Shared)
+    assert parser._option_string_actions["--stores"].required
+    assert parser._option_string_actions["--band"].nargs == 2
+    args = parser.parse_args(["--stores", "s", "--band", "0.2", "0.8"])
+    assert dataclass_from_args(_Shared, args) == _Shared(["s"], (0.2, 0.8))
+    assert explicit_fields(_Shared, parser.parse_args(["--stores", "s"])) == {"stores": ["s"]}
+    with pytest.raises(SystemExit):
+        parser.parse_args([])
