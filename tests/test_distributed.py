@@ -61,6 +61,20 @@ def small_model(eps):
                                    n_layers=1, n_heads=2))
 
 
+def assert_same_model(one, two, eps, atol=1e-3):
+    """Predictions equal to 1e-5; parameters loosely, and the attention key biases not at all: their exact
+    gradient is zero (a bias added to every key shifts all of a query's logits alike), so Adam rescales
+    float noise to full-size steps; they do not change any output."""
+    for ep in eps:
+        assert np.allclose(one.predict(ep), two.predict(ep), atol=1e-5)
+    for k, v in one.state_dict().items():
+        w = two.state_dict()[k]
+        if k.endswith("self_attn.in_proj_bias"):  # [query; key; value] biases: leave out the key third
+            d = v.shape[0] // 3
+            v, w = torch.cat([v[:d], v[2 * d:]]), torch.cat([w[:d], w[2 * d:]])
+        assert torch.allclose(v, w, atol=atol), k
+
+
 def test_two_processes_match_one_process(tmp_path):
     from evta.models.reward_model import RewardModel
 
@@ -82,33 +96,39 @@ def test_two_processes_match_one_process(tmp_path):
                                              extra=["--grad-accum", "2"]))
     init = RewardModel.from_pretrained(tmp_path / "init")
     for ep in eps:
-        p0, p1, p2 = init.predict(ep), one.predict(ep), two.predict(ep)
-        assert np.abs(p1 - p0).max() > 1e-2  # training moved the predictions ...
-        assert np.allclose(p1, p2, atol=1e-5)  # ... and both runs moved them the same way
-    # Parameters agree loosely only, and the attention key biases not at all: their exact gradient is zero
-    # (a bias added to every key shifts all of a query's logits alike), so Adam rescales float noise to
-    # full-size steps; they do not change any output (checked above).
-    for k, v in one.state_dict().items():
-        w = two.state_dict()[k]
-        if k.endswith("self_attn.in_proj_bias"):  # [query; key; value] biases: leave out the key third
-            d = v.shape[0] // 3
-            v, w = torch.cat([v[:d], v[2 * d:]]), torch.cat([w[:d], w[2 * d:]])
-        assert torch.allclose(v, w, atol=1e-3), k
+        assert np.abs(one.predict(ep) - init.predict(ep)).max() > 1e-2  # training moved the predictions ...
+    assert_same_model(one, two, eps)  # ... and both runs moved them the same way
 
 
-def test_one_process_matches_the_plain_training_loop():
+def test_micro_batches_sum_to_the_global_batch_and_train_dist_validates_and_resumes(tmp_path):
+    """One loop: in one process, 3 micro-batches per step give the 1-micro-batch model; validation and early
+    stopping run under the accelerate settings too, and a paused run resumes to the uninterrupted result."""
     from evta.training.distributed import AccelerateConfig, split_step, train_accelerate
     from evta.training.loop import TrainConfig, train
 
     torch.set_num_threads(1)
-    eps = episodes(4, seed=1)
-    cfg = TrainConfig(method="td", window=3, stride=2, epochs=1, batch_size=8, chunk=2, lr=0.01, ema_every=1,
-                      ema_alpha=0.5, text_encoder="hash", progress_bar=False, obs_set="privileged")
+    eps = episodes(8, seed=1)
+    cfg = TrainConfig(method="td", window=3, stride=2, epochs=3, batch_size=12, chunk=2, lr=0.01, ema_every=1,
+                      ema_alpha=0.5, text_encoder="hash", progress_bar=False, obs_set="privileged",
+                      val_fraction=0.25)
     plain = train(eps, cfg, model=small_model(eps))
-    accel = train_accelerate(eps, cfg, model=small_model(eps), acc=AccelerateConfig(cpu=True))
-    for k, v in plain.state_dict().items():
-        assert torch.allclose(v, accel.state_dict()[k], atol=1e-6), k
-    assert accel.training_log["processes"] == 1
+    accum = train_accelerate(eps, cfg, model=small_model(eps), acc=AccelerateConfig(cpu=True, grad_accum=3))
+    assert_same_model(plain, accum, eps)
+    log = accum.training_log
+    assert log["processes"] == 1 and log["accelerate"]["grad_accum"] == 3 and log["val_episodes"] > 0
+    assert [h["epoch"] for h in log["history"]] == [0, 1, 2] and all("val_score" in h for h in log["history"])
+
+    import dataclasses
+
+    out = tmp_path / "run"
+    paused = train_accelerate(eps, dataclasses.replace(cfg, out_dir=str(out), max_steps=2), model=small_model(eps),
+                              acc=AccelerateConfig(cpu=True, grad_accum=3))
+    assert paused.training_log["paused"] and not (out / "model").exists()
+    resumed = train_accelerate(eps, dataclasses.replace(cfg, out_dir=str(out)), model=small_model(eps),
+                               acc=AccelerateConfig(cpu=True, grad_accum=3))
+    assert (out / "model").exists() and not resumed.training_log["paused"]
+    for k, v in accum.state_dict().items():
+        assert torch.allclose(v, resumed.state_dict()[k], atol=1e-6), k
 
     # the split covers every chunk once, whatever the world size and accumulation
     chunks = [(i, 0) for i in range(7)]
@@ -160,12 +180,17 @@ def test_every_config_field_is_a_flag_and_an_explicit_default_beats_the_preset(m
     dests = {a.dest for a in parser._actions}
     assert {f.name for f in dataclasses.fields(TrainConfig)} - {"out_dir"} <= dests  # out_dir is --out
     assert {f.name for f in dataclasses.fields(AccelerateConfig)} <= dests
-    # through run(): what train_accelerate receives, with no data, model or training
+    # through run(): what the training loop receives, with no data, model or training
     seen = {}
     monkeypatch.setattr(distributed, "open_store", lambda path: [])
     monkeypatch.setattr(distributed, "load_model", lambda path, expect=None: "model")
-    monkeypatch.setattr(distributed, "train_accelerate", lambda episodes, cfg, model=None, acc=None:
-                        seen.update(cfg=cfg, acc=acc))
+    import types
+
+    def fake_train(episodes, cfg, model=None, acc=None):
+        seen.update(cfg=cfg, acc=acc)
+        return types.SimpleNamespace(training_log={"paused": False, "processes": 1})
+
+    monkeypatch.setattr(distributed, "train", fake_train)
     defaults = TrainConfig()
     assert (defaults.chunk, defaults.grad_clip, defaults.lr) == (8, 1.0, 3e-4)  # each the preset changes
     assert {"chunk", "grad_clip", "lr"} <= set(PAPER_PRESET.train)

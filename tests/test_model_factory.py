@@ -184,11 +184,21 @@ def test_train_init_from_a_vlm_directory(vlm_dir, stores, tmp_path, capsys):
 
     directory, model = vlm_dir
     _, rollouts = stores
-    assert cli_main(["train", "--store", str(rollouts.root), "--out", str(tmp_path / "t"), "--init", str(directory),
-                     "--obs-set", "cameras", "--epochs", "1", "--batch-size", "4", "--chunk", "2", "--max-steps", "1",
-                     "--lr", "5e-3", "--no-progress-bar"]) == 0
-    assert "through evta.training.distributed.train_accelerate" in capsys.readouterr().out
-    assert json.loads((tmp_path / "t" / "train_log.json").read_text())["steps"] == 1
+    args = ["train", "--store", str(rollouts.root), "--out", str(tmp_path / "t"), "--init", str(directory),
+            "--obs-set", "cameras", "--epochs", "2", "--batch-size", "4", "--chunk", "2", "--lr", "5e-3",
+            "--no-progress-bar"]
+    assert cli_main([*args, "--max-steps", "1"]) == 0  # a pause: the checkpoint is written, model/ is not
+    from safetensors import safe_open
+
+    with safe_open(str(tmp_path / "t" / "checkpoint.safetensors"), framework="pt") as fh:
+        keys = list(fh.keys())  # noqa: SIM118 (safe_open is not iterable)
+    # the checkpoint holds both adapters, [REWARD] embeddings and heads, never the frozen base model
+    assert any(k.startswith("model.online.lora.") for k in keys) and any(k.startswith("model.target.") for k in keys)
+    assert not any("embed_tokens" in k or "visual" in k for k in keys if k.startswith("model."))
+    assert not (tmp_path / "t" / "model").exists() and "paused at step 1" in capsys.readouterr().out
+    assert cli_main(args) == 0  # the same command without the pause resumes and finishes
+    log = json.loads((tmp_path / "t" / "train_log.json").read_text())
+    assert log["step"] > 1 and log["processes"] == 1
     trained = load_model(tmp_path / "t" / "model")
     assert isinstance(trained, Qwen3VLRewardModel)
     ep = episode(2)

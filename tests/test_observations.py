@@ -279,7 +279,7 @@ def test_a_model_passed_in_must_read_the_configs_set(default_model: RewardModel,
             train(episodes, tiny_cfg(obs_set=obs_set), model=default_model)
     from evta.training.distributed import AccelerateConfig, train_accelerate
 
-    with pytest.raises(ValueError, match=r"train_accelerate: the model passed in reads obs_set 'cameras\+proprio'"):
+    with pytest.raises(ValueError, match=r"train: the model passed in reads obs_set 'cameras\+proprio'"):
         train_accelerate(episodes, tiny_cfg(obs_set="cameras"), model=default_model, acc=AccelerateConfig(cpu=True))
 
 

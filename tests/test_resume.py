@@ -109,9 +109,9 @@ def test_resume_mid_epoch_is_bit_identical(walks, tmp_path, method):
 
 
 def test_resume_mid_epoch_checkpoint_is_mid_epoch(walks, tmp_path):
-    train(walks, config(tmp_path, max_steps=7))
+    train(walks, config(tmp_path, max_steps=7))  # a pause writes its checkpoint where it stopped
     progress = checkpoint_progress(tmp_path)
-    assert progress == {**progress, "step": 6, "epoch": 0, "batch_in_epoch": 6}
+    assert progress == {**progress, "step": 7, "epoch": 0, "batch_in_epoch": 7}
 
 
 def test_resume_with_validation_and_best_weights(walks, tmp_path):

@@ -14,7 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("evta.data.collect", "roll out a policy in MetaWorld and append episodes to a store"),
     "calibrate": ("evta.envs.calibrate", "measure a per-task noise schedule that gives mixed rollouts"),
     "train": ("evta.training.loop", "train a reward model (TD, MC or progress) on a store"),
-    "train-dist": ("evta.training.distributed", "train through accelerate (multi-GPU DDP/FSDP, bf16, accumulation)"),
+    "train-dist": ("evta.training.distributed", "train on several processes or GPUs (accelerate DDP, bf16, accumulation; the Qwen3-VL preset)"),
     "score": ("evta.eval.score", "write per-step success probabilities for every episode of a store"),
     "augment": ("evta.training.augment", "assign soft terminal targets to failed episodes (SRPO style)"),
     "eval": ("evta.eval.evaluate", "evaluate reward quality: VOC, VROC, terminal MSE, Kendall tau_a, calibration"),

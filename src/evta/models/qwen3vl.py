@@ -523,6 +523,17 @@ class Qwen3VLRewardModel(SuccessModel):
                                       f"needs {list(dst.shape)} (another base model?)")
             dst.copy_(tensors[key])
 
+    def checkpoint_state(self) -> dict[str, torch.Tensor]:
+        """What a resumable training checkpoint holds of this model: both adapters with their ``[REWARD]``
+        embeddings and heads (the frozen base model is reloaded from its source, not copied)."""
+        return {f"{adapter}.{k}": v for adapter in (ONLINE, TARGET) for k, v in self.trainable_state(adapter).items()}
+
+    def load_checkpoint_state(self, tensors: dict[str, torch.Tensor], where: str = "checkpoint") -> None:
+        for adapter in (ONLINE, TARGET):
+            prefix = f"{adapter}."
+            self.load_trainable_state({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)},
+                                      adapter, where)
+
     def header(self, include_target: bool) -> dict[str, Any]:
         return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "class": type(self).__name__,
                 "config": self.config.to_dict(), "protocol": self.config.protocol(),

@@ -1,6 +1,7 @@
 """Training a success-probability model: TD bootstrapping (eVTA0), MC regression, progress-from-demos.
 
-One loop for all three objectives. A batch is a few *chunks* of consecutive anchors of one episode;
+One loop for all three objectives and every way of running it: on accelerate, in one process when called
+plainly (``evta train``) and data parallel under a launcher (``evta train-dist``). A batch is a few *chunks* of consecutive anchors of one episode;
 the frames a chunk's windows need are encoded once per network (online for ``x_t``, EMA target for
 ``x_t⁺``) and the windows are gathered from those features, instead of encoding every window's
 frames separately.
@@ -20,10 +21,12 @@ checkpoint written with another config or for other training data (:func:`data_f
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import hashlib
 import json
 import math
+import sys
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,6 +34,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+from torch import nn
 
 from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
 from evta.data.episode import Episode
@@ -85,7 +89,8 @@ class TrainConfig:
     n_layers: int = opt(2, "temporal transformer layers")
     threads: int = opt(0, "torch CPU threads (0: leave torch's default)")
     checkpoint_every: int = opt(200, "optimizer steps between resumable checkpoints (needs out_dir)")
-    max_steps: int = opt(0, "stop after this many optimizer steps in total (0: no limit)")
+    max_steps: int = opt(0, "pause after this many optimizer steps in total: with an output directory the "
+                            "checkpoint is written and model/ is not (rerun without it to finish); 0: no limit")
     cache_episodes: int = opt(32, "decoded episodes kept in memory when streaming from a store")
     progress_bar: bool = opt(True, "show a progress bar")
     out_dir: str | None = None
@@ -455,11 +460,28 @@ def data_fingerprint(source: EpisodeSource) -> str:
     return f"{len(source)}:{digest.hexdigest()[:16]}"
 
 
+def checkpoint_state(model: SuccessModel) -> dict[str, torch.Tensor]:
+    """What a training checkpoint holds of a model: what the model names (the VLM: its adapters, ``[REWARD]``
+    embeddings and heads; the frozen base is reloaded from its source), else its whole ``state_dict``."""
+    own = getattr(model, "checkpoint_state", None)
+    if own is not None:
+        return own()
+    return {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+
+
+def load_checkpoint_state(model: SuccessModel, tensors: dict[str, torch.Tensor]) -> None:
+    own = getattr(model, "load_checkpoint_state", None)
+    if own is not None:
+        own(tensors)
+    else:
+        model.load_state_dict(tensors)
+
+
 def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None, optimizer, best_state,
                     progress: dict[str, Any], cfg: TrainConfig, data: str | None = None) -> None:
     from safetensors.torch import save
 
-    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tensors = {f"model.{k}": v for k, v in checkpoint_state(model).items()}
     if target is not None:
         tensors.update({f"target.{k}": v.detach().cpu().contiguous() for k, v in target.state_dict().items()})
     if best_state is not None:
@@ -493,7 +515,7 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
         raise CheckpointError(f"{path}: checkpoint was written for other training data (episodes:fingerprint "
                               f"{meta['data']}, now {data}); use another out_dir or delete it")
     part = lambda prefix: {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}  # noqa: E731
-    model.load_state_dict(part("model."))
+    load_checkpoint_state(model, part("model."))
     if target is not None:
         target.load_state_dict(part("target."))
     optim_state = {"state": {}, "param_groups": meta["optimizer"]["param_groups"]}
@@ -538,31 +560,121 @@ def prepare_training(episodes, cfg: TrainConfig, model: SuccessModel | None, who
     return source, train_ids, val_ids, model
 
 
+@dataclasses.dataclass
+class AccelerateConfig:
+    """How :func:`train` runs: devices, processes, precision, accumulation (``accelerate launch`` sets the
+    processes; a plain call is one process)."""
+
+    mixed_precision: str = opt("auto", "no | bf16 | fp16 | auto (bf16 on GPU, none on CPU)",
+                               choices=["auto", "no", "bf16", "fp16"])
+    grad_accum: int = opt(1, "micro-batches per optimizer step (the global batch stays batch_size)")
+    gradient_checkpointing: bool = opt(False, "recompute activations in the backward pass (VLM backbone)")
+    find_unused_parameters: bool | None = opt(None, "DDP: search for parameters that get no gradient (default: "
+                                                "on for the small backbone, which has some, e.g. camera embeddings "
+                                                "of a state-only model; off for the VLM, whose trainable LoRA "
+                                                "weights and head are all used)")
+    cpu: bool = opt(False, "force CPU (gloo between processes)")
+
+    def __post_init__(self) -> None:
+        if self.grad_accum < 1:
+            raise ValueError(f"AccelerateConfig.grad_accum must be >= 1, got {self.grad_accum}")
+
+
+class _Objective(nn.Module):
+    """What DDP wraps: a forward that returns the loss, so gradient sync hooks fire as DDP expects."""
+
+    def __init__(self, model: SuccessModel, cfg: TrainConfig):
+        super().__init__()
+        self.model = model
+        self.__dict__["target"] = None  # not a submodule: DDP must only see the online parameters
+        self.__dict__["cfg"] = cfg
+
+    def forward(self, batch: Batch | None, scale: float) -> tuple[torch.Tensor, dict[str, float]]:
+        if batch is None:  # this process got no chunk in this micro-batch: join the all-reduce with zeros
+            zero = sum(p.sum() for p in self.model.parameters() if p.requires_grad) * 0.0
+            return zero, {}
+        loss, stats = loss_and_stats(self.model, self.target, batch, self.cfg)
+        return (loss * scale if scale != 1.0 else loss), stats
+
+
+def split_step(chunks: Sequence[Chunk], world: int, accum: int) -> list[list[list[Chunk]]]:
+    """``parts[micro][rank]``: contiguous micro-batches, each dealt round-robin over the processes."""
+    per_micro = math.ceil(len(chunks) / accum)
+    micros = [list(chunks[j:j + per_micro]) for j in range(0, len(chunks), per_micro)]
+    return [[micro[r::world] for r in range(world)] for micro in micros]
+
+
+def enable_gradient_checkpointing(model: SuccessModel) -> bool:
+    enable = getattr(model, "enable_gradient_checkpointing", None)
+    if enable is None:
+        return False
+    enable()
+    return True
+
+
+def _accelerator(acc: AccelerateConfig, model: SuccessModel | None):
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs, DistributedType
+
+    mixed = acc.mixed_precision
+    if mixed == "auto":
+        mixed = "bf16" if torch.cuda.is_available() and not acc.cpu else "no"
+    find_unused = acc.find_unused_parameters
+    if find_unused is None:  # a backbone whose trainable weights all get gradients says so
+        find_unused = not getattr(model, "all_trainable_weights_used", False)
+    accelerator = Accelerator(cpu=acc.cpu, mixed_precision=mixed, kwargs_handlers=[
+        DistributedDataParallelKwargs(find_unused_parameters=find_unused)])
+    if accelerator.distributed_type not in (DistributedType.NO, DistributedType.MULTI_CPU, DistributedType.MULTI_GPU):
+        raise ValueError(f"train: accelerate's {accelerator.distributed_type.value} mode is not supported; "
+                         "launch plain data parallel (DDP: the default of `accelerate launch --multi_gpu`)")
+    return accelerator, mixed
+
+
 def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], cfg: TrainConfig | None = None,
-          model: SuccessModel | None = None) -> SuccessModel:
+          model: SuccessModel | None = None, acc: AccelerateConfig | None = None) -> SuccessModel:
     """Train (or continue training) a success-probability model on mixed-quality rollouts.
 
+    Runs through accelerate: one process when called plainly (the CPU, or the GPU when there is one),
+    data parallel when started by ``accelerate launch`` / ``torchrun``. Every optimizer step takes the same
+    global batch (``batch_size // chunk`` chunks of consecutive anchors) whatever the number of processes
+    and ``acc.grad_accum``: the step's chunks are split into micro-batches, each dealt round-robin over the
+    processes, and each process scales its loss so that the averaged gradient is that of the mean squared
+    error over the whole batch (a 2-process run follows the 1-process run; a test checks it).
+
     With ``cfg.val_fraction > 0`` the returned weights are those of the epoch with the best validation
-    score on the held-out part of the training data (never on evaluation data).
+    score on the held-out part of the training data (never on evaluation data). With ``cfg.out_dir`` the
+    main process writes a resumable checkpoint every ``checkpoint_every`` steps and every epoch,
+    TensorBoard logs, and at the end ``model/`` and ``train_log.json``. Returns the trained model
+    (unwrapped) on every process.
     """
     cfg = cfg or TrainConfig()
+    acc = acc or AccelerateConfig()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    accelerator, mixed = _accelerator(acc, model)
+    world, rank, main = accelerator.num_processes, accelerator.process_index, accelerator.is_main_process
     source, train_ids, val_ids, model = prepare_training(episodes, cfg, model)
+    if acc.gradient_checkpointing and not enable_gradient_checkpointing(model):
+        accelerator.print("gradient checkpointing: not available for this backbone, ignored")
     keys = model.observation_keys
     model.train()
+    objective = _Objective(model, cfg)
+    wrapped = accelerator.prepare(objective)
+    params = [p for p in wrapped.parameters() if p.requires_grad]
+    optimizer = accelerator.prepare(torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay))
+    model = accelerator.unwrap_model(wrapped).model
     target = model.make_target() if cfg.method == "td" else None
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    objective.__dict__["target"] = target
 
     out = Path(cfg.out_dir) if cfg.out_dir else None
     ckpt = out / "checkpoint.safetensors" if out else None
     fingerprint = data_fingerprint(source) if ckpt is not None else None
     progress = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "best_score": None, "best_epoch": None, "history": []}
     best_state = None
-    if ckpt is not None and ckpt.exists():
+    if ckpt is not None and ckpt.exists():  # every process resumes from the same file
         progress, best_state = load_checkpoint(ckpt, model, target, optimizer, cfg, data=fingerprint)
     writer = None
-    if out is not None:
+    if out is not None and main:
         out.mkdir(parents=True, exist_ok=True)
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -571,76 +683,101 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         except ImportError:  # tensorboard is a declared dependency; tolerate its absence for library use
             writer = None
 
+    def checkpoint() -> None:
+        if ckpt is not None and main:
+            save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg, data=fingerprint)
+        accelerator.wait_for_everyone()
+
     per_step = chunks_per_step(cfg)
     epoch_sizes = [math.ceil(len(config_epoch_chunks(source, train_ids, cfg, 0)) / per_step)]
     total = epoch_sizes[0] * cfg.epochs
     if cfg.max_steps:
         total = min(total, cfg.max_steps)
     bar = None
-    if cfg.progress_bar:
+    if cfg.progress_bar and main:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=total, initial=min(progress["step"], total), desc=f"train[{cfg.method}]", unit="step")
+        bar = tqdm(total=total, initial=min(progress["step"], total), desc=f"train[{cfg.method}]", unit="step",
+                   mininterval=1.0 if sys.stderr.isatty() else 30.0)
     stopped = False
     for epoch in range(progress["epoch"], cfg.epochs):
         if progress.get("stopped_early"):
             break
         chunks = config_epoch_chunks(source, train_ids, cfg, epoch)
-        batches = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
-        for b in range(progress["batch_in_epoch"], len(batches)):
+        steps = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
+        for b in range(progress["batch_in_epoch"], len(steps)):
             if cfg.max_steps and progress["step"] >= cfg.max_steps:
                 stopped = True
                 break
-            batch = build_batch(source, batches[b], cfg, keys)
-            loss, stats = loss_and_stats(model, target, batch, cfg)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            n_step = sum(len(c.anchors) for c in steps[b])
+            parts = split_step(steps[b], world, acc.grad_accum)
+            step_loss, stats = 0.0, {}
+            for m, micro in enumerate(parts):
+                mine = micro[rank]
+                batch = build_batch(source, mine, cfg, keys) if mine else None
+                # DDP averages over processes: scale the local mean so the sum is the global-batch mean.
+                scale = sum(len(c.anchors) for c in mine) * world / n_step
+                with contextlib.nullcontext() if m == len(parts) - 1 else accelerator.no_sync(wrapped):
+                    loss, stats_m = wrapped(batch, scale)
+                    accelerator.backward(loss)
+                step_loss += float(loss.detach()) / world
+                stats = stats_m or stats
             if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                accelerator.clip_grad_norm_(params, cfg.grad_clip)
             optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
             progress["step"] += 1
             progress["batch_in_epoch"] = b + 1
+            if world > 1:  # the step's loss over the whole global batch (each process holds its share)
+                step_loss = accelerator.gather(torch.tensor([step_loss], device=accelerator.device)).sum().item()
+            progress.setdefault("epoch_losses", []).append(step_loss)  # checkpointed: a resumed mean is exact
             if target is not None and progress["step"] % cfg.ema_every == 0:
                 model.ema_update(target, cfg.ema_alpha)
-            if writer is not None:
+            if writer is not None and stats:
                 writer.add_scalar("losses/train", stats["loss"], progress["step"])
                 writer.add_scalar("charts/target_mean", stats["target_mean"], progress["step"])
                 writer.add_scalar("charts/pred_mean", stats["pred_mean"], progress["step"])
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{stats['loss']:.4f}", y=f"{stats['target_mean']:.3f}", ep=epoch)
-            if ckpt is not None and progress["step"] % cfg.checkpoint_every == 0:
-                save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg, data=fingerprint)
-        if stopped:
+                if stats:
+                    bar.set_postfix(loss=f"{stats['loss']:.4f}", y=f"{stats['target_mean']:.3f}", ep=epoch)
+            if progress["step"] % cfg.checkpoint_every == 0:
+                checkpoint()
+        if stopped:  # a pause: resumable from here; model/ is written when the run finishes
+            checkpoint()
             break
         record: dict[str, Any] = {"epoch": epoch, "step": progress["step"]}
-        if val_ids:
+        losses = progress.pop("epoch_losses", [])
+        if losses:
+            record["train_loss"] = math.fsum(losses) / len(losses)  # the epoch's mean step loss
+        if val_ids:  # every process scores the same held-out episodes with the same weights: no sync needed
             score = validation_score(model, source, val_ids, cfg)
             model.train()
             record["val_score"] = score
             if progress["best_score"] is None or score < progress["best_score"]:
                 progress["best_score"], progress["best_epoch"] = score, epoch
-                best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+                best_state = {k: v.clone() for k, v in checkpoint_state(model).items()}
             elif cfg.patience and epoch - progress["best_epoch"] >= cfg.patience:
                 progress["stopped_early"] = True
             if writer is not None:
                 writer.add_scalar("eval/val_score", score, progress["step"])
         progress["history"].append(record)
         progress["epoch"], progress["batch_in_epoch"] = epoch + 1, 0
-        if ckpt is not None:
-            save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg, data=fingerprint)
+        checkpoint()
     if bar is not None:
         bar.close()
     if writer is not None:
         writer.close()
     if best_state is not None and not stopped:
-        model.load_state_dict(best_state)
+        load_checkpoint_state(model, best_state)
     model.eval()
-    model.training_log = {"config": dataclasses.asdict(cfg), "train_episodes": len(train_ids),
-                          "val_episodes": len(val_ids), **progress}
-    if out is not None and not stopped:
+    model.training_log = {"config": dataclasses.asdict(cfg), "accelerate": dataclasses.asdict(acc),
+                          "processes": world, "mixed_precision": mixed, "train_episodes": len(train_ids),
+                          "val_episodes": len(val_ids), **progress, "paused": stopped}
+    if out is not None and not stopped and main:
         model.save_pretrained(out / "model")
         write_atomic(out / "train_log.json", (json.dumps(model.training_log, indent=2) + "\n").encode())
+    accelerator.wait_for_everyone()
     return model
 
 
@@ -662,23 +799,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataclass_arguments(parser, TrainConfig, skip=("out_dir",))  # out_dir is --out
 
 
+def report_finish(model: SuccessModel, out: str) -> None:
+    """What ``evta train`` / ``train-dist`` print when the loop returns (on the main process)."""
+    if model.training_log["paused"]:
+        print(f"paused at step {model.training_log['step']}: checkpoint in {out}; rerun without --max-steps "
+              "to finish")
+    else:
+        print(f"model written to {Path(out) / 'model'}")
+
+
 def run(args: argparse.Namespace) -> int:
-    from evta.models.factory import QWEN3VL, checkpoint_kind, load_model
+    from evta.models.factory import load_model
 
     opts = dataclass_from_args(TrainRunConfig, args)
     cfg = dataclass_from_args(TrainConfig, args, out_dir=opts.out)
     stores = [open_store(p) for p in opts.store]
     episodes = stores[0] if len(stores) == 1 else stores
     init = load_model(opts.init, expect={"window": cfg.window, "stride": cfg.stride}) if opts.init else None
-    if init is not None and checkpoint_kind(opts.init) == QWEN3VL:
-        # This loop's resumable checkpoints hold the whole state_dict, the frozen base model included; the
-        # accelerate loop runs the same objective on the same batches and saves the adapter only.
-        from evta.training.distributed import train_accelerate
-
-        print("evta train: --init holds a Qwen3-VL checkpoint: training in one process through "
-              "evta.training.distributed.train_accelerate (the same objective; writes the adapter; does not resume)")
-        train_accelerate(episodes, cfg, model=init)
-    else:
-        train(episodes, cfg, model=init)
-    print(f"model written to {Path(opts.out) / 'model'}")
+    report_finish(train(episodes, cfg, model=init), opts.out)
     return 0

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from evta.training.loop import TrainConfig
+from evta.training.loop import AccelerateConfig, TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,9 +35,7 @@ class Preset:
 
         return Qwen3VLRewardConfig(**{**self.model, **overrides})
 
-    def accelerate_config(self, **overrides: Any):
-        from evta.training.distributed import AccelerateConfig
-
+    def accelerate_config(self, **overrides: Any) -> AccelerateConfig:
         return AccelerateConfig(**{**self.accelerate, **overrides})
 
 
