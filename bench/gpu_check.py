@@ -14,8 +14,9 @@ table and the JSON say what was skipped):
 1. **evta TD step** (the paper preset's objective through :func:`evta.training.loop.loss_and_stats`, LoRA on
    the language model, ``[REWARD]`` head, EMA target adapter; ``--batch`` independent anchors, w 5, s 2,
    two cameras), median over ``--steps`` steps after ``--warmup``, split into: preprocessing (images →
-   processor tensors, for x_t and x_t⁺), target pass (vision tower + language model on x_t⁺, no grad),
-   online forward (vision tower + language model on x_t, the loss), backward, optimizer step (gradient
+   processor tensors, once for the frames of x_t and x_t⁺ together, as the training loop does), target
+   pass (language model on x_t⁺, no grad), online forward (the frozen vision tower's one pass over those
+   frames + language model on x_t, the loss), backward, optimizer step (gradient
    clip + AdamW). Each part is timed from outside the model, with ``torch.cuda.synchronize()`` around it.
 2. **HF LoRA step**: the same base weights, peft ``LoraConfig`` on the same modules, the stock processor
    on the same windows (text + every image of every window) and a causal-LM forward (labels = the text
@@ -230,7 +231,7 @@ def make_batch(source: Any, cfg: Any, batch: int, seed: int) -> Any:
     pairs = [(e, t) for e in range(len(source)) for t in range(source.meta[e][0])]
     picks = np.random.default_rng([seed, batch]).choice(len(pairs), size=batch, replace=False)
     chunks = [Chunk(pairs[j][0], (pairs[j][1],)) for j in sorted(picks)]
-    return build_batch(source, chunks, cfg, list(CAMERAS))
+    return build_batch(source, chunks, cfg, list(CAMERAS), shared=True)  # as the loop builds them for the VLM
 
 
 def reference_windows(model: Any, batch: Any) -> tuple[list[str], list[np.ndarray]]:

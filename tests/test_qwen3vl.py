@@ -193,3 +193,41 @@ def test_every_trainable_weight_gets_a_gradient(tiny_base):
     # in the graph (LoRA's A weights get an exact zero gradient while B is still at its zero init)
     missing = [n for n, p in trainable if p.grad is None]
     assert not missing, missing
+
+
+def test_a_td_step_encodes_the_frames_of_x_t_and_x_t_plus_once(tiny_base):
+    """The vision tower is frozen and shared: one pass over the union of x_t's and x_t⁺'s frames gives the
+    loss and gradients of separate passes, with fewer frames encoded."""
+    from evta.training.loop import (
+        EpisodeSource,
+        TrainConfig,
+        build_batch,
+        config_epoch_chunks,
+        loss_and_stats,
+        shares_frame_features,
+    )
+
+    model = make_model(tiny_base, lora_dropout=0.0)
+    assert shares_frame_features(model)
+    target = model.make_target()
+    eps = [episode(s, frames=7, success=s % 2 == 0) for s in range(2)]
+    cfg = TrainConfig(method="td", window=5, stride=2, batch_size=4, chunk=2, obs_set="cameras", anchor_every=0)
+    source = EpisodeSource(eps, 4)
+    chunks = config_epoch_chunks(source, [0, 1], cfg, 0)[:2]
+    encoded = []
+    real_encode = model.encode_frames
+    model.encode_frames = lambda frames: encoded.append(len(next(iter(frames.values())))) or real_encode(frames)
+    results = []
+    for shared in (False, True):
+        encoded.clear()
+        model.zero_grad(set_to_none=True)
+        batch = build_batch(source, chunks, cfg, model.observation_keys, shared=shared)
+        loss, _ = loss_and_stats(model, target, batch, cfg)
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+        results.append((float(loss.detach()), grads, sum(encoded), len(encoded)))
+    (loss_a, grads_a, frames_a, calls_a), (loss_b, grads_b, frames_b, calls_b) = results
+    assert abs(loss_a - loss_b) < 1e-6 and grads_a.keys() == grads_b.keys() and grads_a
+    for n in grads_a:
+        assert torch.allclose(grads_a[n], grads_b[n], atol=1e-6), n
+    assert calls_a == 2 and calls_b == 1 and frames_b < frames_a

@@ -212,6 +212,8 @@ class Qwen3VLRewardModel(SuccessModel):
     all_trainable_weights_used = True
     """Every trainable weight (LoRA, the head) gets a gradient from every step (tested): DDP needs no
     unused-parameter search."""
+    frame_features_shared_with_target = True
+    """The vision tower is frozen and serves both adapters: a TD step encodes x_t's and x_t⁺'s frames once."""
 
     def __init__(self, config: Qwen3VLRewardConfig, base: Any | None = None, processor: Any | None = None,
                  device: str | torch.device | None = None):

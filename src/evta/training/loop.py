@@ -172,12 +172,13 @@ class Batch:
     tasks: list[str]
     frames: dict[str, torch.Tensor]  # frames for x_t, each once
     local: np.ndarray  # [B, w] indices into frames (PAD = -1)
-    next_frames: dict[str, torch.Tensor] | None  # frames for x_t⁺, each once (TD only)
-    next_local: np.ndarray | None  # [B, w+1] (or [B, w] shifted)
+    next_frames: dict[str, torch.Tensor] | None  # frames for x_t⁺, each once (TD; None when shared)
+    next_local: np.ndarray | None  # [B, w+1] (or [B, w] shifted): into next_frames, or into frames when shared
     terminal: torch.Tensor  # d_t [B]
     target: torch.Tensor  # z [B]
     label: torch.Tensor  # MC / progress label [B]
     segments: tuple[int, ...] = ()  # windows per chunk, in order (consecutive anchors inside each)
+    shared: bool = False  # x_t and x_t⁺ index one frame set, encoded once for both networks
 
 
 class Chunk(NamedTuple):
@@ -252,7 +253,23 @@ def _offset(local: np.ndarray, offset: int) -> np.ndarray:
     return np.where(local >= 0, local + offset, local)
 
 
-def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig, keys: list[str]) -> Batch:
+def _union(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`compact` of two window sets over one frame set: ``(unique_frames, local_a, local_b)``."""
+    uniq = np.unique(np.concatenate([a[a != PAD], b[b != PAD]]))
+    to_local = lambda w: np.where(w == PAD, PAD, np.searchsorted(uniq, w)).astype(np.int64)  # noqa: E731
+    return uniq, to_local(a), to_local(b)
+
+
+def shares_frame_features(model: SuccessModel | None) -> bool:
+    """True when the model's frame encoder is frozen and shared with its target (the VLM's vision tower):
+    then TD encodes the frames of ``x_t`` and ``x_t⁺`` once for both passes."""
+    return bool(getattr(model, "frame_features_shared_with_target", False))
+
+
+def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig, keys: list[str],
+                shared: bool = False) -> Batch:
+    """A batch of ``chunks``. ``shared`` (TD with :func:`shares_frame_features`): one frame set per chunk for
+    ``x_t`` and ``x_t⁺`` (``next_frames`` is None and ``next_local`` points into ``frames``)."""
     tasks, locals_, next_locals, frames, next_frames = [], [], [], [], []
     terminal, target, label = [], [], []
     n_frames = n_next = 0
@@ -268,11 +285,16 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
         windows = window_indices(anchors, cfg.window + int(long), step)
         if windows.shape[1] < width:
             windows = np.concatenate([np.full((len(anchors), width - windows.shape[1]), PAD), windows], axis=1)
-        uniq, local = compact(windows)
+        if need_next and shared:
+            uniq, local, local_n = _union(windows, next_window_indices(anchors, last, cfg.window, step,
+                                                                       cfg.shifted_next))
+            next_locals.append(_offset(local_n, n_frames))
+        else:
+            uniq, local = compact(windows)
         frames.append((ep, uniq))
         locals_.append(_offset(local, n_frames))
         n_frames += len(uniq)
-        if need_next:
+        if need_next and not shared:
             uniq_n, local_n = compact(next_window_indices(anchors, last, cfg.window, step, cfg.shifted_next))
             next_frames.append((ep, uniq_n))
             next_locals.append(_offset(local_n, n_next))
@@ -286,10 +308,10 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
             label.append(np.full(len(anchors), ep.target))
     as_t = lambda parts: torch.from_numpy(np.concatenate(parts).astype(np.float32))  # noqa: E731
     return Batch(tasks=tasks, frames=_gather(frames, keys), local=np.concatenate(locals_),
-                 next_frames=_gather(next_frames, keys) if need_next else None,
+                 next_frames=_gather(next_frames, keys) if need_next and not shared else None,
                  next_local=np.concatenate(next_locals) if need_next else None,
                  terminal=as_t(terminal), target=as_t(target), label=as_t(label),
-                 segments=tuple(len(c.anchors) for c in chunks))
+                 segments=tuple(len(c.anchors) for c in chunks), shared=need_next and shared)
 
 
 def forward_windows(model: SuccessModel, tasks: list[str], frames: dict[str, torch.Tensor],
@@ -303,11 +325,17 @@ def bf16_autocast(model: SuccessModel, enabled: bool):
     return torch.autocast(model.device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
-def regression_targets(batch: Batch, cfg: TrainConfig, target_model: SuccessModel | None) -> torch.Tensor:
+def regression_targets(batch: Batch, cfg: TrainConfig, target_model: SuccessModel | None,
+                       features: torch.Tensor | None = None) -> torch.Tensor:
+    """The regression target per anchor; ``features``: the encoded frames of a shared batch."""
     if cfg.method != "td":
         return batch.label
     with torch.no_grad(), bf16_autocast(target_model, cfg.precision != "fp32"):
-        bootstrap = forward_windows(target_model, batch.tasks, batch.next_frames, batch.next_local).float().cpu()
+        if batch.shared:
+            bootstrap = scoring.score_local(target_model, batch.tasks, features, batch.next_local)
+        else:
+            bootstrap = forward_windows(target_model, batch.tasks, batch.next_frames, batch.next_local)
+        bootstrap = bootstrap.float().cpu()
     y = batch.terminal * batch.target + (1.0 - batch.terminal) * bootstrap
     return lambda_returns(y, bootstrap, batch.terminal, batch.segments, cfg.td_lambda) if cfg.td_lambda else y
 
@@ -330,9 +358,16 @@ def lambda_returns(one_step: torch.Tensor, bootstrap: torch.Tensor, terminal: to
 def loss_and_stats(model: SuccessModel, target_model: SuccessModel | None, batch: Batch,
                    cfg: TrainConfig) -> tuple[torch.Tensor, dict[str, float]]:
     """The objective, shared by every training loop (single process here, accelerate in distributed)."""
-    y = regression_targets(batch, cfg, target_model).to(model.device)
-    with bf16_autocast(model, cfg.precision == "bf16"):
-        p = forward_windows(model, batch.tasks, batch.frames, batch.local).float()
+    if batch.shared:  # one pass of the frozen, shared frame encoder serves both networks
+        with bf16_autocast(model, cfg.precision == "bf16"):
+            features = scoring.encode(model, batch.frames, batch_size=None)
+        y = regression_targets(batch, cfg, target_model, features).to(model.device)
+        with bf16_autocast(model, cfg.precision == "bf16"):
+            p = scoring.score_local(model, batch.tasks, features, batch.local).float()
+    else:
+        y = regression_targets(batch, cfg, target_model).to(model.device)
+        with bf16_autocast(model, cfg.precision == "bf16"):
+            p = forward_windows(model, batch.tasks, batch.frames, batch.local).float()
     if cfg.terminal_weight != 1.0:
         weight = (1.0 + (cfg.terminal_weight - 1.0) * batch.terminal).to(p.device)
         loss = torch.sum(weight * (p - y) ** 2) / torch.sum(weight)
@@ -657,6 +692,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
     if acc.gradient_checkpointing and not enable_gradient_checkpointing(model):
         accelerator.print("gradient checkpointing: not available for this backbone, ignored")
     keys = model.observation_keys
+    shared = shares_frame_features(model)
     model.train()
     objective = _Objective(model, cfg)
     wrapped = accelerator.prepare(objective)
@@ -714,7 +750,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
             step_loss, stats = 0.0, {}
             for m, micro in enumerate(parts):
                 mine = micro[rank]
-                batch = build_batch(source, mine, cfg, keys) if mine else None
+                batch = build_batch(source, mine, cfg, keys, shared=shared) if mine else None
                 # DDP averages over processes: scale the local mean so the sum is the global-batch mean.
                 scale = sum(len(c.anchors) for c in mine) * world / n_step
                 with contextlib.nullcontext() if m == len(parts) - 1 else accelerator.no_sync(wrapped):
