@@ -18,6 +18,8 @@ table and the JSON say what was skipped):
    pass (language model on x_t⁺, no grad), online forward (the frozen vision tower's one pass over those
    frames + language model on x_t, the loss), backward, optimizer step (gradient
    clip + AdamW). Each part is timed from outside the model, with ``torch.cuda.synchronize()`` around it.
+   The training loop prepares the next batch's images in a background thread (``AccelerateConfig.prefetch``),
+   so where the CPU keeps up, the step it pays is the total minus the preprocessing row.
 2. **HF LoRA step**: the same base weights, peft ``LoraConfig`` on the same modules, the stock processor
    on the same windows (text + every image of every window) and a causal-LM forward (labels = the text
    tokens) + backward + the same optimizer step. The ratio row divides evta's times by these.

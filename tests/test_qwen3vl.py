@@ -231,3 +231,30 @@ def test_a_td_step_encodes_the_frames_of_x_t_and_x_t_plus_once(tiny_base):
     for n in grads_a:
         assert torch.allclose(grads_a[n], grads_b[n], atol=1e-6), n
     assert calls_a == 2 and calls_b == 1 and frames_b < frames_a
+
+
+def test_the_next_batch_is_preprocessed_in_a_background_thread(tiny_base):
+    """Prefetch moves image preprocessing off the step: the images of every batch are prepared by a thread
+    other than the one stepping the model, and the trained weights equal those of the unprefetched run."""
+    import threading
+
+    from evta.training.loop import AccelerateConfig, TrainConfig, train
+
+    eps = [episode(s, frames=7, success=s % 2 == 0) for s in range(2)]
+    cfg = TrainConfig(method="td", window=5, stride=2, epochs=1, batch_size=4, chunk=2, lr=5e-3, ema_every=1,
+                      progress_bar=False, obs_set="cameras", anchor_every=0)
+    runs = {}
+    for prefetch in (False, True):
+        model = make_model(tiny_base, lora_dropout=0.0)
+        threads = []
+        real = model.prepare_frames
+        model.prepare_frames = lambda frames, real=real, seen=threads: seen.append(threading.current_thread()) or real(frames)
+        trained = train(eps, cfg, model=model, acc=AccelerateConfig(cpu=True, prefetch=prefetch))
+        runs[prefetch] = (trained.checkpoint_state(), threads)
+    (plain, plain_threads), (ahead, ahead_threads) = runs[False], runs[True]
+    assert len(plain_threads) == len(ahead_threads) >= 2
+    assert all(t is threading.main_thread() for t in plain_threads)
+    assert not any(t is threading.main_thread() for t in ahead_threads)
+    assert plain.keys() == ahead.keys()
+    for k in plain:
+        assert torch.equal(plain[k], ahead[k]), k

@@ -372,17 +372,26 @@ class Qwen3VLRewardModel(SuccessModel):
     # ---------------------------------------------------------------- the contract
     def encode_frames(self, frames: dict[str, torch.Tensor]) -> torch.Tensor:
         """Vision tower once per frame: ``[N, C·tokens, D·(1+deepstack)]`` (no gradient: it is frozen)."""
+        return self.encode_prepared(self.prepare_frames(frames))
+
+    def prepare_frames(self, frames: dict[str, torch.Tensor | np.ndarray]) -> dict[str, Any]:
+        """The CPU half of :meth:`encode_frames` (resize + Qwen's image processor), which the training loop
+        runs for the next batch in a background thread: ``pixel_values``, ``image_grid_thw`` and ``frames``."""
         cams = self.config.cameras
-        arrays = {k: frames[k].detach().cpu().numpy() for k in cams}
+        arrays = {k: frames[k].detach().cpu().numpy() if isinstance(frames[k], torch.Tensor) else np.asarray(frames[k])
+                  for k in cams}
         n = arrays[cams[0]].shape[0]
         images = [arrays[k][i] for i in range(n) for k in cams]  # frame-major, cameras in prompt order
-        inputs = self.preprocess_images(images)
+        return {**self.preprocess_images(images), "frames": n}
+
+    def encode_prepared(self, inputs: dict[str, Any]) -> torch.Tensor:
+        """The vision tower on :meth:`prepare_frames`' output."""
         visual = self.qwen.model.visual
         with torch.no_grad():
             out = visual(inputs["pixel_values"].to(self.device, visual.dtype),
                          grid_thw=inputs["image_grid_thw"].to(self.device), return_dict=True)
         feats = torch.cat([out.pooler_output, *out.deepstack_features], dim=-1)
-        return feats.view(n, len(cams) * self.tokens_per_image, -1)
+        return feats.view(inputs["frames"], len(self.config.cameras) * self.tokens_per_image, -1)
 
     def score_features(self, tasks: Sequence[str], features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``p̂ [B]`` from per-frame visual features ``[B, L, F, d]`` (padded frames are left out)."""

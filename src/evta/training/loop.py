@@ -179,6 +179,7 @@ class Batch:
     label: torch.Tensor  # MC / progress label [B]
     segments: tuple[int, ...] = ()  # windows per chunk, in order (consecutive anchors inside each)
     shared: bool = False  # x_t and x_t⁺ index one frame set, encoded once for both networks
+    prepared: Any = None  # frames already preprocessed for the model's encoder (model.prepare_frames)
 
 
 class Chunk(NamedTuple):
@@ -360,14 +361,14 @@ def loss_and_stats(model: SuccessModel, target_model: SuccessModel | None, batch
     """The objective, shared by every training loop (single process here, accelerate in distributed)."""
     if batch.shared:  # one pass of the frozen, shared frame encoder serves both networks
         with bf16_autocast(model, cfg.precision == "bf16"):
-            features = scoring.encode(model, batch.frames, batch_size=None)
+            features = encode_batch_frames(model, batch)
         y = regression_targets(batch, cfg, target_model, features).to(model.device)
         with bf16_autocast(model, cfg.precision == "bf16"):
             p = scoring.score_local(model, batch.tasks, features, batch.local).float()
     else:
         y = regression_targets(batch, cfg, target_model).to(model.device)
         with bf16_autocast(model, cfg.precision == "bf16"):
-            p = forward_windows(model, batch.tasks, batch.frames, batch.local).float()
+            p = scoring.score_local(model, batch.tasks, encode_batch_frames(model, batch), batch.local).float()
     if cfg.terminal_weight != 1.0:
         weight = (1.0 + (cfg.terminal_weight - 1.0) * batch.terminal).to(p.device)
         loss = torch.sum(weight * (p - y) ** 2) / torch.sum(weight)
@@ -609,6 +610,8 @@ class AccelerateConfig:
                                                 "of a state-only model; off for the VLM, whose trainable LoRA "
                                                 "weights and head are all used)")
     cpu: bool = opt(False, "force CPU (gloo between processes)")
+    prefetch: bool = opt(True, "build and preprocess the next micro-batch in a background thread while the step "
+                               "runs (backbones with their own image preprocessing: the VLM)")
 
     def __post_init__(self) -> None:
         if self.grad_accum < 1:
@@ -637,6 +640,31 @@ def split_step(chunks: Sequence[Chunk], world: int, accum: int) -> list[list[lis
     per_micro = math.ceil(len(chunks) / accum)
     micros = [list(chunks[j:j + per_micro]) for j in range(0, len(chunks), per_micro)]
     return [[micro[r::world] for r in range(world)] for micro in micros]
+
+
+def batches_ahead(items: Sequence[Any], make: Any, ahead: bool):
+    """``make(item)`` for each item in order; with ``ahead`` the next one is made in a background thread while
+    the caller works on the current one (closing the generator waits for that thread)."""
+    if not ahead:
+        for item in items:
+            yield make(item)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1, thread_name_prefix="evta-batches") as pool:
+        pending = pool.submit(make, items[0]) if items else None
+        for item in items[1:]:
+            current, pending = pending.result(), pool.submit(make, item)
+            yield current
+        if pending is not None:
+            yield pending.result()
+
+
+def encode_batch_frames(model: SuccessModel, batch: Batch) -> torch.Tensor:
+    """Features of the batch's (online) frames, from its preprocessed form when the batch carries one."""
+    if batch.prepared is not None:
+        return model.encode_prepared(batch.prepared)
+    return scoring.encode(model, batch.frames, batch_size=None)
 
 
 def enable_gradient_checkpointing(model: SuccessModel) -> bool:
@@ -693,6 +721,17 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         accelerator.print("gradient checkpointing: not available for this backbone, ignored")
     keys = model.observation_keys
     shared = shares_frame_features(model)
+    prepare = getattr(model, "prepare_frames", None)  # the VLM's image preprocessing, done with the batch
+    prefetch = acc.prefetch and prepare is not None
+
+    def make_batch(chunks: list[Chunk]) -> Batch | None:
+        if not chunks:  # this process has no chunk in this micro-batch
+            return None
+        batch = build_batch(source, chunks, cfg, keys, shared=shared)
+        if prepare is not None:
+            batch.prepared = prepare(batch.frames)
+        return batch
+
     model.train()
     objective = _Objective(model, cfg)
     wrapped = accelerator.prepare(objective)
@@ -741,16 +780,17 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
             break
         chunks = config_epoch_chunks(source, train_ids, cfg, epoch)
         steps = [chunks[j:j + per_step] for j in range(0, len(chunks), per_step)]
-        for b in range(progress["batch_in_epoch"], len(steps)):
+        plan = [(b, split_step(steps[b], world, acc.grad_accum)) for b in range(progress["batch_in_epoch"], len(steps))]
+        stream = batches_ahead([micro[rank] for _, parts in plan for micro in parts], make_batch, prefetch)
+        for b, parts in plan:
             if cfg.max_steps and progress["step"] >= cfg.max_steps:
                 stopped = True
                 break
             n_step = sum(len(c.anchors) for c in steps[b])
-            parts = split_step(steps[b], world, acc.grad_accum)
             step_loss, stats = 0.0, {}
             for m, micro in enumerate(parts):
                 mine = micro[rank]
-                batch = build_batch(source, mine, cfg, keys, shared=shared) if mine else None
+                batch = next(stream)
                 # DDP averages over processes: scale the local mean so the sum is the global-batch mean.
                 scale = sum(len(c.anchors) for c in mine) * world / n_step
                 with contextlib.nullcontext() if m == len(parts) - 1 else accelerator.no_sync(wrapped):
@@ -779,6 +819,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
                     bar.set_postfix(loss=f"{stats['loss']:.4f}", y=f"{stats['target_mean']:.3f}", ep=epoch)
             if progress["step"] % cfg.checkpoint_every == 0:
                 checkpoint()
+        stream.close()  # a batch built ahead of a pause is dropped
         if stopped:  # a pause: resumable from here; model/ is written when the run finishes
             checkpoint()
             break
