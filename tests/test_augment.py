@@ -195,3 +195,21 @@ def test_hf_encoder_from_local_tiny_vit(tmp_path):
     np.testing.assert_allclose(encoder(ep), vec, rtol=1e-5)  # frozen and deterministic
     with pytest.raises(FileNotFoundError, match="never downloads"):
         get_encoder(f"hf:{tmp_path / 'absent'}")
+
+
+def test_episodes_whose_embeddings_differ_in_size_are_named(tmp_path):
+    """In memory and in a store, one embedding pass: an episode embedded to another size than the first is
+    refused with its name (in memory) or its file and index (in a store)."""
+    from evta.training.augment import soft_target_episodes
+
+    odd = Episode(task="reach", observations={"proprio": np.zeros((6, 3), np.float32)}, success=False,
+                  name="reach-2")  # a 3-d hand state among 2-d ones
+    eps = [_episode([1.0, 1.0], True, seed=0, camera=False), _episode([0.0, 0.0], False, seed=1, camera=False), odd]
+    with pytest.raises(ValueError, match=r"episode 'reach-2': embedding has .* values but the first episode's"):
+        soft_target_episodes(eps, encoder="state", obs_set="cameras+proprio")
+    store = EpisodeStore(tmp_path / "src")
+    for i, ep in enumerate(eps):
+        store.append(ep, seed=i)
+    with pytest.raises(ValueError, match=r"episodes/.* \(episode 2\): embedding has"):
+        augment_store(store, tmp_path / "dst", encoder="state", obs_set="cameras+proprio")
+    assert not (tmp_path / "dst" / "evta-store.json").exists()  # nothing written

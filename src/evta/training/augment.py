@@ -293,6 +293,25 @@ def _task_key(episode: Episode) -> str:
     return str(episode.meta.get("env_name") or episode.task)
 
 
+def embed_episodes(episodes: Any, encoder: TrajectoryEncoder, obs_set: str,
+                   where: Any = None) -> tuple[np.ndarray, list[str], list[bool], list[str]]:
+    """One embedding per episode (of ``obs_set``'s keys), streamed: ``(embeddings [N, D], task keys, outcomes,
+    names)``. ``where(i)`` names episode ``i`` in errors (its file in a store)."""
+    embeddings, tasks, successes, names = [], [], [], []
+    for i, episode in enumerate(episodes):
+        place = where(i) if where is not None else None
+        vector = np.asarray(encoder(select_observations(episode, obs_set, place)), dtype=np.float64).reshape(-1)
+        place = place or episode._where()
+        if embeddings and vector.shape != embeddings[0].shape:
+            raise ValueError(f"{place}: embedding has {vector.size} values but the first episode's has "
+                             f"{embeddings[0].size}: all episodes need the same observation keys and shapes")
+        embeddings.append(vector)
+        tasks.append(_task_key(episode))
+        successes.append(bool(episode.success))
+        names.append(episode.name)
+    return np.stack(embeddings), tasks, successes, names
+
+
 def soft_target_episodes(episodes: Sequence[Episode], encoder: str | TrajectoryEncoder = "pixels",
                          obs_set: str = DEFAULT_OBS_SET, **options: Any) -> tuple[list[Episode], dict[str, Any]]:
     """In-memory :func:`augment_store`: copies of ``episodes`` whose failures carry soft targets, and the
@@ -300,11 +319,8 @@ def soft_target_episodes(episodes: Sequence[Episode], encoder: str | TrajectoryE
     check_obs_set(obs_set)
     if not episodes:
         raise ValueError("soft_target_episodes: no episodes given")
-    enc = get_encoder(encoder)
-    embeddings = np.stack([np.asarray(enc(select_observations(ep, obs_set)), np.float64).reshape(-1)
-                           for ep in episodes])
-    targets, _, summary = soft_targets(embeddings, [_task_key(ep) for ep in episodes],
-                                       [ep.success for ep in episodes], **options)
+    embeddings, tasks, successes, _ = embed_episodes(episodes, get_encoder(encoder), obs_set)
+    targets, _, summary = soft_targets(embeddings, tasks, successes, **options)
     out = [ep if ep.success else dataclasses.replace(ep, target=float(t)) for ep, t in zip(episodes, targets)]
     return out, summary
 
@@ -334,19 +350,10 @@ def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,
     if not len(source):
         raise ValueError(f"{source.root}: the source store holds no episodes")
     enc = get_encoder(encoder, max_frames=max_frames)
-    embeddings, tasks, successes, names = [], [], [], []
-    for i in range(len(source)):
-        where = f"{source.root / 'episodes' / source.records[i]['file']} (episode {i})"
-        episode = source[i]  # streamed: one episode in memory at a time
-        vector = np.asarray(enc(select_observations(episode, obs_set, where)), dtype=np.float64).reshape(-1)
-        if embeddings and vector.shape != embeddings[0].shape:
-            raise ValueError(f"{source.root} episode {i}: embedding has {vector.size} values but episode 0's has "
-                             f"{embeddings[0].size}: all episodes need the same observation keys and shapes")
-        embeddings.append(vector)
-        tasks.append(_task_key(episode))
-        successes.append(episode.success)
-        names.append(episode.name)
-    targets, details, summary = soft_targets(np.stack(embeddings), tasks, successes, eps=eps,
+    embeddings, tasks, successes, names = embed_episodes(  # streamed: one episode in memory at a time
+        (source[i] for i in range(len(source))), enc, obs_set,
+        where=lambda i: f"{source.root / 'episodes' / source.records[i]['file']} (episode {i})")
+    targets, details, summary = soft_targets(embeddings, tasks, successes, eps=eps,
                                              min_samples=min_samples, scale=scale, temperature=temperature,
                                              center=center)
     new_targets = {i: float(targets[i]) for i in range(len(targets)) if not successes[i]}
