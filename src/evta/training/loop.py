@@ -256,9 +256,8 @@ def _offset(local: np.ndarray, offset: int) -> np.ndarray:
 
 def _union(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`compact` of two window sets over one frame set: ``(unique_frames, local_a, local_b)``."""
-    uniq = np.unique(np.concatenate([a[a != PAD], b[b != PAD]]))
-    to_local = lambda w: np.where(w == PAD, PAD, np.searchsorted(uniq, w)).astype(np.int64)  # noqa: E731
-    return uniq, to_local(a), to_local(b)
+    uniq, local = compact(np.concatenate([a.reshape(-1), b.reshape(-1)]))
+    return uniq, local[:a.size].reshape(a.shape), local[a.size:].reshape(b.shape)
 
 
 def shares_frame_features(model: SuccessModel | None) -> bool:
@@ -359,16 +358,11 @@ def lambda_returns(one_step: torch.Tensor, bootstrap: torch.Tensor, terminal: to
 def loss_and_stats(model: SuccessModel, target_model: SuccessModel | None, batch: Batch,
                    cfg: TrainConfig) -> tuple[torch.Tensor, dict[str, float]]:
     """The objective, shared by every training loop (single process here, accelerate in distributed)."""
-    if batch.shared:  # one pass of the frozen, shared frame encoder serves both networks
-        with bf16_autocast(model, cfg.precision == "bf16"):
-            features = encode_batch_frames(model, batch)
-        y = regression_targets(batch, cfg, target_model, features).to(model.device)
-        with bf16_autocast(model, cfg.precision == "bf16"):
-            p = scoring.score_local(model, batch.tasks, features, batch.local).float()
-    else:
-        y = regression_targets(batch, cfg, target_model).to(model.device)
-        with bf16_autocast(model, cfg.precision == "bf16"):
-            p = scoring.score_local(model, batch.tasks, encode_batch_frames(model, batch), batch.local).float()
+    with bf16_autocast(model, cfg.precision == "bf16"):
+        features = encode_batch_frames(model, batch)  # a shared batch's target pass reads them too
+    y = regression_targets(batch, cfg, target_model, features).to(model.device)
+    with bf16_autocast(model, cfg.precision == "bf16"):
+        p = scoring.score_local(model, batch.tasks, features, batch.local).float()
     if cfg.terminal_weight != 1.0:
         weight = (1.0 + (cfg.terminal_weight - 1.0) * batch.terminal).to(p.device)
         loss = torch.sum(weight * (p - y) ** 2) / torch.sum(weight)
