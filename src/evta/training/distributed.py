@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -111,7 +110,9 @@ def run(args: argparse.Namespace) -> int:
     if opts.init:
         model = load_model(opts.init, expect={"window": cfg.window, "stride": cfg.stride})
     model = train(episodes, cfg, model=model, acc=acc)
-    if model.training_log["processes"] == 1 or int(os.environ.get("RANK", "0")) == 0:
+    from accelerate import PartialState  # the loop's process state: which process is the main one
+
+    if PartialState().is_main_process:
         report_finish(model, opts.out)
     return 0
 
