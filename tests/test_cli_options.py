@@ -185,3 +185,17 @@ def test_same_as_keeps_a_required_field_required():
     assert explicit_fields(_Shared, parser.parse_args(["--stores", "s"])) == {"stores": ["s"]}
     with pytest.raises(SystemExit):
         parser.parse_args([])
+
+
+def test_each_command_is_a_module_of_the_cli_package_and_python_m_runs_it():
+    import subprocess
+    import sys
+
+    for command, (module_name, _) in COMMANDS.items():
+        assert module_name.startswith("evta.cli."), f"{command}: {module_name} is not in evta.cli"
+    proc = subprocess.run([sys.executable, "-m", "evta.cli", "train", "--help"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and "--store" in proc.stdout and "--method" in proc.stdout, proc.stderr[-2000:]
+    proc = subprocess.run([sys.executable, "-m", "evta.cli", "no-such-command"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2

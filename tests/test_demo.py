@@ -55,8 +55,8 @@ def test_overrides_and_validation():
 def _demo_cli(argv):
     import argparse
 
+    from evta.cli import demo
     from evta.config import explicit_fields
-    from evta.pipelines import demo
 
     parser = argparse.ArgumentParser()
     demo.add_arguments(parser)

@@ -45,7 +45,7 @@ TRAIN_ARGS = ["--method", "td", "--window", "3", "--stride", "2", "--epochs", "2
 
 def launch(nproc, store, init, out, extra=()):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc), "--master_port",
-           str(free_port()), "-m", "evta.training.distributed", "--store", str(store), "--init", str(init), "--out",
+           str(free_port()), "-m", "evta.cli", "train-dist", "--store", str(store), "--init", str(init), "--out",
            str(out), "--cpu", *TRAIN_ARGS, *extra]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": f"{SRC}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
@@ -140,7 +140,7 @@ def test_micro_batches_sum_to_the_global_batch_and_train_dist_validates_and_resu
 def test_the_paper_preset_builds_its_config_with_the_cameras_set(tmp_path):
     import argparse
 
-    from evta.training.distributed import _explicit_train_fields, add_arguments, main
+    from evta.cli.train_dist import _explicit_train_fields, add_arguments, main
     from evta.training.presets import PAPER_PRESET
 
     parser = argparse.ArgumentParser()
@@ -170,9 +170,9 @@ def test_every_config_field_is_a_flag_and_an_explicit_default_beats_the_preset(m
     import argparse
     import dataclasses
 
-    from evta.training import distributed
-    from evta.training.distributed import AccelerateConfig, add_arguments
-    from evta.training.loop import TrainConfig
+    from evta.cli import train_dist as distributed
+    from evta.cli.train_dist import add_arguments
+    from evta.training.loop import AccelerateConfig, TrainConfig
     from evta.training.presets import PAPER_PRESET
 
     parser = argparse.ArgumentParser()

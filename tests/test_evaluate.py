@@ -15,9 +15,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from evta import Episode, EpisodeStore  # noqa: E402
+from evta.cli import eval as eval_cli  # noqa: E402
 from evta.cli import main as cli_main  # noqa: E402
 from evta.data.windows import eval_anchors  # noqa: E402
-from evta.eval import evaluate as evaluate_module  # noqa: E402
 from evta.eval import metrics, report  # noqa: E402
 from evta.eval.evaluate import evaluate  # noqa: E402
 from evta.models.base import SuccessModel  # noqa: E402
@@ -164,7 +164,7 @@ def test_cli_writes_results_tables_and_plots(tmp_path, monkeypatch, capsys):
     demos, rollouts = _data()
     _write_stores(tmp_path, demos, rollouts)
     (tmp_path / "suites.json").write_text(json.dumps({"A": "easy", "B": "hard"}))
-    monkeypatch.setattr(evaluate_module, "load_model", lambda path: MeanProgressModel())
+    monkeypatch.setattr(eval_cli, "load_model", lambda path: MeanProgressModel())
     (tmp_path / "model").mkdir()
     code = cli_main(["eval", "--model", str(tmp_path / "model"), "--demos", str(tmp_path / "demos"),
                      "--rollouts", str(tmp_path / "rollouts"), "--out", str(tmp_path / "out"),

@@ -206,7 +206,7 @@ def test_train_init_from_a_vlm_directory(vlm_dir, stores, tmp_path, capsys):
 
 
 def test_serve_on_a_vlm_directory(vlm_dir, monkeypatch, capsys):
-    from evta.serve import server as serve
+    from evta.cli import serve
     from evta.serve.client import RewardClient
 
     directory, model = vlm_dir

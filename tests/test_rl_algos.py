@@ -474,14 +474,15 @@ def test_every_rl_cell_option_comes_from_its_config():
 
     import pytest as _pytest
 
+    from evta.cli import rl as rl_cli
     from evta.rl import run as rl_run
 
     parser = argparse.ArgumentParser()
-    rl_run.add_arguments(parser)
+    rl_cli.add_arguments(parser)
     given = ["--task", "push-v3", "--reward", "sparse", "--algo", "grpo", "--out", "x", "--sigma", "0.2",
              "--curve-eval-episodes", "5", "--eval-episodes", "10"]
     args = parser.parse_args(given)
-    cfg = rl_run.dataclass_from_args(rl_run.CellConfig, args)
+    cfg = rl_cli.dataclass_from_args(rl_run.CellConfig, args)
     for field in dataclasses.fields(rl_run.CellConfig):
         assert hasattr(args, field.name), field.name  # every field is an option
     assert (cfg.sigma, cfg.curve_eval_episodes, cfg.eval_episodes) == (0.2, 5, 10)

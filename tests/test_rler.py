@@ -169,7 +169,7 @@ def test_cli_help_lists_the_options() -> None:
 
     parser = build_parser(only="rler")
     args = parser.parse_args(["rler", "--task", "push-v3", "--out", "o", "--algo", "grpo", "--reward-data", "all"])
-    from evta.pipelines.rler import config_from_args
+    from evta.cli.rler import config_from_args
 
     cfg = config_from_args(args)
     assert (cfg.algo, cfg.reward_data, cfg.policy_data, cfg.baseline) == ("grpo", "all", "all", "none")
@@ -180,7 +180,7 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config() -> None:
     import argparse
     import dataclasses
 
-    from evta.pipelines.rler import add_arguments, config_from_args
+    from evta.cli.rler import add_arguments, config_from_args
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -391,7 +391,7 @@ def test_grpo_round_rerun_after_kill_duplicates_nothing(arms: Path, tmp_path: Pa
 
 def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
     from evta.cli import build_parser
-    from evta.pipelines.rler import config_from_args
+    from evta.cli.rler import config_from_args
 
     driver = _driver()
     args = driver.build_parser().parse_args(DRIVER_ARGS + ["--out-dir", str(arms)])

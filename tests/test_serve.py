@@ -491,8 +491,8 @@ def test_every_config_field_is_a_flag_and_the_old_names_still_parse():
     import argparse
     import dataclasses
 
+    from evta.cli import serve
     from evta.config import dataclass_from_args
-    from evta.serve import server as serve
 
     parser = argparse.ArgumentParser()
     serve.add_arguments(parser)

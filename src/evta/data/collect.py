@@ -19,19 +19,17 @@ packaged one unless ``--schedule PATH`` names one made by ``evta calibrate``.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
 import multiprocessing as mp
 import os
 from collections.abc import Iterator, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
+from evta.config import opt, required
 from evta.data.store import EpisodeStore
 
 POLICIES = ("noisy", "expert")
@@ -259,23 +257,3 @@ class CollectConfig:
                                      "evta)", metavar="PATH")
     round: int | None = opt(None, "round number recorded in provenance")
     progress: bool = opt(True, "show a progress bar (--no-progress: none, for logs)")
-
-
-CONFIGS = (CollectConfig,)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_dataclass_arguments(parser, CollectConfig)
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg = dataclass_from_args(CollectConfig, args)
-    store = collect(Path(cfg.out), cfg.tasks, policy=cfg.policy, episodes_per_task=cfg.episodes,
-                    seed=cfg.seed, workers=cfg.workers, frame_skip=cfg.frame_skip, cameras=cfg.cameras,
-                    size=cfg.size, max_steps=cfg.max_steps, round=cfg.round, progress=cfg.progress,
-                    schedule=cfg.schedule)
-    records = store.records
-    wins = sum(r["success"] for r in records)
-    print(f"{store.root}: {len(records)} episodes ({wins} successes), "
-          f"{sum(r['num_frames'] for r in records)} stored observations")
-    return 0

@@ -24,24 +24,21 @@ outcomes, as in :func:`evta.eval.metrics.kendall_tau_a`.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
 from collections.abc import Iterable, Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
+from evta.config import opt, required, same_as
 from evta.data.episode import Episode
 from evta.data.windows import eval_anchors, index_stride, reversed_anchors
 from evta.eval import metrics
 from evta.eval.score import ScoreConfig
 from evta.models.factory import load_model  # either backbone's directory; imports torch only when it loads
 
-__all__ = ["evaluate", "task_key", "add_arguments", "run", "load_model"]
+__all__ = ["evaluate", "task_key", "EvalConfig", "load_model"]
 
 
 def task_key(episode: Episode) -> str:
@@ -219,43 +216,3 @@ class EvalConfig:
     bins: int = opt(10, "equal-width bins for ECE")
     max_curves: int = opt(3, "curves per task and kind kept for plots")
     threads: int | None = opt(None, "torch CPU threads (default: torch's)")
-
-
-CONFIGS = (EvalConfig,)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_dataclass_arguments(parser, EvalConfig)
-
-
-def run(args: argparse.Namespace) -> int:
-    from evta.data.store import open_store
-    from evta.eval import report
-
-    cfg = dataclass_from_args(EvalConfig, args)
-    suites = None
-    if cfg.suites:
-        try:
-            suites = json.loads(Path(cfg.suites).read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{cfg.suites}: no such suites file") from None
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{cfg.suites}: not valid JSON ({exc})") from exc
-        if not isinstance(suites, dict):
-            raise ValueError(f"{cfg.suites}: expected a JSON object mapping task -> suite")
-    demos, rollouts = open_store(cfg.demos), open_store(cfg.rollouts)
-    if cfg.threads:
-        import torch
-
-        torch.set_num_threads(cfg.threads)
-    model = load_model(cfg.model)
-    name = cfg.name or Path(cfg.model).resolve().name
-    results = evaluate(model, demos, rollouts, every=cfg.every, suites=suites, max_curves=cfg.max_curves,
-                       bins=cfg.bins)
-    written = report.write_all({name: results}, cfg.out)
-    avg = results["average"]
-    print(" ".join(f"{k}={report.format_value(avg[k], digits=3)}" for k in report.METRIC_KEYS)
-          + f"  ({len(results['tasks'])} tasks, {avg['n_demos']} demos, {avg['n_rollouts']} rollouts)")
-    print(f"wrote {written['json'].parent}/results.json, results.md, results.csv, terminal.csv and "
-          f"{len(written['plots'])} plots")
-    return 0

@@ -7,17 +7,14 @@ under the final name.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
 import time
 from pathlib import Path
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
+from evta.config import opt, required, same_as
 from evta.data.collect import CollectConfig
-from evta.data.store import open_store
-from evta.models.factory import load_model
 
 
 def score_store(model, store, out_path: str | os.PathLike, progress: bool = True) -> dict:
@@ -56,24 +53,3 @@ class ScoreConfig:
     out: str = required("output JSONL path")
     threads: int = opt(0, "torch CPU threads (0: torch's default)")
     progress: bool = same_as(CollectConfig, "progress")
-
-
-CONFIGS = (ScoreConfig,)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_dataclass_arguments(parser, ScoreConfig)
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg = dataclass_from_args(ScoreConfig, args)
-    if cfg.threads:
-        import torch
-
-        torch.set_num_threads(cfg.threads)
-    store = open_store(cfg.store)
-    model = load_model(cfg.model)
-    stats = score_store(model, store, cfg.out, progress=cfg.progress)
-    print(f"scored {stats['episodes']} episodes ({stats['frames']} frames, "
-          f"{stats['frames_per_second']:.0f} frames/s) -> {cfg.out}")
-    return 0

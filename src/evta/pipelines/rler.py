@@ -46,7 +46,6 @@ along x (beyond the range the start policy saw), ``layouts:S`` uses the 50 layou
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -57,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
+from evta.config import opt, required
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
 from evta.data.store import EpisodeStore, write_atomic
 from evta.rl.run import ALGOS, EVAL_SEED
@@ -940,31 +939,3 @@ def plot_rounds(data: dict[str, Any], path: Path) -> None:
     buf = __import__("io").BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     write_atomic(path, buf.getvalue())
-
-
-# ---------------------------------------------------------------------- CLI
-CONFIGS = (RLERConfig,)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_dataclass_arguments(parser, RLERConfig)
-
-
-def config_from_args(args: argparse.Namespace) -> RLERConfig:
-    return dataclass_from_args(RLERConfig, args)
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    try:
-        data = run_rler(cfg)
-    except StopRequested as exc:
-        print(f"evta rler: {exc}; rerun the same command to continue")
-        return 0
-    start, last = data["start"], data["rounds"][-1]
-    text = (f"{cfg.task} seed {cfg.seed}: success ID {start['success_id']:.2f} -> {last['success_id']:.2f}, "
-            f"OOD {start['success_ood']:.2f} -> {last['success_ood']:.2f} after {cfg.rounds} rounds")
-    if data["fixed"]:
-        text += f"; fixed baseline ID {data['fixed']['success_id']:.2f}, OOD {data['fixed']['success_ood']:.2f}"
-    print(f"{text}; wrote {Path(cfg.out) / 'REPORT.md'}")
-    return 0

@@ -17,7 +17,6 @@ work. A different model or store for an existing file is refused (``overwrite=Tr
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -27,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
+from evta.config import opt, required, same_as
 from evta.data.episode import Episode
 from evta.data.store import EpisodeStore, open_store
 from evta.eval.score import ScoreConfig
@@ -165,22 +164,3 @@ class RelabelConfig:
     out: str = required("rewards file to write (JSONL, resumable)")
     batch_size: int = opt(256, "windows per scoring batch")
     overwrite: bool = opt(False, "start afresh instead of resuming")
-
-
-CONFIGS = (RelabelConfig,)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_dataclass_arguments(parser, RelabelConfig)
-
-
-def run(args: argparse.Namespace) -> int:
-    from evta.models.factory import load_model
-
-    cfg = dataclass_from_args(RelabelConfig, args)
-    model = load_model(cfg.model)
-    out = relabel(model, cfg.store, cfg.out, batch_size=cfg.batch_size, overwrite=cfg.overwrite,
-                  model_name=str(Path(cfg.model).resolve()), progress=True)
-    n = sum(1 for _ in read_rewards(out))
-    print(f"wrote rewards for {n} episodes to {out}")
-    return 0

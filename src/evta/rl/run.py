@@ -16,7 +16,6 @@ over fixed evaluation seeds (``--eval-episodes`` seeds from 10000), at the start
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import time
@@ -26,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
+from evta.config import opt, required
 from evta.data.episode import Episode
 from evta.data.observations import OBS_SETS, check_obs_set
 from evta.rl.baseline_rewards import BASELINE_REWARDS, BaselineRewardWrapper, baseline_reward
@@ -287,19 +286,3 @@ def plot_curves(curves: dict[str, list[dict[str, Any]]], path: str | Path, title
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-# ---------------------------------------------------------------------- CLI
-CONFIGS = (CellConfig,)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_dataclass_arguments(parser, CellConfig)
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg = dataclass_from_args(CellConfig, args)
-    m = run_cell(cfg)
-    print(f"{cfg.task} {cfg.reward}/{cfg.algo} seed {cfg.seed}: success {m['bc_success']:.2f} (BC) -> "
-          f"{m['final_success']:.2f} after {cfg.episodes} episodes ({m['seconds']:.0f} s); wrote {cfg.out}")
-    return 0

@@ -44,10 +44,8 @@ Encoders (``--encoder``):
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import math
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -55,13 +53,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
+from evta.config import opt, required
 from evta.data.episode import Episode
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, select_observations
 from evta.data.store import EpisodeStore, copy_with_targets, open_store, write_atomic
 
 __all__ = ["TrajectoryEncoder", "PixelEncoder", "HFVisionEncoder", "ENCODERS", "register_encoder",
-           "get_encoder", "soft_targets", "augment_store", "AugmentConfig", "CONFIGS", "add_arguments", "run"]
+           "get_encoder", "soft_targets", "augment_store", "AugmentConfig"]
 
 
 # ---------------------------------------------------------------------------------------------- encoders
@@ -391,26 +389,3 @@ class AugmentConfig:
     temperature: float = opt(10.0, "sigmoid temperature")
     center: float = opt(0.5, "normalised distance mapped to scale/2")
     max_frames: int = opt(16, "frames per episode for hf: encoders")
-
-
-CONFIGS = (AugmentConfig,)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_dataclass_arguments(parser, AugmentConfig)
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg = dataclass_from_args(AugmentConfig, args)
-    report = augment_store(cfg.store, cfg.out, encoder=cfg.encoder, eps=cfg.eps, min_samples=cfg.min_samples,
-                           scale=cfg.scale, temperature=cfg.temperature, center=cfg.center,
-                           report_path=cfg.report, max_frames=cfg.max_frames, obs_set=cfg.obs_set)
-    failures = [a for a in report["assignments"] if not a["success"]]
-    soft = [a["target"] for a in failures if a["distance"] is not None]
-    print(f"{len(report['assignments'])} episodes, {len(failures)} failures "
-          f"({len(soft)} with soft targets, mean {np.mean(soft) if soft else math.nan:.3f}) "
-          f"across {len(report['tasks'])} tasks -> {cfg.out}; report {report['report_path']}")
-    for task, info in report["tasks"].items():
-        if info["note"]:
-            print(f"  {task}: {info['note']}")
-    return 0

@@ -20,7 +20,6 @@ checkpoint written with another config or for other training data (:func:`data_f
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import hashlib
@@ -36,10 +35,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required
+from evta.config import opt
 from evta.data.episode import Episode
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, missing_key_error, select_spec
-from evta.data.store import EpisodeStore, open_store, write_atomic
+from evta.data.store import EpisodeStore, write_atomic
 from evta.data.windows import PAD, compact, index_stride, next_window_indices, window_indices
 from evta.models import scoring
 from evta.models.base import CheckpointError, SuccessModel
@@ -850,42 +849,3 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         write_atomic(out / "train_log.json", (json.dumps(model.training_log, indent=2) + "\n").encode())
     accelerator.wait_for_everyone()
     return model
-
-
-# ---------------------------------------------------------------------------------------------- CLI
-@dataclasses.dataclass
-class TrainRunConfig:
-    """The options of ``evta train`` beyond the training settings (:class:`TrainConfig`): its data and output."""
-
-    store: list[str] = required("episode store(s) to train on", nargs="+")
-    out: str = required("output directory (checkpoint, tensorboard, model/)")
-    init: str | None = opt(None, "continue from this model directory (e.g. an earlier round)")
-
-
-CONFIGS = (TrainRunConfig, TrainConfig)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_dataclass_arguments(parser, TrainRunConfig)
-    add_dataclass_arguments(parser, TrainConfig, skip=("out_dir",))  # out_dir is --out
-
-
-def report_finish(model: SuccessModel, out: str) -> None:
-    """What ``evta train`` / ``train-dist`` print when the loop returns (on the main process)."""
-    if model.training_log["paused"]:
-        print(f"paused at step {model.training_log['step']}: checkpoint in {out}; rerun without --max-steps "
-              "to finish")
-    else:
-        print(f"model written to {Path(out) / 'model'}")
-
-
-def run(args: argparse.Namespace) -> int:
-    from evta.models.factory import load_model
-
-    opts = dataclass_from_args(TrainRunConfig, args)
-    cfg = dataclass_from_args(TrainConfig, args, out_dir=opts.out)
-    stores = [open_store(p) for p in opts.store]
-    episodes = stores[0] if len(stores) == 1 else stores
-    init = load_model(opts.init, expect={"window": cfg.window, "stride": cfg.stride}) if opts.init else None
-    report_finish(train(episodes, cfg, model=init), opts.out)
-    return 0

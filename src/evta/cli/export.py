@@ -1,5 +1,6 @@
-"""``evta export``: write an episode store as the paper's HDF5 rollouts (``traj_<i>`` groups, the default) or
-as a LeRobot v3.0 dataset (``--format lerobot``)."""
+"""``evta export``: write an episode store as the paper's HDF5 rollouts (``traj_<i>`` groups, the default;
+:func:`evta.data.io.hdf5.write_paper_hdf5`) or as a LeRobot v3.0 dataset (``--format lerobot``;
+:func:`evta.data.io.lerobot_export.write_lerobot`)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""``evta import``: read a LeRobot dataset or HDF5 rollouts/demos and append them to an episode store.
+""":func:`import_dataset` (``evta import``): read a LeRobot dataset or HDF5 rollouts/demos and append them to an
+episode store.
 
 Importing is idempotent: each episode records its ``origin`` (format, resolved file or dataset root, and the
 episode's key there) in its provenance, and an episode whose origin the store already holds is skipped with
@@ -14,7 +15,6 @@ rename, when ``--out`` does not exist yet) or get appended to it. A failed impor
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import itertools
 import os
@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
+from evta.config import opt, required, same_as
 from evta.data.collect import CollectConfig
 from evta.data.episode import Episode
 from evta.data.io import parse_key_map
@@ -56,11 +56,15 @@ class ImportConfig:
     round: int | None = same_as(CollectConfig, "round")
 
 
-CONFIGS = (ImportConfig,)
+@dataclasses.dataclass
+class ImportSummary:
+    """What :func:`import_dataset` did."""
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_dataclass_arguments(parser, ImportConfig)
+    added: int  # episodes appended to the store
+    successes: int  # of them, successes
+    skipped: int  # episodes whose origin the store already held
+    total: int  # episodes the store holds now (0: no store, the source was empty)
+    note: str | None = None  # e.g. that a LeRobot dataset's info.json changed since its first import
 
 
 def episodes_from(cfg: ImportConfig) -> Iterator[Episode]:
@@ -143,10 +147,10 @@ def _merge(stage: Any, target: Any) -> tuple[int, int]:
     return added, skipped
 
 
-def run(args: argparse.Namespace) -> int:
+def import_dataset(cfg: ImportConfig) -> ImportSummary:
+    """Append the episodes of ``cfg.src`` that ``cfg.out`` does not hold yet, all or nothing (module docstring)."""
     from evta.data.store import EpisodeStore, StoreError
 
-    cfg = dataclass_from_args(ImportConfig, args)
     out = Path(cfg.out).resolve()
     target = None
     if (out / STORE_MARKER).exists():
@@ -158,8 +162,7 @@ def run(args: argparse.Namespace) -> int:
     episodes = iter(episodes_from(cfg))
     first = next(episodes, None)  # read before anything is written: a source that fails at once leaves nothing
     if first is None:
-        print(f"no episodes in {cfg.src}; {cfg.out} left as it was")
-        return 0
+        return ImportSummary(added=0, successes=0, skipped=0, total=len(target) if target is not None else 0)
     _remove_dead_staging(out)
     missing_parents = []  # directories above --out that this import creates, deepest first
     parent = out.parent
@@ -206,14 +209,7 @@ def run(args: argparse.Namespace) -> int:
     if not (out / STORE_MARKER).exists():
         _remove_empty(missing_parents)
     total = len(EpisodeStore(out, create=False)) if (out / STORE_MARKER).exists() else 0
-    print(f"imported {added} episodes ({successes} successes) from {cfg.src} into {cfg.out} "
-          f"(store holds {total})")
-    if skipped:
-        print(f"skipped {skipped} episodes already in {cfg.out} (same origin: {cfg.format} source "
-              f"{Path(cfg.src).resolve()} and episode key)")
-    if note:
-        print(note)
-    return 0
+    return ImportSummary(added=added, successes=successes, skipped=skipped, total=total, note=note)
 
 
 def _remove_empty(directories: list[Path]) -> None:
