@@ -36,11 +36,17 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from evta.config import opt, required, same_as
+from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
+from evta.data.collect import COLLECTION_VERSION, collect, describe_version, outdated_episode
 from evta.data.observations import DEFAULT_OBS_SET
-from evta.data.store import write_atomic
+from evta.data.store import EpisodeStore, open_store, write_atomic
 from evta.envs.tasks import difficulty_of, resolve_tasks
-from evta.training.loop import TrainConfig
+from evta.eval import report
+from evta.eval.evaluate import evaluate
+from evta.eval.report import PAPER_METAWORLD, _num
+from evta.models.reward_model import RewardModel
+from evta.training.augment import augment_store
+from evta.training.loop import TrainConfig, train
 
 # method id -> (name in results.json, label in tables, training objective, training split)
 METHODS: dict[str, tuple[str, str, str, str]] = {
@@ -191,8 +197,6 @@ def _log(message: str) -> None:
 # ---------------------------------------------------------------------------------------------- collect
 def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Timings) -> dict[str, Path]:
     """Collect (or resume) every split of one seed; refuses data collected under older rules."""
-    from evta.data.collect import COLLECTION_VERSION, collect, describe_version, outdated_episode
-    from evta.data.store import EpisodeStore
 
     for split in SPLITS:  # all of them before collecting any: a run must not mix old and new data
         path = data_dir / split
@@ -227,7 +231,6 @@ def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Tim
 
 def check_disjoint(paths: Mapping[str, Path]) -> None:
     """Raise if two splits share an episode seed for the same task (held-out data must be held out)."""
-    from evta.data.store import open_store
 
     seen: dict[tuple[str, int], str] = {}
     for split, path in paths.items():
@@ -241,7 +244,6 @@ def check_disjoint(paths: Mapping[str, Path]) -> None:
 
 def data_balance(paths: Mapping[str, Path], tasks: Sequence[str]) -> dict[str, dict[str, dict[str, int]]]:
     """``{split: {task: {episodes, successes, frames, steps}}}`` from the store indexes."""
-    from evta.data.store import open_store
 
     out: dict[str, dict[str, dict[str, int]]] = {}
     for split, path in paths.items():
@@ -260,8 +262,6 @@ def data_balance(paths: Mapping[str, Path], tasks: Sequence[str]) -> dict[str, d
 def augment_split(src: Path, dst: Path, obs_set: str = DEFAULT_OBS_SET) -> bool:
     """Soft targets for the training rollouts, embedded from ``obs_set``'s keys; recomputed when the source
     store has grown or the set changed. True if it ran."""
-    from evta.data.store import open_store
-    from evta.training.augment import augment_store
 
     report_path = dst / "augment-report.json"
     n = len(open_store(src))
@@ -278,8 +278,6 @@ def augment_split(src: Path, dst: Path, obs_set: str = DEFAULT_OBS_SET) -> bool:
 
 # ---------------------------------------------------------------------------------------------- train
 def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
-    from evta.training.loop import TrainConfig
-
     objective = METHODS[method][2]
     td_only = {"ema_every": cfg.ema_every} if objective == "td" else {}
     return TrainConfig(method=objective, window=cfg.window, stride=cfg.stride, epochs=cfg.epochs, **td_only,
@@ -293,8 +291,6 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
 
 
 def training_data(cfg: BenchmarkConfig, method: str, paths: Mapping[str, Path]):
-    from evta.data.store import open_store
-
     split = METHODS[method][3]
     store = open_store(paths[split])
     if method == "progress" and cfg.progress_failures:
@@ -307,8 +303,6 @@ def training_data(cfg: BenchmarkConfig, method: str, paths: Mapping[str, Path]):
 def train_method(cfg: BenchmarkConfig, method: str, seed: int, paths: Mapping[str, Path], run_dir: Path,
                  timings: Timings):
     """Train (or resume, or reload) one method; returns the model (best validation epoch)."""
-    from evta.models.reward_model import RewardModel
-    from evta.training.loop import train
 
     out = run_dir / method
     tcfg = train_config(cfg, method, seed, out)
@@ -367,9 +361,6 @@ def train_in_parallel(cfg: BenchmarkConfig, seed: int, paths: Mapping[str, Path]
 # ---------------------------------------------------------------------------------------------- evaluate
 def evaluate_method(cfg: BenchmarkConfig, method: str, seed: int, model, paths: Mapping[str, Path],
                     run_dir: Path, timings: Timings) -> dict[str, Any]:
-    from evta.data.store import open_store
-    from evta.eval import report
-    from evta.eval.evaluate import evaluate
 
     path = run_dir / method / "eval.json"
     key = {"version": 2, "every": cfg.every, "train_log_mtime": _mtime(run_dir / method / "train_log.json"),
@@ -394,7 +385,6 @@ def _mtime(path: Path) -> float | None:
 # ---------------------------------------------------------------------------------------------- run
 def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "") -> dict[str, Any]:
     """Every step for every seed; writes ``results.json``, ``benchmark.json``, ``REPORT.md`` and plots."""
-    from evta.eval import report
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -449,8 +439,6 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
 
 
 def combine_seeds(per_seed: Mapping[int, Mapping[str, Any]], cfg: BenchmarkConfig) -> dict[str, Any]:
-    from evta.eval import report
-
     out: dict[str, Any] = {}
     for method in cfg.methods:
         name = METHODS[method][0]
@@ -488,7 +476,6 @@ def label_of(name: str) -> str:
 
 def goal_lines(results_by_method: Mapping[str, Any]) -> list[str]:
     """The goals for eVTA (TD), checked against the measured averages."""
-    from evta.eval.report import _num
 
     evta = results_by_method.get("evta")
     if evta is None:
@@ -556,8 +543,6 @@ def plot_methods(results_by_method: Mapping[str, Any], path: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from evta.eval.report import PAPER_METAWORLD, _num
-
     keys = [("voc", "VOC"), ("vroc", "VROC"), ("tau_a", "τ_a"), ("mse", "1 − MSE")]
     fig = Figure(figsize=(7.5, 3.6), dpi=110)
     FigureCanvasAgg(fig)
@@ -590,7 +575,6 @@ def plot_methods(results_by_method: Mapping[str, Any], path: Path) -> Path:
 
 def write_report(out: str | os.PathLike) -> Path:
     """``REPORT.md`` and ``plots/*.png`` from ``results.json`` and ``benchmark.json`` in ``out``."""
-    from evta.eval import report
 
     out = Path(out)
     results_by_method = report.load_results(out / "results.json")
@@ -609,7 +593,6 @@ def write_report(out: str | os.PathLike) -> Path:
 def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any], image_dir: str = "plots",
                     heading: str = "#", compact: bool = False) -> str:
     """The report. ``compact``: only the setup, the average table, the goal check and the MSE split."""
-    from evta.eval import report
 
     cfg = info["config"]
     labelled = {label_of(n): r for n, r in results_by_method.items()}
@@ -689,7 +672,6 @@ def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.Path
     and copy the named plots to ``image_dir`` as ``NAME_<plot>.png``. Prose outside the block is kept.
     ``compact``: only the setup, the average table, the goal check and the MSE split (no per-task tables,
     no plots)."""
-    from evta.eval import report
 
     doc, run_dir, image_dir = Path(doc), Path(run_dir), Path(image_dir)
     results_by_method = report.load_results(run_dir / "results.json")
@@ -744,8 +726,6 @@ class ReportConfig:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m evta.pipelines.benchmark doc --name demo --run DIR [--doc docs/RESULTS.md] [--images docs/images]``."""
     import argparse
-
-    from evta.config import add_dataclass_arguments, dataclass_from_args
 
     parser = argparse.ArgumentParser(prog="python -m evta.pipelines.benchmark")
     # sub-commands: the dataclass generator makes options, not sub-parsers; each one's options are a config

@@ -57,9 +57,29 @@ from typing import Any
 import numpy as np
 
 from evta.config import opt, required
+from evta.data.collect import episode_seed
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
 from evta.data.store import EpisodeStore, write_atomic
-from evta.rl.run import ALGOS, EVAL_SEED
+from evta.envs.metaworld import make_env
+from evta.envs.policies import rollout
+from evta.eval.metrics import (
+    brier,
+    kendall_tau_a,
+    temporal_consistency_residual,
+    terminal_mse,
+    within_group_closeness_spearman,
+    within_group_tau_a,
+)
+from evta.models.factory import load_model, observation_spec
+from evta.rl.baseline_rewards import BaselineRewardWrapper, sparse_reward
+from evta.rl.bc import BCConfig, bc_policy
+from evta.rl.grpo import GRPOConfig, closeness_of, sample_episode
+from evta.rl.policies import GaussianPolicy
+from evta.rl.relabel import relabel, relabel_with
+from evta.rl.reward import dense_reward, episode_rewards, success_step_of
+from evta.rl.run import ALGOS, DEFAULT_PRESET, EVAL_SEED, TASK_PRESETS, make_task_env
+from evta.rl.wrapper import StateObservation, SuccessRewardWrapper
+from evta.training.loop import TrainConfig, train
 
 STATE_FORMAT = "evta-rler-state"
 STATE_VERSION = 1
@@ -137,8 +157,6 @@ class RLERConfig:
                                        "a run (default: run to the end)")
 
     def __post_init__(self) -> None:
-        from evta.rl.run import DEFAULT_PRESET, TASK_PRESETS
-
         self.cameras = tuple(self.cameras)
         if self.obs in RENAMED:
             raise ValueError(f"--obs {self.obs!r} was renamed: use --obs {RENAMED[self.obs]} (observation sets are "
@@ -227,8 +245,6 @@ def shift_layouts(env: Any, dx: float) -> Any:
 
 
 def make_split_env(cfg: RLERConfig, split: str, cameras: tuple[str, ...] = ()) -> Any:
-    from evta.envs.metaworld import make_env
-
     if split == "id":
         return make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=0)
     kind, value = parse_ood(cfg.ood)
@@ -245,16 +261,6 @@ def reward_quality(model: Any, episodes: Iterable[Any]) -> dict[str, Any]:
     failures the Spearman of the terminal p̂ with the env's closeness (``group_closeness_spearman``).
 
     Streams: one episode in memory at a time (only its predictions are kept)."""
-    from evta.eval.metrics import (
-        brier,
-        kendall_tau_a,
-        temporal_consistency_residual,
-        terminal_mse,
-        within_group_closeness_spearman,
-        within_group_tau_a,
-    )
-    from evta.rl.grpo import closeness_of
-    from evta.rl.reward import dense_reward, success_step_of
 
     preds, tasks, successes, targets, groups, returns, closeness = [], [], [], [], [], [], []
     for ep in episodes:
@@ -392,13 +398,10 @@ class RLERRun:
         return self.out / ("fixed" if k == "fixed" else f"rounds/{k}") / "reward"
 
     def load_policy(self, k: int | str) -> Any:
-        from evta.rl.policies import GaussianPolicy
-
         return GaussianPolicy.from_pretrained(self.policy_dir(k))
 
     def load_reward(self, k: int | str) -> Any:
         """``M_k`` (``frozen``: round 0's model for every round; ``sparse``: None)."""
-        from evta.models.factory import load_model
 
         if not self.cfg.uses_model:
             return None
@@ -424,7 +427,6 @@ class RLERRun:
 
     def _rollouts(self, env: Any, actor: Any, seeds: list[int], source: str, name: str, round_: int) -> list[int]:
         """Roll ``actor`` out on ``seeds`` into the store, skipping seeds already stored (resume)."""
-        from evta.envs.policies import rollout
 
         have = self._stored()
         ids = []
@@ -450,8 +452,6 @@ class RLERRun:
         """``group_size`` stochastic rollouts of ``policy`` from each layout into the store (resumable)."""
         import torch
 
-        from evta.rl.grpo import sample_episode
-
         have = self._stored()
         noise = torch.Generator()
         ids = []
@@ -465,14 +465,10 @@ class RLERRun:
         return ids
 
     def layouts(self, namespace: str, count: int) -> list[int]:
-        from evta.data.collect import episode_seed
-
         return [episode_seed(self.cfg.seed, self.cfg.task, i, namespace=f"rler/{namespace}") for i in range(count)]
 
     # ------------------------------------------------------------------ steps
     def start(self) -> dict[str, Any]:
-        from evta.rl.bc import BCConfig, bc_policy
-
         policy, info = bc_policy(self.cfg.task, self.cfg.num_demos, BCConfig(epochs=self.cfg.bc_epochs),
                                  max_steps=self.cfg.max_steps, env=self.env("id", self.eval_cameras))
         policy.save_pretrained(self.policy_dir(0), extra={"rler": {"round": 0, "bc": info}})
@@ -494,8 +490,6 @@ class RLERRun:
         return self.cfg.algo != "grpo" or k == 0
 
     def collect(self, k: int) -> dict[str, Any]:
-        from evta.data.collect import episode_seed
-
         name = policy_name(k)
         policy = self.explorer(self.load_policy(k))
         out: dict[str, Any] = {}
@@ -523,7 +517,6 @@ class RLERRun:
 
     def _train_reward(self, ids: list[int], out_dir: Path, init: Any, seed: int, epochs: int,
                       max_steps: int = 0) -> Any:
-        from evta.training.loop import TrainConfig, train
 
         # the policy needs the state in every stored observation; the reward model reads its set's keys only
         tcfg = TrainConfig(method=self.cfg.reward_method, window=self.cfg.window, stride=self.cfg.stride,
@@ -575,8 +568,6 @@ class RLERRun:
         return out
 
     def _relabel(self, model_key: int | str, ids: list[int], path: Path) -> dict[str, Any]:
-        from evta.rl.relabel import relabel, relabel_with
-
         if not self.cfg.uses_model:
             from evta.rl.baseline_rewards import sparse_reward
             from evta.rl.reward import success_step_of
@@ -597,8 +588,6 @@ class RLERRun:
         return self._relabel(k, self.policy_ids(k), self.out / f"rounds/{k}/rewards.jsonl")
 
     def grpo_config(self, episodes: int, seed: int, first_round: int) -> Any:
-        from evta.rl.grpo import GRPOConfig
-
         gcfg = GRPOConfig(episodes=episodes, seed=seed, layout_seed=self.cfg.seed, group_size=self.cfg.group_size,
                           **({"lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
         gcfg.first_group = first_round * self.grpo_round_iterations(gcfg) * gcfg.groups
@@ -633,10 +622,6 @@ class RLERRun:
                                            callback=lambda steps, actor: actor.save_pretrained(checkpoints[steps]))
             return policy, {"algo": "iql", "transitions": len(data), "updates": iql_steps, "beta": icfg.beta,
                             "history": history[-3:]}
-        from evta.models.factory import observation_spec
-        from evta.rl.baseline_rewards import BaselineRewardWrapper, sparse_reward
-        from evta.rl.reward import episode_rewards, success_step_of
-        from evta.rl.run import make_task_env
 
         model = self.load_reward(model_key)
         cameras = () if model is None else tuple(k for k, v in observation_spec(model).items() if v["kind"] == "image")
@@ -664,7 +649,6 @@ class RLERRun:
                             "train_success": [row["train_success"] for row in history],
                             "group_tau_a": [row["group_tau_a"] for row in history], "history": history[-3:]}
         from evta.rl.ppo import PPOConfig, train_ppo
-        from evta.rl.wrapper import StateObservation, SuccessRewardWrapper
 
         def reward_env() -> Any:
             env = make_task_env(self.cfg.task, cameras=cameras, size=self.cfg.size, max_steps=self.cfg.max_steps)

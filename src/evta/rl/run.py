@@ -28,8 +28,13 @@ import numpy as np
 from evta.config import opt, required
 from evta.data.episode import Episode
 from evta.data.observations import OBS_SETS, check_obs_set
+from evta.data.store import write_atomic
+from evta.envs.metaworld import make_env
 from evta.rl.baseline_rewards import BASELINE_REWARDS, BaselineRewardWrapper, baseline_reward
+from evta.rl.bc import BCConfig, bc_policy
+from evta.rl.policies import GaussianPolicy, evaluate_policy
 from evta.rl.reward import episode_rewards, success_step_of
+from evta.rl.wrapper import SuccessRewardWrapper
 
 REWARDS = ("sparse", "recap", "mc", "progress", "evta", "evta_soft")
 ALGOS = ("ppo", "grpo", "iql")
@@ -124,8 +129,6 @@ class RewardSpec:
         return episode_rewards(self.model, ep)[1]
 
     def wrap(self, env: Any) -> Any:
-        from evta.rl.wrapper import SuccessRewardWrapper
-
         if self.model is None:
             return BaselineRewardWrapper(env, self.kind, self.max_steps)
         return SuccessRewardWrapper(env, self.model)
@@ -133,15 +136,12 @@ class RewardSpec:
 
 def make_task_env(task: str, cameras: tuple[str, ...] = (), size: int = 64, max_steps: int = 150,
                   layout_seed: int = 0) -> Any:
-    from evta.envs.metaworld import make_env
 
     return make_env(task, cameras=cameras, size=size, max_steps=max_steps, seed=layout_seed)
 
 
 def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, Any]]:
     """The shared start policy (cached in ``bc_dir``) and its evaluation on the fixed seeds."""
-    from evta.rl.bc import BCConfig, bc_policy
-    from evta.rl.policies import GaussianPolicy, evaluate_policy
 
     key = {"task": cfg.task, "num_demos": cfg.num_demos, "bc_epochs": cfg.bc_epochs, "max_steps": cfg.max_steps,
            "eval_episodes": cfg.eval_episodes}
@@ -160,7 +160,6 @@ def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, A
         env.close()
     meta = {"key": key, "train": info, "eval": {k: v for k, v in result.items() if k != "outcomes"}}
     policy.save_pretrained(bc_dir, extra={"bc": key})
-    from evta.data.store import write_atomic
     write_atomic(meta_path, (json.dumps(meta, indent=2) + "\n").encode())
     return policy, meta
 
@@ -172,8 +171,6 @@ def eval_seeds(cfg: CellConfig) -> range:
 def run_cell(cfg: CellConfig) -> dict[str, Any]:
     """Run one cell; returns (and writes) its metrics."""
     import torch
-
-    from evta.rl.policies import evaluate_policy
 
     torch.set_num_threads(cfg.threads)
     start = time.time()
@@ -261,7 +258,6 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
                "bc": bc_meta, "curve": curve, "cell": dataclasses.asdict(cfg), "seconds": time.time() - start,
                **extra}
     final.save_pretrained(out / "policy", extra={"cell": dataclasses.asdict(cfg)})
-    from evta.data.store import write_atomic
     write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2, default=float) + "\n").encode())
     write_atomic(out / "curve.json", (json.dumps(curve, indent=2) + "\n").encode())
     plot_curves({f"{cfg.reward}/{cfg.algo}": curve}, out / "curve.png", title=f"{cfg.task} seed {cfg.seed}")
