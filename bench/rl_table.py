@@ -112,28 +112,18 @@ def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ..
 
 # ----------------------------------------------------------------------------------- reward quality
 def reward_quality(spec, episodes: list, max_steps: int) -> dict[str, Any]:
-    """How a reward reads the gate set: terminal quality (model rewards) and within-group ranking."""
-    from evta.eval.metrics import (
-        kendall_tau_a,
-        terminal_mse,
-        within_group_closeness_spearman,
-        within_group_tau_a,
-    )
-    from evta.rl.grpo import closeness_of
+    """How a reward reads the gate set (:func:`evta.eval.quality.reward_quality`, groups by layout seed): the
+    within-group ranking of its episode returns and, for model rewards, the terminal quality."""
+    from evta.eval.quality import reward_quality as quality
 
-    groups = [ep.meta["seed"] for ep in episodes]
-    outcomes = [bool(ep.success) for ep in episodes]
-    returns = [float(np.sum(spec.episode(ep))) for ep in episodes]
-    tau = within_group_tau_a(groups, returns, outcomes)
-    out: dict[str, Any] = {"group_tau_a": tau.value if tau.groups else None, "group_tau_a_groups": tau.groups}
-    closeness = [closeness_of(ep) for ep in episodes]
-    if all(c is not None for c in closeness):
-        rho = within_group_closeness_spearman(groups, returns, outcomes, closeness)
-        out.update(group_closeness_spearman=rho.value if rho.groups else None, group_closeness_groups=rho.groups)
+    q = quality(episodes, spec.model, episode_return=lambda ep: float(np.sum(spec.episode(ep))),
+                group_of=lambda ep: ep.meta["seed"])
+    out: dict[str, Any] = {"group_tau_a": q.get("group_tau_a_return"), "group_tau_a_groups": q["group_tau_a_groups"]}
+    if "group_closeness_groups" in q:
+        out.update(group_closeness_spearman=q["group_closeness_spearman_return"],
+                   group_closeness_groups=q["group_closeness_groups"])
     if spec.model is not None:
-        finals = [float(spec.model.predict(ep, anchors=np.array([ep.num_frames - 1]))[0]) for ep in episodes]
-        out.update(heldout_tau_a=kendall_tau_a([ep.task for ep in episodes], outcomes, finals),
-                   heldout_mse=terminal_mse(finals, [float(o) for o in outcomes]))
+        out.update(heldout_tau_a=q["tau_a"], heldout_mse=q["mse"])
     return out
 
 

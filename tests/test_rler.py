@@ -421,33 +421,15 @@ def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
     assert gain["gain"] == pytest.approx(0.75)
 
 
-def test_drift_gate_and_within_group_quality() -> None:
-    import types
-
-    from evta.pipelines.rler import drift_verdict, reward_quality
+def test_drift_gate() -> None:
+    from evta.pipelines.rler import drift_verdict
 
     assert drift_verdict({"mse": 0.20, "group_tau_a": 0.5}, {"mse": 0.17, "group_tau_a": 0.5})["present"]
     gate = drift_verdict({"mse": 0.20, "group_tau_a": 0.4}, {"mse": 0.19, "group_tau_a": 0.5})
     assert gate["present"] and gate["group_tau_a_down"] == pytest.approx(0.1)
     assert not drift_verdict({"mse": 0.20, "group_tau_a": 0.45}, {"mse": 0.18, "group_tau_a": 0.5})["present"]
     assert not drift_verdict({"mse": 0.2, "group_tau_a": float("nan")}, {"mse": 0.2, "group_tau_a": 0.9})["present"]
-
-    class Model:
-        stride = 1
-
-        def predict(self, ep):
-            return np.asarray(ep.meta["p"])
-
-    def ep(group, success, last):
-        return types.SimpleNamespace(task="t", success=success, target=float(success), num_frames=3, frame_skip=1,
-                                     meta={"group": group, "p": [0.5, 0.5, last], "obj_to_target": 1.0 - last})
-
-    # layout 1 ranks its success above its failure by the terminal p̂, layout 2 the other way round
-    q = reward_quality(Model(), [ep(1, True, 0.9), ep(1, False, 0.2), ep(2, True, 0.3), ep(2, False, 0.6)])
-    assert q["group_tau_a"] == pytest.approx(0.0) and q["group_tau_a_groups"] == 2 and q["groups"] == 2
-    # returns under p̂ − 1 (success step anchored at 0): −0.5 / −1.3 and −0.5 / −0.9, so both layouts rank right
-    assert q["group_tau_a_return"] == pytest.approx(1.0)
-    assert q["mse"] == pytest.approx(np.mean([0.01, 0.04, 0.49, 0.36]))
+    assert not drift_verdict({"mse": 0.2, "group_tau_a": None}, {"mse": 0.2, "group_tau_a": 0.9})["present"]
 
 
 def test_iql_beta_and_sparse_relabel(reference: Path, tmp_path: Path, monkeypatch) -> None:

@@ -50,7 +50,6 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -62,21 +61,14 @@ from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
 from evta.data.store import EpisodeStore, write_atomic
 from evta.envs.metaworld import make_env
 from evta.envs.policies import rollout
-from evta.eval.metrics import (
-    brier,
-    kendall_tau_a,
-    temporal_consistency_residual,
-    terminal_mse,
-    within_group_closeness_spearman,
-    within_group_tau_a,
-)
+from evta.eval.quality import reward_quality
 from evta.models.factory import load_model, observation_spec
 from evta.rl.baseline_rewards import BaselineRewardWrapper, sparse_reward
 from evta.rl.bc import BCConfig, bc_policy
-from evta.rl.grpo import GRPOConfig, closeness_of, sample_episode
+from evta.rl.grpo import GRPOConfig, sample_episode
 from evta.rl.policies import GaussianPolicy
 from evta.rl.relabel import relabel, relabel_with
-from evta.rl.reward import dense_reward, episode_rewards, success_step_of
+from evta.rl.reward import episode_rewards, success_step_of
 from evta.rl.run import ALGOS, DEFAULT_PRESET, EVAL_SEED, TASK_PRESETS, make_task_env
 from evta.rl.wrapper import StateObservation, SuccessRewardWrapper
 from evta.training.loop import TrainConfig, train
@@ -251,44 +243,6 @@ def make_split_env(cfg: RLERConfig, split: str, cameras: tuple[str, ...] = ()) -
     if kind == "layouts":
         return make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=int(value))
     return shift_layouts(make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=0), value)
-
-
-def reward_quality(model: Any, episodes: Iterable[Any]) -> dict[str, Any]:
-    """Terminal MSE, τ_a, Brier (every frame against the outcome), the temporal-consistency residual and,
-    for rollouts stored in groups (``meta["group"]``: the layout), the within-group metrics: τ_a of the
-    terminal p̂ against the outcome inside each layout (``group_tau_a``), the same of the episode return
-    under the model's reward ``p̂ − 1`` (``group_tau_a_return``, what GRPO ranks), and among each layout's
-    failures the Spearman of the terminal p̂ with the env's closeness (``group_closeness_spearman``).
-
-    Streams: one episode in memory at a time (only its predictions are kept)."""
-
-    preds, tasks, successes, targets, groups, returns, closeness = [], [], [], [], [], [], []
-    for ep in episodes:
-        p = model.predict(ep)
-        preds.append(p)
-        tasks.append(ep.task)
-        successes.append(bool(ep.success))
-        targets.append(float(ep.target))
-        groups.append(ep.meta.get("group"))
-        returns.append(float(dense_reward(p[1:], success_step_of(ep)).sum()) if len(p) > 1 else math.nan)
-        closeness.append(closeness_of(ep))
-    if not preds:
-        return {"n": 0}
-    terminal = [float(p[-1]) for p in preds]
-    outcomes = np.concatenate([np.full(len(p), float(ok)) for p, ok in zip(preds, successes)])
-    out = {"n": len(preds), "n_success": int(sum(successes)), "mse": terminal_mse(terminal, targets),
-           "tau_a": kendall_tau_a(tasks, successes, terminal), "brier": brier(np.concatenate(preds), outcomes),
-           "residual": temporal_consistency_residual(preds, step=int(model.stride)),
-           "mean_p": float(np.mean(np.concatenate(preds)))}
-    if all(g is not None for g in groups):
-        tau = within_group_tau_a(groups, terminal, successes)
-        tau_return = within_group_tau_a(groups, returns, successes)
-        out.update(group_tau_a=tau.value, group_tau_a_return=tau_return.value, group_tau_a_groups=tau.groups,
-                   groups=len(set(groups)))
-        if all(c is not None for c in closeness):
-            rho = within_group_closeness_spearman(groups, terminal, successes, closeness)
-            out.update(group_closeness_spearman=rho.value, group_closeness_groups=rho.groups)
-    return out
 
 
 def _gap(worse: float | None, better: float | None) -> float | None:
@@ -544,9 +498,9 @@ class RLERRun:
         previous = self.load_reward(k - 1) if k > 0 else None
         new = self.reward_ids(k, "new")
         out: dict[str, Any] = {
-            "drift": reward_quality(previous, (self.store[i] for i in new)) if previous is not None else None}
+            "drift": reward_quality((self.store[i] for i in new), previous) if previous is not None else None}
         held = self.ids(HELDOUT, [k], policy_name(k))
-        before = reward_quality(previous, (self.store[i] for i in held)) if previous is not None and held else None
+        before = reward_quality((self.store[i] for i in held), previous) if previous is not None and held else None
         if self.cfg.reward_schedule == "frozen" and k > 0:
             model = previous
             out.update(train_episodes=0, train_steps=0, frozen=True)
@@ -556,7 +510,7 @@ class RLERRun:
                                        self.cfg.reward_epochs)
             out.update(train_episodes=len(ids), train_steps=int(model.training_log["step"]))
         if held:
-            after = reward_quality(model, (self.store[i] for i in held))
+            after = reward_quality((self.store[i] for i in held), model)
             out.update(heldout_before=before, heldout_after=after)
             if before is not None:
                 # drift before it is corrected: the previous model against the new one on π_k's held-out rollouts
@@ -683,7 +637,7 @@ class RLERRun:
         if self.cfg.heldout_episodes or not self.cfg.uses_model:
             return result  # the reward step scored M_k on π_k's held-out rollouts
         held_out = (self.store[i] for i in self.ids(EVAL_ID, [k], policy_name(k)))
-        return {**result, "quality": reward_quality(self.load_reward(k), held_out)}
+        return {**result, "quality": reward_quality(held_out, self.load_reward(k))}
 
     # ------------------------------------------------------------------ the fixed baseline
     def fixed_reward_ids(self) -> list[int]:
@@ -728,14 +682,14 @@ class RLERRun:
         curve.append({"round": r, "success_id": result["success_id"], "success_ood": result["success_ood"]})
         model = self.load_reward("fixed")
         if self.cfg.heldout_episodes:
-            per_round = {k: reward_quality(model, (self.store[i] for i in self.ids(HELDOUT, [k], policy_name(k))))
+            per_round = {k: reward_quality((self.store[i] for i in self.ids(HELDOUT, [k], policy_name(k))), model)
                          for k in range(r)}
             return {**result, "curve": curve, "quality": per_round[0], "quality_final": None,
                     "quality_heldout": per_round}
         start = (self.store[i] for i in self.ids(EVAL_ID, [0], policy_name(0)))
         final = (self.store[i] for i in self.ids(EVAL_ID, [r], "fixed"))
-        return {**result, "curve": curve, "quality": reward_quality(model, start),
-                "quality_final": reward_quality(model, final)}
+        return {**result, "curve": curve, "quality": reward_quality(start, model),
+                "quality_final": reward_quality(final, model)}
 
     # ------------------------------------------------------------------ driver
     def run(self) -> dict[str, Any]:
