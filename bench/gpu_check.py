@@ -22,7 +22,11 @@ table and the JSON say what was skipped):
    so where the CPU keeps up, the step it pays is the total minus the preprocessing row.
 2. **HF LoRA step**: the same base weights, peft ``LoraConfig`` on the same modules, the stock processor
    on the same windows (text + every image of every window) and a causal-LM forward (labels = the text
-   tokens) + backward + the same optimizer step. The ratio row divides evta's times by these.
+   tokens) + backward + the same optimizer step. The ratio row divides evta's times by these. One more step
+   of each under torch's ``FlopCounterMode`` (``--no-flops``: skip) gives the FLOP-count ceiling: evta's
+   step does the HF step's work on the same windows plus the no-grad target pass, so its throughput can
+   reach at most flops_HF / flops_evta of the HF step's (near 3/4 where the language model dominates:
+   forward + backward ≈ 3 forward passes, plus one); the report says what fraction of it was measured.
 3. **scoring**: windows/s of ``score_windows`` over one episode of ``--score-frames`` frames (every frame an
    anchor; the per-frame cache).
 4. **memory**: ``torch.cuda.max_memory_allocated`` over a TD step at each ``--memory-batches`` size, without
@@ -130,6 +134,21 @@ def summarize(steps: list[dict[str, float]], batch: int) -> dict[str, Any]:
     parts = {f"{p}_s": statistics.median(s.get(p, 0.0) for s in steps) for p in PARTS}
     total = statistics.median(sum(s.values()) for s in steps)
     return {**parts, "total_s": total, "windows_per_s": batch / total, "steps": len(steps)}
+
+
+def count_flops(step: Callable[[], None]) -> float | None:
+    """FLOPs of one more ``step``, as torch's ``FlopCounterMode`` counts them (matmuls, convolutions and
+    attention, forward and backward); None when it runs out of device memory."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    try:
+        with counter:
+            step()
+    except torch.OutOfMemoryError:
+        release_memory()
+        return None
+    return float(counter.get_total_flops())
 
 
 def run_steps(step: Callable[[], None], timer: PartTimer, warmup: int, steps: int,
@@ -320,7 +339,7 @@ def fmt(value: Any, width: int) -> str:
 COLUMNS = (("row", "", 15), ("batch", "batch", 6), ("gradient_checkpointing", "ckpt", 5),
            ("preprocess_s", "preprocess s", 13), ("target_s", "target s", 9), ("forward_s", "forward s", 10),
            ("backward_s", "backward s", 11), ("optimizer_s", "optimizer s", 12), ("total_s", "total s", 9),
-           ("windows_per_s", "windows/s", 10), ("peak_memory_mb", "peak MiB", 10))
+           ("windows_per_s", "windows/s", 10), ("peak_memory_mb", "peak MiB", 10), ("flops", "GFLOP", 10))
 
 
 def print_table(result: dict[str, Any]) -> None:
@@ -341,10 +360,16 @@ def print_table(result: dict[str, Any]) -> None:
             elif status and name == "total_s":
                 cells.append(f"  {status}")
                 break
+            elif name == "flops" and row.get("flops") is not None and row["row"] != RATIO:
+                cells.append(fmt(row["flops"] / 1e9, width))
             else:
                 cells.append(fmt(row.get(name), width))
         print("".join(cells))
     print("(ratio row: evta's time / the HF LoRA step's time per part; the HF step has no target pass)")
+    if "flop_ratio" in result:
+        print(f"FLOP-count ceiling: evta's step counts {result['flop_ratio']:.2f}x the HF step's FLOPs, so its "
+              f"throughput can reach at most {result['throughput_ceiling']:.2f}x the HF step's; measured "
+              f"{result['throughput_vs_hf']:.2f}x = {result['efficiency_vs_ceiling']:.2f} of that ceiling")
 
 
 # ---------------------------------------------------------------------------------------------- main
@@ -370,6 +395,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--max-seconds", type=float, default=200.0,
                         help="stop before this many seconds from the start: what would not fit is skipped and "
                              "reported as such")
+    parser.add_argument("--flops", action=argparse.BooleanOptionalAction, default=True,
+                        help="count each step's FLOPs (one more step under torch's FlopCounterMode) for the "
+                             "FLOP-count ceiling of the evta / HF ratio")
     parser.add_argument("--out", default=str(OUT_DIR / "gpu_check.json"), help="where the JSON goes")
     add_idle_argument(parser)
     args = parser.parse_args(argv)
@@ -453,13 +481,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if deadline.fits(0.0):
         model.train()
         reset_peak(args.device)
-        steps = run_steps(evta_step(model, target, optimizer, data[args.batch], cfg, timer), timer, args.warmup,
-                          args.steps, deadline)
+        step = evta_step(model, target, optimizer, data[args.batch], cfg, timer)
+        steps = run_steps(step, timer, args.warmup, args.steps, deadline)
         if steps is None:
             row.update(status="OOM", peak_memory_mb="OOM")
         else:
             row.update(summarize(steps, args.batch), peak_memory_mb=peak_memory_mb(args.device))
             per_window_s = row["total_s"] / args.batch
+            if args.flops and deadline.fits(row["total_s"] * 3):
+                row["flops"] = count_flops(step)
     else:
         row["status"] = SKIPPED
     result["timing"].append(row)
@@ -473,12 +503,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         reference.train()
         optimizer = adamw(reference, cfg)
         reset_peak(args.device)
-        steps = run_steps(reference_step(reference, processor, optimizer, texts, images, args, cfg.grad_clip,
-                                         timer), timer, args.warmup, args.steps, deadline)
+        step = reference_step(reference, processor, optimizer, texts, images, args, cfg.grad_clip, timer)
+        steps = run_steps(step, timer, args.warmup, args.steps, deadline)
         if steps is None:
             row.update(status="OOM", peak_memory_mb="OOM")
         else:
             row.update(summarize(steps, args.batch), peak_memory_mb=peak_memory_mb(args.device))
+            if args.flops and deadline.fits(row["total_s"] * 3):
+                row["flops"] = count_flops(step)
         optimizer.zero_grad(set_to_none=True)
         del reference, optimizer
         release_memory()
@@ -491,6 +523,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 if ref_row[f"{p}_s"] > 0})
         result["ratio"]["total_s"] = evta_row["total_s"] / ref_row["total_s"]
         result["ratio_total"] = result["ratio"]["total_s"]
+        if evta_row.get("flops") and ref_row.get("flops"):
+            # the FLOP-count ceiling: evta's step cannot take less than flops_evta / flops_HF of the HF step's
+            # time at equal hardware efficiency (its extra work is the no-grad target pass); efficiency is that
+            # ceiling over the measured time ratio (1: evta's step runs as efficiently as the HF step)
+            flop_ratio = evta_row["flops"] / ref_row["flops"]
+            result["ratio"]["flops"] = flop_ratio
+            result.update(flop_ratio=flop_ratio, throughput_ceiling=1.0 / flop_ratio,
+                          throughput_vs_hf=ref_row["total_s"] / evta_row["total_s"],
+                          efficiency_vs_ceiling=flop_ratio / result["ratio_total"])
     else:
         result["ratio"]["status"] = evta_row.get("status") or ref_row["status"]
 

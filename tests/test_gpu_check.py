@@ -49,6 +49,10 @@ def test_every_row_is_measured_on_cpu(tmp_path):
     ratio = result["ratio"]
     assert finite(ratio["total_s"]) and ratio["total_s"] == pytest.approx(evta["total_s"] / reference["total_s"])
     assert all(finite(ratio[k]) for k in STEP_PARTS if k != "target_s") and "target_s" not in ratio
+    # the FLOP-count ceiling: evta's step does the HF step's work on the same windows plus a no-grad target pass
+    assert evta["flops"] > reference["flops"] > 0 and ratio["flops"] == pytest.approx(evta["flops"] / reference["flops"])
+    assert result["throughput_ceiling"] == pytest.approx(1 / ratio["flops"]) and result["throughput_ceiling"] < 1
+    assert result["efficiency_vs_ceiling"] == pytest.approx(ratio["flops"] / ratio["total_s"])
     scoring = result["scoring"]
     assert scoring["windows"] == 4 and finite(scoring["windows_per_s"]) and scoring["windows_per_s"] > 0
     memory = result["memory"]
