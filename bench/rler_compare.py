@@ -347,7 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--heldout-episodes", type=int, default=48, help="held-out rollouts per round's policy")
     parser.add_argument("--sigma", type=float, default=0.2, help="exploration std (collection, held-out, GRPO)")
     parser.add_argument("--eval-episodes", type=int, default=100, help="evaluation episodes per split and policy")
-    parser.add_argument("--reward-epochs", type=int, default=5)
+    parser.add_argument("--reward-epochs", type=int, default=30,
+                        help="reward-model epochs per round (TD on 48 rollouts: 5 epochs are ~75 steps, short of "
+                             "converged)")
     parser.add_argument("--reward-data", default="new", choices=["new", "all"])
     parser.add_argument("--iql-steps", type=int, default=2000)
     parser.add_argument("--iql-beta", type=float, default=0.3)
