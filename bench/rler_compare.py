@@ -197,6 +197,16 @@ def _cell(v: float, digits: int = 3) -> str:
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
+def p_floor(pairs: int) -> float:
+    """The smallest two-sided p an exact sign-flip test over ``pairs`` nonzero differences can give."""
+    return 2.0 / 2 ** pairs
+
+
+def min_pairs_for_holm(comparisons: int = 3, alpha: float = 0.05) -> int:
+    """The fewest pairs whose smallest possible p passes Holm's first threshold ``alpha / comparisons``."""
+    return next(n for n in range(1, 64) if p_floor(n) <= alpha / comparisons)
+
+
 def markdown(args: argparse.Namespace, results: dict[str, Any], tests: dict[str, Any], drift: list[dict[str, Any]],
              failed: list[Any]) -> str:
     seeds = sorted({s for per_seed in results.values() for s in per_seed})
@@ -221,6 +231,11 @@ def markdown(args: argparse.Namespace, results: dict[str, Any], tests: dict[str,
             lines.append(f"| {split} | {other} | {t['n']} | {t['mean']:+.3f} | [{t['ci_low']:+.3f}, {t['ci_high']:+.3f}] "
                          f"| {t['p']:.3f} | {t['p_holm']:.3f}{' *' if t['significant'] else ''} "
                          f"| {t['wins']} / {t['losses']} / {t['ties']} |")
+    pairs = min((t["n"] for family in tests.values() for t in family.values()), default=0)
+    if pairs and p_floor(pairs) * 3 > 0.05:  # Holm's smallest threshold over the family of three is 0.05 / 3
+        lines += ["", f"With {pairs} paired seeds an exact sign-flip test cannot give p below 2/2^{pairs} = "
+                  f"{p_floor(pairs):.3f}, so no difference here can pass Holm over three comparisons at 0.05; "
+                  f"{min_pairs_for_holm()} seeds are the fewest that can."]
     if not drift_rounds:
         lines += ["", "**No drift was measured in arm A in any round** (previous model's terminal MSE never "
                   "≥ 0.03 above the adapted one's, within-group τ_a never ≥ 0.1 below, on any seed): the "

@@ -411,6 +411,9 @@ def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
     assert summary["drift"][0]["A_seeds"] == 1 and isinstance(summary["drift_in_any_round"], bool)
     exp = arms / "push-v3-grpo"
     assert "| A: RLER" in (exp / "summary.md").read_text()
+    # one seed per pair here: the summary says no difference can be significant, and how many seeds can be
+    assert "cannot give p below 2/2^1 = 1.000" in (exp / "summary.md").read_text()
+    assert driver.p_floor(4) == 0.125 and driver.min_pairs_for_holm() == 7  # 2/2^7 = 0.016 <= 0.05 / 3
     assert (exp / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     pilot = driver.pilot_command(args, "plate-slide-v3")
