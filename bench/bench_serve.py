@@ -382,6 +382,9 @@ def run_workload(target: Target, model: RewardModel, name: str, frames: int, anc
             "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
             "model_calls": calls, "mean_requests_per_call": (len(latencies) / calls) if calls else None,
+            # the server's own timing of its model calls: percentiles over its recent calls (this workload's
+            # and those before it, the warm-up included)
+            "model_call_ms_p50": after.get("model_call_ms", {}).get("p50"),
             "bad_requests": len(bad_status), "bad_refused": sum(s in (400, 401) for s in bad_status),
             "answers_checked": checked[0], "wrong_answers": len(wrong), "errors": errors[:5],
             "error_count": len(errors), "hit_time_cap": time.monotonic() >= deadline,
@@ -452,13 +455,13 @@ def main() -> int:
             target.close()
     print(f"server: {server}")
     header = f"{'workload':<9} {'conc':>4} {'req':>5} {'req/s':>8} {'win/s':>8} {'p50 ms':>8} {'p99 ms':>8} " \
-             f"{'req/call':>8} {'bad refused':>11} {'wrong':>5} {'errors':>6} {'RSS MB before/after':>20}"
+             f"{'req/call':>8} {'call ms':>7} {'bad refused':>11} {'wrong':>5} {'errors':>6} {'RSS MB before/after':>20}"
     print(header)
     for r in rows:
         rss = f"{fmt(r['memory_before']['rss_mb'], '.0f')}/{fmt(r['memory_after']['rss_mb'], '.0f')}"
         print(f"{r['workload']:<9} {r['concurrency']:>4} {r['good_requests']:>5} {r['throughput_rps']:>8.1f} "
               f"{r['windows_per_s']:>8.1f} {fmt(r['latency_ms_p50']):>8} {fmt(r['latency_ms_p99']):>8} "
-              f"{r['mean_requests_per_call'] or 0:>8.2f} {r['bad_refused']:>5}/{r['bad_requests']:<5} "
+              f"{r['mean_requests_per_call'] or 0:>8.2f} {fmt(r['model_call_ms_p50']):>7} {r['bad_refused']:>5}/{r['bad_requests']:<5} "
               f"{r['wrong_answers']:>5} {r['error_count']:>6} {rss:>20}")
     print(f"\n{'workload':<9} {'hostile kind':<13} {'refused':>7} {'p50 s':>6} {'max s':>6}  outcomes")
     for r in rows:
