@@ -476,22 +476,6 @@ def test_ipv6_loopback(model):
         np.testing.assert_allclose(p, expected(model, "ipv6 task", obs), atol=1e-5)
 
 
-def test_uvloop_event_loop_serves_and_keeps_its_deadlines(model, monkeypatch):
-    pytest.importorskip("uvloop")
-    with RewardServer(model, "127.0.0.1", 0, token=TOKEN, config=ServeConfig(**FAST, event_loop="uvloop")) as srv:
-        obs = observations(9, 12)
-        np.testing.assert_allclose(client(srv).score("uv task", obs), expected(model, "uv task", obs), atol=1e-5)
-        sock = connect(srv)
-        sock.sendall(b"POST /score HTTP/1.1\r\nHost: test\r\n")
-        elapsed, _ = until_closed(sock, trickle=b"X", cap=6)
-        assert elapsed is not None and elapsed < FAST["header_timeout_s"] + 1.5, elapsed
-        status, body = raw_post(srv, b"{" * 1000)
-        assert status == 400 and "nest" in body["error"]
-    monkeypatch.setitem(sys.modules, "uvloop", None)
-    with pytest.raises(RuntimeError, match="pip install uvloop"):
-        RewardServer(model, "127.0.0.1", 0, config=ServeConfig(event_loop="uvloop"))
-
-
 def test_serve_without_the_extra_says_how_to_install(monkeypatch, capsys):
     from evta.cli import main
     from evta.serve import server as serve
@@ -516,7 +500,7 @@ def test_every_config_field_is_a_flag_and_the_old_names_still_parse():
     assert fields <= {a.dest for a in parser._actions}
     values = dict(max_batch=8, max_bytes=1000, max_windows=9, max_frames=10, batch_wait_ms=0.5, request_timeout_s=7.0,
                   max_task_chars=11, task_cache=3, max_json_depth=6, header_timeout_s=1.5, body_timeout_s=2.5,
-                  keep_alive_s=3.5, max_connections=4, shutdown_timeout_s=0.25, event_loop="uvloop")
+                  keep_alive_s=3.5, max_connections=4, shutdown_timeout_s=0.25)
     assert set(values) == fields
     argv = ["--model", "m"]
     for name, value in values.items():

@@ -26,9 +26,6 @@ class ServeRunConfig:
     device: str = opt("cpu", "torch device for the model")
     verbose: bool = opt(False, "log every request")
     threads: int = same_as(ScoreConfig, "threads")
-    switch_interval_ms: float = opt(0.0, "the interpreter's thread switch interval in ms while serving (0: Python's "
-                                         "default, 5 ms); a shorter one hands the lock back to the model's thread "
-                                         "sooner when the HTTP threads are busy")
 
 
 CONFIGS = (ServeRunConfig, ServeConfig)
@@ -46,12 +43,8 @@ def run(args: argparse.Namespace) -> int:
     if token is None and opts.host not in LOOPBACK:
         raise ValueError(f"--host {opts.host}: serving beyond loopback needs --token-file")
     config = dataclass_from_args(ServeConfig, args)  # a bad limit is refused before the model loads
-    if opts.switch_interval_ms < 0:
-        raise ValueError(f"--switch-interval-ms must be >= 0, got {opts.switch_interval_ms}")
     if opts.threads:
         torch.set_num_threads(opts.threads)
-    if opts.switch_interval_ms:
-        sys.setswitchinterval(opts.switch_interval_ms / 1000.0)
     model = load_model(opts.model, device=opts.device)
     server = RewardServer(model, opts.host, opts.port, token=token, config=config, verbose=opts.verbose)
     print(f"evta serve: {opts.model} on {server.url} (token {'required' if token else 'NOT required'}, "

@@ -115,8 +115,6 @@ class ServeConfig:
     max_connections: int = opt(256, "most open connections; one more is answered 503 and closed")
     shutdown_timeout_s: float = opt(5.0, "seconds the server waits at shutdown for requests in flight before "
                                          "cancelling them", aliases=("--shutdown-timeout",))
-    event_loop: str = opt("asyncio", "the event loop: Python's asyncio, or uvloop (libuv; needs the uvloop "
-                                     "package)", choices=("asyncio", "uvloop"))
 
     def __post_init__(self) -> None:
         for name in ("max_batch", "max_bytes", "max_windows", "max_frames", "max_task_chars", "task_cache",
@@ -450,18 +448,6 @@ def serve_packages() -> tuple[Any, Any]:
     return uvicorn, starlette
 
 
-def loop_factory(name: str) -> Any:
-    """The event loop constructor for ``--event-loop`` (None: asyncio's own), or a RuntimeError that says
-    how to install uvloop."""
-    if name == "asyncio":
-        return None
-    try:
-        import uvloop
-    except ImportError as exc:
-        raise RuntimeError("--event-loop uvloop needs the uvloop package: pip install uvloop") from exc
-    return uvloop.new_event_loop
-
-
 def bind_socket(host: str, port: int, backlog: int = 2048) -> socket.socket:
     """A listening TCP socket on ``host`` (an IPv4 or IPv6 address or a name) and ``port`` (0: any free)."""
     family, kind, proto, _, address = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM,
@@ -582,7 +568,6 @@ class RewardServer:
                  config: ServeConfig | None = None, verbose: bool = False):
         uvicorn, _ = serve_packages()
         self.config = config or ServeConfig()
-        self._loop_factory = loop_factory(self.config.event_loop)
         self.token = token
         self.verbose = verbose
         self.metrics = Metrics()
@@ -620,7 +605,7 @@ class RewardServer:
         """Serve in this thread until SIGINT/SIGTERM (answers in flight are finished first)."""
         self._quiet(True)
         try:
-            self._run_loop()
+            asyncio.run(self._uvicorn.serve(sockets=[self.socket]))
         finally:
             self._quiet(False)
 
@@ -641,15 +626,11 @@ class RewardServer:
     def _serve_in_thread(self) -> None:
         self._quiet(True)
         try:
-            self._run_loop()
+            asyncio.run(self._uvicorn.serve(sockets=[self.socket]))
         except BaseException as exc:  # reported by start(); a thread cannot raise to its caller
             self._failure = exc
         finally:
             self._quiet(False)
-
-    def _run_loop(self) -> None:
-        with asyncio.Runner(loop_factory=self._loop_factory) as runner:
-            runner.run(self._uvicorn.serve(sockets=[self.socket]))
 
     def _quiet(self, on: bool) -> None:
         logger = logging.getLogger("uvicorn.error")
