@@ -476,6 +476,19 @@ def test_ipv6_loopback(model):
         np.testing.assert_allclose(p, expected(model, "ipv6 task", obs), atol=1e-5)
 
 
+def test_serve_threads_flag_sets_torch_threads_before_the_model_loads(tmp_path, capsys):
+    from evta.cli import main
+
+    before = torch.get_num_threads()
+    other = 2 if before == 1 else 1
+    try:
+        assert main(["serve", "--model", str(tmp_path / "missing"), "--threads", str(other)]) == 1
+        assert torch.get_num_threads() == other
+        assert "missing" in capsys.readouterr().err
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_serve_without_the_extra_says_how_to_install(monkeypatch, capsys):
     from evta.cli import main
     from evta.serve import server as serve
