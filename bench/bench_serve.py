@@ -385,6 +385,7 @@ def run_workload(target: Target, model: RewardModel, name: str, frames: int, anc
             # the server's own timing of its model calls: percentiles over its recent calls (this workload's
             # and those before it, the warm-up included)
             "model_call_ms_p50": after.get("model_call_ms", {}).get("p50"),
+            "score_stages_ms": after.get("score_stages_ms"),  # the same window; absent from older servers
             "bad_requests": len(bad_status), "bad_refused": sum(s in (400, 401) for s in bad_status),
             "answers_checked": checked[0], "wrong_answers": len(wrong), "errors": errors[:5],
             "error_count": len(errors), "hit_time_cap": time.monotonic() >= deadline,

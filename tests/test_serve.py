@@ -117,6 +117,12 @@ def test_concurrent_requests_share_model_calls(server, model):
     assert metrics["model_calls"] - before < len(jobs)  # several requests were scored in one call
     assert metrics["batch_requests"]["max"] > 1
     assert metrics["score_latency_ms"]["p99"] >= metrics["score_latency_ms"]["p50"] > 0
+    # where the time went: each stage is a part of every good request's latency, so below its p99
+    stages = metrics["score_stages_ms"]
+    assert set(stages) == {"body_read", "parse", "queue", "handoff"}
+    for name, q in stages.items():
+        assert 0 <= q["p50"] <= q["p99"] <= metrics["score_latency_ms"]["p99"], (name, q)
+    assert metrics["model_call_ms"]["p50"] > 0
 
 
 def test_refusals(server):

@@ -11,7 +11,7 @@ Endpoints (JSON in and out):
 * ``GET /health`` — ``{"status": "ok"}``, no token needed (for load balancers).
 * ``GET /info`` — the model's protocol: window, stride, observation spec, and the server's limits.
 * ``GET /metrics`` — request counts by endpoint and status (every path that is not an endpoint counts
-  under ``other``), ``/score`` latency p50/p99, batch sizes, and connection events (refused over the cap,
+  under ``other``), ``/score`` latency p50/p99 and its stages (:data:`SCORE_STAGES`), batch sizes, and connection events (refused over the cap,
   closed by a read timeout, client gone mid-request).
 * ``POST /score`` — ``{"task": str, "observations": {key: {"dtype": "uint8"|"float32", "shape": [N, ...],
   "data": base64}}, "anchors": [t, ...] | "indices": [[i, ...], ...], "frame_skip": 1}`` ->
@@ -90,6 +90,10 @@ DRAIN_BYTES = 1024 * 1024
 BODY_GRACE_S = 1.0
 """The connection-level body deadline trails the application's (which answers 408) by this much."""
 SERVE_EXTRA = "pip install 'evta[serve]'"
+SCORE_STAGES = ("body_read", "parse", "queue", "model", "handoff")
+"""Where a good ``/score`` request's time goes, in order: its body arriving, parsing and validation (a
+worker thread), waiting in the batcher's queue, the model call it joined, and the answer's hand-off from
+the batcher's thread back to the event loop."""
 
 
 @dataclasses.dataclass
@@ -339,6 +343,7 @@ class Metrics:
         self.batch_windows: collections.deque[int] = collections.deque(maxlen=keep)
         self.batch_requests: collections.deque[int] = collections.deque(maxlen=keep)
         self.model_ms: collections.deque[float] = collections.deque(maxlen=keep)
+        self.stage_ms = {name: collections.deque(maxlen=keep) for name in SCORE_STAGES if name != "model"}
         self.model_calls = 0
         self.windows_scored = 0
 
@@ -354,6 +359,11 @@ class Metrics:
         ``client_gone`` (the client left mid-request)."""
         with self.lock:
             self.connections[event] += 1
+
+    def stage(self, name: str, seconds: float) -> None:
+        """One request's time in one of :data:`SCORE_STAGES` (``model`` is counted per call by :meth:`batch`)."""
+        with self.lock:
+            self.stage_ms[name].append(seconds * 1000.0)
 
     def batch(self, requests: int, windows: int, seconds: float) -> None:
         with self.lock:
@@ -378,7 +388,9 @@ class Metrics:
                                       "max": max(self.batch_windows, default=None)},
                     "batch_requests": {"mean": float(np.mean(self.batch_requests)) if self.batch_requests else None,
                                        "max": max(self.batch_requests, default=None)},
-                    "model_call_ms": {"p50": pct(self.model_ms, 50), "p99": pct(self.model_ms, 99)}}
+                    "model_call_ms": {"p50": pct(self.model_ms, 50), "p99": pct(self.model_ms, 99)},
+                    "score_stages_ms": {name: {"p50": pct(values, 50), "p99": pct(values, 99)}
+                                        for name, values in self.stage_ms.items()}}
 
 
 class MicroBatcher:
@@ -392,6 +404,7 @@ class MicroBatcher:
 
     def submit(self, job: ScoreJob) -> Future:
         future: Future = Future()
+        future.submitted = time.perf_counter()  # type: ignore[attr-defined]  # for the queue-wait metric
         self.queue.put((job, future))
         return future
 
@@ -422,6 +435,8 @@ class MicroBatcher:
             batch = [(job, future) for job, future in batch if future.set_running_or_notify_cancel()]
             windows = sum(job.num_windows for job, _ in batch)
             started = time.perf_counter()
+            for _, future in batch:
+                self.metrics.stage("queue", started - future.submitted)
             try:
                 results = self.scorer.score([job for job, _ in batch]) if batch else []
             except Exception as exc:  # a model failure answers every request of the batch with 500
@@ -740,7 +755,9 @@ class RewardServer:
                                 started, close=self._close_unread(request))
         try:
             body = await asyncio.wait_for(self._read_body(request, c.max_bytes), timeout=c.body_timeout_s)
+            read = time.perf_counter()
             job = await run_in_threadpool(self.scorer.parse_body, body)
+            parsed = time.perf_counter()
             del body
         except RequestError as exc:  # a 413 mid-stream leaves the rest of a chunked body unread: close
             return self._answer(request, exc.status, {"error": str(exc)}, started, close=exc.status == 413 and chunked)
@@ -759,6 +776,8 @@ class RewardServer:
             return self._answer(request, 503, {"error": "scoring timed out"}, started)
         except Exception as exc:  # the model raised: report it, keep serving
             return self._answer(request, 500, {"error": f"scoring failed: {type(exc).__name__}: {exc}"}, started)
+        self.metrics.stage("body_read", read - started)
+        self.metrics.stage("parse", parsed - read)
         return self._answer(request, 200, {"p": p.tolist(), "windows": int(len(p))}, started)
 
     @staticmethod
@@ -770,25 +789,25 @@ class RewardServer:
             body += chunk
         return body
 
-    @staticmethod
-    async def _result(future: Future, timeout: float) -> Any:
+    async def _result(self, future: Future, timeout: float) -> Any:
         """The batcher's answer, awaited without blocking the event loop; on timeout the job still runs,
         its answer is dropped."""
         loop = asyncio.get_running_loop()
         waiter = loop.create_future()
 
-        def transfer(done: Future) -> None:
+        def transfer(done: Future, finished: float) -> None:
             if waiter.done():
                 return
             exc = done.exception()
             if exc is not None:
                 waiter.set_exception(exc)
             else:
+                self.metrics.stage("handoff", time.perf_counter() - finished)
                 waiter.set_result(done.result())
 
         def on_done(done: Future) -> None:
             with contextlib.suppress(RuntimeError):  # the loop has closed: nobody waits any more
-                loop.call_soon_threadsafe(transfer, done)
+                loop.call_soon_threadsafe(transfer, done, time.perf_counter())
 
         future.add_done_callback(on_done)
         return await asyncio.wait_for(waiter, timeout)
