@@ -11,8 +11,8 @@ Endpoints (JSON in and out):
 * ``GET /health`` — ``{"status": "ok"}``, no token needed (for load balancers).
 * ``GET /info`` — the model's protocol: window, stride, observation spec, and the server's limits.
 * ``GET /metrics`` — request counts by endpoint and status (every path that is not an endpoint counts
-  under ``other``), ``/score`` latency p50/p99 and its stages (:data:`SCORE_STAGES`), batch sizes, and connection events (refused over the cap,
-  closed by a read timeout, client gone mid-request).
+  under ``other``), ``/score`` latency p50/p99 and its stages (:data:`SCORE_STAGES`), batch sizes, and
+  connection events (refused over the cap, closed by a read timeout, client gone mid-request).
 * ``POST /score`` — ``{"task": str, "observations": {key: {"dtype": "uint8"|"float32", "shape": [N, ...],
   "data": base64}}, "anchors": [t, ...] | "indices": [[i, ...], ...], "frame_skip": 1}`` ->
   ``{"p": [...], "windows": n}``. ``anchors`` score the protocol windows ending at those frames;
