@@ -232,10 +232,11 @@ def markdown(args: argparse.Namespace, results: dict[str, Any], tests: dict[str,
                          f"| {t['p']:.3f} | {t['p_holm']:.3f}{' *' if t['significant'] else ''} "
                          f"| {t['wins']} / {t['losses']} / {t['ties']} |")
     pairs = min((t["n"] for family in tests.values() for t in family.values()), default=0)
-    if pairs and p_floor(pairs) * 3 > 0.05:  # Holm's smallest threshold over the family of three is 0.05 / 3
+    family = max((len(f) for f in tests.values()), default=0)  # Holm runs over each split's comparisons
+    if pairs and pairs < min_pairs_for_holm(family):
         lines += ["", f"With {pairs} paired seeds an exact sign-flip test cannot give p below 2/2^{pairs} = "
-                  f"{p_floor(pairs):.3f}, so no difference here can pass Holm over three comparisons at 0.05; "
-                  f"{min_pairs_for_holm()} seeds are the fewest that can."]
+                  f"{p_floor(pairs):.3f}, so no difference here can pass Holm over {family} comparisons at 0.05; "
+                  f"{min_pairs_for_holm(family)} seeds are the fewest that can."]
     if not drift_rounds:
         lines += ["", "**No drift was measured in arm A in any round** (previous model's terminal MSE never "
                   "≥ 0.03 above the adapted one's, within-group τ_a never ≥ 0.1 below, on any seed): the "

@@ -413,6 +413,7 @@ def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
     assert "| A: RLER" in (exp / "summary.md").read_text()
     # one seed per pair here: the summary says no difference can be significant, and how many seeds can be
     assert "cannot give p below 2/2^1 = 1.000" in (exp / "summary.md").read_text()
+    assert "pass Holm over 3 comparisons" in (exp / "summary.md").read_text()  # A − B, A − C, A − D
     assert driver.p_floor(4) == 0.125 and driver.min_pairs_for_holm() == 7  # 2/2^7 = 0.016 <= 0.05 / 3
     assert (exp / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
