@@ -90,10 +90,10 @@ DRAIN_BYTES = 1024 * 1024
 BODY_GRACE_S = 1.0
 """The connection-level body deadline trails the application's (which answers 408) by this much."""
 SERVE_EXTRA = "pip install 'evta[serve]'"
-SCORE_STAGES = ("body_read", "parse", "queue", "model", "handoff")
+SCORE_STAGES = ("body_read", "parse", "queue", "handoff")
 """Where a good ``/score`` request's time goes, in order: its body arriving, parsing and validation (a
-worker thread), waiting in the batcher's queue, the model call it joined, and the answer's hand-off from
-the batcher's thread back to the event loop."""
+worker thread), waiting in the batcher's queue, then the model call it joined (timed per call, as
+``model_call_ms``), and the answer's hand-off from the batcher's thread back to the event loop."""
 
 
 @dataclasses.dataclass
@@ -343,7 +343,7 @@ class Metrics:
         self.batch_windows: collections.deque[int] = collections.deque(maxlen=keep)
         self.batch_requests: collections.deque[int] = collections.deque(maxlen=keep)
         self.model_ms: collections.deque[float] = collections.deque(maxlen=keep)
-        self.stage_ms = {name: collections.deque(maxlen=keep) for name in SCORE_STAGES if name != "model"}
+        self.stage_ms = {name: collections.deque(maxlen=keep) for name in SCORE_STAGES}
         self.model_calls = 0
         self.windows_scored = 0
 
@@ -361,7 +361,7 @@ class Metrics:
             self.connections[event] += 1
 
     def stage(self, name: str, seconds: float) -> None:
-        """One request's time in one of :data:`SCORE_STAGES` (``model`` is counted per call by :meth:`batch`)."""
+        """One request's time in one of :data:`SCORE_STAGES`."""
         with self.lock:
             self.stage_ms[name].append(seconds * 1000.0)
 
