@@ -125,6 +125,21 @@ def test_concurrent_requests_share_model_calls(server, model):
     assert metrics["model_call_ms"]["p50"] > 0
 
 
+def test_small_bodies_parse_on_the_event_loop_large_ones_in_a_worker(server, model, monkeypatch):
+    from evta.serve import server as serve
+
+    seen: list[str] = []
+    parse_body = server.scorer.parse_body
+    monkeypatch.setattr(server.scorer, "parse_body", lambda body: (seen.append(threading.current_thread().name),
+                                                                   parse_body(body))[1])
+    obs = observations(6, 7)
+    for limit in (serve.INLINE_PARSE_BYTES, 0):  # the default routes this body inline; 0 sends every body out
+        monkeypatch.setattr(serve, "INLINE_PARSE_BYTES", limit)
+        np.testing.assert_allclose(client(server).score("t", obs), expected(model, "t", obs), atol=1e-5)
+    loop_thread = server._thread.name
+    assert seen[0] == loop_thread and seen[1] != loop_thread, seen
+
+
 def test_refusals(server):
     good = {"task": "t", "observations": {k: encode_array(v) for k, v in observations(4, 1).items()}}
     assert raw_post(server, json.dumps(good).encode(), token=None)[0] == 401
@@ -495,11 +510,12 @@ def test_serve_threads_flag_sets_torch_threads_before_the_model_loads(tmp_path, 
         torch.set_num_threads(before)
 
 
-def test_serve_without_the_extra_says_how_to_install(monkeypatch, capsys):
+@pytest.mark.parametrize("package", ["uvicorn", "orjson", "pybase64"])
+def test_serve_without_the_extra_says_how_to_install(monkeypatch, capsys, package):
     from evta.cli import main
     from evta.serve import server as serve
 
-    monkeypatch.setitem(sys.modules, "uvicorn", None)
+    monkeypatch.setitem(sys.modules, package, None)
     with pytest.raises(RuntimeError, match=r"pip install 'evta\[serve\]'"):
         serve.serve_packages()
     assert main(["serve", "--model", "no-such-dir"]) == 1

@@ -90,9 +90,12 @@ DRAIN_BYTES = 1024 * 1024
 BODY_GRACE_S = 1.0
 """The connection-level body deadline trails the application's (which answers 408) by this much."""
 SERVE_EXTRA = "pip install 'evta[serve]'"
+# Bodies up to this size are parsed on the event loop (about 1.5 ms at most with orjson and pybase64); larger
+# ones in a worker thread, so that one big request cannot stall the other connections.
+INLINE_PARSE_BYTES = 1024 * 1024
 SCORE_STAGES = ("body_read", "parse", "queue", "handoff")
-"""Where a good ``/score`` request's time goes, in order: its body arriving, parsing and validation (a
-worker thread), waiting in the batcher's queue, then the model call it joined (timed per call, as
+"""Where a good ``/score`` request's time goes, in order: its body arriving, parsing and validation (on
+the event loop, or a worker thread for bodies over ``INLINE_PARSE_BYTES``), waiting in the batcher's queue, then the model call it joined (timed per call, as
 ``model_call_ms``), and the answer's hand-off from the batcher's thread back to the event loop."""
 
 
@@ -770,7 +773,8 @@ class RewardServer:
         try:
             body = await asyncio.wait_for(self._read_body(request, c.max_bytes), timeout=c.body_timeout_s)
             read = time.perf_counter()
-            job = await run_in_threadpool(self.scorer.parse_body, body)
+            job = (self.scorer.parse_body(body) if len(body) <= INLINE_PARSE_BYTES
+                   else await run_in_threadpool(self.scorer.parse_body, body))
             parsed = time.perf_counter()
             del body
         except RequestError as exc:  # a 413 mid-stream leaves the rest of a chunked body unread: close
