@@ -101,6 +101,11 @@ SMOKE: dict[str, Smoke] = {
     "context_ablation": Smoke(lambda t, r: ["--episodes", "4", "--epochs", "1", "--seeds", "0",
                                             "--out", str(t / "out.json")]),
     "rl_table": Smoke(lambda t, r: ["--summary-only", "--out-dir", str(t / "table")], "table/table.json"),
+    "serve_alternate": Smoke(lambda t, r: ["--arm", f"a={ROOT / 'src'}", "--arm", f"b={ROOT / 'src'}", "--rounds", "1",
+                                           "--out-dir", str(t / "alt"), "--busy-ok",
+                                           "--bench-args=--requests 4 --concurrency 2 --hostile 0 --warmup 1 "
+                                           "--image-size 16 --threads 1 --time-cap 60"],
+                             "alt/summary.json", needs=("uvicorn", "starlette")),
     "state_only": Smoke(lambda t, r: ["--run", str(r), "--epochs", "1", "--text-encoder", "hash",
                                       "--out", str(t / "out.json")],
                         reads_run=True),

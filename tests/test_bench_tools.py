@@ -119,3 +119,36 @@ def test_rl_table_pairs_cells_and_counts_mixed_groups():
     assert paired["mc"]["mean"] == pytest.approx(0.0) and paired["mc"]["ties"] == 6
     assert paired["bc"]["mean"] == pytest.approx(0.21)
     assert paired["sparse"]["p_holm"] >= paired["sparse"]["p"]
+
+
+def _serve_result(rps: float, wps: float, wrong: int = 0) -> dict:
+    workload = {"throughput_rps": rps, "latency_ms_p50": 100.0, "latency_ms_p99": 200.0, "model_call_ms_p50": 50.0,
+                "wrong_answers": wrong, "error_count": 0}
+    return {"meta": {"load_at_start": 0.2},
+            "results": [{"workload": "online", "windows_per_s": rps, **workload},
+                        {"workload": "episode", "windows_per_s": wps, **workload, "throughput_rps": wps / 50,
+                         "wrong_answers": 0}]}
+
+
+def test_serve_alternate_rotates_and_pairs_rounds(tmp_path):
+    import serve_alternate as alt
+
+    assert [alt.order(["a", "b", "c"], r) for r in (1, 2, 3, 4)] == [
+        ["a", "b", "c"], ["b", "c", "a"], ["c", "a", "b"], ["a", "b", "c"]]
+    for r, (new, old) in enumerate([(60, 50), (55, 56), (70, 52)], start=1):
+        (tmp_path / f"new_{r}.json").write_text(json.dumps(_serve_result(new, 10 * new, wrong=r == 2)))
+        (tmp_path / f"old_{r}.json").write_text(json.dumps(_serve_result(old, 10 * old)))
+    (tmp_path / "new_4.json").write_text(json.dumps(_serve_result(99, 990)))  # no partner: not paired
+    summary = alt.summarise(["new", "old"], tmp_path, "old")
+    assert summary["arms"]["new"]["rounds"] == [1, 2, 3, 4] and summary["arms"]["new"]["wrong"] == 1
+    paired = summary["paired"]["new"]
+    assert paired["rounds"] == [1, 2, 3]
+    assert paired["rps"]["mean"] == pytest.approx((10 - 1 + 18) / 3)
+    assert (paired["rps"]["wins"], paired["rps"]["losses"]) == (2, 1)
+    assert paired["episode_wps"]["mean"] == pytest.approx(90.0)
+    assert "old" not in summary["paired"]
+    (tmp_path / "bad_1.json").write_text(json.dumps({"meta": {}, "results": []}))
+    with pytest.raises(SystemExit, match="bad_1.json"):
+        alt.summarise(["bad", "old"], tmp_path, "old")
+    with pytest.raises(SystemExit, match="NAME=SRC"):
+        alt.parse_arms(["new", "old=src"])
