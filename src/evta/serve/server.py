@@ -90,13 +90,14 @@ DRAIN_BYTES = 1024 * 1024
 BODY_GRACE_S = 1.0
 """The connection-level body deadline trails the application's (which answers 408) by this much."""
 SERVE_EXTRA = "pip install 'evta[serve]'"
-# Bodies up to this size are parsed on the event loop (about 1.5 ms at most with orjson and pybase64); larger
-# ones in a worker thread, so that one big request cannot stall the other connections.
+# Bodies up to this size are parsed on the event loop (0.83 ms for the load test's 288 KiB online request
+# with orjson and pybase64, growing with the body); larger ones in a worker thread, so that one big request
+# cannot stall the other connections.
 INLINE_PARSE_BYTES = 1024 * 1024
 SCORE_STAGES = ("body_read", "parse", "queue", "handoff")
 """Where a good ``/score`` request's time goes, in order: its body arriving, parsing and validation (on
-the event loop, or a worker thread for bodies over ``INLINE_PARSE_BYTES``), waiting in the batcher's queue, then the model call it joined (timed per call, as
-``model_call_ms``), and the answer's hand-off from the batcher's thread back to the event loop."""
+the event loop, or a worker thread for bodies over ``INLINE_PARSE_BYTES``), waiting in the batcher's
+queue, then the model call it joined (timed per call, as ``model_call_ms``), and the answer's hand-off from the batcher's thread back to the event loop."""
 
 
 @dataclasses.dataclass
@@ -468,8 +469,8 @@ def serve_packages() -> tuple[Any, Any]:
 
 def body_codecs() -> tuple[Any, Any]:
     """``(loads, b64decode)`` for request bodies: orjson and pybase64, which decode a request's JSON and
-    base64 frames about 4× and 60× faster than the standard library (a request's parse drops from ~5 ms
-    to ~0.4 ms of held interpreter lock at 2 × 64 px cameras × 9 frames). Same accepted inputs, except
+    base64 frames several times faster than the standard library (parsing the load test's 288 KiB online
+    request: 4.2 ms with ``json`` and ``base64``, 0.83 ms with these; docs/SERVE.md). Same accepted inputs, except
     that orjson also refuses NaN/Infinity literals and integers beyond 64 bits."""
     try:
         import orjson
