@@ -178,9 +178,9 @@ def test_iql_step_reduces_loss_and_caps_weights():
     learner = IQL(actor, IQLConfig(hidden=(16,), critic_lr=1e-2, value_lr=1e-2, actor_lr=1e-2,
                                    advantage_scale="none"))
     batch = _batch(data, np.arange(len(data)))
-    before = {k: float(v) for k, v in learner.losses(batch).items()}
+    before = {k: float(v.detach()) for k, v in learner.losses(batch).items()}
     learner.update(batch)
-    after = {k: float(v) for k, v in learner.losses(batch).items()}
+    after = {k: float(v.detach()) for k, v in learner.losses(batch).items()}
     assert after["q"] < before["q"]
     assert after["value"] < before["value"]
     assert after["actor"] < before["actor"]
