@@ -386,8 +386,10 @@ def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[t
         for name, v in extra.get("paired", {}).items():
             lines.append(f"\n`{name}`: {v['mean']:+.3f} [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], p {v['p']:.4f} "
                          f"({v['n']} pairs)")
-    lines += ["", f"Wall time of the runs so far: {meta['wall_seconds'] / 3600:.2f} h with {args.workers} processes; "
-              f"command: `{meta['command']}`."]
+    wall = (f"{meta['wall_seconds'] / 3600:.2f} h over the {meta['runs_finished']} run(s) that finished"
+            if meta["runs_finished"] else "not recorded (no run has finished; a stopped run records none)")
+    lines += ["", f"Wall time: {wall}; the cells' own time: {meta['cell_seconds'] / 3600:.2f} h, {args.workers} "
+              f"at a time. Command: `{meta['command']}`."]
     return "\n".join(lines) + "\n"
 
 
@@ -533,7 +535,8 @@ def main() -> None:
         write_json(runs_path, runs)
     meta = {"args": {k: v for k, v in vars(args).items() if k not in ("background", "summary_only", "pilot")},
             "command": " ".join(["bench/rl_table.py", *[a for a in sys.argv[1:] if a != "--summary-only"]]),
-            "wall_seconds": float(sum(r["seconds"] for r in runs)), "cell_seconds": float(sum(c["seconds"] for c in cells))}
+            "wall_seconds": float(sum(r["seconds"] for r in runs)), "runs_finished": len(runs),
+            "cell_seconds": float(sum(c["seconds"] for c in cells))}
     write_json(out_dir / "table.json", {"meta": meta, "summary": summary, "extra": extra,
                                         "prepared": {f"{t}/{o}": v for (t, o), v in prepared.items()}, "cells": cells})
     md = markdown(args, summary, prepared, extra, args.tasks, list(args.rewards), meta)
