@@ -97,7 +97,8 @@ INLINE_PARSE_BYTES = 1024 * 1024
 SCORE_STAGES = ("body_read", "parse", "queue", "handoff")
 """Where a good ``/score`` request's time goes, in order: its body arriving, parsing and validation (on
 the event loop, or a worker thread for bodies over ``INLINE_PARSE_BYTES``), waiting in the batcher's
-queue, then the model call it joined (timed per call, as ``model_call_ms``), and the answer's hand-off from the batcher's thread back to the event loop."""
+queue, then the model call it joined (timed per call, as ``model_call_ms``), and the answer's hand-off
+from the batcher's thread back to the event loop."""
 
 
 @dataclasses.dataclass
@@ -162,8 +163,8 @@ _NOT_BRACKETS = bytes(sorted(set(range(256)) - set(b"[]{}")))
 def json_nesting(body: bytes | bytearray, max_containers: int | None = None) -> tuple[int, int]:
     """``(deepest nesting, number of arrays and objects)`` of a JSON text, brackets inside strings not
     counted. Runs in regular expressions and numpy, without recursion, so it can measure a hostile body
-    before the JSON parser reads it. Past ``max_containers`` it stops
-    counting: the count is then ``max_containers + 1`` and the depth that of the brackets counted."""
+    before the JSON parser reads it. Past ``max_containers`` it stops counting: the count is then
+    ``max_containers + 1`` and the depth that of the brackets counted."""
     structure = _JSON_STRING.sub(b"", body).translate(None, _NOT_BRACKETS)
     if not structure:
         return 0, 0
@@ -470,8 +471,8 @@ def serve_packages() -> tuple[Any, Any]:
 def body_codecs() -> tuple[Any, Any]:
     """``(loads, b64decode)`` for request bodies: orjson and pybase64, which decode a request's JSON and
     base64 frames several times faster than the standard library (parsing the load test's 288 KiB online
-    request: 4.2 ms with ``json`` and ``base64``, 0.83 ms with these; docs/SERVE.md). Same accepted inputs, except
-    that orjson also refuses NaN/Infinity literals and integers beyond 64 bits."""
+    request: 4.2 ms with ``json`` and ``base64``, 0.83 ms with these; docs/SERVE.md). Same accepted
+    inputs, except that orjson also refuses NaN/Infinity literals and integers beyond 64 bits."""
     try:
         import orjson
         import pybase64
