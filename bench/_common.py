@@ -99,6 +99,11 @@ def cpu_has_bf16() -> bool:
     return any(f in flags.split() for f in ("amx_bf16", "avx512_bf16"))
 
 
+def fmt(value: float | None, spec: str = ".1f", missing: str = "-") -> str:
+    """A table cell: ``value`` in ``spec``, or ``missing`` where there is no value."""
+    return missing if value is None else format(value, spec)
+
+
 def write_json(result: dict[str, Any], path: str | os.PathLike) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -59,9 +59,9 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 try:
-    from _common import add_idle_argument, require_idle
+    from _common import add_idle_argument, fmt, require_idle
 except ImportError:  # imported as bench.bench_serve
-    from bench._common import add_idle_argument, require_idle
+    from bench._common import add_idle_argument, fmt, require_idle
 
 import numpy as np
 import torch
@@ -391,10 +391,6 @@ def run_workload(target: Target, model: RewardModel, name: str, frames: int, anc
             "error_count": len(errors), "hit_time_cap": time.monotonic() >= deadline,
             "memory_before": memory_before, "memory_after": memory_after,
             "hostile": [summarise_hostile(kind, hostile_runs[kind]) for kind in HOSTILE_KINDS]}
-
-
-def fmt(value: float | None, spec: str = ".1f") -> str:
-    return "-" if value is None else format(value, spec)
 
 
 def main() -> int:

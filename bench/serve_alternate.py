@@ -37,7 +37,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import load_average, write_json  # noqa: E402
+from _common import fmt, load_average, write_json  # noqa: E402
 from evta.eval.stats import paired_comparison  # noqa: E402
 
 BENCH_SERVE = Path(__file__).resolve().parent / "bench_serve.py"
@@ -70,11 +70,11 @@ def wait_idle(below: float, poll_s: float = 5.0) -> float:
 
 
 def run_one(name: str, src: Path, out: Path, bench_args: list[str], busy_ok: bool, idle_below: float) -> None:
-    load = None if busy_ok else wait_idle(idle_below)
+    load = load_average() if busy_ok else wait_idle(idle_below)
     argv = [sys.executable, str(BENCH_SERVE), "--server-src", str(src), *bench_args, "--out", str(out)]
     if busy_ok:
         argv.append("--busy-ok")
-    print(f"[{time.strftime('%H:%M:%S')}] {name}: load {load if load is not None else load_average()}", flush=True)
+    print(f"[{time.strftime('%H:%M:%S')}] {name}: load {load}", flush=True)
     log = out.with_suffix(".log")
     with log.open("w") as fh:
         code = subprocess.call(argv, stdout=fh, stderr=subprocess.STDOUT)
@@ -98,8 +98,12 @@ def read_run(path: Path) -> dict[str, Any]:
 
 
 def summarise(arms: list[str], out_dir: Path, reference: str) -> dict[str, Any]:
-    runs = {a: {int(p.stem.rsplit("_", 1)[1]): read_run(p) for p in out_dir.glob(f"{a}_*.json")
-                if p.stem.rsplit("_", 1)[1].isdigit()} for a in arms}
+    runs: dict[str, dict[int, dict[str, Any]]] = {a: {} for a in arms}
+    for path in out_dir.glob("*_*.json"):  # NAME_ROUND.json; an arm's name may itself hold "_"
+        name, _, round_ = path.stem.rpartition("_")
+        if name in runs and round_.isdigit():
+            runs[name][int(round_)] = read_run(path)
+
     def med(values: list[float | None]) -> float | None:
         values = [v for v in values if v is not None]
         return statistics.median(values) if values else None
@@ -127,18 +131,16 @@ def summarise(arms: list[str], out_dir: Path, reference: str) -> dict[str, Any]:
     return {"reference": reference, "arms": per_arm, "paired": paired}
 
 
-def fmt(value: float | None, spec: str = ".1f") -> str:
-    return "—" if value is None else format(value, spec)
-
-
 def print_table(summary: dict[str, Any]) -> None:
     print("| server | online req/s per run (round order) | mean | online p50 / p99 ms (medians) "
           "| episode windows/s (mean) | model call ms (median) | wrong / errors |")
     print("|---|---|---|---|---|---|---|")
     for a, s in summary["arms"].items():
-        print(f"| {a} | {', '.join(f'{v:.1f}' for v in s['rps']) or '—'} | {fmt(s['rps_mean'])} | "
-              f"{fmt(s['p50_median'], '.0f')} / {fmt(s['p99_median'], '.0f')} | {fmt(s['episode_wps_mean'], '.0f')} | "
-              f"{fmt(s['call_ms_median'], '.0f')} | {s['wrong']} / {s['errors']} |")
+        cells = [", ".join(f"{v:.1f}" for v in s["rps"]) or "—", fmt(s["rps_mean"], missing="—"),
+                 f"{fmt(s['p50_median'], '.0f', '—')} / {fmt(s['p99_median'], '.0f', '—')}",
+                 fmt(s["episode_wps_mean"], ".0f", "—"), fmt(s["call_ms_median"], ".0f", "—"),
+                 f"{s['wrong']} / {s['errors']}"]
+        print(f"| {a} | " + " | ".join(cells) + " |")
     if summary["paired"]:
         print(f"\n| {'arm'} − {summary['reference']} | rounds | online req/s: mean [95 % CI] | won / lost | p "
               f"| episode windows/s: mean [95 % CI] | won / lost | p |")

@@ -147,6 +147,10 @@ def test_serve_alternate_rotates_and_pairs_rounds(tmp_path):
     assert (paired["rps"]["wins"], paired["rps"]["losses"]) == (2, 1)
     assert paired["episode_wps"]["mean"] == pytest.approx(90.0)
     assert "old" not in summary["paired"]
+    (tmp_path / "new_x_7.json").write_text(json.dumps(_serve_result(1, 10)))  # an arm named new_x is not new's
+    both = alt.summarise(["new", "new_x", "old"], tmp_path, "old")["arms"]
+    assert both["new"]["rounds"] == [1, 2, 3, 4] and both["new_x"]["rounds"] == [7]
+    (tmp_path / "new_x_7.json").unlink()
     (tmp_path / "bad_1.json").write_text(json.dumps({"meta": {}, "results": []}))
     with pytest.raises(SystemExit, match="bad_1.json"):
         alt.summarise(["bad", "old"], tmp_path, "old")
