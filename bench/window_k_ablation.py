@@ -7,8 +7,11 @@ existing `evta demo --out` directory is linked into each cell's directory, so no
     .venv/bin/python bench/window_k_ablation.py --data runs/demo --out runs/ablation --summary-only
 
 The paper (its Table on w and K) reports w = 5 and K = 16 best. Cells: w ∈ {1, 3, 5, 8} at K = 16 and
-K ∈ {4, 16, 64} at w = 5 (w = 5, K = 16 is shared). Prints a markdown table and writes
-bench/out/window_k_ablation.json. Hours on 2 cores: run it in the background (nohup) from a worktree.
+K ∈ {4, 16, 64} at w = 5 (w = 5, K = 16 is shared). `--cells w5_k4 w5_k64` runs only those, so two
+processes (`--threads 1` each) can share the cores. Prints a markdown table with each cell's held-out
+metrics beside its model selection (epochs run, best epoch, validation Brier on the training rollouts'
+split: the score a setting may be chosen on) and writes bench/out/window_k_ablation.json. Hours on 2
+cores: run it in the background (nohup) from a worktree.
 """
 
 from __future__ import annotations
@@ -30,29 +33,52 @@ def cells() -> list[tuple[int, int]]:
     return sorted(set(grid), key=lambda c: (c[1] != 16, c))
 
 
-def run_cell(data: Path, out: Path, window: int, interval: int, seed: int) -> Path:
-    cell = out / f"w{window}_k{interval}"
+def cell_name(window: int, interval: int) -> str:
+    return f"w{window}_k{interval}"
+
+
+def run_cell(data: Path, out: Path, window: int, interval: int, seed: int, threads: int) -> Path:
+    cell = out / cell_name(window, interval)
     cell.mkdir(parents=True, exist_ok=True)
     link = cell / "data"
     if not link.exists():
         link.symlink_to((data / "data").resolve(), target_is_directory=True)
     cmd = [sys.executable, "-m", "evta.cli", "demo", "--preset", "demo", "--methods", "td", "--seeds", str(seed),
-           "--window", str(window), "--ema-every", str(interval), "--out", str(cell), "--no-progress"]
+           "--window", str(window), "--ema-every", str(interval), "--out", str(cell), "--no-progress",
+           "--jobs", "1"] + (["--threads", str(threads)] if threads else [])
     print("+", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
     return cell
 
 
-def summary(out: Path) -> list[dict]:
+def selection(cell: Path, seed: int) -> dict:
+    """Epochs run, best epoch (from 1) and best validation score of the cell's TD run, from its train log."""
+    path = cell / "runs" / f"seed{seed}" / "td" / "train_log.json"
+    if not path.exists():
+        return {}
+    log = json.loads(path.read_text())
+    best = log.get("best_epoch")
+    return {"epochs_run": log.get("epoch"), "best_epoch": None if best is None else best + 1,
+            "steps": log.get("step"), "val_brier": log.get("best_score"),
+            "epoch_cap": (log.get("config") or {}).get("epochs")}
+
+
+def summary(out: Path, seed: int = 0) -> list[dict]:
     rows = []
     for window, interval in cells():
-        path = out / f"w{window}_k{interval}" / "results.json"
+        cell = out / cell_name(window, interval)
+        path = cell / "results.json"
         if not path.exists():
             rows.append({"window": window, "ema_every": interval, "done": False})
             continue
         avg = json.loads(path.read_text())["evta"]["average"]
-        rows.append({"window": window, "ema_every": interval, "done": True, **{k: avg.get(k) for k in METRICS}})
+        rows.append({"window": window, "ema_every": interval, "done": True, **{k: avg.get(k) for k in METRICS},
+                     **selection(cell, seed)})
     return rows
+
+
+def _cell(value, fmt: str) -> str:
+    return "—" if value is None else format(value, fmt)
 
 
 def main() -> None:
@@ -60,20 +86,29 @@ def main() -> None:
     ap.add_argument("--data", required=True, help="an `evta demo --out` directory whose data/ the cells share")
     ap.add_argument("--out", required=True, help="one subdirectory per cell")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cells", nargs="+", metavar="wW_kK", help="run only these cells (default: all of them)")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads per cell (0: evta demo's default)")
     ap.add_argument("--summary-only", action="store_true", help="only print the table of the finished cells")
     ap.add_argument("--json", default="bench/out/window_k_ablation.json")
     args = ap.parse_args()
     out = Path(args.out)
     if not (Path(args.data) / "data").is_dir():
         raise SystemExit(f"{args.data}: no data/ directory (run `evta demo --out {args.data}` first)")
+    known = {cell_name(w, k): (w, k) for w, k in cells()}
+    unknown = sorted(set(args.cells or ()) - set(known))
+    if unknown:
+        raise SystemExit(f"--cells: unknown {unknown}; the cells are {sorted(known)}")
     if not args.summary_only:
-        for window, interval in cells():
-            run_cell(Path(args.data), out, window, interval, args.seed)
-    rows = summary(out)
-    print("\n| w | K | VOC | VROC | terminal MSE | τ_a |\n|---|---|---|---|---|---|")
+        for name, (window, interval) in known.items():
+            if args.cells is None or name in args.cells:
+                run_cell(Path(args.data), out, window, interval, args.seed, args.threads)
+    rows = summary(out, args.seed)
+    print("\n| w | K | VOC | VROC | terminal MSE | τ_a | epochs run (best) | val Brier |\n"
+          "|---|---|---|---|---|---|---|---|")
     for r in rows:
-        vals = " | ".join(f"{r[k]:.3f}" if r.get("done") and r.get(k) is not None else "—" for k in METRICS)
-        print(f"| {r['window']} | {r['ema_every']} | {vals} |")
+        vals = " | ".join(_cell(r.get(k), ".3f") for k in METRICS)
+        epochs = "—" if r.get("epochs_run") is None else f"{r['epochs_run']} ({_cell(r.get('best_epoch'), 'd')})"
+        print(f"| {r['window']} | {r['ema_every']} | {vals} | {epochs} | {_cell(r.get('val_brier'), '.4f')} |")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1) + "\n")
     print(f"wrote {args.json}")
