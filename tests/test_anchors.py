@@ -179,3 +179,35 @@ def test_td_lambda_targets_come_from_consecutive_anchors(walks):
     last = np.cumsum(batch.segments) - 1
     assert torch.allclose(y[last], y0[last])  # the chunk's last anchor keeps its one-step target
     assert torch.all((y >= 0) & (y <= 1))
+
+
+def test_terminal_tuples_get_no_target_pass_and_the_same_targets(walks):
+    """A terminal tuple's target is z, so its x_t⁺ is not encoded; every other row's bootstrap equals the
+    target network's p̂ on its own x_t⁺ window, scored alone."""
+    from evta.data.windows import compact, index_stride, next_window_indices
+    from evta.training.loop import forward_windows, regression_targets
+
+    cfg = _cfg(anchor_every=4)
+    source = EpisodeSource(walks)
+    ids = list(range(len(walks)))
+    model = build_model(source, ids, cfg)
+    target = model.make_target()
+    chunks = epoch_chunks(source, ids, 8, 0, 0, stride=2, anchor_every=4)[:24]
+    batch = build_batch(source, chunks, cfg, model.observation_keys)
+    terminal = batch.terminal.numpy() > 0.5
+    assert terminal.any() and not terminal.all()
+    assert batch.next_rows.tolist() == np.flatnonzero(~terminal).tolist()
+    assert len(batch.next_local) == (~terminal).sum()
+    y = regression_targets(batch, cfg, target)
+    for row, (i, anchors, _) in enumerate(chunks):
+        ep = source[i]
+        if terminal[row]:
+            assert float(y[row]) == ep.target
+            continue
+        step = index_stride(cfg.stride, ep.frame_skip)
+        window = next_window_indices(np.asarray(anchors), ep.num_frames - 1, cfg.window, step, cfg.shifted_next)
+        uniq, local = compact(window)
+        frames = {k: torch.from_numpy(ep.observations[k][uniq]) for k in model.observation_keys}
+        with torch.no_grad():
+            alone = forward_windows(target, [ep.task], frames, local)
+        assert float(y[row]) == pytest.approx(float(alone[0]), abs=1e-5)

@@ -172,12 +172,13 @@ class Batch:
     frames: dict[str, torch.Tensor]  # frames for x_t, each once
     local: np.ndarray  # [B, w] indices into frames (PAD = -1)
     next_frames: dict[str, torch.Tensor] | None  # frames for x_t⁺, each once (TD; None when shared)
-    next_local: np.ndarray | None  # [B, w+1] (or [B, w] shifted): into next_frames, or into frames when shared
+    next_local: np.ndarray | None  # [B', w+1] (or [B', w] shifted): into next_frames, or into frames when shared
     terminal: torch.Tensor  # d_t [B]
     target: torch.Tensor  # z [B]
     label: torch.Tensor  # MC / progress label [B]
     segments: tuple[int, ...] = ()  # windows per chunk, in order (consecutive anchors inside each)
     shared: bool = False  # x_t and x_t⁺ index one frame set, encoded once for both networks
+    next_rows: np.ndarray | None = None  # the B' rows next_local belongs to (None: every row)
     prepared: Any = None  # frames already preprocessed for the model's encoder (model.prepare_frames)
 
 
@@ -269,9 +270,9 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
                 shared: bool = False) -> Batch:
     """A batch of ``chunks``. ``shared`` (TD with :func:`shares_frame_features`): one frame set per chunk for
     ``x_t`` and ``x_t⁺`` (``next_frames`` is None and ``next_local`` points into ``frames``)."""
-    tasks, locals_, next_locals, frames, next_frames = [], [], [], [], []
+    tasks, locals_, next_locals, frames, next_frames, next_rows = [], [], [], [], [], []
     terminal, target, label = [], [], []
-    n_frames = n_next = 0
+    n_frames = n_next = n_rows = 0
     need_next = cfg.method == "td"
     # With long windows in the batch every online window has w+1 slots; a w-frame one is left-padded
     # (a masked slot, which the temporal core ignores).
@@ -294,10 +295,16 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
         locals_.append(_offset(local, n_frames))
         n_frames += len(uniq)
         if need_next and not shared:
-            uniq_n, local_n = compact(next_window_indices(anchors, last, cfg.window, step, cfg.shifted_next))
-            next_frames.append((ep, uniq_n))
-            next_locals.append(_offset(local_n, n_next))
-            n_next += len(uniq_n)
+            # A terminal tuple's target is z: its x_t⁺ is not encoded (its bootstrap would be multiplied by 0).
+            live = np.flatnonzero(anchors != last)
+            if len(live):
+                uniq_n, local_n = compact(next_window_indices(anchors[live], last, cfg.window, step,
+                                                              cfg.shifted_next))
+                next_frames.append((ep, uniq_n))
+                next_locals.append(_offset(local_n, n_next))
+                next_rows.append(n_rows + live)
+                n_next += len(uniq_n)
+        n_rows += len(anchors)
         tasks += [ep.task] * len(anchors)
         terminal.append(anchors == last)
         target.append(np.full(len(anchors), ep.target))
@@ -306,11 +313,13 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
         else:
             label.append(np.full(len(anchors), ep.target))
     as_t = lambda parts: torch.from_numpy(np.concatenate(parts).astype(np.float32))  # noqa: E731
+    separate = need_next and not shared
     return Batch(tasks=tasks, frames=_gather(frames, keys), local=np.concatenate(locals_),
-                 next_frames=_gather(next_frames, keys) if need_next and not shared else None,
-                 next_local=np.concatenate(next_locals) if need_next else None,
+                 next_frames=_gather(next_frames, keys) if separate and next_frames else None,
+                 next_local=(np.concatenate(next_locals) if next_locals else None) if need_next else None,
                  terminal=as_t(terminal), target=as_t(target), label=as_t(label),
-                 segments=tuple(len(c.anchors) for c in chunks), shared=need_next and shared)
+                 segments=tuple(len(c.anchors) for c in chunks), shared=need_next and shared,
+                 next_rows=(np.concatenate(next_rows) if next_rows else np.zeros(0, np.int64)) if separate else None)
 
 
 def forward_windows(model: SuccessModel, tasks: list[str], frames: dict[str, torch.Tensor],
@@ -331,10 +340,13 @@ def regression_targets(batch: Batch, cfg: TrainConfig, target_model: SuccessMode
         return batch.label
     with torch.no_grad(), bf16_autocast(target_model, cfg.precision != "fp32"):
         if batch.shared:
-            bootstrap = scoring.score_local(target_model, batch.tasks, features, batch.next_local)
-        else:
-            bootstrap = forward_windows(target_model, batch.tasks, batch.next_frames, batch.next_local)
-        bootstrap = bootstrap.float().cpu()
+            bootstrap = scoring.score_local(target_model, batch.tasks, features, batch.next_local).float().cpu()
+        else:  # only the rows whose target bootstraps; terminal rows keep 0 (multiplied by d_t = 1 below)
+            bootstrap = torch.zeros(len(batch.tasks))
+            rows = batch.next_rows
+            if len(rows):
+                bootstrap[torch.from_numpy(rows)] = forward_windows(
+                    target_model, [batch.tasks[r] for r in rows], batch.next_frames, batch.next_local).float().cpu()
     y = batch.terminal * batch.target + (1.0 - batch.terminal) * bootstrap
     return lambda_returns(y, bootstrap, batch.terminal, batch.segments, cfg.td_lambda) if cfg.td_lambda else y
 
