@@ -78,6 +78,15 @@ def test_every_demo_option_comes_from_the_config_and_an_explicit_flag_beats_the_
     assert default_epochs != PRESETS["demo"]["epochs"]
     _, cfg = _demo_cli(["--epochs", str(default_epochs), "--patience", "0", "--seed", "4", "5"])
     assert cfg.epochs == default_epochs and cfg.patience == 0 and cfg.seeds == [4, 5]
+    # the presets' target interval (chosen on validation data) reaches TD's training config; the paper's
+    # K = 16 stays the dataclass default and is one flag away
+    from evta.pipelines.benchmark import train_config
+
+    _, cfg = _demo_cli([])
+    assert cfg.ema_every == PRESETS["demo"]["ema_every"] == 4
+    assert train_config(cfg, "td", 0, None).ema_every == 4
+    _, cfg = _demo_cli(["--ema-every", "16"])
+    assert cfg.ema_every == 16 == BenchmarkConfig.__dataclass_fields__["ema_every"].default
     _, cfg = _demo_cli(["--preset", "smoke", "--methods", "td", "mc", "--progress-failures", "--stride", "4",
                         "--precision", "bf16-target"])
     assert cfg.methods == ["td", "mc"] and cfg.progress_failures and cfg.stride == 4
