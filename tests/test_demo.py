@@ -22,6 +22,7 @@ from evta.pipelines.benchmark import (
     data_balance,
     preset_config,
     split_seed,
+    training_order,
 )
 
 
@@ -96,6 +97,12 @@ def test_every_demo_option_comes_from_the_config_and_an_explicit_flag_beats_the_
 def test_split_seeds_are_distinct():
     seeds = [split_seed(s, split) for s in range(5) for split in SPLITS]
     assert len(set(seeds)) == len(seeds)
+
+
+def test_methods_train_longest_first_and_every_method_has_a_place():
+    assert sorted(training_order(list(METHODS))) == sorted(METHODS)
+    assert training_order(["mc", "progress", "td", "td_soft"]) == ["td", "td_soft", "progress", "mc"]
+    assert training_order(["mc", "td"]) == ["td", "mc"]
 
 
 def _episode(task: str, success: bool, seed: int) -> Episode:

@@ -347,14 +347,27 @@ def _train_job(job: tuple[dict[str, Any], str, int, dict[str, str], str]) -> dic
     return recorded.data
 
 
+# Typical training cost, largest first (per-method wall times of the `demo` main job, docs/PERFORMANCE.md:
+# TD 16, TD + soft targets 12, progress 11, MC 5 minutes); the progress baseline must not start last.
+TRAIN_ORDER = ("td", "td_soft", "progress", "mc")
+
+
+def training_order(methods: Sequence[str]) -> list[str]:
+    """The order methods are handed to the training processes: the longest-running first, so that with
+    ``--jobs 2`` the short ones fill in behind them instead of one long run starting last."""
+    return sorted(methods, key=TRAIN_ORDER.index)
+
+
 def train_in_parallel(cfg: BenchmarkConfig, seed: int, paths: Mapping[str, Path], run_dir: Path,
                       timings: Timings) -> None:
     """Train every method of one seed, ``cfg.jobs`` at a time in spawned processes (the models are then
-    reloaded from their run directories). Each process gets ``cfg.threads // cfg.jobs`` torch threads."""
+    reloaded from their run directories), longest-running first (``training_order``). Each process gets
+    ``cfg.threads // cfg.jobs`` torch threads."""
     import multiprocessing as mp
 
     values = {**cfg.to_dict(), "threads": max(1, cfg.threads // cfg.jobs), "jobs": 1}
-    jobs = [(values, method, seed, {k: str(v) for k, v in paths.items()}, str(run_dir)) for method in cfg.methods]
+    jobs = [(values, method, seed, {k: str(v) for k, v in paths.items()}, str(run_dir))
+            for method in training_order(cfg.methods)]
     with mp.get_context("spawn").Pool(min(cfg.jobs, len(jobs))) as pool:
         for recorded in pool.imap_unordered(_train_job, jobs):
             for key, seconds in recorded.items():
