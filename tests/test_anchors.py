@@ -75,14 +75,19 @@ def test_anchor_every_must_match_the_stored_frames(walks):
         epoch_chunks(source, [0], 8, 0, 0, stride=2, anchor_every=3)
 
 
-def test_terminal_weight_reweights_the_squared_errors(walks):
-    cfg = _cfg(anchor_every=2)
+def _sampled_td_batch(walks, anchor_every: int, n_chunks: int):
+    """A model, its target network and one TD batch of ``n_chunks`` chunks with anchors every
+    ``anchor_every`` env steps (one tuple per chunk)."""
+    cfg = _cfg(anchor_every=anchor_every)
     source = EpisodeSource(walks)
     ids = list(range(len(walks)))
     model = build_model(source, ids, cfg)
-    target = model.make_target()
-    chunks = epoch_chunks(source, ids, 8, 0, 0, stride=2, anchor_every=2)[:64]
-    batch = build_batch(source, chunks, cfg, model.observation_keys)
+    chunks = epoch_chunks(source, ids, 8, 0, 0, stride=2, anchor_every=anchor_every)[:n_chunks]
+    return cfg, source, model, model.make_target(), chunks, build_batch(source, chunks, cfg, model.observation_keys)
+
+
+def test_terminal_weight_reweights_the_squared_errors(walks):
+    cfg, _, model, target, chunks, batch = _sampled_td_batch(walks, anchor_every=2, n_chunks=64)
     assert 0 < float(batch.terminal.sum()) < len(chunks)
     plain, _ = loss_and_stats(model, target, batch, cfg)
     heavy, _ = loss_and_stats(model, target, batch, dataclasses.replace(cfg, terminal_weight=5.0))
@@ -187,13 +192,7 @@ def test_terminal_tuples_get_no_target_pass_and_the_same_targets(walks):
     from evta.data.windows import compact, index_stride, next_window_indices
     from evta.training.loop import forward_windows, regression_targets
 
-    cfg = _cfg(anchor_every=4)
-    source = EpisodeSource(walks)
-    ids = list(range(len(walks)))
-    model = build_model(source, ids, cfg)
-    target = model.make_target()
-    chunks = epoch_chunks(source, ids, 8, 0, 0, stride=2, anchor_every=4)[:24]
-    batch = build_batch(source, chunks, cfg, model.observation_keys)
+    cfg, source, model, target, chunks, batch = _sampled_td_batch(walks, anchor_every=4, n_chunks=24)
     terminal = batch.terminal.numpy() > 0.5
     assert terminal.any() and not terminal.all()
     assert batch.next_rows.tolist() == np.flatnonzero(~terminal).tolist()
