@@ -1,5 +1,7 @@
 """Learning tests on the random walk, whose success probability is known in closed form."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -63,3 +65,33 @@ def test_early_stopping_uses_a_validation_split_of_the_training_data(walks, tmp_
     assert log["best_epoch"] in (0, 1)
     assert (tmp_path / "model" / "model.safetensors").exists()
     assert (tmp_path / "train_log.json").exists()
+
+
+def test_a_run_that_reached_its_epoch_cap_continues_exactly_with_a_larger_one(walks, tmp_path):
+    from evta.models.base import CheckpointError
+
+    (train_eps, _), _ = walks
+    data = train_eps[:30]
+    run = lambda out, epochs: train(data, _cfg("td", epochs=epochs, val_fraction=0.2, out_dir=str(out)))  # noqa: E731
+    capped = run(tmp_path / "run", 2)
+    assert [h["epoch"] for h in capped.training_log["history"]] == [0, 1]
+    extended = run(tmp_path / "run", 4)  # resumes from the capped run's checkpoint
+    fresh = run(tmp_path / "fresh", 4)
+    assert [h["epoch"] for h in extended.training_log["history"]] == [0, 1, 2, 3]
+    assert extended.training_log["history"] == fresh.training_log["history"]
+    for (name, a), (_, b) in zip(extended.state_dict().items(), fresh.state_dict().items()):
+        assert torch.equal(a, b), name
+    with pytest.raises(CheckpointError, match="trained 4 epochs, more than epochs=3"):
+        run(tmp_path / "run", 3)
+
+
+def test_a_finished_run_is_reused_only_where_a_new_run_would_train_the_same():
+    cfg = _cfg("td", epochs=30, val_fraction=0.2, patience=5)
+    capped = {"config": dataclasses.asdict(cfg), "epoch": 30}
+    stopped = {"config": dataclasses.asdict(cfg), "epoch": 25, "stopped_early": True}
+    assert cfg.reproduces(capped) and cfg.reproduces(stopped)
+    longer = dataclasses.replace(cfg, epochs=45)
+    assert not longer.reproduces(capped)  # it would train on: continue from the checkpoint instead
+    assert longer.reproduces(stopped)  # patience ended it before either cap
+    assert not dataclasses.replace(cfg, epochs=20).reproduces(stopped)
+    assert not dataclasses.replace(cfg, lr=1e-2).reproduces(capped)

@@ -316,10 +316,11 @@ def train_method(cfg: BenchmarkConfig, method: str, seed: int, paths: Mapping[st
         raise RuntimeError(f"{marker}: this run was trained on {json.loads(marker.read_text())}, but the "
                            f"training data is now {fingerprint}; delete {out} (or use another --out) to retrain")
     log_path = out / "train_log.json"
-    if log_path.exists() and (out / "model" / "model.safetensors").exists():
-        logged = json.loads(log_path.read_text()).get("config", {})
-        if {k: logged.get(k) for k in tcfg.resume_key()} == tcfg.resume_key():
-            return RewardModel.from_pretrained(out / "model")
+    # a finished run is reused when it is what this config would train; otherwise train() resumes from the
+    # run's checkpoint where it can (a larger --epochs continues a run that reached its cap), refuses where not
+    finished = log_path.exists() and (out / "model" / "model.safetensors").exists()
+    if finished and tcfg.reproduces(json.loads(log_path.read_text())):
+        return RewardModel.from_pretrained(out / "model")
     out.mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(fingerprint) + "\n")
     _log(f"seed {seed}: training {method} on {described} ({len(data)} episodes)")

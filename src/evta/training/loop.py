@@ -122,9 +122,26 @@ class TrainConfig:
             raise ValueError("TrainConfig.patience needs a validation split (val_fraction > 0)")
 
     def resume_key(self) -> dict[str, Any]:
-        """Fields a resumed run must share with the run that wrote the checkpoint."""
-        skip = {"progress_bar", "out_dir", "max_steps", "cache_episodes", "checkpoint_every", "threads"}
+        """Fields a resumed run must share with the run that wrote the checkpoint. The epoch cap is not one
+        of them: nothing in training depends on it but where the loop ends (there is no learning-rate
+        schedule), so a run that reached its cap continues, exactly, when it is resumed with a larger one."""
+        skip = {"progress_bar", "out_dir", "max_steps", "cache_episodes", "checkpoint_every", "threads", "epochs"}
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
+
+    def same_run(self, logged: dict[str, Any]) -> bool:
+        """Whether a training run that wrote ``logged`` (a checkpoint's or a finished run's config, which may
+        hold fields this version no longer compares) shares this config's resume key."""
+        key = self.resume_key()
+        return {k: logged.get(k) for k in key} == key
+
+    def reproduces(self, log: dict[str, Any]) -> bool:
+        """Whether a finished run's training log (``train_log.json``) is what this config would train: the
+        same resume key, and the same epoch cap or a run that stopped early within this config's cap."""
+        logged = log.get("config", {})
+        if not self.same_run(logged):
+            return False
+        stopped_within = bool(log.get("stopped_early")) and log.get("epoch", 0) <= self.epochs
+        return logged.get("epochs") == self.epochs or stopped_within
 
 
 class EpisodeSource:
@@ -547,11 +564,15 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
             tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open is not iterable)
     except (SafetensorError, OSError, KeyError, ValueError) as exc:
         raise CheckpointError(f"{path}: unreadable training checkpoint ({exc}); delete it to start over") from exc
-    if meta["train_config"] != cfg.resume_key():
+    if not cfg.same_run(meta["train_config"]):
         diff = {k: (meta["train_config"].get(k), v) for k, v in cfg.resume_key().items()
                 if meta["train_config"].get(k) != v}
         raise CheckpointError(f"{path}: checkpoint was written with a different training config {diff} "
                               "(checkpoint, now); use another out_dir or delete it")
+    reached = meta["progress"].get("epoch", 0)
+    if reached > cfg.epochs:
+        raise CheckpointError(f"{path}: checkpoint has trained {reached} epochs, more than epochs={cfg.epochs}; "
+                              f"resume with epochs >= {reached}, or use another out_dir")
     if data is not None and meta.get("data") not in (None, data):
         raise CheckpointError(f"{path}: checkpoint was written for other training data (episodes:fingerprint "
                               f"{meta['data']}, now {data}); use another out_dir or delete it")
