@@ -153,13 +153,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # one task, seconds of training: exercises every step end to end (tests use smaller overrides)
     "smoke": dict(tasks=["smoke"], seeds=[0], episodes=8, demos=4, eval_rollouts=6, epochs=2, d_model=64),
     # the main job: 6 tasks across the 4 difficulty levels; anchors every 16 env steps plus the terminal frame,
-    # x_t+ read whole, at most 30 epochs with patience 5, the TD target updated every K = 4 steps (the paper's
-    # 16 does not converge within this budget); all chosen on the validation split of seed 0's training
-    # rollouts: docs/DESIGN-NOTES.md, "Training anchors" and "The target update interval"
-    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=30, patience=5,
+    # x_t+ read whole, patience 5 with at most 45 epochs, the TD target updated every K = 4 steps (the paper's
+    # 16 does not converge within this budget); all chosen on the validation splits of the training rollouts:
+    # docs/DESIGN-NOTES.md, "Training anchors", "The target update interval" and "Validation and early stopping"
+    "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=45, patience=5,
                  ema_every=4),
     # hours, in the background: 11 tasks (>= 2 per level), 3 seeds
-    "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=30, patience=5,
+    "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=45, patience=5,
                  ema_every=4),
 }
 
