@@ -173,7 +173,8 @@ def test_resume_after_sigkill_mid_epoch(walks, tmp_path):
     assert_identical(state_of(full), state_of(resumed))
 
 
-@pytest.mark.parametrize("change", [{"lr": 5e-4}, {"method": "mc"}, {"window": 4}, {"seed": 1}, {"chunk": 2}])
+@pytest.mark.parametrize("change", [{"lr": 5e-4}, {"method": "mc"}, {"window": 4}, {"seed": 1}, {"chunk": 2},
+                                    {"conv_channels": (16, 32)}])
 def test_resume_with_a_different_config_is_refused(walks, tmp_path, change):
     train(walks, config(tmp_path, max_steps=4))
     before = (tmp_path / "checkpoint.safetensors").read_bytes()
@@ -244,3 +245,21 @@ def test_resume_with_sampled_anchors_and_long_windows_is_bit_identical(walks, tm
     assert full.training_log["step"] > 17
     resumed = run_interrupted(walks, tmp_path / "resumed", [7, 17], **over)
     assert_identical(state_of(full), state_of(resumed))
+
+
+def test_the_conv_encoders_size_is_a_training_option_kept_in_the_checkpoint(image_episodes, tmp_path):
+    from evta.models.factory import load_model
+    from evta.models.reward_model import CONV_CHANNELS
+
+    model = train(image_episodes, config(tmp_path, epochs=1, conv_channels=(8, 16, 24)))
+    convs = [m for m in model.conv.conv if isinstance(m, torch.nn.Conv2d)]
+    assert [c.out_channels for c in convs] == [8, 16, 24]
+    loaded = load_model(tmp_path / "model")
+    assert loaded.config.conv_channels == (8, 16, 24)
+    assert_identical(state_of(model), state_of(loaded))
+    # a run logged before the size was an option trained the default encoder, and is recognised as such
+    old = {k: v for k, v in dataclasses.asdict(config(None)).items() if k != "conv_channels"}
+    assert config(None).conv_channels == CONV_CHANNELS and config(None).same_run(old)
+    assert not config(None, conv_channels=(8, 16, 24)).same_run(old)
+    with pytest.raises(ValueError, match="conv_channels"):
+        config(None, conv_channels=(8, 0))

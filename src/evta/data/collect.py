@@ -31,6 +31,7 @@ import numpy as np
 
 from evta.config import opt, required
 from evta.data.store import EpisodeStore
+from evta.progress import progress_bar, set_postfix
 
 POLICIES = ("noisy", "expert")
 DEFAULT_EXPERT_CAP = 150  # experts on the preset tasks succeed within ~120 steps
@@ -142,8 +143,6 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
 
     Caps and noise settings come from the noise schedule file ``schedule`` (default: the packaged one).
     """
-    from tqdm import tqdm
-
     from evta.envs.metaworld import task_text
     from evta.envs.tasks import resolve_tasks
 
@@ -198,7 +197,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     skipped = len(tasks) * episodes_per_task - len(jobs)
     config = {"policy": policy, "max_steps": max_steps, "cameras": tuple(cameras), "size": int(size),
               "seed": int(seed), "frame_skip": int(frame_skip), "schedule": schedule}
-    bar = tqdm(total=len(jobs), desc=f"collect {policy}", unit="ep", disable=not progress,
+    bar = progress_bar(total=len(jobs), desc=f"collect {policy}", unit="ep", disable=not progress,
                postfix={"skipped": skipped})
     successes = frames = 0
 
@@ -209,7 +208,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
         successes += int(episode.success)
         frames += episode.num_frames
         bar.update(1)
-        bar.set_postfix(success=f"{successes}/{bar.n}", frames=frames, skipped=skipped)
+        set_postfix(bar, success=f"{successes}/{bar.n}", frames=frames, skipped=skipped)
 
     try:
         if not jobs:

@@ -26,9 +26,9 @@ def score_store(model, store, out_path: str | os.PathLike, progress: bool = True
     start = time.perf_counter()
     iterator = range(len(store))
     if progress:
-        from tqdm.auto import tqdm
+        from evta.progress import progress_bar
 
-        iterator = tqdm(iterator, desc="score", unit="episode")
+        iterator = progress_bar(iterator, desc="score", unit="episode")
     with open(tmp, "w") as fh:
         for i in iterator:
             ep = store[i]

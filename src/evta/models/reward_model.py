@@ -34,6 +34,11 @@ WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
 
 
+#: The conv encoder's channels per stride-2 layer when a config does not say (checkpoints written before the
+#: encoder's size was a training option were all this size).
+CONV_CHANNELS: tuple[int, ...] = (32, 64, 64, 128)
+
+
 @dataclasses.dataclass
 class ModelConfig:
     obs_spec: dict[str, dict[str, Any]]
@@ -52,7 +57,7 @@ class ModelConfig:
     d_model: int = 128
     n_layers: int = 2
     n_heads: int = 4
-    conv_channels: tuple[int, ...] = (32, 64, 64, 128)
+    conv_channels: tuple[int, ...] = CONV_CHANNELS
     dropout: float = 0.0
     backbone: str = "small"
     context: str = "window"
@@ -61,6 +66,9 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         self.conv_channels = tuple(int(c) for c in self.conv_channels)
+        if not self.conv_channels or min(self.conv_channels) < 1:
+            raise ValueError(f"ModelConfig.conv_channels must be one or more positive channel counts, got "
+                             f"{list(self.conv_channels)}")
         if not self.obs_spec:
             raise ValueError("ModelConfig.obs_spec is empty: the model needs at least one observation key")
         for key, spec in self.obs_spec.items():

@@ -44,7 +44,7 @@ from evta.envs.tasks import difficulty_of, resolve_tasks
 from evta.eval import report
 from evta.eval.evaluate import evaluate
 from evta.eval.report import PAPER_METAWORLD, _num
-from evta.models.reward_model import RewardModel
+from evta.models.reward_model import CONV_CHANNELS, RewardModel
 from evta.training.augment import augment_store
 from evta.training.loop import TrainConfig, train
 
@@ -109,6 +109,7 @@ class BenchmarkConfig:
     patience: int = same_as(TrainConfig, "patience")
     d_model: int = same_as(TrainConfig, "d_model")
     n_layers: int = same_as(TrainConfig, "n_layers")
+    conv_channels: tuple[int, ...] = same_as(TrainConfig, "conv_channels")
     text_encoder: str = same_as(TrainConfig, "text_encoder")
     obs_set: str = same_as(TrainConfig, "obs_set")
     progress_failures: bool = opt(False, "progress baseline: also train on noisy-rollout failures with label 0")
@@ -288,7 +289,7 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
                        terminal_weight=cfg.terminal_weight, context=cfg.context, long_windows=cfg.long_windows,
                        patience=cfg.patience, precision=cfg.precision, lr=cfg.lr, val_fraction=cfg.val_fraction,
                        seed=seed, text_encoder=cfg.text_encoder, obs_set=cfg.obs_set, d_model=cfg.d_model,
-                       n_layers=cfg.n_layers, threads=cfg.threads,
+                       n_layers=cfg.n_layers, conv_channels=cfg.conv_channels, threads=cfg.threads,
                        include_failures=cfg.progress_failures and objective == "progress",
                        cache_episodes=cfg.cache_episodes, progress_bar=cfg.progress_bar, out_dir=str(out_dir))
 
@@ -630,7 +631,9 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         f"{' (cameras + proprio, no object poses)' if cfg.get('obs_set') == 'cameras+proprio' else ''}; window w={cfg['window']}, stride s={cfg['stride']} env "
         f"steps; evaluation anchors every {cfg['every']} stored frames "
         f"(= {cfg['every'] * cfg['frame_skip']} env steps).\n",
-        f"Backbone (all methods): small conv encoder + {cfg['n_layers']}-layer temporal transformer, "
+        f"Backbone (all methods): small conv encoder (channels "
+        f"{'-'.join(str(c) for c in cfg.get('conv_channels') or CONV_CHANNELS)}) + {cfg['n_layers']}-layer temporal "
+        "transformer, "
         f"d={cfg['d_model']}, {cfg['text_encoder']} task text, temporal context `{cfg.get('context', 'window')}`; "
         + (f"up to {cfg['epochs']} epochs with patience {cfg['patience']}" if cfg.get("patience")
            else f"{cfg['epochs']} epochs")

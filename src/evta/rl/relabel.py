@@ -94,8 +94,8 @@ def relabel_with(store: EpisodeStore | str | os.PathLike, out_path: str | os.Pat
         todo = [i for i in range(len(store)) if int(records[i]["id"]) not in done]
         iterator = todo
         if progress:
-            from tqdm import tqdm
-            iterator = tqdm(todo, desc="relabel", unit="ep")
+            from evta.progress import progress_bar
+            iterator = progress_bar(todo, desc="relabel", unit="ep")
         for i in iterator:
             episode = store[i]
             p, rewards = reward_fn(episode)

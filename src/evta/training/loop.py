@@ -25,7 +25,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import sys
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
@@ -42,6 +41,8 @@ from evta.data.store import EpisodeStore, write_atomic
 from evta.data.windows import PAD, compact, index_stride, next_window_indices, window_indices
 from evta.models import scoring
 from evta.models.base import CheckpointError, SuccessModel
+from evta.models.reward_model import CONV_CHANNELS
+from evta.progress import set_postfix
 
 METHODS = ("td", "mc", "progress")
 PRECISIONS = ("fp32", "bf16-target", "bf16")
@@ -86,6 +87,8 @@ class TrainConfig:
                        choices=list(OBS_SETS))
     d_model: int = opt(128, "model width")
     n_layers: int = opt(2, "temporal transformer layers")
+    conv_channels: tuple[int, ...] = opt(CONV_CHANNELS, "output channels of the conv encoder's stride-2 layers, "
+                                                       "one per layer (each halves the image side)")
     threads: int = opt(0, "torch CPU threads (0: leave torch's default)")
     checkpoint_every: int = opt(200, "optimizer steps between resumable checkpoints (needs out_dir)")
     max_steps: int = opt(0, "pause after this many optimizer steps in total: with an output directory the "
@@ -118,6 +121,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.context must be 'window' or 'all', got {self.context!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
+        self.conv_channels = tuple(int(c) for c in self.conv_channels)
+        if not self.conv_channels or min(self.conv_channels) < 1:
+            raise ValueError(f"TrainConfig.conv_channels must be one or more positive channel counts, got "
+                             f"{list(self.conv_channels)}")
         if self.patience and self.val_fraction <= 0:
             raise ValueError("TrainConfig.patience needs a validation split (val_fraction > 0)")
 
@@ -132,7 +139,10 @@ class TrainConfig:
         """Whether a training run that wrote ``logged`` (a checkpoint's or a finished run's config, which may
         hold fields this version no longer compares) shares this config's resume key."""
         key = self.resume_key()
-        return {k: logged.get(k) for k in key} == key
+        logged = {k: logged.get(k) for k in key}
+        # JSON gives lists for tuples; a run logged before the encoder's size was an option trained the default
+        logged["conv_channels"] = tuple(logged["conv_channels"] or CONV_CHANNELS)
+        return logged == key
 
     def reproduces(self, log: dict[str, Any]) -> bool:
         """Whether a finished run's training log (``train_log.json``) is what this config would train: the
@@ -491,7 +501,8 @@ def build_model(source: EpisodeSource, episodes: Sequence[int], cfg: TrainConfig
     spec, where = _spec_and_where(source, episodes[0])
     model = RewardModel(ModelConfig(obs_spec=select_spec(spec, cfg.obs_set, where), obs_set=cfg.obs_set,
                                     window=cfg.window, stride=cfg.stride, text_encoder=cfg.text_encoder,
-                                    d_model=cfg.d_model, n_layers=cfg.n_layers, context=cfg.context))
+                                    d_model=cfg.d_model, n_layers=cfg.n_layers, context=cfg.context,
+                                    conv_channels=cfg.conv_channels))
     fit_normalizers(model, source, episodes)
     return model
 
@@ -796,10 +807,10 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         total = min(total, cfg.max_steps)
     bar = None
     if cfg.progress_bar and main:
-        from tqdm.auto import tqdm
+        from evta.progress import progress_bar
 
-        bar = tqdm(total=total, initial=min(progress["step"], total), desc=f"train[{cfg.method}]", unit="step",
-                   mininterval=1.0 if sys.stderr.isatty() else 30.0)
+        bar = progress_bar(total=total, initial=min(progress["step"], total), desc=f"train[{cfg.method}]",
+                           unit="step")
     stopped = False
     for epoch in range(progress["epoch"], cfg.epochs):
         if progress.get("stopped_early"):
@@ -842,7 +853,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
             if bar is not None:
                 bar.update(1)
                 if stats:
-                    bar.set_postfix(loss=f"{stats['loss']:.4f}", y=f"{stats['target_mean']:.3f}", ep=epoch)
+                    set_postfix(bar, loss=f"{stats['loss']:.4f}", y=f"{stats['target_mean']:.3f}", ep=epoch)
             if progress["step"] % cfg.checkpoint_every == 0:
                 checkpoint()
         stream.close()  # a batch built ahead of a pause is dropped
