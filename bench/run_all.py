@@ -34,6 +34,7 @@ BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "wrapper": ("bench_wrapper.py", [], ["--steps", "20"]),
     "render": ("bench_render.py", [], ["--renders", "20"]),
     "encoder": ("bench_encoder.py", [], ["--images", "64", "--repeats", "2"]),
+    "conv_width": ("bench_conv_width.py", [], ["--steps", "2", "--repeats", "1"]),
 }
 
 
@@ -69,6 +70,9 @@ def headline(name: str, data: dict) -> tuple[str, str, str]:
     if name == "encoder":
         r = data["rows"][0]
         return "report", f"fwd+bwd {r['fwd_bwd_s']} s / {data['images']} images", "-"
+    if name == "conv_width":
+        return "report", ", ".join(f"{'-'.join(map(str, r['channels']))}: TD step {r['td_step_speedup']}x "
+                                   f"(FLOPs {r['td_step_flop_ceiling']}x)" for r in data["rows"][1:]), "-"
     return goal, "?", "?"
 
 

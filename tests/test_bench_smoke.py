@@ -87,6 +87,8 @@ SMOKE: dict[str, Smoke] = {
     "bench_serve": Smoke(lambda t, r: ["--requests", "4", "--concurrency", "2", "--hostile", "0", "--warmup", "1",
                                        "--image-size", "16", "--threads", "1", "--time-cap", "60", "--busy-ok",
                                        "--out", str(t / "out.json")], needs=("uvicorn", "starlette")),
+    "bench_conv_width": Smoke(lambda t, r: ["--channels", "8-16", "4-8", "--steps", "1", "--repeats", "1",
+                                            "--images", "4", "--busy-ok", "--out", str(t / "out.json")]),
     "bench_td_vs_mc": Smoke(lambda t, r: ["--steps", "1", "--repeats", "1", "--threads", "1", "--batch-size", "4",
                                           "--busy-ok", "--out", str(t / "out.json")]),
     "bench_training": Smoke(lambda t, r: ["--chunks", "2", "--frame-skips", "2", "--methods", "td", "--episodes",
