@@ -48,7 +48,8 @@ def parse_channels(text: str) -> tuple[int, ...]:
     try:
         channels = tuple(int(c) for c in text.split("-"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"channel set {text!r}: expected numbers joined by '-', e.g. 16-32-64-128")
+        raise argparse.ArgumentTypeError(
+            f"channel set {text!r}: expected numbers joined by '-', e.g. 16-32-64-128") from None
     if not channels or min(channels) < 1:
         raise argparse.ArgumentTypeError(f"channel set {text!r}: channels must be positive")
     return channels
@@ -89,7 +90,7 @@ class Candidate:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--channels", type=parse_channels, nargs="+",
-                        default=[(32, 64, 64, 128), (16, 32, 64, 128), (16, 32, 32, 64)],
+                        default=[(32, 64, 64, 128), (16, 32, 64, 128), (16, 32, 32, 64)],  # the earlier one first
                         help="channel sets to compare, each as numbers joined by '-'; the first is the reference")
     parser.add_argument("--steps", type=int, default=6, help="timed calls per variant per repeat")
     parser.add_argument("--repeats", type=int, default=3)
@@ -143,7 +144,7 @@ def main() -> None:
     for r in rows:
         name = "-".join(map(str, r["channels"]))
 
-        def ratio(key: str) -> str:
+        def ratio(key: str, r: dict = r) -> str:
             return f"{r[f'{key}_speedup']:.2f}x ({r[f'{key}_flop_ceiling']:.2f}x)"
 
         print(f"{name:>14s} {r['parameters']:>11d} {r['td_step_ms_best']:>11.1f} {r['td_step_ms_median']:>9.1f} "

@@ -34,9 +34,11 @@ WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
 
 
-#: The conv encoder's channels per stride-2 layer when a config does not say (checkpoints written before the
-#: encoder's size was a training option were all this size).
-CONV_CHANNELS: tuple[int, ...] = (32, 64, 64, 128)
+#: The conv encoder's output channels per stride-2 layer, by default: chosen on the validation split of the
+#: main job's training rollouts (docs/DESIGN-NOTES.md, "The conv encoder's width").
+CONV_CHANNELS: tuple[int, ...] = (16, 32, 32, 64)
+#: The encoder every run trained before its size was an option, so what a logged config without the field means.
+EARLIER_CONV_CHANNELS: tuple[int, ...] = (32, 64, 64, 128)
 
 
 @dataclasses.dataclass
