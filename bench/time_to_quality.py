@@ -44,7 +44,7 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     "bf16": (["--precision", "bf16"], "the whole forward pass under bf16 autocast"),
     "every-frame": (["--anchor-every", "0"], "every stored frame an anchor, chunks of 8 consecutive anchors"),
     "workers-1": (["--workers", "1"], "collection with one worker process (collects its own data)"),
-    "wide-encoder": (["--conv-channels", "32", "64", "64", "128"], "the earlier, wider conv encoder (32-64-64-128)"),
+    "narrow-encoder": (["--conv-channels", "16", "32", "32", "64"], "a narrower conv encoder (16-32-32-64)"),
 }
 METRICS = ("voc", "vroc", "mse", "tau_a")
 HIGHER_BETTER = {"voc": True, "vroc": True, "mse": False, "tau_a": True}

@@ -249,7 +249,7 @@ def test_resume_with_sampled_anchors_and_long_windows_is_bit_identical(walks, tm
 
 def test_the_conv_encoders_size_is_a_training_option_kept_in_the_checkpoint(image_episodes, tmp_path):
     from evta.models.factory import load_model
-    from evta.models.reward_model import CONV_CHANNELS, EARLIER_CONV_CHANNELS
+    from evta.models.reward_model import CONV_CHANNELS
 
     model = train(image_episodes, config(tmp_path, epochs=1, conv_channels=(8, 16, 24)))
     convs = [m for m in model.conv.conv if isinstance(m, torch.nn.Conv2d)]
@@ -257,10 +257,9 @@ def test_the_conv_encoders_size_is_a_training_option_kept_in_the_checkpoint(imag
     loaded = load_model(tmp_path / "model")
     assert loaded.config.conv_channels == (8, 16, 24)
     assert_identical(state_of(model), state_of(loaded))
-    # a run logged before the size was an option trained the earlier default encoder, and is recognised as such
+    # a run logged before the size was an option trained the default encoder, and is recognised as such
     old = {k: v for k, v in dataclasses.asdict(config(None)).items() if k != "conv_channels"}
-    assert config(None).conv_channels == CONV_CHANNELS != EARLIER_CONV_CHANNELS
-    assert config(None, conv_channels=EARLIER_CONV_CHANNELS).same_run(old)
-    assert not config(None).same_run(old)
+    assert config(None).conv_channels == CONV_CHANNELS and config(None).same_run(old)
+    assert not config(None, conv_channels=(8, 16, 24)).same_run(old)
     with pytest.raises(ValueError, match="conv_channels"):
         config(None, conv_channels=(8, 0))

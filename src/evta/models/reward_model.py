@@ -34,11 +34,11 @@ WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
 
 
-#: The conv encoder's output channels per stride-2 layer, by default: chosen on the validation split of the
-#: main job's training rollouts (docs/DESIGN-NOTES.md, "The conv encoder's width").
-CONV_CHANNELS: tuple[int, ...] = (16, 32, 32, 64)
-#: The encoder every run trained before its size was an option, so what a logged config without the field means.
-EARLIER_CONV_CHANNELS: tuple[int, ...] = (32, 64, 64, 128)
+#: The conv encoder's output channels per stride-2 layer, by default; every run trained this size before it was
+#: an option, so it is also what a logged config without the field means. A narrower 16-32-32-64 trains a
+#: step about 2x faster but did not hold TD's quality on every seed (docs/DESIGN-NOTES.md, "The conv
+#: encoder's width").
+CONV_CHANNELS: tuple[int, ...] = (32, 64, 64, 128)
 
 
 @dataclasses.dataclass

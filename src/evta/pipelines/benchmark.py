@@ -44,7 +44,7 @@ from evta.envs.tasks import difficulty_of, resolve_tasks
 from evta.eval import report
 from evta.eval.evaluate import evaluate
 from evta.eval.report import PAPER_METAWORLD, _num
-from evta.models.reward_model import EARLIER_CONV_CHANNELS, RewardModel
+from evta.models.reward_model import CONV_CHANNELS, RewardModel
 from evta.training.augment import augment_store
 from evta.training.loop import TrainConfig, train
 
@@ -632,7 +632,7 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         f"steps; evaluation anchors every {cfg['every']} stored frames "
         f"(= {cfg['every'] * cfg['frame_skip']} env steps).\n",
         f"Backbone (all methods): small conv encoder (channels "
-        f"{'-'.join(str(c) for c in cfg.get('conv_channels') or EARLIER_CONV_CHANNELS)}) + {cfg['n_layers']}-layer temporal "
+        f"{'-'.join(str(c) for c in cfg.get('conv_channels') or CONV_CHANNELS)}) + {cfg['n_layers']}-layer temporal "
         "transformer, "
         f"d={cfg['d_model']}, {cfg['text_encoder']} task text, temporal context `{cfg.get('context', 'window')}`; "
         + (f"up to {cfg['epochs']} epochs with patience {cfg['patience']}" if cfg.get("patience")

@@ -41,7 +41,7 @@ from evta.data.store import EpisodeStore, write_atomic
 from evta.data.windows import PAD, compact, index_stride, next_window_indices, window_indices
 from evta.models import scoring
 from evta.models.base import CheckpointError, SuccessModel
-from evta.models.reward_model import CONV_CHANNELS, EARLIER_CONV_CHANNELS
+from evta.models.reward_model import CONV_CHANNELS
 from evta.progress import set_postfix
 
 METHODS = ("td", "mc", "progress")
@@ -141,7 +141,7 @@ class TrainConfig:
         key = self.resume_key()
         logged = {k: logged.get(k) for k in key}
         # JSON gives lists for tuples; a run logged before the encoder's size was an option trained the default
-        logged["conv_channels"] = tuple(logged["conv_channels"] or EARLIER_CONV_CHANNELS)
+        logged["conv_channels"] = tuple(logged["conv_channels"] or CONV_CHANNELS)
         return logged == key
 
     def reproduces(self, log: dict[str, Any]) -> bool:
