@@ -26,21 +26,15 @@ from pathlib import Path
 
 import torch
 
-from evta.training.loop import (
-    EpisodeSource,
-    TrainConfig,
-    build_batch,
-    build_model,
-    chunks_per_step,
-    config_epoch_chunks,
-    loss_and_stats,
-)
+from evta.training.loop import TrainConfig, loss_and_stats
 
 try:
     from _common import machine, parse_timing_args, write_json
+    from bench_td_vs_mc import one_step_setup
     from bench_training import counting_mode, make_episodes
 except ImportError:  # run from the repository root
     from bench._common import machine, parse_timing_args, write_json
+    from bench.bench_td_vs_mc import one_step_setup
     from bench.bench_training import counting_mode, make_episodes
 
 
@@ -62,13 +56,7 @@ class Candidate:
         self.channels = channels
         self.td_cfg = TrainConfig(method="td", text_encoder="hash", progress_bar=False, conv_channels=channels)
         self.mc_cfg = dataclasses.replace(self.td_cfg, method="mc")
-        source = EpisodeSource(episodes)
-        ids = list(range(len(episodes)))
-        self.model = build_model(source, ids, self.td_cfg).train()
-        self.target = self.model.make_target()
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.td_cfg.lr)
-        chunks = config_epoch_chunks(source, ids, self.td_cfg, 0)[: chunks_per_step(self.td_cfg)]
-        self.batch = build_batch(source, chunks, self.td_cfg, self.model.observation_keys)
+        self.model, self.target, self.optimizer, self.batch = one_step_setup(episodes, self.td_cfg)
         camera = self.model.image_keys[0]
         self.frames = torch.from_numpy(episodes[0].observations[camera][:1]).repeat(images, 1, 1, 1)
 

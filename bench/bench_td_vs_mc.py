@@ -58,6 +58,18 @@ except ImportError:  # run from the repository root
     from bench.bench_training import counting_mode, make_episodes
 
 
+def one_step_setup(episodes, cfg: TrainConfig):
+    """A model in train mode, its EMA target, an AdamW optimizer and one batch drawn as ``train`` draws its
+    first step for ``cfg``: what a step benchmark times on."""
+    source = EpisodeSource(episodes)
+    ids = list(range(len(episodes)))
+    model = build_model(source, ids, cfg).train()
+    target = model.make_target()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
+    chunks = config_epoch_chunks(source, ids, cfg, 0)[: chunks_per_step(cfg)]
+    return model, target, optimizer, build_batch(source, chunks, cfg, model.observation_keys)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=8, help="timed steps per variant per repeat")
@@ -79,13 +91,7 @@ def main() -> None:
                          batch_size=args.batch_size, text_encoder="hash",
                          progress_bar=False, obs_set=args.obs_set)
     mc_cfg = dataclasses.replace(td_cfg, method="mc")
-    source = EpisodeSource(episodes)
-    ids = list(range(len(episodes)))
-    model = build_model(source, ids, td_cfg).train()
-    target = model.make_target()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=td_cfg.lr)
-    chunks = config_epoch_chunks(source, ids, td_cfg, 0)[: chunks_per_step(td_cfg)]
-    batch = build_batch(source, chunks, td_cfg, model.observation_keys)
+    model, target, optimizer, batch = one_step_setup(episodes, td_cfg)
 
     micro = model.conv.micro_batch
 

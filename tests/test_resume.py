@@ -179,8 +179,10 @@ def test_resume_with_a_different_config_is_refused(walks, tmp_path, change):
     train(walks, config(tmp_path, max_steps=4))
     before = (tmp_path / "checkpoint.safetensors").read_bytes()
     field = next(iter(change))
-    with pytest.raises(CheckpointError, match=rf"checkpoint\.safetensors.*different training config.*'{field}'"):
+    with pytest.raises(CheckpointError, match=rf"checkpoint\.safetensors.*different training config.*'{field}'") as err:
         train(walks, config(tmp_path, **change))
+    named = [k for k in ("lr", "method", "window", "seed", "chunk", "conv_channels") if f"'{k}'" in str(err.value)]
+    assert named == [field]  # only the field that changed (a tuple read back from JSON as a list is the same)
     assert (tmp_path / "checkpoint.safetensors").read_bytes() == before
 
 

@@ -12,7 +12,7 @@ TTY_INTERVAL, FILE_INTERVAL = 0.5, 30.0
 def progress_bar(iterable: Any = None, **kwargs: Any):
     """``tqdm(iterable, **kwargs)`` with ``mininterval`` set for where stderr goes. Postfix updates go through
     :func:`set_postfix`, which respects that interval (tqdm's own ``set_postfix`` redraws every call)."""
-    from tqdm import tqdm
+    from tqdm.auto import tqdm  # a widget in notebooks, the plain bar elsewhere
 
     kwargs.setdefault("mininterval", TTY_INTERVAL if sys.stderr.isatty() else FILE_INTERVAL)
     return tqdm(iterable, **kwargs)

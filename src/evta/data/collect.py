@@ -198,7 +198,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     config = {"policy": policy, "max_steps": max_steps, "cameras": tuple(cameras), "size": int(size),
               "seed": int(seed), "frame_skip": int(frame_skip), "schedule": schedule}
     bar = progress_bar(total=len(jobs), desc=f"collect {policy}", unit="ep", disable=not progress,
-               postfix={"skipped": skipped})
+                       postfix={"skipped": skipped})
     successes = frames = 0
 
     def write(episode) -> None:

@@ -41,6 +41,14 @@ CONFIG_NAME = "config.json"
 CONV_CHANNELS: tuple[int, ...] = (32, 64, 64, 128)
 
 
+def conv_channels_tuple(channels: Iterable[int], where: str) -> tuple[int, ...]:
+    """``channels`` as a tuple of ints; a ``ValueError`` naming ``where`` unless there are one or more, all positive."""
+    channels = tuple(int(c) for c in channels)
+    if not channels or min(channels) < 1:
+        raise ValueError(f"{where} must be one or more positive channel counts, got {list(channels)}")
+    return channels
+
+
 @dataclasses.dataclass
 class ModelConfig:
     obs_spec: dict[str, dict[str, Any]]
@@ -67,10 +75,7 @@ class ModelConfig:
     ``w+1``-frame ``x_t⁺`` is read as the window ending at ``t+s``), ``all`` = every frame given."""
 
     def __post_init__(self) -> None:
-        self.conv_channels = tuple(int(c) for c in self.conv_channels)
-        if not self.conv_channels or min(self.conv_channels) < 1:
-            raise ValueError(f"ModelConfig.conv_channels must be one or more positive channel counts, got "
-                             f"{list(self.conv_channels)}")
+        self.conv_channels = conv_channels_tuple(self.conv_channels, "ModelConfig.conv_channels")
         if not self.obs_spec:
             raise ValueError("ModelConfig.obs_spec is empty: the model needs at least one observation key")
         for key, spec in self.obs_spec.items():

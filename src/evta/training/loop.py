@@ -41,7 +41,7 @@ from evta.data.store import EpisodeStore, write_atomic
 from evta.data.windows import PAD, compact, index_stride, next_window_indices, window_indices
 from evta.models import scoring
 from evta.models.base import CheckpointError, SuccessModel
-from evta.models.reward_model import CONV_CHANNELS
+from evta.models.reward_model import CONV_CHANNELS, conv_channels_tuple
 from evta.progress import set_postfix
 
 METHODS = ("td", "mc", "progress")
@@ -121,10 +121,7 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.context must be 'window' or 'all', got {self.context!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
-        self.conv_channels = tuple(int(c) for c in self.conv_channels)
-        if not self.conv_channels or min(self.conv_channels) < 1:
-            raise ValueError(f"TrainConfig.conv_channels must be one or more positive channel counts, got "
-                             f"{list(self.conv_channels)}")
+        self.conv_channels = conv_channels_tuple(self.conv_channels, "TrainConfig.conv_channels")
         if self.patience and self.val_fraction <= 0:
             raise ValueError("TrainConfig.patience needs a validation split (val_fraction > 0)")
 
@@ -135,14 +132,23 @@ class TrainConfig:
         skip = {"progress_bar", "out_dir", "max_steps", "cache_episodes", "checkpoint_every", "threads", "epochs"}
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
 
+    def resume_differences(self, logged: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+        """The resume-key fields where a training run that wrote ``logged`` (a checkpoint's or a finished run's
+        config, which may hold fields this version no longer compares) differs from this config, as
+        ``{field: (logged, now)}``. JSON gives lists for tuples; a run logged before the encoder's size was an
+        option trained the default encoder."""
+        logged = {"conv_channels": CONV_CHANNELS, **logged}
+        differences = {}
+        for k, now in self.resume_key().items():
+            then = logged.get(k)
+            then = tuple(then) if isinstance(now, tuple) and isinstance(then, list) else then
+            if then != now:
+                differences[k] = (then, now)
+        return differences
+
     def same_run(self, logged: dict[str, Any]) -> bool:
-        """Whether a training run that wrote ``logged`` (a checkpoint's or a finished run's config, which may
-        hold fields this version no longer compares) shares this config's resume key."""
-        key = self.resume_key()
-        logged = {k: logged.get(k) for k in key}
-        # JSON gives lists for tuples; a run logged before the encoder's size was an option trained the default
-        logged["conv_channels"] = tuple(logged["conv_channels"] or CONV_CHANNELS)
-        return logged == key
+        """Whether a training run that wrote ``logged`` shares this config's resume key."""
+        return not self.resume_differences(logged)
 
     def reproduces(self, log: dict[str, Any]) -> bool:
         """Whether a finished run's training log (``train_log.json``) is what this config would train: the
@@ -575,9 +581,8 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
             tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 (safe_open is not iterable)
     except (SafetensorError, OSError, KeyError, ValueError) as exc:
         raise CheckpointError(f"{path}: unreadable training checkpoint ({exc}); delete it to start over") from exc
-    if not cfg.same_run(meta["train_config"]):
-        diff = {k: (meta["train_config"].get(k), v) for k, v in cfg.resume_key().items()
-                if meta["train_config"].get(k) != v}
+    diff = cfg.resume_differences(meta["train_config"])
+    if diff:
         raise CheckpointError(f"{path}: checkpoint was written with a different training config {diff} "
                               "(checkpoint, now); use another out_dir or delete it")
     reached = meta["progress"].get("epoch", 0)
