@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import multiprocessing as mp
 import os
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -31,6 +30,7 @@ import numpy as np
 
 from evta.config import opt, required
 from evta.data.store import EpisodeStore
+from evta.parallel import run_jobs
 from evta.progress import progress_bar, set_postfix
 
 POLICIES = ("noisy", "expert")
@@ -223,11 +223,11 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
                     env.close()
                 _WORKER.clear()
         else:
-            # spawn: forked children would inherit a live EGL context and the parent's RNG state.
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_worker_init, initargs=(config,)) as pool:
-                for _, episode in _ordered(pool.imap_unordered(_run_one, jobs, chunksize=1), jobs):
-                    write(episode)
+            results = run_jobs(_run_one, jobs, workers, initializer=_worker_init, initargs=(config,),
+                               what=f"collecting into {store.root}",
+                               describe=lambda job: f"{job[0]} episode {job[1]} (seed {job[2]})")
+            for _, episode in _ordered(results, jobs):
+                write(episode)
     finally:
         bar.close()
     return store

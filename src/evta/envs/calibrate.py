@@ -36,7 +36,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import multiprocessing as mp
 import time
 from pathlib import Path
 from typing import Any
@@ -46,6 +45,7 @@ import numpy as np
 from evta.config import opt, same_as
 from evta.data.collect import CollectConfig
 from evta.envs.policies import SCHEDULE_FORMAT, SCHEDULE_PATH, ExpertPolicy, NoisyExpertPolicy, rollout
+from evta.parallel import run_jobs
 
 #: Where ``evta calibrate`` writes by default: the current directory, never the installed package.
 DEFAULT_OUT = "noise_schedule.json"
@@ -230,11 +230,10 @@ def calibrate(tasks: list[str], episodes: int = 30, seed: int = 0, out: str | Pa
     settings = {"episodes": episodes, "seed": seed, **kwargs}
     jobs = [(t, settings) for t in tasks]
     if workers > 1:
-        with mp.get_context("spawn").Pool(min(workers, len(tasks))) as pool:
-            results = pool.imap(_calibrate_job, jobs)
-            for task, entry, lines in results:
-                print("\n".join(lines), flush=True)
-                data["tasks"][task] = entry
+        for task, entry, lines in run_jobs(_calibrate_job, jobs, workers, ordered=True, what="calibrating",
+                                           describe=lambda job: f"task {job[0]}"):
+            print("\n".join(lines), flush=True)
+            data["tasks"][task] = entry
     else:
         for task, s in jobs:
             data["tasks"][task] = calibrate_task(task, **s)

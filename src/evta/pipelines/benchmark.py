@@ -45,6 +45,7 @@ from evta.eval import report
 from evta.eval.evaluate import evaluate
 from evta.eval.report import PAPER_METAWORLD, _num
 from evta.models.reward_model import CONV_CHANNELS, RewardModel
+from evta.parallel import run_jobs
 from evta.training.augment import augment_store
 from evta.training.loop import TrainConfig, train
 
@@ -365,15 +366,13 @@ def train_in_parallel(cfg: BenchmarkConfig, seed: int, paths: Mapping[str, Path]
     """Train every method of one seed, ``cfg.jobs`` at a time in spawned processes (the models are then
     reloaded from their run directories), longest-running first (``training_order``). Each process gets
     ``cfg.threads // cfg.jobs`` torch threads."""
-    import multiprocessing as mp
-
     values = {**cfg.to_dict(), "threads": max(1, cfg.threads // cfg.jobs), "jobs": 1}
     jobs = [(values, method, seed, {k: str(v) for k, v in paths.items()}, str(run_dir))
             for method in training_order(cfg.methods)]
-    with mp.get_context("spawn").Pool(min(cfg.jobs, len(jobs))) as pool:
-        for recorded in pool.imap_unordered(_train_job, jobs):
-            for key, seconds in recorded.items():
-                timings.record(key, seconds)
+    for recorded in run_jobs(_train_job, jobs, cfg.jobs, what=f"training seed {seed} into {run_dir}",
+                             describe=lambda job: f"method {job[1]}"):
+        for key, seconds in recorded.items():
+            timings.record(key, seconds)
 
 
 # ---------------------------------------------------------------------------------------------- evaluate
