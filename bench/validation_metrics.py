@@ -17,12 +17,9 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 from evta.data.store import open_store
-from evta.eval.metrics import kendall_tau_a, terminal_mse
 from evta.models.reward_model import ModelConfig, RewardModel
-from evta.training.loop import EpisodeSource, split_validation
+from evta.training.loop import EpisodeSource, TrainConfig, split_validation, validation_metrics
 
 
 def from_checkpoint(run: Path, val_fraction: float, seed: int) -> tuple[dict, RewardModel]:
@@ -64,21 +61,14 @@ def main() -> None:
                                  f"--val-fraction {args.val_fraction} --seed {args.seed} gives {len(val)}")
             model = RewardModel.from_pretrained(Path(run) / "model")
         model.eval()
-        final, outcome, tasks, brier = [], [], [], []
-        for i in val:
-            ep = source[i]
-            p = model.predict(ep)
-            final.append(p[-1])
-            outcome.append(ep.success)
-            tasks.append(ep.task)
-            brier.append(np.mean((p - float(ep.success)) ** 2))
         cfg = log["config"]
+        scores = validation_metrics(model, source, val, TrainConfig(method=cfg["method"]))
         rows.append({"run": run, "method": cfg["method"], "lr": cfg["lr"], "epochs": len(log["history"]),
                      "anchor_every": cfg.get("anchor_every", 0), "terminal_weight": cfg.get("terminal_weight", 1.0),
                      "context": cfg.get("context", "window"), "long_windows": cfg.get("long_windows", 0.0),
                      "best_epoch": log["best_epoch"], "steps": log["step"],
-                     "mse": terminal_mse(final, outcome), "tau_a": kendall_tau_a(tasks, outcome, final),
-                     "brier": float(np.mean(brier))})
+                     "mse": scores.get("val_terminal_mse", float("nan")),
+                     "tau_a": scores.get("val_tau_a", float("nan")), "brier": scores["val_score"]})
     print(f"{'run':32s} {'method':6s} {'lr':>7s} {'k':>3s} {'w_T':>4s} {'context':7s} {'long':>4s} {'ep':>3s} "
           f"{'best':>4s} {'steps':>6s} {'MSE':>6s} {'tau_a':>6s} {'Brier':>6s}")
     for r in rows:

@@ -140,6 +140,17 @@ def test_patience_stops_training_and_keeps_the_best_epoch(walks, tmp_path):
     assert epochs[-1] - log["best_epoch"] == 2
     scores = [h["val_score"] for h in log["history"]]
     assert log["best_score"] == min(scores)
+    # every epoch also logs the terminal MSE and tau_a of the validation split; the returned (best)
+    # weights reproduce the best epoch's figures
+    from evta.training.loop import EpisodeSource, split_validation, validation_metrics
+
+    source = EpisodeSource(walks)
+    _, val_ids = split_validation(source, cfg.val_fraction, cfg.seed)
+    best = log["history"][log["best_epoch"]]
+    assert all({"val_terminal_mse", "val_tau_a"} <= set(h) for h in log["history"])
+    again_scored = validation_metrics(model, source, val_ids, cfg)
+    assert again_scored == pytest.approx({k: best[k] for k in again_scored}, abs=1e-6)
+    assert len({h["val_terminal_mse"] for h in log["history"]}) > 1  # not a constant
     # rerunning the finished command resumes the checkpoint and trains no further
     again = train(walks, cfg).training_log
     assert [h["epoch"] for h in again["history"]] == epochs

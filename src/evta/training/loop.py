@@ -455,10 +455,16 @@ def fit_normalizers(model: SuccessModel, source: EpisodeSource, episodes: Sequen
 
 
 @torch.no_grad()
-def validation_score(model: SuccessModel, source: EpisodeSource, episodes: Sequence[int], cfg: TrainConfig) -> float:
-    """Lower is better. TD/MC: Brier score of p̂ at every anchor against the outcome (a proper scoring rule,
-    minimised by the true success probability); progress: MSE against normalised time on successes."""
-    errors = []
+def validation_metrics(model: SuccessModel, source: EpisodeSource, episodes: Sequence[int],
+                       cfg: TrainConfig) -> dict[str, float]:
+    """The validation split scored with the current weights. ``val_score`` (lower is better) chooses the
+    epoch: for TD/MC the Brier score of p̂ at every anchor against the outcome (a proper scoring rule,
+    minimised by the true success probability), for progress the MSE against normalised time on
+    successes. TD/MC also report, for reading the curves only, the terminal MSE of ``p̂(x_T)`` against
+    the outcome (``val_terminal_mse``) and Kendall's τ_a of ``p̂(x_T)`` per task (``val_tau_a``)."""
+    from evta.eval.metrics import kendall_tau_a, terminal_mse
+
+    errors, final, outcome, tasks = [], [], [], []
     for i in episodes:
         ep = source[i]
         p = model.predict(ep)
@@ -468,8 +474,17 @@ def validation_score(model: SuccessModel, source: EpisodeSource, episodes: Seque
             y = np.arange(ep.num_frames) / max(ep.num_frames - 1, 1)
         else:
             y = np.full(ep.num_frames, float(ep.success))
+            final.append(float(p[-1]))
+            outcome.append(bool(ep.success))
+            tasks.append(ep.task)
         errors.append(np.mean((p - y) ** 2))
-    return float(np.mean(errors)) if errors else math.nan
+    out = {"val_score": float(np.mean(errors)) if errors else math.nan}
+    if final:
+        out["val_terminal_mse"] = terminal_mse(final, outcome)
+        tau = kendall_tau_a(tasks, outcome, final)
+        if not math.isnan(tau):
+            out["val_tau_a"] = tau
+    return out
 
 
 def _spec_and_where(source: EpisodeSource, i: int) -> tuple[dict[str, Any], str]:
@@ -870,16 +885,18 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         if losses:
             record["train_loss"] = math.fsum(losses) / len(losses)  # the epoch's mean step loss
         if val_ids:  # every process scores the same held-out episodes with the same weights: no sync needed
-            score = validation_score(model, source, val_ids, cfg)
+            scores = validation_metrics(model, source, val_ids, cfg)
             model.train()
-            record["val_score"] = score
+            record.update(scores)
+            score = scores["val_score"]
             if progress["best_score"] is None or score < progress["best_score"]:
                 progress["best_score"], progress["best_epoch"] = score, epoch
                 best_state = {k: v.clone() for k, v in checkpoint_state(model).items()}
             elif cfg.patience and epoch - progress["best_epoch"] >= cfg.patience:
                 progress["stopped_early"] = True
             if writer is not None:
-                writer.add_scalar("eval/val_score", score, progress["step"])
+                for name, value in scores.items():
+                    writer.add_scalar(f"eval/{name}", value, progress["step"])
         progress["history"].append(record)
         progress["epoch"], progress["batch_in_epoch"] = epoch + 1, 0
         checkpoint()
