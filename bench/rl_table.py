@@ -11,7 +11,8 @@ Per task (prepared once, shared by every cell of the task):
 3. reward models trained on ``--rm-layouts`` × ``--group-size`` further rollouts of the same policy at the
    same σ (``progress`` on expert demonstrations): ``mc``, ``evta`` (TD) and ``evta_soft`` (TD on soft
    targets from :func:`evta.training.augment.soft_target_episodes`), each with early stopping on a validation split
-   of its training rollouts (``--rm-epochs`` cap, ``--rm-patience``). A model whose held-out τ_a is below
+   of its training rollouts (``--rm-epochs`` cap, ``--rm-patience``; TD's target network updated every
+   ``--rm-ema-every`` steps). A model whose held-out τ_a is below
    ``--gate`` is reported as missing the gate; its cells are run and marked, never silently pooled.
 
 Then one ``evta rl`` cell per (task, reward, seed): episode-level GRPO for ``--episodes`` interaction
@@ -141,11 +142,17 @@ def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argpars
     from evta.training.loop import TrainConfig, train
 
     log_path = out.parent / f"{out.name}.train.json"  # written after the model: its presence means done
+    method = MODEL_METHOD[reward]
+    ema_every = args.rm_ema_every if method == "td" else TrainConfig.ema_every
     if log_path.exists():
-        return json.loads(log_path.read_text())
-    cfg = TrainConfig(method=MODEL_METHOD[reward], epochs=args.rm_epochs, patience=args.rm_patience,
+        done = json.loads(log_path.read_text())
+        if method == "td" and done.get("ema_every", 16) != ema_every:  # 16: tables written before the option
+            raise SystemExit(f"{log_path}: this reward model was trained with --rm-ema-every "
+                             f"{done.get('ema_every', 16)}, not {ema_every}; use another --out-dir (or that value)")
+        return done
+    cfg = TrainConfig(method=method, epochs=args.rm_epochs, patience=args.rm_patience,
                       val_fraction=args.rm_val_fraction, text_encoder="hash", obs_set=obs_set, seed=0,
-                      progress_bar=False, threads=1)
+                      ema_every=ema_every, progress_bar=False, threads=1)
     t0 = time.time()
     model = train(data, cfg)
     model.save_pretrained(out)
@@ -154,6 +161,7 @@ def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argpars
     info = {"method": cfg.method, "seconds": time.time() - t0, "epochs_run": log_["epoch"],
             "best_epoch": None if log_["best_epoch"] is None else log_["best_epoch"] + 1,
             "stopped_early": bool(log_.get("stopped_early", False)), "epoch_cap": args.rm_epochs,
+            "ema_every": cfg.ema_every,
             "train_episodes": log_["train_episodes"], "val_episodes": log_["val_episodes"]}
     write_json(log_path, info)
     return info
@@ -480,6 +488,9 @@ def main() -> None:
     parser.add_argument("--rm-demos", type=int, default=20, help="expert demos for the progress reward")
     parser.add_argument("--rm-epochs", type=int, default=60, help="epoch cap of reward-model training")
     parser.add_argument("--rm-patience", type=int, default=8, help="early-stopping patience (epochs)")
+    parser.add_argument("--rm-ema-every", type=int, default=4,
+                        help="TD reward models' target update interval K (the demo preset's; with the paper's 16 "
+                             "TD ran to a 60-epoch cap on two of three tasks)")
     parser.add_argument("--rm-val-fraction", type=float, default=0.2)
     parser.add_argument("--obs-set", choices=list(OBS_SETS), default="privileged",
                         help="what the main cells' reward models read")

@@ -121,6 +121,25 @@ def test_rl_table_pairs_cells_and_counts_mixed_groups():
     assert paired["sparse"]["p_holm"] >= paired["sparse"]["p"]
 
 
+def test_rl_table_trains_td_reward_models_with_its_own_target_interval(tmp_path):
+    import rl_table
+    from evta.envs.synthetic import make_dataset
+
+    walks = make_dataset(24, seed=1)[0]
+    args = argparse.Namespace(rm_epochs=1, rm_patience=1, rm_val_fraction=0.25, rm_ema_every=4)
+    info = rl_table.train_reward("evta", walks, "privileged", tmp_path / "rm_evta", args)
+    assert info["ema_every"] == 4 and info["epochs_run"] == 1
+    log = json.loads((tmp_path / "rm_evta.train.json").read_text())
+    assert log == json.loads(json.dumps(info))
+    mc = rl_table.train_reward("mc", walks, "privileged", tmp_path / "rm_mc", args)
+    assert mc["ema_every"] == 16  # no target network: MC keeps the default, whatever the option
+    # a finished model is reused only with the same setting
+    assert rl_table.train_reward("evta", walks, "privileged", tmp_path / "rm_evta", args) == log
+    args.rm_ema_every = 16
+    with pytest.raises(SystemExit, match="--rm-ema-every 4, not 16"):
+        rl_table.train_reward("evta", walks, "privileged", tmp_path / "rm_evta", args)
+
+
 def _serve_result(rps: float, wps: float, wrong: int = 0) -> dict:
     workload = {"throughput_rps": rps, "latency_ms_p50": 100.0, "latency_ms_p99": 200.0, "model_call_ms_p50": 50.0,
                 "wrong_answers": wrong, "error_count": 0}
