@@ -8,7 +8,12 @@ validation episodes that ``evta train --val-fraction F --seed S`` held out of th
 A run stopped before it finished (no ``train_log.json`` yet) is read from its resumable
 ``checkpoint.safetensors``: the best-validation weights so far, and the epochs and steps run until then.
 
-Prints a table and writes bench/out/validation_metrics.json.
+``--at-steps N ...`` (after the run directories) adds a comparison at equal optimizer steps from the runs' own logs: for each N, the
+validation figures each run logged at its last epoch ending at or before step N (every epoch logs the
+Brier score, the terminal MSE and τ_a of its validation split), so runs that stopped at different
+epochs are also compared at the same training budget.
+
+Prints the tables and writes bench/out/validation_metrics.json.
 """
 
 from __future__ import annotations
@@ -40,17 +45,31 @@ def from_checkpoint(run: Path, val_fraction: float, seed: int) -> tuple[dict, Re
     return {"config": cfg, **meta["progress"]}, model
 
 
+def at_step(history: list[dict], steps: int) -> dict:
+    """The validation figures of the last epoch that ended at or before ``steps`` optimizer steps (runs
+    logged before the terminal MSE and τ_a were logged per epoch carry the Brier score only)."""
+    done = [h for h in history if h["step"] <= steps and "val_score" in h]
+    if not done:
+        return {"epoch": None}
+    last = done[-1]
+    return {"epoch": last["epoch"], "at_step": last["step"],
+            **{k: last[k] for k in ("val_score", "val_terminal_mse", "val_tau_a") if k in last}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--store", required=True, help="the training rollouts the runs were trained on")
     ap.add_argument("--val-fraction", type=float, default=0.15)
     ap.add_argument("--seed", type=int, default=0, help="the runs' --seed (it draws the validation split)")
     ap.add_argument("--out", default="bench/out/validation_metrics.json", help="JSON written here")
+    ap.add_argument("--at-steps", type=int, nargs="*", default=[],
+                    help="also compare the runs' logged validation figures at these optimizer steps "
+                         "(give it after the run directories)")
     ap.add_argument("runs", nargs="+", help="evta train --out directories")
     args = ap.parse_args()
     source = EpisodeSource(open_store(args.store), cache=512)
     _, val = split_validation(source, args.val_fraction, args.seed)
-    rows = []
+    rows, histories = [], []
     for run in args.runs:
         if not (Path(run) / "train_log.json").exists():
             log, model = from_checkpoint(Path(run), args.val_fraction, args.seed)
@@ -61,6 +80,7 @@ def main() -> None:
                                  f"--val-fraction {args.val_fraction} --seed {args.seed} gives {len(val)}")
             model = RewardModel.from_pretrained(Path(run) / "model")
         model.eval()
+        histories.append((run, log["history"]))
         cfg = log["config"]
         scores = validation_metrics(model, source, val, TrainConfig(method=cfg["method"]))
         rows.append({"run": run, "method": cfg["method"], "lr": cfg["lr"], "epochs": len(log["history"]),
@@ -75,9 +95,20 @@ def main() -> None:
         print(f"{r['run'][-32:]:32s} {r['method']:6s} {r['lr']:7.0e} {r['anchor_every']:3d} "
               f"{r['terminal_weight']:4.1f} {r['context']:7s} {r['long_windows']:4.2f} {r['epochs']:3d} "
               f"{r['best_epoch'] + 1:4d} {r['steps']:6d} {r['mse']:6.3f} {r['tau_a']:6.3f} {r['brier']:6.3f}")
+    at_steps = [{"run": run, "steps": n, **at_step(history, n)} for run, history in histories for n in args.at_steps]
+    if at_steps:
+        print(f"\n{'run':32s} {'steps':>6s} {'epoch':>5s} {'at step':>7s} {'MSE':>6s} {'tau_a':>6s} {'Brier':>6s}")
+        for r in at_steps:
+            if r["epoch"] is None:
+                print(f"{r['run'][-32:]:32s} {r['steps']:6d}  (no epoch finished by then)")
+                continue
+            print(f"{r['run'][-32:]:32s} {r['steps']:6d} {r['epoch'] + 1:5d} {r['at_step']:7d} "
+                  f"{r.get('val_terminal_mse', float('nan')):6.3f} {r.get('val_tau_a', float('nan')):6.3f} "
+                  f"{r['val_score']:6.3f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"store": args.store, "validation_episodes": len(val), "runs": rows}, indent=1) + "\n")
+    out.write_text(json.dumps({"store": args.store, "validation_episodes": len(val), "runs": rows,
+                               "at_steps": at_steps}, indent=1) + "\n")
     print(f"wrote {out}")
 
 

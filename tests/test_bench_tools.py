@@ -121,6 +121,21 @@ def test_rl_table_pairs_cells_and_counts_mixed_groups():
     assert paired["sparse"]["p_holm"] >= paired["sparse"]["p"]
 
 
+def test_validation_figures_at_equal_steps_come_from_the_last_epoch_before():
+    import validation_metrics
+
+    history = [{"epoch": 0, "step": 40, "val_score": 0.3, "val_terminal_mse": 0.2, "val_tau_a": 0.5},
+               {"epoch": 1, "step": 80, "val_score": 0.2, "val_terminal_mse": 0.1, "val_tau_a": 0.9},
+               {"epoch": 2, "step": 120, "train_loss": 0.1}]  # an epoch without validation does not count
+    assert validation_metrics.at_step(history, 39) == {"epoch": None}
+    assert validation_metrics.at_step(history, 80)["val_tau_a"] == 0.9
+    assert validation_metrics.at_step(history, 79) == {"epoch": 0, "at_step": 40, "val_score": 0.3,
+                                                       "val_terminal_mse": 0.2, "val_tau_a": 0.5}
+    assert validation_metrics.at_step(history, 500)["epoch"] == 1
+    assert validation_metrics.at_step([{"epoch": 0, "step": 9, "val_score": 0.4}], 10) == {
+        "epoch": 0, "at_step": 9, "val_score": 0.4}  # a log from before the per-epoch terminal figures
+
+
 def test_rl_table_trains_td_reward_models_with_its_own_target_interval(tmp_path):
     import rl_table
     from evta.envs.synthetic import make_dataset
