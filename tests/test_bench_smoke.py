@@ -102,6 +102,8 @@ SMOKE: dict[str, Smoke] = {
                                          "--out", str(t / "out.json")], needs=("metaworld",), marks=METAWORLD),
     "context_ablation": Smoke(lambda t, r: ["--episodes", "4", "--epochs", "1", "--seeds", "0",
                                             "--out", str(t / "out.json")]),
+    "layout_gap": Smoke(lambda t, r: ["--data", str(r / "data/seed0"), "--out", str(t / "out.json"), str(r / "train/td")],
+                        reads_run=True),
     "rl_table": Smoke(lambda t, r: ["--summary-only", "--out-dir", str(t / "table")], "table/table.json"),
     "serve_alternate": Smoke(lambda t, r: ["--arm", f"a={ROOT / 'src'}", "--arm", f"b={ROOT / 'src'}", "--rounds", "1",
                                            "--out-dir", str(t / "alt"), "--busy-ok",

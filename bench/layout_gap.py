@@ -1,0 +1,78 @@
+"""Validation against held-out terminal error, by whether an episode's object/goal layout was trained on.
+
+MetaWorld's MT1 builds 50 object/goal layouts per (task, collection seed). The validation split is held out
+of the training rollouts, so it draws from the same 50 layouts (often the very layouts of training
+episodes); the held-out rollouts come from another collection seed and so from layouts never trained on.
+This splits the terminal MSE ``(p̂(x_T) − z)²`` of a trained model by that: validation episodes whose layout
+(the goal and object positions of their first frame, read from the stored simulator state, which the model
+does not read) occurs among the training episodes or not, and held-out episodes whose goal position
+occurs among them or not.
+
+    .venv/bin/python bench/layout_gap.py --data runs/demo/data/seed0 --seed 0 runs/demo/runs/seed0/td
+
+Prints a table and writes bench/out/layout_gap.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from evta.data.store import open_store
+from evta.models.factory import load_model
+from evta.training.loop import EpisodeSource, split_validation
+
+GOAL, OBJECT = slice(36, 39), slice(4, 7)  # MetaWorld's 39-d state: goal position, first object's position
+
+
+def layout_of(ep) -> tuple:
+    first = ep.observations["state"][0]
+    return ep.task, tuple(np.round(first[GOAL], 4)), tuple(np.round(first[OBJECT], 4))
+
+
+def goal_of(ep) -> tuple:
+    return layout_of(ep)[:2]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True, help="an `evta demo` seed's data directory (train_rollouts, eval_rollouts)")
+    ap.add_argument("--seed", type=int, default=0, help="the run's seed (it draws the validation split)")
+    ap.add_argument("--val-fraction", type=float, default=0.15)
+    ap.add_argument("--out", default="bench/out/layout_gap.json")
+    ap.add_argument("runs", nargs="+", help="run directories holding model/ (an `evta demo` method's or `evta train --out`)")
+    args = ap.parse_args()
+    source = EpisodeSource(open_store(Path(args.data) / "train_rollouts"), cache=512)
+    train_ids, val_ids = split_validation(source, args.val_fraction, args.seed)
+    layouts = {layout_of(source[i]) for i in train_ids}
+    goals = {goal_of(source[i]) for i in train_ids}
+    held_out = open_store(Path(args.data) / "eval_rollouts")
+    rows = []
+    for run in args.runs:
+        model = load_model(Path(run) / "model").eval()
+        groups: dict[str, list[float]] = {}
+        for split, episodes, seen in (("validation", [source[i] for i in val_ids], lambda ep: layout_of(ep) in layouts),
+                                      ("held-out", [held_out[i] for i in range(len(held_out))],
+                                       lambda ep: goal_of(ep) in goals)):
+            for ep in episodes:
+                err = float((model.predict(ep)[-1] - float(ep.success)) ** 2)
+                groups.setdefault(f"{split}, all", []).append(err)
+                key = "layout" if split == "validation" else "goal"
+                groups.setdefault(f"{split}, {key} {'trained on' if seen(ep) else 'new'}", []).append(err)
+        for group, errs in groups.items():
+            rows.append({"run": run, "group": group, "episodes": len(errs), "terminal_mse": float(np.mean(errs))})
+    print(f"{'run':40s} {'episodes':>8s} {'terminal MSE':>12s}  group")
+    for r in rows:
+        print(f"{r['run'][-40:]:40s} {r['episodes']:8d} {r['terminal_mse']:12.4f}  {r['group']}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"data": args.data, "seed": args.seed, "train_layouts": len(layouts), "rows": rows},
+                              indent=1) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
