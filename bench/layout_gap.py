@@ -6,11 +6,15 @@ episodes); the held-out rollouts come from another collection seed and so from l
 This splits the terminal MSE ``(p̂(x_T) − z)²`` of a trained model by that: validation episodes whose layout
 (the goal and object positions of their first frame, read from the stored simulator state, which the model
 does not read) occurs among the training episodes or not, and held-out episodes whose goal position
-occurs among them or not.
+occurs among them or not. ``wrong side`` counts the episodes whose terminal p̂ is on the wrong side of 0.5.
 
     .venv/bin/python bench/layout_gap.py --data runs/demo/data/seed0 --seed 0 runs/demo/runs/seed0/td
 
-Prints a table and writes bench/out/layout_gap.json.
+``--goal-pixels TASK ...`` also counts, per task and camera, the pixels the goal markers (MetaWorld's
+sites named ``*goal*``) occupy after a few resets: each camera is rendered with the markers shown and
+hidden, at the stores' size.
+
+Prints the tables and writes bench/out/layout_gap.json.
 """
 
 from __future__ import annotations
@@ -37,12 +41,38 @@ def goal_of(ep) -> tuple:
     return layout_of(ep)[:2]
 
 
+def goal_pixels(task: str, size: int, resets: int = 4) -> dict[str, float]:
+    """Mean number of pixels per camera that change when the goal markers are hidden."""
+    import mujoco
+
+    from evta.envs.metaworld import MetaWorldEnv
+
+    env = MetaWorldEnv(task, cameras=("corner", "gripperPOV"), size=size, max_steps=10, seed=0)
+    model = env._sim.model
+    sites = [i for i in range(model.nsite)
+             if "goal" in (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) or "").lower()]
+    counts: dict[str, list[int]] = {}
+    for r in range(resets):
+        env.reset(seed=r)
+        alpha = model.site_rgba[sites, 3].copy()
+        for camera in ("corner", "gripperPOV"):
+            shown = env.render_camera(camera)
+            model.site_rgba[sites, 3] = 0.0
+            hidden = env.render_camera(camera)
+            model.site_rgba[sites, 3] = alpha
+            counts.setdefault(camera, []).append(int(np.any(shown != hidden, axis=-1).sum()))
+    env.close()
+    return {"goal_sites": len(sites), **{camera: float(np.mean(v)) for camera, v in counts.items()}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True, help="an `evta demo` seed's data directory (train_rollouts, eval_rollouts)")
     ap.add_argument("--seed", type=int, default=0, help="the run's seed (it draws the validation split)")
     ap.add_argument("--val-fraction", type=float, default=0.15)
     ap.add_argument("--out", default="bench/out/layout_gap.json")
+    ap.add_argument("--goal-pixels", nargs="*", default=[], metavar="TASK",
+                    help="also count the goal markers' pixels per camera for these tasks (give it after the runs)")
     ap.add_argument("runs", nargs="+", help="run directories holding model/ (an `evta demo` method's or `evta train --out`)")
     args = ap.parse_args()
     source = EpisodeSource(open_store(Path(args.data) / "train_rollouts"), cache=512)
@@ -63,14 +93,21 @@ def main() -> None:
                 key = "layout" if split == "validation" else "goal"
                 groups.setdefault(f"{split}, {key} {'trained on' if seen(ep) else 'new'}", []).append(err)
         for group, errs in groups.items():
-            rows.append({"run": run, "group": group, "episodes": len(errs), "terminal_mse": float(np.mean(errs))})
-    print(f"{'run':40s} {'episodes':>8s} {'terminal MSE':>12s}  group")
+            rows.append({"run": run, "group": group, "episodes": len(errs), "terminal_mse": float(np.mean(errs)),
+                         "wrong_side": int(np.sum(np.asarray(errs) > 0.25))})
+    print(f"{'run':40s} {'episodes':>8s} {'terminal MSE':>12s} {'wrong side':>10s}  group")
     for r in rows:
-        print(f"{r['run'][-40:]:40s} {r['episodes']:8d} {r['terminal_mse']:12.4f}  {r['group']}")
+        print(f"{r['run'][-40:]:40s} {r['episodes']:8d} {r['terminal_mse']:12.4f} {r['wrong_side']:10d}  {r['group']}")
+    size = int(held_out.records[0]["spec"]["corner"]["shape"][0]) if "corner" in held_out.records[0]["spec"] else 64
+    pixels = {task: goal_pixels(task, size) for task in args.goal_pixels}
+    if pixels:
+        print(f"\ngoal-marker pixels at {size}x{size} (mean over 4 resets; a camera has {size * size})")
+        for task, row in pixels.items():
+            print(f"  {task:20s} sites {row['goal_sites']}  corner {row['corner']:5.1f}  gripperPOV {row['gripperPOV']:5.1f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"data": args.data, "seed": args.seed, "train_layouts": len(layouts), "rows": rows},
-                              indent=1) + "\n")
+    out.write_text(json.dumps({"data": args.data, "seed": args.seed, "train_layouts": len(layouts), "rows": rows,
+                               "goal_pixels": pixels}, indent=1) + "\n")
     print(f"wrote {out}")
 
 
