@@ -146,9 +146,10 @@ def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argpars
     ema_every = args.rm_ema_every if method == "td" else TrainConfig.ema_every
     if log_path.exists():
         done = json.loads(log_path.read_text())
-        if method == "td" and done.get("ema_every", 16) != ema_every:  # 16: tables written before the option
-            raise SystemExit(f"{log_path}: this reward model was trained with --rm-ema-every "
-                             f"{done.get('ema_every', 16)}, not {ema_every}; use another --out-dir (or that value)")
+        trained = done.get("ema_every", 16)  # 16: models trained before the option existed
+        if method == "td" and trained != ema_every:
+            raise SystemExit(f"{log_path}: this reward model was trained with --rm-ema-every {trained}, not "
+                             f"{ema_every}; use another --out-dir (or that value)")
         return done
     cfg = TrainConfig(method=method, epochs=args.rm_epochs, patience=args.rm_patience,
                       val_fraction=args.rm_val_fraction, text_encoder="hash", obs_set=obs_set, seed=0,

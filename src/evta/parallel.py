@@ -30,8 +30,8 @@ def run_jobs(fn: Callable[[Any], Any], jobs: Iterable[Any], workers: int, *, ord
 
     Results come as they finish, or in job order with ``ordered=True``. An exception raised by ``fn``
     reaches the caller unchanged; a worker that dies raises ``WorkerDied`` naming ``what`` and a job that
-    was still unfinished (as ``describe(job)`` puts it). Closing the generator early (the caller stopped or raised) cancels the jobs not yet
-    started and waits for the running ones.
+    was still unfinished (as ``describe(job)`` puts it). Closing the generator early (the caller stopped
+    or raised) cancels the jobs not yet started and waits for the running ones.
     """
     jobs = list(jobs)
     if not jobs:
@@ -50,8 +50,8 @@ def run_jobs(fn: Callable[[Any], Any], jobs: Iterable[Any], workers: int, *, ord
                                  for f in futures)
                 raise WorkerDied(
                     f"a worker process ended abruptly (killed, or out of memory?) while running {what}: "
-                    f"{unfinished} of {len(jobs)} unfinished, among them {describe(job_of[future])}; what finished is "
-                    f"kept, rerun the same command to resume") from error
+                    f"{unfinished} of {len(jobs)} unfinished, among them {describe(job_of[future])}; what "
+                    "finished is kept, rerun the same command to resume") from error
             yield result
     finally:
         executor.shutdown(wait=True, cancel_futures=True)

@@ -23,7 +23,7 @@ import dataclasses
 import hashlib
 import json
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -118,19 +118,7 @@ def _run_one(job: tuple[str, int, int]):
     env, policy = _WORKER["envs"][task], _WORKER["policies"][task]
     episode = rollout(env, policy, seed=seed, frame_skip=cfg["frame_skip"])
     episode.meta["index"] = index
-    return task, index, episode
-
-
-def _ordered(results: Iterator, order: list[tuple[str, int, int]]) -> Iterator:
-    """Yield results in job order, buffering the ones that finish early."""
-    pending: dict[tuple[str, int], Any] = {}
-    position = 0
-    for task, index, episode in results:
-        pending[(task, index)] = episode
-        while position < len(order) and (order[position][0], order[position][1]) in pending:
-            key = (order[position][0], order[position][1])
-            yield key, pending.pop(key)
-            position += 1
+    return episode
 
 
 # ---------------------------------------------------------------------- parent side
@@ -216,17 +204,17 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
         elif workers == 1:
             _worker_init(config)
             try:
-                for _, episode in _ordered(map(_run_one, jobs), jobs):
+                for episode in map(_run_one, jobs):
                     write(episode)
             finally:
                 for env in _WORKER.get("envs", {}).values():
                     env.close()
                 _WORKER.clear()
         else:
-            results = run_jobs(_run_one, jobs, workers, initializer=_worker_init, initargs=(config,),
-                               what=f"collecting into {store.root}",
-                               describe=lambda job: f"{job[0]} episode {job[1]} (seed {job[2]})")
-            for _, episode in _ordered(results, jobs):
+            # in job order, whichever worker finishes first: the store's order does not depend on --workers
+            for episode in run_jobs(_run_one, jobs, workers, ordered=True, initializer=_worker_init,
+                                    initargs=(config,), what=f"collecting into {store.root}",
+                                    describe=lambda job: f"{job[0]} episode {job[1]} (seed {job[2]})"):
                 write(episode)
     finally:
         bar.close()

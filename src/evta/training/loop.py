@@ -39,6 +39,7 @@ from evta.data.episode import Episode
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, missing_key_error, select_spec
 from evta.data.store import EpisodeStore, write_atomic
 from evta.data.windows import PAD, compact, index_stride, next_window_indices, window_indices
+from evta.eval.metrics import kendall_tau_a, terminal_mse
 from evta.models import scoring
 from evta.models.base import CheckpointError, SuccessModel
 from evta.models.reward_model import CONV_CHANNELS, conv_channels_tuple
@@ -462,8 +463,6 @@ def validation_metrics(model: SuccessModel, source: EpisodeSource, episodes: Seq
     minimised by the true success probability), for progress the MSE against normalised time on
     successes. TD/MC also report, for reading the curves only, the terminal MSE of ``p̂(x_T)`` against
     the outcome (``val_terminal_mse``) and Kendall's τ_a of ``p̂(x_T)`` per task (``val_tau_a``)."""
-    from evta.eval.metrics import kendall_tau_a, terminal_mse
-
     errors, final, outcome, tasks = [], [], [], []
     for i in episodes:
         ep = source[i]
