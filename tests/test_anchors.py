@@ -209,7 +209,7 @@ def test_terminal_tuples_get_no_target_pass_and_the_same_targets(walks):
     assert batch.next_rows.tolist() == np.flatnonzero(~terminal).tolist()
     assert len(batch.next_local) == (~terminal).sum()
     y = regression_targets(batch, cfg, target)
-    for row, (i, anchors, _) in enumerate(chunks):
+    for row, (i, anchors, *_) in enumerate(chunks):
         ep = source[i]
         if terminal[row]:
             assert float(y[row]) == ep.target
@@ -221,3 +221,60 @@ def test_terminal_tuples_get_no_target_pass_and_the_same_targets(walks):
         with torch.no_grad():
             alone = forward_windows(target, [ep.task], frames, local)
         assert float(y[row]) == pytest.approx(float(alone[0]), abs=1e-5)
+
+
+def _camera_episodes(n=6, frames=12, side=12):
+    from evta.data.episode import Episode
+
+    rng = np.random.default_rng(0)
+    return [Episode(task="t", observations={"cam": rng.integers(0, 256, (frames, side, side, 3), dtype=np.uint8),
+                                            "state": rng.standard_normal((frames, 3)).astype(np.float32)},
+                    success=bool(i % 2), name=f"ep{i}") for i in range(n)]
+
+
+def test_shift_images_moves_the_picture_and_repeats_its_border():
+    from evta.training.loop import shift_images
+
+    images = np.random.default_rng(1).integers(0, 256, (3, 10, 10, 3), dtype=np.uint8)
+    assert shift_images(images, None) is images and shift_images(images, (0, 0)) is images
+    out = shift_images(images, (2, -1))
+    assert out.shape == images.shape and out.dtype == np.uint8
+    assert np.array_equal(out[:, :8, 1:], images[:, 2:, :9])  # row r, column c shows row r+2, column c-1
+    assert np.array_equal(out[:, 8:, 1:], np.repeat(images[:, 9:, :9], 2, axis=1))  # the bottom edge, repeated
+    assert np.array_equal(out[:, :8, 0], images[:, 2:, 0])  # the left edge, repeated
+
+
+def test_random_shifts_change_only_the_images_and_leave_the_anchors_alone():
+    episodes = _camera_episodes()
+    source = EpisodeSource(episodes)
+    ids = list(range(len(episodes)))
+    plain = epoch_chunks(source, ids, 1, 0, 3, stride=2, anchor_every=4, long_windows=0.5)
+    shifted = epoch_chunks(source, ids, 1, 0, 3, stride=2, anchor_every=4, long_windows=0.5, shift_pixels=3)
+    assert [c._replace(shift=None) for c in shifted] == plain  # same anchors, order and window lengths
+    offsets = np.array([c.shift for c in shifted])
+    assert np.abs(offsets).max() <= 3 and len({tuple(o) for o in offsets}) > 3
+    again = epoch_chunks(source, ids, 1, 0, 4, stride=2, anchor_every=4, long_windows=0.5, shift_pixels=3)
+    assert [c.shift for c in again] != [c.shift for c in shifted]  # drawn anew every epoch
+
+    from evta.training.loop import shift_images
+
+    cfg = _cfg(anchor_every=4, long_windows=0.0, shift_pixels=3, obs_set="privileged")
+    chunks = [c for c in shifted if c.shift != (0, 0) and c.anchors[0] != episodes[c.episode].num_frames - 1][:4]
+    a = build_batch(source, chunks, cfg, ["cam", "state"])
+    b = build_batch(source, [c._replace(shift=None) for c in chunks], cfg, ["cam", "state"])
+    assert torch.equal(a.frames["state"], b.frames["state"]) and np.array_equal(a.local, b.local)
+    assert not torch.equal(a.frames["cam"], b.frames["cam"])
+    first = chunks[0]  # one anchor per chunk: row 0's frames lead each frame set
+    n_online = len(np.unique(b.local[0][b.local[0] >= 0]))
+    n_next = len(np.unique(b.next_local[0][b.next_local[0] >= 0]))
+    assert np.array_equal(a.frames["cam"].numpy()[:n_online], shift_images(b.frames["cam"].numpy()[:n_online],
+                                                                            first.shift))
+    assert np.array_equal(a.next_frames["cam"].numpy()[:n_next],  # x_t+ moves with x_t
+                          shift_images(b.next_frames["cam"].numpy()[:n_next], first.shift))
+
+
+def test_a_run_logged_before_the_shift_option_resumes_as_unshifted():
+    cfg = _cfg()
+    logged = {k: v for k, v in cfg.resume_key().items() if k != "shift_pixels"}
+    assert cfg.same_run(logged)
+    assert not dataclasses.replace(cfg, shift_pixels=2).same_run(logged)

@@ -72,6 +72,9 @@ class TrainConfig:
                                    "reading all of x_t+ (context 'all') is trained on both lengths")
     context: str = opt("all", "frames the temporal core reads: window (the newest w of what it is "
                                  "given) or all (x_t+ read whole)", choices=["window", "all"])
+    shift_pixels: int = opt(0, "random-shift image augmentation (as in DrQ/RAD): each training tuple's camera "
+                               "images are edge-padded by this many pixels and cropped back at a random "
+                               "offset, the same offset for every frame of x_t and x_t+ (0: off)")
     td_lambda: float = opt(0.0, "TD(lambda) inside each chunk of consecutive anchors: the truncated "
                                 "lambda-return, bootstrapped at the chunk's end (0: one-step TD)")
     precision: str = opt("fp32", "arithmetic of the training step: fp32, bf16-target (the TD target pass under "
@@ -109,7 +112,7 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         if not 0.0 < self.ema_alpha <= 1.0 or self.ema_every < 1:
             raise ValueError("TrainConfig: ema_alpha must be in (0, 1] and ema_every >= 1")
-        for name in ("anchor_every", "patience"):
+        for name in ("anchor_every", "patience", "shift_pixels"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.terminal_weight <= 0:
@@ -138,7 +141,7 @@ class TrainConfig:
         config, which may hold fields this version no longer compares) differs from this config, as
         ``{field: (logged, now)}``. JSON gives lists for tuples; a run logged before the encoder's size was an
         option trained the default encoder."""
-        logged = {"conv_channels": CONV_CHANNELS, **logged}
+        logged = {"conv_channels": CONV_CHANNELS, "shift_pixels": 0, **logged}
         differences = {}
         for k, now in self.resume_key().items():
             then = logged.get(k)
@@ -218,11 +221,13 @@ class Batch:
 
 class Chunk(NamedTuple):
     """Anchors of one episode that go into a batch together; ``long``: their online windows hold
-    ``w+1`` frames (see ``TrainConfig.long_windows``)."""
+    ``w+1`` frames (see ``TrainConfig.long_windows``); ``shift``: the ``(dy, dx)`` pixel offset of its
+    images under random-shift augmentation (see ``TrainConfig.shift_pixels``), ``None`` without it."""
 
     episode: int
     anchors: tuple[int, ...]
     long: bool = False
+    shift: tuple[int, int] | None = None
 
 
 def chunk_anchors(num_frames: int, start: int, size: int, step: int) -> np.ndarray:
@@ -246,14 +251,16 @@ def anchor_every_frames(anchor_every: int, frame_skip: int) -> int:
 
 
 def epoch_chunks(source: EpisodeSource, episodes: Sequence[int], chunk: int, seed: int, epoch: int,
-                 stride: int = 1, anchor_every: int = 0, long_windows: float = 0.0) -> list[Chunk]:
+                 stride: int = 1, anchor_every: int = 0, long_windows: float = 0.0,
+                 shift_pixels: int = 0) -> list[Chunk]:
     """One epoch's chunks, in an order drawn from ``(seed, epoch)``.
 
     ``anchor_every = 0``: every anchor of every episode once, in chunks of up to ``chunk`` consecutive
     anchors (see :func:`chunk_anchors`). ``anchor_every = k``: every k-th environment step from a phase
     drawn per episode and epoch, plus the terminal frame, one anchor per chunk (tuples are drawn on their
     own across episodes, as in the authors' release). ``long_windows`` of the chunks, drawn from the same
-    stream, get ``w+1``-frame online windows.
+    stream, get ``w+1``-frame online windows. ``shift_pixels > 0`` draws each chunk's image offset from the
+    same stream, after everything else (so the anchors and window lengths do not depend on it).
     """
     rng = np.random.default_rng([seed, epoch])
     chunks: list[Chunk] = []
@@ -272,7 +279,11 @@ def epoch_chunks(source: EpisodeSource, episodes: Sequence[int], chunk: int, see
         flags = rng.random(len(chunks)) < long_windows
         chunks = [c._replace(long=bool(f)) for c, f in zip(chunks, flags)]
     order = rng.permutation(len(chunks))
-    return [chunks[j] for j in order]
+    chunks = [chunks[j] for j in order]
+    if shift_pixels > 0:
+        shifts = rng.integers(-shift_pixels, shift_pixels + 1, size=(len(chunks), 2))
+        chunks = [c._replace(shift=(int(dy), int(dx))) for c, (dy, dx) in zip(chunks, shifts)]
+    return chunks
 
 
 def chunks_per_step(cfg: TrainConfig) -> int:
@@ -280,8 +291,33 @@ def chunks_per_step(cfg: TrainConfig) -> int:
     return cfg.batch_size if cfg.anchor_every else max(1, cfg.batch_size // cfg.chunk)
 
 
-def _gather(episode_frames: list[tuple[Episode, np.ndarray]], keys: list[str]) -> dict[str, torch.Tensor]:
-    return {k: torch.from_numpy(np.concatenate([ep.observations[k][f] for ep, f in episode_frames])) for k in keys}
+def shift_images(images: np.ndarray, shift: tuple[int, int] | None) -> np.ndarray:
+    """``images [N, H, W, C]`` moved by ``shift = (dy, dx)`` pixels: the border pixels are repeated into the
+    uncovered margin (edge padding, then a crop of the original size). ``None`` or ``(0, 0)``: unchanged."""
+    if shift is None or shift == (0, 0):
+        return images
+    dy, dx = shift
+    pad = max(abs(dy), abs(dx))
+    h, w = images.shape[1:3]
+    padded = np.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    return padded[:, pad + dy:pad + dy + h, pad + dx:pad + dx + w]
+
+
+def _is_image(array: np.ndarray) -> bool:
+    return array.dtype == np.uint8 and array.ndim == 4
+
+
+def _gather(episode_frames: list[tuple[Episode, np.ndarray]], keys: list[str],
+            shifts: Sequence[tuple[int, int] | None] | None = None) -> dict[str, torch.Tensor]:
+    """The frames of every part, concatenated per key; ``shifts`` (one per part) move the camera images."""
+    shifts = shifts if shifts is not None else [None] * len(episode_frames)
+
+    def part(ep: Episode, f: np.ndarray, k: str, shift) -> np.ndarray:
+        x = ep.observations[k][f]
+        return shift_images(x, shift) if _is_image(x) else x
+
+    return {k: torch.from_numpy(np.concatenate([part(ep, f, k, sh) for (ep, f), sh in zip(episode_frames, shifts)]))
+            for k in keys}
 
 
 def _offset(local: np.ndarray, offset: int) -> np.ndarray:
@@ -305,13 +341,14 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
     """A batch of ``chunks``. ``shared`` (TD with :func:`shares_frame_features`): one frame set per chunk for
     ``x_t`` and ``x_t⁺`` (``next_frames`` is None and ``next_local`` points into ``frames``)."""
     tasks, locals_, next_locals, frames, next_frames, next_rows = [], [], [], [], [], []
+    shifts, next_shifts = [], []
     terminal, target, label = [], [], []
     n_frames = n_next = n_rows = 0
     need_next = cfg.method == "td"
     # With long windows in the batch every online window has w+1 slots; a w-frame one is left-padded
     # (a masked slot, which the temporal core ignores).
     width = cfg.window + (1 if any(c.long for c in chunks) else 0)
-    for i, chunk_anchor_ids, long in chunks:
+    for i, chunk_anchor_ids, long, shift in chunks:
         ep = source[i]
         last = ep.num_frames - 1
         step = index_stride(cfg.stride, ep.frame_skip)
@@ -326,6 +363,7 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
         else:
             uniq, local = compact(windows)
         frames.append((ep, uniq))
+        shifts.append(shift)
         locals_.append(_offset(local, n_frames))
         n_frames += len(uniq)
         if need_next and not shared:
@@ -335,6 +373,7 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
                 uniq_n, local_n = compact(next_window_indices(anchors[live], last, cfg.window, step,
                                                               cfg.shifted_next))
                 next_frames.append((ep, uniq_n))
+                next_shifts.append(shift)
                 next_locals.append(_offset(local_n, n_next))
                 next_rows.append(n_rows + live)
                 n_next += len(uniq_n)
@@ -348,8 +387,8 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
             label.append(np.full(len(anchors), ep.target))
     as_t = lambda parts: torch.from_numpy(np.concatenate(parts).astype(np.float32))  # noqa: E731
     separate = need_next and not shared
-    return Batch(tasks=tasks, frames=_gather(frames, keys), local=np.concatenate(locals_),
-                 next_frames=_gather(next_frames, keys) if separate and next_frames else None,
+    return Batch(tasks=tasks, frames=_gather(frames, keys, shifts), local=np.concatenate(locals_),
+                 next_frames=_gather(next_frames, keys, next_shifts) if separate and next_frames else None,
                  next_local=(np.concatenate(next_locals) if next_locals else None) if need_next else None,
                  terminal=as_t(terminal), target=as_t(target), label=as_t(label),
                  segments=tuple(len(c.anchors) for c in chunks), shared=need_next and shared,
@@ -623,7 +662,8 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
 # ---------------------------------------------------------------------------------------------- the loop
 def config_epoch_chunks(source: EpisodeSource, ids: Sequence[int], cfg: TrainConfig, epoch: int) -> list[Chunk]:
     """:func:`epoch_chunks` with ``cfg``'s chunking, anchors and window lengths (every training loop's call)."""
-    return epoch_chunks(source, ids, cfg.chunk, cfg.seed, epoch, cfg.stride, cfg.anchor_every, cfg.long_windows)
+    return epoch_chunks(source, ids, cfg.chunk, cfg.seed, epoch, cfg.stride, cfg.anchor_every, cfg.long_windows,
+                        cfg.shift_pixels)
 
 
 def prepare_training(episodes, cfg: TrainConfig, model: SuccessModel | None, who: str = "train",
