@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 from evta.config import opt
-from evta.data.episode import Episode
+from evta.data.episode import Episode, observation_kind
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, missing_key_error, select_spec
 from evta.data.store import EpisodeStore, write_atomic
 from evta.data.windows import PAD, compact, index_stride, next_window_indices, window_indices
@@ -303,21 +303,15 @@ def shift_images(images: np.ndarray, shift: tuple[int, int] | None) -> np.ndarra
     return padded[:, pad + dy:pad + dy + h, pad + dx:pad + dx + w]
 
 
-def _is_image(array: np.ndarray) -> bool:
-    return array.dtype == np.uint8 and array.ndim == 4
+def _gather(parts: list[tuple[Episode, np.ndarray, tuple[int, int] | None]], keys: list[str]) -> dict[str, torch.Tensor]:
+    """The frames of every ``(episode, frames, shift)`` part, concatenated per key; a part's camera images
+    are moved by its shift (see :func:`shift_images`)."""
 
-
-def _gather(episode_frames: list[tuple[Episode, np.ndarray]], keys: list[str],
-            shifts: Sequence[tuple[int, int] | None] | None = None) -> dict[str, torch.Tensor]:
-    """The frames of every part, concatenated per key; ``shifts`` (one per part) move the camera images."""
-    shifts = shifts if shifts is not None else [None] * len(episode_frames)
-
-    def part(ep: Episode, f: np.ndarray, k: str, shift) -> np.ndarray:
+    def frames_of(ep: Episode, f: np.ndarray, k: str, shift: tuple[int, int] | None) -> np.ndarray:
         x = ep.observations[k][f]
-        return shift_images(x, shift) if _is_image(x) else x
+        return shift_images(x, shift) if observation_kind(x) == "image" else x
 
-    return {k: torch.from_numpy(np.concatenate([part(ep, f, k, sh) for (ep, f), sh in zip(episode_frames, shifts)]))
-            for k in keys}
+    return {k: torch.from_numpy(np.concatenate([frames_of(ep, f, k, shift) for ep, f, shift in parts])) for k in keys}
 
 
 def _offset(local: np.ndarray, offset: int) -> np.ndarray:
@@ -341,7 +335,6 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
     """A batch of ``chunks``. ``shared`` (TD with :func:`shares_frame_features`): one frame set per chunk for
     ``x_t`` and ``x_t⁺`` (``next_frames`` is None and ``next_local`` points into ``frames``)."""
     tasks, locals_, next_locals, frames, next_frames, next_rows = [], [], [], [], [], []
-    shifts, next_shifts = [], []
     terminal, target, label = [], [], []
     n_frames = n_next = n_rows = 0
     need_next = cfg.method == "td"
@@ -362,8 +355,7 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
             next_locals.append(_offset(local_n, n_frames))
         else:
             uniq, local = compact(windows)
-        frames.append((ep, uniq))
-        shifts.append(shift)
+        frames.append((ep, uniq, shift))
         locals_.append(_offset(local, n_frames))
         n_frames += len(uniq)
         if need_next and not shared:
@@ -372,8 +364,7 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
             if len(live):
                 uniq_n, local_n = compact(next_window_indices(anchors[live], last, cfg.window, step,
                                                               cfg.shifted_next))
-                next_frames.append((ep, uniq_n))
-                next_shifts.append(shift)
+                next_frames.append((ep, uniq_n, shift))
                 next_locals.append(_offset(local_n, n_next))
                 next_rows.append(n_rows + live)
                 n_next += len(uniq_n)
@@ -387,8 +378,8 @@ def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig
             label.append(np.full(len(anchors), ep.target))
     as_t = lambda parts: torch.from_numpy(np.concatenate(parts).astype(np.float32))  # noqa: E731
     separate = need_next and not shared
-    return Batch(tasks=tasks, frames=_gather(frames, keys, shifts), local=np.concatenate(locals_),
-                 next_frames=_gather(next_frames, keys, next_shifts) if separate and next_frames else None,
+    return Batch(tasks=tasks, frames=_gather(frames, keys), local=np.concatenate(locals_),
+                 next_frames=_gather(next_frames, keys) if separate and next_frames else None,
                  next_local=(np.concatenate(next_locals) if next_locals else None) if need_next else None,
                  terminal=as_t(terminal), target=as_t(target), label=as_t(label),
                  segments=tuple(len(c.anchors) for c in chunks), shared=need_next and shared,
