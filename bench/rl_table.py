@@ -51,6 +51,8 @@ from typing import Any
 
 import numpy as np
 
+from evta.parallel import exit_with_parent
+
 REWARDS = ("sparse", "recap", "mc", "progress", "evta", "evta_soft")
 MODEL_METHOD = {"mc": "mc", "progress": "progress", "evta": "td", "evta_soft": "td"}
 CAMERAS = ("corner", "gripperPOV")
@@ -255,7 +257,8 @@ def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: argparse
 
 
 def _pool(workers: int) -> cf.Executor:
-    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                  initializer=exit_with_parent, initargs=(os.getpid(),))
 
 
 def run_jobs(jobs: list[tuple[str, tuple]], workers: int) -> dict[tuple, Any]:

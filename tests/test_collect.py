@@ -197,3 +197,19 @@ def test_calibrate_writes_to_the_current_directory_not_the_package(tmp_path, mon
     assert set(extended) == set(json.loads(packaged)["tasks"]) and extended["reach-v3"]["fault_prob"] == 0.4
     assert SCHEDULE_PATH.read_bytes() == packaged
     assert "noise_schedule.json" in calibrate_module.DEFAULT_OUT
+
+
+def _library_threads(_job) -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    return [lib["num_threads"] for lib in threadpool_info()]
+
+
+def test_spawned_collection_workers_run_numeric_libraries_on_one_thread():
+    """numpy's BLAS is loaded before a worker's initializer runs, so the environment variables alone are late."""
+    from evta.data.collect import _worker_init
+    from evta.parallel import run_jobs
+
+    config = dict(policy="noisy", max_steps=None, schedule=None, cameras=(), size=64, seed=0, frame_skip=1)
+    per_worker = list(run_jobs(_library_threads, [0, 1], 2, initializer=_worker_init, initargs=(config,)))
+    assert all(threads and set(threads) == {1} for threads in per_worker), per_worker

@@ -71,3 +71,58 @@ def test_a_worker_that_dies_raises_naming_the_work_instead_of_hanging():
     assert isinstance(error, WorkerDied), out
     message = str(error)
     assert "collecting into runs/x" in message and "episode" in message and "rerun" in message
+
+
+_ORPHAN_PARENT = """
+import sys, time
+from pathlib import Path
+from evta.parallel import run_jobs
+
+def job(path):
+    import os
+    Path(path).write_text(str(os.getpid()))
+    time.sleep(120)
+
+if __name__ == "__main__":
+    root = Path(sys.argv[1])
+    list(run_jobs(job, [str(root / "w0"), str(root / "w1")], 2))
+"""
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")  # exited, not yet reaped
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process states from /proc")
+def test_workers_exit_when_their_parent_is_killed(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_PARENT)
+    parent = subprocess.Popen([sys.executable, str(script), str(tmp_path)])
+    try:
+        deadline = time.monotonic() + 60
+        while not all((tmp_path / f"w{i}").exists() for i in range(2)):
+            assert time.monotonic() < deadline and parent.poll() is None, "the workers never started"
+            time.sleep(0.1)
+        time.sleep(0.2)
+        pids = [int((tmp_path / f"w{i}").read_text()) for i in range(2)]
+        assert not any(_gone(pid) for pid in pids)
+        parent.send_signal(signal.SIGTERM)  # the default action: no cleanup, the pool is never shut down
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        while not all(_gone(pid) for pid in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert all(_gone(pid) for pid in pids), f"workers {pids} outlived their parent"
+    finally:
+        parent.kill()
+        for path in tmp_path.glob("w*"):
+            pid = int(path.read_text() or 0)
+            if pid and not _gone(pid):
+                os.kill(pid, signal.SIGKILL)

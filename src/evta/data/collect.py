@@ -27,6 +27,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from evta.config import opt, required
 from evta.data.store import EpisodeStore
@@ -94,13 +95,19 @@ def describe_version(version: int | None) -> str:
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(config: dict[str, Any]) -> None:
+def _setup(config: dict[str, Any]) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    # One process per core: keep numeric libraries from each starting a thread per core as well.
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
     _WORKER.clear()
     _WORKER.update(config=config, envs={}, policies={})
+
+
+def _worker_init(config: dict[str, Any]) -> None:
+    """Initialise a spawned collection worker: one process per core, each numeric library on one thread."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")  # libraries loaded from here on
+    # numpy (and its BLAS) is already loaded when this runs: unpickling this function imported the module.
+    threadpool_limits(1)
+    _setup(config)
 
 
 def _run_one(job: tuple[str, int, int]):
@@ -202,7 +209,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
         if not jobs:
             pass
         elif workers == 1:
-            _worker_init(config)
+            _setup(config)
             try:
                 for episode in map(_run_one, jobs):
                     write(episode)
