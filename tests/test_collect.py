@@ -77,6 +77,30 @@ def test_resume_skips_done_episodes_and_matches_one_shot(tmp_path):
     assert_same_store(resumed, one_shot)  # the 4 expert episodes, resumed or not
 
 
+def test_fresh_layouts_are_recorded_and_a_store_never_mixes_the_two_kinds(tmp_path, capsys):
+    kwargs = dict(policy="expert", seed=3, workers=1, **{**SMALL, "cameras": ()})
+    mt1 = collect(tmp_path / "mt1", TASKS[:1], episodes_per_task=2, **kwargs)
+    assert [r["provenance"]["layouts"] for r in mt1.records] == ["mt1", "mt1"]
+    rc = main(["collect", "--tasks", TASKS[0], "--policy", "expert", "--episodes", "2", "--workers", "1",
+               "--seed", "3", "--frame-skip", "2", "--cameras", "--max-steps", "40", "--layouts", "fresh",
+               "--no-progress", "--out", str(tmp_path / "fresh")])
+    assert rc == 0
+    fresh = open_store(tmp_path / "fresh")
+    assert [r["provenance"]["layouts"] for r in fresh.records] == ["fresh", "fresh"]
+    assert fresh[0].meta["layouts"] == "fresh"
+    # the same episode seeds, other layouts: the first observation differs in the object/goal entries
+    assert not np.array_equal(fresh[0].observations["state"][0], mt1[0].observations["state"][0])
+    capsys.readouterr()
+    assert main(["collect", "--tasks", TASKS[0], "--policy", "expert", "--episodes", "3", "--workers", "1",
+                 "--seed", "3", "--frame-skip", "2", "--cameras", "--max-steps", "40", "--no-progress",
+                 "--out", str(tmp_path / "fresh")]) == 1
+    err = capsys.readouterr().err
+    assert "fresh" in err and "episode 0" in err and "layouts" in err and str(tmp_path / "fresh") in err
+    assert len(open_store(tmp_path / "fresh")) == 2  # nothing stored is lost
+    with pytest.raises(ValueError, match="layouts"):
+        collect(tmp_path / "bad", TASKS[:1], episodes_per_task=1, layouts="random", **kwargs)
+
+
 @pytest.mark.metaworld
 def test_cli_collect_state_only_and_bad_input(tmp_path, capsys):
     out = tmp_path / "cli"

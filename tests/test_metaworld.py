@@ -123,6 +123,32 @@ def test_same_seed_gives_identical_episode_and_state_only_matches_rendered():
     state_only.close()
 
 
+def _layout(obs) -> tuple:
+    """Object and goal positions after a reset (what differs between layouts)."""
+    return tuple(np.round(np.r_[obs["state"][4:7], obs["state"][36:39]], 4).tolist())
+
+
+def test_fresh_layouts_are_new_every_episode_and_still_a_function_of_the_seed():
+    seeds = range(1000, 1060)
+    by_kind = {}
+    for kind in ("mt1", "fresh"):
+        e = MetaWorldEnv("push-v3", cameras=(), max_steps=20, seed=0, layouts=kind)
+        by_kind[kind] = [_layout(e.reset(seed=s)[0]) for s in seeds]
+        assert _layout(e.reset(seed=1000)[0]) == by_kind[kind][0]  # the episode seed fixes the layout
+        e.step(e.action_space.sample())
+        assert e.steps == 1
+        e.close()
+    assert len(set(by_kind["mt1"])) <= 50 < len(seeds)  # MT1 repeats its 50 layouts
+    assert len(set(by_kind["fresh"])) == len(seeds)
+    # a fresh layout lies where MT1 draws its layouts (the same ranges), but is not one of them
+    mt1 = np.array(by_kind["mt1"])
+    fresh = np.array(by_kind["fresh"])
+    assert (fresh.min(0) >= mt1.min(0) - 0.05).all() and (fresh.max(0) <= mt1.max(0) + 0.05).all()
+    assert not set(by_kind["fresh"]) & set(by_kind["mt1"])
+    with pytest.raises(ValueError, match="push-v3.*layouts"):
+        MetaWorldEnv("push-v3", cameras=(), layouts="random")
+
+
 def test_the_cached_layouts_build_the_env_gym_make_builds():
     """make_mt1 (layouts built once per process) against gym.make: same wrappers, same layout per
     episode seed, same states and rewards step by step, and a second env reuses the layouts."""

@@ -20,7 +20,7 @@ def run(args: argparse.Namespace) -> int:
     store = collect(Path(cfg.out), cfg.tasks, policy=cfg.policy, episodes_per_task=cfg.episodes,
                     seed=cfg.seed, workers=cfg.workers, frame_skip=cfg.frame_skip, cameras=cfg.cameras,
                     size=cfg.size, max_steps=cfg.max_steps, round=cfg.round, progress=cfg.progress,
-                    schedule=cfg.schedule)
+                    schedule=cfg.schedule, layouts=cfg.layouts)
     records = store.records
     wins = sum(r["success"] for r in records)
     print(f"{store.root}: {len(records)} episodes ({wins} successes), "

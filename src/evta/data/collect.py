@@ -120,7 +120,8 @@ def _run_one(job: tuple[str, int, int]):
     if task not in _WORKER["envs"]:
         cap = episode_cap(task, cfg["policy"], cfg["max_steps"], cfg["schedule"])
         _WORKER["envs"][task] = MetaWorldEnv(task, cameras=cfg["cameras"], size=cfg["size"], max_steps=cap,
-                                             seed=cfg["seed"], render_every=cfg["frame_skip"])
+                                             seed=cfg["seed"], render_every=cfg["frame_skip"],
+                                             layouts=cfg.get("layouts", "mt1"))
         _WORKER["policies"][task] = make_policy(cfg["policy"], task, seed=seed, schedule=cfg["schedule"])
     env, policy = _WORKER["envs"][task], _WORKER["policies"][task]
     episode = rollout(env, policy, seed=seed, frame_skip=cfg["frame_skip"])
@@ -133,12 +134,14 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
             episodes_per_task: int = 50, seed: int = 0, workers: int = 2, frame_skip: int = 1,
             cameras: Sequence[str] = ("corner", "gripperPOV"), size: int = 64, max_steps: int | None = None,
             round: int | None = None, progress: bool = True,
-            schedule: str | os.PathLike | None = None) -> EpisodeStore:
+            schedule: str | os.PathLike | None = None, layouts: str = "mt1") -> EpisodeStore:
     """Collect ``episodes_per_task`` rollouts of ``policy`` for each task into the store at ``store_path``.
 
     Caps and noise settings come from the noise schedule file ``schedule`` (default: the packaged one).
+    ``layouts``: ``"mt1"`` (MetaWorld's 50 object/goal layouts per collection seed) or ``"fresh"`` (a new
+    layout every episode; see :mod:`evta.envs.metaworld`). One store holds one kind.
     """
-    from evta.envs.metaworld import task_text
+    from evta.envs.metaworld import LAYOUTS, task_text
     from evta.envs.tasks import resolve_tasks
 
     if policy not in POLICIES:
@@ -149,6 +152,8 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
         raise ValueError(f"workers must be >= 1, got {workers}")
     if frame_skip < 1:
         raise ValueError(f"frame_skip must be >= 1, got {frame_skip}")
+    if layouts not in LAYOUTS:
+        raise ValueError(f"unknown layouts {layouts!r}: choose one of {LAYOUTS}")
     tasks = resolve_tasks(list(tasks))
     schedule = str(schedule) if schedule is not None else None
     for task in tasks:  # fail before any worker starts
@@ -177,9 +182,16 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     expected["proprio"] = {"kind": "vector", "shape": [PROPRIO_DIM]}
     expected["state"] = {"kind": "vector", "shape": [STATE_DIM]}
     for r in store.records:
-        if r["provenance"].get("source") == "metaworld" and r["spec"] != dict(sorted(expected.items())):
+        if r["provenance"].get("source") != "metaworld":
+            continue
+        if r["spec"] != dict(sorted(expected.items())):
             raise ValueError(f"{store.root}: episode {r['id']} has observations {r['spec']}, but this collection "
                              f"would add {expected}; one store holds one observation spec (use another --out)")
+        stored_layouts = r["provenance"].get("layouts") or "mt1"  # records from before the field: MT1's
+        if stored_layouts != layouts:
+            raise ValueError(f"{store.root}: episode {r['id']} has layouts {stored_layouts!r}, but this collection "
+                             f"draws {layouts!r}; one store holds one kind of layouts (use another --out, or "
+                             f"--layouts {stored_layouts})")
     policy_name = "noisy-expert" if policy == "noisy" else "expert"
     done = {(r["provenance"].get("task"), r["provenance"].get("seed"), r["provenance"].get("policy"))
             for r in store.records}
@@ -191,7 +203,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
                 jobs.append((task, i, s))
     skipped = len(tasks) * episodes_per_task - len(jobs)
     config = {"policy": policy, "max_steps": max_steps, "cameras": tuple(cameras), "size": int(size),
-              "seed": int(seed), "frame_skip": int(frame_skip), "schedule": schedule}
+              "seed": int(seed), "frame_skip": int(frame_skip), "schedule": schedule, "layouts": layouts}
     bar = progress_bar(total=len(jobs), desc=f"collect {policy}", unit="ep", disable=not progress,
                        postfix={"skipped": skipped})
     successes = frames = 0
@@ -199,7 +211,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     def write(episode) -> None:
         nonlocal successes, frames
         store.append(episode, source="metaworld", policy=policy_name, round=round, seed=episode.meta["seed"],
-                     collection_version=COLLECTION_VERSION)
+                     collection_version=COLLECTION_VERSION, layouts=layouts)
         successes += int(episode.success)
         frames += episode.num_frames
         bar.update(1)
@@ -249,5 +261,7 @@ class CollectConfig:
                                       "task)")
     schedule: str | None = opt(None, "noise schedule JSON from `evta calibrate` (default: the one packaged with "
                                      "evta)", metavar="PATH")
+    layouts: str = opt("mt1", "object/goal layouts: mt1 (MetaWorld's 50 per collection seed) or fresh (a new one "
+                              "every episode, from the episode seed)", choices=["mt1", "fresh"])
     round: int | None = opt(None, "round number recorded in provenance")
     progress: bool = opt(True, "show a progress bar (--no-progress: none, for logs)")

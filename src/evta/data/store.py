@@ -42,9 +42,10 @@ from evta.data.episode import Episode, EpisodeError
 
 FORMAT = "evta-store"
 VERSION = 1
-PROVENANCE_FIELDS = ("source", "policy", "round", "seed", "task", "collection_version", "origin")
+PROVENANCE_FIELDS = ("source", "policy", "round", "seed", "task", "collection_version", "origin", "layouts")
 """Meta fields every index record carries under ``provenance`` (None where the episode has none; records
-written before a field joined lack it). ``origin``: the source episode an imported one was read from."""
+written before a field joined lack it). ``origin``: the source episode an imported one was read from;
+``layouts``: how a MetaWorld collection drew object/goal layouts (``mt1`` or ``fresh``)."""
 LOCK_NAME = ".evta-store.lock"
 
 
@@ -225,7 +226,7 @@ class EpisodeStore:
     # ------------------------------------------------------------------ writing
     def append(self, episode: Episode, **provenance: Any) -> int:
         """Store one episode durably; returns its index. Provenance (:data:`PROVENANCE_FIELDS`): source,
-        policy, round, seed, task, collection_version, origin; any other keyword goes to the episode's meta only.
+        policy, round, seed, task, collection_version, origin, layouts; any other keyword goes to the episode's meta only.
         Safe with other processes appending to the same store (see the module docstring)."""
         self._refuse_if_read_only("appended to")
         with store_lock(self.root):

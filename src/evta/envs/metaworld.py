@@ -14,6 +14,11 @@ times faster (FACTS.md). Some MetaWorld cameras come out upside down; those are 
 Seeding: ``Meta-World/MT1`` builds 50 object/goal layouts from the ``seed`` given at construction and
 draws one per reset from the env's RNG. ``reset(seed=s)`` re-seeds that RNG, so one episode is a pure
 function of (construction seed, episode seed, actions). MetaWorld itself ignores ``reset(seed=...)``.
+
+Layouts (``layouts=``): ``"mt1"`` (the default) draws each episode's object/goal layout from MT1's 50 for
+the construction seed, so a few dozen episodes repeat layouts and two collections with different seeds
+share none. ``"fresh"`` draws a new layout at every reset from the same ranges MT1 samples its 50 from,
+with the env's RNG, so it is still a pure function of the seeds; episodes repeat a layout only by chance.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
 
+LAYOUTS = ("mt1", "fresh")
 CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
 # Cameras whose raw render is upside down (checked by eye on saved frames).
 FLIPPED_CAMERAS = frozenset({"corner", "corner2"})
@@ -171,8 +177,11 @@ class MetaWorldEnv(gym.Env):
 
     def __init__(self, task: str, cameras: Sequence[str] = ("corner", "gripperPOV"), size: int | tuple[int, int] = 64,
                  max_steps: int | None = None, seed: int = 0, render_every: int = 1,
-                 terminate_on_success: bool = True):
+                 terminate_on_success: bool = True, layouts: str = "mt1"):
         self.task = task
+        if layouts not in LAYOUTS:
+            raise ValueError(f"MetaWorld task {task!r}: unknown layouts {layouts!r}; choose from {LAYOUTS}")
+        self.layouts = layouts
         self.instruction = task_text(task)
         self.cameras = tuple(cameras)
         for cam in self.cameras:
@@ -237,6 +246,12 @@ class MetaWorldEnv(gym.Env):
             # MetaWorld ignores reset(seed=...); its layout choice and any reset noise use this RNG.
             self._sim.seed(int(seed))
         state, info = self._env.reset()
+        if self.layouts == "fresh":
+            # MT1's reset has just frozen one of its 50 layouts; reset the simulation once more with a new one
+            # drawn from the env's (seeded) RNG. The wrappers' episode bookkeeping is that of the first reset.
+            self._sim._freeze_rand_vec = False
+            self._sim.seeded_rand_vec = True
+            state, info = self._sim.reset()
         self._steps = 0
         self._success_step = None
         # MetaWorld's reset moves objects/goals after its last forward pass, so a renderer would see the
@@ -285,7 +300,7 @@ class MetaWorldEnv(gym.Env):
 
 def make_env(task: str, cameras: Sequence[str] = ("corner", "gripperPOV"), size: int = 64,
              max_steps: int | None = None, seed: int = 0, render_every: int = 1,
-             schedule: str | os.PathLike | None = None) -> MetaWorldEnv:
+             schedule: str | os.PathLike | None = None, layouts: str = "mt1") -> MetaWorldEnv:
     """A :class:`MetaWorldEnv`; ``max_steps=None`` takes the task's calibrated cap from ``schedule``
     (default: the packaged schedule), else 500."""
     if max_steps is None:
@@ -293,4 +308,4 @@ def make_env(task: str, cameras: Sequence[str] = ("corner", "gripperPOV"), size:
         entry = load_schedule(schedule).get(task)
         max_steps = int(entry["max_steps"]) if entry else None
     return MetaWorldEnv(task, cameras=cameras, size=size, max_steps=max_steps, seed=seed,
-                        render_every=render_every)
+                        render_every=render_every, layouts=layouts)

@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
-from evta.data.collect import COLLECTION_VERSION, collect, describe_version, outdated_episode
+from evta.data.collect import COLLECTION_VERSION, CollectConfig, collect, describe_version, outdated_episode
 from evta.data.observations import DEFAULT_OBS_SET
 from evta.data.store import EpisodeStore, open_store, write_atomic
 from evta.envs.tasks import difficulty_of, resolve_tasks
@@ -94,6 +94,7 @@ class BenchmarkConfig:
     size: int = opt(64, "image height and width")
     cameras: list[str] = opt(["corner", "gripperPOV"], "cameras to render")
     frame_skip: int = opt(2, "store every k-th env step (the stride must be a multiple)")
+    layouts: str = same_as(CollectConfig, "layouts")
     window: int = same_as(TrainConfig, "window")
     stride: int = same_as(TrainConfig, "stride")
     every: int = opt(3, "evaluation anchor spacing in stored frames (3 = 6 env steps)")
@@ -226,7 +227,7 @@ def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Tim
         before = len(EpisodeStore(path)) if (path / "evta-store.json").exists() else 0
         store = collect(path, cfg.tasks, policy=policy, episodes_per_task=n, seed=split_seed(seed, split),
                         workers=cfg.workers, frame_skip=cfg.frame_skip, cameras=cfg.cameras, size=cfg.size,
-                        round=offset, progress=cfg.progress_bar, schedule=cfg.schedule)
+                        round=offset, progress=cfg.progress_bar, schedule=cfg.schedule, layouts=cfg.layouts)
         elapsed = time.perf_counter() - start
         if len(store) > before:  # a resumed, already complete store keeps its earlier time
             timings.record(f"seed{seed}/collect/{split}", elapsed)
@@ -625,8 +626,10 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         f"Tasks ({len(cfg['tasks'])}): " + ", ".join(f"{t} ({info['difficulty'][t]})" for t in cfg["tasks"])
         + f". Seeds: {seeds}. Per task and seed: {cfg['episodes']} noisy-expert training rollouts, "
         f"{cfg['train_demos'] or cfg['episodes']} expert training demos (progress baseline only), "
-        f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out noisy-expert rollouts. "
-        f"Stored observations: cameras {', '.join(cfg['cameras'])} at {cfg['size']}×{cfg['size']}, the hand "
+        f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out noisy-expert rollouts; "
+        + ("a new object/goal layout every episode. " if cfg.get("layouts") == "fresh" else
+           "object/goal layouts drawn from MetaWorld's 50 per split and seed. ")
+        + f"Stored observations: cameras {', '.join(cfg['cameras'])} at {cfg['size']}×{cfg['size']}, the hand "
         f"position and gripper (`proprio`) and the 39-d simulator state, every {cfg['frame_skip']} env steps; "
         f"the models read `{cfg.get('obs_set', 'privileged')}`"
         f"{' (cameras + proprio, no object poses)' if cfg.get('obs_set') == 'cameras+proprio' else ''}; window w={cfg['window']}, stride s={cfg['stride']} env "
