@@ -73,13 +73,23 @@ def main() -> None:
     ap.add_argument("--out", default="bench/out/layout_gap.json")
     ap.add_argument("--goal-pixels", nargs="*", default=[], metavar="TASK",
                     help="also count the goal markers' pixels per camera for these tasks (give it after the runs)")
-    ap.add_argument("runs", nargs="+", help="run directories holding model/ (an `evta demo` method's or `evta train --out`)")
+    ap.add_argument("runs", nargs="*", help="run directories holding model/ (an `evta demo` method's or `evta train "
+                                            "--out`); none: only count the layouts")
     args = ap.parse_args()
     source = EpisodeSource(open_store(Path(args.data) / "train_rollouts"), cache=512)
     train_ids, val_ids = split_validation(source, args.val_fraction, args.seed)
     layouts = {layout_of(source[i]) for i in train_ids}
     goals = {goal_of(source[i]) for i in train_ids}
     held_out = open_store(Path(args.data) / "eval_rollouts")
+    per_task: dict[str, list[tuple]] = {}
+    for i in range(len(source)):
+        layout = layout_of(source[i])
+        per_task.setdefault(layout[0], []).append(layout)
+    counts = {task: {"episodes": len(v), "layouts": len(set(v))} for task, v in per_task.items()}
+    print(f"{'task (training rollouts)':40s} {'episodes':>8s} {'distinct layouts':>16s}")
+    for task, row in counts.items():
+        print(f"{task[:40]:40s} {row['episodes']:8d} {row['layouts']:16d}")
+    print()
     rows = []
     for run in args.runs:
         model = load_model(Path(run) / "model").eval()
@@ -106,7 +116,8 @@ def main() -> None:
             print(f"  {task:20s} sites {row['goal_sites']}  corner {row['corner']:5.1f}  gripperPOV {row['gripperPOV']:5.1f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"data": args.data, "seed": args.seed, "train_layouts": len(layouts), "rows": rows,
+    out.write_text(json.dumps({"data": args.data, "seed": args.seed, "train_layouts": len(layouts),
+                               "layouts_per_task": counts, "rows": rows,
                                "goal_pixels": pixels}, indent=1) + "\n")
     print(f"wrote {out}")
 
