@@ -43,7 +43,7 @@ def main() -> None:
     env = MetaWorldEnv(args.task, cameras=args.cameras, size=args.size, max_steps=150, seed=0, render_every=1)
     env.reset(seed=0)
     renderer = env.renderer.renderer
-    model, data = env._sim.model, env._sim.data
+    model, data = env.sim.model, env.sim.data
 
     def render(camera: str) -> np.ndarray:
         renderer.update_scene(data, camera=camera)

@@ -48,7 +48,7 @@ def goal_pixels(task: str, size: int, resets: int = 4) -> dict[str, float]:
     from evta.envs.metaworld import MetaWorldEnv
 
     env = MetaWorldEnv(task, cameras=("corner", "gripperPOV"), size=size, max_steps=10, seed=0)
-    model = env._sim.model
+    model = env.sim.model
     sites = [i for i in range(model.nsite)
              if "goal" in (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) or "").lower()]
     counts: dict[str, list[int]] = {}

@@ -287,6 +287,11 @@ class MetaWorldEnv(gym.Env):
         return self._steps
 
     @property
+    def sim(self):
+        """The MetaWorld env itself (``SawyerXYZEnv``): ``sim.model`` and ``sim.data`` are MuJoCo's."""
+        return self._sim
+
+    @property
     def success_step(self) -> int | None:
         """The step of this episode's first success (None before it)."""
         return self._success_step

@@ -221,7 +221,7 @@ def parse_ood(spec: str) -> tuple[str, float]:
 def shift_layouts(env: Any, dx: float) -> Any:
     """Move every object/goal position of each sampled layout by ``dx`` along x (MetaWorld's rand_vec
     holds xyz triples; shifting all of them by the same amount keeps the task's own distance checks)."""
-    sim = env._sim
+    sim = env.sim
     original = type(sim)._get_state_rand_vec
 
     def shifted() -> np.ndarray:
