@@ -78,12 +78,12 @@ def main() -> None:
     args = ap.parse_args()
     source = EpisodeSource(open_store(Path(args.data) / "train_rollouts"), cache=512)
     train_ids, val_ids = split_validation(source, args.val_fraction, args.seed)
-    layouts = {layout_of(source[i]) for i in train_ids}
-    goals = {goal_of(source[i]) for i in train_ids}
+    layout_by_id = [layout_of(source[i]) for i in range(len(source))]
+    layouts = {layout_by_id[i] for i in train_ids}
+    goals = {layout_by_id[i][:2] for i in train_ids}
     held_out = open_store(Path(args.data) / "eval_rollouts")
     per_task: dict[str, list[tuple]] = {}
-    for i in range(len(source)):
-        layout = layout_of(source[i])
+    for layout in layout_by_id:
         per_task.setdefault(layout[0], []).append(layout)
     counts = {task: {"episodes": len(v), "layouts": len(set(v))} for task, v in per_task.items()}
     print(f"{'task (training rollouts)':40s} {'episodes':>8s} {'distinct layouts':>16s}")

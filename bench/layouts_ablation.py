@@ -58,15 +58,19 @@ def main() -> None:
         for arm in ARMS:
             info = json.loads((out / arm / "benchmark.json").read_text())
             for method in args.methods:
-                model = load_model(out / arm / "runs" / f"seed{seed}" / method / "model").eval()
+                run = out / arm / "runs" / f"seed{seed}" / method
+                model = load_model(run / "model").eval()
                 row = {"seed": seed, "layouts": arm, "method": method,
                        "best_epoch": info["selection"][str(seed)][method]["best_epoch"],
                        "val_score": info["selection"][str(seed)][method]["best_val_score"]}
                 for held_out in ARMS:
-                    data = out / held_out / "data" / f"seed{seed}"
-                    res = evaluate(model, open_store(data / "eval_demos"), open_store(data / "eval_rollouts"),
-                                   every=configs[held_out].every)
-                    row[f"on_{held_out}"] = {k: report.jsonable(res["average"].get(k)) for k in METRICS}
+                    if held_out == arm:  # the benchmark evaluated it on its own held-out data already
+                        average = json.loads((run / "eval.json").read_text())["results"]["average"]
+                    else:
+                        data = out / held_out / "data" / f"seed{seed}"
+                        average = evaluate(model, open_store(data / "eval_demos"), open_store(data / "eval_rollouts"),
+                                           every=configs[held_out].every)["average"]
+                    row[f"on_{held_out}"] = {k: report.jsonable(average.get(k)) for k in METRICS}
                 rows.append(row)
                 del model
     print(f"{'seed':>4s} {'layouts':7s} {'method':6s} {'best':>4s} {'val':>7s}  "

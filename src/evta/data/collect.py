@@ -121,7 +121,7 @@ def _run_one(job: tuple[str, int, int]):
         cap = episode_cap(task, cfg["policy"], cfg["max_steps"], cfg["schedule"])
         _WORKER["envs"][task] = MetaWorldEnv(task, cameras=cfg["cameras"], size=cfg["size"], max_steps=cap,
                                              seed=cfg["seed"], render_every=cfg["frame_skip"],
-                                             layouts=cfg.get("layouts", "mt1"))
+                                             layouts=cfg["layouts"])
         _WORKER["policies"][task] = make_policy(cfg["policy"], task, seed=seed, schedule=cfg["schedule"])
     env, policy = _WORKER["envs"][task], _WORKER["policies"][task]
     episode = rollout(env, policy, seed=seed, frame_skip=cfg["frame_skip"])
