@@ -25,16 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
+from evta.data.layouts import episode_layout
 from evta.data.store import open_store
 from evta.models.factory import load_model
 from evta.training.loop import EpisodeSource, split_validation
 
-GOAL, OBJECT = slice(36, 39), slice(4, 7)  # MetaWorld's 39-d state: goal position, first object's position
-
-
 def layout_of(ep) -> tuple:
-    first = ep.observations["state"][0]
-    return ep.task, tuple(np.round(first[GOAL], 4)), tuple(np.round(first[OBJECT], 4))
+    task, (goal, obj) = episode_layout(ep)
+    return task, goal, obj
 
 
 def goal_of(ep) -> tuple:
@@ -70,6 +68,8 @@ def main() -> None:
     ap.add_argument("--data", required=True, help="an `evta demo` seed's data directory (train_rollouts, eval_rollouts)")
     ap.add_argument("--seed", type=int, default=0, help="the run's seed (it draws the validation split)")
     ap.add_argument("--val-fraction", type=float, default=0.15)
+    ap.add_argument("--val-split", choices=["episode", "layout"], default="episode",
+                    help="how the runs drew their validation split (TrainConfig.val_split)")
     ap.add_argument("--out", default="bench/out/layout_gap.json")
     ap.add_argument("--goal-pixels", nargs="*", default=[], metavar="TASK",
                     help="also count the goal markers' pixels per camera for these tasks (give it after the runs)")
@@ -77,7 +77,7 @@ def main() -> None:
                                             "--out`); none: only count the layouts")
     args = ap.parse_args()
     source = EpisodeSource(open_store(Path(args.data) / "train_rollouts"), cache=512)
-    train_ids, val_ids = split_validation(source, args.val_fraction, args.seed)
+    train_ids, val_ids = split_validation(source, args.val_fraction, args.seed, args.val_split)
     layout_by_id = [layout_of(source[i]) for i in range(len(source))]
     layouts = {layout_by_id[i] for i in train_ids}
     goals = {layout_by_id[i][:2] for i in train_ids}

@@ -92,6 +92,9 @@ def test_every_demo_option_comes_from_the_config_and_an_explicit_flag_beats_the_
                         "--precision", "bf16-target"])
     assert cfg.methods == ["td", "mc"] and cfg.progress_failures and cfg.stride == 4
     assert cfg.precision == "bf16-target" and cfg.tasks == preset_config("smoke").tasks
+    assert train_config(cfg, "mc", 0, None).val_split == "episode"
+    _, cfg = _demo_cli(["--val-split", "layout"])
+    assert cfg.val_split == "layout" and train_config(cfg, "td", 0, None).val_split == "layout"
 
 
 def test_split_seeds_are_distinct():

@@ -99,6 +99,7 @@ class BenchmarkConfig:
     stride: int = same_as(TrainConfig, "stride")
     every: int = opt(3, "evaluation anchor spacing in stored frames (3 = 6 env steps)")
     val_fraction: float = same_as(TrainConfig, "val_fraction", default=0.15)
+    val_split: str = same_as(TrainConfig, "val_split")
     lr: float = same_as(TrainConfig, "lr")
     ema_every: int = same_as(TrainConfig, "ema_every")
     batch_size: int = same_as(TrainConfig, "batch_size")
@@ -292,6 +293,7 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
                        terminal_weight=cfg.terminal_weight, context=cfg.context, long_windows=cfg.long_windows,
                        shift_pixels=cfg.shift_pixels,
                        patience=cfg.patience, precision=cfg.precision, lr=cfg.lr, val_fraction=cfg.val_fraction,
+                       val_split=cfg.val_split,
                        seed=seed, text_encoder=cfg.text_encoder, obs_set=cfg.obs_set, d_model=cfg.d_model,
                        n_layers=cfg.n_layers, conv_channels=cfg.conv_channels, threads=cfg.threads,
                        include_failures=cfg.progress_failures and objective == "progress",
@@ -648,7 +650,9 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         + (f", images randomly shifted by up to {cfg['shift_pixels']} px" if cfg.get("shift_pixels") else "")
         + f", batch {cfg['batch_size']}, lr {cfg['lr']}, TD target update every K={cfg.get('ema_every', 16)} steps; "
         f"each method keeps the epoch with the best score on a {cfg['val_fraction']:.0%} "
-        "validation split of its own training episodes (Brier score for TD/MC, time-label MSE for progress) — "
+        + ("validation split of whole layouts of its own training episodes (none of them trained on; "
+           if cfg.get("val_split", "episode") == "layout" else "validation split of its own training episodes (")
+        + "Brier score for TD/MC, time-label MSE for progress) — "
         "never the evaluation data.\n",
         f"Step wall times (timings.json) sum to {total / 60:.1f} min: " + ", ".join(
             f"{k.split('/', 1)[1] if len(seeds) == 1 else k} {v / 60:.1f}" for k, v in sorted(timings.items()) if isinstance(v, (int, float)))

@@ -47,6 +47,7 @@ from evta.progress import set_postfix
 
 METHODS = ("td", "mc", "progress")
 PRECISIONS = ("fp32", "bf16-target", "bf16")
+VAL_SPLITS = ("episode", "layout")
 
 
 @dataclasses.dataclass
@@ -84,6 +85,9 @@ class TrainConfig:
                            "score (needs val_fraction > 0; 0: run every epoch)")
     include_failures: bool = opt(False, "progress method: also train on failures with label 0")
     val_fraction: float = opt(0.0, "fraction of training episodes held out for early stopping (0: none)")
+    val_split: str = opt("episode", "how the validation split is drawn: episode (per task and outcome) or layout "
+                                    "(whole initial object/goal layouts per task, so none of them is trained on; "
+                                    "MetaWorld's is read from the stored simulator state)", choices=list(VAL_SPLITS))
     seed: int = opt(0, "seed for initialisation, data order and the validation split")
     text_encoder: str = opt("minilm", "frozen task-text encoder", choices=["minilm", "hash"])
     obs_set: str = opt(DEFAULT_OBS_SET, "observations the model reads: cameras+proprio (cameras + the robot's own "
@@ -123,6 +127,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.long_windows must be in [0, 1], got {self.long_windows}")
         if self.context not in ("window", "all"):
             raise ValueError(f"TrainConfig.context must be 'window' or 'all', got {self.context!r}")
+        if self.val_split not in VAL_SPLITS:
+            raise ValueError(f"TrainConfig.val_split must be one of {VAL_SPLITS}, got {self.val_split!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         self.conv_channels = conv_channels_tuple(self.conv_channels, "TrainConfig.conv_channels")
@@ -141,7 +147,7 @@ class TrainConfig:
         config, which may hold fields this version no longer compares) differs from this config, as
         ``{field: (logged, now)}``. JSON gives lists for tuples; a run logged before the encoder's size was an
         option trained the default encoder."""
-        logged = {"conv_channels": CONV_CHANNELS, "shift_pixels": 0, **logged}
+        logged = {"conv_channels": CONV_CHANNELS, "shift_pixels": 0, "val_split": "episode", **logged}
         differences = {}
         for k, now in self.resume_key().items():
             then = logged.get(k)
@@ -447,21 +453,49 @@ def loss_and_stats(model: SuccessModel, target_model: SuccessModel | None, batch
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def split_validation(source: EpisodeSource, fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """Per (task, outcome), hold out ``fraction`` of episodes (at least one where a group has >= 4)."""
+def split_validation(source: EpisodeSource, fraction: float, seed: int,
+                     by: str = "episode") -> tuple[list[int], list[int]]:
+    """Hold out ``fraction`` of the episodes for early stopping; returns ``(train_ids, val_ids)``.
+
+    ``by="episode"``: per (task, outcome), that fraction of the episodes (at least one where a group has
+    >= 4). ``by="layout"``: per task, whole initial layouts (:func:`evta.data.layouts.episode_layout`) in a
+    seeded random order until the fraction is reached (at least one layout where a task has >= 4 episodes
+    and > 1 layout), so no validation layout occurs in training."""
+    if by not in VAL_SPLITS:
+        raise ValueError(f"split_validation: by must be one of {VAL_SPLITS}, got {by!r}")
     if fraction <= 0:
         return list(range(len(source))), []
-    groups: dict[tuple[str, bool], list[int]] = {}
-    for i, (_, task, _, success, _) in enumerate(source.meta):
-        groups.setdefault((task, success), []).append(i)
     rng = np.random.default_rng([seed, 7919])
     val: list[int] = []
-    for key in sorted(groups):
-        members = groups[key]
-        k = int(round(fraction * len(members)))
-        if len(members) >= 4:
-            k = max(k, 1)
-        val += [members[j] for j in rng.permutation(len(members))[:k]]
+    if by == "episode":
+        groups: dict[tuple[str, bool], list[int]] = {}
+        for i, (_, task, _, success, _) in enumerate(source.meta):
+            groups.setdefault((task, success), []).append(i)
+        for key in sorted(groups):
+            members = groups[key]
+            k = int(round(fraction * len(members)))
+            if len(members) >= 4:
+                k = max(k, 1)
+            val += [members[j] for j in rng.permutation(len(members))[:k]]
+    else:
+        from evta.data.layouts import episode_layout
+
+        by_task: dict[str, dict[Any, list[int]]] = {}
+        for i in range(len(source)):
+            task, layout = episode_layout(source[i], _spec_and_where(source, i)[1])
+            by_task.setdefault(task, {}).setdefault(layout, []).append(i)
+        for task in sorted(by_task):
+            layouts = list(by_task[task].values())  # in order of first occurrence
+            n = sum(len(members) for members in layouts)
+            k = int(round(fraction * n))
+            if n >= 4 and len(layouts) > 1:
+                k = max(k, 1)
+            taken = 0
+            for j in rng.permutation(len(layouts)):
+                if taken >= k or len(layouts[j]) > k - taken + len(layouts[j]) // 2:
+                    continue  # skip a layout that would overshoot the fraction by more than half its size
+                val += layouts[j]
+                taken += len(layouts[j])
     val_set = set(val)
     return [i for i in range(len(source)) if i not in val_set], sorted(val)
 
@@ -670,7 +704,7 @@ def prepare_training(episodes, cfg: TrainConfig, model: SuccessModel | None, who
     if len(source) == 0:
         raise ValueError(f"{who}: no episodes to train on")
     fraction = cfg.val_fraction if val_fraction is None else val_fraction
-    train_ids, val_ids = split_validation(source, fraction, cfg.seed)
+    train_ids, val_ids = split_validation(source, fraction, cfg.seed, cfg.val_split)
     if cfg.method == "progress" and not cfg.include_failures:
         train_ids = [i for i in train_ids if source.meta[i][3]]
         if not train_ids:
