@@ -30,6 +30,7 @@ from evta.data.store import open_store
 from evta.models.factory import load_model
 from evta.training.loop import EpisodeSource, split_validation
 
+
 def layout_of(ep) -> tuple:
     task, (goal, obj) = episode_layout(ep)
     return task, goal, obj

@@ -37,7 +37,7 @@ def test_a_layout_split_keeps_every_validation_layout_out_of_training():
     for task in ("open the drawer", "press the button"):
         n = sum(ep.task == task for ep in episodes)
         held = sum(episodes[i].task == task for i in val_ids)
-        assert 1 <= held and abs(held - 0.2 * n) <= 2  # whole layouts of at most 3 episodes each
+        assert held >= 1 and abs(held - 0.2 * n) <= 2  # whole layouts of at most 3 episodes each
     # the same seed gives the same split; another seed another one
     assert split_validation(source, 0.2, seed=0, by="layout") == (train_ids, val_ids)
     assert split_validation(source, 0.2, seed=1, by="layout")[1] != val_ids
