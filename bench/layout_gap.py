@@ -25,19 +25,24 @@ from pathlib import Path
 
 import numpy as np
 
-from evta.data.layouts import episode_layout
+from evta.data.layouts import MetaWorldLayout, episode_layout
 from evta.data.store import open_store
 from evta.models.factory import load_model
 from evta.training.loop import EpisodeSource, split_validation
 
 
 def layout_of(ep) -> tuple:
-    task, (goal, obj) = episode_layout(ep)
-    return task, goal, obj
+    return episode_layout(ep)
+
+
+def goal_part(key: tuple) -> tuple:
+    """The goal part of a MetaWorld layout key; a layout recorded in the episode's meta is taken whole."""
+    task, layout = key
+    return task, layout.goal if isinstance(layout, MetaWorldLayout) else layout
 
 
 def goal_of(ep) -> tuple:
-    return layout_of(ep)[:2]
+    return goal_part(layout_of(ep))
 
 
 def goal_pixels(task: str, size: int, resets: int = 4) -> dict[str, float]:
@@ -81,7 +86,7 @@ def main() -> None:
     train_ids, val_ids = split_validation(source, args.val_fraction, args.seed, args.val_split)
     layout_by_id = [layout_of(source[i]) for i in range(len(source))]
     layouts = {layout_by_id[i] for i in train_ids}
-    goals = {layout_by_id[i][:2] for i in train_ids}
+    goals = {goal_part(layout_by_id[i]) for i in train_ids}
     held_out = open_store(Path(args.data) / "eval_rollouts")
     per_task: dict[str, list[tuple]] = {}
     for layout in layout_by_id:

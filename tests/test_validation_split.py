@@ -97,3 +97,18 @@ def test_training_holds_out_whole_layouts_and_records_the_choice(tmp_path):
     assert cfg.resume_differences({**log["config"], "val_split": "episode"}) == {"val_split": ("episode", "layout")}
     logged = {k: v for k, v in log["config"].items() if k != "val_split"}
     assert dataclasses.replace(cfg, val_split="episode").resume_differences(logged) == {}
+
+
+def test_a_layout_recorded_as_a_tuple_survives_the_store(tmp_path):
+    from evta.data.store import EpisodeStore, open_store
+
+    episodes = _layout_episodes()[:30]
+    for ep in episodes:
+        ep.meta["layout"] = ("init state", ep.meta["layout"], (0.5, 0.25))  # JSON gives lists back
+    store = EpisodeStore(tmp_path / "store")
+    for ep in episodes:
+        store.append(ep)
+    stored = EpisodeSource(open_store(tmp_path / "store"))
+    assert [episode_layout(stored[i]) for i in range(len(episodes))] == [episode_layout(ep) for ep in episodes]
+    assert split_validation(stored, 0.2, seed=0, by="layout") == split_validation(EpisodeSource(episodes), 0.2,
+                                                                                  seed=0, by="layout")

@@ -13,7 +13,7 @@ object's position ``state[4:7]``, rounded to 0.1 mm.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -22,17 +22,31 @@ METAWORLD_GOAL = slice(36, 39)
 METAWORLD_OBJECT = slice(4, 7)
 
 
-def metaworld_layout(state0: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...]]:
+class MetaWorldLayout(NamedTuple):
+    goal: tuple[float, ...]
+    object: tuple[float, ...]
+
+
+def metaworld_layout(state0: np.ndarray) -> MetaWorldLayout:
     """(goal position, first object's position) of a MetaWorld state vector, rounded to 0.1 mm."""
     state0 = np.asarray(state0, dtype=np.float64)
-    return (tuple(np.round(state0[METAWORLD_GOAL], 4).tolist()),
-            tuple(np.round(state0[METAWORLD_OBJECT], 4).tolist()))
+    return MetaWorldLayout(tuple(np.round(state0[METAWORLD_GOAL], 4).tolist()),
+                           tuple(np.round(state0[METAWORLD_OBJECT], 4).tolist()))
+
+
+def _hashable(value: Any) -> Any:
+    """A recorded layout as a hashable key (a store's JSON header gives lists for tuples)."""
+    if isinstance(value, (list, tuple)):
+        return tuple(_hashable(v) for v in value)
+    if isinstance(value, dict):
+        return tuple(sorted((k, _hashable(v)) for k, v in value.items()))
+    return value
 
 
 def episode_layout(episode, where: str = "episode") -> tuple[str, Any]:
     """``(task, layout)`` of an episode; ``where`` names it in the error when neither source is there."""
     if episode.meta.get("layout") is not None:
-        return episode.task, episode.meta["layout"]
+        return episode.task, _hashable(episode.meta["layout"])
     state = episode.observations.get("state")
     if state is None or state.ndim != 2 or state.shape[-1] != METAWORLD_STATE_DIM:
         raise ValueError(f"{where}: a layout-grouped split needs each episode's layout, but this episode has no "

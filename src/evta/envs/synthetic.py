@@ -90,7 +90,8 @@ def rollout(env: RandomWalkEnv, seed: int, policy=None) -> tuple[Episode, np.nda
     truth = success_probability(np.array(positions), np.array(steps), env.size, env.max_steps, env.bias)
     ep = Episode(task=env.task, observations={"state": np.stack(states).astype(np.float32)}, success=success,
                  actions=np.stack(actions).astype(np.float32),
-                 meta={"source": "synthetic", "policy": "zero" if policy is None else "custom", "seed": seed})
+                 meta={"source": "synthetic", "policy": "zero" if policy is None else "custom", "seed": seed,
+                       "layout": int(env.start)})
     return ep, truth
 
 
