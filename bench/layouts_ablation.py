@@ -10,6 +10,11 @@ episode seeds; only how layouts are drawn differs. Each arm selects its epoch on
 model is then evaluated on both arms' held-out demos and rollouts, which are new layouts for both arms.
 Prints the table (validation score, then held-out VOC, VROC, terminal MSE and tau_a per evaluation set)
 and writes ``OUT/layouts_ablation.json``.
+
+For choosing between the arms on training data alone, each model is also scored on both arms' validation
+splits (the Brier score that selects epochs, the terminal MSE and tau_a): neither arm trained on either
+split, and each arm chose its epoch on its own, so the mean over the two splits gives neither a home
+advantage.
 """
 
 from __future__ import annotations
@@ -25,10 +30,21 @@ from evta.data.store import open_store  # noqa: E402
 from evta.eval import report  # noqa: E402
 from evta.eval.evaluate import evaluate  # noqa: E402
 from evta.models.factory import load_model  # noqa: E402
-from evta.pipelines.benchmark import preset_config, run_benchmark  # noqa: E402
+from evta.pipelines.benchmark import preset_config, run_benchmark, train_config  # noqa: E402
+from evta.training.loop import EpisodeSource, split_validation, validation_metrics  # noqa: E402
 
 ARMS = ("mt1", "fresh")
 METRICS = ("voc", "vroc", "mse", "tau_a")
+VAL_METRICS = {"val_score": "Brier", "val_terminal_mse": "tMSE", "val_tau_a": "tau_a"}
+
+
+def on_validation(model, arm_cfg, method: str, seed: int, data: Path) -> dict[str, float]:
+    """``model`` scored on the validation split that ``evta demo`` draws from ``data``'s training rollouts."""
+    cfg = train_config(arm_cfg, method, seed, None)
+    source = EpisodeSource(open_store(data / "train_rollouts"), cache=cfg.cache_episodes)
+    _, val_ids = split_validation(source, cfg.val_fraction, cfg.seed, cfg.val_split)
+    scores = validation_metrics(model, source, val_ids, cfg)
+    return {k: report.jsonable(scores.get(k)) for k in VAL_METRICS}
 
 
 def main() -> None:
@@ -71,6 +87,10 @@ def main() -> None:
                         average = evaluate(model, open_store(data / "eval_demos"), open_store(data / "eval_rollouts"),
                                            every=configs[held_out].every)["average"]
                     row[f"on_{held_out}"] = {k: report.jsonable(average.get(k)) for k in METRICS}
+                    row[f"val_{held_out}"] = on_validation(model, configs[held_out], method, seed,
+                                                           out / held_out / "data" / f"seed{seed}")
+                row["val_mean"] = {k: None if any(row[f"val_{h}"][k] is None for h in ARMS)
+                                   else sum(row[f"val_{h}"][k] for h in ARMS) / len(ARMS) for k in VAL_METRICS}
                 rows.append(row)
                 del model
     print(f"{'seed':>4s} {'layouts':7s} {'method':6s} {'best':>4s} {'val':>7s}  "
@@ -80,6 +100,13 @@ def main() -> None:
                           for h in ARMS)
         print(f"{r['seed']:4d} {r['layouts']:7s} {r['method']:6s} {r['best_epoch']!s:>4s} "
               f"{report.format_value(r['val_score'], digits=4):>7s}  {cells}")
+    print("\nOn the training rollouts' validation splits (neither arm trained on either; Brier selects epochs):")
+    print(f"{'seed':>4s} {'layouts':7s} {'method':6s}  "
+          + "  ".join(f"{'val ' + h + ': ' + ' '.join(VAL_METRICS.values()):26s}" for h in (*ARMS, "mean")))
+    for r in rows:
+        cells = "  ".join(" ".join(report.format_value(r[f"val_{h}"][k], digits=4) for k in VAL_METRICS).ljust(26)
+                          for h in (*ARMS, "mean"))
+        print(f"{r['seed']:4d} {r['layouts']:7s} {r['method']:6s}  {cells}")
     path = out / "layouts_ablation.json"
     path.write_text(json.dumps({"preset": args.preset, "seeds": args.seeds, "methods": args.methods,
                                 "rows": rows}, indent=1) + "\n")
