@@ -219,3 +219,9 @@ def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
     assert "Average over tasks" in compact and "Goals for eVTA" in compact
     assert "Per difficulty level" not in compact and "![" not in compact
     assert not list((tmp_path / "docs" / "images").glob("smoke_compact_*"))
+
+
+def test_expert_training_demos_are_collected_only_for_the_progress_baseline():
+    assert preset_config("smoke", methods=["td", "mc"]).needed_splits() == ["train_rollouts", "eval_demos",
+                                                                           "eval_rollouts"]
+    assert preset_config("smoke", methods=["td", "progress"]).needed_splits() == list(SPLITS)

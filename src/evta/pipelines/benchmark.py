@@ -145,6 +145,11 @@ class BenchmarkConfig:
     def n_train_demos(self) -> int:
         return self.train_demos if self.train_demos is not None else self.episodes
 
+    def needed_splits(self) -> list[str]:
+        """The splits this run collects: the expert training demos only when a method trains on them."""
+        used = {METHODS[m][3] for m in self.methods}
+        return [split for split in SPLITS if split != "train_demos" or split in used]
+
     def split_sizes(self) -> dict[str, int]:
         return {"train_rollouts": self.episodes, "train_demos": self.n_train_demos, "eval_demos": self.demos,
                 "eval_rollouts": self.eval_rollouts}
@@ -220,7 +225,8 @@ def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Tim
                 "not comparable with new runs: use a new --out, or delete this output directory and rerun")
 
     paths = {}
-    for split, (policy, offset) in SPLITS.items():
+    for split in cfg.needed_splits():
+        policy, offset = SPLITS[split]
         path = data_dir / split
         paths[split] = path
         n = cfg.split_sizes()[split]
@@ -527,8 +533,11 @@ def balance_markdown(info: Mapping[str, Any]) -> str:
             tr = splits["train_rollouts"][task]
             share = tr["successes"] / tr["episodes"] if tr["episodes"] else math.nan
             lines.append(f"| {seed} | {task} | {info['difficulty'][task]} | {tr['successes']} / {tr['episodes']} "
-                         f"({share:.0%}) | {tr['frames']} | {splits['train_demos'][task]['episodes']} "
-                         f"({splits['train_demos'][task]['frames']} frames) | "
+                         f"({share:.0%}) | {tr['frames']} | "
+                         + (f"{splits['train_demos'][task]['episodes']} ({splits['train_demos'][task]['frames']} "
+                            "frames)" if "train_demos" in splits else "— (not collected)")
+                         + " | "
+                         f"{splits['eval_demos'][task]['successes']} / {splits['eval_demos'][task]['episodes']} | "
                          f"{splits['eval_demos'][task]['successes']} / {splits['eval_demos'][task]['episodes']} | "
                          f"{splits['eval_rollouts'][task]['successes']} / "
                          f"{splits['eval_rollouts'][task]['episodes']} |")
@@ -627,8 +636,9 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         f"Command: `{info.get('command') or 'evta demo'}`\n",
         f"Tasks ({len(cfg['tasks'])}): " + ", ".join(f"{t} ({info['difficulty'][t]})" for t in cfg["tasks"])
         + f". Seeds: {seeds}. Per task and seed: {cfg['episodes']} noisy-expert training rollouts, "
-        f"{cfg['train_demos'] or cfg['episodes']} expert training demos (progress baseline only), "
-        f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out noisy-expert rollouts; "
+        + (f"{cfg['train_demos'] or cfg['episodes']} expert training demos (progress baseline only), "
+           if "progress" in cfg["methods"] else "")
+        + f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out noisy-expert rollouts; "
         + ("a new object/goal layout every episode. " if cfg.get("layouts") == "fresh" else
            "object/goal layouts drawn from MetaWorld's 50 per split and seed. ")
         + f"Stored observations: cameras {', '.join(cfg['cameras'])} at {cfg['size']}×{cfg['size']}, the hand "
