@@ -225,3 +225,17 @@ def test_expert_training_demos_are_collected_only_for_the_progress_baseline():
     assert preset_config("smoke", methods=["td", "mc"]).needed_splits() == ["train_rollouts", "eval_demos",
                                                                            "eval_rollouts"]
     assert preset_config("smoke", methods=["td", "progress"]).needed_splits() == list(SPLITS)
+
+
+def test_the_data_table_has_one_cell_per_column_with_and_without_training_demos():
+    from evta.pipelines.benchmark import balance_markdown
+
+    tasks = ["push-v3", "hammer-v3"]
+    row = {t: {"episodes": 4, "successes": 2, "frames": 40} for t in tasks}
+    for splits in (list(SPLITS), ["train_rollouts", "eval_demos", "eval_rollouts"]):
+        info = {"config": {"tasks": tasks}, "difficulty": {t: "medium" for t in tasks},
+                "balance": {"0": {split: row for split in splits}}}
+        header, _, *rows = balance_markdown(info).strip().splitlines()
+        assert len(rows) == len(tasks)
+        assert all(r.count("|") == header.count("|") for r in rows), (header, rows)
+        assert ("not collected" in rows[0]) == ("train_demos" not in splits)

@@ -57,6 +57,11 @@ METHODS: dict[str, tuple[str, str, str, str]] = {
     "progress": ("progress", "progress from demos", "progress", "train_demos"),
 }
 
+def uses_train_demos(methods: Sequence[str]) -> bool:
+    """Whether any of ``methods`` trains on the expert training demos (only the progress baseline does)."""
+    return any(METHODS[m][3] == "train_demos" for m in methods)
+
+
 # split -> (policy, offset of its collection seed). Offsets keep every split's seeds apart.
 SPLITS: dict[str, tuple[str, int]] = {
     "train_rollouts": ("noisy", 0),
@@ -147,8 +152,7 @@ class BenchmarkConfig:
 
     def needed_splits(self) -> list[str]:
         """The splits this run collects: the expert training demos only when a method trains on them."""
-        used = {METHODS[m][3] for m in self.methods}
-        return [split for split in SPLITS if split != "train_demos" or split in used]
+        return [split for split in SPLITS if split != "train_demos" or uses_train_demos(self.methods)]
 
     def split_sizes(self) -> dict[str, int]:
         return {"train_rollouts": self.episodes, "train_demos": self.n_train_demos, "eval_demos": self.demos,
@@ -538,7 +542,6 @@ def balance_markdown(info: Mapping[str, Any]) -> str:
                             "frames)" if "train_demos" in splits else "— (not collected)")
                          + " | "
                          f"{splits['eval_demos'][task]['successes']} / {splits['eval_demos'][task]['episodes']} | "
-                         f"{splits['eval_demos'][task]['successes']} / {splits['eval_demos'][task]['episodes']} | "
                          f"{splits['eval_rollouts'][task]['successes']} / "
                          f"{splits['eval_rollouts'][task]['episodes']} |")
     return "\n".join(lines) + "\n"
@@ -637,7 +640,7 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         f"Tasks ({len(cfg['tasks'])}): " + ", ".join(f"{t} ({info['difficulty'][t]})" for t in cfg["tasks"])
         + f". Seeds: {seeds}. Per task and seed: {cfg['episodes']} noisy-expert training rollouts, "
         + (f"{cfg['train_demos'] or cfg['episodes']} expert training demos (progress baseline only), "
-           if "progress" in cfg["methods"] else "")
+           if uses_train_demos(cfg["methods"]) else "")
         + f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out noisy-expert rollouts; "
         + ("a new object/goal layout every episode. " if cfg.get("layouts") == "fresh" else
            "object/goal layouts drawn from MetaWorld's 50 per split and seed. ")
