@@ -38,11 +38,8 @@ METRICS = ("voc", "vroc", "mse", "tau_a")
 VAL_METRICS = {"val_score": "Brier", "val_terminal_mse": "tMSE", "val_tau_a": "tau_a"}
 
 
-def on_validation(model, arm_cfg, method: str, seed: int, data: Path) -> dict[str, float]:
-    """``model`` scored on the validation split that ``evta demo`` draws from ``data``'s training rollouts."""
-    cfg = train_config(arm_cfg, method, seed, None)
-    source = EpisodeSource(open_store(data / "train_rollouts"), cache=cfg.cache_episodes)
-    _, val_ids = split_validation(source, cfg.val_fraction, cfg.seed, cfg.val_split)
+def on_validation(model, cfg, source: EpisodeSource, val_ids: list[int]) -> dict[str, float]:
+    """``model`` scored on a validation split (``cfg``: the method's training config, which says how)."""
     scores = validation_metrics(model, source, val_ids, cfg)
     return {k: report.jsonable(scores.get(k)) for k in VAL_METRICS}
 
@@ -71,6 +68,12 @@ def main() -> None:
         run_benchmark(cfg, out / arm, command=f"bench/layouts_ablation.py (arm {arm})")
     rows = []
     for seed in args.seeds:
+        data = {arm: out / arm / "data" / f"seed{seed}" for arm in ARMS}
+        splits = {}  # arm -> (its training rollouts, the validation split evta demo drew from them): drawn once
+        for arm in ARMS:
+            source = EpisodeSource(open_store(data[arm] / "train_rollouts"))
+            cfg = train_config(configs[arm], args.methods[0], seed, None)
+            splits[arm] = source, split_validation(source, cfg.val_fraction, cfg.seed, cfg.val_split)[1]
         for arm in ARMS:
             info = json.loads((out / arm / "benchmark.json").read_text())
             for method in args.methods:
@@ -83,12 +86,12 @@ def main() -> None:
                     if held_out == arm:  # the benchmark evaluated it on its own held-out data already
                         average = json.loads((run / "eval.json").read_text())["results"]["average"]
                     else:
-                        data = out / held_out / "data" / f"seed{seed}"
-                        average = evaluate(model, open_store(data / "eval_demos"), open_store(data / "eval_rollouts"),
+                        average = evaluate(model, open_store(data[held_out] / "eval_demos"),
+                                           open_store(data[held_out] / "eval_rollouts"),
                                            every=configs[held_out].every)["average"]
                     row[f"on_{held_out}"] = {k: report.jsonable(average.get(k)) for k in METRICS}
-                    row[f"val_{held_out}"] = on_validation(model, configs[held_out], method, seed,
-                                                           out / held_out / "data" / f"seed{seed}")
+                    row[f"val_{held_out}"] = on_validation(model, train_config(configs[held_out], method, seed, None),
+                                                           *splits[held_out])
                 row["val_mean"] = {k: None if any(row[f"val_{h}"][k] is None for h in ARMS)
                                    else sum(row[f"val_{h}"][k] for h in ARMS) / len(ARMS) for k in VAL_METRICS}
                 rows.append(row)
