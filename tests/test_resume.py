@@ -142,8 +142,8 @@ KILLED_TRAINER = textwrap.dedent("""
     from test_resume import config
 
     save = training.save_checkpoint
-    def reporting_save(path, model, target, optimizer, best, progress, cfg, data=None):
-        save(path, model, target, optimizer, best, progress, cfg, data=data)
+    def reporting_save(path, model, target, optimizer, best, progress, cfg, **kw):
+        save(path, model, target, optimizer, best, progress, cfg, **kw)
         os.write(1, f"saved {{progress['step']}} {{progress['epoch']}} {{progress['batch_in_epoch']}}\\n".encode())
     training.save_checkpoint = reporting_save
     walks = make_dataset(12, seed=3, max_steps=24)[0]
@@ -265,3 +265,13 @@ def test_the_conv_encoders_size_is_a_training_option_kept_in_the_checkpoint(imag
     assert not config(None, conv_channels=(8, 16, 24)).same_run(old)
     with pytest.raises(ValueError, match="conv_channels"):
         config(None, conv_channels=(8, 0))
+
+
+def test_resume_with_weight_average_is_bit_identical(walks, tmp_path):
+    """The running average of the weights is checkpointed with its update count: a paused run resumes it."""
+    over = dict(val_fraction=0.25, epochs=3, weight_average=0.9)
+    full = train(walks, config(tmp_path / "full", **over))
+    resumed = run_interrupted(walks, tmp_path / "resumed", [5, 16], **over)
+    assert full.training_log["history"] == resumed.training_log["history"]
+    assert "online_val_score" in full.training_log["history"][0]
+    assert_identical(state_of(full), state_of(resumed))

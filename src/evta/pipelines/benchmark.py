@@ -114,6 +114,7 @@ class BenchmarkConfig:
     context: str = same_as(TrainConfig, "context")
     long_windows: float = same_as(TrainConfig, "long_windows")
     shift_pixels: int = same_as(TrainConfig, "shift_pixels")
+    weight_average: float = same_as(TrainConfig, "weight_average")
     precision: str = same_as(TrainConfig, "precision")
     patience: int = same_as(TrainConfig, "patience")
     d_model: int = same_as(TrainConfig, "d_model")
@@ -301,7 +302,7 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
     return TrainConfig(method=objective, window=cfg.window, stride=cfg.stride, epochs=cfg.epochs, **td_only,
                        batch_size=cfg.batch_size, chunk=cfg.chunk, anchor_every=cfg.anchor_every,
                        terminal_weight=cfg.terminal_weight, context=cfg.context, long_windows=cfg.long_windows,
-                       shift_pixels=cfg.shift_pixels,
+                       shift_pixels=cfg.shift_pixels, weight_average=cfg.weight_average,
                        patience=cfg.patience, precision=cfg.precision, lr=cfg.lr, val_fraction=cfg.val_fraction,
                        val_split=cfg.val_split,
                        seed=seed, text_encoder=cfg.text_encoder, obs_set=cfg.obs_set, d_model=cfg.d_model,
@@ -661,6 +662,8 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         + (f", terminal tuples weighted {cfg['terminal_weight']}" if cfg.get("terminal_weight", 1.0) != 1.0 else "")
         + (f", {cfg['long_windows']:.0%} of chunks on w+1-frame windows" if cfg.get("long_windows") else "")
         + (f", images randomly shifted by up to {cfg['shift_pixels']} px" if cfg.get("shift_pixels") else "")
+        + (f", weights averaged (EMA, decay {cfg['weight_average']}) for validation and the returned model"
+           if cfg.get("weight_average") else "")
         + f", batch {cfg['batch_size']}, lr {cfg['lr']}, TD target update every K={cfg.get('ema_every', 16)} steps; "
         f"each method keeps the epoch with the best score on a {cfg['val_fraction']:.0%} "
         + ("validation split of whole layouts of its own training episodes (none of them trained on; "

@@ -44,6 +44,7 @@ from evta.models import scoring
 from evta.models.base import CheckpointError, SuccessModel
 from evta.models.reward_model import CONV_CHANNELS, conv_channels_tuple
 from evta.progress import set_postfix
+from evta.training.averaging import WeightAverage
 
 METHODS = ("td", "mc", "progress")
 PRECISIONS = ("fp32", "bf16-target", "bf16")
@@ -81,6 +82,10 @@ class TrainConfig:
     precision: str = opt("fp32", "arithmetic of the training step: fp32, bf16-target (the TD target pass under "
                               "bf16 autocast) or bf16 (the whole forward pass too); bf16 pays only on CPUs "
                               "with AMX or AVX-512-bf16 and on GPUs", choices=list(PRECISIONS))
+    weight_average: float = opt(0.0, "decay of a running average of the trainable weights per optimizer step "
+                                     "(Polyak/EMA, e.g. 0.98: about the last 50 steps); validation, the best "
+                                     "epoch and the returned model use the average, training is unchanged "
+                                     "(0: off)")
     patience: int = opt(0, "early stopping: stop after this many epochs without a better validation "
                            "score (needs val_fraction > 0; 0: run every epoch)")
     include_failures: bool = opt(False, "progress method: also train on failures with label 0")
@@ -121,6 +126,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.terminal_weight <= 0:
             raise ValueError(f"TrainConfig.terminal_weight must be > 0, got {self.terminal_weight}")
+        if not 0.0 <= self.weight_average < 1.0:
+            raise ValueError(f"TrainConfig.weight_average must be in [0, 1), got {self.weight_average}")
         if not 0.0 <= self.td_lambda <= 1.0:
             raise ValueError(f"TrainConfig.td_lambda must be in [0, 1], got {self.td_lambda}")
         if not 0.0 <= self.long_windows <= 1.0:
@@ -147,7 +154,8 @@ class TrainConfig:
         config, which may hold fields this version no longer compares) differs from this config, as
         ``{field: (logged, now)}``. JSON gives lists for tuples; a run logged before the encoder's size was an
         option trained the default encoder."""
-        logged = {"conv_channels": CONV_CHANNELS, "shift_pixels": 0, "val_split": "episode", **logged}
+        logged = {"conv_channels": CONV_CHANNELS, "shift_pixels": 0, "val_split": "episode", "weight_average": 0.0,
+                  **logged}
         differences = {}
         for k, now in self.resume_key().items():
             then = logged.get(k)
@@ -631,7 +639,8 @@ def load_checkpoint_state(model: SuccessModel, tensors: dict[str, torch.Tensor])
 
 
 def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None, optimizer, best_state,
-                    progress: dict[str, Any], cfg: TrainConfig, data: str | None = None) -> None:
+                    progress: dict[str, Any], cfg: TrainConfig, data: str | None = None,
+                    average: WeightAverage | None = None) -> None:
     from safetensors.torch import save
 
     tensors = {f"model.{k}": v for k, v in checkpoint_state(model).items()}
@@ -639,6 +648,9 @@ def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
         tensors.update({f"target.{k}": v.detach().cpu().contiguous() for k, v in target.state_dict().items()})
     if best_state is not None:
         tensors.update({f"best.{k}": v.contiguous() for k, v in best_state.items()})
+    if average is not None:
+        tensors.update({f"avg.{k}": v for k, v in average.state().items()})
+        progress = {**progress, "average_updates": average.updates}
     optim_tensors, optim_meta = _optimizer_tensors(optimizer)
     tensors.update(optim_tensors)
     tensors["rng.torch"] = torch.get_rng_state()
@@ -649,7 +661,7 @@ def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
 
 
 def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None, optimizer,
-                    cfg: TrainConfig, data: str | None = None
+                    cfg: TrainConfig, data: str | None = None, average: WeightAverage | None = None
                     ) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
     from safetensors import SafetensorError, safe_open
 
@@ -680,6 +692,11 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
         optim_state["state"].setdefault(int(idx), {})[name] = v
     optimizer.load_state_dict(optim_state)
     torch.set_rng_state(tensors["rng.torch"])
+    if average is not None:
+        try:
+            average.load(part("avg."), meta["progress"].get("average_updates", 0))
+        except ValueError as exc:
+            raise CheckpointError(f"{path}: {exc}; use another out_dir or delete it") from exc
     best = part("best.") or None
     return meta["progress"], best
 
@@ -861,6 +878,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
     model = accelerator.unwrap_model(wrapped).model
     target = model.make_target() if cfg.method == "td" else None
     objective.__dict__["target"] = target
+    average = WeightAverage(model, cfg.weight_average) if cfg.weight_average else None
 
     out = Path(cfg.out_dir) if cfg.out_dir else None
     ckpt = out / "checkpoint.safetensors" if out else None
@@ -868,7 +886,9 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
     progress = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "best_score": None, "best_epoch": None, "history": []}
     best_state = None
     if ckpt is not None and ckpt.exists():  # every process resumes from the same file
-        progress, best_state = load_checkpoint(ckpt, model, target, optimizer, cfg, data=fingerprint)
+        progress, best_state = load_checkpoint(ckpt, model, target, optimizer, cfg, data=fingerprint,
+                                               average=average)
+        progress.pop("average_updates", None)
     writer = None
     if out is not None and main:
         out.mkdir(parents=True, exist_ok=True)
@@ -881,7 +901,8 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
 
     def checkpoint() -> None:
         if ckpt is not None and main:
-            save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg, data=fingerprint)
+            save_checkpoint(ckpt, model, target, optimizer, best_state, progress, cfg, data=fingerprint,
+                            average=average)
         accelerator.wait_for_everyone()
 
     per_step = chunks_per_step(cfg)
@@ -930,6 +951,8 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
             progress.setdefault("epoch_losses", []).append(step_loss)  # checkpointed: a resumed mean is exact
             if target is not None and progress["step"] % cfg.ema_every == 0:
                 model.ema_update(target, cfg.ema_alpha)
+            if average is not None:
+                average.update(model)
             if writer is not None and stats:
                 writer.add_scalar("losses/train", stats["loss"], progress["step"])
                 writer.add_scalar("charts/target_mean", stats["target_mean"], progress["step"])
@@ -950,12 +973,18 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
             record["train_loss"] = math.fsum(losses) / len(losses)  # the epoch's mean step loss
         if val_ids:  # every process scores the same held-out episodes with the same weights: no sync needed
             scores = validation_metrics(model, source, val_ids, cfg)
+            if average is not None:  # the online weights' scores are kept beside, for reading the curves
+                online = {f"online_{k}": v for k, v in scores.items()}
+                with average.swapped(model):
+                    scores = {**validation_metrics(model, source, val_ids, cfg), **online}
+                    averaged_state = {k: v.clone() for k, v in checkpoint_state(model).items()}  # before the swap back
             model.train()
             record.update(scores)
             score = scores["val_score"]
             if progress["best_score"] is None or score < progress["best_score"]:
                 progress["best_score"], progress["best_epoch"] = score, epoch
-                best_state = {k: v.clone() for k, v in checkpoint_state(model).items()}
+                best_state = (averaged_state if average is not None
+                              else {k: v.clone() for k, v in checkpoint_state(model).items()})
             elif cfg.patience and epoch - progress["best_epoch"] >= cfg.patience:
                 progress["stopped_early"] = True
             if writer is not None:
@@ -970,6 +999,8 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         writer.close()
     if best_state is not None and not stopped:
         load_checkpoint_state(model, best_state)
+    elif average is not None and not stopped:  # no validation: the average at the end
+        average.copy_to(model)
     model.eval()
     model.training_log = {"config": dataclasses.asdict(cfg), "accelerate": dataclasses.asdict(acc),
                           "processes": world, "mixed_precision": mixed, "train_episodes": len(train_ids),
