@@ -155,7 +155,8 @@ def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argpars
         return done
     cfg = TrainConfig(method=method, epochs=args.rm_epochs, patience=args.rm_patience,
                       val_fraction=args.rm_val_fraction, text_encoder="hash", obs_set=obs_set, seed=0,
-                      ema_every=ema_every, progress_bar=False, threads=1)
+                      ema_every=ema_every, progress_bar=False, threads=1,
+                      out_dir=str(out.parent / f"{out.name}.run"))  # checkpointed: a stopped table resumes it
     t0 = time.time()
     model = train(data, cfg)
     model.save_pretrained(out)
