@@ -112,3 +112,32 @@ def test_a_layout_recorded_as_a_tuple_survives_the_store(tmp_path):
     assert [episode_layout(stored[i]) for i in range(len(episodes))] == [episode_layout(ep) for ep in episodes]
     assert split_validation(stored, 0.2, seed=0, by="layout") == split_validation(EpisodeSource(episodes), 0.2,
                                                                                   seed=0, by="layout")
+
+
+def test_a_layout_split_of_a_store_reads_the_state_without_decoding_the_images(tmp_path, monkeypatch):
+    from evta.data import store as store_module
+    from evta.data.store import EpisodeStore, open_store
+
+    rng = np.random.default_rng(1)
+    episodes = []
+    for i in range(12):
+        state = np.zeros((5, 39), np.float32)
+        state[:, 36:39] = i // 2  # six goal positions, each twice
+        episodes.append(Episode(task="push the puck", success=i % 3 == 0, name=f"ep{i}", observations={
+            "corner": rng.integers(0, 256, (5, 8, 8, 3), dtype=np.uint8), "state": state}))
+    store = EpisodeStore(tmp_path / "store")
+    store.extend(episodes)
+    stored = open_store(tmp_path / "store")
+    decoded = []
+    real = store_module.episode_from_bytes
+    monkeypatch.setattr(store_module, "episode_from_bytes",
+                        lambda data, where, keys=None: decoded.append(keys) or real(data, where, keys))
+    split = split_validation(EpisodeSource(stored), 0.34, seed=0, by="layout")
+    assert decoded == [("state",)] * len(episodes)  # every episode read for its state alone
+    assert split == split_validation(EpisodeSource(episodes), 0.34, seed=0, by="layout")
+    # the partial read gives exactly the stored arrays of the keys asked for, and names what is missing
+    part = stored.read(3, keys=("state",))
+    assert set(part.observations) == {"state"} and np.array_equal(part.observations["state"], episodes[3].observations["state"])
+    assert part.success == episodes[3].success and part.name == "ep3"
+    with pytest.raises(KeyError, match=r"000003\.npz \(episode 3\).*'proprio'.*it stores \['corner', 'state'\]"):
+        stored.read(3, keys=("proprio",))

@@ -32,7 +32,7 @@ import io
 import json
 import os
 import zipfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -108,11 +108,14 @@ def episode_to_bytes(episode: Episode) -> bytes:
     return buf.getvalue()
 
 
-def episode_from_bytes(data: bytes, where: str) -> Episode:
+def episode_from_bytes(data: bytes, where: str, keys: Collection[str] | None = None) -> Episode:
+    """The episode in ``data``; with ``keys``, only those observations are decompressed (the others are
+    left out of the returned episode), e.g. the state vector without the camera images."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             header = json.loads(npz["header"].tobytes().decode())
-            obs = {k[len("obs/"):]: npz[k] for k in npz.files if k.startswith("obs/")}
+            obs = {k[len("obs/"):]: npz[k] for k in npz.files
+                   if k.startswith("obs/") and (keys is None or k[len("obs/"):] in keys)}
             actions = npz["actions"] if "actions" in npz.files else None
     except (zipfile.BadZipFile, KeyError, ValueError, OSError, json.JSONDecodeError) as exc:
         raise StoreError(f"{where}: not a readable evta episode file ({type(exc).__name__}: {exc})") from exc
@@ -300,9 +303,19 @@ class EpisodeStore:
         return np.array([r["num_frames"] for r in self._records], dtype=np.int64)
 
     def __getitem__(self, index: int) -> Episode:
+        return self.read(index)
+
+    def read(self, index: int, keys: Collection[str] | None = None) -> Episode:
+        """Episode ``index``; with ``keys``, only those observations are decoded (the file is still read
+        whole and checked against its checksum), so reading the state vector skips the images."""
         if not -len(self) <= index < len(self):
             raise IndexError(f"{self.root}: episode {index} out of range (store holds {len(self)})")
         record = self._records[index]
+        if keys is not None:
+            missing = sorted(set(keys) - set(record["spec"]))
+            if missing or not keys:
+                raise KeyError(f"{self.root / 'episodes' / record['file']} (episode {record['id']}): no stored "
+                               f"observation {missing or '(none asked for)'}; it stores {sorted(record['spec'])}")
         path = self.root / "episodes" / record["file"]
         where = f"{path} (episode {record['id']})"
         try:
@@ -311,7 +324,7 @@ class EpisodeStore:
             raise StoreError(f"{where}: missing or unreadable ({exc})") from exc
         if self.verify and hashlib.sha256(data).hexdigest() != record["sha256"]:
             raise StoreError(f"{where}: checksum mismatch, the file is truncated or corrupted")
-        return episode_from_bytes(data, where)
+        return episode_from_bytes(data, where, keys)
 
     def __iter__(self) -> Iterator[Episode]:
         for i in range(len(self)):

@@ -202,6 +202,15 @@ class EpisodeSource:
     def __len__(self) -> int:
         return len(self.meta)
 
+    def layout_view(self, i: int) -> Episode:
+        """Episode ``i`` as far as :func:`evta.data.layouts.episode_layout` reads it: from a store, its
+        ``state`` vector alone when it has one (the images are not decoded), else the whole episode."""
+        if self.is_store and i not in self.cache:
+            store, j = self.locations[i]
+            if "state" in store.records[j]["spec"]:
+                return store.read(j, keys=("state",))
+        return self[i]
+
     def __getitem__(self, i: int) -> Episode:
         if not self.is_store:
             return self.items[i]
@@ -490,7 +499,7 @@ def split_validation(source: EpisodeSource, fraction: float, seed: int,
 
         by_task: dict[str, dict[Any, list[int]]] = {}
         for i in range(len(source)):
-            task, layout = episode_layout(source[i], _spec_and_where(source, i)[1])
+            task, layout = episode_layout(source.layout_view(i), _spec_and_where(source, i)[1])
             by_task.setdefault(task, {}).setdefault(layout, []).append(i)
         for task in sorted(by_task):
             layouts = list(by_task[task].values())  # in order of first occurrence
