@@ -157,6 +157,7 @@ def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argpars
                       val_fraction=args.rm_val_fraction, text_encoder="hash", obs_set=obs_set, seed=0,
                       ema_every=ema_every, progress_bar=False, threads=1,
                       out_dir=str(out.parent / f"{out.name}.run"))  # checkpointed: a stopped table resumes it
+    resumed = (Path(cfg.out_dir) / "checkpoint.safetensors").exists()  # then "seconds" is this sitting's only
     t0 = time.time()
     model = train(data, cfg)
     model.save_pretrained(out)
@@ -165,7 +166,7 @@ def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argpars
     info = {"method": cfg.method, "seconds": time.time() - t0, "epochs_run": log_["epoch"],
             "best_epoch": None if log_["best_epoch"] is None else log_["best_epoch"] + 1,
             "stopped_early": bool(log_.get("stopped_early", False)), "epoch_cap": args.rm_epochs,
-            "ema_every": cfg.ema_every,
+            "ema_every": cfg.ema_every, "resumed": resumed,
             "train_episodes": log_["train_episodes"], "val_episodes": log_["val_episodes"]}
     write_json(log_path, info)
     return info

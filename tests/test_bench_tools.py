@@ -145,6 +145,7 @@ def test_rl_table_trains_td_reward_models_with_its_own_target_interval(tmp_path)
     info = rl_table.train_reward("evta", walks, "privileged", tmp_path / "rm_evta", args)
     assert info["ema_every"] == 4 and info["epochs_run"] == 1
     assert (tmp_path / "rm_evta.run/checkpoint.safetensors").exists()  # a table stopped mid-training resumes it
+    assert info["resumed"] is False  # a fresh model's "seconds" is its whole training time
     log = json.loads((tmp_path / "rm_evta.train.json").read_text())
     assert log == json.loads(json.dumps(info))
     mc = rl_table.train_reward("mc", walks, "privileged", tmp_path / "rm_mc", args)
