@@ -454,7 +454,8 @@ def plot_task(cells: list[dict[str, Any]], task: str, obs_set: str, rewards: lis
     ax.set_ylabel("eval success")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(f"{task} (reward models: {obs_set})")
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:  # no finished cell of this task yet: an empty plot, no legend
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -508,6 +509,9 @@ def main() -> None:
     parser.add_argument("--pilot", action="store_true", help="only the BC starts and mixed-group fractions")
     parser.add_argument("--summary-only", action="store_true", help="write the table from what is finished")
     parser.add_argument("--background", action="store_true", help="run detached; log in OUT/table.log")
+    parser.add_argument("--doc", default=None,
+                        help="also write the tables into this markdown file, between <!-- measured:rl_table:start --> "
+                             "and <!-- measured:rl_table:end --> (e.g. docs/RL.md; the rest of the file is kept)")
     args = parser.parse_args()
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -558,6 +562,10 @@ def main() -> None:
                                         "prepared": {f"{t}/{o}": v for (t, o), v in prepared.items()}, "cells": cells})
     md = markdown(args, summary, prepared, extra, args.tasks, list(args.rewards), meta)
     (out_dir / "table.md").write_text(md)
+    if args.doc:
+        from evta.pipelines.benchmark import write_measured_block
+
+        write_measured_block(args.doc, "rl_table", md)
     for task, obs_set, rewards in sets:
         plot_task(cells, task, obs_set, rewards, out_dir / f"curves_{task}_{obs_set}.png")
     print(md)

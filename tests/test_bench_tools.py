@@ -192,3 +192,25 @@ def test_serve_alternate_rotates_and_pairs_rounds(tmp_path):
         alt.summarise(["bad", "old"], tmp_path, "old")
     with pytest.raises(SystemExit, match="NAME=SRC"):
         alt.parse_arms(["new", "old=src"])
+
+
+def test_the_rl_table_writes_its_tables_into_a_doc_between_markers(tmp_path, monkeypatch):
+    import rl_table
+    from evta.pipelines.benchmark import write_measured_block
+
+    doc = tmp_path / "RL.md"
+    doc.write_text("# prose before\n\n<!-- measured:rl_table:start -->\nold table\n<!-- measured:rl_table:end -->\n\n"
+                   "prose after\n")
+    monkeypatch.setattr(sys, "argv", ["rl_table.py", "--summary-only", "--out-dir", str(tmp_path / "table"),
+                                      "--doc", str(doc)])
+    rl_table.main()
+    text = doc.read_text()
+    table = (tmp_path / "table/table.md").read_text()
+    assert text == ("# prose before\n\n<!-- measured:rl_table:start -->\n" + table.rstrip()
+                    + "\n<!-- measured:rl_table:end -->\n\nprose after\n")
+    # without markers the block is appended, and writing it again replaces it rather than adding another
+    other = tmp_path / "other.md"
+    other.write_text("intro\n")
+    write_measured_block(other, "x", "first")
+    write_measured_block(other, "x", "second\n")
+    assert other.read_text() == "intro\n\n<!-- measured:x:start -->\nsecond\n<!-- measured:x:end -->\n"

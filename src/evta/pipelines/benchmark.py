@@ -739,14 +739,21 @@ def update_results_doc(doc: str | os.PathLike, name: str, run_dir: str | os.Path
                 continue
             line = line.replace(f"]({relative}/{file})", f"]({relative}/{name}_{file})")
         kept.append(line)
-    block = f"<!-- measured:{name}:start -->\n" + "\n".join(kept) + f"\n<!-- measured:{name}:end -->"
-    text = doc.read_text() if doc.exists() else ""
+    return write_measured_block(doc, name, "\n".join(kept))
+
+
+def write_measured_block(doc: str | os.PathLike, name: str, body: str) -> Path:
+    """Put ``body`` between ``<!-- measured:NAME:start -->`` and ``<!-- measured:NAME:end -->`` in ``doc``,
+    replacing what was there (appended at the end when the markers are missing); the rest is kept."""
+    doc = Path(doc)
     start, end = f"<!-- measured:{name}:start -->", f"<!-- measured:{name}:end -->"
+    block = f"{start}\n{body.rstrip()}\n{end}"
+    text = doc.read_text() if doc.exists() else ""
     if start in text and end in text:
         text = text[:text.index(start)] + block + text[text.index(end) + len(end):]
     else:
         text = text.rstrip() + "\n\n" + block + "\n"
-    doc.write_text(text)
+    write_atomic(doc, text.encode())
     return doc
 
 
