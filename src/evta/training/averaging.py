@@ -73,7 +73,7 @@ class WeightAverage:
             params[name].copy_(avg)
 
     def state(self) -> dict[str, torch.Tensor]:
-        """The averaged tensors (on the CPU), for a checkpoint; ``updates`` goes with the progress record."""
+        """The averaged tensors (on the CPU), for a checkpoint; ``updates`` is the step count it records."""
         return {n: v.detach().cpu().contiguous() for n, v in self.shadow.items()}
 
     @torch.no_grad()

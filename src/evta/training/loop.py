@@ -659,7 +659,6 @@ def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
         tensors.update({f"best.{k}": v.contiguous() for k, v in best_state.items()})
     if average is not None:
         tensors.update({f"avg.{k}": v for k, v in average.state().items()})
-        progress = {**progress, "average_updates": average.updates}
     optim_tensors, optim_meta = _optimizer_tensors(optimizer)
     tensors.update(optim_tensors)
     tensors["rng.torch"] = torch.get_rng_state()
@@ -703,7 +702,7 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
     torch.set_rng_state(tensors["rng.torch"])
     if average is not None:
         try:
-            average.load(part("avg."), meta["progress"].get("average_updates", 0))
+            average.load(part("avg."), meta["progress"]["step"])  # updated once per optimizer step
         except ValueError as exc:
             raise CheckpointError(f"{path}: {exc}; use another out_dir or delete it") from exc
     best = part("best.") or None
@@ -897,7 +896,6 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
     if ckpt is not None and ckpt.exists():  # every process resumes from the same file
         progress, best_state = load_checkpoint(ckpt, model, target, optimizer, cfg, data=fingerprint,
                                                average=average)
-        progress.pop("average_updates", None)
     writer = None
     if out is not None and main:
         out.mkdir(parents=True, exist_ok=True)
@@ -981,21 +979,19 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         if losses:
             record["train_loss"] = math.fsum(losses) / len(losses)  # the epoch's mean step loss
         if val_ids:  # every process scores the same held-out episodes with the same weights: no sync needed
-            scores = validation_metrics(model, source, val_ids, cfg)
-            if average is not None:  # the online weights' scores are kept beside, for reading the curves
-                online = {f"online_{k}": v for k, v in scores.items()}
-                with average.swapped(model):
-                    scores = {**validation_metrics(model, source, val_ids, cfg), **online}
-                    averaged_state = {k: v.clone() for k, v in checkpoint_state(model).items()}  # before the swap back
+            online = {}  # with an average, the online weights' scores are kept beside, for reading the curves
+            if average is not None:
+                online = {f"online_{k}": v for k, v in validation_metrics(model, source, val_ids, cfg).items()}
+            with average.swapped(model) if average is not None else contextlib.nullcontext():
+                scores = {**validation_metrics(model, source, val_ids, cfg), **online}
+                score = scores["val_score"]
+                if progress["best_score"] is None or score < progress["best_score"]:
+                    progress["best_score"], progress["best_epoch"] = score, epoch
+                    best_state = {k: v.clone() for k, v in checkpoint_state(model).items()}
+                elif cfg.patience and epoch - progress["best_epoch"] >= cfg.patience:
+                    progress["stopped_early"] = True
             model.train()
             record.update(scores)
-            score = scores["val_score"]
-            if progress["best_score"] is None or score < progress["best_score"]:
-                progress["best_score"], progress["best_epoch"] = score, epoch
-                best_state = (averaged_state if average is not None
-                              else {k: v.clone() for k, v in checkpoint_state(model).items()})
-            elif cfg.patience and epoch - progress["best_epoch"] >= cfg.patience:
-                progress["stopped_early"] = True
             if writer is not None:
                 for name, value in scores.items():
                     writer.add_scalar(f"eval/{name}", value, progress["step"])
