@@ -4,7 +4,8 @@ Each writer is a fork of the test process that appends small deterministic episo
 number as ``policy`` and a sequence number as ``seed``) and, after each append returns, writes one line
 ``<id> <seq>`` to its own log (one ``write``). The test kills a writer with SIGKILL a random number of
 appends after it (re)started, at a random moment within an append, and starts a fresh one on the same store
-until every writer slot has logged its quota. All writers start together on a store that does not exist yet.
+until every writer slot has logged its quota and at least 20 kills have landed. All writers start together on
+a store that does not exist yet.
 Then, on disk:
 
 * every logged append is there under its id, reads, verifies its checksum and equals its regeneration;
@@ -73,15 +74,19 @@ def _logged(log: Path) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in (line.split() for line in text.splitlines())]
 
 
-def run_writers(tmp_path: Path, writers: int, per_writer: int, seed: int) -> tuple[dict, int]:
-    """Run ``writers`` slots to ``per_writer`` logged appends each, killing them; returns (logs, kills)."""
+def run_writers(tmp_path: Path, writers: int, per_writer: int, seed: int, min_kills: int = 20) -> tuple[dict, int]:
+    """Run ``writers`` slots to at least ``per_writer`` logged appends each, killing them; returns (logs, kills).
+
+    How many appends a kill costs depends on how fast this process gets scheduled (on a loaded machine a
+    writer runs on longer before the signal lands), so a slot that reaches its quota before ``min_kills``
+    SIGKILLs have landed in all is given more appends, until they have."""
     rng = random.Random(seed)
     path = tmp_path / "store"
     slots = []
     for w in range(writers):
         log = tmp_path / f"writer{w}.log"
         slots.append({"writer": w, "log": log, "pid": _spawn(path, w, 0, per_writer, log), "next_seq": 0,
-                      "started_at": 0, "kill_after": rng.randint(1, 12), "done": False})
+                      "quota": per_writer, "started_at": 0, "kill_after": rng.randint(1, 12), "done": False})
     kills = 0
     deadline = time.monotonic() + 120
     while not all(s["done"] for s in slots):
@@ -94,7 +99,10 @@ def run_writers(tmp_path: Path, writers: int, per_writer: int, seed: int) -> tup
             if pid:  # ended on its own: it must have finished its quota
                 assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, \
                     f"writer {slot['writer']} failed (status {status}); see its traceback above"
-                assert len(logged) == per_writer, (slot["writer"], len(logged))
+                assert len(logged) == slot["quota"], (slot["writer"], len(logged))
+                if kills < min_kills:  # too few kills so far: this slot goes on with more appends
+                    _extend(slot, path, logged, per_writer // 4, rng)
+                    continue
                 slot["done"] = True
                 continue
             if len(logged) - slot["started_at"] < slot["kill_after"]:
@@ -105,21 +113,35 @@ def run_writers(tmp_path: Path, writers: int, per_writer: int, seed: int) -> tup
             logged = _logged(slot["log"])
             if os.WIFSIGNALED(status):
                 kills += 1
-            elif len(logged) == per_writer:  # it finished just before the signal
+            elif len(logged) == slot["quota"]:  # it finished just before the signal
+                if kills < min_kills:
+                    _extend(slot, path, logged, per_writer // 4, rng)
+                    continue
                 slot["done"] = True
                 continue
             else:
                 raise AssertionError(f"writer {slot['writer']} failed (status {status})")
-            remaining = per_writer - len(logged)
-            if remaining == 0:
+            remaining = slot["quota"] - len(logged)
+            if remaining == 0 and kills >= min_kills:
                 slot["done"] = True
                 continue
+            if remaining == 0:
+                slot["quota"] += per_writer // 4
+                remaining = per_writer // 4
             # The append in flight at the kill may have committed without its log line: skip its seq.
             seq = (logged[-1][1] if logged else slot["next_seq"] - 1) + 2
             slot.update(next_seq=seq, started_at=len(logged), kill_after=rng.randint(1, 12),
                         pid=_spawn(path, slot["writer"], seq, remaining, slot["log"]))
         time.sleep(0.002)
     return {s["writer"]: _logged(s["log"]) for s in slots}, kills
+
+
+def _extend(slot: dict, path: Path, logged: list[tuple[int, int]], extra: int, rng: random.Random) -> None:
+    """Give a slot that finished its quota ``extra`` more appends, in a fresh writer."""
+    seq = (logged[-1][1] if logged else slot["next_seq"] - 1) + 1
+    slot["quota"] += extra
+    slot.update(next_seq=seq, started_at=len(logged), kill_after=rng.randint(1, 12),
+                pid=_spawn(path, slot["writer"], seq, extra, slot["log"]))
 
 
 def check_store(path: Path, logs: dict[int, list[tuple[int, int]]]) -> None:
@@ -157,7 +179,7 @@ def check_store(path: Path, logs: dict[int, list[tuple[int, int]]]) -> None:
 @pytest.mark.parametrize("writers,per_writer", [(2, 200), (4, 100)])
 def test_concurrent_writers_with_sigkills_lose_nothing(tmp_path, writers, per_writer):
     logs, kills = run_writers(tmp_path, writers, per_writer, seed=writers)
-    assert all(len(v) == per_writer for v in logs.values())
+    assert all(len(v) >= per_writer for v in logs.values())
     assert kills >= 20, f"only {kills} SIGKILLs landed"
     path = tmp_path / "store"
     check_store(path, logs)
