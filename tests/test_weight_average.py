@@ -49,6 +49,22 @@ def test_swapped_puts_the_average_in_and_restores_the_weights_even_on_error():
     torch.testing.assert_close(net.weight.detach(), own)
 
 
+def test_copy_to_keeps_the_average_and_a_model_without_its_parameters_is_refused_untouched():
+    net = nn.Linear(3, 2)
+    avg = WeightAverage(net, decay=0.9)
+    with torch.no_grad():
+        net.weight.add_(1.0)
+    avg.copy_to(net)
+    torch.testing.assert_close(net.weight.detach(), avg.shadow["weight"])
+    other = nn.Sequential(nn.Linear(3, 2))  # its parameters are "0.weight", "0.bias"
+    before = [p.detach().clone() for p in other.parameters()]
+    for use in (avg.copy_to, lambda m: avg.swapped(m).__enter__()):
+        with pytest.raises(ValueError, match="no parameter"):
+            use(other)
+    for p, b in zip(other.parameters(), before):
+        torch.testing.assert_close(p.detach(), b)
+
+
 @pytest.mark.parametrize("decay", [0.0, 1.0, -0.1])
 def test_a_decay_outside_the_open_interval_is_refused(decay):
     with pytest.raises(ValueError, match="decay"):

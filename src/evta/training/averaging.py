@@ -50,14 +50,8 @@ class WeightAverage:
         """``model`` with the averaged weights for the duration of the block; its own weights come back after
         (also when the block raises)."""
         params = dict(model.named_parameters())
-        missing = sorted(set(self.shadow) - set(params))
-        if missing:
-            raise ValueError(f"WeightAverage: the model has no parameter(s) {missing[:3]}")
-        kept = {}
-        with torch.no_grad():
-            for name, avg in self.shadow.items():
-                kept[name] = params[name].detach().clone()
-                params[name].copy_(avg)
+        kept = {name: params[name].detach().clone() for name in self.shadow if name in params}
+        self.copy_to(model)
         try:
             yield model
         finally:
@@ -69,6 +63,9 @@ class WeightAverage:
     def copy_to(self, model: nn.Module) -> None:
         """Put the averaged weights into ``model`` for good."""
         params = dict(model.named_parameters())
+        missing = sorted(set(self.shadow) - set(params))
+        if missing:
+            raise ValueError(f"WeightAverage: the model has no parameter(s) {missing[:3]}")
         for name, avg in self.shadow.items():
             params[name].copy_(avg)
 
