@@ -299,6 +299,9 @@ def test_store_subset_is_a_read_only_view(tmp_path):
     store.extend([make_episode(s) for s in range(4)])
     view = store.subset([3, 1])
     assert len(view) == 2 and [r["id"] for r in view.records] == [3, 1]
+    assert view.record(0) == view.records[0] and view.record(1)["id"] == 1 and store.record(2) == store.records[2]
+    with pytest.raises(IndexError, match="no episode 2 .the store has 2"):
+        view.record(2)
     assert_episode_equal(view[0], make_episode(3), "view episode 0")
     with pytest.raises(StoreError, match="read-only subset"):
         view.append(make_episode(9))

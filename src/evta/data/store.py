@@ -299,6 +299,13 @@ class EpisodeStore:
         """Index records (no frames): id, task, success, target, num_frames, provenance, spec."""
         return list(self._records)
 
+    def record(self, index: int) -> dict[str, Any]:
+        """Episode ``index``'s index record (as in :attr:`records`, without copying the whole list)."""
+        try:
+            return self._records[index]
+        except IndexError:
+            raise IndexError(f"{self.root}: no episode {index} (the store has {len(self)})") from None
+
     def lengths(self) -> np.ndarray:
         return np.array([r["num_frames"] for r in self._records], dtype=np.int64)
 
@@ -350,7 +357,7 @@ def copy_with_targets(src: EpisodeStore, dst: str | os.PathLike, targets: dict[i
     out = EpisodeStore(dst)
     for i in range(len(out), len(src)):
         ep = src[i]
-        prov = src.records[i].get("provenance", {})
+        prov = src.record(i).get("provenance", {})
         if i in targets:
             ep = ep.with_target(targets[i])
         out.append(ep, **{k: v for k, v in prov.items() if k != "task"})

@@ -434,7 +434,7 @@ class RLERRun:
         for split, source in (("id", EVAL_ID), ("ood", EVAL_OOD)):
             ids = self._rollouts(self.env(split, self.eval_cameras),
                                  policy.as_env_policy(deterministic=True, name=name), seeds, source, name, round_)
-            outcomes = [bool(self.store.records[i]["success"]) for i in ids]
+            outcomes = [bool(self.store.record(i)["success"]) for i in ids]
             out[f"success_{split}"] = float(np.mean(outcomes))
             out[f"outcomes_{split}"] = outcomes
         return out
@@ -459,14 +459,14 @@ class RLERRun:
             ids = self._group_rollouts(self.env("id"), policy, self.layouts(f"{k}/groups", self.cfg.episodes_per_round // g),
                                        ROLLOUT, name, k, g)
         if self.collects(k):
-            out.update(episodes=len(ids), data_success=float(np.mean([self.store.records[i]["success"] for i in ids])))
+            out.update(episodes=len(ids), data_success=float(np.mean([self.store.record(i)["success"] for i in ids])))
         if self.cfg.heldout_episodes:
             # the same layouts and noise seeds every round (and in every run of this seed): only the policy differs
             held = self._group_rollouts(self.env("id"), policy,
                                         self.layouts("heldout", self.cfg.heldout_episodes // self.cfg.group_size),
                                         HELDOUT, name, k, self.cfg.group_size)
             out.update(heldout=len(held),
-                       heldout_success=float(np.mean([self.store.records[i]["success"] for i in held])))
+                       heldout_success=float(np.mean([self.store.record(i)["success"] for i in held])))
         return out
 
     def _train_reward(self, ids: list[int], out_dir: Path, init: Any, seed: int, epochs: int,

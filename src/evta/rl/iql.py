@@ -271,7 +271,7 @@ def transitions_from_store(store: Any, rewards: dict[int, np.ndarray] | str | An
     ids = range(len(store)) if ids is None else ids
     parts = []
     for index, i in enumerate(ids):
-        eid = int(store.records[i]["id"])
+        eid = int(store.record(i)["id"])
         if eid not in table:
             raise ValueError(f"{store.root}: episode {eid} has no rewards (relabel the store first)")
         part = episodes_to_transitions([store[i]], [table[eid]], obs_key)

@@ -350,7 +350,7 @@ def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,
     enc = get_encoder(encoder, max_frames=max_frames)
     embeddings, tasks, successes, names = embed_episodes(  # streamed: one episode in memory at a time
         (source[i] for i in range(len(source))), enc, obs_set,
-        where=lambda i: f"{source.root / 'episodes' / source.records[i]['file']} (episode {i})")
+        where=lambda i: f"{source.root / 'episodes' / source.record(i)['file']} (episode {i})")
     targets, details, summary = soft_targets(embeddings, tasks, successes, eps=eps,
                                              min_samples=min_samples, scale=scale, temperature=temperature,
                                              center=center)

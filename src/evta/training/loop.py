@@ -207,7 +207,7 @@ class EpisodeSource:
         ``state`` vector alone when it has one (the images are not decoded), else the whole episode."""
         if self.is_store and i not in self.cache:
             store, j = self.locations[i]
-            if "state" in store.records[j]["spec"]:
+            if "state" in store.record(j)["spec"]:
                 return store.read(j, keys=("state",))
         return self[i]
 
@@ -571,7 +571,7 @@ def _spec_and_where(source: EpisodeSource, i: int) -> tuple[dict[str, Any], str]
     """Episode ``i``'s observation spec (from the store index when streaming) and how errors name it."""
     if source.is_store:
         store, j = source.locations[i]
-        return store.records[j]["spec"], f"{store.root / 'episodes' / store.records[j]['file']} (episode {j})"
+        return store.record(j)["spec"], f"{store.root / 'episodes' / store.record(j)['file']} (episode {j})"
     label = source.items[i]._where()
     return source.items[i].spec(), label if label != "episode" else f"episode {i} of the training list"
 
