@@ -343,6 +343,20 @@ def summarise(args: argparse.Namespace, prepared: dict[tuple, Any], cells: list[
     return {"per_task": per_task, "average": average, "paired": comparisons(cells, rewards), "noise": noise}
 
 
+def run_options(argv: list[str]) -> list[str]:
+    """The command-line options that shape the table, without those that only say what to write or how to
+    launch (``--summary-only``, ``--background``, ``--doc FILE``)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--doc":
+            skip = True
+        elif a not in ("--summary-only", "--background") and not a.startswith("--doc="):
+            out.append(a)
+    return out
+
+
 def fmt(v: float | None, digits: int = 2) -> str:
     return "—" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
@@ -555,7 +569,7 @@ def main() -> None:
                      "seconds": time.time() - started})
         write_json(runs_path, runs)
     meta = {"args": {k: v for k, v in vars(args).items() if k not in ("background", "summary_only", "pilot")},
-            "command": " ".join(["bench/rl_table.py", *[a for a in sys.argv[1:] if a != "--summary-only"]]),
+            "command": " ".join(["bench/rl_table.py", *run_options(sys.argv[1:])]),
             "wall_seconds": float(sum(r["seconds"] for r in runs)), "runs_finished": len(runs),
             "cell_seconds": float(sum(c["seconds"] for c in cells))}
     write_json(out_dir / "table.json", {"meta": meta, "summary": summary, "extra": extra,

@@ -208,6 +208,9 @@ def test_the_rl_table_writes_its_tables_into_a_doc_between_markers(tmp_path, mon
     table = (tmp_path / "table/table.md").read_text()
     assert text == ("# prose before\n\n<!-- measured:rl_table:start -->\n" + table.rstrip()
                     + "\n<!-- measured:rl_table:end -->\n\nprose after\n")
+    # the command it quotes is the table's, not where this summary was written
+    assert f"Command: `bench/rl_table.py --out-dir {tmp_path / 'table'}`." in table
+    assert rl_table.run_options(["--doc", "x.md", "--workers", "2", "--doc=y.md", "--background"]) == ["--workers", "2"]
     # without markers the block is appended, and writing it again replaces it rather than adding another
     other = tmp_path / "other.md"
     other.write_text("intro\n")
