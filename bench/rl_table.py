@@ -46,6 +46,7 @@ import subprocess
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,34 @@ def write_json(path: Path, obj: Any) -> None:
     from evta.data.store import write_atomic
 
     write_atomic(path, (json.dumps(obj, indent=2, default=float) + "\n").encode())
+
+
+class Sittings:
+    """``runs.json``: one entry per sitting (one invocation that runs the table), its wall seconds brought up
+    to date after every finished job, so a sitting that was stopped still counts, up to its last finished job."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.entries = json.loads(path.read_text()) if path.exists() else []
+        self.started: float | None = None
+
+    def start(self) -> None:
+        self.started = time.time()
+        self.entries.append({"started": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(self.started)),
+                             "seconds": 0.0, "finished": False})
+        write_json(self.path, self.entries)
+
+    def tick(self, finished: bool = False) -> None:
+        if self.started is None:
+            return
+        self.entries[-1].update(seconds=time.time() - self.started, finished=finished)
+        write_json(self.path, self.entries)
+
+    def wall(self) -> dict[str, Any]:
+        """Summed wall seconds, and how many sittings there were and how many were stopped before the end
+        (entries written before sittings were tracked are finished ones)."""
+        return {"wall_seconds": float(sum(e["seconds"] for e in self.entries)), "sittings": len(self.entries),
+                "sittings_stopped": sum(not e.get("finished", True) for e in self.entries)}
 
 
 def task_root(args: argparse.Namespace, task: str) -> Path:
@@ -263,8 +292,10 @@ def _pool(workers: int) -> cf.Executor:
                                   initializer=exit_with_parent, initargs=(os.getpid(),))
 
 
-def run_jobs(jobs: list[tuple[str, tuple]], workers: int) -> dict[tuple, Any]:
-    """Run ``(kind, args)`` jobs on ``workers`` processes; a failed job is logged, the others go on."""
+def run_jobs(jobs: list[tuple[str, tuple]], workers: int,
+             on_done: Callable[[], None] = lambda: None) -> dict[tuple, Any]:
+    """Run ``(kind, args)`` jobs on ``workers`` processes; a failed job is logged, the others go on;
+    ``on_done`` is called after each job."""
     funcs = {"prepare": prepare, "cell": run_one_cell}
     results: dict[tuple, Any] = {}
     if not jobs:
@@ -274,6 +305,7 @@ def run_jobs(jobs: list[tuple[str, tuple]], workers: int) -> dict[tuple, Any]:
                    for kind, a in jobs}
         for fut in cf.as_completed(futures):
             key = futures[fut]
+            on_done()
             try:
                 results[key] = fut.result()
             except Exception:  # noqa: BLE001 - one broken cell must not stop the table
@@ -414,8 +446,10 @@ def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[t
         for name, v in extra.get("paired", {}).items():
             lines.append(f"\n`{name}`: {v['mean']:+.3f} [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], p {v['p']:.4f} "
                          f"({v['n']} pairs)")
-    wall = (f"{meta['wall_seconds'] / 3600:.2f} h over the {meta['runs_finished']} run(s) that finished"
-            if meta["runs_finished"] else "not recorded (no run has finished; a stopped run records none)")
+    stopped = (f", {meta['sittings_stopped']} of them stopped before the end (counted to their last finished job)"
+               if meta["sittings_stopped"] else "")
+    wall = (f"{meta['wall_seconds'] / 3600:.2f} h over {meta['sittings']} sitting(s){stopped}" if meta["sittings"]
+            else "not recorded (the table has not been run here)")
     lines += ["", f"Wall time: {wall}; the cells' own time: {meta['cell_seconds'] / 3600:.2f} h, {args.workers} "
               f"at a time. Command: `{meta['command']}`."]
     return "\n".join(lines) + "\n"
@@ -542,7 +576,7 @@ def main() -> None:
         pilot(args)
         return
 
-    started = time.time()
+    sittings = Sittings(out_dir / "runs.json")
     sets = [(task, args.obs_set, list(args.rewards)) for task in args.tasks]
     if args.extra_task:
         sets.append((args.extra_task, args.extra_obs_set, list(args.extra_rewards)))
@@ -552,25 +586,22 @@ def main() -> None:
         def cells_of(some: list) -> list:  # seeds outermost: a table stopped early has every reward on the same seeds
             return [("cell", (t, o, r, s, args)) for s in args.seeds for t, o, rewards in some for r in rewards]
 
-        run_jobs([("prepare", (t, o, r, args)) for t, o, r in main_sets], args.workers)
+        sittings.start()
+        run_jobs([("prepare", (t, o, r, args)) for t, o, r in main_sets], args.workers, sittings.tick)
         # the extra set's (slower, rendered) preparation runs beside the main cells; its cells come last
-        run_jobs([("prepare", (t, o, r, args)) for t, o, r in extra_sets] + cells_of(main_sets), args.workers)
-        run_jobs(cells_of(extra_sets), args.workers)
+        run_jobs([("prepare", (t, o, r, args)) for t, o, r in extra_sets] + cells_of(main_sets), args.workers,
+                 sittings.tick)
+        run_jobs(cells_of(extra_sets), args.workers, sittings.tick)
+        sittings.tick(finished=True)
     prepared = {(t, o): json.loads((obs_root(args, t, o) / "prepared.json").read_text())
                 for t, o, _ in sets if (obs_root(args, t, o) / "prepared.json").exists()}
     cells = load_cells(args, sets)
     main_cells = [c for c in cells if c["obs_set"] == args.obs_set and c["task"] in args.tasks]
     summary = summarise(args, prepared, main_cells, args.tasks, list(args.rewards))
     extra = extra_summary(args, cells)
-    runs_path = out_dir / "runs.json"
-    runs = json.loads(runs_path.read_text()) if runs_path.exists() else []
-    if not args.summary_only:
-        runs.append({"started": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(started)),
-                     "seconds": time.time() - started})
-        write_json(runs_path, runs)
     meta = {"args": {k: v for k, v in vars(args).items() if k not in ("background", "summary_only", "pilot")},
             "command": " ".join(["bench/rl_table.py", *run_options(sys.argv[1:])]),
-            "wall_seconds": float(sum(r["seconds"] for r in runs)), "runs_finished": len(runs),
+            **sittings.wall(),
             "cell_seconds": float(sum(c["seconds"] for c in cells))}
     write_json(out_dir / "table.json", {"meta": meta, "summary": summary, "extra": extra,
                                         "prepared": {f"{t}/{o}": v for (t, o), v in prepared.items()}, "cells": cells})

@@ -217,3 +217,21 @@ def test_the_rl_table_writes_its_tables_into_a_doc_between_markers(tmp_path, mon
     write_measured_block(other, "x", "first")
     write_measured_block(other, "x", "second\n")
     assert other.read_text() == "intro\n\n<!-- measured:x:start -->\nsecond\n<!-- measured:x:end -->\n"
+
+
+def test_rl_table_counts_the_wall_time_of_a_stopped_sitting_to_its_last_finished_job(tmp_path):
+    import rl_table
+
+    path = tmp_path / "runs.json"
+    path.write_text(json.dumps([{"started": "2026-01-01 00:00:00", "seconds": 100.0}]))  # an older, finished run
+    stopped = rl_table.Sittings(path)
+    stopped.start()
+    stopped.tick()  # one job finished, then the sitting was killed
+    resumed = rl_table.Sittings(path)
+    assert len(resumed.entries) == 2 and resumed.entries[1]["finished"] is False
+    resumed.start()
+    resumed.tick(finished=True)
+    wall = rl_table.Sittings(path).wall()
+    assert wall["sittings"] == 3 and wall["sittings_stopped"] == 1 and 100.0 <= wall["wall_seconds"] < 110.0
+    rl_table.Sittings(path).tick()  # a summary that runs nothing leaves the record alone
+    assert rl_table.Sittings(path).wall() == wall
