@@ -529,7 +529,7 @@ def main() -> None:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["coffee-push-v3", "hammer-v3", "drawer-close-v3"])
     parser.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=REWARDS)
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4, 5])
     parser.add_argument("--episodes", type=int, default=256, help="interaction episodes per cell")
     parser.add_argument("--sigma", type=float, default=0.2, help="exploration std of the RL runs and reward data")
     parser.add_argument("--group-size", type=int, default=8, help="rollouts per layout (GRPO and the reward data)")
