@@ -389,6 +389,11 @@ def run_options(argv: list[str]) -> list[str]:
     return out
 
 
+def fmt_p(p: float) -> str:
+    """A p-value to 4 decimals, or in scientific notation below 0.001 (an exact test's p is never 0)."""
+    return f"{p:.4f}" if p >= 1e-3 else f"{p:.1e}"
+
+
 def fmt(v: float | None, digits: int = 2) -> str:
     return "—" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
@@ -424,7 +429,7 @@ def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[t
                   "|---|---|---|---|---|---|---|---|"]
         for other, v in paired.items():
             lines.append(f"| {other} | {v['n']} | {v['mean']:+.3f} | [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}] | "
-                         f"{v['wins']} / {v['ties']} / {v['losses']} | {v['p']:.4f} | {v['p_holm']:.4f} | "
+                         f"{v['wins']} / {v['ties']} / {v['losses']} | {fmt_p(v['p'])} | {fmt_p(v['p_holm'])} | "
                          f"{'yes' if v['significant'] else 'no'} |")
     lines += ["", "Reward quality on the gate set (the BC start's rollouts at the RL σ, grouped by layout):", "",
               "| task | obs set | reward | held-out τ_a | held-out MSE | within-group τ_a | closeness ρ (failures) | "
@@ -444,7 +449,7 @@ def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[t
         for row in extra["rows"]:
             lines.append(f"| {row['reward']} | {row['obs_set']} | {row['mean']:.2f} ± {row['std']:.2f} | {row['n']} |")
         for name, v in extra.get("paired", {}).items():
-            lines.append(f"\n`{name}`: {v['mean']:+.3f} [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], p {v['p']:.4f} "
+            lines.append(f"\n`{name}`: {v['mean']:+.3f} [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], p {fmt_p(v['p'])} "
                          f"({v['n']} pairs)")
     stopped = (f", {meta['sittings_stopped']} of them stopped before the end (counted to their last finished job)"
                if meta["sittings_stopped"] else "")

@@ -119,6 +119,7 @@ def test_rl_table_pairs_cells_and_counts_mixed_groups():
     assert paired["mc"]["mean"] == pytest.approx(0.0) and paired["mc"]["ties"] == 6
     assert paired["bc"]["mean"] == pytest.approx(0.21)
     assert paired["sparse"]["p_holm"] >= paired["sparse"]["p"]
+    assert [rl_table.fmt_p(p) for p in (0.1875, 2 / 2 ** 18)] == ["0.1875", "7.6e-06"]  # never printed as 0
 
 
 def test_validation_figures_at_equal_steps_come_from_the_last_epoch_before():
