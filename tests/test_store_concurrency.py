@@ -100,10 +100,7 @@ def run_writers(tmp_path: Path, writers: int, per_writer: int, seed: int, min_ki
                 assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, \
                     f"writer {slot['writer']} failed (status {status}); see its traceback above"
                 assert len(logged) == slot["quota"], (slot["writer"], len(logged))
-                if kills < min_kills:  # too few kills so far: this slot goes on with more appends
-                    _extend(slot, path, logged, per_writer // 4, rng)
-                    continue
-                slot["done"] = True
+                _done_or_extend(slot, path, logged, kills >= min_kills, per_writer // 4, rng)
                 continue
             if len(logged) - slot["started_at"] < slot["kill_after"]:
                 continue
@@ -113,21 +110,12 @@ def run_writers(tmp_path: Path, writers: int, per_writer: int, seed: int, min_ki
             logged = _logged(slot["log"])
             if os.WIFSIGNALED(status):
                 kills += 1
-            elif len(logged) == slot["quota"]:  # it finished just before the signal
-                if kills < min_kills:
-                    _extend(slot, path, logged, per_writer // 4, rng)
-                    continue
-                slot["done"] = True
-                continue
-            else:
+            elif len(logged) != slot["quota"]:  # ended on its own (just before the signal) short of its quota
                 raise AssertionError(f"writer {slot['writer']} failed (status {status})")
             remaining = slot["quota"] - len(logged)
-            if remaining == 0 and kills >= min_kills:
-                slot["done"] = True
+            if remaining == 0:  # finished just before the signal, or killed after its last logged append
+                _done_or_extend(slot, path, logged, kills >= min_kills, per_writer // 4, rng)
                 continue
-            if remaining == 0:
-                slot["quota"] += per_writer // 4
-                remaining = per_writer // 4
             # The append in flight at the kill may have committed without its log line: skip its seq.
             seq = (logged[-1][1] if logged else slot["next_seq"] - 1) + 2
             slot.update(next_seq=seq, started_at=len(logged), kill_after=rng.randint(1, 12),
@@ -136,8 +124,13 @@ def run_writers(tmp_path: Path, writers: int, per_writer: int, seed: int, min_ki
     return {s["writer"]: _logged(s["log"]) for s in slots}, kills
 
 
-def _extend(slot: dict, path: Path, logged: list[tuple[int, int]], extra: int, rng: random.Random) -> None:
-    """Give a slot that finished its quota ``extra`` more appends, in a fresh writer."""
+def _done_or_extend(slot: dict, path: Path, logged: list[tuple[int, int]], enough_kills: bool, extra: int,
+                    rng: random.Random) -> None:
+    """A slot that has logged its quota is done once enough kills have landed; until then it gets ``extra``
+    more appends, in a fresh writer."""
+    if enough_kills:
+        slot["done"] = True
+        return
     seq = (logged[-1][1] if logged else slot["next_seq"] - 1) + 1
     slot["quota"] += extra
     slot.update(next_seq=seq, started_at=len(logged), kill_after=rng.randint(1, 12),
