@@ -29,6 +29,7 @@ records = [json.loads(line) for line in (out / "store" / "index.jsonl").read_tex
 log = json.loads((out / "train" / "train_log.json").read_text())
 print(f"collected {len(records)} episodes ({sum(r['success'] for r in records)} successes), "
       f"{sum(r['num_frames'] for r in records)} stored observations")
-print(f"trained {log['epoch']} epochs, {log['step']} optimizer steps of {log['config']['batch_size']} windows "
-      f"(best epoch {log['best_epoch'] + 1})")
+best = "" if log["best_epoch"] is None else f" (best epoch {log['best_epoch'] + 1} on validation)"
+print(f"trained {log['epoch']} epochs, {log['step']} optimizer steps of up to {log['config']['batch_size']} "
+      f"windows{best}")
 PY
