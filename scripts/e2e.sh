@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # collect -> train -> score on MetaWorld images, each step timed: bash scripts/e2e.sh [OUT_DIR]
 # Prints the load average before each step (time on an idle machine: below 0.5 when it starts) and, at
-# the end, what was collected and trained. OUT_DIR must not hold an earlier run: collection resumes and
+# the end, what was trained (collect and score print their own counts). OUT_DIR must not hold an earlier run: collection resumes and
 # training continues, so the times would not be of the full steps.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,10 +25,7 @@ load score
 import json, sys
 from pathlib import Path
 out = Path(sys.argv[1])
-records = [json.loads(line) for line in (out / "store" / "index.jsonl").read_text().splitlines() if line.strip()]
 log = json.loads((out / "train" / "train_log.json").read_text())
-print(f"collected {len(records)} episodes ({sum(r['success'] for r in records)} successes), "
-      f"{sum(r['num_frames'] for r in records)} stored observations")
 best = "" if log["best_epoch"] is None else f" (best epoch {log['best_epoch'] + 1} on validation)"
 print(f"trained {log['epoch']} epochs, {log['step']} optimizer steps of up to {log['config']['batch_size']} "
       f"windows{best}")
