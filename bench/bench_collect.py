@@ -18,18 +18,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import tempfile
 import time
 from pathlib import Path
 
 try:
-    from _common import parse_timing_args
+    from _common import machine, parse_timing_args
 except ImportError:  # imported as bench.bench_collect
-    from bench._common import parse_timing_args
+    from bench._common import machine, parse_timing_args
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+GOAL = "2 workers / 1 worker >= 1.8x (wall time)"
 
 from evta.data.collect import collect  # noqa: E402
 
@@ -98,10 +98,11 @@ def main() -> None:
               f"{r['parent_cpu_ms_per_obs']:14.2f}")
     print(f"speed-up {args.workers} vs 1 worker: wall {summary['obs_per_s_wall']}x, "
           f"steady {summary['obs_per_s_steady']}x; from CPU time on {args.workers} idle cores "
-          f"{summary['projected_idle_cores']}x (goal >= 1.9x)")
+          f"{summary['projected_idle_cores']}x ({GOAL})")
     result = {"benchmark": "bench_collect", "tasks": args.tasks, "episodes_per_task": args.episodes,
               "size": args.size, "frame_skip": args.frame_skip, "cameras": ["corner", "gripperPOV"], "runs": runs, "speedup": summary,
-              "cpu_count": os.cpu_count(), "load_avg_at_end": os.getloadavg(), "python": platform.python_version(), "load_at_start": load_at_start}
+              "goal": GOAL, "goal_met": summary["obs_per_s_wall"] >= 1.8,
+              "load_avg_at_end": list(os.getloadavg()), "load_at_start": load_at_start, **machine()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")

@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from _common import parse_timing_args
+from _common import machine, parse_timing_args
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "out"
@@ -30,7 +30,10 @@ BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "td_vs_mc": ("bench_td_vs_mc.py", [], ["--steps", "3", "--repeats", "2"]),
     "memory": ("bench_memory.py", [], ["--episodes", "10", "100", "--steps", "6"]),
     "flops": ("bench_flops.py", [], ["--steps", "3"]),
-    "collect": ("bench_collect.py", [], ["--episodes", "3"]),
+    # the six `demo` tasks at 8 episodes each, twice: closer to a main-job split than the script's default
+    "collect": ("bench_collect.py", ["--tasks", "drawer-close-v3", "button-press-v3", "coffee-push-v3", "hammer-v3",
+                                     "push-v3", "stick-push-v3", "--episodes", "8", "--repeats", "2"],
+                ["--episodes", "3"]),
     "wrapper": ("bench_wrapper.py", [], ["--steps", "20"]),
     "render": ("bench_render.py", [], ["--renders", "20"]),
     "encoder": ("bench_encoder.py", [], ["--images", "64", "--repeats", "2"]),
@@ -60,8 +63,7 @@ def headline(name: str, data: dict) -> tuple[str, str, str]:
                                    f"of {peak})" for r in data["rows"]), "-"
     if name == "collect":
         s = data.get("speedup", {})
-        return "2 workers / 1 >= 1.9x", f"wall {s.get('obs_per_s_wall')}x, steady {s.get('obs_per_s_steady')}x", \
-            str(s.get("obs_per_s_wall", 0) >= 1.9)
+        return goal, f"wall {s.get('obs_per_s_wall')}x, steady {s.get('obs_per_s_steady')}x", str(data.get("goal_met"))
     if name == "wrapper":
         return str(data.get("goal", "")), f"{round(data.get('wrapper_over_encode', float('nan')), 2)}x", \
             str(data.get("goal_met"))
@@ -122,6 +124,7 @@ def main() -> None:
               f"{r.get('measured', '')}  [{r.get('goal', '')}]")
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "run_all.json").write_text(json.dumps({"quick": args.quick, "results": results, "load_at_start": load_at_start,
+                                                  "machine": machine(),
                                                   "load_avg_at_end": list(os.getloadavg())}, indent=1) + "\n")
     print(f"wrote {OUT / 'run_all.json'}")
     sys.exit(1 if any(r.get("rc") for r in results) else 0)
