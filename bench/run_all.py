@@ -34,6 +34,7 @@ BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "collect": ("bench_collect.py", ["--tasks", "drawer-close-v3", "button-press-v3", "coffee-push-v3", "hammer-v3",
                                      "push-v3", "stick-push-v3", "--episodes", "8", "--repeats", "2"],
                 ["--episodes", "3"]),
+    "contention": ("bench_contention.py", [], ["--seconds", "1", "--repeats", "1"]),
     "wrapper": ("bench_wrapper.py", [], ["--steps", "20"]),
     "render": ("bench_render.py", [], ["--renders", "20"]),
     "encoder": ("bench_encoder.py", [], ["--images", "64", "--repeats", "2"]),
@@ -64,6 +65,9 @@ def headline(name: str, data: dict) -> tuple[str, str, str]:
     if name == "collect":
         s = data.get("speedup", {})
         return goal, f"wall {s.get('obs_per_s_wall')}x, steady {s.get('obs_per_s_steady')}x", str(data.get("goal_met"))
+    if name == "contention":
+        return "report", ", ".join(f"{k} {v['ratio']}x" for k, v in data["summary"].items()) + \
+            " CPU per operation, two processes at once vs one", "-"
     if name == "wrapper":
         return str(data.get("goal", "")), f"{round(data.get('wrapper_over_encode', float('nan')), 2)}x", \
             str(data.get("goal_met"))

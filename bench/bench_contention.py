@@ -1,0 +1,147 @@
+"""What two collection workers cost each other: each part of collecting, alone and two processes at once.
+
+    .venv/bin/python bench/bench_contention.py [--task push-v3] [--seconds 4] [--repeats 2]
+
+Two collection workers spend more CPU per stored observation than one (bench_collect.py), so the
+two-worker speed-up stays below 2x. This finds which part pays for it: each kind of work runs in one
+process alone, then in two processes at once (started together behind a barrier, after their set-up),
+and the CPU time per operation of each is compared. Kinds: ``render`` (both cameras of one stored
+observation, as collection renders them), ``physics`` (one env step with a random action, no rendering,
+resets included), ``stored-step`` (two env steps and one rendered observation, what collection does per
+stored observation with frame_skip 2, without the policy and the writer), and two probes of the machine itself: ``python`` (pure-Python arithmetic: compute on
+one core) and ``memory`` (copying a 64 MB array: memory bandwidth). A ratio near 1 means the two cores
+work independently for that kind; above 1, the processes share something (caches, memory bandwidth).
+Each process's set-up CPU (for the env kinds: building one env, its MT1 layouts and renderer, and one
+operation) is reported too: every collection worker pays it once per task it meets.
+Writes bench/out/bench_contention.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import time
+from pathlib import Path
+
+try:
+    from _common import fmt, machine, parse_timing_args, write_json
+except ImportError:  # imported as bench.bench_contention
+    from bench._common import fmt, machine, parse_timing_args, write_json
+
+KINDS = ("python", "memory", "render", "physics", "stored-step")
+
+
+def _setup(kind: str, task: str, size: int):
+    """A callable doing one operation of ``kind`` (built before the clock starts) and one releasing it."""
+    import numpy as np
+
+    if kind == "python":
+        def op() -> None:
+            x = 0
+            for i in range(20_000):
+                x += i * i
+        return op, lambda: None
+    if kind == "memory":
+        src = np.ones(8 * 1024 * 1024)  # 64 MB, far beyond the caches
+        dst = np.empty_like(src)
+        return (lambda: np.copyto(dst, src)), lambda: None
+    from evta.envs.metaworld import MetaWorldEnv
+
+    env = MetaWorldEnv(task, cameras=("corner", "gripperPOV"), size=size, seed=0,
+                       render_every=2 if kind == "stored-step" else 10**9, max_steps=500)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    if kind == "render":
+        data = env.sim.data
+        renderer = env.renderer
+
+        def op() -> None:
+            for camera in env.cameras:
+                renderer.render(data, camera)
+        return op, env.close
+
+    def step() -> None:
+        for _ in range(2 if kind == "stored-step" else 1):
+            _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 4))
+            if terminated or truncated:
+                env.reset()
+    return step, env.close
+
+
+def _worker(kind: str, task: str, size: int, seconds: float, barrier, queue) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)  # as collection workers run
+    setup0 = time.process_time()
+    op, close = _setup(kind, task, size)
+    op()  # warm
+    setup_cpu = time.process_time() - setup0
+    barrier.wait()
+    cpu0, wall0, n = time.process_time(), time.perf_counter(), 0
+    while time.perf_counter() - wall0 < seconds:
+        op()
+        n += 1
+    queue.put({"ops": n, "cpu_ms_per_op": 1000 * (time.process_time() - cpu0) / n,
+               "wall_ms_per_op": 1000 * (time.perf_counter() - wall0) / n, "setup_cpu_s": setup_cpu})
+    close()
+
+
+def run(kind: str, processes: int, args: argparse.Namespace) -> dict:
+    ctx = mp.get_context("spawn")
+    barrier, queue = ctx.Barrier(processes), ctx.Queue()
+    procs = [ctx.Process(target=_worker, args=(kind, args.task, args.size, args.seconds, barrier, queue))
+             for _ in range(processes)]
+    for p in procs:
+        p.start()
+    results = [queue.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+        if p.exitcode:
+            raise SystemExit(f"bench_contention: a {kind} worker exited with status {p.exitcode}")
+    mean = lambda key: sum(r[key] for r in results) / len(results)  # noqa: E731
+    return {"kind": kind, "processes": processes, "ops": [r["ops"] for r in results],
+            "cpu_ms_per_op": round(mean("cpu_ms_per_op"), 4), "wall_ms_per_op": round(mean("wall_ms_per_op"), 4),
+            "setup_cpu_s": round(mean("setup_cpu_s"), 3)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="push-v3")
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS))
+    parser.add_argument("--seconds", type=float, default=4.0, help="timed seconds per process and measurement")
+    parser.add_argument("--repeats", type=int, default=2, help="alone / two-at-once alternations per kind")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_contention.json"))
+    args, load = parse_timing_args(parser, "bench_contention")
+
+    rows = []
+    for kind in args.kinds:
+        for _ in range(args.repeats):
+            for processes in (1, 2):
+                rows.append(run(kind, processes, args))
+                print(rows[-1], flush=True)
+    summary = {}
+    for kind in args.kinds:
+        cpu = {n: [r["cpu_ms_per_op"] for r in rows if r["kind"] == kind and r["processes"] == n] for n in (1, 2)}
+        setup = [r["setup_cpu_s"] for r in rows if r["kind"] == kind]
+        summary[kind] = {"alone_cpu_ms": round(min(cpu[1]), 4), "two_cpu_ms": round(min(cpu[2]), 4),
+                         "ratio": round(min(cpu[2]) / min(cpu[1]), 3), "setup_cpu_s": round(min(setup), 3)}
+    print(f"\nCPU time per operation, alone and two processes at once (best of {args.repeats}); {args.task}, "
+          f"{args.size}x{args.size}, one BLAS thread per process")
+    print(f"{'kind':>11s} {'alone ms':>9s} {'two at once ms':>15s} {'ratio':>6s} {'set-up CPU s':>13s}")
+    for kind, s in summary.items():
+        print(f"{kind:>11s} {fmt(s['alone_cpu_ms'], '.3f'):>9s} {fmt(s['two_cpu_ms'], '.3f'):>15s} {s['ratio']:>5.2f}x "
+              f"{s['setup_cpu_s']:>13.2f}")
+    print("set-up: building what one operation needs (for the env kinds one MetaWorld env with its 50 MT1 layouts "
+          "and renderer) and one operation, per process")
+    result = {"benchmark": "bench_contention", "task": args.task, "size": args.size, "seconds": args.seconds,
+              "repeats": args.repeats, "rows": rows, "summary": summary, "load_at_start": load,
+              "load_avg_at_end": list(os.getloadavg()), **machine()}
+    write_json(result, args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
