@@ -367,7 +367,7 @@ def _train_job(job: tuple[dict[str, Any], str, int, dict[str, str], str]) -> dic
 
 
 # Typical training cost, largest first (per-method wall times of the `demo` main job, docs/PERFORMANCE.md:
-# TD 16, TD + soft targets 12, progress 11, MC 5 minutes); the progress baseline must not start last.
+# TD 14, TD + soft targets 10, progress 8.5, MC 4.6 minutes); the progress baseline must not start last.
 TRAIN_ORDER = ("td", "td_soft", "progress", "mc")
 
 
