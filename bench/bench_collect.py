@@ -32,6 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 GOAL = "2 workers / 1 worker >= 1.8x (wall time)"
 
 from evta.data.collect import collect  # noqa: E402
+from evta.envs.tasks import resolve_tasks  # noqa: E402
 
 
 def _cpu() -> tuple[float, float]:
@@ -63,7 +64,8 @@ def one_run(root: Path, workers: int, args: argparse.Namespace) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="+", default=["push-v3", "drawer-close-v3"])
+    parser.add_argument("--tasks", nargs="+", default=["push-v3", "drawer-close-v3"],
+                        help="MetaWorld env names or presets (demo, full ...)")
     parser.add_argument("--episodes", type=int, default=6, help="episodes per task per run")
     parser.add_argument("--workers", type=int, default=2, help="the parallel setting compared with 1")
     parser.add_argument("--size", type=int, default=64)
@@ -74,6 +76,7 @@ def main() -> None:
                         help="episode cap (default: the noise schedule's per task; a small cap is a smoke run)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_collect.json"))
     args, load_at_start = parse_timing_args(parser, "bench_collect")
+    args.tasks = resolve_tasks(args.tasks)  # as collect() expands them, so the JSON names the tasks run
 
     runs = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -30,10 +30,8 @@ BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "td_vs_mc": ("bench_td_vs_mc.py", [], ["--steps", "3", "--repeats", "2"]),
     "memory": ("bench_memory.py", [], ["--episodes", "10", "100", "--steps", "6"]),
     "flops": ("bench_flops.py", [], ["--steps", "3"]),
-    # the six `demo` tasks at 8 episodes each, twice: closer to a main-job split than the script's default
-    "collect": ("bench_collect.py", ["--tasks", "drawer-close-v3", "button-press-v3", "coffee-push-v3", "hammer-v3",
-                                     "push-v3", "stick-push-v3", "--episodes", "8", "--repeats", "2"],
-                ["--episodes", "3"]),
+    # the `demo` preset's six tasks at 8 episodes each, twice: closer to a main-job split than the default
+    "collect": ("bench_collect.py", ["--tasks", "demo", "--episodes", "8", "--repeats", "2"], ["--episodes", "3"]),
     "contention": ("bench_contention.py", [], ["--seconds", "1", "--repeats", "1"]),
     "wrapper": ("bench_wrapper.py", [], ["--steps", "20"]),
     "render": ("bench_render.py", [], ["--renders", "20"]),
