@@ -16,7 +16,6 @@ is the time to the first stored episode (worker start-up, env construction, one 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import tempfile
@@ -24,12 +23,13 @@ import time
 from pathlib import Path
 
 try:
-    from _common import machine, parse_timing_args
+    from _common import machine, parse_timing_args, write_json
 except ImportError:  # imported as bench.bench_collect
-    from bench._common import machine, parse_timing_args
+    from bench._common import machine, parse_timing_args, write_json
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-GOAL = "2 workers / 1 worker >= 1.8x (wall time)"
+GOAL_SPEEDUP = 1.8
+GOAL = f"2 workers / 1 worker >= {GOAL_SPEEDUP}x (wall time)"
 
 from evta.data.collect import collect  # noqa: E402
 from evta.envs.tasks import resolve_tasks  # noqa: E402
@@ -104,12 +104,9 @@ def main() -> None:
           f"{summary['projected_idle_cores']}x ({GOAL})")
     result = {"benchmark": "bench_collect", "tasks": args.tasks, "episodes_per_task": args.episodes,
               "size": args.size, "frame_skip": args.frame_skip, "cameras": ["corner", "gripperPOV"], "runs": runs, "speedup": summary,
-              "goal": GOAL, "goal_met": summary["obs_per_s_wall"] >= 1.8,
+              "goal": GOAL, "goal_met": summary["obs_per_s_wall"] >= GOAL_SPEEDUP,
               "load_avg_at_end": list(os.getloadavg()), "load_at_start": load_at_start, **machine()}
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {out}")
+    print(f"wrote {write_json(result, args.out)}")
 
 
 if __name__ == "__main__":

@@ -8,8 +8,9 @@ process alone, then in two processes at once (started together behind a barrier,
 and the CPU time per operation of each is compared. Kinds: ``render`` (both cameras of one stored
 observation, as collection renders them), ``physics`` (one env step with a random action, no rendering,
 resets included), ``stored-step`` (two env steps and one rendered observation, what collection does per
-stored observation with frame_skip 2, without the policy and the writer), and two probes of the machine itself: ``python`` (pure-Python arithmetic: compute on
-one core) and ``memory`` (copying a 64 MB array: memory bandwidth). A ratio near 1 means the two cores
+stored observation with frame_skip 2, without the policy and the writer), and two probes of the machine
+itself: ``python`` (pure-Python arithmetic: compute on one core) and ``memory`` (copying a 64 MB array:
+memory bandwidth). A ratio near 1 means the two cores
 work independently for that kind; above 1, the processes share something (caches, memory bandwidth).
 Each process's set-up CPU (for the env kinds: building one env, its MT1 layouts and renderer, and one
 operation) is reported too: every collection worker pays it once per task it meets.
@@ -28,6 +29,8 @@ try:
     from _common import fmt, machine, parse_timing_args, write_json
 except ImportError:  # imported as bench.bench_contention
     from bench._common import fmt, machine, parse_timing_args, write_json
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # also in the spawned workers, which import this module
 
 KINDS = ("python", "memory", "render", "physics", "stored-step")
 
@@ -70,7 +73,6 @@ def _setup(kind: str, task: str, size: int):
 
 
 def _worker(kind: str, task: str, size: int, seconds: float, barrier, queue) -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1)  # as collection workers run
