@@ -6,6 +6,7 @@ env-step window."""
 
 from __future__ import annotations
 
+import collections
 import importlib
 import importlib.util
 import inspect
@@ -105,12 +106,37 @@ def test_empty_history_and_float_chw_frames(checkpoint):
     rng = np.random.default_rng(1)
     main, wrist = frames(rng, 5), frames(rng, 5)
     chw = [torch.from_numpy(f).permute(2, 0, 1).float() / 255.0 for f in main]  # [C, H, W] in [0, 1]
+    now = {"main_images": torch.from_numpy(np.stack([main[-1], main[0]])),  # the call's own observations
+           "wrist_images": torch.from_numpy(np.stack([wrist[-1], wrist[0]]))}
     inputs = {"history_input": {"history_window": {"main_images": [chw, []],
                                                    "wrist_images": [[torch.from_numpy(f) for f in wrist], []]}},
-              "task_descriptions": ["push", "push"]}
+              "task_descriptions": ["push", "push"], **now}
     r = rm.compute_reward(inputs)
-    assert r[1].item() == 0.0  # no frames yet: no reward
     assert r[0].item() == pytest.approx(expected_p(model, "push", main, wrist) - 1.0, abs=1e-4)
+    # env 1 got no history (min_history_size, or off its interval): p̂ on the frames the call brought, never 0
+    assert r[1].item() == pytest.approx(expected_p(model, "push", main[:1], wrist[:1]) - 1.0, abs=1e-5)
+    assert rm.last_reward_source == ["history", "own record"]
+    fresh = rlinf.EvtaRewardModel(example_cfg(path))
+    with pytest.raises(ValueError, match=r"env 1: no history and no current observation: the checkpoint reads "
+                                         r"'main' from RLinf's 'main_images'.*env sent \['history_input'"):
+        fresh.compute_reward({k: v for k, v in inputs.items() if k not in now})
+    with pytest.raises(ValueError, match=r"task_descriptions'\]\[1\]: empty"):
+        fresh.compute_reward({**inputs, "task_descriptions": ["push", ""]})
+
+
+def test_success_read_from_the_cumulative_flag(checkpoint):
+    """RLinf passes a chunk's last sub-step infos: ``success`` there is False when the env succeeded earlier
+    in the chunk, ``episode.success_once`` (or ``final_info.episode.success_once`` after a reset) is True."""
+    path, _ = checkpoint
+    rm = rlinf.EvtaRewardModel(example_cfg(path))
+    rng = np.random.default_rng(3)
+    main, wrist = [frames(rng, 9)] * 3, [frames(rng, 9)] * 3
+    inputs = {"history_input": history_input(main, wrist), "task_descriptions": ["push"] * 3,
+              "env_infos": {"success": torch.tensor([False, False, False]),
+                            "episode": {"success_once": torch.tensor([True, False, False])},
+                            "final_info": {"episode": {"success_once": torch.tensor([False, False, True])}}}}
+    r = rm.compute_reward(inputs)
+    assert r[0].item() == 0.0 and r[2].item() == 0.0 and r[1].item() < 0
 
 
 def test_own_history_without_history_input(checkpoint):
@@ -273,6 +299,52 @@ def _episodes(rng, steps):
     return [[{"main": frames(rng, n), "wrist": frames(rng, n)} for n in lengths] for lengths in steps]
 
 
+def _drive(rm, history, model, chunk, per_frame, seed):
+    """Two envs through RLinf's HistoryManager as its env worker drives it, one call per action chunk; env 1's
+    first episode ends mid-run (dones), so its history restarts. Per call: the model's own p̂ at that env step
+    over the episode's env-step frames (``want``), the plug-in's p̂, its rewards and the rule that served each
+    env. ``history=None``: per_step mode (no history_input)."""
+    chunks = 60 // chunk
+    half = chunks // 2 * chunk
+    episodes = _episodes(np.random.default_rng(seed), [[chunks * chunk], [half, chunks * chunk - half]])
+    tasks = ["put the bowl on the plate", "open the drawer"]
+    expected = [[model.predict(Episode(task=tasks[env], observations=ep, success=False)) for ep in eps]
+                for env, eps in enumerate(episodes)]
+    position = [[0, 0], [0, 0]]  # per env: (episode, env steps done in it)
+    calls = []
+    for _ in range(chunks):
+        step_frames, dones, want, first = [], torch.zeros(2, dtype=torch.bool), np.zeros(2), np.zeros(2)
+        for env in range(2):
+            ep, t = position[env]
+            step_frames.append([{k: v[t + i] for k, v in episodes[env][ep].items()} for i in range(chunk)])
+            t += chunk
+            want[env] = expected[env][ep][t - 1]
+            one = {k: v[t - 1:t] for k, v in episodes[env][ep].items()}  # the newest frame alone, padded
+            first[env] = model.predict(Episode(task=tasks[env], observations=one, success=False))[0]
+            if t == len(episodes[env][ep]["main"]):
+                dones[env] = True
+                ep, t = ep + 1, 0
+            position[env] = [ep, t]
+
+        def batched(i, step_frames=step_frames):
+            return {f"{k}_images": torch.from_numpy(np.stack([step_frames[e][i][k] for e in range(2)]))
+                    for k in ("main", "wrist")}
+        if per_frame:  # the overlay's env worker appends every frame of the chunk
+            for i in range(chunk):
+                history.append_to_history_entries(batched(i))
+        elif history is not None:
+            history.append_to_history_entries(batched(chunk - 1))  # stock: the chunk's last frame
+        reward_input = {**batched(chunk - 1), "task_descriptions": tasks, "dones": dones}
+        if history is not None:
+            reward_input["history_input"], _ = history.build_history_input(dones=dones)
+        rewards = rm.compute_reward(reward_input)
+        calls.append(types.SimpleNamespace(want=want, first=first, p=rm.last_success_probability.copy(),
+                                           rewards=rewards.numpy().copy(), source=list(rm.last_reward_source),
+                                           dones=dones.numpy().copy()))
+    assert position == [[1, 0], [2, 0]]
+    return calls
+
+
 @pytest.mark.parametrize("mode,chunk,ckpt", [
     ("chunk", 1, "w5s2"), ("chunk", 4, "w3s20"), ("chunk", 10, "w3s20"),   # stock RLinf: one entry per chunk
     ("frame", 1, "w5s2"), ("frame", 4, "w5s2"), ("frame", 10, "w5s2"),     # the overlay: every frame kept
@@ -280,9 +352,8 @@ def _episodes(rng, steps):
 ])
 def test_p_equals_predict_on_the_env_step_window(real_rlinf, checkpoint, long_stride_checkpoint, mode, chunk,
                                                  ckpt):
-    """Two envs through RLinf's HistoryManager as its env worker drives it, one call per action chunk; env 1's
-    first episode ends mid-run (dones), so its history restarts. p̂ of every call is the model's own
-    prediction at that env step, over the episode's env-step frames."""
+    """History size exactly a window's span, input_interval 1: p̂ of every call is the model's own prediction
+    at that env step."""
     path, model = checkpoint if ckpt == "w5s2" else long_stride_checkpoint
     per_frame = mode == "frame"
     entries = (model.window - 1) * (model.stride // (1 if per_frame else chunk)) + 1
@@ -296,42 +367,84 @@ def test_p_equals_predict_on_the_env_step_window(real_rlinf, checkpoint, long_st
     rm = rlinf.EvtaRewardModel(model_cfg)
     assert rm.steps_per_entry == (1 if per_frame else chunk)
     history = None if mode == "per_step" else real_rlinf.HistoryManager(cfg.reward, num_envs=2)
-    chunks = 60 // chunk
-    half = chunks // 2 * chunk
-    episodes = _episodes(np.random.default_rng(chunk), [[chunks * chunk], [half, chunks * chunk - half]])
-    tasks = ["put the bowl on the plate", "open the drawer"]
-    expected = [[model.predict(Episode(task=tasks[env], observations=ep, success=False)) for ep in eps]
-                for env, eps in enumerate(episodes)]
-    position = [[0, 0], [0, 0]]  # per env: (episode, env steps done in it)
-    scored = 0
-    for _ in range(chunks):
-        step_frames, dones, want = [], torch.zeros(2, dtype=torch.bool), np.zeros(2)
-        for env in range(2):
-            ep, t = position[env]
-            step_frames.append([{k: v[t + i] for k, v in episodes[env][ep].items()} for i in range(chunk)])
-            t += chunk
-            want[env] = expected[env][ep][t - 1]
-            if t == len(episodes[env][ep]["main"]):
-                dones[env] = True
-                ep, t = ep + 1, 0
-            position[env] = [ep, t]
+    calls = _drive(rm, history, model, chunk, per_frame, seed=chunk)
+    for call in calls:
+        np.testing.assert_allclose(call.p, call.want, atol=2e-5)
+        np.testing.assert_allclose(call.rewards, call.want - 1.0, atol=2e-5)
+    assert {s for call in calls for s in call.source} == {"own record" if mode == "per_step" else "history"}
 
-        def batched(i, step_frames=step_frames):
-            return {f"{k}_images": torch.from_numpy(np.stack([step_frames[e][i][k] for e in range(2)]))
-                    for k in ("main", "wrist")}
-        if mode == "frame":  # the overlay's env worker appends every frame of the chunk
-            for i in range(chunk):
-                history.append_to_history_entries(batched(i))
-        elif history is not None:
-            history.append_to_history_entries(batched(chunk - 1))  # stock: the chunk's last frame
-        reward_input = {**batched(chunk - 1), "task_descriptions": tasks, "dones": dones}
-        if history is not None:
-            reward_input["history_input"], _ = history.build_history_input(dones=dones)
-        rewards = rm.compute_reward(reward_input)
-        np.testing.assert_allclose(rm.last_success_probability, want, atol=2e-5)
-        np.testing.assert_allclose(rewards.numpy(), want - 1.0, atol=2e-5)
-        scored += 1
-    assert scored == chunks and position == [[1, 0], [2, 0]]
+
+# RLinf's history configurations: input_interval 1, unset (RLinf then uses history_size), 3 without
+# input_on_done, 3 with it, and a min_history_size; every buffer longer than the window, so a window read from
+# the oldest entries instead of the newest is wrong.
+HISTORY_CONFIGS = {
+    "interval 1": {"input_interval": 1, "input_on_done": True},
+    "interval unset": {"input_interval": None, "input_on_done": None},
+    "interval 3": {"input_interval": 3, "input_on_done": False},
+    "interval 3, on done": {"input_interval": 3, "input_on_done": True},
+    "min_history_size 6": {"input_interval": 1, "min_history_size": 6},
+}
+
+
+@pytest.mark.parametrize("config", sorted(HISTORY_CONFIGS))
+@pytest.mark.parametrize("chunk,ckpt", [(1, "w5s2"), (4, "w3s20")])
+def test_every_rlinf_history_config_on_a_stock_history(real_rlinf, checkpoint, long_stride_checkpoint, config,
+                                                       chunk, ckpt):
+    """Stock RLinf (one entry per chunk), a buffer 3 entries longer than the window: no exception, and every
+    call's p̂ is the model's prediction at that env step, whether RLinf sent the window (on its interval) or
+    the plug-in served it from its own record of the calls (off the interval, below min_history_size, the
+    partial history sent at done). So the return equals that of input_interval 1, step for step."""
+    from omegaconf import open_dict
+
+    path, model = checkpoint if ckpt == "w5s2" else long_stride_checkpoint
+    entries = (model.window - 1) * (model.stride // chunk) + 1
+    cfg, model_cfg = rlinf_config(path, chunk, history_size=entries + 3)
+    with open_dict(model_cfg):
+        buffer = model_cfg.history_buffers.history_window
+        for key, value in HISTORY_CONFIGS[config].items():
+            if value is None:
+                del buffer[key]
+            else:
+                buffer[key] = value
+    rm = rlinf.EvtaRewardModel(model_cfg)
+    calls = _drive(rm, real_rlinf.HistoryManager(cfg.reward, num_envs=2), model, chunk, False, seed=7)
+    for call in calls:
+        np.testing.assert_allclose(call.p, call.want, atol=2e-5)
+        np.testing.assert_allclose(call.rewards, call.want - 1.0, atol=2e-5)
+        assert (call.rewards < 0).all()  # no success here, so 0 would be a reward claimed for lack of data
+    sources = {s for call in calls for s in call.source}
+    assert sources == ({"history"} if config == "interval 1" else {"history", "own record"})
+
+
+def test_a_per_frame_history_off_its_interval_holds_the_last_window(real_rlinf, checkpoint):
+    """Per-frame history (w=5, s=2) with 4-step chunks and RLinf's default interval (history_size = 9 calls):
+    calls 4 env steps apart cannot serve a stride of 2, so off the interval an env keeps the p̂ of the last
+    window scored in its episode, and before the first one it is scored on its newest frame alone."""
+    path, model = checkpoint
+    cfg, model_cfg = rlinf_config(path, 4, history_size=9, per_frame_history=True)
+    from omegaconf import open_dict
+
+    with open_dict(model_cfg):
+        del model_cfg.history_buffers.history_window["input_interval"]
+        model_cfg.history_buffers.history_window.input_on_done = False
+    rm = rlinf.EvtaRewardModel(model_cfg)
+    assert rm.own_stride is None
+    calls = _drive(rm, real_rlinf.HistoryManager(cfg.reward, num_envs=2), model, 4, True, seed=5)
+    held = [None, None]
+    for call in calls:
+        assert (call.rewards < 0).all()
+        for env in range(2):
+            source = call.source[env]
+            if source == "history":
+                assert call.p[env] == pytest.approx(call.want[env], abs=2e-5)
+            elif source == "newest frame":
+                assert held[env] is None and call.p[env] == pytest.approx(call.first[env], abs=2e-5)
+            else:
+                assert source == "held" and call.p[env] == held[env]
+            held[env] = None if call.dones[env] else call.p[env]
+    counts = collections.Counter(s for call in calls for s in call.source)
+    # RLinf counts entries (4 a call) against an interval of 9: env 0 is sent a window once, at its 36th frame
+    assert counts == {"history": 1, "held": 26, "newest frame": 3}
 
 
 def test_strides_a_chunk_history_cannot_hold_are_refused(real_rlinf, checkpoint):
@@ -360,8 +473,19 @@ def test_strides_a_chunk_history_cannot_hold_are_refused(real_rlinf, checkpoint)
     cfg = {**example_cfg(path), "history_buffers": {"history_window": {
         "history_size": 9, "input_interval": 2, "input_on_done": True, "history_keys": ["main_images",
                                                                                         "wrist_images"]}}}
-    with pytest.raises(ValueError, match="input_on_done: with input_interval 2"):
-        rlinf.EvtaRewardModel(cfg)
+    assert rlinf.EvtaRewardModel(cfg).own_stride == 2  # a stock history: done-time partials come from the record
+    _, model_cfg = rlinf_config(path, 4, history_size=9, per_frame_history=True)
+    from omegaconf import open_dict
+
+    with open_dict(model_cfg):
+        model_cfg.history_buffers.history_window.update(input_interval=2, input_on_done=True)
+    with pytest.raises(ValueError, match=r"input_on_done: with input_interval 2 and a per-frame history.*calls 4 "
+                                         r"env steps apart cannot serve a stride of 2"):
+        rlinf.EvtaRewardModel(model_cfg)
+    cfg, model_cfg = rlinf_config(path, 1, history_size=9)
+    cfg.reward.history_reward_assign = True
+    with pytest.raises(ValueError, match=r"reward\.history_reward_assign: true adds each scored reward"):
+        rlinf.EvtaRewardModel(model_cfg)
 
 
 def test_the_shipped_example_builds_for_a_w5_s2_checkpoint(checkpoint):

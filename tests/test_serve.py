@@ -95,6 +95,20 @@ def test_score_matches_model(server, model):
     assert info["window"] == 5 and info["stride"] == 2 and info["obs_spec"] == SPEC
 
 
+def test_frame_skip_is_applied(server, model):
+    """Frames stored every 2nd env step: the server walks stride / frame_skip = 1 frame per window step, as
+    ``model.predict`` does on an episode that says so; ignoring the field would walk 2 and differ."""
+    obs = observations(12, 4)
+    c = client(server)
+    want = model.predict(Episode(task="push the puck", observations=obs, success=False, frame_skip=2))
+    np.testing.assert_allclose(c.score("push the puck", obs, frame_skip=2), want, atol=1e-5)
+    assert np.abs(want - expected(model, "push the puck", obs)).max() > 1e-3  # the two strides do differ
+    np.testing.assert_allclose(c.score("push the puck", obs, anchors=[0, 7], frame_skip=2), want[[0, 7]],
+                               atol=1e-5)
+    with pytest.raises(RewardServerError, match="frame_skip.*stride 2 is not a multiple"):
+        c.score("push the puck", obs, frame_skip=3)
+
+
 def test_concurrent_requests_share_model_calls(server, model):
     before = client(server).metrics()["model_calls"]
     jobs = [(f"task {i % 3}", observations(6 + i, 100 + i)) for i in range(12)]

@@ -42,7 +42,8 @@ reward:
     history_buffers:
       history_window:
         history_size: 9             # entries: >= (w - 1) * s / c + 1 = 9 for w=5, s=2 per frame
-        input_interval: 1           # score every step
+        input_interval: 1           # score every step (unset, RLinf uses history_size: a per-frame history
+                                    # then holds the last window's p̂ between scored calls)
         history_keys: [main_images, wrist_images]
         input_on_done: True         # score the terminal step too
 

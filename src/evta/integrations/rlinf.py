@@ -17,14 +17,24 @@ its own entry (the paper authors' RLinf overlay does this), so entries are env s
 :class:`EvtaRewardModel` subclasses RLinf's ``BaseRewardModel`` when RLinf is importable (a plain
 ``nn.Module`` with the same constructor otherwise) and, per environment:
 
-1. takes the window from the end of the history (entries before the first one — RLinf never stores the
-   reset observation — are left padding); without ``history_input`` (``reward_mode: per_step``) it keeps
-   its own buffer of the entries it is sent (``main_images``, ``wrist_images``, ``states``), reset at
-   ``dones``;
+1. takes the window from the newest entries of the history (entries before the first one — RLinf never
+   stores the reset observation — are left padding). RLinf's ``input_interval`` (default: ``history_size``)
+   and ``min_history_size`` leave an env's history out on most calls; the plug-in then serves the window from
+   its own record of the calls' observations (``main_images``, ``wrist_images``, ``states``; one per call,
+   reset at ``dones``), which with a stock history is the window RLinf would have sent at interval 1. With a
+   per-frame history whose calls cannot serve the stride, an env off its interval keeps the p̂ of the last
+   window scored in its episode (before the first, p̂ on its newest observation alone). Without
+   ``history_input`` (``reward_mode: per_step``) the record is the only source. Never a reward of 0 for
+   lack of frames (0 is a success's reward); ``last_reward_source`` says which rule served each env;
 2. scores every environment's window in one model call: ``p̂``;
-3. returns ``r = p̂ − 1``, anchored at terminal success: the step at which an environment first reports
-   success gets 0 (the environment's outcome under ``p − 1``) and its later steps get 0, until ``dones``
-   resets it (:func:`evta.rl.reward.step_reward`).
+3. returns ``r = p̂ − 1``, anchored at terminal success: the call at which an environment first reports
+   success gets 0 (the environment's outcome under ``p − 1``) and its later calls get 0, until ``dones``
+   resets it (:func:`evta.rl.reward.step_reward`). Success is any of RLinf's flags in ``env_infos``,
+   ``episode``, ``final_info`` and ``final_info.episode``: the cumulative ``success_once`` catches a success
+   earlier in a chunk, of which RLinf passes only the last sub-step's instantaneous ``success``.
+
+``reward.history_reward_assign: true`` is refused: RLinf would add each scored reward onto every step its
+history covers, on top of the reward this model returns for each of them.
 
 Config keys (under ``reward.model``): ``model_type: evta``, ``model_path`` (an evta checkpoint directory),
 ``steps_per_history_entry`` (env steps between two history entries; default: RLinf's
@@ -56,7 +66,7 @@ from evta.models.scoring import BatchScorer, Job
 from evta.rl.reward import step_reward
 
 DEFAULT_KEY_MAP = {"main_images": "main", "wrist_images": "wrist", "states": "state"}
-SUCCESS_KEYS = ("success", "success_once", "success_at_end")
+SUCCESS_KEYS = ("success_once", "success_at_end", "success")  # cumulative first (all are OR-ed)
 # Where RLinf's config holds the policy's action-chunk length (the env worker reads actor.model, or
 # rollout.model when it only evaluates): one history entry per chunk.
 CHUNK_LENGTH_KEYS = ("actor.model.num_action_chunks", "rollout.model.num_action_chunks")
@@ -154,10 +164,17 @@ def _flags(value: Any, batch: int) -> np.ndarray | None:
 
 
 def env_success(reward_input: Mapping[str, Any], batch: int) -> np.ndarray:
-    """Per-env success this step from ``env_infos`` (RLinf's keys, also under ``episode``/``final_info``)."""
+    """Per-env success this call from ``env_infos``: any of RLinf's flags, in any of its places.
+
+    RLinf hands over the infos of a chunk's last sub-step only, so its instantaneous ``success`` misses a
+    success earlier in the chunk; the cumulative ``success_once`` (under ``episode``, or under
+    ``final_info.episode`` when the env was reset at the chunk's end) does not. Every flag found in
+    ``env_infos``, ``episode``, ``final_info`` and ``final_info.episode`` is OR-ed.
+    """
     infos = reward_input.get("env_infos")
+    found = np.zeros(batch, dtype=bool)
     if not isinstance(infos, Mapping):
-        return np.zeros(batch, dtype=bool)
+        return found
     final = infos.get("final_info") if isinstance(infos.get("final_info"), Mapping) else {}
     for info in (infos, infos.get("episode"), final, final.get("episode") if final else None):
         if not isinstance(info, Mapping):
@@ -165,8 +182,8 @@ def env_success(reward_input: Mapping[str, Any], batch: int) -> np.ndarray:
         for key in SUCCESS_KEYS:
             flags = _flags(info.get(key), batch)
             if flags is not None:
-                return flags
-    return np.zeros(batch, dtype=bool)
+                found |= flags
+    return found
 
 
 class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
@@ -200,12 +217,18 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
                              f"(map is {key_map}; the checkpoint's obs_set is {obs_set!r})")
         self.success_anchoring = bool(_get(cfg, "success_anchoring", True))
         self.resize_images = bool(_get(cfg, "resize_images", False))
+        if _from_full_config(cfg, "reward.history_reward_assign"):
+            raise ValueError("reward.history_reward_assign: true adds each scored reward onto every step its "
+                             "history covers, on top of the reward this model already returns for each of those "
+                             "steps (r = p̂ − 1 at every step); set it to false")
+        self._own_spacing(cfg)
         buffers = _plain(_get(cfg, "history_buffers")) or {}
         self.buffer_name = _get(cfg, "history_buffer_name") or next(iter(buffers), None)
         if self.buffer_name is not None:
             self._check_buffer(buffers, source)
         self.scorer = BatchScorer(self.model, max_batch=int(_get(cfg, "max_batch", 256)))
         self._succeeded: np.ndarray | None = None
+        self._last_p: np.ndarray | None = None
         self._own_history: dict[int, collections.deque] = {}
 
     def _entry_spacing(self, cfg: Any) -> tuple[int, str]:
@@ -227,6 +250,25 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
                 f"checkpoint whose stride is a multiple of {steps}")
         return steps, source
 
+    def _own_spacing(self, cfg: Any) -> None:
+        """The spacing of the frames the plug-in records itself: the current observation of each call.
+
+        RLinf calls the reward model once per action chunk and puts that call's observation into its history,
+        so with a stock history the record is the history itself, kept whatever ``input_interval`` says. With a
+        per-frame history calls lie a chunk apart; the record serves a window only when the stride is a
+        multiple of the chunk length (``own_stride`` is None otherwise).
+        """
+        per_frame = bool(_get(cfg, "per_frame_history", False)) and self.window > 1
+        steps = self.steps_per_entry
+        if per_frame:
+            steps = next((_positive_int(v, k) for k in CHUNK_LENGTH_KEYS
+                          if (v := _from_full_config(cfg, k)) is not None), None)
+        self.steps_per_call = steps
+        self.own_stride = None if steps is None or self.stride % steps else max(self.stride // steps, 1)
+        if self.window == 1:
+            self.own_stride = 1
+        self.own_entries = (self.window - 1) * self.own_stride + 1 if self.own_stride else 1
+
     def _check_buffer(self, buffers: dict[str, Any], source: str) -> None:
         key = f"reward.model.history_buffers.{self.buffer_name}"
         buffer = buffers.get(self.buffer_name)
@@ -238,11 +280,16 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
             per = f"{self.steps_per_entry} env steps each ({source})" if self.steps_per_entry > 1 else "one per step"
             raise ValueError(f"{key}.history_size: {size} entries, but a window (w={self.window}, s={self.stride} "
                              f"env steps) spans {self.history_entries} entries of {per}")
-        interval = int(buffer.get("input_interval") or 1)
-        if interval > 1 and buffer.get("input_on_done"):
-            raise ValueError(f"{key}.input_on_done: with input_interval {interval}, RLinf sends at done only the "
-                             "entries since the last scored one, fewer than a window; use input_interval: 1 or "
-                             "input_on_done: false")
+        # RLinf's default input_interval is history_size: most calls then carry no history for an env, and at
+        # done with input_on_done only the entries since the last scored call. Both are served from the
+        # plug-in's own record of the calls, unless that record cannot hold a window (per-frame history with a
+        # stride that is not a multiple of the chunk length): then a done-time partial history is refused.
+        interval = int(buffer.get("input_interval") or size or 1)
+        if interval > 1 and buffer.get("input_on_done") and self.own_stride is None:
+            raise ValueError(f"{key}.input_on_done: with input_interval {interval} and a per-frame history, RLinf "
+                             "sends at done only the entries since the last scored one, fewer than a window, and "
+                             f"calls {self.steps_per_call or 'an unknown number of'} env steps apart cannot serve "
+                             f"a stride of {self.stride}; use input_interval: 1 or input_on_done: false")
         keys = buffer.get("history_keys")
         if keys is not None:
             absent = sorted(k for k in self.key_map if k not in keys)
@@ -272,76 +319,122 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
                                  f"{spec['shape']} (set reward.model.resize_images: true to resize images)")
         return array
 
-    def _histories(self, reward_input: Mapping[str, Any]) -> tuple[list[dict[str, list[Any]] | None], int]:
-        """Per env: the window's history entries (oldest first) for each RLinf key, or None before the first."""
+    def _missing_keys_error(self, where: str, have: Any) -> ValueError:
+        needs = ", ".join(f"{dst!r} from RLinf's {src!r}" for src, dst in sorted(self.key_map.items()))
+        return ValueError(f"{where}: the checkpoint reads {needs}, but the env sent {sorted(have)}; map the keys "
+                          "the env provides with reward.model.obs_key_map, or train on observations the env has")
+
+    def _history_entries(self, reward_input: Mapping[str, Any], batch: int) -> list[dict[str, list[Any]]]:
+        """Per env: the entries RLinf's history buffer sent this call (oldest first), ``{}`` where it sent none."""
         history_input = reward_input.get("history_input")
-        if history_input is not None and self.buffer_name is not None:
-            buffer = history_input.get(self.buffer_name)
-            if buffer is None:
-                raise ValueError(f"reward_input['history_input']: no buffer {self.buffer_name!r} "
-                                 f"(have {sorted(history_input)})")
-            batch = len(next(iter(buffer.values()))) if buffer else 0
-            out: list[dict[str, list[Any]] | None] = []
-            for env in range(batch):
-                per_env = {}
-                for src in self.key_map:
-                    if src not in buffer:
-                        raise ValueError(f"reward_input['history_input'][{self.buffer_name!r}]: key {src!r} missing "
-                                         f"(have {sorted(buffer)})")
-                    per_env[src] = list(buffer[src][env])[-self.history_entries:]
-                lengths = {len(v) for v in per_env.values()}
-                out.append(per_env if lengths and min(lengths) > 0 else None)
-            return out, batch
-        # No history from RLinf (per-step mode): keep the entries of each env ourselves (one per call).
-        current = {src: reward_input[src] for src in self.key_map if src in reward_input}
-        absent = sorted(set(self.key_map) - set(current))
+        out: list[dict[str, list[Any]]] = [{} for _ in range(batch)]
+        if not history_input or self.buffer_name is None or self.buffer_name not in history_input:
+            return out  # off-interval for every env, or no history (per_step mode)
+        buffer = history_input[self.buffer_name]
+        absent = sorted(set(self.key_map) - set(buffer))
         if absent:
-            raise ValueError(f"reward_input: keys {absent} missing (and no history_input); have {sorted(reward_input)}")
-        batch = len(next(iter(current.values())))
-        out = []
+            raise self._missing_keys_error(f"reward_input['history_input'][{self.buffer_name!r}]", buffer)
         for env in range(batch):
-            queue = self._own_history.setdefault(env, collections.deque(maxlen=self.history_entries))
-            queue.append({src: value[env] for src, value in current.items()})
-            out.append({src: [frame[src] for frame in queue] for src in self.key_map})
-        return out, batch
+            per_env = {src: list(buffer[src][env])[-self.history_entries:] for src in self.key_map}
+            if min(len(v) for v in per_env.values()) > 0:
+                out[env] = per_env
+        return out
+
+    def _record_calls(self, reward_input: Mapping[str, Any], batch: int) -> bool:
+        """Append each env's current observation to the plug-in's own record; False if it was not sent."""
+        if any(src not in reward_input for src in self.key_map):
+            return False
+        for env in range(batch):
+            queue = self._own_history.setdefault(env, collections.deque(maxlen=self.own_entries))
+            queue.append({src: reward_input[src][env] for src in self.key_map})
+        return True
+
+    def _batch_size(self, reward_input: Mapping[str, Any]) -> int:
+        tasks = reward_input.get("task_descriptions")
+        for src in self.key_map:
+            if src in reward_input:
+                return len(reward_input[src])
+        history = (reward_input.get("history_input") or {}).get(self.buffer_name) if self.buffer_name else None
+        if history:
+            return len(next(iter(history.values())))
+        if tasks is not None:
+            return len(tasks)
+        raise self._missing_keys_error("reward_input", reward_input)
 
     # ------------------------------------------------------------------ the interface
     @torch.no_grad()
     def compute_reward(self, observations: Mapping[str, Any], task_descriptions: list[str] | None = None
                        ) -> torch.Tensor:
-        histories, batch = self._histories(observations)
+        """``r = p̂ − 1`` per env, anchored at success. Where each env's window comes from, in order:
+
+        1. the history RLinf sent (``history_input``) when it holds a whole window;
+        2. else the plug-in's own record of the calls' observations, when it reaches further back than what
+           RLinf sent (off-interval steps, ``min_history_size``, the partial history sent at done): with a
+           stock history this is the window RLinf would send at ``input_interval: 1``;
+        3. else what RLinf sent, left-padded;
+        4. else (a per-frame history off its interval) the last p̂ scored in the env's current episode;
+        5. else (nothing scored yet in this episode) p̂ on the newest observation alone, left-padded as the
+           first window of an episode is.
+
+        Never a reward of 0 for lack of frames: 0 is the reward of a success. ``last_reward_source`` says which
+        rule served each env.
+        """
+        batch = self._batch_size(observations)
         tasks = task_descriptions if task_descriptions is not None else observations.get("task_descriptions")
         if tasks is None or len(tasks) != batch:
             raise ValueError(f"reward_input['task_descriptions']: need one task per environment ({batch}), got "
                              f"{None if tasks is None else len(tasks)}")
-        jobs, valid = [], []
-        for env, history in enumerate(histories):
-            if history is None or not str(tasks[env] or "").strip():
+        if self._succeeded is None or len(self._succeeded) != batch:
+            self._succeeded = np.zeros(batch, dtype=bool)
+            self._last_p = np.full(batch, np.nan, dtype=np.float32)
+        sent = self._history_entries(observations, batch)
+        recorded = self._record_calls(observations, batch)
+        if not recorded and "history_input" not in observations:
+            raise self._missing_keys_error("reward_input (no history_input)", observations)
+        window_span = (self.window - 1) * self.stride
+        jobs, valid, sources = [], [], [""] * batch
+        for env in range(batch):
+            task = str(tasks[env] or "").strip()
+            if not task:
+                raise ValueError(f"reward_input['task_descriptions'][{env}]: empty; the model is conditioned on "
+                                 "the task text")
+            own = list(self._own_history.get(env, ()))
+            span_sent = min((len(next(iter(sent[env].values()))) - 1) * self.steps_per_entry, window_span) \
+                if sent[env] else -1
+            span_own = min((len(own) - 1) * self.steps_per_call, window_span) \
+                if own and self.own_stride is not None else -1
+            if span_sent < 0 and span_own < 0 and np.isfinite(self._last_p[env]):
+                sources[env] = "held"
                 continue
+            if span_sent >= window_span or (span_sent >= 0 and span_sent >= span_own):
+                history, stride, sources[env] = sent[env], self.entry_stride, "history"
+            elif span_own >= 0:
+                history, stride, sources[env] = ({src: [f[src] for f in own] for src in self.key_map},
+                                                 self.own_stride, "own record")
+            elif own:
+                history, stride, sources[env] = {src: [own[-1][src]] for src in self.key_map}, 1, "newest frame"
+            else:
+                raise self._missing_keys_error(f"env {env}: no history and no current observation", observations)
             obs = {self.key_map[src]: self._frames(frames, self.key_map[src], f"env {env}: {src!r}")
                    for src, frames in history.items()}
             last = len(next(iter(obs.values()))) - 1
-            jobs.append(Job(task=str(tasks[env]), observations=obs,
-                                 indices=window_indices([last], self.window, self.entry_stride)))
+            jobs.append(Job(task=task, observations=obs, indices=window_indices([last], self.window, stride)))
             valid.append(env)
-        p = np.full(batch, np.nan, dtype=np.float32)
         for env, result in zip(valid, self.scorer.score(jobs) if jobs else []):
-            p[env] = float(result[0])
+            self._last_p[env] = float(result[0])
+        p = self._last_p.copy()
         success = env_success(observations, batch) if self.success_anchoring else np.zeros(batch, bool)
-        if self._succeeded is None or len(self._succeeded) != batch:
-            self._succeeded = np.zeros(batch, dtype=bool)
-        rewards = np.zeros(batch, dtype=np.float32)
-        for env in range(batch):
-            if np.isnan(p[env]):
-                continue  # no frames yet: no reward, as RLinf's history models do before the first window
-            rewards[env] = step_reward(float(p[env]), bool(success[env]), bool(self._succeeded[env]))
+        rewards = np.array([step_reward(float(p[env]), bool(success[env]), bool(self._succeeded[env]))
+                            for env in range(batch)], dtype=np.float32)
         self._succeeded |= success
         done = _flags(observations.get("dones"), batch)
         if done is not None:
             self._succeeded[done] = False
+            self._last_p[done] = np.nan
             for env in np.flatnonzero(done):
                 self._own_history.pop(int(env), None)
         self.last_success_probability = p
+        self.last_reward_source = sources
         return torch.from_numpy(rewards)
 
 
