@@ -372,6 +372,27 @@ def test_stats_follow_lerobot(tmp_path):
     assert np.asarray(row["stats/observation.images.corner/mean"]).shape == (3, 1, 1)
 
 
+def test_quantiles_aggregate_by_lerobot_061_rule():
+    # lerobot 0.6.1 compute_stats.py aggregate_feature_stats: each quantile is the count-weighted mean of the
+    # episodes' quantiles (not the min / max across episodes, and not the quantile of all frames).
+    # Uneven episodes of 2, 5 and 1 frames, one dimension; np.quantile interpolates linearly:
+    #   [0, 10]          -> q01 0.1,  q50 5,  q99 9.9
+    #   [1, 2, 3, 4, 100] -> q01 1.04, q50 3,  q99 96.16
+    #   [7]              -> 7 for every quantile
+    from evta.data.io.lerobot_export import aggregate_stats, feature_stats
+
+    episodes = [np.array([[0.0], [10.0]]), np.array([[1.0], [2.0], [3.0], [4.0], [100.0]]), np.array([[7.0]])]
+    stats = aggregate_stats([feature_stats(e) for e in episodes])
+    np.testing.assert_allclose(stats["q01"], [(2 * 0.1 + 5 * 1.04 + 7) / 8], rtol=1e-12)
+    np.testing.assert_allclose(stats["q50"], [(2 * 5 + 5 * 3 + 7) / 8], rtol=1e-12)
+    np.testing.assert_allclose(stats["q99"], [(2 * 9.9 + 5 * 96.16 + 7) / 8], rtol=1e-12)
+    all_frames = np.concatenate(episodes)
+    assert stats["q50"][0] == 4.0 and np.median(all_frames) == 3.5   # the rule, not the all-frames median
+    np.testing.assert_allclose(stats["mean"], all_frames.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(stats["std"], all_frames.std(axis=0), rtol=1e-12)
+    assert stats["min"] == [0.0] and stats["max"] == [100.0] and stats["count"] == [8]
+
+
 def test_tasks_parquet_as_pandas_writes_it(tmp_path):
     """lerobot/datasets/io_utils.py write_tasks / load_tasks: a pandas frame with column task_index and the
     task strings as its index named 'task' (dataset_metadata.py save_episode_tasks)."""

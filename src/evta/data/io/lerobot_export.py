@@ -178,9 +178,12 @@ def image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def aggregate_stats(per_episode: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """Dataset statistics of one feature from its episodes': exact min, max, mean and std (count-weighted,
-    parallel variance); quantiles from summaries are bounds across episodes (the smallest lower and the
-    largest upper quantile), as LeRobot aggregates them."""
+    """Dataset statistics of one feature from its episodes', by lerobot 0.6.1's rule
+    (``lerobot/datasets/compute_stats.py::aggregate_feature_stats``): exact min, max, mean and std
+    (count-weighted, parallel variance) and each quantile the count-weighted mean of the episodes' quantiles.
+    That mean is not the quantile of all frames (the median of two episodes is not the mean of their
+    medians); it is what a dataset lerobot writes or edits carries, so quantile normalisation gets the
+    same bounds from an evta export as from lerobot's own."""
     counts = np.array([float(s["count"][0]) for s in per_episode])
     total = counts.sum()
     means = np.stack([s["mean"] for s in per_episode])
@@ -193,8 +196,7 @@ def aggregate_stats(per_episode: list[dict[str, np.ndarray]]) -> dict[str, np.nd
            "mean": mean, "std": np.sqrt(variance), "count": np.array([int(total)], dtype=np.int64)}
     for q in QUANTILES:
         key = f"q{round(q * 100):02d}"
-        stacked = np.stack([s[key] for s in per_episode])
-        out[key] = stacked.min(axis=0) if q <= 0.5 else stacked.max(axis=0)
+        out[key] = (np.stack([s[key] for s in per_episode]) * weights).sum(axis=0) / total
     return out
 
 
