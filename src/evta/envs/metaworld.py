@@ -19,10 +19,17 @@ Layouts (``layouts=``): ``"mt1"`` (the default) draws each episode's object/goal
 the construction seed, so a few dozen episodes repeat layouts and two collections with different seeds
 share none. ``"fresh"`` draws a new layout at every reset from the same ranges MT1 samples its 50 from,
 with the env's RNG, so it is still a pure function of the seeds; episodes repeat a layout only by chance.
+
+Camera configurations (``camera_config=``, ``evta collect --camera-config``): a named setup that renders
+what another framework's MetaWorld env shows its policy, in place of ``cameras``/``size``. They render with
+MetaWorld's own ``render()`` (gymnasium's ``MujocoRenderer``: MuJoCo's default multisampling, shadows and
+reflections), not the fast renderer, so the pixels are the other framework's, at its speed.
+:data:`CAMERA_CONFIGS` lists them; ``rlinf-metaworld`` is RLinf's MetaWorld env (:data:`RLINF_METAWORLD`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 
@@ -115,17 +122,68 @@ def _mt1_layouts(task: str, seed: int) -> tuple:
     return tuple(metaworld.MT1(task, seed=seed).train_tasks)
 
 
-def make_mt1(task: str, seed: int, max_steps: int) -> gym.Env:
+def make_mt1(task: str, seed: int, max_steps: int, **render: Any) -> gym.Env:
     """The env ``gym.make("Meta-World/MT1", env_name=task, seed=seed, max_episode_steps=max_steps)`` builds,
     wrapper for wrapper, with its layouts built once per process (a test compares the two step by step).
+    ``render``: MetaWorld's own rendering arguments (``render_mode``, ``camera_id``, ``width``, ``height``).
     Falls back to ``gym.make`` if MetaWorld's env builder is not where this expects it."""
     init_env = getattr(metaworld, "_init_each_env", None)
     if init_env is None or task not in ALL_V3_ENVIRONMENTS:
         return gym.make("Meta-World/MT1", env_name=task, seed=seed, max_episode_steps=max_steps,
-                        disable_env_checker=True)
+                        disable_env_checker=True, **render)
     env = init_env(env_cls=ALL_V3_ENVIRONMENTS[task], tasks=list(_mt1_layouts(task, seed)), seed=seed,
-                   num_tasks=1)
+                   num_tasks=1, **render)
     return gym.wrappers.TimeLimit(gym.wrappers.OrderEnforcing(env), max_steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """A named camera setup that reproduces another framework's MetaWorld observations.
+
+    The image is MetaWorld's own ``render()`` of camera ``camera_id`` (MuJoCo's default render quality),
+    stored under ``key``; the episode's first observation comes after ``reset_steps`` zero-action steps.
+    """
+
+    name: str
+    description: str
+    key: str
+    """Observation key of the image."""
+    camera_id: int
+    """MuJoCo camera index, as MetaWorld's ``camera_id=`` takes it."""
+    camera_pos: tuple[float, float, float] | None
+    """Where the camera is moved to (``model.cam_pos``); None: where MetaWorld's model puts it."""
+    size: tuple[int, int]
+    """(height, width) of the image."""
+    rotate_180: bool
+    """Rotate the rendered image by 180 degrees (flip rows and columns)."""
+    reset_steps: int
+    """Zero-action env steps between reset and the first observation; they do not count as episode steps."""
+
+
+RLINF_METAWORLD = CameraConfig(
+    name="rlinf-metaworld",
+    description="RLinf's MetaWorld env: camera 2 moved to (0.75, 0.075, 0.7), 480x480, rotated 180 degrees, "
+                "MuJoCo's default rendering; stored as 'main' (RLinf's main_images) beside 'proprio' (RLinf's "
+                "states, state[0:4]); the first observation after 16 zero-action steps",
+    key="main",
+    camera_id=2,
+    camera_pos=(0.75, 0.075, 0.7),
+    size=(480, 480),  # MetaWorld's default render size, which RLinf does not change
+    rotate_180=True,
+    reset_steps=16,  # RLinf's reset: 15 zero-action steps, then one more before its first observation
+)
+"""What RLinf 0.3.0's ``rlinf.envs.metaworld.MetaWorldEnv`` gives its policy and reward model."""
+
+CAMERA_CONFIGS: dict[str, CameraConfig] = {RLINF_METAWORLD.name: RLINF_METAWORLD}
+
+
+def camera_config(name: str | CameraConfig) -> CameraConfig:
+    """The camera configuration called ``name`` (a :class:`CameraConfig` is returned as it is)."""
+    if isinstance(name, CameraConfig):
+        return name
+    if name not in CAMERA_CONFIGS:
+        raise ValueError(f"unknown camera config {name!r}; choose from {sorted(CAMERA_CONFIGS)}")
+    return CAMERA_CONFIGS[name]
 
 
 class FastRenderer:
@@ -175,15 +233,27 @@ class MetaWorldEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, task: str, cameras: Sequence[str] = ("corner", "gripperPOV"), size: int | tuple[int, int] = 64,
+    def __init__(self, task: str, cameras: Sequence[str] | None = None, size: int | tuple[int, int] | None = None,
                  max_steps: int | None = None, seed: int = 0, render_every: int = 1,
-                 terminate_on_success: bool = True, layouts: str = "mt1"):
+                 terminate_on_success: bool = True, layouts: str = "mt1",
+                 camera_config: str | CameraConfig | None = None):
         self.task = task
         if layouts not in LAYOUTS:
             raise ValueError(f"MetaWorld task {task!r}: unknown layouts {layouts!r}; choose from {LAYOUTS}")
         self.layouts = layouts
         self.instruction = task_text(task)
-        self.cameras = tuple(cameras)
+        self.camera_config = camera_config if camera_config is None else _env_camera_config(task, camera_config)
+        if self.camera_config is not None:
+            if cameras is not None or size is not None:
+                raise ValueError(f"MetaWorld task {task!r}: camera_config {self.camera_config.name!r} sets the camera "
+                                 f"and the image size; leave cameras and size unset")
+            self.cameras: tuple[str, ...] = ()  # the fast renderer's cameras: none
+            self.image_keys: tuple[str, ...] = (self.camera_config.key,)
+            size = self.camera_config.size
+        else:
+            self.cameras = tuple(cameras) if cameras is not None else ("corner", "gripperPOV")
+            self.image_keys = self.cameras
+            size = 64 if size is None else size
         for cam in self.cameras:
             if cam not in CAMERAS:
                 raise ValueError(f"MetaWorld task {task!r}: unknown camera {cam!r}; choose from {CAMERAS}")
@@ -194,20 +264,30 @@ class MetaWorldEnv(gym.Env):
             raise ValueError(f"MetaWorld task {task!r}: image size must be positive, got {size!r}")
         if not isinstance(render_every, int) or render_every < 1:
             raise ValueError(f"MetaWorld task {task!r}: render_every must be a positive int, got {render_every!r}")
-        self.max_steps = int(max_steps) if max_steps is not None else MAX_PATH_LENGTH
-        if not 1 <= self.max_steps <= MAX_PATH_LENGTH:
-            raise ValueError(f"MetaWorld task {task!r}: max_steps must be in [1, {MAX_PATH_LENGTH}], got {max_steps}")
+        self.reset_steps = self.camera_config.reset_steps if self.camera_config is not None else 0
+        limit = MAX_PATH_LENGTH - self.reset_steps
+        self.max_steps = int(max_steps) if max_steps is not None else limit
+        if not 1 <= self.max_steps <= limit:
+            after = f" (MetaWorld stops after {MAX_PATH_LENGTH} steps and camera_config " \
+                    f"{self.camera_config.name!r} spends {self.reset_steps} of them on its reset)" if self.reset_steps else ""
+            raise ValueError(f"MetaWorld task {task!r}: max_steps must be in [1, {limit}]{after}, got {max_steps}")
         self.render_every = render_every
         self.terminate_on_success = terminate_on_success
         self.seed_value = int(seed)
-        self._env = make_mt1(task, self.seed_value, self.max_steps)
+        if self.camera_config is None:
+            self._env = make_mt1(task, self.seed_value, self.max_steps)
+        else:
+            self._env = make_mt1(task, self.seed_value, self.max_steps + self.reset_steps, render_mode="rgb_array",
+                                 camera_id=self.camera_config.camera_id, width=self.width, height=self.height)
         self._sim = self._env.unwrapped
+        if self.camera_config is not None and self.camera_config.camera_pos is not None:
+            self._sim.model.cam_pos[self.camera_config.camera_id] = self.camera_config.camera_pos
         self._renderer: FastRenderer | None = None
         self._steps = 0
         self._success_step: int | None = None
 
         spaces: dict[str, gym.Space] = {
-            cam: gym.spaces.Box(0, 255, (self.height, self.width, 3), np.uint8) for cam in self.cameras}
+            key: gym.spaces.Box(0, 255, (self.height, self.width, 3), np.uint8) for key in self.image_keys}
         spaces["proprio"] = gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32)
         spaces["state"] = gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
@@ -216,6 +296,10 @@ class MetaWorldEnv(gym.Env):
     # ------------------------------------------------------------------ rendering
     @property
     def renderer(self) -> FastRenderer:
+        if self.camera_config is not None:
+            # The fast renderer switches the model's multisampling and shadows off for every renderer.
+            raise ValueError(f"MetaWorld task {self.task!r}: camera_config {self.camera_config.name!r} renders with "
+                             "MetaWorld's own renderer; render() gives its image")
         if self._renderer is None:
             self._renderer = FastRenderer(self._sim.model, self.height, self.width)
         return self._renderer
@@ -226,7 +310,16 @@ class MetaWorldEnv(gym.Env):
             return self.renderer.render_raw(self._sim.data, camera).copy()
         return self.renderer.render(self._sim.data, camera)
 
+    def _render_config(self) -> np.ndarray:
+        """The camera config's image: MetaWorld's own render of its camera, rotated as the config says."""
+        image = self._sim.render()
+        if self.camera_config.rotate_180:
+            image = image[::-1, ::-1]
+        return np.ascontiguousarray(image)
+
     def render(self) -> np.ndarray | None:
+        if self.camera_config is not None:
+            return self._render_config()
         return self.render_camera(self.cameras[0]) if self.cameras else None
 
     def _observation(self, state: np.ndarray, rendered: bool) -> dict[str, np.ndarray]:
@@ -234,6 +327,9 @@ class MetaWorldEnv(gym.Env):
         for cam in self.cameras:
             obs[cam] = (self.renderer.render(self._sim.data, cam) if rendered
                         else np.zeros((self.height, self.width, 3), np.uint8))
+        if self.camera_config is not None:
+            obs[self.camera_config.key] = (self._render_config() if rendered
+                                           else np.zeros((self.height, self.width, 3), np.uint8))
         state = np.asarray(state, dtype=np.float32)
         obs["proprio"] = state[PROPRIO].copy()
         obs["state"] = state
@@ -254,12 +350,19 @@ class MetaWorldEnv(gym.Env):
             state, info = self._sim.reset()
         self._steps = 0
         self._success_step = None
-        # MetaWorld's reset moves objects/goals after its last forward pass, so a renderer would see the
-        # previous episode's scene. Done with or without cameras so that state-only rollouts (used for
-        # calibration) follow the same physics as rendered ones, bit for bit.
-        mujoco.mj_forward(self._sim.model, self._sim.data)
+        if self.reset_steps:
+            # The camera config's reset: zero actions, not episode steps. Each step ends on a forward pass, so
+            # the scene is current; a forward pass of our own here would change MuJoCo's solver warm start and
+            # so the physics, which would no longer be the other framework's.
+            for _ in range(self.reset_steps):
+                state, *_ = self._env.step(np.zeros(4))
+        else:
+            # MetaWorld's reset moves objects/goals after its last forward pass, so a renderer would see the
+            # previous episode's scene. Done with or without cameras so that state-only rollouts (used for
+            # calibration) follow the same physics as rendered ones, bit for bit.
+            mujoco.mj_forward(self._sim.model, self._sim.data)
         info = dict(info)
-        info["rendered"] = bool(self.cameras)
+        info["rendered"] = bool(self.image_keys)
         return self._observation(state, rendered=True), info
 
     def step(self, action):
@@ -278,7 +381,7 @@ class MetaWorldEnv(gym.Env):
         truncated = bool(truncated or at_cap) and not terminated
         # Steps after the first success render on the regular grid only: a rollout running on to its next
         # stored step keeps that one, not the ones in between.
-        rendered = bool(self.cameras) and (self._steps % self.render_every == 0 or first_success or at_cap)
+        rendered = bool(self.image_keys) and (self._steps % self.render_every == 0 or first_success or at_cap)
         info["rendered"] = rendered
         return self._observation(state, rendered), float(reward), bool(terminated), truncated, info
 
@@ -303,14 +406,22 @@ class MetaWorldEnv(gym.Env):
         self._env.close()
 
 
-def make_env(task: str, cameras: Sequence[str] = ("corner", "gripperPOV"), size: int = 64,
+def _env_camera_config(task: str, name: str | CameraConfig) -> CameraConfig:
+    try:
+        return camera_config(name)
+    except ValueError as exc:
+        raise ValueError(f"MetaWorld task {task!r}: {exc}") from None
+
+
+def make_env(task: str, cameras: Sequence[str] | None = None, size: int | None = None,
              max_steps: int | None = None, seed: int = 0, render_every: int = 1,
-             schedule: str | os.PathLike | None = None, layouts: str = "mt1") -> MetaWorldEnv:
+             schedule: str | os.PathLike | None = None, layouts: str = "mt1",
+             camera_config: str | CameraConfig | None = None) -> MetaWorldEnv:
     """A :class:`MetaWorldEnv`; ``max_steps=None`` takes the task's calibrated cap from ``schedule``
-    (default: the packaged schedule), else 500."""
+    (default: the packaged schedule), else 500 (less a camera config's reset steps)."""
     if max_steps is None:
         from evta.envs.policies import load_schedule
         entry = load_schedule(schedule).get(task)
         max_steps = int(entry["max_steps"]) if entry else None
     return MetaWorldEnv(task, cameras=cameras, size=size, max_steps=max_steps, seed=seed,
-                        render_every=render_every, layouts=layouts)
+                        render_every=render_every, layouts=layouts, camera_config=camera_config)
