@@ -165,21 +165,50 @@ def test_success_columns_for_other_tools(tmp_path):
     assert [e.num_frames for e in via_column] == [s[1] for s in SPECS]
 
 
-def test_frame_skip_actions_are_left_out(tmp_path, capsys):
-    """Episodes stored every 2nd env step keep an action per env step: no per-frame place, so no action feature."""
+def frame_skip_store(path: Path, frame_skip: int = 2) -> EpisodeStore:
+    """Two episodes of 5 frames stored every ``frame_skip`` env steps with an action per env step: the first
+    runs the full 4 gaps (8 actions), the second ends off the grid (7 actions: its last gap is one step)."""
+    store = EpisodeStore(path)
+    for i, steps in enumerate((4 * frame_skip, 4 * frame_skip - 1)):
+        ep = make_episode(i, "push the puck", 5, i == 0, float(i == 0), frame_skip)
+        actions = (np.arange(steps * 2, dtype=np.float32).reshape(steps, 2) + 100 * i) / 10
+        store.append(Episode(task=ep.task, observations=ep.observations, success=ep.success, frame_skip=frame_skip,
+                             actions=actions, name=ep.name))
+    return store
+
+
+def test_frame_skip_actions_are_exported_as_chunks(tmp_path, capsys):
+    """Episodes stored every 2nd env step keep an action per env step: each frame's action row holds the 2 env
+    steps' actions to the next frame, zero-padded, and the import gets every action back exactly."""
     from evta.cli import main
 
-    store = EpisodeStore(tmp_path / "store")
-    for i in range(2):
-        ep = make_episode(i, "push the puck", 5, i == 0, float(i == 0), 2)
-        store.append(Episode(task=ep.task, observations=ep.observations, success=ep.success, frame_skip=2,
-                             actions=np.zeros((8, 2), np.float32), name=ep.name))
+    store = frame_skip_store(tmp_path / "store")
     root = tmp_path / "lerobot"
     assert main(["export", "--format", "lerobot", "--store", str(store.root), "--out", str(root)]) == 0
-    assert "actions of 2 episodes were left out" in capsys.readouterr().out
-    assert "action" not in load(root, "info.json")["features"]
+    assert "left out" not in capsys.readouterr().out
+    feature = load(root, "info.json")["features"]["action"]
+    assert feature["shape"] == [4] and feature["names"] == ["step0.action_0", "step0.action_1", "step1.action_0",
+                                                           "step1.action_1"]
+    assert feature["evta"] == {"env_steps_per_frame": 2, "env_action_dim": 2}
+    table = data_table(root)
+    rows = np.asarray(table.column("action").to_pylist(), np.float32)
+    np.testing.assert_array_equal(rows[0], np.concatenate([store[0].actions[0], store[0].actions[1]]))
+    np.testing.assert_array_equal(rows[4], np.zeros(4))                     # the last frame leads nowhere
+    np.testing.assert_array_equal(rows[8], np.concatenate([store[1].actions[6], [0, 0]]))  # the short gap
+    assert [r["evta/action_steps"] for r in episode_rows(root)] == [8, 7]
     episodes = list(read_lerobot(root))
-    assert [e.frame_skip for e in episodes] == [2, 2] and all(e.actions is None for e in episodes)
+    assert [e.frame_skip for e in episodes] == [2, 2]
+    for episode, original in zip(episodes, store):
+        np.testing.assert_array_equal(episode.actions, original.actions)
+
+
+def test_one_action_per_frame_beside_frame_skip_is_refused_clearly(tmp_path):
+    store = frame_skip_store(tmp_path / "store")
+    odd = make_episode(5, "push the puck", 5, False, 0.0, 2)   # frame_skip 2 but one action per stored frame
+    with pytest.raises(ExportError, match=r"episode 2 \('task1/seed105'\): field 'actions': \[4, 2\], but the "
+                                          r"dataset's 'action' feature holds 2 env step\(s\)"):
+        write_lerobot([*store, odd], tmp_path / "lerobot")
+    assert not (tmp_path / "lerobot").exists()
 
 
 def test_round_trip_yuv420p(tmp_path):
@@ -260,7 +289,7 @@ def test_data_files_match_declared_features(tmp_path):
             ft, t = features[name], schema.field(name).type
             if ft["shape"] == [1]:
                 assert not pa.types.is_list(t) and not pa.types.is_fixed_size_list(t)
-                assert str(t) == {"bool": "bool", "float32": "float", "int64": "int64"}[ft["dtype"]]
+                assert str(t) == {"bool": "bool", "float32": "float", "float64": "double", "int64": "int64"}[ft["dtype"]]
             else:
                 assert pa.types.is_fixed_size_list(t) and t.list_size == ft["shape"][0]
                 assert str(t.value_type) == "float"
@@ -454,6 +483,57 @@ def test_existing_dataset_refused_unless_overwrite(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lerobot", "store"]  # no temporary left
     assert main([*args, "--overwrite", "--no-compression"]) == 1
     assert "--no-compression: not an option of --format lerobot" in capsys.readouterr().err
+
+
+def lerobot_delete_last_episode(root: Path) -> None:
+    """What lerobot 0.6.1's ``lerobot-edit-dataset --operation.type delete_episodes`` writes, on disk
+    (lerobot/datasets/dataset_tools.py delete_episodes): ``info.json`` rebuilt from ``DatasetInfo`` fields
+    only (``LeRobotDatasetMetadata.create`` deep-copies the features dict as it is), ``meta/episodes``
+    rewritten with lerobot's columns only (episode_index, tasks, length, data/*, dataset_*_index, videos/*,
+    stats/*, meta/episodes/*: every ``evta/*`` column dropped), data files filtered with every column kept.
+    The last episode is the one deleted, so the kept episodes' video segments stay where they were."""
+    info = load(root, "info.json")
+    path = root / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    keep = table.num_rows - 1
+    columns = [c for c in table.column_names if not c.startswith("evta/")]
+    pq.write_table(table.select(columns).slice(0, keep), path)
+    data_path = root / "data/chunk-000/file-000.parquet"
+    data = pq.read_table(data_path)
+    pq.write_table(data.filter(pc.less(data.column("episode_index"), keep)), data_path)
+    rebuilt = {k: v for k, v in info.items() if k in INFO_FIELDS}
+    rebuilt.update(total_episodes=keep, splits={"train": f"0:{keep}"},
+                   total_frames=sum(table.column("length").to_pylist()[:keep]))
+    (root / "meta" / "info.json").write_text(json.dumps(rebuilt, indent=4))
+
+
+def test_frame_skip_and_soft_targets_survive_lerobot_delete_episodes(tmp_path):
+    # Every episode stored every 2nd env step; one soft target (0.37) among them.
+    specs = [(task, n, success, target, 2) for task, n, success, target, _ in SPECS]
+    store = make_store(tmp_path / "store", specs)
+    root = tmp_path / "lerobot"
+    write_lerobot(iter(store), root)
+    lerobot_delete_last_episode(root)
+    assert "evta/frame_skip" not in episode_rows(root)[0]
+    with pytest.warns(UserWarning, match=r"lerobot: written by evta, but meta/episodes lacks \['evta/success', "
+                                         r"'evta/target', 'evta/frame_skip'.*frame_skip 2 restored"):
+        episodes = list(read_lerobot(root))
+    assert len(episodes) == len(SPECS) - 1
+    assert [e.frame_skip for e in episodes] == [2] * len(episodes)
+    assert [e.target for e in episodes] == [1.0, 0.0, 0.37]
+    assert [e.success for e in episodes] == [spec[2] for spec in SPECS[:-1]]
+    for episode, original in zip(episodes, store):
+        np.testing.assert_array_equal(episode.actions, original.actions)
+
+
+def test_mixed_frame_skips_lost_to_lerobot_tools_are_refused(tmp_path):
+    _, root = export(tmp_path)    # SPECS mix frame_skip 1 and 2
+    assert load(root, "info.json")["features"]["next.success"]["evta"]["frame_skip"] is None
+    lerobot_delete_last_episode(root)
+    with pytest.raises(FormatError, match=r"file-000\.parquet: episode 0: field 'evta/frame_skip' is missing, and "
+                                          r".*info\.json .*says evta wrote this dataset with episodes of "
+                                          r"different frame skips"):
+        list(read_lerobot(root))
 
 
 def test_import_reads_back_evta_fields_and_rejects_bad_ones(tmp_path):

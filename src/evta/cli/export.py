@@ -40,8 +40,9 @@ class ExportConfig:
     pix_fmt: str | None = opt(None, "lerobot only: video pixel format (default: yuv444p for H.264, full colour "
                                     "resolution; yuv420p halves it, plays in web browsers, and is the only choice "
                                     "for AV1)", choices=["yuv444p", "yuv420p"])
-    actions: bool = opt(True, "lerobot only: write the action feature when the first episode has one action "
-                              "between consecutive frames (--no-actions: leave it out)")
+    actions: bool = opt(True, "lerobot only: write the action feature when the first episode has actions: one "
+                              "row per frame, holding the frame_skip env steps' actions to the next frame "
+                              "(--no-actions: leave it out)")
     robot_type: str | None = opt(None, "lerobot only: robot_type recorded in meta/info.json")
     overwrite: bool = opt(False, "lerobot only: replace an existing dataset at --out")
 
@@ -91,8 +92,8 @@ def run(args: argparse.Namespace) -> int:
         if summary.actions_left_out:
             print(f"note: actions of {summary.actions_left_out} episodes were left out: "
                   + ("--no-actions was given" if not cfg.actions else
-                     "the first episode has no one-action-per-frame sequence (episodes stored every frame_skip > 1 "
-                     "env steps keep an action per env step), so the dataset has no action feature"))
+                     "the first episode's actions fill neither one action between consecutive frames nor one per "
+                     "env step (frame_skip), so the dataset has no action feature"))
         return 0
     from evta.data.io.hdf5 import write_paper_hdf5
 

@@ -46,6 +46,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -54,9 +55,14 @@ import numpy as np
 
 from evta.data.episode import Episode, EpisodeError
 from evta.data.io import FormatError, require
+from evta.data.io.actions import actions_from_rows
 
-EVTA_SUCCESS, EVTA_TARGET, EVTA_FRAME_SKIP, EVTA_NAME, EVTA_META = (
-    "evta/success", "evta/target", "evta/frame_skip", "evta/name", "evta/meta")
+EVTA_SUCCESS, EVTA_TARGET, EVTA_FRAME_SKIP, EVTA_NAME, EVTA_META, EVTA_ACTION_STEPS = (
+    "evta/success", "evta/target", "evta/frame_skip", "evta/name", "evta/meta", "evta/action_steps")
+# evta's per-dataset settings live under this key inside these features' entries of info.json (see
+# evta.data.io.lerobot_export.mark_features); the action feature's entry says how many env steps a row holds.
+EVTA_FEATURE_KEY = "evta"
+MARKED_FEATURES = ("next.success", "next.done")
 DEFAULT_SUCCESS_FIELDS = (EVTA_SUCCESS, "next.success", "success", "is_success", "episode_success")
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 
@@ -285,6 +291,9 @@ class LeRobotReader:
             raise FormatError(f"{self.info_path}: field 'video_path' missing but features have dtype 'video'")
         self._table_path: Path | None = None
         self._table: Any = None
+        self.evta_marker = evta_marker(self.info, self.info_path)
+        self.action_steps_per_frame = action_steps_per_frame(self.info, self.info_path)
+        self._warned_lost = False
 
     # -------------------------------------------------------------- metadata
     def _path(self, field: str, **values: Any) -> Path:
@@ -485,7 +494,9 @@ class LeRobotReader:
                 raise FormatError(f"{where}: field {EVTA_TARGET!r}: expected a number in [0, 1], got {value!r}")
             target = float(value)
         frame_skip = 1
-        if row.get(EVTA_FRAME_SKIP) is not None:
+        if self.evta_marker is not None and row.get(EVTA_FRAME_SKIP) is None:
+            frame_skip = self._lost_fields(row, where)
+        elif row.get(EVTA_FRAME_SKIP) is not None:
             frame_skip = _as_int(row[EVTA_FRAME_SKIP], f"{where}: field {EVTA_FRAME_SKIP!r}")
             if frame_skip < 1:
                 raise FormatError(f"{where}: field {EVTA_FRAME_SKIP!r}: must be >= 1, got {frame_skip}")
@@ -501,6 +512,27 @@ class LeRobotReader:
                                   f"{type(meta).__name__}")
         return target, frame_skip, name, meta
 
+    def _lost_fields(self, row: dict[str, Any], where: str) -> int:
+        """An evta-written dataset whose episode rows lost evta's columns (lerobot's dataset tools rewrite
+        meta/episodes with their own columns only): the frame skip from info.json's features, or a refusal;
+        one warning per dataset saying what could not be restored."""
+        frame_skip = self.evta_marker.get("frame_skip")
+        missing = [f for f in self.evta_marker.get("episode_fields", [EVTA_FRAME_SKIP]) if row.get(f) is None]
+        if frame_skip is None:
+            raise FormatError(f"{where}: field {EVTA_FRAME_SKIP!r} is missing, and {self.info_path} (features "
+                              f"{'/'.join(MARKED_FEATURES)}: {EVTA_FEATURE_KEY!r}) says evta wrote this dataset "
+                              "with episodes of different frame skips: the frame skip of each episode is lost "
+                              "(a LeRobot dataset tool rewrote meta/episodes without evta's columns). Re-export "
+                              "the episodes from their evta store, or edit them there")
+        if not self._warned_lost:
+            self._warned_lost = True
+            warnings.warn(f"{self.root}: written by evta, but meta/episodes lacks {missing} (a LeRobot dataset "
+                          f"tool rewrote it without evta's columns): frame_skip {frame_skip} restored from "
+                          f"{self.info_path} features, terminal targets from the 'next.reward' column; episode "
+                          "names and evta metadata are lost, and a short last gap of env-step actions keeps "
+                          "its zero padding", stacklevel=3)
+        return int(frame_skip)
+
     def _episode(self, row: dict[str, Any], tasks: dict[int, str]) -> Episode:
         index = int(row["episode_index"])
         meta_where = row.get("_meta_file") or str(self.root / "meta" / "episodes.jsonl")
@@ -514,6 +546,12 @@ class LeRobotReader:
         task = self._task(row, table, tasks, where, meta_where)
         success, first, success_from = self._success(row, table, where, meta_where)
         target, frame_skip, name, exported_meta = self._evta_fields(row, success_from, meta_where)
+        if target is None and self.evta_marker is not None and row.get(EVTA_TARGET) is None and \
+                self.evta_marker.get("target") in table.column_names and success_from in ("next.success", None):
+            column = table.column(self.evta_marker["target"])
+            if column.null_count:
+                raise FormatError(f"{where}: field {self.evta_marker['target']!r} has {column.null_count} null rows")
+            target = float(column[-1].as_py())     # the terminal target z, on the last frame
         observations: dict[str, np.ndarray] = {}
         for feature_name, feature in self.features.items():
             key = evta_key(feature_name, self.camera_map)
@@ -528,8 +566,17 @@ class LeRobotReader:
                 observations[key] = numeric_column(table, feature_name, where)
         actions = None
         if "action" in table.column_names and table.num_rows > 1:
-            # One action per stored frame; the episode keeps the T actions between its T+1 observations.
-            actions = numeric_column(table, "action", where)[:-1]
+            # One row per stored frame (each the actions of the env steps to the next frame); the episode
+            # keeps the actions between its T+1 observations, without the padding.
+            steps = row.get(EVTA_ACTION_STEPS)
+            steps = None if steps is None else _as_int(steps, f"{meta_where}: episode {index}: field "
+                                                              f"{EVTA_ACTION_STEPS!r}")
+            try:
+                actions = actions_from_rows(numeric_column(table, "action", where), self.action_steps_per_frame,
+                                            steps)
+            except ValueError as exc:
+                raise FormatError(f"{where}: field 'action': {exc} ({self.info_path} features.action."
+                                  f"{EVTA_FEATURE_KEY}.env_steps_per_frame)") from exc
         if success and first is not None and self.truncate_at_success:
             stop = min(first, table.num_rows - 1) + 1
             observations = {k: v[:stop] for k, v in observations.items()}
@@ -548,6 +595,31 @@ class LeRobotReader:
             if self.only is not None and int(row["episode_index"]) not in self.only:
                 continue
             yield self._episode(row, tasks)
+
+
+def evta_marker(info: dict[str, Any], info_path: Path) -> dict[str, Any] | None:
+    """evta's per-dataset settings recorded in ``info.json``'s features, or None (not written by evta)."""
+    for name in MARKED_FEATURES:
+        marker = info["features"].get(name, {}).get(EVTA_FEATURE_KEY)
+        if marker is None:
+            continue
+        frame_skip = marker.get("frame_skip") if isinstance(marker, dict) else "?"
+        if frame_skip is not None and (isinstance(frame_skip, bool) or not isinstance(frame_skip, int)
+                                       or frame_skip < 1):
+            raise FormatError(f"{info_path}: field 'features.{name}.{EVTA_FEATURE_KEY}.frame_skip': expected a "
+                              f"positive integer or null, got {frame_skip!r}")
+        return marker
+    return None
+
+
+def action_steps_per_frame(info: dict[str, Any], info_path: Path) -> int:
+    """How many env steps' actions one ``action`` row holds (1 unless evta wrote action chunks)."""
+    marker = info["features"].get("action", {}).get(EVTA_FEATURE_KEY) or {}
+    steps = marker.get("env_steps_per_frame", 1) if isinstance(marker, dict) else None
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise FormatError(f"{info_path}: field 'features.action.{EVTA_FEATURE_KEY}.env_steps_per_frame': expected "
+                          f"a positive integer, got {steps!r}")
+    return steps
 
 
 def _as_int(value: Any, where: str) -> int:

@@ -11,9 +11,9 @@ The layout (``evta export --format lerobot``)::
                           data/file_index, dataset_from_index, dataset_to_index,
                           videos/<key>/{chunk_index,file_index,from_timestamp,to_timestamp},
                           stats/<feature>/<stat>, meta/episodes/{chunk_index,file_index},
-                          evta/success, evta/target, evta/frame_skip, evta/name, evta/meta
+                          evta/success, evta/target, evta/frame_skip, evta/name, evta/meta, evta/action_steps
     data/chunk-000/file-000.parquet
-                          one row per frame: observation.<vector key>, action, next.success, next.done,
+                          one row per frame: observation.<vector key>, action, next.reward, next.success, next.done,
                           timestamp, frame_index, episode_index, index, task_index
     videos/observation.images.<camera>/chunk-000/file-000.mp4
                           every camera as a video feature; several episodes per file, episode e at
@@ -29,10 +29,17 @@ reads them first. For other LeRobot tools the data files carry the usual per-fra
 each episode's last frame) and ``next.success`` (true on the last frame of a successful episode).
 ``evta/meta`` holds the episode's evta metadata as JSON and ``evta/name`` its name.
 
-An evta episode has ``T+1`` observations and ``T`` actions; LeRobot stores one action per frame, so the
-last frame's action is a zero row (the import drops it again). Episodes stored every ``frame_skip > 1``
-env steps usually keep an action per env step, which has no per-frame place: their actions are left out
-(``actions=None`` decides from the first episode; see :func:`write_lerobot`).
+An evta episode has ``T+1`` observations and the actions between them; LeRobot stores one action row per
+frame, so the last frame's row is zeros (the import drops it again). Episodes stored every ``frame_skip > 1``
+env steps keep an action per env step: a frame's row then holds the ``frame_skip`` env steps' actions to
+the next frame, flattened (``action`` of shape ``[frame_skip * A]``; :mod:`evta.data.io.actions`), the
+feature's ``evta`` entry says so and ``evta/action_steps`` counts each episode's actions.
+
+evta's per-dataset settings also sit inside the ``next.success`` / ``next.done`` feature entries of
+``info.json`` (key ``evta``: the frame skip when every episode shares one, where the target lives), and the
+terminal target is the per-frame ``next.reward`` (z on the last frame, 0 before it): lerobot's dataset tools
+(``lerobot-edit-dataset``) keep the features dict and the data columns but drop the ``evta/*`` episode
+columns, and the import restores the frame skip and targets from these, or refuses when it cannot.
 
 Frames are encoded once (H.264 through libx264, full chroma ``yuv444p``, where this PyAV build has it, else
 AV1 ``yuv420p``) with a keyframe every ``gop`` frames and no B-frames, so each frame's presentation time is
@@ -56,12 +63,16 @@ import numpy as np
 
 from evta.data.episode import Episode, observation_kind
 from evta.data.io import require
+from evta.data.io.actions import action_rows, fits, steps_per_row
 from evta.data.io.lerobot import (  # read back there
+    EVTA_ACTION_STEPS,
+    EVTA_FEATURE_KEY,
     EVTA_FRAME_SKIP,
     EVTA_META,
     EVTA_NAME,
     EVTA_SUCCESS,
     EVTA_TARGET,
+    MARKED_FEATURES,
 )
 
 CODEBASE_VERSION = "v3.0"
@@ -389,13 +400,18 @@ class _Schema:
                        if observation_kind(v) == "image"}
         self.vectors = {k: int(v.shape[1]) for k, v in sorted(first.observations.items())
                         if observation_kind(v) == "vector"}
-        aligned = first.actions is not None and len(first.actions) == first.num_frames - 1
+        per_row = steps_per_row(first)
         if actions is None:
-            actions = aligned
-        if actions and first.actions is None:
-            raise ExportError(f"{label(0, first)}: field 'actions': none stored, but actions were asked for")
+            actions = per_row is not None
+        if actions and per_row is None:
+            got = "none stored" if first.actions is None else f"{len(first.actions)} stored"
+            raise ExportError(f"{label(0, first)}: field 'actions': {got}, but actions were asked for and the "
+                              f"episode's {first.num_frames} frames need one action between consecutive frames or "
+                              f"one per env step (frame_skip {first.frame_skip}); export without actions "
+                              "(--no-actions)")
         self.actions = bool(actions)
         self.action_dim = int(first.actions.shape[1]) if self.actions else 0
+        self.steps_per_row = per_row if self.actions else 0
         self.pix_fmt: dict[str, str] = {}
         for key, (h, w, _) in self.images.items():
             # H.264 keeps full chroma (yuv444p): 4:2:0 halves colour resolution, which costs small frames
@@ -426,8 +442,13 @@ class _Schema:
             features[self.names[key]] = {"dtype": "float32", "shape": [dim],
                                          "names": [f"{short}_{i}" for i in range(dim)]}
         if self.actions:
-            features["action"] = {"dtype": "float32", "shape": [self.action_dim],
-                                  "names": [f"action_{i}" for i in range(self.action_dim)]}
+            c, dim = self.steps_per_row, self.action_dim
+            names = [f"action_{i}" for i in range(dim)] if c == 1 else \
+                [f"step{s}.action_{i}" for s in range(c) for i in range(dim)]
+            # An action chunk: the c env steps' actions from this frame to the next (evta.data.io.actions).
+            features["action"] = {"dtype": "float32", "shape": [c * dim], "names": names,
+                                  EVTA_FEATURE_KEY: {"env_steps_per_frame": c, "env_action_dim": dim}}
+        features["next.reward"] = {"dtype": "float64", "shape": [1], "names": None}
         features["next.success"] = {"dtype": "bool", "shape": [1], "names": None}
         features["next.done"] = {"dtype": "bool", "shape": [1], "names": None}
         features["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
@@ -459,12 +480,26 @@ class _Schema:
                                   f"dataset's feature {self.names[key]!r} is [{dim}]")
         if self.actions:
             acts = episode.actions
-            if acts is None or len(acts) != episode.num_frames - 1 or acts.shape[1] != self.action_dim:
+            c, gaps = self.steps_per_row, episode.num_frames - 1
+            if acts is None or acts.shape[1] != self.action_dim or not fits(episode, c):
                 got = "none" if acts is None else f"{list(acts.shape)}"
-                raise ExportError(f"{where}: field 'actions': {got}, but the dataset has an 'action' feature "
-                                  f"[{self.action_dim}] with one action between consecutive frames (expected "
-                                  f"[{episode.num_frames - 1}, {self.action_dim}]); export without actions "
-                                  "(--no-actions)")
+                expected = f"[{gaps}, {self.action_dim}]" if c == 1 else \
+                    f"[{max(gaps - 1, 0) * c + 1} to {gaps * c}, {self.action_dim}]"
+                raise ExportError(f"{where}: field 'actions': {got}, but the dataset's 'action' feature holds "
+                                  f"{c} env step(s) of {self.action_dim} numbers per frame, fixed by the first "
+                                  f"episode (expected {expected} for {episode.num_frames} frames); export such "
+                                  "episodes separately (--task / --round) or without actions (--no-actions)")
+
+
+def mark_features(features: dict[str, dict[str, Any]], frame_skips: set[int]) -> None:
+    """Record evta's per-dataset settings inside feature entries of ``info.json``: lerobot's dataset tools
+    copy the features dict as it is but rebuild every other part of ``info.json`` and drop the ``evta/*``
+    episode columns, so the import can restore the frame skip, or say what was lost."""
+    marker = {"frame_skip": next(iter(frame_skips)) if len(frame_skips) == 1 else None,
+              "target": "next.reward", "episode_fields": [EVTA_SUCCESS, EVTA_TARGET, EVTA_FRAME_SKIP, EVTA_NAME,
+                                                          EVTA_META, EVTA_ACTION_STEPS]}
+    for name in MARKED_FEATURES:
+        features[name][EVTA_FEATURE_KEY] = dict(marker)
 
 
 def label(index: int, episode: Episode) -> str:
@@ -488,11 +523,13 @@ def _frames_table(schema: _Schema, episode: Episode, episode_index: int, start: 
     for key in schema.vectors:
         vector(schema.names[key], episode.observations[key])
     if schema.actions:
-        actions = np.zeros((n, schema.action_dim), np.float32)
-        actions[: n - 1] = episode.actions
-        vector("action", actions)
+        vector("action", action_rows(episode, schema.steps_per_row))
     last = np.arange(n) == n - 1
     scalars = {
+        # The terminal target z as a sparse reward on the last frame: a per-frame column, which lerobot's
+        # dataset tools keep when they drop evta's episode columns.
+        # float64, so a soft target comes back exactly.
+        "next.reward": np.where(last, float(episode.target), 0.0),
         "next.success": last & bool(episode.success),
         "next.done": last,
         "timestamp": (np.arange(n, dtype=np.float64) / fps).astype(np.float32),
@@ -559,6 +596,7 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
     tasks: dict[str, int] = {}
     stats: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in schema.features}
     frames = count = left_out = 0
+    frame_skips: set[int] = set()
     try:
         pa = require("pyarrow")
         av = require("av")
@@ -593,7 +631,9 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
                     row[f"stats/{name}/{stat}"] = value.tolist()
             row.update({EVTA_SUCCESS: bool(episode.success), EVTA_TARGET: float(episode.target),
                         EVTA_FRAME_SKIP: int(episode.frame_skip), EVTA_NAME: episode.name or "",
-                        EVTA_META: json.dumps(episode.meta, default=str, sort_keys=True)})
+                        EVTA_META: json.dumps(episode.meta, default=str, sort_keys=True),
+                        EVTA_ACTION_STEPS: len(episode.actions) if schema.actions else 0})
+            frame_skips.add(int(episode.frame_skip))
             # meta/episodes/{chunk,file}_index: the file this row lands in (placed before it is written).
             probe = pa.Table.from_pylist([row])
             m_chunk, m_file = meta_files.place(probe.nbytes)
@@ -605,6 +645,7 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
         meta_files.close()
         for writer in videos.values():
             writer.close()
+        mark_features(schema.features, frame_skips)
         info = {
             "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": count,
             "total_frames": frames, "total_tasks": len(tasks), "chunks_size": int(chunks_size),
