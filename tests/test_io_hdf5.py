@@ -273,6 +273,40 @@ def test_export_refuses_what_the_authors_loader_misreads(tmp_path):
         write_paper_hdf5(good, path, key_map={"corner": "main"})  # gripperPOV is not named wrist
 
 
+def test_override_keeps_one_action_row_per_frame(tmp_path):
+    """A frame-skip-2 episode keeps an action per env step (8 for 5 frames, 7 when the env ended it off the
+    grid): the override writes one row per frame beside dones (5,), each the 2 env steps to the next frame."""
+    n = 5
+    images = rng.integers(0, 256, (n, 8, 8, 3), dtype=np.uint8)
+    episodes = [Episode(task="push", observations={"corner": images, "gripperPOV": images[:, ::-1].copy()},
+                        success=i == 0, frame_skip=2, name=f"ep{i}",
+                        actions=np.arange(steps * 4, dtype=np.float32).reshape(steps, 4) / 7)
+                for i, steps in enumerate((8, 7))]
+    path = tmp_path / "skip.hdf5"
+    assert write_paper_hdf5(episodes, path, allow_incompatible=True) == 2
+    with h5py.File(path) as f:
+        for i, episode in enumerate(episodes):
+            group = f[f"traj_{i}"]
+            assert group["dones"].shape == (n,) and group["rewards"].shape == (n,)
+            assert group["actions"].shape == (n, 8) and group["obs_main_images"].shape[0] == n
+            assert group["actions"].attrs["env_steps_per_row"] == 2
+            assert group["actions"].attrs["env_steps"] == len(episode.actions)
+            np.testing.assert_array_equal(group["actions"][0], episode.actions[:2].reshape(-1))
+            np.testing.assert_array_equal(group["actions"][n - 1], np.zeros(8))
+        np.testing.assert_array_equal(f["traj_1"]["actions"][3], np.concatenate([episodes[1].actions[6], [0] * 4]))
+    back = list(read_paper_hdf5(path))
+    for episode, original in zip(back, episodes):
+        assert episode.frame_skip == 2
+        np.testing.assert_array_equal(episode.actions, original.actions)
+    odd = Episode(task="push", observations={"corner": images, "gripperPOV": images}, success=True, frame_skip=2,
+                  actions=np.zeros((3, 4), np.float32), name="odd")
+    path.write_bytes(b"an older export")
+    with pytest.raises(ValueError, match=r"episode 0 \('odd'\): field 'actions': 3 actions for 5 frames stored "
+                                         r"every 2 env steps"):
+        write_paper_hdf5([odd], path, allow_incompatible=True)
+    assert path.read_bytes() == b"an older export"
+
+
 def test_cli_export_refusal_and_override(tmp_path, capsys):
     from evta.cli import main
     from evta.data.store import EpisodeStore

@@ -22,7 +22,10 @@ consecutive frames as consecutive env steps. The writer therefore refuses (befor
 episode without a camera for either name, or stored every ``frame_skip > 1`` steps — that loader would
 raise ``KeyError`` on the first and read the second's windows over ``frame_skip`` times the time — unless
 ``allow_incompatible=True`` (``evta export --allow-incompatible``): such files are for evta's own reader,
-which reads the ``frame_skip`` attribute and any set of cameras.
+which reads the ``frame_skip`` attribute and any set of cameras. They keep the layout's shapes: ``actions``
+has one row per frame, which for an episode stored every ``k`` env steps holds the ``k`` env steps'
+actions to the next frame, flattened (``(T, k*A)``; attributes ``env_steps_per_row`` = k and
+``env_steps``, the number of real actions; :mod:`evta.data.io.actions`).
 
 LIBERO / robomimic demonstrations::
 
@@ -48,6 +51,7 @@ import numpy as np
 
 from evta.data.episode import Episode, EpisodeError, observation_kind
 from evta.data.io import FormatError, require
+from evta.data.io.actions import action_rows, actions_from_rows, steps_per_row
 
 PAPER_CAMERAS = ("main", "wrist")
 ROBOMIMIC_CAMERA_MAP = {
@@ -180,9 +184,16 @@ def _paper_episode(file: Path, name: str, group: Any, camera_map: dict[str, str]
     if "actions" in group:
         actions = np.asarray(group["actions"][()], dtype=np.float32)
         actions = actions.reshape(len(actions), -1)
+        per_row = int(np.asarray(group["actions"].attrs.get("env_steps_per_row", 1)).item())
         if len(actions) == length:
-            actions = actions[:-1]  # one action per observation in the layout; the last leads nowhere stored
-        elif len(actions) != length - 1:
+            # One row per observation in the layout (the last leads nowhere stored); evta's frame-skip files
+            # hold each gap's env-step actions in one row.
+            steps = group["actions"].attrs.get("env_steps")
+            try:
+                actions = actions_from_rows(actions, per_row, None if steps is None else int(steps))
+            except ValueError as exc:
+                raise FormatError(f"{where}: field 'actions': {exc} (attribute 'env_steps_per_row')") from exc
+        elif len(actions) != length - 1 or per_row != 1:
             raise FormatError(f"{where}: field 'actions' has {len(actions)} rows for {length} observations")
     meta: dict[str, Any] = {"source": "hdf5", "file": str(file), "traj_key": name}
     if "task_index" in attrs:
@@ -283,8 +294,16 @@ def write_paper_hdf5(episodes: Iterable[Episode], path: str | os.PathLike, key_m
                 group.create_dataset("rewards", data=rewards)
                 group.create_dataset("dones", data=dones)
                 if episode.actions is not None:
-                    pad = np.zeros((max(length - len(episode.actions), 0), episode.actions.shape[1]), np.float32)
-                    group.create_dataset("actions", data=np.concatenate([episode.actions, pad]))
+                    per_row = steps_per_row(episode)
+                    if per_row is None:
+                        raise ValueError(f"episode {count - 1} ({episode.name or episode.task!r}): field 'actions': "
+                                         f"{len(episode.actions)} actions for {length} frames stored every "
+                                         f"{episode.frame_skip} env steps fill neither one row per frame nor one "
+                                         "action per env step; no file was written")
+                    actions = group.create_dataset("actions", data=action_rows(episode, per_row))
+                    if per_row != 1:
+                        actions.attrs["env_steps_per_row"] = per_row
+                        actions.attrs["env_steps"] = len(episode.actions)
                 group.attrs["success"] = bool(episode.success)
                 group.attrs["task_prompt"] = episode.task
                 group.attrs["task_index"] = task_index.setdefault(episode.task, len(task_index))
