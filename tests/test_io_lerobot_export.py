@@ -107,13 +107,17 @@ def frame_errors(decoded: np.ndarray, source: np.ndarray) -> tuple[float, int]:
 
 
 # ---------------------------------------------------------------------------------------------- round trip
-def test_round_trip_store_lerobot_store(tmp_path, capsys):
+@pytest.mark.parametrize("version", ["3.0", "2.1"])
+def test_round_trip_store_lerobot_store(tmp_path, capsys, version):
     from evta.cli import main
 
     store = make_store(tmp_path / "store")
     root = tmp_path / "lerobot"
-    assert main(["export", "--format", "lerobot", "--store", str(store.root), "--out", str(root)]) == 0
-    assert "4 episodes" in capsys.readouterr().out
+    assert main(["export", "--format", "lerobot", "--store", str(store.root), "--out", str(root),
+                 "--lerobot-version", version]) == 0
+    assert f"4 episodes (29 frames, 2 tasks) from {store.root} to {root} as a LeRobot v{version} dataset" in \
+        capsys.readouterr().out
+    assert json.loads((root / "meta" / "info.json").read_text())["codebase_version"] == f"v{version}"
     back = tmp_path / "back"
     assert main(["import", "--format", "lerobot", str(root), "--out", str(back)]) == 0
     imported = open_store(back)
@@ -137,6 +141,37 @@ def test_round_trip_store_lerobot_store(tmp_path, capsys):
         assert episode.meta["policy"] == "noisy-expert" and episode.meta["seed"] == original.meta["seed"]
         assert episode.meta["source"] == "import:lerobot" and episode.meta["dataset"] == str(root.resolve())
     assert [r["success"] for r in imported.records] == [s[2] for s in SPECS]
+
+
+def test_v21_layout_for_2x_readers(tmp_path):
+    """lerobot 2.1 (lerobot/common/datasets/utils.py): one data file and one video per episode at the info.json
+    templates, meta/episodes.jsonl, episodes_stats.jsonl and tasks.jsonl one JSON object a line."""
+    store, root = export(tmp_path, version="2.1")
+    info = load(root, "info.json")
+    assert info["data_path"] == "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+    assert info["video_path"] == "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"], info["total_videos"],
+            info["total_chunks"]) == (4, 29, 2, 8, 1)
+    lines = (root / "meta" / "episodes.jsonl").read_text().splitlines()
+    rows = [json.loads(line) for line in lines]
+    assert [(r["episode_index"], r["tasks"], r["length"]) for r in rows] == \
+        [(i, [task], n) for i, (task, n, *_) in enumerate(SPECS)]
+    assert [r["evta/target"] for r in rows] == [s[3] for s in SPECS]
+    tasks = [json.loads(line) for line in (root / "meta" / "tasks.jsonl").read_text().splitlines()]
+    assert tasks == [{"task_index": 0, "task": "push the puck"}, {"task_index": 1, "task": "open the drawer"}]
+    stats = [json.loads(line) for line in (root / "meta" / "episodes_stats.jsonl").read_text().splitlines()]
+    assert [s["episode_index"] for s in stats] == [0, 1, 2, 3]
+    assert set(stats[0]["stats"]["observation.state"]) == {"min", "max", "mean", "std", "count"}
+    for i, (_, n, *_) in enumerate(SPECS):
+        data = pq.read_table(root / f"data/chunk-000/episode_{i:06d}.parquet")
+        assert data.column("episode_index").to_pylist() == [i] * n
+        assert data.column("frame_index").to_pylist() == list(range(n))
+        for key in ("corner", "gripperPOV"):
+            video = root / f"videos/chunk-000/observation.images.{key}/episode_{i:06d}.mp4"
+            with av.open(str(video)) as container:   # each episode's video starts at 0 s
+                times = [float(f.pts * f.time_base) for f in container.decode(video=0)]
+            np.testing.assert_allclose(times, np.arange(n) / FPS, atol=1e-6)
+    assert not (root / "meta" / "episodes").exists() and not (root / "meta" / "tasks.parquet").exists()
 
 
 def test_frames_are_not_shifted(tmp_path):

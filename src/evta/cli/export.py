@@ -1,5 +1,5 @@
 """``evta export``: write an episode store as the paper's HDF5 rollouts (``traj_<i>`` groups, the default;
-:func:`evta.data.io.hdf5.write_paper_hdf5`) or as a LeRobot v3.0 dataset (``--format lerobot``;
+:func:`evta.data.io.hdf5.write_paper_hdf5`) or as a LeRobot v3.0 dataset (``--format lerobot``, layout v3.0 or ``--lerobot-version 2.1``;
 :func:`evta.data.io.lerobot_export.write_lerobot`)."""
 
 from __future__ import annotations
@@ -43,6 +43,10 @@ class ExportConfig:
     actions: bool = opt(True, "lerobot only: write the action feature when the first episode has actions: one "
                               "row per frame, holding the frame_skip env steps' actions to the next frame "
                               "(--no-actions: leave it out)")
+    lerobot_version: str = opt("3.0", "lerobot only: the dataset layout (3.0: several episodes per file, what "
+                                      "current LeRobotDataset writes; 2.1: one file per episode and "
+                                      "meta/episodes.jsonl, for readers of LeRobot 2.x datasets)",
+                               choices=["3.0", "2.1"])
     robot_type: str | None = opt(None, "lerobot only: robot_type recorded in meta/info.json")
     overwrite: bool = opt(False, "lerobot only: replace an existing dataset at --out")
 
@@ -63,6 +67,7 @@ def _refuse_foreign_options(cfg: ExportConfig) -> None:
                                        ("--crf", cfg.crf is not None), ("--pix-fmt", cfg.pix_fmt is not None),
                                        ("--no-actions", not cfg.actions),
                                        ("--robot-type", cfg.robot_type is not None),
+                                       ("--lerobot-version", cfg.lerobot_version != "3.0"),
                                        ("--overwrite", cfg.overwrite)) if on]
     if given:
         raise ValueError(f"{', '.join(given)}: not an option of --format {cfg.format}")
@@ -84,9 +89,9 @@ def run(args: argparse.Namespace) -> int:
         summary = write_lerobot(episodes, cfg.out, fps=cfg.fps, key_map=key_map, vcodec=cfg.vcodec,
                                 crf=DEFAULT_CRF if cfg.crf is None else cfg.crf, pix_fmt=cfg.pix_fmt,
                                 actions=None if cfg.actions else False, robot_type=cfg.robot_type,
-                                overwrite=cfg.overwrite)
+                                overwrite=cfg.overwrite, version=cfg.lerobot_version)
         print(f"exported {summary.episodes} episodes ({summary.frames} frames, {summary.tasks} tasks) from "
-              f"{cfg.store} to {cfg.out} as a LeRobot v3.0 dataset"
+              f"{cfg.store} to {cfg.out} as a LeRobot v{cfg.lerobot_version} dataset"
               + (f"; videos {', '.join(summary.video_keys)} encoded with {summary.encoder}" if summary.video_keys
                  else ""))
         if summary.actions_left_out:

@@ -76,6 +76,7 @@ from evta.data.io.lerobot import (  # read back there
 )
 
 CODEBASE_VERSION = "v3.0"
+VERSIONS = ("3.0", "2.1")
 CHUNKS_SIZE = 1000                     # files per chunk directory (LeRobot's default)
 DATA_FILES_SIZE_IN_MB = 100            # a data parquet file is closed once it holds this much
 VIDEO_FILES_SIZE_IN_MB = 200           # an mp4 file is closed once it holds this much
@@ -85,6 +86,10 @@ DEFAULT_GOP = 2
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+# v2.1: one data file and one video per episode (file f of chunk c holds episode c * chunks_size + f).
+DATA_PATH_V21 = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+VIDEO_PATH_V21 = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+V21_STAT_KEYS = ("min", "max", "mean", "std", "count")   # what lerobot 2.x's episodes_stats.jsonl holds
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 # Encoders in order of preference, per codec family (names as av.codecs_available lists them).
 ENCODERS = {"h264": ("libx264",), "av1": ("libsvtav1", "libaom-av1")}
@@ -132,6 +137,12 @@ def feature_names(episode: Episode, key_map: dict[str, str] | None) -> dict[str,
             raise ExportError(f"observations {taken[name]!r} and {key!r} both become LeRobot feature {name!r}")
         taken[name] = key
     return out
+
+
+def _file_path(root: Path, template: str, chunk: int, file: int, chunks_size: int, **fields: Any) -> Path:
+    """``template`` (v3.0 chunk/file or v2.1 episode numbering) for file ``file`` of chunk ``chunk``."""
+    return root / template.format(chunk_index=chunk, file_index=file, episode_chunk=chunk,
+                                  episode_index=chunk * chunks_size + file, **fields)
 
 
 def _next_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
@@ -268,7 +279,7 @@ class _ParquetFiles:
         pa = require("pyarrow")
         pq = require("pyarrow.parquet")
         if self.writer is None:
-            path = self.root / self.template.format(chunk_index=self.chunk, file_index=self.file)
+            path = _file_path(self.root, self.template, self.chunk, self.file, self.chunks_size)
             path.parent.mkdir(parents=True, exist_ok=True)
             self.writer = pq.ParquetWriter(path, self.pending[0].schema, compression="snappy")
         schema = self.writer.schema
@@ -296,8 +307,8 @@ class _VideoFiles:
     ``limit_mb``. Frame ``i`` of a file has presentation time exactly ``i / fps``."""
 
     def __init__(self, root: Path, video_key: str, shape: tuple[int, int], fps: int, encoder: str,
-                 pix_fmt: str, crf: int, gop: int, limit_mb: float, chunks_size: int):
-        self.root, self.key, self.fps = root, video_key, fps
+                 pix_fmt: str, crf: int, gop: int, limit_mb: float, chunks_size: int, template: str = VIDEO_PATH):
+        self.root, self.key, self.fps, self.template = root, video_key, fps, template
         self.height, self.width = shape
         self.encoder, self.pix_fmt, self.crf, self.gop = encoder, pix_fmt, crf, gop
         self.limit = limit_mb * 1024 * 1024
@@ -320,7 +331,7 @@ class _VideoFiles:
 
     def _open(self) -> None:
         av = require("av")
-        path = self.root / VIDEO_PATH.format(video_key=self.key, chunk_index=self.chunk, file_index=self.file)
+        path = _file_path(self.root, self.template, self.chunk, self.file, self.chunks_size, video_key=self.key)
         path.parent.mkdir(parents=True, exist_ok=True)
         self.container = av.open(str(path), "w")
         self.stream = self.container.add_stream(self.encoder, rate=self.fps, options=self._options())
@@ -551,8 +562,13 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
                   pix_fmt: str | None = None, gop: int = DEFAULT_GOP, actions: bool | None = None,
                   robot_type: str | None = None, overwrite: bool = False, chunks_size: int = CHUNKS_SIZE,
                   data_files_size_in_mb: float = DATA_FILES_SIZE_IN_MB,
-                  video_files_size_in_mb: float = VIDEO_FILES_SIZE_IN_MB) -> ExportSummary:
-    """Write ``episodes`` as the LeRobot v3.0 dataset ``root`` (see the module docstring for the layout).
+                  video_files_size_in_mb: float = VIDEO_FILES_SIZE_IN_MB, version: str = "3.0") -> ExportSummary:
+    """Write ``episodes`` as the LeRobot v3.0 dataset ``root`` (see the module docstring for the layout), or
+    with ``version="2.1"`` as a v2.1 one for readers of the 2.x layout: one data file and one video per
+    episode (``data/chunk-000/episode_000000.parquet``, ``videos/chunk-000/<key>/episode_000000.mp4``, each
+    video starting at 0 s), ``meta/episodes.jsonl`` (the episode rows, evta's fields included),
+    ``meta/episodes_stats.jsonl``, ``meta/tasks.jsonl``; the data columns and ``info.json`` features are
+    the same as v3.0's.
 
     ``fps``: the dataset's frame rate (timestamps are ``frame_index / fps``); by default the first episode's
     ``meta["fps"]`` when it is a whole number, else 10. ``key_map``: evta key -> LeRobot name (``corner ->
@@ -568,6 +584,9 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
     root = Path(root).resolve()
     if root.exists() and not (root.is_dir() and not any(root.iterdir())) and not overwrite:
         raise ExportError(f"{root}: already exists; choose a new directory or pass overwrite=True (--overwrite)")
+    if version not in VERSIONS:
+        raise ValueError(f"version {version!r}: expected one of {VERSIONS}")
+    v21 = version == "2.1"
     if int(chunks_size) < 1 or data_files_size_in_mb <= 0 or video_files_size_in_mb <= 0:
         raise ValueError("chunks_size, data_files_size_in_mb and video_files_size_in_mb must be positive")
     if fps is not None and (int(fps) != fps or fps <= 0):
@@ -589,10 +608,13 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    data = _ParquetFiles(tmp, DATA_PATH, data_files_size_in_mb, chunks_size)
+    # v2.1 files hold one episode each: a size limit of 0 starts a new file for every episode.
+    data = _ParquetFiles(tmp, DATA_PATH_V21 if v21 else DATA_PATH, 0 if v21 else data_files_size_in_mb, chunks_size)
     meta_files = _ParquetFiles(tmp, EPISODES_PATH, data_files_size_in_mb, chunks_size, batch=256)
     videos = {key: _VideoFiles(tmp, schema.names[key], shape[:2], fps, encoder or "", schema.pix_fmt[key], crf, gop,
-                               video_files_size_in_mb, chunks_size) for key, shape in schema.images.items()}
+                               0 if v21 else video_files_size_in_mb, chunks_size,
+                               VIDEO_PATH_V21 if v21 else VIDEO_PATH) for key, shape in schema.images.items()}
+    jsonl: dict[str, list[str]] = {"episodes.jsonl": [], "episodes_stats.jsonl": []}
     tasks: dict[str, int] = {}
     stats: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in schema.features}
     frames = count = left_out = 0
@@ -634,6 +656,14 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
                         EVTA_META: json.dumps(episode.meta, default=str, sort_keys=True),
                         EVTA_ACTION_STEPS: len(episode.actions) if schema.actions else 0})
             frame_skips.add(int(episode.frame_skip))
+            if v21:
+                jsonl["episodes.jsonl"].append(json.dumps({k: v for k, v in row.items() if not k.startswith(
+                    ("stats/", "data/", "videos/", "dataset_"))}))
+                jsonl["episodes_stats.jsonl"].append(json.dumps({"episode_index": index, "stats": {
+                    name: {k: ep_stats[name][k].tolist() for k in V21_STAT_KEYS} for name in schema.features}}))
+                frames += episode.num_frames
+                count += 1
+                continue
             # meta/episodes/{chunk,file}_index: the file this row lands in (placed before it is written).
             probe = pa.Table.from_pylist([row])
             m_chunk, m_file = meta_files.place(probe.nbytes)
@@ -646,15 +676,26 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
         for writer in videos.values():
             writer.close()
         mark_features(schema.features, frame_skips)
-        info = {
-            "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": count,
-            "total_frames": frames, "total_tasks": len(tasks), "chunks_size": int(chunks_size),
-            "data_files_size_in_mb": data_files_size_in_mb, "video_files_size_in_mb": video_files_size_in_mb,
-            "fps": fps, "splits": {"train": f"0:{count}"}, "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH if videos else None, "features": schema.features,
-        }
-        pq = require("pyarrow.parquet")
-        pq.write_table(tasks_table(list(tasks)), tmp / "meta" / "tasks.parquet")
+        if v21:
+            info = {"codebase_version": "v2.1", "robot_type": robot_type, "total_episodes": count,
+                    "total_frames": frames, "total_tasks": len(tasks), "total_videos": count * len(videos),
+                    "total_chunks": (count - 1) // int(chunks_size) + 1, "chunks_size": int(chunks_size),
+                    "fps": fps, "splits": {"train": f"0:{count}"}, "data_path": DATA_PATH_V21,
+                    "video_path": VIDEO_PATH_V21 if videos else None, "features": schema.features}
+            jsonl["tasks.jsonl"] = [json.dumps({"task_index": i, "task": t}) for t, i in tasks.items()]
+            (tmp / "meta").mkdir(exist_ok=True)
+            for name, lines in jsonl.items():
+                (tmp / "meta" / name).write_text("".join(line + "\n" for line in lines))
+        else:
+            info = {
+                "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": count,
+                "total_frames": frames, "total_tasks": len(tasks), "chunks_size": int(chunks_size),
+                "data_files_size_in_mb": data_files_size_in_mb, "video_files_size_in_mb": video_files_size_in_mb,
+                "fps": fps, "splits": {"train": f"0:{count}"}, "data_path": DATA_PATH,
+                "video_path": VIDEO_PATH if videos else None, "features": schema.features,
+            }
+            pq = require("pyarrow.parquet")
+            pq.write_table(tasks_table(list(tasks)), tmp / "meta" / "tasks.parquet")
         (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
         dataset_stats = {name: aggregate_stats(per) for name, per in stats.items()}
         (tmp / "meta" / "stats.json").write_text(json.dumps(_jsonable(dataset_stats), indent=4) + "\n")
