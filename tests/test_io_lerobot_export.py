@@ -5,6 +5,9 @@ file it follows."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -599,3 +602,35 @@ def test_image_stats_equal_sorting_every_pixel():
         np.testing.assert_allclose(stats[f"q{round(q * 100):02d}"][:, 0, 0], np.quantile(flat, q, axis=0),
                                    rtol=1e-12, atol=1e-12)
     assert stats["count"].tolist() == [6]
+
+
+# ---------------------------------------------------------------------------------------------- scripts
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+LEROBOT_PYTHON = Path(os.environ.get("LEROBOT_PYTHON", "/tmp/lerobot-venv/bin/python"))
+
+
+def test_video_round_trip_script_measures_the_export(tmp_path):
+    store = make_store(tmp_path / "store")
+    out = tmp_path / "round_trip.json"
+    done = subprocess.run([sys.executable, str(SCRIPTS / "video_round_trip.py"), "--store", str(store.root),
+                           "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    results = {r["encoding"]: r for r in json.loads(out.read_text())["results"]}
+    default = results["H.264 yuv444p crf 18 (default)"]
+    assert default["frames"] == 2 * sum(s[1] for s in SPECS)
+    assert 0 < default["mean_error"] < MEAN_ERROR_BOUND and default["worst_pixel_error"] < PIXEL_ERROR_BOUND
+    assert results["H.264 yuv444p crf 0"]["worst_pixel_error"] <= 2 < default["worst_pixel_error"]
+    assert "H.264 yuv444p crf 18 (default)" in done.stdout
+
+
+@pytest.mark.skipif(not LEROBOT_PYTHON.exists(), reason="lerobot 0.6.1 is not installed in a separate environment "
+                                                        "(see scripts/lerobot_stats_check.py; LEROBOT_PYTHON)")
+def test_stats_equal_lerobot_061_aggregate_stats(tmp_path):
+    out = tmp_path / "stats.json"
+    done = subprocess.run([sys.executable, str(SCRIPTS / "lerobot_stats_check.py"), "--lerobot-python",
+                           str(LEROBOT_PYTHON), "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    result = json.loads(out.read_text())
+    assert result["lerobot_version"] == "0.6.1" and result["within_tolerance"]
+    assert {r["stat"] for r in result["aggregate"]} >= {"q01", "q50", "q99"}
+    assert max(r["max_abs_diff"] for r in result["aggregate"]) <= 1e-6

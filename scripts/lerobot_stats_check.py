@@ -5,7 +5,7 @@ lerobot pins a torch this project cannot sit beside, so its side runs in a separ
     python3.12 -m venv /tmp/lerobot-venv
     /tmp/lerobot-venv/bin/pip install "numpy<2.3" pyarrow
     /tmp/lerobot-venv/bin/pip install --no-deps lerobot==0.6.1
-    .venv/bin/python bench/lerobot_stats_check.py --lerobot-python /tmp/lerobot-venv/bin/python
+    .venv/bin/python scripts/lerobot_stats_check.py --lerobot-python /tmp/lerobot-venv/bin/python
 
 This exports uneven synthetic episodes (1 to 40 frames, two cameras, a state vector, actions) with evta,
 then runs itself under ``--lerobot-python`` with ``--compare``: there it reads the export's per-episode
