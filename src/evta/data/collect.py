@@ -40,6 +40,8 @@ DEFAULT_EXPERT_CAP = 150  # experts on the preset tasks succeed within ~120 step
 #: two stored steps runs on to the next one (stored timing says nothing of the outcome) and observations
 #: carry ``proprio``. Episodes without the field predate it (version 1).
 COLLECTION_VERSION = 2
+#: Names of :data:`evta.envs.metaworld.CAMERA_CONFIGS` (kept here so that ``--help`` does not import MetaWorld).
+CAMERA_CONFIG_NAMES = ("rlinf-metaworld",)
 
 
 def episode_seed(seed: int, task: str, index: int, namespace: str = "collect") -> int:
@@ -121,7 +123,7 @@ def _run_one(job: tuple[str, int, int]):
         cap = episode_cap(task, cfg["policy"], cfg["max_steps"], cfg["schedule"])
         _WORKER["envs"][task] = MetaWorldEnv(task, cameras=cfg["cameras"], size=cfg["size"], max_steps=cap,
                                              seed=cfg["seed"], render_every=cfg["frame_skip"],
-                                             layouts=cfg["layouts"])
+                                             layouts=cfg["layouts"], camera_config=cfg.get("camera_config"))
         _WORKER["policies"][task] = make_policy(cfg["policy"], task, seed=seed, schedule=cfg["schedule"])
     env, policy = _WORKER["envs"][task], _WORKER["policies"][task]
     episode = rollout(env, policy, seed=seed, frame_skip=cfg["frame_skip"])
@@ -132,17 +134,36 @@ def _run_one(job: tuple[str, int, int]):
 # ---------------------------------------------------------------------- parent side
 def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "noisy",
             episodes_per_task: int = 50, seed: int = 0, workers: int = 2, frame_skip: int = 1,
-            cameras: Sequence[str] = ("corner", "gripperPOV"), size: int = 64, max_steps: int | None = None,
+            cameras: Sequence[str] | None = None, size: int | None = None, max_steps: int | None = None,
             round: int | None = None, progress: bool = True,
-            schedule: str | os.PathLike | None = None, layouts: str = "mt1") -> EpisodeStore:
+            schedule: str | os.PathLike | None = None, layouts: str = "mt1",
+            camera_config: str | None = None) -> EpisodeStore:
     """Collect ``episodes_per_task`` rollouts of ``policy`` for each task into the store at ``store_path``.
 
     Caps and noise settings come from the noise schedule file ``schedule`` (default: the packaged one).
     ``layouts``: ``"mt1"`` (MetaWorld's 50 object/goal layouts per collection seed) or ``"fresh"`` (a new
     layout every episode; see :mod:`evta.envs.metaworld`). One store holds one kind.
+    ``cameras`` (default corner and gripperPOV) and ``size`` (default 64) pick evta's fast-rendered cameras;
+    ``camera_config`` names a camera configuration instead (:data:`evta.envs.metaworld.CAMERA_CONFIGS`, e.g.
+    ``"rlinf-metaworld"``), which sets the camera, the image size and the reset; each episode's meta records it.
     """
-    from evta.envs.metaworld import LAYOUTS, task_text
+    from evta.envs.metaworld import LAYOUTS, MAX_PATH_LENGTH, task_text
+    from evta.envs.metaworld import camera_config as find_camera_config
     from evta.envs.tasks import resolve_tasks
+
+    config_spec = None
+    if camera_config is not None:
+        config_spec = find_camera_config(camera_config)
+        given = [name for name, value in (("cameras", cameras), ("size", size)) if value is not None]
+        if given:
+            raise ValueError(f"camera config {camera_config!r} sets the camera and the image size; leave "
+                             f"{' and '.join(given)} unset")
+        image_shapes = {config_spec.key: [*config_spec.size, 3]}
+    else:
+        cameras = ("corner", "gripperPOV") if cameras is None else tuple(cameras)
+        size = 64 if size is None else size
+        image_shapes = {cam: [int(size), int(size), 3] for cam in cameras}
+    reset_steps = config_spec.reset_steps if config_spec is not None else 0
 
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}: choose one of {POLICIES}")
@@ -159,6 +180,10 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     for task in tasks:  # fail before any worker starts
         task_text(task)
         cap = episode_cap(task, policy, max_steps, schedule)
+        if cap + reset_steps > MAX_PATH_LENGTH:
+            raise ValueError(f"task {task}: the episode cap {cap} and camera config {camera_config!r}'s "
+                             f"{reset_steps} reset steps exceed MetaWorld's {MAX_PATH_LENGTH} steps; give "
+                             f"--max-steps {MAX_PATH_LENGTH - reset_steps} or less")
         if cap % frame_skip:
             source = "given as max_steps" if max_steps is not None else "from the noise schedule"
             raise ValueError(f"task {task}: the episode cap {cap} ({source}) is not a multiple of frame_skip "
@@ -178,7 +203,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
                          "be mixed in one store (use another --out)")
     from evta.envs.metaworld import PROPRIO_DIM, STATE_DIM
 
-    expected = {cam: {"kind": "image", "shape": [int(size), int(size), 3]} for cam in cameras}
+    expected = {key: {"kind": "image", "shape": shape} for key, shape in image_shapes.items()}
     expected["proprio"] = {"kind": "vector", "shape": [PROPRIO_DIM]}
     expected["state"] = {"kind": "vector", "shape": [STATE_DIM]}
     for r in store.records:
@@ -202,8 +227,11 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
             if (task, s, policy_name) not in done:
                 jobs.append((task, i, s))
     skipped = len(tasks) * episodes_per_task - len(jobs)
-    config = {"policy": policy, "max_steps": max_steps, "cameras": tuple(cameras), "size": int(size),
-              "seed": int(seed), "frame_skip": int(frame_skip), "schedule": schedule, "layouts": layouts}
+    config = {"policy": policy, "max_steps": max_steps, "cameras": None if cameras is None else tuple(cameras),
+              "size": None if size is None else int(size), "seed": int(seed), "frame_skip": int(frame_skip),
+              "schedule": schedule, "layouts": layouts, "camera_config": camera_config}
+    # Recorded in each episode's meta only where one is used, so default collections stay byte for byte as before.
+    extra_meta = {"camera_config": camera_config} if camera_config is not None else {}
     bar = progress_bar(total=len(jobs), desc=f"collect {policy}", unit="ep", disable=not progress,
                        postfix={"skipped": skipped})
     successes = frames = 0
@@ -211,7 +239,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     def write(episode) -> None:
         nonlocal successes, frames
         store.append(episode, source="metaworld", policy=policy_name, round=round, seed=episode.meta["seed"],
-                     collection_version=COLLECTION_VERSION, layouts=layouts)
+                     collection_version=COLLECTION_VERSION, layouts=layouts, **extra_meta)
         successes += int(episode.success)
         frames += episode.num_frames
         bar.update(1)
@@ -257,6 +285,10 @@ class CollectConfig:
                              "between two runs on to the next), so the cap must be a multiple of k")
     size: int = opt(64, "image height and width")
     cameras: list[str] = opt(["corner", "gripperPOV"], "cameras to render; none for state only")
+    camera_config: str | None = opt(None, "render another framework's view instead of --cameras/--size: "
+                                          "rlinf-metaworld (RLinf's MetaWorld env: camera 2 moved, 480x480, rotated "
+                                          "180 degrees, stored as 'main', first observation after 16 zero-action "
+                                          "steps)", choices=list(CAMERA_CONFIG_NAMES), metavar="NAME")
     max_steps: int | None = opt(None, "episode cap, a multiple of --frame-skip (default: the calibrated cap of each "
                                       "task)")
     schedule: str | None = opt(None, "noise schedule JSON from `evta calibrate` (default: the one packaged with "

@@ -158,6 +158,8 @@ class CameraConfig:
     """Rotate the rendered image by 180 degrees (flip rows and columns)."""
     reset_steps: int
     """Zero-action env steps between reset and the first observation; they do not count as episode steps."""
+    action_dtype: str = "float64"
+    """The dtype actions step MetaWorld in (its arithmetic differs in the last bits between float32 and float64)."""
 
 
 RLINF_METAWORLD = CameraConfig(
@@ -171,6 +173,7 @@ RLINF_METAWORLD = CameraConfig(
     size=(480, 480),  # MetaWorld's default render size, which RLinf does not change
     rotate_180=True,
     reset_steps=16,  # RLinf's reset: 15 zero-action steps, then one more before its first observation
+    action_dtype="float32",  # RLinf steps MetaWorld with its policies' float32 actions, as given
 )
 """What RLinf 0.3.0's ``rlinf.envs.metaworld.MetaWorldEnv`` gives its policy and reward model."""
 
@@ -366,7 +369,8 @@ class MetaWorldEnv(gym.Env):
         return self._observation(state, rendered=True), info
 
     def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        dtype = np.float64 if self.camera_config is None else self.camera_config.action_dtype
+        action = np.clip(np.asarray(action, dtype=dtype), -1.0, 1.0)
         state, reward, terminated, truncated, info = self._env.step(action)
         self._steps += 1
         success = bool(info.get("success", 0.0) >= 1.0)
