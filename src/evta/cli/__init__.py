@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import": ("evta.cli.import_data", "import LeRobot / HDF5 datasets into an episode store"),
     "export": ("evta.cli.export", "export an episode store to the paper's HDF5 layout or a LeRobot v3.0 dataset"),
     "serve": ("evta.cli.serve", "serve batched scoring over HTTP"),
+    "convert-release": ("evta.cli.convert_release", "convert a checkpoint of the authors' released eVTA0 code into an evta model directory"),
 }
 
 

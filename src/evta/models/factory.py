@@ -60,6 +60,10 @@ def checkpoint_kind(directory: str | os.PathLike) -> str:
         raise _error(f"{small}: no such checkpoint file (nor {adapter.name}): the model directory {directory} "
                      "does not exist")
     if not directory.is_dir():
+        if directory.suffix in (".pth", ".pt"):
+            raise _error(f"{directory}: a torch.save file, not an evta model directory; a checkpoint of the "
+                         f"released eVTA0 code converts once with: evta convert-release {directory} --out DIR "
+                         "--cameras THIRD_PERSON [WRIST]")
         raise _error(f"{directory}: not a model directory but a file (a model directory holds {files})")
     present = [k for k, (weights, _) in _KINDS.items() if (directory / weights).is_file()]
     recorded = next((k for k, (_, fmt) in _KINDS.items() if fmt == _config_format(directory)), None)
@@ -70,6 +74,11 @@ def checkpoint_kind(directory: str | os.PathLike) -> str:
     if present:
         raise _error(f"{directory}: holds both {files} and no config.json naming one; keep one checkpoint per "
                      "directory")
+    released = sorted(p.name for p in directory.iterdir() if p.suffix in (".pth", ".pt"))
+    if released:  # the authors' released code saves checkpoint_epoch_{n}.pth files
+        raise _error(f"{directory}: holds {', '.join(released[:3])}, not an evta checkpoint; a checkpoint of the "
+                     f"released eVTA0 code converts once with: evta convert-release {directory / released[-1]} "
+                     "--out DIR --cameras THIRD_PERSON [WRIST]")
     raise _error(f"{directory}: not an evta model directory: it holds {_holds(directory)}, not {files} "
                  "(written by save_pretrained / evta train / evta train-dist)")
 

@@ -52,7 +52,13 @@ PAPER_PROMPT = (
     "token.")
 """The instruction prompt of the paper's appendix B."""
 
+RELEASE_PROMPT = PAPER_PROMPT.replace("[0,1]", "[0, 1]")
+"""The same instruction as the authors' released code words it (``[0, 1]`` with a space)."""
+
 REWARD_TOKEN = "[REWARD]"
+RELEASE_REWARD_TOKEN = "<|reward_token|>"
+"""The reward token's name in the authors' released code."""
+PROMPT_STYLES = ("evta", "release")
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 CHECKPOINT_FORMAT = "evta-qwen3vl-reward"
 CHECKPOINT_VERSION = 1
@@ -88,7 +94,17 @@ class Qwen3VLRewardConfig:
     stride: int = 2
     image_size: tuple[int, int] = (256, 256)
     """(H, W) every image is resized to; multiples of 32 (patch 16 × merge 2)."""
-    prompt: str = PAPER_PROMPT
+    prompt: str | None = None
+    """The instruction ``I``; default: the paper's appendix-B prompt in the wording of ``prompt_style``."""
+    prompt_style: str = "evta"
+    """How a window becomes the model's input. ``evta``: system message = the prompt, user = ``Task: … /
+    Observations:`` and the valid frames' images (padding left out), assistant = ``[REWARD]``; images resized
+    to ``image_size``; ``[REWARD]``'s embedding starts as the mean of all rows. ``release``: as the authors'
+    released code builds it (needed to score their checkpoints): one user message holding the prompt,
+    ``Task prompt: …``, every frame of the window (padding as black images) and ``<|reward_token|>``, then the
+    generation prompt; images at their own size through the processor's defaults (``image_size`` is then
+    only the size ``evta rl`` renders at); the token's embedding starts as a copy of its own row. See
+    docs/VLM.md."""
     lora_rank: int = 16
     lora_alpha: int = 32
     lora_dropout: float = 0.05
@@ -106,6 +122,11 @@ class Qwen3VLRewardConfig:
         self.cameras = tuple(self.cameras)
         self.lora_targets = tuple(self.lora_targets)
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
+        if self.prompt_style not in PROMPT_STYLES:
+            raise ValueError(f"Qwen3VLRewardConfig.prompt_style: unknown {self.prompt_style!r} "
+                             f"(one of {list(PROMPT_STYLES)})")
+        if self.prompt is None:
+            self.prompt = RELEASE_PROMPT if self.prompt_style == "release" else PAPER_PROMPT
         if not self.cameras:
             raise ValueError("Qwen3VLRewardConfig.cameras is empty: the VLM reads at least one camera")
         if self.obs_set != "cameras":
@@ -120,11 +141,18 @@ class Qwen3VLRewardConfig:
         if self.dtype not in ("auto", "bfloat16", "float16", "float32"):
             raise ValueError(f"Qwen3VLRewardConfig.dtype: unknown {self.dtype!r}")
 
+    @property
+    def reward_token(self) -> str:
+        return RELEASE_REWARD_TOKEN if self.prompt_style == "release" else REWARD_TOKEN
+
     def protocol(self) -> dict[str, Any]:
         """What a checkpoint must agree on to be used for given data."""
-        return {"window": self.window, "stride": self.stride, "prompt": self.prompt, "cameras": list(self.cameras),
-                "obs_set": self.obs_set, "image_size": list(self.image_size), "template_version": TEMPLATE_VERSION,
-                "reward_token": REWARD_TOKEN}
+        out = {"window": self.window, "stride": self.stride, "prompt": self.prompt, "cameras": list(self.cameras),
+               "obs_set": self.obs_set, "image_size": list(self.image_size), "template_version": TEMPLATE_VERSION,
+               "reward_token": self.reward_token}
+        if self.prompt_style != "evta":  # recorded only when not the default, so older checkpoints still match
+            out["prompt_style"] = self.prompt_style
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -230,10 +258,13 @@ class Qwen3VLRewardModel(SuccessModel):
         self.processor = processor
         self.tokenizer = processor.tokenizer
         self.image_processor = processor.image_processor
-        if REWARD_TOKEN not in self.tokenizer.get_vocab():
-            self.tokenizer.add_special_tokens({"additional_special_tokens": [REWARD_TOKEN]})
-        self.reward_token_id = int(self.tokenizer.convert_tokens_to_ids(REWARD_TOKEN))
-        if self.reward_token_id >= base.get_input_embeddings().weight.shape[0]:
+        self.release_style = config.prompt_style == "release"
+        self.reward_token = config.reward_token
+        if self.reward_token not in self.tokenizer.get_vocab():
+            self.tokenizer.add_special_tokens({"additional_special_tokens": [self.reward_token]})
+        self.reward_token_id = int(self.tokenizer.convert_tokens_to_ids(self.reward_token))
+        resized = self.reward_token_id >= base.get_input_embeddings().weight.shape[0]
+        if resized:
             base.resize_token_embeddings(len(self.tokenizer), mean_resizing=False)
         self.base_fingerprint = base_fingerprint(base, self.tokenizer)
         for p in base.parameters():
@@ -252,7 +283,13 @@ class Qwen3VLRewardModel(SuccessModel):
 
         hidden = base.config.text_config.hidden_size
         with torch.no_grad():
-            init = base.get_input_embeddings().weight.float().mean(0)
+            rows = base.get_input_embeddings().weight
+            if not self.release_style:
+                init = rows.float().mean(0)
+            elif not resized:  # the released code starts from the token's own row
+                init = rows[self.reward_token_id].float()
+            else:  # a new row: the mean that the released code's mean-resizing draws it around
+                init = rows[:self.reward_token_id].float().mean(0)
         self.reward_embedding = nn.Parameter(init.clone())
         self.head = nn.Linear(hidden, 1)
         self.register_buffer("target_reward_embedding", init.clone())
@@ -273,8 +310,11 @@ class Qwen3VLRewardModel(SuccessModel):
         self.image_token_id = base.config.image_token_id
         ids = self.tokenizer.convert_tokens_to_ids
         self._vision_start, self._vision_end = ids("<|vision_start|>"), ids("<|vision_end|>")
-        self._suffix = self._tokenize(f"<|im_end|>\n<|im_start|>assistant\n{REWARD_TOKEN}")
+        self._suffix = self._tokenize(self._suffix_text())
+        # The reward token's position counted from the end (left padding puts every row's there).
+        self._reward_from_end = len(self._suffix) - self._suffix.index(self.reward_token_id)
         self._prefix_cache: dict[str, list[int]] = {}
+        self._black_cache: dict[tuple, torch.Tensor] = {}
         if device is not None:
             self.to(device)
 
@@ -306,14 +346,23 @@ class Qwen3VLRewardModel(SuccessModel):
         return self._prefix_cache[task]
 
     def prompt_prefix(self, task: str) -> str:
+        """The text before the first image."""
+        if self.release_style:  # one user message: the prompt and "Task prompt: …" as adjacent text parts
+            return f"<|im_start|>user\n{self.config.prompt}Task prompt: {task}"
         return (f"<|im_start|>system\n{self.config.prompt}<|im_end|>\n<|im_start|>user\nTask: {task}\n"
                 "Observations:")
 
+    def _suffix_text(self) -> str:
+        """The text after the last image."""
+        if self.release_style:  # the token ends the user turn; the generation prompt follows it
+            return f"{self.reward_token}<|im_end|>\n<|im_start|>assistant\n"
+        return f"<|im_end|>\n<|im_start|>assistant\n{self.reward_token}"
+
     def prompt_text(self, task: str, num_frames: int) -> str:
-        """The window's text with one ``<|image_pad|>`` per image (the processor expands them)."""
+        """The window's text with one ``<|image_pad|>`` per image (the processor expands them); ``num_frames``
+        counts the frames in the sequence (all ``w`` in the release style, the valid ones otherwise)."""
         image = "<|vision_start|><|image_pad|><|vision_end|>"
-        return (self.prompt_prefix(task) + image * (num_frames * len(self.config.cameras))
-                + f"<|im_end|>\n<|im_start|>assistant\n{REWARD_TOKEN}")
+        return self.prompt_prefix(task) + image * (num_frames * len(self.config.cameras)) + self._suffix_text()
 
     def _adapter_pairs(self) -> list[tuple[nn.Parameter, nn.Parameter]]:
         params = dict(self.peft.named_parameters())
@@ -363,10 +412,14 @@ class Qwen3VLRewardModel(SuccessModel):
         return self.image_processor(images=self._resized(images), return_tensors="pt", **self._size_kwargs())
 
     def _size_kwargs(self) -> dict[str, Any]:
+        if self.release_style:  # the processor's own sizing (min/max pixels of preprocessor_config.json)
+            return {}
         pixels = self.config.image_size[0] * self.config.image_size[1]
         return {"size": {"shortest_edge": pixels, "longest_edge": pixels}}
 
     def _resized(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
+        if self.release_style:  # images go to the processor at their own size
+            return [np.asarray(img) for img in images]
         return resize_images(images, self.config.image_size)
 
     # ---------------------------------------------------------------- the contract
@@ -391,22 +444,60 @@ class Qwen3VLRewardModel(SuccessModel):
             out = visual(inputs["pixel_values"].to(self.device, visual.dtype),
                          grid_thw=inputs["image_grid_thw"].to(self.device), return_dict=True)
         feats = torch.cat([out.pooler_output, *out.deepstack_features], dim=-1)
-        return feats.view(inputs["frames"], len(self.config.cameras) * self.tokens_per_image, -1)
+        if not self.release_style:
+            return feats.view(inputs["frames"], len(self.config.cameras) * self.tokens_per_image, -1)
+        # Native sizes: each camera's token count follows its image size. Row 0 of every frame records the
+        # cameras' (height, width) in patches, so that windows gathered from these features can be laid out.
+        n, cams = inputs["frames"], len(self.config.cameras)
+        grids = inputs["image_grid_thw"].view(n, cams, 3)
+        if not bool((grids == grids[:1]).all()):
+            raise ValueError(f"camera images of one batch differ in size ({sorted({tuple(g) for g in grids.tolist()})}"
+                             " patch grids); each camera's frames must share one size")
+        header = feats.new_zeros(n, 1, feats.shape[-1])
+        header[:, 0, :2 * cams] = grids[0, :, 1:].flatten().to(feats.dtype)
+        return torch.cat([header, feats.view(n, -1, feats.shape[-1])], dim=1)
+
+    def _grids_from_header(self, header: torch.Tensor) -> list[tuple[int, int]]:
+        cams = len(self.config.cameras)
+        values = [int(round(float(v))) for v in header[:2 * cams].tolist()]
+        grids = [(values[2 * c], values[2 * c + 1]) for c in range(cams)]
+        if any(h <= 0 or w <= 0 for h, w in grids):
+            raise ValueError("score_features: the release-style features carry no patch grid in row 0 (features "
+                             "from encode_frames of a release-style model are needed)")
+        return grids
+
+    def _black_frame(self, grids: list[tuple[int, int]], dtype: torch.dtype) -> torch.Tensor:
+        """Visual rows of a frame of black images (the release's left padding) at the given patch grids."""
+        key = (tuple(grids), dtype, str(self.device))
+        if key not in self._black_cache:
+            patch = self.qwen.model.visual.config.patch_size
+            images = [np.zeros((h * patch, w * patch, 3), np.uint8) for h, w in grids]
+            prepared = {**self.image_processor(images=images, return_tensors="pt"), "frames": 1}
+            self._black_cache[key] = self.encode_prepared(prepared)[0, 1:].to(dtype)
+        return self._black_cache[key]
 
     def score_features(self, tasks: Sequence[str], features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``p̂ [B]`` from per-frame visual features ``[B, L, F, d]`` (padded frames are left out)."""
         b, length, f, d = features.shape
         dev = self.device
         mask = mask.bool().to(features.device)
-        k = self.tokens_per_image
-        image_ids = [self._vision_start] + [self.image_token_id] * k + [self._vision_end]
-        sequences, visual_rows, n_images = [], [], 0
+        merge2 = self.merge ** 2
+        sequences, visual_rows, grid_rows = [], [], []
         for i in range(b):
             valid = torch.nonzero(mask[i]).flatten()
-            n_img = int(valid.numel()) * len(self.config.cameras)
-            sequences.append(self._prefix(tasks[i]) + image_ids * n_img + self._suffix)
-            visual_rows.append(features[i, valid].reshape(-1, d))
-            n_images += n_img
+            if self.release_style:  # every frame of the window; padded ones as black images
+                grids = self._grids_from_header(features[i, valid[-1], 0])
+                frames = [features[i, j, 1:] if bool(mask[i, j]) else self._black_frame(grids, features.dtype)
+                          for j in range(length)]
+            else:  # the valid frames only
+                grids = [self.grid[1:]] * len(self.config.cameras)
+                frames = [features[i, j] for j in valid.tolist()]
+            frame_ids = []
+            for h, w in grids:
+                frame_ids += [self._vision_start] + [self.image_token_id] * (h * w // merge2) + [self._vision_end]
+            sequences.append(self._prefix(tasks[i]) + frame_ids * len(frames) + self._suffix)
+            visual_rows.append(torch.cat(frames).reshape(-1, d) if frames else features.new_zeros(0, d))
+            grid_rows += [(1, h, w) for h, w in grids] * len(frames)
         seq_len = max(len(s) for s in sequences)
         pad = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else 0
         input_ids = torch.full((b, seq_len), pad, dtype=torch.long)
@@ -416,7 +507,7 @@ class Qwen3VLRewardModel(SuccessModel):
             attention[i, seq_len - len(s):] = 1
         input_ids, attention = input_ids.to(dev), attention.to(dev)
         image_mask = input_ids == self.image_token_id
-        grid = torch.tensor([self.grid] * n_images, dtype=torch.long, device=dev)
+        grid = torch.tensor(grid_rows, dtype=torch.long, device=dev)
         position_ids, _ = self.qwen.model.get_rope_index(input_ids, mm_token_type_ids=image_mask.int(),
                                                          image_grid_thw=grid, attention_mask=attention)
         rows = torch.cat(visual_rows).to(dev)
@@ -427,7 +518,7 @@ class Qwen3VLRewardModel(SuccessModel):
         out = self.qwen.model.language_model(inputs_embeds=embeds, attention_mask=attention,
                                              position_ids=position_ids, visual_pos_masks=image_mask,
                                              deepstack_visual_embeds=deepstack, use_cache=False)
-        return self._head(out.last_hidden_state[:, -1])
+        return self._head(out.last_hidden_state[:, -self._reward_from_end])
 
     def _head(self, hidden: torch.Tensor) -> torch.Tensor:
         if self._use_target:
@@ -442,12 +533,21 @@ class Qwen3VLRewardModel(SuccessModel):
     def score_direct(self, tasks: Sequence[str], windows: Sequence[Sequence[dict[str, np.ndarray]]]) -> torch.Tensor:
         """Reference path: the processor on each window's images and the stock ``Qwen3VLModel.forward``.
 
-        ``windows[i]`` lists the valid frames of window ``i`` (oldest first), each a ``{camera: image}``
-        dict. Slower than the cached path (the vision tower runs once per window and image); used to
-        check it, and convenient for one-off scoring.
+        ``windows[i]`` lists the frames of window ``i`` (oldest first), each a ``{camera: image}`` dict or
+        ``None`` for a padded frame (left out of the sequence, or a black image of the window's size in the
+        release style). Slower than the cached path (the vision tower runs once per window and image); used
+        to check it, and convenient for one-off scoring.
         """
-        texts = [self.prompt_text(t, len(w)) for t, w in zip(tasks, windows)]
-        images = [frame[k] for w in windows for frame in w for k in self.config.cameras]
+        filled = []
+        for w in windows:
+            real = [frame for frame in w if frame is not None]
+            if self.release_style:
+                black = {k: np.zeros_like(real[-1][k]) for k in self.config.cameras}
+                filled.append([black if frame is None else frame for frame in w])
+            else:
+                filled.append(real)
+        texts = [self.prompt_text(t, len(w)) for t, w in zip(tasks, filled)]
+        images = [frame[k] for w in filled for frame in w for k in self.config.cameras]
         inputs = self.processor(text=texts, images=self._resized(images), padding=True, padding_side="left",
                                 return_tensors="pt", **self._size_kwargs())
         inputs = {k: v.to(self.device) for k, v in inputs.items()}
@@ -455,7 +555,7 @@ class Qwen3VLRewardModel(SuccessModel):
                               pixel_values=inputs["pixel_values"].to(self.qwen.model.visual.dtype),
                               image_grid_thw=inputs["image_grid_thw"], mm_token_type_ids=inputs["mm_token_type_ids"],
                               use_cache=False)
-        return self._head(out.last_hidden_state[:, -1])
+        return self._head(out.last_hidden_state[:, -self._reward_from_end])
 
     def score_windows(self, task: str, observations: dict[str, np.ndarray], indices: np.ndarray,
                       batch_size: int = 256) -> torch.Tensor:
@@ -549,7 +649,7 @@ class Qwen3VLRewardModel(SuccessModel):
         return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "class": type(self).__name__,
                 "config": self.config.to_dict(), "protocol": self.config.protocol(),
                 "base_model": {"name_or_path": self.config.base_model, "fingerprint": self.base_fingerprint},
-                "reward_token": {"text": REWARD_TOKEN, "id": self.reward_token_id},
+                "reward_token": {"text": self.reward_token, "id": self.reward_token_id},
                 "lora": {"r": self.config.lora_rank, "alpha": self.config.lora_alpha,
                          "dropout": self.config.lora_dropout, "targets": list(self.config.lora_targets)},
                 "adapters": [ONLINE, TARGET] if include_target else [ONLINE]}
@@ -605,7 +705,7 @@ class Qwen3VLRewardModel(SuccessModel):
             raise CheckpointError(f"{directory}: base model {config.base_model!r} is not the model this checkpoint "
                                   f"was trained on ({header['base_model']['name_or_path']!r}): {mismatch}")
         if model.reward_token_id != header["reward_token"]["id"]:
-            raise CheckpointError(f"{directory}: {REWARD_TOKEN} got token id {model.reward_token_id}, the "
+            raise CheckpointError(f"{directory}: {model.reward_token} got token id {model.reward_token_id}, the "
                                   f"checkpoint used {header['reward_token']['id']} (another tokenizer?)")
         part = lambda prefix: {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}  # noqa: E731
         model.load_trainable_state(part(f"{ONLINE}."), ONLINE, str(directory))

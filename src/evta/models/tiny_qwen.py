@@ -38,6 +38,23 @@ _CORPUS = (
     "Estimate the task completion percentage for each frame. The frames are shuffled.",
 )
 
+# The part of Qwen3-VL's chat format that reward prompts use: ``<|im_start|>{role}\n…<|im_end|>\n`` per
+# message, a list content's text parts joined as they are and each image as one vision placeholder, and
+# the generation prompt ``<|im_start|>assistant\n``. (Written for the tiny tokenizer; the real checkpoint
+# ships its own, fuller template.)
+CHAT_TEMPLATE = (
+    "{% for message in messages %}"
+    "{{ '<|im_start|>' + message['role'] + '\n' }}"
+    "{% if message['content'] is string %}{{ message['content'] }}"
+    "{% else %}{% for part in message['content'] %}"
+    "{% if part['type'] == 'image' %}{{ '<|vision_start|><|image_pad|><|vision_end|>' }}"
+    "{% elif part['type'] == 'text' %}{{ part['text'] }}{% endif %}"
+    "{% endfor %}{% endif %}"
+    "{{ '<|im_end|>\n' }}"
+    "{% endfor %}"
+    "{% if add_generation_prompt %}{{ '<|im_start|>assistant\n' }}{% endif %}"
+)
+
 # Sizes of the tiny model: a forward+backward on a few 64x64 images takes well under a second on CPU.
 TINY_TEXT = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
                  num_key_value_heads=2, head_dim=8)
@@ -91,16 +108,20 @@ def build_tokenizer(vocab_size: int = 512, extra_corpus: tuple[str, ...] = ()) -
                                pad_token="<|endoftext|>", unk_token="<|endoftext|>")
     tokenizer.add_special_tokens({"additional_special_tokens": list(QWEN_SPECIAL_TOKENS)})
     tokenizer.eos_token = "<|im_end|>"
+    tokenizer.chat_template = CHAT_TEMPLATE
     return tokenizer
 
 
-def build_image_processor(image_size: int = 64) -> Any:
-    """Qwen3-VL's image preprocessing (patch 16, temporal patch 2, merge 2, mean/std 0.5) at a small size."""
+def build_image_processor(image_size: int = 64, pixel_range: tuple[int, int] | None = None) -> Any:
+    """Qwen3-VL's image preprocessing (patch 16, temporal patch 2, merge 2, mean/std 0.5) at a small size.
+
+    By default every image is brought to ``image_size²`` pixels; ``pixel_range = (min, max)`` keeps each
+    image near its own size within that range instead, as the real processor's defaults do."""
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-    pixels = image_size * image_size
-    return Qwen2VLImageProcessorPil(patch_size=16, temporal_patch_size=2, merge_size=2, min_pixels=pixels,
-                                    max_pixels=pixels, image_mean=[0.5, 0.5, 0.5], image_std=[0.5, 0.5, 0.5])
+    low, high = pixel_range or (image_size * image_size, image_size * image_size)
+    return Qwen2VLImageProcessorPil(patch_size=16, temporal_patch_size=2, merge_size=2, min_pixels=low,
+                                    max_pixels=high, image_mean=[0.5, 0.5, 0.5], image_std=[0.5, 0.5, 0.5])
 
 
 def build_config(tokenizer: Any, text: dict[str, Any] | None = None, vision: dict[str, Any] | None = None) -> Any:
@@ -128,7 +149,8 @@ def build_config(tokenizer: Any, text: dict[str, Any] | None = None, vision: dic
 
 
 def build_tiny_qwen3vl(directory: str | os.PathLike | None = None, *, seed: int = 0, image_size: int = 64,
-                       text: dict[str, Any] | None = None, vision: dict[str, Any] | None = None) -> Any:
+                       text: dict[str, Any] | None = None, vision: dict[str, Any] | None = None,
+                       pixel_range: tuple[int, int] | None = None) -> Any:
     """Build (model, processor); with ``directory``, save both there and return the directory path.
 
     The saved directory holds ``config.json`` + ``model.safetensors``, the tokenizer files and
@@ -138,7 +160,7 @@ def build_tiny_qwen3vl(directory: str | os.PathLike | None = None, *, seed: int 
     from transformers import GenerationConfig, Qwen3VLForConditionalGeneration
 
     tokenizer = build_tokenizer()
-    image_processor = build_image_processor(image_size)
+    image_processor = build_image_processor(image_size, pixel_range)
     config = build_config(tokenizer, text, vision)
     torch.manual_seed(seed)
     model = Qwen3VLForConditionalGeneration(config).eval()
