@@ -95,3 +95,34 @@ def test_a_finished_run_is_reused_only_where_a_new_run_would_train_the_same():
     assert longer.reproduces(stopped)  # patience ended it before either cap
     assert not dataclasses.replace(cfg, epochs=20).reproduces(stopped)
     assert not dataclasses.replace(cfg, lr=1e-2).reproduces(capped)
+
+
+def test_the_target_network_is_updated_every_k_optimizer_steps(walks, monkeypatch):
+    """θ⁻ ← α·θ + (1−α)·θ⁻ after every K-th optimizer step and at no other: the calls are recorded with the
+    number of optimizer steps taken so far, and the first update moves θ⁻ exactly by that rule."""
+    from evta.models.base import SuccessModel
+
+    (train_eps, _), _ = walks
+    steps, calls = [0], []
+    adam_step = torch.optim.AdamW.step
+    ema_update = SuccessModel.ema_update
+
+    def counted_step(self, *args, **kwargs):
+        steps[0] += 1
+        return adam_step(self, *args, **kwargs)
+
+    def recorded_update(self, target, alpha):
+        before = [p.detach().clone() for p in target.parameters()]
+        ema_update(self, target, alpha)
+        if not calls:
+            for b, p_t, p in zip(before, target.parameters(), self.parameters()):
+                torch.testing.assert_close(p_t, alpha * p.detach() + (1 - alpha) * b)
+            assert any(not torch.equal(b, p) for b, p in zip(before, self.parameters()))  # θ moved from θ⁻
+        calls.append((steps[0], alpha))
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", counted_step)
+    monkeypatch.setattr(SuccessModel, "ema_update", recorded_update)
+    model = train(train_eps[:40], _cfg("td", epochs=3, ema_every=3, ema_alpha=0.25))
+    total = model.training_log["step"]
+    assert total == steps[0] and total >= 9
+    assert calls == [(k, 0.25) for k in range(3, total + 1, 3)]
