@@ -15,8 +15,10 @@ Per task (prepared once, shared by every cell of the task):
    ``--rm-ema-every`` steps). A model whose held-out τ_a is below
    ``--gate`` is reported as missing the gate; its cells are run and marked, never silently pooled.
 
-Then one ``evta rl`` cell per (task, reward, seed): episode-level GRPO for ``--episodes`` interaction
-episodes from the BC start at σ, success on ``--eval-episodes`` fixed evaluation episodes at the end and
+Then one ``evta rl`` cell per (task, reward, seed): ``--algo`` (episode-level GRPO unless told otherwise;
+any algorithm of :mod:`evta.rl.algorithms`, with its ``--<algo>-<field>`` options, e.g. ``--algo ppo
+--ppo-gamma 1`` or ``--grpo-advantage step``) for ``--episodes`` interaction episodes from the BC start at
+σ, success on ``--eval-episodes`` fixed evaluation episodes at the end and
 ``--curve-eval-episodes`` at each curve point. Every cell of a seed sees the same training layouts and
 exploration noise. The summary pairs cells over (task, seed): ``evta − X`` for every other reward and the
 BC start, with the sign-flip test, Holm's correction over the family, and 95 % t intervals (:mod:`evta.eval.stats`).
@@ -53,8 +55,8 @@ from typing import Any
 import numpy as np
 
 from evta.parallel import exit_with_parent
+from evta.rl.reward import REWARDS
 
-REWARDS = ("sparse", "recap", "mc", "progress", "evta", "evta_soft")
 MODEL_METHOD = {"mc": "mc", "progress": "progress", "evta": "td", "evta_soft": "td"}
 CAMERAS = ("corner", "gripperPOV")
 GATE_SEED, RM_SEED, DEMO_SEED = 4_000_000, 3_000_000, 5_000_000
@@ -110,7 +112,7 @@ def obs_root(args: argparse.Namespace, task: str, obs_set: str) -> Path:
 def base_cell(args: argparse.Namespace, task: str):
     from evta.rl.run import CellConfig
 
-    return CellConfig(task=task, reward="sparse", algo="grpo", episodes=args.episodes, out=str(task_root(args, task)),
+    return CellConfig(task=task, reward="sparse", algo=args.algo, episodes=args.episodes, out=str(task_root(args, task)),
                       bc_dir=str(task_root(args, task) / "bc"), max_steps=args.max_steps,
                       eval_episodes=args.eval_episodes, sigma=args.sigma)
 
@@ -206,7 +208,8 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespac
     import torch
 
     from evta.rl.bc import collect_demos
-    from evta.rl.run import RewardSpec, load_or_train_bc
+    from evta.rl.reward import RewardSpec
+    from evta.rl.run import load_or_train_bc
     from evta.training.augment import soft_target_episodes
 
     torch.set_num_threads(1)
@@ -265,8 +268,19 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespac
 
 
 # ----------------------------------------------------------------------------------- cells
+def algorithm(args: argparse.Namespace):
+    """The cells' algorithm, with its ``--<algo>-<field>`` options."""
+    from evta.rl.algorithms import algorithm_from_args
+
+    return algorithm_from_args(args.algo, args)
+
+
 def cell_dir(args: argparse.Namespace, task: str, obs_set: str, reward: str, seed: int) -> Path:
-    return obs_root(args, task, obs_set) / f"{reward}_grpo_e{args.episodes}_seed{seed}"
+    """``<reward>_<algo>[_<option><value>…]_e<episodes>_seed<seed>``: options away from their defaults name the cell."""
+    from evta.rl.algorithms import changed_options
+
+    options = "".join(f"_{k}{v}" for k, v in sorted(changed_options(algorithm(args)).items()))
+    return obs_root(args, task, obs_set) / f"{reward}_{args.algo}{options}_e{args.episodes}_seed{seed}"
 
 
 def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
@@ -279,12 +293,12 @@ def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: argparse
     if (out / "metrics.json").exists():
         return json.loads((out / "metrics.json").read_text())
     model_dir = obs_root(args, task, obs_set) / f"rm_{reward}" if reward in MODEL_METHOD else None
-    cfg = CellConfig(task=task, reward=reward, algo="grpo", episodes=args.episodes, seed=seed, out=str(out),
+    cfg = CellConfig(task=task, reward=reward, algo=args.algo, episodes=args.episodes, seed=seed, out=str(out),
                      reward_model=str(model_dir) if model_dir else None, obs_set=obs_set if model_dir else None,
                      bc_dir=str(task_root(args, task) / "bc"), max_steps=args.max_steps,
                      eval_episodes=args.eval_episodes, curve_points=args.curve_points,
                      curve_eval_episodes=args.curve_eval_episodes, sigma=args.sigma)
-    return run_cell(cfg)
+    return run_cell(cfg, algorithm(args))
 
 
 def _pool(workers: int) -> cf.Executor:
@@ -401,7 +415,7 @@ def fmt(v: float | None, digits: int = 2) -> str:
 def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[tuple, Any], extra: dict[str, Any],
              tasks: list[str], rewards: list[str], meta: dict[str, Any]) -> str:
     cols = ["bc", *rewards]
-    lines = [f"Success after {args.episodes} interaction episodes of episode-level GRPO (groups of {args.group_size}) "
+    lines = [f"Success after {args.episodes} interaction episodes of {algorithm(args).describe()} "
              f"from the few-shot BC start explored at σ {args.sigma}; {args.eval_episodes} fixed evaluation episodes "
              f"per policy (deterministic actions); mean ± std over seeds {args.seeds}. Reward models read "
              f"`{args.obs_set}`. † = reward model missed the gate (held-out τ_a < {args.gate}).", "",
@@ -527,8 +541,9 @@ def pilot(args: argparse.Namespace) -> None:
                   f"{r['mixed_fraction']:.2f} ({r['groups']} groups) |")
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     from evta.data.observations import OBS_SETS
+    from evta.rl.algorithms import add_algorithm_arguments, names
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -536,8 +551,9 @@ def main() -> None:
     parser.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=REWARDS)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4, 5])
     parser.add_argument("--episodes", type=int, default=256, help="interaction episodes per cell")
+    parser.add_argument("--algo", default="grpo", choices=names(), help="the cells' policy optimiser")
     parser.add_argument("--sigma", type=float, default=0.2, help="exploration std of the RL runs and reward data")
-    parser.add_argument("--group-size", type=int, default=8, help="rollouts per layout (GRPO and the reward data)")
+    parser.add_argument("--group-size", type=int, default=8, help="rollouts per layout of the gate set and the reward data (GRPO's own: --grpo-group-size)")
     parser.add_argument("--eval-episodes", type=int, default=100, help="fixed evaluation episodes of a final policy")
     parser.add_argument("--curve-points", type=int, default=4)
     parser.add_argument("--curve-eval-episodes", type=int, default=20, help="evaluation episodes per curve point")
@@ -565,7 +581,12 @@ def main() -> None:
     parser.add_argument("--doc", default=None,
                         help="also write the tables into this markdown file, between <!-- measured:rl_table:start --> "
                              "and <!-- measured:rl_table:end --> (e.g. docs/RL.md; the rest of the file is kept)")
-    args = parser.parse_args()
+    add_algorithm_arguments(parser)  # --<algo>-<field> of each algorithm's config
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
 

@@ -412,6 +412,10 @@ def test_evta_rl_smoke(tmp_path, reward, algo):
     args = ["rl", "--task", "reach-v3", "--reward", reward, "--algo", algo, "--episodes", "16", "--seed", "0",
             "--out", str(tmp_path / "cell"), "--num-demos", "1", "--bc-epochs", "5", "--max-steps", "25",
             "--eval-episodes", "2", "--curve-points", "2", "--iql-steps", "20", "--bc-dir", str(tmp_path / "bc")]
+    # each algorithm's own options (--<algo>-<field>) reach the config the run used
+    options = {"grpo": ["--grpo-advantage", "step"], "ppo": ["--ppo-gamma", "1", "--ppo-gae-lambda", "0.9"],
+               "iql": ["--iql-beta", "1.5"]}[algo]
+    args += options
     if reward == "evta":
         from evta.models.reward_model import ModelConfig, RewardModel
 
@@ -422,6 +426,10 @@ def test_evta_rl_smoke(tmp_path, reward, algo):
     assert main(args) == 0
     metrics = json.loads((tmp_path / "cell" / "metrics.json").read_text())
     assert metrics["reward"] == reward and metrics["algo"] == algo
+    expected = {"grpo": {"advantage": "step", "episodes": 16}, "ppo": {"gamma": 1.0, "gae_lambda": 0.9, "episodes": 16},
+                "iql": {"beta": 1.5, "steps": 20}}[algo]
+    assert {k: metrics["config"][k] for k in expected} == expected
+    assert metrics["reward_spec"]["kind"] == reward
     assert 0.0 <= metrics["final_success"] <= 1.0 and len(metrics["final_outcomes"]) == 2
     assert metrics["curve"][0]["eval_success"] == metrics["bc_success"]
     assert (tmp_path / "cell" / "curve.png").stat().st_size > 0

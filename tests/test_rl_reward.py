@@ -124,3 +124,31 @@ def test_relabel_cli(tmp_path, store):
     assert len(load_rewards(out)) == len(store)
     assert main(["relabel", "--model", str(tmp_path / "missing"), "--store", str(store.root),
                  "--out", str(out)]) == 1
+
+
+def test_one_reward_spec_per_episode_and_per_step(tmp_path):
+    """:class:`RewardSpec`: the same reward for a finished episode and step by step through the env, for a
+    baseline and for a model (loaded from its directory or given), with what it renders and records."""
+    from evta.rl.reward import REWARDS, RewardSpec, episode_rewards
+
+    assert REWARDS == ("sparse", "recap", "mc", "progress", "evta", "evta_soft")
+    ep, _ = synthetic.rollout(synthetic.RandomWalkEnv(max_steps=40), seed=1)
+    success = len(ep.actions) - 1 if ep.success else None
+    np.testing.assert_allclose(RewardSpec("recap", 40).episode(ep), recap_reward(len(ep.actions), success, 40))
+    assert RewardSpec("sparse", 40).describe() == {"kind": "sparse", "model": None, "obs_set": None,
+                                                    "transform": "sparse"}
+    model = tiny_model()
+    model.save_pretrained(tmp_path / "rm")
+    for spec in (RewardSpec("evta", 40, model_dir=str(tmp_path / "rm"), obs_set="privileged"),
+                 RewardSpec("evta", 40, model=model)):
+        assert (spec.cameras, spec.obs_set, spec.describe()["transform"]) == ((), "privileged", "p-1")
+        expected = episode_rewards(model, ep)[1]
+        np.testing.assert_allclose(spec.episode(ep), expected, atol=1e-5)
+        env = spec.wrap(synthetic.RandomWalkEnv(max_steps=40))  # online: the same rewards, step by step
+        env.reset(seed=1)
+        online = [env.step(a)[1] for a in ep.actions]
+        np.testing.assert_allclose(online, expected, atol=1e-5)
+    with pytest.raises(ValueError, match="unknown 'dense'"):
+        RewardSpec("dense", 40)
+    with pytest.raises(ValueError, match="needs a reward model directory"):
+        RewardSpec("evta", 40)

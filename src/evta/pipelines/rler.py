@@ -62,15 +62,14 @@ from evta.data.store import EpisodeStore, write_atomic
 from evta.envs.metaworld import make_env
 from evta.envs.policies import rollout
 from evta.eval.quality import reward_quality
-from evta.models.factory import load_model, observation_spec
-from evta.rl.baseline_rewards import BaselineRewardWrapper, sparse_reward
+from evta.models.factory import load_model
+from evta.rl.algorithms import Algorithm, Budget, Callbacks, get_algorithm, names
 from evta.rl.bc import BCConfig, bc_policy
-from evta.rl.grpo import GRPOConfig, sample_episode
+from evta.rl.grpo import sample_episode
 from evta.rl.policies import GaussianPolicy
 from evta.rl.relabel import relabel, relabel_with
-from evta.rl.reward import episode_rewards, success_step_of
-from evta.rl.run import ALGOS, DEFAULT_PRESET, EVAL_SEED, TASK_PRESETS, make_task_env
-from evta.rl.wrapper import StateObservation, SuccessRewardWrapper
+from evta.rl.reward import RewardSpec
+from evta.rl.run import DEFAULT_PRESET, EVAL_SEED, TASK_PRESETS, make_task_env
 from evta.training.loop import TrainConfig, train
 
 STATE_FORMAT = "evta-rler-state"
@@ -85,6 +84,8 @@ DRIFT_MSE = 0.03
 DRIFT_GROUP_TAU = 0.1
 """… or its within-group τ_a (terminal p̂ against outcome, per layout) below the new one's by this."""
 STEPS = ("collect", "reward", "relabel", "policy", "eval")
+REWARD_KIND = {"td": "evta", "mc": "mc"}
+"""The reward kind (:data:`evta.rl.reward.REWARDS`) of each reward-model objective."""
 FIXED_STEPS = ("reward", "relabel", "policy", "eval")
 
 
@@ -98,7 +99,8 @@ class RLERConfig:
     out: str = required("run directory, created or resumed (store, checkpoints, state.json, REPORT.md)")
     rounds: int = opt(2, "reward/policy rounds R")
     episodes_per_round: int = opt(50, "rollouts collected from the current policy each round (N)")
-    algo: str = opt("iql", "policy optimiser: iql (offline), ppo or grpo (online)", choices=ALGOS)
+    algo: str = opt("iql", "policy optimiser: iql (offline, on the collected rollouts), ppo or grpo (online)",
+                    choices=names())
     reward_data: str = opt("new", "reward adaptation data: new (this round's rollouts) or all (every round so far)",
                            choices=("new", "all"))
     policy_data: str = opt("all", "IQL data: all (accumulated rollouts) or new (this round's)", choices=("new", "all"))
@@ -153,7 +155,7 @@ class RLERConfig:
         if self.obs in RENAMED:
             raise ValueError(f"--obs {self.obs!r} was renamed: use --obs {RENAMED[self.obs]} (observation sets are "
                              f"{', '.join(OBS_SETS)}; the default {DEFAULT_OBS_SET} reads the cameras and proprio)")
-        choices = {"algo": ALGOS, "reward_data": ("new", "all"), "policy_data": ("new", "all"),
+        choices = {"algo": tuple(names()), "reward_data": ("new", "all"), "policy_data": ("new", "all"),
                    "obs": OBS_SETS, "baseline": ("none", "fixed"), "reward_method": ("td", "mc"),
                    "reward_schedule": SCHEDULES}
         for name, allowed in choices.items():
@@ -280,6 +282,7 @@ class RLERRun:
         self.state = self._load_state()
         self.store = EpisodeStore(self.out / "store")
         self._envs: dict[str, Any] = {}
+        self.algorithm = configured_algorithm(cfg)
 
     # ------------------------------------------------------------------ state
     def _load_state(self) -> dict[str, Any]:
@@ -354,14 +357,18 @@ class RLERRun:
     def load_policy(self, k: int | str) -> Any:
         return GaussianPolicy.from_pretrained(self.policy_dir(k))
 
+    def reward_model_dir(self, k: int | str) -> Path:
+        """Where ``M_k`` is (``frozen``: round 0's model for every round)."""
+        if self.cfg.reward_schedule == "frozen" and isinstance(k, int):
+            k = 0
+        return self.reward_dir(k) / "model"
+
     def load_reward(self, k: int | str) -> Any:
         """``M_k`` (``frozen``: round 0's model for every round; ``sparse``: None)."""
 
         if not self.cfg.uses_model:
             return None
-        if self.cfg.reward_schedule == "frozen" and isinstance(k, int):
-            k = 0
-        return load_model(self.reward_dir(k) / "model", expect={
+        return load_model(self.reward_model_dir(k), expect={
             "window": self.cfg.window, "stride": self.cfg.stride, "obs_set": self.cfg.obs})
 
     def ids(self, source: str, rounds: range | list[int] | None = None, policy: str | None = None) -> list[int]:
@@ -441,7 +448,7 @@ class RLERRun:
 
     def collects(self, k: int) -> bool:
         """Whether round ``k`` collects new data (GRPO's later rounds train on the previous GRPO rollouts)."""
-        return self.cfg.algo != "grpo" or k == 0
+        return not self.algorithm.groups_rollouts or k == 0
 
     def collect(self, k: int) -> dict[str, Any]:
         name = policy_name(k)
@@ -482,10 +489,11 @@ class RLERRun:
         return model
 
     def reward_ids(self, k: int, which: str) -> list[int]:
-        """Round ``k``'s reward data: ``D_k`` (``which="new"``) or ``D_0 … D_k`` (``"all"``). With GRPO,
-        ``D_0`` is round 0's collection and ``D_k`` (``k ≥ 1``) round ``k − 1``'s GRPO rollouts."""
+        """Round ``k``'s reward data: ``D_k`` (``which="new"``) or ``D_0 … D_k`` (``"all"``). With an
+        algorithm whose rollouts come in groups (GRPO), ``D_0`` is round 0's collection and ``D_k`` (``k ≥ 1``)
+        round ``k − 1``'s training rollouts."""
         rounds = [k] if which == "new" else list(range(k + 1))
-        if self.cfg.algo != "grpo":
+        if not self.algorithm.groups_rollouts:
             return self.ids(ROLLOUT, rounds)
         ids: list[int] = []
         for j in rounds:
@@ -523,11 +531,8 @@ class RLERRun:
 
     def _relabel(self, model_key: int | str, ids: list[int], path: Path) -> dict[str, Any]:
         if not self.cfg.uses_model:
-            from evta.rl.baseline_rewards import sparse_reward
-            from evta.rl.reward import success_step_of
-
-            relabel_with(self.store.subset(ids), path,
-                         lambda ep: (None, sparse_reward(len(ep.actions), success_step_of(ep))), {"reward": "sparse"})
+            sparse = RewardSpec("sparse", self.cfg.max_steps)
+            relabel_with(self.store.subset(ids), path, lambda ep: (None, sparse.episode(ep)), {"reward": "sparse"})
         else:
             relabel(self.load_reward(model_key), self.store.subset(ids), path,
                     model_name=str(self.reward_dir(model_key).resolve()))
@@ -537,86 +542,59 @@ class RLERRun:
         return self.ids(ROLLOUT, [k] if self.cfg.policy_data == "new" else range(k + 1))
 
     def relabel(self, k: int) -> dict[str, Any]:
-        if self.cfg.algo != "iql":
+        if self.algorithm.online:
             return {"skipped": f"{self.cfg.algo} is online: the reward enters per step"}
         return self._relabel(k, self.policy_ids(k), self.out / f"rounds/{k}/rewards.jsonl")
 
-    def grpo_config(self, episodes: int, seed: int, first_round: int) -> Any:
-        gcfg = GRPOConfig(episodes=episodes, seed=seed, layout_seed=self.cfg.seed, group_size=self.cfg.group_size,
-                          **({"lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
-        gcfg.first_group = first_round * self.grpo_round_iterations(gcfg) * gcfg.groups
-        return gcfg
-
-    def grpo_round_iterations(self, gcfg: Any) -> int:
-        return max(1, self.cfg.policy_episodes // (gcfg.group_size * gcfg.groups))
-
     def round_budget(self) -> int:
-        """What one round's policy optimisation uses: IQL updates, or interaction episodes (whole GRPO iterations)."""
-        if self.cfg.algo == "iql":
+        """What one round's policy optimisation uses: updates (offline), or interaction episodes (whole
+        iterations where the algorithm rounds to them)."""
+        if not self.algorithm.online:
             return self.cfg.iql_steps
-        if self.cfg.algo == "grpo":
-            gcfg = self.grpo_config(self.cfg.policy_episodes, 0, 0)
-            return self.grpo_round_iterations(gcfg) * gcfg.group_size * gcfg.groups
-        return self.cfg.policy_episodes
+        return self.algorithm.episodes_used(Budget(episodes=self.cfg.policy_episodes))
+
+    def reward_spec(self, model_key: int | str) -> RewardSpec:
+        """The reward ``M_k`` gives (sparse without a model)."""
+        model = self.load_reward(model_key)
+        if model is None:
+            return RewardSpec("sparse", self.cfg.max_steps)
+        return RewardSpec(REWARD_KIND[self.cfg.reward_method], self.cfg.max_steps,
+                          model_dir=str(self.reward_model_dir(model_key)), model=model)
 
     def _optimise(self, start: Any, model_key: int | str, ids: list[int], rewards: Path | None, seed: int,
                   iql_steps: int, episodes: int, first_round: int = 0, on_group: Any = None,
                   checkpoints: dict[int, Path] | None = None) -> tuple[Any, dict[str, Any]]:
-        """``first_round``: where the run's GRPO layouts start in the one stream every arm shares (round k
+        """``first_round``: where the run's training layouts start in the one stream every arm shares (round k
         of the loop continues after rounds 0 … k−1; the fixed arm covers them all from round 0).
-        ``checkpoints``: ``{IQL updates or GRPO episodes: directory}`` where the policy is saved on the way."""
+        ``checkpoints``: ``{updates or interaction episodes: directory}`` where the policy is saved on the way."""
         checkpoints = checkpoints or {}
-        if self.cfg.algo == "iql":
-            from evta.rl.iql import IQLConfig, train_iql, transitions_from_store
+        pending = sorted(checkpoints)
+        algorithm = self.algorithm.with_options(seed=seed, lr=self.cfg.policy_lr)
+        budget = Budget(episodes=episodes, updates=iql_steps, layout_seed=self.cfg.seed,
+                        first_episode=first_round * self.round_budget())
+        callbacks = Callbacks(marks=pending, on_rollouts=on_group,
+                              on_mark=lambda progress, policy: policy.save_pretrained(checkpoints[pending.pop(0)]))
+        if not algorithm.online:
+            from evta.rl.iql import transitions_from_store
 
-            data = transitions_from_store(self.store, str(rewards), ids=ids)
-            icfg = IQLConfig(steps=iql_steps, seed=seed, batch_size=self.cfg.iql_batch, beta=self.cfg.iql_beta,
-                             **({"actor_lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
-            policy, history, _ = train_iql(data, start, icfg, callback_steps=sorted(checkpoints),
-                                           callback=lambda steps, actor: actor.save_pretrained(checkpoints[steps]))
-            return policy, {"algo": "iql", "transitions": len(data), "updates": iql_steps, "beta": icfg.beta,
-                            "history": history[-3:]}
+            data = transitions_from_store(self.store, str(rewards), ids=ids)  # relabelled by the relabel step
+            result = algorithm.train(start, None, None, budget, callbacks, data=data)
+        else:
+            reward = self.reward_spec(model_key)
 
-        model = self.load_reward(model_key)
-        cameras = () if model is None else tuple(k for k, v in observation_spec(model).items() if v["kind"] == "image")
-        start = self.explorer(start)
-        if self.cfg.algo == "grpo":
-            from evta.rl.grpo import train_grpo
+            def make_train_env() -> Any:
+                return make_task_env(self.cfg.task, cameras=reward.cameras, size=self.cfg.size,
+                                     max_steps=self.cfg.max_steps)
 
-            def reward_fn(ep: Any) -> np.ndarray:
-                if model is None:
-                    return sparse_reward(len(ep.actions), success_step_of(ep))
-                return episode_rewards(model, ep)[1]
-
-            def on_iteration(row: dict[str, Any], policy: Any) -> None:
-                if row["episodes"] in checkpoints:
-                    policy.save_pretrained(checkpoints[row["episodes"]])
-
-            gcfg = self.grpo_config(episodes, seed, first_round)
-            env = make_task_env(self.cfg.task, cameras=cameras, size=self.cfg.size, max_steps=self.cfg.max_steps)
-            try:
-                policy, history = train_grpo(env, start, reward_fn, gcfg, on_iteration=on_iteration,
-                                             on_group=on_group)
-            finally:
-                env.close()
-            return policy, {"algo": "grpo", "episodes": history[-1]["episodes"],
-                            "train_success": [row["train_success"] for row in history],
-                            "group_tau_a": [row["group_tau_a"] for row in history], "history": history[-3:]}
-        from evta.rl.ppo import PPOConfig, train_ppo
-
-        def reward_env() -> Any:
-            env = make_task_env(self.cfg.task, cameras=cameras, size=self.cfg.size, max_steps=self.cfg.max_steps)
-            if model is None:
-                return BaselineRewardWrapper(env, "sparse", self.cfg.max_steps)
-            return SuccessRewardWrapper(env, model)
-
-        pcfg = PPOConfig(episodes=episodes, seed=seed, **({"lr": self.cfg.policy_lr} if self.cfg.policy_lr else {}))
-        policy, record = train_ppo([lambda: StateObservation(reward_env()) for _ in range(pcfg.n_envs)], start, pcfg)
-        return policy, {"algo": "ppo", "episodes": record["episodes"], "timesteps": record["timesteps"]}
+            result = algorithm.train(self.explorer(start), reward, make_train_env, budget, callbacks)
+        info = {"algo": algorithm.name, **result.record}
+        if result.history:
+            info["history"] = result.history[-3:]
+        return result.policy, info
 
     def policy(self, k: int) -> dict[str, Any]:
         on_group, stored = None, []
-        if self.cfg.algo == "grpo":
+        if self.algorithm.groups_rollouts:
             # GRPO's rollouts are kept: the next round's reward data (rerun after a kill: stored ones are skipped)
             have = self._stored()
 
@@ -624,7 +602,7 @@ class RLERRun:
                 stored.extend(self._store_rollout(have, layout, j, ep, GRPO_ROLLOUT, f"grpo-{k}", k)
                               for j, ep in enumerate(episodes))
 
-        policy, info = self._optimise(self.load_policy(k), k, self.policy_ids(k) if self.cfg.algo == "iql" else [],
+        policy, info = self._optimise(self.load_policy(k), k, [] if self.algorithm.online else self.policy_ids(k),
                                       self.out / f"rounds/{k}/rewards.jsonl", self.cfg.seed * 1000 + k,
                                       self.cfg.iql_steps, self.cfg.policy_episodes, first_round=k, on_group=on_group)
         if on_group is not None:
@@ -654,7 +632,7 @@ class RLERRun:
         return {"train_episodes": len(ids), "train_steps": int(model.training_log["step"]), "budget": budget}
 
     def fixed_relabel(self) -> dict[str, Any]:
-        if self.cfg.algo != "iql":
+        if self.algorithm.online:
             return {"skipped": f"{self.cfg.algo} is online"}
         return self._relabel("fixed", self.ids(ROLLOUT, range(self.cfg.rounds)), self.out / "fixed/rewards.jsonl")
 
@@ -667,7 +645,7 @@ class RLERRun:
         policy, info = self._optimise(self.load_policy(0), "fixed", self.ids(ROLLOUT, range(r)),
                                       self.out / "fixed/rewards.jsonl", self.cfg.seed * 1000,
                                       r * self.cfg.iql_steps, r * self.cfg.policy_episodes, first_round=0,
-                                      checkpoints=checkpoints if self.cfg.algo != "ppo" else None)
+                                      checkpoints=checkpoints if self.algorithm.exact_marks else None)
         policy.save_pretrained(self.policy_dir("fixed"), extra={"rler": {"baseline": "fixed", "from": "p0"}})
         return info
 
@@ -710,6 +688,19 @@ class RLERRun:
             return write_report(self)
         finally:
             self.close()
+
+
+def configured_algorithm(cfg: RLERConfig) -> Algorithm:
+    """``cfg.algo`` with the loop's options for it: ``--group-size`` for an algorithm that rolls out in groups
+    per layout, ``--iql-batch`` / ``--iql-beta`` for an offline one (each where its config has the field)."""
+    algorithm = get_algorithm(cfg.algo)
+    options: dict[str, Any] = {}
+    if algorithm.groups_rollouts:
+        options["group_size"] = cfg.group_size
+    if not algorithm.online:
+        options.update(batch_size=cfg.iql_batch, beta=cfg.iql_beta)
+    have = {f.name for f in dataclasses.fields(algorithm.config)}
+    return algorithm.with_options(**{k: v for k, v in options.items() if k in have})
 
 
 def run_rler(cfg: RLERConfig) -> dict[str, Any]:
@@ -768,7 +759,7 @@ def summary(run: RLERRun) -> dict[str, Any]:
             fixed["quality_heldout"] = ev["quality_heldout"]
     return {"config": dataclasses.asdict(cfg), "start": None if start is None else {
         "success_id": start["success_id"], "success_ood": start["success_ood"], "bc": start["bc"]},
-        "budget_unit": "IQL updates" if cfg.algo == "iql" else "interaction episodes", "round_budget": budget,
+        "budget_unit": run.algorithm.budget_unit, "round_budget": budget,
         "rounds": rows, "curve": curve, "fixed": fixed, "store_episodes": len(run.store)}
 
 
@@ -792,9 +783,9 @@ def write_report(run: RLERRun) -> dict[str, Any]:
               "frozen": f"{cfg.reward_method} on {cfg.obs}, round 0's model for every round",
               "sparse": "sparse (1 at success)"}[cfg.reward_schedule]
     lines = [f"# RLER on {cfg.task} (seed {cfg.seed}, reward schedule {cfg.reward_schedule})", "",
-             f"{cfg.rounds} rounds, policy: {cfg.algo} "
-             f"({'IQL steps ' + str(cfg.iql_steps) + f', β {cfg.iql_beta}' if cfg.algo == 'iql' else str(data['round_budget']) + ' episodes'}"
-             f" per round{', data ' + cfg.policy_data if cfg.algo == 'iql' else ''}), exploration σ "
+             f"{cfg.rounds} rounds, policy: {run.algorithm.describe()} ({data['round_budget']} "
+             f"{run.algorithm.budget_unit} per round{'' if run.algorithm.online else ', data ' + cfg.policy_data}), "
+             "exploration σ "
              f"{'of the policy' if cfg.sigma is None else cfg.sigma}, reward: {reward}. Success over "
              f"{cfg.eval_episodes} fixed episodes per split (OOD: {cfg.ood}), deterministic actions.", "",
              "| policy | trained in | success ID | success OOD | data success | held-out success | M_k MSE ↓ | "

@@ -17,7 +17,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-BASELINE_REWARDS = ("sparse", "recap")
+from evta.rl.reward import BASELINE_KINDS as BASELINE_REWARDS
 
 
 def sparse_reward(num_steps: int, success_step: int | None) -> np.ndarray:

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from evta.config import opt
 from evta.data.episode import Episode
 from evta.rl.policies import GaussianPolicy
 
@@ -39,29 +40,26 @@ CLOSENESS_KEYS = ("obj_to_target", "in_place_reward")
 
 @dataclasses.dataclass
 class GRPOConfig:
+    """Fields with help text are options of ``evta rl`` and the table (``--grpo-<field>``); the others are
+    set by the runner."""
+
     episodes: int = 256
-    """Interaction episodes in total (the budget), rounded down to whole iterations."""
-    group_size: int = 8
-    """Rollouts per initial state (the paper: 8)."""
-    groups: int = 2
-    """Initial states per iteration."""
-    clip: float = 0.2
-    """Policy-ratio clipping (the paper: 0.2 / 0.2)."""
-    update_epochs: int = 2
-    """Passes over each iteration's steps (the paper: 2)."""
-    minibatch: int = 256
-    lr: float = 3e-5
-    """Adam step size; with σ ≈ 0.1 a 1e-4 step already exceeds the KL limit (measured on push-v3)."""
-    max_grad_norm: float = 1.0
-    target_kl: float | None = 0.02
-    """Stop an iteration's updates once the approximate KL to the rollout policy exceeds 1.5× this
-    (a small exploration σ makes ratios sensitive: without it a few Adam steps collapse the BC policy)."""
-    advantage: str = "episode"
-    """``episode`` (group-normalised episode returns, the default) or ``step`` (returns-to-go against the
-    leave-one-out per-step group baseline, scaled by the spread of episode returns)."""
-    gamma: float = 1.0
-    """Discount of returns-to-go in ``step`` mode."""
-    learn_log_std: bool = True
+    """Interaction episodes in total (the budget), rounded down to whole iterations (at least one)."""
+    group_size: int = opt(8, "GRPO rollouts per initial state (the paper: 8)")
+    groups: int = opt(2, "GRPO initial states per iteration")
+    clip: float = opt(0.2, "GRPO policy-ratio clipping (the paper: 0.2)")
+    update_epochs: int = opt(2, "GRPO passes over each iteration's steps (the paper: 2)")
+    minibatch: int = opt(256, "GRPO minibatch size (steps)")
+    lr: float = opt(3e-5, "GRPO Adam step size; with exploration σ ≈ 0.1 a 1e-4 step already exceeds the KL "
+                          "limit (measured on push-v3)")
+    max_grad_norm: float = opt(1.0, "GRPO gradient-norm clip")
+    target_kl: float | None = opt(0.02, "GRPO: stop an iteration's updates once the approximate KL to the rollout "
+                                        "policy exceeds 1.5x this (a small exploration σ makes ratios sensitive)")
+    advantage: str = opt("episode", "GRPO advantages: episode (group-normalised episode returns) or step "
+                                    "(returns-to-go against the leave-one-out per-step group baseline, scaled by "
+                                    "the spread of episode returns)", choices=("episode", "step"))
+    gamma: float = opt(1.0, "GRPO discount of returns-to-go in step mode")
+    learn_log_std: bool = opt(True, "GRPO also learns the exploration std")
     seed: int = 0
     """Initialisation and minibatch order; also the layout stream unless ``layout_seed`` is given."""
     layout_seed: int | None = None
@@ -192,7 +190,7 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
     torch.manual_seed(cfg.seed)
     policy = policy.copy()
     params = [p for n, p in policy.named_parameters() if cfg.learn_log_std or n != "log_std"]
-    opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.95), eps=1e-8)
+    optimizer = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.95), eps=1e-8)
     order = torch.Generator().manual_seed(cfg.seed)  # minibatch order
     noise = torch.Generator()  # reseeded per rollout (shared across arms)
     seeds = group_seeds(cfg)
@@ -247,10 +245,10 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
                     stopped = True
                     break
                 loss, stats = clipped_objective(logp, logp_old[idx], adv_t[idx], cfg.clip)
-                opt.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-                opt.step()
+                optimizer.step()
                 updates += 1
                 stats["loss"] = float(loss.detach())
                 stats["approx_kl"] = approx_kl

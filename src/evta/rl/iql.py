@@ -40,6 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from evta.config import opt
 from evta.data.episode import Episode
 from evta.rl.policies import GaussianPolicy
 
@@ -48,27 +49,26 @@ ADVANTAGE_STD_FLOOR = 1e-8  # guards the division only; a batch of equal advanta
 
 @dataclasses.dataclass
 class IQLConfig:
-    expectile: float = 0.7
-    """τ of the value expectile (the paper: 0.7)."""
-    beta: float = 0.3
-    """AWR inverse temperature β in ``exp(β·A/σ_A)`` (the paper's "advantage temperature" 0.3)."""
-    advantage_scale: str = "std"
-    """``std``: divide advantages by their batch std (β independent of the reward's units); ``none``: raw."""
-    reward_scale: str = "returns"
-    """``returns``: divide rewards by the std of the data's discounted returns-to-go, so the critics fit
-    targets of unit spread whatever the reward's units; ``none``: raw rewards."""
-    max_weight: float = 20.0
-    """Cap on the advantage weight (the paper: 20)."""
-    gamma: float = 0.99
-    """Discount (the paper's real-world runs: 1.0)."""
-    target_rate: float = 0.005
-    """Polyak rate of the target critics (the paper: 0.005)."""
-    actor_lr: float = 1e-4
-    critic_lr: float = 3e-4
-    value_lr: float = 3e-4
+    """Fields with help text are options of ``evta rl`` and the table (``--iql-<field>``); the others are
+    set by the runner."""
+
+    expectile: float = opt(0.7, "IQL τ of the value expectile (the paper: 0.7)")
+    beta: float = opt(0.3, "IQL AWR inverse temperature β in exp(β·A/σ_A) (the paper's \"advantage temperature\" "
+                           "0.3)")
+    advantage_scale: str = opt("std", "IQL advantages: std (divided by their batch std: β independent of the "
+                                      "reward's units) or none (raw)", choices=("std", "none"))
+    reward_scale: str = opt("returns", "IQL rewards: returns (divided by the std of the data's discounted "
+                                       "returns-to-go, targets of unit spread whatever the reward's units) or "
+                                       "none (raw)", choices=("returns", "none"))
+    max_weight: float = opt(20.0, "IQL cap on the advantage weight (the paper: 20)")
+    gamma: float = opt(0.99, "IQL discount (the paper's real-world runs: 1.0)")
+    target_rate: float = opt(0.005, "IQL Polyak rate of the target critics (the paper: 0.005)")
+    actor_lr: float = opt(1e-4, "IQL actor step size")
+    critic_lr: float = opt(3e-4, "IQL critics' step size")
+    value_lr: float = opt(3e-4, "IQL value step size")
     steps: int = 2000
     """Gradient steps."""
-    batch_size: int = 256
+    batch_size: int = opt(256, "IQL batch size")
     hidden: tuple[int, ...] = (256, 256)
     seed: int = 0
 
@@ -212,11 +212,11 @@ class IQL(nn.Module):
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         losses = self.losses(batch)
-        for opt in (self.v_opt, self.q_opt, self.actor_opt):
-            opt.zero_grad()
+        for optimizer in (self.v_opt, self.q_opt, self.actor_opt):
+            optimizer.zero_grad()
         (losses["value"] + losses["q"] + losses["actor"]).backward()  # disjoint parameters: one pass
-        for opt in (self.v_opt, self.q_opt, self.actor_opt):
-            opt.step()
+        for optimizer in (self.v_opt, self.q_opt, self.actor_opt):
+            optimizer.step()
         with torch.no_grad():
             rate = self.cfg.target_rate
             for net, tgt in ((self.q1, self.q1_target), (self.q2, self.q2_target)):

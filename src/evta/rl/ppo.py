@@ -27,13 +27,14 @@ Three things keep the estimator from favouring one reward's units over another's
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
+from evta.config import opt
 from evta.rl.policies import GaussianPolicy, PolicyConfig, from_sb3, sb3_policy_kwargs, to_sb3
 
 CRITIC_PREFIXES = ("mlp_extractor.value_net.", "value_net.")  # SB3 ActorCriticPolicy's critic
@@ -41,33 +42,32 @@ CRITIC_PREFIXES = ("mlp_extractor.value_net.", "value_net.")  # SB3 ActorCriticP
 
 @dataclasses.dataclass
 class PPOConfig:
+    """Fields with help text are options of ``evta rl`` and the table (``--ppo-<field>``); the others are
+    set by the runner."""
+
     episodes: int = 256
     """Interaction episodes in total (the budget)."""
-    n_envs: int = 4
-    n_steps: int = 256
-    """Steps per env per rollout."""
-    batch_size: int = 256
-    n_epochs: int = 5
-    lr: float = 3e-5
-    """The actor's step size; small, as for GRPO: the BC policy explores with σ ≈ 0.1, so ratios move fast."""
-    critic_lr: float = 3e-4
-    """The critic's own step size (SB3's default): it starts fresh and must catch up with the returns."""
-    target_kl: float | None = 0.02
-    """SB3's per-epoch early stop on the approximate KL."""
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    max_grad_norm: float = 0.5
-    """Gradient-norm clip of the actor alone."""
-    critic_max_grad_norm: float = 0.5
-    """Gradient-norm clip of the critic alone."""
-    normalize_reward: bool = True
-    """Divide rewards by the running std of the discounted return (SB3's VecNormalize)."""
-    bootstrap_time_limit: bool = False
-    """False: a time-limit end is terminal (no ``γ·V(s_T)``) for every reward; True: SB3's bootstrap."""
+    n_envs: int = opt(4, "PPO parallel envs")
+    n_steps: int = opt(256, "PPO steps per env per rollout")
+    batch_size: int = opt(256, "PPO minibatch size")
+    n_epochs: int = opt(5, "PPO passes over each rollout")
+    lr: float = opt(3e-5, "PPO actor step size; small, as for GRPO: the BC policy explores with σ ≈ 0.1, so "
+                          "ratios move fast")
+    critic_lr: float = opt(3e-4, "PPO critic step size (SB3's default): it starts fresh and must catch up with "
+                                 "the returns")
+    target_kl: float | None = opt(0.02, "PPO per-epoch early stop on the approximate KL (SB3's target_kl)")
+    gamma: float = opt(0.99, "PPO discount γ")
+    gae_lambda: float = opt(0.95, "PPO GAE λ")
+    clip_range: float = opt(0.2, "PPO policy-ratio clipping")
+    ent_coef: float = opt(0.0, "PPO entropy bonus")
+    max_grad_norm: float = opt(0.5, "PPO gradient-norm clip of the actor alone")
+    critic_max_grad_norm: float = opt(0.5, "PPO gradient-norm clip of the critic alone")
+    normalize_reward: bool = opt(True, "PPO divides rewards by the running std of the discounted return (SB3's "
+                                       "VecNormalize)")
+    bootstrap_time_limit: bool = opt(False, "PPO bootstraps a time-limit end with γ·V(s_T) (SB3's rule); off: "
+                                            "the time limit is terminal for every reward")
     seed: int = 0
-    device: str = "cpu"
+    device: str = opt("cpu", "PPO torch device")
 
 
 class ActorCriticOptimizer:
@@ -154,38 +154,41 @@ def make_ppo(vec_env: Any, policy: GaussianPolicy, cfg: PPOConfig) -> Any:
     return model
 
 
-def _budget_callback(budget: int, policy_config: PolicyConfig, eval_every: int,
-                     on_eval: Callable[[int, GaussianPolicy], None] | None):
+def _budget_callback(budget: int, policy_config: PolicyConfig, marks: Sequence[int],
+                     on_mark: Callable[[int, GaussianPolicy], None] | None):
     from stable_baselines3.common.callbacks import BaseCallback
 
+    from evta.rl.algorithms.base import Marks
+
     class EpisodeBudget(BaseCallback):
-        """Stops PPO after ``budget`` finished episodes; records training outcomes; evaluates periodically."""
+        """Stops PPO after ``budget`` finished episodes; records training outcomes; calls ``on_mark`` at marks."""
 
         def __init__(self):
             super().__init__()
-            self.episodes, self.successes, self.next_eval = 0, [], eval_every
+            self.episodes, self.successes, self.marks = 0, [], Marks(marks, on_mark)
 
         def _on_step(self) -> bool:
             for done, info in zip(self.locals["dones"], self.locals["infos"]):
                 if done:
                     self.episodes += 1
                     self.successes.append(bool(info.get("success", False)))
-            if on_eval is not None and eval_every > 0 and self.episodes >= self.next_eval:
-                self.next_eval += eval_every
-                on_eval(min(self.episodes, budget), from_sb3(self.model.policy, policy_config))
+            if self.marks.reached(self.episodes):
+                on_mark(min(self.episodes, budget), from_sb3(self.model.policy, policy_config))
             return self.episodes < budget
 
     return EpisodeBudget()
 
 
-def train_ppo(env_fns: list[Callable[[], gym.Env]], policy: GaussianPolicy, cfg: PPOConfig, eval_every: int = 0,
-              on_eval: Callable[[int, GaussianPolicy], None] | None = None
+def train_ppo(env_fns: list[Callable[[], gym.Env]], policy: GaussianPolicy, cfg: PPOConfig,
+              marks: Sequence[int] = (), on_mark: Callable[[int, GaussianPolicy], None] | None = None
               ) -> tuple[GaussianPolicy, dict[str, Any]]:
     """PPO for ``cfg.episodes`` episodes on :func:`make_vec_env` of ``env_fns`` (each env already
-    reward-wrapped, observations the policy's state Box). Returns the fine-tuned actor and the record."""
+    reward-wrapped, observations the policy's state Box). Returns the fine-tuned actor and the record.
+
+    ``on_mark(episodes, actor)`` runs once the finished episodes first reach each of ``marks``."""
     vec_env = make_vec_env(env_fns, cfg)
     model = make_ppo(vec_env, policy, cfg)
-    callback = _budget_callback(cfg.episodes, policy.config, eval_every, on_eval)
+    callback = _budget_callback(cfg.episodes, policy.config, marks, on_mark)
     model.learn(total_timesteps=10**9, callback=callback)
     vec_env.close()
     actor = from_sb3(model.policy, policy.config)

@@ -6,8 +6,10 @@ algorithm on one MetaWorld task and seed; writes ``metrics.json``, ``curve.json`
 Rewards: ``sparse`` (1 at success), ``recap`` (−1 per step, large negative at failure, normalised),
 and ``mc`` / ``progress`` / ``evta`` / ``evta_soft`` (``p̂ − 1`` of a reward model trained with that objective; pass its
 directory; the model reads its own observation set, which ``--obs-set`` checks, and the env renders the
-cameras it needs). Algorithms: ``ppo`` (SB3, online, reward through the env wrapper), ``grpo`` (online,
-group-relative), ``iql`` (offline: ``--episodes`` BC rollouts are collected once, relabelled, then IQL).
+cameras it needs). Algorithms come from the registry :mod:`evta.rl.algorithms`: ``ppo`` (SB3, online, reward
+through the env wrapper), ``grpo`` (online, group-relative), ``iql`` (offline: ``--episodes`` BC rollouts are
+collected once, relabelled, then IQL); each one's options are ``--<algo>-<field>`` of its config
+(``--ppo-gamma``, ``--grpo-advantage``).
 
 The BC start policy depends only on the task and the BC options, so every cell of a table shares it:
 ``--bc-dir`` caches it (trained once, loaded afterwards). Success is measured with deterministic actions
@@ -19,27 +21,21 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from evta.config import opt, required
-from evta.data.episode import Episode
 from evta.data.observations import OBS_SETS, check_obs_set
 from evta.data.store import write_atomic
 from evta.envs.metaworld import make_env
-from evta.rl.baseline_rewards import BASELINE_REWARDS, BaselineRewardWrapper, baseline_reward
+from evta.rl.algorithms import Algorithm, Budget, Callbacks, get_algorithm, names
 from evta.rl.bc import BCConfig, bc_policy
 from evta.rl.policies import GaussianPolicy, evaluate_policy
-from evta.rl.reward import episode_rewards, success_step_of
-from evta.rl.wrapper import SuccessRewardWrapper
+from evta.rl.reward import BASELINE_KINDS, REWARDS, RewardSpec
 
-REWARDS = ("sparse", "recap", "mc", "progress", "evta", "evta_soft")
-ALGOS = ("ppo", "grpo", "iql")
 EVAL_SEED = 10_000
-IQL_DATA_SEED = 2_000_000
 
 # Few-shot BC settings measured to give a start policy that succeeds sometimes (docs/RL.md).
 TASK_PRESETS: dict[str, dict[str, int]] = {
@@ -59,7 +55,7 @@ DEFAULT_PRESET = {"num_demos": 5, "max_steps": 150}
 class CellConfig:
     task: str = required("MetaWorld task, e.g. push-v3")
     reward: str = required("reward to optimise", choices=list(REWARDS))
-    algo: str = required("policy optimiser", choices=list(ALGOS))
+    algo: str = required("policy optimiser (its options: --ALGO-FIELD)", choices=names())
     out: str = required("output directory of this cell")
     episodes: int = opt(128, "interaction episodes (the budget)")
     seed: int = opt(0, "seed of the policy optimiser, its training layouts and exploration noise")
@@ -75,16 +71,16 @@ class CellConfig:
                                                 "fixed seeds (default: --eval-episodes)")
     sigma: float | None = opt(None, "exploration std of the fine-tuning (default: the BC policy's, about 0.1)")
     bc_dir: str | None = opt(None, "cache of the shared BC start policy (default OUT/bc)")
-    iql_steps: int = opt(3000, "IQL gradient steps")
-    lr: float | None = opt(None, "policy learning rate (default: per algorithm)")
+    iql_steps: int = opt(3000, "gradient updates of an offline algorithm (iql)")
+    lr: float | None = opt(None, "policy learning rate (default: the algorithm's own)")
     threads: int = opt(1, "torch CPU threads")
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
             raise ValueError(f"--reward: unknown {self.reward!r}; choose from {REWARDS}")
-        if self.algo not in ALGOS:
-            raise ValueError(f"--algo: unknown {self.algo!r}; choose from {ALGOS}")
-        if self.reward not in BASELINE_REWARDS and not self.reward_model:
+        if self.algo not in names():
+            raise ValueError(f"--algo: unknown {self.algo!r}; choose from {tuple(names())}")
+        if self.reward not in BASELINE_KINDS and not self.reward_model:
             raise ValueError(f"--reward {self.reward} needs --reward-model DIR (a trained reward model)")
         if self.reward_model and not Path(self.reward_model).exists():
             raise FileNotFoundError(f"--reward-model {self.reward_model}: no such directory")
@@ -99,39 +95,6 @@ class CellConfig:
         preset = TASK_PRESETS.get(self.task, DEFAULT_PRESET)
         self.num_demos = self.num_demos or preset["num_demos"]
         self.max_steps = self.max_steps or preset["max_steps"]
-
-
-class RewardSpec:
-    """One reward, usable per finished episode (GRPO, IQL) and per step (PPO's env wrapper)."""
-
-    def __init__(self, kind: str, max_steps: int, model_dir: str | None = None, obs_set: str | None = None):
-        self.kind, self.max_steps, self.model = kind, max_steps, None
-        self.cameras: tuple[str, ...] = ()
-        self.size = 64
-        self.obs_set: str | None = None
-        if kind not in BASELINE_REWARDS:
-            from evta.models.factory import load_model, observation_spec
-
-            # the model reads its own observation set; the env renders its cameras (the policy reads the state)
-            expect = {"obs_set": obs_set} if obs_set else None
-            self.model = load_model(model_dir, expect=expect)
-            self.obs_set = self.model.config.obs_set  # both backbones record it
-            spec = observation_spec(self.model)
-            self.cameras = tuple(k for k, v in spec.items() if v["kind"] == "image")
-            if self.cameras:
-                height = spec[self.cameras[0]]["shape"][0]
-                # a model that reads any size (the VLM) resizes to its image_size: render at that size
-                self.size = int(height if height is not None else self.model.config.image_size[0])
-
-    def episode(self, ep: Episode) -> np.ndarray:
-        if self.model is None:
-            return baseline_reward(self.kind, len(ep.actions), success_step_of(ep), self.max_steps)
-        return episode_rewards(self.model, ep)[1]
-
-    def wrap(self, env: Any) -> Any:
-        if self.model is None:
-            return BaselineRewardWrapper(env, self.kind, self.max_steps)
-        return SuccessRewardWrapper(env, self.model)
 
 
 def make_task_env(task: str, cameras: tuple[str, ...] = (), size: int = 64, max_steps: int = 150,
@@ -168,14 +131,16 @@ def eval_seeds(cfg: CellConfig) -> range:
     return range(EVAL_SEED, EVAL_SEED + cfg.eval_episodes)
 
 
-def run_cell(cfg: CellConfig) -> dict[str, Any]:
-    """Run one cell; returns (and writes) its metrics."""
+def run_cell(cfg: CellConfig, algorithm: Algorithm | None = None) -> dict[str, Any]:
+    """Run one cell; returns (and writes) its metrics. ``algorithm``: ``cfg.algo`` with its config (default:
+    the registered one with its defaults); the cell sets its seed and, with ``cfg.lr``, its learning rate."""
     import torch
 
     torch.set_num_threads(cfg.threads)
     start = time.time()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    algorithm = (algorithm or get_algorithm(cfg.algo)).with_options(seed=cfg.seed, lr=cfg.lr)
     eval_env = make_task_env(cfg.task, max_steps=cfg.max_steps)
     bc, bc_meta = load_or_train_bc(cfg, eval_env)
     if cfg.sigma is not None:  # evaluation is deterministic: σ only shapes the exploration
@@ -187,84 +152,50 @@ def run_cell(cfg: CellConfig) -> dict[str, Any]:
         return evaluate_policy(eval_env, policy, curve_seeds)["success_rate"]
 
     curve = [{"episodes": 0, "eval_success": bc_meta["eval"]["success_rate"]}]
-    every = max(1, cfg.episodes // max(1, cfg.curve_points))
+    if algorithm.online:  # the curve along the interaction budget; the final point is measured once, below
+        every = max(1, cfg.episodes // max(1, cfg.curve_points))
+        marks = list(range(every, cfg.episodes + every, every))
 
-    def on_eval(episodes: int, policy) -> None:
-        if episodes < cfg.episodes:  # the final point is measured once, below
-            curve.append({"episodes": int(episodes), "eval_success": evaluate(policy)})
+        def on_mark(progress: int, policy) -> None:
+            if progress < cfg.episodes:
+                curve.append({"episodes": int(progress), "eval_success": evaluate(policy)})
+    else:  # the curve of an offline run: success after a fraction of its updates
+        marks = [int(s) for s in np.linspace(0, cfg.iql_steps, cfg.curve_points + 1)[1:-1]]
 
-    # every episode starts with a seeded reset, so a state-only reward can share the evaluation env
-    train_env = eval_env if not reward.cameras else make_task_env(
-        cfg.task, cameras=reward.cameras, size=reward.size, max_steps=cfg.max_steps)
-    extra: dict[str, Any] = {}
-    if cfg.algo == "grpo":
-        from evta.rl.grpo import GRPOConfig, train_grpo
+        def on_mark(progress: int, policy) -> None:
+            curve.append({"episodes": cfg.episodes, algorithm.progress_key: progress, "eval_success": evaluate(policy)})
 
-        gcfg = GRPOConfig(episodes=cfg.episodes, seed=cfg.seed, **({"lr": cfg.lr} if cfg.lr else {}))
-        per_iter = gcfg.group_size * gcfg.groups
-        marks = {"next": every}
+    def make_train_env() -> Any:  # a new env each call (PPO runs several side by side)
+        return make_task_env(cfg.task, cameras=reward.cameras, size=reward.size, max_steps=cfg.max_steps)
 
-        def on_iteration(row: dict[str, Any], policy) -> None:
-            if row["episodes"] >= marks["next"]:
-                marks["next"] += every
-                on_eval(row["episodes"], policy)
-
-        final, history = train_grpo(train_env, bc, reward.episode, gcfg, on_iteration=on_iteration)
-        extra = {"config": dataclasses.asdict(gcfg), "history": history,
-                 "episodes_used": (cfg.episodes // per_iter) * per_iter}
-    elif cfg.algo == "ppo":
-        from evta.rl.ppo import PPOConfig, train_ppo
-        from evta.rl.wrapper import StateObservation
-
-        pcfg = PPOConfig(episodes=cfg.episodes, seed=cfg.seed, **({"lr": cfg.lr} if cfg.lr else {}))
-
-        def env_fn(i: int) -> Callable[[], Any]:
-            return lambda: StateObservation(reward.wrap(make_task_env(
-                cfg.task, cameras=reward.cameras, size=reward.size, max_steps=cfg.max_steps)))
-
-        final, record = train_ppo([env_fn(i) for i in range(pcfg.n_envs)], bc, pcfg, eval_every=every,
-                                  on_eval=on_eval)
-        extra = {"config": dataclasses.asdict(pcfg), **{k: v for k, v in record.items() if k != "train_outcomes"},
-                 "episodes_used": record["episodes"]}
-    else:
-        from evta.rl.grpo import sample_episode
-        from evta.rl.iql import IQLConfig, episodes_to_transitions, train_iql
-
-        gen = torch.Generator().manual_seed(cfg.seed)
-        data_seed = IQL_DATA_SEED + cfg.seed * 100_000
-        episodes = [sample_episode(train_env, bc, data_seed + i, gen)[0] for i in range(cfg.episodes)]
-        rewards = [reward.episode(ep) for ep in episodes]
-        data = episodes_to_transitions(episodes, rewards)
-        icfg = IQLConfig(steps=cfg.iql_steps, seed=cfg.seed, **({"actor_lr": cfg.lr} if cfg.lr else {}))
-        # the curve of an offline run: success after a fraction of the IQL steps
-        checkpoints = [int(s) for s in np.linspace(0, cfg.iql_steps, cfg.curve_points + 1)[1:-1]]
-        final, history, _ = train_iql(data, bc, icfg, callback_steps=checkpoints, callback=lambda steps, actor: (
-            curve.append({"episodes": cfg.episodes, "iql_steps": steps, "eval_success": evaluate(actor)})))
-        extra = {"config": dataclasses.asdict(icfg), "history": history, "episodes_used": cfg.episodes,
-                 "data_success": float(np.mean([ep.success for ep in episodes])), "transitions": len(data)}
-    if train_env is not eval_env:
-        train_env.close()
-
+    budget = Budget(episodes=cfg.episodes, updates=cfg.iql_steps)
+    result = algorithm.train(bc, reward, make_train_env, budget, Callbacks(marks=marks, on_mark=on_mark))
+    final = result.policy
     final_eval = evaluate_policy(eval_env, final, eval_seeds(cfg))
     eval_env.close()
     point = {"episodes": cfg.episodes, "eval_success": final_eval["success_rate"]}
-    if cfg.algo == "iql":
-        point["iql_steps"] = cfg.iql_steps
+    if not algorithm.online:
+        point[algorithm.progress_key] = cfg.iql_steps
     curve.append(point)
-    metrics = {"task": cfg.task, "reward": cfg.reward, "algo": cfg.algo, "seed": cfg.seed,
-               "episodes": cfg.episodes, "reward_model": cfg.reward_model, "reward_obs_set": reward.obs_set,
+    metrics = {**result.record, "config": dataclasses.asdict(result.config or algorithm.config),
+               **({"history": result.history} if result.history else {}), "episodes_used": result.episodes_used,
+               "task": cfg.task, "reward": cfg.reward, "algo": cfg.algo, "algorithm": algorithm.describe(),
+               "seed": cfg.seed, "episodes": cfg.episodes, "reward_model": cfg.reward_model,
+               "reward_obs_set": reward.obs_set, "reward_spec": reward.describe(),
                "bc_success": bc_meta["eval"]["success_rate"], "final_success": final_eval["success_rate"],
                "final_outcomes": final_eval["outcomes"], "eval_episodes": cfg.eval_episodes,
-               "bc": bc_meta, "curve": curve, "cell": dataclasses.asdict(cfg), "seconds": time.time() - start,
-               **extra}
+               "bc": bc_meta, "curve": curve, "cell": dataclasses.asdict(cfg), "seconds": time.time() - start}
     final.save_pretrained(out / "policy", extra={"cell": dataclasses.asdict(cfg)})
     write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2, default=float) + "\n").encode())
     write_atomic(out / "curve.json", (json.dumps(curve, indent=2) + "\n").encode())
-    plot_curves({f"{cfg.reward}/{cfg.algo}": curve}, out / "curve.png", title=f"{cfg.task} seed {cfg.seed}")
+    plot_curves({f"{cfg.reward}/{cfg.algo}": curve}, out / "curve.png", title=f"{cfg.task} seed {cfg.seed}",
+                x_key=algorithm.progress_key)
     return metrics
 
 
-def plot_curves(curves: dict[str, list[dict[str, Any]]], path: str | Path, title: str = "") -> None:
+def plot_curves(curves: dict[str, list[dict[str, Any]]], path: str | Path, title: str = "",
+                x_key: str = "episodes") -> None:
+    """Success along training; x: ``x_key`` of each point (an offline run's points all sit at its episodes)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -272,9 +203,8 @@ def plot_curves(curves: dict[str, list[dict[str, Any]]], path: str | Path, title
 
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for label, curve in curves.items():
-        x = [p.get("iql_steps", p["episodes"]) if "iql_steps" in curve[-1] else p["episodes"] for p in curve]
-        ax.plot(x, [p["eval_success"] for p in curve], marker="o", label=label)
-    ax.set_xlabel("IQL steps" if any("iql_steps" in c[-1] for c in curves.values()) else "interaction episodes")
+        ax.plot([p.get(x_key, 0) for p in curve], [p["eval_success"] for p in curve], marker="o", label=label)
+    ax.set_xlabel("interaction episodes" if x_key == "episodes" else x_key.replace("_", " "))
     ax.set_ylabel("eval success")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title)
