@@ -145,9 +145,22 @@ def register(cls: type[Algorithm]) -> type[Algorithm]:
     return cls
 
 
-def names() -> Any:
+class _Names(Sequence):
+    """The registered names in registration order, read when used: choices that see later registrations."""
+
+    def __getitem__(self, index: Any) -> Any:
+        return list(ALGORITHMS)[index]
+
+    def __len__(self) -> int:
+        return len(ALGORITHMS)
+
+    def __repr__(self) -> str:
+        return repr(tuple(ALGORITHMS))
+
+
+def names() -> Sequence[str]:
     """The registered names, a live view (what ``--algo`` accepts)."""
-    return ALGORITHMS.keys()
+    return _Names()
 
 
 def get_algorithm(name: str, config: Any = None) -> Algorithm:
@@ -186,9 +199,7 @@ def add_algorithm_arguments(parser: argparse.ArgumentParser) -> None:
 
 def algorithm_from_args(name: str, args: argparse.Namespace) -> Algorithm:
     """The algorithm ``name`` with its config from the parsed options of :func:`add_algorithm_arguments`."""
-    if name not in ALGORITHMS:
-        raise ValueError(f"--algo: unknown {name!r}; choose from {tuple(ALGORITHMS)}")
-    cls = ALGORITHMS[name]
+    cls = type(get_algorithm(name))
     prefix = option_prefix(cls)
     options = dataclass_from_args(_options_class(cls), args)
     values = {k[len(prefix):]: v for k, v in dataclasses.asdict(options).items()}
