@@ -42,6 +42,7 @@ from evta.data.windows import PAD, compact, index_stride, next_window_indices, w
 from evta.eval.metrics import kendall_tau_a, terminal_mse
 from evta.models import scoring
 from evta.models.base import CheckpointError, SuccessModel
+from evta.models.memory import plan_training_memory, with_oom_advice
 from evta.models.reward_model import CONV_CHANNELS, conv_channels_tuple
 from evta.progress import set_postfix
 from evta.training.averaging import WeightAverage
@@ -751,6 +752,8 @@ class AccelerateConfig:
                                choices=["auto", "no", "bf16", "fp16"])
     grad_accum: int = opt(1, "micro-batches per optimizer step (the global batch stays batch_size)")
     gradient_checkpointing: bool = opt(False, "recompute activations in the backward pass (VLM backbone)")
+    memory_plan: bool = opt(True, "one process, Qwen3-VL: print the memory estimate and, on a GPU the batch would "
+                                  "not fit in one pass, choose --grad-accum and --gradient-checkpointing from it")
     find_unused_parameters: bool | None = opt(None, "DDP: search for parameters that get no gradient (default: "
                                                 "on for the small backbone, which has some, e.g. camera embeddings "
                                                 "of a state-only model; off for the VLM, whose trainable LoRA "
@@ -839,6 +842,7 @@ def _accelerator(acc: AccelerateConfig, model: SuccessModel | None):
     return accelerator, mixed
 
 
+@with_oom_advice
 def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], cfg: TrainConfig | None = None,
           model: SuccessModel | None = None, acc: AccelerateConfig | None = None) -> SuccessModel:
     """Train (or continue training) a success-probability model on mixed-quality rollouts.
@@ -863,6 +867,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
     accelerator, mixed = _accelerator(acc, model)
     world, rank, main = accelerator.num_processes, accelerator.process_index, accelerator.is_main_process
     source, train_ids, val_ids, model = prepare_training(episodes, cfg, model)
+    acc = plan_training_memory(model, cfg, acc, world, accelerator.print, accelerator.device)
     if acc.gradient_checkpointing and not enable_gradient_checkpointing(model):
         accelerator.print("gradient checkpointing: not available for this backbone, ignored")
     keys = model.observation_keys
