@@ -1,0 +1,68 @@
+"""The Qwen3-VL memory estimate against a measurement, on CPU (no timing: safe on a busy machine).
+
+    .venv/bin/python bench/bench_vlm_memory.py [--sizes tiny small] [--windows 4]
+
+For each size (the tiny test model and a small one, random weights, built locally) and activation
+checkpointing off and on: the activation bytes per token that :func:`evta.models.memory.activation_bytes_per_token`
+estimates against those that ``torch.autograd.graph.saved_tensors_hooks`` records in one online pass over
+``--windows`` full windows (every tensor saved for backward, each storage once, parameters excluded), and
+the exact weight / LoRA / AdamW bytes. The goal is a ratio within 0.75-1.25. Prints a table, writes
+bench/out/bench_vlm_memory.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from _common import OUT_DIR, machine, write_json  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sizes", nargs="+", default=["tiny", "small"], choices=["tiny", "small"])
+    parser.add_argument("--windows", type=int, default=4)
+    parser.add_argument("--out", default=str(OUT_DIR / "bench_vlm_memory.json"))
+    args = parser.parse_args()
+
+    import torch
+
+    from evta.models.memory import SMALL_TEXT, SMALL_VISION, compare_activations, estimate_memory
+    from evta.models.qwen3vl import Qwen3VLRewardConfig, Qwen3VLRewardModel
+    from evta.models.tiny_qwen import build_tiny_qwen3vl
+
+    torch.set_num_threads(2)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in args.sizes:
+            kw = {} if size == "tiny" else {"text": SMALL_TEXT, "vision": SMALL_VISION}
+            base = build_tiny_qwen3vl(Path(tmp) / size, **kw)
+            for checkpointing in (False, True):
+                torch.manual_seed(0)
+                model = Qwen3VLRewardModel(Qwen3VLRewardConfig(
+                    base_model=str(base), local_files_only=True, cameras=("corner", "gripperPOV"),
+                    image_size=(64, 64), gradient_checkpointing=checkpointing))
+                est = estimate_memory(model, task="open the drawer")
+                cmp = compare_activations(model, windows=args.windows)
+                rows.append({"size": size, **cmp, "weights_bytes": est.weights, "trainable_bytes": est.trainable,
+                             "optimizer_bytes": est.optimizer, "within_25_percent": 0.75 <= cmp["ratio"] <= 1.25})
+    print(f"{'size':6} {'ckpt':5} {'tokens':>6} {'measured B/tok':>15} {'estimated B/tok':>16} {'ratio':>6} "
+          f"{'weights B':>10} {'LoRA B':>8} {'AdamW B':>8}")
+    for r in rows:
+        print(f"{r['size']:6} {'on' if r['checkpointing'] else 'off':5} {r['tokens']:6d} "
+              f"{r['measured_per_token']:15.0f} {r['estimated_per_token']:16.0f} {r['ratio']:6.2f} "
+              f"{r['weights_bytes']:10d} {r['trainable_bytes']:8d} {r['optimizer_bytes']:8d}")
+    path = write_json({"rows": rows, "windows": args.windows, "machine": machine(),
+                       "goal": "estimated / measured activation bytes per token within 0.75-1.25",
+                       "met": all(r["within_25_percent"] for r in rows)}, args.out)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
