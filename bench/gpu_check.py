@@ -222,7 +222,8 @@ def build_reward_model(config: Any, processor: Any, args: argparse.Namespace) ->
     base = build_base(config, args.device, args.dtype, args.seed)
     model_cfg = PAPER_PRESET.model_config(base_model=f"random {args.shape}", cameras=CAMERAS,
                                           image_size=(args.image_size, args.image_size),
-                                          dtype=str(args.dtype).removeprefix("torch."))
+                                          dtype=str(args.dtype).removeprefix("torch."),
+                                          prompt_style=args.prompt_style)
     torch.manual_seed(args.seed)
     return Qwen3VLRewardModel(model_cfg, base=base, processor=processor, device=args.device)
 
@@ -261,6 +262,11 @@ def reference_windows(model: Any, batch: Any) -> tuple[list[str], list[np.ndarra
     texts, images = [], []
     for task, row in zip(batch.tasks, batch.local):
         valid = row[row >= 0]
+        if model.config.prompt_style == "release":  # every frame; padded ones as black images
+            texts.append(model.prompt_text(task, len(row)))
+            images += [batch.frames[k][j].numpy() if j >= 0 else np.zeros_like(batch.frames[k][0].numpy())
+                       for j in row for k in CAMERAS]
+            continue
         texts.append(model.prompt_text(task, len(valid)))
         images += [batch.frames[k][j].numpy() for j in valid for k in CAMERAS]
     return texts, images
@@ -339,11 +345,13 @@ def fmt(value: Any, width: int) -> str:
 COLUMNS = (("row", "", 15), ("batch", "batch", 6), ("gradient_checkpointing", "ckpt", 5),
            ("preprocess_s", "preprocess s", 13), ("target_s", "target s", 9), ("forward_s", "forward s", 10),
            ("backward_s", "backward s", 11), ("optimizer_s", "optimizer s", 12), ("total_s", "total s", 9),
-           ("windows_per_s", "windows/s", 10), ("peak_memory_mb", "peak MiB", 10), ("flops", "GFLOP", 10))
+           ("windows_per_s", "windows/s", 10), ("peak_memory_mb", "peak MiB", 10),
+           ("estimate_mb", "estimate MiB", 13), ("flops", "GFLOP", 10))
 
 
 def print_table(result: dict[str, Any]) -> None:
-    print(f"\ngpu_check: {result['shape']} on {result['device_name']} ({result['dtype']}), "
+    print(f"\ngpu_check: {result['shape']} on {result['device_name']} ({result['dtype']}, prompt style "
+          f"{result['prompt_style']}), "
           f"{result['parameters'] / 1e6:.1f}M parameters ({result['trainable_parameters'] / 1e6:.2f}M trainable), "
           f"images {result['image_size']}x{result['image_size']}, {result['tokens_per_image']} visual tokens each")
     print("".join(f"{label:<{w}}" if key == "row" else f"{label:>{w}}" for key, label, w in COLUMNS))
@@ -398,6 +406,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--flops", action=argparse.BooleanOptionalAction, default=True,
                         help="count each step's FLOPs (one more step under torch's FlopCounterMode) for the "
                              "FLOP-count ceiling of the evta / HF ratio")
+    parser.add_argument("--prompt-style", default="evta", choices=["evta", "release"],
+                        help="the model's input format: evta's, or the authors' release's (black padding frames, "
+                             "images at their own size)")
     parser.add_argument("--out", default=str(OUT_DIR / "gpu_check.json"), help="where the JSON goes")
     add_idle_argument(parser)
     args = parser.parse_args(argv)
@@ -452,7 +463,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     build_s = time.monotonic() - start
     lora_config = copy.deepcopy(model.lora_config)
     result: dict[str, Any] = {
-        "benchmark": "gpu_check", "shape": args.shape, "device": args.device,
+        "benchmark": "gpu_check", "shape": args.shape, "device": args.device, "prompt_style": args.prompt_style,
         "device_name": torch.cuda.get_device_name(args.device) if is_cuda(args.device) else machine()["processor"],
         "dtype": str(args.dtype).removeprefix("torch."), "precision": args.precision,
         "parameters": sum(p.numel() for p in model.parameters()),
@@ -587,7 +598,11 @@ def score_row(model: Any, args: argparse.Namespace, result: dict[str, Any], sync
 
 def memory_rows(model: Any, args: argparse.Namespace, train_cfg: dict[int, Any], data: dict[int, Any],
                 result: dict[str, Any], timer: PartTimer, deadline: Deadline, per_window_s: float) -> None:
-    """Peak memory of a TD step per batch size, without and then with gradient checkpointing."""
+    """Peak memory of a TD step per batch size, without and then with gradient checkpointing, beside the
+    estimate (:mod:`evta.models.memory`) that the training loop plans micro-batches from."""
+    from evta.models.memory import estimate_memory
+
+    estimate = estimate_memory(model, dtype=args.dtype)
     target = model.make_target()
     optimizer = adamw(model, train_cfg[args.batch])
     model.train()
@@ -595,7 +610,8 @@ def memory_rows(model: Any, args: argparse.Namespace, train_cfg: dict[int, Any],
         if checkpointing:
             model.enable_gradient_checkpointing()
         for b in args.memory_batches:
-            row: dict[str, Any] = {"row": MEMORY, "batch": b, "gradient_checkpointing": checkpointing}
+            row: dict[str, Any] = {"row": MEMORY, "batch": b, "gradient_checkpointing": checkpointing,
+                                   "estimate_mb": round(estimate.total(b, checkpointing) / 2**20, 1)}
             result["memory"].append(row)
             if not deadline.fits(args.memory_steps * b * per_window_s * (1.5 if checkpointing else 1.0)):
                 row["status"] = SKIPPED
@@ -611,6 +627,8 @@ def memory_rows(model: Any, args: argparse.Namespace, train_cfg: dict[int, Any],
             summary = summarize(steps, b)
             row.update(total_s=summary["total_s"], windows_per_s=summary["windows_per_s"], steps=summary["steps"],
                        peak_memory_mb=peak_memory_mb(args.device))
+            if isinstance(row["peak_memory_mb"], float):
+                row["estimate_over_measured"] = round(row["estimate_mb"] / row["peak_memory_mb"], 3)
     del target, optimizer
     release_memory()
 

@@ -60,7 +60,10 @@ def test_every_row_is_measured_on_cpu(tmp_path):
                                                                            (2, True)]
     for row in memory:
         assert "status" not in row and row["peak_memory_mb"] == "n/a", row
+        assert finite(row["estimate_mb"]) and row["estimate_mb"] > 0 and "estimate_over_measured" not in row
         assert finite(row["total_s"]) and finite(row["windows_per_s"]) and row["windows_per_s"] > 0
+    by = {(r["batch"], r["gradient_checkpointing"]): r["estimate_mb"] for r in memory}
+    assert by[(2, False)] > by[(1, False)] > by[(1, True)]  # activations grow with the batch; checkpointing cuts them
     assert result["parameters"] > result["trainable_parameters"] > 0 and finite(result["load_at_start"])
 
 
@@ -89,3 +92,10 @@ def test_a_step_out_of_device_memory_is_reported_not_raised():
 
     timer = gpu_check.PartTimer(sync=lambda: None)
     assert gpu_check.run_steps(step, timer, warmup=0, steps=2, deadline=gpu_check.Deadline(60)) is None
+
+
+def test_release_prompt_style_runs(tmp_path):
+    result = run(tmp_path, "--prompt-style", "release", "--no-flops", "--memory-batches", "1")
+    assert result["prompt_style"] == "release" and result["skipped"] == []
+    evta, reference = result["timing"]
+    assert finite(evta["total_s"]) and finite(reference["total_s"]) and finite(result["memory"][0]["estimate_mb"])
