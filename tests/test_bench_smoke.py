@@ -101,6 +101,8 @@ SMOKE: dict[str, Smoke] = {
     "bench_vlm": Smoke(lambda t, r: ["--batch", "1", "--image-size", "32", "--steps", "1", "--threads", "1",
                                      "--out", str(t / "out.json")], needs=("transformers", "peft"),
                        marks=(pytest.mark.vlm,)),
+    "bench_vlm_memory": Smoke(lambda t, r: ["--sizes", "tiny", "--windows", "1", "--out", str(t / "out.json")],
+                              needs=("transformers", "peft"), marks=(pytest.mark.vlm,)),
     "bench_wrapper": Smoke(lambda t, r: ["--envs", "1", "--steps", "2", "--size", "16", "--busy-ok",
                                          "--out", str(t / "out.json")], needs=("metaworld",), marks=METAWORLD),
     "context_ablation": Smoke(lambda t, r: ["--episodes", "4", "--epochs", "1", "--seeds", "0",
