@@ -102,6 +102,34 @@ def test_fresh_layouts_are_recorded_and_a_store_never_mixes_the_two_kinds(tmp_pa
 
 
 @pytest.mark.metaworld
+def test_cli_collect_with_a_camera_config_and_its_bad_input(tmp_path, capsys):
+    from evta.data.collect import CAMERA_CONFIG_NAMES
+    from evta.envs.metaworld import CAMERA_CONFIGS
+
+    assert sorted(CAMERA_CONFIG_NAMES) == sorted(CAMERA_CONFIGS)  # --help's choices are the configs
+    out = tmp_path / "rlinf"
+    args = ["collect", "--tasks", "drawer-close-v3", "--policy", "expert", "--episodes", "1", "--workers", "1",
+            "--frame-skip", "5", "--max-steps", "10", "--camera-config", "rlinf-metaworld", "--no-progress"]
+    assert main([*args, "--out", str(out)]) == 0
+    store = open_store(out)
+    assert store.records[0]["spec"] == {"main": {"kind": "image", "shape": [480, 480, 3]},
+                                        "proprio": {"kind": "vector", "shape": [4]},
+                                        "state": {"kind": "vector", "shape": [39]}}
+    assert store[0].meta["camera_config"] == "rlinf-metaworld" and store[0].num_frames == 3
+    capsys.readouterr()
+    assert main([*args, "--size", "64", "--out", str(tmp_path / "bad")]) == 1
+    assert "--camera-config rlinf-metaworld sets the camera and the image size; drop --size" in capsys.readouterr().err
+    assert main([*args, "--max-steps", "490", "--out", str(tmp_path / "bad")]) == 1  # the last --max-steps wins
+    assert "--max-steps 484 or less" in capsys.readouterr().err
+    # a store holds one observation spec: default cameras cannot join it
+    with pytest.raises(ValueError, match="one store holds one observation spec"):
+        collect(out, ["drawer-close-v3"], policy="expert", episodes_per_task=1, workers=1, max_steps=10,
+                size=16, progress=False)
+    with pytest.raises(ValueError, match="leave cameras unset"):
+        collect(out, ["drawer-close-v3"], cameras=("corner",), camera_config="rlinf-metaworld", progress=False)
+
+
+@pytest.mark.metaworld
 def test_cli_collect_state_only_and_bad_input(tmp_path, capsys):
     out = tmp_path / "cli"
     rc = main(["collect", "--tasks", "drawer-close-v3", "--policy", "expert", "--episodes", "2", "--workers", "1",

@@ -83,7 +83,43 @@ def test_state_only_env_has_no_images():
     e.close()
 
 
+@pytest.mark.metaworld
+def test_rlinf_metaworld_camera_config_renders_metaworlds_own_view_after_the_reset_steps():
+    """The config's image is MetaWorld's own render of camera 2, moved and rotated 180 degrees, of the state
+    after 16 zero-action steps; proprio is state[0:4]. (tests/test_rlinf_metaworld.py checks it against
+    RLinf's env itself.)"""
+    e = MetaWorldEnv(TASK, seed=0, max_steps=20, camera_config="rlinf-metaworld")
+    obs, info = e.reset(seed=3)
+    assert set(obs) == {"main", "proprio", "state"} == set(e.observation_space.spaces) and info["rendered"]
+    assert obs["main"].shape == (480, 480, 3) and e.steps == 0 and e.max_steps == 20
+    np.testing.assert_array_equal(obs["proprio"], obs["state"][:4])
+    np.testing.assert_array_equal(e.sim.model.cam_pos[2], [0.75, 0.075, 0.7])
+    assert e.sim.model.vis.quality.offsamples > 0  # MuJoCo's multisampling left on, unlike the fast renderer
+    # by hand: MetaWorld's env with RLinf's gym.make arguments, reset on the same layout, 16 zero steps
+    from evta.envs.metaworld import make_mt1
+    ref = make_mt1(TASK, 0, 100, render_mode="rgb_array", camera_id=2)
+    ref.unwrapped.model.cam_pos[2] = [0.75, 0.075, 0.7]
+    ref.unwrapped.seed(3)
+    ref.reset()
+    for _ in range(16):
+        state, *_ = ref.step(np.zeros(4))
+    np.testing.assert_array_equal(obs["main"], ref.unwrapped.render()[::-1, ::-1])
+    np.testing.assert_array_equal(obs["state"], state.astype(np.float32))
+    obs, *_ = e.step(np.zeros(4, np.float32))
+    assert e.steps == 1  # the reset steps are not episode steps
+    with pytest.raises(ValueError, match="MetaWorld's own renderer"):
+        e.render_camera("corner")
+    ref.close()
+    e.close()
+
+
 def test_bad_arguments_are_rejected_with_the_task_named():
+    with pytest.raises(ValueError, match="unknown camera config 'nope'.*rlinf-metaworld"):
+        MetaWorldEnv(TASK, camera_config="nope")
+    with pytest.raises(ValueError, match="leave cameras and size unset"):
+        MetaWorldEnv(TASK, cameras=("corner",), camera_config="rlinf-metaworld")
+    with pytest.raises(ValueError, match=r"max_steps must be in \[1, 484\].*16 of them on its reset"):
+        MetaWorldEnv(TASK, max_steps=490, camera_config="rlinf-metaworld")
     with pytest.raises(ValueError, match="unknown camera"):
         MetaWorldEnv(TASK, cameras=("nope",))
     with pytest.raises(ValueError, match="max_steps"):
