@@ -5,7 +5,7 @@ RLinf 0.3.0's ``rlinf.envs.metaworld.MetaWorldEnv`` and ``HistoryManager``).
 RLinf's env as installed needs two things it does not ship or declare: its subprocess vector env imports
 the legacy ``gym`` package (only for type hints and a shared-memory path RLinf's MetaWorld env never takes),
 and ``MetaWorldBenchmark`` reads ``rlinf/envs/metaworld/metaworld_config.json``, which the 0.3.0 wheel lacks.
-:func:`rlinf_metaworld` gives the first ``gymnasium`` under that name when ``gym`` is missing, and the second a
+:func:`rlinf_rollout` gives the first ``gymnasium`` under that name when ``gym`` is missing, and the second a
 one-task file in that format (RLinf's own loader reads it; RLinf's own entry for the task); everything else
 is RLinf's code as installed.
 
@@ -58,81 +58,83 @@ RLINF_METAWORLD_CONFIG = {
 }
 
 
-@pytest.fixture(scope="module")
-def rlinf_metaworld(tmp_path_factory):
-    """RLinf's ``MetaWorldEnv`` class, importable here (see the module docstring)."""
-    pytest.importorskip("rlinf", reason="RLinf is not installed (pip install 'evta[rlinf]')")
-    if multiprocessing.get_start_method(allow_none=False) != "fork":
-        pytest.skip("pinning RLinf's layouts needs its env processes forked from this one")
+def rlinf_rollout(actions_path: str, out_path: str) -> None:
+    """In a fresh process (RLinf forks its env processes, and a fork of a process that has rendered can
+    deadlock in the GL driver): RLinf's MetaWorld env on the layout and actions in ``actions_path``; saves
+    its ``main_images``, ``states`` and ``task_descriptions`` at reset and after every step to ``out_path``."""
     import importlib
+    import tempfile
 
     import gymnasium
-
-    before = set(sys.modules)
-    with pytest.MonkeyPatch.context() as monkeypatch:
-        try:
-            importlib.import_module("gym")
-        except ImportError:
-            monkeypatch.setitem(sys.modules, "gym", gymnasium)
-        package = importlib.import_module("rlinf.envs.metaworld")
-        # One task, so that it is task 0, which RLinf's env processes start on (another would rebuild its env).
-        config = tmp_path_factory.mktemp("rlinf") / "metaworld_config.json"
-        config.write_text(json.dumps({"TASK_DESCRIPTIONS": {TASK: RLINF_DESCRIPTION}}))
-        load = package.load_prompt_from_json
-        monkeypatch.setattr(package, "load_prompt_from_json", lambda _path, key: load(str(config), key))
-        module = importlib.import_module("rlinf.envs.metaworld.metaworld_env")
-        try:
-            yield module.MetaWorldEnv
-        finally:
-            for name in set(sys.modules) - before:
-                if name.startswith("rlinf.envs"):
-                    del sys.modules[name]
-
-
-def make_rlinf_env(cls, task_index: int, construction_seed: int, episode_seed: int):
-    """One RLinf MetaWorld env on its task ``task_index``, reset on layout ``(construction_seed, episode_seed)``."""
     from gymnasium.utils import seeding
 
+    given = np.load(actions_path)
+    try:
+        importlib.import_module("gym")
+    except ImportError:
+        sys.modules["gym"] = gymnasium
+    package = importlib.import_module("rlinf.envs.metaworld")
+    # One task, so that it is task 0, which RLinf's env processes start on (another would rebuild its env).
+    config = Path(tempfile.mkdtemp()) / "metaworld_config.json"
+    config.write_text(json.dumps({"TASK_DESCRIPTIONS": {TASK: RLINF_DESCRIPTION}}))
+    load = package.load_prompt_from_json
+    package.load_prompt_from_json = lambda _path, key: load(str(config), key)
+    cls = importlib.import_module("rlinf.envs.metaworld.metaworld_env").MetaWorldEnv
     cfg = OmegaConf.create({**RLINF_METAWORLD_CONFIG["env"]["train"], "is_eval": True})
-    np.random.seed(construction_seed)  # the forked env process builds MT1's layouts from this state
+    np.random.seed(int(given["construction_seed"]))  # the forked env process builds MT1's layouts from this
     env = cls(cfg, num_envs=1, seed_offset=0, total_num_processes=1, worker_info=None)
-    env.env.set_env_attr("np_random", seeding.np_random(episode_seed)[0])
-    trial = 3  # any trial id of the task: RLinf never passes it on
-    obs, _ = env.reset(reset_state_ids=np.array([task_index * env.task_num_trials + trial]))
-    return env, obs
+    env.env.set_env_attr("np_random", seeding.np_random(int(given["episode_seed"]))[0])
+    trial = 3  # any trial id of task 0: RLinf never passes it on
+    obs, _ = env.reset(reset_state_ids=np.array([0 * env.task_num_trials + trial]))
+    images, states = [obs["main_images"][0].numpy()], [obs["states"][0].numpy()]
+    assert obs["main_images"].dtype == torch.uint8 and obs["states"].dtype == torch.float32
+    for action in given["actions"]:
+        obs, *_ = env.step(action[None])
+        images.append(obs["main_images"][0].numpy())
+        states.append(obs["states"][0].numpy())
+    env.env.close()
+    np.savez(out_path, main_images=np.stack(images), states=np.stack(states),
+             task_descriptions=np.array(obs["task_descriptions"]))
 
 
 @pytest.mark.metaworld
 @pytest.mark.slow
-def test_rlinf_metaworld_config_gives_rlinfs_observations_bit_for_bit(rlinf_metaworld):
+def test_rlinf_metaworld_config_gives_rlinfs_observations_bit_for_bit(tmp_path):
     """Same layout, same actions: RLinf's ``main_images`` and ``states`` equal evta's ``main`` and ``proprio``
     at reset (after RLinf's 16 zero-action steps) and after each of 12 scripted-expert steps."""
+    import subprocess
+
+    pytest.importorskip("rlinf", reason="RLinf is not installed (pip install 'evta[rlinf]')")
+    if multiprocessing.get_all_start_methods()[0] != "fork":
+        pytest.skip("pinning RLinf's layouts needs its env processes forked")
     seed, episode = 7, 12345
-    rlinf_env, rlinf_obs = make_rlinf_env(rlinf_metaworld, 0, seed, episode)
     env = MetaWorldEnv(TASK, seed=seed, camera_config="rlinf-metaworld", max_steps=100)
-    other = MetaWorldEnv(TASK, seed=seed, camera_config="rlinf-metaworld", max_steps=100)
     try:
+        # the comparison can fail: another episode seed is another layout, and other pixels
+        other = env.reset(seed=episode + 1)[0]["main"]
         obs, _ = env.reset(seed=episode)
         assert obs["main"].shape == (480, 480, 3) and obs["main"].dtype == np.uint8
-        assert rlinf_obs["main_images"].shape == (1, 480, 480, 3) and rlinf_obs["main_images"].dtype == torch.uint8
-        assert rlinf_obs["task_descriptions"] == [RLINF_DESCRIPTION]
-        # the comparison can fail: another episode seed is another layout, and other pixels
-        assert not np.array_equal(other.reset(seed=episode + 1)[0]["main"], obs["main"])
+        assert not np.array_equal(other, obs["main"])
         policy = make_policy("expert", TASK, seed=0)
         policy.reset(0)
-        for step in range(13):
-            np.testing.assert_array_equal(rlinf_obs["main_images"][0].numpy(), obs["main"], err_msg=f"step {step}")
-            assert rlinf_obs["states"].dtype == torch.float32
-            np.testing.assert_array_equal(rlinf_obs["states"][0].numpy(), obs["proprio"], err_msg=f"step {step}")
-            # the float32 actions evta's rollouts record, as RLinf passes its policy's actions
-            action = np.asarray(policy.act(obs), dtype=np.float32)
-            rlinf_obs, *_ = rlinf_env.step(action[None])
-            obs, *_ = env.step(action)
-        assert np.abs(obs["proprio"][:3] - env.reset(seed=episode)[0]["proprio"][:3]).max() > 0.01  # the hand moved
+        observations, actions = [obs], []
+        for _ in range(12):  # the float32 actions evta's rollouts record, as RLinf passes its policy's actions
+            actions.append(np.asarray(policy.act(obs), dtype=np.float32))
+            obs, *_ = env.step(actions[-1])
+            observations.append(obs)
     finally:
-        rlinf_env.env.close()
         env.close()
-        other.close()
+    assert np.abs(observations[-1]["proprio"][:3] - observations[0]["proprio"][:3]).max() > 0.01  # the hand moved
+    np.savez(tmp_path / "actions.npz", actions=np.stack(actions), construction_seed=seed, episode_seed=episode)
+    run = subprocess.run([sys.executable, __file__, str(tmp_path / "actions.npz"), str(tmp_path / "rlinf.npz")],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    rlinf = np.load(tmp_path / "rlinf.npz")
+    assert list(rlinf["task_descriptions"]) == [RLINF_DESCRIPTION]
+    assert rlinf["main_images"].shape == (13, 480, 480, 3)
+    for step, obs in enumerate(observations):
+        np.testing.assert_array_equal(rlinf["main_images"][step], obs["main"], err_msg=f"step {step}")
+        np.testing.assert_array_equal(rlinf["states"][step], obs["proprio"], err_msg=f"step {step}")
 
 
 # ---------------------------------------------------------------------- train on the config, serve in RLinf
@@ -197,3 +199,7 @@ def test_a_model_trained_on_the_config_is_served_under_rlinfs_metaworld_config(t
             want = float(model.predict(seen, anchors=np.array([chunk - 1]))[0])
             assert rm.last_success_probability[env] == pytest.approx(want, abs=1e-5), (chunk, env)
             assert rewards[env].item() == pytest.approx(want - 1.0, abs=1e-5)
+
+
+if __name__ == "__main__":
+    rlinf_rollout(sys.argv[1], sys.argv[2])
