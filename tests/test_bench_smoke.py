@@ -119,6 +119,9 @@ SMOKE: dict[str, Smoke] = {
                                            "--bench-args=--requests 4 --concurrency 2 --hostile 0 --warmup 1 "
                                            "--image-size 16 --threads 1 --time-cap 60"],
                              "alt/summary.json", needs=("uvicorn", "starlette")),
+    "stopping_rule": Smoke(lambda t, r: ["--walks", "12", "--test-walks", "4", "--rules", "epochs", "recipe",
+                                         "floor2x", "long", "--epochs", "1", "--ema-every", "1",
+                                         "--out", str(t / "out.json")]),
     "state_only": Smoke(lambda t, r: ["--run", str(r), "--epochs", "1", "--text-encoder", "hash",
                                       "--out", str(t / "out.json")],
                         reads_run=True),

@@ -1,6 +1,7 @@
 """Learning tests on the random walk, whose success probability is known in closed form."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -39,6 +40,34 @@ def test_td_recovers_the_true_success_probability(walks):
     baseline = float(np.concatenate([np.abs(base - t) for t in test_truth]).mean())
     assert baseline > 0.15
     assert mae < 0.05, f"TD mean absolute error {mae:.3f}"
+
+
+# The early-stopping recipe for TD (README): a 15 % validation split, patience counted in optimizer steps, the
+# targets' propagation floor, a running average of the weights. No epoch count: the floor sets the budget.
+TD_RECIPE = dict(val_fraction=0.15, patience_steps=500, min_steps=-1, weight_average=0.995)
+
+
+@pytest.mark.slow
+def test_td_with_the_early_stopping_recipe_recovers_the_closed_form_probability(walks):
+    """Theorem 2's setting: a Markov state (window 1), labels only at the end. Epoch patience on the validation
+    Brier stops TD after ~150 steps at a mean error of ~0.10 (the curve flattens before the targets have
+    travelled back from the terminal frame); with the recipe the same data reach the true probability within
+    0.02 on the mean over three training seeds (measured 0.018, 0.012, 0.022: the validation Brier of 45
+    walks cannot rank models this close, so where past the floor it stops varies with the seed)."""
+    (train_eps, _), (test_eps, test_truth) = walks
+    longest = max(e.num_frames - 1 for e in train_eps)  # env steps of the longest walk
+    errors = []
+    for seed in (0, 1, 2):
+        cfg = TrainConfig(method="td", lr=1e-3, text_encoder="hash", d_model=32, n_layers=1, progress_bar=False,
+                          obs_set="privileged", window=1, seed=seed, **TD_RECIPE)
+        model = train(train_eps, cfg)
+        log = model.training_log
+        assert log["min_steps"] == math.ceil(longest / cfg.stride) * math.ceil(cfg.ema_every / cfg.ema_alpha)
+        assert log["best_step"] >= log["min_steps"] and log["stopped_early"]
+        assert log["step"] - log["best_step"] >= cfg.patience_steps
+        assert log["epoch_cap"] > cfg.epochs  # the floor, not the default epoch count, set the budget
+        errors.append(_mae(model, test_eps, test_truth))
+    assert max(errors) < 0.03 and np.mean(errors) < 0.02, f"TD mean absolute errors {np.round(errors, 4)}"
 
 
 def test_mc_regression_also_learns_on_markov_data(walks):

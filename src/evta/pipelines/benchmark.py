@@ -117,6 +117,8 @@ class BenchmarkConfig:
     weight_average: float = same_as(TrainConfig, "weight_average")
     precision: str = same_as(TrainConfig, "precision")
     patience: int = same_as(TrainConfig, "patience")
+    patience_steps: int = same_as(TrainConfig, "patience_steps")
+    min_steps: int = same_as(TrainConfig, "min_steps")
     d_model: int = same_as(TrainConfig, "d_model")
     n_layers: int = same_as(TrainConfig, "n_layers")
     conv_channels: tuple[int, ...] = same_as(TrainConfig, "conv_channels")
@@ -303,7 +305,8 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
                        batch_size=cfg.batch_size, chunk=cfg.chunk, anchor_every=cfg.anchor_every,
                        terminal_weight=cfg.terminal_weight, context=cfg.context, long_windows=cfg.long_windows,
                        shift_pixels=cfg.shift_pixels, weight_average=cfg.weight_average,
-                       patience=cfg.patience, precision=cfg.precision, lr=cfg.lr, val_fraction=cfg.val_fraction,
+                       patience=cfg.patience, patience_steps=cfg.patience_steps, min_steps=cfg.min_steps,
+                       precision=cfg.precision, lr=cfg.lr, val_fraction=cfg.val_fraction,
                        val_split=cfg.val_split,
                        seed=seed, text_encoder=cfg.text_encoder, obs_set=cfg.obs_set, d_model=cfg.d_model,
                        n_layers=cfg.n_layers, conv_channels=cfg.conv_channels, threads=cfg.threads,

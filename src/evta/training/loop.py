@@ -89,6 +89,15 @@ class TrainConfig:
                                      "(0: off)")
     patience: int = opt(0, "early stopping: stop after this many epochs without a better validation "
                            "score (needs val_fraction > 0; 0: run every epoch)")
+    patience_steps: int = opt(0, "early stopping in optimizer steps: stop once this many steps have passed since "
+                                 "the best validation score (validated at each epoch's end; needs val_fraction > 0; "
+                                 "0: off). Epochs of sampled anchors are short, so this is the budget-independent "
+                                 "form of patience")
+    min_steps: int = opt(0, "early stopping never stops, and never picks a best epoch, before this many optimizer "
+                            "steps; training may run past --epochs: up to twice the floor plus the patience. -1: "
+                            "for TD, the steps its targets need to travel from the terminal frame back to the first "
+                            "(K / alpha steps per bootstrap hop of s env steps, over the longest training episode); "
+                            "0 for MC and progress. 0: no floor")
     include_failures: bool = opt(False, "progress method: also train on failures with label 0")
     val_fraction: float = opt(0.0, "fraction of training episodes held out for early stopping (0: none)")
     val_split: str = opt("episode", "how the validation split is drawn: episode (per task and outcome) or layout "
@@ -122,7 +131,7 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         if not 0.0 < self.ema_alpha <= 1.0 or self.ema_every < 1:
             raise ValueError("TrainConfig: ema_alpha must be in (0, 1] and ema_every >= 1")
-        for name in ("anchor_every", "patience", "shift_pixels"):
+        for name in ("anchor_every", "patience", "patience_steps", "shift_pixels"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.terminal_weight <= 0:
@@ -142,6 +151,14 @@ class TrainConfig:
         self.conv_channels = conv_channels_tuple(self.conv_channels, "TrainConfig.conv_channels")
         if self.patience and self.val_fraction <= 0:
             raise ValueError("TrainConfig.patience needs a validation split (val_fraction > 0)")
+        if self.patience_steps and self.val_fraction <= 0:
+            raise ValueError("TrainConfig.patience_steps needs a validation split (val_fraction > 0)")
+        if self.min_steps < -1:
+            raise ValueError(f"TrainConfig.min_steps must be >= -1 (-1: TD's propagation floor), got {self.min_steps}")
+
+    @property
+    def early_stopping(self) -> bool:
+        return bool(self.val_fraction > 0 and (self.patience or self.patience_steps))
 
     def resume_key(self) -> dict[str, Any]:
         """Fields a resumed run must share with the run that wrote the checkpoint. The epoch cap is not one
@@ -156,7 +173,7 @@ class TrainConfig:
         ``{field: (logged, now)}``. JSON gives lists for tuples; a run logged before the encoder's size was an
         option trained the default encoder."""
         logged = {"conv_channels": CONV_CHANNELS, "shift_pixels": 0, "val_split": "episode", "weight_average": 0.0,
-                  **logged}
+                  "patience_steps": 0, "min_steps": 0, **logged}
         differences = {}
         for k, now in self.resume_key().items():
             then = logged.get(k)
@@ -711,6 +728,26 @@ def load_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None
 
 
 # ---------------------------------------------------------------------------------------------- the loop
+def propagation_floor(source: EpisodeSource, ids: Sequence[int], cfg: TrainConfig) -> dict[str, int]:
+    """The optimizer steps TD's targets need to carry the terminal label back to an episode's first frame.
+
+    Each TD tuple bootstraps ``x_t`` from ``x_t⁺``, which reaches ``s`` env steps further; the target network
+    moves a fraction ``α`` of the way to the online one every ``K`` steps, so one hop of ``s`` env steps takes
+    about ``K / α`` optimizer steps to settle (one time constant of the EMA). The longest training episode of
+    ``T`` env steps needs ``ceil(T / s)`` hops: ``floor = ceil(T / s) · K / α``. This is the tabular bound; a
+    network that generalises across states may propagate faster. MC and progress regress on labels that are
+    there from the first step: no floor.
+    """
+    if cfg.min_steps >= 0:
+        return {"steps": cfg.min_steps, "hops": 0, "steps_per_hop": 0, "longest_episode": 0}
+    if cfg.method != "td" or not ids:
+        return {"steps": 0, "hops": 0, "steps_per_hop": 0, "longest_episode": 0}
+    longest = max((source.meta[i][0] - 1) * source.meta[i][4] for i in ids)  # env steps
+    hops = max(1, math.ceil(longest / cfg.stride))
+    per_hop = math.ceil(cfg.ema_every / cfg.ema_alpha)
+    return {"steps": hops * per_hop, "hops": hops, "steps_per_hop": per_hop, "longest_episode": int(longest)}
+
+
 def config_epoch_chunks(source: EpisodeSource, ids: Sequence[int], cfg: TrainConfig, epoch: int) -> list[Chunk]:
     """:func:`epoch_chunks` with ``cfg``'s chunking, anchors and window lengths (every training loop's call)."""
     return epoch_chunks(source, ids, cfg.chunk, cfg.seed, epoch, cfg.stride, cfg.anchor_every, cfg.long_windows,
@@ -919,7 +956,17 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
 
     per_step = chunks_per_step(cfg)
     epoch_sizes = [math.ceil(len(config_epoch_chunks(source, train_ids, cfg, 0)) / per_step)]
-    total = epoch_sizes[0] * cfg.epochs
+    floor = propagation_floor(source, train_ids, cfg) if cfg.early_stopping else {"steps": 0}
+    epoch_cap = cfg.epochs
+    if floor["steps"]:  # room for the floor, as many steps again to improve on it, and patience after that
+        after = max(cfg.patience_steps, cfg.patience * epoch_sizes[0])
+        epoch_cap = max(cfg.epochs, math.ceil((2 * floor["steps"] + after) / max(epoch_sizes[0], 1)))
+        if main and floor.get("hops"):
+            accelerator.print(f"train[{cfg.method}]: early stopping from step {floor['steps']} on (the targets' "
+                              f"propagation floor: {floor['hops']} hops of s = {cfg.stride} env steps over a "
+                              f"{floor['longest_episode']}-step episode, {floor['steps_per_hop']} steps a hop at "
+                              f"K = {cfg.ema_every}, alpha = {cfg.ema_alpha}); up to {epoch_cap} epochs")
+    total = epoch_sizes[0] * epoch_cap
     if cfg.max_steps:
         total = min(total, cfg.max_steps)
     bar = None
@@ -929,7 +976,7 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
         bar = progress_bar(total=total, initial=min(progress["step"], total), desc=f"train[{cfg.method}]",
                            unit="step")
     stopped = False
-    for epoch in range(progress["epoch"], cfg.epochs):
+    for epoch in range(progress["epoch"], epoch_cap):
         if progress.get("stopped_early"):
             break
         chunks = config_epoch_chunks(source, train_ids, cfg, epoch)
@@ -990,10 +1037,14 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
             with average.swapped(model) if average is not None else contextlib.nullcontext():
                 scores = {**validation_metrics(model, source, val_ids, cfg), **online}
                 score = scores["val_score"]
-                if progress["best_score"] is None or score < progress["best_score"]:
+                if progress["step"] < floor["steps"]:
+                    pass  # before the floor no epoch is a candidate: the targets have not propagated yet
+                elif progress["best_score"] is None or score < progress["best_score"]:
                     progress["best_score"], progress["best_epoch"] = score, epoch
+                    progress["best_step"] = progress["step"]
                     best_state = {k: v.clone() for k, v in checkpoint_state(model).items()}
-                elif cfg.patience and epoch - progress["best_epoch"] >= cfg.patience:
+                elif (cfg.patience and epoch - progress["best_epoch"] >= cfg.patience) or (
+                        cfg.patience_steps and progress["step"] - progress["best_step"] >= cfg.patience_steps):
                     progress["stopped_early"] = True
             model.train()
             record.update(scores)
@@ -1014,7 +1065,8 @@ def train(episodes: Sequence[Episode] | EpisodeStore | Sequence[EpisodeStore], c
     model.eval()
     model.training_log = {"config": dataclasses.asdict(cfg), "accelerate": dataclasses.asdict(acc),
                           "processes": world, "mixed_precision": mixed, "train_episodes": len(train_ids),
-                          "val_episodes": len(val_ids), **progress, "paused": stopped}
+                          "val_episodes": len(val_ids), **progress, "paused": stopped,
+                          "min_steps": floor["steps"], "epoch_cap": epoch_cap}
     if out is not None and not stopped and main:
         model.save_pretrained(out / "model")
         write_atomic(out / "train_log.json", (json.dumps(model.training_log, indent=2) + "\n").encode())
