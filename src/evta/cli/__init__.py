@@ -14,6 +14,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("evta.cli.collect", "roll out a policy in MetaWorld and append episodes to a store"),
     "calibrate": ("evta.cli.calibrate", "measure a per-task noise schedule that gives mixed rollouts"),
+    "calibrate-bc": ("evta.cli.calibrate_bc", "choose per task how many expert demos a behaviour-cloned policy learns from, for mixed rollouts"),
     "train": ("evta.cli.train", "train a reward model (TD, MC or progress) on a store"),
     "train-dist": ("evta.cli.train_dist", "train on several processes or GPUs (accelerate DDP, bf16, accumulation; the Qwen3-VL preset)"),
     "score": ("evta.cli.score", "write per-step success probabilities for every episode of a store"),

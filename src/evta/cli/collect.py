@@ -27,7 +27,8 @@ def run(args: argparse.Namespace) -> int:
     store = collect(Path(cfg.out), cfg.tasks, policy=cfg.policy, episodes_per_task=cfg.episodes,
                     seed=cfg.seed, workers=cfg.workers, frame_skip=cfg.frame_skip, cameras=cameras,
                     size=size, max_steps=cfg.max_steps, round=cfg.round, progress=cfg.progress,
-                    schedule=cfg.schedule, layouts=cfg.layouts, camera_config=cfg.camera_config)
+                    schedule=cfg.schedule, layouts=cfg.layouts, camera_config=cfg.camera_config,
+                    bc_schedule=cfg.bc_schedule)
     records = store.records
     wins = sum(r["success"] for r in records)
     print(f"{store.root}: {len(records)} episodes ({wins} successes), "

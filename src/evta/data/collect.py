@@ -34,7 +34,8 @@ from evta.data.store import EpisodeStore
 from evta.parallel import run_jobs
 from evta.progress import progress_bar, set_postfix
 
-POLICIES = ("noisy", "expert")
+POLICIES = ("noisy", "expert", "bc")
+POLICY_NAMES = {"noisy": "noisy-expert", "expert": "expert", "bc": "bc-policy"}  # as stored in provenance
 DEFAULT_EXPERT_CAP = 150  # experts on the preset tasks succeed within ~120 steps
 #: The rules MetaWorld episodes are collected by, recorded in each one's provenance. 2: a success between
 #: two stored steps runs on to the next one (stored timing says nothing of the outcome) and observations
@@ -50,12 +51,19 @@ def episode_seed(seed: int, task: str, index: int, namespace: str = "collect") -
     return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
 
 
-def episode_cap(task: str, policy: str, max_steps: int | None, schedule: str | os.PathLike | None = None) -> int:
-    """The step cap: as given, else the one calibrated in ``schedule`` (default: the packaged schedule),
-    else DEFAULT_EXPERT_CAP (the expert only; the noisy expert needs a calibrated entry)."""
+def episode_cap(task: str, policy: str, max_steps: int | None, schedule: str | os.PathLike | None = None,
+                bc_schedule: str | os.PathLike | None = None) -> int:
+    """The step cap: as given, else the one calibrated in ``schedule`` (default: the packaged schedule; for
+    the BC policy its BC schedule entry's), else DEFAULT_EXPERT_CAP (the expert only; the noisy expert and
+    the BC policy need a calibrated entry)."""
     if max_steps is not None:
         return int(max_steps)
     from evta.envs.policies import load_schedule, schedule_entry
+
+    if policy == "bc":
+        from evta.envs.bc import bc_entry
+
+        return int(bc_entry(task, bc_schedule).max_steps)
 
     if policy == "noisy":
         return int(schedule_entry(task, schedule)["max_steps"])
@@ -120,11 +128,17 @@ def _run_one(job: tuple[str, int, int]):
     task, index, seed = job
     cfg = _WORKER["config"]
     if task not in _WORKER["envs"]:
-        cap = episode_cap(task, cfg["policy"], cfg["max_steps"], cfg["schedule"])
+        cap = episode_cap(task, cfg["policy"], cfg["max_steps"], cfg["schedule"], cfg.get("bc_schedule"))
         _WORKER["envs"][task] = MetaWorldEnv(task, cameras=cfg["cameras"], size=cfg["size"], max_steps=cap,
                                              seed=cfg["seed"], render_every=cfg["frame_skip"],
                                              layouts=cfg["layouts"], camera_config=cfg.get("camera_config"))
-        _WORKER["policies"][task] = make_policy(cfg["policy"], task, seed=seed, schedule=cfg["schedule"])
+        if cfg["policy"] == "bc":  # trained once in the parent; every worker acts with the same weights
+            from evta.envs.bc import BCEntry, BCPolicy
+
+            entry, net_config, weights = cfg["bc_policies"][task]
+            _WORKER["policies"][task] = BCPolicy.from_weights(task, BCEntry(**entry), net_config, weights)
+        else:
+            _WORKER["policies"][task] = make_policy(cfg["policy"], task, seed=seed, schedule=cfg["schedule"])
     env, policy = _WORKER["envs"][task], _WORKER["policies"][task]
     episode = rollout(env, policy, seed=seed, frame_skip=cfg["frame_skip"])
     episode.meta["index"] = index
@@ -137,7 +151,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
             cameras: Sequence[str] | None = None, size: int | None = None, max_steps: int | None = None,
             round: int | None = None, progress: bool = True,
             schedule: str | os.PathLike | None = None, layouts: str = "mt1",
-            camera_config: str | None = None) -> EpisodeStore:
+            camera_config: str | None = None, bc_schedule: str | os.PathLike | None = None) -> EpisodeStore:
     """Collect ``episodes_per_task`` rollouts of ``policy`` for each task into the store at ``store_path``.
 
     Caps and noise settings come from the noise schedule file ``schedule`` (default: the packaged one).
@@ -146,6 +160,8 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     ``cameras`` (default corner and gripperPOV) and ``size`` (default 64) pick evta's fast-rendered cameras;
     ``camera_config`` names a camera configuration instead (:data:`evta.envs.metaworld.CAMERA_CONFIGS`, e.g.
     ``"rlinf-metaworld"``), which sets the camera, the image size and the reset; each episode's meta records it.
+    ``policy="bc"`` rolls out each task's behaviour-cloned policy from the BC schedule ``bc_schedule``
+    (default: the packaged one; :mod:`evta.envs.bc`), trained here once and handed to the workers.
     """
     from evta.envs.metaworld import LAYOUTS, MAX_PATH_LENGTH, task_text
     from evta.envs.metaworld import camera_config as find_camera_config
@@ -177,9 +193,10 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
         raise ValueError(f"unknown layouts {layouts!r}: choose one of {LAYOUTS}")
     tasks = resolve_tasks(list(tasks))
     schedule = str(schedule) if schedule is not None else None
+    bc_schedule = str(bc_schedule) if bc_schedule is not None else None
     for task in tasks:  # fail before any worker starts
         task_text(task)
-        cap = episode_cap(task, policy, max_steps, schedule)
+        cap = episode_cap(task, policy, max_steps, schedule, bc_schedule)
         if cap + reset_steps > MAX_PATH_LENGTH:
             raise ValueError(f"task {task}: the episode cap {cap} and camera config {camera_config!r}'s "
                              f"{reset_steps} reset steps exceed MetaWorld's {MAX_PATH_LENGTH} steps; give "
@@ -217,7 +234,7 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
             raise ValueError(f"{store.root}: episode {r['id']} has layouts {stored_layouts!r}, but this collection "
                              f"draws {layouts!r}; one store holds one kind of layouts (use another --out, or "
                              f"--layouts {stored_layouts})")
-    policy_name = "noisy-expert" if policy == "noisy" else "expert"
+    policy_name = POLICY_NAMES[policy]
     done = {(r["provenance"].get("task"), r["provenance"].get("seed"), r["provenance"].get("policy"))
             for r in store.records}
     jobs = []
@@ -229,7 +246,14 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
     skipped = len(tasks) * episodes_per_task - len(jobs)
     config = {"policy": policy, "max_steps": max_steps, "cameras": None if cameras is None else tuple(cameras),
               "size": None if size is None else int(size), "seed": int(seed), "frame_skip": int(frame_skip),
-              "schedule": schedule, "layouts": layouts, "camera_config": camera_config}
+              "schedule": schedule, "layouts": layouts, "camera_config": camera_config, "bc_schedule": bc_schedule}
+    if policy == "bc" and jobs:
+        from evta.envs.bc import make_bc_policy
+
+        config["bc_policies"] = {}
+        for task in sorted({job[0] for job in jobs}):
+            bc = make_bc_policy(task, bc_schedule)
+            config["bc_policies"][task] = (dataclasses.asdict(bc.entry), bc.net_config(), bc.weights())
     # Recorded in each episode's meta only where one is used, so default collections stay byte for byte as before.
     extra_meta = {"camera_config": camera_config} if camera_config is not None else {}
     bar = progress_bar(total=len(jobs), desc=f"collect {policy}", unit="ep", disable=not progress,
@@ -276,8 +300,9 @@ class CollectConfig:
     out: str = required("episode store directory (created or resumed)")
     tasks: list[str] = opt(["smoke"], "MetaWorld env names (push-v3 ...), presets (smoke, demo, full) or levels "
                                       "(easy ...)", nargs="+")
-    policy: str = opt("noisy", "noisy: the calibrated noisy expert (mixed outcomes); expert: the scripted expert",
-                      choices=list(POLICIES))
+    policy: str = opt("noisy", "noisy: the calibrated noisy expert (mixed outcomes); expert: the scripted expert; "
+                               "bc: a policy behaviour-cloned from a few expert demos, rolled out stochastically "
+                               "(the demo count per task from --bc-schedule)", choices=list(POLICIES))
     episodes: int = opt(50, "episodes per task")
     workers: int = opt(2, "worker processes (results do not depend on it)")
     seed: int = opt(0, "collection seed (episode seeds derive from it)")
@@ -293,6 +318,8 @@ class CollectConfig:
                                       "task)")
     schedule: str | None = opt(None, "noise schedule JSON from `evta calibrate` (default: the one packaged with "
                                      "evta)", metavar="PATH")
+    bc_schedule: str | None = opt(None, "BC schedule JSON from `evta calibrate-bc` for --policy bc (default: the one "
+                                        "packaged with evta)", metavar="PATH")
     layouts: str = opt("mt1", "object/goal layouts: mt1 (MetaWorld's 50 per collection seed) or fresh (a new one "
                               "every episode, from the episode seed)", choices=["mt1", "fresh"])
     round: int | None = opt(None, "round number recorded in provenance")

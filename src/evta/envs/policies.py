@@ -159,14 +159,19 @@ class NoisyExpertPolicy:
                 "fault_step": self.fault_step}
 
 
-def make_policy(kind: str, task: str, seed: int = 0,
-                schedule: str | Path | None = None) -> ExpertPolicy | NoisyExpertPolicy:
-    """``"expert"`` or ``"noisy"`` (the noisy expert calibrated in ``schedule``, default the packaged one)."""
+def make_policy(kind: str, task: str, seed: int = 0, schedule: str | Path | None = None,
+                bc_schedule: str | Path | None = None) -> Policy:
+    """``"expert"``, ``"noisy"`` (the noisy expert calibrated in ``schedule``, default the packaged one) or
+    ``"bc"`` (the behaviour-cloned policy of ``bc_schedule``'s entry, default the packaged BC schedule)."""
     if kind == "expert":
         return ExpertPolicy(task)
     if kind == "noisy":
         return NoisyExpertPolicy.calibrated(task, seed=seed, path=schedule)
-    raise ValueError(f"unknown policy {kind!r}: choose 'expert' or 'noisy'")
+    if kind == "bc":
+        from evta.envs.bc import make_bc_policy
+
+        return make_bc_policy(task, bc_schedule)
+    raise ValueError(f"unknown policy {kind!r}: choose 'expert', 'noisy' or 'bc'")
 
 
 # ---------------------------------------------------------------------- schedule

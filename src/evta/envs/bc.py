@@ -1,0 +1,273 @@
+"""A behaviour-cloned policy as a data source: rollouts of a policy's own, not of a noisy scripted expert.
+
+The paper trains its reward model on rollouts of a supervised (SFT) policy that succeeds about half of the
+time and judges it on data that policy did not produce. ``evta collect --policy bc`` does the same on
+MetaWorld: per task, a Gaussian MLP policy is cloned from ``num_demos`` scripted-expert demonstrations
+(:mod:`evta.rl.bc`) and rolled out stochastically, ``a = clip(μ(s) + σ·ε)``. The number of demos is
+chosen per task by ``evta calibrate-bc`` so that the stochastic success lands in a band (35–65 % by
+default, the paper's SFT policy is ~55 %), and recorded, with everything the policy was made from, in a BC
+schedule (``bc_schedule.json``; a packaged one covers the ``demo`` tasks).
+
+Layouts: the demonstrations are recorded on MT1's layouts for construction seed ``demo_layout_seed``
+(default 1000) and the calibration rollouts on those of ``calibration_layout_seed`` (default 2000); a
+collection draws its own from ``--seed`` (0, 1, ... by default), so none of them shares the demos'
+layouts. The policy reads the simulator's full state (it is a policy, not the reward model: nothing of it
+reaches the stored observations, which are the cameras and the robot's state as for every collection).
+
+A policy is a pure function of its schedule entry (demo seeds, layouts, BC epochs and seed): collection
+trains it once in the parent process and hands its weights to the workers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evta.config import opt
+
+BC_SCHEDULE_PATH = Path(__file__).with_name("bc_schedule.json")
+BC_SCHEDULE_FORMAT = "evta-bc-schedule"
+ENTRY_FIELDS = ("num_demos", "sigma", "bc_epochs", "demo_seed", "demo_layout_seed", "max_steps")
+POLICY_NAME = "bc-policy"
+
+
+@dataclasses.dataclass(frozen=True)
+class BCEntry:
+    """What one task's BC policy is made from (and what it measured)."""
+
+    num_demos: int
+    sigma: float
+    bc_epochs: int = 200
+    demo_seed: int = 0
+    demo_layout_seed: int = 1000
+    max_steps: int = 120
+    success_rate: float | None = None
+    """Stochastic success measured on fresh episode seeds after the choice (``evta calibrate-bc``)."""
+
+    def params(self) -> dict[str, Any]:
+        """What an episode's meta records of its policy."""
+        return {"bc_num_demos": self.num_demos, "bc_sigma": self.sigma, "bc_epochs": self.bc_epochs,
+                "bc_demo_seed": self.demo_seed, "bc_demo_layout_seed": self.demo_layout_seed}
+
+
+# ---------------------------------------------------------------------- schedule
+def _entry(path: Path, task: str, raw: Any) -> BCEntry:
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: task {task!r}: entry must be a mapping, got {type(raw).__name__}")
+    for field in ENTRY_FIELDS:
+        if field not in raw:
+            raise ValueError(f"{path}: task {task!r}: missing field {field!r}")
+    try:
+        entry = BCEntry(**{f.name: raw[f.name] for f in dataclasses.fields(BCEntry) if f.name in raw})
+    except TypeError as exc:
+        raise ValueError(f"{path}: task {task!r}: {exc}") from exc
+    if int(entry.num_demos) < 1 or not (math.isfinite(entry.sigma) and entry.sigma > 0):
+        raise ValueError(f"{path}: task {task!r}: fields 'num_demos' (>= 1) and 'sigma' (> 0) out of range: "
+                         f"{entry.num_demos}, {entry.sigma}")
+    return entry
+
+
+@lru_cache(maxsize=8)
+def _read(path: str) -> dict[str, BCEntry]:
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no BC schedule file; run `evta calibrate-bc --tasks TASK ... --out {p}`")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: not valid JSON ({exc})") from exc
+    if data.get("format") != BC_SCHEDULE_FORMAT or not isinstance(data.get("tasks"), dict):
+        raise ValueError(f"{p}: not an evta BC schedule (field 'format' must be {BC_SCHEDULE_FORMAT!r}, field "
+                         "'tasks' a mapping)")
+    return {task: _entry(p, task, raw) for task, raw in data["tasks"].items()}
+
+
+def bc_entry(task: str, path: str | Path | None = None) -> BCEntry:
+    """``task``'s entry in BC schedule ``path`` (default: the packaged one)."""
+    p = Path(path) if path is not None else BC_SCHEDULE_PATH
+    entries = _read(str(p.resolve()))
+    if task not in entries:
+        raise ValueError(f"BC schedule {p}: no entry for task {task!r} (it has {', '.join(sorted(entries)) or 'none'}); "
+                         f"run `evta calibrate-bc --tasks {task} --out bc_schedule.json` and pass "
+                         "`--bc-schedule bc_schedule.json`")
+    return entries[task]
+
+
+# ---------------------------------------------------------------------- the policy
+def train_policy(task: str, entry: BCEntry):
+    """The task's cloned policy (:class:`evta.rl.policies.GaussianPolicy`, exploring with ``entry.sigma``)."""
+    import torch
+
+    from evta.rl.bc import BCConfig, collect_demos, train_bc, transitions
+
+    demos = collect_demos(task, entry.num_demos, seed=entry.demo_seed, max_steps=entry.max_steps,
+                          layout_seed=entry.demo_layout_seed)
+    kept = [d for d in demos if d.success] or demos
+    states, actions = transitions(kept)
+    with _torch_threads(torch, 1):  # the same weights whatever the machine's default thread count
+        policy, _ = train_bc(states, actions, BCConfig(epochs=entry.bc_epochs, seed=entry.demo_seed))
+    return policy.with_std(entry.sigma)
+
+
+class _torch_threads:
+    def __init__(self, torch, n: int):
+        self.torch, self.n = torch, n
+
+    def __enter__(self):
+        self.before = self.torch.get_num_threads()
+        self.torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc):
+        self.torch.set_num_threads(self.before)
+
+
+class BCPolicy:
+    """:class:`evta.envs.policies.Policy` of a cloned policy: ``clip(μ(s) + σ·ε)``, ``ε`` seeded per episode."""
+
+    name = POLICY_NAME
+
+    def __init__(self, task: str, net, entry: BCEntry):
+        from evta.rl.policies import EnvPolicy
+
+        self.task, self.entry = task, entry
+        self._act = EnvPolicy(net, deterministic=False, name=POLICY_NAME)
+
+    def reset(self, seed: int) -> None:
+        self._act.reset(seed)
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return self._act.act(obs)
+
+    def params(self) -> dict[str, Any]:
+        return self.entry.params()
+
+    def weights(self) -> dict[str, np.ndarray]:
+        """The policy's tensors as arrays (what a collection worker is handed)."""
+        net = self._act.net
+        return {k: v.detach().cpu().numpy() for k, v in net.state_dict().items()}
+
+    @classmethod
+    def from_weights(cls, task: str, entry: BCEntry, config: dict[str, Any], weights: dict[str, np.ndarray]):
+        import torch
+
+        from evta.rl.policies import GaussianPolicy, PolicyConfig
+
+        net = GaussianPolicy(PolicyConfig(**config))
+        net.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in weights.items()})
+        return cls(task, net, entry)
+
+    def net_config(self) -> dict[str, Any]:
+        return dataclasses.asdict(self._act.net.config)
+
+
+def make_bc_policy(task: str, path: str | Path | None = None) -> BCPolicy:
+    entry = bc_entry(task, path)
+    return BCPolicy(task, train_policy(task, entry), entry)
+
+
+# ---------------------------------------------------------------------- calibration
+def stochastic_success(task: str, policy: BCPolicy, seeds: range, layout_seed: int, max_steps: int) -> float:
+    """Success rate of ``policy`` over state-only rollouts with episode seeds ``seeds``."""
+    from evta.envs.metaworld import make_env
+    from evta.envs.policies import rollout
+
+    env = make_env(task, cameras=(), max_steps=max_steps, seed=layout_seed)
+    try:
+        return float(np.mean([rollout(env, policy, seed=s).success for s in seeds]))
+    finally:
+        env.close()
+
+
+def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 5, 8, 12, 20), sigma: float = 0.1,
+                   episodes: int = 40, band: tuple[float, float] = (0.35, 0.65), bc_epochs: int = 200,
+                   demo_seed: int = 0, demo_layout_seed: int = 1000, calibration_layout_seed: int = 2000,
+                   max_steps: int | None = None, log=print) -> dict[str, Any]:
+    """Try ``candidates`` demo counts in order; take the first whose stochastic success over ``episodes``
+    rollouts lies in ``band`` (else the one closest to the band's middle), then measure it again on as many
+    fresh episode seeds: that independent measurement is what the schedule records."""
+    from evta.envs.policies import load_schedule
+
+    if max_steps is None:
+        entry = load_schedule().get(task)
+        max_steps = int(entry["max_steps"]) if entry else 150
+    tried = []
+    middle = sum(band) / 2
+    for n in candidates:
+        entry = BCEntry(num_demos=int(n), sigma=float(sigma), bc_epochs=bc_epochs, demo_seed=demo_seed,
+                        demo_layout_seed=demo_layout_seed, max_steps=int(max_steps))
+        policy = BCPolicy(task, train_policy(task, entry), entry)
+        rate = stochastic_success(task, policy, range(episodes), calibration_layout_seed, max_steps)
+        tried.append({"num_demos": int(n), "success_rate": rate})
+        log(f"calibrate-bc {task}: {n} demos -> stochastic success {rate:.2f}")
+        if band[0] <= rate <= band[1]:
+            break
+    chosen = next((t for t in tried if band[0] <= t["success_rate"] <= band[1]),
+                  min(tried, key=lambda t: abs(t["success_rate"] - middle)))["num_demos"]
+    # Measured again on fresh seeds; out of the band, step to the neighbouring count and measure that on new
+    # seeds (at most twice): the recorded rate is always one measurement not used to choose it.
+    order = list(candidates)
+    for attempt in range(3):
+        entry = BCEntry(num_demos=int(chosen), sigma=float(sigma), bc_epochs=bc_epochs, demo_seed=demo_seed,
+                        demo_layout_seed=demo_layout_seed, max_steps=int(max_steps))
+        policy = BCPolicy(task, train_policy(task, entry), entry)
+        seeds = range((attempt + 1) * episodes, (attempt + 2) * episodes)
+        again = stochastic_success(task, policy, seeds, calibration_layout_seed, max_steps)
+        log(f"calibrate-bc {task}: {entry.num_demos} demos on fresh seeds -> {again:.2f}")
+        i = order.index(chosen) if chosen in order else 0
+        step = 1 if again < band[0] else -1 if again > band[1] else 0
+        if step == 0 or not 0 <= i + step < len(order):
+            break
+        chosen = order[i + step]
+    return {**dataclasses.asdict(entry), "success_rate": again, "in_band": bool(band[0] <= again <= band[1]),
+            "episodes": episodes, "calibration_layout_seed": calibration_layout_seed, "band": list(band),
+            "tried": tried}
+
+
+def write_schedule(entries: dict[str, dict[str, Any]], out: str | Path, start: str | Path | None = None) -> Path:
+    """Merge ``entries`` into the schedule at ``start`` (or ``out`` if it exists) and write ``out``."""
+    out = Path(out)
+    base = Path(start) if start is not None else out
+    tasks = json.loads(base.read_text())["tasks"] if base.exists() else {}
+    tasks.update(entries)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"format": BC_SCHEDULE_FORMAT, "tasks": dict(sorted(tasks.items()))}, indent=1) + "\n")
+    _read.cache_clear()
+    return out
+
+
+@dataclasses.dataclass
+class BCCalibrateConfig:
+    """Every option of ``evta calibrate-bc``."""
+
+    tasks: list[str] = opt(["demo"], "MetaWorld env names, presets (smoke, demo, full) or levels", nargs="+")
+    out: str = opt("bc_schedule.json", "schedule file to write (merged into if it exists)", metavar="PATH")
+    schedule: str | None = opt(None, "BC schedule to start from (its other tasks are kept), e.g. the packaged one",
+                                metavar="PATH")
+    candidates: list[int] = opt([1, 2, 3, 5, 8, 12, 20], "demo counts to try, in order", nargs="+")
+    sigma: float = opt(0.1, "exploration std of the rollouts (the RL start policy's default)")
+    episodes: int = opt(40, "rollouts a candidate is measured on (and again on fresh seeds once chosen)")
+    band: list[float] = opt([0.35, 0.65], "stochastic success to aim for", nargs=2)
+    bc_epochs: int = opt(200, "behaviour-cloning epochs")
+    demo_seed: int = opt(0, "first episode seed of the demonstrations (and the BC seed)")
+    demo_layout_seed: int = opt(1000, "MT1 construction seed of the demonstrations' layouts")
+    calibration_layout_seed: int = opt(2000, "MT1 construction seed of the calibration rollouts' layouts")
+    max_steps: int | None = opt(None, "episode cap (default: each task's calibrated cap in the noise schedule)")
+
+
+def calibrate_bc(cfg: BCCalibrateConfig, log=print) -> dict[str, dict[str, Any]]:
+    """Calibrate every task of ``cfg`` and merge the entries into ``cfg.out``; returns the new entries."""
+    from evta.envs.tasks import resolve_tasks
+
+    entries = {}
+    for task in resolve_tasks(list(cfg.tasks)):
+        entries[task] = calibrate_task(task, tuple(cfg.candidates), cfg.sigma, cfg.episodes, tuple(cfg.band),
+                                       cfg.bc_epochs, cfg.demo_seed, cfg.demo_layout_seed,
+                                       cfg.calibration_layout_seed, cfg.max_steps, log=log)
+    write_schedule(entries, cfg.out, cfg.schedule)
+    return entries

@@ -1,0 +1,126 @@
+"""Behaviour-cloned policies as a data source: the BC schedule, its calibration rule, and `evta collect --policy
+bc` on the real simulator (the workers act with the parent's weights; a store does not depend on --workers)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+from evta.cli import main as evta  # noqa: E402
+from evta.data.store import EpisodeStore  # noqa: E402
+from evta.envs import bc  # noqa: E402
+
+pytestmark = pytest.mark.metaworld
+TASK = "drawer-close-v3"
+
+
+def schedule(path, **entry):
+    fields = dict(num_demos=2, sigma=0.1, bc_epochs=20, demo_seed=0, demo_layout_seed=1000, max_steps=40)
+    fields.update(entry)
+    path.write_text(json.dumps({"format": bc.BC_SCHEDULE_FORMAT, "tasks": {TASK: fields}}))
+    bc._read.cache_clear()
+    return path
+
+
+def test_schedule_errors_name_the_file_task_and_field(tmp_path):
+    bad = tmp_path / "s.json"
+    bad.write_text(json.dumps({"format": bc.BC_SCHEDULE_FORMAT, "tasks": {TASK: {"num_demos": 2}}}))
+    with pytest.raises(ValueError, match=rf"s\.json: task '{TASK}': missing field 'sigma'"):
+        bc.bc_entry(TASK, bad)
+    with pytest.raises(ValueError, match=r"field 'format' must be 'evta-bc-schedule'"):
+        bc._read.cache_clear()
+        bad.write_text(json.dumps({"tasks": {}}))
+        bc.bc_entry(TASK, bad)
+    with pytest.raises(ValueError, match=r"'num_demos' \(>= 1\) and 'sigma' \(> 0\) out of range: 2, 0"):
+        bc.bc_entry(TASK, schedule(tmp_path / "z.json", sigma=0))
+    with pytest.raises(ValueError, match=r"no entry for task 'push-v3'.*evta calibrate-bc --tasks push-v3"):
+        bc.bc_entry("push-v3", schedule(tmp_path / "ok.json"))
+
+
+def test_collect_bc_rollouts_are_the_policys_own_and_do_not_depend_on_workers(tmp_path):
+    sched = schedule(tmp_path / "bc.json")
+    stores = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        assert evta(["collect", "--tasks", TASK, "--policy", "bc", "--bc-schedule", str(sched), "--episodes", "3",
+                     "--workers", str(workers), "--frame-skip", "2", "--size", "16", "--out", str(out),
+                     "--no-progress"]) == 0
+        stores[workers] = EpisodeStore(out)
+    one, two = stores[1], stores[2]
+    assert len(one) == len(two) == 3
+    for i in range(3):
+        a, b = one[i], two[i]
+        np.testing.assert_array_equal(a.actions, b.actions)
+        for key in a.observations:
+            np.testing.assert_array_equal(a.observations[key], b.observations[key])
+    record = one.records[0]
+    assert record["provenance"]["policy"] == "bc-policy"
+    ep = one[0]
+    assert {k: ep.meta[k] for k in ("bc_num_demos", "bc_sigma", "bc_epochs", "bc_demo_seed", "bc_demo_layout_seed")} \
+        == {"bc_num_demos": 2, "bc_sigma": 0.1, "bc_epochs": 20, "bc_demo_seed": 0, "bc_demo_layout_seed": 1000}
+    assert ep.meta["max_steps"] == 40 and ep.meta["layout_seed"] == 0
+    # The stored actions are the cloned policy's: the same policy, rebuilt from the schedule, replays them on a
+    # state-only env of the same layout seed (physics does not depend on rendering).
+    from evta.envs.metaworld import make_env
+    from evta.envs.policies import rollout
+
+    policy = bc.make_bc_policy(TASK, sched)
+    env = make_env(TASK, cameras=(), max_steps=40, seed=0)
+    try:
+        replay = rollout(env, policy, seed=ep.meta["seed"], frame_skip=2)
+    finally:
+        env.close()
+    np.testing.assert_array_equal(replay.actions, ep.actions)
+    # the noise is the policy's own: σ = 0.1 around the mean, not the expert's
+    mean = policy._act.net.sample(replay.observations["state"][:1], deterministic=True)[0]
+    assert np.abs(np.clip(mean, -1, 1) - ep.actions[0]).max() < 0.5
+
+
+def test_the_demo_count_and_sigma_change_the_policy(tmp_path):
+    entry = bc.BCEntry(num_demos=1, sigma=0.1, bc_epochs=20, max_steps=40)
+    base = bc.train_policy(TASK, entry)
+    more = bc.train_policy(TASK, bc.BCEntry(num_demos=3, sigma=0.1, bc_epochs=20, max_steps=40))
+    wider = bc.train_policy(TASK, bc.BCEntry(num_demos=1, sigma=0.3, bc_epochs=20, max_steps=40))
+    state = np.zeros((1, 39), np.float32)
+    assert not np.allclose(base.sample(state, True), more.sample(state, True))  # other demos, other clone
+    np.testing.assert_allclose(base.sample(state, True), wider.sample(state, True))  # same mean
+    assert float(wider.log_std.detach().exp()[0]) == pytest.approx(0.3)
+    assert float(base.log_std.detach().exp()[0]) == pytest.approx(0.1)
+
+
+def test_calibration_takes_the_first_count_in_the_band_and_records_a_fresh_measurement(monkeypatch, tmp_path):
+    """The selection rule on a measured success curve (the measurement stubbed: the real one is slow)."""
+    curve = {1: 0.05, 2: 0.2, 3: 0.5, 5: 0.6}
+    calls = []
+
+    def measured(task, policy, seeds, layout_seed, max_steps):
+        calls.append((policy.entry.num_demos, seeds.start, layout_seed))
+        if seeds.start >= 10:  # the fresh measurement of the chosen count
+            return {3: 0.3, 5: 0.45}[policy.entry.num_demos]
+        return curve[policy.entry.num_demos]
+
+    monkeypatch.setattr(bc, "stochastic_success", measured)
+    monkeypatch.setattr(bc, "train_policy", lambda task, entry: _Net())
+    monkeypatch.setattr(bc, "BCPolicy", _FakePolicy)
+    entry = bc.calibrate_task(TASK, candidates=(1, 2, 3, 5, 8), episodes=10, max_steps=40, log=lambda *_: None)
+    # 3 is the first in [0.35, 0.65]; its fresh rate 0.30 is below the band, so the next count, 5, is measured
+    # on new seeds (0.45) and kept
+    assert [c[0] for c in calls] == [1, 2, 3, 3, 5]
+    assert [c[1] for c in calls] == [0, 0, 0, 10, 20] and {c[2] for c in calls} == {2000}
+    assert entry["num_demos"] == 5 and entry["success_rate"] == 0.45 and entry["in_band"]
+    assert entry["tried"] == [{"num_demos": n, "success_rate": curve[n]} for n in (1, 2, 3)]
+    path = bc.write_schedule({TASK: entry}, tmp_path / "out.json")
+    assert bc.bc_entry(TASK, path).num_demos == 5
+
+
+class _Net:
+    pass
+
+
+class _FakePolicy:
+    def __init__(self, task, net, entry):
+        self.entry = entry
