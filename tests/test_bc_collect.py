@@ -95,26 +95,27 @@ def test_the_demo_count_and_sigma_change_the_policy(tmp_path):
 def test_calibration_takes_the_first_count_in_the_band_and_records_a_fresh_measurement(monkeypatch, tmp_path):
     """The selection rule on a measured success curve (the measurement stubbed: the real one is slow)."""
     curve = {1: 0.05, 2: 0.2, 3: 0.5, 5: 0.6}
+    fresh = {(3, 0.1): 0.3, (5, 0.1): 0.8, (5, 0.15): 0.5}
     calls = []
 
     def measured(task, policy, seeds, layout_seed, max_steps):
-        calls.append((policy.entry.num_demos, seeds.start, layout_seed))
-        if seeds.start >= 10:  # the fresh measurement of the chosen count
-            return {3: 0.3, 5: 0.45}[policy.entry.num_demos]
-        return curve[policy.entry.num_demos]
+        key = (policy.entry.num_demos, policy.entry.sigma)
+        calls.append((*key, seeds.start, layout_seed))
+        return fresh[key] if seeds.start >= 10 else curve[key[0]]
 
     monkeypatch.setattr(bc, "stochastic_success", measured)
     monkeypatch.setattr(bc, "train_policy", lambda task, entry: _Net())
     monkeypatch.setattr(bc, "BCPolicy", _FakePolicy)
     entry = bc.calibrate_task(TASK, candidates=(1, 2, 3, 5, 8), episodes=10, max_steps=40, log=lambda *_: None)
-    # 3 is the first in [0.35, 0.65]; its fresh rate 0.30 is below the band, so the next count, 5, is measured
-    # on new seeds (0.45) and kept
-    assert [c[0] for c in calls] == [1, 2, 3, 3, 5]
-    assert [c[1] for c in calls] == [0, 0, 0, 10, 20] and {c[2] for c in calls} == {2000}
-    assert entry["num_demos"] == 5 and entry["success_rate"] == 0.45 and entry["in_band"]
-    assert entry["tried"] == [{"num_demos": n, "success_rate": curve[n]} for n in (1, 2, 3)]
+    # 3 is the first in [0.35, 0.65]; on fresh seeds it is below the band (0.30), so the next count, 5, is
+    # measured on new seeds: above the band (0.80), so its exploration widens to sigma 0.15: in the band, kept
+    assert [c[:3] for c in calls] == [(1, 0.1, 0), (2, 0.1, 0), (3, 0.1, 0), (3, 0.1, 10), (5, 0.1, 20),
+                                      (5, 0.15, 30)]
+    assert {c[3] for c in calls} == {2000}
+    assert (entry["num_demos"], entry["sigma"], entry["success_rate"], entry["in_band"]) == (5, 0.15, 0.5, True)
+    assert entry["tried"] == [{"num_demos": n, "sigma": 0.1, "success_rate": curve[n]} for n in (1, 2, 3)]
     path = bc.write_schedule({TASK: entry}, tmp_path / "out.json")
-    assert bc.bc_entry(TASK, path).num_demos == 5
+    assert (bc.bc_entry(TASK, path).num_demos, bc.bc_entry(TASK, path).sigma) == (5, 0.15)
 
 
 class _Net:
@@ -124,3 +125,19 @@ class _Net:
 class _FakePolicy:
     def __init__(self, task, net, entry):
         self.entry = entry
+
+
+def test_the_benchmark_trains_and_judges_on_the_bc_policys_rollouts_and_the_experts_demos(tmp_path):
+    from evta.pipelines.benchmark import SPLITS, BenchmarkConfig, Timings, collect_splits, split_seed
+
+    cfg = BenchmarkConfig(tasks=[TASK], episodes=2, demos=1, eval_rollouts=2, methods=["td"], size=16, workers=1,
+                          rollouts="bc", bc_schedule=str(schedule(tmp_path / "bc.json")), progress_bar=False)
+    paths = collect_splits(cfg, 0, tmp_path / "data", Timings(tmp_path / "timings.json"))
+    assert set(paths) == {"train_rollouts", "eval_demos", "eval_rollouts"}
+    policies = {split: {r["provenance"]["policy"] for r in EpisodeStore(path).records} for split, path in paths.items()}
+    assert policies == {"train_rollouts": {"bc-policy"}, "eval_demos": {"expert"}, "eval_rollouts": {"bc-policy"}}
+    layouts = {split: {EpisodeStore(path)[i].meta["layout_seed"] for i in range(len(EpisodeStore(path)))}
+               for split, path in paths.items()}
+    assert layouts == {split: {split_seed(0, split)} for split in paths}  # each split on its own MT1 layouts
+    assert len({split_seed(0, s) for s in SPLITS} | {1000, 2000}) == len(SPLITS) + 2  # none is the demos' or
+    # the calibration's construction seed

@@ -35,7 +35,10 @@ def test_presets_cover_the_difficulty_levels():
     levels = [difficulty_of(t) for t in full.tasks]
     assert all(levels.count(level) >= 2 for level in ("easy", "medium", "hard", "very_hard"))
     assert len(full.seeds) == 3 and full.demos >= 30
-    assert set(PRESETS) == {"smoke", "demo", "full"}
+    policy = preset_config("policy")  # the paper's protocol on the demo tasks: BC-policy rollouts, 5 seeds
+    assert policy.tasks == demo.tasks and policy.rollouts == "bc" and demo.rollouts == "noisy"
+    assert len(policy.seeds) == 5 and policy.eval_rollouts >= 40 and policy.min_steps == -1
+    assert set(PRESETS) == {"smoke", "demo", "policy", "full"}
 
 
 def test_overrides_and_validation():

@@ -184,46 +184,52 @@ def stochastic_success(task: str, policy: BCPolicy, seeds: range, layout_seed: i
         env.close()
 
 
-def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 5, 8, 12, 20), sigma: float = 0.1,
-                   episodes: int = 40, band: tuple[float, float] = (0.35, 0.65), bc_epochs: int = 200,
-                   demo_seed: int = 0, demo_layout_seed: int = 1000, calibration_layout_seed: int = 2000,
-                   max_steps: int | None = None, log=print) -> dict[str, Any]:
+def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20),
+                   sigma: float = 0.1, episodes: int = 40, band: tuple[float, float] = (0.35, 0.65),
+                   bc_epochs: int = 200, demo_seed: int = 0, demo_layout_seed: int = 1000,
+                   calibration_layout_seed: int = 2000, max_steps: int | None = None, attempts: int = 4,
+                   log=print) -> dict[str, Any]:
     """Try ``candidates`` demo counts in order; take the first whose stochastic success over ``episodes``
     rollouts lies in ``band`` (else the one closest to the band's middle), then measure it again on as many
-    fresh episode seeds: that independent measurement is what the schedule records."""
+    fresh episode seeds: that independent measurement is what the schedule records. A fresh measurement
+    below the band moves to the next larger count, one above it widens the exploration (σ × 1.5, which
+    lowers success without another count: success often jumps between neighbouring counts), each measured
+    on new seeds, at most ``attempts`` times."""
     from evta.envs.policies import load_schedule
 
     if max_steps is None:
         entry = load_schedule().get(task)
         max_steps = int(entry["max_steps"]) if entry else 150
-    tried = []
-    middle = sum(band) / 2
-    for n in candidates:
-        entry = BCEntry(num_demos=int(n), sigma=float(sigma), bc_epochs=bc_epochs, demo_seed=demo_seed,
+
+    def measure(n: int, sd: float, seeds: range) -> tuple[BCEntry, float]:
+        entry = BCEntry(num_demos=int(n), sigma=float(sd), bc_epochs=bc_epochs, demo_seed=demo_seed,
                         demo_layout_seed=demo_layout_seed, max_steps=int(max_steps))
-        policy = BCPolicy(task, train_policy(task, entry), entry)
-        rate = stochastic_success(task, policy, range(episodes), calibration_layout_seed, max_steps)
-        tried.append({"num_demos": int(n), "success_rate": rate})
+        return entry, stochastic_success(task, BCPolicy(task, train_policy(task, entry), entry), seeds,
+                                         calibration_layout_seed, max_steps)
+
+    tried = []
+    for n in candidates:
+        _, rate = measure(n, sigma, range(episodes))
+        tried.append({"num_demos": int(n), "sigma": float(sigma), "success_rate": rate})
         log(f"calibrate-bc {task}: {n} demos -> stochastic success {rate:.2f}")
         if band[0] <= rate <= band[1]:
             break
+    middle = sum(band) / 2
     chosen = next((t for t in tried if band[0] <= t["success_rate"] <= band[1]),
-                  min(tried, key=lambda t: abs(t["success_rate"] - middle)))["num_demos"]
-    # Measured again on fresh seeds; out of the band, step to the neighbouring count and measure that on new
-    # seeds (at most twice): the recorded rate is always one measurement not used to choose it.
-    order = list(candidates)
-    for attempt in range(3):
-        entry = BCEntry(num_demos=int(chosen), sigma=float(sigma), bc_epochs=bc_epochs, demo_seed=demo_seed,
-                        demo_layout_seed=demo_layout_seed, max_steps=int(max_steps))
-        policy = BCPolicy(task, train_policy(task, entry), entry)
-        seeds = range((attempt + 1) * episodes, (attempt + 2) * episodes)
-        again = stochastic_success(task, policy, seeds, calibration_layout_seed, max_steps)
-        log(f"calibrate-bc {task}: {entry.num_demos} demos on fresh seeds -> {again:.2f}")
-        i = order.index(chosen) if chosen in order else 0
-        step = 1 if again < band[0] else -1 if again > band[1] else 0
-        if step == 0 or not 0 <= i + step < len(order):
+                  min(tried, key=lambda t: abs(t["success_rate"] - middle)))
+    n, sd, order = chosen["num_demos"], float(sigma), list(candidates)
+    for attempt in range(attempts):
+        entry, again = measure(n, sd, range((attempt + 1) * episodes, (attempt + 2) * episodes))
+        log(f"calibrate-bc {task}: {n} demos, sigma {sd:.3g}, on fresh seeds -> {again:.2f}")
+        if band[0] <= again <= band[1]:
             break
-        chosen = order[i + step]
+        if again < band[0]:
+            larger = [c for c in order if c > n]
+            if not larger:
+                break
+            n = larger[0]
+        else:
+            sd = round(sd * 1.5, 4)
     return {**dataclasses.asdict(entry), "success_rate": again, "in_band": bool(band[0] <= again <= band[1]),
             "episodes": episodes, "calibration_layout_seed": calibration_layout_seed, "band": list(band),
             "tried": tried}
@@ -249,7 +255,7 @@ class BCCalibrateConfig:
     out: str = opt("bc_schedule.json", "schedule file to write (merged into if it exists)", metavar="PATH")
     schedule: str | None = opt(None, "BC schedule to start from (its other tasks are kept), e.g. the packaged one",
                                 metavar="PATH")
-    candidates: list[int] = opt([1, 2, 3, 5, 8, 12, 20], "demo counts to try, in order", nargs="+")
+    candidates: list[int] = opt([1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20], "demo counts to try, in order", nargs="+")
     sigma: float = opt(0.1, "exploration std of the rollouts (the RL start policy's default)")
     episodes: int = opt(40, "rollouts a candidate is measured on (and again on fresh seeds once chosen)")
     band: list[float] = opt([0.35, 0.65], "stochastic success to aim for", nargs=2)

@@ -2,9 +2,10 @@
 
 One benchmark run, per seed:
 
-1. **collect** four stores with disjoint episode seeds (``evta.data.collect``): noisy-expert training
-   rollouts (mixed outcomes), expert training demos (for the progress baseline only), held-out expert
-   demos (VOC/VROC) and held-out noisy-expert rollouts (MSE/τ_a, Brier, ECE). Each split has its own
+1. **collect** four stores with disjoint episode seeds (``evta.data.collect``): training rollouts (mixed
+   outcomes; of the noisy expert, or with ``rollouts="bc"`` of a behaviour-cloned policy, the paper's
+   protocol), expert training demos (for the progress baseline only), held-out expert demos (VOC/VROC)
+   and held-out rollouts of the same policy (MSE/τ_a, Brier, ECE). Each split has its own
    collection seed (:func:`split_seed`), which also seeds the env construction, so held-out episodes
    come from object/goal layouts drawn independently of the training ones; the split is recorded as
    the store's ``round`` provenance and disjointness of episode seeds is checked after collection.
@@ -85,11 +86,16 @@ class BenchmarkConfig:
                                       "hard, very_hard)")
     seeds: list[int] = opt([0], "benchmark seeds (each gets its own data, training and evaluation)",
                            aliases=["--seed"])
-    episodes: int = opt(8, "noisy-expert training rollouts per task")
+    episodes: int = opt(8, "training rollouts per task (of the --rollouts policy)")
     train_demos: int | None = opt(None, "expert training demos per task for the progress baseline (default: "
                                         "--episodes, the same episode budget)")
     demos: int = opt(4, "held-out expert demos per task (VOC/VROC)")
-    eval_rollouts: int = opt(6, "held-out noisy-expert rollouts per task (MSE, tau_a, Brier, ECE)")
+    eval_rollouts: int = opt(6, "held-out rollouts per task (of the --rollouts policy; MSE, tau_a, Brier, ECE)")
+    rollouts: str = opt("noisy", "the policy of the training and held-out rollouts: noisy (the calibrated noisy "
+                                 "expert) or bc (a policy behaviour-cloned from a few expert demos, so that the "
+                                 "evaluation demos come from another demonstrator than the training data)",
+                        choices=["noisy", "bc"])
+    bc_schedule: str | None = same_as(CollectConfig, "bc_schedule")
     epochs: int = same_as(TrainConfig, "epochs", default=2)
     methods: list[str] = opt(list(METHODS), "td (eVTA), td_soft (eVTA + soft targets), mc (MC regression), "
                                             "progress (from demos)", choices=list(METHODS))
@@ -175,6 +181,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     # docs/DESIGN-NOTES.md, "Training anchors", "The target update interval" and "Validation and early stopping"
     "demo": dict(tasks=["demo"], seeds=[0], episodes=40, demos=30, eval_rollouts=20, epochs=45, patience=5,
                  ema_every=4),
+    # the paper's protocol: trained on a behaviour-cloned policy's own rollouts (35-65 % success per task, the BC
+    # schedule), VOC/VROC on the scripted experts' demos (another demonstrator), MSE/tau_a on 40 held-out BC
+    # rollouts a task on held-out layouts, 5 seeds; TD trained to its propagation floor with patience in steps
+    "policy": dict(tasks=["demo"], seeds=[0, 1, 2, 3, 4], episodes=40, demos=30, eval_rollouts=40, epochs=45,
+                   patience=0, patience_steps=500, min_steps=-1, weight_average=0.995, ema_every=4, rollouts="bc"),
     # hours, in the background: 11 tasks (>= 2 per level), 3 seeds
     "full": dict(tasks=["full"], seeds=[0, 1, 2], episodes=100, demos=50, eval_rollouts=40, epochs=45, patience=5,
                  ema_every=4),
@@ -234,6 +245,7 @@ def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Tim
     paths = {}
     for split in cfg.needed_splits():
         policy, offset = SPLITS[split]
+        policy = cfg.rollouts if policy == "noisy" else policy  # rollouts of the chosen policy, demos of the expert
         path = data_dir / split
         paths[split] = path
         n = cfg.split_sizes()[split]
@@ -241,7 +253,8 @@ def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Tim
         before = len(EpisodeStore(path)) if (path / "evta-store.json").exists() else 0
         store = collect(path, cfg.tasks, policy=policy, episodes_per_task=n, seed=split_seed(seed, split),
                         workers=cfg.workers, frame_skip=cfg.frame_skip, cameras=cfg.cameras, size=cfg.size,
-                        round=offset, progress=cfg.progress_bar, schedule=cfg.schedule, layouts=cfg.layouts)
+                        round=offset, progress=cfg.progress_bar, schedule=cfg.schedule, layouts=cfg.layouts,
+                        bc_schedule=cfg.bc_schedule)
         elapsed = time.perf_counter() - start
         if len(store) > before:  # a resumed, already complete store keeps its earlier time
             timings.record(f"seed{seed}/collect/{split}", elapsed)
@@ -638,14 +651,15 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
     timings = info.get("timings", {})
     total = sum(v for v in timings.values() if isinstance(v, (int, float)))
     h2 = heading + "#"
+    rollout_kind = "behaviour-cloned-policy" if cfg.get("rollouts") == "bc" else "noisy-expert"
     parts = [
         f"{heading} MetaWorld reward-quality benchmark — preset `{cfg['preset']}`\n",
         f"Command: `{info.get('command') or 'evta demo'}`\n",
         f"Tasks ({len(cfg['tasks'])}): " + ", ".join(f"{t} ({info['difficulty'][t]})" for t in cfg["tasks"])
-        + f". Seeds: {seeds}. Per task and seed: {cfg['episodes']} noisy-expert training rollouts, "
+        + f". Seeds: {seeds}. Per task and seed: {cfg['episodes']} {rollout_kind} training rollouts, "
         + (f"{cfg['train_demos'] or cfg['episodes']} expert training demos (progress baseline only), "
            if uses_train_demos(cfg["methods"]) else "")
-        + f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out noisy-expert rollouts; "
+        + f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out {rollout_kind} rollouts; "
         + ("a new object/goal layout every episode. " if cfg.get("layouts") == "fresh" else
            "object/goal layouts drawn from MetaWorld's 50 per split and seed. ")
         + f"Stored observations: cameras {', '.join(cfg['cameras'])} at {cfg['size']}×{cfg['size']}, the hand "
