@@ -124,6 +124,19 @@ def test_empty_history_and_float_chw_frames(checkpoint):
         fresh.compute_reward({**inputs, "task_descriptions": ["push", ""]})
 
 
+def test_task_map_gives_the_model_the_instruction_it_was_trained_with(checkpoint):
+    path, model = checkpoint
+    rng = np.random.default_rng(4)
+    main, wrist = [frames(rng, 9)] * 2, [frames(rng, 9)] * 2
+    inputs = {"history_input": history_input(main, wrist), "task_descriptions": ["Push the puck to a goal", "push"]}
+    mapped = rlinf.EvtaRewardModel({**example_cfg(path), "task_map": {"Push the puck to a goal": "push the puck"}})
+    r = mapped.compute_reward(inputs)
+    assert r[0].item() == pytest.approx(expected_p(model, "push the puck", main[0], wrist[0]) - 1.0, abs=1e-5)
+    assert r[1].item() == pytest.approx(expected_p(model, "push", main[1], wrist[1]) - 1.0, abs=1e-5)  # as sent
+    plain = rlinf.EvtaRewardModel(example_cfg(path)).compute_reward(inputs)
+    assert plain[0].item() != pytest.approx(r[0].item(), abs=1e-4)  # the text does reach the model
+
+
 def test_success_read_from_the_cumulative_flag(checkpoint):
     """RLinf passes a chunk's last sub-step infos: ``success`` there is False when the env succeeded earlier
     in the chunk, ``episode.success_once`` (or ``final_info.episode.success_once`` after a reset) is True."""

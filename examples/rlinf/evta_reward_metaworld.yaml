@@ -14,7 +14,8 @@
 # 3. Merge this section into the RLinf config; everything else stays as in the base config.
 #    Stock RLinf keeps one history entry per action chunk (actor.model.num_action_chunks = 5 env steps in
 #    RLinf's MetaWorld configs), so the checkpoint's stride must be a multiple of 5 (the plug-in refuses one
-#    that is not). The model reads its task text as it was trained: evta's instruction for each task.
+#    that is not). The model reads its task text as it was trained: evta's instruction for each task; map
+#    RLinf's descriptions onto them with task_map below (one entry per task of the run).
 
 cluster:
   component_placement:
@@ -34,6 +35,8 @@ reward:
     resize_images: False            # the store's frames are RLinf's 480x480: no resizing
     max_batch: 256                  # windows per model call
     per_frame_history: False        # stock RLinf: one entry per chunk, actor.model.num_action_chunks steps apart
+    task_map:                       # RLinf's task description -> evta's instruction the checkpoint was trained with
+      "Push the puck to a goal": "push the puck to the goal"
     history_buffer_name: history_window
     history_buffers:
       history_window:

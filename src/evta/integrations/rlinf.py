@@ -44,7 +44,9 @@ Config keys (under ``reward.model``): ``model_type: evta``, ``model_path`` (an e
 (default: the first), ``obs_key_map`` (RLinf key -> evta key; default ``main_images -> main``,
 ``wrist_images -> wrist``, ``states -> state``, or ``states -> proprio`` for a checkpoint that reads the
 robot's own state as ``proprio`` (observation set ``cameras+proprio``); only the keys the checkpoint reads are
-mapped, the others are ignored), ``success_anchoring`` (default true), ``resize_images``
+mapped, the others are ignored), ``task_map`` (RLinf task description -> the instruction the checkpoint was trained with, e.g. RLinf's
+MetaWorld "Push the puck to a goal" -> evta's "push the puck to the goal"; descriptions not in it are used as
+sent), ``success_anchoring`` (default true), ``resize_images``
 (default false: a frame size other than the checkpoint's is an error), ``device``.
 See ``examples/rlinf/evta_reward.yaml`` and docs/INTEROP.md.
 """
@@ -216,6 +218,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
             raise ValueError(f"reward.model.obs_key_map: no RLinf observation maps to the model's keys {missing} "
                              f"(map is {key_map}; the checkpoint's obs_set is {obs_set!r})")
         self.success_anchoring = bool(_get(cfg, "success_anchoring", True))
+        self.task_map = {str(k).strip(): str(v) for k, v in (_plain(_get(cfg, "task_map")) or {}).items()}
         self.resize_images = bool(_get(cfg, "resize_images", False))
         if _from_full_config(cfg, "reward.history_reward_assign"):
             raise ValueError("reward.history_reward_assign: true adds each scored reward onto every step its "
@@ -395,7 +398,8 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         jobs, valid, sources = [], [], [""] * batch
         for env in range(batch):
             task = str(tasks[env] or "").strip()
-            if not task:
+            task = self.task_map.get(task, task)
+            if not task.strip():
                 raise ValueError(f"reward_input['task_descriptions'][{env}]: empty; the model is conditioned on "
                                  "the task text")
             own = list(self._own_history.get(env, ()))
