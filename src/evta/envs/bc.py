@@ -187,12 +187,12 @@ def stochastic_success(task: str, policy: BCPolicy, seeds: range, layout_seed: i
 def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20),
                    sigma: float = 0.1, episodes: int = 40, band: tuple[float, float] = (0.35, 0.65),
                    bc_epochs: int = 200, demo_seed: int = 0, demo_layout_seed: int = 1000,
-                   calibration_layout_seed: int = 2000, max_steps: int | None = None, attempts: int = 4,
+                   calibration_layout_seed: int = 2000, max_steps: int | None = None, attempts: int = 6,
                    log=print) -> dict[str, Any]:
     """Try ``candidates`` demo counts in order; take the first whose stochastic success over ``episodes``
     rollouts lies in ``band`` (else the one closest to the band's middle), then measure it again on as many
     fresh episode seeds: that independent measurement is what the schedule records. A fresh measurement
-    below the band moves to the next larger count, one above it widens the exploration (σ × 1.5, which
+    below the band moves to the next larger count, one above it widens the exploration (σ × 2, which
     lowers success without another count: success often jumps between neighbouring counts), each measured
     on new seeds, at most ``attempts`` times."""
     from evta.envs.policies import load_schedule
@@ -229,7 +229,7 @@ def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 8
                 break
             n = larger[0]
         else:
-            sd = round(sd * 1.5, 4)
+            sd = round(sd * 2, 4)
     return {**dataclasses.asdict(entry), "success_rate": again, "in_band": bool(band[0] <= again <= band[1]),
             "episodes": episodes, "calibration_layout_seed": calibration_layout_seed, "band": list(band),
             "tried": tried}
