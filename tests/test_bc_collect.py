@@ -141,3 +141,35 @@ def test_the_benchmark_trains_and_judges_on_the_bc_policys_rollouts_and_the_expe
     assert layouts == {split: {split_seed(0, split)} for split in paths}  # each split on its own MT1 layouts
     assert len({split_seed(0, s) for s in SPLITS} | {1000, 2000}) == len(SPLITS) + 2  # none is the demos' or
     # the calibration's construction seed
+
+
+def test_model_selection_never_reads_the_evaluation_stores(tmp_path):
+    """Training with early stopping, for every method of the benchmark, runs with the evaluation stores moved
+    out of reach: selection can only have used the validation split of the method's own training data."""
+    import shutil
+
+    from evta.pipelines.benchmark import (
+        METHODS,
+        BenchmarkConfig,
+        Timings,
+        augment_split,
+        collect_splits,
+        train_method,
+    )
+
+    cfg = BenchmarkConfig(tasks=[TASK], episodes=8, demos=1, eval_rollouts=1, methods=list(METHODS), size=16,
+                          workers=1, epochs=1, d_model=32, text_encoder="hash", progress_bar=False, threads=1,
+                          val_fraction=0.4)
+    timings = Timings(tmp_path / "timings.json")
+    paths = collect_splits(cfg, 0, tmp_path / "data", timings)
+    augment_split(paths["train_rollouts"], tmp_path / "data" / "train_rollouts_soft", cfg.obs_set)
+    paths["train_rollouts_soft"] = tmp_path / "data" / "train_rollouts_soft"
+    hidden = tmp_path / "hidden"
+    hidden.mkdir()
+    for split in ("eval_demos", "eval_rollouts"):
+        shutil.move(str(paths[split]), str(hidden / split))
+    for method in METHODS:
+        model = train_method(cfg, method, 0, paths, tmp_path / "runs", timings)
+        log = model.training_log
+        assert log["val_episodes"] > 0 and log["best_epoch"] == 0, method  # selected, on its own split
+    assert not paths["eval_demos"].exists() and not paths["eval_rollouts"].exists()
