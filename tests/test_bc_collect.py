@@ -95,7 +95,7 @@ def test_the_demo_count_and_sigma_change_the_policy(tmp_path):
 def test_calibration_takes_the_first_count_in_the_band_and_records_a_fresh_measurement(monkeypatch, tmp_path):
     """The selection rule on a measured success curve (the measurement stubbed: the real one is slow)."""
     curve = {1: 0.05, 2: 0.2, 3: 0.5, 5: 0.6}
-    fresh = {(3, 0.1): 0.3, (5, 0.1): 0.8, (5, 0.2): 0.5}
+    fresh = {(3, 0.1): 0.3, (5, 0.1): 0.8, (5, 0.2): 0.7, (5, 0.4): 0.2, (5, 0.2828): 0.5}
     calls = []
 
     def measured(task, policy, seeds, layout_seed, max_steps):
@@ -108,14 +108,15 @@ def test_calibration_takes_the_first_count_in_the_band_and_records_a_fresh_measu
     monkeypatch.setattr(bc, "BCPolicy", _FakePolicy)
     entry = bc.calibrate_task(TASK, candidates=(1, 2, 3, 5, 8), episodes=10, max_steps=40, log=lambda *_: None)
     # 3 is the first in [0.35, 0.65]; on fresh seeds it is below the band (0.30), so the next count, 5, is
-    # measured on new seeds: above the band (0.80), so its exploration widens to sigma 0.2: in the band, kept
+    # measured on new seeds: above the band (0.80), so its exploration doubles (0.2: 0.70, 0.4: 0.20, too far)
+    # and is bisected between the two: sigma 0.2828 gives 0.50, kept
     assert [c[:3] for c in calls] == [(1, 0.1, 0), (2, 0.1, 0), (3, 0.1, 0), (3, 0.1, 10), (5, 0.1, 20),
-                                      (5, 0.2, 30)]
+                                      (5, 0.2, 30), (5, 0.4, 40), (5, 0.2828, 50)]
     assert {c[3] for c in calls} == {2000}
-    assert (entry["num_demos"], entry["sigma"], entry["success_rate"], entry["in_band"]) == (5, 0.2, 0.5, True)
+    assert (entry["num_demos"], entry["sigma"], entry["success_rate"], entry["in_band"]) == (5, 0.2828, 0.5, True)
     assert entry["tried"] == [{"num_demos": n, "sigma": 0.1, "success_rate": curve[n]} for n in (1, 2, 3)]
     path = bc.write_schedule({TASK: entry}, tmp_path / "out.json")
-    assert (bc.bc_entry(TASK, path).num_demos, bc.bc_entry(TASK, path).sigma) == (5, 0.2)
+    assert (bc.bc_entry(TASK, path).num_demos, bc.bc_entry(TASK, path).sigma) == (5, 0.2828)
 
 
 class _Net:

@@ -192,9 +192,10 @@ def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 8
     """Try ``candidates`` demo counts in order; take the first whose stochastic success over ``episodes``
     rollouts lies in ``band`` (else the one closest to the band's middle), then measure it again on as many
     fresh episode seeds: that independent measurement is what the schedule records. A fresh measurement
-    below the band moves to the next larger count, one above it widens the exploration (σ × 2, which
-    lowers success without another count: success often jumps between neighbouring counts), each measured
-    on new seeds, at most ``attempts`` times."""
+    above the band widens the exploration (σ × 2, which lowers success without another count: success often
+    jumps between neighbouring counts), and once widened, σ is bisected geometrically between a setting
+    above the band and one below it; a measurement below the band before any widening moves to the next
+    larger count. Each step is measured on new seeds, at most ``attempts`` times."""
     from evta.envs.policies import load_schedule
 
     if max_steps is None:
@@ -218,18 +219,24 @@ def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 8
     chosen = next((t for t in tried if band[0] <= t["success_rate"] <= band[1]),
                   min(tried, key=lambda t: abs(t["success_rate"] - middle)))
     n, sd, order = chosen["num_demos"], float(sigma), list(candidates)
+    low = high = None  # the exploration bracket once it has been widened: too-high success at low, too-low at high
     for attempt in range(attempts):
         entry, again = measure(n, sd, range((attempt + 1) * episodes, (attempt + 2) * episodes))
         log(f"calibrate-bc {task}: {n} demos, sigma {sd:.3g}, on fresh seeds -> {again:.2f}")
         if band[0] <= again <= band[1]:
             break
-        if again < band[0]:
+        if again > band[1]:
+            low = sd
+            sd = math.sqrt(low * high) if high is not None else sd * 2
+        elif low is not None:  # widened too far: back between the two (geometric bisection)
+            high = sd
+            sd = math.sqrt(low * high)
+        else:
             larger = [c for c in order if c > n]
             if not larger:
                 break
             n = larger[0]
-        else:
-            sd = round(sd * 2, 4)
+        sd = round(sd, 4)
     return {**dataclasses.asdict(entry), "success_rate": again, "in_band": bool(band[0] <= again <= band[1]),
             "episodes": episodes, "calibration_layout_seed": calibration_layout_seed, "band": list(band),
             "tried": tried}
