@@ -517,11 +517,20 @@ def test_cli_entry_point_prints_one_line_without_traceback(good, tmp_path):
 UNPICKLING_MODULES = {"pickle", "cPickle", "_pickle", "dill", "cloudpickle", "joblib", "shelve", "marshal"}
 
 
+def _only_error_classes(tree: ast.AST, name: str) -> bool:
+    """Whether module ``name`` is used for nothing but its exception classes (``pickle.UnpicklingError``)."""
+    uses = [n for n in ast.walk(tree) if isinstance(n, ast.Name) and n.id == name]
+    attrs = [n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name)
+             and n.value.id == name]
+    return len(uses) == len(attrs) and all(a.endswith("Error") for a in attrs)
+
+
 def _unpickling_calls(tree: ast.AST) -> list[tuple[int, str]]:
     found = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            found += [(node.lineno, f"import {a.name}") for a in node.names if a.name.split(".")[0] in UNPICKLING_MODULES]
+            found += [(node.lineno, f"import {a.name}") for a in node.names if a.name.split(".")[0] in UNPICKLING_MODULES
+                      and not _only_error_classes(tree, a.asname or a.name)]
         elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] in UNPICKLING_MODULES:
             found.append((node.lineno, f"from {node.module} import ..."))
         elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
@@ -531,6 +540,8 @@ def _unpickling_calls(tree: ast.AST) -> list[tuple[int, str]]:
             if node.func.attr == "load" and owner in ("torch", "np", "numpy"):
                 allow = kwargs.get("allow_pickle")
                 safe = owner != "torch" and isinstance(allow, ast.Constant) and allow.value is False
+                restricted = kwargs.get("weights_only")  # torch's restricted unpickler: tensors and plain values
+                safe = safe or (owner == "torch" and isinstance(restricted, ast.Constant) and restricted.value is True)
                 if not safe:
                     found.append((node.lineno, f"{name}(...) without allow_pickle=False"))
             elif node.func.attr in ("read_pickle", "load_pickle") or name == "torch.serialization.load":
@@ -551,8 +562,11 @@ def test_no_code_path_unpickles():
 
 def test_the_unpickling_scan_finds_what_it_looks_for():
     sample = ast.parse("import pickle\nimport numpy as np\nnp.load(f)\nnp.load(f, allow_pickle=True)\n"
-                       "torch.load(p)\nnp.load(f, allow_pickle=False)\n")
-    assert [line for line, _ in _unpickling_calls(sample)] == [1, 3, 4, 5]
+                       "torch.load(p)\nnp.load(f, allow_pickle=False)\ntorch.load(p, weights_only=False)\n"
+                       "torch.load(p, weights_only=True)\npickle.loads(b)\n")
+    assert [line for line, _ in _unpickling_calls(sample)] == [1, 3, 4, 5, 7]
+    errors_only = ast.parse("import pickle\ntry:\n    pass\nexcept pickle.UnpicklingError:\n    pass\n")
+    assert _unpickling_calls(errors_only) == []
 
 
 def test_hf_model_loads_refuse_pickled_weights():

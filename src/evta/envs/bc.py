@@ -75,17 +75,12 @@ def _entry(path: Path, task: str, raw: Any) -> BCEntry:
 
 @lru_cache(maxsize=8)
 def _read(path: str) -> dict[str, BCEntry]:
+    from evta.envs.policies import read_schedule_tasks
+
     p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"{p}: no BC schedule file; run `evta calibrate-bc --tasks TASK ... --out {p}`")
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{p}: not valid JSON ({exc})") from exc
-    if data.get("format") != BC_SCHEDULE_FORMAT or not isinstance(data.get("tasks"), dict):
-        raise ValueError(f"{p}: not an evta BC schedule (field 'format' must be {BC_SCHEDULE_FORMAT!r}, field "
-                         "'tasks' a mapping)")
-    return {task: _entry(p, task, raw) for task, raw in data["tasks"].items()}
+    tasks = read_schedule_tasks(p, BC_SCHEDULE_FORMAT, "BC schedule",
+                                f"run `evta calibrate-bc --tasks TASK ... --out {p}`")
+    return {task: _entry(p, task, raw) for task, raw in tasks.items()}
 
 
 def bc_entry(task: str, path: str | Path | None = None) -> BCEntry:

@@ -175,24 +175,29 @@ def make_policy(kind: str, task: str, seed: int = 0, schedule: str | Path | None
 
 
 # ---------------------------------------------------------------------- schedule
-@lru_cache(maxsize=8)
-def _read_schedule(path: str) -> dict[str, dict[str, Any]]:
-    p = Path(path)
+def read_schedule_tasks(p: Path, fmt: str, what: str, how_to_make: str) -> dict[str, Any]:
+    """The ``tasks`` mapping of a schedule file (``{"format": fmt, "tasks": {...}}``), with errors naming the file."""
     if not p.exists():
-        raise FileNotFoundError(f"{p}: no noise schedule file; run `evta calibrate --tasks TASK ... --out {p}` "
-                                "to make one")
+        raise FileNotFoundError(f"{p}: no {what} file; {how_to_make}")
     try:
         data = json.loads(p.read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"{p}: not valid JSON ({exc})") from exc
-    if data.get("format") != SCHEDULE_FORMAT or not isinstance(data.get("tasks"), dict):
-        raise ValueError(f"{p}: not an evta noise schedule (field 'format' must be {SCHEDULE_FORMAT!r}, "
-                         "field 'tasks' a mapping)")
-    for task, entry in data["tasks"].items():
+    if data.get("format") != fmt or not isinstance(data.get("tasks"), dict):
+        raise ValueError(f"{p}: not an evta {what} (field 'format' must be {fmt!r}, field 'tasks' a mapping)")
+    return data["tasks"]
+
+
+@lru_cache(maxsize=8)
+def _read_schedule(path: str) -> dict[str, dict[str, Any]]:
+    p = Path(path)
+    tasks = read_schedule_tasks(p, SCHEDULE_FORMAT, "noise schedule",
+                                f"run `evta calibrate --tasks TASK ... --out {p}` to make one")
+    for task, entry in tasks.items():
         for field in ("max_steps", "noise_std", "random_action_prob"):
             if field not in entry:
                 raise ValueError(f"{p}: task {task!r}: missing field {field!r}")
-    return data["tasks"]
+    return tasks
 
 
 def load_schedule(path: str | Path | None = None) -> dict[str, dict[str, Any]]:
