@@ -266,6 +266,7 @@ class BCCalibrateConfig:
     demo_layout_seed: int = opt(1000, "MT1 construction seed of the demonstrations' layouts")
     calibration_layout_seed: int = opt(2000, "MT1 construction seed of the calibration rollouts' layouts")
     max_steps: int | None = opt(None, "episode cap (default: each task's calibrated cap in the noise schedule)")
+    attempts: int = opt(6, "fresh measurements after the scan (each moves the count or sigma towards the band)")
 
 
 def calibrate_bc(cfg: BCCalibrateConfig, log=print) -> dict[str, dict[str, Any]]:
@@ -276,6 +277,6 @@ def calibrate_bc(cfg: BCCalibrateConfig, log=print) -> dict[str, dict[str, Any]]
     for task in resolve_tasks(list(cfg.tasks)):
         entries[task] = calibrate_task(task, tuple(cfg.candidates), cfg.sigma, cfg.episodes, tuple(cfg.band),
                                        cfg.bc_epochs, cfg.demo_seed, cfg.demo_layout_seed,
-                                       cfg.calibration_layout_seed, cfg.max_steps, log=log)
+                                       cfg.calibration_layout_seed, cfg.max_steps, cfg.attempts, log=log)
     write_schedule(entries, cfg.out, cfg.schedule)
     return entries
