@@ -271,3 +271,29 @@ def test_convert_release_command_then_score(converted, base, tmp_path):
     p = model.predict(ep)
     assert p.shape == (6,) and np.all((p > 0) & (p < 1))
     assert main(["convert-release", str(tmp_path / "nope.pth"), "--out", str(out), "--cameras", "a"]) == 1
+
+
+def test_a_converted_release_checkpoint_scores_through_evta_score_and_the_rlinf_plugin(converted, tmp_path):
+    """Two of the commands a user reaches the model through, each against the release-style forward."""
+    from evta.cli import main
+    from evta.data.store import EpisodeStore
+    from evta.integrations.rlinf import EvtaRewardModel
+
+    online, _, _, out = converted
+    ep = release_episode(frames=9)
+    EpisodeStore(tmp_path / "store").append(ep, source="test")
+    assert main(["score", "--model", str(out), "--store", str(tmp_path / "store"), "--out",
+                 str(tmp_path / "p.jsonl"), "--no-progress"]) == 0
+    scored = np.array(json.loads((tmp_path / "p.jsonl").read_text().splitlines()[0])["p"])
+    anchors = np.arange(9)
+    ref, _ = online([TASK] * len(anchors), *windows_of(ep, anchors))
+    assert np.abs(scored - ref.numpy()).max() <= 1e-5
+    # RLinf: the window ending at the newest of 9 history entries, one per env step
+    plugin = EvtaRewardModel({"model_path": str(out), "device": "cpu", "steps_per_history_entry": 1,
+                              "obs_key_map": {"main_images": CAMERAS[0], "wrist_images": CAMERAS[1]},
+                              "history_buffers": {"h": {"history_size": 9, "input_interval": 1,
+                                                        "history_keys": ["main_images", "wrist_images"]}}})
+    history = {"h": {"main_images": [list(ep.observations[CAMERAS[0]])],
+                     "wrist_images": [list(ep.observations[CAMERAS[1]])]}}
+    reward = plugin.compute_reward({"history_input": history, "task_descriptions": [TASK]})
+    assert abs(reward[0].item() - (ref[-1].item() - 1.0)) <= 1e-5
