@@ -177,6 +177,38 @@ def test_v21_layout_for_2x_readers(tmp_path):
     assert not (root / "meta" / "episodes").exists() and not (root / "meta" / "tasks.parquet").exists()
 
 
+@pytest.mark.parametrize("version", ["3.0", "2.1"])
+def test_images_in_parquet_are_exact_and_open_in_a_reader_that_decodes_parquet_images(tmp_path, version):
+    """images="parquet": LeRobot's "image" dtype, lossless PNG cells in the data files, no videos. The v2.1
+    layout is read here as a 2.x reader that decodes images from parquet reads it (the paper authors' VOC /
+    VROC evaluation): episodes from meta/episodes.jsonl (episode_index, tasks[0]), one
+    data/chunk-*/episode_*.parquet each, an image column of {bytes, path} cells."""
+    import io
+
+    from PIL import Image
+
+    store, root = export(tmp_path, version=version, images="parquet",
+                         key_map={"corner": "image", "gripperPOV": "wrist_image"})
+    info = load(root, "info.json")
+    assert info["video_path"] is None and not (root / "videos").exists()
+    assert info["features"]["observation.images.image"]["dtype"] == "image"
+    for original, episode in zip(store, read_lerobot(root, camera_map={"image": "corner",
+                                                                      "wrist_image": "gripperPOV"})):
+        for key in ("corner", "gripperPOV"):
+            np.testing.assert_array_equal(episode.observations[key], original.observations[key])
+    if version != "2.1":
+        return
+    files = {int(f.stem.split("_")[-1]): f for f in root.glob("data/chunk-*/episode_*.parquet")}
+    rows = [json.loads(line) for line in (root / "meta" / "episodes.jsonl").read_text().splitlines()]
+    assert [r["episode_index"] for r in rows] == sorted(files)
+    for row, original in zip(rows, store):
+        assert row["tasks"][0] == original.task
+        table = pq.read_table(files[row["episode_index"]])
+        cells = table.column("observation.images.image").to_pylist()
+        frames = np.stack([np.asarray(Image.open(io.BytesIO(c["bytes"])).convert("RGB")) for c in cells])
+        np.testing.assert_array_equal(frames, original.observations["corner"])
+
+
 def test_frames_are_not_shifted(tmp_path):
     """Every decoded frame is nearest to its own source frame: a one-frame shift would be caught."""
     store, root = export(tmp_path)

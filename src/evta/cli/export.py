@@ -47,6 +47,9 @@ class ExportConfig:
                                       "current LeRobotDataset writes; 2.1: one file per episode and "
                                       "meta/episodes.jsonl, for readers of LeRobot 2.x datasets)",
                                choices=["3.0", "2.1"])
+    images: str = opt("video", "lerobot only: how camera frames are stored: video (an mp4 per camera) or parquet "
+                               "(lossless PNG cells in the data files, for readers that decode images from "
+                               "parquet, such as the paper authors' VOC/VROC evaluation)", choices=["video", "parquet"])
     robot_type: str | None = opt(None, "lerobot only: robot_type recorded in meta/info.json")
     overwrite: bool = opt(False, "lerobot only: replace an existing dataset at --out")
 
@@ -89,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         summary = write_lerobot(episodes, cfg.out, fps=cfg.fps, key_map=key_map, vcodec=cfg.vcodec,
                                 crf=DEFAULT_CRF if cfg.crf is None else cfg.crf, pix_fmt=cfg.pix_fmt,
                                 actions=None if cfg.actions else False, robot_type=cfg.robot_type,
-                                overwrite=cfg.overwrite, version=cfg.lerobot_version)
+                                overwrite=cfg.overwrite, version=cfg.lerobot_version, images=cfg.images)
         print(f"exported {summary.episodes} episodes ({summary.frames} frames, {summary.tasks} tasks) from "
               f"{cfg.store} to {cfg.out} as a LeRobot v{cfg.lerobot_version} dataset"
               + (f"; videos {', '.join(summary.video_keys)} encoded with {summary.encoder}" if summary.video_keys

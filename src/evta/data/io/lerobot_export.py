@@ -404,8 +404,9 @@ class _Schema:
     """The features every episode of the dataset must have, fixed by the first episode."""
 
     def __init__(self, first: Episode, key_map: dict[str, str] | None, actions: bool | None, fps: int,
-                 encoder: str, pix_fmt: str | None):
+                 encoder: str, pix_fmt: str | None, images: str = "video"):
         self.key_map = key_map
+        self.image_storage = images
         self.names = feature_names(first, key_map)
         self.images = {k: tuple(v.shape[1:]) for k, v in sorted(first.observations.items())
                        if observation_kind(v) == "image"}
@@ -424,7 +425,7 @@ class _Schema:
         self.action_dim = int(first.actions.shape[1]) if self.actions else 0
         self.steps_per_row = per_row if self.actions else 0
         self.pix_fmt: dict[str, str] = {}
-        for key, (h, w, _) in self.images.items():
+        for key, (h, w, _) in (self.images.items() if images == "video" else ()):
             # H.264 keeps full chroma (yuv444p): 4:2:0 halves colour resolution, which costs small frames
             # their colour edges (see docs/INTEROP.md); AV1 encoders here write 4:2:0 only.
             fmt = pix_fmt or ("yuv444p" if encoder == "libx264" else "yuv420p")
@@ -439,10 +440,14 @@ class _Schema:
         self.features = self._features(fps, encoder)
 
     def _features(self, fps: int, encoder: str) -> dict[str, dict[str, Any]]:
-        av = require("av")
-        codec = av.Codec(encoder, "w").canonical_name if self.images else None
         features: dict[str, dict[str, Any]] = {}
-        for key, (h, w, c) in self.images.items():
+        if self.image_storage == "parquet":  # PNG cells in the data files, LeRobot's "image" dtype: lossless
+            for key, (h, w, c) in self.images.items():
+                features[self.names[key]] = {"dtype": "image", "shape": [h, w, c],
+                                             "names": ["height", "width", "channels"]}
+        av = require("av") if self.images and self.image_storage == "video" else None
+        codec = av.Codec(encoder, "w").canonical_name if av is not None else None
+        for key, (h, w, c) in (self.images.items() if av is not None else ()):
             features[self.names[key]] = {
                 "dtype": "video", "shape": [h, w, c], "names": ["height", "width", "channels"],
                 "info": {"video.height": h, "video.width": w, "video.codec": codec,
@@ -531,6 +536,19 @@ def _frames_table(schema: _Schema, episode: Episode, episode_index: int, start: 
                                                           array.shape[1])
         values[name] = array
 
+    if schema.image_storage == "parquet":
+        import io
+
+        from PIL import Image
+
+        image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+        for key in schema.images:
+            cells = []
+            for frame in episode.observations[key]:
+                buffer = io.BytesIO()
+                Image.fromarray(np.ascontiguousarray(frame)).save(buffer, format="PNG")
+                cells.append({"bytes": buffer.getvalue(), "path": None})
+            columns[schema.names[key]] = pa.array(cells, type=image_type)
     for key in schema.vectors:
         vector(schema.names[key], episode.observations[key])
     if schema.actions:
@@ -562,7 +580,8 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
                   pix_fmt: str | None = None, gop: int = DEFAULT_GOP, actions: bool | None = None,
                   robot_type: str | None = None, overwrite: bool = False, chunks_size: int = CHUNKS_SIZE,
                   data_files_size_in_mb: float = DATA_FILES_SIZE_IN_MB,
-                  video_files_size_in_mb: float = VIDEO_FILES_SIZE_IN_MB, version: str = "3.0") -> ExportSummary:
+                  video_files_size_in_mb: float = VIDEO_FILES_SIZE_IN_MB, version: str = "3.0",
+                  images: str = "video") -> ExportSummary:
     """Write ``episodes`` as the LeRobot v3.0 dataset ``root`` (see the module docstring for the layout), or
     with ``version="2.1"`` as a v2.1 one for readers of the 2.x layout: one data file and one video per
     episode (``data/chunk-000/episode_000000.parquet``, ``videos/chunk-000/<key>/episode_000000.mp4``, each
@@ -576,7 +595,9 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
     (lower is better), ``pix_fmt`` (default ``yuv444p`` for H.264, ``yuv420p`` for AV1), ``gop`` the
     keyframe interval. ``actions``: write the ``action`` feature (True: every episode must have one action
     between consecutive frames; False: never; None: when the first episode has such actions, and later
-    episodes without them are refused). ``overwrite``: replace an existing dataset at ``root``.
+    episodes without them are refused). ``overwrite``: replace an existing dataset at ``root``. ``images``:
+    ``video`` (an mp4 per camera) or ``parquet`` (lossless PNG cells in the data files, LeRobot's ``image``
+    dtype, for readers that decode images from parquet, e.g. the paper authors' VOC / VROC evaluation).
 
     Every episode must have the first episode's observation keys and shapes. The dataset is assembled in a
     temporary directory beside ``root`` and renamed into place once complete: on any error nothing is left.
@@ -586,6 +607,8 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
         raise ExportError(f"{root}: already exists; choose a new directory or pass overwrite=True (--overwrite)")
     if version not in VERSIONS:
         raise ValueError(f"version {version!r}: expected one of {VERSIONS}")
+    if images not in ("video", "parquet"):
+        raise ValueError(f"images {images!r}: expected 'video' or 'parquet'")
     v21 = version == "2.1"
     if int(chunks_size) < 1 or data_files_size_in_mb <= 0 or video_files_size_in_mb <= 0:
         raise ValueError("chunks_size, data_files_size_in_mb and video_files_size_in_mb must be positive")
@@ -600,8 +623,8 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
         fps = int(meta_fps) if isinstance(meta_fps, (int, float)) and not isinstance(meta_fps, bool) and \
             meta_fps > 0 and float(meta_fps).is_integer() else DEFAULT_FPS
     fps = int(fps)
-    encoder = video_encoder(vcodec) if first.image_keys else None
-    schema = _Schema(first, key_map, actions, fps, encoder or "libx264", pix_fmt)
+    encoder = video_encoder(vcodec) if first.image_keys and images == "video" else None
+    schema = _Schema(first, key_map, actions, fps, encoder or "libx264", pix_fmt, images)
 
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = root.with_name(f".{root.name}.tmp-{os.getpid()}")
@@ -613,7 +636,8 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
     meta_files = _ParquetFiles(tmp, EPISODES_PATH, data_files_size_in_mb, chunks_size, batch=256)
     videos = {key: _VideoFiles(tmp, schema.names[key], shape[:2], fps, encoder or "", schema.pix_fmt[key], crf, gop,
                                0 if v21 else video_files_size_in_mb, chunks_size,
-                               VIDEO_PATH_V21 if v21 else VIDEO_PATH) for key, shape in schema.images.items()}
+                               VIDEO_PATH_V21 if v21 else VIDEO_PATH) for key, shape in schema.images.items()
+              if images == "video"}
     jsonl: dict[str, list[str]] = {"episodes.jsonl": [], "episodes_stats.jsonl": []}
     tasks: dict[str, int] = {}
     stats: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in schema.features}
@@ -621,7 +645,7 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
     frame_skips: set[int] = set()
     try:
         pa = require("pyarrow")
-        av = require("av")
+        av = require("av") if videos else None
         for index, episode in enumerate(_chain(first, iterator)):
             if not schema.actions and episode.actions is not None:
                 left_out += 1
@@ -634,6 +658,9 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
                                    "data/chunk_index": chunk, "data/file_index": file,
                                    "dataset_from_index": frames, "dataset_to_index": frames + episode.num_frames}
             ep_stats: dict[str, dict[str, np.ndarray]] = {}
+            for key in schema.images:
+                frames_in = episode.observations[key]
+                ep_stats[schema.names[key]] = image_stats(frames_in[_sample_indices(len(frames_in))])
             for key, writer in videos.items():
                 name = schema.names[key]
                 frames_in = episode.observations[key]
@@ -644,7 +671,6 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
                                       f"encoder failed ({exc})") from exc
                 row.update({f"videos/{name}/chunk_index": v_chunk, f"videos/{name}/file_index": v_file,
                             f"videos/{name}/from_timestamp": float(start), f"videos/{name}/to_timestamp": float(stop)})
-                ep_stats[name] = image_stats(frames_in[_sample_indices(len(frames_in))])
             for name, array in values.items():
                 ep_stats[name] = feature_stats(array)
             for name in schema.features:
@@ -708,7 +734,7 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return ExportSummary(root=root, episodes=count, frames=frames, tasks=len(tasks),
-                         video_keys=[schema.names[k] for k in schema.images],
+                         video_keys=[schema.names[k] for k in videos],
                          vector_keys=[schema.names[k] for k in schema.vectors], actions=schema.actions,
                          actions_left_out=left_out, encoder=encoder)
 
