@@ -194,7 +194,17 @@ def test_td_lambda_targets_come_from_consecutive_anchors(walks):
     y0 = regression_targets(batch, dataclasses.replace(cfg, td_lambda=0.0), model.make_target())
     last = np.cumsum(batch.segments) - 1
     assert torch.allclose(y[last], y0[last])  # the chunk's last anchor keeps its one-step target
-    assert torch.all((y >= 0) & (y <= 1))
+    # every other anchor: G_j = (1 - λ)·p̂⁻(x_j⁺) + λ·G_{j+1} (the one-step target y0 is p̂⁻(x_j⁺) off the
+    # terminal, z at it), computed here from the one-step targets alone, walking each chunk backwards
+    terminal = batch.terminal.numpy() > 0.5
+    want, start = y0.clone(), 0
+    for n in batch.segments:
+        for j in range(start + n - 2, start - 1, -1):
+            if not terminal[j]:
+                want[j] = 0.2 * y0[j] + 0.8 * want[j + 1]
+        start += n
+    torch.testing.assert_close(y, want)
+    assert not torch.allclose(y, y0)  # λ changed the targets
 
 
 def test_terminal_tuples_get_no_target_pass_and_the_same_targets(walks):
