@@ -74,7 +74,10 @@ def test_rounds_provenance_report_and_matched_baseline(reference: Path) -> None:
     data = json.loads((reference / "rounds.json").read_text())
     assert [r["round"] for r in data["rounds"]] == [0, 1]
     for row in data["rounds"]:
-        assert 0.0 <= row["success_id"] <= 1.0 and 0.0 <= row["success_ood"] <= 1.0
+        for split, key in (("eval-id", "success_id"), ("eval-ood", "success_ood")):  # round k's policy π_{k+1}
+            outcomes = [r["success"] for r in store.records if r["provenance"]["source"] == split
+                        and r["provenance"]["policy"] == f"rler-{row['round'] + 1}"]
+            assert len(outcomes) == 2 and row[key] == pytest.approx(np.mean(outcomes))
         assert row["quality"]["n"] == 2 and np.isfinite(row["quality"]["mse"])
         assert np.isfinite(row["quality"]["residual"])
     assert data["rounds"][0]["drift"] is None
@@ -344,7 +347,11 @@ def test_grpo_rounds_keep_grouped_rollouts_and_measure_drift(arms: Path) -> None
     assert (out / "policies/fixed-1/policy.safetensors").exists()
     data = json.loads((out / "rounds.json").read_text())
     assert [c["budget"] for c in data["curve"]] == [0, 8, 16] == [c["budget"] for c in data["fixed"]["curve"]]
-    assert data["rounds"][1]["drift_present"] in (True, False)
+    from evta.pipelines.rler import drift_verdict
+
+    r1_state = state["r1.reward"]
+    assert data["rounds"][1]["drift_present"] == r1_state["drift_gate"]["present"] == \
+        drift_verdict(r1_state["heldout_before"], r1_state["heldout_after"])["present"]
     assert "drift present" in (out / "REPORT.md").read_text()
 
 
