@@ -175,6 +175,18 @@ def test_demo_smoke_end_to_end(tmp_path, monkeypatch):
     for split in SPLITS:  # each split's provenance records its own collection seed as the round
         records = EpisodeStore(out / "data" / "seed0" / split).records
         assert {r["provenance"]["round"] for r in records} == {SPLITS[split][1]}
+    # every method's figures are its own model's on the held-out stores: evaluated again here, they agree
+    from evta.eval.evaluate import evaluate
+    from evta.models.reward_model import RewardModel
+
+    data = out / "data" / "seed0"
+    for method, (name, *_) in METHODS.items():
+        model = RewardModel.from_pretrained(out / "runs" / "seed0" / method / "model")
+        again = evaluate(model, EpisodeStore(data / "eval_demos"), EpisodeStore(data / "eval_rollouts"),
+                         every=info["config"]["every"])
+        for key in ("voc", "vroc", "mse", "brier", "ece"):
+            assert results[name]["tasks"][task][key] == pytest.approx(again["tasks"][task][key], abs=1e-6), \
+                (method, key)
     # td_soft trains on the augmented copy: failures carry soft targets below 1, successes 1.0
     soft = EpisodeStore(out / "data" / "seed0" / "train_rollouts_soft").records
     assert all((r["target"] == 1.0) == r["success"] for r in soft)
