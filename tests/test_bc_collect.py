@@ -174,3 +174,49 @@ def test_model_selection_never_reads_the_evaluation_stores(tmp_path):
         log = model.training_log
         assert log["val_episodes"] > 0 and log["best_epoch"] == 0, method  # selected, on its own split
     assert not paths["eval_demos"].exists() and not paths["eval_rollouts"].exists()
+
+
+def test_a_second_demonstrator_gets_its_own_voc_and_vroc_columns(tmp_path):
+    """--cross-demos: the successes of the policy the training rollouts did not come from (the BC policy beside
+    noisy-expert data), scored as demonstrations and reported beside the scripted experts' VOC / VROC."""
+    import torch
+
+    from evta.eval.evaluate import evaluate
+    from evta.models.reward_model import ModelConfig, RewardModel
+    from evta.pipelines.benchmark import (
+        CROSS_SPLIT,
+        BenchmarkConfig,
+        Timings,
+        collect_splits,
+        evaluate_method,
+        report_markdown,
+    )
+
+    cfg = BenchmarkConfig(tasks=[TASK], episodes=1, demos=2, eval_rollouts=2, methods=["td"], size=16, workers=1,
+                          cross_demos=4, bc_schedule=str(schedule(tmp_path / "bc.json", num_demos=4, max_steps=120,
+                                                                  bc_epochs=200)),
+                          progress_bar=False)
+    assert cfg.cross_policy == "bc"
+    timings = Timings(tmp_path / "timings.json")
+    paths = collect_splits(cfg, 0, tmp_path / "data", timings)
+    cross = EpisodeStore(paths[CROSS_SPLIT])
+    assert {r["provenance"]["policy"] for r in cross.records} == {"bc-policy"} and len(cross) == 4
+    torch.manual_seed(0)
+    spec = {k: v for k, v in cross.records[0]["spec"].items() if k != "state"}
+    model = RewardModel(ModelConfig(obs_spec=spec, window=5, stride=2, text_encoder="hash", d_model=32,
+                                    n_layers=1, n_heads=2, conv_channels=(8, 16))).eval()
+    (tmp_path / "runs" / "td").mkdir(parents=True)
+    results = evaluate_method(cfg, "td", 0, model, paths, tmp_path / "runs", timings)
+    alone = evaluate(model, cross, [], every=cfg.every)
+    successes = sum(r["success"] for r in cross.records)
+    assert results["tasks"][TASK]["n_cross_demos"] == successes == alone["tasks"][TASK]["n_demos"]
+    assert successes >= 2  # (4 demos clone a policy that closes the drawer most of the time)
+    assert results["average"]["voc_cross"] == pytest.approx(alone["average"]["voc"])
+    assert results["average"]["vroc_cross"] == pytest.approx(alone["average"]["vroc"])
+    main = evaluate(model, EpisodeStore(paths["eval_demos"]), EpisodeStore(paths["eval_rollouts"]), every=cfg.every)
+    assert results["average"]["voc"] == pytest.approx(main["average"]["voc"])  # the experts' columns unchanged
+    info = {"config": cfg.to_dict(), "difficulty": {TASK: "easy"}, "timings": {}, "balance": {}, "selection": {}}
+    text = report_markdown({"evta": results}, info, compact=True)
+    assert "VOC, other demonstrator ↑" in text
+    plain = {"evta": {**results, "average": {k: v for k, v in results["average"].items() if "cross" not in k}}}
+    assert "other demonstrator" not in report_markdown(plain, info, compact=True)

@@ -42,8 +42,12 @@ METRICS: tuple[tuple[str, str, str], ...] = (
     ("brier", "Brier ↓", "low"),
     ("ece", "ECE ↓", "low"),
     ("residual", "residual →0", "zero"),
+    # VOC / VROC on a second demonstrator's successes (evta demo --cross-demos): in a table only when measured
+    ("voc_cross", "VOC, other demonstrator ↑", "high"),
+    ("vroc_cross", "VROC, other demonstrator ↑", "high"),
 )
-METRIC_KEYS = tuple(k for k, _, _ in METRICS)
+CROSS_KEYS = ("voc_cross", "vroc_cross")
+METRIC_KEYS = tuple(k for k, _, _ in METRICS if k not in CROSS_KEYS)
 COUNT_KEYS = ("n_demos", "n_rollouts", "n_success", "n_failure")
 
 #: The paper's MetaWorld average for eVTA₀ (Qwen3-VL-4B; tables "VOC/VROC" and "MSE/τ_a").

@@ -71,6 +71,10 @@ SPLITS: dict[str, tuple[str, int]] = {
     "eval_rollouts": ("noisy", 3),
 }
 
+#: The optional second demonstrator (``cross_demos``): episodes of the policy the training rollouts do not come
+#: from (the BC policy beside noisy-expert data, the noisy expert beside BC data); VOC/VROC on its successes.
+CROSS_SPLIT, CROSS_OFFSET = "eval_cross_demos", 4
+
 #: Goals for eVTA (TD) on the demo preset: (metric, comparison, threshold).
 GOALS: tuple[tuple[str, str, float], ...] = (("voc", ">=", 0.90), ("vroc", ">=", 0.85), ("mse", "<=", 0.05),
                                             ("tau_a", ">=", 0.95))
@@ -96,6 +100,9 @@ class BenchmarkConfig:
                                  "evaluation demos come from another demonstrator than the training data)",
                         choices=["noisy", "bc"])
     bc_schedule: str | None = same_as(CollectConfig, "bc_schedule")
+    cross_demos: int = opt(0, "episodes per task of a second demonstrator, the policy the training rollouts do not "
+                              "come from (bc beside noisy-expert rollouts, noisy beside bc ones): VOC/VROC on its "
+                              "successes are reported as voc_cross/vroc_cross (0: none)")
     epochs: int = same_as(TrainConfig, "epochs", default=2)
     methods: list[str] = opt(list(METHODS), "td (eVTA), td_soft (eVTA + soft targets), mc (MC regression), "
                                             "progress (from demos)", choices=list(METHODS))
@@ -161,11 +168,17 @@ class BenchmarkConfig:
 
     def needed_splits(self) -> list[str]:
         """The splits this run collects: the expert training demos only when a method trains on them."""
-        return [split for split in SPLITS if split != "train_demos" or uses_train_demos(self.methods)]
+        splits = [split for split in SPLITS if split != "train_demos" or uses_train_demos(self.methods)]
+        return splits + ([CROSS_SPLIT] if self.cross_demos else [])
 
     def split_sizes(self) -> dict[str, int]:
         return {"train_rollouts": self.episodes, "train_demos": self.n_train_demos, "eval_demos": self.demos,
-                "eval_rollouts": self.eval_rollouts}
+                "eval_rollouts": self.eval_rollouts, CROSS_SPLIT: self.cross_demos}
+
+    @property
+    def cross_policy(self) -> str:
+        """The second demonstrator: the policy the training rollouts do not come from."""
+        return "bc" if self.rollouts == "noisy" else "noisy"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -201,7 +214,7 @@ def preset_config(name: str, **overrides: Any) -> BenchmarkConfig:
 
 def split_seed(seed: int, split: str) -> int:
     """The collection seed of one split of one benchmark seed (distinct for every (seed, split))."""
-    return 10 * int(seed) + SPLITS[split][1]
+    return 10 * int(seed) + (SPLITS[split][1] if split in SPLITS else CROSS_OFFSET)
 
 
 # ---------------------------------------------------------------------------------------------- timing
@@ -229,7 +242,7 @@ def _log(message: str) -> None:
 def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Timings) -> dict[str, Path]:
     """Collect (or resume) every split of one seed; refuses data collected under older rules."""
 
-    for split in SPLITS:  # all of them before collecting any: a run must not mix old and new data
+    for split in (*SPLITS, CROSS_SPLIT):  # all of them before collecting any: a run must not mix old and new data
         path = data_dir / split
         if not (path / "evta-store.json").exists():
             continue
@@ -244,8 +257,9 @@ def collect_splits(cfg: BenchmarkConfig, seed: int, data_dir: Path, timings: Tim
 
     paths = {}
     for split in cfg.needed_splits():
-        policy, offset = SPLITS[split]
-        policy = cfg.rollouts if policy == "noisy" else policy  # rollouts of the chosen policy, demos of the expert
+        policy, offset = SPLITS.get(split, (cfg.cross_policy, CROSS_OFFSET))
+        if split in SPLITS and policy == "noisy":
+            policy = cfg.rollouts  # rollouts of the chosen policy, demos of the expert
         path = data_dir / split
         paths[split] = path
         n = cfg.split_sizes()[split]
@@ -414,6 +428,8 @@ def evaluate_method(cfg: BenchmarkConfig, method: str, seed: int, model, paths: 
     path = run_dir / method / "eval.json"
     key = {"version": 2, "every": cfg.every, "train_log_mtime": _mtime(run_dir / method / "train_log.json"),
            "demos": len(open_store(paths["eval_demos"])), "rollouts": len(open_store(paths["eval_rollouts"]))}
+    if CROSS_SPLIT in paths:
+        key["cross_demos"] = len(open_store(paths[CROSS_SPLIT]))
     if path.exists():
         cached = json.loads(path.read_text())
         if cached.get("key") == key:
@@ -421,6 +437,17 @@ def evaluate_method(cfg: BenchmarkConfig, method: str, seed: int, model, paths: 
     start = time.perf_counter()
     results = evaluate(model, open_store(paths["eval_demos"]), open_store(paths["eval_rollouts"]),
                        every=cfg.every, suites={t: difficulty_of(t) for t in cfg.tasks})
+    if CROSS_SPLIT in paths:  # the second demonstrator's successes: VOC/VROC only, as columns of their own
+        cross = evaluate(model, open_store(paths[CROSS_SPLIT]), [], every=cfg.every,
+                         suites={t: difficulty_of(t) for t in cfg.tasks})
+        for level, names in (("tasks", cross["tasks"]), ("suites", cross["suites"])):
+            for name in names:
+                if name in results[level]:
+                    results[level][name].update(voc_cross=cross[level][name]["voc"],
+                                                vroc_cross=cross[level][name]["vroc"],
+                                                n_cross_demos=cross[level][name]["n_demos"])
+        results["average"].update(voc_cross=cross["average"]["voc"], vroc_cross=cross["average"]["vroc"],
+                                  n_cross_demos=cross["average"]["n_demos"])
     timings.record(f"seed{seed}/eval/{method}", time.perf_counter() - start)
     results = report.jsonable(results)
     path.write_text(json.dumps({"key": key, "results": results}, allow_nan=False) + "\n")
@@ -652,6 +679,8 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
     total = sum(v for v in timings.values() if isinstance(v, (int, float)))
     h2 = heading + "#"
     rollout_kind = "behaviour-cloned-policy" if cfg.get("rollouts") == "bc" else "noisy-expert"
+    # the second demonstrator's columns, where this run measured them
+    cross = report.CROSS_KEYS if any("voc_cross" in r.get("average", {}) for r in results_by_method.values()) else ()
     parts = [
         f"{heading} MetaWorld reward-quality benchmark — preset `{cfg['preset']}`\n",
         f"Command: `{info.get('command') or 'evta demo'}`\n",
@@ -691,7 +720,7 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
             f"{k.split('/', 1)[1] if len(seeds) == 1 else k} {v / 60:.1f}" for k, v in sorted(timings.items()) if isinstance(v, (int, float)))
         + " min. " + wall_sentence(info, cfg) + "\n",
         f"{h2} Average over tasks\n",
-        report.method_comparison_markdown(labelled),
+        report.method_comparison_markdown(labelled, metrics=("voc", "vroc", "mse", "tau_a", "brier", "ece", *cross)),
         "Seeds: " + (f"mean ± sample std over {len(seeds)} seeds." if len(seeds) > 1 else "one seed (no spread)."),
         "",
         f"{h2} Goals for eVTA (TD) (set for the `demo` preset)\n",
@@ -704,7 +733,7 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         return "\n".join(parts).rstrip()
     parts += [
         f"{h2} Per difficulty level and per task\n",
-        report.results_table_markdown(labelled),
+        report.results_table_markdown(labelled, metrics=(*report.METRIC_KEYS, *cross)),
         f"{h2} Data: success balance per task\n",
         balance_markdown(info),
         f"{h2} Model selection (early stopping on training data)\n",
@@ -716,10 +745,16 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
     for name in results_by_method:
         parts.append(f"![{label_of(name)} rollouts]({image_dir}/rollouts_{name}.png)\n")
         parts.append(f"![{label_of(name)} demos]({image_dir}/demos_{name}.png)\n")
-    parts.append(f"{h2} Notes\n\n" + report.PAPER_NOTE + " Here the held-out rollouts come from the same "
-                 "calibrated noisy experts as the training rollouts (on independently drawn layouts and seeds), "
-                 "the demonstrations from MetaWorld's scripted experts. Episodes end at the first success. "
-                 "MSE and τ_a compare the terminal p̂ with the hard outcome.\n")
+    same = "behaviour-cloned policy" if cfg.get("rollouts") == "bc" else "calibrated noisy experts"
+    other = ("the noisy experts' successes" if cfg.get("rollouts") == "bc" else
+             "a behaviour-cloned policy's successes")
+    parts.append(f"{h2} Notes\n\n" + report.PAPER_NOTE + f" Here the held-out rollouts come from the same {same} "
+                 "as the training rollouts (on independently drawn layouts and seeds), the demonstrations from "
+                 "MetaWorld's scripted experts"
+                 + (f", and the 'other demonstrator' columns from {other}, a policy the training data did not "
+                    "come from" if cross else "")
+                 + ". Episodes end at the first success. MSE and τ_a compare the terminal p̂ with the hard "
+                 "outcome.\n")
     return "\n".join(parts)
 
 
