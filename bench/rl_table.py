@@ -113,8 +113,13 @@ def base_cell(args: argparse.Namespace, task: str):
     from evta.rl.run import CellConfig
 
     return CellConfig(task=task, reward="sparse", algo=args.algo, episodes=args.episodes, out=str(task_root(args, task)),
-                      bc_dir=str(task_root(args, task) / "bc"), max_steps=args.max_steps,
-                      eval_episodes=args.eval_episodes, sigma=args.sigma)
+                      bc_dir=str(bc_dir(args, task)), max_steps=args.max_steps,
+                      eval_episodes=args.eval_episodes, sigma=args.sigma, eval_layouts=args.eval_layouts)
+
+
+def bc_dir(args: argparse.Namespace, task: str) -> Path:
+    """The shared start policy's cache; its evaluation depends on the evaluation layouts."""
+    return task_root(args, task) / ("bc" if args.eval_layouts == "mt1" else f"bc-{args.eval_layouts}")
 
 
 # ----------------------------------------------------------------------------------- rollout sets
@@ -280,7 +285,8 @@ def cell_dir(args: argparse.Namespace, task: str, obs_set: str, reward: str, see
     from evta.rl.algorithms import changed_options
 
     options = "".join(f"_{k}{v}" for k, v in sorted(changed_options(algorithm(args)).items()))
-    return obs_root(args, task, obs_set) / f"{reward}_{args.algo}{options}_e{args.episodes}_seed{seed}"
+    layouts = "" if args.eval_layouts == "mt1" else f"_eval{args.eval_layouts}"
+    return obs_root(args, task, obs_set) / f"{reward}_{args.algo}{options}{layouts}_e{args.episodes}_seed{seed}"
 
 
 def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
@@ -295,9 +301,9 @@ def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: argparse
     model_dir = obs_root(args, task, obs_set) / f"rm_{reward}" if reward in MODEL_METHOD else None
     cfg = CellConfig(task=task, reward=reward, algo=args.algo, episodes=args.episodes, seed=seed, out=str(out),
                      reward_model=str(model_dir) if model_dir else None, obs_set=obs_set if model_dir else None,
-                     bc_dir=str(task_root(args, task) / "bc"), max_steps=args.max_steps,
+                     bc_dir=str(bc_dir(args, task)), max_steps=args.max_steps,
                      eval_episodes=args.eval_episodes, curve_points=args.curve_points,
-                     curve_eval_episodes=args.curve_eval_episodes, sigma=args.sigma)
+                     curve_eval_episodes=args.curve_eval_episodes, sigma=args.sigma, eval_layouts=args.eval_layouts)
     return run_cell(cfg, algorithm(args))
 
 
@@ -555,6 +561,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sigma", type=float, default=0.2, help="exploration std of the RL runs and reward data")
     parser.add_argument("--group-size", type=int, default=8, help="rollouts per layout of the gate set and the reward data (GRPO's own: --grpo-group-size)")
     parser.add_argument("--eval-episodes", type=int, default=100, help="fixed evaluation episodes of a final policy")
+    parser.add_argument("--eval-layouts", choices=["mt1", "fresh"], default="mt1",
+                        help="evaluation layouts: mt1 (MetaWorld's 50, shared with the BC demos, training and the "
+                             "reward data) or fresh (one of its own for every evaluation episode)")
     parser.add_argument("--curve-points", type=int, default=4)
     parser.add_argument("--curve-eval-episodes", type=int, default=20, help="evaluation episodes per curve point")
     parser.add_argument("--max-steps", type=int, default=150)

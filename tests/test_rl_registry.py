@@ -150,3 +150,31 @@ def test_a_toy_algorithm_runs_through_evta_rl_and_the_table(toy, tmp_path):
         assert row["return"] == pytest.approx(-1.0) if not row["success"] else -1.0 < row["return"] <= 0.0
     assert table.cell_dir(args, "reach-v3", "privileged", "recap", 0).name == "recap_toy_shift0.5_e2_seed0"
     assert (table.cell_dir(args, "reach-v3", "privileged", "recap", 0) / "metrics.json").exists()
+
+
+def test_fresh_evaluation_layouts_are_counted_and_disjoint_from_mt1s(toy, tmp_path):
+    """--eval-layouts fresh: every evaluation episode on a layout of its own, none of MT1's 50 that the BC demos
+    and training draw from; the cell reports how many distinct layouts it was evaluated on."""
+    pytest.importorskip("metaworld")
+    from evta.cli import main
+    from evta.envs.policies import ExpertPolicy, rollout
+    from evta.rl.policies import layout_key
+    from evta.rl.run import make_task_env
+
+    mt1 = make_task_env("reach-v3", max_steps=10)
+    fresh = make_task_env("reach-v3", max_steps=10, layouts="fresh")
+    try:
+        expert = ExpertPolicy("reach-v3")
+        trained_on = {layout_key(rollout(mt1, expert, seed=s)) for s in range(120)}
+        evaluated = [layout_key(rollout(fresh, expert, seed=s)) for s in range(6)]
+    finally:
+        mt1.close(), fresh.close()
+    assert len(trained_on) <= 50 and len(set(evaluated)) == 6 and not trained_on & set(evaluated)
+
+    out = tmp_path / "cell"
+    assert main(["rl", "--task", "reach-v3", "--reward", "sparse", "--algo", "toy", "--episodes", "2",
+                 "--curve-points", "1", "--out", str(out), "--bc-dir", str(tmp_path / "bc"), "--num-demos", "1",
+                 "--bc-epochs", "5", "--max-steps", "25", "--eval-episodes", "3", "--eval-layouts", "fresh"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["eval_layouts"] == "fresh" and metrics["eval_distinct_layouts"] == 3
+    assert metrics["bc"]["key"]["eval_layouts"] == "fresh"

@@ -210,11 +210,20 @@ def evaluate_policy(env: Any, policy: GaussianPolicy, seeds: list[int] | range, 
     from evta.envs.policies import rollout
 
     actor = policy.as_env_policy(deterministic=deterministic, name="eval")
-    outcomes, lengths = [], []
+    outcomes, lengths, layouts = [], [], set()
     for seed in seeds:
         ep = rollout(env, actor, seed=int(seed))
         outcomes.append(bool(ep.success))
         lengths.append(int(ep.actions.shape[0]))
+        layouts.add(layout_key(ep))
     return {"success_rate": float(np.mean(outcomes)) if outcomes else float("nan"),
             "successes": int(np.sum(outcomes)), "episodes": len(outcomes),
-            "mean_length": float(np.mean(lengths)) if lengths else float("nan"), "outcomes": outcomes}
+            "mean_length": float(np.mean(lengths)) if lengths else float("nan"), "outcomes": outcomes,
+            "layouts": len(layouts)}
+
+
+def layout_key(episode: Any) -> tuple:
+    """An episode's initial object/goal layout: MetaWorld's first state without the hand (``state[4:18]``, the
+    objects) and with the goal (``state[36:39]``), rounded to 0.1 mm; episodes of one layout share it."""
+    state = np.asarray(episode.observations["state"][0], dtype=np.float64)
+    return tuple(np.round(np.concatenate([state[4:18], state[36:39]]), 4))

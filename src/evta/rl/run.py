@@ -66,6 +66,10 @@ class CellConfig:
     bc_epochs: int = opt(100, "BC epochs")
     max_steps: int | None = opt(None, "episode cap (default: task preset)")
     eval_episodes: int = opt(30, "fixed evaluation episodes")
+    eval_layouts: str = opt("mt1", "evaluation layouts: mt1 (MetaWorld's 50 of construction seed 0, which the BC "
+                                   "demos, the training episodes and the reward data also draw from) or fresh (a new "
+                                   "layout every evaluation episode, from its seed: no other step sees them)",
+                            choices=["mt1", "fresh"])
     curve_points: int = opt(4, "evaluations along training")
     curve_eval_episodes: int | None = opt(None, "evaluation episodes per point along training, the first of the "
                                                 "fixed seeds (default: --eval-episodes)")
@@ -98,9 +102,9 @@ class CellConfig:
 
 
 def make_task_env(task: str, cameras: tuple[str, ...] = (), size: int = 64, max_steps: int = 150,
-                  layout_seed: int = 0) -> Any:
+                  layout_seed: int = 0, layouts: str = "mt1") -> Any:
 
-    return make_env(task, cameras=cameras, size=size, max_steps=max_steps, seed=layout_seed)
+    return make_env(task, cameras=cameras, size=size, max_steps=max_steps, seed=layout_seed, layouts=layouts)
 
 
 def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, Any]]:
@@ -108,6 +112,8 @@ def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, A
 
     key = {"task": cfg.task, "num_demos": cfg.num_demos, "bc_epochs": cfg.bc_epochs, "max_steps": cfg.max_steps,
            "eval_episodes": cfg.eval_episodes}
+    if cfg.eval_layouts != "mt1":  # the start's evaluation is on these layouts (a cache of MT1's stays valid)
+        key["eval_layouts"] = cfg.eval_layouts
     bc_dir = Path(cfg.bc_dir) if cfg.bc_dir else Path(cfg.out) / "bc"
     meta_path = bc_dir / "bc.json"
     if meta_path.exists():
@@ -115,9 +121,10 @@ def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, A
         if meta.get("key") == key:
             return GaussianPolicy.from_pretrained(bc_dir), meta
     own = env is None
-    env = make_task_env(cfg.task, max_steps=cfg.max_steps) if own else env
+    env = make_task_env(cfg.task, max_steps=cfg.max_steps, layouts=cfg.eval_layouts) if own else env
+    demo_env = env if cfg.eval_layouts == "mt1" else None  # the demos stay on MT1's layouts
     policy, info = bc_policy(cfg.task, cfg.num_demos, BCConfig(epochs=cfg.bc_epochs), max_steps=cfg.max_steps,
-                             env=env)
+                             env=demo_env)
     result = evaluate_policy(env, policy, eval_seeds(cfg))
     if own:
         env.close()
@@ -141,7 +148,7 @@ def run_cell(cfg: CellConfig, algorithm: Algorithm | None = None) -> dict[str, A
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     algorithm = (algorithm or get_algorithm(cfg.algo)).with_options(seed=cfg.seed, lr=cfg.lr)
-    eval_env = make_task_env(cfg.task, max_steps=cfg.max_steps)
+    eval_env = make_task_env(cfg.task, max_steps=cfg.max_steps, layouts=cfg.eval_layouts)
     bc, bc_meta = load_or_train_bc(cfg, eval_env)
     if cfg.sigma is not None:  # evaluation is deterministic: σ only shapes the exploration
         bc = bc.with_std(cfg.sigma)
@@ -184,6 +191,7 @@ def run_cell(cfg: CellConfig, algorithm: Algorithm | None = None) -> dict[str, A
                "reward_obs_set": reward.obs_set, "reward_spec": reward.describe(),
                "bc_success": bc_meta["eval"]["success_rate"], "final_success": final_eval["success_rate"],
                "final_outcomes": final_eval["outcomes"], "eval_episodes": cfg.eval_episodes,
+               "eval_layouts": cfg.eval_layouts, "eval_distinct_layouts": final_eval["layouts"],
                "bc": bc_meta, "curve": curve, "cell": dataclasses.asdict(cfg), "seconds": time.time() - start}
     final.save_pretrained(out / "policy", extra={"cell": dataclasses.asdict(cfg)})
     write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2, default=float) + "\n").encode())
