@@ -114,12 +114,25 @@ def base_cell(args: argparse.Namespace, task: str):
 
     return CellConfig(task=task, reward="sparse", algo=args.algo, episodes=args.episodes, out=str(task_root(args, task)),
                       bc_dir=str(bc_dir(args, task)), max_steps=args.max_steps,
-                      eval_episodes=args.eval_episodes, sigma=args.sigma, eval_layouts=args.eval_layouts)
+                      eval_episodes=args.eval_episodes, sigma=args.sigma, eval_layouts=args.eval_layouts,
+                      num_demos=num_demos(args, task))
+
+
+def num_demos(args: argparse.Namespace, task: str) -> int | None:
+    """The demos the task's BC start is cloned from: ``--num-demos TASK=N`` (None: the task preset's)."""
+    given = dict(getattr(args, "num_demos", None) or [])
+    return given.get(task)
+
+
+def start_tag(args: argparse.Namespace, task: str) -> str:
+    """What names a start other than the default one: its demo count and its evaluation layouts."""
+    demos = num_demos(args, task)
+    return (f"-d{demos}" if demos else "") + ("" if args.eval_layouts == "mt1" else f"-{args.eval_layouts}")
 
 
 def bc_dir(args: argparse.Namespace, task: str) -> Path:
-    """The shared start policy's cache; its evaluation depends on the evaluation layouts."""
-    return task_root(args, task) / ("bc" if args.eval_layouts == "mt1" else f"bc-{args.eval_layouts}")
+    """The shared start policy's cache; it depends on the demo count and the evaluation layouts."""
+    return task_root(args, task) / f"bc{start_tag(args, task)}"
 
 
 # ----------------------------------------------------------------------------------- rollout sets
@@ -285,8 +298,8 @@ def cell_dir(args: argparse.Namespace, task: str, obs_set: str, reward: str, see
     from evta.rl.algorithms import changed_options
 
     options = "".join(f"_{k}{v}" for k, v in sorted(changed_options(algorithm(args)).items()))
-    layouts = "" if args.eval_layouts == "mt1" else f"_eval{args.eval_layouts}"
-    return obs_root(args, task, obs_set) / f"{reward}_{args.algo}{options}{layouts}_e{args.episodes}_seed{seed}"
+    start = start_tag(args, task).replace("-", "_").replace("_fresh", "_evalfresh")
+    return obs_root(args, task, obs_set) / f"{reward}_{args.algo}{options}{start}_e{args.episodes}_seed{seed}"
 
 
 def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
@@ -303,7 +316,8 @@ def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: argparse
                      reward_model=str(model_dir) if model_dir else None, obs_set=obs_set if model_dir else None,
                      bc_dir=str(bc_dir(args, task)), max_steps=args.max_steps,
                      eval_episodes=args.eval_episodes, curve_points=args.curve_points,
-                     curve_eval_episodes=args.curve_eval_episodes, sigma=args.sigma, eval_layouts=args.eval_layouts)
+                     curve_eval_episodes=args.curve_eval_episodes, sigma=args.sigma, eval_layouts=args.eval_layouts,
+                     num_demos=num_demos(args, task))
     return run_cell(cfg, algorithm(args))
 
 
@@ -547,6 +561,13 @@ def pilot(args: argparse.Namespace) -> None:
                   f"{r['mixed_fraction']:.2f} ({r['groups']} groups) |")
 
 
+def _task_count(text: str) -> tuple[str, int]:
+    task, _, n = text.partition("=")
+    if not task or not n.isdigit() or int(n) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected TASK=N with N >= 1 (e.g. pick-place-v3=5)")
+    return task, int(n)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from evta.data.observations import OBS_SETS
     from evta.rl.algorithms import add_algorithm_arguments, names
@@ -561,6 +582,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sigma", type=float, default=0.2, help="exploration std of the RL runs and reward data")
     parser.add_argument("--group-size", type=int, default=8, help="rollouts per layout of the gate set and the reward data (GRPO's own: --grpo-group-size)")
     parser.add_argument("--eval-episodes", type=int, default=100, help="fixed evaluation episodes of a final policy")
+    parser.add_argument("--num-demos", nargs="+", type=_task_count, default=[], metavar="TASK=N",
+                        help="expert demos the BC start of a task is cloned from (default: the task preset's); "
+                             "few demos give the few-shot starts whose groups mostly all fail")
     parser.add_argument("--eval-layouts", choices=["mt1", "fresh"], default="mt1",
                         help="evaluation layouts: mt1 (MetaWorld's 50, shared with the BC demos, training and the "
                              "reward data) or fresh (one of its own for every evaluation episode)")

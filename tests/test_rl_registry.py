@@ -178,3 +178,19 @@ def test_fresh_evaluation_layouts_are_counted_and_disjoint_from_mt1s(toy, tmp_pa
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["eval_layouts"] == "fresh" and metrics["eval_distinct_layouts"] == 3
     assert metrics["bc"]["key"]["eval_layouts"] == "fresh"
+
+
+def test_the_table_names_cells_and_starts_by_their_demo_count_and_evaluation_layouts(toy, tmp_path):
+    table = _table()
+    args = table.build_parser().parse_args(["--num-demos", "reach-v3=2", "--eval-layouts", "fresh", "--episodes",
+                                            "2", "--out-dir", str(tmp_path)])
+    assert table.num_demos(args, "reach-v3") == 2 and table.num_demos(args, "push-v3") is None
+    assert table.bc_dir(args, "reach-v3").name == "bc-d2-fresh" and table.bc_dir(args, "push-v3").name == "bc-fresh"
+    assert table.cell_dir(args, "reach-v3", "privileged", "sparse", 0).name == "sparse_grpo_d2_evalfresh_e2_seed0"
+    cfg = table.base_cell(args, "reach-v3")
+    assert (cfg.num_demos, cfg.eval_layouts) == (2, "fresh")
+    plain = table.build_parser().parse_args(["--out-dir", str(tmp_path)])
+    assert table.bc_dir(plain, "reach-v3").name == "bc"  # the default start keeps its cache
+    assert table.cell_dir(plain, "reach-v3", "privileged", "sparse", 0).name == "sparse_grpo_e256_seed0"
+    with pytest.raises(SystemExit):
+        table.build_parser().parse_args(["--num-demos", "reach-v3=0"])
