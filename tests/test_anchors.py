@@ -180,7 +180,9 @@ def test_lambda_returns_inside_chunks():
 
 
 def test_td_lambda_targets_come_from_consecutive_anchors(walks):
-    cfg = _cfg(td_lambda=0.8, chunk=4)
+    with pytest.raises(ValueError, match=r"td_lambda: 0.8 has no effect with anchor_every=16.*--anchor-every 0"):
+        _cfg(td_lambda=0.8, anchor_every=16)  # sampled anchors: one tuple a chunk, nothing for λ to run over
+    cfg = _cfg(td_lambda=0.8, chunk=4, anchor_every=0)
     source = EpisodeSource(walks)
     ids = list(range(len(walks)))
     chunks = epoch_chunks(source, ids, 4, 0, 0, stride=2)

@@ -140,6 +140,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.weight_average must be in [0, 1), got {self.weight_average}")
         if not 0.0 <= self.td_lambda <= 1.0:
             raise ValueError(f"TrainConfig.td_lambda must be in [0, 1], got {self.td_lambda}")
+        if self.td_lambda and self.anchor_every and self.method == "td":
+            raise ValueError(f"TrainConfig.td_lambda: {self.td_lambda} has no effect with anchor_every="
+                             f"{self.anchor_every}: each sampled anchor is a tuple of its own, so no chunk holds the "
+                             "consecutive anchors the λ-return runs over; use anchor_every=0 (--anchor-every 0)")
         if not 0.0 <= self.long_windows <= 1.0:
             raise ValueError(f"TrainConfig.long_windows must be in [0, 1], got {self.long_windows}")
         if self.context not in ("window", "all"):
