@@ -105,21 +105,13 @@ def train_policy(task: str, entry: BCEntry):
                           layout_seed=entry.demo_layout_seed)
     kept = [d for d in demos if d.success] or demos
     states, actions = transitions(kept)
-    with _torch_threads(torch, 1):  # the same weights whatever the machine's default thread count
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # the same weights whatever the machine's default thread count
+    try:
         policy, _ = train_bc(states, actions, BCConfig(epochs=entry.bc_epochs, seed=entry.demo_seed))
+    finally:
+        torch.set_num_threads(before)
     return policy.with_std(entry.sigma)
-
-
-class _torch_threads:
-    def __init__(self, torch, n: int):
-        self.torch, self.n = torch, n
-
-    def __enter__(self):
-        self.before = self.torch.get_num_threads()
-        self.torch.set_num_threads(self.n)
-
-    def __exit__(self, *exc):
-        self.torch.set_num_threads(self.before)
 
 
 class BCPolicy:

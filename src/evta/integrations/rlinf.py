@@ -133,6 +133,12 @@ def steps_per_history_entry(cfg: Any) -> tuple[int | None, str]:
     if explicit is not None:
         key = "reward.model.steps_per_history_entry"
         return _positive_int(explicit, key), key
+    return chunk_length(cfg)
+
+
+def chunk_length(cfg: Any) -> tuple[int | None, str]:
+    """RLinf's action-chunk length (:data:`CHUNK_LENGTH_KEYS`) from the full config, and its key; else
+    ``(None, "")``."""
     for key in CHUNK_LENGTH_KEYS:
         value = _from_full_config(cfg, key)
         if value is not None:
@@ -264,8 +270,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         per_frame = bool(_get(cfg, "per_frame_history", False)) and self.window > 1
         steps = self.steps_per_entry
         if per_frame:
-            steps = next((_positive_int(v, k) for k in CHUNK_LENGTH_KEYS
-                          if (v := _from_full_config(cfg, k)) is not None), None)
+            steps = chunk_length(cfg)[0]
         self.steps_per_call = steps
         self.own_stride = None if steps is None or self.stride % steps else max(self.stride // steps, 1)
         if self.window == 1:

@@ -435,11 +435,11 @@ def evaluate_method(cfg: BenchmarkConfig, method: str, seed: int, model, paths: 
         if cached.get("key") == key:
             return cached["results"]
     start = time.perf_counter()
+    suites = {t: difficulty_of(t) for t in cfg.tasks}
     results = evaluate(model, open_store(paths["eval_demos"]), open_store(paths["eval_rollouts"]),
-                       every=cfg.every, suites={t: difficulty_of(t) for t in cfg.tasks})
+                       every=cfg.every, suites=suites)
     if CROSS_SPLIT in paths:  # the second demonstrator's successes: VOC/VROC only, as columns of their own
-        cross = evaluate(model, open_store(paths[CROSS_SPLIT]), [], every=cfg.every,
-                         suites={t: difficulty_of(t) for t in cfg.tasks})
+        cross = evaluate(model, open_store(paths[CROSS_SPLIT]), [], every=cfg.every, suites=suites)
         for level, names in (("tasks", cross["tasks"]), ("suites", cross["suites"])):
             for name in names:
                 if name in results[level]:
