@@ -26,11 +26,15 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "bench"
+EXPERIMENTS = ROOT / "experiments"
 sys.path.insert(0, str(BENCH))
 
 import run_all  # noqa: E402
 
-SCRIPTS = sorted(p.stem for p in BENCH.glob("*.py") if p.stem != "_common")
+SCRIPT_PATHS = {p.stem: p for p in sorted([*BENCH.glob("*.py"), *EXPERIMENTS.rglob("*.py")])
+                if not p.stem.startswith("_")}
+"""every bench and experiment script by name (names are unique across both trees)"""
+SCRIPTS = sorted(SCRIPT_PATHS)
 
 
 @dataclass(frozen=True)
@@ -272,7 +276,7 @@ def runs(request, tmp_path_factory) -> dict[str, tuple[Path, Future]]:
         if smoke.prepare is not None:
             smoke.prepare(tmp, root / "demo")
         started[name] = (tmp, Future())
-        job = {"name": name, "script": str(BENCH / f"{name}.py"), "argv": smoke.argv(tmp, root / "demo"),
+        job = {"name": name, "script": str(SCRIPT_PATHS[name]), "argv": smoke.argv(tmp, root / "demo"),
                "log": str(tmp / "log.txt")}
         launcher.stdin.write(json.dumps(job) + "\n")
         launcher.stdin.flush()

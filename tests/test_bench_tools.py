@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+sys.path.insert(0, str(ROOT / "experiments" / "paper"))
 
 import _common  # noqa: E402
 import time_to_quality  # noqa: E402
@@ -210,7 +212,7 @@ def test_the_rl_table_writes_its_tables_into_a_doc_between_markers(tmp_path, mon
     assert text == ("# prose before\n\n<!-- measured:rl_table:start -->\n" + table.rstrip()
                     + "\n<!-- measured:rl_table:end -->\n\nprose after\n")
     # the command it quotes is the table's, not where this summary was written
-    assert f"Command: `bench/rl_table.py --out-dir {tmp_path / 'table'}`." in table
+    assert f"Command: `experiments/paper/rl_table.py --out-dir {tmp_path / 'table'}`." in table
     assert rl_table.run_options(["--doc", "x.md", "--workers", "2", "--doc=y.md", "--background"]) == ["--workers", "2"]
     # without markers the block is appended, and writing it again replaces it rather than adding another
     other = tmp_path / "other.md"

@@ -30,7 +30,7 @@ def toy():
 
 
 def _table():
-    spec = importlib.util.spec_from_file_location("rl_table", ROOT / "bench/rl_table.py")
+    spec = importlib.util.spec_from_file_location("rl_table", ROOT / "experiments/paper/rl_table.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -112,7 +112,8 @@ def test_rler_takes_its_options_to_the_algorithms_that_have_them():
 
 def test_no_algorithm_name_is_compared_outside_the_registry():
     pattern = re.compile(r"""(==|!=|\bin)\s*\(?\s*["'](ppo|grpo|iql)["']|["'](ppo|grpo|iql)["']\s*(==|!=)""")
-    for rel in ("src/evta/rl/run.py", "src/evta/pipelines/rler.py", "bench/rl_table.py", "bench/rler_compare.py",
+    for rel in ("src/evta/rl/run.py", "src/evta/pipelines/rler.py", "experiments/paper/rl_table.py",
+                "experiments/paper/rler_compare.py",
                 "src/evta/cli/rl.py", "src/evta/cli/rler.py"):
         text = (ROOT / rel).read_text()
         assert not pattern.search(text), f"{rel}: {pattern.search(text).group(0)}"

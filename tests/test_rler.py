@@ -286,7 +286,7 @@ ARM_RUNS = {"A": {"reward_schedule": "evolve", "baseline": "fixed"}, "B": {"rewa
 def _driver():
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("rler_compare", Path(__file__).parents[1] / "bench/rler_compare.py")
+    spec = importlib.util.spec_from_file_location("rler_compare", Path(__file__).parents[1] / "experiments/paper/rler_compare.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -1,7 +1,7 @@
 """RLER against fixed and sparse rewards, arms with shared seeds, paired tests across seeds; resumable.
 
-    .venv/bin/python bench/rler_compare.py --pilot --pilot-tasks hammer-v3 coffee-push-v3 plate-slide-v3
-    .venv/bin/python bench/rler_compare.py --task hammer-v3 --seeds 0 1 2 3 --background
+    .venv/bin/python experiments/paper/rler_compare.py --pilot --pilot-tasks hammer-v3 coffee-push-v3 plate-slide-v3
+    .venv/bin/python experiments/paper/rler_compare.py --task hammer-v3 --seeds 0 1 2 3 --background
 
 Arms (every arm of a seed starts from the same BC policy and sees the same GRPO layouts and exploration
 noise, the same held-out and evaluation episodes, and the same interaction budget):
@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = ROOT / "bench" / "out" / "rler_arms"
 ARMS = ("A", "B", "C", "D")
 ARM_NAMES = {"A": "RLER (evolving reward)", "B": "round-0 reward, frozen", "C": "matched fixed reward",

@@ -30,9 +30,9 @@ of the main cells, on the same rollouts (the policy reads the state; rendering d
 Everything lands under ``--out-dir`` (relative paths); finished pieces are skipped on a rerun, so a killed
 run resumes where it stopped. ``--workers`` processes run tasks' preparation and cells side by side.
 
-    .venv/bin/python bench/rl_table.py --pilot --tasks push-v3 coffee-push-v3 hammer-v3 plate-slide-v3
-    .venv/bin/python bench/rl_table.py --background        # the full table, detached; log in OUT/table.log
-    .venv/bin/python bench/rl_table.py --summary-only      # the table from the cells finished so far
+    .venv/bin/python experiments/paper/rl_table.py --pilot --tasks push-v3 coffee-push-v3 hammer-v3 plate-slide-v3
+    .venv/bin/python experiments/paper/rl_table.py --background        # the full table, detached; log in OUT/table.log
+    .venv/bin/python experiments/paper/rl_table.py --summary-only      # the table from the cells finished so far
 
 Writes OUT/table.json, OUT/table.md and OUT/curves_<task>.png.
 """
@@ -659,7 +659,7 @@ def main() -> None:
     summary = summarise(args, prepared, main_cells, args.tasks, list(args.rewards))
     extra = extra_summary(args, cells)
     meta = {"args": {k: v for k, v in vars(args).items() if k not in ("background", "summary_only", "pilot")},
-            "command": " ".join(["bench/rl_table.py", *run_options(sys.argv[1:])]),
+            "command": " ".join(["experiments/paper/rl_table.py", *run_options(sys.argv[1:])]),
             **sittings.wall(),
             "cell_seconds": float(sum(c["seconds"] for c in cells))}
     write_json(out_dir / "table.json", {"meta": meta, "summary": summary, "extra": extra,
