@@ -1,0 +1,171 @@
+"""Few-shot start policies for the reward comparison, and the written rule that accepts one.
+
+A learned dense reward can only matter to group-relative RL where the sparse outcome gives little to
+learn from: groups whose rollouts all fail. What the dense reward then passes on is how it orders those
+failures, so a start is only useful if its failures differ in how close they came. :class:`StartRule`
+writes that down; :func:`scan_starts` clones a BC start from 1, 2, 3, … expert demos and measures each
+on a gate set (``groups`` fresh layouts × ``group_size`` stochastic rollouts at the RL's exploration σ)
+until one passes.
+
+Closeness of an episode is the environment's own signal at its end (:func:`evta.rl.grpo.closeness_of`:
+MetaWorld's ``−obj_to_target``, the object's distance to its goal, negated). Two failures *differ* in
+closeness when their closeness is at least :data:`CLOSENESS_RESOLUTION` apart (1 cm): objects that the
+policy never touched still jitter by micrometres, and ordering those is ordering noise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Hashable, Sequence
+from typing import Any
+
+import numpy as np
+
+from evta.data.episode import Episode
+
+CLOSENESS_RESOLUTION = 0.01
+"""Least difference of closeness (metres of ``obj_to_target``) that counts two failures as differing."""
+
+
+def _seed_group(episode: Episode) -> Hashable:
+    return int(episode.meta["seed"])
+
+
+def group_statistics(episodes: Sequence[Episode], group_of: Callable[[Episode], Hashable] = _seed_group,
+                     resolution: float = CLOSENESS_RESOLUTION) -> dict[str, Any]:
+    """Outcome structure of grouped rollouts: stochastic success, the fractions of groups that are mixed,
+    all-failure and all-success, and ``closeness_groups``: groups holding two failures whose closeness
+    differs by at least ``resolution`` (where a failure ordering can be measured)."""
+    from evta.rl.grpo import closeness_of
+
+    groups: dict[Hashable, list[Episode]] = {}
+    for ep in episodes:
+        groups.setdefault(group_of(ep), []).append(ep)
+    if not groups:
+        raise ValueError("group_statistics: no episodes")
+    mixed = all_fail = all_success = ordered = 0
+    for members in groups.values():
+        wins = sum(bool(ep.success) for ep in members)
+        mixed += 0 < wins < len(members)
+        all_fail += wins == 0
+        all_success += wins == len(members)
+        closeness = [closeness_of(ep) for ep in members if not ep.success]
+        closeness = [c for c in closeness if c is not None]
+        ordered += len(closeness) >= 2 and float(np.ptp(closeness)) >= resolution
+    n = len(groups)
+    return {"groups": n, "episodes": len(episodes),
+            "stochastic_success": float(np.mean([bool(ep.success) for ep in episodes])),
+            "mixed_fraction": mixed / n, "all_failure_fraction": all_fail / n,
+            "all_success_fraction": all_success / n, "closeness_groups": int(ordered),
+            "closeness_resolution": resolution}
+
+
+@dataclasses.dataclass(frozen=True)
+class StartRule:
+    """When a start policy is in the regime where a dense reward can matter."""
+
+    success: tuple[float, float] = (0.03, 0.20)
+    """Band of the start's stochastic success at the exploration σ, on the gate set."""
+    all_failure: float = 0.5
+    """Least fraction of the gate's groups whose rollouts all fail."""
+    closeness_groups: int = 10
+    """Least number of the gate's groups holding two failures of differing closeness."""
+
+    def failures(self, stats: dict[str, Any]) -> list[str]:
+        """Why ``stats`` (of :func:`group_statistics`) misses the rule; empty when it passes."""
+        lo, hi = self.success
+        out = []
+        if not lo <= stats["stochastic_success"] <= hi:
+            out.append(f"stochastic success {stats['stochastic_success']:.3f} outside [{lo}, {hi}]")
+        if stats["all_failure_fraction"] < self.all_failure:
+            out.append(f"all-failure groups {stats['all_failure_fraction']:.2f} < {self.all_failure}")
+        if stats["closeness_groups"] < self.closeness_groups:
+            out.append(f"groups with failures of differing closeness {stats['closeness_groups']} < "
+                       f"{self.closeness_groups}")
+        return out
+
+    def describe(self) -> str:
+        lo, hi = self.success
+        return (f"stochastic success in [{lo:.0%}, {hi:.0%}], at least {self.all_failure:.0%} of groups all-failure, "
+                f"at least {self.closeness_groups} groups with two failures of differing closeness "
+                f"(≥ {CLOSENESS_RESOLUTION * 100:.0f} cm apart)")
+
+
+def grouped_rollouts(env: Any, policy: Any, first_seed: int, groups: int, group_size: int) -> list[Episode]:
+    """``groups`` layouts × ``group_size`` stochastic rollouts of a :class:`~evta.rl.policies.GaussianPolicy`:
+    group ``g`` resets with seed ``first_seed + g`` and its rollout ``k`` draws its noise from a generator
+    seeded ``seed·1000 + k``, as GRPO draws its groups."""
+    import torch
+
+    from evta.rl.grpo import sample_episode
+
+    gen = torch.Generator()
+    out = []
+    for g in range(groups):
+        seed = first_seed + g
+        for k in range(group_size):
+            gen.manual_seed(seed * 1000 + k)
+            episode, _ = sample_episode(env, policy, seed, gen)
+            episode.meta.update(group=seed, rollout=k)
+            out.append(episode)
+    return out
+
+
+@dataclasses.dataclass
+class StartScan:
+    """What :func:`scan_starts` measures of each candidate demo count."""
+
+    task: str
+    sigma: float = 0.2
+    gate_groups: int = 16
+    group_size: int = 8
+    max_steps: int = 150
+    bc_epochs: int = 100
+    gate_seed: int = 4_000_000
+    eval_episodes: int = 100
+    eval_seed: int = 10_000
+    layouts: str = "fresh"
+    """Layouts of the gate set and the deterministic evaluation (the BC demos stay on MT1's)."""
+
+
+def measure_start(scan: StartScan, num_demos: int, rule: StartRule = StartRule()) -> dict[str, Any]:
+    """One candidate: the BC start from ``num_demos`` demos, its deterministic success on ``eval_episodes``
+    fresh layouts, its gate statistics at ``sigma`` and the rule's verdict."""
+    from evta.envs.metaworld import make_env
+    from evta.rl.bc import BCConfig, bc_policy
+    from evta.rl.policies import evaluate_policy
+
+    demo_env = make_env(scan.task, cameras=(), max_steps=scan.max_steps)
+    env = make_env(scan.task, cameras=(), max_steps=scan.max_steps, layouts=scan.layouts)
+    try:
+        policy, info = bc_policy(scan.task, num_demos, BCConfig(epochs=scan.bc_epochs), max_steps=scan.max_steps,
+                                 env=demo_env)
+        det = evaluate_policy(env, policy, range(scan.eval_seed, scan.eval_seed + scan.eval_episodes))
+        gate = grouped_rollouts(env, policy.with_std(scan.sigma), scan.gate_seed, scan.gate_groups, scan.group_size)
+    finally:
+        env.close()
+        demo_env.close()
+    stats = group_statistics(gate)
+    reasons = rule.failures(stats)
+    return {"task": scan.task, "num_demos": num_demos, "demo_successes": info["demo_successes"],
+            "deterministic_success": det["success_rate"], "eval_layouts": det["layouts"], **stats,
+            "passes": not reasons, "fails": reasons}
+
+
+def scan_starts(scan: StartScan, counts: Sequence[int] = (1, 2, 3, 5, 8), rule: StartRule = StartRule(),
+                log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Candidates in increasing demo count until one passes ``rule`` (or a start already succeeds above the
+    band, beyond which more demos only succeed more); ``chosen`` is the passing count or None."""
+    rows = []
+    for n in counts:
+        row = measure_start(scan, n, rule)
+        rows.append(row)
+        if log:
+            log(f"{scan.task} {n} demos: deterministic {row['deterministic_success']:.2f}, stochastic "
+                f"{row['stochastic_success']:.3f}, all-failure {row['all_failure_fraction']:.2f}, closeness groups "
+                f"{row['closeness_groups']}: " + ("passes" if row["passes"] else "; ".join(row["fails"])))
+        if row["passes"] or row["stochastic_success"] > rule.success[1]:
+            break
+    chosen = next((r["num_demos"] for r in rows if r["passes"]), None)
+    return {"task": scan.task, "scan": dataclasses.asdict(scan), "rule": dataclasses.asdict(rule),
+            "rows": rows, "chosen": chosen}

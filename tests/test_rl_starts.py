@@ -1,0 +1,63 @@
+"""The start rule of the reward comparison: group statistics by hand, the rule's verdicts, and a real scan."""
+
+import numpy as np
+import pytest
+
+from evta.data.episode import Episode
+from evta.rl.starts import CLOSENESS_RESOLUTION, StartRule, StartScan, group_statistics, scan_starts
+
+
+def _ep(seed: int, success: bool, obj_to_target: float | None = None) -> Episode:
+    meta = {"seed": seed}
+    if obj_to_target is not None:
+        meta["obj_to_target"] = obj_to_target
+    return Episode(task="t", observations={"state": np.zeros((3, 2), np.float32)}, success=success,
+                   actions=np.zeros((2, 4), np.float32), meta=meta)
+
+
+def test_group_statistics_by_hand():
+    eps = [
+        # group 0: all fail, two failures 5 cm apart -> counts for closeness
+        _ep(0, False, 0.10), _ep(0, False, 0.15), _ep(0, False, 0.15),
+        # group 1: mixed, its two failures only 1 mm apart -> does not count
+        _ep(1, True, 0.0), _ep(1, False, 0.200), _ep(1, False, 0.201),
+        # group 2: all succeed
+        _ep(2, True, 0.0), _ep(2, True, 0.0), _ep(2, True, 0.0),
+        # group 3: all fail, a single failure has closeness -> does not count
+        _ep(3, False, 0.3), _ep(3, False), _ep(3, False),
+    ]
+    s = group_statistics(eps)
+    assert s["groups"] == 4 and s["episodes"] == 12
+    assert s["stochastic_success"] == pytest.approx(4 / 12)
+    assert s["mixed_fraction"] == pytest.approx(1 / 4)
+    assert s["all_failure_fraction"] == pytest.approx(2 / 4)
+    assert s["all_success_fraction"] == pytest.approx(1 / 4)
+    assert s["closeness_groups"] == 1
+    # the resolution is what decides group 1: at 1 mm it counts
+    assert group_statistics(eps, resolution=0.001)["closeness_groups"] == 2
+    assert CLOSENESS_RESOLUTION == 0.01
+
+
+def test_start_rule_verdicts():
+    rule = StartRule(success=(0.03, 0.2), all_failure=0.5, closeness_groups=10)
+    ok = {"stochastic_success": 0.1, "all_failure_fraction": 0.6, "closeness_groups": 12}
+    assert rule.failures(ok) == []
+    assert len(rule.failures({**ok, "stochastic_success": 0.25})) == 1
+    assert len(rule.failures({**ok, "stochastic_success": 0.02})) == 1
+    assert "all-failure" in rule.failures({**ok, "all_failure_fraction": 0.4})[0]
+    assert "closeness" in rule.failures({**ok, "closeness_groups": 9})[0]
+    assert len(rule.failures({"stochastic_success": 0.5, "all_failure_fraction": 0.0, "closeness_groups": 0})) == 3
+
+
+@pytest.mark.slow
+def test_scan_starts_on_metaworld():
+    """A tiny real scan: BC from expert demos, a gate set of real rollouts; the rows say what they measured."""
+    scan = StartScan(task="reach-v3", gate_groups=2, group_size=2, bc_epochs=2, eval_episodes=2, max_steps=20)
+    rule = StartRule(success=(0.0, 1.0), all_failure=0.0, closeness_groups=0)  # everything passes
+    result = scan_starts(scan, counts=(1, 2), rule=rule)
+    assert result["chosen"] == 1 and len(result["rows"]) == 1  # stops at the first passing count
+    row = result["rows"][0]
+    assert row["groups"] == 2 and row["episodes"] == 4 and row["eval_layouts"] == 2
+    strict = StartRule(success=(0.5, 0.6), all_failure=1.1, closeness_groups=99)  # nothing passes
+    result = scan_starts(scan, counts=(1, 2), rule=strict)
+    assert result["chosen"] is None and all(not r["passes"] and r["fails"] for r in result["rows"])
