@@ -5,7 +5,12 @@ the terminal outcome and the terminal target ``z`` (1.0 success, 0.0 failure, or
 for a failure after augmentation). Observations are a dict of named arrays with a leading time axis:
 
 * camera images: ``uint8 [T+1, H, W, 3]``
+* depth images: ``[T+1, H, W, 1]`` (float32/float16 or uint16), when declared
 * state vectors: ``float32 [T+1, D]``
+
+What each key holds is its declared :class:`~evta.data.schema.Feature` (``schema``, given where the data
+enters evta and kept by the store); a key without one is inferred from its rank as before declarations
+existed (:func:`evta.data.schema.infer_feature`).
 
 ``frame_skip`` says how many environment steps lie between two stored observations (1 = every step).
 Collection may store only every k-th step when only the model's stride is needed; the window protocol
@@ -23,18 +28,18 @@ from typing import Any
 
 import numpy as np
 
+from evta.data.schema import PIXEL_KINDS, Feature, ObservationSchema, infer_feature, schema_for
+
 
 class EpisodeError(ValueError):
     """An episode that breaks the protocol. The message names the episode and the field."""
 
 
 def observation_kind(array: np.ndarray) -> str:
-    """``"image"`` for ``[T+1, H, W, 3]`` arrays, ``"vector"`` for ``[T+1, D]``; anything else is invalid."""
-    if array.ndim == 4:
-        return "image"
-    if array.ndim == 2:
-        return "vector"
-    return "invalid"
+    """The kind an *undeclared* array is read as: ``"image"`` for ``[T+1, H, W, C]``, ``"vector"`` for
+    ``[T+1, D]``, ``"invalid"`` otherwise. Code holding an episode reads ``episode.schema[key].kind``."""
+    feature = infer_feature(array)
+    return feature.kind if feature is not None else "invalid"
 
 
 @dataclasses.dataclass
@@ -47,6 +52,9 @@ class Episode:
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
     frame_skip: int = 1
     name: str | None = None
+    schema: ObservationSchema | Mapping[str, Feature] | None = None
+    """Each observation key's declared feature; keys it lacks are inferred from their rank (declarations of
+    keys the episode does not hold are dropped). After construction: the schema of every key."""
 
     def __post_init__(self) -> None:
         if self.target is None:
@@ -82,28 +90,22 @@ class Episode:
         if not isinstance(self.observations, Mapping) or not self.observations:
             self._fail("observations", "no observations: give at least one camera or state array")
         length = None
+        declared = self.schema if isinstance(self.schema, Mapping) else None
         for key, value in self.observations.items():
             field = f"observations[{key!r}]"
             if not isinstance(key, str) or not key:
                 self._fail("observations", f"keys must be non-empty strings, got {key!r}")
             if not isinstance(value, np.ndarray):
                 self._fail(field, f"must be a numpy array, got {type(value).__name__}")
-            kind = observation_kind(value)
-            if kind == "image":
-                if value.dtype != np.uint8:
-                    self._fail(field, f"images must be uint8, got {value.dtype}")
-                if value.shape[-1] != 3 or value.shape[1] < 1 or value.shape[2] < 1:
-                    self._fail(field, f"images must be [T+1, H, W, 3], got shape {value.shape}")
-            elif kind == "vector":
-                if value.dtype != np.float32:
-                    self._fail(field, f"state vectors must be float32, got {value.dtype}")
-                if value.shape[1] < 1:
-                    self._fail(field, f"state vectors must be [T+1, D] with D >= 1, got shape {value.shape}")
-                if not np.isfinite(value).all():
-                    bad = int(np.argwhere(~np.isfinite(value))[0][0])
-                    self._fail(field, f"contains NaN or inf (first at frame {bad})")
-            else:
+            feature = declared.get(key) if declared else None
+            if feature is not None and not isinstance(feature, Feature):
+                self._fail(field, f"its schema entry must be a Feature, got {type(feature).__name__}")
+            feature = feature or infer_feature(value)
+            if feature is None:
                 self._fail(field, f"must be [T+1, H, W, 3] (image) or [T+1, D] (vector), got shape {value.shape}")
+            problem = feature.problem(value)
+            if problem is not None:
+                self._fail(field, problem)
             if value.shape[0] == 0:
                 self._fail(field, "zero length: an episode has at least one observation")
             if length is None:
@@ -111,6 +113,7 @@ class Episode:
             elif value.shape[0] != length:
                 first = next(iter(self.observations))
                 self._fail(field, f"has {value.shape[0]} frames but {first!r} has {length}")
+        self.schema = schema_for(self.observations, declared)
         if self.actions is not None:
             if not isinstance(self.actions, np.ndarray) or self.actions.ndim != 2:
                 self._fail("actions", "must be a float array [T, A]")
@@ -130,16 +133,22 @@ class Episode:
 
     @property
     def image_keys(self) -> list[str]:
-        return sorted(k for k, v in self.observations.items() if observation_kind(v) == "image")
+        """The RGB camera keys (kind ``image``)."""
+        return self.schema.keys_of("image")
+
+    @property
+    def pixel_keys(self) -> list[str]:
+        """Every camera key: images and depth images."""
+        return self.schema.keys_of(*PIXEL_KINDS)
 
     @property
     def vector_keys(self) -> list[str]:
-        return sorted(k for k, v in self.observations.items() if observation_kind(v) == "vector")
+        return self.schema.keys_of("vector")
 
     def spec(self) -> dict[str, dict[str, Any]]:
-        """Observation spec ``{key: {"kind", "shape"}}`` (shape without the time axis)."""
-        return {k: {"kind": observation_kind(v), "shape": list(v.shape[1:])}
-                for k, v in sorted(self.observations.items())}
+        """Observation spec ``{key: {"kind", "shape"}}`` (shape without the time axis; plus ``dtype`` and
+        ``scale`` where a declaration differs from its kind's default, :meth:`evta.data.schema.Feature.spec`)."""
+        return self.schema.spec()
 
     def reversed(self) -> Episode:
         """The same frames presented in reverse time (for VROC)."""

@@ -9,8 +9,9 @@ training says which of those keys a model reads, and is recorded in the model's 
 * ``privileged``: every stored key, e.g. MetaWorld's 39-d ``"state"`` with object and goal poses that a
   real robot does not observe — a reference setting, never the default.
 
-A spec is ``{key: {"kind": "image"|"vector", "shape": [...]}}`` as :meth:`evta.data.episode.Episode.spec`
-and the store index give it. No set adds a clock: no step counter, time or episode length reaches a
+A spec is ``{key: {"kind": "image"|"depth"|"vector", "shape": [...]}}`` as :meth:`evta.data.episode.Episode.spec`
+and the store index give it (the compact form of the declared schema, :mod:`evta.data.schema`; "the camera
+images" are the keys of a pixel kind, RGB or depth). No set adds a clock: no step counter, time or episode length reaches a
 model from here (a key that carries one, like the synthetic random walk's time feature, is the data's).
 """
 
@@ -19,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from typing import Any
+
+from evta.data.schema import PIXEL_KINDS
 
 OBS_SETS = ("cameras+proprio", "cameras", "privileged")
 DEFAULT_OBS_SET = "cameras+proprio"
@@ -41,7 +44,7 @@ def check_obs_set(name: str, field: str = "obs_set") -> str:
 
 
 def _image_keys(spec: Spec) -> list[str]:
-    return sorted(k for k, v in spec.items() if v.get("kind") == "image")
+    return sorted(k for k, v in spec.items() if v.get("kind") in PIXEL_KINDS)
 
 
 def _describe(spec: Spec) -> str:
@@ -93,7 +96,7 @@ def select_spec(spec: Spec, obs_set: str = DEFAULT_OBS_SET, where: str = "episod
         keys = sorted(spec)
     else:
         keys = _image_keys(spec) + ([PROPRIO_KEY] if obs_set == "cameras+proprio" else [])
-    return {k: {"kind": spec[k]["kind"], "shape": list(spec[k]["shape"])} for k in sorted(keys)}
+    return {k: {**spec[k], "shape": list(spec[k]["shape"])} for k in sorted(keys)}
 
 
 def select_keys(spec: Spec, obs_set: str = DEFAULT_OBS_SET, where: str = "episode") -> list[str]:

@@ -3,7 +3,8 @@
 Layout of a store directory::
 
     evta-store.json          format marker {"format": "evta-store", "version": 1}
-    index.jsonl              one JSON line per completed episode (the commit record)
+    index.jsonl              one JSON line per completed episode (the commit record), with the episode's
+                             declared observation schema (``schema``, :mod:`evta.data.schema`)
     episodes/000000.npz      one compressed npz per episode (no pickles)
     .evta-store.lock         the writers' lock (empty)
 
@@ -39,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from evta.data.episode import Episode, EpisodeError
+from evta.data.schema import ObservationSchema, SchemaError
 
 FORMAT = "evta-store"
 VERSION = 1
@@ -101,7 +103,8 @@ def episode_to_bytes(episode: Episode) -> bytes:
     if episode.actions is not None:
         arrays["actions"] = episode.actions
     header = {"task": episode.task, "success": episode.success, "target": episode.target,
-              "frame_skip": episode.frame_skip, "name": episode.name, "meta": episode.meta}
+              "frame_skip": episode.frame_skip, "name": episode.name, "meta": episode.meta,
+              "schema": episode.schema.to_dict()}
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
@@ -120,10 +123,12 @@ def episode_from_bytes(data: bytes, where: str, keys: Collection[str] | None = N
     except (zipfile.BadZipFile, KeyError, ValueError, OSError, json.JSONDecodeError) as exc:
         raise StoreError(f"{where}: not a readable evta episode file ({type(exc).__name__}: {exc})") from exc
     try:
+        # files written before schemas were recorded have none: every key is inferred from its rank
+        schema = ObservationSchema.from_dict(header["schema"], "schema") if header.get("schema") else None
         return Episode(task=header["task"], observations=obs, success=header["success"],
                        target=header["target"], actions=actions, meta=header.get("meta") or {},
-                       frame_skip=int(header.get("frame_skip", 1)), name=header.get("name"))
-    except (EpisodeError, KeyError) as exc:
+                       frame_skip=int(header.get("frame_skip", 1)), name=header.get("name"), schema=schema)
+    except (EpisodeError, SchemaError, KeyError) as exc:
         raise StoreError(f"{where}: invalid episode: {exc}") from exc
 
 
@@ -245,13 +250,15 @@ class EpisodeStore:
         meta["episode_id"] = number
         stored = Episode(task=episode.task, observations=episode.observations, success=episode.success,
                          target=episode.target, actions=episode.actions, meta=meta,
-                         frame_skip=episode.frame_skip, name=episode.name or f"{self.root.name}/{number}")
+                         frame_skip=episode.frame_skip, name=episode.name or f"{self.root.name}/{number}",
+                         schema=episode.schema)
         data = episode_to_bytes(stored)
         write_atomic(self.root / "episodes" / name, data)
         record = {"id": number, "file": name, "sha256": hashlib.sha256(data).hexdigest(),
                   "num_frames": stored.num_frames, "task": stored.task, "success": stored.success,
                   "target": stored.target, "frame_skip": stored.frame_skip,
-                  "provenance": {k: meta.get(k) for k in PROVENANCE_FIELDS}, "spec": stored.spec()}
+                  "provenance": {k: meta.get(k) for k in PROVENANCE_FIELDS}, "spec": stored.spec(),
+                  "schema": stored.schema.to_dict()}
         line = (json.dumps(record) + "\n").encode()
         created = not self.index_path.exists()
         fd = os.open(self.index_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
@@ -305,6 +312,18 @@ class EpisodeStore:
             return self._records[index]
         except IndexError:
             raise IndexError(f"{self.root}: no episode {index} (the store has {len(self)})") from None
+
+    def schema(self, index: int = 0) -> ObservationSchema:
+        """The declared observation schema of episode ``index`` (from the index, no frames read); a record
+        written before schemas were recorded gets the one its ``spec`` implies (kinds as inferred then)."""
+        record = self.record(index)
+        where = f"{self.index_path} (episode {record['id']})"
+        try:
+            if record.get("schema"):
+                return ObservationSchema.from_dict(record["schema"], where)
+            return ObservationSchema.from_spec(record["spec"], where)
+        except SchemaError as exc:
+            raise StoreError(str(exc)) from exc
 
     def lengths(self) -> np.ndarray:
         return np.array([r["num_frames"] for r in self._records], dtype=np.int64)

@@ -30,6 +30,7 @@ import numpy as np
 
 from evta.data.episode import Episode
 from evta.data.observations import PROPRIO_KEY
+from evta.data.schema import Feature, ObservationSchema
 
 # Maximum episode lengths of the paper's RL and evaluation configurations (Tables policy-training-config
 # and policy-eval-config): LIBERO-Spatial / Object / Goal / Long.
@@ -101,6 +102,14 @@ def map_observation(raw: dict[str, Any], flip: bool = True) -> dict[str, np.ndar
 
 def stack_observations(frames: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {k: np.stack([f[k] for f in frames]) for k in frames[0]}
+
+
+def observation_schema(frame: dict[str, np.ndarray]) -> ObservationSchema:
+    """What :func:`map_observation` gives, declared: the cameras as RGB images of the rendered size, the
+    state vectors at their length."""
+    cameras = set(CAMERA_KEYS.values())
+    return ObservationSchema({k: Feature.image(*np.shape(v)[:2]) if k in cameras else Feature.vector(np.shape(v)[0])
+                              for k, v in frame.items()})
 
 
 # ---------------------------------------------------------------------------------------------- LIBERO itself
@@ -207,7 +216,7 @@ def rollout(env: LiberoEnv, policy: Callable[[dict[str, np.ndarray], str], np.nd
     return Episode(task=env.task, observations=stack_observations(frames), success=success,
                    actions=np.stack(actions), meta={"source": "libero", "suite": env.suite, "task_id": env.task_id,
                                                     "init_index": init_index, "seed": env.seed},
-                   name=f"{env.suite}/{env.task_id}/{init_index}")
+                   name=f"{env.suite}/{env.task_id}/{init_index}", schema=observation_schema(frames[0]))
 
 
 def make_env(suite: str, task_id: int, **kwargs: Any) -> LiberoEnv:

@@ -8,8 +8,9 @@ goal poses, and in ``state[18:36]`` the previous step's ``state[0:18]``.
 
 Why a renderer of our own: gym's ``render_mode="rgb_array"`` uses MuJoCo's defaults (multisampling,
 shadows, reflections) and runs at ~12 frames/s on CPU (Mesa llvmpipe). Switching multisampling and
-shadow maps off before the renderer is made, and the shadow/reflection flags off in its scene, is ten
-times faster (FACTS.md). Some MetaWorld cameras come out upside down; those are flipped upright.
+shadow maps off before the renderer is made, and the shadow/reflection flags off in its scene, is about ten
+times faster: one 64x64 corner-camera render then takes 11.4 ms, ~90 renders/s, on the same CPU renderer
+(measured by ``bench/bench_render.py``; docs/PERFORMANCE.md, "Where the main job's time goes"). Some MetaWorld cameras come out upside down; those are flipped upright.
 
 Seeding: ``Meta-World/MT1`` builds 50 object/goal layouts from the ``seed`` given at construction and
 draws one per reset from the env's RNG. ``reset(seed=s)`` re-seeds that RNG, so one episode is a pure
@@ -43,6 +44,8 @@ import metaworld  # noqa: E402, F401  (registers the Meta-World/* ids)
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
+
+from evta.data.schema import Feature, ObservationSchema  # noqa: E402
 
 LAYOUTS = ("mt1", "fresh")
 CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
@@ -291,6 +294,9 @@ class MetaWorldEnv(gym.Env):
 
         spaces: dict[str, gym.Space] = {
             key: gym.spaces.Box(0, 255, (self.height, self.width, 3), np.uint8) for key in self.image_keys}
+        # What each observation key is, declared here once; rollouts hand it to the episode and the store.
+        self.schema = ObservationSchema({**{key: Feature.image(self.height, self.width) for key in self.image_keys},
+                                         "proprio": Feature.vector(PROPRIO_DIM), "state": Feature.vector(STATE_DIM)})
         spaces["proprio"] = gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32)
         spaces["state"] = gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)

@@ -301,4 +301,4 @@ def rollout(env, policy: Policy, seed: int, max_steps: int | None = None, frame_
             "success_step": success_step}
     return Episode(task=instruction, observations={k: np.stack(v) for k, v in frames.items()},
                    success=success, actions=np.stack(actions).astype(np.float32), meta=meta,
-                   frame_skip=frame_skip, name=f"{env_name}/seed{int(seed)}")
+                   frame_skip=frame_skip, name=f"{env_name}/seed{int(seed)}", schema=getattr(env, "schema", None))

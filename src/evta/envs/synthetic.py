@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from evta.data.episode import Episode
+from evta.data.schema import Feature, ObservationSchema
 
 TASK = "walk to the right end"
 
@@ -88,7 +89,9 @@ def rollout(env: RandomWalkEnv, seed: int, policy=None) -> tuple[Episode, np.nda
         success = info["success"]
         done = terminated or truncated
     truth = success_probability(np.array(positions), np.array(steps), env.size, env.max_steps, env.bias)
-    ep = Episode(task=env.task, observations={"state": np.stack(states).astype(np.float32)}, success=success,
+    state = np.stack(states).astype(np.float32)
+    ep = Episode(task=env.task, observations={"state": state}, success=success,
+                 schema=ObservationSchema({"state": Feature.vector(state.shape[1])}),
                  actions=np.stack(actions).astype(np.float32),
                  meta={"source": "synthetic", "policy": "zero" if policy is None else "custom", "seed": seed,
                        "layout": int(env.start)})

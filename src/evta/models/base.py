@@ -11,12 +11,20 @@ assembled by gathering encoded frames:
 
 Training (TD, MC, progress) and scoring, the RL wrapper and the reward server only use these two
 methods, :meth:`make_target` / :meth:`ema_update` for the EMA target network, and the save/load pair.
+
+Optional capabilities are declared here with the default a backbone without them has (the Qwen3-VL backbone
+overrides most): :attr:`frame_features_shared_with_target`, :attr:`all_trainable_weights_used`,
+:attr:`prepare_frames` (None, or a method) with :meth:`encode_prepared`,
+:attr:`enable_gradient_checkpointing` (None, or a method), :meth:`checkpoint_state` / :meth:`load_checkpoint_state`,
+:attr:`vector_keys` with :meth:`fit_normalizer`, :attr:`obs_set` and :meth:`observation_schema`, and the
+:attr:`training_log` training leaves on the model it returns. Code that drives a model reads these instead of
+probing with ``getattr``.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +33,7 @@ import torch
 from torch import nn
 
 from evta.data.episode import Episode
+from evta.data.schema import ObservationSchema
 from evta.data.windows import eval_anchors, index_stride, window_indices
 from evta.models import scoring
 
@@ -74,6 +83,51 @@ class SuccessModel(nn.Module):
     window: int
     stride: int
 
+    # ---------------------------------------------------------------- optional capabilities (defaults)
+    frame_features_shared_with_target: bool = False
+    """Whether the target network's frame features equal the online network's (a frozen shared encoder), so a
+    TD batch may encode the frames of ``x_t`` and ``x_t⁺`` once for both."""
+    all_trainable_weights_used: bool = False
+    """Whether every trainable weight gets a gradient from every step (distributed training then need not look
+    for unused parameters)."""
+    prepare_frames: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+    """A backbone whose frames need CPU preprocessing defines it (the VLM: resize + image processor), and
+    :meth:`encode_prepared` for the rest: training then prepares the next batch ahead of the step. None: the
+    frames go to :meth:`encode_frames` as they are."""
+    enable_gradient_checkpointing: Callable[[], Any] | None = None
+    """A backbone with activation checkpointing defines it (a method turning it on); None: it has none."""
+    vector_keys: Sequence[str] = ()
+    """State-vector keys whose input standardisation :meth:`fit_normalizer` sets from training data."""
+    training_log: dict[str, Any] | None = None
+    """What training recorded (config, steps, history) on the model it returned; None for a model not trained
+    here."""
+
+    def encode_prepared(self, inputs: dict[str, Any]) -> torch.Tensor:
+        """:meth:`encode_frames` on :attr:`prepare_frames`' output (backbones that define it)."""
+        raise NotImplementedError(f"{type(self).__name__} encodes frames directly (its prepare_frames is None)")
+
+    def fit_normalizer(self, key: str, mean: np.ndarray, std: np.ndarray) -> None:
+        raise KeyError(f"{type(self).__name__} has no input standardisation for {key!r} (vector_keys: "
+                       f"{list(self.vector_keys)})")
+
+    def checkpoint_state(self) -> dict[str, torch.Tensor]:
+        """What a training checkpoint holds of the model: its whole ``state_dict`` here; a backbone with a large
+        frozen base names only what training changes."""
+        return {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+
+    def load_checkpoint_state(self, tensors: dict[str, torch.Tensor]) -> None:
+        """Restore what :meth:`checkpoint_state` saved."""
+        self.load_state_dict(tensors)
+
+    @property
+    def obs_set(self) -> str | None:
+        """The observation set the model reads (:mod:`evta.data.observations`), as its config records it."""
+        return getattr(getattr(self, "config", None), "obs_set", None)
+
+    def observation_schema(self) -> ObservationSchema | None:
+        """The declared features of the keys the model reads (None where the backbone declares none)."""
+        return None
+
     # ---------------------------------------------------------------- to implement
     def encode_frames(self, frames: dict[str, torch.Tensor]) -> torch.Tensor:  # [N, F, d]
         raise NotImplementedError
@@ -82,18 +136,23 @@ class SuccessModel(nn.Module):
         raise NotImplementedError
 
     def make_target(self) -> SuccessModel:
-        """A frozen copy for the EMA target ``θ⁻`` (starts equal to ``θ``)."""
+        """A frozen copy for the EMA target ``θ⁻`` (starts equal to ``θ``). Frozen parameters
+        (``requires_grad`` False, e.g. a pretrained encoder) are the same tensors in both networks, not copies:
+        the EMA leaves them unchanged anyway."""
         import copy
 
-        target = copy.deepcopy(self)
+        shared = {id(p): p for p in self.parameters() if not p.requires_grad}
+        target = copy.deepcopy(self, memo=shared)
         for p in target.parameters():
             p.requires_grad_(False)
         return target.eval()  # bootstrap targets must not be stochastic (dropout)
 
     @torch.no_grad()
     def ema_update(self, target: SuccessModel, alpha: float) -> None:
-        """``θ⁻ ← α·θ + (1−α)·θ⁻``."""
+        """``θ⁻ ← α·θ + (1−α)·θ⁻`` (parameters shared by both networks are left as they are)."""
         for p_t, p in zip(target.parameters(), self.parameters()):
+            if p_t is p:
+                continue
             p_t.mul_(1.0 - alpha).add_(p.detach(), alpha=alpha)
         for b_t, b in zip(target.buffers(), self.buffers()):
             b_t.copy_(b)

@@ -42,6 +42,7 @@ import torch
 from torch import nn
 
 from evta.data.episode import Episode
+from evta.data.schema import IMAGE
 from evta.models.base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
 
 PAPER_PROMPT = (
@@ -331,7 +332,7 @@ class Qwen3VLRewardModel(SuccessModel):
     def for_episodes(cls, episodes: Sequence[Episode], **overrides: Any) -> Qwen3VLRewardModel:
         """Build a model for the cameras of the given episodes (wrist-like names go second)."""
         if "cameras" not in overrides:
-            keys = list(episodes[0].image_keys)
+            keys = list(episodes[0].image_keys)  # RGB cameras only: the processor reads no depth
             wrist = ("wrist", "gripper", "hand", "eye")
             overrides["cameras"] = tuple(sorted(keys, key=lambda k: (any(m in k.lower() for m in wrist), k)))
         device = overrides.pop("device", None)
@@ -568,10 +569,11 @@ class Qwen3VLRewardModel(SuccessModel):
                 raise ValueError(f"{episode._where()}: field 'observations': the model reads camera {key!r}, "
                                  f"which the episode lacks (it has {sorted(episode.observations)}; obs_set "
                                  f"{self.config.obs_set!r}, cameras {list(self.config.cameras)})")
-            arr = episode.observations[key]
-            if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+            arr, feature = episode.observations[key], episode.schema.get(key)
+            if feature is None or feature.kind != IMAGE or feature.channels != 3:
+                declared = feature.to_dict() if feature is not None else "no declaration"
                 raise ValueError(f"{episode._where()}: field 'observations[{key!r}]': expected uint8 "
-                                 f"[T+1, H, W, 3] images, got {arr.dtype} {list(arr.shape)}")
+                                 f"[T+1, H, W, 3] images, got {arr.dtype} {list(arr.shape)} ({declared})")
 
     # ---------------------------------------------------------------- EMA target
     @torch.no_grad()

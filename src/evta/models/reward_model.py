@@ -1,7 +1,8 @@
 """The small CPU backbone: ``p̂(success | task, last w frames)``.
 
-Per frame, each camera image goes through one conv encoder shared across cameras (plus a learned
-camera embedding) and each state vector through an MLP, giving ``F`` tokens per frame. A temporal
+Per frame, each camera image goes through an image encoder (``ModelConfig.image_encoder``, registered by name
+in :mod:`evta.models.encoders`; one per input format, shared by the cameras of that format) plus a learned
+camera embedding, and each state vector through an MLP, giving ``F`` tokens per frame. A temporal
 transformer reads ``[task, frame tokens (oldest first, padded frames masked out), [REWARD]]`` and a
 small head on the ``[REWARD]`` query's last hidden state gives ``sigmoid(g(h))``.
 
@@ -25,7 +26,9 @@ from torch import nn
 
 from evta.data import observations
 from evta.data.episode import Episode
+from evta.data.schema import KINDS, PIXEL_KINDS, Feature, ObservationSchema, SchemaError
 from evta.models.base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
+from evta.models.encoders import check_encoder_name, make_encoder, register_encoder
 from evta.models.text import TEXT_DIMS, embed_texts
 
 CHECKPOINT_FORMAT = "evta-reward-model"
@@ -52,7 +55,8 @@ def conv_channels_tuple(channels: Iterable[int], where: str) -> tuple[int, ...]:
 @dataclasses.dataclass
 class ModelConfig:
     obs_spec: dict[str, dict[str, Any]]
-    """Observation keys the model reads: ``{key: {"kind": "image"|"vector", "shape": [...]}}``."""
+    """Observation keys the model reads: ``{key: {"kind": "image"|"depth"|"vector", "shape": [...]}}``, the
+    compact form of their declared features (:meth:`evta.data.schema.Feature.spec`)."""
     obs_set: str | None = None
     """The observation set ``obs_spec`` was selected with (:mod:`evta.data.observations`): ``cameras+proprio``,
     ``cameras`` or ``privileged``; it must read exactly ``obs_spec``'s keys. ``None`` (also a checkpoint
@@ -70,6 +74,9 @@ class ModelConfig:
     conv_channels: tuple[int, ...] = CONV_CHANNELS
     dropout: float = 0.0
     backbone: str = "small"
+    image_encoder: str = "conv"
+    """The image encoder, by its registered name (:mod:`evta.models.encoders`): ``conv`` (the stride-2 conv
+    stack, sized by ``conv_channels``) or one registered with ``@register_encoder``."""
     context: str = "window"
     """Frames the temporal core reads: ``window`` = the newest ``w`` frames of what it is given (so the
     ``w+1``-frame ``x_t⁺`` is read as the window ending at ``t+s``), ``all`` = every frame given."""
@@ -79,8 +86,13 @@ class ModelConfig:
         if not self.obs_spec:
             raise ValueError("ModelConfig.obs_spec is empty: the model needs at least one observation key")
         for key, spec in self.obs_spec.items():
-            if spec.get("kind") not in ("image", "vector"):
-                raise ValueError(f"ModelConfig.obs_spec[{key!r}]: kind must be 'image' or 'vector', got {spec!r}")
+            if spec.get("kind") not in KINDS:
+                raise ValueError(f"ModelConfig.obs_spec[{key!r}]: kind must be one of {list(KINDS)}, got {spec!r}")
+            try:
+                Feature.from_dict(spec)
+            except SchemaError as exc:
+                raise ValueError(f"ModelConfig.obs_spec[{key!r}]: {exc}") from exc
+        check_encoder_name(self.image_encoder, "ModelConfig.image_encoder")
         if self.obs_set is None:
             self.obs_set = observations.infer_obs_set(self.obs_spec)
         observations.check_obs_set(self.obs_set, "ModelConfig.obs_set")
@@ -96,7 +108,12 @@ class ModelConfig:
         """What a checkpoint must agree on to be used for given data."""
         return {"window": self.window, "stride": self.stride, "text_encoder": self.text_encoder,
                 "obs_set": self.obs_set,
-                "obs_spec": {k: {"kind": v["kind"], "shape": list(v["shape"])} for k, v in self.obs_spec.items()}}
+                "obs_spec": {k: {**v, "shape": list(v["shape"])} for k, v in self.obs_spec.items()}}
+
+    @property
+    def schema(self) -> ObservationSchema:
+        """The declared features of the keys the model reads."""
+        return ObservationSchema.from_spec(self.obs_spec, "ModelConfig.obs_spec")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -104,13 +121,24 @@ class ModelConfig:
         return d
 
 
+@register_encoder("conv")
 class ConvEncoder(nn.Module):
-    """Stride-2 conv stack with GroupNorm, then a linear map of the pooled 4x4 grid to ``d_model``."""
+    """Stride-2 conv stack with GroupNorm, then a linear map of the pooled 4x4 grid to ``d_model``.
 
-    def __init__(self, channels: Sequence[int], d_model: int):
+    Built from a key's declared feature (:func:`evta.models.encoders.make_encoder`): its channels are the
+    input channels, its ``scale`` takes the stored values to ``[0, 1]`` (then centred on 0)."""
+
+    def __init__(self, feature: Feature | Sequence[int], config: ModelConfig | int, *, in_channels: int = 3,
+                 scale: float = 255.0):
         super().__init__()
+        if isinstance(feature, Feature):  # the registry's call: the declared feature and the model config
+            channels, d_model = config.conv_channels, config.d_model
+            in_channels, scale = feature.channels, float(feature.scale)
+        else:  # ConvEncoder(channels, d_model): an RGB encoder of that size
+            channels, d_model = feature, int(config)
+        self.scale = scale
         layers: list[nn.Module] = []
-        cin = 3
+        cin = in_channels
         for cout in channels:
             layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8 if cout % 8 == 0 else 1, cout),
                        nn.SiLU()]
@@ -124,14 +152,14 @@ class ConvEncoder(nn.Module):
     a batch changes no result; on CPU it made a training step 1.18x (TD) and 1.32x (MC) faster than one call
     over its ~350 images (``bench/bench_td_vs_mc.py``, the ``one encoder call`` rows). 0: one call."""
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:  # uint8 [N, H, W, 3] -> [N, d]
+    def forward(self, images: torch.Tensor) -> torch.Tensor:  # [N, H, W, C] as stored -> [N, d]
         if self.micro_batch and images.shape[0] > self.micro_batch:
             return torch.cat([self._encode(part) for part in images.split(self.micro_batch)])
         return self._encode(images)
 
     def _encode(self, images: torch.Tensor) -> torch.Tensor:
         # NHWC uint8 permuted to NCHW is channels-last in memory, the layout oneDNN's convolutions run fastest in
-        x = images.permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+        x = images.permute(0, 3, 1, 2).float().div_(self.scale).sub_(0.5)
         h = self.conv(x)
         if h.shape[-2:] != (4, 4):  # 64x64 through 4 stride-2 layers is already 4x4: pooling would be the identity
             h = self.pool(h)
@@ -150,9 +178,18 @@ class RewardModel(SuccessModel):
         self.config = config
         self.window, self.stride = config.window, config.stride
         d = config.d_model
-        self.image_keys = sorted(k for k, v in config.obs_spec.items() if v["kind"] == "image")
-        self.vector_keys = sorted(k for k, v in config.obs_spec.items() if v["kind"] == "vector")
-        self.conv = ConvEncoder(config.conv_channels, d) if self.image_keys else None
+        schema = config.schema
+        self.image_keys = schema.keys_of(*PIXEL_KINDS)  # every camera key, RGB or depth
+        self.vector_keys = schema.keys_of("vector")
+        # Keys declared alike share one encoder; the first format's is ``conv`` (the name checkpoints use).
+        formats: dict[Feature, list[str]] = {}
+        for key in self.image_keys:
+            formats.setdefault(schema[key], []).append(key)
+        self.encoder_groups = list(formats.values())
+        features = list(formats)
+        self.conv = make_encoder(config.image_encoder, features[0], config) if features else None
+        self.more_encoders = nn.ModuleList([make_encoder(config.image_encoder, f, config)
+                                            for f in features[1:]]) if len(features) > 1 else None
         self.camera_embedding = nn.Parameter(torch.zeros(max(1, len(self.image_keys)), d))
         self.vector_mlps = nn.ModuleDict({
             k: nn.Sequential(nn.Linear(int(config.obs_spec[k]["shape"][0]), d), nn.SiLU(), nn.Linear(d, d))
@@ -183,8 +220,16 @@ class RewardModel(SuccessModel):
         return cls(ModelConfig(obs_spec=spec, obs_set=obs_set, **overrides))
 
     @property
+    def image_encoders(self) -> list[nn.Module]:
+        """One encoder per group of :attr:`encoder_groups` (the first is :attr:`conv`)."""
+        return ([self.conv] if self.conv is not None else []) + list(self.more_encoders or [])
+
+    @property
     def observation_keys(self) -> list[str]:
         return self.image_keys + self.vector_keys
+
+    def observation_schema(self) -> ObservationSchema:
+        return self.config.schema
 
     @property
     def frame_tokens(self) -> int:
@@ -199,10 +244,13 @@ class RewardModel(SuccessModel):
     def encode_frames(self, frames: dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = []
         if self.image_keys:
-            n = frames[self.image_keys[0]].shape[0]
-            stacked = torch.cat([frames[k] for k in self.image_keys])  # one conv pass for all cameras
-            feats = self.conv(stacked).view(len(self.image_keys), n, -1)
-            tokens += [feats[i] + self.camera_embedding[i] for i in range(len(self.image_keys))]
+            by_key: dict[str, torch.Tensor] = {}
+            for encoder, keys in zip(self.image_encoders, self.encoder_groups):
+                n = frames[keys[0]].shape[0]
+                stacked = torch.cat([frames[k] for k in keys])  # one encoder pass for the cameras of a format
+                feats = encoder(stacked).view(len(keys), n, -1)
+                by_key.update({k: feats[i] for i, k in enumerate(keys)})
+            tokens += [by_key[k] + self.camera_embedding[i] for i, k in enumerate(self.image_keys)]
         for k in self.vector_keys:
             x = (frames[k].float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}")
             tokens.append(self.vector_mlps[k](x))
@@ -279,6 +327,10 @@ class RewardModel(SuccessModel):
             if spec[key]["shape"] != want:
                 raise ValueError(f"{episode._where()}: field 'observations[{key!r}]': shape {spec[key]['shape']} "
                                  f"but the model was trained on {want}")
+            if episode.schema[key] != self.config.schema[key]:
+                raise ValueError(f"{episode._where()}: field 'observations[{key!r}]': declared "
+                                 f"{episode.schema[key].to_dict()} but the model was trained on "
+                                 f"{self.config.schema[key].to_dict()}")
 
     # ---------------------------------------------------------------- save / load
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
