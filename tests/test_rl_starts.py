@@ -61,3 +61,23 @@ def test_scan_starts_on_metaworld():
     strict = StartRule(success=(0.5, 0.6), all_failure=1.1, closeness_groups=99)  # nothing passes
     result = scan_starts(scan, counts=(1, 2), rule=strict)
     assert result["chosen"] is None and all(not r["passes"] and r["fails"] for r in result["rows"])
+
+
+def test_grpo_history_counts_all_failure_groups():
+    """Each GRPO iteration reports the fraction of its groups whose rollouts all failed, as its groups were."""
+    import torch
+
+    from evta.envs.metaworld import make_env
+    from evta.rl.grpo import GRPOConfig, train_grpo
+    from evta.rl.policies import GaussianPolicy, PolicyConfig
+
+    torch.manual_seed(0)
+    policy = GaussianPolicy(PolicyConfig(obs_dim=39, act_dim=4, init_log_std=0.0))
+    env = make_env("reach-v3", cameras=(), max_steps=40)
+    seen: list[list[bool]] = []
+    _, history = train_grpo(env, policy, lambda ep: np.zeros(len(ep.actions)), GRPOConfig(
+        episodes=16, group_size=4, groups=2), on_group=lambda seed, eps: seen.append([e.success for e in eps]))
+    env.close()
+    expected = [np.mean([not any(g) for g in seen[i:i + 2]]) for i in range(0, len(seen), 2)]
+    assert [row["all_failure_fraction"] for row in history] == pytest.approx(expected)
+    assert len(history) == 2

@@ -184,9 +184,8 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
     Each history row also says how the reward ranked the iteration's groups (what GRPO acts on):
     ``group_tau_a`` (:func:`evta.eval.metrics.within_group_tau_a` of returns against outcomes) and, where the env
     reports a closeness signal, ``group_closeness_spearman`` among each group's failures, with the number
-    of groups that counted (None where no group counted)."""
-    from evta.eval.metrics import within_group_closeness_spearman, within_group_tau_a
-
+    of groups that counted (None where no group counted); ``all_failure_fraction``: the iteration's groups
+    whose rollouts all failed (where the sparse outcome gives no signal)."""
     torch.manual_seed(cfg.seed)
     policy = policy.copy()
     params = [p for n, p in policy.named_parameters() if cfg.learn_log_std or n != "log_std"]
@@ -194,76 +193,108 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
     order = torch.Generator().manual_seed(cfg.seed)  # minibatch order
     noise = torch.Generator()  # reseeded per rollout (shared across arms)
     seeds = group_seeds(cfg)
-    per_iter = cfg.group_size * cfg.groups
     iterations = len(seeds) // cfg.groups
     history, seen = [], 0
-    key = policy.config.obs_key
     for it in range(iterations):
         t0 = time.time()
-        states, actions, advs, successes, returns_all = [], [], [], [], []
-        group_ids, closeness = [], []
-        for g in range(cfg.groups):
-            seed = seeds[it * cfg.groups + g]
-            group = []
-            for k in range(cfg.group_size):
-                noise.manual_seed(seed * 1_000 + k)
-                group.append(sample_episode(env, policy, seed, noise))
-            if on_group is not None:
-                on_group(seed, [ep for ep, _ in group])
-            rewards = [np.asarray(reward_fn(ep), np.float64) for ep, _ in group]
-            returns = np.array([r.sum() for r in rewards])
-            if cfg.advantage == "episode":
-                adv = group_advantages(returns)
-                step_adv = [np.full(len(r), a) for r, a in zip(rewards, adv)]
-            else:
-                step_adv = step_group_advantages(rewards, cfg.gamma)
-            for (ep, raw), a in zip(group, step_adv):
-                states.append(ep.observations[key][:-1])
-                actions.append(raw)
-                advs.append(a)
-                successes.append(ep.success)
-                group_ids.append(seed)
-                closeness.append(closeness_of(ep))
-            returns_all.extend(returns.tolist())
-        seen += per_iter
-        s = torch.as_tensor(np.concatenate(states), dtype=torch.float32)
-        a = torch.as_tensor(np.concatenate(actions), dtype=torch.float32)
-        adv_t = torch.as_tensor(np.concatenate(advs), dtype=torch.float32)
-        with torch.no_grad():
-            logp_old = policy.log_prob(s, a)
-        stats: dict[str, float] = {}
-        updates, stopped = 0, False
-        for _ in range(cfg.update_epochs):
-            perm = torch.randperm(len(s), generator=order)
-            for start in range(0, len(s), cfg.minibatch):
-                idx = perm[start:start + cfg.minibatch]
-                logp = policy.log_prob(s[idx], a[idx])
-                with torch.no_grad():
-                    log_ratio = logp - logp_old[idx]
-                    approx_kl = float(((log_ratio.exp() - 1) - log_ratio).mean())
-                if cfg.target_kl is not None and approx_kl > 1.5 * cfg.target_kl:
-                    stopped = True
-                    break
-                loss, stats = clipped_objective(logp, logp_old[idx], adv_t[idx], cfg.clip)
-                optimizer.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-                optimizer.step()
-                updates += 1
-                stats["loss"] = float(loss.detach())
-                stats["approx_kl"] = approx_kl
-            if stopped:
-                break
-        stats["updates"] = updates
-        tau = within_group_tau_a(group_ids, returns_all, successes)
-        row = {"iteration": it, "episodes": seen, "train_success": float(np.mean(successes)),
-               "train_return": float(np.mean(returns_all)), "steps": int(len(s)),
+        batch = _sample_iteration(env, policy, reward_fn, cfg, seeds[it * cfg.groups:(it + 1) * cfg.groups], noise,
+                                  on_group)
+        seen += cfg.group_size * cfg.groups
+        stats = _update(policy, params, optimizer, order, batch, cfg)
+        row = {"iteration": it, "episodes": seen, "train_success": float(np.mean(batch.successes)),
+               "train_return": float(np.mean(batch.returns)), "steps": int(len(batch.states)),
                "std": float(policy.log_std.detach().exp().mean()), "seconds": time.time() - t0,
-               "group_tau_a": tau.value if tau.groups else None, "group_tau_a_groups": tau.groups, **stats}
-        if all(c is not None for c in closeness):
-            rho = within_group_closeness_spearman(group_ids, returns_all, successes, closeness)
-            row.update(group_closeness_spearman=rho.value if rho.groups else None, group_closeness_groups=rho.groups)
+               **batch.group_metrics(cfg.group_size), **stats}
         history.append(row)
         if on_iteration is not None:
             on_iteration(row, policy)
     return policy, history
+
+
+@dataclasses.dataclass
+class _Iteration:
+    """One iteration's rollouts as the update reads them, with what the history reports of its groups."""
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    advantages: torch.Tensor
+    successes: list[bool]
+    returns: list[float]
+    group_ids: list[int]
+    closeness: list[float | None]
+
+    def group_metrics(self, group_size: int) -> dict[str, Any]:
+        from evta.eval.metrics import within_group_closeness_spearman, within_group_tau_a
+
+        tau = within_group_tau_a(self.group_ids, self.returns, self.successes)
+        wins = np.asarray(self.successes, dtype=bool).reshape(-1, group_size)
+        out = {"group_tau_a": tau.value if tau.groups else None, "group_tau_a_groups": tau.groups,
+               "all_failure_fraction": float(np.mean(~wins.any(axis=1)))}
+        if all(c is not None for c in self.closeness):
+            rho = within_group_closeness_spearman(self.group_ids, self.returns, self.successes, self.closeness)
+            out.update(group_closeness_spearman=rho.value if rho.groups else None, group_closeness_groups=rho.groups)
+        return out
+
+
+def _sample_iteration(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOConfig, seeds: list[int],
+                      noise: torch.Generator, on_group: Callable[[int, list[Episode]], None] | None) -> _Iteration:
+    """Every group of one iteration: its rollouts, their rewards and each step's advantage."""
+    key = policy.config.obs_key
+    states, actions, advs, successes, returns_all, group_ids, closeness = [], [], [], [], [], [], []
+    for seed in seeds:
+        group = []
+        for k in range(cfg.group_size):
+            noise.manual_seed(seed * 1_000 + k)
+            group.append(sample_episode(env, policy, seed, noise))
+        if on_group is not None:
+            on_group(seed, [ep for ep, _ in group])
+        rewards = [np.asarray(reward_fn(ep), np.float64) for ep, _ in group]
+        returns = np.array([r.sum() for r in rewards])
+        if cfg.advantage == "episode":
+            step_adv = [np.full(len(r), a) for r, a in zip(rewards, group_advantages(returns))]
+        else:
+            step_adv = step_group_advantages(rewards, cfg.gamma)
+        for (ep, raw), a in zip(group, step_adv):
+            states.append(ep.observations[key][:-1])
+            actions.append(raw)
+            advs.append(a)
+            successes.append(ep.success)
+            group_ids.append(seed)
+            closeness.append(closeness_of(ep))
+        returns_all.extend(returns.tolist())
+    return _Iteration(torch.as_tensor(np.concatenate(states), dtype=torch.float32),
+                      torch.as_tensor(np.concatenate(actions), dtype=torch.float32),
+                      torch.as_tensor(np.concatenate(advs), dtype=torch.float32),
+                      successes, returns_all, group_ids, closeness)
+
+
+def _update(policy: GaussianPolicy, params: list[torch.Tensor], optimizer: torch.optim.Optimizer,
+            order: torch.Generator, batch: _Iteration, cfg: GRPOConfig) -> dict[str, float]:
+    """``update_epochs`` passes of the clipped objective over the iteration's steps, stopped early once the
+    approximate KL to the rollout policy passes 1.5 × ``target_kl``."""
+    s, a, adv_t = batch.states, batch.actions, batch.advantages
+    with torch.no_grad():
+        logp_old = policy.log_prob(s, a)
+    stats: dict[str, float] = {}
+    updates = 0
+    for _ in range(cfg.update_epochs):
+        perm = torch.randperm(len(s), generator=order)
+        for start in range(0, len(s), cfg.minibatch):
+            idx = perm[start:start + cfg.minibatch]
+            logp = policy.log_prob(s[idx], a[idx])
+            with torch.no_grad():
+                log_ratio = logp - logp_old[idx]
+                approx_kl = float(((log_ratio.exp() - 1) - log_ratio).mean())
+            if cfg.target_kl is not None and approx_kl > 1.5 * cfg.target_kl:
+                stats["updates"] = updates
+                return stats
+            loss, stats = clipped_objective(logp, logp_old[idx], adv_t[idx], cfg.clip)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            optimizer.step()
+            updates += 1
+            stats["loss"] = float(loss.detach())
+            stats["approx_kl"] = approx_kl
+    stats["updates"] = updates
+    return stats
