@@ -157,6 +157,11 @@ class Feature:
         return None
 
 
+def spec_dtype(entry: Mapping[str, Any]) -> str:
+    """The stored dtype a compact spec entry declares (its ``dtype``, else its kind's default)."""
+    return str(entry.get("dtype") or _DEFAULT_DTYPE.get(str(entry.get("kind")), "float32"))
+
+
 def _layout(feature: Feature) -> str:
     return "[T+1, D]" if feature.kind == VECTOR else "[T+1, H, W, C]"
 

@@ -115,7 +115,9 @@ def shape_fits(shape: Sequence[int], want: Sequence[int | None]) -> bool:
 
 
 def observation_spec(model: Any) -> dict[str, dict[str, Any]]:
-    """``{key: {"kind": "image"|"vector", "shape": [...]}}`` of the observations ``model`` reads.
+    """``{key: {"kind": "image"|"depth"|"vector", "shape": [...]}}`` of the observations ``model`` reads (the
+    compact form of their declared features, :meth:`evta.data.schema.Feature.spec`: ``dtype`` and ``scale``
+    appear where not the kind's default).
 
     A ``None`` in a shape means any size: the Qwen3-VL backbone reads uint8 ``[H, W, 3]`` camera images of
     any size (it resizes them to its ``image_size``). Keys an observation carries beyond these are ignored.
@@ -124,7 +126,7 @@ def observation_spec(model: Any) -> dict[str, dict[str, Any]]:
     spec = getattr(config, "obs_spec", None) or getattr(model, "obs_spec", None)
     keys = list(model.observation_keys)
     if spec:
-        return {k: {"kind": v["kind"], "shape": [int(s) for s in v["shape"]]} for k, v in spec.items() if k in keys}
+        return {k: {**v, "shape": [int(s) for s in v["shape"]]} for k, v in spec.items() if k in keys}
     if getattr(config, "backbone", None) == QWEN3VL:
         return {k: {"kind": "image", "shape": [None, None, 3]} for k in keys}
     raise RuntimeError(f"{type(model).__name__}: no observation spec (model.config.obs_spec) and not a Qwen3-VL "

@@ -77,6 +77,7 @@ from typing import Any
 import numpy as np
 
 from evta.config import opt
+from evta.data.schema import spec_dtype
 from evta.data.windows import PAD, index_stride, window_indices
 from evta.data.windows import WindowJob as ScoreJob  # one request's windows
 from evta.models.factory import observation_spec, shape_fits
@@ -276,7 +277,7 @@ class Scorer:
         field = f"observations[{key!r}]"
         if not isinstance(entry, dict) or not {"dtype", "shape", "data"} <= set(entry):
             raise RequestError(400, f"field {field!r}: must be an object with dtype, shape and data (base64)")
-        want_dtype = "uint8" if spec["kind"] == "image" else "float32"
+        want_dtype = spec_dtype(spec)  # as the model's declared features say
         if entry["dtype"] != want_dtype:
             raise RequestError(400, f"field {field!r}: dtype {entry['dtype']!r}, the model reads {spec['kind']}s as "
                                     f"{want_dtype}")

@@ -49,7 +49,8 @@ from typing import Any
 
 import numpy as np
 
-from evta.data.episode import Episode, EpisodeError, observation_kind
+from evta.data.episode import Episode, EpisodeError
+from evta.data.schema import Feature, SchemaError
 from evta.data.io import FormatError, require
 from evta.data.io.actions import action_rows, actions_from_rows, steps_per_row
 
@@ -141,6 +142,7 @@ def _paper_episode(file: Path, name: str, group: Any, camera_map: dict[str, str]
                    keys: list[str] | None) -> Episode:
     where = f"{file} {name}"
     observations: dict[str, np.ndarray] = {}
+    schema: dict[str, Feature] = {}
     for dataset_name in sorted(group.keys()):
         if not dataset_name.startswith("obs_"):
             continue
@@ -153,12 +155,7 @@ def _paper_episode(file: Path, name: str, group: Any, camera_map: dict[str, str]
         key = camera_map.get(layout_key, camera_map.get(stored_key, stored_key))
         if keys is not None and key not in keys:
             continue
-        data = dataset[()]
-        if is_image:
-            observations[key] = frames_to_uint8(data)
-        else:
-            data = np.asarray(data, dtype=np.float32)
-            observations[key] = data.reshape(len(data), -1)
+        observations[key], schema[key] = _paper_observation(f"{where} {dataset_name}", dataset, is_image)
     if not observations:
         raise FormatError(f"{where}: no obs_* datasets (expected obs_main_images, obs_wrist_images)")
     attrs = group.attrs
@@ -206,7 +203,27 @@ def _paper_episode(file: Path, name: str, group: Any, camera_map: dict[str, str]
     frame_skip = int(np.asarray(attrs["frame_skip"]).item()) if "frame_skip" in attrs else 1
     episode_name = _attr_str(attrs["name"]) if "name" in attrs else f"{file.stem}/{name}"
     return _episode(where, task=task, observations=observations, success=success, target=target,
-                    actions=actions, meta=meta, frame_skip=frame_skip, name=episode_name)
+                    actions=actions, meta=meta, frame_skip=frame_skip, name=episode_name, schema=schema)
+
+
+def _paper_observation(where: str, dataset: Any, is_image: bool) -> tuple[np.ndarray, Feature]:
+    """One ``obs_*`` dataset's frames and their declaration: the ``evta_feature`` attribute evta's exporter
+    writes (frames kept as stored), else an ``*_images`` dataset is a camera image (as uint8) and any other
+    a state vector (as float32)."""
+    data = dataset[()]
+    if "evta_feature" in dataset.attrs:
+        try:
+            feature = Feature.from_dict(json.loads(_attr_str(dataset.attrs["evta_feature"])))
+        except (json.JSONDecodeError, SchemaError, TypeError) as exc:
+            raise FormatError(f"{where}: attribute 'evta_feature' is not a valid feature declaration ({exc})") from exc
+        if feature.is_pixels:
+            return np.asarray(data), feature
+        return np.asarray(data, dtype=np.float32).reshape(len(data), -1), feature
+    if is_image:  # RGB, as the layout has it (an array of another shape fails validation, naming the key)
+        data = frames_to_uint8(data)
+        return data, Feature.image(max(data.shape[1], 1), max(data.shape[2], 1))
+    data = np.asarray(data, dtype=np.float32).reshape(len(data), -1)
+    return data, Feature.vector(max(data.shape[1], 1))
 
 
 def default_export_map(keys: Iterable[str]) -> dict[str, str]:
@@ -230,7 +247,7 @@ class IncompatibleExport(ValueError):
 def paper_loader_problems(episode: Episode, mapping: dict[str, str]) -> list[str]:
     """Why the paper authors' loader would fail on or misread ``episode`` written with ``mapping`` (evta key
     -> layout name); empty when it reads it as evta does."""
-    images = sorted(k for k, v in episode.observations.items() if observation_kind(v) == "image")
+    images = episode.pixel_keys
     written = [f"obs_{mapping.get(k, k)}_images" for k in images]
     problems = []
     missing = [f"obs_{name}_images" for name in PAPER_CAMERAS if f"obs_{name}_images" not in written]
@@ -276,7 +293,7 @@ def write_paper_hdf5(episodes: Iterable[Episode], path: str | os.PathLike, key_m
                 used: dict[str, str] = {}
                 for key, value in sorted(episode.observations.items()):
                     layout = mapping.get(key, key)
-                    image = observation_kind(value) == "image"
+                    image = episode.schema[key].is_pixels
                     dataset_name = f"obs_{layout}_images" if image else f"obs_{layout}"
                     if dataset_name in used:
                         raise ValueError(f"episode {episode.name!r}: observations {used[dataset_name]!r} and "
@@ -286,6 +303,8 @@ def write_paper_hdf5(episodes: Iterable[Episode], path: str | os.PathLike, key_m
                     dataset = group.create_dataset(dataset_name, data=value, chunks=chunks,
                                                    compression=compression if image else None)
                     dataset.attrs["evta_key"] = key
+                    if episode.schema[key].kind == "depth":  # the layout knows only RGB images and vectors
+                        dataset.attrs["evta_feature"] = json.dumps(episode.schema[key].to_dict())
                 length = episode.num_frames
                 rewards = np.zeros(length, dtype=np.float32)
                 rewards[-1] = episode.target
@@ -368,6 +387,7 @@ def _robomimic_episode(file: Path, name: str, demo: Any, mapping: dict[str, str]
     actions = np.asarray(demo["actions"][()], dtype=np.float32)
     actions = actions.reshape(len(actions), -1)
     observations: dict[str, np.ndarray] = {}
+    schema: dict[str, Feature] = {}
     for obs_name in sorted(demo["obs"].keys()):
         key = mapping.get(obs_name, obs_name)
         if keys is not None and key not in keys:
@@ -380,8 +400,10 @@ def _robomimic_episode(file: Path, name: str, demo: Any, mapping: dict[str, str]
             value = frames_to_uint8(value)
             if flip:
                 value = value[:, ::-1, ::-1].copy()
+            schema[key] = Feature.image(max(value.shape[1], 1), max(value.shape[2], 1))
         elif value.ndim in (1, 2) and np.issubdtype(value.dtype, np.number):
             value = value.astype(np.float32).reshape(len(value), -1)
+            schema[key] = Feature.vector(max(value.shape[1], 1))
         else:
             continue  # depth maps, segmentation and the like are not observations evta models read
         observations[key] = value
@@ -403,4 +425,4 @@ def _robomimic_episode(file: Path, name: str, demo: Any, mapping: dict[str, str]
     if env_args and "env_name" in env_args:
         meta["env_name"] = env_args["env_name"]
     return _episode(where, task=task, observations=observations, success=True, actions=actions, meta=meta,
-                    name=f"{file.stem}/{name}")
+                    name=f"{file.stem}/{name}", schema=schema)

@@ -56,6 +56,7 @@ import numpy as np
 from evta.data.episode import Episode, EpisodeError
 from evta.data.io import FormatError, require
 from evta.data.io.actions import actions_from_rows
+from evta.data.schema import Feature
 
 EVTA_SUCCESS, EVTA_TARGET, EVTA_FRAME_SKIP, EVTA_NAME, EVTA_META, EVTA_ACTION_STEPS = (
     "evta/success", "evta/target", "evta/frame_skip", "evta/name", "evta/meta", "evta/action_steps")
@@ -553,6 +554,7 @@ class LeRobotReader:
                 raise FormatError(f"{where}: field {self.evta_marker['target']!r} has {column.null_count} null rows")
             target = float(column[-1].as_py())     # the terminal target z, on the last frame
         observations: dict[str, np.ndarray] = {}
+        schema: dict[str, Feature] = {}
         for feature_name, feature in self.features.items():
             key = evta_key(feature_name, self.camera_map)
             if feature["dtype"] == "video":
@@ -564,6 +566,9 @@ class LeRobotReader:
                                                         f"{where}: field {feature_name!r}")
             else:
                 observations[key] = numeric_column(table, feature_name, where)
+            declared = declared_feature(observations[key], feature["dtype"] in ("video", "image"))
+            if declared is not None:
+                schema[key] = declared
         actions = None
         if "action" in table.column_names and table.num_rows > 1:
             # One row per stored frame (each the actions of the env steps to the next frame); the episode
@@ -585,7 +590,8 @@ class LeRobotReader:
                 "fps": self.fps, "dataset": str(self.root.resolve()), "dataset_info_sha256": self.info_sha256}
         try:
             return Episode(task=task, observations=observations, success=success, target=target, actions=actions,
-                           meta=meta, frame_skip=frame_skip, name=name or f"{self.root.name}/episode_{index:06d}")
+                           meta=meta, frame_skip=frame_skip, name=name or f"{self.root.name}/episode_{index:06d}",
+                           schema=schema)
         except EpisodeError as exc:
             raise FormatError(f"{where}: {exc}") from exc
 
@@ -595,6 +601,16 @@ class LeRobotReader:
             if self.only is not None and int(row["episode_index"]) not in self.only:
                 continue
             yield self._episode(row, tasks)
+
+
+def declared_feature(frames: np.ndarray, pixels: bool) -> Feature | None:
+    """What a LeRobot feature's decoded frames are: an ``image``/``video`` feature an RGB camera image, any
+    other a state vector. None where the frames have a rank neither kind has (validation names the key)."""
+    if pixels and frames.ndim == 4:
+        return Feature.image(max(frames.shape[1], 1), max(frames.shape[2], 1))
+    if not pixels and frames.ndim == 2:
+        return Feature.vector(max(frames.shape[1], 1))
+    return None
 
 
 def evta_marker(info: dict[str, Any], info_path: Path) -> dict[str, Any] | None:

@@ -61,7 +61,7 @@ from typing import Any
 
 import numpy as np
 
-from evta.data.episode import Episode, observation_kind
+from evta.data.episode import Episode
 from evta.data.io import require
 from evta.data.io.actions import action_rows, fits, steps_per_row
 from evta.data.io.lerobot import (  # read back there
@@ -125,12 +125,12 @@ def feature_names(episode: Episode, key_map: dict[str, str] | None) -> dict[str,
     """evta key -> LeRobot feature name for one episode's observations."""
     key_map = key_map or {}
     out: dict[str, str] = {}
-    for key, value in sorted(episode.observations.items()):
+    for key in sorted(episode.observations):
         name = key_map.get(key, key)
         if "/" in name or not name:
             raise ExportError(f"observation {key!r}: LeRobot feature names cannot contain '/' or be empty "
                               f"(got {name!r}); rename it with key_map / --camera-map {key}=NAME")
-        out[key] = f"observation.images.{name}" if observation_kind(value) == "image" else f"observation.{name}"
+        out[key] = f"observation.images.{name}" if episode.schema[key].is_pixels else f"observation.{name}"
     taken: dict[str, str] = {}
     for key, name in out.items():
         if name in taken:
@@ -408,10 +408,13 @@ class _Schema:
         self.key_map = key_map
         self.image_storage = images
         self.names = feature_names(first, key_map)
-        self.images = {k: tuple(v.shape[1:]) for k, v in sorted(first.observations.items())
-                       if observation_kind(v) == "image"}
-        self.vectors = {k: int(v.shape[1]) for k, v in sorted(first.observations.items())
-                        if observation_kind(v) == "vector"}
+        depth = first.schema.keys_of("depth")
+        if depth:
+            raise ExportError(f"{label(0, first)}: field 'observations[{depth[0]!r}]': a depth image; this exporter "
+                              "writes LeRobot's RGB image/video features and state vectors only (export the episodes "
+                              "without their depth keys)")
+        self.images = {k: tuple(first.observations[k].shape[1:]) for k in first.schema.keys_of("image")}
+        self.vectors = {k: int(first.observations[k].shape[1]) for k in first.schema.keys_of("vector")}
         per_row = steps_per_row(first)
         if actions is None:
             actions = per_row is not None
@@ -486,12 +489,12 @@ class _Schema:
                               "(--task / --round select them)")
         for key, shape in self.images.items():
             value = episode.observations[key]
-            if observation_kind(value) != "image" or tuple(value.shape[1:]) != shape:
+            if episode.schema[key].kind != "image" or tuple(value.shape[1:]) != shape:
                 raise ExportError(f"{where}: field 'observations[{key!r}]': shape {list(value.shape[1:])}, but the "
                                   f"dataset's video feature {self.names[key]!r} is {list(shape)}")
         for key, dim in self.vectors.items():
             value = episode.observations[key]
-            if observation_kind(value) != "vector" or value.shape[1] != dim:
+            if episode.schema[key].kind != "vector" or value.shape[1] != dim:
                 raise ExportError(f"{where}: field 'observations[{key!r}]': shape {list(value.shape[1:])}, but the "
                                   f"dataset's feature {self.names[key]!r} is [{dim}]")
         if self.actions:
