@@ -30,6 +30,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from evta.config import opt, required
+from evta.data.schema import Feature, ObservationSchema
 from evta.data.store import EpisodeStore
 from evta.parallel import run_jobs
 from evta.progress import progress_bar, set_postfix
@@ -146,40 +147,30 @@ def _run_one(job: tuple[str, int, int]):
 
 
 # ---------------------------------------------------------------------- parent side
-def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "noisy",
-            episodes_per_task: int = 50, seed: int = 0, workers: int = 2, frame_skip: int = 1,
-            cameras: Sequence[str] | None = None, size: int | None = None, max_steps: int | None = None,
-            round: int | None = None, progress: bool = True,
-            schedule: str | os.PathLike | None = None, layouts: str = "mt1",
-            camera_config: str | None = None, bc_schedule: str | os.PathLike | None = None) -> EpisodeStore:
-    """Collect ``episodes_per_task`` rollouts of ``policy`` for each task into the store at ``store_path``.
-
-    Caps and noise settings come from the noise schedule file ``schedule`` (default: the packaged one).
-    ``layouts``: ``"mt1"`` (MetaWorld's 50 object/goal layouts per collection seed) or ``"fresh"`` (a new
-    layout every episode; see :mod:`evta.envs.metaworld`). One store holds one kind.
-    ``cameras`` (default corner and gripperPOV) and ``size`` (default 64) pick evta's fast-rendered cameras;
-    ``camera_config`` names a camera configuration instead (:data:`evta.envs.metaworld.CAMERA_CONFIGS`, e.g.
-    ``"rlinf-metaworld"``), which sets the camera, the image size and the reset; each episode's meta records it.
-    ``policy="bc"`` rolls out each task's behaviour-cloned policy from the BC schedule ``bc_schedule``
-    (default: the packaged one; :mod:`evta.envs.bc`), trained here once and handed to the workers.
-    """
-    from evta.envs.metaworld import LAYOUTS, MAX_PATH_LENGTH, task_text
+def collection_schema(camera_config: str | None, cameras: Sequence[str] | None,
+                      size: int | None) -> tuple[ObservationSchema, tuple[str, ...] | None, int | None]:
+    """The observations a collection stores, declared (as :class:`evta.envs.metaworld.MetaWorldEnv` renders
+    them), and the cameras and size it renders them with (None, None under a camera config)."""
+    from evta.envs.metaworld import PROPRIO_DIM, STATE_DIM
     from evta.envs.metaworld import camera_config as find_camera_config
-    from evta.envs.tasks import resolve_tasks
 
-    config_spec = None
     if camera_config is not None:
         config_spec = find_camera_config(camera_config)
         given = [name for name, value in (("cameras", cameras), ("size", size)) if value is not None]
         if given:
             raise ValueError(f"camera config {camera_config!r} sets the camera and the image size; leave "
                              f"{' and '.join(given)} unset")
-        image_shapes = {config_spec.key: [*config_spec.size, 3]}
+        images = {config_spec.key: Feature.image(*config_spec.size)}
     else:
         cameras = ("corner", "gripperPOV") if cameras is None else tuple(cameras)
         size = 64 if size is None else size
-        image_shapes = {cam: [int(size), int(size), 3] for cam in cameras}
-    reset_steps = config_spec.reset_steps if config_spec is not None else 0
+        images = {cam: Feature.image(int(size), int(size)) for cam in cameras}
+    schema = ObservationSchema({**images, "proprio": Feature.vector(PROPRIO_DIM), "state": Feature.vector(STATE_DIM)})
+    return schema, cameras, size
+
+
+def _check_arguments(policy: str, episodes_per_task: int, workers: int, frame_skip: int, layouts: str) -> None:
+    from evta.envs.metaworld import LAYOUTS
 
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}: choose one of {POLICIES}")
@@ -191,10 +182,14 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
         raise ValueError(f"frame_skip must be >= 1, got {frame_skip}")
     if layouts not in LAYOUTS:
         raise ValueError(f"unknown layouts {layouts!r}: choose one of {LAYOUTS}")
-    tasks = resolve_tasks(list(tasks))
-    schedule = str(schedule) if schedule is not None else None
-    bc_schedule = str(bc_schedule) if bc_schedule is not None else None
-    for task in tasks:  # fail before any worker starts
+
+
+def _check_tasks(tasks: Sequence[str], policy: str, max_steps: int | None, schedule: str | None,
+                 bc_schedule: str | None, frame_skip: int, camera_config: str | None, reset_steps: int) -> None:
+    """Fail before any worker starts: unknown tasks, caps past MetaWorld's limit or off the frame grid."""
+    from evta.envs.metaworld import MAX_PATH_LENGTH, task_text
+
+    for task in tasks:
         task_text(task)
         cap = episode_cap(task, policy, max_steps, schedule, bc_schedule)
         if cap + reset_steps > MAX_PATH_LENGTH:
@@ -211,22 +206,20 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
             from evta.envs.policies import schedule_entry
             schedule_entry(task, schedule)
 
-    store = EpisodeStore(store_path)
+
+def _check_store(store: EpisodeStore, schema: ObservationSchema, layouts: str) -> None:
+    """Refuse to mix collection versions, observation specs or layout kinds in one store."""
     outdated = outdated_episode(store)
     if outdated is not None:
         record, version = outdated
         raise ValueError(f"{store.root}: episode {record['id']} has {describe_version(version)}, but this evta "
                          f"collects version {COLLECTION_VERSION}; episodes collected under different rules must not "
                          "be mixed in one store (use another --out)")
-    from evta.envs.metaworld import PROPRIO_DIM, STATE_DIM
-
-    expected = {key: {"kind": "image", "shape": shape} for key, shape in image_shapes.items()}
-    expected["proprio"] = {"kind": "vector", "shape": [PROPRIO_DIM]}
-    expected["state"] = {"kind": "vector", "shape": [STATE_DIM]}
+    expected = schema.spec()
     for r in store.records:
         if r["provenance"].get("source") != "metaworld":
             continue
-        if r["spec"] != dict(sorted(expected.items())):
+        if r["spec"] != expected:
             raise ValueError(f"{store.root}: episode {r['id']} has observations {r['spec']}, but this collection "
                              f"would add {expected}; one store holds one observation spec (use another --out)")
         stored_layouts = r["provenance"].get("layouts") or "mt1"  # records from before the field: MT1's
@@ -234,6 +227,11 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
             raise ValueError(f"{store.root}: episode {r['id']} has layouts {stored_layouts!r}, but this collection "
                              f"draws {layouts!r}; one store holds one kind of layouts (use another --out, or "
                              f"--layouts {stored_layouts})")
+
+
+def _pending_jobs(store: EpisodeStore, tasks: Sequence[str], policy: str, episodes_per_task: int,
+                  seed: int) -> list[tuple[str, int, int]]:
+    """``(task, index, seed)`` of every episode not yet in the store (resuming skips the others)."""
     policy_name = POLICY_NAMES[policy]
     done = {(r["provenance"].get("task"), r["provenance"].get("seed"), r["provenance"].get("policy"))
             for r in store.records}
@@ -243,6 +241,62 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
             s = episode_seed(seed, task, i)
             if (task, s, policy_name) not in done:
                 jobs.append((task, i, s))
+    return jobs
+
+
+def _run_jobs(jobs: list[tuple[str, int, int]], config: dict[str, Any], workers: int, write, store_root) -> None:
+    """Roll out ``jobs`` (in this process with one worker) and ``write`` each episode in job order."""
+    if not jobs:
+        return
+    if workers == 1:
+        _setup(config)
+        try:
+            for episode in map(_run_one, jobs):
+                write(episode)
+        finally:
+            for env in _WORKER.get("envs", {}).values():
+                env.close()
+            _WORKER.clear()
+        return
+    # in job order, whichever worker finishes first: the store's order does not depend on --workers
+    for episode in run_jobs(_run_one, jobs, workers, ordered=True, initializer=_worker_init,
+                            initargs=(config,), what=f"collecting into {store_root}",
+                            describe=lambda job: f"{job[0]} episode {job[1]} (seed {job[2]})"):
+        write(episode)
+
+
+def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "noisy",
+            episodes_per_task: int = 50, seed: int = 0, workers: int = 2, frame_skip: int = 1,
+            cameras: Sequence[str] | None = None, size: int | None = None, max_steps: int | None = None,
+            round: int | None = None, progress: bool = True,
+            schedule: str | os.PathLike | None = None, layouts: str = "mt1",
+            camera_config: str | None = None, bc_schedule: str | os.PathLike | None = None) -> EpisodeStore:
+    """Collect ``episodes_per_task`` rollouts of ``policy`` for each task into the store at ``store_path``.
+
+    Caps and noise settings come from the noise schedule file ``schedule`` (default: the packaged one).
+    ``layouts``: ``"mt1"`` (MetaWorld's 50 object/goal layouts per collection seed) or ``"fresh"`` (a new
+    layout every episode; see :mod:`evta.envs.metaworld`). One store holds one kind.
+    ``cameras`` (default corner and gripperPOV) and ``size`` (default 64) pick evta's fast-rendered cameras;
+    ``camera_config`` names a camera configuration instead (:data:`evta.envs.metaworld.CAMERA_CONFIGS`, e.g.
+    ``"rlinf-metaworld"``), which sets the camera, the image size and the reset; each episode's meta records it.
+    ``policy="bc"`` rolls out each task's behaviour-cloned policy from the BC schedule ``bc_schedule``
+    (default: the packaged one; :mod:`evta.envs.bc`), trained here once and handed to the workers.
+    The observations are declared once (:func:`collection_schema`) and the store records the declaration.
+    """
+    from evta.envs.metaworld import camera_config as find_camera_config
+    from evta.envs.tasks import resolve_tasks
+
+    schema, cameras, size = collection_schema(camera_config, cameras, size)
+    reset_steps = find_camera_config(camera_config).reset_steps if camera_config is not None else 0
+    _check_arguments(policy, episodes_per_task, workers, frame_skip, layouts)
+    tasks = resolve_tasks(list(tasks))
+    schedule = str(schedule) if schedule is not None else None
+    bc_schedule = str(bc_schedule) if bc_schedule is not None else None
+    _check_tasks(tasks, policy, max_steps, schedule, bc_schedule, frame_skip, camera_config, reset_steps)
+
+    store = EpisodeStore(store_path)
+    _check_store(store, schema, layouts)
+    jobs = _pending_jobs(store, tasks, policy, episodes_per_task, seed)
     skipped = len(tasks) * episodes_per_task - len(jobs)
     config = {"policy": policy, "max_steps": max_steps, "cameras": None if cameras is None else tuple(cameras),
               "size": None if size is None else int(size), "seed": int(seed), "frame_skip": int(frame_skip),
@@ -262,31 +316,15 @@ def collect(store_path: str | os.PathLike, tasks: Sequence[str], policy: str = "
 
     def write(episode) -> None:
         nonlocal successes, frames
-        store.append(episode, source="metaworld", policy=policy_name, round=round, seed=episode.meta["seed"],
-                     collection_version=COLLECTION_VERSION, layouts=layouts, **extra_meta)
+        store.append(episode, source="metaworld", policy=POLICY_NAMES[policy], round=round,
+                     seed=episode.meta["seed"], collection_version=COLLECTION_VERSION, layouts=layouts, **extra_meta)
         successes += int(episode.success)
         frames += episode.num_frames
         bar.update(1)
         set_postfix(bar, success=f"{successes}/{bar.n}", frames=frames, skipped=skipped)
 
     try:
-        if not jobs:
-            pass
-        elif workers == 1:
-            _setup(config)
-            try:
-                for episode in map(_run_one, jobs):
-                    write(episode)
-            finally:
-                for env in _WORKER.get("envs", {}).values():
-                    env.close()
-                _WORKER.clear()
-        else:
-            # in job order, whichever worker finishes first: the store's order does not depend on --workers
-            for episode in run_jobs(_run_one, jobs, workers, ordered=True, initializer=_worker_init,
-                                    initargs=(config,), what=f"collecting into {store.root}",
-                                    describe=lambda job: f"{job[0]} episode {job[1]} (seed {job[2]})"):
-                write(episode)
+        _run_jobs(jobs, config, workers, write, store.root)
     finally:
         bar.close()
     return store

@@ -73,6 +73,108 @@ def _success_rate(env, policy, seeds: list[int], max_steps: int) -> tuple[float,
     return sum(x is not None for x in steps) / len(seeds), steps
 
 
+@dataclasses.dataclass
+class _Calibration:
+    """One task's calibration: the env, the search settings and every measurement so far (``history``)."""
+
+    task: str
+    env: Any
+    target: float
+    band: tuple[float, float]
+    tolerance: float
+    validate_tolerance: float
+    max_iters: int
+    max_steps: int
+    log: Any
+    history: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+    def measure(self, setting: dict[str, float], seeds: list[int], stage: str) -> float:
+        policy = NoisyExpertPolicy(self.task, **setting)
+        rate, _ = _success_rate(self.env, policy, seeds, self.max_steps)
+        self.history.append({"stage": stage, **{k: round(v, 6) for k, v in setting.items()},
+                             "success_rate": rate, "episodes": len(seeds)})
+        shown = " ".join(f"{k}={v:.4g}" for k, v in setting.items())
+        self.log(f"  {stage:9s} {shown}: {rate:.0%}")
+        return rate
+
+    def bisect(self, knob: str, lo: float, hi: float, fixed: dict[str, float],
+               seeds: list[int]) -> tuple[dict[str, float], float]:
+        best = None
+        for _ in range(self.max_iters):
+            setting = {**fixed, knob: 0.5 * (lo + hi)}
+            rate = self.measure(setting, seeds, "search")
+            if best is None or abs(rate - self.target) < abs(best[1] - self.target):
+                best = (setting, rate)
+            if abs(rate - self.target) <= self.tolerance:
+                break
+            lo, hi = (setting[knob], hi) if rate > self.target else (lo, setting[knob])
+        assert best is not None
+        return best
+
+    def search(self, mode: str, base: dict[str, float], seeds: list[int]) -> tuple[str, dict[str, float], float]:
+        """The knob tuned last, and the setting and rate the bisection found."""
+        if mode == "fault":
+            knob = "fault_prob"
+            setting, rate = self.bisect(knob, 0.0, 1.0, base, seeds)
+        else:
+            knob = "random_action_prob"
+            setting, rate = self.bisect(knob, 0.0, 1.0, base, seeds)
+            if rate > self.band[1]:
+                # Random actions alone do not break this task often enough: add Gaussian noise on top.
+                fixed = {**base, "random_action_prob": max(setting[knob], 0.9)}
+                knob = "noise_std"
+                setting, rate = self.bisect(knob, 0.0, 5.0, fixed, seeds)
+        return knob, setting, rate
+
+    def validate(self, knob: str, setting: dict[str, float], rate: float, search_seeds: list[int],
+                 seed: int, episodes: int) -> tuple[dict[str, float], float, list[int]]:
+        """Measure the setting on fresh seeds until it lands in the band, nudging the knob between tries;
+        the final setting, its measured rate and the seeds it was measured on."""
+        band, target = self.band, self.target
+        validation_seeds = _seeds(seed, self.task, episodes, "validate")
+        pooled_n, pooled_wins = len(search_seeds), rate * len(search_seeds)
+        attempts = 4
+        for attempt in range(attempts):
+            seeds = validation_seeds if attempt == 0 else _seeds(seed, self.task, episodes, f"validate{attempt}")
+            measured = self.measure(setting, seeds, "validate")
+            # Ask for margin inside the band on all but the last try: a rate of 0.30 on 30 episodes is
+            # as likely to be 0.25 as 0.35 next time.
+            margin = self.validate_tolerance if attempt < attempts - 1 else max(target - band[0], band[1] - target)
+            if band[0] <= measured <= band[1] and abs(measured - target) <= margin:
+                return setting, measured, seeds
+            # Nudge the knob that was tuned last, using everything measured at this setting; every knob
+            # lowers success as it grows.
+            pooled_wins += measured * len(seeds)
+            pooled_n += len(seeds)
+            step = 0.5 * (pooled_wins / pooled_n - target)
+            if knob == "noise_std":  # unbounded above: scale it
+                value = max(0.0, setting[knob] * (1 + step))
+            else:  # a probability: shift it, at least a little when it is near 0
+                value = float(np.clip(setting[knob] + step * max(setting[knob], 0.05), 0.0, 1.0))
+            setting = {**setting, knob: value}
+            pooled_n, pooled_wins = 0, 0.0
+        shown = ", ".join(f"{k}={v:.3f}" for k, v in setting.items())
+        raise RuntimeError(f"calibrate {self.task}: could not land the noisy expert's success in "
+                           f"[{band[0]}, {band[1]}] (last measured {measured:.0%} at {shown})")
+
+
+def _expert_run(env, task: str, seed: int, episodes: int, band: tuple[float, float], max_steps: int | None,
+                frame_skip: int, log) -> tuple[float, list[int], int]:
+    """The scripted expert's success rate, its first-success steps and the cap they imply (unless given)."""
+    expert_rate, expert_steps = _success_rate(env, ExpertPolicy(task), _seeds(seed, task, episodes, "expert"),
+                                              EXPERT_CAP)
+    ok = [s for s in expert_steps if s is not None]
+    if expert_rate < band[1]:
+        raise RuntimeError(f"calibrate {task}: the scripted expert succeeds only {expert_rate:.0%} of "
+                           f"{episodes} episodes; a noisy version cannot be tuned to a mixed rate")
+    if max_steps is None:
+        p90 = float(np.percentile(ok, 90))
+        max_steps = int(min(200, max(50, math.ceil(1.5 * p90 / 10) * 10)))
+        max_steps = math.ceil(max_steps / frame_skip) * frame_skip
+    log(f"{task}: expert {expert_rate:.0%} success, median {np.median(ok):.0f} steps -> cap {max_steps}")
+    return expert_rate, ok, max_steps
+
+
 def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float = 0.5,
                    band: tuple[float, float] = (0.3, 0.7), tolerance: float = 0.1, validate_tolerance: float = 0.15,
                    max_iters: int = 8, max_steps: int | None = None, mode: str = "fault",
@@ -88,86 +190,15 @@ def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float =
     started = time.time()
     env = MetaWorldEnv(task, cameras=(), max_steps=EXPERT_CAP, seed=seed)
     try:
-        expert_rate, expert_steps = _success_rate(env, ExpertPolicy(task), _seeds(seed, task, episodes, "expert"),
-                                                  EXPERT_CAP)
-        ok = [s for s in expert_steps if s is not None]
-        if expert_rate < band[1]:
-            raise RuntimeError(f"calibrate {task}: the scripted expert succeeds only {expert_rate:.0%} of "
-                               f"{episodes} episodes; a noisy version cannot be tuned to a mixed rate")
-        if max_steps is None:
-            p90 = float(np.percentile(ok, 90))
-            max_steps = int(min(200, max(50, math.ceil(1.5 * p90 / 10) * 10)))
-            max_steps = math.ceil(max_steps / frame_skip) * frame_skip
-        log(f"{task}: expert {expert_rate:.0%} success, median {np.median(ok):.0f} steps -> cap {max_steps}")
-
+        expert_rate, ok, max_steps = _expert_run(env, task, seed, episodes, band, max_steps, frame_skip, log)
+        run = _Calibration(task, env, target, band, tolerance, validate_tolerance, max_iters, max_steps, log)
         search_seeds = _seeds(seed, task, episodes, "search")
-        history: list[dict[str, Any]] = []
         if mode == "fault":
             base = {**FAULT_DEFAULTS, "fault_onset": int(round(FAULT_ONSET_FRACTION * float(np.median(ok))))}
         else:
             base = {"random_action_prob": 0.0, "noise_std": 0.0}
-
-        def measure(setting: dict[str, float], seeds: list[int], stage: str) -> float:
-            policy = NoisyExpertPolicy(task, **setting)
-            rate, _ = _success_rate(env, policy, seeds, max_steps)
-            history.append({"stage": stage, **{k: round(v, 6) for k, v in setting.items()},
-                            "success_rate": rate, "episodes": len(seeds)})
-            shown = " ".join(f"{k}={v:.4g}" for k, v in setting.items())
-            log(f"  {stage:9s} {shown}: {rate:.0%}")
-            return rate
-
-        def bisect(knob: str, lo: float, hi: float, fixed: dict[str, float]) -> tuple[dict[str, float], float]:
-            best = None
-            for _ in range(max_iters):
-                setting = {**fixed, knob: 0.5 * (lo + hi)}
-                rate = measure(setting, search_seeds, "search")
-                if best is None or abs(rate - target) < abs(best[1] - target):
-                    best = (setting, rate)
-                if abs(rate - target) <= tolerance:
-                    break
-                lo, hi = (setting[knob], hi) if rate > target else (lo, setting[knob])
-            assert best is not None
-            return best
-
-        if mode == "fault":
-            knob = "fault_prob"
-            setting, rate = bisect(knob, 0.0, 1.0, base)
-        else:
-            knob = "random_action_prob"
-            setting, rate = bisect(knob, 0.0, 1.0, base)
-            if rate > band[1]:
-                # Random actions alone do not break this task often enough: add Gaussian noise on top.
-                fixed = {**base, "random_action_prob": max(setting[knob], 0.9)}
-                knob = "noise_std"
-                setting, rate = bisect(knob, 0.0, 5.0, fixed)
-
-        validation_seeds = _seeds(seed, task, episodes, "validate")
-        pooled_n, pooled_wins = len(search_seeds), rate * len(search_seeds)
-        attempts = 4
-        for attempt in range(attempts):
-            seeds = validation_seeds if attempt == 0 else _seeds(seed, task, episodes, f"validate{attempt}")
-            measured = measure(setting, seeds, "validate")
-            # Ask for margin inside the band on all but the last try: a rate of 0.30 on 30 episodes is
-            # as likely to be 0.25 as 0.35 next time.
-            margin = validate_tolerance if attempt < attempts - 1 else max(target - band[0], band[1] - target)
-            if band[0] <= measured <= band[1] and abs(measured - target) <= margin:
-                validation_seeds = seeds
-                break
-            # Nudge the knob that was tuned last, using everything measured at this setting; every knob
-            # lowers success as it grows.
-            pooled_wins += measured * len(seeds)
-            pooled_n += len(seeds)
-            step = 0.5 * (pooled_wins / pooled_n - target)
-            if knob == "noise_std":  # unbounded above: scale it
-                value = max(0.0, setting[knob] * (1 + step))
-            else:  # a probability: shift it, at least a little when it is near 0
-                value = float(np.clip(setting[knob] + step * max(setting[knob], 0.05), 0.0, 1.0))
-            setting = {**setting, knob: value}
-            pooled_n, pooled_wins = 0, 0.0
-        else:
-            shown = ", ".join(f"{k}={v:.3f}" for k, v in setting.items())
-            raise RuntimeError(f"calibrate {task}: could not land the noisy expert's success in "
-                               f"[{band[0]}, {band[1]}] (last measured {measured:.0%} at {shown})")
+        knob, setting, rate = run.search(mode, base, search_seeds)
+        setting, measured, validation_seeds = run.validate(knob, setting, rate, search_seeds, seed, episodes)
     finally:
         env.close()
     return {
@@ -175,7 +206,7 @@ def calibrate_task(task: str, episodes: int = 30, seed: int = 0, target: float =
         **{k: (round(v, 6) if isinstance(v, float) else v) for k, v in setting.items()},
         "success_rate": measured, "episodes": len(validation_seeds), "validation_seeds": validation_seeds,
         "expert_success_rate": expert_rate, "expert_median_steps": float(np.median(ok)),
-        "expert_p90_steps": float(np.percentile(ok, 90)), "search": history,
+        "expert_p90_steps": float(np.percentile(ok, 90)), "search": run.history,
         "seconds": round(time.time() - started, 1),
     }
 

@@ -103,6 +103,61 @@ def _check_prediction(p: np.ndarray, expected: int, episode: Episode, what: str)
     return p
 
 
+def _score_demo(model: Any, demo: Episode, acc: _TaskAccumulator, every: int, max_curves: int) -> None:
+    """VOC on a demonstration's forward anchors and VROC on its reversed frames."""
+    n = demo.num_frames
+    forward_anchors = eval_anchors(n, every)
+    backward_anchors = reversed_anchors(n, every)
+    forward = _check_prediction(model.predict(demo, forward_anchors), len(forward_anchors), demo, "anchors")
+    backward = _check_prediction(model.predict(demo.reversed(), backward_anchors), len(backward_anchors),
+                                 demo, "reversed anchors")
+    acc.voc.append(metrics.voc(forward))
+    acc.vroc.append(metrics.vroc(backward))
+    if len(acc.demo_curves) < max_curves:
+        acc.demo_curves.append({"forward": forward.tolist(), "reversed": backward.tolist()})
+
+
+def _score_rollout(model: Any, rollout: Episode, acc: _TaskAccumulator, every: int, max_curves: int) -> None:
+    """A rollout's terminal prediction, its anchors' predictions for calibration and its TD residual."""
+    n = rollout.num_frames
+    p = _check_prediction(model.predict(rollout), n, rollout, "stored frames")
+    outcome = bool(rollout.success)
+    acc.terminal_preds.append(float(p[-1]))
+    acc.outcomes.append(outcome)
+    acc.rollout_names.append(rollout.name or rollout.meta.get("episode_id"))
+    anchors = np.unique(np.append(eval_anchors(n, every), n - 1))
+    acc.anchor_preds.append(p[anchors])
+    acc.anchor_outcomes.append(np.full(len(anchors), float(outcome)))
+    step = index_stride(int(model.stride), rollout.frame_skip)
+    if n > step:
+        diff = p[step:] - p[:-step]
+        acc.residual_sum += float(diff.sum())
+        acc.residual_count += len(diff)
+    curves = acc.success_curves if outcome else acc.failure_curves
+    if len(curves) < max_curves:
+        curves.append(p.tolist())
+
+
+def _averages(tasks: dict[str, dict[str, Any]]) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """The mean over every task, and over the tasks of each suite."""
+    metric_keys = ("voc", "vroc", "mse", "tau_a", "brier", "ece", "residual",
+                   *(key for key, *_ in metrics.MSE_PARTS))
+    count_keys = ("n_demos", "n_rollouts", "n_success", "n_failure",
+                  *(count_key for _, count_key, *_ in metrics.MSE_PARTS))
+
+    def average(names: list[str]) -> dict[str, Any]:
+        out: dict[str, Any] = {k: metrics.nanmean(tasks[n][k] for n in names) for k in metric_keys}
+        out.update({k: int(sum(tasks[n][k] for n in names)) for k in count_keys})
+        out["n_tasks"] = len(names)
+        return out
+
+    suite_names: dict[str, list[str]] = {}
+    for name, summary in tasks.items():
+        if summary["suite"]:
+            suite_names.setdefault(summary["suite"], []).append(name)
+    return average(list(tasks)), {s: {**average(names), "tasks": names} for s, names in suite_names.items()}
+
+
 def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], every: int = 5,
              suites: Mapping[str, str] | None = None, max_curves: int = 3, bins: int = 10,
              skip_failed_demos: bool = True) -> dict[str, Any]:
@@ -130,64 +185,22 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
         if skip_failed_demos and not demo.success:
             acc.failed_demos_skipped += 1
             continue
-        n = demo.num_frames
-        forward_anchors = eval_anchors(n, every)
-        backward_anchors = reversed_anchors(n, every)
-        forward = _check_prediction(model.predict(demo, forward_anchors), len(forward_anchors), demo, "anchors")
-        backward = _check_prediction(model.predict(demo.reversed(), backward_anchors), len(backward_anchors),
-                                     demo, "reversed anchors")
-        acc.voc.append(metrics.voc(forward))
-        acc.vroc.append(metrics.vroc(backward))
-        if len(acc.demo_curves) < max_curves:
-            acc.demo_curves.append({"forward": forward.tolist(), "reversed": backward.tolist()})
-
+        _score_demo(model, demo, acc, every, max_curves)
     for rollout in rollouts:
-        acc = acc_for(rollout)
-        n = rollout.num_frames
-        p = _check_prediction(model.predict(rollout), n, rollout, "stored frames")
-        outcome = bool(rollout.success)
-        acc.terminal_preds.append(float(p[-1]))
-        acc.outcomes.append(outcome)
-        acc.rollout_names.append(rollout.name or rollout.meta.get("episode_id"))
-        anchors = np.unique(np.append(eval_anchors(n, every), n - 1))
-        acc.anchor_preds.append(p[anchors])
-        acc.anchor_outcomes.append(np.full(len(anchors), float(outcome)))
-        step = index_stride(int(model.stride), rollout.frame_skip)
-        if n > step:
-            diff = p[step:] - p[:-step]
-            acc.residual_sum += float(diff.sum())
-            acc.residual_count += len(diff)
-        curves = acc.success_curves if outcome else acc.failure_curves
-        if len(curves) < max_curves:
-            curves.append(p.tolist())
-
+        _score_rollout(model, rollout, acc_for(rollout), every, max_curves)
     if not per_task:
         raise ValueError("evaluate: no demonstrations and no rollouts were given")
 
     tasks = {name: acc.summary(bins) for name, acc in per_task.items()}
-    metric_keys = ("voc", "vroc", "mse", "tau_a", "brier", "ece", "residual",
-                   *(key for key, *_ in metrics.MSE_PARTS))
-    count_keys = ("n_demos", "n_rollouts", "n_success", "n_failure",
-                  *(count_key for _, count_key, *_ in metrics.MSE_PARTS))
-
-    def average(names: list[str]) -> dict[str, Any]:
-        out: dict[str, Any] = {k: metrics.nanmean(tasks[n][k] for n in names) for k in metric_keys}
-        out.update({k: int(sum(tasks[n][k] for n in names)) for k in count_keys})
-        out["n_tasks"] = len(names)
-        return out
-
-    suite_names: dict[str, list[str]] = {}
-    for name, summary in tasks.items():
-        if summary["suite"]:
-            suite_names.setdefault(summary["suite"], []).append(name)
+    average, suite_averages = _averages(tasks)
     all_anchor_p = [p for acc in per_task.values() for p in acc.anchor_preds]
     all_anchor_o = [o for acc in per_task.values() for o in acc.anchor_outcomes]
     reliability = (metrics.reliability_curve(np.concatenate(all_anchor_p), np.concatenate(all_anchor_o), bins)
                    if all_anchor_p else None)
     return {
-        "average": average(list(tasks)),
+        "average": average,
         "tasks": tasks,
-        "suites": {s: {**average(names), "tasks": names} for s, names in suite_names.items()},
+        "suites": suite_averages,
         "reliability": reliability,
         "curves": {
             "rollouts": {n: {"success": a.success_curves, "failure": a.failure_curves}
@@ -195,9 +208,8 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
             "demos": {n: a.demo_curves for n, a in per_task.items() if a.demo_curves},
         },
         "terminal": {n: a.terminal_rows() for n, a in per_task.items() if a.terminal_preds},
-        "config": {"every": every, "bins": bins, "window": getattr(model, "window", None),
-                   "stride": getattr(model, "stride", None), "terminal_target": "hard outcome float(success)",
-                   "skip_failed_demos": skip_failed_demos},
+        "config": {"every": every, "bins": bins, "window": getattr(model, "window", None), "stride": model.stride,
+                   "terminal_target": "hard outcome float(success)", "skip_failed_demos": skip_failed_demos},
     }
 
 

@@ -54,7 +54,7 @@ import dataclasses
 import json
 import os
 import shutil
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -606,140 +606,207 @@ def write_lerobot(episodes: Iterable[Episode], root: str | os.PathLike, fps: int
     temporary directory beside ``root`` and renamed into place once complete: on any error nothing is left.
     """
     root = Path(root).resolve()
+    _check_write_options(root, overwrite, version, images, chunks_size, data_files_size_in_mb,
+                         video_files_size_in_mb, fps)
+    v21 = version == "2.1"
+    first, iterator = _first_episode(episodes)
+    fps = _dataset_fps(first, fps)
+    encoder = video_encoder(vcodec) if first.image_keys and images == "video" else None
+    schema = _Schema(first, key_map, actions, fps, encoder or "libx264", pix_fmt, images)
+
+    tmp = _fresh_tmp(root)
+    # v2.1 files hold one episode each: a size limit of 0 starts a new file for every episode.
+    data = _ParquetFiles(tmp, DATA_PATH_V21 if v21 else DATA_PATH, 0 if v21 else data_files_size_in_mb, chunks_size)
+    meta_files = _ParquetFiles(tmp, EPISODES_PATH, data_files_size_in_mb, chunks_size, batch=256)
+    videos = {key: _VideoFiles(tmp, schema.names[key], shape[:2], fps, encoder or "", schema.pix_fmt[key], crf, gop,
+                               0 if v21 else video_files_size_in_mb, chunks_size,
+                               VIDEO_PATH_V21 if v21 else VIDEO_PATH)
+              for key, shape in schema.images.items() if images == "video"}
+    written = _Written({name: [] for name in schema.features})
+    try:
+        pa = require("pyarrow")
+        av = require("av") if videos else None
+        for index, episode in enumerate(_chain(first, iterator)):
+            schema.check(index, episode)
+            _write_episode(written, schema, index, episode, data, meta_files, videos, v21, fps, pa, av)
+        for files in (data, meta_files, *videos.values()):
+            files.close()
+        mark_features(schema.features, written.frame_skips)
+        info = _dataset_info(v21, schema, written.count, written.frames, len(written.tasks), len(videos), fps,
+                             robot_type, chunks_size, data_files_size_in_mb, video_files_size_in_mb)
+        _write_meta(tmp, v21, info, written.tasks, written.jsonl, written.stats)
+        _replace_dir(tmp, root)
+    finally:
+        for files in (*videos.values(), data, meta_files):
+            files.abandon()
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    count, frames, tasks, left_out = written.count, written.frames, written.tasks, written.left_out
+    return ExportSummary(root=root, episodes=count, frames=frames, tasks=len(tasks),
+                         video_keys=[schema.names[k] for k in videos],
+                         vector_keys=[schema.names[k] for k in schema.vectors], actions=schema.actions,
+                         actions_left_out=left_out, encoder=encoder)
+
+
+@dataclasses.dataclass
+class _Written:
+    """What :func:`write_lerobot` has written so far."""
+
+    stats: dict[str, list[dict[str, np.ndarray]]]
+    """Per feature, each episode's stats (aggregated into meta/stats.json at the end)."""
+    jsonl: dict[str, list[str]] = dataclasses.field(
+        default_factory=lambda: {"episodes.jsonl": [], "episodes_stats.jsonl": []})
+    tasks: dict[str, int] = dataclasses.field(default_factory=dict)
+    frames: int = 0
+    count: int = 0
+    left_out: int = 0
+    """Episodes whose actions were not written."""
+    frame_skips: set[int] = dataclasses.field(default_factory=set)
+    """Every frame_skip written, for the features' evta marker."""
+
+
+def _write_episode(written: _Written, schema: _Schema, index: int, episode: Episode, data: _ParquetFiles,
+                   meta_files: _ParquetFiles, videos: dict[str, _VideoFiles], v21: bool, fps: int, pa: Any,
+                   av: Any) -> None:
+    """One episode's frames (data file, videos) and its row of the episodes table."""
+    written.left_out += int(not schema.actions and episode.actions is not None)
+    task_index = written.tasks.setdefault(episode.task, len(written.tasks))
+    table, values = _frames_table(schema, episode, index, written.frames, task_index, fps)
+    chunk, file = data.place(table.nbytes)
+    data.append(table)
+    row, ep_stats = _episode_row(schema, episode, index, written.frames, (chunk, file), videos, values, av)
+    for name in schema.features:
+        written.stats[name].append(ep_stats[name])
+    written.frame_skips.add(int(episode.frame_skip))
+    if v21:
+        _add_v21_rows(written.jsonl, row, ep_stats, index, schema)
+    else:
+        # meta/episodes/{chunk,file}_index: the file this row lands in (placed before it is written).
+        m_chunk, m_file = meta_files.place(pa.Table.from_pylist([row]).nbytes)
+        row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = m_chunk, m_file
+        meta_files.append(pa.Table.from_pylist([_reorder(row)]))
+    written.frames += episode.num_frames
+    written.count += 1
+
+
+def _check_write_options(root: Path, overwrite: bool, version: str, images: str, chunks_size: int,
+                         data_files_size_in_mb: float, video_files_size_in_mb: float, fps: int | None) -> None:
     if root.exists() and not (root.is_dir() and not any(root.iterdir())) and not overwrite:
         raise ExportError(f"{root}: already exists; choose a new directory or pass overwrite=True (--overwrite)")
     if version not in VERSIONS:
         raise ValueError(f"version {version!r}: expected one of {VERSIONS}")
     if images not in ("video", "parquet"):
         raise ValueError(f"images {images!r}: expected 'video' or 'parquet'")
-    v21 = version == "2.1"
     if int(chunks_size) < 1 or data_files_size_in_mb <= 0 or video_files_size_in_mb <= 0:
         raise ValueError("chunks_size, data_files_size_in_mb and video_files_size_in_mb must be positive")
     if fps is not None and (int(fps) != fps or fps <= 0):
         raise ValueError(f"fps must be a positive whole number (LeRobot stores an integer), got {fps!r}")
+
+
+def _first_episode(episodes: Iterable[Episode]) -> tuple[Episode, Iterator[Episode]]:
     iterator = iter(episodes)
     first = next(iterator, None)
     if first is None:
         raise ExportError("no episodes to export; nothing was written")
-    if fps is None:
-        meta_fps = first.meta.get("fps")
-        fps = int(meta_fps) if isinstance(meta_fps, (int, float)) and not isinstance(meta_fps, bool) and \
-            meta_fps > 0 and float(meta_fps).is_integer() else DEFAULT_FPS
-    fps = int(fps)
-    encoder = video_encoder(vcodec) if first.image_keys and images == "video" else None
-    schema = _Schema(first, key_map, actions, fps, encoder or "libx264", pix_fmt, images)
+    return first, iterator
 
+
+def _fresh_tmp(root: Path) -> Path:
+    """An empty temporary directory beside ``root``, where the dataset is assembled."""
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = root.with_name(f".{root.name}.tmp-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    # v2.1 files hold one episode each: a size limit of 0 starts a new file for every episode.
-    data = _ParquetFiles(tmp, DATA_PATH_V21 if v21 else DATA_PATH, 0 if v21 else data_files_size_in_mb, chunks_size)
-    meta_files = _ParquetFiles(tmp, EPISODES_PATH, data_files_size_in_mb, chunks_size, batch=256)
-    videos = {key: _VideoFiles(tmp, schema.names[key], shape[:2], fps, encoder or "", schema.pix_fmt[key], crf, gop,
-                               0 if v21 else video_files_size_in_mb, chunks_size,
-                               VIDEO_PATH_V21 if v21 else VIDEO_PATH) for key, shape in schema.images.items()
-              if images == "video"}
-    jsonl: dict[str, list[str]] = {"episodes.jsonl": [], "episodes_stats.jsonl": []}
-    tasks: dict[str, int] = {}
-    stats: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in schema.features}
-    frames = count = left_out = 0
-    frame_skips: set[int] = set()
-    try:
-        pa = require("pyarrow")
-        av = require("av") if videos else None
-        for index, episode in enumerate(_chain(first, iterator)):
-            if not schema.actions and episode.actions is not None:
-                left_out += 1
-            schema.check(index, episode)
-            task_index = tasks.setdefault(episode.task, len(tasks))
-            table, values = _frames_table(schema, episode, index, frames, task_index, fps)
-            chunk, file = data.place(table.nbytes)
-            data.append(table)
-            row: dict[str, Any] = {"episode_index": index, "tasks": [episode.task], "length": episode.num_frames,
-                                   "data/chunk_index": chunk, "data/file_index": file,
-                                   "dataset_from_index": frames, "dataset_to_index": frames + episode.num_frames}
-            ep_stats: dict[str, dict[str, np.ndarray]] = {}
-            for key in schema.images:
-                frames_in = episode.observations[key]
-                ep_stats[schema.names[key]] = image_stats(frames_in[_sample_indices(len(frames_in))])
-            for key, writer in videos.items():
-                name = schema.names[key]
-                frames_in = episode.observations[key]
-                try:
-                    v_chunk, v_file, start, stop = writer.append(frames_in)
-                except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
-                    raise ExportError(f"{label(index, episode)}: field 'observations[{key!r}]': the {writer.encoder} "
-                                      f"encoder failed ({exc})") from exc
-                row.update({f"videos/{name}/chunk_index": v_chunk, f"videos/{name}/file_index": v_file,
-                            f"videos/{name}/from_timestamp": float(start), f"videos/{name}/to_timestamp": float(stop)})
-            for name, array in values.items():
-                ep_stats[name] = feature_stats(array)
-            for name in schema.features:
-                stats[name].append(ep_stats[name])
-                for stat, value in ep_stats[name].items():
-                    row[f"stats/{name}/{stat}"] = value.tolist()
-            row.update({EVTA_SUCCESS: bool(episode.success), EVTA_TARGET: float(episode.target),
-                        EVTA_FRAME_SKIP: int(episode.frame_skip), EVTA_NAME: episode.name or "",
-                        EVTA_META: json.dumps(episode.meta, default=str, sort_keys=True),
-                        EVTA_ACTION_STEPS: len(episode.actions) if schema.actions else 0})
-            frame_skips.add(int(episode.frame_skip))
-            if v21:
-                jsonl["episodes.jsonl"].append(json.dumps({k: v for k, v in row.items() if not k.startswith(
-                    ("stats/", "data/", "videos/", "dataset_"))}))
-                jsonl["episodes_stats.jsonl"].append(json.dumps({"episode_index": index, "stats": {
-                    name: {k: ep_stats[name][k].tolist() for k in V21_STAT_KEYS} for name in schema.features}}))
-                frames += episode.num_frames
-                count += 1
-                continue
-            # meta/episodes/{chunk,file}_index: the file this row lands in (placed before it is written).
-            probe = pa.Table.from_pylist([row])
-            m_chunk, m_file = meta_files.place(probe.nbytes)
-            row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = m_chunk, m_file
-            meta_files.append(pa.Table.from_pylist([_reorder(row)]))
-            frames += episode.num_frames
-            count += 1
-        data.close()
-        meta_files.close()
-        for writer in videos.values():
-            writer.close()
-        mark_features(schema.features, frame_skips)
-        if v21:
-            info = {"codebase_version": "v2.1", "robot_type": robot_type, "total_episodes": count,
-                    "total_frames": frames, "total_tasks": len(tasks), "total_videos": count * len(videos),
-                    "total_chunks": (count - 1) // int(chunks_size) + 1, "chunks_size": int(chunks_size),
-                    "fps": fps, "splits": {"train": f"0:{count}"}, "data_path": DATA_PATH_V21,
-                    "video_path": VIDEO_PATH_V21 if videos else None, "features": schema.features}
-            jsonl["tasks.jsonl"] = [json.dumps({"task_index": i, "task": t}) for t, i in tasks.items()]
-            (tmp / "meta").mkdir(exist_ok=True)
-            for name, lines in jsonl.items():
-                (tmp / "meta" / name).write_text("".join(line + "\n" for line in lines))
-        else:
-            info = {
-                "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": count,
-                "total_frames": frames, "total_tasks": len(tasks), "chunks_size": int(chunks_size),
-                "data_files_size_in_mb": data_files_size_in_mb, "video_files_size_in_mb": video_files_size_in_mb,
-                "fps": fps, "splits": {"train": f"0:{count}"}, "data_path": DATA_PATH,
-                "video_path": VIDEO_PATH if videos else None, "features": schema.features,
-            }
-            pq = require("pyarrow.parquet")
-            pq.write_table(tasks_table(list(tasks)), tmp / "meta" / "tasks.parquet")
-        (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
-        dataset_stats = {name: aggregate_stats(per) for name, per in stats.items()}
-        (tmp / "meta" / "stats.json").write_text(json.dumps(_jsonable(dataset_stats), indent=4) + "\n")
-        _replace_dir(tmp, root)
-    finally:
-        for writer in videos.values():
-            writer.abandon()
-        for files in (data, meta_files):
-            files.abandon()
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return ExportSummary(root=root, episodes=count, frames=frames, tasks=len(tasks),
-                         video_keys=[schema.names[k] for k in videos],
-                         vector_keys=[schema.names[k] for k in schema.vectors], actions=schema.actions,
-                         actions_left_out=left_out, encoder=encoder)
+    return tmp
+
+
+def _dataset_fps(first: Episode, fps: int | None) -> int:
+    """``fps`` as given, else the first episode's ``meta["fps"]`` when it is a whole number, else the default."""
+    if fps is None:
+        meta_fps = first.meta.get("fps")
+        fps = int(meta_fps) if isinstance(meta_fps, (int, float)) and not isinstance(meta_fps, bool) and \
+            meta_fps > 0 and float(meta_fps).is_integer() else DEFAULT_FPS
+    return int(fps)
+
+
+def _episode_row(schema: _Schema, episode: Episode, index: int, frames: int, data_file: tuple[int, int],
+                 videos: dict[str, _VideoFiles], values: dict[str, np.ndarray],
+                 av: Any) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]]:
+    """One episode's row of the episodes table (its videos appended on the way) and its feature stats."""
+    chunk, file = data_file
+    row: dict[str, Any] = {"episode_index": index, "tasks": [episode.task], "length": episode.num_frames,
+                           "data/chunk_index": chunk, "data/file_index": file,
+                           "dataset_from_index": frames, "dataset_to_index": frames + episode.num_frames}
+    ep_stats: dict[str, dict[str, np.ndarray]] = {}
+    for key in schema.images:
+        frames_in = episode.observations[key]
+        ep_stats[schema.names[key]] = image_stats(frames_in[_sample_indices(len(frames_in))])
+    for key, writer in videos.items():
+        name = schema.names[key]
+        frames_in = episode.observations[key]
+        try:
+            v_chunk, v_file, start, stop = writer.append(frames_in)
+        except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
+            raise ExportError(f"{label(index, episode)}: field 'observations[{key!r}]': the {writer.encoder} "
+                              f"encoder failed ({exc})") from exc
+        row.update({f"videos/{name}/chunk_index": v_chunk, f"videos/{name}/file_index": v_file,
+                    f"videos/{name}/from_timestamp": float(start), f"videos/{name}/to_timestamp": float(stop)})
+    for name, array in values.items():
+        ep_stats[name] = feature_stats(array)
+    for name in schema.features:
+        for stat, value in ep_stats[name].items():
+            row[f"stats/{name}/{stat}"] = value.tolist()
+    row.update({EVTA_SUCCESS: bool(episode.success), EVTA_TARGET: float(episode.target),
+                EVTA_FRAME_SKIP: int(episode.frame_skip), EVTA_NAME: episode.name or "",
+                EVTA_META: json.dumps(episode.meta, default=str, sort_keys=True),
+                EVTA_ACTION_STEPS: len(episode.actions) if schema.actions else 0})
+    return row, ep_stats
+
+
+def _add_v21_rows(jsonl: dict[str, list[str]], row: dict[str, Any], ep_stats: dict[str, dict[str, np.ndarray]],
+                  index: int, schema: _Schema) -> None:
+    """A v2.1 dataset's ``episodes.jsonl`` and ``episodes_stats.jsonl`` lines of one episode."""
+    jsonl["episodes.jsonl"].append(json.dumps({k: v for k, v in row.items() if not k.startswith(
+        ("stats/", "data/", "videos/", "dataset_"))}))
+    jsonl["episodes_stats.jsonl"].append(json.dumps({"episode_index": index, "stats": {
+        name: {k: ep_stats[name][k].tolist() for k in V21_STAT_KEYS} for name in schema.features}}))
+
+
+def _dataset_info(v21: bool, schema: _Schema, count: int, frames: int, n_tasks: int, videos: int, fps: int,
+                  robot_type: str | None, chunks_size: int, data_files_size_in_mb: float,
+                  video_files_size_in_mb: float) -> dict[str, Any]:
+    """``meta/info.json`` of a v2.1 or v3.0 dataset."""
+    if v21:
+        return {"codebase_version": "v2.1", "robot_type": robot_type, "total_episodes": count,
+                "total_frames": frames, "total_tasks": n_tasks,
+                "total_videos": count * videos,
+                "total_chunks": (count - 1) // int(chunks_size) + 1, "chunks_size": int(chunks_size),
+                "fps": fps, "splits": {"train": f"0:{count}"}, "data_path": DATA_PATH_V21,
+                "video_path": VIDEO_PATH_V21 if videos else None, "features": schema.features}
+    return {
+        "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": count,
+        "total_frames": frames, "total_tasks": n_tasks, "chunks_size": int(chunks_size),
+        "data_files_size_in_mb": data_files_size_in_mb, "video_files_size_in_mb": video_files_size_in_mb,
+        "fps": fps, "splits": {"train": f"0:{count}"}, "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH if videos else None, "features": schema.features,
+    }
+
+
+def _write_meta(tmp: Path, v21: bool, info: dict[str, Any], tasks: dict[str, int], jsonl: dict[str, list[str]],
+                stats: dict[str, list[dict[str, np.ndarray]]]) -> None:
+    """The ``meta/`` files besides the episodes table: tasks, info.json, stats.json (and v2.1's jsonl files)."""
+    if v21:
+        jsonl["tasks.jsonl"] = [json.dumps({"task_index": i, "task": t}) for t, i in tasks.items()]
+        (tmp / "meta").mkdir(exist_ok=True)
+        for name, lines in jsonl.items():
+            (tmp / "meta" / name).write_text("".join(line + "\n" for line in lines))
+    else:
+        pq = require("pyarrow.parquet")
+        pq.write_table(tasks_table(list(tasks)), tmp / "meta" / "tasks.parquet")
+    (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
+    dataset_stats = {name: aggregate_stats(per) for name, per in stats.items()}
+    (tmp / "meta" / "stats.json").write_text(json.dumps(_jsonable(dataset_stats), indent=4) + "\n")
 
 
 def _chain(first: Episode, rest: Iterable[Episode]) -> Iterable[Episode]:
