@@ -170,7 +170,7 @@ def _wrong_state_dim(tmp, good):
 
 
 def _train_mixed_sizes(tmp, good):
-    from evta.training.loop import TrainConfig, train
+    from evta.training import TrainConfig, train
 
     obs = observations(seed=1)
     obs["cam"] = np.zeros((6, 24, 24, 3), np.uint8)
@@ -180,7 +180,7 @@ def _train_mixed_sizes(tmp, good):
 
 
 def _train_missing_camera(tmp, good):
-    from evta.training.loop import TrainConfig, train
+    from evta.training import TrainConfig, train
 
     obs = observations(seed=1)
     obs["front"] = obs.pop("cam")
@@ -249,7 +249,7 @@ def _unreadable_marker(tmp, good):
 
 
 def _train_on_corrupt_store(tmp, good):
-    from evta.training.loop import TrainConfig, train
+    from evta.training import TrainConfig, train
 
     store = copy_of(good["store"], tmp / "s")
     path = store / "episodes" / "000002.npz"
@@ -259,7 +259,7 @@ def _train_on_corrupt_store(tmp, good):
 
 
 def _train_state_only_default_set(tmp, good):
-    from evta.training.loop import TrainConfig, train
+    from evta.training import TrainConfig, train
 
     eps = [episode(0, observations={"state": observations()["state"]})]
     cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False)
@@ -267,7 +267,7 @@ def _train_state_only_default_set(tmp, good):
 
 
 def _train_store_without_proprio(tmp, good):
-    from evta.training.loop import TrainConfig, train
+    from evta.training import TrainConfig, train
 
     cfg = TrainConfig(epochs=1, text_encoder="hash", d_model=16, n_layers=1, progress_bar=False)
     return (lambda: train(open_store(good["store"]), cfg)), [good["store"]]

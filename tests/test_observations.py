@@ -21,7 +21,7 @@ from evta.data.observations import (  # noqa: E402
 )
 from evta.models.base import CheckpointError  # noqa: E402
 from evta.models.reward_model import ModelConfig, RewardModel  # noqa: E402
-from evta.training.loop import TrainConfig, train  # noqa: E402
+from evta.training import TrainConfig, train  # noqa: E402
 
 H = 16
 CAMERAS = ["corner", "gripperPOV"]
