@@ -81,3 +81,20 @@ def test_grpo_history_counts_all_failure_groups():
     expected = [np.mean([not any(g) for g in seen[i:i + 2]]) for i in range(0, len(seen), 2)]
     assert [row["all_failure_fraction"] for row in history] == pytest.approx(expected)
     assert len(history) == 2
+
+
+def test_failure_ordering_by_hand():
+    from evta.rl.starts import failure_ordering
+
+    eps = [_ep(0, False, 0.30), _ep(0, False, 0.20), _ep(0, False, 0.10), _ep(0, True, 0.0),  # ordered: rho 1
+           _ep(1, False, 0.10), _ep(1, False, 0.30),                                           # reversed: rho -1
+           _ep(2, False, 0.1000), _ep(2, False, 0.1001)]                                       # within 1 cm: skipped
+    # returns grow as the object ends closer in group 0, shrink in group 1
+    returns = [-3.0, -2.0, -1.0, 0.0, -1.0, -0.5, -2.0, -1.0]
+    out = failure_ordering(eps, returns)
+    assert out["groups"] == 2 and out["value"] == pytest.approx(0.0)
+    flat = failure_ordering(eps, [-1.0] * len(eps))  # one return for every failure: 0, not missing
+    assert flat["value"] == 0.0 and flat["groups"] == 2
+    only0 = failure_ordering(eps[:4], returns[:4])
+    assert only0["value"] == pytest.approx(1.0)
+    assert failure_ordering(eps[6:], returns[6:]) == {"value": None, "groups": 0}

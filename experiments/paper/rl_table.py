@@ -59,7 +59,8 @@ from evta.rl.reward import REWARDS
 
 MODEL_METHOD = {"mc": "mc", "progress": "progress", "evta": "td", "evta_soft": "td"}
 CAMERAS = ("corner", "gripperPOV")
-GATE_SEED, RM_SEED, DEMO_SEED = 4_000_000, 3_000_000, 5_000_000
+GATE_SEED, RM_SEED, DEMO_SEED, RM_BC_SEED = 4_000_000, 3_000_000, 5_000_000, 6_000_000
+BC_LAYOUT_SEED = 3000  # MT1 construction seed of the BC policy's reward-data layouts
 REFERENCE = "evta"
 
 
@@ -106,7 +107,9 @@ def task_root(args: argparse.Namespace, task: str) -> Path:
 
 
 def obs_root(args: argparse.Namespace, task: str, obs_set: str) -> Path:
-    return task_root(args, task) / f"obs-{obs_set}"
+    """A task's gate set, reward data and models for one start, observation set and reward-data mix."""
+    data = "" if args.rm_data == "start" else f"-rm{args.rm_data.replace('+', '')}{args.rm_bc_rollouts}"
+    return task_root(args, task) / f"obs-{obs_set}{start_tag(args, task)}{data}"
 
 
 def base_cell(args: argparse.Namespace, task: str):
@@ -137,7 +140,7 @@ def bc_dir(args: argparse.Namespace, task: str) -> Path:
 
 # ----------------------------------------------------------------------------------- rollout sets
 def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ...], first_seed: int, groups: int,
-                     group_size: int, max_steps: int) -> list:
+                     group_size: int, max_steps: int, layouts: str = "mt1") -> list:
     """``groups`` layouts × ``group_size`` stochastic rollouts, kept in a store (resumed by count).
 
     Rollout ``k`` of layout seed ``s`` draws its noise from a generator seeded ``s·1000 + k`` (as GRPO),
@@ -151,7 +154,7 @@ def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ..
     store = EpisodeStore(store_path)
     total = groups * group_size
     if len(store) < total:
-        env = make_task_env(task, cameras=cameras, max_steps=max_steps)
+        env = make_task_env(task, cameras=cameras, max_steps=max_steps, layouts=layouts)
         gen = torch.Generator()
         for n in range(len(store), total):
             seed, k = first_seed + n // group_size, n % group_size
@@ -162,15 +165,40 @@ def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ..
     return [store[i] for i in range(total)]
 
 
+def bc_policy_rollouts(store_path: Path, task: str, args: argparse.Namespace, cameras: tuple[str, ...]) -> list:
+    """``--rm-bc-rollouts`` rollouts of the task's calibrated BC policy (``--rm-bc-schedule``; 35–65 % success,
+    cloned from other demos than the start), on MT1's layouts of construction seed ``BC_LAYOUT_SEED``, episode
+    seeds from ``RM_BC_SEED`` (resumed by count)."""
+    from evta.data.store import EpisodeStore
+    from evta.envs.bc import bc_entry, make_bc_policy
+    from evta.envs.policies import rollout
+    from evta.rl.run import make_task_env
+
+    store = EpisodeStore(store_path)
+    if len(store) < args.rm_bc_rollouts:
+        entry = bc_entry(task, args.rm_bc_schedule)
+        policy = make_bc_policy(task, args.rm_bc_schedule)
+        env = make_task_env(task, cameras=cameras, max_steps=entry.max_steps, layout_seed=BC_LAYOUT_SEED)
+        for n in range(len(store), args.rm_bc_rollouts):
+            episode = rollout(env, policy, seed=RM_BC_SEED + n)
+            store.append(episode, source="rollout", policy=policy.name, seed=RM_BC_SEED + n, **policy.params())
+        env.close()
+    return [store[i] for i in range(args.rm_bc_rollouts)]
+
+
 # ----------------------------------------------------------------------------------- reward quality
 def reward_quality(spec, episodes: list, max_steps: int) -> dict[str, Any]:
     """How a reward reads the gate set (:func:`evta.eval.quality.reward_quality`, groups by layout seed): the
     within-group ranking of its episode returns and, for model rewards, the terminal quality."""
     from evta.eval.quality import reward_quality as quality
+    from evta.rl.starts import failure_ordering
 
-    q = quality(episodes, spec.model, episode_return=lambda ep: float(np.sum(spec.episode(ep))),
-                group_of=lambda ep: ep.meta["seed"])
-    out: dict[str, Any] = {"group_tau_a": q.get("group_tau_a_return"), "group_tau_a_groups": q["group_tau_a_groups"]}
+    returns = [float(np.sum(spec.episode(ep))) for ep in episodes]
+    by_episode = dict(zip(map(id, episodes), returns))
+    q = quality(episodes, spec.model, episode_return=lambda ep: by_episode[id(ep)], group_of=lambda ep: ep.meta["seed"])
+    order = failure_ordering(episodes, returns)
+    out: dict[str, Any] = {"group_tau_a": q.get("group_tau_a_return"), "group_tau_a_groups": q["group_tau_a_groups"],
+                           "failure_ordering": order["value"], "failure_ordering_groups": order["groups"]}
     if "group_closeness_groups" in q:
         out.update(group_closeness_spearman=q["group_closeness_spearman_return"],
                    group_closeness_groups=q["group_closeness_groups"])
@@ -190,7 +218,7 @@ def mixed_fraction(episodes: list) -> dict[str, Any]:
 
 def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argparse.Namespace) -> dict[str, Any]:
     from evta.models.factory import load_model
-    from evta.training.loop import TrainConfig, train
+    from evta.training import TrainConfig, train
 
     log_path = out.parent / f"{out.name}.train.json"  # written after the model: its presence means done
     method = MODEL_METHOD[reward]
@@ -228,6 +256,7 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespac
     from evta.rl.bc import collect_demos
     from evta.rl.reward import RewardSpec
     from evta.rl.run import load_or_train_bc
+    from evta.rl.starts import group_statistics
     from evta.training.augment import soft_target_episodes
 
     torch.set_num_threads(1)
@@ -241,10 +270,11 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespac
     cameras = () if obs_set == "privileged" else CAMERAS
     t0 = time.time()
     gate = grouped_rollouts(root / "gate", task, explore, cameras, GATE_SEED, args.gate_groups, args.group_size,
-                            args.max_steps)
+                            args.max_steps, layouts=args.eval_layouts)  # held out with the evaluation
     info: dict[str, Any] = {"task": task, "obs_set": obs_set, "sigma": args.sigma,
                             "bc_success": bc_meta["eval"]["success_rate"], "bc_num_demos": bc_meta["key"]["num_demos"],
-                            **mixed_fraction(gate), "gate_threshold": args.gate, "rewards": {}}
+                            **mixed_fraction(gate), "gate_layouts": args.eval_layouts, "gate_threshold": args.gate,
+                            "gate_statistics": group_statistics(gate), "rewards": {}}
     log(f"{task} [{obs_set}]: BC {info['bc_success']:.2f}, at sigma {args.sigma} stochastic success "
         f"{info['stochastic_success']:.2f}, mixed groups {info['mixed_fraction']:.2f} ({time.time() - t0:.0f} s)")
     model_rewards = [r for r in rewards if r in MODEL_METHOD]
@@ -253,6 +283,12 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespac
                                     args.group_size, args.max_steps)
         info["rm_rollouts"] = len(rollouts)
         info["rm_rollout_success"] = float(np.mean([ep.success for ep in rollouts]))
+        if args.rm_data == "bc+start":  # the calibrated BC policy's rollouts beside the start's own
+            bc_rollouts = bc_policy_rollouts(root / "rm_bc_rollouts", task, args, cameras)
+            info.update(rm_bc_rollouts=len(bc_rollouts),
+                        rm_bc_rollout_success=float(np.mean([ep.success for ep in bc_rollouts])))
+            rollouts = bc_rollouts + rollouts
+        info["rm_data"] = args.rm_data
     for reward in rewards:
         model_dir = None
         entry: dict[str, Any] = {}
@@ -275,7 +311,9 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespac
                           obs_set if model_dir else None)
         entry.update(reward_quality(spec, gate, args.max_steps))
         if "heldout_tau_a" in entry:
-            entry["gate_pass"] = bool(entry["heldout_tau_a"] >= args.gate)
+            order = entry.get("failure_ordering")
+            entry["gate_pass"] = bool(entry["heldout_tau_a"] >= args.gate and (
+                args.gate_ordering is None or (order is not None and order >= args.gate_ordering)))
         info["rewards"][reward] = entry
         log(f"{task} [{obs_set}] {reward}: " + ", ".join(
             f"{k} {v:.2f}" for k, v in entry.items() if isinstance(v, float) and k != "seconds"))
@@ -330,7 +368,7 @@ def run_jobs(jobs: list[tuple[str, tuple]], workers: int,
              on_done: Callable[[], None] = lambda: None) -> dict[tuple, Any]:
     """Run ``(kind, args)`` jobs on ``workers`` processes; a failed job is logged, the others go on;
     ``on_done`` is called after each job."""
-    funcs = {"prepare": prepare, "cell": run_one_cell}
+    funcs = {"prepare": prepare, "cell": run_one_cell, "scan": scan_task}
     results: dict[tuple, Any] = {}
     if not jobs:
         return results
@@ -432,13 +470,36 @@ def fmt(v: float | None, digits: int = 2) -> str:
     return "—" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
+def gate_markdown(prepared: dict[tuple, Any]) -> str:
+    """Each reward's quality on its task's gate set (held-out rollouts of the start at the RL σ, grouped by
+    layout): terminal τ_a and MSE, the within-group ranking by outcome and the ordering of failures by closeness."""
+    lines = ["Reward quality on the gate set (the start's rollouts at the RL σ, grouped by layout; failure ordering: "
+             "Spearman of the return with the closeness among a group's failures, over the groups whose failures "
+             "differ by ≥ 1 cm):", "",
+             "| task | obs set | reward | held-out τ_a | held-out MSE | within-group τ_a | failure ordering | "
+             "epochs (best / run / cap) | gate |", "|---" * 9 + "|"]
+    for (task, obs_set), prep in sorted(prepared.items()):
+        for reward, e in prep.get("rewards", {}).items():
+            epochs = (f"{e['best_epoch']} / {e['epochs_run']} / {e['epoch_cap']}" if e.get("epochs_run") is not None
+                      else "—")
+            gate = {True: "pass", False: "**missed**", None: "—"}[e.get("gate_pass")]
+            order = e.get("failure_ordering", e.get("group_closeness_spearman"))
+            groups = e.get("failure_ordering_groups", e.get("group_closeness_groups", 0))
+            lines.append(f"| {task} | {obs_set} | {reward} | {fmt(e.get('heldout_tau_a'))} | {fmt(e.get('heldout_mse'), 3)} | "
+                         f"{fmt(e.get('group_tau_a'))} (n={e.get('group_tau_a_groups', 0)}) | "
+                         f"{fmt(order)} (n={groups}) | {epochs} | {gate} |")
+    return "\n".join(lines)
+
+
 def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[tuple, Any], extra: dict[str, Any],
              tasks: list[str], rewards: list[str], meta: dict[str, Any]) -> str:
     cols = ["bc", *rewards]
     lines = [f"Success after {args.episodes} interaction episodes of {algorithm(args).describe()} "
              f"from the few-shot BC start explored at σ {args.sigma}; {args.eval_episodes} fixed evaluation episodes "
-             f"per policy (deterministic actions); mean ± std over seeds {args.seeds}. Reward models read "
-             f"`{args.obs_set}`. † = reward model missed the gate (held-out τ_a < {args.gate}).", "",
+             f"per policy (deterministic actions, {args.eval_layouts} layouts); mean ± std over seeds {args.seeds}. "
+             f"Reward models read `{args.obs_set}`, trained on {args.rm_data} rollouts. † = reward model missed the "
+             f"gate (held-out τ_a < {args.gate}"
+             + ("" if args.gate_ordering is None else f" or failure ordering < {args.gate_ordering}") + ").", "",
              "| task | mixed groups | " + " | ".join(cols) + " |", "|---" * (len(cols) + 2) + "|"]
     for task in tasks:
         prep = prepared.get((task, args.obs_set), {})
@@ -465,18 +526,7 @@ def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[t
             lines.append(f"| {other} | {v['n']} | {v['mean']:+.3f} | [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}] | "
                          f"{v['wins']} / {v['ties']} / {v['losses']} | {fmt_p(v['p'])} | {fmt_p(v['p_holm'])} | "
                          f"{'yes' if v['significant'] else 'no'} |")
-    lines += ["", "Reward quality on the gate set (the BC start's rollouts at the RL σ, grouped by layout):", "",
-              "| task | obs set | reward | held-out τ_a | held-out MSE | within-group τ_a | closeness ρ (failures) | "
-              "epochs (best / run / cap) | gate |", "|---" * 9 + "|"]
-    for (task, obs_set), prep in sorted(prepared.items()):
-        for reward, e in prep.get("rewards", {}).items():
-            epochs = (f"{e['best_epoch']} / {e['epochs_run']} / {e['epoch_cap']}" if e.get("epochs_run") is not None
-                      else "—")
-            gate = {True: "pass", False: "**missed**", None: "—"}[e.get("gate_pass")]
-            lines.append(f"| {task} | {obs_set} | {reward} | {fmt(e.get('heldout_tau_a'))} | {fmt(e.get('heldout_mse'), 3)} | "
-                         f"{fmt(e.get('group_tau_a'))} (n={e.get('group_tau_a_groups', 0)}) | "
-                         f"{fmt(e.get('group_closeness_spearman'))} (n={e.get('group_closeness_groups', 0)}) | "
-                         f"{epochs} | {gate} |")
+    lines += ["", gate_markdown(prepared)]
     if extra:
         lines += ["", f"Reward models reading `{extra['obs_set']}` on {extra['task']} (same seeds, same rollouts):", "",
                   "| reward | obs set | final success | pairs |", "|---|---|---|---|"]
@@ -549,16 +599,49 @@ def plot_task(cells: list[dict[str, Any]], task: str, obs_set: str, rewards: lis
 
 
 # ----------------------------------------------------------------------------------- pilot
+def scan_task(task: str, args: argparse.Namespace) -> dict[str, Any]:
+    """The start rule over ``--pilot-demos`` for one task (:func:`evta.rl.starts.scan_starts`), cached."""
+    import torch
+
+    from evta.rl.starts import StartRule, StartScan, scan_starts
+
+    torch.set_num_threads(1)
+    path = task_root(args, task) / f"start_scan_s{args.sigma}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    scan = StartScan(task=task, sigma=args.sigma, gate_groups=args.gate_groups, group_size=args.group_size,
+                     max_steps=args.max_steps, gate_seed=GATE_SEED, eval_episodes=args.eval_episodes,
+                     layouts=args.eval_layouts)
+    result = scan_starts(scan, args.pilot_demos, StartRule(), log=log)
+    write_json(path, result)
+    return result
+
+
 def pilot(args: argparse.Namespace) -> None:
-    """BC start and mixed-group fraction at σ for candidate tasks (nothing else is trained)."""
-    jobs = [("prepare", (task, "privileged", [], args)) for task in args.tasks]
-    results = run_jobs(jobs, args.workers)
-    print("| task | BC demos | BC success | stochastic success at σ | mixed groups |\n|---|---|---|---|---|")
+    """The start rule on candidate tasks: per demo count, the BC start's deterministic success on the
+    evaluation layouts and its gate set's outcome structure at σ (nothing else is trained)."""
+    from evta.rl.starts import StartRule
+
+    results = run_jobs([("scan", (task, args)) for task in args.tasks], args.workers)
+    lines = [f"Start rule: {StartRule().describe()}; gate set {args.gate_groups} layouts × {args.group_size} rollouts "
+             f"at σ {args.sigma} ({args.eval_layouts} layouts), deterministic success on {args.eval_episodes} "
+             "evaluation episodes.", "",
+             "| task | demos | deterministic success | stochastic success | all-failure groups | mixed groups | "
+             "groups with differing failures | rule |", "|---" * 8 + "|"]
     for task in args.tasks:
-        r = results.get(("prepare", task, "privileged"))
-        if r:
-            print(f"| {task} | {r['bc_num_demos']} | {r['bc_success']:.2f} | {r['stochastic_success']:.2f} | "
-                  f"{r['mixed_fraction']:.2f} ({r['groups']} groups) |")
+        r = results.get(("scan", task))
+        for row in (r or {}).get("rows", []):
+            verdict = "**passes**" if row["passes"] else "; ".join(row["fails"])
+            lines.append(f"| {task} | {row['num_demos']} | {row['deterministic_success']:.2f} | "
+                         f"{row['stochastic_success']:.3f} | {row['all_failure_fraction']:.2f} | "
+                         f"{row['mixed_fraction']:.2f} | {row['closeness_groups']} / {row['groups']} | {verdict} |")
+    md = "\n".join(lines) + "\n"
+    (Path(args.out_dir) / "pilot.md").write_text(md)
+    write_json(Path(args.out_dir) / "pilot.json", {"command": " ".join(["experiments/paper/rl_table.py",
+                                                                         *run_options(sys.argv[1:])]),
+                                                   "tasks": {t: results.get(("scan", t)) for t in args.tasks}})
+    print(md)
 
 
 def _task_count(text: str) -> tuple[str, int]:
@@ -593,6 +676,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-steps", type=int, default=150)
     parser.add_argument("--gate-groups", type=int, default=16, help="layouts of the gate set")
     parser.add_argument("--gate", type=float, default=0.8, help="least held-out tau_a a reward model must reach")
+    parser.add_argument("--gate-ordering", type=float, default=None,
+                        help="least failure ordering (Spearman with closeness among a group's failures) a reward "
+                             "model must also reach on the gate set (default: not gated on it)")
     parser.add_argument("--rm-layouts", type=int, default=32, help="layouts of the reward models' training rollouts")
     parser.add_argument("--rm-demos", type=int, default=20, help="expert demos for the progress reward")
     parser.add_argument("--rm-epochs", type=int, default=60, help="epoch cap of reward-model training")
@@ -608,7 +694,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--extra-rewards", nargs="+", default=["evta", "mc"], choices=list(MODEL_METHOD))
     parser.add_argument("--workers", type=int, default=2, help="processes side by side")
     parser.add_argument("--out-dir", default="runs/rl_table")
-    parser.add_argument("--pilot", action="store_true", help="only the BC starts and mixed-group fractions")
+    parser.add_argument("--pilot", action="store_true",
+                        help="only the start rule: per task, BC starts from --pilot-demos demos measured on gate sets")
+    parser.add_argument("--pilot-demos", nargs="+", type=int, default=[1, 2, 3, 5, 8],
+                        help="demo counts the pilot tries, in order, up to the first that passes the start rule")
+    parser.add_argument("--prepare-only", action="store_true",
+                        help="prepare every task (start, gate set, reward models and their gate results) and stop: "
+                             "the reward's failure ordering is measured before any cell runs")
+    parser.add_argument("--rm-data", choices=["start", "bc+start"], default="start",
+                        help="reward models' training rollouts: the start's own at σ (--rm-layouts × --group-size), "
+                             "or with them --rm-bc-rollouts of the calibrated BC policy (35-65 %% success)")
+    parser.add_argument("--rm-bc-rollouts", type=int, default=160, help="BC-policy rollouts of --rm-data bc+start")
+    parser.add_argument("--rm-bc-schedule", default=None,
+                        help="BC schedule of --rm-data bc+start (`evta calibrate-bc`; default: the packaged one)")
     parser.add_argument("--summary-only", action="store_true", help="write the table from what is finished")
     parser.add_argument("--background", action="store_true", help="run detached; log in OUT/table.log")
     parser.add_argument("--doc", default=None,
@@ -633,6 +731,15 @@ def main() -> None:
         return
     if args.pilot:
         pilot(args)
+        return
+
+    if args.prepare_only:
+        sets = [(task, args.obs_set, list(args.rewards)) for task in args.tasks]
+        results = run_jobs([("prepare", (t, o, r, args)) for t, o, r in sets], args.workers)
+        prepared = {(t, o): results[("prepare", t, o)] for t, o, _ in sets if ("prepare", t, o) in results}
+        md = gate_markdown(prepared)
+        (out_dir / "gate.md").write_text(md)
+        print(md)
         return
 
     sittings = Sittings(out_dir / "runs.json")

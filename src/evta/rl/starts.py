@@ -169,3 +169,28 @@ def scan_starts(scan: StartScan, counts: Sequence[int] = (1, 2, 3, 5, 8), rule: 
     chosen = next((r["num_demos"] for r in rows if r["passes"]), None)
     return {"task": scan.task, "scan": dataclasses.asdict(scan), "rule": dataclasses.asdict(rule),
             "rows": rows, "chosen": chosen}
+
+
+def failure_ordering(episodes: Sequence[Episode], returns: Sequence[float],
+                     group_of: Callable[[Episode], Hashable] = _seed_group,
+                     resolution: float = CLOSENESS_RESOLUTION) -> dict[str, Any]:
+    """How a reward orders failures by how close they came: among each group's failures, Spearman of the
+    episode returns with the closeness, averaged over the groups whose failures differ in closeness by at
+    least ``resolution`` (the groups :func:`group_statistics` counts); ``value`` None where no group counts.
+    A reward that gives every failure of a group the same return scores 0 there."""
+    from evta.eval.metrics import spearman
+    from evta.rl.grpo import closeness_of
+
+    if len(returns) != len(episodes):
+        raise ValueError(f"failure_ordering: {len(episodes)} episodes but {len(returns)} returns")
+    groups: dict[Hashable, list[tuple[float, float]]] = {}
+    for ep, ret in zip(episodes, returns):
+        c = closeness_of(ep)
+        if not ep.success and c is not None:
+            groups.setdefault(group_of(ep), []).append((float(ret), c))
+    scores = []
+    for pairs in groups.values():
+        r, c = np.asarray(pairs).T if pairs else (np.zeros(0), np.zeros(0))
+        if len(pairs) >= 2 and float(np.ptp(c)) >= resolution:
+            scores.append(spearman(r, c))
+    return {"value": float(np.mean(scores)) if scores else None, "groups": len(scores)}
