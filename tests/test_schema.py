@@ -195,7 +195,6 @@ def test_conv_is_registered_and_reads_channels_and_scale_from_the_feature():
 
 def test_a_toy_encoder_in_one_file_trains_through_the_public_api(tmp_path):
     import toy_encoder  # noqa: F401  (its one registration line makes "toy-mean" available)
-
     from evta.training import train
 
     store = EpisodeStore(tmp_path / "s")
