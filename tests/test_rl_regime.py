@@ -11,8 +11,6 @@ sys.path.insert(0, str(ROOT / "experiments" / "paper"))
 
 import rl_table  # noqa: E402
 
-pytestmark = pytest.mark.slow
-
 
 def _args(tmp_path, *extra: str):
     return rl_table.build_parser().parse_args([
@@ -21,6 +19,7 @@ def _args(tmp_path, *extra: str):
         "--eval-episodes", "2", "--num-demos", "drawer-close-v3=1", "--eval-layouts", "fresh", *extra])
 
 
+@pytest.mark.slow
 def test_prepare_trains_on_bc_policy_and_start_rollouts(tmp_path):
     from evta.envs.bc import bc_entry
     from evta.rl.policies import layout_key
@@ -51,9 +50,24 @@ def test_prepare_trains_on_bc_policy_and_start_rollouts(tmp_path):
     assert not train & {layout_key(gate[i]) for i in range(len(gate))}
 
 
+@pytest.mark.slow
 def test_pilot_scans_demo_counts(tmp_path, capsys):
     args = _args(tmp_path, "--pilot-demos", "1", "--workers", "1")
     result = rl_table.scan_task("drawer-close-v3", args)
     assert [r["num_demos"] for r in result["rows"]] == [1] and result["scan"]["layouts"] == "fresh"
     assert (tmp_path / "drawer-close-v3" / "start_scan_s0.2.json").exists()
     assert rl_table.scan_task("drawer-close-v3", args)["rows"] == result["rows"]  # cached
+
+
+def test_dynamics_average_iterations_over_seeds():
+    def cell(seed, rows):
+        return {"task": "t", "obs_set": "privileged", "reward": "evta", "seed": seed,
+                "dynamics": [{"episodes": 16 * (i + 1), "train_success": 0.1, "all_failure_fraction": a,
+                              "failure_ordering": o, "failure_ordering_groups": 1} for i, (a, o) in enumerate(rows)]}
+
+    cells = [cell(0, [(1.0, 0.5), (0.5, None), (0.0, 0.1)]), cell(1, [(0.5, 0.3), (0.5, 0.2)])]
+    d = rl_table.dynamics(cells, "t", "privileged", "evta")
+    assert d["seeds"] == 2 and d["episodes"] == [16, 32]  # the iterations both seeds have
+    assert d["all_failure_fraction"] == pytest.approx([0.75, 0.5])
+    assert d["failure_ordering"] == pytest.approx([0.4, 0.2])  # an iteration without an ordering is left out
+    assert rl_table.dynamics(cells, "t", "privileged", "sparse") == {}

@@ -34,7 +34,8 @@ run resumes where it stopped. ``--workers`` processes run tasks' preparation and
     .venv/bin/python experiments/paper/rl_table.py --background        # the full table, detached; log in OUT/table.log
     .venv/bin/python experiments/paper/rl_table.py --summary-only      # the table from the cells finished so far
 
-Writes OUT/table.json, OUT/table.md and OUT/curves_<task>.png.
+Writes OUT/table.json, OUT/table.md, OUT/curves_<task>_<obs set>.png (success along training) and
+OUT/dynamics_<task>_<obs set>.png (per iteration: the groups that all fail, the reward's failure ordering).
 """
 
 from __future__ import annotations
@@ -62,6 +63,8 @@ CAMERAS = ("corner", "gripperPOV")
 GATE_SEED, RM_SEED, DEMO_SEED, RM_BC_SEED = 4_000_000, 3_000_000, 5_000_000, 6_000_000
 BC_LAYOUT_SEED = 3000  # MT1 construction seed of the BC policy's reward-data layouts
 REFERENCE = "evta"
+# per GRPO iteration: what the sparse outcome gives (groups that all fail give it nothing) and what the reward adds
+DYNAMICS = ("episodes", "train_success", "all_failure_fraction", "failure_ordering", "failure_ordering_groups")
 
 
 def log(msg: str) -> None:
@@ -401,7 +404,9 @@ def load_cells(args: argparse.Namespace, sets: list[tuple[str, str, list[str]]])
                     m = json.loads(path.read_text())
                     cells.append({"task": task, "obs_set": obs_set, "reward": reward, "seed": seed,
                                   "bc_success": m["bc_success"], "final_success": m["final_success"],
-                                  "curve": m["curve"], "seconds": m["seconds"]})
+                                  "curve": m["curve"], "seconds": m["seconds"],
+                                  "eval_distinct_layouts": m.get("eval_distinct_layouts"),
+                                  "dynamics": [{k: row.get(k) for k in DYNAMICS} for row in m.get("history", [])]})
     return cells
 
 
@@ -444,6 +449,9 @@ def summarise(args: argparse.Namespace, prepared: dict[tuple, Any], cells: list[
              "cell_binomial_se_max": binomial_se(0.5, args.eval_episodes),
              "cell_binomial_se_mean": float(np.mean([binomial_se(f, args.eval_episodes) for f in finals]))
              if finals else None}
+    layouts = [c["eval_distinct_layouts"] for c in cells if c.get("eval_distinct_layouts") is not None]
+    if layouts:
+        noise["distinct_layouts"] = [int(min(layouts)), int(max(layouts))]
     return {"per_task": per_task, "average": average, "paired": comparisons(cells, rewards), "noise": noise}
 
 
@@ -516,6 +524,9 @@ def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[t
     noise = summary["noise"]
     lines += ["", f"Evaluation noise of one cell: binomial standard error ≤ {noise['cell_binomial_se_max']:.3f} "
               f"({args.eval_episodes} episodes; mean over cells {fmt(noise['cell_binomial_se_mean'], 3)})."]
+    if noise.get("distinct_layouts"):
+        lo, hi = noise["distinct_layouts"]
+        lines[-1] += f" Distinct evaluation layouts per cell: {lo}–{hi}."
     paired = summary["paired"]
     if paired:
         lines += ["", f"Paired differences `{REFERENCE} − X` over (task, seed), sign-flip test, Holm-corrected "
@@ -593,6 +604,49 @@ def plot_task(cells: list[dict[str, Any]], task: str, obs_set: str, rewards: lis
     ax.set_title(f"{task} (reward models: {obs_set})")
     if ax.get_legend_handles_labels()[0]:  # no finished cell of this task yet: an empty plot, no legend
         ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def dynamics(cells: list[dict[str, Any]], task: str, obs_set: str, reward: str) -> dict[str, list]:
+    """Per iteration, the mean over seeds of the all-failure fraction and of the reward's failure ordering (the
+    iterations every seed's cell has; an iteration without a measurable ordering is left out of its mean)."""
+    rows = [c["dynamics"] for c in cells if c["task"] == task and c["obs_set"] == obs_set and c["reward"] == reward
+            and c.get("dynamics")]
+    if not rows:
+        return {}
+    n = min(len(r) for r in rows)
+
+    def mean(key: str, i: int) -> float | None:
+        vals = [r[i][key] for r in rows if r[i].get(key) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    return {"episodes": [rows[0][i]["episodes"] for i in range(n)], "seeds": len(rows),
+            **{key: [mean(key, i) for i in range(n)] for key in ("train_success", "all_failure_fraction",
+                                                                   "failure_ordering")}}
+
+
+def plot_dynamics(cells: list[dict[str, Any]], task: str, obs_set: str, rewards: list[str], path: Path) -> None:
+    """All-failure fraction and failure ordering along training, one line per reward (means over seeds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for reward in rewards:
+        d = dynamics(cells, task, obs_set, reward)
+        for ax, key in zip(axes, ("all_failure_fraction", "failure_ordering")):
+            if d and any(v is not None for v in d[key]):
+                xy = [(x, v) for x, v in zip(d["episodes"], d[key]) if v is not None]
+                ax.plot(*zip(*xy), label=f"{reward} (n={d['seeds']})")
+    for ax, label in zip(axes, ("groups whose rollouts all fail", "failure ordering (Spearman)")):
+        ax.set_xlabel("interaction episodes")
+        ax.set_ylabel(label)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle(f"{task} (reward models: {obs_set})")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -769,6 +823,7 @@ def main() -> None:
             "command": " ".join(["experiments/paper/rl_table.py", *run_options(sys.argv[1:])]),
             **sittings.wall(),
             "cell_seconds": float(sum(c["seconds"] for c in cells))}
+    summary["dynamics"] = {f"{t}/{o}/{r}": dynamics(cells, t, o, r) for t, o, rs in sets for r in rs}
     write_json(out_dir / "table.json", {"meta": meta, "summary": summary, "extra": extra,
                                         "prepared": {f"{t}/{o}": v for (t, o), v in prepared.items()}, "cells": cells})
     md = markdown(args, summary, prepared, extra, args.tasks, list(args.rewards), meta)
@@ -779,6 +834,7 @@ def main() -> None:
         write_measured_block(args.doc, "rl_table", md)
     for task, obs_set, rewards in sets:
         plot_task(cells, task, obs_set, rewards, out_dir / f"curves_{task}_{obs_set}.png")
+        plot_dynamics(cells, task, obs_set, rewards, out_dir / f"dynamics_{task}_{obs_set}.png")
     print(md)
     log(f"wrote {out_dir / 'table.json'}, {out_dir / 'table.md'} and the curves")
 

@@ -184,7 +184,8 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
     Each history row also says how the reward ranked the iteration's groups (what GRPO acts on):
     ``group_tau_a`` (:func:`evta.eval.metrics.within_group_tau_a` of returns against outcomes) and, where the env
     reports a closeness signal, ``group_closeness_spearman`` among each group's failures, with the number
-    of groups that counted (None where no group counted); ``all_failure_fraction``: the iteration's groups
+    of groups that counted (None where no group counted), and ``failure_ordering`` the same over the groups whose
+    failures differ by at least 1 cm (:func:`evta.rl.starts.ordering_of_failures`); ``all_failure_fraction``: the iteration's groups
     whose rollouts all failed (where the sparse outcome gives no signal)."""
     torch.manual_seed(cfg.seed)
     policy = policy.copy()
@@ -231,8 +232,12 @@ class _Iteration:
         out = {"group_tau_a": tau.value if tau.groups else None, "group_tau_a_groups": tau.groups,
                "all_failure_fraction": float(np.mean(~wins.any(axis=1)))}
         if all(c is not None for c in self.closeness):
+            from evta.rl.starts import ordering_of_failures
+
             rho = within_group_closeness_spearman(self.group_ids, self.returns, self.successes, self.closeness)
-            out.update(group_closeness_spearman=rho.value if rho.groups else None, group_closeness_groups=rho.groups)
+            order = ordering_of_failures(self.group_ids, self.returns, self.successes, self.closeness)
+            out.update(group_closeness_spearman=rho.value if rho.groups else None, group_closeness_groups=rho.groups,
+                       failure_ordering=order["value"], failure_ordering_groups=order["groups"])
         return out
 
 

@@ -178,19 +178,27 @@ def failure_ordering(episodes: Sequence[Episode], returns: Sequence[float],
     episode returns with the closeness, averaged over the groups whose failures differ in closeness by at
     least ``resolution`` (the groups :func:`group_statistics` counts); ``value`` None where no group counts.
     A reward that gives every failure of a group the same return scores 0 there."""
-    from evta.eval.metrics import spearman
     from evta.rl.grpo import closeness_of
 
     if len(returns) != len(episodes):
         raise ValueError(f"failure_ordering: {len(episodes)} episodes but {len(returns)} returns")
+    return ordering_of_failures([group_of(ep) for ep in episodes], returns, [bool(ep.success) for ep in episodes],
+                                [closeness_of(ep) for ep in episodes], resolution)
+
+
+def ordering_of_failures(group_ids: Sequence[Hashable], returns: Sequence[float], successes: Sequence[bool],
+                         closeness: Sequence[float | None], resolution: float = CLOSENESS_RESOLUTION
+                         ) -> dict[str, Any]:
+    """:func:`failure_ordering` on columns (one entry per episode; a closeness of None leaves the episode out)."""
+    from evta.eval.metrics import spearman
+
     groups: dict[Hashable, list[tuple[float, float]]] = {}
-    for ep, ret in zip(episodes, returns):
-        c = closeness_of(ep)
-        if not ep.success and c is not None:
-            groups.setdefault(group_of(ep), []).append((float(ret), c))
+    for g, ret, ok, c in zip(group_ids, returns, successes, closeness):
+        if not ok and c is not None:
+            groups.setdefault(g, []).append((float(ret), float(c)))
     scores = []
     for pairs in groups.values():
-        r, c = np.asarray(pairs).T if pairs else (np.zeros(0), np.zeros(0))
+        r, c = np.asarray(pairs).T
         if len(pairs) >= 2 and float(np.ptp(c)) >= resolution:
             scores.append(spearman(r, c))
     return {"value": float(np.mean(scores)) if scores else None, "groups": len(scores)}
