@@ -8,20 +8,16 @@ import torch
 
 from evta.data.windows import PAD
 from evta.envs.synthetic import make_dataset
-from evta.training.loop import (
-    EpisodeSource,
-    TrainConfig,
-    build_batch,
-    build_model,
-    epoch_chunks,
-    loss_and_stats,
-    sampled_anchors,
-    train,
-)
+from evta.training.batching import build_batch, epoch_chunks, sampled_anchors
+from evta.training.config import TrainConfig
+from evta.training.objectives.loss import loss_and_stats
+from evta.training.prepare import build_model
+from evta.training.source import EpisodeSource
+from evta.training.trainer import train
 
 
 def _cfg(**kw):
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    fields = set(TrainConfig().to_dict())  # the nested configs' fields too
     settings = dict(method="td", epochs=2, lr=1e-3, text_encoder="hash", d_model=32, n_layers=1, progress_bar=False)
     if "obs_set" in fields:  # the random walk's state carries its clock: a privileged input
         settings["obs_set"] = "privileged"
@@ -92,7 +88,8 @@ def test_terminal_weight_reweights_the_squared_errors(walks):
     plain, _ = loss_and_stats(model, target, batch, cfg)
     heavy, _ = loss_and_stats(model, target, batch, dataclasses.replace(cfg, terminal_weight=5.0))
     with torch.no_grad():
-        from evta.training.loop import forward_windows, regression_targets
+        from evta.training.objectives import forward_windows
+        from evta.training.objectives.loss import regression_targets
 
         err = (forward_windows(model, batch.tasks, batch.frames, batch.local) - regression_targets(batch, cfg, target)) ** 2
         w = 1 + 4 * batch.terminal
@@ -142,7 +139,8 @@ def test_patience_stops_training_and_keeps_the_best_epoch(walks, tmp_path):
     assert log["best_score"] == min(scores)
     # every epoch also logs the terminal MSE and tau_a of the validation split; the returned (best)
     # weights reproduce the best epoch's figures
-    from evta.training.loop import EpisodeSource, split_validation, validation_metrics
+    from evta.training.source import EpisodeSource
+    from evta.training.validation import split_validation, validation_metrics
 
     source = EpisodeSource(walks)
     _, val_ids = split_validation(source, cfg.val_fraction, cfg.seed)
@@ -162,7 +160,7 @@ def test_patience_needs_a_validation_split():
 
 
 def test_lambda_returns_inside_chunks():
-    from evta.training.loop import lambda_returns
+    from evta.training.objectives import lambda_returns
 
     bootstrap = torch.tensor([0.5, 0.4, 0.3, 0.0, 0.9, 0.8, 0.7])
     terminal = torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
@@ -190,7 +188,7 @@ def test_td_lambda_targets_come_from_consecutive_anchors(walks):
     model = build_model(source, ids, cfg)
     batch = build_batch(source, chunks[:8], cfg, model.observation_keys)
     assert sum(batch.segments) == len(batch.tasks)
-    from evta.training.loop import regression_targets
+    from evta.training.objectives.loss import regression_targets
 
     y = regression_targets(batch, cfg, model.make_target())
     y0 = regression_targets(batch, dataclasses.replace(cfg, td_lambda=0.0), model.make_target())
@@ -213,7 +211,8 @@ def test_terminal_tuples_get_no_target_pass_and_the_same_targets(walks):
     """A terminal tuple's target is z, so its x_t⁺ is not encoded; every other row's bootstrap equals the
     target network's p̂ on its own x_t⁺ window, scored alone."""
     from evta.data.windows import compact, index_stride, next_window_indices
-    from evta.training.loop import forward_windows, regression_targets
+    from evta.training.objectives import forward_windows
+    from evta.training.objectives.loss import regression_targets
 
     cfg, source, model, target, chunks, batch = _sampled_td_batch(walks, anchor_every=4, n_chunks=24)
     terminal = batch.terminal.numpy() > 0.5
@@ -245,7 +244,7 @@ def _camera_episodes(n=6, frames=12, side=12):
 
 
 def test_shift_images_moves_the_picture_and_repeats_its_border():
-    from evta.training.loop import shift_images
+    from evta.training.batching import shift_images
 
     images = np.random.default_rng(1).integers(0, 256, (3, 10, 10, 3), dtype=np.uint8)
     assert shift_images(images, None) is images and shift_images(images, (0, 0)) is images
@@ -268,7 +267,7 @@ def test_random_shifts_change_only_the_images_and_leave_the_anchors_alone():
     again = epoch_chunks(source, ids, 1, 0, 4, stride=2, anchor_every=4, long_windows=0.5, shift_pixels=3)
     assert [c.shift for c in again] != [c.shift for c in shifted]  # drawn anew every epoch
 
-    from evta.training.loop import shift_images
+    from evta.training.batching import shift_images
 
     cfg = _cfg(anchor_every=4, long_windows=0.0, shift_pixels=3, obs_set="privileged")
     chunks = [c for c in shifted if c.shift != (0, 0) and c.anchors[0] != episodes[c.episode].num_frames - 1][:4]

@@ -12,7 +12,18 @@ import importlib
 import pytest
 
 from evta.cli import COMMANDS
-from evta.config import add_dataclass_arguments, dataclass_from_args, explicit_fields, opt, required, same_as
+from evta.config import (
+    add_dataclass_arguments,
+    dataclass_from_args,
+    explicit_fields,
+    flat_dict,
+    flat_fields,
+    nested,
+    opt,
+    option_fields,
+    required,
+    same_as,
+)
 
 
 def _module(command: str):
@@ -33,8 +44,9 @@ def _flag(name: str) -> str:
 
 
 def _fields(module) -> dict[str, dataclasses.Field]:
-    """The fields of the module's configs with help, by name (a field without help is not an option)."""
-    return {f.name: f for cls in module.CONFIGS for f in dataclasses.fields(cls) if f.metadata.get("help")}
+    """The fields of the module's configs with help, by name (a field without help is not an option), the fields
+    their nested configs expose included."""
+    return {f.name: f for cls in module.CONFIGS for _, f, _, _ in option_fields(cls)}
 
 
 @pytest.mark.parametrize("command", list(COMMANDS))
@@ -52,9 +64,7 @@ def test_every_config_field_is_an_option_and_every_option_a_field(command):
     module = _module(command)
     parser = _parser(command)
     for cls in module.CONFIGS:
-        for field in dataclasses.fields(cls):
-            if not field.metadata.get("help"):
-                continue
+        for _, field, _, _ in option_fields(cls):
             if field.metadata.get("positional"):
                 assert any(a.dest == field.name and not a.option_strings for a in parser._actions), field.name
             else:
@@ -123,7 +133,7 @@ def test_an_explicit_flag_equal_to_its_default_beats_the_preset(command):
     for preset, per_class in module.CONFIG_PRESETS.items():
         plain = module.configs_from_args(parser.parse_args([*base, "--preset", preset]))
         for cls, values in per_class.items():
-            fields = {f.name for f in dataclasses.fields(cls)}
+            fields = {f.name for f in dataclasses.fields(cls)} | {f.name for _, f, _, _ in option_fields(cls)}
             for name, value in values.items():
                 if name not in fields:  # e.g. a model setting of the preset that no option of this class sets
                     continue
@@ -185,6 +195,50 @@ def test_same_as_keeps_a_required_field_required():
     assert explicit_fields(_Shared, parser.parse_args(["--stores", "s"])) == {"stores": ["s"]}
     with pytest.raises(SystemExit):
         parser.parse_args([])
+
+
+@dataclasses.dataclass
+class _Inner:
+    width: int = opt(8, "inner width")
+    depth: int = opt(2, "inner depth")
+    hidden: str = opt("x", "not an option of the outer config")
+
+
+@flat_fields
+@dataclasses.dataclass
+class _Outer:
+    name: str = opt("a", "outer name")
+    inner: _Inner = nested(lambda: _Inner(width=16), skip=("hidden",))
+
+
+def test_a_nested_config_flattens_into_options_keywords_and_attributes():
+    parser = argparse.ArgumentParser()
+    add_dataclass_arguments(parser, _Outer)
+    assert {"--name", "--width", "--depth"} <= set(parser._option_string_actions)
+    assert "--hidden" not in parser._option_string_actions and "--inner" not in parser._option_string_actions
+    assert parser.get_default("width") == 16  # the nested config's default, not the inner field's
+    args = parser.parse_args(["--depth", "3"])
+    cfg = dataclass_from_args(_Outer, args)
+    assert cfg.inner == _Inner(width=16, depth=3) and (cfg.width, cfg.depth) == (16, 3)
+    assert explicit_fields(_Outer, args) == {"depth": 3}
+    # flat keywords (and saved dicts of either layout) build the nested config; attributes read and write it
+    assert _Outer(width=4).inner == _Inner(width=4) and _Outer(inner={"depth": 5}).inner.depth == 5
+    assert dataclasses.replace(_Outer(), depth=7).inner == _Inner(width=16, depth=7)
+    cfg.width = 9
+    assert cfg.inner.width == 9 and flat_dict(cfg) == {"name": "a", "width": 9, "depth": 3}
+    assert same_as(_Outer, "depth").default == 2
+
+
+def test_train_options_keep_their_names_with_the_nested_configs():
+    from evta.training.config import TrainConfig
+
+    parser = _parser("train")
+    cfg = dataclass_from_args(TrainConfig, parser.parse_args(["--store", "s", "--out", "o", "--method", "mc",
+                                                               "--d-model", "64", "--ema-every", "4"]))
+    assert (cfg.objective.method, cfg.model.d_model, cfg.objective.ema_every) == ("mc", 64, 4)
+    flat = cfg.to_dict()
+    assert "objective" not in flat and flat["d_model"] == 64 and TrainConfig(**flat) == cfg
+    assert TrainConfig(**dataclasses.asdict(cfg)) == cfg  # a nested saved config loads too
 
 
 def test_each_command_is_a_module_of_the_cli_package_and_python_m_runs_it():

@@ -100,7 +100,7 @@ def writer_model(path: str, first_version: int) -> None:
 
 def _train_objects():
     from evta.models.reward_model import RewardModel
-    from evta.training.loop import TrainConfig
+    from evta.training.config import TrainConfig
 
     cfg = TrainConfig(method="td", window=3, stride=1, text_encoder="hash", d_model=16, n_layers=1,
                       progress_bar=False)
@@ -112,7 +112,7 @@ def _train_objects():
 
 
 def writer_checkpoint(path: str, first_version: int) -> None:
-    from evta.training.loop import save_checkpoint
+    from evta.training.checkpoint import save_checkpoint
 
     cfg, model, target, optimizer = _train_objects()
     for p in model.parameters():  # give AdamW a state (exp_avg, exp_avg_sq, step) to save
@@ -132,7 +132,7 @@ def writer_checkpoint(path: str, first_version: int) -> None:
 ZYGOTE = textwrap.dedent("""
     import os, sys
     sys.path.insert(0, {tests!r})
-    import numpy, torch, safetensors.torch, evta.data.store, evta.training.loop, evta.models.reward_model  # noqa
+    import numpy, torch, safetensors.torch, evta.data.store, evta.training.trainer, evta.models.reward_model  # noqa
     import test_crash_safety as t
     torch.set_num_threads(1)
     t._train_objects()  # the first optimizer pulls in torch._dynamo (seconds): pay it once, before forking
@@ -360,7 +360,7 @@ def test_save_pretrained_survives_sigkill(zygote, tmp_path):
 
 
 def test_save_checkpoint_survives_sigkill(zygote, tmp_path):
-    from evta.training.loop import load_checkpoint, save_checkpoint
+    from evta.training.checkpoint import load_checkpoint, save_checkpoint
 
     rng = random.Random(7)
     path = tmp_path / "checkpoint.safetensors"

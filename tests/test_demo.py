@@ -69,16 +69,18 @@ def _demo_cli(argv):
 
 
 def test_every_demo_option_comes_from_the_config_and_an_explicit_flag_beats_the_preset():
-    import dataclasses
+    from evta.config import option_fields
 
-    # every field is an option: the config is the one place options, defaults and help live
+    # every field is an option (the training settings' too): the config is the one place options, defaults and
+    # help live
     args, cfg = _demo_cli([])
-    for field in dataclasses.fields(BenchmarkConfig):
-        if field.name not in ("preset", "progress_bar"):
-            assert hasattr(args, field.name), field.name
+    defaults = {f.name: default for _, f, default, _ in option_fields(BenchmarkConfig)}
+    for name in defaults:
+        assert hasattr(args, name), name
     assert cfg.epochs == PRESETS["demo"]["epochs"] and cfg.patience == PRESETS["demo"]["patience"]
     # a flag equal to the dataclass default still overrides the preset's value
-    default_epochs = BenchmarkConfig.__dataclass_fields__["epochs"].default
+    default_epochs = defaults["epochs"]
+    assert default_epochs == BenchmarkConfig().epochs == 2
     assert default_epochs != PRESETS["demo"]["epochs"]
     _, cfg = _demo_cli(["--epochs", str(default_epochs), "--patience", "0", "--seed", "4", "5"])
     assert cfg.epochs == default_epochs and cfg.patience == 0 and cfg.seeds == [4, 5]
@@ -90,7 +92,8 @@ def test_every_demo_option_comes_from_the_config_and_an_explicit_flag_beats_the_
     assert cfg.ema_every == PRESETS["demo"]["ema_every"] == 4
     assert train_config(cfg, "td", 0, None).ema_every == 4
     _, cfg = _demo_cli(["--ema-every", "16"])
-    assert cfg.ema_every == 16 == BenchmarkConfig.__dataclass_fields__["ema_every"].default
+    assert cfg.ema_every == 16 == defaults["ema_every"]
+    assert train_config(_demo_cli([])[1], "mc", 0, None).ema_every == 16  # TD's setting: MC keeps the default
     _, cfg = _demo_cli(["--preset", "smoke", "--methods", "td", "mc", "--progress-failures", "--stride", "4",
                         "--precision", "bf16-target"])
     assert cfg.methods == ["td", "mc"] and cfg.progress_failures and cfg.stride == 4

@@ -84,8 +84,8 @@ def test_two_processes_match_one_process(tmp_path):
         store.append(ep, source="test", policy="random", round=0, seed=i)
     small_model(eps).save_pretrained(tmp_path / "init")
 
+    from evta.training.config import TrainConfig
     from evta.training.distributed import AccelerateConfig, train_accelerate
-    from evta.training.loop import TrainConfig
 
     torch.set_num_threads(1)
     cfg = TrainConfig(method="td", window=3, stride=2, epochs=2, batch_size=8, chunk=2, anchor_every=0, lr=0.01, ema_every=1,
@@ -103,8 +103,9 @@ def test_two_processes_match_one_process(tmp_path):
 def test_micro_batches_sum_to_the_global_batch_and_train_dist_validates_and_resumes(tmp_path):
     """One loop: in one process, 3 micro-batches per step give the 1-micro-batch model; validation and early
     stopping run under the accelerate settings too, and a paused run resumes to the uninterrupted result."""
+    from evta.training.config import TrainConfig
     from evta.training.distributed import AccelerateConfig, split_step, train_accelerate
-    from evta.training.loop import TrainConfig, train
+    from evta.training.trainer import train
 
     torch.set_num_threads(1)
     eps = episodes(8, seed=1)
@@ -172,13 +173,13 @@ def test_every_config_field_is_a_flag_and_an_explicit_default_beats_the_preset(m
 
     from evta.cli import train_dist as distributed
     from evta.cli.train_dist import add_arguments
-    from evta.training.loop import AccelerateConfig, TrainConfig
+    from evta.training.config import AccelerateConfig, TrainConfig
     from evta.training.presets import PAPER_PRESET
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     dests = {a.dest for a in parser._actions}
-    assert {f.name for f in dataclasses.fields(TrainConfig)} - {"out_dir"} <= dests  # out_dir is --out
+    assert set(TrainConfig().to_dict()) - {"out_dir"} <= dests  # out_dir is --out
     assert {f.name for f in dataclasses.fields(AccelerateConfig)} <= dests
     # through run(): what the training loop receives, with no data, model or training
     seen = {}

@@ -183,7 +183,8 @@ def test_real_reward_model_end_to_end(tmp_path):
     """Train the real RewardModel briefly on the synthetic random walk; evaluate through the CLI."""
     pytest.importorskip("evta.models.reward_model")
     synthetic = pytest.importorskip("evta.envs.synthetic")
-    from evta.training.loop import TrainConfig, train
+    from evta.training.config import TrainConfig
+    from evta.training.trainer import train
 
     torch.set_num_threads(1)
     episodes, _ = synthetic.make_dataset(60, seed=0)

@@ -8,14 +8,11 @@ import pytest
 import torch
 
 from evta.models.reward_model import RewardModel
-from evta.training.loop import (
-    EpisodeSource,
-    TrainConfig,
-    build_batch,
-    build_model,
-    epoch_chunks,
-    loss_and_stats,
-)
+from evta.training.batching import build_batch, epoch_chunks
+from evta.training.config import TrainConfig
+from evta.training.objectives.loss import loss_and_stats
+from evta.training.prepare import build_model
+from evta.training.source import EpisodeSource
 from test_model import _episode
 
 TASKS = ["push the puck to the goal", "open the drawer", "push the puck to the goal", "close the door"]

@@ -67,7 +67,8 @@ def test_cached_vision_scoring_equals_the_processor_path(tiny_base):
 
 def test_full_path_td_step_save_load_identical(tiny_base, tmp_path):
     from evta.models.qwen3vl import Qwen3VLRewardModel, Qwen3VLTarget
-    from evta.training.loop import TrainConfig, train
+    from evta.training.config import TrainConfig
+    from evta.training.trainer import train
 
     model = make_model(tiny_base)
     trainable = [n for n, p in model.named_parameters() if p.requires_grad]
@@ -154,8 +155,8 @@ def test_bad_episode_names_the_field(tiny_base):
 
 
 def test_train_accelerate_one_process_with_adapter_target(tiny_base, tmp_path):
+    from evta.training.config import TrainConfig
     from evta.training.distributed import AccelerateConfig, load_model, train_accelerate
-    from evta.training.loop import TrainConfig
     from evta.training.presets import PAPER_PRESET
 
     model = make_model(tiny_base, lora_dropout=0.0)
@@ -198,14 +199,10 @@ def test_every_trainable_weight_gets_a_gradient(tiny_base):
 def test_a_td_step_encodes_the_frames_of_x_t_and_x_t_plus_once(tiny_base):
     """The vision tower is frozen and shared: one pass over the union of x_t's and x_t⁺'s frames gives the
     loss and gradients of separate passes, with fewer frames encoded."""
-    from evta.training.loop import (
-        EpisodeSource,
-        TrainConfig,
-        build_batch,
-        config_epoch_chunks,
-        loss_and_stats,
-        shares_frame_features,
-    )
+    from evta.training.batching import build_batch, config_epoch_chunks, shares_frame_features
+    from evta.training.config import TrainConfig
+    from evta.training.objectives.loss import loss_and_stats
+    from evta.training.source import EpisodeSource
 
     model = make_model(tiny_base, lora_dropout=0.0)
     assert shares_frame_features(model)
@@ -238,7 +235,8 @@ def test_the_next_batch_is_preprocessed_in_a_background_thread(tiny_base):
     other than the one stepping the model, and the trained weights equal those of the unprefetched run."""
     import threading
 
-    from evta.training.loop import AccelerateConfig, TrainConfig, train
+    from evta.training.config import AccelerateConfig, TrainConfig
+    from evta.training.trainer import train
 
     eps = [episode(s, frames=7, success=s % 2 == 0) for s in range(2)]
     cfg = TrainConfig(method="td", window=5, stride=2, epochs=1, batch_size=4, chunk=2, lr=5e-3, ema_every=1,

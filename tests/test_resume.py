@@ -23,7 +23,8 @@ torch = pytest.importorskip("torch")
 from evta.data.episode import Episode  # noqa: E402
 from evta.envs.synthetic import make_dataset  # noqa: E402
 from evta.models.base import CheckpointError  # noqa: E402
-from evta.training.loop import TrainConfig, train  # noqa: E402
+from evta.training.config import TrainConfig  # noqa: E402
+from evta.training.trainer import train  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -136,7 +137,7 @@ KILLED_TRAINER = textwrap.dedent("""
     import torch
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
-    import evta.training.loop as training
+    import evta.training.trainer as training
     from evta.envs.synthetic import make_dataset
     sys.path.insert(0, {tests!r})
     from test_resume import config

@@ -144,7 +144,8 @@ WINDOW, STRIDE, CHUNK = 3, 5, 5  # env steps; RLinf's MetaWorld configs step 5-a
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny model trained on a tiny store collected with ``--camera-config rlinf-metaworld``, saved."""
-    from evta.training.loop import TrainConfig, train
+    from evta.training.config import TrainConfig
+    from evta.training.trainer import train
 
     root = tmp_path_factory.mktemp("rlinf-metaworld")
     store = collect(root / "store", [TASK], policy="expert", episodes_per_task=2, workers=1, frame_skip=CHUNK,

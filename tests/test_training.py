@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from evta.envs.synthetic import make_dataset
-from evta.training.loop import TrainConfig, train
+from evta.training.config import TrainConfig
+from evta.training.trainer import train
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,10 @@ import torch
 
 from evta.data.episode import Episode
 from evta.data.layouts import episode_layout, metaworld_layout
-from evta.training.loop import EpisodeSource, TrainConfig, split_validation, train
+from evta.training.config import TrainConfig
+from evta.training.source import EpisodeSource
+from evta.training.trainer import train
+from evta.training.validation import split_validation
 
 
 def _episode(task, layout, success, frames=6, state=None):
@@ -82,7 +85,7 @@ def test_training_holds_out_whole_layouts_and_records_the_choice(tmp_path):
     walks = make_dataset(24, seed=3)[0]
     for i, ep in enumerate(walks):
         ep.meta["layout"] = i // 3
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    fields = set(TrainConfig().to_dict())  # the nested configs' fields too
     cfg = TrainConfig(method="td", epochs=1, text_encoder="hash", d_model=32, n_layers=1, progress_bar=False,
                       val_fraction=0.25, val_split="layout", out_dir=str(tmp_path / "run"),
                       **({"obs_set": "privileged"} if "obs_set" in fields else {}))

@@ -80,7 +80,7 @@ def test_plan_and_out_of_memory_advice(bases):
         plan_training_memory,
         with_oom_advice,
     )
-    from evta.training.loop import AccelerateConfig, TrainConfig
+    from evta.training.config import AccelerateConfig, TrainConfig
 
     # 4B-like numbers: 9 GiB of weights, 8 MB/token, 750 tokens a window, on an 80 GiB card
     est = MemoryEstimate(weights=9 * GIB, trainable=10 ** 8, optimizer=2 * 10 ** 8, activation_per_token=8.1e6,

@@ -11,13 +11,10 @@ from torch import nn  # noqa: E402
 
 from evta.envs.synthetic import make_dataset  # noqa: E402
 from evta.training.averaging import WeightAverage  # noqa: E402
-from evta.training.loop import (  # noqa: E402
-    EpisodeSource,
-    TrainConfig,
-    split_validation,
-    train,
-    validation_metrics,
-)
+from evta.training.config import TrainConfig  # noqa: E402
+from evta.training.source import EpisodeSource  # noqa: E402
+from evta.training.trainer import train  # noqa: E402
+from evta.training.validation import split_validation, validation_metrics  # noqa: E402
 
 
 def test_the_average_follows_the_warmed_up_decay():

@@ -16,6 +16,6 @@ def __getattr__(name):  # lazy: importing evta must not pay for torch until a mo
         from evta import models
         return getattr(models, name)
     if name in ("TrainConfig", "train"):
-        from evta.training import loop as training
+        from evta import training
         return getattr(training, name)
     raise AttributeError(f"module 'evta' has no attribute {name!r}")

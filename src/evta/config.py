@@ -21,7 +21,10 @@ def opt(default: Any, help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors 
 def same_as(cls: type, name: str, **override: Any) -> Any:
     """A field with the default, help and choices of ``cls``'s field ``name``, any of them overridden
     (``default=...``, ``help=...``): an option two commands share is written once."""
-    field = cls.__dataclass_fields__[name]
+    owner = cls
+    for step in routes(cls).get(name, (name,))[:-1]:  # a nested config's field: from the config it is in
+        owner = _nested_cls(owner, owner.__dataclass_fields__[step])
+    field = owner.__dataclass_fields__[name]
     meta = {**field.metadata, **{k: v for k, v in override.items() if k != "default"}}
     if "default" in override:
         default = override["default"]
@@ -37,6 +40,110 @@ def same_as(cls: type, name: str, **override: Any) -> Any:
 def required(help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors argparse
     """A dataclass field without a default: a required option on the command line."""
     return dataclasses.field(metadata={"help": help, **kwargs})
+
+
+def nested(factory: Any, only: tuple[str, ...] | None = None, skip: tuple[str, ...] = ()) -> Any:
+    """A field holding another config (``factory()``: its default, e.g. ``lambda: TrainConfig(epochs=2)``). Its
+    fields become options of the outer config under their own names (``--epochs``), all of them or ``only``
+    those, less ``skip``; with :func:`flat_fields` the outer class also takes them as keywords and attributes."""
+    return dataclasses.field(default_factory=factory, metadata={"nested": True, "only": only, "skip": tuple(skip)})
+
+
+def _is_nested(f: dataclasses.Field) -> bool:
+    return bool(f.metadata.get("nested"))
+
+
+def _exposed(f: dataclasses.Field, name: str) -> bool:
+    only = f.metadata.get("only")
+    return (only is None or name in only) and name not in f.metadata.get("skip", ())
+
+
+def _nested_cls(cls: type, f: dataclasses.Field) -> type:
+    return _unwrap_optional(typing.get_type_hints(cls)[f.name])
+
+
+def routes(cls: type) -> dict[str, tuple[str, ...]]:
+    """``{flat name: path}`` of every field a nested config exposes (:func:`nested`), e.g.
+    ``{"d_model": ("model", "d_model")}``; a config's own fields are not in it."""
+    out: dict[str, tuple[str, ...]] = {}
+    for f in dataclasses.fields(cls):
+        if not _is_nested(f):
+            continue
+        sub = _nested_cls(cls, f)
+        inner = {g.name: (g.name,) for g in dataclasses.fields(sub) if not _is_nested(g)}
+        inner.update(routes(sub))
+        out.update({name: (f.name, *path) for name, path in inner.items() if _exposed(f, name)})
+    return out
+
+
+def flat_fields(cls: type) -> type:
+    """Class decorator for a dataclass with :func:`nested` fields: its constructor also takes the nested
+    configs' exposed fields by their own names (``TrainConfig(d_model=64)`` sets ``model.d_model``), a nested
+    config may be given as a dict (a saved config), and each exposed field reads and writes as an attribute
+    (``cfg.d_model``). So code and saved configs written before a field moved into a nested config still work."""
+    own = {f.name for f in dataclasses.fields(cls)}
+    table = {name: path for name, path in routes(cls).items() if name not in own}
+    nested_fields = [f for f in dataclasses.fields(cls) if _is_nested(f)]
+    init = cls.__init__
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:  # noqa: N807
+        moved: dict[str, dict[str, Any]] = {}
+        for name in [k for k in kwargs if k in table]:
+            moved.setdefault(table[name][0], {})[name] = kwargs.pop(name)
+        for f in nested_fields:
+            value = kwargs.get(f.name, dataclasses.MISSING)
+            if isinstance(value, dict):
+                value = _nested_cls(cls, f)(**value)
+            if f.name in moved:
+                base = f.default_factory() if value is dataclasses.MISSING else value  # type: ignore[misc]
+                value = dataclasses.replace(base, **moved[f.name])
+            if value is not dataclasses.MISSING:
+                kwargs[f.name] = value
+        init(self, *args, **kwargs)
+
+    __init__.__doc__ = init.__doc__
+    cls.__init__ = __init__  # type: ignore[method-assign]
+    for name, path in table.items():
+        setattr(cls, name, property(
+            lambda self, _n=name, _h=path[0]: getattr(getattr(self, _h), _n),
+            lambda self, value, _n=name, _h=path[0]: setattr(getattr(self, _h), _n, value)))
+    return cls
+
+
+def flat_dict(config: Any) -> dict[str, Any]:
+    """A config's fields as one flat ``{name: value}`` dict: its own, then each nested config's exposed ones
+    (the layout configs were saved in before they nested)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if _is_nested(f):
+            out.update({k: v for k, v in flat_dict(value).items() if _exposed(f, k)})
+        else:
+            out[f.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else \
+                (type(value)(value) if isinstance(value, (list, dict)) else value)
+    return out
+
+
+def option_fields(cls: type, defaults: Any = None) -> list[tuple[type, dataclasses.Field, Any, bool]]:
+    """``(owner class, field, default, needed)`` of every field of ``cls`` that is an option (has help text), a
+    nested config's exposed fields included, in order; ``defaults``: an instance whose values are the defaults
+    (a nested config's default), else the fields' own."""
+    out = []
+    for f in dataclasses.fields(cls):
+        if _is_nested(f):
+            sub_default = getattr(defaults, f.name) if defaults is not None else f.default_factory()  # type: ignore[misc]
+            out += [item for item in option_fields(_nested_cls(cls, f), sub_default) if _exposed(f, item[1].name)]
+            continue
+        if not f.metadata.get("help"):
+            continue
+        needed = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING and defaults is None
+        if defaults is not None:
+            default = getattr(defaults, f.name)
+        else:
+            default = None if needed else (f.default if f.default is not dataclasses.MISSING
+                                           else f.default_factory())  # type: ignore[misc]
+        out.append((cls, f, default, needed))
+    return out
 
 
 EXPLICIT = "_explicit_options"
@@ -69,8 +176,8 @@ def explicit_fields(cls: type, args: argparse.Namespace, skip: tuple[str, ...] =
     """The fields of ``cls`` given on the command line, whatever their value (a flag equal to its default
     still counts, so it overrides a preset)."""
     given = getattr(args, EXPLICIT, set())
-    return {f.name: _field_value(cls, f.name, getattr(args, f.name))
-            for f in dataclasses.fields(cls) if f.name in given and f.name not in skip}
+    return {f.name: _field_value(owner, f.name, getattr(args, f.name))
+            for owner, f, _, _ in option_fields(cls) if f.name in given and f.name not in skip}
 
 
 def _field_value(cls: type, name: str, value: Any) -> Any:
@@ -101,16 +208,15 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
     choices and help come from the field. ``presets`` (name -> field values) are listed in each field's help
     where they set it. A field's ``aliases`` metadata adds more option strings, ``nargs`` overrides a list's
     ``*`` (``+``: at least one, ``2``: exactly two), ``positional`` makes it a positional argument."""
-    hints = typing.get_type_hints(cls)
-    group = parser.add_argument_group(cls.__name__)
-    for f in dataclasses.fields(cls):
-        if f.name in skip or not f.metadata.get("help"):
+    groups: dict[type, Any] = {}
+    for owner, f, default, needed in option_fields(cls):
+        if f.name in skip:
             continue
+        if owner not in groups:  # a nested config's options in a group of their own
+            groups[owner] = parser.add_argument_group(owner.__name__)
+        group = groups[owner]
         flags = ["--" + f.name.replace("_", "-"), *f.metadata.get("aliases", ())]
-        hint = hints[f.name]
-        needed = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        default = None if needed else (f.default if f.default is not dataclasses.MISSING
-                                       else f.default_factory())  # type: ignore[misc]
+        hint = typing.get_type_hints(owner)[f.name]
         shown = "required" if needed else f"default: {_show(default)}"
         set_by = [f"{name} {_show(values[f.name])}" for name, values in (presets or {}).items() if f.name in values]
         if set_by:
@@ -130,6 +236,8 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
         for key in ("choices", "metavar", "nargs"):
             if key in f.metadata:
                 kwargs[key] = f.metadata[key]
+        if callable(kwargs.get("choices")):  # choices read from a registry when the parser is built
+            kwargs["choices"] = list(kwargs["choices"]())
         origin = typing.get_origin(hint)
         args = [a for a in typing.get_args(hint) if a is not type(None)]
         if hint is bool or args == [bool]:  # bool | None: --flag / --no-flag, None when neither is given
@@ -147,7 +255,9 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
 
 
 def dataclass_from_args(cls: type, args: argparse.Namespace, **extra: Any) -> Any:
-    values = {f.name: _field_value(cls, f.name, getattr(args, f.name))
-              for f in dataclasses.fields(cls) if hasattr(args, f.name)}
+    """``cls`` from parsed options; a nested config's exposed fields go in by their own names (:func:`flat_fields`)."""
+    names = [(cls, f) for f in dataclasses.fields(cls) if not _is_nested(f)]
+    names += [(owner, f) for owner, f, _, _ in option_fields(cls) if owner is not cls]
+    values = {f.name: _field_value(owner, f.name, getattr(args, f.name)) for owner, f in names if hasattr(args, f.name)}
     values.update(extra)
     return cls(**values)

@@ -1,4 +1,4 @@
-"""``evta train``: train a reward model (TD, MC or progress) on one or more stores (:func:`evta.training.loop.train`)."""
+"""``evta train``: train a reward model (TD, MC or progress) on one or more stores (:func:`evta.training.trainer.train`)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from evta.config import add_dataclass_arguments, dataclass_from_args, opt, requi
 from evta.data.store import open_store
 from evta.models.base import SuccessModel
 from evta.models.factory import load_model
-from evta.training.loop import TrainConfig, train
+from evta.training.config import TrainConfig
+from evta.training.trainer import train
 
 
 @dataclasses.dataclass

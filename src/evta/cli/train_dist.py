@@ -1,4 +1,4 @@
-"""``evta train-dist``: :func:`evta.training.loop.train` (one loop, on accelerate) under a launcher, with
+"""``evta train-dist``: :func:`evta.training.trainer.train` (one loop, on accelerate) under a launcher, with
 the Qwen3-VL preset.
 
 The loop is the same as ``evta train``'s: every optimizer step takes the same global batch whatever the
@@ -26,8 +26,9 @@ from evta.data.episode import Episode
 from evta.data.store import EpisodeStore, open_store
 from evta.models.base import SuccessModel
 from evta.models.factory import load_model
-from evta.training.loop import AccelerateConfig, TrainConfig, train
+from evta.training.config import AccelerateConfig, TrainConfig
 from evta.training.presets import PAPER_PRESET, PRESETS
+from evta.training.trainer import train
 
 
 @dataclasses.dataclass

@@ -205,7 +205,7 @@ def plan_training_memory(model: Any, cfg: Any, acc: Any, world: int, say: Any = 
     ``grad_accum`` or ``gradient_checkpointing``, or ``acc.memory_plan = False`` leave ``acc`` as it is."""
     if not getattr(acc, "memory_plan", True) or getattr(model, "qwen", None) is None:
         return acc
-    from evta.training.loop import chunks_per_step
+    from evta.training.batching import chunks_per_step
 
     chunks = chunks_per_step(cfg)
     windows_per_chunk = 1 if cfg.anchor_every else cfg.chunk

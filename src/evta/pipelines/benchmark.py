@@ -35,9 +35,18 @@ import shutil
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
-from evta.config import add_dataclass_arguments, dataclass_from_args, opt, required, same_as
+from evta.config import (
+    add_dataclass_arguments,
+    dataclass_from_args,
+    flat_dict,
+    flat_fields,
+    nested,
+    opt,
+    required,
+    same_as,
+)
 from evta.data.collect import COLLECTION_VERSION, CollectConfig, collect, describe_version, outdated_episode
 from evta.data.observations import DEFAULT_OBS_SET
 from evta.data.store import EpisodeStore, open_store, write_atomic
@@ -48,19 +57,66 @@ from evta.eval.report import PAPER_METAWORLD, _num
 from evta.models.reward_model import CONV_CHANNELS, RewardModel
 from evta.parallel import run_jobs
 from evta.training.augment import augment_store
-from evta.training.loop import TrainConfig, train
+from evta.training.config import TrainConfig
+from evta.training.objectives import OBJECTIVES, get_objective
+from evta.training.trainer import train
 
-# method id -> (name in results.json, label in tables, training objective, training split)
-METHODS: dict[str, tuple[str, str, str, str]] = {
-    "td": ("evta", "eVTA (TD)", "td", "train_rollouts"),
-    "td_soft": ("evta_soft", "eVTA (TD) + soft targets", "td", "train_rollouts_soft"),
-    "mc": ("mc", "MC regression", "mc", "train_rollouts"),
-    "progress": ("progress", "progress from demos", "progress", "train_demos"),
-}
+#: The training rollouts with soft failure targets (``evta.training.augment``), made from ``train_rollouts``.
+SOFT_SPLIT = "train_rollouts_soft"
+
+#: Goals for eVTA (TD) on the demo preset: (metric, comparison, threshold).
+GOALS: tuple[tuple[str, str, float], ...] = (("voc", ">=", 0.90), ("vroc", ">=", 0.85), ("mse", "<=", 0.05),
+                                            ("tau_a", ">=", 0.95))
+
+
+class BenchmarkMethod(NamedTuple):
+    """One method of the benchmark: a training objective (:mod:`evta.training.objectives`) on one data split."""
+
+    result_name: str
+    """Its name in results.json."""
+    label: str
+    """Its name in tables and plots."""
+    objective: str
+    """The training objective (``TrainConfig.method``)."""
+    split: str
+    """The split it trains on (:data:`SPLITS`, or :data:`SOFT_SPLIT`)."""
+    cost: float = 0.0
+    """Typical training cost (minutes of the ``demo`` main job): the costliest are handed to the training
+    processes first, so that with ``--jobs 2`` the short ones fill in behind them."""
+    goals: tuple[tuple[str, str, float], ...] = ()
+    """``(metric, comparison, threshold)`` the report checks it against."""
+    goal_baseline: bool = False
+    """Whether the goal lines compare the goal methods with it."""
+    failures_option: str | None = None
+    """A :class:`BenchmarkConfig` flag that adds the training rollouts' failures to its data (``include_failures``)."""
+
+
+#: method id -> :class:`BenchmarkMethod`, in registration order (:func:`register_method`).
+METHODS: dict[str, BenchmarkMethod] = {}
+
+
+def register_method(name: str, method: BenchmarkMethod) -> BenchmarkMethod:
+    """Add a method to the benchmark (its objective must be registered: :func:`evta.training.objectives.register_objective`)."""
+    get_objective(method.objective, where=f"benchmark method {name!r}")
+    METHODS[name] = method
+    return method
+
+
+# Costs: per-method wall times of the `demo` main job, docs/PERFORMANCE.md; the progress baseline must not start last.
+register_method("td", BenchmarkMethod("evta", "eVTA (TD)", "td", "train_rollouts", cost=14, goals=GOALS))
+register_method("td_soft", BenchmarkMethod("evta_soft", "eVTA (TD) + soft targets", "td", SOFT_SPLIT, cost=10))
+register_method("mc", BenchmarkMethod("mc", "MC regression", "mc", "train_rollouts", cost=4.6, goal_baseline=True))
+register_method("progress", BenchmarkMethod("progress", "progress from demos", "progress", "train_demos", cost=8.5,
+                                            goal_baseline=True, failures_option="progress_failures"))
+
+
+def method_names() -> list[str]:
+    return list(METHODS)
+
 
 def uses_train_demos(methods: Sequence[str]) -> bool:
     """Whether any of ``methods`` trains on the expert training demos (only the progress baseline does)."""
-    return any(METHODS[m][3] == "train_demos" for m in methods)
+    return any(METHODS[m].split == "train_demos" for m in methods)
 
 
 # split -> (policy, offset of its collection seed). Offsets keep every split's seeds apart.
@@ -75,11 +131,18 @@ SPLITS: dict[str, tuple[str, int]] = {
 #: from (the BC policy beside noisy-expert data, the noisy expert beside BC data); VOC/VROC on its successes.
 CROSS_SPLIT, CROSS_OFFSET = "eval_cross_demos", 4
 
-#: Goals for eVTA (TD) on the demo preset: (metric, comparison, threshold).
-GOALS: tuple[tuple[str, str, float], ...] = (("voc", ">=", 0.90), ("vroc", ">=", 0.85), ("mse", "<=", 0.05),
-                                            ("tau_a", ">=", 0.95))
+#: The training settings ``evta demo`` takes (the rest are TrainConfig's defaults, and each method's own).
+TRAIN_OPTIONS = ("epochs", "threads", "window", "stride", "val_fraction", "val_split", "lr", "ema_every", "batch_size",
+                 "chunk", "anchor_every", "terminal_weight", "context", "long_windows", "shift_pixels",
+                 "weight_average", "precision", "patience", "patience_steps", "min_steps", "d_model", "n_layers",
+                 "conv_channels", "text_encoder", "obs_set", "cache_episodes")
 
 
+def _benchmark_training() -> TrainConfig:
+    return TrainConfig(epochs=2, threads=2, val_fraction=0.15, cache_episodes=512)
+
+
+@flat_fields
 @dataclasses.dataclass
 class BenchmarkConfig:
     """Every option of ``evta demo``: its fields are the command line (``--name``), sizes are per task and per
@@ -103,45 +166,22 @@ class BenchmarkConfig:
     cross_demos: int = opt(0, "episodes per task of a second demonstrator, the policy the training rollouts do not "
                               "come from (bc beside noisy-expert rollouts, noisy beside bc ones): VOC/VROC on its "
                               "successes are reported as voc_cross/vroc_cross (0: none)")
-    epochs: int = same_as(TrainConfig, "epochs", default=2)
     methods: list[str] = opt(list(METHODS), "td (eVTA), td_soft (eVTA + soft targets), mc (MC regression), "
-                                            "progress (from demos)", choices=list(METHODS))
+                                            "progress (from demos)", choices=method_names)
     workers: int = opt(2, "collection worker processes")
-    threads: int = same_as(TrainConfig, "threads", default=2)
     jobs: int = opt(2, "methods trained at once, each in its own process with threads // jobs torch threads")
     size: int = opt(64, "image height and width")
     cameras: list[str] = opt(["corner", "gripperPOV"], "cameras to render")
     frame_skip: int = opt(2, "store every k-th env step (the stride must be a multiple)")
     layouts: str = same_as(CollectConfig, "layouts")
-    window: int = same_as(TrainConfig, "window")
-    stride: int = same_as(TrainConfig, "stride")
     every: int = opt(3, "evaluation anchor spacing in stored frames (3 = 6 env steps)")
-    val_fraction: float = same_as(TrainConfig, "val_fraction", default=0.15)
-    val_split: str = same_as(TrainConfig, "val_split")
-    lr: float = same_as(TrainConfig, "lr")
-    ema_every: int = same_as(TrainConfig, "ema_every")
-    batch_size: int = same_as(TrainConfig, "batch_size")
-    chunk: int = same_as(TrainConfig, "chunk")
-    anchor_every: int = same_as(TrainConfig, "anchor_every")
-    terminal_weight: float = same_as(TrainConfig, "terminal_weight")
-    context: str = same_as(TrainConfig, "context")
-    long_windows: float = same_as(TrainConfig, "long_windows")
-    shift_pixels: int = same_as(TrainConfig, "shift_pixels")
-    weight_average: float = same_as(TrainConfig, "weight_average")
-    precision: str = same_as(TrainConfig, "precision")
-    patience: int = same_as(TrainConfig, "patience")
-    patience_steps: int = same_as(TrainConfig, "patience_steps")
-    min_steps: int = same_as(TrainConfig, "min_steps")
-    d_model: int = same_as(TrainConfig, "d_model")
-    n_layers: int = same_as(TrainConfig, "n_layers")
-    conv_channels: tuple[int, ...] = same_as(TrainConfig, "conv_channels")
-    text_encoder: str = same_as(TrainConfig, "text_encoder")
-    obs_set: str = same_as(TrainConfig, "obs_set")
     progress_failures: bool = opt(False, "progress baseline: also train on noisy-rollout failures with label 0")
     schedule: str | None = opt(None, "noise schedule JSON from `evta calibrate` (default: the one packaged "
                                      "with evta)")
-    cache_episodes: int = same_as(TrainConfig, "cache_episodes", default=512)
     progress_bar: bool = True
+    train: TrainConfig = nested(_benchmark_training, only=TRAIN_OPTIONS)
+    """The training settings every method shares (the CLI sets :data:`TRAIN_OPTIONS`); :func:`train_config`
+    adds each method's objective, seed and output directory."""
 
     def __post_init__(self) -> None:
         self.tasks = resolve_tasks(list(self.tasks))
@@ -181,7 +221,8 @@ class BenchmarkConfig:
         return "bc" if self.rollouts == "noisy" else "noisy"
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Flat, the training settings beside the rest (the layout benchmark.json has always had)."""
+        return flat_dict(self)
 
 
 #: Preset sizes (everything is overridable on the command line).
@@ -325,26 +366,24 @@ def augment_split(src: Path, dst: Path, obs_set: str = DEFAULT_OBS_SET) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------- train
-def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path):
-    objective = METHODS[method][2]
-    td_only = {"ema_every": cfg.ema_every} if objective == "td" else {}
-    return TrainConfig(method=objective, window=cfg.window, stride=cfg.stride, epochs=cfg.epochs, **td_only,
-                       batch_size=cfg.batch_size, chunk=cfg.chunk, anchor_every=cfg.anchor_every,
-                       terminal_weight=cfg.terminal_weight, context=cfg.context, long_windows=cfg.long_windows,
-                       shift_pixels=cfg.shift_pixels, weight_average=cfg.weight_average,
-                       patience=cfg.patience, patience_steps=cfg.patience_steps, min_steps=cfg.min_steps,
-                       precision=cfg.precision, lr=cfg.lr, val_fraction=cfg.val_fraction,
-                       val_split=cfg.val_split,
-                       seed=seed, text_encoder=cfg.text_encoder, obs_set=cfg.obs_set, d_model=cfg.d_model,
-                       n_layers=cfg.n_layers, conv_channels=cfg.conv_channels, threads=cfg.threads,
-                       include_failures=cfg.progress_failures and objective == "progress",
-                       cache_episodes=cfg.cache_episodes, progress_bar=cfg.progress_bar, out_dir=str(out_dir))
+def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path) -> TrainConfig:
+    """``cfg.train`` for one method: its objective, seed and output directory; the settings only other
+    objectives read (:attr:`Objective.options`, e.g. TD's ``ema_every`` for MC) are left at their defaults."""
+    spec = METHODS[method]
+    objective = get_objective(spec.objective)
+    defaults = TrainConfig()
+    values = {name: getattr(defaults, name) for other in OBJECTIVES.values() if other is not objective
+              for name in other.options if name not in objective.options}
+    values.update(method=spec.objective, seed=seed, progress_bar=cfg.progress_bar, out_dir=str(out_dir),
+                  include_failures=bool(spec.failures_option and getattr(cfg, spec.failures_option)))
+    return dataclasses.replace(cfg.train, **values)
 
 
 def training_data(cfg: BenchmarkConfig, method: str, paths: Mapping[str, Path]):
-    split = METHODS[method][3]
+    spec = METHODS[method]
+    split = spec.split
     store = open_store(paths[split])
-    if method == "progress" and cfg.progress_failures:
+    if spec.failures_option and getattr(cfg, spec.failures_option):
         rollouts = open_store(paths["train_rollouts"])
         failures = [rollouts[i] for i, r in enumerate(rollouts.records) if not r["success"]]
         return [*store, *failures], f"{split} + {len(failures)} noisy-rollout failures"
@@ -388,23 +427,18 @@ class _Recorded:
         self.data[key] = seconds
 
 
-def _train_job(job: tuple[dict[str, Any], str, int, dict[str, str], str]) -> dict[str, float]:
-    values, method, seed, paths, run_dir = job
-    cfg = BenchmarkConfig(**values)
+def _train_job(job: tuple[BenchmarkConfig, str, int, dict[str, str], str]) -> dict[str, float]:
+    cfg, method, seed, paths, run_dir = job
     recorded = _Recorded()
     train_method(cfg, method, seed, {k: Path(v) for k, v in paths.items()}, Path(run_dir), recorded)
     return recorded.data
 
 
-# Typical training cost, largest first (per-method wall times of the `demo` main job, docs/PERFORMANCE.md:
-# TD 14, TD + soft targets 10, progress 8.5, MC 4.6 minutes); the progress baseline must not start last.
-TRAIN_ORDER = ("td", "td_soft", "progress", "mc")
-
-
 def training_order(methods: Sequence[str]) -> list[str]:
-    """The order methods are handed to the training processes: the longest-running first, so that with
-    ``--jobs 2`` the short ones fill in behind them instead of one long run starting last."""
-    return sorted(methods, key=TRAIN_ORDER.index)
+    """The order methods are handed to the training processes: the longest-running first
+    (:attr:`BenchmarkMethod.cost`), so that with ``--jobs 2`` the short ones fill in behind them instead of one
+    long run starting last."""
+    return sorted(methods, key=lambda m: -METHODS[m].cost)
 
 
 def train_in_parallel(cfg: BenchmarkConfig, seed: int, paths: Mapping[str, Path], run_dir: Path,
@@ -412,7 +446,7 @@ def train_in_parallel(cfg: BenchmarkConfig, seed: int, paths: Mapping[str, Path]
     """Train every method of one seed, ``cfg.jobs`` at a time in spawned processes (the models are then
     reloaded from their run directories), longest-running first (``training_order``). Each process gets
     ``cfg.threads // cfg.jobs`` torch threads."""
-    values = {**cfg.to_dict(), "threads": max(1, cfg.threads // cfg.jobs), "jobs": 1}
+    values = dataclasses.replace(cfg, threads=max(1, cfg.threads // cfg.jobs), jobs=1)
     jobs = [(values, method, seed, {k: str(v) for k, v in paths.items()}, str(run_dir))
             for method in training_order(cfg.methods)]
     for recorded in run_jobs(_train_job, jobs, cfg.jobs, what=f"training seed {seed} into {run_dir}",
@@ -477,11 +511,11 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
         data_dir = out / "data" / f"seed{seed}"
         run_dir = out / "runs" / f"seed{seed}"
         paths = collect_splits(cfg, seed, data_dir, timings)
-        if "td_soft" in cfg.methods:
+        if any(METHODS[m].split == SOFT_SPLIT for m in cfg.methods):
             start = time.perf_counter()
-            if augment_split(paths["train_rollouts"], data_dir / "train_rollouts_soft", cfg.obs_set):
+            if augment_split(paths["train_rollouts"], data_dir / SOFT_SPLIT, cfg.obs_set):
                 timings.record(f"seed{seed}/augment", time.perf_counter() - start)
-            paths["train_rollouts_soft"] = data_dir / "train_rollouts_soft"
+            paths[SOFT_SPLIT] = data_dir / SOFT_SPLIT
         balance[seed] = data_balance({k: v for k, v in paths.items() if k in SPLITS}, cfg.tasks)
         per_seed[seed], selected[seed] = {}, {}
         if cfg.jobs > 1 and len(cfg.methods) > 1:
@@ -494,7 +528,7 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
                                       "train_episodes": log.get("train_episodes"),
                                       "val_episodes": log.get("val_episodes"), "history": log.get("history")}
             results = evaluate_method(cfg, method, seed, model, paths, run_dir, timings)
-            per_seed[seed][METHODS[method][0]] = results
+            per_seed[seed][METHODS[method].result_name] = results
             avg = results["average"]
             _log(f"seed {seed}: {method}: " + " ".join(
                 f"{k}={report.format_value(avg.get(k), digits=3)}" for k in ("voc", "vroc", "mse", "tau_a")))
@@ -517,7 +551,7 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
 def combine_seeds(per_seed: Mapping[int, Mapping[str, Any]], cfg: BenchmarkConfig) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for method in cfg.methods:
-        name = METHODS[method][0]
+        name = METHODS[method].result_name
         runs = [per_seed[s][name] for s in cfg.seeds if name in per_seed.get(s, {})]
         res = report.aggregate_seeds(runs) if len(runs) > 1 else dict(runs[0], n_seeds=1)
         res["seeds"] = list(cfg.seeds)
@@ -544,24 +578,37 @@ def wall_sentence(info: Mapping[str, Any], cfg: Mapping[str, Any]) -> str:
 
 
 def label_of(name: str) -> str:
-    for result_name, label, _, _ in METHODS.values():
-        if result_name == name:
-            return label
+    for method in METHODS.values():
+        if method.result_name == name:
+            return method.label
     return name
 
 
-def goal_lines(results_by_method: Mapping[str, Any]) -> list[str]:
-    """The goals for eVTA (TD), checked against the measured averages."""
+def goal_methods() -> list[BenchmarkMethod]:
+    """The methods with goals (:attr:`BenchmarkMethod.goals`): eVTA (TD)."""
+    return [m for m in METHODS.values() if m.goals]
 
-    evta = results_by_method.get("evta")
-    if evta is None:
-        return ["eVTA (TD) was not run: no goal check."]
+
+def goal_lines(results_by_method: Mapping[str, Any]) -> list[str]:
+    """The goals of each method that has them (eVTA (TD)), checked against the measured averages and compared
+    with the baselines (:attr:`BenchmarkMethod.goal_baseline`)."""
     lines = []
-    for key, op, threshold in GOALS:
-        value = _num(evta["average"].get(key))
+    for method in goal_methods():
+        lines += _goal_lines_of(method, results_by_method)
+    return lines
+
+
+def _goal_lines_of(method: BenchmarkMethod, results_by_method: Mapping[str, Any]) -> list[str]:
+    measured = results_by_method.get(method.result_name)
+    if measured is None:
+        return [f"{method.label} was not run: no goal check."]
+    baselines = [m.result_name for m in METHODS.values() if m.goal_baseline]
+    lines = []
+    for key, op, threshold in method.goals:
+        value = _num(measured["average"].get(key))
         met = (value >= threshold) if op == ">=" else (value <= threshold)
         beats = []
-        for other in ("mc", "progress"):
+        for other in baselines:
             if other in results_by_method:
                 o = _num(results_by_method[other]["average"].get(key))
                 better = value > o if op == ">=" else value < o
@@ -608,7 +655,7 @@ def selection_markdown(info: Mapping[str, Any]) -> str:
                 stopped = "patience"
             else:
                 stopped = "epoch cap" + (" (best epoch = last: not converged)" if best == history[-1]["epoch"] else "")
-            lines.append(f"| {seed} | {label_of(METHODS[method][0])} | {sel.get('train_episodes')} | "
+            lines.append(f"| {seed} | {label_of(METHODS[method].result_name)} | {sel.get('train_episodes')} | "
                          f"{sel.get('val_episodes')} | {epochs} | {steps if steps is not None else 'n/a'} | "
                          f"{'n/a' if best is None else best + 1} | {'n/a' if score is None else f'{score:.4f}'} | "
                          f"{stopped} |")
@@ -675,8 +722,6 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
     cfg = info["config"]
     labelled = {label_of(n): r for n, r in results_by_method.items()}
     seeds = cfg["seeds"]
-    timings = info.get("timings", {})
-    total = sum(v for v in timings.values() if isinstance(v, (int, float)))
     h2 = heading + "#"
     rollout_kind = "behaviour-cloned-policy" if cfg.get("rollouts") == "bc" else "noisy-expert"
     # the second demonstrator's columns, where this run measured them
@@ -684,46 +729,14 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
     parts = [
         f"{heading} MetaWorld reward-quality benchmark — preset `{cfg['preset']}`\n",
         f"Command: `{info.get('command') or 'evta demo'}`\n",
-        f"Tasks ({len(cfg['tasks'])}): " + ", ".join(f"{t} ({info['difficulty'][t]})" for t in cfg["tasks"])
-        + f". Seeds: {seeds}. Per task and seed: {cfg['episodes']} {rollout_kind} training rollouts, "
-        + (f"{cfg['train_demos'] or cfg['episodes']} expert training demos (progress baseline only), "
-           if uses_train_demos(cfg["methods"]) else "")
-        + f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out {rollout_kind} rollouts; "
-        + ("a new object/goal layout every episode. " if cfg.get("layouts") == "fresh" else
-           "object/goal layouts drawn from MetaWorld's 50 per split and seed. ")
-        + f"Stored observations: cameras {', '.join(cfg['cameras'])} at {cfg['size']}×{cfg['size']}, the hand "
-        f"position and gripper (`proprio`) and the 39-d simulator state, every {cfg['frame_skip']} env steps; "
-        f"the models read `{cfg.get('obs_set', 'privileged')}`"
-        f"{' (cameras + proprio, no object poses)' if cfg.get('obs_set') == 'cameras+proprio' else ''}; window w={cfg['window']}, stride s={cfg['stride']} env "
-        f"steps; evaluation anchors every {cfg['every']} stored frames "
-        f"(= {cfg['every'] * cfg['frame_skip']} env steps).\n",
-        f"Backbone (all methods): small conv encoder (channels "
-        f"{'-'.join(str(c) for c in cfg.get('conv_channels') or CONV_CHANNELS)}) + {cfg['n_layers']}-layer temporal "
-        "transformer, "
-        f"d={cfg['d_model']}, {cfg['text_encoder']} task text, temporal context `{cfg.get('context', 'window')}`; "
-        + (f"up to {cfg['epochs']} epochs with patience {cfg['patience']}" if cfg.get("patience")
-           else f"{cfg['epochs']} epochs")
-        + (f", anchors every {cfg['anchor_every']} env steps plus the terminal frame" if cfg.get("anchor_every")
-           else f", every stored frame an anchor (chunks of {cfg['chunk']})")
-        + (f", terminal tuples weighted {cfg['terminal_weight']}" if cfg.get("terminal_weight", 1.0) != 1.0 else "")
-        + (f", {cfg['long_windows']:.0%} of chunks on w+1-frame windows" if cfg.get("long_windows") else "")
-        + (f", images randomly shifted by up to {cfg['shift_pixels']} px" if cfg.get("shift_pixels") else "")
-        + (f", weights averaged (EMA, decay {cfg['weight_average']}) for validation and the returned model"
-           if cfg.get("weight_average") else "")
-        + f", batch {cfg['batch_size']}, lr {cfg['lr']}, TD target update every K={cfg.get('ema_every', 16)} steps; "
-        f"each method keeps the epoch with the best score on a {cfg['val_fraction']:.0%} "
-        + ("validation split of whole layouts of its own training episodes (none of them trained on; "
-           if cfg.get("val_split", "episode") == "layout" else "validation split of its own training episodes (")
-        + "Brier score for TD/MC, time-label MSE for progress) — "
-        "never the evaluation data.\n",
-        f"Step wall times (timings.json) sum to {total / 60:.1f} min: " + ", ".join(
-            f"{k.split('/', 1)[1] if len(seeds) == 1 else k} {v / 60:.1f}" for k, v in sorted(timings.items()) if isinstance(v, (int, float)))
-        + " min. " + wall_sentence(info, cfg) + "\n",
+        _data_paragraph(info, cfg, rollout_kind),
+        _backbone_paragraph(cfg),
+        _timings_paragraph(info, cfg, seeds),
         f"{h2} Average over tasks\n",
         report.method_comparison_markdown(labelled, metrics=("voc", "vroc", "mse", "tau_a", "brier", "ece", *cross)),
         "Seeds: " + (f"mean ± sample std over {len(seeds)} seeds." if len(seeds) > 1 else "one seed (no spread)."),
         "",
-        f"{h2} Goals for eVTA (TD) (set for the `demo` preset)\n",
+        f"{h2} Goals for {', '.join(m.label for m in goal_methods())} (set for the `demo` preset)\n",
         "\n".join(goal_lines(results_by_method)) + "\n",
         f"{h2} Where the terminal MSE comes from\n",
         report.terminal_breakdown_markdown(labelled)
@@ -756,6 +769,59 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
                  + ". Episodes end at the first success. MSE and τ_a compare the terminal p̂ with the hard "
                  "outcome.\n")
     return "\n".join(parts)
+
+
+def _data_paragraph(info: Mapping[str, Any], cfg: Mapping[str, Any], rollout_kind: str) -> str:
+    """The report's tasks, seeds, splits, observations and protocol."""
+    seeds = cfg["seeds"]
+    return (
+        f"Tasks ({len(cfg['tasks'])}): " + ", ".join(f"{t} ({info['difficulty'][t]})" for t in cfg["tasks"])
+        + f". Seeds: {seeds}. Per task and seed: {cfg['episodes']} {rollout_kind} training rollouts, "
+        + (f"{cfg['train_demos'] or cfg['episodes']} expert training demos (progress baseline only), "
+           if uses_train_demos(cfg["methods"]) else "")
+        + f"{cfg['demos']} held-out expert demos, {cfg['eval_rollouts']} held-out {rollout_kind} rollouts; "
+        + ("a new object/goal layout every episode. " if cfg.get("layouts") == "fresh" else
+           "object/goal layouts drawn from MetaWorld's 50 per split and seed. ")
+        + f"Stored observations: cameras {', '.join(cfg['cameras'])} at {cfg['size']}×{cfg['size']}, the hand "
+        f"position and gripper (`proprio`) and the 39-d simulator state, every {cfg['frame_skip']} env steps; "
+        f"the models read `{cfg.get('obs_set', 'privileged')}`"
+        f"{' (cameras + proprio, no object poses)' if cfg.get('obs_set') == 'cameras+proprio' else ''}; window w={cfg['window']}, stride s={cfg['stride']} env "
+        f"steps; evaluation anchors every {cfg['every']} stored frames "
+        f"(= {cfg['every'] * cfg['frame_skip']} env steps).\n")
+
+
+def _backbone_paragraph(cfg: Mapping[str, Any]) -> str:
+    """The report's backbone and training settings, shared by every method."""
+    return (
+        f"Backbone (all methods): small conv encoder (channels "
+        f"{'-'.join(str(c) for c in cfg.get('conv_channels') or CONV_CHANNELS)}) + {cfg['n_layers']}-layer temporal "
+        "transformer, "
+        f"d={cfg['d_model']}, {cfg['text_encoder']} task text, temporal context `{cfg.get('context', 'window')}`; "
+        + (f"up to {cfg['epochs']} epochs with patience {cfg['patience']}" if cfg.get("patience")
+           else f"{cfg['epochs']} epochs")
+        + (f", anchors every {cfg['anchor_every']} env steps plus the terminal frame" if cfg.get("anchor_every")
+           else f", every stored frame an anchor (chunks of {cfg['chunk']})")
+        + (f", terminal tuples weighted {cfg['terminal_weight']}" if cfg.get("terminal_weight", 1.0) != 1.0 else "")
+        + (f", {cfg['long_windows']:.0%} of chunks on w+1-frame windows" if cfg.get("long_windows") else "")
+        + (f", images randomly shifted by up to {cfg['shift_pixels']} px" if cfg.get("shift_pixels") else "")
+        + (f", weights averaged (EMA, decay {cfg['weight_average']}) for validation and the returned model"
+           if cfg.get("weight_average") else "")
+        + f", batch {cfg['batch_size']}, lr {cfg['lr']}, TD target update every K={cfg.get('ema_every', 16)} steps; "
+        f"each method keeps the epoch with the best score on a {cfg['val_fraction']:.0%} "
+        + ("validation split of whole layouts of its own training episodes (none of them trained on; "
+           if cfg.get("val_split", "episode") == "layout" else "validation split of its own training episodes (")
+        + "Brier score for TD/MC, time-label MSE for progress) — "
+        "never the evaluation data.\n")
+
+
+def _timings_paragraph(info: Mapping[str, Any], cfg: Mapping[str, Any], seeds: Sequence[Any]) -> str:
+    """The report's step wall times and the last invocation's."""
+    timings = info.get("timings", {})
+    total = sum(v for v in timings.values() if isinstance(v, (int, float)))
+    return (
+        f"Step wall times (timings.json) sum to {total / 60:.1f} min: " + ", ".join(
+            f"{k.split('/', 1)[1] if len(seeds) == 1 else k} {v / 60:.1f}" for k, v in sorted(timings.items()) if isinstance(v, (int, float)))
+        + " min. " + wall_sentence(info, cfg) + "\n")
 
 
 # ---------------------------------------------------------------------------------------------- docs

@@ -70,7 +70,9 @@ from evta.rl.policies import GaussianPolicy
 from evta.rl.relabel import relabel, relabel_with
 from evta.rl.reward import RewardSpec
 from evta.rl.run import DEFAULT_PRESET, EVAL_SEED, TASK_PRESETS, make_task_env
-from evta.training.loop import TrainConfig, train
+from evta.training.config import TrainConfig
+from evta.training.objectives import OBJECTIVES, get_objective
+from evta.training.trainer import train
 
 STATE_FORMAT = "evta-rler-state"
 STATE_VERSION = 1
@@ -84,8 +86,12 @@ DRIFT_MSE = 0.03
 DRIFT_GROUP_TAU = 0.1
 """… or its within-group τ_a (terminal p̂ against outcome, per layout) below the new one's by this."""
 STEPS = ("collect", "reward", "relabel", "policy", "eval")
-REWARD_KIND = {"td": "evta", "mc": "mc"}
-"""The reward kind (:data:`evta.rl.reward.REWARDS`) of each reward-model objective."""
+
+
+def reward_methods() -> tuple[str, ...]:
+    """The objectives a reward model can be adapted with on the policy's own rollouts: those with an RL reward
+    (:attr:`Objective.reward_kind`) that need no expert demos (:mod:`evta.training.objectives`)."""
+    return tuple(name for name, objective in OBJECTIVES.items() if objective.reward_kind and not objective.needs_demos)
 FIXED_STEPS = ("reward", "relabel", "policy", "eval")
 
 
@@ -117,7 +123,7 @@ class RLERConfig:
     eval_episodes: int = opt(20, "fixed evaluation episodes, per split (in and out of distribution)")
     ood: str = opt("shift-x:0.1", "out-of-distribution variant: shift-x:D or layouts:S")
     reward_method: str = opt("td", "reward-model objective: td (eVTA) or mc (Monte-Carlo regression)",
-                             choices=("td", "mc"))
+                             choices=reward_methods)
     reward_epochs: int = opt(5, "epochs of each round's reward adaptation")
     reward_lr: float = opt(3e-4, "reward-model learning rate")
     window: int = opt(5, "reward-model frames per window")
@@ -156,7 +162,7 @@ class RLERConfig:
             raise ValueError(f"--obs {self.obs!r} was renamed: use --obs {RENAMED[self.obs]} (observation sets are "
                              f"{', '.join(OBS_SETS)}; the default {DEFAULT_OBS_SET} reads the cameras and proprio)")
         choices = {"algo": tuple(names()), "reward_data": ("new", "all"), "policy_data": ("new", "all"),
-                   "obs": OBS_SETS, "baseline": ("none", "fixed"), "reward_method": ("td", "mc"),
+                   "obs": OBS_SETS, "baseline": ("none", "fixed"), "reward_method": reward_methods(),
                    "reward_schedule": SCHEDULES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -558,7 +564,7 @@ class RLERRun:
         model = self.load_reward(model_key)
         if model is None:
             return RewardSpec("sparse", self.cfg.max_steps)
-        return RewardSpec(REWARD_KIND[self.cfg.reward_method], self.cfg.max_steps,
+        return RewardSpec(get_objective(self.cfg.reward_method).reward_kind, self.cfg.max_steps,
                           model_dir=str(self.reward_model_dir(model_key)), model=model)
 
     def _optimise(self, start: Any, model_key: int | str, ids: list[int], rewards: Path | None, seed: int,

@@ -1,4 +1,4 @@
-""":func:`train_accelerate`: :func:`evta.training.loop.train` with accelerate settings, the function behind
+""":func:`train_accelerate`: :func:`evta.training.trainer.train` with accelerate settings, the function behind
 ``evta train-dist`` (:mod:`evta.cli.train_dist`: the same loop under a launcher, with the Qwen3-VL preset).
 
 The loop is the same as ``evta train``'s: every optimizer step takes the same global batch whatever the
@@ -20,15 +20,12 @@ from evta.data.episode import Episode
 from evta.data.store import EpisodeStore
 from evta.models.base import SuccessModel
 from evta.models.factory import load_model  # noqa: F401  (also importable from here, as before)
-from evta.training.loop import (  # noqa: F401  (AccelerateConfig, split_step: importable from here, as before)
-    AccelerateConfig,
-    TrainConfig,
-    split_step,
-    train,
-)
+from evta.training.batching import split_step  # noqa: F401  (importable from here, as before)
+from evta.training.config import AccelerateConfig, TrainConfig
+from evta.training.trainer import train
 
 
 def train_accelerate(episodes: Sequence[Episode] | EpisodeStore, cfg: TrainConfig | None = None,
                      model: SuccessModel | None = None, acc: AccelerateConfig | None = None) -> SuccessModel:
-    """:func:`evta.training.loop.train` with accelerate settings (the same loop; kept under this name)."""
+    """:func:`evta.training.trainer.train` with accelerate settings (the same loop; kept under this name)."""
     return train(episodes, cfg, model=model, acc=acc)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from evta.training.loop import AccelerateConfig, TrainConfig
+from evta.training.config import AccelerateConfig, TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
