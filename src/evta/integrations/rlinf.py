@@ -62,6 +62,7 @@ import torch
 from torch import nn
 
 from evta.data.observations import PROPRIO_KEY
+from evta.data.schema import spec_dtype
 from evta.data.windows import window_indices
 from evta.models.factory import observation_spec, shape_fits
 from evta.models.scoring import BatchScorer, Job
@@ -146,13 +147,21 @@ def chunk_length(cfg: Any) -> tuple[int | None, str]:
     return None, ""
 
 
-def to_numpy_frame(frame: Any, kind: str) -> np.ndarray:
-    """One frame from RLinf (tensor or array; HWC or CHW; uint8 or float in [0, 1]) as evta expects it."""
+def to_numpy_frame(frame: Any, kind: str, dtype: str | None = None) -> np.ndarray:
+    """One frame from RLinf (tensor or array; HWC or CHW; uint8 or float in [0, 1]) as evta expects a key of
+    declared ``kind`` (:mod:`evta.data.schema`): a vector as float32, a depth image ``[H, W, 1]`` in its
+    declared ``dtype`` (values as given), an image as uint8 RGB."""
     if isinstance(frame, torch.Tensor):
         frame = frame.detach().cpu().numpy()
     frame = np.asarray(frame)
     if kind == "vector":
         return frame.astype(np.float32).reshape(-1)
+    if kind == "depth":
+        if frame.ndim == 2:
+            frame = frame[..., None]
+        elif frame.ndim == 3 and frame.shape[0] == 1 and frame.shape[-1] != 1:
+            frame = np.moveaxis(frame, 0, -1)
+        return frame.astype(dtype or np.float32)
     if frame.ndim == 3 and frame.shape[0] in (1, 3) and frame.shape[-1] not in (1, 3):
         frame = np.moveaxis(frame, 0, -1)
     if frame.dtype != np.uint8:
@@ -220,7 +229,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
         self.key_map = {src: dst for src, dst in key_map.items() if dst in self.spec}
         missing = sorted(set(self.spec) - set(self.key_map.values()))
         if missing:
-            obs_set = getattr(getattr(model, "config", None), "obs_set", None)
+            obs_set = model.obs_set
             raise ValueError(f"reward.model.obs_key_map: no RLinf observation maps to the model's keys {missing} "
                              f"(map is {key_map}; the checkpoint's obs_set is {obs_set!r})")
         self.success_anchoring = bool(_get(cfg, "success_anchoring", True))
@@ -315,7 +324,7 @@ class EvtaRewardModel(_rlinf_base()):  # type: ignore[misc]
     # ------------------------------------------------------------------ windows
     def _frames(self, frames: list[Any], key: str, where: str) -> np.ndarray:
         spec = self.spec[key]
-        array = np.stack([to_numpy_frame(f, spec["kind"]) for f in frames])
+        array = np.stack([to_numpy_frame(f, spec["kind"], spec_dtype(spec)) for f in frames])
         if not shape_fits(array.shape[1:], spec["shape"]):
             if spec["kind"] == "image" and self.resize_images and None not in spec["shape"][:2]:
                 tensor = torch.from_numpy(array).permute(0, 3, 1, 2).float()

@@ -189,7 +189,7 @@ class Scorer:
         self.model = model.eval()
         self.config = config
         self.spec = observation_spec(model)  # a request's other keys are ignored
-        self.obs_set = getattr(getattr(model, "config", None), "obs_set", None)
+        self.obs_set = model.obs_set  # declared on every SuccessModel
         self.window = int(model.window)
         self.stride = int(model.stride)
         self.engine = scoring.BatchScorer(self.model, config.max_batch, config.task_cache)
