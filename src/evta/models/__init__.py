@@ -1,5 +1,6 @@
-"""Success-probability models: the contract (:mod:`.base`), the small CPU backbone (:mod:`.reward_model`),
-Qwen3-VL + LoRA (:mod:`.qwen3vl`), and :func:`load_model` for a directory written by either."""
+"""Success-probability models: the contract (:mod:`.base`), the small CPU backbone (:mod:`.reward_model`) and its
+image encoders registered by name (:mod:`.encoders`), Qwen3-VL + LoRA (:mod:`.qwen3vl`), and :func:`load_model`
+for a directory written by either."""
 
 from evta.models.factory import checkpoint_kind, load_model, observation_spec
 
