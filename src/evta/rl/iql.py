@@ -66,6 +66,8 @@ class IQLConfig:
     actor_lr: float = opt(1e-4, "IQL actor step size")
     critic_lr: float = opt(3e-4, "IQL critics' step size")
     value_lr: float = opt(3e-4, "IQL value step size")
+    learn_log_std: bool = opt(True, "IQL: the actor's AWR loss also fits the exploration std (off: the std stays "
+                                    "the start's, only the mean moves)")
     steps: int = 2000
     """Gradient steps."""
     batch_size: int = opt(256, "IQL batch size")
@@ -170,7 +172,8 @@ class IQL(nn.Module):
         # critics see the same normalised states as the actor
         self.register_buffer("obs_mean", self.actor.obs_mean.clone())
         self.register_buffer("obs_std", self.actor.obs_std.clone())
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.actor_opt = torch.optim.Adam([p for n, p in self.actor.named_parameters()
+                                           if cfg.learn_log_std or n != "log_std"], lr=cfg.actor_lr)
         self.q_opt = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=cfg.critic_lr)
         self.v_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.value_lr)
 

@@ -1,0 +1,133 @@
+"""Why offline IQL loses a BC start's success, arm by arm, on one fixed set of the start's rollouts.
+
+RLER improves its policy with IQL on rollouts of the current policy. A run of IQL from the few-shot BC start
+on hammer-v3 ended far below the start (0.27 → 0.05). This experiment takes one data set (``--rollouts`` of
+the start at exploration ``--sigma``, on MT1's layouts) and trains IQL from the start under arms that change
+one thing each: the AWR temperature β (β = 0 makes the actor loss behaviour cloning on the same data, which
+must not lose the start's success), the actor's step size and update count, whether the actor also fits the
+exploration std, γ, and whether the start's own expert demos join the actor's data. Every arm's final policy
+is evaluated with deterministic actions on ``--eval-episodes`` fresh layouts (no other step sees them), the
+start on the same episodes, so differences are paired.
+
+    .venv/bin/python experiments/rler/iql_start.py --task hammer-v3 --out runs/experiments/iql_start.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from evta.config import opt
+from evta.results import Column, parse_config, print_table, write_result
+
+# One change at a time against "as run" (the settings RLER used); "paper" is the eVTA paper's IQL settings
+# (γ 1, expectile 0.7, β 0.3, max weight 20, policy lr 1e-6, value and critic lr 1e-4, 30 epochs).
+ARMS: dict[str, dict[str, Any]] = {
+    "as run": {},
+    "beta 0": {"beta": 0.0},
+    "beta 0, std fixed": {"beta": 0.0, "learn_log_std": False},
+    "beta 0, + demos": {"beta": 0.0, "demos": True},
+    "std fixed": {"learn_log_std": False},
+    "actor lr 1e-5": {"actor_lr": 1e-5},
+    "gamma 1": {"gamma": 1.0},
+    "+ demos": {"demos": True},
+    "paper": {"gamma": 1.0, "actor_lr": 1e-6, "critic_lr": 1e-4, "value_lr": 1e-4, "epochs": 30},
+}
+
+
+@dataclasses.dataclass
+class IQLStartConfig:
+    """The options of ``iql_start.py``."""
+
+    task: str = opt("hammer-v3", "MetaWorld task")
+    num_demos: int = opt(5, "expert demos of the BC start")
+    bc_epochs: int = opt(100, "BC epochs of the start")
+    max_steps: int = opt(150, "episode cap")
+    sigma: float = opt(0.1, "exploration std of the start's rollouts (the data)")
+    rollouts: int = opt(50, "rollouts of the start in the data (the paper's round: 50)")
+    reward: str = opt("sparse", "reward of the critics (a baseline reward: sparse or recap)", choices=["sparse", "recap"])
+    steps: int = opt(2000, "IQL updates of an arm without its own epoch count (RLER's per-round default)")
+    arms: list[str] = opt(list(ARMS), "arms to run", nargs="+", choices=list(ARMS))
+    seeds: list[int] = opt([0], "IQL seeds (each arm runs each)", nargs="+")
+    eval_episodes: int = opt(100, "evaluation episodes, each on a fresh layout")
+    threads: int = opt(1, "torch threads")
+    out: str = opt("runs/experiments/iql_start.json", "JSON written here")
+
+
+def start_and_data(cfg: IQLStartConfig):
+    """The BC start, its demos' transitions and ``cfg.rollouts`` rollouts of it at ``cfg.sigma``."""
+    from evta.envs.metaworld import make_env
+    from evta.rl.bc import BCConfig, collect_demos, train_bc, transitions
+    from evta.rl.starts import grouped_rollouts
+
+    env = make_env(cfg.task, cameras=(), max_steps=cfg.max_steps)
+    try:
+        demos = collect_demos(cfg.task, cfg.num_demos, max_steps=cfg.max_steps, env=env)
+        states, actions = transitions([d for d in demos if d.success] or demos)
+        start, _ = train_bc(states, actions, BCConfig(epochs=cfg.bc_epochs))
+        data = grouped_rollouts(env, start.with_std(cfg.sigma), 7_000_000, cfg.rollouts, 1)
+    finally:
+        env.close()
+    return start, demos, data
+
+
+def run_arm(name: str, seed: int, start, demos, data, cfg: IQLStartConfig) -> tuple[Any, dict[str, Any]]:
+    from evta.rl.iql import IQLConfig, episodes_to_transitions, train_iql
+    from evta.rl.reward import RewardSpec
+
+    arm = dict(ARMS[name])
+    with_demos, epochs = arm.pop("demos", False), arm.pop("epochs", None)
+    episodes = data + ([d for d in demos if d.success] if with_demos else [])
+    spec = RewardSpec(cfg.reward, cfg.max_steps)
+    transitions = episodes_to_transitions(episodes, [spec.episode(ep) for ep in episodes])
+    base = IQLConfig(seed=seed)
+    steps = cfg.steps if epochs is None else max(1, epochs * len(transitions) // base.batch_size)
+    iql_cfg = dataclasses.replace(base, steps=steps, **arm)
+    t0 = time.time()
+    policy, history, _ = train_iql(transitions, start.with_std(cfg.sigma), iql_cfg)
+    return policy, {"steps": steps, "transitions": len(transitions), "seconds": time.time() - t0,
+                    "final_std": float(policy.log_std.detach().exp().mean()),
+                    "final_actor_loss": history[-1]["actor"]}
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = parse_config(IQLStartConfig, __doc__, argv)
+    torch.set_num_threads(cfg.threads)
+    from evta.envs.metaworld import make_env
+    from evta.rl.policies import evaluate_policy
+
+    start, demos, data = start_and_data(cfg)
+    seeds = range(10_000, 10_000 + cfg.eval_episodes)
+    env = make_env(cfg.task, cameras=(), max_steps=cfg.max_steps, layouts="fresh")
+    base = evaluate_policy(env, start, seeds)
+    rows = [{"arm": "start (BC)", "seed": None, "success": base["success_rate"], "diff": 0.0, "wins": 0,
+             "losses": 0, "steps": 0}]
+    for name in cfg.arms:
+        for seed in cfg.seeds:
+            policy, info = run_arm(name, seed, start, demos, data, cfg)
+            res = evaluate_policy(env, policy, seeds)
+            a, b = np.asarray(res["outcomes"]), np.asarray(base["outcomes"])
+            rows.append({"arm": name, "seed": seed, "success": res["success_rate"], "diff": float(a.mean() - b.mean()),
+                         "wins": int((a & ~b).sum()), "losses": int((~a & b).sum()), **info})
+            print(f"{name} seed {seed}: {res['success_rate']:.2f} (start {base['success_rate']:.2f})", flush=True)
+    env.close()
+    columns = [Column("arm"), Column("seed"), Column("success", spec=".2f"), Column("diff", "vs start", "+.2f"),
+               Column("wins", "episodes won"), Column("losses", "episodes lost"), Column("steps", "updates"),
+               Column("final_std", "std", ".3f")]
+    print_table(rows, columns)
+    beta0 = [r for r in rows if r["arm"] == "beta 0"]
+    write_result(cfg.out, "iql_start", kind="experiment", config=cfg, columns=columns, rows=rows,
+                 summary={"start_success": base["success_rate"], "start_layouts": base["layouts"],
+                          "data_success": float(np.mean([ep.success for ep in data])), "data_rollouts": len(data)},
+                 goal="IQL with beta 0 (behaviour cloning on the same data) ends at or above the start",
+                 goal_met=bool(beta0) and all(r["diff"] >= 0 for r in beta0) if beta0 else None,
+                 headline=f"start {base['success_rate']:.2f} on {base['layouts']} fresh layouts; "
+                          + ", ".join(f"{r['arm']} {r['success']:.2f}" for r in rows[1:]))
+
+
+if __name__ == "__main__":
+    main()
