@@ -1,4 +1,6 @@
-"""What every timing benchmark shares: the idle-machine check, the load it ran under, and writing its JSON.
+"""What every timing benchmark shares: the idle-machine check and the load it ran under.
+
+Results are written and printed by :mod:`evta.results` (one schema for every bench and experiment script).
 
 Timings taken while other work runs on the same cores measure the other work. A timing benchmark
 calls :func:`require_idle` first: below a load average of ``IDLE_LOAD`` it goes on, above it refuses
@@ -8,21 +10,15 @@ unless ``--busy-ok`` was given, in which case every figure it writes carries the
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
-from typing import Any
+
+from evta.results import load_average
 
 IDLE_LOAD = 0.5
 OUT_DIR = Path(__file__).parent / "out"
-
-
-def load_average() -> float:
-    """The 1-minute load average."""
-    return round(os.getloadavg()[0], 2)
 
 
 def add_idle_argument(parser: argparse.ArgumentParser) -> None:
@@ -73,23 +69,6 @@ def parse_timing_args(parser: argparse.ArgumentParser, what: str) -> tuple[argpa
     return args, require_idle(args, what)
 
 
-def machine() -> dict[str, Any]:
-    import torch
-
-    return {"cpu_count": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "processor": _cpu_name()}
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
-
-
 def cpu_has_bf16() -> bool:
     """Whether this CPU has native bf16 arithmetic (AMX or AVX-512-bf16) for autocast to pay off."""
     try:
@@ -97,15 +76,3 @@ def cpu_has_bf16() -> bool:
     except (OSError, StopIteration):
         return False
     return any(f in flags.split() for f in ("amx_bf16", "avx512_bf16"))
-
-
-def fmt(value: float | None, spec: str = ".1f", missing: str = "-") -> str:
-    """A table cell: ``value`` in ``spec``, or ``missing`` where there is no value."""
-    return missing if value is None else format(value, spec)
-
-
-def write_json(result: dict[str, Any], path: str | os.PathLike) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=1) + "\n")
-    return path

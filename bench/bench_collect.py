@@ -22,10 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
-try:
-    from _common import machine, parse_timing_args, write_json
-except ImportError:  # imported as bench.bench_collect
-    from bench._common import machine, parse_timing_args, write_json
+from _common import parse_timing_args
+from evta.results import Column, machine, print_table, write_result
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 GOAL_SPEEDUP = 1.8
@@ -93,21 +91,18 @@ def main() -> None:
     # What the measured CPU costs allow on an idle machine with one core per worker.
     total_n, parent_n = mean(args.workers, "cpu_ms_per_obs"), mean(args.workers, "parent_cpu_ms_per_obs")
     summary["projected_idle_cores"] = round(mean(1, "cpu_ms_per_obs") / max(parent_n, total_n / args.workers), 2)
-    print(f"\n{'workers':>7s} {'episodes':>8s} {'obs':>6s} {'wall s':>7s} {'1st ep s':>8s} {'obs/s wall':>11s} {'obs/s steady':>13s} "
-          f"{'cpu ms/obs':>11s} {'parent ms/obs':>14s}")
-    for r in runs:
-        print(f"{r['workers']:7d} {r['episodes']:8d} {r['observations']:6d} {r['wall_s']:7.1f} {r['first_episode_s']:8.1f} "
-              f"{r['obs_per_s_wall']:11.1f} {r['obs_per_s_steady']:13.1f} {r['cpu_ms_per_obs']:11.2f} "
-              f"{r['parent_cpu_ms_per_obs']:14.2f}")
+    columns = [Column("workers"), Column("episodes"), Column("observations", "obs"), Column("wall_s", "wall s", ".1f"),
+               Column("first_episode_s", "1st ep s", ".1f"), Column("obs_per_s_wall", "obs/s wall", ".1f"),
+               Column("obs_per_s_steady", "obs/s steady", ".1f"), Column("cpu_ms_per_obs", "cpu ms/obs", ".2f"),
+               Column("parent_cpu_ms_per_obs", "parent ms/obs", ".2f")]
+    print_table(runs, columns, title="")
     print(f"speed-up {args.workers} vs 1 worker: wall {summary['obs_per_s_wall']}x, "
           f"steady {summary['obs_per_s_steady']}x; from CPU time on {args.workers} idle cores "
           f"{summary['projected_idle_cores']}x ({GOAL})")
-    result = {"benchmark": "bench_collect", "tasks": args.tasks, "episodes_per_task": args.episodes,
-              "size": args.size, "frame_skip": args.frame_skip, "cameras": ["corner", "gripperPOV"], "runs": runs, "speedup": summary,
-              "goal": GOAL, "goal_met": summary["obs_per_s_wall"] >= GOAL_SPEEDUP,
-              "load_avg_at_end": list(os.getloadavg()), "load_at_start": load_at_start, **machine()}
-    print(f"wrote {write_json(result, args.out)}")
-
+    write_result(args.out, "bench_collect", config={**vars(args), "cameras": ["corner", "gripperPOV"]}, rows=runs,
+                 columns=columns, summary=summary, goal=GOAL, goal_met=summary["obs_per_s_wall"] >= GOAL_SPEEDUP,
+                 headline=f"wall {summary['obs_per_s_wall']}x, steady {summary['obs_per_s_steady']}x",
+                 machine_info=machine(load_at_start))
 
 if __name__ == "__main__":
     main()

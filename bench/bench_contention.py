@@ -25,10 +25,8 @@ import os
 import time
 from pathlib import Path
 
-try:
-    from _common import fmt, machine, parse_timing_args, write_json
-except ImportError:  # imported as bench.bench_contention
-    from bench._common import fmt, machine, parse_timing_args, write_json
+from _common import parse_timing_args
+from evta.results import Column, machine, print_table, write_result
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # also in the spawned workers, which import this module
 
@@ -132,18 +130,16 @@ def main() -> None:
                          "ratio": round(min(cpu[2]) / min(cpu[1]), 3), "setup_cpu_s": round(min(setup), 3)}
     print(f"\nCPU time per operation, alone and two processes at once (best of {args.repeats}); {args.task}, "
           f"{args.size}x{args.size}, one BLAS thread per process")
-    print(f"{'kind':>11s} {'alone ms':>9s} {'two at once ms':>15s} {'ratio':>6s} {'set-up CPU s':>13s}")
-    for kind, s in summary.items():
-        print(f"{kind:>11s} {fmt(s['alone_cpu_ms'], '.3f'):>9s} {fmt(s['two_cpu_ms'], '.3f'):>15s} {s['ratio']:>5.2f}x "
-              f"{s['setup_cpu_s']:>13.2f}")
+    table = [{"kind": kind, **s} for kind, s in summary.items()]
+    columns = [Column("kind"), Column("alone_cpu_ms", "alone ms", ".3f"), Column("two_cpu_ms", "two at once ms", ".3f"),
+               Column("ratio", "ratio", ".2f", "x"), Column("setup_cpu_s", "set-up CPU s", ".2f")]
+    print_table(table, columns)
     print("set-up: building what one operation needs (for the env kinds one MetaWorld env with its 50 MT1 layouts "
           "and renderer) and one operation, per process")
-    result = {"benchmark": "bench_contention", "task": args.task, "size": args.size, "seconds": args.seconds,
-              "repeats": args.repeats, "rows": rows, "summary": summary, "load_at_start": load,
-              "load_avg_at_end": list(os.getloadavg()), **machine()}
-    write_json(result, args.out)
-    print(f"wrote {args.out}")
-
+    write_result(args.out, "bench_contention", config=vars(args), rows=table, columns=columns,
+                 summary={"runs": rows},
+                 headline=", ".join(f"{k} {v['ratio']}x" for k, v in summary.items())
+                 + " CPU per operation, two processes at once vs one", machine_info=machine(load))
 
 if __name__ == "__main__":
     main()

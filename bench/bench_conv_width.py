@@ -19,23 +19,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import statistics
 import time
 from pathlib import Path
 
 import torch
-
 from evta.training.loop import TrainConfig, loss_and_stats
 
-try:
-    from _common import machine, parse_timing_args, write_json
-    from bench_td_vs_mc import one_step_setup
-    from bench_training import counting_mode, make_episodes
-except ImportError:  # run from the repository root
-    from bench._common import machine, parse_timing_args, write_json
-    from bench.bench_td_vs_mc import one_step_setup
-    from bench.bench_training import counting_mode, make_episodes
+from _common import parse_timing_args
+from bench_td_vs_mc import one_step_setup
+from bench_training import counting_mode, make_episodes
+from evta.results import Column, machine, print_table, write_result
 
 
 def parse_channels(text: str) -> tuple[int, ...]:
@@ -127,23 +121,15 @@ def main() -> None:
     print(f"\nconv encoder width, {args.threads} thread(s); batch of {len(candidates[0].batch.tasks)} windows "
           f"(anchors every {TrainConfig.anchor_every} env steps), encoder pass over {args.images} frames; "
           f"speedups against {'-'.join(map(str, ref))}, FLOP-count ceiling in brackets")
-    print(f"{'channels':>14s} {'conv params':>11s} {'TD step ms':>11s} {'(median)':>9s} {'speedup':>16s} "
-          f"{'MC step ms':>11s} {'speedup':>16s} {'encode ms':>10s} {'speedup':>16s}")
-    for r in rows:
-        name = "-".join(map(str, r["channels"]))
-
-        def ratio(key: str, r: dict = r) -> str:
-            return f"{r[f'{key}_speedup']:.2f}x ({r[f'{key}_flop_ceiling']:.2f}x)"
-
-        print(f"{name:>14s} {r['parameters']:>11d} {r['td_step_ms_best']:>11.1f} {r['td_step_ms_median']:>9.1f} "
-              f"{ratio('td_step'):>16s} {r['mc_step_ms_best']:>11.1f} {ratio('mc_step'):>16s} "
-              f"{r['encode_ms_best']:>10.1f} {ratio('encode'):>16s}")
-    result = {"benchmark": "bench_conv_width", "rows": rows, "threads": args.threads, "images": args.images,
-              "steps": args.steps, "repeats": args.repeats, "load_at_start": load,
-              "load_avg_at_end": list(os.getloadavg()), **machine()}
-    write_json(result, args.out)
-    print(f"load {load} at the start, {os.getloadavg()[0]:.2f} at the end; wrote {args.out}")
-
+    columns = [Column("channels"), Column("parameters", "conv params")]
+    for key, label in (("td_step", "TD step"), ("mc_step", "MC step"), ("encode", "encode")):
+        columns += [Column(f"{key}_ms_best", f"{label} ms", ".1f"), Column(f"{key}_ms_median", "(median)", ".1f"),
+                    Column(f"{key}_speedup", "speedup", ".2f", "x"), Column(f"{key}_flop_ceiling", "(FLOPs)", ".2f", "x")]
+    print_table(rows, columns)
+    write_result(args.out, "bench_conv_width", config=vars(args), rows=rows, columns=columns,
+                 headline=", ".join(f"{'-'.join(map(str, r['channels']))}: TD step {r['td_step_speedup']}x "
+                                    f"(FLOPs {r['td_step_flop_ceiling']}x)" for r in rows[1:]),
+                 machine_info=machine(load, args.threads))
 
 if __name__ == "__main__":
     main()

@@ -15,19 +15,15 @@ thread each. Writes bench/out/bench_encoder.json.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 from pathlib import Path
 
 import torch
 
-try:
-    from _common import machine, parse_timing_args, write_json
-except ImportError:  # imported as bench.bench_encoder
-    from bench._common import machine, parse_timing_args, write_json
-
+from _common import parse_timing_args
 from evta.models.reward_model import ConvEncoder
+from evta.results import Column, machine, print_table, write_result
 
 
 class _NCHW(torch.nn.Module):
@@ -108,18 +104,16 @@ def main() -> None:
     by_op = [{"op": e.key, "share": round(e.self_cpu_time_total / total, 3)} for e in ops[:8]]
 
     print(f"\nencoder forward+backward over {args.images} {args.size}x{args.size} images, {args.threads} thread(s)")
-    print(f"{'variant':>34s} {'fwd+bwd s':>10s} {'(median)':>9s} {'fwd s':>7s} {'(median)':>9s} {'compile s':>10s}")
-    for r in rows:
-        print(f"{r['variant']:>34s} {r['fwd_bwd_s']:>10.3f} {r['fwd_bwd_median_s']:>9.3f} {r['fwd_s']:>7.3f} "
-              f"{r['fwd_median_s']:>9.3f} {r.get('compile_s', '-'):>10}")
+    columns = [Column("variant"), Column("fwd_bwd_s", "fwd+bwd s", ".3f"), Column("fwd_bwd_median_s", "(median)", ".3f"),
+               Column("fwd_s", "fwd s", ".3f"), Column("fwd_median_s", "(median)", ".3f"),
+               Column("compile_s", "compile s")]
+    print_table(rows, columns)
     print("time by operator (as shipped, forward+backward): "
           + ", ".join(f"{o['op']} {100 * o['share']:.0f}%" for o in by_op))
-    result = {"benchmark": "bench_encoder", "images": args.images, "size": args.size, "threads": args.threads,
-              "rows": rows, "time_by_operator": by_op, "load_at_start": load,
-              "load_avg_at_end": list(os.getloadavg()), **machine()}
-    write_json(result, args.out)
-    print(f"wrote {args.out}")
-
+    write_result(args.out, "bench_encoder", config=vars(args), rows=rows, columns=columns,
+                 summary={"time_by_operator": by_op},
+                 headline=f"fwd+bwd {rows[0]['fwd_bwd_s']} s / {args.images} images",
+                 machine_info=machine(load, args.threads))
 
 if __name__ == "__main__":
     main()

@@ -13,25 +13,16 @@ the table shows how far below it the step runs and where its FLOPs are. Writes b
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import time
 from collections import defaultdict
 from pathlib import Path
 
-try:
-    from _common import parse_timing_args
-except ImportError:  # imported as bench.bench_flops
-    from bench._common import parse_timing_args
-
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-try:
-    from bench_training import Trainer, counting_mode, make_episodes
-except ImportError:  # run from the repository root
-    from bench.bench_training import Trainer, counting_mode, make_episodes
+from _common import parse_timing_args
+from bench_training import Trainer, counting_mode, make_episodes
+from evta.results import Column, machine, print_table, write_result
 
 
 def matmul_peak(n: int, repeats: int) -> float:
@@ -82,19 +73,18 @@ def main() -> None:
                      "gflop_by_op": {k: round(v / 1e9, 3) for k, v in sorted(by_op.items(), key=lambda kv: -kv[1])}})
 
     print(f"\nmatmul peak ({args.matmul}^3 fp32, {args.threads} threads): {peak / 1e9:.1f} GFLOP/s")
-    print(f"{'method':>6s} {'GFLOP/step':>11s} {'step s':>7s} {'GFLOP/s':>8s} {'of peak':>8s}  FLOPs by operator")
+    columns = [Column("method"), Column("windows"), Column("gflop_per_step", "GFLOP/step", ".3f"),
+               Column("step_s", "step s", ".3f"), Column("achieved_gflops", "GFLOP/s", ".2f"),
+               Column("fraction_of_peak", "of peak", ".3f")]
+    print_table(rows, columns)
     for r in rows:
-        ops = ", ".join(f"{k} {v:.2f}" for k, v in list(r["gflop_by_op"].items())[:4])
-        print(f"{r['method']:>6s} {r['gflop_per_step']:>11.3f} {r['step_s']:>7.3f} {r['achieved_gflops']:>8.2f} "
-              f"{100 * r['fraction_of_peak']:>7.1f}%  {ops}")
-    result = {"benchmark": "bench_flops", "matmul_peak_gflops": round(peak / 1e9, 2), "matmul_n": args.matmul,
-              "rows": rows, "summary": {r["method"]: r["fraction_of_peak"] for r in rows},
-              "threads": args.threads, "cpu_count": os.cpu_count(), "load_avg_at_end": list(os.getloadavg()),
-              "python": platform.python_version(), "torch": torch.__version__, "load_at_start": load_at_start}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
-
+        print(f"{r['method']} FLOPs by operator: " + ", ".join(f"{k} {v:.2f}" for k, v in list(r["gflop_by_op"].items())[:4]))
+    peak_gflops = round(peak / 1e9, 2)
+    write_result(args.out, "bench_flops", config=vars(args), rows=rows, columns=columns,
+                 summary={"matmul_peak_gflops": peak_gflops, **{r["method"]: r["fraction_of_peak"] for r in rows}},
+                 headline=", ".join(f"{r['method']} {r['achieved_gflops']} GFLOP/s ({100 * r['fraction_of_peak']:.0f}% "
+                                    f"of {peak_gflops})" for r in rows),
+                 machine_info=machine(load_at_start, args.threads))
 
 if __name__ == "__main__":
     main()

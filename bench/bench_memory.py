@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -29,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.results import Column, machine, print_table, write_result
 
 CHILD_TRAIN = """
 import json, resource, sys, torch
@@ -108,24 +107,21 @@ def main() -> None:
             print(rows[-1], flush=True)
 
     print(f"\npeak RSS of TD training ({args.steps} steps, cache_episodes={args.cache}) as the store grows")
-    print(f"{'episodes':>8s} {'frames':>7s} {'store MB':>9s} {'decoded MB':>11s} {'train peak MB':>14s} "
-          f"{'train s':>8s} {'list(store) peak MB':>20s}")
-    for r in rows:
-        print(f"{r['episodes']:>8d} {r['frames']:>7d} {r['store_mb']:>9.1f} {r['decoded_mb']:>11.1f} "
-              f"{r['train_peak_rss_mb']:>14.1f} {r['train_wall_s']:>8.1f} {r['load_all_peak_rss_mb']:>20.1f}")
+    columns = [Column("episodes"), Column("frames"), Column("store_mb", "store MB", ".1f"),
+               Column("decoded_mb", "decoded MB", ".1f"), Column("train_peak_rss_mb", "train peak MB", ".1f"),
+               Column("train_wall_s", "train s", ".1f"), Column("load_all_peak_rss_mb", "list(store) peak MB", ".1f")]
+    print_table(rows, columns)
     growth = rows[-1]["train_peak_rss_mb"] / rows[0]["train_peak_rss_mb"]
     data_growth = rows[-1]["decoded_mb"] / rows[0]["decoded_mb"]
-    result = {"benchmark": "bench_memory", "rows": rows, "goal": "train peak RSS flat (< 1.15x) as the store grows 10x",
-              "summary": {"train_peak_growth": round(growth, 3), "data_growth": round(data_growth, 1),
-                          "train_peak_added_mb": round(rows[-1]["train_peak_rss_mb"] - rows[0]["train_peak_rss_mb"], 1)},
-              "goal_met": growth < 1.15, "obs_set": args.obs_set, "threads": args.threads, "cpu_count": os.cpu_count(),
-              "load_avg_at_end": list(os.getloadavg()), "python": platform.python_version(),
-              "note": "peak RSS is not timing: it does not depend on machine load"}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"peak RSS x{growth:.3f} for x{data_growth:.0f} data; goal {result['goal']}: "
-          f"{'met' if result['goal_met'] else 'NOT met'}; wrote {args.out}")
-
+    goal = "train peak RSS flat (< 1.15x) as the store grows 10x"
+    summary = {"train_peak_growth": round(growth, 3), "data_growth": round(data_growth, 1),
+               "train_peak_added_mb": round(rows[-1]["train_peak_rss_mb"] - rows[0]["train_peak_rss_mb"], 1),
+               "note": "peak RSS is not timing: it does not depend on machine load"}
+    print(f"peak RSS x{growth:.3f} for x{data_growth:.0f} data; goal {goal}: {'met' if growth < 1.15 else 'NOT met'}")
+    write_result(args.out, "bench_memory", config=vars(args), rows=rows, columns=columns, summary=summary, goal=goal,
+                 goal_met=growth < 1.15,
+                 headline=f"x{summary['train_peak_growth']} RSS for x{summary['data_growth']} data",
+                 machine_info=machine(threads=args.threads))
 
 if __name__ == "__main__":
     main()

@@ -20,10 +20,8 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-try:
-    from _common import machine, parse_timing_args, write_json
-except ImportError:  # imported as bench.bench_render
-    from bench._common import machine, parse_timing_args, write_json
+from _common import parse_timing_args
+from evta.results import Column, machine, print_table, write_result
 
 
 def main() -> None:
@@ -87,18 +85,16 @@ def main() -> None:
     per_obs = sum(r["ms_per_render"] for r in rows if r["hidden"] is None)
     print(f"\n{args.task}, {args.size}x{args.size}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'unset')}")
     print("geoms by group:", dict(geoms), " mesh triangles by group:", dict(faces))
-    print(f"{'camera':>12s} {'hidden':>9s} {'ms/render':>10s} {'pixels changed':>15s}")
-    for r in rows:
-        print(f"{r['camera']:>12s} {r['hidden'] or '-':>9s} {r['ms_per_render']:>10.2f} {r['pixels_changed']:>15.3f}")
+    columns = [Column("camera"), Column("hidden"), Column("ms_per_render", "ms/render", ".2f"),
+               Column("pixels_changed", "pixels changed", ".3f")]
+    print_table(rows, columns)
     print(f"one stored observation ({len(args.cameras)} cameras): {per_obs:.1f} ms of rendering = "
           f"{1000 / per_obs:.0f} observations/s per core")
-    result = {"benchmark": "bench_render", "task": args.task, "size": args.size, "rows": rows,
-              "geoms_by_group": dict(geoms), "mesh_faces_by_group": dict(faces),
-              "ms_render_per_observation": round(per_obs, 2), "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
-              "load_at_start": load, "load_avg_at_end": list(os.getloadavg()), **machine()}
-    write_json(result, args.out)
-    print(f"wrote {args.out}")
-
+    summary = {"geoms_by_group": dict(geoms), "mesh_faces_by_group": dict(faces),
+               "ms_render_per_observation": round(per_obs, 2), "lp_num_threads": os.environ.get("LP_NUM_THREADS")}
+    write_result(args.out, "bench_render", config=vars(args), rows=rows, columns=columns, summary=summary,
+                 headline=f"{summary['ms_render_per_observation']} ms rendering per stored observation",
+                 machine_info=machine(load))
 
 if __name__ == "__main__":
     main()

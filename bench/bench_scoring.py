@@ -23,7 +23,6 @@ Writes bench/out/bench_scoring.json.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 from pathlib import Path
@@ -31,13 +30,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-try:
-    from _common import machine, parse_timing_args, write_json
-except ImportError:  # imported as bench.bench_scoring
-    from bench._common import machine, parse_timing_args, write_json
+from _common import parse_timing_args
 from evta.data.episode import Episode
 from evta.data.windows import PAD, window_indices
 from evta.models.reward_model import ModelConfig, RewardModel
+from evta.results import Column, machine, print_table, write_result
 
 TASK = "push the puck to the goal"
 
@@ -142,6 +139,15 @@ def run_one(window: int, row_only: bool, args: argparse.Namespace) -> dict:
             "max_abs_diff": max_diff}
 
 
+COLUMNS = [Column("window", "w"), Column("last_layer", "last layer"),
+           Column("cached_windows_per_s", "cached win/s", ".1f"), Column("per_window_windows_per_s", "per-window win/s", ".1f"),
+           Column("speedup", "speedup", ".2f", "x"), Column("speedup_median", "(median)", ".2f", "x"),
+           Column("frames_per_window", "frames/win", ".2f"), Column("encode_ms_per_frame", "E ms/frame", ".3f"),
+           Column("score_ms_per_window", "S ms/win", ".3f"), Column("ceiling", "ceiling", ".2f", "x"),
+           Column("mflop_per_frame", "MFLOP E", ".1f"), Column("mflop_per_window", "MFLOP S", ".1f"),
+           Column("flop_ceiling", "FLOP ceiling", ".2f", "x")]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=201, help="stored observations in the trajectory")
@@ -159,28 +165,19 @@ def main() -> None:
 
     modes = {"both": [False, True], "reward-row": [True], "all-rows": [False]}[args.last_layer]
     rows = [run_one(w, row_only, args) for w in args.windows for row_only in modes]
-    print(f"\nscoring a {args.frames}-frame trajectory, 2 cameras {args.size}x{args.size} + state, "
-          f"s={args.stride}, {args.threads} threads")
-    print(f"{'w':>3s} {'last layer':>10s} {'cached win/s':>13s} {'per-window win/s':>17s} {'speedup':>8s} {'(median)':>9s} {'frames/win':>11s} "
-          f"{'E ms/frame':>11s} {'S ms/win':>9s} {'ceiling':>8s} {'MFLOP E/S':>10s} {'FLOP ceiling':>13s}")
-    for r in rows:
-        print(f"{r['window']:>3d} {r['last_layer']:>10s} {r['cached_windows_per_s']:>13.1f} {r['per_window_windows_per_s']:>17.1f} "
-              f"{r['speedup']:>7.2f}x {r['speedup_median']:>8.2f}x {r['frames_per_window']:>11.2f} {r['encode_ms_per_frame']:>11.3f} "
-              f"{r['score_ms_per_window']:>9.3f} {r['ceiling']:>7.2f}x "
-              f"{r['mflop_per_frame']:>5.1f}/{r['mflop_per_window']:<4.1f} {r['flop_ceiling']:>12.2f}x")
+    print_table(rows, COLUMNS, title=f"scoring a {args.frames}-frame trajectory, 2 cameras {args.size}x{args.size} "
+                f"+ state, s={args.stride}, {args.threads} threads")
     main_row = next((r for r in rows if r["window"] == 5 and r["last_layer"] == "reward row"),
                     next((r for r in rows if r["window"] == 5), rows[0]))
     of_ceiling = round(main_row["speedup"] / main_row["flop_ceiling"], 3)
-    result = {"benchmark": "bench_scoring", "rows": rows, "goal": "cached speedup >= 0.95 of its FLOP ceiling at w=5",
-              "summary": {"speedup_w5": main_row["speedup"], "ceiling_w5": main_row["ceiling"],
-                          "flop_ceiling_w5": main_row["flop_ceiling"], "of_flop_ceiling_w5": of_ceiling},
-              "goal_met": of_ceiling >= 0.95, "threads": args.threads, "load_at_start": load,
-              "load_avg_at_end": list(os.getloadavg()), **machine()}
-    write_json(result, args.out)
-    print(f"load {load} at the start, {os.getloadavg()[0]:.2f} at the end")
-    print(f"goal {result['goal']}: {of_ceiling} of the ceiling, {'met' if result['goal_met'] else 'NOT met'}; "
-          f"wrote {args.out}")
-
+    goal = "cached speedup >= 0.95 of its FLOP ceiling at w=5"
+    summary = {"speedup_w5": main_row["speedup"], "ceiling_w5": main_row["ceiling"],
+               "flop_ceiling_w5": main_row["flop_ceiling"], "of_flop_ceiling_w5": of_ceiling}
+    write_result(args.out, "bench_scoring", config=vars(args), rows=rows, columns=COLUMNS, summary=summary,
+                 goal=goal, goal_met=of_ceiling >= 0.95,
+                 headline=f"{summary['speedup_w5']}x (FLOP ceiling {summary['flop_ceiling_w5']}x)",
+                 machine_info=machine(load, args.threads))
+    print(f"goal {goal}: {of_ceiling} of the ceiling, {'met' if of_ceiling >= 0.95 else 'NOT met'}")
 
 if __name__ == "__main__":
     main()

@@ -47,7 +47,6 @@ import contextlib
 import http.client
 import json
 import os
-import platform
 import select
 import socket
 import subprocess
@@ -58,16 +57,13 @@ import time
 from pathlib import Path
 from urllib.parse import urlsplit
 
-try:
-    from _common import add_idle_argument, fmt, require_idle
-except ImportError:  # imported as bench.bench_serve
-    from bench._common import add_idle_argument, fmt, require_idle
-
 import numpy as np
 import torch
 
+from _common import add_idle_argument, require_idle
 from evta import Episode
 from evta.models.reward_model import ModelConfig, RewardModel
+from evta.results import Column, fmt, machine, print_table, write_result
 from evta.serve.client import RewardClient
 from evta.serve.server import encode_array
 
@@ -451,37 +447,30 @@ def main() -> int:
         finally:
             target.close()
     print(f"server: {server}")
-    header = f"{'workload':<9} {'conc':>4} {'req':>5} {'req/s':>8} {'win/s':>8} {'p50 ms':>8} {'p99 ms':>8} " \
-             f"{'req/call':>8} {'call ms':>7} {'bad refused':>11} {'wrong':>5} {'errors':>6} {'RSS MB before/after':>20}"
-    print(header)
     for r in rows:
-        rss = f"{fmt(r['memory_before']['rss_mb'], '.0f')}/{fmt(r['memory_after']['rss_mb'], '.0f')}"
-        print(f"{r['workload']:<9} {r['concurrency']:>4} {r['good_requests']:>5} {r['throughput_rps']:>8.1f} "
-              f"{r['windows_per_s']:>8.1f} {fmt(r['latency_ms_p50']):>8} {fmt(r['latency_ms_p99']):>8} "
-              f"{r['mean_requests_per_call'] or 0:>8.2f} {fmt(r['model_call_ms_p50']):>7} {r['bad_refused']:>5}/{r['bad_requests']:<5} "
-              f"{r['wrong_answers']:>5} {r['error_count']:>6} {rss:>20}")
-    print(f"\n{'workload':<9} {'hostile kind':<13} {'refused':>7} {'p50 s':>6} {'max s':>6}  outcomes")
-    for r in rows:
-        for h in r["hostile"]:
-            outcomes = ", ".join(f"{k} x{v}" for k, v in sorted(h["outcomes"].items()))
-            sent = f" (body sent: at most {h['body_mib_sent_max']} MiB)" if "body_mib_sent_max" in h else ""
-            print(f"{r['workload']:<9} {h['kind']:<13} {h['refused']:>3}/{h['count']:<3} {fmt(h['seconds_p50'], '.2f'):>6} "
-                  f"{fmt(h['seconds_max'], '.2f'):>6}  {outcomes}{sent}")
+        r["rss_mb_before"], r["rss_mb_after"] = r["memory_before"]["rss_mb"], r["memory_after"]["rss_mb"]
+    columns = [Column("workload"), Column("concurrency", "conc"), Column("good_requests", "req"),
+               Column("throughput_rps", "req/s", ".1f"), Column("windows_per_s", "win/s", ".1f"),
+               Column("latency_ms_p50", "p50 ms"), Column("latency_ms_p99", "p99 ms"),
+               Column("mean_requests_per_call", "req/call", ".2f"), Column("model_call_ms_p50", "call ms"),
+               Column("bad_refused", "bad refused"), Column("bad_requests", "of bad"), Column("wrong_answers", "wrong"),
+               Column("error_count", "errors"), Column("rss_mb_before", "RSS MB before", ".0f"),
+               Column("rss_mb_after", "after", ".0f")]
+    print_table(rows, columns)
+    hostile = [{"workload": r["workload"], **h, "outcomes": ", ".join(f"{k} x{v}" for k, v in sorted(h["outcomes"].items()))}
+               for r in rows for h in r["hostile"]]
+    print_table(hostile, [Column("workload"), Column("kind", "hostile kind"), Column("refused"), Column("count", "of"),
+                          Column("seconds_p50", "p50 s", ".2f"), Column("seconds_max", "max s", ".2f"),
+                          Column("body_mib_sent_max", "body MiB sent"), Column("outcomes")], title="")
     if log_lines is not None:
         print(f"\nserver log: {log_lines} lines, {tracebacks} tracebacks")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"server": server, "image_size": args.image_size, "text_encoder": args.text_encoder,
-            "torch_threads": args.threads, "load_at_start": load_at_start, "max_batch": args.max_batch,
-            "hostile_per_kind": args.hostile, "hostile_cap_s": args.hostile_cap, "trickle_s": args.trickle_s,
-            "large_mib": args.large_mib, "server_args": args.server_args,
-            "in_process_timeouts_s": None if (args.url or args.server_src) else
-            {"header": args.header_timeout, "body": args.body_timeout},
-            "server_log_lines": log_lines, "server_log_tracebacks": tracebacks,
-            "machine": platform.machine(), "python": platform.python_version(),
-            "torch": torch.__version__, "cpus": os.cpu_count()}
-    out.write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
-    print(f"wrote {out}")
+    config = {**vars(args), "server": server, "in_process_timeouts_s": None if (args.url or args.server_src) else
+              {"header": args.header_timeout, "body": args.body_timeout}}
+    online = next(r for r in rows if r["workload"] == "online")
+    write_result(args.out, "bench_serve", config=config, rows=rows, columns=columns,
+                 summary={"server_log_lines": log_lines, "server_log_tracebacks": tracebacks},
+                 headline=f"online {online['throughput_rps']:.1f} req/s, p50 {fmt(online['latency_ms_p50'])} ms",
+                 machine_info=machine(load_at_start, args.threads))
     ok = all(r["error_count"] == 0 and r["wrong_answers"] == 0 and r["bad_refused"] == r["bad_requests"]
              for r in rows)
     return 0 if ok else 1

@@ -30,14 +30,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import statistics
 import time
 from pathlib import Path
 
 import torch
-
-from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
 from evta.training.loop import (
     EpisodeSource,
     TrainConfig,
@@ -50,12 +47,10 @@ from evta.training.loop import (
     regression_targets,
 )
 
-try:
-    from _common import cpu_has_bf16, machine, parse_timing_args, write_json
-    from bench_training import counting_mode, make_episodes
-except ImportError:  # run from the repository root
-    from bench._common import cpu_has_bf16, machine, parse_timing_args, write_json
-    from bench.bench_training import counting_mode, make_episodes
+from _common import cpu_has_bf16, parse_timing_args
+from bench_training import counting_mode, make_episodes
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.results import Column, machine, print_table, write_result
 
 
 def one_step_setup(episodes, cfg: TrainConfig):
@@ -152,10 +147,9 @@ def main() -> None:
     layout = f"anchors every {args.anchor_every} env steps" if args.anchor_every else f"chunk {args.chunk}"
     print(f"\none step on {len(batch.tasks)} windows ({layout}, frame_skip {args.frame_skip}); "
           f"x_t frames {online_frames}, x_t+ frames {target_frames}; obs set {args.obs_set}; {args.threads} threads")
-    print(f"{'variant':>18s} {'ms (best)':>10s} {'ms (median)':>12s} {'vs mc':>7s} {'GFLOP':>7s}")
-    for r in rows:
-        gflop = f"{r['gflop']:.3f}" if r["gflop"] is not None else "same"
-        print(f"{r['variant']:>18s} {r['ms_best']:>10.1f} {r['ms_median']:>12.1f} {r['vs_mc']:>6.2f}x {gflop:>7s}")
+    columns = [Column("variant"), Column("ms_best", "ms (best)", ".1f"), Column("ms_median", "ms (median)", ".1f"),
+               Column("vs_mc", "vs mc", ".2f", "x"), Column("gflop", "GFLOP (- : as without bf16)", ".3f")]
+    print_table(rows, columns)
     ratio = best["td"] / best["mc"]
     summary = {"td_over_mc": round(ratio, 2), "td_over_mc_median": round(med["td"] / med["mc"], 2),
                "flop_td_over_mc": round(counted["td"] / counted["mc"], 3),
@@ -166,16 +160,14 @@ def main() -> None:
                "td_bf16_target_over_td": round(best["td, bf16-target"] / best["td"], 2),
                "td_bf16_over_td": round(best["td, bf16"] / best["td"], 2),
                "target_pass_share_of_td": round(best["target pass"] / best["td"], 2)}
-    result = {"benchmark": "bench_td_vs_mc", "rows": rows, "summary": summary, "goal": "td / mc <= 1.3",
-              "anchor_every": args.anchor_every, "chunk": args.chunk, "frame_skip": args.frame_skip,
-              "goal_met": ratio <= 1.3, "x_t_frames": online_frames, "x_t_plus_frames": target_frames,
-              "obs_set": args.obs_set, "threads": args.threads, "load_at_start": load,
-              "load_avg_at_end": list(os.getloadavg()), "cpu_has_native_bf16": cpu_has_bf16(), **machine()}
-    write_json(result, args.out)
-    print(f"load {load} at the start, {os.getloadavg()[0]:.2f} at the end")
-    print(f"TD/MC {summary['td_over_mc']}x (FLOPs {summary['flop_td_over_mc']}x); goal {result['goal']}: "
-          f"{'met' if result['goal_met'] else 'NOT met'}; wrote {args.out}")
-
+    goal = "td / mc <= 1.3"
+    config = {**vars(args), "x_t_frames": online_frames, "x_t_plus_frames": target_frames,
+              "cpu_has_native_bf16": cpu_has_bf16()}
+    write_result(args.out, "bench_td_vs_mc", config=config, rows=rows, columns=columns, summary=summary, goal=goal,
+                 goal_met=ratio <= 1.3, headline=f"{summary['td_over_mc']}x (FLOPs {summary['flop_td_over_mc']}x)",
+                 machine_info=machine(load, args.threads))
+    print(f"TD/MC {summary['td_over_mc']}x (FLOPs {summary['flop_td_over_mc']}x); goal {goal}: "
+          f"{'met' if ratio <= 1.3 else 'NOT met'}")
 
 if __name__ == "__main__":
     main()

@@ -25,23 +25,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
 
-try:
-    from _common import parse_timing_args
-except ImportError:  # imported as bench.bench_training
-    from bench._common import parse_timing_args
-
 import numpy as np
 import torch
-
-from evta.data.episode import Episode
-from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
 from evta.training.loop import (
     EpisodeSource,
     TrainConfig,
@@ -50,6 +39,11 @@ from evta.training.loop import (
     epoch_chunks,
     loss_and_stats,
 )
+
+from _common import parse_timing_args
+from evta.data.episode import Episode
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.results import Column, machine, print_table, write_result
 
 
 def make_episodes(n: int, frames: int, size: int, frame_skip: int = 1) -> list[Episode]:
@@ -176,26 +170,25 @@ def main() -> None:
 
     print(f"\ntraining steps of {args.batch_size} windows, obs set {args.obs_set} (2 cameras {args.size}x{args.size}), "
           f"w=5 s=2, {args.threads} threads")
-    print(f"{'skip':>4s} {'method':>6s} {'mode':>11s} {'windows/s':>10s} {'vs per-window':>14s} {'(median)':>9s} "
-          f"{'online fr/win':>14s} {'target fr/win':>14s} {'MFLOP/win':>10s} {'FLOP ratio':>11s}")
-    for r in rows:
-        print(f"{r['frame_skip']:>4d} {r['method']:>6s} {r['mode']:>11s} {r['windows_per_s']:>10.1f} {r['speedup']:>13.2f}x {r['speedup_median']:>8.2f}x "
-              f"{r['online_frames_per_window']:>14.2f} {r['target_frames_per_window']:>14.2f} "
-              f"{r['mflop_per_window']:>10.1f} {r['flop_speedup']:>10.2f}x")
+    columns = [Column("frame_skip", "skip"), Column("method"), Column("mode"), Column("windows_per_s", "windows/s", ".1f"),
+               Column("speedup", "vs per-window", ".2f", "x"), Column("speedup_median", "(median)", ".2f", "x"),
+               Column("online_frames_per_window", "online fr/win", ".2f"),
+               Column("target_frames_per_window", "target fr/win", ".2f"),
+               Column("mflop_per_window", "MFLOP/win", ".1f"), Column("flop_speedup", "FLOP ratio", ".2f", "x")]
+    print_table(rows, columns)
     default = {f"{r['method']}/skip{r['frame_skip']}": r["speedup"] for r in rows if r["chunk"] == 8}
     best = {f"{m}/skip{f}": max(r["speedup"] for r in rows if r["method"] == m and r["frame_skip"] == f)
             for m in args.methods for f in args.frame_skips}
     flop8 = {f"{r['method']}/skip{r['frame_skip']}": r["flop_speedup"] for r in rows if r["chunk"] == 8}
-    result = {"benchmark": "bench_training", "rows": rows, "goal": "chunked / per-window windows/s >= 3.5",
-              "summary": {"speedup_chunk8": default, "best_speedup": best, "flop_speedup_chunk8": flop8},
-              "goal_met_at_default_chunk": {m: v >= 3.5 for m, v in default.items()},
-              "obs_set": args.obs_set, "threads": args.threads, "cpu_count": os.cpu_count(),
-              "load_avg_at_end": list(os.getloadavg()), "python": platform.python_version(),
-              "torch": torch.__version__, "load_at_start": load_at_start}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"goal {result['goal']} at the default chunk=8: {result['goal_met_at_default_chunk']}; wrote {args.out}")
-
+    goal = "chunked / per-window windows/s >= 3.5"
+    met = {m: v >= 3.5 for m, v in default.items()}
+    print(f"goal {goal} at the default chunk=8: {met}")
+    write_result(args.out, "bench_training", config=vars(args), rows=rows, columns=columns,
+                 summary={"speedup_chunk8": default, "best_speedup": best, "flop_speedup_chunk8": flop8,
+                          "goal_met_at_default_chunk": met},
+                 goal=goal, goal_met=all(met.values()) if met else None,
+                 headline=", ".join(f"{k} {v}x (FLOPs {flop8.get(k, '?')}x)" for k, v in default.items())
+                 or "no chunk=8 row", machine_info=machine(load_at_start, args.threads))
 
 if __name__ == "__main__":
     main()

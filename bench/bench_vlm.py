@@ -13,7 +13,6 @@ its weights are random, so only speed and memory mean anything.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import resource
 import sys
@@ -25,6 +24,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from evta.results import Column, machine, print_table, write_result  # noqa: E402
 
 SIZES = {
     "tiny": ({}, {}),
@@ -131,14 +132,14 @@ def main() -> int:
         "peak_memory_kind": "cuda max_memory_allocated" if args.device.startswith("cuda") else "process peak RSS",
         "gradient_checkpointing": args.gradient_checkpointing,
     }
-    print(f"{'metric':<28}{'value':>16}")
-    for key in ("size", "device", "device_name", "parameters", "trainable_parameters", "tokens_per_image", "batch",
-                "train_step_s", "train_windows_per_s", "score_windows_per_s", "peak_memory_mb"):
-        v = result[key]
-        print(f"{key:<28}{(f'{v:.3f}' if isinstance(v, float) else str(v)):>16}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    shown = ("size", "device", "device_name", "parameters", "trainable_parameters", "tokens_per_image", "batch",
+             "train_step_s", "train_windows_per_s", "score_windows_per_s", "peak_memory_mb")
+    print_table([{"metric": key, "value": f"{result[key]:.3f}" if isinstance(result[key], float) else result[key]}
+                 for key in shown], [Column("metric"), Column("value")])
+    write_result(args.out, "bench_vlm", config=vars(args), rows=[result],
+                 headline=f"{result['train_windows_per_s']:.2f} training windows/s, {result['score_windows_per_s']:.1f} "
+                          f"scored windows/s, peak {result['peak_memory_mb']:.0f} MB ({args.size}, {args.device})",
+                 machine_info=machine(threads=args.threads))
     return 0
 
 

@@ -21,7 +21,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from _common import OUT_DIR, machine, write_json  # noqa: E402
+from _common import OUT_DIR  # noqa: E402
+from evta.results import Column, machine, print_table, write_result  # noqa: E402
 
 
 def main() -> None:
@@ -52,17 +53,15 @@ def main() -> None:
                 cmp = compare_activations(model, windows=args.windows)
                 rows.append({"size": size, **cmp, "weights_bytes": est.weights, "trainable_bytes": est.trainable,
                              "optimizer_bytes": est.optimizer, "within_25_percent": 0.75 <= cmp["ratio"] <= 1.25})
-    print(f"{'size':6} {'ckpt':5} {'tokens':>6} {'measured B/tok':>15} {'estimated B/tok':>16} {'ratio':>6} "
-          f"{'weights B':>10} {'LoRA B':>8} {'AdamW B':>8}")
-    for r in rows:
-        print(f"{r['size']:6} {'on' if r['checkpointing'] else 'off':5} {r['tokens']:6d} "
-              f"{r['measured_per_token']:15.0f} {r['estimated_per_token']:16.0f} {r['ratio']:6.2f} "
-              f"{r['weights_bytes']:10d} {r['trainable_bytes']:8d} {r['optimizer_bytes']:8d}")
-    path = write_json({"rows": rows, "windows": args.windows, "machine": machine(),
-                       "goal": "estimated / measured activation bytes per token within 0.75-1.25",
-                       "met": all(r["within_25_percent"] for r in rows)}, args.out)
-    print(f"wrote {path}")
-
+    columns = [Column("size"), Column("checkpointing", "ckpt"), Column("tokens"),
+               Column("measured_per_token", "measured B/tok", ".0f"), Column("estimated_per_token", "estimated B/tok", ".0f"),
+               Column("ratio", "ratio", ".2f"), Column("weights_bytes", "weights B"), Column("trainable_bytes", "LoRA B"),
+               Column("optimizer_bytes", "AdamW B")]
+    print_table(rows, columns)
+    met = all(r["within_25_percent"] for r in rows)
+    write_result(args.out, "bench_vlm_memory", config=vars(args), rows=rows, columns=columns,
+                 goal="estimated / measured activation bytes per token within 0.75-1.25", goal_met=met,
+                 headline="ratios " + ", ".join(f"{r['ratio']:.2f}" for r in rows), machine_info=machine(threads=2))
 
 if __name__ == "__main__":
     main()

@@ -16,17 +16,14 @@ Goal: ``wrapper / encode <= 1.5``. Writes bench/out/bench_wrapper.json.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
-try:
-    from _common import parse_timing_args
-except ImportError:  # imported as bench.bench_wrapper
-    from bench._common import parse_timing_args
-
 import numpy as np
 import torch
+
+from _common import parse_timing_args
+from evta.results import Column, machine, print_table, write_result
 
 
 def collect_frames(num_envs: int, steps: int, size: int) -> list[dict[str, np.ndarray]]:
@@ -60,7 +57,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=40)
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", default="bench/out/bench_wrapper.json")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_wrapper.json"))
     args, load_at_start = parse_timing_args(parser, "bench_wrapper")
     torch.set_num_threads(args.threads)
 
@@ -99,21 +96,16 @@ def main() -> None:
     per_step = {name: timed(fn, repeats) / len(batches) for name, fn in
                 (("encode", encode_all), ("wrapper", wrapper_all), ("rescore", rescore_all))}
     ratio = per_step["wrapper"] / per_step["encode"]
-    result = {"envs": args.envs, "steps": args.steps, "size": args.size, "threads": args.threads,
-              "load_at_start": load_at_start,
-              "cameras": ["corner", "gripperPOV"], "window": model.window, "stride": model.stride,
-              "ms_per_step": {k: 1000 * v for k, v in per_step.items()},
-              "wrapper_over_encode": ratio, "rescore_over_wrapper": per_step["rescore"] / per_step["wrapper"],
-              "goal": "wrapper_over_encode <= 1.5", "goal_met": bool(ratio <= 1.5)}
-    print(f"{'scorer':<10}{'ms / step (' + str(args.envs) + ' envs)':>24}{'x encode':>10}")
-    for k, v in per_step.items():
-        print(f"{k:<10}{1000 * v:>24.2f}{v / per_step['encode']:>10.2f}")
+    rows = [{"scorer": k, "ms_per_step": 1000 * v, "over_encode": v / per_step["encode"]} for k, v in per_step.items()]
+    columns = [Column("scorer"), Column("ms_per_step", f"ms / step ({args.envs} envs)", ".2f"),
+               Column("over_encode", "x encode", ".2f")]
+    print_table(rows, columns)
     print(f"wrapper/encode = {ratio:.2f} (goal <= 1.5: {'met' if ratio <= 1.5 else 'NOT met'})")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out}")
-
+    config = {**vars(args), "cameras": ["corner", "gripperPOV"], "window": model.window, "stride": model.stride}
+    write_result(args.out, "bench_wrapper", config=config, rows=rows, columns=columns,
+                 summary={"wrapper_over_encode": ratio, "rescore_over_wrapper": per_step["rescore"] / per_step["wrapper"]},
+                 goal="wrapper_over_encode <= 1.5", goal_met=ratio <= 1.5, headline=f"{round(ratio, 2)}x",
+                 machine_info=machine(load_at_start, args.threads))
 
 if __name__ == "__main__":
     main()

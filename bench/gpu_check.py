@@ -43,7 +43,6 @@ import copy
 import functools
 import gc
 import math
-import os
 import statistics
 import sys
 import time
@@ -55,10 +54,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-try:
-    from _common import OUT_DIR, add_idle_argument, machine, require_idle, write_json
-except ImportError:  # imported as bench.gpu_check
-    from bench._common import OUT_DIR, add_idle_argument, machine, require_idle, write_json
+from _common import OUT_DIR, add_idle_argument, require_idle
+from evta.results import Column, machine, print_table, write_result
 
 # Qwen/Qwen3-VL-4B-Instruct's config.json shapes (its weights are not needed: they are random here).
 QWEN3_VL_4B_TEXT = dict(hidden_size=2560, intermediate_size=9728, num_hidden_layers=36, num_attention_heads=32,
@@ -332,47 +329,36 @@ def adamw(model: Any, cfg: Any) -> torch.optim.Optimizer:
 
 
 # ---------------------------------------------------------------------------------------------- report
-def fmt(value: Any, width: int) -> str:
-    if isinstance(value, float):
-        text = f"{value:.3f}" if abs(value) < 1000 else f"{value:.0f}"
-    elif value is None:
-        text = "-"
-    else:
-        text = str(value)
-    return f"{text:>{width}}"
+COLUMNS = [Column("row", "part"), Column("batch"), Column("gradient_checkpointing", "ckpt"),
+           Column("preprocess_s", "preprocess s", ".3f"), Column("target_s", "target s", ".3f"),
+           Column("forward_s", "forward s", ".3f"), Column("backward_s", "backward s", ".3f"),
+           Column("optimizer_s", "optimizer s", ".3f"), Column("total_s", "total s", ".3f"),
+           Column("windows_per_s", "windows/s", ".3f"), Column("peak_memory_mb", "peak MiB", ".1f"),
+           Column("estimate_mb", "estimate MiB", ".1f"), Column("flops", "GFLOP", ".3f"),
+           Column("status")]
 
 
-COLUMNS = (("row", "", 15), ("batch", "batch", 6), ("gradient_checkpointing", "ckpt", 5),
-           ("preprocess_s", "preprocess s", 13), ("target_s", "target s", 9), ("forward_s", "forward s", 10),
-           ("backward_s", "backward s", 11), ("optimizer_s", "optimizer s", 12), ("total_s", "total s", 9),
-           ("windows_per_s", "windows/s", 10), ("peak_memory_mb", "peak MiB", 10),
-           ("estimate_mb", "estimate MiB", 13), ("flops", "GFLOP", 10))
+def table_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """The timing rows, the ratio row, the scoring row and the memory rows, in the table's order."""
+    return [*result["timing"], result["ratio"], result["scoring"], *result["memory"]]
 
 
-def print_table(result: dict[str, Any]) -> None:
-    print(f"\ngpu_check: {result['shape']} on {result['device_name']} ({result['dtype']}, prompt style "
-          f"{result['prompt_style']}), "
-          f"{result['parameters'] / 1e6:.1f}M parameters ({result['trainable_parameters'] / 1e6:.2f}M trainable), "
-          f"images {result['image_size']}x{result['image_size']}, {result['tokens_per_image']} visual tokens each")
-    print("".join(f"{label:<{w}}" if key == "row" else f"{label:>{w}}" for key, label, w in COLUMNS))
-    rows = [*result["timing"], result["ratio"], result["scoring"], *result["memory"]]
-    for row in rows:
-        status = row.get("status")
-        cells = []
-        for name, _, width in COLUMNS:
-            if name == "row":
-                cells.append(f"{row['row']:<{width}}")
-            elif name == "gradient_checkpointing":
-                gcp = row.get("gradient_checkpointing")
-                cells.append(fmt(None if gcp is None else ("on" if gcp else "off"), width))
-            elif status and name == "total_s":
-                cells.append(f"  {status}")
-                break
-            elif name == "flops" and row.get("flops") is not None and row["row"] != RATIO:
-                cells.append(fmt(row["flops"] / 1e9, width))
-            else:
-                cells.append(fmt(row.get(name), width))
-        print("".join(cells))
+def show(row: dict[str, Any]) -> dict[str, Any]:
+    """A row as printed: FLOPs in GFLOP (the ratio row's is a ratio), checkpointing on/off."""
+    shown = dict(row)
+    if row.get("flops") is not None and row["row"] != RATIO:
+        shown["flops"] = row["flops"] / 1e9
+    if row.get("gradient_checkpointing") is not None:
+        shown["gradient_checkpointing"] = "on" if row["gradient_checkpointing"] else "off"
+    return shown
+
+
+def print_summary(result: dict[str, Any]) -> None:
+    print_table([show(r) for r in table_rows(result)], COLUMNS,
+                title=f"gpu_check: {result['shape']} on {result['device_name']} ({result['dtype']}, prompt style "
+                      f"{result['prompt_style']}), {result['parameters'] / 1e6:.1f}M parameters "
+                      f"({result['trainable_parameters'] / 1e6:.2f}M trainable), images "
+                      f"{result['image_size']}x{result['image_size']}, {result['tokens_per_image']} visual tokens each")
     print("(ratio row: evta's time / the HF LoRA step's time per part; the HF step has no target pass)")
     if "flop_ratio" in result:
         print(f"FLOP-count ceiling: evta's step counts {result['flop_ratio']:.2f}x the HF step's FLOPs, so its "
@@ -441,10 +427,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     require_vlm()  # a clear "pip install 'evta[vlm]'" before the imports below fail
     import peft
     import transformers
+    from evta.training.loop import EpisodeSource
     from peft import get_peft_model
 
     from evta.models.tiny_qwen import build_image_processor, build_tokenizer, image_only_processor
-    from evta.training.loop import EpisodeSource
     from evta.training.presets import PAPER_PRESET
 
     sync = synchronizer(args.device)
@@ -560,13 +546,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["skipped"] = [r["row"] + (f" batch {r['batch']}" if "batch" in r else "")
                          for r in [*result["timing"], result["ratio"], result["scoring"], *result["memory"]]
                          if r.get("status") == SKIPPED]
-    result.update(elapsed_s=round(time.monotonic() - started, 1), load_avg_at_end=list(os.getloadavg()),
-                  **machine())
-    print_table(result)
+    result["elapsed_s"] = round(time.monotonic() - started, 1)
+    print_summary(result)
     if result["skipped"]:
         print(f"skipped to stay within --max-seconds {args.max_seconds:g}: {', '.join(result['skipped'])}")
-    write_json(result, args.out)
-    print(f"wrote {args.out}")
+    summary = {k: v for k, v in result.items() if k not in ("timing", "ratio", "scoring", "memory", "load_at_start")}
+    ratio = result["ratio"].get("total_s")
+    ratio = f"{ratio:.2f}x" if isinstance(ratio, float) else result["ratio"].get("status", "not measured")
+    write_result(args.out, "gpu_check", config=vars(args), rows=table_rows(result), columns=COLUMNS, summary=summary,
+                 headline=f"evta / HF LoRA step time {ratio} on {result['device_name']}",
+                 machine_info=machine(result["load_at_start"]))
     return 0
 
 

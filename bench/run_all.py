@@ -3,27 +3,28 @@
     .venv/bin/python bench/run_all.py [--quick] [--only scoring training ...] [--skip collect]
 
 Each benchmark is its own process (so one's memory and threads do not leak into the next) and writes its
-own bench/out/<name>.json; this script then writes bench/out/run_all.json with each one's goal, headline
-number, exit status and wall time. ``--quick`` passes smaller sizes (a smoke run, minutes; the ratios are
+own bench/out/<name>.json in the one result schema (:mod:`evta.results`); this script reads each one's goal,
+headline and whether the goal was met from there, and writes bench/out/run_all.json (the same schema) with
+them, each one's exit status and wall time. ``--quick`` passes smaller sizes (a smoke run, minutes; the ratios are
 noisier). Benchmarks by other engineers (bench_collect.py, bench_wrapper.py) run when present.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from _common import machine, parse_timing_args
+from _common import parse_timing_args
+from evta.results import Column, machine, print_table, read_result, write_result
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "out"
 
-# name -> (script, full args, quick args, how to read the headline from its JSON)
+# name -> (script, full args, quick args)
 BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "scoring": ("bench_scoring.py", [], ["--windows", "5", "--repeats", "3"]),
     "training": ("bench_training.py", [], ["--steps", "3", "--repeats", "1", "--chunks", "8"]),
@@ -40,44 +41,10 @@ BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
 }
 
 
-def headline(name: str, data: dict) -> tuple[str, str, str]:
-    """(goal, measured, met) from a benchmark's JSON, whatever its author called the fields."""
-    goal = str(data.get("goal", ""))
-    if name == "scoring":
-        s = data["summary"]
-        return goal, f"{s['speedup_w5']}x (FLOP ceiling {s['flop_ceiling_w5']}x)", str(data.get("goal_met"))
-    if name == "training":
-        s, f = data["summary"]["speedup_chunk8"], data["summary"].get("flop_speedup_chunk8", {})
-        return goal, ", ".join(f"{k} {v}x (FLOPs {f.get(k, '?')}x)" for k, v in s.items()), \
-            str(data.get("goal_met_at_default_chunk"))
-    if name == "td_vs_mc":
-        s = data["summary"]
-        return goal, f"{s['td_over_mc']}x (FLOPs {s['flop_td_over_mc']}x)", str(data.get("goal_met"))
-    if name == "memory":
-        s = data["summary"]
-        return goal, f"x{s['train_peak_growth']} RSS for x{s['data_growth']} data", str(data.get("goal_met"))
-    if name == "flops":
-        peak = data["matmul_peak_gflops"]
-        return "report", ", ".join(f"{r['method']} {r['achieved_gflops']} GFLOP/s ({100 * r['fraction_of_peak']:.0f}% "
-                                   f"of {peak})" for r in data["rows"]), "-"
-    if name == "collect":
-        s = data.get("speedup", {})
-        return goal, f"wall {s.get('obs_per_s_wall')}x, steady {s.get('obs_per_s_steady')}x", str(data.get("goal_met"))
-    if name == "contention":
-        return "report", ", ".join(f"{k} {v['ratio']}x" for k, v in data["summary"].items()) + \
-            " CPU per operation, two processes at once vs one", "-"
-    if name == "wrapper":
-        return str(data.get("goal", "")), f"{round(data.get('wrapper_over_encode', float('nan')), 2)}x", \
-            str(data.get("goal_met"))
-    if name == "render":
-        return "report", f"{data['ms_render_per_observation']} ms rendering per stored observation", "-"
-    if name == "encoder":
-        r = data["rows"][0]
-        return "report", f"fwd+bwd {r['fwd_bwd_s']} s / {data['images']} images", "-"
-    if name == "conv_width":
-        return "report", ", ".join(f"{'-'.join(map(str, r['channels']))}: TD step {r['td_step_speedup']}x "
-                                   f"(FLOPs {r['td_step_flop_ceiling']}x)" for r in data["rows"][1:]), "-"
-    return goal, "?", "?"
+def headline(result: dict) -> tuple[str, str, str]:
+    """(goal, measured, met) of any result in the one schema (:mod:`evta.results`)."""
+    goal_met = result["goal_met"]
+    return result["goal"] or "report", result["headline"], "-" if goal_met is None else str(goal_met)
 
 
 def main() -> None:
@@ -110,25 +77,19 @@ def main() -> None:
         row = {"name": name, "script": script, "rc": rc, "wall_s": round(wall, 1)}
         if rc == 0 and out.exists() and out.stat().st_mtime > before:
             try:
-                row["goal"], row["measured"], row["met"] = headline(name, json.loads(out.read_text()))
-            except (KeyError, TypeError, ValueError) as exc:
+                row["goal"], row["measured"], row["met"] = headline(read_result(out))
+            except ValueError as exc:
                 row["goal"], row["measured"], row["met"] = "?", f"unreadable JSON ({exc})", "?"
         else:
             row["status"] = "failed" if rc else "no fresh JSON"
         results.append(row)
 
-    print(f"\n{'benchmark':>10s} {'rc':>3s} {'wall s':>7s}  {'goal met':>8s}  measured  [goal]")
-    for r in results:
-        if "rc" not in r:
-            print(f"{r['name']:>10s}   -       -  {'absent':>8s}")
-            continue
-        print(f"{r['name']:>10s} {r['rc']:>3d} {r['wall_s']:>7.1f}  {r.get('met', r.get('status', '?')):>8s}  "
-              f"{r.get('measured', '')}  [{r.get('goal', '')}]")
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "run_all.json").write_text(json.dumps({"quick": args.quick, "results": results, "load_at_start": load_at_start,
-                                                  "machine": machine(),
-                                                  "load_avg_at_end": list(os.getloadavg())}, indent=1) + "\n")
-    print(f"wrote {OUT / 'run_all.json'}")
+    columns = [Column("name", "benchmark"), Column("rc"), Column("wall_s", "wall s", ".1f"), Column("met", "goal met"),
+               Column("measured"), Column("goal")]
+    print_table([{**r, "met": r.get("met", r.get("status", "?"))} for r in results], columns, title="")
+    write_result(OUT / "run_all.json", "run_all", config=vars(args), rows=results, columns=columns,
+                 headline=f"{sum(r.get('rc') == 0 for r in results)} of {len(results)} benchmarks ran",
+                 machine_info=machine(load_at_start))
     sys.exit(1 if any(r.get("rc") for r in results) else 0)
 
 

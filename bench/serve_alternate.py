@@ -25,8 +25,6 @@ default) over the rounds both finished: mean difference of online req/s and of e
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import shlex
 import statistics
 import subprocess
@@ -35,10 +33,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import fmt, load_average, write_json  # noqa: E402
-from evta.eval.stats import paired_comparison  # noqa: E402
+from evta.eval.stats import paired_comparison
+from evta.results import Column, fmt, load_average, print_table, read_result, write_result
 
 BENCH_SERVE = Path(__file__).resolve().parent / "bench_serve.py"
 
@@ -84,16 +80,16 @@ def run_one(name: str, src: Path, out: Path, bench_args: list[str], busy_ok: boo
 
 
 def read_run(path: Path) -> dict[str, Any]:
-    data = json.loads(path.read_text())
     try:
-        by = {w["workload"]: w for w in data["results"]}
+        data = read_result(path)
+        by = {w["workload"]: w for w in data["rows"]}
         online, episode = by["online"], by["episode"]
-        return {"load": data["meta"].get("load_at_start"), "rps": online["throughput_rps"],
+        return {"load": data["machine"]["load_average_at_start"], "rps": online["throughput_rps"],
                 "p50": online["latency_ms_p50"], "p99": online["latency_ms_p99"],
                 "episode_wps": episode["windows_per_s"], "call_ms": online.get("model_call_ms_p50"),
                 "wrong": online["wrong_answers"] + episode["wrong_answers"],
                 "errors": online["error_count"] + episode["error_count"]}
-    except (KeyError, TypeError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:
         raise SystemExit(f"{path}: not a bench_serve result with online and episode workloads ({exc!r})") from None
 
 
@@ -131,25 +127,24 @@ def summarise(arms: list[str], out_dir: Path, reference: str) -> dict[str, Any]:
     return {"reference": reference, "arms": per_arm, "paired": paired}
 
 
-def print_table(summary: dict[str, Any]) -> None:
-    print("| server | online req/s per run (round order) | mean | online p50 / p99 ms (medians) "
-          "| episode windows/s (mean) | model call ms (median) | wrong / errors |")
-    print("|---|---|---|---|---|---|---|")
-    for a, s in summary["arms"].items():
-        cells = [", ".join(f"{v:.1f}" for v in s["rps"]) or "—", fmt(s["rps_mean"], missing="—"),
-                 f"{fmt(s['p50_median'], '.0f', '—')} / {fmt(s['p99_median'], '.0f', '—')}",
-                 fmt(s["episode_wps_mean"], ".0f", "—"), fmt(s["call_ms_median"], ".0f", "—"),
-                 f"{s['wrong']} / {s['errors']}"]
-        print(f"| {a} | " + " | ".join(cells) + " |")
+ARM_COLUMNS = [Column("arm", "server"), Column("rps", "online req/s per run (round order)"),
+               Column("rps_mean", "mean", ".1f"), Column("p50_median", "online p50 ms (median)", ".0f"),
+               Column("p99_median", "p99 ms", ".0f"), Column("episode_wps_mean", "episode windows/s (mean)", ".0f"),
+               Column("call_ms_median", "model call ms (median)", ".0f"), Column("wrong"), Column("errors")]
+
+
+def print_summary(summary: dict[str, Any], rows: list[dict[str, Any]]) -> None:
+    print_table(rows, ARM_COLUMNS, markdown=True)
     if summary["paired"]:
-        print(f"\n| {'arm'} − {summary['reference']} | rounds | online req/s: mean [95 % CI] | won / lost | p "
-              f"| episode windows/s: mean [95 % CI] | won / lost | p |")
-        print("|---|---|---|---|---|---|---|---|")
-        for a, c in summary["paired"].items():
-            r, e = c["rps"], c["episode_wps"]
-            print(f"| {a} | {r['n']} | {r['mean']:+.1f} [{r['ci_low']:+.1f}, {r['ci_high']:+.1f}] | "
-                  f"{r['wins']} / {r['losses']} | {r['p']:.3f} | {e['mean']:+.0f} [{e['ci_low']:+.0f}, "
-                  f"{e['ci_high']:+.0f}] | {e['wins']} / {e['losses']} | {e['p']:.3f} |")
+        paired = [{"arm": a, "rounds": c["rps"]["n"], **{f"{m}_{k}": c[m][k] for m in ("rps", "episode_wps")
+                                                          for k in ("mean", "ci_low", "ci_high", "wins", "losses", "p")}}
+                  for a, c in summary["paired"].items()]
+        columns = [Column("arm", f"arm − {summary['reference']}"), Column("rounds")]
+        for m, label, spec in (("rps", "online req/s", "+.1f"), ("episode_wps", "episode windows/s", "+.0f")):
+            columns += [Column(f"{m}_mean", f"{label}: mean", spec), Column(f"{m}_ci_low", "95 % CI low", spec),
+                        Column(f"{m}_ci_high", "high", spec), Column(f"{m}_wins", "won"),
+                        Column(f"{m}_losses", "lost"), Column(f"{m}_p", "p", ".3f")]
+        print_table(paired, columns, title="", markdown=True)
 
 
 def main() -> int:
@@ -188,9 +183,11 @@ def main() -> int:
                     run_one(name, arms[name].resolve(), out, bench_args, args.busy_ok, args.idle_below)
     summary = summarise(names, args.out_dir, reference)
     summary["sources"] = {n: str(s) for n, s in arms.items()}
-    print_table(summary)
-    path = write_json(summary, args.json or args.out_dir / "summary.json")
-    print(f"\nwrote {os.path.relpath(path)}")
+    rows = [{"arm": a, **s} for a, s in summary["arms"].items()]
+    print_summary(summary, rows)
+    write_result(args.json or args.out_dir / "summary.json", "serve_alternate",
+                 config={**vars(args), "sources": summary.pop("sources")}, rows=rows, columns=ARM_COLUMNS,
+                 summary=summary, headline=", ".join(f"{r['arm']} {fmt(r['rps_mean'])} req/s" for r in rows))
     return 0
 
 

@@ -32,10 +32,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-try:
-    from _common import add_idle_argument, cpu_has_bf16, load_average, machine, require_idle, write_json
-except ImportError:  # imported as bench.time_to_quality
-    from bench._common import add_idle_argument, cpu_has_bf16, load_average, machine, require_idle, write_json
+from _common import add_idle_argument, cpu_has_bf16, require_idle
+from evta.results import Column, load_average, machine, print_table, write_json, write_result
 
 #: name -> (extra `evta demo` flags, what it changes)
 VARIANTS: dict[str, tuple[list[str], str]] = {
@@ -69,7 +67,7 @@ def link_data(src: Path, dst: Path, seed: int) -> None:
                  if k.startswith(f"seed{seed}/collect/") or k == f"seed{seed}/augment"}
     path = dst / "timings.json"
     mine = json.loads(path.read_text()) if path.exists() else {}
-    path.write_text(json.dumps({**collected, **mine}, indent=1, sort_keys=True) + "\n")
+    write_json(path, dict(sorted({**collected, **mine}.items())))
 
 
 def run_variant(name: str, out: Path, args: argparse.Namespace, data_from: Path | None) -> dict[str, Any]:
@@ -97,7 +95,7 @@ def run_variant(name: str, out: Path, args: argparse.Namespace, data_from: Path 
             sys.exit(f"[{name}] evta demo failed with exit status {rc}; see {vdir / 'ttq_run.log'}")
         record = {"command": shlex.join(cmd), "wall_s": round(time.perf_counter() - start, 1),
                   "load_before": load_before, "load_after": load_average()}
-        record_path.write_text(json.dumps(record, indent=1) + "\n")
+        write_json(record_path, record)
     lent = data_from is not None and not own_data
     row = {"variant": name, "changes": what, **record, **read_run(vdir, args.seed), "data_lent": lent}
     stages = row["stages"]
@@ -157,30 +155,32 @@ def within_spread(rows: list[dict[str, Any]], spread_path: Path | None) -> None:
             vals["holds_within_spread"] = held
 
 
-def print_table(rows: list[dict[str, Any]]) -> None:
-    print(f"\n{'variant':>12s} {'load':>9s} {'main job':>8s} {'collect':>7s} {'augment':>7s} {'train':>7s} "
-          f"{'(sum)':>7s} {'eval':>6s}   (minutes; train = wall time of the training stage, sum = its methods')")
-    for r in rows:
-        s = r["stages"]
-        lent = "*" if r.get("data_lent") else " "
-        print(f"{r['variant']:>12s} {r['load_before']:>4.2f}/{r['load_after']:<4.2f} {s['main_job_s'] / 60:>8.1f} "
-              f"{s['collect_s'] / 60:>6.1f}{lent} {s['augment_s'] / 60:>6.1f}{lent} {s['train_wall_s'] / 60:>7.1f} "
-              f"{s['train_sum_s'] / 60:>7.1f} {s['eval_s'] / 60:>6.1f}")
+STAGE_COLUMNS = [Column("variant"), Column("load"), Column("main_job_min", "main job", ".1f"),
+                 Column("collect_min", "collect", ".1f"), Column("augment_min", "augment", ".1f"),
+                 Column("train_wall_min", "train", ".1f"), Column("train_sum_min", "(sum)", ".1f"),
+                 Column("eval_min", "eval", ".1f"), Column("data_lent", "data lent")]
+METHOD_COLUMNS = [Column("variant"), Column("method"), Column("train_min", "train min", ".1f"), Column("epochs"),
+                  Column("best_val_score", "val Brier", ".4f"), *(Column(m, m, ".3f") for m in METRICS),
+                  Column("worse", "worse than 1 seed-spread")]
+
+
+def print_summary(rows: list[dict[str, Any]]) -> None:
+    stages = [{"variant": r["variant"], "load": f"{r['load_before']:.2f}/{r['load_after']:.2f}",
+               **{f"{k[:-2]}_min": v / 60 for k, v in r["stages"].items()}, "data_lent": r.get("data_lent")}
+              for r in rows]
+    print_table(stages, STAGE_COLUMNS, title="minutes; train = wall time of the training stage, sum = its methods'")
     if any(r.get("data_lent") for r in rows):
-        print("* collected (and augmented) by the run that lent its data (--data-from), timed there")
-    print(f"\n{'variant':>12s} {'method':>9s} {'train min':>9s} {'epochs':>7s} {'val Brier':>9s} "
-          + " ".join(f"{m:>6s}" for m in METRICS))
+        print("data lent: collected (and augmented) by the run that lent its data (--data-from), timed there")
+    methods = []
     for r in rows:
         for method, v in r["methods"].items():
-            cells = " ".join(f"{v[m]:>6.3f}" if v[m] is not None else f"{'n/a':>6s}" for m in METRICS)
-            val = f"{v['best_val_score']:.4f}" if v["best_val_score"] is not None else "n/a"
-            # best epoch counted from 1, of the epochs run
-            epochs = f"{v['best_epoch'] + 1}/{v['epochs_run']}" if v["best_epoch"] is not None else "n/a"
             held = v.get("holds_within_spread")
-            tail = "" if held is None else "  worse than 1 seed-spread: " + (
-                ", ".join(m for m, ok in held.items() if not ok) or "none")
-            train_min = (v["train_s"] or 0) / 60
-            print(f"{r['variant']:>12s} {method:>9s} {train_min:>9.1f} {epochs:>7s} {val:>9s} {cells}{tail}")
+            methods.append({"variant": r["variant"], "method": method, **{m: v[m] for m in METRICS},
+                            "train_min": (v["train_s"] or 0) / 60, "best_val_score": v["best_val_score"],
+                            # best epoch counted from 1, of the epochs run
+                            "epochs": None if v["best_epoch"] is None else f"{v['best_epoch'] + 1}/{v['epochs_run']}",
+                            "worse": None if held is None else ", ".join(m for m, ok in held.items() if not ok) or "none"})
+    print_table(methods, METHOD_COLUMNS, title="")
 
 
 def main() -> None:
@@ -213,12 +213,13 @@ def main() -> None:
         if data_from is None and "--workers" not in VARIANTS[name][0]:
             data_from = out / name
     within_spread(rows, Path(args.spread) if args.spread else None)
-    print_table(rows)
-    result = {"benchmark": "time_to_quality", "preset": args.preset, "seed": args.seed, "rows": rows,
-              "load_at_start": load_start, "cpu_has_native_bf16": cpu_has_bf16(), "machine": machine(),
-              "goal": "main job <= 10 min per seed with held-out quality within one seed-spread of the baseline"}
-    path = write_json(result, out / "time_to_quality.json")
-    print(f"\nwrote {path}")
+    print_summary(rows)
+    base = rows[0]["stages"]["main_job_s"] / 60 if rows else float("nan")
+    write_result(out / "time_to_quality.json", "time_to_quality",
+                 config={**vars(args), "variants": names, "cpu_has_native_bf16": cpu_has_bf16()}, rows=rows,
+                 columns=[Column("variant"), Column("changes"), Column("wall_s"), Column("stages"), Column("methods")],
+                 goal="main job <= 10 min per seed with held-out quality within one seed-spread of the baseline",
+                 headline=f"{names[0]}: main job {base:.1f} min", machine_info=machine(load_start))
 
 
 if __name__ == "__main__":

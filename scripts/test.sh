@@ -4,5 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 EXTRAS="${EXTRAS:-dev}" bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 TOKENIZERS_PARALLELISM=false
-.venv/bin/ruff check src tests bench
+.venv/bin/ruff check src tests bench experiments
 exec .venv/bin/python -m pytest -q -p no:cacheprovider "$@"

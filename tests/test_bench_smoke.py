@@ -1,10 +1,11 @@
-"""Every bench script run once, as ``__main__`` in a process of its own, with its smallest settings: it exits 0
-and writes what it says it writes (into the test's tmp_path, never bench/out/ or runs/).
+"""Every bench and experiment script run once, as ``__main__`` in a process of its own, with its smallest
+settings: it exits 0 and writes what it says it writes (into the test's tmp_path, never bench/out/ or runs/), a
+result in the one schema of :mod:`evta.results`.
 
 Timing benchmarks get ``--busy-ok`` (they refuse a busy machine otherwise, see bench/_common.py). The
 scripts that read a finished ``evta demo`` run share one made here from the synthetic random walk (its
 stores, an ``evta train`` run and the files a demo run leaves), so no simulator runs for them. A benchmark
-that ``run_all.py`` knows also has its JSON read by ``run_all.headline``, the summary row run_all prints.
+that ``run_all.py`` knows also has its result read by ``run_all.headline``, the summary row run_all prints.
 Scripts whose cheapest run still takes minutes, or that are run by another test already, are listed in
 ``SKIPPED`` with the reason.
 """
@@ -30,11 +31,16 @@ EXPERIMENTS = ROOT / "experiments"
 sys.path.insert(0, str(BENCH))
 
 import run_all  # noqa: E402
+from evta.results import read_result  # noqa: E402
 
 SCRIPT_PATHS = {p.stem: p for p in sorted([*BENCH.glob("*.py"), *EXPERIMENTS.rglob("*.py")])
                 if not p.stem.startswith("_")}
 """every bench and experiment script by name (names are unique across both trees)"""
 SCRIPTS = sorted(SCRIPT_PATHS)
+EXPERIMENT_NAMES = {p.stem for p in EXPERIMENTS.rglob("*.py")}
+BENCHMARKS = {Path(script).stem for script, *_ in run_all.BENCHES.values()}
+OWN_FORMAT = {"rl_table": "the paper's RL table keeps the format its doc block and resumable cells are read from"}
+"""scripts whose output is not a result in the schema, with the reason"""
 
 
 @dataclass(frozen=True)
@@ -156,7 +162,7 @@ SKIPPED = {
 
 def test_every_script_is_smoke_run_or_skipped_with_a_reason():
     assert set(SMOKE) | set(SKIPPED) == set(SCRIPTS) and not set(SMOKE) & set(SKIPPED)
-    assert {Path(script).stem for script, *_ in run_all.BENCHES.values()} <= set(SMOKE)
+    assert set(SMOKE) >= BENCHMARKS
 
 
 def make_demo_run(run: Path) -> Path:
@@ -311,9 +317,42 @@ def test_script_runs_with_its_smallest_settings(name: str, runs: dict[str, tuple
     tmp, future = runs[name]
     rc = future.result(timeout=600)
     assert rc == 0, f"{name} exited {rc}\n" + (tmp / "log.txt").read_text()[-5000:]
-    data = json.loads((tmp / smoke.output).read_text())
-    assert data
-    bench = {Path(script).stem: key for key, (script, *_) in run_all.BENCHES.items()}
-    if name in bench:  # run_all's summary row reads this JSON
-        goal, measured, met = run_all.headline(bench[name], data)
-        assert measured != "?" and "unreadable" not in measured
+    if name in OWN_FORMAT:
+        assert json.loads((tmp / smoke.output).read_text())
+        return
+    result = read_result(tmp / smoke.output)  # refused unless it is in the one result schema
+    assert result["name"] == name and result["kind"] == ("experiment" if name in EXPERIMENT_NAMES else "benchmark")
+    assert result["rows"] or result["summary"]
+    if name in BENCHMARKS:  # run_all's summary row reads this JSON
+        goal, measured, met = run_all.headline(result)
+        assert measured and "unreadable" not in measured
+
+
+def test_results_follow_one_schema():
+    from evta.results import Column, format_table, make_result, validate
+
+    result = make_result("bench_x", config={"threads": 1, "out": Path("x.json")}, rows=[{"w": 5, "speedup": 2.5}],
+                         columns=[Column("w"), Column("speedup", spec=".1f", suffix="x")], summary={"best": 2.5},
+                         goal="speedup >= 2", goal_met=True, headline="2.5x", machine_info={"load_average_at_start": 0.1})
+    assert validate(json.loads(json.dumps(result))) == []
+    assert result["config"]["out"] == "x.json" and "load_average_at_end" in result["machine"]
+    assert run_all.headline(result) == ("speedup >= 2", "2.5x", "True")
+    assert validate({**result, "rows": {}}) == ["'rows' is dict"]
+    assert validate({**result, "kind": "study"}) == ["kind 'study' is not one of benchmark, experiment"]
+    assert "missing 'machine'" in validate({k: v for k, v in result.items() if k != "machine"})
+    assert format_table(result["rows"], [Column("w"), Column("speedup", spec=".1f", suffix="x")]).splitlines() == [
+        "w speedup", "5    2.5x"]
+    assert format_table([{"a": 1, "b": None}], markdown=True).splitlines() == ["| a | b |", "|---|---|", "| 1 | - |"]
+
+
+def test_run_all_reads_every_result_the_same_way(tmp_path):
+    from evta.results import read_result, write_result
+
+    for name in ("bench_a", "bench_b"):
+        write_result(tmp_path / f"{name}.json", name, rows=[{"x": 1}], headline=f"{name} measured",
+                     goal=None if name == "bench_a" else "x >= 1", goal_met=None if name == "bench_a" else True)
+    assert run_all.headline(read_result(tmp_path / "bench_a.json")) == ("report", "bench_a measured", "-")
+    assert run_all.headline(read_result(tmp_path / "bench_b.json")) == ("x >= 1", "bench_b measured", "True")
+    (tmp_path / "old.json").write_text(json.dumps({"benchmark": "bench_old", "rows": []}))
+    with pytest.raises(ValueError, match="not a result file"):
+        read_result(tmp_path / "old.json")

@@ -10,7 +10,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT / "experiments" / "paper"))
+for folder in ("paper", "ablations", "leakage"):
+    sys.path.insert(0, str(ROOT / "experiments" / folder))
 
 import _common  # noqa: E402
 import time_to_quality  # noqa: E402
@@ -163,10 +164,12 @@ def test_rl_table_trains_td_reward_models_with_its_own_target_interval(tmp_path)
 def _serve_result(rps: float, wps: float, wrong: int = 0) -> dict:
     workload = {"throughput_rps": rps, "latency_ms_p50": 100.0, "latency_ms_p99": 200.0, "model_call_ms_p50": 50.0,
                 "wrong_answers": wrong, "error_count": 0}
-    return {"meta": {"load_at_start": 0.2},
-            "results": [{"workload": "online", "windows_per_s": rps, **workload},
-                        {"workload": "episode", "windows_per_s": wps, **workload, "throughput_rps": wps / 50,
-                         "wrong_answers": 0}]}
+    from evta.results import make_result
+
+    return make_result("bench_serve", rows=[{"workload": "online", "windows_per_s": rps, **workload},
+                                            {"workload": "episode", "windows_per_s": wps, **workload,
+                                             "throughput_rps": wps / 50, "wrong_answers": 0}],
+                       machine_info={"load_average_at_start": 0.2})
 
 
 def test_serve_alternate_rotates_and_pairs_rounds(tmp_path):
@@ -190,7 +193,7 @@ def test_serve_alternate_rotates_and_pairs_rounds(tmp_path):
     both = alt.summarise(["new", "new_x", "old"], tmp_path, "old")["arms"]
     assert both["new"]["rounds"] == [1, 2, 3, 4] and both["new_x"]["rounds"] == [7]
     (tmp_path / "new_x_7.json").unlink()
-    (tmp_path / "bad_1.json").write_text(json.dumps({"meta": {}, "results": []}))
+    (tmp_path / "bad_1.json").write_text(json.dumps({"meta": {}, "results": []}))  # not in the result schema
     with pytest.raises(SystemExit, match="bad_1.json"):
         alt.summarise(["bad", "old"], tmp_path, "old")
     with pytest.raises(SystemExit, match="NAME=SRC"):

@@ -3,7 +3,6 @@ and ``--max-seconds`` stops cleanly with the rows it skipped named."""
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
@@ -17,6 +16,7 @@ torch = pytest.importorskip("torch")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 import gpu_check  # noqa: E402
+from evta.results import read_result  # noqa: E402
 
 pytestmark = pytest.mark.vlm
 SMALLEST = ["--tiny", "--device", "cpu", "--busy-ok", "--image-size", "32", "--batch", "2", "--warmup", "0",
@@ -32,7 +32,13 @@ def finite(value) -> bool:
 def run(tmp_path: Path, *extra: str) -> dict:
     out = tmp_path / "gpu_check.json"
     assert gpu_check.main([*SMALLEST, *extra, "--out", str(out)]) == 0
-    return json.loads(out.read_text())
+    result = read_result(out)  # in the one result schema: the table's rows, the rest in the summary
+    rows = result["rows"]
+    return {**result["summary"], "load_at_start": result["machine"]["load_average_at_start"],
+            "timing": [r for r in rows if r["row"] in (gpu_check.EVTA, gpu_check.REFERENCE)],
+            "ratio": next(r for r in rows if r["row"] == gpu_check.RATIO),
+            "scoring": next(r for r in rows if r["row"] == gpu_check.SCORING),
+            "memory": [r for r in rows if r["row"] == gpu_check.MEMORY]}
 
 
 def test_every_row_is_measured_on_cpu(tmp_path):

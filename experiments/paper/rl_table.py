@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from evta.parallel import exit_with_parent
+from evta.results import write_json
 from evta.rl.reward import REWARDS
 
 MODEL_METHOD = {"mc": "mc", "progress": "progress", "evta": "td", "evta_soft": "td"}
@@ -69,12 +70,6 @@ DYNAMICS = ("episodes", "train_success", "all_failure_fraction", "failure_orderi
 
 def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
-
-
-def write_json(path: Path, obj: Any) -> None:
-    from evta.data.store import write_atomic
-
-    write_atomic(path, (json.dumps(obj, indent=2, default=float) + "\n").encode())
 
 
 class Sittings:

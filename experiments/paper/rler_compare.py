@@ -38,6 +38,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from evta.results import write_json
+
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = ROOT / "bench" / "out" / "rler_arms"
 ARMS = ("A", "B", "C", "D")
@@ -301,7 +303,7 @@ def write_summary(args: argparse.Namespace, failed: list[Any], seconds: float) -
                "results": results, "paired_tests": tests, "drift": drift,
                "drift_in_any_round": any(r.get("A_drift_present") for r in drift),
                "failed": [list(f) for f in failed], "seconds": seconds}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    write_json(out / "summary.json", summary)
     (out / "summary.md").write_text(markdown(args, results, tests, drift, failed))
     plot_curves(results, out / "curves.png", f"{args.task}, {args.algo}, seeds {sorted(args.seeds)}")
     return summary
@@ -341,8 +343,7 @@ def pilot(args: argparse.Namespace) -> int:
     out = Path(args.out_dir) / "pilot"
     out.mkdir(parents=True, exist_ok=True)
     (out / "pilot.md").write_text(text)
-    (out / "pilot.json").write_text(json.dumps({"args": vars(args), "commands": commands, "tasks": rows},
-                                               indent=2, default=float) + "\n")
+    write_json(out / "pilot.json", {"args": vars(args), "commands": commands, "tasks": rows})
     print(text)
     return 1 if failed else 0
 

@@ -2,8 +2,8 @@
 MetaWorld rollouts, stored the old way (a success ends the episode) and the new way (it runs on to the
 next stored step), and a cross-validated classifier on them.
 
-    .venv/bin/python bench/timing_leak.py [--tasks demo] [--episodes 50] [--frame-skips 2 3]
-    .venv/bin/python bench/timing_leak.py --store DIR/data/seed0/train_rollouts   # check a collected store
+    .venv/bin/python experiments/leakage/timing_leak.py [--tasks demo] [--episodes 50] [--frame-skips 2 3]
+    .venv/bin/python experiments/leakage/timing_leak.py --store DIR/data/seed0/train_rollouts   # check a collected store
 
 Per task, N state-only episodes (seeds ``episode_seed(seed, task, i, namespace="timing-leak")``, the
 calibrated noisy expert) are run once storing every step, from which what the old collection stored at
@@ -22,25 +22,25 @@ to ~0.75 old and new alike, so read the leak off the last-frames AUC and the sha
 ``--store PATH`` computes the same on an existing store (each episode's ``meta["frame_steps"]`` and
 ``observations["state"]``, grouped by frame skip) instead of running the simulator.
 
-Prints a markdown table and writes bench/out/timing_leak.json (``--store``: timing_leak_store.json;
+Prints a markdown table and writes runs/experiments/timing_leak.json (``--store``: timing_leak_store.json;
 ``--out`` to choose).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import dataclasses
 import os
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (metaworld does)
 
 import numpy as np
 
+from evta.config import opt  # noqa: E402
 from evta.eval.leakage import TIMING_FEATURES, cross_validated_auc, stored_the_old_way, timing_features
+from evta.results import Column, parse_config, print_table, write_result  # noqa: E402
 
 FOLDS = 5
 # What the last stored frames show (a windowed model can see these); the other two features count the
@@ -154,33 +154,42 @@ def fraction(entry: dict[str, Any]) -> str:
     return "–" if entry["share"] is None else f"{entry['share']:.2f} ({entry['count']}/{entry['of']})"
 
 
-def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| frame skip | stored | tasks | episodes | successes | AUC, 4 timing features | AUC, last frames "
-             "| successes: prev-block equal | failures: prev-block equal | successes: short last gap "
-             "| failures: short last gap |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in sorted(rows, key=lambda r: (r["frame_skip"], r["storing"] != "old", r["storing"])):
-        auc, last = ("n/a" if r[key] is None else f"{r[key]:.3f}" for key in ("auc", "auc_last_frames"))
-        lines.append(f"| {r['frame_skip']} | {STORING.get(r['storing'], r['storing'])} | {len(r['tasks'])} "
-                     f"| {r['episodes']} | {r['successes']} | {auc} | {last} "
-                     f"| {fraction(r['successes_previous_block_equal'])} "
-                     f"| {fraction(r['failures_previous_block_equal'])} "
-                     f"| {fraction(r['successes_short_last_gap'])} | {fraction(r['failures_short_last_gap'])} |")
-    return "\n".join(lines)
+COLUMNS = [Column("frame_skip", "frame skip"), Column("stored"), Column("task_count", "tasks"), Column("episodes"),
+           Column("successes"), Column("auc", "AUC, 4 timing features", ".3f"),
+           Column("auc_last_frames", "AUC, last frames", ".3f"),
+           Column("successes_previous_block_equal", "successes: prev-block equal"),
+           Column("failures_previous_block_equal", "failures: prev-block equal"),
+           Column("successes_short_last_gap", "successes: short last gap"),
+           Column("failures_short_last_gap", "failures: short last gap")]
+SHARES = ("successes_previous_block_equal", "failures_previous_block_equal", "successes_short_last_gap",
+          "failures_short_last_gap")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--tasks", nargs="+", default=["demo"], help="MetaWorld tasks or presets (default: demo)")
-    ap.add_argument("--episodes", type=int, default=50, help="noisy-expert episodes per task")
-    ap.add_argument("--frame-skips", type=int, nargs="+", default=[2, 3], help="the k to store with")
-    ap.add_argument("--seed", type=int, default=0, help="episode seeds and the layout seed")
-    ap.add_argument("--schedule", default=None, help="noise schedule file (default: the packaged one)")
-    ap.add_argument("--store", nargs="+", default=None, metavar="PATH",
-                    help="check these existing stores instead of running the simulator")
-    ap.add_argument("--out", default=None, help="JSON output (default bench/out/timing_leak.json, "
-                    "with --store bench/out/timing_leak_store.json)")
-    args = ap.parse_args()
+def print_rows(rows: list[dict[str, Any]]) -> None:
+    """The rows as one markdown table, the old storing before the new at each frame skip."""
+    shown = [{**r, "stored": STORING.get(r["storing"], r["storing"]), "task_count": len(r["tasks"]),
+              **{key: fraction(r[key]) for key in SHARES}}
+             for r in sorted(rows, key=lambda r: (r["frame_skip"], r["storing"] != "old", r["storing"]))]
+    print_table(shown, COLUMNS, markdown=True)
+
+
+@dataclasses.dataclass
+class TimingLeakConfig:
+    """The options of ``timing_leak.py``."""
+
+    tasks: list[str] = opt(["demo"], "MetaWorld tasks or presets", nargs="+")
+    episodes: int = opt(50, "noisy-expert episodes per task")
+    frame_skips: list[int] = opt([2, 3], "the k to store with", nargs="+")
+    seed: int = opt(0, "episode seeds and the layout seed")
+    schedule: str | None = opt(None, "noise schedule file (default: the packaged one)")
+    store: list[str] | None = opt(None, "check these existing stores instead of running the simulator", nargs="+",
+                                  metavar="PATH")
+    out: str | None = opt(None, "JSON output (default runs/experiments/timing_leak.json, with --store "
+                                "runs/experiments/timing_leak_store.json)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(TimingLeakConfig, __doc__, argv)
     start = time.perf_counter()
     if args.store:
         rows = [row for path in args.store for row in from_store(path)]
@@ -190,23 +199,22 @@ def main() -> None:
         from evta.envs.tasks import resolve_tasks
 
         if args.episodes < FOLDS:
-            ap.error(f"--episodes must be >= {FOLDS} (the cross-validation folds)")
+            raise SystemExit(f"timing_leak.py: --episodes must be >= {FOLDS} (the cross-validation folds)")
         if any(k < 2 for k in args.frame_skips):
-            ap.error("--frame-skips: each must be >= 2 (a frame skip of 1 stores every step, no gap to see)")
+            raise SystemExit("timing_leak.py: --frame-skips: each must be >= 2 (a frame skip of 1 stores every step, "
+                             "no gap to see)")
         tasks = resolve_tasks(args.tasks)
         rows, notes = simulate(tasks, args.episodes, args.frame_skips, args.seed, args.schedule)
         report = {"tasks": tasks, "episodes_per_task": args.episodes, "frame_skips": args.frame_skips,
                   "seed": args.seed, "schedule": args.schedule, "policy": "noisy"}
-    print(table(rows))
+    print_rows(rows)
     for note in notes:
         print(f"- {note}")
     seconds = time.perf_counter() - start
-    out = Path(args.out or ("bench/out/timing_leak_store.json" if args.store else "bench/out/timing_leak.json"))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    report.update(features=list(TIMING_FEATURES), folds=FOLDS, rows=rows, notes=notes, seconds=round(seconds, 1))
-    out.write_text(json.dumps(report, indent=1) + "\n")
-    print(f"wrote {out} ({seconds:.0f} s)")
-
+    out = args.out or ("runs/experiments/timing_leak_store.json" if args.store else "runs/experiments/timing_leak.json")
+    report.update(features=list(TIMING_FEATURES), folds=FOLDS, notes=notes, seconds=round(seconds, 1))
+    write_result(out, "timing_leak", kind="experiment", config=args, rows=rows, summary=report,
+                 headline="; ".join(f"k={r['frame_skip']} {r['storing']}: AUC {r['auc']}" for r in rows))
 
 if __name__ == "__main__":
     main()

@@ -1,25 +1,25 @@
 """How well does the *final state* of a rollout tell its outcome? A per-task gradient-boosted classifier
 fit on the terminal 39-d states of training rollouts, scored on held-out rollouts.
 
-    .venv/bin/python bench/terminal_separability.py --train DIR/data/seed0/train_rollouts \
+    .venv/bin/python experiments/leakage/terminal_separability.py --train DIR/data/seed0/train_rollouts \
         --test DIR/data/seed0/eval_rollouts [--name fault]
 
 A reward model that reads the last few frames cannot do better at the terminal step than the outcome
 is identifiable there. Noisy experts that fail by running out of time a little short of success leave
 terminal states that look like successes; perception faults leave them elsewhere. Prints a table and
-writes bench/out/terminal_separability_<name>.json.
+writes runs/experiments/terminal_separability_<name>.json.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-from pathlib import Path
+import dataclasses
 
 import numpy as np
 from sklearn.ensemble import GradientBoostingClassifier
 
+from evta.config import opt, required
 from evta.data.store import open_store
+from evta.results import Column, parse_config, print_table, write_result
 
 
 def terminal_states(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -32,14 +32,19 @@ def terminal_states(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.array(states), np.array(outcomes), np.array(tasks)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--train", required=True, help="store of training rollouts")
-    ap.add_argument("--test", required=True, help="store of held-out rollouts")
-    ap.add_argument("--name", default="run", help="label for the output file")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=None, help="JSON output (default bench/out/terminal_separability_<name>.json)")
-    args = ap.parse_args()
+@dataclasses.dataclass
+class TerminalSeparabilityConfig:
+    """The options of ``terminal_separability.py``."""
+
+    train: str = required("store of training rollouts")
+    test: str = required("store of held-out rollouts")
+    name: str = opt("run", "label for the output file")
+    seed: int = opt(0, "the classifier's random state")
+    out: str | None = opt(None, "JSON output (default runs/experiments/terminal_separability_<name>.json)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(TerminalSeparabilityConfig, __doc__, argv)
     x, y, tasks = terminal_states(args.train)
     xt, yt, tasks_t = terminal_states(args.test)
     rows = []
@@ -55,15 +60,12 @@ def main() -> None:
                      "accuracy": float(np.mean((p > 0.5) == yt[te]))})
     scored = [r for r in rows if r["mse"] is not None]
     mean = {"mse": float(np.mean([r["mse"] for r in scored])), "accuracy": float(np.mean([r["accuracy"] for r in scored]))}
-    print(f"{'task':24s} {'train':>5s} {'test':>5s} {'success':>8s} {'MSE':>6s} {'acc':>5s}")
-    for r in scored:
-        print(f"{r['task']:24s} {r['train']:5d} {r['test']:5d} {r['test_success']:8.2f} {r['mse']:6.3f} {r['accuracy']:5.2f}")
-    print(f"{'mean':24s} {'':5s} {'':5s} {'':8s} {mean['mse']:6.3f} {mean['accuracy']:5.2f}")
-    out = Path(args.out or f"bench/out/terminal_separability_{args.name}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"train": args.train, "test": args.test, "tasks": rows, "mean": mean}, indent=1) + "\n")
-    print(f"wrote {out}")
-
+    columns = [Column("task"), Column("train"), Column("test"), Column("test_success", "success", ".2f"),
+               Column("mse", "MSE", ".3f"), Column("accuracy", "acc", ".2f")]
+    print_table([*scored, {"task": "mean", **mean}], columns)
+    write_result(args.out or f"runs/experiments/terminal_separability_{args.name}.json", "terminal_separability",
+                 kind="experiment", config=args, rows=rows, columns=columns, summary={"mean": mean},
+                 headline=f"mean terminal-state MSE {mean['mse']:.3f}, accuracy {mean['accuracy']:.2f}")
 
 if __name__ == "__main__":
     main()

@@ -10,21 +10,24 @@ A method that leaves failures on a plateau above 0 shows a large right-side part
 rollouts too (it has not fitted them); a method that fits them shows the held-out error as wrong-side
 calls (it does not generalise to those rollouts).
 
-    .venv/bin/python bench/terminal_fit.py --runs /work/demo_runs/demo3 /work/demo_runs/demo4 --seeds 0 1 2
+    .venv/bin/python experiments/ablations/terminal_fit.py --runs /work/demo_runs/demo3 /work/demo_runs/demo4 --seeds 0 1 2
 
-Prints a table and writes bench/out/terminal_fit.json.
+Prints a table and writes runs/experiments/terminal_fit.json.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 
+from evta.config import opt, required, same_as
 from evta.data.store import open_store
 from evta.eval.evaluate import evaluate, load_model
+from evta.results import Column, parse_config, print_table, write_result
+from evta.training import TrainConfig
 
 
 def split_parts(average: dict) -> dict:
@@ -34,14 +37,19 @@ def split_parts(average: dict) -> dict:
             "successes_called_failures": average["n_success_low"]}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--runs", nargs="+", required=True, help="evta demo --out directories")
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
-    ap.add_argument("--method", default="td", help="run subdirectory (td, mc, td_soft, progress)")
-    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    ap.add_argument("--out", default="bench/out/terminal_fit.json", help="JSON written here")
-    args = ap.parse_args()
+@dataclasses.dataclass
+class TerminalFitConfig:
+    """The options of ``terminal_fit.py``."""
+
+    runs: list[str] = required("evta demo --out directories", nargs="+")
+    seeds: list[int] = opt([0], "seeds of each run", nargs="+")
+    method: str = opt("td", "run subdirectory (td, mc, td_soft, progress)")
+    threads: int = same_as(TrainConfig, "threads")
+    out: str = opt("runs/experiments/terminal_fit.json", "JSON written here")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(TerminalFitConfig, __doc__, argv)
     if args.threads:
         import torch
 
@@ -60,17 +68,14 @@ def main() -> None:
                 fails = [r["p"] for rs in res["terminal"].values() for r in rs if not r["success"]]
                 row["median_failure_p"] = float(np.median(fails)) if fails else None
                 rows.append(row)
-    print(f"{'run':28s} {'K':>3s} {'seed':>4s} {'split':14s} {'MSE':>6s} {'wrong':>6s} {'short':>6s} "
-          f"{'F>=.5':>5s} {'S<.5':>5s} {'med p fail':>10s}")
-    for r in rows:
-        print(f"{r['run'][-28:]:28s} {r['K']:3d} {r['seed']:4d} {r['split'][:14]:14s} {r['mse']:6.3f} "
-              f"{r['wrong_side']:6.3f} {r['right_side_short']:6.3f} {r['failures_called_successes']:5d} "
-              f"{r['successes_called_failures']:5d} {r['median_failure_p']:10.3f}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"method": args.method, "rows": rows}, indent=1) + "\n")
-    print(f"wrote {out}")
-
+    columns = [Column("run"), Column("K"), Column("seed"), Column("split"), Column("mse", "MSE", ".3f"),
+               Column("wrong_side", "wrong", ".3f"), Column("right_side_short", "short", ".3f"),
+               Column("failures_called_successes", "F>=.5"), Column("successes_called_failures", "S<.5"),
+               Column("median_failure_p", "med p fail", ".3f")]
+    print_table(rows, columns)
+    write_result(args.out, "terminal_fit", kind="experiment", config=args, rows=rows, columns=columns,
+                 headline="; ".join(f"{r['split']} seed {r['seed']}: MSE {r['mse']:.3f} (wrong side {r['wrong_side']:.3f})"
+                                    for r in rows))
 
 if __name__ == "__main__":
     main()

@@ -3,7 +3,7 @@ validation episodes that ``evta train --val-fraction F --seed S`` held out of th
 
     .venv/bin/evta train --store DIR/data/seed0/train_rollouts --out runs/sel/td_lr3e-4_e10 \
         --method td --epochs 10 --lr 3e-4 --val-fraction 0.15
-    .venv/bin/python bench/validation_metrics.py --store DIR/data/seed0/train_rollouts runs/sel/*
+    .venv/bin/python experiments/ablations/validation_metrics.py --store DIR/data/seed0/train_rollouts runs/sel/*
 
 A run stopped before it finished (no ``train_log.json`` yet) is read from its resumable
 ``checkpoint.safetensors``: the best-validation weights so far, and the epochs and steps run until then.
@@ -13,17 +13,19 @@ validation figures each run logged at its last epoch ending at or before step N 
 Brier score, the terminal MSE and τ_a of its validation split), so runs that stopped at different
 epochs are also compared at the same training budget.
 
-Prints the tables and writes bench/out/validation_metrics.json.
+Prints the tables and writes runs/experiments/validation_metrics.json.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 from pathlib import Path
 
+from evta.config import opt, required, same_as
 from evta.data.store import open_store
 from evta.models.reward_model import ModelConfig, RewardModel
+from evta.results import Column, parse_config, print_table, write_result
 from evta.training.loop import EpisodeSource, TrainConfig, split_validation, validation_metrics
 
 
@@ -56,17 +58,21 @@ def at_step(history: list[dict], steps: int) -> dict:
             **{k: last[k] for k in ("val_score", "val_terminal_mse", "val_tau_a") if k in last}}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--store", required=True, help="the training rollouts the runs were trained on")
-    ap.add_argument("--val-fraction", type=float, default=0.15)
-    ap.add_argument("--seed", type=int, default=0, help="the runs' --seed (it draws the validation split)")
-    ap.add_argument("--out", default="bench/out/validation_metrics.json", help="JSON written here")
-    ap.add_argument("--at-steps", type=int, nargs="*", default=[],
-                    help="also compare the runs' logged validation figures at these optimizer steps "
-                         "(give it after the run directories)")
-    ap.add_argument("runs", nargs="+", help="evta train --out directories")
-    args = ap.parse_args()
+@dataclasses.dataclass(kw_only=True)  # the positional runs come last on the command line
+class ValidationMetricsConfig:
+    """The options of ``validation_metrics.py``."""
+
+    store: str = required("the training rollouts the runs were trained on")
+    val_fraction: float = same_as(TrainConfig, "val_fraction", default=0.15)
+    seed: int = same_as(TrainConfig, "seed", help="the runs' --seed (it draws the validation split)")
+    out: str = opt("runs/experiments/validation_metrics.json", "JSON written here")
+    at_steps: list[int] = opt([], "also compare the runs' logged validation figures at these optimizer steps "
+                                  "(give it after the run directories)")
+    runs: list[str] = required("evta train --out directories", positional=True, nargs="+")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(ValidationMetricsConfig, __doc__, argv)
     source = EpisodeSource(open_store(args.store), cache=512)
     _, val = split_validation(source, args.val_fraction, args.seed)
     rows, histories = [], []
@@ -89,28 +95,20 @@ def main() -> None:
                      "best_epoch": log["best_epoch"], "steps": log["step"],
                      "mse": scores.get("val_terminal_mse", float("nan")),
                      "tau_a": scores.get("val_tau_a", float("nan")), "brier": scores["val_score"]})
-    print(f"{'run':32s} {'method':6s} {'lr':>7s} {'k':>3s} {'w_T':>4s} {'context':7s} {'long':>4s} {'ep':>3s} "
-          f"{'best':>4s} {'steps':>6s} {'MSE':>6s} {'tau_a':>6s} {'Brier':>6s}")
-    for r in rows:
-        print(f"{r['run'][-32:]:32s} {r['method']:6s} {r['lr']:7.0e} {r['anchor_every']:3d} "
-              f"{r['terminal_weight']:4.1f} {r['context']:7s} {r['long_windows']:4.2f} {r['epochs']:3d} "
-              f"{r['best_epoch'] + 1:4d} {r['steps']:6d} {r['mse']:6.3f} {r['tau_a']:6.3f} {r['brier']:6.3f}")
+    columns = [Column("run"), Column("method"), Column("lr", "lr", ".0e"), Column("anchor_every", "k"),
+               Column("terminal_weight", "w_T", ".1f"), Column("context"), Column("long_windows", "long", ".2f"),
+               Column("epochs", "ep"), Column("best_epoch_from_1", "best"), Column("steps"), Column("mse", "MSE", ".3f"),
+               Column("tau_a", "tau_a", ".3f"), Column("brier", "Brier", ".3f")]
+    print_table([{**r, "best_epoch_from_1": r["best_epoch"] + 1} for r in rows], columns)
     at_steps = [{"run": run, "steps": n, **at_step(history, n)} for run, history in histories for n in args.at_steps]
-    if at_steps:
-        print(f"\n{'run':32s} {'steps':>6s} {'epoch':>5s} {'at step':>7s} {'MSE':>6s} {'tau_a':>6s} {'Brier':>6s}")
-        for r in at_steps:
-            if r["epoch"] is None:
-                print(f"{r['run'][-32:]:32s} {r['steps']:6d}  (no epoch finished by then)")
-                continue
-            print(f"{r['run'][-32:]:32s} {r['steps']:6d} {r['epoch'] + 1:5d} {r['at_step']:7d} "
-                  f"{r.get('val_terminal_mse', float('nan')):6.3f} {r.get('val_tau_a', float('nan')):6.3f} "
-                  f"{r['val_score']:6.3f}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"store": args.store, "validation_episodes": len(val), "runs": rows,
-                               "at_steps": at_steps}, indent=1) + "\n")
-    print(f"wrote {out}")
-
+    if at_steps:  # an epoch of None: no epoch had finished by then
+        print_table([{**r, "epoch": None if r["epoch"] is None else r["epoch"] + 1} for r in at_steps],
+                    [Column("run"), Column("steps"), Column("epoch"), Column("at_step", "at step"),
+                     Column("val_terminal_mse", "MSE", ".3f"), Column("val_tau_a", "tau_a", ".3f"),
+                     Column("val_score", "Brier", ".3f")], title="")
+    write_result(args.out, "validation_metrics", kind="experiment", config=args, rows=rows, columns=columns,
+                 summary={"validation_episodes": len(val), "at_steps": at_steps},
+                 headline="; ".join(f"{r['run']}: Brier {r['brier']:.3f}" for r in rows))
 
 if __name__ == "__main__":
     main()

@@ -3,25 +3,29 @@
 Each cell is one `evta demo --methods td` run (resumable) on the same collected data: the data of an
 existing `evta demo --out` directory is linked into each cell's directory, so nothing is collected twice.
 
-    .venv/bin/python bench/window_k_ablation.py --data runs/demo --out runs/ablation [--seed 0]
-    .venv/bin/python bench/window_k_ablation.py --data runs/demo --out runs/ablation --summary-only
+    .venv/bin/python experiments/ablations/window_k_ablation.py --data runs/demo --out runs/ablation [--seed 0]
+    .venv/bin/python experiments/ablations/window_k_ablation.py --data runs/demo --out runs/ablation --summary-only
 
 The paper (its Table on w and K) reports w = 5 and K = 16 best. Cells: w ∈ {1, 3, 5, 8} at K = 16 and
 K ∈ {4, 16, 64} at w = 5 (w = 5, K = 16 is shared). `--cells w5_k4 w5_k64` runs only those, so two
 processes (`--threads 1` each) can share the cores. Prints a markdown table with each cell's held-out
 metrics beside its model selection (epochs run, best epoch, validation Brier on the training rollouts'
-split: the score a setting may be chosen on) and writes bench/out/window_k_ablation.json. Hours on 2
+split: the score a setting may be chosen on) and writes runs/experiments/window_k_ablation.json. Hours on 2
 cores: run it in the background (nohup) from a worktree.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
+
+from evta.config import opt, required, same_as
+from evta.results import Column, parse_config, print_table, write_result
+from evta.training import TrainConfig
 
 WINDOWS = (1, 3, 5, 8)
 INTERVALS = (4, 16, 64)
@@ -77,20 +81,21 @@ def summary(out: Path, seed: int = 0) -> list[dict]:
     return rows
 
 
-def _cell(value, fmt: str) -> str:
-    return "—" if value is None else format(value, fmt)
+@dataclasses.dataclass
+class WindowKAblationConfig:
+    """The options of ``window_k_ablation.py``."""
+
+    data: str = required("an `evta demo --out` directory whose data/ the cells share")
+    out: str = required("one subdirectory per cell")
+    seed: int = same_as(TrainConfig, "seed")
+    cells: list[str] | None = opt(None, "run only these cells (default: all of them)", metavar="wW_kK", nargs="+")
+    threads: int = same_as(TrainConfig, "threads", help="torch threads per cell (0: evta demo's default)")
+    summary_only: bool = opt(False, "only print the table of the finished cells")
+    json: str = opt("runs/experiments/window_k_ablation.json", "the table's JSON")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", required=True, help="an `evta demo --out` directory whose data/ the cells share")
-    ap.add_argument("--out", required=True, help="one subdirectory per cell")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--cells", nargs="+", metavar="wW_kK", help="run only these cells (default: all of them)")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads per cell (0: evta demo's default)")
-    ap.add_argument("--summary-only", action="store_true", help="only print the table of the finished cells")
-    ap.add_argument("--json", default="bench/out/window_k_ablation.json")
-    args = ap.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(WindowKAblationConfig, __doc__, argv)
     out = Path(args.out)
     if not (Path(args.data) / "data").is_dir():
         raise SystemExit(f"{args.data}: no data/ directory (run `evta demo --out {args.data}` first)")
@@ -103,16 +108,14 @@ def main() -> None:
             if args.cells is None or name in args.cells:
                 run_cell(Path(args.data), out, window, interval, args.seed, args.threads)
     rows = summary(out, args.seed)
-    print("\n| w | K | VOC | VROC | terminal MSE | τ_a | epochs run (best) | val Brier |\n"
-          "|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        vals = " | ".join(_cell(r.get(k), ".3f") for k in METRICS)
-        epochs = "—" if r.get("epochs_run") is None else f"{r['epochs_run']} ({_cell(r.get('best_epoch'), 'd')})"
-        print(f"| {r['window']} | {r['ema_every']} | {vals} | {epochs} | {_cell(r.get('val_brier'), '.4f')} |")
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1) + "\n")
-    print(f"wrote {args.json}")
-
+    columns = [Column("window", "w"), Column("ema_every", "K"), Column("voc", "VOC", ".3f"), Column("vroc", "VROC", ".3f"),
+               Column("mse", "terminal MSE", ".3f"), Column("tau_a", "τ_a", ".3f"), Column("epochs_run", "epochs run"),
+               Column("best_epoch", "best epoch"), Column("val_brier", "val Brier", ".4f")]
+    print_table(rows, columns, title="", markdown=True)
+    done = [r for r in rows if r["done"]]
+    write_result(args.json, "window_k_ablation", kind="experiment", config=args, rows=rows, columns=columns,
+                 headline=f"{len(done)} of {len(rows)} cells done" + "".join(
+                     f"; w{r['window']} K{r['ema_every']} VOC {r.get('voc')}" for r in done))
 
 if __name__ == "__main__":
     main()

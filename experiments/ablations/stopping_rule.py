@@ -15,21 +15,21 @@ stopping ended the run. The rules:
 Nothing here is timed (it can run beside other work); the machine is recorded because where early
 stopping lands moves with the CPU and thread count.
 
-    .venv/bin/python bench/stopping_rule.py --data-seeds 0 1 2 --seeds 0 1 2 --rules epochs recipe
+    .venv/bin/python experiments/ablations/stopping_rule.py --data-seeds 0 1 2 --seeds 0 1 2 --rules epochs recipe
 
-Prints a table and writes bench/out/stopping_rule.json.
+Prints a table and writes runs/experiments/stopping_rule.json.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import numpy as np
 import torch
 
-from _common import OUT_DIR, machine, write_json
+from evta.config import opt, same_as
 from evta.envs.synthetic import make_dataset
+from evta.results import Column, parse_config, print_table, write_result
 from evta.training.loop import TrainConfig, propagation_floor, train
 
 BASE = dict(method="td", lr=1e-3, text_encoder="hash", d_model=32, n_layers=1, progress_bar=False,
@@ -53,19 +53,25 @@ def config(rule: str, seed: int, train_eps, ema_every: int = 0) -> TrainConfig:
     return cfg
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data-seeds", nargs="+", type=int, default=[0], help="walk data sets (0 is the tests')")
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds")
-    ap.add_argument("--rules", nargs="+", choices=list(RULES), default=["epochs", "recipe"])
-    ap.add_argument("--walks", type=int, default=300, help="training walks a data seed")
-    ap.add_argument("--test-walks", type=int, default=80)
-    ap.add_argument("--epochs", type=int, default=0, help="override every rule's epoch count (smoke runs)")
-    ap.add_argument("--ema-every", type=int, default=0, help="override the target update interval K of every "
-                                                               "rule (the floor scales with it; smoke runs)")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--out", default=str(OUT_DIR / "stopping_rule.json"))
-    args = ap.parse_args()
+@dataclasses.dataclass
+class StoppingRuleConfig:
+    """The options of ``stopping_rule.py``."""
+
+    data_seeds: list[int] = opt([0], "walk data sets (0 is the tests')", nargs="+")
+    seeds: list[int] = opt([0], "training seeds", nargs="+")
+    rules: list[str] = opt(["epochs", "recipe"], "stopping rules", nargs="+", choices=list(RULES))
+    walks: int = opt(300, "training walks a data seed")
+    test_walks: int = opt(80, "held-out walks")
+    epochs: int = same_as(TrainConfig, "epochs", default=0, help="override every rule's epoch count (smoke runs)")
+    ema_every: int = same_as(TrainConfig, "ema_every", default=0,
+                             help="override the target update interval K of every rule (the floor scales with it; "
+                                  "smoke runs)")
+    threads: int = same_as(TrainConfig, "threads", default=1)
+    out: str = opt("runs/experiments/stopping_rule.json", "JSON written here")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(StoppingRuleConfig, __doc__, argv)
     torch.set_num_threads(args.threads)
     rows = []
     for data_seed in args.data_seeds:
@@ -84,22 +90,20 @@ def main() -> None:
                              "steps": log["step"], "best_step": log.get("best_step"),
                              "min_steps": log.get("min_steps", 0), "stopped_early": bool(log.get("stopped_early"))})
                 print(rows[-1], flush=True)
-    print("\n| data seed | rule | seed | mean abs. error | steps | weights from step | floor | stopped early |\n"
-          "|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['data_seed']} | {r['rule']} | {r['seed']} | {r['mae']:.4f} | {r['steps']} | "
-              f"{r['best_step'] if r['best_step'] is not None else 'last'} | {r['min_steps']} | "
-              f"{'yes' if r['stopped_early'] else 'no'} |")
+    columns = [Column("data_seed", "data seed"), Column("rule"), Column("seed"), Column("mae", "mean abs. error", ".4f"),
+               Column("steps"), Column("best_step", "weights from step"), Column("min_steps", "floor"),
+               Column("stopped_early", "stopped early")]
+    print_table([{**r, "best_step": "last" if r["best_step"] is None else r["best_step"],
+                  "stopped_early": "yes" if r["stopped_early"] else "no"} for r in rows], columns, title="",
+                markdown=True)
     means = {}
     for rule in args.rules:
         for data_seed in args.data_seeds:
             vals = [r["mae"] for r in rows if r["rule"] == rule and r["data_seed"] == data_seed]
             means[f"{rule}/data{data_seed}"] = round(float(np.mean(vals)), 4)
     print("\nmean over training seeds:", means)
-    path = write_json({"rows": rows, "means": means, "args": vars(args), "machine": machine(),
-                       "threads": args.threads}, args.out)
-    print(f"wrote {path}")
-
+    write_result(args.out, "stopping_rule", kind="experiment", config=args, rows=rows, columns=columns,
+                 summary={"means": means}, headline=", ".join(f"{k}: MAE {v}" for k, v in means.items()))
 
 if __name__ == "__main__":
     main()

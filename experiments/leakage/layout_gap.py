@@ -8,26 +8,28 @@ This splits the terminal MSE ``(p̂(x_T) − z)²`` of a trained model by that: 
 does not read) occurs among the training episodes or not, and held-out episodes whose goal position
 occurs among them or not. ``wrong side`` counts the episodes whose terminal p̂ is on the wrong side of 0.5.
 
-    .venv/bin/python bench/layout_gap.py --data runs/demo/data/seed0 --seed 0 runs/demo/runs/seed0/td
+    .venv/bin/python experiments/leakage/layout_gap.py --data runs/demo/data/seed0 --seed 0 runs/demo/runs/seed0/td
 
 ``--goal-pixels TASK ...`` also counts, per task and camera, the pixels the goal markers (MetaWorld's
 sites named ``*goal*``) occupy after a few resets: each camera is rendered with the markers shown and
 hidden, at the stores' size.
 
-Prints the tables and writes bench/out/layout_gap.json.
+Prints the tables and writes runs/experiments/layout_gap.json.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
+from evta.config import opt, required, same_as
 from evta.data.layouts import MetaWorldLayout, episode_layout
 from evta.data.store import open_store
 from evta.models.factory import load_model
+from evta.results import Column, parse_config, print_table, write_result
+from evta.training import TrainConfig
 from evta.training.loop import EpisodeSource, split_validation
 
 
@@ -69,19 +71,23 @@ def goal_pixels(task: str, size: int, resets: int = 4) -> dict[str, float]:
     return {"goal_sites": len(sites), **{camera: float(np.mean(v)) for camera, v in counts.items()}}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", required=True, help="an `evta demo` seed's data directory (train_rollouts, eval_rollouts)")
-    ap.add_argument("--seed", type=int, default=0, help="the run's seed (it draws the validation split)")
-    ap.add_argument("--val-fraction", type=float, default=0.15)
-    ap.add_argument("--val-split", choices=["episode", "layout"], default="episode",
-                    help="how the runs drew their validation split (TrainConfig.val_split)")
-    ap.add_argument("--out", default="bench/out/layout_gap.json")
-    ap.add_argument("--goal-pixels", nargs="*", default=[], metavar="TASK",
-                    help="also count the goal markers' pixels per camera for these tasks (give it after the runs)")
-    ap.add_argument("runs", nargs="*", help="run directories holding model/ (an `evta demo` method's or `evta train "
-                                            "--out`); none: only count the layouts")
-    args = ap.parse_args()
+@dataclasses.dataclass
+class LayoutGapConfig:
+    """The options of ``layout_gap.py``."""
+
+    data: str = required("an `evta demo` seed's data directory (train_rollouts, eval_rollouts)")
+    seed: int = same_as(TrainConfig, "seed", help="the run's seed (it draws the validation split)")
+    val_fraction: float = same_as(TrainConfig, "val_fraction", default=0.15)
+    val_split: str = same_as(TrainConfig, "val_split")
+    out: str = opt("runs/experiments/layout_gap.json", "JSON written here")
+    goal_pixels: list[str] = opt([], "also count the goal markers' pixels per camera for these tasks (give it after "
+                                     "the runs)", metavar="TASK")
+    runs: list[str] = opt([], "run directories holding model/ (an `evta demo` method's or `evta train --out`); none: "
+                              "only count the layouts", positional=True, nargs="*")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(LayoutGapConfig, __doc__, argv)
     source = EpisodeSource(open_store(Path(args.data) / "train_rollouts"), cache=512)
     train_ids, val_ids = split_validation(source, args.val_fraction, args.seed, args.val_split)
     layout_by_id = [layout_of(source[i]) for i in range(len(source))]
@@ -92,10 +98,8 @@ def main() -> None:
     for layout in layout_by_id:
         per_task.setdefault(layout[0], []).append(layout)
     counts = {task: {"episodes": len(v), "layouts": len(set(v))} for task, v in per_task.items()}
-    print(f"{'task (training rollouts)':40s} {'episodes':>8s} {'distinct layouts':>16s}")
-    for task, row in counts.items():
-        print(f"{task[:40]:40s} {row['episodes']:8d} {row['layouts']:16d}")
-    print()
+    print_table([{"task": task, **row} for task, row in counts.items()],
+                [Column("task", "task (training rollouts)"), Column("episodes"), Column("layouts", "distinct layouts")])
     rows = []
     for run in args.runs:
         model = load_model(Path(run) / "model").eval()
@@ -111,22 +115,20 @@ def main() -> None:
         for group, errs in groups.items():
             rows.append({"run": run, "group": group, "episodes": len(errs), "terminal_mse": float(np.mean(errs)),
                          "wrong_side": int(np.sum(np.asarray(errs) > 0.25))})
-    print(f"{'run':40s} {'episodes':>8s} {'terminal MSE':>12s} {'wrong side':>10s}  group")
-    for r in rows:
-        print(f"{r['run'][-40:]:40s} {r['episodes']:8d} {r['terminal_mse']:12.4f} {r['wrong_side']:10d}  {r['group']}")
+    columns = [Column("run"), Column("episodes"), Column("terminal_mse", "terminal MSE", ".4f"),
+               Column("wrong_side", "wrong side"), Column("group")]
+    print_table(rows, columns, title="")
     size = int(held_out.records[0]["spec"]["corner"]["shape"][0]) if "corner" in held_out.records[0]["spec"] else 64
     pixels = {task: goal_pixels(task, size) for task in args.goal_pixels}
     if pixels:
-        print(f"\ngoal-marker pixels at {size}x{size} (mean over 4 resets; a camera has {size * size})")
-        for task, row in pixels.items():
-            print(f"  {task:20s} sites {row['goal_sites']}  corner {row['corner']:5.1f}  gripperPOV {row['gripperPOV']:5.1f}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"data": args.data, "seed": args.seed, "train_layouts": len(layouts),
-                               "layouts_per_task": counts, "rows": rows,
-                               "goal_pixels": pixels}, indent=1) + "\n")
-    print(f"wrote {out}")
-
+        print_table([{"task": task, **row} for task, row in pixels.items()],
+                    [Column("task"), Column("goal_sites", "sites"), Column("corner", "corner", ".1f"),
+                     Column("gripperPOV", "gripperPOV", ".1f")],
+                    title=f"goal-marker pixels at {size}x{size} (mean over 4 resets; a camera has {size * size})")
+    write_result(args.out, "layout_gap", kind="experiment", config=args, rows=rows, columns=columns,
+                 summary={"train_layouts": len(layouts), "layouts_per_task": counts, "goal_pixels": pixels},
+                 headline="; ".join(f"{r['group']}: terminal MSE {r['terminal_mse']:.4f}" for r in rows)
+                 or f"{len(layouts)} training layouts")
 
 if __name__ == "__main__":
     main()

@@ -1,7 +1,7 @@
 """The main job's models trained on MetaWorld's MT1 layouts (50 per collection seed) against fresh layouts
 (a new object/goal layout every episode), each evaluated on both runs' held-out data.
 
-    .venv/bin/python bench/layouts_ablation.py [--seeds 0 1] [--methods td mc] [--out-dir runs/layouts]
+    .venv/bin/python experiments/ablations/layouts_ablation.py [--seeds 0 1] [--methods td mc] [--out-dir runs/layouts]
 
 Runs ``evta demo --preset PRESET --layouts L`` for L in mt1 and fresh into ``OUT/L`` (resumable: a rerun
 skips what is finished), with the same seeds, so both arms have the same episode budget and the same
@@ -19,18 +19,21 @@ advantage.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from evta.cli.demo import DemoConfig  # noqa: E402
+from evta.config import opt, same_as  # noqa: E402
 from evta.data.store import open_store  # noqa: E402
 from evta.eval import report  # noqa: E402
 from evta.eval.evaluate import evaluate  # noqa: E402
 from evta.models.factory import load_model  # noqa: E402
-from evta.pipelines.benchmark import preset_config, run_benchmark, train_config  # noqa: E402
+from evta.pipelines.benchmark import BenchmarkConfig, preset_config, run_benchmark, train_config  # noqa: E402
+from evta.results import Column, parse_config, print_table, write_result  # noqa: E402
 from evta.training.loop import EpisodeSource, split_validation, validation_metrics  # noqa: E402
 
 ARMS = ("mt1", "fresh")
@@ -44,20 +47,28 @@ def on_validation(model, cfg, source: EpisodeSource, val_ids: list[int]) -> dict
     return {k: report.jsonable(scores.get(k)) for k in VAL_METRICS}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--preset", default="demo")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--methods", nargs="+", default=["td", "mc"])
-    ap.add_argument("--jobs", type=int, default=2, help="methods trained at once (evta demo --jobs)")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--workers", type=int, default=2, help="collection worker processes")
-    ap.add_argument("--episodes", type=int, default=None, help="training rollouts per task (default: the preset's)")
-    ap.add_argument("--eval-rollouts", type=int, default=None)
-    ap.add_argument("--demos", type=int, default=None)
-    ap.add_argument("--epochs", type=int, default=None)
-    ap.add_argument("--out-dir", default="runs/layouts")
-    args = ap.parse_args()
+@dataclasses.dataclass
+class LayoutsAblationConfig:
+    """The options of ``layouts_ablation.py``: the ``evta demo`` settings both arms share."""
+
+    preset: str = same_as(DemoConfig, "preset")
+    seeds: list[int] = same_as(BenchmarkConfig, "seeds", default=[0])
+    methods: list[str] = same_as(BenchmarkConfig, "methods", default=["td", "mc"])
+    jobs: int = same_as(BenchmarkConfig, "jobs")
+    threads: int = same_as(BenchmarkConfig, "threads")
+    workers: int = same_as(BenchmarkConfig, "workers")
+    episodes: int | None = same_as(BenchmarkConfig, "episodes", default=None,
+                                   help="training rollouts per task (default: the preset's)")
+    eval_rollouts: int | None = same_as(BenchmarkConfig, "eval_rollouts", default=None,
+                                        help="held-out rollouts per task (default: the preset's)")
+    demos: int | None = same_as(BenchmarkConfig, "demos", default=None,
+                                help="held-out expert demos per task (default: the preset's)")
+    epochs: int | None = same_as(BenchmarkConfig, "epochs", default=None, help="training epochs (default: the preset's)")
+    out_dir: str = opt("runs/layouts", "one evta demo run per arm in OUT_DIR/ARM, the table in OUT_DIR")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(LayoutsAblationConfig, __doc__, argv)
     out = Path(args.out_dir)
     overrides = dict(seeds=args.seeds, methods=args.methods, jobs=args.jobs, threads=args.threads, workers=args.workers,
                      episodes=args.episodes, eval_rollouts=args.eval_rollouts, demos=args.demos, epochs=args.epochs)
@@ -65,7 +76,7 @@ def main() -> None:
     for arm in ARMS:
         configs[arm] = cfg = preset_config(args.preset, layouts=arm, **overrides)
         cfg.progress_bar = False
-        run_benchmark(cfg, out / arm, command=f"bench/layouts_ablation.py (arm {arm})")
+        run_benchmark(cfg, out / arm, command=f"experiments/ablations/layouts_ablation.py (arm {arm})")
     rows = []
     for seed in args.seeds:
         data = {arm: out / arm / "data" / f"seed{seed}" for arm in ARMS}
@@ -96,25 +107,22 @@ def main() -> None:
                                    else sum(row[f"val_{h}"][k] for h in ARMS) / len(ARMS) for k in VAL_METRICS}
                 rows.append(row)
                 del model
-    print(f"{'seed':>4s} {'layouts':7s} {'method':6s} {'best':>4s} {'val':>7s}  "
-          + "  ".join(f"{'held-out ' + h + ': VOC VROC MSE tau_a':34s}" for h in ARMS))
-    for r in rows:
-        cells = "  ".join(" ".join(report.format_value(r[f"on_{h}"][k], digits=3) for k in METRICS).ljust(34)
-                          for h in ARMS)
-        print(f"{r['seed']:4d} {r['layouts']:7s} {r['method']:6s} {r['best_epoch']!s:>4s} "
-              f"{report.format_value(r['val_score'], digits=4):>7s}  {cells}")
-    print("\nOn the training rollouts' validation splits (neither arm trained on either; Brier selects epochs):")
-    print(f"{'seed':>4s} {'layouts':7s} {'method':6s}  "
-          + "  ".join(f"{'val ' + h + ': ' + ' '.join(VAL_METRICS.values()):26s}" for h in (*ARMS, "mean")))
-    for r in rows:
-        cells = "  ".join(" ".join(report.format_value(r[f"val_{h}"][k], digits=4) for k in VAL_METRICS).ljust(26)
-                          for h in (*ARMS, "mean"))
-        print(f"{r['seed']:4d} {r['layouts']:7s} {r['method']:6s}  {cells}")
-    path = out / "layouts_ablation.json"
-    path.write_text(json.dumps({"preset": args.preset, "seeds": args.seeds, "methods": args.methods,
-                                "rows": rows}, indent=1) + "\n")
-    print(f"wrote {path}")
+    def flat(r: dict, part: str, keys) -> dict:
+        return {f"{part}_{h}_{k}": r[f"{part}_{h}"][k] for h in (*ARMS, "mean") if f"{part}_{h}" in r for k in keys}
 
+    shown = [{**r, **flat(r, "on", METRICS), **flat(r, "val", VAL_METRICS)} for r in rows]
+    keys = [Column("seed"), Column("layouts"), Column("method")]
+    held_out = [*keys, Column("best_epoch", "best"), Column("val_score", "val", ".4f"),
+                *(Column(f"on_{h}_{k}", f"{h} {k}", ".3f") for h in ARMS for k in METRICS)]
+    print_table(shown, held_out, title="held-out data of each arm: VOC, VROC, terminal MSE, tau_a")
+    print_table(shown, [*keys, *(Column(f"val_{h}_{k}", f"val {h} {name}", ".4f") for h in (*ARMS, "mean")
+                                 for k, name in VAL_METRICS.items())],
+                title="On the training rollouts' validation splits (neither arm trained on either; Brier selects "
+                      "epochs):")
+    write_result(Path(args.out_dir) / "layouts_ablation.json", "layouts_ablation", kind="experiment", config=args,
+                 rows=rows,
+                 headline="; ".join(f"seed {r['seed']} {r['layouts']} {r['method']}: VOC on fresh "
+                                    f"{r['on_fresh']['voc']}" for r in rows))
 
 if __name__ == "__main__":
     main()

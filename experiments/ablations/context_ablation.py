@@ -2,24 +2,24 @@
 vs all w+1 frames (context=all), with the online network trained on w-frame windows only or on both
 lengths (``long_windows``), and the shifted-window x_t⁺ variant for reference.
 
-    .venv/bin/python bench/context_ablation.py [--episodes 300] [--epochs 30] [--seeds 0 1]
+    .venv/bin/python experiments/ablations/context_ablation.py [--episodes 300] [--epochs 30] [--seeds 0 1]
 
 Prints mean absolute error against the closed-form success probability and writes
-bench/out/context_ablation.json.
+runs/experiments/context_ablation.json.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import dataclasses
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from evta.config import opt, same_as
 from evta.envs.synthetic import make_dataset
 from evta.models.reward_model import ModelConfig, RewardModel
+from evta.results import Column, parse_config, print_table, write_result
 from evta.training.loop import EpisodeSource, TrainConfig, fit_normalizers, train
 
 VARIANTS = {  # name: (context, shifted_next, long_windows)
@@ -30,13 +30,18 @@ VARIANTS = {  # name: (context, shifted_next, long_windows)
 }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--episodes", type=int, default=300)
-    ap.add_argument("--epochs", type=int, default=30)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    ap.add_argument("--out", default="bench/out/context_ablation.json")
-    args = ap.parse_args()
+@dataclasses.dataclass
+class ContextAblationConfig:
+    """The options of ``context_ablation.py``."""
+
+    episodes: int = opt(300, "training walks")
+    epochs: int = same_as(TrainConfig, "epochs", default=30)
+    seeds: list[int] = opt([0, 1], "training seeds", nargs="+")
+    out: str = opt("runs/experiments/context_ablation.json", "JSON written here")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(ContextAblationConfig, __doc__, argv)
     torch.set_num_threads(1)
     train_eps, _ = make_dataset(args.episodes, seed=0)
     test_eps, truth = make_dataset(100, seed=1)
@@ -59,11 +64,12 @@ def main() -> None:
         rows.append({"variant": name, "context": context, "shifted_next": shifted, "long_windows": long_windows,
                      "mae": errors,
                      "mae_mean": float(np.mean(errors))})
-    print("\n| x_t+ read as | MAE vs true p (mean over seeds) | per seed |\n|---|---|---|")
-    for r in rows:
-        print(f"| {r['variant']} | {r['mae_mean']:.3f} | {', '.join(f'{e:.3f}' for e in r['mae'])} |")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=2))
+    columns = [Column("variant", "x_t+ read as"), Column("mae_mean", "MAE vs true p (mean over seeds)", ".3f"),
+               Column("per_seed", "per seed")]
+    print_table([{**r, "per_seed": ", ".join(f"{e:.3f}" for e in r["mae"])} for r in rows], columns, title="",
+                markdown=True)
+    write_result(args.out, "context_ablation", kind="experiment", config=args, rows=rows, columns=columns,
+                 headline=", ".join(f"{r['variant']}: MAE {r['mae_mean']:.3f}" for r in rows))
 
 
 if __name__ == "__main__":
