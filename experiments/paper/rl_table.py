@@ -220,7 +220,7 @@ def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argpars
 
     log_path = out.parent / f"{out.name}.train.json"  # written after the model: its presence means done
     method = MODEL_METHOD[reward]
-    ema_every = args.rm_ema_every if method == "td" else TrainConfig.ema_every
+    ema_every = args.rm_ema_every if method == "td" else TrainConfig().ema_every
     if log_path.exists():
         done = json.loads(log_path.read_text())
         trained = done.get("ema_every", 16)  # 16: models trained before the option existed
