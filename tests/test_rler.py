@@ -19,6 +19,7 @@ import pytest
 pytest.importorskip("metaworld")
 pytest.importorskip("torch")
 
+from evta.config import option_fields  # noqa: E402
 from evta.data.store import open_store  # noqa: E402
 from evta.pipelines.rler import RLERConfig, StopRequested, parse_ood, run_rler  # noqa: E402
 
@@ -181,13 +182,12 @@ def test_cli_help_lists_the_options() -> None:
 
 def test_every_config_field_is_a_flag_and_parses_to_the_config() -> None:
     import argparse
-    import dataclasses
 
     from evta.cli.rler import add_arguments, config_from_args
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    assert {a.dest for a in parser._actions} - {"help"} == {f.name for f in dataclasses.fields(RLERConfig)}
+    assert {a.dest for a in parser._actions} - {"help"} == {f.name for _, f, _, _ in option_fields(RLERConfig)}
     # every field set away from its default, through the CLI, gives the config built directly
     values = dict(task="reach-v3", out="o", rounds=3, episodes_per_round=12, algo="grpo", reward_data="all",
                   policy_data="new", seed=5, obs="cameras", cameras=("corner",), size=32, max_steps=80, num_demos=2,
@@ -195,7 +195,7 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config() -> None:
                   window=3, stride=1, text_encoder="minilm", d_model=32, n_layers=1, reward_schedule="frozen",
                   sigma=0.2, heldout_episodes=8, group_size=4, collect_group_size=3, iql_steps=10, iql_batch=16,
                   iql_beta=1.0, policy_episodes=8, policy_lr=1e-4, threads=2, baseline="none", stop_after="r1.policy")
-    assert set(values) == {f.name for f in dataclasses.fields(RLERConfig)}
+    assert set(values) == {f.name for _, f, _, _ in option_fields(RLERConfig)}  # the reward training's too
     argv = []
     for name, value in values.items():
         argv += ["--" + name.replace("_", "-"), *(map(str, value) if isinstance(value, tuple) else [str(value)])]

@@ -22,8 +22,9 @@ def same_as(cls: type, name: str, **override: Any) -> Any:
     """A field with the default, help and choices of ``cls``'s field ``name``, any of them overridden
     (``default=...``, ``help=...``): an option two commands share is written once."""
     owner = cls
-    for step in routes(cls).get(name, (name,))[:-1]:  # a nested config's field: from the config it is in
-        owner = _nested_cls(owner, owner.__dataclass_fields__[step])
+    while name in routes(owner):  # a nested config's field: from the config it is in
+        holder, name = routes(owner)[name]
+        owner = _nested_cls(owner, owner.__dataclass_fields__[holder])
     field = owner.__dataclass_fields__[name]
     meta = {**field.metadata, **{k: v for k, v in override.items() if k != "default"}}
     if "default" in override:
@@ -42,11 +43,15 @@ def required(help: str, **kwargs: Any) -> Any:  # noqa: A002 - mirrors argparse
     return dataclasses.field(metadata={"help": help, **kwargs})
 
 
-def nested(factory: Any, only: tuple[str, ...] | None = None, skip: tuple[str, ...] = ()) -> Any:
+def nested(factory: Any, only: tuple[str, ...] | None = None, skip: tuple[str, ...] = (),
+           rename: dict[str, str] | None = None, options: dict[str, dict[str, Any]] | None = None) -> Any:
     """A field holding another config (``factory()``: its default, e.g. ``lambda: TrainConfig(epochs=2)``). Its
     fields become options of the outer config under their own names (``--epochs``), all of them or ``only``
-    those, less ``skip``; with :func:`flat_fields` the outer class also takes them as keywords and attributes."""
-    return dataclasses.field(default_factory=factory, metadata={"nested": True, "only": only, "skip": tuple(skip)})
+    those, less ``skip``; ``rename`` (inner name -> outer name) gives some of them another name in the outer
+    config, ``options`` (inner name -> metadata) another help text or choices there. With :func:`flat_fields`
+    the outer class also takes them as keywords and attributes, under their outer names."""
+    return dataclasses.field(default_factory=factory, metadata={
+        "nested": True, "only": only, "skip": tuple(skip), "rename": dict(rename or {}), "options": dict(options or {})})
 
 
 def _is_nested(f: dataclasses.Field) -> bool:
@@ -62,17 +67,22 @@ def _nested_cls(cls: type, f: dataclasses.Field) -> type:
     return _unwrap_optional(typing.get_type_hints(cls)[f.name])
 
 
-def routes(cls: type) -> dict[str, tuple[str, ...]]:
-    """``{flat name: path}`` of every field a nested config exposes (:func:`nested`), e.g.
-    ``{"d_model": ("model", "d_model")}``; a config's own fields are not in it."""
-    out: dict[str, tuple[str, ...]] = {}
+def _source(f: dataclasses.Field) -> str:
+    """The name a (possibly renamed) option field has in the config class it belongs to."""
+    return f.metadata.get("source", f.name)
+
+
+def routes(cls: type) -> dict[str, tuple[str, str]]:
+    """``{outer name: (nested field, name there)}`` of every field a nested config exposes (:func:`nested`),
+    e.g. ``{"d_model": ("model", "d_model")}`` (the name there may route on into a config nested in that one);
+    a config's own fields are not in it."""
+    out: dict[str, tuple[str, str]] = {}
     for f in dataclasses.fields(cls):
         if not _is_nested(f):
             continue
         sub = _nested_cls(cls, f)
-        inner = {g.name: (g.name,) for g in dataclasses.fields(sub) if not _is_nested(g)}
-        inner.update(routes(sub))
-        out.update({name: (f.name, *path) for name, path in inner.items() if _exposed(f, name)})
+        inner = [g.name for g in dataclasses.fields(sub) if not _is_nested(g)] + list(routes(sub))
+        out.update({f.metadata["rename"].get(name, name): (f.name, name) for name in inner if _exposed(f, name)})
     return out
 
 
@@ -89,7 +99,8 @@ def flat_fields(cls: type) -> type:
     def __init__(self, *args: Any, **kwargs: Any) -> None:  # noqa: N807
         moved: dict[str, dict[str, Any]] = {}
         for name in [k for k in kwargs if k in table]:
-            moved.setdefault(table[name][0], {})[name] = kwargs.pop(name)
+            holder, inner = table[name]
+            moved.setdefault(holder, {})[inner] = kwargs.pop(name)
         for f in nested_fields:
             value = kwargs.get(f.name, dataclasses.MISSING)
             if isinstance(value, dict):
@@ -103,10 +114,10 @@ def flat_fields(cls: type) -> type:
 
     __init__.__doc__ = init.__doc__
     cls.__init__ = __init__  # type: ignore[method-assign]
-    for name, path in table.items():
+    for name, (holder, inner) in table.items():
         setattr(cls, name, property(
-            lambda self, _n=name, _h=path[0]: getattr(getattr(self, _h), _n),
-            lambda self, value, _n=name, _h=path[0]: setattr(getattr(self, _h), _n, value)))
+            lambda self, _n=inner, _h=holder: getattr(getattr(self, _h), _n),
+            lambda self, value, _n=inner, _h=holder: setattr(getattr(self, _h), _n, value)))
     return cls
 
 
@@ -117,7 +128,7 @@ def flat_dict(config: Any) -> dict[str, Any]:
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
         if _is_nested(f):
-            out.update({k: v for k, v in flat_dict(value).items() if _exposed(f, k)})
+            out.update({f.metadata["rename"].get(k, k): v for k, v in flat_dict(value).items() if _exposed(f, k)})
         else:
             out[f.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else \
                 (type(value)(value) if isinstance(value, (list, dict)) else value)
@@ -132,7 +143,9 @@ def option_fields(cls: type, defaults: Any = None) -> list[tuple[type, dataclass
     for f in dataclasses.fields(cls):
         if _is_nested(f):
             sub_default = getattr(defaults, f.name) if defaults is not None else f.default_factory()  # type: ignore[misc]
-            out += [item for item in option_fields(_nested_cls(cls, f), sub_default) if _exposed(f, item[1].name)]
+            out += [(owner, _as_outer(f, g), default, needed)
+                    for owner, g, default, needed in option_fields(_nested_cls(cls, f), sub_default)
+                    if _exposed(f, g.name)]
             continue
         if not f.metadata.get("help"):
             continue
@@ -144,6 +157,18 @@ def option_fields(cls: type, defaults: Any = None) -> list[tuple[type, dataclass
                                            else f.default_factory())  # type: ignore[misc]
         out.append((cls, f, default, needed))
     return out
+
+
+def _as_outer(holder: dataclasses.Field, f: dataclasses.Field) -> dataclasses.Field:
+    """A nested config's field as the outer config shows it: renamed, and with other metadata, where ``holder``
+    (the :func:`nested` field) says so; else the field itself."""
+    name, extra = holder.metadata["rename"].get(f.name, f.name), holder.metadata["options"].get(f.name, {})
+    if name == f.name and not extra:
+        return f
+    default = {"default": f.default} if f.default is not dataclasses.MISSING else {"default_factory": f.default_factory}
+    outer = dataclasses.field(**default, metadata={**f.metadata, **extra, "source": _source(f)})
+    outer.name, outer.type = name, f.type
+    return outer
 
 
 EXPLICIT = "_explicit_options"
@@ -176,7 +201,7 @@ def explicit_fields(cls: type, args: argparse.Namespace, skip: tuple[str, ...] =
     """The fields of ``cls`` given on the command line, whatever their value (a flag equal to its default
     still counts, so it overrides a preset)."""
     given = getattr(args, EXPLICIT, set())
-    return {f.name: _field_value(owner, f.name, getattr(args, f.name))
+    return {f.name: _field_value(owner, _source(f), getattr(args, f.name))
             for owner, f, _, _ in option_fields(cls) if f.name in given and f.name not in skip}
 
 
@@ -216,7 +241,7 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
             groups[owner] = parser.add_argument_group(owner.__name__)
         group = groups[owner]
         flags = ["--" + f.name.replace("_", "-"), *f.metadata.get("aliases", ())]
-        hint = typing.get_type_hints(owner)[f.name]
+        hint = typing.get_type_hints(owner)[_source(f)]
         shown = "required" if needed else f"default: {_show(default)}"
         set_by = [f"{name} {_show(values[f.name])}" for name, values in (presets or {}).items() if f.name in values]
         if set_by:
@@ -258,6 +283,7 @@ def dataclass_from_args(cls: type, args: argparse.Namespace, **extra: Any) -> An
     """``cls`` from parsed options; a nested config's exposed fields go in by their own names (:func:`flat_fields`)."""
     names = [(cls, f) for f in dataclasses.fields(cls) if not _is_nested(f)]
     names += [(owner, f) for owner, f, _, _ in option_fields(cls) if owner is not cls]
-    values = {f.name: _field_value(owner, f.name, getattr(args, f.name)) for owner, f in names if hasattr(args, f.name)}
+    values = {f.name: _field_value(owner, _source(f), getattr(args, f.name))
+              for owner, f in names if hasattr(args, f.name)}
     values.update(extra)
     return cls(**values)

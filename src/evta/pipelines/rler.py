@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from evta.config import opt, required
+from evta.config import flat_dict, flat_fields, nested, opt, option_fields, required
 from evta.data.collect import episode_seed
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
 from evta.data.store import EpisodeStore, write_atomic
@@ -95,10 +95,20 @@ def reward_methods() -> tuple[str, ...]:
 FIXED_STEPS = ("reward", "relabel", "policy", "eval")
 
 
+#: The reward-model training settings ``evta rler`` takes, and the names it gives some of them.
+REWARD_OPTIONS = ("method", "epochs", "lr", "window", "stride", "text_encoder", "d_model", "n_layers")
+REWARD_RENAMED = {"method": "reward_method", "epochs": "reward_epochs", "lr": "reward_lr"}
+
+
+def _reward_training() -> TrainConfig:
+    return TrainConfig(text_encoder="hash", progress_bar=False)
+
+
 class StopRequested(RuntimeError):
     """Raised after the step named by ``stop_after`` finished (and was recorded)."""
 
 
+@flat_fields
 @dataclasses.dataclass
 class RLERConfig:
     task: str = required("MetaWorld task, e.g. push-v3")
@@ -122,15 +132,18 @@ class RLERConfig:
     bc_epochs: int = opt(100, "epochs of the BC start policy")
     eval_episodes: int = opt(20, "fixed evaluation episodes, per split (in and out of distribution)")
     ood: str = opt("shift-x:0.1", "out-of-distribution variant: shift-x:D or layouts:S")
-    reward_method: str = opt("td", "reward-model objective: td (eVTA) or mc (Monte-Carlo regression)",
-                             choices=reward_methods)
-    reward_epochs: int = opt(5, "epochs of each round's reward adaptation")
-    reward_lr: float = opt(3e-4, "reward-model learning rate")
-    window: int = opt(5, "reward-model frames per window")
-    stride: int = opt(2, "reward-model environment steps between the frames of a window")
-    text_encoder: str = opt("hash", "reward-model text encoder of the task string", choices=("hash", "minilm"))
-    d_model: int = opt(128, "reward-model width")
-    n_layers: int = opt(2, "reward-model temporal transformer layers")
+    reward: TrainConfig = nested(_reward_training, only=REWARD_OPTIONS, rename=REWARD_RENAMED, options={
+        "method": {"help": "reward-model objective: td (eVTA) or mc (Monte-Carlo regression)",
+                   "choices": reward_methods},
+        "epochs": {"help": "epochs of each round's reward adaptation"},
+        "lr": {"help": "reward-model learning rate"},
+        "window": {"help": "reward-model frames per window"},
+        "stride": {"help": "reward-model environment steps between the frames of a window"},
+        "text_encoder": {"help": "reward-model text encoder of the task string", "choices": ("hash", "minilm")},
+        "d_model": {"help": "reward-model width"},
+        "n_layers": {"help": "reward-model temporal transformer layers"}})
+    """How each round's reward model is trained (the options named above; the rest are TrainConfig's defaults,
+    the observation set is ``obs``, and each round sets its seed, epochs and output directory)."""
     reward_schedule: str = opt("evolve", "the reward the rounds optimise: evolve (RLER: adapted every round), "
                                          "frozen (round 0's model for every round) or sparse (1 at success, no "
                                          "model)", choices=SCHEDULES)
@@ -203,7 +216,7 @@ class RLERConfig:
     def key(self) -> dict[str, Any]:
         """What a resumed run must share with the run that wrote the state (not: where, threads, stepping)."""
         skip = {"out", "threads", "baseline", "stop_after"}
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in flat_dict(self).items()
                 if k not in skip}
 
     @property
@@ -302,7 +315,7 @@ class RLERRun:
         if state.get("format") != STATE_FORMAT or state.get("version") != STATE_VERSION:
             raise ValueError(f"{self.state_path}: not an RLER state file of version {STATE_VERSION}")
         # a state written before an option existed matches a run that leaves that option at its default
-        defaults = {f.name: f.default for f in dataclasses.fields(RLERConfig)}
+        defaults = {f.name: default for _, f, default, _ in option_fields(RLERConfig)}
         stored = {**{k: defaults[k] for k in self.cfg.key() if k not in state["config"]}, **state["config"]}
         if stored != self.cfg.key():
             diff = {k: (stored.get(k), v) for k, v in self.cfg.key().items() if stored.get(k) != v}
@@ -486,10 +499,8 @@ class RLERRun:
                       max_steps: int = 0) -> Any:
 
         # the policy needs the state in every stored observation; the reward model reads its set's keys only
-        tcfg = TrainConfig(method=self.cfg.reward_method, window=self.cfg.window, stride=self.cfg.stride,
-                           epochs=epochs, lr=self.cfg.reward_lr, seed=seed, text_encoder=self.cfg.text_encoder,
-                           obs_set=self.cfg.obs, d_model=self.cfg.d_model, n_layers=self.cfg.n_layers,
-                           max_steps=max_steps, progress_bar=False, out_dir=str(out_dir))
+        tcfg = dataclasses.replace(self.cfg.reward, epochs=epochs, seed=seed, obs_set=self.cfg.obs,
+                                   max_steps=max_steps, out_dir=str(out_dir))
         model = train(self.store.subset(ids), tcfg, model=init)
         model.save_pretrained(out_dir / "model")  # also when stopped at max_steps (train saves only full runs)
         return model
@@ -763,7 +774,7 @@ def summary(run: RLERRun) -> dict[str, Any]:
                                         "success_ood": c["success_ood"]} for c in ev.get("curve", [])]}
         if "quality_heldout" in ev:
             fixed["quality_heldout"] = ev["quality_heldout"]
-    return {"config": dataclasses.asdict(cfg), "start": None if start is None else {
+    return {"config": flat_dict(cfg), "start": None if start is None else {
         "success_id": start["success_id"], "success_ood": start["success_ood"], "bc": start["bc"]},
         "budget_unit": run.algorithm.budget_unit, "round_budget": budget,
         "rounds": rows, "curve": curve, "fixed": fixed, "store_episodes": len(run.store)}
