@@ -50,9 +50,9 @@ from typing import Any
 import numpy as np
 
 from evta.data.episode import Episode, EpisodeError
-from evta.data.schema import Feature, SchemaError
 from evta.data.io import FormatError, require
 from evta.data.io.actions import action_rows, actions_from_rows, steps_per_row
+from evta.data.schema import Feature, SchemaError
 
 PAPER_CAMERAS = ("main", "wrist")
 ROBOMIMIC_CAMERA_MAP = {
