@@ -287,3 +287,35 @@ def test_optional_capabilities_have_declared_defaults():
     other = RewardModel(model.config)
     other.load_checkpoint_state(state)
     assert all(torch.equal(a, b) for a, b in zip(other.state_dict().values(), state.values()))
+
+
+# ---------------------------------------------------------------------------------------------- entry and exit
+def test_collection_declares_what_metaworld_renders():
+    from evta.data.collect import collection_schema
+
+    schema, cameras, size = collection_schema(None, None, None)
+    assert (cameras, size) == (("corner", "gripperPOV"), 64)
+    assert schema.spec() == {"corner": {"kind": "image", "shape": [64, 64, 3]},
+                             "gripperPOV": {"kind": "image", "shape": [64, 64, 3]},
+                             "proprio": {"kind": "vector", "shape": [4]}, "state": {"kind": "vector", "shape": [39]}}
+
+
+def test_the_hdf5_layout_keeps_a_depth_declaration(tmp_path):
+    pytest.importorskip("h5py")
+    from evta.data.io.hdf5 import read_paper_hdf5, write_paper_hdf5
+
+    episode = depth_episode(1)
+    write_paper_hdf5([episode], tmp_path / "d.hdf5", key_map={"corner": "main"}, allow_incompatible=True)
+    (back,) = list(read_paper_hdf5(tmp_path / "d.hdf5"))
+    assert back.schema == episode.schema
+    for key, value in episode.observations.items():
+        np.testing.assert_array_equal(back.observations[key], value)
+
+
+def test_the_lerobot_exporter_refuses_depth_by_name(tmp_path):
+    pytest.importorskip("pyarrow")
+    from evta.data.io.lerobot_export import ExportError, write_lerobot
+
+    with pytest.raises(ExportError, match=r"field 'observations\['depth'\]': a depth image"):
+        write_lerobot([depth_episode(0)], tmp_path / "ds", images="parquet")
+    assert not (tmp_path / "ds").exists()
