@@ -147,7 +147,7 @@ def _union(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
 def shares_frame_features(model: SuccessModel | None) -> bool:
     """True when the model's frame encoder is frozen and shared with its target (the VLM's vision tower):
     then TD encodes the frames of ``x_t`` and ``x_t⁺`` once for both passes."""
-    return bool(getattr(model, "frame_features_shared_with_target", False))
+    return model is not None and bool(model.frame_features_shared_with_target)
 
 
 def build_batch(source: EpisodeSource, chunks: Sequence[Chunk], cfg: TrainConfig, keys: list[str],

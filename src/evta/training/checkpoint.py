@@ -26,18 +26,11 @@ def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torc
 def checkpoint_state(model: SuccessModel) -> dict[str, torch.Tensor]:
     """What a training checkpoint holds of a model: what the model names (the VLM: its adapters, ``[REWARD]``
     embeddings and heads; the frozen base is reloaded from its source), else its whole ``state_dict``."""
-    own = getattr(model, "checkpoint_state", None)
-    if own is not None:
-        return own()
-    return {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    return model.checkpoint_state()
 
 
 def load_checkpoint_state(model: SuccessModel, tensors: dict[str, torch.Tensor]) -> None:
-    own = getattr(model, "load_checkpoint_state", None)
-    if own is not None:
-        own(tensors)
-    else:
-        model.load_state_dict(tensors)
+    model.load_checkpoint_state(tensors)
 
 
 def save_checkpoint(path: Path, model: SuccessModel, target: SuccessModel | None, optimizer, best_state,

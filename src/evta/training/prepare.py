@@ -17,7 +17,7 @@ from evta.training.validation import split_validation
 
 
 def fit_normalizers(model: SuccessModel, source: EpisodeSource, episodes: Sequence[int]) -> None:
-    keys = getattr(model, "vector_keys", [])
+    keys = list(model.vector_keys)
     if not keys:
         return
     sums = {k: 0.0 for k in keys}
@@ -47,7 +47,7 @@ def check_observation_specs(model: SuccessModel, source: EpisodeSource, episodes
         spec, where = _spec_and_where(source, i)
         for key in model.observation_keys:
             if key not in spec:
-                raise missing_key_error(where, key, spec, getattr(config, "obs_set", None))
+                raise missing_key_error(where, key, spec, model.obs_set)
             if list(spec[key]["shape"]) != list(want[key]["shape"]):
                 raise ValueError(f"{where}: field 'observations[{key!r}]': shape {list(spec[key]['shape'])} but "
                                  f"the model expects {list(want[key]['shape'])}")
@@ -68,7 +68,7 @@ def prepare_training(episodes, cfg: TrainConfig, model: SuccessModel | None, who
                      val_fraction: float | None = None):
     """Source, train/validation split, and a model checked against the config and the data: shared by
     :func:`train` and the accelerate loop. Returns ``(source, train_ids, val_ids, model)``."""
-    model_set = getattr(getattr(model, "config", None), "obs_set", None)
+    model_set = model.obs_set if model is not None else None
     if model_set is not None and model_set != cfg.obs_set:
         raise ValueError(f"{who}: the model passed in reads obs_set {model_set!r} but the config asks obs_set "
                          f"{cfg.obs_set!r}; train it with obs_set={model_set!r} (--obs-set {model_set}) or start "

@@ -67,10 +67,9 @@ class LossModule(nn.Module):
 
 
 def enable_gradient_checkpointing(model: SuccessModel) -> bool:
-    enable = getattr(model, "enable_gradient_checkpointing", None)
-    if enable is None:
+    if model.enable_gradient_checkpointing is None:
         return False
-    enable()
+    model.enable_gradient_checkpointing()
     return True
 
 
@@ -83,7 +82,7 @@ def _accelerator(acc: AccelerateConfig, model: SuccessModel | None):
         mixed = "bf16" if torch.cuda.is_available() and not acc.cpu else "no"
     find_unused = acc.find_unused_parameters
     if find_unused is None:  # a backbone whose trainable weights all get gradients says so
-        find_unused = not getattr(model, "all_trainable_weights_used", False)
+        find_unused = not (model is not None and model.all_trainable_weights_used)
     accelerator = Accelerator(cpu=acc.cpu, mixed_precision=mixed, kwargs_handlers=[
         DistributedDataParallelKwargs(find_unused_parameters=find_unused)])
     if accelerator.distributed_type not in (DistributedType.NO, DistributedType.MULTI_CPU, DistributedType.MULTI_GPU):
@@ -146,7 +145,7 @@ class Trainer:
         self.main = accelerator.is_main_process
         self.keys = model.observation_keys
         self.shared = shares_frame_features(model)
-        self.prepare = getattr(model, "prepare_frames", None)  # the VLM's image preprocessing, done with the batch
+        self.prepare = model.prepare_frames  # the VLM's image preprocessing, done with the batch (None: none)
         self.prefetch = acc.prefetch and self.prepare is not None
         model.train()
         module = LossModule(model, cfg)
