@@ -10,21 +10,50 @@ unless ``--busy-ok`` was given, in which case every figure it writes carries the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-from evta.results import load_average
+from evta.config import dataclass_from_args, opt
+from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.results import config_parser, load_average
 
 IDLE_LOAD = 0.5
 OUT_DIR = Path(__file__).parent / "out"
 
 
+@dataclasses.dataclass
+class BenchOptions:
+    """The options several benchmarks share, each written once: a benchmark's config takes one with
+    ``same_as(BenchOptions, name, default=...)``."""
+
+    size: int = opt(64, "image height and width, in pixels")
+    threads: int = opt(2, "torch CPU threads")
+    repeats: int = opt(3, "rounds of each measurement (the best is reported)")
+    steps: int = opt(4, "timed steps per measurement")
+    seed: int = opt(0, "random seed")
+    frames: int = opt(61, "stored observations per episode")
+    frame_skip: int = opt(2, "store (and render) every k-th env step (the main job: 2)")
+    obs_set: str = opt(DEFAULT_OBS_SET, "what the model reads", choices=OBS_SETS)
+
+
+def out_option(name: str) -> Any:
+    """The ``--out`` option of benchmark ``name``: its JSON, bench/out/<name>.json by default."""
+    return opt(str(OUT_DIR / f"{name}.json"), "JSON written here")
+
+
+BUSY_OK_HELP = (f"time even when the 1-minute load average is above {IDLE_LOAD} (figures are then noisy; the load "
+                "is recorded beside them)")
+"""the help of ``--busy-ok``: a config field ``busy_ok`` (a benchmark that checks the load after other work) or
+:func:`add_idle_argument`"""
+
+
 def add_idle_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--busy-ok", action="store_true",
-                        help=f"time even when the 1-minute load average is above {IDLE_LOAD} (figures are then "
-                             "noisy; the load is recorded beside them)")
+    parser.add_argument("--busy-ok", action="store_true", help=BUSY_OK_HELP)
 
 
 def busy_cores(seconds: float = 1.0) -> float | None:
@@ -61,12 +90,14 @@ def require_idle(args: argparse.Namespace, what: str) -> float:
     return load
 
 
-def parse_timing_args(parser: argparse.ArgumentParser, what: str) -> tuple[argparse.Namespace, float]:
-    """A timing benchmark's arguments (``--busy-ok`` added) and the load average it starts at; refuses a busy
-    machine (:func:`require_idle`)."""
+def parse_timing_config(cls: type, doc: str | None, what: str,
+                        argv: Sequence[str] | None = None) -> tuple[Any, float]:
+    """A timing benchmark's options (the dataclass ``cls``, ``--busy-ok`` added) and the load average it starts
+    at; refuses a busy machine (:func:`require_idle`)."""
+    parser = config_parser(cls, doc)
     add_idle_argument(parser)
-    args = parser.parse_args()
-    return args, require_idle(args, what)
+    args = parser.parse_args(argv)
+    return dataclass_from_args(cls, args), require_idle(args, what)
 
 
 def cpu_has_bf16() -> bool:

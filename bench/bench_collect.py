@@ -16,13 +16,15 @@ is the time to the first stored episode (worker start-up, env construction, one 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import resource
 import tempfile
 import time
 from pathlib import Path
 
-from _common import parse_timing_args
+from _common import BenchOptions, out_option, parse_timing_config
+from evta.config import opt, same_as
 from evta.results import Column, machine, print_table, write_result
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -60,20 +62,23 @@ def one_run(root: Path, workers: int, args: argparse.Namespace) -> dict:
             "parent_cpu_ms_per_obs": round(1000 * parent_cpu / sum(frames), 2)}
 
 
+@dataclasses.dataclass
+class CollectConfig:
+    """The options of ``bench_collect.py``."""
+
+    tasks: list[str] = opt(["push-v3", "drawer-close-v3"], "MetaWorld env names or presets (demo, full ...)", nargs="+")
+    episodes: int = opt(6, "episodes per task per run")
+    workers: int = opt(2, "the parallel setting compared with 1")
+    size: int = same_as(BenchOptions, "size")
+    frame_skip: int = same_as(BenchOptions, "frame_skip")
+    seed: int = same_as(BenchOptions, "seed")
+    repeats: int = same_as(BenchOptions, "repeats", default=1)
+    max_steps: int | None = opt(None, "episode cap (default: the noise schedule's per task; a small cap is a smoke run)")
+    out: str = out_option("bench_collect")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="+", default=["push-v3", "drawer-close-v3"],
-                        help="MetaWorld env names or presets (demo, full ...)")
-    parser.add_argument("--episodes", type=int, default=6, help="episodes per task per run")
-    parser.add_argument("--workers", type=int, default=2, help="the parallel setting compared with 1")
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--frame-skip", type=int, default=2, help="store (and render) every k-th step (the main job: 2)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--repeats", type=int, default=1)
-    parser.add_argument("--max-steps", type=int, default=None,
-                        help="episode cap (default: the noise schedule's per task; a small cap is a smoke run)")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_collect.json"))
-    args, load_at_start = parse_timing_args(parser, "bench_collect")
+    args, load_at_start = parse_timing_config(CollectConfig, __doc__, "bench_collect")
     args.tasks = resolve_tasks(args.tasks)  # as collect() expands them, so the JSON names the tasks run
 
     runs = []

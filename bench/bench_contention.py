@@ -20,12 +20,13 @@ Writes bench/out/bench_contention.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import multiprocessing as mp
 import os
 import time
-from pathlib import Path
 
-from _common import parse_timing_args
+from _common import BenchOptions, out_option, parse_timing_config
+from evta.config import opt, same_as
 from evta.results import Column, machine, print_table, write_result
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # also in the spawned workers, which import this module
@@ -106,15 +107,20 @@ def run(kind: str, processes: int, args: argparse.Namespace) -> dict:
             "setup_cpu_s": round(mean("setup_cpu_s"), 3)}
 
 
+@dataclasses.dataclass
+class ContentionConfig:
+    """The options of ``bench_contention.py``."""
+
+    task: str = opt("push-v3", "MetaWorld task")
+    size: int = same_as(BenchOptions, "size")
+    kinds: list[str] = opt(list(KINDS), "kinds of work to measure", nargs="+", choices=KINDS)
+    seconds: float = opt(4.0, "timed seconds per process and measurement")
+    repeats: int = opt(2, "alone / two-at-once alternations per kind")
+    out: str = out_option("bench_contention")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--task", default="push-v3")
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS))
-    parser.add_argument("--seconds", type=float, default=4.0, help="timed seconds per process and measurement")
-    parser.add_argument("--repeats", type=int, default=2, help="alone / two-at-once alternations per kind")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_contention.json"))
-    args, load = parse_timing_args(parser, "bench_contention")
+    args, load = parse_timing_config(ContentionConfig, __doc__, "bench_contention")
 
     rows = []
     for kind in args.kinds:

@@ -17,29 +17,29 @@ overrides, and the load is printed either way). Writes bench/out/bench_conv_widt
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import statistics
 import time
-from pathlib import Path
 
 import torch
-from evta.training.loop import TrainConfig, loss_and_stats
 
-from _common import parse_timing_args
+from _common import BenchOptions, out_option, parse_timing_config
 from bench_td_vs_mc import one_step_setup
 from bench_training import counting_mode, make_episodes
+from evta.config import opt, same_as
 from evta.results import Column, machine, print_table, write_result
+from evta.training.config import TrainConfig
+from evta.training.objectives.loss import loss_and_stats
 
 
 def parse_channels(text: str) -> tuple[int, ...]:
     try:
         channels = tuple(int(c) for c in text.split("-"))
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"channel set {text!r}: expected numbers joined by '-', e.g. 16-32-64-128") from None
+        raise SystemExit(
+            f"bench_conv_width: --channels: channel set {text!r}: expected numbers joined by '-', e.g. 16-32-64-128") from None
     if not channels or min(channels) < 1:
-        raise argparse.ArgumentTypeError(f"channel set {text!r}: channels must be positive")
+        raise SystemExit(f"bench_conv_width: --channels: channel set {text!r}: channels must be positive")
     return channels
 
 
@@ -69,21 +69,26 @@ class Candidate:
                 "encode": encode}
 
 
+@dataclasses.dataclass
+class ConvWidthConfig:
+    """The options of ``bench_conv_width.py``."""
+
+    channels: list[str] = opt(["32-64-64-128", "16-32-64-128", "16-32-32-64"],  # the earlier one first
+                              "channel sets to compare, each as numbers joined by '-'; the first is the reference",
+                              nargs="+")
+    steps: int = opt(6, "timed calls per variant per repeat")
+    repeats: int = same_as(BenchOptions, "repeats")
+    threads: int = same_as(BenchOptions, "threads", default=1)
+    images: int = opt(256, "frames per encoder pass (one camera)")
+    out: str = out_option("bench_conv_width")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--channels", type=parse_channels, nargs="+",
-                        default=[(32, 64, 64, 128), (16, 32, 64, 128), (16, 32, 32, 64)],  # the earlier one first
-                        help="channel sets to compare, each as numbers joined by '-'; the first is the reference")
-    parser.add_argument("--steps", type=int, default=6, help="timed calls per variant per repeat")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--images", type=int, default=256, help="frames per encoder pass (one camera)")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_conv_width.json"))
-    args, load = parse_timing_args(parser, "bench_conv_width")
+    args, load = parse_timing_config(ConvWidthConfig, __doc__, "bench_conv_width")
     torch.set_num_threads(args.threads)
 
     episodes = make_episodes(6, 61, 64, 2)
-    candidates = [Candidate(c, episodes, args.images) for c in args.channels]
+    candidates = [Candidate(parse_channels(c), episodes, args.images) for c in args.channels]
     calls = {(c.channels, name): fn for c in candidates for name, fn in c.variants().items()}
     for fn in calls.values():
         fn()  # warm-up

@@ -14,14 +14,14 @@ thread each. Writes bench/out/bench_encoder.json.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import statistics
 import time
-from pathlib import Path
 
 import torch
 
-from _common import parse_timing_args
+from _common import BenchOptions, out_option, parse_timing_config
+from evta.config import opt, same_as
 from evta.models.reward_model import ConvEncoder
 from evta.results import Column, machine, print_table, write_result
 
@@ -38,15 +38,20 @@ class _NCHW(torch.nn.Module):
         return self.enc.proj(self.enc.conv(x).flatten(1))
 
 
+@dataclasses.dataclass
+class EncoderConfig:
+    """The options of ``bench_encoder.py``."""
+
+    images: int = opt(352, "images per forward + backward pass")
+    size: int = same_as(BenchOptions, "size")
+    threads: int = same_as(BenchOptions, "threads", default=1)
+    repeats: int = opt(8, "interleaved rounds over the variants")
+    compile: bool = opt(False, "also time torch.compile (minutes to compile)")
+    out: str = out_option("bench_encoder")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--images", type=int, default=352)
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--repeats", type=int, default=8, help="interleaved rounds over the variants")
-    parser.add_argument("--compile", action="store_true", help="also time torch.compile (minutes to compile)")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_encoder.json"))
-    args, load = parse_timing_args(parser, "bench_encoder")
+    args, load = parse_timing_config(EncoderConfig, __doc__, "bench_encoder")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     enc = ConvEncoder((32, 64, 64, 128), 128)

@@ -12,16 +12,16 @@ the table shows how far below it the step runs and where its FLOPs are. Writes b
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from _common import parse_timing_args
+from _common import BenchOptions, out_option, parse_timing_config
 from bench_training import Trainer, counting_mode, make_episodes
+from evta.config import opt, same_as
 from evta.results import Column, machine, print_table, write_result
 
 
@@ -36,14 +36,19 @@ def matmul_peak(n: int, repeats: int) -> float:
     return 2 * n**3 / best
 
 
+@dataclasses.dataclass
+class FlopsConfig:
+    """The options of ``bench_flops.py``."""
+
+    threads: int = same_as(BenchOptions, "threads")
+    steps: int = same_as(BenchOptions, "steps", default=6)
+    matmul: int = opt(1024, "side n of the n x n fp32 matmul that measures the peak")
+    frame_skip: int = same_as(BenchOptions, "frame_skip")
+    out: str = out_option("bench_flops")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--steps", type=int, default=6)
-    parser.add_argument("--matmul", type=int, default=1024)
-    parser.add_argument("--frame-skip", type=int, default=2)
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_flops.json"))
-    args, load_at_start = parse_timing_args(parser, "bench_flops")
+    args, load_at_start = parse_timing_config(FlopsConfig, __doc__, "bench_flops")
     torch.set_num_threads(args.threads)
 
     peak = matmul_peak(args.matmul, 10)

@@ -16,7 +16,7 @@ the index (one JSON record per episode) grows linearly but is tiny. Writes bench
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -26,14 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
-from evta.results import Column, machine, print_table, write_result
+from _common import BenchOptions, out_option
+from evta.config import opt, same_as
+from evta.results import Column, machine, parse_config, print_table, write_result
 
 CHILD_TRAIN = """
 import json, resource, sys, torch
 torch.set_num_threads({threads})
 from evta.data.store import open_store
-from evta.training.loop import TrainConfig, train
+from evta.training.config import TrainConfig
+from evta.training.trainer import train
 store = open_store(sys.argv[1])
 train(store, TrainConfig(method="td", epochs=1, max_steps={steps}, text_encoder="hash", progress_bar=False,
                          cache_episodes={cache}, obs_set={obs_set!r}))
@@ -78,19 +80,24 @@ def child(code: str, store: Path) -> dict:
     return result
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, nargs="+", default=[30, 300])
-    parser.add_argument("--frames", type=int, default=33)
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=12, help="optimizer steps per training run")
-    parser.add_argument("--cache", type=int, default=32, help="TrainConfig.cache_episodes")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_memory.json"))
-    parser.add_argument("--busy-ok", action="store_true", help="accepted for run_all.py: peak RSS does not "
+@dataclasses.dataclass
+class MemoryConfig:
+    """The options of ``bench_memory.py``."""
+
+    episodes: list[int] = opt([30, 300], "store sizes, in episodes, measured in turn", nargs="+")
+    frames: int = same_as(BenchOptions, "frames", default=33)
+    size: int = same_as(BenchOptions, "size")
+    steps: int = opt(12, "optimizer steps per training run")
+    cache: int = opt(32, "TrainConfig.cache_episodes")
+    threads: int = same_as(BenchOptions, "threads")
+    obs_set: str = same_as(BenchOptions, "obs_set")
+    out: str = out_option("bench_memory")
+    busy_ok: bool = opt(False, "accepted for run_all.py: peak RSS does not "
                         "depend on machine load, so this benchmark never refuses")
-    args = parser.parse_args()
+
+
+def main() -> None:
+    args = parse_config(MemoryConfig, __doc__)
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -12,26 +12,31 @@ rerun with it set to compare. Writes bench/out/bench_render.json.
 
 from __future__ import annotations
 
-import argparse
 import collections
+import dataclasses
 import os
 import time
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from _common import parse_timing_args
+from _common import BenchOptions, out_option, parse_timing_config
+from evta.config import opt, same_as
 from evta.results import Column, machine, print_table, write_result
 
 
+@dataclasses.dataclass
+class RenderConfig:
+    """The options of ``bench_render.py``."""
+
+    task: str = opt("push-v3", "MetaWorld task")
+    cameras: list[str] = opt(["corner", "gripperPOV"], "cameras rendered", nargs="+")
+    size: int = same_as(BenchOptions, "size")
+    renders: int = opt(100, "renders per measurement (best of 3 blocks)")
+    out: str = out_option("bench_render")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--task", default="push-v3")
-    parser.add_argument("--cameras", nargs="+", default=["corner", "gripperPOV"])
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--renders", type=int, default=100, help="renders per measurement (best of 3 blocks)")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_render.json"))
-    args, load = parse_timing_args(parser, "bench_render")
+    args, load = parse_timing_config(RenderConfig, __doc__, "bench_render")
 
     import mujoco
     import numpy as np

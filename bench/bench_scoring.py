@@ -23,14 +23,15 @@ Writes bench/out/bench_scoring.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from _common import parse_timing_args
+from _common import BenchOptions, out_option, parse_timing_config
+from evta.config import opt, same_as
 from evta.data.episode import Episode
 from evta.data.windows import PAD, window_indices
 from evta.models.reward_model import ModelConfig, RewardModel
@@ -148,19 +149,23 @@ COLUMNS = [Column("window", "w"), Column("last_layer", "last layer"),
            Column("flop_ceiling", "FLOP ceiling", ".2f", "x")]
 
 
+@dataclasses.dataclass
+class ScoringConfig:
+    """The options of ``bench_scoring.py``."""
+
+    frames: int = opt(201, "stored observations in the trajectory")
+    windows: list[int] = opt([5, 8], "window lengths w to measure", nargs="+")
+    stride: int = opt(2, "window stride, in env steps")
+    size: int = same_as(BenchOptions, "size")
+    batch: int = opt(64, "windows per batch for per-window scoring")
+    threads: int = same_as(BenchOptions, "threads")
+    repeats: int = same_as(BenchOptions, "repeats", default=5)
+    last_layer: str = opt("both", "the last transformer layer at the [REWARD] row only (as shipped), at every row, or both", choices=["both", "reward-row", "all-rows"])
+    out: str = out_option("bench_scoring")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--frames", type=int, default=201, help="stored observations in the trajectory")
-    parser.add_argument("--windows", type=int, nargs="+", default=[5, 8], help="window lengths w to measure")
-    parser.add_argument("--stride", type=int, default=2)
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--batch", type=int, default=64, help="windows per batch for per-window scoring")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--last-layer", choices=["both", "reward-row", "all-rows"], default="both",
-                        help="the last transformer layer at the [REWARD] row only (as shipped), at every row, or both")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_scoring.json"))
-    args, load = parse_timing_args(parser, "bench_scoring")
+    args, load = parse_timing_config(ScoringConfig, __doc__, "bench_scoring")
     torch.set_num_threads(args.threads)
 
     modes = {"both": [False, True], "reward-row": [True], "all-rows": [False]}[args.last_layer]

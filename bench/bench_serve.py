@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import http.client
 import json
 import os
@@ -60,10 +61,11 @@ from urllib.parse import urlsplit
 import numpy as np
 import torch
 
-from _common import add_idle_argument, require_idle
+from _common import BUSY_OK_HELP, BenchOptions, out_option, require_idle
 from evta import Episode
+from evta.config import opt, same_as
 from evta.models.reward_model import ModelConfig, RewardModel
-from evta.results import Column, fmt, machine, print_table, write_result
+from evta.results import Column, fmt, machine, parse_config, print_table, write_result
 from evta.serve.client import RewardClient
 from evta.serve.server import encode_array
 
@@ -389,36 +391,37 @@ def run_workload(target: Target, model: RewardModel, name: str, frames: int, anc
             "hostile": [summarise_hostile(kind, hostile_runs[kind]) for kind in HOSTILE_KINDS]}
 
 
+@dataclasses.dataclass
+class ServeConfig:
+    """The options of ``bench_serve.py``."""
+
+    requests: int = opt(300, "requests per workload (fixed count)")
+    concurrency: int = opt(8, "client threads")
+    time_cap: float = opt(90.0, "seconds per workload at most")
+    image_size: int = same_as(BenchOptions, "size")
+    text_encoder: str = opt("hash", "task-text encoder of the bench's model", choices=("hash", "minilm"))
+    max_batch: int = opt(64, "windows per model call at most (the server's batcher)")
+    threads: int = opt(2, "torch threads")
+    bad_every: int = opt(10, "every n-th request is malformed/unauthenticated")
+    hostile: int = opt(2, "hostile clients of each kind per workload")
+    hostile_kinds: list[str] = opt(list(HOSTILE_KINDS), "which hostile kinds run (e.g. only unauth_large, to read the memory they cost)", nargs="+", choices=HOSTILE_KINDS)
+    warmup: int = opt(16, "good requests sent one by one before the workload (and its memory reading) starts")
+    hostile_cap: float = opt(20.0, "seconds a hostile client waits at most")
+    trickle_s: float = opt(0.5, "seconds between a slow client's bytes")
+    large_mib: int = opt(60, "declared body size of unauth_large")
+    header_timeout: float = opt(5.0, "in-process server's header timeout")
+    body_timeout: float = opt(10.0, "in-process server's body timeout")
+    server_src: str | None = opt(None, "run `evta serve` from this src folder in its own process (e.g. an earlier commit's)")
+    server_args: str = opt("", "extra `evta serve` flags for --server-src")
+    url: str | None = opt(None, "aim at a server already running (see --write-model)")
+    server_pid: int | None = opt(None, "with --url: the server's pid, for its memory")
+    write_model: str | None = opt(None, "write the bench's model and token to this folder for a server started by hand, and exit")
+    out: str = out_option("bench_serve")
+    busy_ok: bool = opt(False, BUSY_OK_HELP)
+
+
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--requests", type=int, default=300, help="requests per workload (fixed count)")
-    parser.add_argument("--concurrency", type=int, default=8, help="client threads")
-    parser.add_argument("--time-cap", type=float, default=90.0, help="seconds per workload at most")
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--text-encoder", default="hash", choices=("hash", "minilm"))
-    parser.add_argument("--max-batch", type=int, default=64)
-    parser.add_argument("--threads", type=int, default=2, help="torch threads")
-    parser.add_argument("--bad-every", type=int, default=10, help="every n-th request is malformed/unauthenticated")
-    parser.add_argument("--hostile", type=int, default=2, help="hostile clients of each kind per workload")
-    parser.add_argument("--hostile-kinds", nargs="+", choices=HOSTILE_KINDS, default=list(HOSTILE_KINDS),
-                        help="which hostile kinds run (e.g. only unauth_large, to read the memory they cost)")
-    parser.add_argument("--warmup", type=int, default=16,
-                        help="good requests sent one by one before the workload (and its memory reading) starts")
-    parser.add_argument("--hostile-cap", type=float, default=20.0, help="seconds a hostile client waits at most")
-    parser.add_argument("--trickle-s", type=float, default=0.5, help="seconds between a slow client's bytes")
-    parser.add_argument("--large-mib", type=int, default=60, help="declared body size of unauth_large")
-    parser.add_argument("--header-timeout", type=float, default=5.0, help="in-process server's header timeout")
-    parser.add_argument("--body-timeout", type=float, default=10.0, help="in-process server's body timeout")
-    parser.add_argument("--server-src", default=None,
-                        help="run `evta serve` from this src folder in its own process (e.g. an earlier commit's)")
-    parser.add_argument("--server-args", default="", help="extra `evta serve` flags for --server-src")
-    parser.add_argument("--url", default=None, help="aim at a server already running (see --write-model)")
-    parser.add_argument("--server-pid", type=int, default=None, help="with --url: the server's pid, for its memory")
-    parser.add_argument("--write-model", default=None,
-                        help="write the bench's model and token to this folder for a server started by hand, and exit")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_serve.json"))
-    add_idle_argument(parser)
-    args = parser.parse_args()
+    args = parse_config(ServeConfig, __doc__)
     torch.set_num_threads(args.threads)
     model = build_model(args.image_size, args.text_encoder)
     if args.write_model:

@@ -28,29 +28,22 @@ Times are best of N interleaved steps; the benchmark refuses to time on a busy m
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import statistics
 import time
-from pathlib import Path
 
 import torch
-from evta.training.loop import (
-    EpisodeSource,
-    TrainConfig,
-    build_batch,
-    build_model,
-    chunks_per_step,
-    config_epoch_chunks,
-    forward_windows,
-    loss_and_stats,
-    regression_targets,
-)
 
-from _common import cpu_has_bf16, parse_timing_args
+from _common import BenchOptions, cpu_has_bf16, out_option, parse_timing_config
 from bench_training import counting_mode, make_episodes
-from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.config import opt, same_as
 from evta.results import Column, machine, print_table, write_result
+from evta.training.batching import build_batch, chunks_per_step, config_epoch_chunks
+from evta.training.config import TrainConfig
+from evta.training.objectives.base import forward_windows
+from evta.training.objectives.loss import loss_and_stats, regression_targets
+from evta.training.prepare import build_model
+from evta.training.source import EpisodeSource
 
 
 def one_step_setup(episodes, cfg: TrainConfig):
@@ -65,20 +58,24 @@ def one_step_setup(episodes, cfg: TrainConfig):
     return model, target, optimizer, build_batch(source, chunks, cfg, model.observation_keys)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=8, help="timed steps per variant per repeat")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--frame-skip", type=int, default=2)
-    parser.add_argument("--chunk", type=int, default=8, help="consecutive anchors per chunk (with --anchor-every 0)")
-    parser.add_argument("--anchor-every", type=int, default=TrainConfig.anchor_every,
-                        help="anchors every k env steps, one tuple per chunk, as training does by default "
+@dataclasses.dataclass
+class TdVsMcConfig:
+    """The options of ``bench_td_vs_mc.py``."""
+
+    steps: int = opt(8, "timed steps per variant per repeat")
+    repeats: int = same_as(BenchOptions, "repeats")
+    threads: int = same_as(BenchOptions, "threads")
+    frame_skip: int = same_as(BenchOptions, "frame_skip")
+    chunk: int = opt(8, "consecutive anchors per chunk (with --anchor-every 0)")
+    anchor_every: int = opt(TrainConfig.anchor_every, "anchors every k env steps, one tuple per chunk, as training does by default "
                              "(0: chunks of --chunk consecutive anchors)")
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_td_vs_mc.json"))
-    args, load = parse_timing_args(parser, "bench_td_vs_mc")
+    batch_size: int = opt(32, "windows per training step")
+    obs_set: str = same_as(BenchOptions, "obs_set")
+    out: str = out_option("bench_td_vs_mc")
+
+
+def main() -> None:
+    args, load = parse_timing_config(TdVsMcConfig, __doc__, "bench_td_vs_mc")
     torch.set_num_threads(args.threads)
 
     episodes = make_episodes(6, 61, 64, args.frame_skip)

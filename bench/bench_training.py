@@ -23,27 +23,24 @@ Writes bench/out/bench_training.json.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
+import dataclasses
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
-from evta.training.loop import (
-    EpisodeSource,
-    TrainConfig,
-    build_batch,
-    build_model,
-    epoch_chunks,
-    loss_and_stats,
-)
 
-from _common import parse_timing_args
+from _common import BenchOptions, out_option, parse_timing_config
+from evta.config import opt, same_as
 from evta.data.episode import Episode
-from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS
+from evta.data.observations import DEFAULT_OBS_SET
 from evta.results import Column, machine, print_table, write_result
+from evta.training.batching import build_batch, epoch_chunks
+from evta.training.config import TrainConfig
+from evta.training.objectives.loss import loss_and_stats
+from evta.training.prepare import build_model
+from evta.training.source import EpisodeSource
 
 
 def make_episodes(n: int, frames: int, size: int, frame_skip: int = 1) -> list[Episode]:
@@ -124,23 +121,27 @@ class Trainer:
         return online / windows, target / windows
 
 
+@dataclasses.dataclass
+class TrainingConfig:
+    """The options of ``bench_training.py``."""
+
+    chunks: list[int] = opt([8, 16], "chunk sizes compared with 1", nargs="+")
+    frame_skips: list[int] = opt([1, 2], "episodes storing every step (1) or every 2nd step (2, as collection stores them)", nargs="+")
+    methods: list[str] = opt(["td", "mc"], "training objectives measured", nargs="+")
+    episodes: int = opt(6, "episodes of the synthetic data")
+    frames: int = same_as(BenchOptions, "frames")
+    size: int = same_as(BenchOptions, "size")
+    batch_size: int = opt(32, "windows per training step")
+    steps: int = opt(4, "timed steps per mode per repeat")
+    repeats: int = same_as(BenchOptions, "repeats", default=2)
+    threads: int = same_as(BenchOptions, "threads")
+    obs_set: str = same_as(BenchOptions, "obs_set")
+    flops_only: bool = opt(False, "count FLOPs, skip the timing (fast, noise-free)")
+    out: str = out_option("bench_training")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--chunks", type=int, nargs="+", default=[8, 16], help="chunk sizes compared with 1")
-    parser.add_argument("--frame-skips", type=int, nargs="+", default=[1, 2],
-                        help="episodes storing every step (1) or every 2nd step (2, as collection stores them)")
-    parser.add_argument("--methods", nargs="+", default=["td", "mc"])
-    parser.add_argument("--episodes", type=int, default=6)
-    parser.add_argument("--frames", type=int, default=61)
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--steps", type=int, default=4, help="timed steps per mode per repeat")
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--obs-set", default=DEFAULT_OBS_SET, choices=OBS_SETS, help="what the model reads")
-    parser.add_argument("--flops-only", action="store_true", help="count FLOPs, skip the timing (fast, noise-free)")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_training.json"))
-    args, load_at_start = parse_timing_args(parser, "bench_training")
+    args, load_at_start = parse_timing_config(TrainingConfig, __doc__, "bench_training")
     torch.set_num_threads(args.threads)
     rows = []
     for frame_skip, method in [(f, m) for f in args.frame_skips for m in args.methods]:

@@ -12,7 +12,7 @@ its weights are random, so only speed and memory mean anything.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import platform
 import resource
 import sys
@@ -25,7 +25,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from evta.results import Column, machine, print_table, write_result  # noqa: E402
+from _common import BenchOptions, out_option
+from evta.config import opt, same_as
+from evta.results import Column, machine, parse_config, print_table, write_result  # noqa: E402
 
 SIZES = {
     "tiny": ({}, {}),
@@ -47,17 +49,22 @@ def peak_memory_mb(device: str) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB -> MiB (process peak RSS)
 
 
+@dataclasses.dataclass
+class VlmConfig:
+    """The options of ``bench_vlm.py``."""
+
+    size: str = opt("tiny", "image height and width, in pixels", choices=sorted(SIZES))
+    device: str = opt("cpu", "torch device (cpu, cuda, cuda:N)")
+    batch: int = opt(8, "windows per training step")
+    image_size: int = same_as(BenchOptions, "size")
+    steps: int = same_as(BenchOptions, "steps", default=5)
+    threads: int = same_as(BenchOptions, "threads")
+    gradient_checkpointing: bool = opt(False, "recompute activations in the backward pass")
+    out: str = out_option("bench_vlm")
+
+
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--size", choices=sorted(SIZES), default="tiny")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--batch", type=int, default=8, help="windows per training step")
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--gradient-checkpointing", action="store_true")
-    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "out" / "bench_vlm.json"))
-    args = parser.parse_args()
+    args = parse_config(VlmConfig, __doc__)
     torch.set_num_threads(args.threads)
 
     from evta.data.windows import compact, next_window_indices, window_indices

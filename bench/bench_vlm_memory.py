@@ -12,7 +12,7 @@ bench/out/bench_vlm_memory.json.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -21,16 +21,22 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from _common import OUT_DIR  # noqa: E402
-from evta.results import Column, machine, print_table, write_result  # noqa: E402
+from _common import out_option  # noqa: E402
+from evta.config import opt
+from evta.results import Column, machine, parse_config, print_table, write_result  # noqa: E402
+
+
+@dataclasses.dataclass
+class VlmMemoryConfig:
+    """The options of ``bench_vlm_memory.py``."""
+
+    sizes: list[str] = opt(["tiny", "small"], "model sizes measured", nargs="+", choices=["tiny", "small"])
+    windows: int = opt(4, "full windows in the measured online pass")
+    out: str = out_option("bench_vlm_memory")
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--sizes", nargs="+", default=["tiny", "small"], choices=["tiny", "small"])
-    parser.add_argument("--windows", type=int, default=4)
-    parser.add_argument("--out", default=str(OUT_DIR / "bench_vlm_memory.json"))
-    args = parser.parse_args()
+    args = parse_config(VlmMemoryConfig, __doc__)
 
     import torch
 

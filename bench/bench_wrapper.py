@@ -15,14 +15,14 @@ Goal: ``wrapper / encode <= 1.5``. Writes bench/out/bench_wrapper.json.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from _common import parse_timing_args
+from _common import BenchOptions, out_option, parse_timing_config
+from evta.config import opt, same_as
 from evta.results import Column, machine, print_table, write_result
 
 
@@ -51,14 +51,19 @@ def timed(fn, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
+@dataclasses.dataclass
+class WrapperConfig:
+    """The options of ``bench_wrapper.py``."""
+
+    envs: int = opt(8, "environments stepped at once")
+    steps: int = same_as(BenchOptions, "steps", default=40)
+    size: int = same_as(BenchOptions, "size")
+    threads: int = same_as(BenchOptions, "threads", default=1)
+    out: str = out_option("bench_wrapper")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--envs", type=int, default=8)
-    parser.add_argument("--steps", type=int, default=40)
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", default=str(Path(__file__).parent / "out" / "bench_wrapper.json"))
-    args, load_at_start = parse_timing_args(parser, "bench_wrapper")
+    args, load_at_start = parse_timing_config(WrapperConfig, __doc__, "bench_wrapper")
     torch.set_num_threads(args.threads)
 
     from evta.data.windows import window_indices

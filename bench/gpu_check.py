@@ -11,7 +11,7 @@ with the tiny byte-level tokenizer and Qwen3-VL's image preprocessing (patch 16,
 memory mean anything. Measured, in this order (``--max-seconds`` skips what would not finish in time; the
 table and the JSON say what was skipped):
 
-1. **evta TD step** (the paper preset's objective through :func:`evta.training.loop.loss_and_stats`, LoRA on
+1. **evta TD step** (the paper preset's objective through :func:`evta.training.objectives.loss.loss_and_stats`, LoRA on
    the language model, ``[REWARD]`` head, EMA target adapter; ``--batch`` independent anchors, w 5, s 2,
    two cameras), median over ``--steps`` steps after ``--warmup``, split into: preprocessing (images →
    processor tensors, once for the frames of x_t and x_t⁺ together, as the training loop does), target
@@ -40,6 +40,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import dataclasses
 import functools
 import gc
 import math
@@ -54,8 +55,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-from _common import OUT_DIR, add_idle_argument, require_idle
-from evta.results import Column, machine, print_table, write_result
+from _common import BUSY_OK_HELP, OUT_DIR, require_idle
+from evta.config import opt
+from evta.results import Column, machine, parse_config, print_table, write_result
 
 # Qwen/Qwen3-VL-4B-Instruct's config.json shapes (its weights are not needed: they are random here).
 QWEN3_VL_4B_TEXT = dict(hidden_size=2560, intermediate_size=9728, num_hidden_layers=36, num_attention_heads=32,
@@ -245,7 +247,7 @@ def make_episodes(args: argparse.Namespace, count: int) -> list[Any]:
 
 def make_batch(source: Any, cfg: Any, batch: int, seed: int) -> Any:
     """``batch`` independent anchors (the paper preset's chunk = 1), drawn over every stored frame."""
-    from evta.training.loop import Chunk, build_batch
+    from evta.training.batching import Chunk, build_batch
 
     pairs = [(e, t) for e in range(len(source)) for t in range(source.meta[e][0])]
     picks = np.random.default_rng([seed, batch]).choice(len(pairs), size=batch, replace=False)
@@ -272,8 +274,8 @@ def reference_windows(model: Any, batch: Any) -> tuple[list[str], list[np.ndarra
 # ---------------------------------------------------------------------------------------------- steps
 def evta_step(model: Any, target: Any, optimizer: torch.optim.Optimizer, batch: Any, cfg: Any,
               timer: PartTimer) -> Callable[[], None]:
-    """One TD step as :mod:`evta.training.loop` takes it (target pass inside ``loss_and_stats``)."""
-    from evta.training.loop import loss_and_stats
+    """One TD step as :func:`evta.training.train` takes it (target pass inside ``loss_and_stats``)."""
+    from evta.training.objectives.loss import loss_and_stats
 
     params = [p for p in model.parameters() if p.requires_grad]
 
@@ -367,47 +369,44 @@ def print_summary(result: dict[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- main
-def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python bench/gpu_check.py", description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.split("\n")[1:]))
-    parser.add_argument("--device", default=None, help="cuda, cuda:N or cpu (default: cuda when available)")
-    parser.add_argument("--tiny", action="store_true",
-                        help="the tiny Qwen3-VL config instead of the 4B shapes (the default on CPU)")
-    parser.add_argument("--image-size", type=int, default=None,
-                        help="square image side, a multiple of 32 (default: 256 as in the paper preset; 64 tiny)")
-    parser.add_argument("--batch", type=int, default=8, help="windows per step in the timed steps")
-    parser.add_argument("--warmup", type=int, default=1, help="untimed steps before each timing")
-    parser.add_argument("--steps", type=int, default=3, help="timed steps (the median is reported)")
-    parser.add_argument("--memory-batches", type=int, nargs="+", default=[8, 32],
-                        help="batch sizes whose peak memory is measured, with and without checkpointing")
-    parser.add_argument("--memory-steps", type=int, default=2, help="steps per memory measurement")
-    parser.add_argument("--score-frames", type=int, default=64, help="frames (= windows) of the scored episode")
-    parser.add_argument("--episode-frames", type=int, default=41, help="frames per synthetic training episode")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random weights and images")
-    parser.add_argument("--max-seconds", type=float, default=200.0,
-                        help="stop before this many seconds from the start: what would not fit is skipped and "
+@dataclasses.dataclass
+class GpuCheckConfig:
+    """The options of ``gpu_check.py``."""
+
+    device: str | None = opt(None, "cuda, cuda:N or cpu (default: cuda when available)")
+    tiny: bool = opt(False, "the tiny Qwen3-VL config instead of the 4B shapes (the default on CPU)")
+    image_size: int | None = opt(None, "square image side, a multiple of 32 (default: 256 as in the paper preset; 64 tiny)")
+    batch: int = opt(8, "windows per step in the timed steps")
+    warmup: int = opt(1, "untimed steps before each timing")
+    steps: int = opt(3, "timed steps (the median is reported)")
+    memory_batches: list[int] = opt([8, 32], "batch sizes whose peak memory is measured, with and without checkpointing", nargs="+")
+    memory_steps: int = opt(2, "steps per memory measurement")
+    score_frames: int = opt(64, "frames (= windows) of the scored episode")
+    episode_frames: int = opt(41, "frames per synthetic training episode")
+    threads: int = opt(0, "torch CPU threads (0: torch's default)")
+    seed: int = opt(0, "seed of the random weights and images")
+    max_seconds: float = opt(200.0, "stop before this many seconds from the start: what would not fit is skipped and "
                              "reported as such")
-    parser.add_argument("--flops", action=argparse.BooleanOptionalAction, default=True,
-                        help="count each step's FLOPs (one more step under torch's FlopCounterMode) for the "
+    flops: bool = opt(True, "count each step's FLOPs (one more step under torch's FlopCounterMode) for the "
                              "FLOP-count ceiling of the evta / HF ratio")
-    parser.add_argument("--prompt-style", default="evta", choices=["evta", "release"],
-                        help="the model's input format: evta's, or the authors' release's (black padding frames, "
-                             "images at their own size)")
-    parser.add_argument("--out", default=str(OUT_DIR / "gpu_check.json"), help="where the JSON goes")
-    add_idle_argument(parser)
-    args = parser.parse_args(argv)
+    prompt_style: str = opt("evta", "the model's input format: evta's, or the authors' release's (black padding frames, "
+                             "images at their own size)", choices=["evta", "release"])
+    out: str = opt(str(OUT_DIR / "gpu_check.json"), "where the JSON goes")
+    busy_ok: bool = opt(False, BUSY_OK_HELP)
+
+
+def parse_args(argv: Sequence[str] | None) -> GpuCheckConfig:
+    args = parse_config(GpuCheckConfig, __doc__, argv, full_doc=True)
     cuda = torch.cuda.is_available()
     args.device = args.device or ("cuda" if cuda else "cpu")
     if is_cuda(args.device) and not cuda:
-        parser.error(f"--device {args.device}: no CUDA device is available")
+        raise SystemExit(f"gpu_check: --device {args.device}: no CUDA device is available")
     args.tiny = args.tiny or not is_cuda(args.device)
     args.image_size = args.image_size or (64 if args.tiny else 256)
     if args.image_size % 32:
-        parser.error(f"--image-size {args.image_size}: must be a multiple of 32 (patch 16 x merge 2)")
+        raise SystemExit(f"gpu_check: --image-size {args.image_size}: must be a multiple of 32 (patch 16 x merge 2)")
     if min(args.batch, args.steps, args.memory_steps, args.score_frames, *args.memory_batches) < 1:
-        parser.error("--batch, --steps, --memory-steps, --score-frames and --memory-batches must be >= 1")
+        raise SystemExit("gpu_check: --batch, --steps, --memory-steps, --score-frames and --memory-batches must be >= 1")
     args.shape = "tiny Qwen3-VL" if args.tiny else "Qwen3-VL-4B shapes"
     args.dtype = torch.bfloat16 if is_cuda(args.device) else torch.float32
     args.precision = "bf16" if is_cuda(args.device) else "fp32"
@@ -427,11 +426,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     require_vlm()  # a clear "pip install 'evta[vlm]'" before the imports below fail
     import peft
     import transformers
-    from evta.training.loop import EpisodeSource
     from peft import get_peft_model
 
     from evta.models.tiny_qwen import build_image_processor, build_tokenizer, image_only_processor
     from evta.training.presets import PAPER_PRESET
+    from evta.training.source import EpisodeSource
 
     sync = synchronizer(args.device)
     timer = PartTimer(sync)

@@ -11,14 +11,15 @@ noisier). Benchmarks by other engineers (bench_collect.py, bench_wrapper.py) run
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from _common import parse_timing_args
+from _common import parse_timing_config
+from evta.config import opt
 from evta.results import Column, machine, print_table, read_result, write_result
 
 HERE = Path(__file__).resolve().parent
@@ -47,12 +48,17 @@ def headline(result: dict) -> tuple[str, str, str]:
     return result["goal"] or "report", result["headline"], "-" if goal_met is None else str(goal_met)
 
 
+@dataclasses.dataclass
+class RunAllConfig:
+    """The options of ``run_all.py``."""
+
+    quick: bool = opt(False, "smaller sizes: a smoke run")
+    only: list[str] | None = opt(None, "run only these benchmarks", nargs="+", choices=list(BENCHES))
+    skip: list[str] = opt([], "leave these benchmarks out", nargs="+", choices=list(BENCHES))
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="smaller sizes: a smoke run")
-    parser.add_argument("--only", nargs="+", choices=list(BENCHES), default=None)
-    parser.add_argument("--skip", nargs="+", choices=list(BENCHES), default=[])
-    args, load_at_start = parse_timing_args(parser, "run_all")
+    args, load_at_start = parse_timing_config(RunAllConfig, __doc__, "run_all")
 
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
     env.setdefault("MUJOCO_GL", "egl")

@@ -23,6 +23,7 @@ A finished variant is reused when the command is rerun (``evta demo`` resumes). 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shlex
@@ -32,8 +33,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _common import add_idle_argument, cpu_has_bf16, require_idle
-from evta.results import Column, load_average, machine, print_table, write_json, write_result
+from _common import BUSY_OK_HELP, cpu_has_bf16, require_idle
+from evta.config import opt, required
+from evta.results import Column, load_average, machine, parse_config, print_table, write_json, write_result
 
 #: name -> (extra `evta demo` flags, what it changes)
 VARIANTS: dict[str, tuple[list[str], str]] = {
@@ -183,25 +185,25 @@ def print_summary(rows: list[dict[str, Any]]) -> None:
     print_table(methods, METHOD_COLUMNS, title="")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    parser.add_argument("--out", required=True, help="output directory, one sub-directory per variant")
-    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=None,
-                        help="variants in order; the first is the reference (default: baseline, every-frame, and "
-                             "bf16-target, bf16 where the CPU has native bf16)")
-    parser.add_argument("--preset", default="demo", help="evta demo preset (the main job: demo)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--data-from", default=None,
-                        help="an earlier `evta demo` output directory whose collected data (same preset and seed) "
+@dataclasses.dataclass
+class TimeToQualityConfig:
+    """The options of ``time_to_quality.py``."""
+
+    out: str = required("output directory, one sub-directory per variant")
+    variants: list[str] | None = opt(None, "variants in order; the first is the reference (default: baseline, every-frame, and "
+                             "bf16-target, bf16 where the CPU has native bf16)", nargs="+", choices=list(VARIANTS))
+    preset: str = opt("demo", "evta demo preset (the main job: demo)")
+    seed: int = opt(0, "the main job's seed")
+    data_from: str | None = opt(None, "an earlier `evta demo` output directory whose collected data (same preset and seed) "
                              "the variants use; its collection times are reported")
-    parser.add_argument("--spread", default=None,
-                        help="a multi-seed results.json: flag held-out metrics worse than the baseline by more "
+    spread: str | None = opt(None, "a multi-seed results.json: flag held-out metrics worse than the baseline by more "
                              "than its per-method seed spread (std)")
-    parser.add_argument("--demo-args", nargs=argparse.REMAINDER, default=[],
-                        help="further flags for every `evta demo` run (after all other options)")
-    add_idle_argument(parser)
-    args = parser.parse_args()
+    demo_args: list[str] = opt([], "further flags for every `evta demo` run (after all other options)", nargs=argparse.REMAINDER)
+    busy_ok: bool = opt(False, BUSY_OK_HELP)
+
+
+def main() -> None:
+    args = parse_config(TimeToQualityConfig, __doc__, full_doc=True)
     names = args.variants or default_variants()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -121,6 +121,9 @@ SMOKE: dict[str, Smoke] = {
                                             "--workers", "1", "--episodes", "1", "--eval-rollouts", "1", "--demos",
                                             "1", "--epochs", "1", "--out-dir", str(t / "lay")],
                               "lay/layouts_ablation.json", needs=("metaworld",), marks=METAWORLD),
+    "iql_start": Smoke(lambda t, r: ["--num-demos", "1", "--bc-epochs", "1", "--max-steps", "10", "--rollouts", "2",
+                                     "--steps", "1", "--arms", "as run", "beta 0", "--eval-episodes", "2",
+                                     "--out", str(t / "out.json")], needs=("metaworld",), marks=METAWORLD),
     "layout_gap": Smoke(lambda t, r: ["--data", str(r / "data/seed0"), "--out", str(t / "out.json"), str(r / "train/td"),
                                       "--goal-pixels", "drawer-close-v3"], reads_run=True),
     "rl_table": Smoke(lambda t, r: ["--summary-only", "--out-dir", str(t / "table")], "table/table.json"),
@@ -305,12 +308,14 @@ def _cases():
     for name in SCRIPTS:
         if name in SKIPPED:
             yield pytest.param(name, marks=pytest.mark.skip(reason=SKIPPED[name]), id=name)
-        else:
-            yield pytest.param(name, marks=SMOKE[name].marks, id=name)
+        else:  # a script in neither table fails its own case (and the test above) instead of the collection
+            yield pytest.param(name, marks=SMOKE[name].marks if name in SMOKE else (), id=name)
 
 
 @pytest.mark.parametrize("name", list(_cases()))
 def test_script_runs_with_its_smallest_settings(name: str, runs: dict[str, tuple[Path, Future]]):
+    if name not in SMOKE:
+        pytest.fail(f"{SCRIPT_PATHS[name]}: give it a smallest run in SMOKE, or a reason in SKIPPED")
     smoke = SMOKE[name]
     for module in smoke.needs:
         pytest.importorskip(module)

@@ -241,3 +241,27 @@ def test_rl_table_counts_the_wall_time_of_a_stopped_sitting_to_its_last_finished
     assert wall["sittings"] == 3 and wall["sittings_stopped"] == 1 and 100.0 <= wall["wall_seconds"] < 110.0
     rl_table.Sittings(path).tick()  # a summary that runs nothing leaves the record alone
     assert rl_table.Sittings(path).wall() == wall
+
+
+def test_script_options_come_from_typed_configs(monkeypatch):
+    """A study's and a benchmark's options are dataclass fields parsed by the machinery of the evta commands;
+    an option that several benchmarks share is written once (BenchOptions) and each takes its own default."""
+    import bench_scoring
+    import stopping_rule
+    from evta.results import parse_config
+    from evta.training import TrainConfig
+
+    cfg = parse_config(stopping_rule.StoppingRuleConfig, stopping_rule.__doc__,
+                       ["--rules", "epochs", "long", "--walks", "12", "--ema-every", "2"])
+    assert (cfg.rules, cfg.walks, cfg.ema_every, cfg.seeds) == (["epochs", "long"], 12, 2, [0])
+    assert stopping_rule.StoppingRuleConfig.__dataclass_fields__["threads"].metadata["help"] == \
+        TrainConfig.__dataclass_fields__["threads"].metadata["help"]  # the training option's own help
+    with pytest.raises(SystemExit):
+        parse_config(stopping_rule.StoppingRuleConfig, stopping_rule.__doc__, ["--rules", "nope"])
+    monkeypatch.setattr(_common.os, "getloadavg", lambda: (0.1, 0.2, 0.3))
+    args, load = _common.parse_timing_config(bench_scoring.ScoringConfig, bench_scoring.__doc__, "bench_scoring",
+                                             ["--windows", "5", "--threads", "1"])
+    assert (args.windows, args.threads, args.repeats, args.size, load) == ([5], 1, 5, 64, 0.1)
+    assert args.out.endswith("bench/out/bench_scoring.json")
+    fields = bench_scoring.ScoringConfig.__dataclass_fields__
+    assert fields["size"].metadata["help"] == _common.BenchOptions.__dataclass_fields__["size"].metadata["help"]

@@ -20,7 +20,10 @@ from evta.config import opt, same_as
 from evta.envs.synthetic import make_dataset
 from evta.models.reward_model import ModelConfig, RewardModel
 from evta.results import Column, parse_config, print_table, write_result
-from evta.training.loop import EpisodeSource, TrainConfig, fit_normalizers, train
+from evta.training.config import TrainConfig
+from evta.training.prepare import fit_normalizers
+from evta.training.source import EpisodeSource
+from evta.training.trainer import train
 
 VARIANTS = {  # name: (context, shifted_next, long_windows)
     "newest w frames": ("window", False, 0.0),

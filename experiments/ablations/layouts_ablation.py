@@ -34,7 +34,8 @@ from evta.eval.evaluate import evaluate  # noqa: E402
 from evta.models.factory import load_model  # noqa: E402
 from evta.pipelines.benchmark import BenchmarkConfig, preset_config, run_benchmark, train_config  # noqa: E402
 from evta.results import Column, parse_config, print_table, write_result  # noqa: E402
-from evta.training.loop import EpisodeSource, split_validation, validation_metrics  # noqa: E402
+from evta.training.source import EpisodeSource  # noqa: E402
+from evta.training.validation import split_validation, validation_metrics  # noqa: E402
 
 ARMS = ("mt1", "fresh")
 METRICS = ("voc", "vroc", "mse", "tau_a")

@@ -30,7 +30,9 @@ import torch
 from evta.config import opt, same_as
 from evta.envs.synthetic import make_dataset
 from evta.results import Column, parse_config, print_table, write_result
-from evta.training.loop import TrainConfig, propagation_floor, train
+from evta.training.config import TrainConfig
+from evta.training.trainer import train
+from evta.training.validation import propagation_floor
 
 BASE = dict(method="td", lr=1e-3, text_encoder="hash", d_model=32, n_layers=1, progress_bar=False,
             obs_set="privileged", window=1)
@@ -45,7 +47,7 @@ RULES = {
 def config(rule: str, seed: int, train_eps, ema_every: int = 0) -> TrainConfig:
     cfg = TrainConfig(**BASE, **RULES[rule], seed=seed, **({"ema_every": ema_every} if ema_every else {}))
     if rule == "floor2x":
-        from evta.training.loop import EpisodeSource
+        from evta.training.source import EpisodeSource
 
         floor = propagation_floor(EpisodeSource(train_eps, 0), range(len(train_eps)),
                                   dataclasses.replace(cfg, min_steps=-1))

@@ -26,7 +26,9 @@ from evta.config import opt, required, same_as
 from evta.data.store import open_store
 from evta.models.reward_model import ModelConfig, RewardModel
 from evta.results import Column, parse_config, print_table, write_result
-from evta.training.loop import EpisodeSource, TrainConfig, split_validation, validation_metrics
+from evta.training.config import TrainConfig
+from evta.training.source import EpisodeSource
+from evta.training.validation import split_validation, validation_metrics
 
 
 def from_checkpoint(run: Path, val_fraction: float, seed: int) -> tuple[dict, RewardModel]:

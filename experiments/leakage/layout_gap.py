@@ -30,7 +30,8 @@ from evta.data.store import open_store
 from evta.models.factory import load_model
 from evta.results import Column, parse_config, print_table, write_result
 from evta.training import TrainConfig
-from evta.training.loop import EpisodeSource, split_validation
+from evta.training.source import EpisodeSource
+from evta.training.validation import split_validation
 
 
 def layout_of(ep) -> tuple:

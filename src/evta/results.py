@@ -22,6 +22,7 @@ names. A timing is only as good as the machine was idle: the load average at the
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -31,17 +32,25 @@ from pathlib import Path
 from typing import Any
 
 
-def parse_config(cls: type, doc: str | None, argv: Sequence[str] | None = None) -> Any:
-    """A script's options: the dataclass ``cls`` (fields made with :func:`evta.config.opt`) parsed from
-    ``argv`` (default: the command line) by the machinery of the ``evta`` commands; the first line of ``doc``
-    is the ``--help`` description."""
-    import argparse
+def config_parser(cls: type, doc: str | None, full_doc: bool = False) -> argparse.ArgumentParser:
+    """The command line of a script whose options are the dataclass ``cls`` (fields made with
+    :func:`evta.config.opt`), by the machinery of the ``evta`` commands; the first line of ``doc`` is the
+    ``--help`` description (``full_doc``: the rest of it follows the options, as written)."""
+    from evta.config import add_dataclass_arguments
 
-    from evta.config import add_dataclass_arguments, dataclass_from_args
-
-    parser = argparse.ArgumentParser(description=(doc or "").split("\n")[0])
+    doc = doc or ""
+    parser = argparse.ArgumentParser(description=doc.split("\n")[0], epilog=doc if full_doc else None,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter if full_doc
+                                     else argparse.HelpFormatter)
     add_dataclass_arguments(parser, cls)
-    return dataclass_from_args(cls, parser.parse_args(argv))
+    return parser
+
+
+def parse_config(cls: type, doc: str | None, argv: Sequence[str] | None = None, full_doc: bool = False) -> Any:
+    """A script's options: ``cls`` parsed from ``argv`` (default: the command line) by :func:`config_parser`."""
+    from evta.config import dataclass_from_args
+
+    return dataclass_from_args(cls, config_parser(cls, doc, full_doc).parse_args(argv))
 
 
 SCHEMA = "evta-result/1"
