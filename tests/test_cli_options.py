@@ -239,6 +239,14 @@ def test_train_options_keep_their_names_with_the_nested_configs():
     flat = cfg.to_dict()
     assert "objective" not in flat and flat["d_model"] == 64 and TrainConfig(**flat) == cfg
     assert TrainConfig(**dataclasses.asdict(cfg)) == cfg  # a nested saved config loads too
+    # an option added to a nested config is an option of every command that exposes the whole config
+    state_only = dataclasses.replace(cfg.model, obs_set="privileged")
+    assert parser.get_default("image_encoder") == "conv"
+    assert state_only.model_config({"state": {"kind": "vector", "shape": [2]}}, 5, 2).image_encoder == "conv"
+    with pytest.raises(ValueError, match="TrainConfig.image_encoder: unknown image encoder 'vit'"):
+        TrainConfig(image_encoder="vit")
+    logged = {k: v for k, v in TrainConfig().to_dict().items() if k != "image_encoder"}  # logged before it existed
+    assert TrainConfig().same_run(logged)
 
 
 def test_each_command_is_a_module_of_the_cli_package_and_python_m_runs_it():

@@ -9,6 +9,7 @@ from typing import Any
 
 from evta.config import flat_dict, flat_fields, nested, opt
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set
+from evta.models.encoders import check_encoder_name, encoder_names
 from evta.models.reward_model import CONV_CHANNELS, ModelConfig, conv_channels_tuple
 from evta.training.objectives import get_objective, objective_names
 
@@ -56,9 +57,12 @@ class ModelOptions:
     n_layers: int = opt(2, "temporal transformer layers")
     conv_channels: tuple[int, ...] = opt(CONV_CHANNELS, "output channels of the conv encoder's stride-2 layers, "
                                                        "one per layer (each halves the image side)")
+    image_encoder: str = opt("conv", "image encoder of the small backbone, by its registered name "
+                                     "(evta.models.encoders)", choices=encoder_names)
 
     def __post_init__(self) -> None:
         check_obs_set(self.obs_set, "TrainConfig.obs_set")  # before any data is read
+        check_encoder_name(self.image_encoder, "TrainConfig.image_encoder")
         if self.context not in CONTEXTS:
             raise ValueError(f"TrainConfig.context must be 'window' or 'all', got {self.context!r}")
         self.conv_channels = conv_channels_tuple(self.conv_channels, "TrainConfig.conv_channels")
@@ -66,14 +70,15 @@ class ModelOptions:
     def model_config(self, obs_spec: dict[str, Any], window: int, stride: int) -> ModelConfig:
         return ModelConfig(obs_spec=obs_spec, obs_set=self.obs_set, window=window, stride=stride,
                            text_encoder=self.text_encoder, d_model=self.d_model, n_layers=self.n_layers,
-                           context=self.context, conv_channels=self.conv_channels)
+                           context=self.context, conv_channels=self.conv_channels,
+                           image_encoder=self.image_encoder)
 
 
 #: Fields a resumed run need not share with the run that wrote its checkpoint.
 NOT_RESUME_KEY = ("progress_bar", "out_dir", "max_steps", "cache_episodes", "checkpoint_every", "threads", "epochs")
 #: What a logged config without a field trained with (the field did not exist yet).
 LOGGED_DEFAULTS = {"conv_channels": CONV_CHANNELS, "shift_pixels": 0, "val_split": "episode", "weight_average": 0.0,
-                   "patience_steps": 0, "min_steps": 0}
+                   "patience_steps": 0, "min_steps": 0, "image_encoder": "conv"}
 
 
 @flat_fields
