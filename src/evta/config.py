@@ -233,13 +233,17 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
     choices and help come from the field. ``presets`` (name -> field values) are listed in each field's help
     where they set it. A field's ``aliases`` metadata adds more option strings, ``nargs`` overrides a list's
     ``*`` (``+``: at least one, ``2``: exactly two), ``positional`` makes it a positional argument."""
-    groups: dict[type, Any] = {}
+    groups: dict[str, Any] = {}
+    table = routes(cls)
     for owner, f, default, needed in option_fields(cls):
         if f.name in skip:
             continue
-        if owner not in groups:  # a nested config's options in a group of their own
-            groups[owner] = parser.add_argument_group(owner.__name__)
-        group = groups[owner]
+        # a nested config's options (its own nested ones too) in one group, named after the outer field's class
+        title = _nested_cls(cls, cls.__dataclass_fields__[table[f.name][0]]).__name__ if f.name in table \
+            else cls.__name__
+        if title not in groups:
+            groups[title] = parser.add_argument_group(title)
+        group = groups[title]
         flags = ["--" + f.name.replace("_", "-"), *f.metadata.get("aliases", ())]
         hint = typing.get_type_hints(owner)[_source(f)]
         shown = "required" if needed else f"default: {_show(default)}"
