@@ -12,9 +12,10 @@ import torch
 
 from evta.data.store import EpisodeStore
 from evta.envs.synthetic import make_dataset
-from evta.training.batching import EpisodeSource, build_batch, epoch_chunks
+from evta.training.batching import build_batch, epoch_chunks
 from evta.training.config import TrainConfig
 from evta.training.objectives import OBJECTIVES, get_objective, objective_names, register_objective
+from evta.training.source import EpisodeSource
 
 SMALL = dict(text_encoder="hash", d_model=16, n_layers=1, obs_set="privileged", anchor_every=2, epochs=1,
              progress_bar=False)
