@@ -239,7 +239,7 @@ def rollout(env, policy: Policy, seed: int, max_steps: int | None = None, frame_
     one, so every episode's stored frames are evenly spaced whatever its outcome. Without the run-on a
     success would end with a short last gap, and MetaWorld's state, which repeats the previous step's
     positions in ``state[18:36]``, would show that gap in the last frame: a label in the timing
-    (docs/DESIGN-NOTES.md). The outcome is still decided at the first success.
+    (docs/DATA.md, "Episodes that store every k-th frame"). The outcome is still decided at the first success.
 
     ``meta["frame_steps"]`` lists the env step of every stored observation, ``meta["steps"]`` the steps
     run (run-on included), ``meta["success_step"]`` the first success's step (None for a failure). An env

@@ -1,7 +1,7 @@
 """Does an episode's stored timing give its outcome away? Timing-only features and a classifier on them.
 
 Collection stores every k-th env step (k = ``frame_skip``) and the terminal one. Before the run-on
-(docs/DESIGN-NOTES.md, "Stored timing") an episode ended at its first success, so a success between two
+(docs/DATA.md, "Episodes that store every k-th frame") an episode ended at its first success, so a success between two
 stored steps ended with a short last gap while a failure (at a cap that is a multiple of k) never did.
 MetaWorld's 39-d state repeats the previous step's positions in ``state[18:36]`` (the previous step's
 ``state[0:18]``), so the last frame showed that gap: a label in the timing. These helpers measure it:

@@ -2,7 +2,7 @@
 ranking that GRPO's group-relative advantage sees (rollouts of one initial layout form a group).
 
 :func:`reward_quality` is the one implementation behind RLER's drift measurement
-(:mod:`evta.pipelines.rler`) and the RL table's reward gate (``bench/rl_table.py``).
+(:mod:`evta.pipelines.rler`) and the RL table's reward gate (``experiments/paper/rl_table.py``).
 
 Keys (each only where it can be computed):
 

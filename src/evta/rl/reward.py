@@ -1,6 +1,6 @@
 """The reward in RL: the transform and its anchoring (one function, used by the online wrapper, offline
 relabelling, the RL drivers and RLER alike), and :class:`RewardSpec`, the one description of which reward
-a run optimises (``evta rl``, ``bench/rl_table.py`` and RLER build the same object).
+a run optimises (``evta rl``, ``experiments/paper/rl_table.py`` and RLER build the same object).
 
 ``r_t = p̂_t − 1`` (a failure-probability penalty, the paper's Eq. reward-transformation). In RL the
 step at which the episode first succeeds gets the environment's outcome instead (``z − 1`` with

@@ -43,7 +43,7 @@ TASK_PRESETS: dict[str, dict[str, int]] = {
     "reach-v3": {"num_demos": 5, "max_steps": 150},
     "drawer-close-v3": {"num_demos": 3, "max_steps": 150},
     "button-press-topdown-v3": {"num_demos": 3, "max_steps": 150},
-    # at exploration sigma 0.2, `bench/rl_table.py` gate sets (16 layouts x 8 rollouts; 100 evaluation
+    # at exploration sigma 0.2, `experiments/paper/rl_table.py` gate sets (16 layouts x 8 rollouts; 100 evaluation
     # episodes): coffee-push BC 0.26, 69% of groups mixed; hammer BC 0.27, 81% mixed (docs/RL.md)
     "coffee-push-v3": {"num_demos": 5, "max_steps": 150},
     "hammer-v3": {"num_demos": 5, "max_steps": 150},

@@ -8,7 +8,7 @@ offline algorithm, by relabelling its data once.
 
 Adding an algorithm is one file with a config dataclass and an :class:`Algorithm` subclass, plus one
 :func:`register` line in :mod:`evta.rl.algorithms`. The config's fields that carry help text
-(:func:`evta.config.opt`) become options of ``evta rl`` and ``bench/rl_table.py``, prefixed with the
+(:func:`evta.config.opt`) become options of ``evta rl`` and ``experiments/paper/rl_table.py``, prefixed with the
 algorithm's name (``--ppo-gamma``); fields without help are set by the runner (budget, seeds).
 """
 
