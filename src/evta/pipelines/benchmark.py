@@ -522,8 +522,8 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
             train_in_parallel(cfg, seed, paths, run_dir, timings)
         for method in cfg.methods:
             model = train_method(cfg, method, seed, paths, run_dir, timings)
-            log = model.training_log if hasattr(model, "training_log") else \
-                json.loads((run_dir / method / "train_log.json").read_text())
+            log = model.training_log if model.training_log is not None else \
+                json.loads((run_dir / method / "train_log.json").read_text())  # a model reloaded from its run
             selected[seed][method] = {"best_epoch": log.get("best_epoch"), "best_val_score": log.get("best_score"),
                                       "train_episodes": log.get("train_episodes"),
                                       "val_episodes": log.get("val_episodes"), "history": log.get("history")}
