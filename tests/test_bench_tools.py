@@ -145,7 +145,7 @@ def test_rl_table_trains_td_reward_models_with_its_own_target_interval(tmp_path)
     from evta.envs.synthetic import make_dataset
 
     walks = make_dataset(24, seed=1)[0]
-    args = argparse.Namespace(rm_epochs=1, rm_patience=1, rm_val_fraction=0.25, rm_ema_every=4)
+    args = rl_table.TableConfig(rm_epochs=1, rm_patience=1, rm_val_fraction=0.25, rm_ema_every=4)
     info = rl_table.train_reward("evta", walks, "privileged", tmp_path / "rm_evta", args)
     assert info["ema_every"] == 4 and info["epochs_run"] == 1
     assert (tmp_path / "rm_evta.run/checkpoint.safetensors").exists()  # a table stopped mid-training resumes it
@@ -223,6 +223,46 @@ def test_the_rl_table_writes_its_tables_into_a_doc_between_markers(tmp_path, mon
     write_measured_block(other, "x", "first")
     write_measured_block(other, "x", "second\n")
     assert other.read_text() == "intro\n\n<!-- measured:x:start -->\nsecond\n<!-- measured:x:end -->\n"
+
+
+def test_the_paper_rl_scripts_take_typed_configs(capsys):
+    """rl_table.py's and rler_compare.py's options are typed configs parsed by the machinery of the evta commands,
+    those both take written once (PaperOptions); the algorithms' --<algo>-<field> options follow rl_table's."""
+    import dataclasses
+    import pickle
+
+    import _paper_options
+    import rl_table
+    import rler_compare
+
+    parser = rl_table.build_parser()
+    assert {"--num-demos", "--background", "--doc", "--summary-only", "--grpo-advantage", "--ppo-gamma"} <= set(
+        parser._option_string_actions)
+    cfg = parser.parse_args(["--num-demos", "push-v3=3", "hammer-v3=1", "--grpo-advantage", "step", "--pilot"])
+    assert isinstance(cfg, rl_table.TableConfig) and cfg.pilot and cfg.seeds == [0, 1, 2, 3, 4, 5]
+    assert cfg.num_demos == [("push-v3", 3), ("hammer-v3", 1)] and rl_table.num_demos(cfg, "hammer-v3") == 1
+    assert rl_table.algorithm(cfg).config.advantage == "step"
+    assert pickle.loads(pickle.dumps(cfg)) == cfg  # handed to the worker processes
+    values = _paper_options.option_values(cfg)  # what table.json records, as the namespace's vars did
+    assert values["grpo_advantage"] == "step" and "algorithm_options" not in values
+    assert json.loads(json.dumps(values))["num_demos"] == [["push-v3", 3], ["hammer-v3", 1]]
+    for bad in ("push-v3=0", "push-v3"):
+        with pytest.raises(SystemExit):
+            rl_table.build_parser().parse_args(["--num-demos", bad])
+        assert f"argument --num-demos: {bad!r}: expected TASK=N with N >= 1" in capsys.readouterr().err
+
+    args = rler_compare.build_parser().parse_args(["--task", "push-v3", "--arms", "D", "A"])
+    assert isinstance(args, rler_compare.CompareConfig) and args.arms == ["A", "D"] and args.seeds == [0, 1, 2, 3]
+    assert "--grpo-advantage" not in rler_compare.build_parser()._option_string_actions  # its --iql-beta is RLER's
+    assert rler_compare.build_parser().parse_args(["--pilot"]).task is None
+    with pytest.raises(SystemExit):
+        rler_compare.build_parser().parse_args([])
+    assert "--task is required (run --pilot first to choose one)" in capsys.readouterr().err
+    shared = _paper_options.PaperOptions.__dataclass_fields__
+    for config, renamed in ((rl_table.TableConfig, {}), (rler_compare.CompareConfig, {"workers": "parallel"})):
+        for name, field in shared.items():
+            assert config.__dataclass_fields__[renamed.get(name, name)].metadata["help"] == field.metadata["help"]
+    assert dataclasses.fields(rler_compare.CompareConfig)[-1].name == "rler_args"  # after --, not an option
 
 
 def test_rl_table_counts_the_wall_time_of_a_stopped_sitting_to_its_last_finished_job(tmp_path):

@@ -38,10 +38,11 @@ Writes OUT/table.json, OUT/table.md, OUT/curves_<task>_<obs set>.png (success al
 OUT/dynamics_<task>_<obs set>.png (per iteration: the groups that all fail, the reward's failure ordering).
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: tests load this file by its path, outside sys.modules, where a
+# dataclass cannot resolve string annotations (TableConfig's).
 import argparse
 import concurrent.futures as cf
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -49,15 +50,22 @@ import subprocess
 import sys
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from evta.config import opt, same_as
+from evta.data.collect import CollectConfig
 from evta.parallel import exit_with_parent
 from evta.results import write_json
 from evta.rl.reward import REWARDS
+from evta.rl.run import CellConfig
+from evta.training import TrainConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared options, also when loaded by its path
+from _paper_options import ConfigParser, PaperOptions, option_values  # noqa: E402
 
 MODEL_METHOD = {"mc": "mc", "progress": "progress", "evta": "td", "evta_soft": "td"}
 CAMERAS = ("corner", "gripperPOV")
@@ -66,6 +74,88 @@ BC_LAYOUT_SEED = 3000  # MT1 construction seed of the BC policy's reward-data la
 REFERENCE = "evta"
 # per GRPO iteration: what the sparse outcome gives (groups that all fail give it nothing) and what the reward adds
 DYNAMICS = ("episodes", "train_success", "all_failure_fraction", "failure_ordering", "failure_ordering_groups")
+
+
+class TaskCount(tuple):
+    """One ``TASK=N`` of ``--num-demos``: the pair ``(task, n)`` (also made from a pair)."""
+
+    def __new__(cls, value: str | Sequence[Any]) -> "TaskCount":
+        if isinstance(value, str):
+            task, _, n = value.partition("=")
+            if not task or not n.isdigit() or int(n) < 1:
+                raise argparse.ArgumentTypeError(f"{value!r}: expected TASK=N with N >= 1 (e.g. pick-place-v3=5)")
+            value = (task, int(n))
+        return super().__new__(cls, value)
+
+
+@dataclasses.dataclass
+class TableConfig:
+    """The options of ``rl_table.py`` (each cell's :class:`evta.rl.run.CellConfig` is made from them); the
+    ``--<algo>-<field>`` options follow them on the command line, their values in ``algorithm_options``."""
+
+    tasks: list[str] = opt(["coffee-push-v3", "hammer-v3", "drawer-close-v3"], "MetaWorld tasks of the main cells",
+                           nargs="+")
+    rewards: list[str] = same_as(CellConfig, "reward", default=list(REWARDS), nargs="+",
+                                 help="rewards compared: a cell per main task, reward and seed")
+    seeds: list[int] = same_as(PaperOptions, "seeds", default=[0, 1, 2, 3, 4, 5])
+    episodes: int = same_as(CellConfig, "episodes", default=256, help="interaction episodes per cell (the budget)")
+    algo: str = same_as(CellConfig, "algo", default="grpo", help="the cells' policy optimiser (its options: "
+                                                                 "--ALGO-FIELD)")
+    sigma: float = same_as(PaperOptions, "sigma")
+    group_size: int = opt(8, "rollouts per layout of the gate set and the reward data (GRPO's own: --grpo-group-size)")
+    eval_episodes: int = same_as(CellConfig, "eval_episodes", default=100,
+                                 help="fixed evaluation episodes of a final policy")
+    num_demos: list[TaskCount] = opt([], "expert demos the BC start of a task is cloned from, TASK=N (a task not "
+                                         "named: its preset's); few demos give the few-shot starts whose groups "
+                                         "mostly all fail", nargs="+", metavar="TASK=N")
+    eval_layouts: str = same_as(CellConfig, "eval_layouts")
+    curve_points: int = same_as(CellConfig, "curve_points")
+    curve_eval_episodes: int = same_as(CellConfig, "curve_eval_episodes", default=20,
+                                       help="evaluation episodes per curve point")
+    max_steps: int = same_as(CellConfig, "max_steps", default=150, help="episode cap of every rollout")
+    gate_groups: int = opt(16, "layouts of the gate set")
+    gate: float = opt(0.8, "least held-out tau_a a reward model must reach")
+    gate_ordering: float | None = opt(None, "least failure ordering (Spearman with closeness among a group's "
+                                            "failures) a reward model must also reach on the gate set (default: "
+                                            "not gated on it)")
+    rm_layouts: int = opt(32, "layouts of the reward models' training rollouts")
+    rm_demos: int = opt(20, "expert demos for the progress reward")
+    rm_epochs: int = same_as(TrainConfig, "epochs", default=60, help="epoch cap of reward-model training")
+    rm_patience: int = same_as(TrainConfig, "patience", default=8, help="early-stopping patience (epochs)")
+    rm_ema_every: int = same_as(TrainConfig, "ema_every", default=4,
+                                help="TD reward models' target update interval K (the demo preset's; with the "
+                                     "paper's 16 TD ran to a 60-epoch cap on two of three tasks)")
+    rm_val_fraction: float = same_as(TrainConfig, "val_fraction", default=0.2,
+                                     help="fraction of the reward models' training rollouts held out for early "
+                                          "stopping")
+    obs_set: str = same_as(TrainConfig, "obs_set", default="privileged",
+                           help="what the main cells' reward models read")
+    extra_task: str = opt("coffee-push-v3", "task of the extra cells ('' for none)")
+    extra_obs_set: str = same_as(TrainConfig, "obs_set", default="cameras+proprio",
+                                 help="what the extra cells' reward models read")
+    extra_rewards: list[str] = opt(["evta", "mc"], "rewards of the extra cells (reward models only)", nargs="+",
+                                   choices=list(MODEL_METHOD))
+    workers: int = same_as(PaperOptions, "workers")
+    out_dir: str = same_as(PaperOptions, "out_dir", default="runs/rl_table")
+    pilot: bool = opt(False, "only the start rule: per task, BC starts from --pilot-demos demos measured on gate sets")
+    pilot_demos: list[int] = opt([1, 2, 3, 5, 8], "demo counts the pilot tries, in order, up to the first that "
+                                                  "passes the start rule", nargs="+")
+    prepare_only: bool = opt(False, "prepare every task (start, gate set, reward models and their gate results) and "
+                                    "stop: the reward's failure ordering is measured before any cell runs")
+    rm_data: str = opt("start", "reward models' training rollouts: the start's own at σ (--rm-layouts × "
+                                "--group-size), or with them --rm-bc-rollouts of the calibrated BC policy (35-65 % "
+                                "success)", choices=["start", "bc+start"])
+    rm_bc_rollouts: int = opt(160, "BC-policy rollouts of --rm-data bc+start")
+    rm_bc_schedule: str | None = same_as(CollectConfig, "bc_schedule",
+                                         help="BC schedule JSON of --rm-data bc+start, from `evta calibrate-bc` "
+                                              "(default: the packaged one)")
+    summary_only: bool = opt(False, "write the table from what is finished")
+    background: bool = same_as(PaperOptions, "background")
+    doc: str | None = opt(None, "also write the tables into this markdown file, between "
+                                "<!-- measured:rl_table:start --> and <!-- measured:rl_table:end --> (e.g. docs/RL.md; "
+                                "the rest of the file is kept)")
+    algorithm_options: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """the ``--<algo>-<field>`` options' values by ``dest`` (``grpo_advantage``), read by :func:`algorithm`"""
 
 
 def log(msg: str) -> None:
@@ -100,38 +190,36 @@ class Sittings:
                 "sittings_stopped": sum(not e.get("finished", True) for e in self.entries)}
 
 
-def task_root(args: argparse.Namespace, task: str) -> Path:
+def task_root(args: TableConfig, task: str) -> Path:
     return Path(args.out_dir) / task
 
 
-def obs_root(args: argparse.Namespace, task: str, obs_set: str) -> Path:
+def obs_root(args: TableConfig, task: str, obs_set: str) -> Path:
     """A task's gate set, reward data and models for one start, observation set and reward-data mix."""
     data = "" if args.rm_data == "start" else f"-rm{args.rm_data.replace('+', '')}{args.rm_bc_rollouts}"
     return task_root(args, task) / f"obs-{obs_set}{start_tag(args, task)}{data}"
 
 
-def base_cell(args: argparse.Namespace, task: str):
-    from evta.rl.run import CellConfig
-
+def base_cell(args: TableConfig, task: str):
     return CellConfig(task=task, reward="sparse", algo=args.algo, episodes=args.episodes, out=str(task_root(args, task)),
                       bc_dir=str(bc_dir(args, task)), max_steps=args.max_steps,
                       eval_episodes=args.eval_episodes, sigma=args.sigma, eval_layouts=args.eval_layouts,
                       num_demos=num_demos(args, task))
 
 
-def num_demos(args: argparse.Namespace, task: str) -> int | None:
+def num_demos(args: TableConfig, task: str) -> int | None:
     """The demos the task's BC start is cloned from: ``--num-demos TASK=N`` (None: the task preset's)."""
     given = dict(getattr(args, "num_demos", None) or [])
     return given.get(task)
 
 
-def start_tag(args: argparse.Namespace, task: str) -> str:
+def start_tag(args: TableConfig, task: str) -> str:
     """What names a start other than the default one: its demo count and its evaluation layouts."""
     demos = num_demos(args, task)
     return (f"-d{demos}" if demos else "") + ("" if args.eval_layouts == "mt1" else f"-{args.eval_layouts}")
 
 
-def bc_dir(args: argparse.Namespace, task: str) -> Path:
+def bc_dir(args: TableConfig, task: str) -> Path:
     """The shared start policy's cache; it depends on the demo count and the evaluation layouts."""
     return task_root(args, task) / f"bc{start_tag(args, task)}"
 
@@ -163,7 +251,7 @@ def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ..
     return [store[i] for i in range(total)]
 
 
-def bc_policy_rollouts(store_path: Path, task: str, args: argparse.Namespace, cameras: tuple[str, ...]) -> list:
+def bc_policy_rollouts(store_path: Path, task: str, args: TableConfig, cameras: tuple[str, ...]) -> list:
     """``--rm-bc-rollouts`` rollouts of the task's calibrated BC policy (``--rm-bc-schedule``; 35–65 % success,
     cloned from other demos than the start), on MT1's layouts of construction seed ``BC_LAYOUT_SEED``, episode
     seeds from ``RM_BC_SEED`` (resumed by count)."""
@@ -214,9 +302,9 @@ def mixed_fraction(episodes: list) -> dict[str, Any]:
             "stochastic_success": float(np.mean([ep.success for ep in episodes]))}
 
 
-def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argparse.Namespace) -> dict[str, Any]:
+def train_reward(reward: str, data: list, obs_set: str, out: Path, args: TableConfig) -> dict[str, Any]:
     from evta.models.factory import load_model
-    from evta.training import TrainConfig, train
+    from evta.training import train
 
     log_path = out.parent / f"{out.name}.train.json"  # written after the model: its presence means done
     method = MODEL_METHOD[reward]
@@ -247,7 +335,7 @@ def train_reward(reward: str, data: list, obs_set: str, out: Path, args: argpars
     return info
 
 
-def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespace) -> dict[str, Any]:
+def prepare(task: str, obs_set: str, rewards: list[str], args: TableConfig) -> dict[str, Any]:
     """BC start, gate set, reward models and their gate results for one task and observation set."""
     import torch
 
@@ -322,14 +410,14 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: argparse.Namespac
 
 
 # ----------------------------------------------------------------------------------- cells
-def algorithm(args: argparse.Namespace):
+def algorithm(args: TableConfig):
     """The cells' algorithm, with its ``--<algo>-<field>`` options."""
     from evta.rl.algorithms import algorithm_from_args
 
-    return algorithm_from_args(args.algo, args)
+    return algorithm_from_args(args.algo, argparse.Namespace(**args.algorithm_options))
 
 
-def cell_dir(args: argparse.Namespace, task: str, obs_set: str, reward: str, seed: int) -> Path:
+def cell_dir(args: TableConfig, task: str, obs_set: str, reward: str, seed: int) -> Path:
     """``<reward>_<algo>[_<option><value>…]_e<episodes>_seed<seed>``: options away from their defaults name the cell."""
     from evta.rl.algorithms import changed_options
 
@@ -338,10 +426,10 @@ def cell_dir(args: argparse.Namespace, task: str, obs_set: str, reward: str, see
     return obs_root(args, task, obs_set) / f"{reward}_{args.algo}{options}{start}_e{args.episodes}_seed{seed}"
 
 
-def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
+def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: TableConfig) -> dict[str, Any]:
     import torch
 
-    from evta.rl.run import CellConfig, run_cell
+    from evta.rl.run import run_cell
 
     torch.set_num_threads(1)
     out = cell_dir(args, task, obs_set, reward, seed)
@@ -389,7 +477,7 @@ def run_jobs(jobs: list[tuple[str, tuple]], workers: int,
 
 
 # ----------------------------------------------------------------------------------- summary
-def load_cells(args: argparse.Namespace, sets: list[tuple[str, str, list[str]]]) -> list[dict[str, Any]]:
+def load_cells(args: TableConfig, sets: list[tuple[str, str, list[str]]]) -> list[dict[str, Any]]:
     cells = []
     for task, obs_set, rewards in sets:
         for reward in rewards:
@@ -418,7 +506,7 @@ def comparisons(cells: list[dict[str, Any]], rewards: list[str]) -> dict[str, An
     return compare_arms(arms, REFERENCE, [r for r in [*rewards, "bc"] if r != REFERENCE])
 
 
-def summarise(args: argparse.Namespace, prepared: dict[tuple, Any], cells: list[dict[str, Any]],
+def summarise(args: TableConfig, prepared: dict[tuple, Any], cells: list[dict[str, Any]],
               tasks: list[str], rewards: list[str]) -> dict[str, Any]:
     from evta.eval.stats import binomial_se
 
@@ -494,7 +582,7 @@ def gate_markdown(prepared: dict[tuple, Any]) -> str:
     return "\n".join(lines)
 
 
-def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[tuple, Any], extra: dict[str, Any],
+def markdown(args: TableConfig, summary: dict[str, Any], prepared: dict[tuple, Any], extra: dict[str, Any],
              tasks: list[str], rewards: list[str], meta: dict[str, Any]) -> str:
     cols = ["bc", *rewards]
     lines = [f"Success after {args.episodes} interaction episodes of {algorithm(args).describe()} "
@@ -550,7 +638,7 @@ def markdown(args: argparse.Namespace, summary: dict[str, Any], prepared: dict[t
     return "\n".join(lines) + "\n"
 
 
-def extra_summary(args: argparse.Namespace, cells: list[dict[str, Any]]) -> dict[str, Any]:
+def extra_summary(args: TableConfig, cells: list[dict[str, Any]]) -> dict[str, Any]:
     from evta.eval.stats import paired_comparison
 
     if not args.extra_task:
@@ -648,7 +736,7 @@ def plot_dynamics(cells: list[dict[str, Any]], task: str, obs_set: str, rewards:
 
 
 # ----------------------------------------------------------------------------------- pilot
-def scan_task(task: str, args: argparse.Namespace) -> dict[str, Any]:
+def scan_task(task: str, args: TableConfig) -> dict[str, Any]:
     """The start rule over ``--pilot-demos`` for one task (:func:`evta.rl.starts.scan_starts`), cached."""
     import torch
 
@@ -667,7 +755,7 @@ def scan_task(task: str, args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
-def pilot(args: argparse.Namespace) -> None:
+def pilot(args: TableConfig) -> None:
     """The start rule on candidate tasks: per demo count, the BC start's deterministic success on the
     evaluation layouts and its gate set's outcome structure at σ (nothing else is trained)."""
     from evta.rl.starts import StartRule
@@ -693,76 +781,10 @@ def pilot(args: argparse.Namespace) -> None:
     print(md)
 
 
-def _task_count(text: str) -> tuple[str, int]:
-    task, _, n = text.partition("=")
-    if not task or not n.isdigit() or int(n) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected TASK=N with N >= 1 (e.g. pick-place-v3=5)")
-    return task, int(n)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from evta.data.observations import OBS_SETS
-    from evta.rl.algorithms import add_algorithm_arguments, names
-
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=["coffee-push-v3", "hammer-v3", "drawer-close-v3"])
-    parser.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=REWARDS)
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4, 5])
-    parser.add_argument("--episodes", type=int, default=256, help="interaction episodes per cell")
-    parser.add_argument("--algo", default="grpo", choices=names(), help="the cells' policy optimiser")
-    parser.add_argument("--sigma", type=float, default=0.2, help="exploration std of the RL runs and reward data")
-    parser.add_argument("--group-size", type=int, default=8, help="rollouts per layout of the gate set and the reward data (GRPO's own: --grpo-group-size)")
-    parser.add_argument("--eval-episodes", type=int, default=100, help="fixed evaluation episodes of a final policy")
-    parser.add_argument("--num-demos", nargs="+", type=_task_count, default=[], metavar="TASK=N",
-                        help="expert demos the BC start of a task is cloned from (default: the task preset's); "
-                             "few demos give the few-shot starts whose groups mostly all fail")
-    parser.add_argument("--eval-layouts", choices=["mt1", "fresh"], default="mt1",
-                        help="evaluation layouts: mt1 (MetaWorld's 50, shared with the BC demos, training and the "
-                             "reward data) or fresh (one of its own for every evaluation episode)")
-    parser.add_argument("--curve-points", type=int, default=4)
-    parser.add_argument("--curve-eval-episodes", type=int, default=20, help="evaluation episodes per curve point")
-    parser.add_argument("--max-steps", type=int, default=150)
-    parser.add_argument("--gate-groups", type=int, default=16, help="layouts of the gate set")
-    parser.add_argument("--gate", type=float, default=0.8, help="least held-out tau_a a reward model must reach")
-    parser.add_argument("--gate-ordering", type=float, default=None,
-                        help="least failure ordering (Spearman with closeness among a group's failures) a reward "
-                             "model must also reach on the gate set (default: not gated on it)")
-    parser.add_argument("--rm-layouts", type=int, default=32, help="layouts of the reward models' training rollouts")
-    parser.add_argument("--rm-demos", type=int, default=20, help="expert demos for the progress reward")
-    parser.add_argument("--rm-epochs", type=int, default=60, help="epoch cap of reward-model training")
-    parser.add_argument("--rm-patience", type=int, default=8, help="early-stopping patience (epochs)")
-    parser.add_argument("--rm-ema-every", type=int, default=4,
-                        help="TD reward models' target update interval K (the demo preset's; with the paper's 16 "
-                             "TD ran to a 60-epoch cap on two of three tasks)")
-    parser.add_argument("--rm-val-fraction", type=float, default=0.2)
-    parser.add_argument("--obs-set", choices=list(OBS_SETS), default="privileged",
-                        help="what the main cells' reward models read")
-    parser.add_argument("--extra-task", default="coffee-push-v3", help="task of the extra cells ('' for none)")
-    parser.add_argument("--extra-obs-set", choices=list(OBS_SETS), default="cameras+proprio")
-    parser.add_argument("--extra-rewards", nargs="+", default=["evta", "mc"], choices=list(MODEL_METHOD))
-    parser.add_argument("--workers", type=int, default=2, help="processes side by side")
-    parser.add_argument("--out-dir", default="runs/rl_table")
-    parser.add_argument("--pilot", action="store_true",
-                        help="only the start rule: per task, BC starts from --pilot-demos demos measured on gate sets")
-    parser.add_argument("--pilot-demos", nargs="+", type=int, default=[1, 2, 3, 5, 8],
-                        help="demo counts the pilot tries, in order, up to the first that passes the start rule")
-    parser.add_argument("--prepare-only", action="store_true",
-                        help="prepare every task (start, gate set, reward models and their gate results) and stop: "
-                             "the reward's failure ordering is measured before any cell runs")
-    parser.add_argument("--rm-data", choices=["start", "bc+start"], default="start",
-                        help="reward models' training rollouts: the start's own at σ (--rm-layouts × --group-size), "
-                             "or with them --rm-bc-rollouts of the calibrated BC policy (35-65 %% success)")
-    parser.add_argument("--rm-bc-rollouts", type=int, default=160, help="BC-policy rollouts of --rm-data bc+start")
-    parser.add_argument("--rm-bc-schedule", default=None,
-                        help="BC schedule of --rm-data bc+start (`evta calibrate-bc`; default: the packaged one)")
-    parser.add_argument("--summary-only", action="store_true", help="write the table from what is finished")
-    parser.add_argument("--background", action="store_true", help="run detached; log in OUT/table.log")
-    parser.add_argument("--doc", default=None,
-                        help="also write the tables into this markdown file, between <!-- measured:rl_table:start --> "
-                             "and <!-- measured:rl_table:end --> (e.g. docs/RL.md; the rest of the file is kept)")
-    add_algorithm_arguments(parser)  # --<algo>-<field> of each algorithm's config
-    return parser
+def build_parser() -> ConfigParser:
+    """The command line: :class:`TableConfig`'s options, then every algorithm's ``--<algo>-<field>``;
+    ``parse_args`` gives a :class:`TableConfig`."""
+    return ConfigParser(TableConfig, __doc__, algorithms=True)
 
 
 def main() -> None:
@@ -814,7 +836,8 @@ def main() -> None:
     main_cells = [c for c in cells if c["obs_set"] == args.obs_set and c["task"] in args.tasks]
     summary = summarise(args, prepared, main_cells, args.tasks, list(args.rewards))
     extra = extra_summary(args, cells)
-    meta = {"args": {k: v for k, v in vars(args).items() if k not in ("background", "summary_only", "pilot")},
+    meta = {"args": {k: v for k, v in option_values(args).items()
+                     if k not in ("background", "summary_only", "pilot")},
             "command": " ".join(["experiments/paper/rl_table.py", *run_options(sys.argv[1:])]),
             **sittings.wall(),
             "cell_seconds": float(sum(c["seconds"] for c in cells))}

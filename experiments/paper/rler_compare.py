@@ -26,9 +26,9 @@ quarter), to choose a task on which the policy improves at all. Anything after `
 ``evta rler`` command verbatim (e.g. ``-- --num-demos 3 --max-steps 120``).
 """
 
-from __future__ import annotations
-
-import argparse
+# No `from __future__ import annotations`: tests load this file by its path, outside sys.modules, where a
+# dataclass cannot resolve string annotations (CompareConfig's).
+import dataclasses
 import json
 import math
 import os
@@ -38,7 +38,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from evta.config import opt, same_as
+from evta.pipelines.rler import RLERConfig
 from evta.results import write_json
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared options, also when loaded by its path
+from _paper_options import ConfigParser, PaperOptions, option_values  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = ROOT / "bench" / "out" / "rler_arms"
@@ -49,12 +54,63 @@ SCHEDULE = {"A": "evolve", "B": "frozen", "D": "sparse"}
 PILOT_GAIN = 0.15
 
 
+@dataclasses.dataclass
+class CompareConfig:
+    """The options of ``rler_compare.py``, most of them passed on to every ``evta rler`` run
+    (:class:`evta.pipelines.rler.RLERConfig`'s); the arguments after ``--`` are in ``rler_args``."""
+
+    task: str | None = same_as(RLERConfig, "task", default=None,
+                               help="MetaWorld task (default: none; required unless --pilot: choose it with the pilot)")
+    seeds: list[int] = same_as(PaperOptions, "seeds")
+    arms: list[str] = opt(list(ARMS), "arms to run, " + "; ".join(f"{a}: {n}" for a, n in ARM_NAMES.items())
+                          + " (C runs inside A's run)", nargs="+", choices=ARMS)
+    rounds: int = same_as(RLERConfig, "rounds", default=3)
+    algo: str = same_as(RLERConfig, "algo", default="grpo", choices=["iql", "grpo"],
+                        help="policy optimiser: iql (offline, on the collected rollouts) or grpo (online)")
+    policy_episodes: int = same_as(RLERConfig, "policy_episodes", default=128,
+                                   help="GRPO interaction episodes per round (the fixed baseline gets R times as many)")
+    episodes_per_round: int = same_as(RLERConfig, "episodes_per_round", default=48,
+                                      help="collected rollouts per round (GRPO: round 0 only; later rounds train on "
+                                           "GRPO's)")
+    collect_group_size: int = same_as(RLERConfig, "collect_group_size", default=8)
+    group_size: int = same_as(RLERConfig, "group_size")
+    heldout_episodes: int = same_as(RLERConfig, "heldout_episodes", default=48)
+    sigma: float = same_as(PaperOptions, "sigma")
+    eval_episodes: int = same_as(RLERConfig, "eval_episodes", default=100)
+    reward_epochs: int = same_as(RLERConfig, "reward_epochs", default=30,
+                                 help="reward-model epochs per round (TD on 48 rollouts: 5 epochs are ~75 steps, "
+                                      "short of converged)")
+    reward_data: str = same_as(RLERConfig, "reward_data")
+    iql_steps: int = same_as(RLERConfig, "iql_steps")
+    iql_beta: float = same_as(RLERConfig, "iql_beta")
+    obs: str = same_as(RLERConfig, "obs", default="privileged",
+                       help="reward-model observation set (privileged: the simulator state, as the RL table's main "
+                            "cells)")
+    ood: str = same_as(RLERConfig, "ood")
+    parallel: int = same_as(PaperOptions, "workers")
+    out_dir: str = same_as(PaperOptions, "out_dir", default=str(DEFAULT_OUT))
+    pilot: bool = opt(False, "run the sparse-GRPO task pilot instead")
+    pilot_tasks: list[str] = opt(["hammer-v3", "coffee-push-v3", "plate-slide-v3"],
+                                 "tasks of the pilot, one sparse-GRPO run each", nargs="+")
+    pilot_episodes: int = opt(256, "GRPO interaction episodes of each pilot run")
+    pilot_eval_episodes: int = opt(30, "evaluation episodes per split of each pilot run")
+    pilot_seed: int = opt(0, "seed of the pilot runs")
+    background: bool = same_as(PaperOptions, "background")
+    rler_args: list[str] = dataclasses.field(default_factory=list)
+    """the arguments after ``--``, passed to every ``evta rler`` command verbatim"""
+
+    def __post_init__(self) -> None:
+        if not self.pilot and not self.task:
+            raise ValueError("--task is required (run --pilot first to choose one)")
+        self.arms = [a for a in ARMS if a in self.arms]
+
+
 def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
 # ---------------------------------------------------------------------- commands
-def common_args(args: argparse.Namespace) -> list[str]:
+def common_args(args: CompareConfig) -> list[str]:
     out = ["--rounds", str(args.rounds), "--algo", args.algo, "--episodes-per-round", str(args.episodes_per_round),
            "--collect-group-size", str(args.collect_group_size), "--group-size", str(args.group_size),
            "--heldout-episodes", str(args.heldout_episodes), "--eval-episodes", str(args.eval_episodes),
@@ -66,21 +122,21 @@ def common_args(args: argparse.Namespace) -> list[str]:
     return out + list(args.rler_args)
 
 
-def experiment_dir(args: argparse.Namespace) -> Path:
+def experiment_dir(args: CompareConfig) -> Path:
     return Path(args.out_dir) / f"{args.task}-{args.algo}"
 
 
-def run_dir(args: argparse.Namespace, seed: int, job: str) -> Path:
+def run_dir(args: CompareConfig, seed: int, job: str) -> Path:
     return experiment_dir(args) / f"seed{seed}" / job
 
 
-def jobs(args: argparse.Namespace) -> list[tuple[int, str]]:
+def jobs(args: CompareConfig) -> list[tuple[int, str]]:
     """(seed, run) pairs, seed-major so that whole seeds finish first; arm C runs inside arm A's run."""
     runs = [a for a in ("A", "B", "D") if a in args.arms or (a == "A" and "C" in args.arms)]
     return [(seed, run) for seed in args.seeds for run in runs]
 
 
-def rler_command(args: argparse.Namespace, seed: int, job: str) -> list[str]:
+def rler_command(args: CompareConfig, seed: int, job: str) -> list[str]:
     cmd = [sys.executable, "-m", "evta.cli", "rler", "--task", args.task, "--seed", str(seed),
            "--reward-schedule", SCHEDULE[job], *common_args(args), "--out", str(run_dir(args, seed, job))]
     if job == "A" and "C" in args.arms:
@@ -88,11 +144,11 @@ def rler_command(args: argparse.Namespace, seed: int, job: str) -> list[str]:
     return cmd
 
 
-def pilot_dir(args: argparse.Namespace, task: str) -> Path:
+def pilot_dir(args: CompareConfig, task: str) -> Path:
     return Path(args.out_dir) / "pilot" / f"{task}-seed{args.pilot_seed}"
 
 
-def pilot_command(args: argparse.Namespace, task: str) -> list[str]:
+def pilot_command(args: CompareConfig, task: str) -> list[str]:
     return [sys.executable, "-m", "evta.cli", "rler", "--task", task, "--seed", str(args.pilot_seed),
             "--reward-schedule", "sparse", "--algo", "grpo", "--rounds", "1", "--episodes-per-round", "1",
             "--group-size", str(args.group_size), "--policy-episodes", str(args.pilot_episodes),
@@ -131,7 +187,7 @@ def load_rounds(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def arm_results(args: argparse.Namespace) -> dict[str, dict[int, dict[str, Any]]]:
+def arm_results(args: CompareConfig) -> dict[str, dict[int, dict[str, Any]]]:
     """``{arm: {seed: {"final": {"id", "ood"}, "curve": [...], "rounds": [...]}}}`` for every finished run."""
     out: dict[str, dict[int, dict[str, Any]]] = {a: {} for a in args.arms}
     for seed in args.seeds:
@@ -209,7 +265,7 @@ def min_pairs_for_holm(comparisons: int = 3, alpha: float = 0.05) -> int:
     return next(n for n in range(1, 64) if p_floor(n) <= alpha / comparisons)
 
 
-def markdown(args: argparse.Namespace, results: dict[str, Any], tests: dict[str, Any], drift: list[dict[str, Any]],
+def markdown(args: CompareConfig, results: dict[str, Any], tests: dict[str, Any], drift: list[dict[str, Any]],
              failed: list[Any]) -> str:
     seeds = sorted({s for per_seed in results.values() for s in per_seed})
     lines = [f"# RLER arms on {args.task} ({args.algo}, {args.rounds} rounds)", "",
@@ -292,13 +348,13 @@ def plot_curves(results: dict[str, Any], path: Path, title: str) -> None:
     fig.savefig(path, dpi=100)
 
 
-def write_summary(args: argparse.Namespace, failed: list[Any], seconds: float) -> dict[str, Any]:
+def write_summary(args: CompareConfig, failed: list[Any], seconds: float) -> dict[str, Any]:
     results = arm_results(args)
     tests = paired_tests(results)
     drift = drift_summary(results, args.rounds)
     out = experiment_dir(args)
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"args": {k: v for k, v in vars(args).items() if k != "background"},
+    summary = {"args": {k: v for k, v in option_values(args).items() if k != "background"},
                "commands": {f"seed{s}/{j}": rler_command(args, s, j) for s, j in jobs(args)},
                "results": results, "paired_tests": tests, "drift": drift,
                "drift_in_any_round": any(r.get("A_drift_present") for r in drift),
@@ -317,7 +373,7 @@ def training_gain(train_success: list[float]) -> dict[str, float]:
     return {"first": first, "last": last, "gain": last - first, "iterations": n}
 
 
-def pilot(args: argparse.Namespace) -> int:
+def pilot(args: CompareConfig) -> int:
     commands = {task: pilot_command(args, task) for task in args.pilot_tasks}
     failed = run_all(commands, args.parallel)
     rows = []
@@ -343,56 +399,21 @@ def pilot(args: argparse.Namespace) -> int:
     out = Path(args.out_dir) / "pilot"
     out.mkdir(parents=True, exist_ok=True)
     (out / "pilot.md").write_text(text)
-    write_json(out / "pilot.json", {"args": vars(args), "commands": commands, "tasks": rows})
+    write_json(out / "pilot.json", {"args": option_values(args), "commands": commands, "tasks": rows})
     print(text)
     return 1 if failed else 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     epilog="arguments after -- go to every evta rler command")
-    parser.add_argument("--task", help="MetaWorld task (required unless --pilot; choose it with the pilot)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
-    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--algo", default="grpo", choices=["iql", "grpo"])
-    parser.add_argument("--policy-episodes", type=int, default=128, help="GRPO interaction episodes per round")
-    parser.add_argument("--episodes-per-round", type=int, default=48,
-                        help="collected rollouts per round (GRPO: round 0 only; later rounds train on GRPO's)")
-    parser.add_argument("--collect-group-size", type=int, default=8, help="collected rollouts per layout")
-    parser.add_argument("--group-size", type=int, default=8, help="GRPO's and the held-out rollouts per layout")
-    parser.add_argument("--heldout-episodes", type=int, default=48, help="held-out rollouts per round's policy")
-    parser.add_argument("--sigma", type=float, default=0.2, help="exploration std (collection, held-out, GRPO)")
-    parser.add_argument("--eval-episodes", type=int, default=100, help="evaluation episodes per split and policy")
-    parser.add_argument("--reward-epochs", type=int, default=30,
-                        help="reward-model epochs per round (TD on 48 rollouts: 5 epochs are ~75 steps, short of "
-                             "converged)")
-    parser.add_argument("--reward-data", default="new", choices=["new", "all"])
-    parser.add_argument("--iql-steps", type=int, default=2000)
-    parser.add_argument("--iql-beta", type=float, default=0.3)
-    parser.add_argument("--obs", default="privileged",
-                        help="reward-model observation set (default: the simulator state, as the RL table's main cells)")
-    parser.add_argument("--ood", default="shift-x:0.1")
-    parser.add_argument("--parallel", type=int, default=2, help="runs at once (one process each)")
-    parser.add_argument("--out-dir", default=str(DEFAULT_OUT))
-    parser.add_argument("--pilot", action="store_true", help="run the sparse-GRPO task pilot instead")
-    parser.add_argument("--pilot-tasks", nargs="+", default=["hammer-v3", "coffee-push-v3", "plate-slide-v3"])
-    parser.add_argument("--pilot-episodes", type=int, default=256)
-    parser.add_argument("--pilot-eval-episodes", type=int, default=30)
-    parser.add_argument("--pilot-seed", type=int, default=0)
-    parser.add_argument("--background", action="store_true", help="rerun this command under nohup and return")
-    return parser
+def build_parser() -> ConfigParser:
+    """The command line: :class:`CompareConfig`'s options; ``parse_args`` gives a :class:`CompareConfig`."""
+    return ConfigParser(CompareConfig, __doc__, epilog="arguments after -- go to every evta rler command")
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     own, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
-    parser = build_parser()
-    args = parser.parse_args(own)
-    if not args.pilot and not args.task:
-        parser.error("--task is required (run --pilot first to choose one)")
+    args = build_parser().parse_args(own)
     args.rler_args = extra
-    args.arms = [a for a in ARMS if a in args.arms]
     if args.background:
         log_path = Path(args.out_dir) / ("pilot.log" if args.pilot else f"{args.task}-{args.algo}.log")
         log_path.parent.mkdir(parents=True, exist_ok=True)
