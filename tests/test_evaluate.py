@@ -258,7 +258,7 @@ def test_method_comparison_and_json_round_trip(tmp_path):
     assert "| *ref* | *0.10* | — |" in custom and "comparable" not in custom
 
     measured["mc"]["average"]["vroc"] = float("nan")
-    path = report.write_json(measured, tmp_path / "results.json")
+    path = report.write_json(tmp_path / "results.json", measured)
     assert "NaN" not in path.read_text()  # strict JSON: NaN becomes null
     back = report.load_results(path)
     assert back["mc"]["average"]["vroc"] is None

@@ -165,19 +165,33 @@ def print_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[Column] | N
 
 
 def jsonable(value: Any) -> Any:
-    """``value`` with dataclasses, paths, tuples and sets made JSON types, anything else its ``str`` (for a
-    result's ``config``)."""
+    """``value`` as strict JSON types: dataclasses, mappings, sequences, sets and NumPy arrays and scalars made
+    Python values, NaN and infinities ``None``, paths their string, anything else its ``str`` (a torch dtype,
+    a device: their names)."""
+    import math
+
+    import numpy as np
+
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return jsonable(dataclasses.asdict(value))
     if isinstance(value, Mapping):
         return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple, set, frozenset)):
         return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        number = float(value)
+        return number if math.isfinite(number) else None
     if isinstance(value, os.PathLike):
         return os.fspath(value)
-    if value is None or isinstance(value, (str, int, float, bool)):
+    if value is None or isinstance(value, str):
         return value
-    return str(value)  # a torch dtype, a device: their names
+    return str(value)
 
 
 def make_result(name: str, *, kind: str = "benchmark", config: Any = None,

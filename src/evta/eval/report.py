@@ -31,7 +31,9 @@ from typing import Any
 
 import numpy as np
 
+from evta import results as results_io
 from evta.eval.metrics import MSE_PARTS
+from evta.results import jsonable
 
 # (key, column header, better): the order of every table
 METRICS: tuple[tuple[str, str, str], ...] = (
@@ -85,29 +87,9 @@ def _digits(key: str, digits: int) -> int:
     return max(digits, 3) if key == "residual" else digits  # the residual lives near zero
 
 
-def jsonable(obj: Any) -> Any:
-    """Replace NaN/inf by ``None`` and numpy scalars/arrays by Python values (strict JSON)."""
-    if isinstance(obj, Mapping):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
-def write_json(results_by_method: Mapping[str, Any], path: str | os.PathLike) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(jsonable(results_by_method), indent=1, allow_nan=False) + "\n")
-    return path
+def write_json(path: str | os.PathLike, results_by_method: Mapping[str, Any]) -> Path:
+    """``results.json`` (method -> results) as strict JSON, written atomically."""
+    return results_io.write_json(path, jsonable(results_by_method))
 
 
 def load_results(path: str | os.PathLike) -> dict[str, Any]:
@@ -510,7 +492,7 @@ def write_all(results_by_method: Mapping[str, Mapping[str, Any]], out_dir: str |
     ``p̂``) and the PNG plots in ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    written = {"json": write_json(results_by_method, out_dir / "results.json")}
+    written = {"json": write_json(out_dir / "results.json", results_by_method)}
     md = out_dir / "results.md"
     breakdown = terminal_breakdown_markdown(results_by_method)
     md.write_text("# Reward quality\n\n" + results_table_markdown(results_by_method)

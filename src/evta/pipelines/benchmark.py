@@ -534,9 +534,9 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | os.PathLike, command: str = "
                 f"{k}={report.format_value(avg.get(k), digits=3)}" for k in ("voc", "vroc", "mse", "tau_a")))
             del model
     results_by_method = combine_seeds(per_seed, cfg)
-    report.write_json(results_by_method, out / "results.json")
+    report.write_json(out / "results.json", results_by_method)
     for seed, res in per_seed.items():
-        report.write_json(res, out / "runs" / f"seed{seed}" / "results.json")
+        report.write_json(out / "runs" / f"seed{seed}" / "results.json", res)
     info = {"config": cfg.to_dict(), "command": command, "balance": {str(s): b for s, b in balance.items()},
             "selection": {str(s): v for s, v in selected.items()},
             "split_seeds": {str(s): {k: split_seed(s, k) for k in SPLITS} for s in cfg.seeds},
