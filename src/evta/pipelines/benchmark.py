@@ -135,7 +135,7 @@ CROSS_SPLIT, CROSS_OFFSET = "eval_cross_demos", 4
 TRAIN_OPTIONS = ("epochs", "threads", "window", "stride", "val_fraction", "val_split", "lr", "ema_every", "batch_size",
                  "chunk", "anchor_every", "terminal_weight", "context", "long_windows", "shift_pixels",
                  "weight_average", "precision", "patience", "patience_steps", "min_steps", "d_model", "n_layers",
-                 "conv_channels", "text_encoder", "obs_set", "cache_episodes")
+                 "conv_channels", "image_encoder", "text_encoder", "obs_set", "cache_episodes")
 
 
 def _benchmark_training() -> TrainConfig:
