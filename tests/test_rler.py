@@ -376,6 +376,41 @@ def test_arms_share_start_layouts_and_noise(arms: Path) -> None:
     assert sparse["r1.policy"]["episodes"] == 8
 
 
+def test_given_reward_arm_runs_the_loops_rounds_on_the_fixed_model(arms: Path, tmp_path: Path) -> None:
+    """Arm C′: the fixed model of arm A's run under the loop's rounds, exploration resets and optimiser restarts:
+    the same start, layouts and noise as A, no reward training, that model on both sides of every round."""
+    base = arms / "push-v3-grpo/seed3"
+    fixed = base / "A/fixed/reward/model"
+    out = tmp_path / "Cp"
+    run_rler(RLERConfig(out=str(out), **GRPO_TINY, reward_schedule="given", reward_model=str(fixed)))
+    state = json.loads((out / "state.json").read_text())["steps"]
+    for k in (0, 1):
+        assert state[f"r{k}.reward"]["given"] == str(fixed) and state[f"r{k}.reward"]["train_steps"] == 0
+        assert not (out / f"rounds/{k}/reward").exists()
+    assert state["r1.reward"]["heldout_before"] == state["r1.reward"]["heldout_after"]  # one model both sides
+    p0 = _weights(base / "A/policies/p0/policy.safetensors")
+    assert all(np.array_equal(p0[k], v) for k, v in _weights(out / "policies/p0/policy.safetensors").items())
+    a_rounds = [p["seed"] for p in _prov(base / "A") if p["source"] == "grpo"]
+    assert [p["seed"] for p in _prov(out) if p["source"] == "grpo"] == a_rounds
+    # round 0's GRPO read the fixed model's reward: its scores of the held-out rollouts are that model's
+    from evta.eval.quality import reward_quality
+    from evta.models.factory import load_model
+
+    store = open_store(out / "store")
+    held = [store[i] for i, p in enumerate(_prov(out)) if p["source"] == "heldout" and p["round"] == 0]
+    assert state["r0.reward"]["heldout_after"]["mse"] == pytest.approx(reward_quality(held, load_model(fixed))["mse"])
+
+
+def test_given_reward_needs_its_model_and_only_that_schedule_takes_one(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="--reward-model DIR goes with --reward-schedule given"):
+        RLERConfig(out="x", **{**TINY, "reward_schedule": "given"})
+    with pytest.raises(ValueError, match="--reward-model DIR goes with --reward-schedule given"):
+        RLERConfig(out="x", **{**TINY, "reward_schedule": "evolve", "reward_model": str(tmp_path)})
+    with pytest.raises(FileNotFoundError, match="no reward model there"):
+        RLERConfig(out="x", **{k: v for k, v in TINY.items() if k != "baseline"}, reward_schedule="given",
+                   reward_model=str(tmp_path))
+
+
 def test_grpo_round_rerun_after_kill_duplicates_nothing(arms: Path, tmp_path: Path) -> None:
     """A kill during round 1's GRPO leaves its rollouts stored and the step unfinished: the rerun redoes the
     step, stores no rollout twice and ends where the uninterrupted run ended."""

@@ -24,8 +24,11 @@ The loop (policy ``π_0`` = few-shot BC from expert demos; round ``k = 0 … R�
    scored on ``π_k``'s evaluation rollouts instead.
 
 ``--reward-schedule`` picks the reward the rounds optimise: ``evolve`` (RLER, the loop above), ``frozen``
-(``M_0``, trained in round 0, held fixed for every round; the drift is still measured) or ``sparse`` (1
-at success, no model). Every schedule runs the same steps with the same seeds, so runs that differ only
+(``M_0``, trained in round 0, held fixed for every round; the drift is still measured), ``given`` (the
+model ``--reward-model DIR`` for every round, trained nowhere in this run: with an evolving run's
+``fixed/reward/model`` it is the fixed reward under the loop's rounds, exploration resets and optimiser
+restarts, so that it differs from the evolving loop in the reward alone) or ``sparse`` (1 at success, no
+model). Every schedule runs the same steps with the same seeds, so runs that differ only
 in the schedule share their start policy, collection, GRPO layouts and exploration noise.
 
 The fixed baseline (the paper's matched comparison, appendix "real-world evaluation"): one reward model
@@ -78,7 +81,7 @@ STATE_FORMAT = "evta-rler-state"
 STATE_VERSION = 1
 ROLLOUT, HELDOUT, GRPO_ROLLOUT = "rollout", "heldout", "grpo"
 EVAL_ID, EVAL_OOD = "eval-id", "eval-ood"
-SCHEDULES = ("evolve", "frozen", "sparse")
+SCHEDULES = ("evolve", "frozen", "given", "sparse")
 HELDOUT_SEED = 3_000_000  # held-out layouts: apart from evaluation (10 000 …) and GRPO (1 000 000 …) seeds
 COLLECT_SEED = 4_000_000  # grouped collection layouts
 DRIFT_MSE = 0.03
@@ -145,8 +148,11 @@ class RLERConfig:
     """How each round's reward model is trained (the options named above; the rest are TrainConfig's defaults,
     the observation set is ``obs``, and each round sets its seed, epochs and output directory)."""
     reward_schedule: str = opt("evolve", "the reward the rounds optimise: evolve (RLER: adapted every round), "
-                                         "frozen (round 0's model for every round) or sparse (1 at success, no "
-                                         "model)", choices=SCHEDULES)
+                                         "frozen (round 0's model for every round), given (--reward-model for "
+                                         "every round) or sparse (1 at success, no model)", choices=SCHEDULES)
+    reward_model: str | None = opt(None, "the reward model every round optimises with --reward-schedule given, e.g. "
+                                         "an evolving run's fixed/reward/model (the fixed reward under the loop's "
+                                         "rounds)", metavar="DIR")
     sigma: float | None = opt(None, "exploration standard deviation of collection, held-out rollouts and GRPO/PPO; "
                                     "every round starts exploring at it; evaluation is deterministic (default: "
                                     "the policy's own, about 0.1 for the BC start)")
@@ -197,6 +203,10 @@ class RLERConfig:
         if self.heldout_episodes < 0 or self.heldout_episodes % self.group_size:
             raise ValueError(f"--heldout-episodes {self.heldout_episodes} must be a multiple of --group-size "
                              f"{self.group_size} (whole groups per layout)")
+        if (self.reward_schedule == "given") != (self.reward_model is not None):
+            raise ValueError("--reward-model DIR goes with --reward-schedule given, and that schedule needs it")
+        if self.reward_model is not None and not (Path(self.reward_model) / "config.json").exists():
+            raise FileNotFoundError(f"--reward-model {self.reward_model}: no reward model there (no config.json)")
         if self.baseline == "fixed" and self.reward_schedule != "evolve":
             raise ValueError("--baseline fixed is matched to the evolving loop's reward training: use it with "
                              f"--reward-schedule evolve, not {self.reward_schedule}")
@@ -377,7 +387,9 @@ class RLERRun:
         return GaussianPolicy.from_pretrained(self.policy_dir(k))
 
     def reward_model_dir(self, k: int | str) -> Path:
-        """Where ``M_k`` is (``frozen``: round 0's model for every round)."""
+        """Where ``M_k`` is (``frozen``: round 0's model for every round; ``given``: ``--reward-model``)."""
+        if self.cfg.reward_schedule == "given" and isinstance(k, int):
+            return Path(self.cfg.reward_model)
         if self.cfg.reward_schedule == "frozen" and isinstance(k, int):
             k = 0
         return self.reward_dir(k) / "model"
@@ -529,6 +541,9 @@ class RLERRun:
         if self.cfg.reward_schedule == "frozen" and k > 0:
             model = previous
             out.update(train_episodes=0, train_steps=0, frozen=True)
+        elif self.cfg.reward_schedule == "given":
+            model = self.load_reward(k)
+            out.update(train_episodes=0, train_steps=0, given=str(self.cfg.reward_model))
         else:
             ids = self.reward_ids(k, self.cfg.reward_data)
             model = self._train_reward(ids, self.reward_dir(k), previous, self.cfg.seed * 1000 + k,
@@ -798,6 +813,7 @@ def write_report(run: RLERRun) -> dict[str, Any]:
     reward = {"evolve": f"{cfg.reward_method} on {cfg.obs}, adapted on {cfg.reward_data} data, {cfg.reward_epochs} "
                         "epochs per round",
               "frozen": f"{cfg.reward_method} on {cfg.obs}, round 0's model for every round",
+              "given": f"the model {cfg.reward_model} for every round",
               "sparse": "sparse (1 at success)"}[cfg.reward_schedule]
     lines = [f"# RLER on {cfg.task} (seed {cfg.seed}, reward schedule {cfg.reward_schedule})", "",
              f"{cfg.rounds} rounds, policy: {run.algorithm.describe()} ({data['round_budget']} "
