@@ -437,14 +437,24 @@ def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
 
     driver = _driver()
     args = driver.build_parser().parse_args(DRIVER_ARGS + ["--out-dir", str(arms)])
-    args.rler_args, args.arms = DRIVER_EXTRA, list(driver.ARMS)
+    args.rler_args, args.arms = DRIVER_EXTRA, ["A", "B", "C", "D"]
     # the driver's commands are exactly the runs above (a rerun of the driver resumes them)
     for arm, extra in ARM_RUNS.items():
         cmd = driver.rler_command(args, 3, arm)
         cfg = config_from_args(build_parser(only="rler").parse_args(cmd[3:]))
         assert cfg.key() == RLERConfig(out="x", **{**GRPO_TINY, **extra}).key()
         assert cfg.baseline == extra.get("baseline", "none")
-    assert [job for _, job in driver.jobs(args)] == ["A", "B", "D"]
+    assert [job for _, job in driver.jobs(args)] == ["A", "B", "D"] and driver.jobs(args, after_a=True) == []
+    # arm C′ runs after A, on the model of A's fixed baseline
+    every = driver.build_parser().parse_args(DRIVER_ARGS + ["--out-dir", str(arms)])
+    every.rler_args = DRIVER_EXTRA
+    assert every.arms == list(driver.ARMS) and driver.jobs(every, after_a=True) == [(3, "Cp")]
+    cfg = config_from_args(build_parser(only="rler").parse_args(driver.rler_command(every, 3, "Cp")[3:]))
+    fixed = arms / "push-v3-grpo/seed3/A/fixed/reward/model"
+    assert (cfg.reward_schedule, cfg.reward_model) == ("given", str(fixed))
+    assert cfg.key() == RLERConfig(out="x", **GRPO_TINY, reward_schedule="given", reward_model=str(fixed)).key()
+    every.arms = ["A", "Cp"]  # C′ needs C's model even when C itself is not asked for
+    assert driver.rler_command(every, 3, "A")[-2:] == ["--baseline", "fixed"]
     summary = driver.write_summary(args, [], 1.0)
     assert set(summary["results"]) == set("ABCD") and all(3 in r for r in summary["results"].values())
     for split in ("id", "ood", "mean"):

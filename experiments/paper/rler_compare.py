@@ -11,13 +11,16 @@ noise, the same held-out and evaluation episodes, and the same interaction budge
 * ``B`` frozen: round 0's reward model held fixed for the whole budget (``--reward-schedule frozen``);
 * ``C`` matched fixed: one model trained on arm A's pooled reward data with arm A's total optimizer
   steps, then the start policy optimised once with the whole budget (``--baseline fixed`` of arm A's run);
+* ``Cp`` (C′) the fixed reward under the loop's rounds: C's model for every round, with A's rounds,
+  exploration resets and optimiser restarts (``--reward-schedule given --reward-model A/fixed/reward/model``),
+  so that A − C′ differs in the evolving reward alone; it runs once arm A's run (with C) has finished;
 * ``D`` sparse: 1 at success, no model (``--reward-schedule sparse``).
 
-Each (seed, arm) is one ``evta rler`` run in ``OUT/<task>-<algo>/seed<S>/<A|B|D>`` (C lives in A's
+Each (seed, arm) is one ``evta rler`` run in ``OUT/<task>-<algo>/seed<S>/<A|B|Cp|D>`` (C lives in A's
 directory); a rerun of this command resumes every unfinished run and skips finished ones, so it can be
 stopped at any time. After each run finishes, the summary is rewritten: ``OUT/<task>-<algo>/summary.json``,
 ``summary.md`` and ``curves.png`` (success of every arm along the budget, mean over seeds). Paired tests
-(``evta.eval.stats.compare_arms``: sign-flip test over seeds, Holm-adjusted over the family A−B, A−C, A−D,
+(``evta.eval.stats.compare_arms``: sign-flip test over seeds, Holm-adjusted over the family A−B, A−C, A−C′, A−D,
 Student-t interval) are on the final policies' success, per split.
 
 ``--pilot`` instead runs a short sparse-reward GRPO round on each ``--pilot-tasks`` task and reports the
@@ -47,10 +50,11 @@ from _paper_options import ConfigParser, PaperOptions, option_values  # noqa: E4
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = ROOT / "bench" / "out" / "rler_arms"
-ARMS = ("A", "B", "C", "D")
+ARMS = ("A", "B", "C", "Cp", "D")
 ARM_NAMES = {"A": "RLER (evolving reward)", "B": "round-0 reward, frozen", "C": "matched fixed reward",
-             "D": "sparse reward"}
-SCHEDULE = {"A": "evolve", "B": "frozen", "D": "sparse"}
+             "Cp": "fixed reward, the loop's rounds", "D": "sparse reward"}
+SCHEDULE = {"A": "evolve", "B": "frozen", "Cp": "given", "D": "sparse"}
+AFTER_A = ("Cp",)  # arms that read arm A's finished run
 PILOT_GAIN = 0.15
 
 
@@ -63,7 +67,7 @@ class CompareConfig:
                                help="MetaWorld task (default: none; required unless --pilot: choose it with the pilot)")
     seeds: list[int] = same_as(PaperOptions, "seeds")
     arms: list[str] = opt(list(ARMS), "arms to run, " + "; ".join(f"{a}: {n}" for a, n in ARM_NAMES.items())
-                          + " (C runs inside A's run)", nargs="+", choices=ARMS)
+                          + " (C runs inside A's run; Cp after it, on C's model)", nargs="+", choices=ARMS)
     rounds: int = same_as(RLERConfig, "rounds", default=3)
     algo: str = same_as(RLERConfig, "algo", default="grpo", choices=["iql", "grpo"],
                         help="policy optimiser: iql (offline, on the collected rollouts) or grpo (online)")
@@ -130,17 +134,27 @@ def run_dir(args: CompareConfig, seed: int, job: str) -> Path:
     return experiment_dir(args) / f"seed{seed}" / job
 
 
-def jobs(args: CompareConfig) -> list[tuple[int, str]]:
-    """(seed, run) pairs, seed-major so that whole seeds finish first; arm C runs inside arm A's run."""
-    runs = [a for a in ("A", "B", "D") if a in args.arms or (a == "A" and "C" in args.arms)]
+def needs_c(args: CompareConfig) -> bool:
+    """Arm A's run also trains the fixed baseline C: for C itself, or for the arms that optimise C's model."""
+    return "C" in args.arms or any(a in args.arms for a in AFTER_A)
+
+
+def jobs(args: CompareConfig, after_a: bool = False) -> list[tuple[int, str]]:
+    """(seed, run) pairs, seed-major so that whole seeds finish first; arm C runs inside arm A's run. With
+    ``after_a``: the arms that read arm A's finished run (C′), run after the others."""
+    if after_a:
+        return [(seed, arm) for seed in args.seeds for arm in AFTER_A if arm in args.arms]
+    runs = [a for a in ("A", "B", "D") if a in args.arms or (a == "A" and needs_c(args))]
     return [(seed, run) for seed in args.seeds for run in runs]
 
 
 def rler_command(args: CompareConfig, seed: int, job: str) -> list[str]:
     cmd = [sys.executable, "-m", "evta.cli", "rler", "--task", args.task, "--seed", str(seed),
            "--reward-schedule", SCHEDULE[job], *common_args(args), "--out", str(run_dir(args, seed, job))]
-    if job == "A" and "C" in args.arms:
+    if job == "A" and needs_c(args):
         cmd += ["--baseline", "fixed"]
+    if SCHEDULE[job] == "given":
+        cmd += ["--reward-model", str(run_dir(args, seed, "A") / "fixed" / "reward" / "model")]
     return cmd
 
 
@@ -428,6 +442,8 @@ def main(argv: list[str] | None = None) -> int:
     start = time.time()
     commands = {key: rler_command(args, *key) for key in jobs(args)}
     failed = run_all(commands, args.parallel, on_done=lambda: write_summary(args, [], time.time() - start))
+    later = {key: rler_command(args, *key) for key in jobs(args, after_a=True) if (key[0], "A") not in failed}
+    failed += run_all(later, args.parallel, on_done=lambda: write_summary(args, [], time.time() - start))
     summary = write_summary(args, failed, time.time() - start)
     print((experiment_dir(args) / "summary.md").read_text())
     return 1 if failed or not summary["results"].get("A") else 0
