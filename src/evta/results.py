@@ -92,14 +92,15 @@ def _cpu_name() -> str:
     return platform.processor()
 
 
-def write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON to ``path`` (its folder made), atomically: a crash leaves the old file or
-    the new one. NumPy scalars are written as floats."""
+def write_json(path: str | os.PathLike, obj: Any, indent: int = 1, sort_keys: bool = False,
+               default: Any = float) -> Path:
+    """Write ``obj`` as indented JSON with a final newline to ``path`` (its folder made), atomically: a crash
+    leaves the old file or the new one. ``default`` converts what JSON has no type for (NumPy scalars: float)."""
     from evta.data.store import write_atomic
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(path, (json.dumps(obj, indent=1, default=float) + "\n").encode())
+    write_atomic(path, (json.dumps(obj, indent=indent, sort_keys=sort_keys, default=default) + "\n").encode())
     return path
 
 

@@ -44,6 +44,7 @@ from torch import nn
 from evta.data.episode import Episode
 from evta.data.schema import IMAGE
 from evta.models.base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
+from evta.results import write_json
 
 PAPER_PROMPT = (
     "You are a reward model for robotic manipulation. Given the task instruction and the ordered history of "
@@ -669,7 +670,7 @@ class Qwen3VLRewardModel(SuccessModel):
         if include_target:
             tensors.update({f"{TARGET}.{k}": v for k, v in self.trainable_state(TARGET).items()})
         write_atomic(directory / WEIGHTS_NAME, save(tensors, metadata={"evta": json.dumps(header)}))
-        write_atomic(directory / CONFIG_NAME, (json.dumps(header, indent=2) + "\n").encode())
+        write_json(directory / CONFIG_NAME, header, indent=2)
         return directory
 
     @classmethod

@@ -24,7 +24,6 @@ weights into it (names and shapes are checked against the base model) and writes
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import pickle
 import zipfile
@@ -33,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from evta.models.base import CheckpointError
+from evta.results import write_json
 
 __all__ = ["convert_release", "read_release_checkpoint", "release_protocol", "release_weights",
            "is_release_checkpoint"]
@@ -155,7 +155,6 @@ def convert_release(path: str | os.PathLike, out_dir: str | os.PathLike, *, came
     the height and width ``evta rl`` renders at: the release style gives the processor images at their
     own size.
     """
-    from evta.data.store import write_atomic
     from evta.models.qwen3vl import ONLINE, TARGET, Qwen3VLRewardConfig, Qwen3VLRewardModel
 
     path = Path(path)
@@ -192,5 +191,5 @@ def convert_release(path: str | os.PathLike, out_dir: str | os.PathLike, *, came
               **{k: checkpoint.get(k) for k in ("checkpoint_schema_version", "current_epoch", "global_step",
                                                 "supervision")},
               "protocol": {k: v for k, v in protocol.items() if k != "prompt"}}
-    write_atomic(out / SOURCE_NAME, (json.dumps(source, indent=2, default=str) + "\n").encode())
+    write_json(out / SOURCE_NAME, source, indent=2, default=str)
     return out

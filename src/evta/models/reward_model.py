@@ -30,6 +30,7 @@ from evta.data.schema import KINDS, PIXEL_KINDS, Feature, ObservationSchema, Sch
 from evta.models.base import CheckpointError, SuccessModel, check_protocol, read_safetensors_checkpoint
 from evta.models.encoders import check_encoder_name, make_encoder, register_encoder
 from evta.models.text import TEXT_DIMS, embed_texts
+from evta.results import write_json
 
 CHECKPOINT_FORMAT = "evta-reward-model"
 CHECKPOINT_VERSION = 1
@@ -349,7 +350,7 @@ class RewardModel(SuccessModel):
                   "config": self.config.to_dict()}
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         write_atomic(directory / WEIGHTS_NAME, save(tensors, metadata={"evta": json.dumps(header)}))
-        write_atomic(directory / CONFIG_NAME, (json.dumps(header, indent=2) + "\n").encode())
+        write_json(directory / CONFIG_NAME, header, indent=2)
         return directory
 
     @classmethod

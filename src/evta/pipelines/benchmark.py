@@ -56,6 +56,7 @@ from evta.eval.evaluate import evaluate
 from evta.eval.report import PAPER_METAWORLD, _num
 from evta.models.reward_model import CONV_CHANNELS, RewardModel
 from evta.parallel import run_jobs
+from evta.results import write_json
 from evta.training.augment import augment_store
 from evta.training.config import TrainConfig
 from evta.training.objectives import OBJECTIVES, get_objective
@@ -272,7 +273,7 @@ class Timings:
             self.data = {**self.data, **json.loads(self.path.read_text())}
         self.data[key] = round(float(seconds), 2)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(self.path, (json.dumps(self.data, indent=1, sort_keys=True) + "\n").encode())
+        write_json(self.path, self.data, sort_keys=True)
 
 
 def _log(message: str) -> None:

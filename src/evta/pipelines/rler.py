@@ -66,6 +66,7 @@ from evta.envs.metaworld import make_env
 from evta.envs.policies import rollout
 from evta.eval.quality import reward_quality
 from evta.models.factory import load_model
+from evta.results import write_json
 from evta.rl.algorithms import Algorithm, Budget, Callbacks, get_algorithm, names
 from evta.rl.bc import BCConfig, bc_policy
 from evta.rl.grpo import sample_episode
@@ -341,7 +342,7 @@ class RLERRun:
 
     def _finish(self, step: str, result: dict[str, Any]) -> None:
         self.state["steps"][step] = {**result, "finished": time.time()}
-        write_atomic(self.state_path, (json.dumps(self.state, indent=2, default=float) + "\n").encode())
+        write_json(self.state_path, self.state, indent=2)
         if self.cfg.stop_after == step:
             raise StopRequested(f"stopped after step {step} (--stop-after)")
 
@@ -808,7 +809,7 @@ def _yes(value: bool | None) -> str:
 def write_report(run: RLERRun) -> dict[str, Any]:
     data = summary(run)
     out = run.out
-    write_atomic(out / "rounds.json", (json.dumps(data, indent=2, default=float) + "\n").encode())
+    write_json(out / "rounds.json", data, indent=2)
     cfg = run.cfg
     reward = {"evolve": f"{cfg.reward_method} on {cfg.obs}, adapted on {cfg.reward_data} data, {cfg.reward_epochs} "
                         "epochs per round",

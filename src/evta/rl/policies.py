@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from evta.results import write_json
+
 POLICY_FORMAT = "evta-policy"
 POLICY_VERSION = 1
 
@@ -117,7 +119,7 @@ class GaussianPolicy(nn.Module):
                   **(extra or {})}
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         write_atomic(directory / "policy.safetensors", save(tensors, metadata={"evta": json.dumps(header)}))
-        write_atomic(directory / "policy.json", (json.dumps(header, indent=2) + "\n").encode())
+        write_json(directory / "policy.json", header, indent=2)
         return directory
 
     @classmethod

@@ -28,8 +28,8 @@ import numpy as np
 
 from evta.config import opt, required
 from evta.data.observations import OBS_SETS, check_obs_set
-from evta.data.store import write_atomic
 from evta.envs.metaworld import make_env
+from evta.results import write_json
 from evta.rl.algorithms import Algorithm, Budget, Callbacks, get_algorithm, names
 from evta.rl.bc import BCConfig, bc_policy
 from evta.rl.policies import GaussianPolicy, evaluate_policy
@@ -130,7 +130,7 @@ def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, A
         env.close()
     meta = {"key": key, "train": info, "eval": {k: v for k, v in result.items() if k != "outcomes"}}
     policy.save_pretrained(bc_dir, extra={"bc": key})
-    write_atomic(meta_path, (json.dumps(meta, indent=2) + "\n").encode())
+    write_json(meta_path, meta, indent=2)
     return policy, meta
 
 
@@ -194,8 +194,8 @@ def run_cell(cfg: CellConfig, algorithm: Algorithm | None = None) -> dict[str, A
                "eval_layouts": cfg.eval_layouts, "eval_distinct_layouts": final_eval["layouts"],
                "bc": bc_meta, "curve": curve, "cell": dataclasses.asdict(cfg), "seconds": time.time() - start}
     final.save_pretrained(out / "policy", extra={"cell": dataclasses.asdict(cfg)})
-    write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2, default=float) + "\n").encode())
-    write_atomic(out / "curve.json", (json.dumps(curve, indent=2) + "\n").encode())
+    write_json(out / "metrics.json", metrics, indent=2)
+    write_json(out / "curve.json", curve, indent=2)
     plot_curves({f"{cfg.reward}/{cfg.algo}": curve}, out / "curve.png", title=f"{cfg.task} seed {cfg.seed}",
                 x_key=algorithm.progress_key)
     return metrics

@@ -45,7 +45,6 @@ Encoders (``--encoder``):
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -56,7 +55,8 @@ import numpy as np
 from evta.config import opt, required
 from evta.data.episode import Episode
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, check_obs_set, select_observations
-from evta.data.store import EpisodeStore, copy_with_targets, open_store, write_atomic
+from evta.data.store import EpisodeStore, copy_with_targets, open_store
+from evta.results import write_json
 
 __all__ = ["TrajectoryEncoder", "PixelEncoder", "HFVisionEncoder", "ENCODERS", "register_encoder",
            "get_encoder", "soft_targets", "augment_store", "AugmentConfig"]
@@ -366,7 +366,7 @@ def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,
     }
     out_path = Path(report_path) if report_path else dst / "augment-report.json"
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(out_path, (json.dumps(report, indent=1) + "\n").encode())
+    write_json(out_path, report)
     report["report_path"] = str(out_path)
     return report
 

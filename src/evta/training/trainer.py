@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,10 +24,11 @@ import torch
 from torch import nn
 
 from evta.data.episode import Episode
-from evta.data.store import EpisodeStore, write_atomic
+from evta.data.store import EpisodeStore
 from evta.models.base import SuccessModel
 from evta.models.memory import plan_training_memory, with_oom_advice
 from evta.progress import set_postfix
+from evta.results import write_json
 from evta.training.averaging import WeightAverage
 from evta.training.batching import (
     Batch,
@@ -339,6 +339,6 @@ class Trainer:
                               "epoch_cap": self.epoch_cap}
         if self.out is not None and not stopped and self.main:
             model.save_pretrained(self.out / "model")
-            write_atomic(self.out / "train_log.json", (json.dumps(model.training_log, indent=2) + "\n").encode())
+            write_json(self.out / "train_log.json", model.training_log, indent=2)
         self.accelerator.wait_for_everyone()
         return model
