@@ -180,7 +180,7 @@ def test_cli_help_lists_the_options() -> None:
     assert cfg.obs == "cameras+proprio"  # the default observation set; the policy reads the state either way
 
 
-def test_every_config_field_is_a_flag_and_parses_to_the_config() -> None:
+def test_every_config_field_is_a_flag_and_parses_to_the_config(tmp_path: Path) -> None:
     import argparse
 
     from evta.cli.rler import add_arguments, config_from_args
@@ -192,9 +192,10 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config() -> None:
     values = dict(task="reach-v3", out="o", rounds=3, episodes_per_round=12, algo="grpo", reward_data="all",
                   policy_data="new", seed=5, obs="cameras", cameras=("corner",), size=32, max_steps=80, num_demos=2,
                   bc_epochs=7, eval_episodes=4, ood="layouts:3", reward_method="mc", reward_epochs=2, reward_lr=1e-3,
-                  window=3, stride=1, text_encoder="minilm", d_model=32, n_layers=1, reward_schedule="frozen",
-                  sigma=0.2, heldout_episodes=8, group_size=4, collect_group_size=3, iql_steps=10, iql_batch=16,
+                  window=3, stride=1, text_encoder="minilm", d_model=32, n_layers=1, reward_schedule="given",
+                  reward_model=str(tmp_path), sigma=0.2, heldout_episodes=8, group_size=4, collect_group_size=3, iql_steps=10, iql_batch=16,
                   iql_beta=1.0, policy_episodes=8, policy_lr=1e-4, threads=2, baseline="none", stop_after="r1.policy")
+    (tmp_path / "config.json").write_text("{}")  # where --reward-model looks for a model
     assert set(values) == {f.name for _, f, _, _ in option_fields(RLERConfig)}  # the reward training's too
     argv = []
     for name, value in values.items():
