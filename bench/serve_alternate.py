@@ -24,7 +24,7 @@ default) over the rounds both finished: mean difference of online req/s and of e
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import shlex
 import statistics
 import subprocess
@@ -33,8 +33,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from evta.config import opt, required
 from evta.eval.stats import paired_comparison
-from evta.results import Column, fmt, load_average, print_table, read_result, write_result
+from evta.results import Column, fmt, load_average, parse_config, print_table, read_result, write_result
 
 BENCH_SERVE = Path(__file__).resolve().parent / "bench_serve.py"
 
@@ -147,47 +148,51 @@ def print_summary(summary: dict[str, Any], rows: list[dict[str, Any]]) -> None:
         print_table(paired, columns, title="", markdown=True)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--arm", action="append", default=[], metavar="NAME=SRC",
-                        help="a server version: a name and the src folder it runs from (two or more)")
-    parser.add_argument("--rounds", type=int, default=4, help="rounds; each runs every arm once")
-    parser.add_argument("--out-dir", type=Path, required=True, help="where each run's JSON and log are kept")
-    parser.add_argument("--reference", help="the arm the others are compared with (default: the last one)")
-    parser.add_argument("--bench-args", default="--hostile 0",
-                        help="arguments passed to every bench_serve run (one string; default %(default)r)")
-    parser.add_argument("--idle-below", type=float, default=0.3,
-                        help="wait before each run until the 1-minute load average is below this")
-    parser.add_argument("--busy-ok", action="store_true",
-                        help="do not wait for an idle machine (and let bench_serve time a busy one)")
-    parser.add_argument("--summary-only", action="store_true", help="print the table of the runs kept; run nothing")
-    parser.add_argument("--json", type=Path, help="where the table's numbers go (default OUT_DIR/summary.json)")
-    args = parser.parse_args()
+@dataclasses.dataclass
+class AlternateConfig:
+    """The options of ``serve_alternate.py``."""
+
+    out_dir: str = required("where each run's JSON and log are kept")
+    arm: list[str] = opt([], "a server version: a name and the src folder it runs from (two or more; give the option "
+                             "once per arm)", repeat=True, metavar="NAME=SRC")
+    rounds: int = opt(4, "rounds; each runs every arm once")
+    reference: str | None = opt(None, "the arm the others are compared with (default: the last one)")
+    bench_args: str = opt("--hostile 0", "arguments passed to every bench_serve run (one string)")
+    idle_below: float = opt(0.3, "wait before each run until the 1-minute load average is below this")
+    busy_ok: bool = opt(False, "do not wait for an idle machine (and let bench_serve time a busy one)")
+    summary_only: bool = opt(False, "print the table of the runs kept; run nothing")
+    json: str | None = opt(None, "where the table's numbers go (default OUT_DIR/summary.json)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_config(AlternateConfig, __doc__, argv)
     arms = parse_arms(args.arm)
     names = list(arms)
     reference = args.reference or names[-1]
     if reference not in arms:
-        parser.error(f"--reference {reference!r} is not one of the arms {names}")
+        raise SystemExit(f"--reference {reference!r} is not one of the arms {names}")
     if args.rounds < 1:
-        parser.error("--rounds must be >= 1")
+        raise SystemExit("--rounds must be >= 1")
+    out_dir = Path(args.out_dir)
     if not args.summary_only:
         missing = [f"{n}={s}" for n, s in arms.items() if not (s / "evta").is_dir()]
         if missing:
-            parser.error(f"--arm {', '.join(missing)}: no evta package in that folder (give a worktree's src)")
-        args.out_dir.mkdir(parents=True, exist_ok=True)
+            raise SystemExit(f"--arm {', '.join(missing)}: no evta package in that folder (give a worktree's src)")
+        out_dir.mkdir(parents=True, exist_ok=True)
         bench_args = shlex.split(args.bench_args)
         for r in range(1, args.rounds + 1):
             for name in order(names, r):
-                out = args.out_dir / f"{name}_{r}.json"
+                out = out_dir / f"{name}_{r}.json"
                 if not out.exists():
                     run_one(name, arms[name].resolve(), out, bench_args, args.busy_ok, args.idle_below)
-    summary = summarise(names, args.out_dir, reference)
+    summary = summarise(names, out_dir, reference)
     summary["sources"] = {n: str(s) for n, s in arms.items()}
     rows = [{"arm": a, **s} for a, s in summary["arms"].items()]
     print_summary(summary, rows)
-    write_result(args.json or args.out_dir / "summary.json", "serve_alternate",
-                 config={**vars(args), "sources": summary.pop("sources")}, rows=rows, columns=ARM_COLUMNS,
-                 summary=summary, headline=", ".join(f"{r['arm']} {fmt(r['rps_mean'])} req/s" for r in rows))
+    write_result(args.json or out_dir / "summary.json", "serve_alternate",
+                 config={**dataclasses.asdict(args), "sources": summary.pop("sources")}, rows=rows,
+                 columns=ARM_COLUMNS, summary=summary,
+                 headline=", ".join(f"{r['arm']} {fmt(r['rps_mean'])} req/s" for r in rows))
     return 0
 
 

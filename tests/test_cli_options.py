@@ -261,3 +261,23 @@ def test_each_command_is_a_module_of_the_cli_package_and_python_m_runs_it():
     proc = subprocess.run([sys.executable, "-m", "evta.cli", "no-such-command"], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 2
+
+
+def test_a_repeated_option_collects_one_item_per_use():
+    import argparse
+    import dataclasses
+
+    from evta.config import add_dataclass_arguments, dataclass_from_args, explicit_fields, opt
+
+    @dataclasses.dataclass
+    class Repeats:
+        arm: list[str] = opt([], "one per use", repeat=True)
+        sizes: list[int] = opt([1], "one per use", repeat=True)
+
+    parser = argparse.ArgumentParser()
+    add_dataclass_arguments(parser, Repeats)
+    args = parser.parse_args(["--arm", "a=src", "--arm", "b=src", "--sizes", "3"])
+    cfg = dataclass_from_args(Repeats, args)
+    assert cfg.arm == ["a=src", "b=src"] and cfg.sizes == [3]  # the first use replaces the default
+    assert set(explicit_fields(Repeats, args)) == {"arm", "sizes"}
+    assert dataclass_from_args(Repeats, parser.parse_args([])) == Repeats()

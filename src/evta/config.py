@@ -197,6 +197,15 @@ class _Bool(_Recorded, argparse.BooleanOptionalAction):
     pass
 
 
+class _Append(_Recorded, argparse._AppendAction):
+    """One item per use; the first use replaces the default instead of adding to it."""
+
+    def __call__(self, parser, namespace, values, option_string=None):  # noqa: ANN001
+        if self.dest not in getattr(namespace, EXPLICIT, set()):
+            setattr(namespace, self.dest, [])
+        super().__call__(parser, namespace, values, option_string)
+
+
 def explicit_fields(cls: type, args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[str, Any]:
     """The fields of ``cls`` given on the command line, whatever their value (a flag equal to its default
     still counts, so it overrides a preset)."""
@@ -232,7 +241,8 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
     """One ``--field-name`` option per field of ``cls`` that has help text (:func:`opt`): its type, default,
     choices and help come from the field. ``presets`` (name -> field values) are listed in each field's help
     where they set it. A field's ``aliases`` metadata adds more option strings, ``nargs`` overrides a list's
-    ``*`` (``+``: at least one, ``2``: exactly two), ``positional`` makes it a positional argument."""
+    ``*`` (``+``: at least one, ``2``: exactly two), ``repeat`` makes a list an option given once per item
+    (``--arm a --arm b``), ``positional`` makes it a positional argument."""
     groups: dict[str, Any] = {}
     table = routes(cls)
     for owner, f, default, needed in option_fields(cls):
@@ -275,6 +285,9 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
         inner = _unwrap_optional(hint)  # list[X] | None: a list option whose default is None
         if typing.get_origin(inner) in (list, tuple):
             items = [a for a in typing.get_args(inner) if a is not Ellipsis]
+            if f.metadata.get("repeat"):
+                group.add_argument(*flags, type=items[0] if items else str, action=_Append, **kwargs)
+                continue
             kwargs.setdefault("nargs", "*")
             group.add_argument(*flags, type=items[0] if items else str, action=_Store, **kwargs)
         elif origin is typing.Union or origin is types.UnionType or (args and origin is not None):
