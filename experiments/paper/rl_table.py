@@ -234,7 +234,7 @@ def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ..
     import torch
 
     from evta.data.store import EpisodeStore
-    from evta.rl.grpo import sample_episode
+    from evta.rl.grpo import group_rollout
     from evta.rl.run import make_task_env
 
     store = EpisodeStore(store_path)
@@ -244,8 +244,7 @@ def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ..
         gen = torch.Generator()
         for n in range(len(store), total):
             seed, k = first_seed + n // group_size, n % group_size
-            gen.manual_seed(seed * 1000 + k)
-            episode, _ = sample_episode(env, policy, seed, gen)
+            episode, _ = group_rollout(env, policy, seed, k, gen)
             store.append(episode, source="rollout", policy="bc-sigma", seed=seed, rollout=k)
         env.close()
     return [store[i] for i in range(total)]

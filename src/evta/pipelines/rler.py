@@ -69,7 +69,7 @@ from evta.models.factory import load_model
 from evta.results import write_json
 from evta.rl.algorithms import Algorithm, Budget, Callbacks, get_algorithm, names
 from evta.rl.bc import BCConfig, bc_policy
-from evta.rl.grpo import sample_episode
+from evta.rl.grpo import group_rollout
 from evta.rl.policies import GaussianPolicy
 from evta.rl.relabel import relabel, relabel_with
 from evta.rl.reward import RewardSpec
@@ -451,8 +451,7 @@ class RLERRun:
         for layout in layouts:
             for j in range(group_size):
                 if (source, int(layout) * 1000 + j, name) not in have:
-                    noise.manual_seed(int(layout) * 1000 + j)
-                    self._store_rollout(have, layout, j, sample_episode(env, policy, int(layout), noise)[0],
+                    self._store_rollout(have, layout, j, group_rollout(env, policy, layout, j, noise)[0],
                                         source, name, round_)
                 ids.append(have[(source, int(layout) * 1000 + j, name)])
         return ids

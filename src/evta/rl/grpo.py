@@ -162,6 +162,15 @@ def sample_episode(env: Any, policy: GaussianPolicy, seed: int, generator: torch
     return episode, raw_actions
 
 
+def group_rollout(env: Any, policy: GaussianPolicy, seed: int, k: int, generator: torch.Generator
+                  ) -> tuple[Episode, np.ndarray]:
+    """Rollout ``k`` of the group that resets with episode seed ``seed``: its exploration noise comes from
+    ``generator`` reseeded ``seed·1000 + k``, so every consumer of grouped rollouts (GRPO, the reward table's
+    gate and reward data, RLER's collections) draws the same trajectory for the same (seed, k, policy)."""
+    generator.manual_seed(int(seed) * 1_000 + k)
+    return sample_episode(env, policy, int(seed), generator)
+
+
 def closeness_of(episode: Episode) -> float | None:
     """The env's closeness at an episode's end, larger = closer: ``−obj_to_target`` (MetaWorld), else
     ``in_place_reward``; None when the env reports neither."""
@@ -249,8 +258,7 @@ def _sample_iteration(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg
     for seed in seeds:
         group = []
         for k in range(cfg.group_size):
-            noise.manual_seed(seed * 1_000 + k)
-            group.append(sample_episode(env, policy, seed, noise))
+            group.append(group_rollout(env, policy, seed, k, noise))
         if on_group is not None:
             on_group(seed, [ep for ep, _ in group])
         rewards = [np.asarray(reward_fn(ep), np.float64) for ep, _ in group]

@@ -97,15 +97,14 @@ def grouped_rollouts(env: Any, policy: Any, first_seed: int, groups: int, group_
     seeded ``seed·1000 + k``, as GRPO draws its groups."""
     import torch
 
-    from evta.rl.grpo import sample_episode
+    from evta.rl.grpo import group_rollout
 
     gen = torch.Generator()
     out = []
     for g in range(groups):
         seed = first_seed + g
         for k in range(group_size):
-            gen.manual_seed(seed * 1000 + k)
-            episode, _ = sample_episode(env, policy, seed, gen)
+            episode, _ = group_rollout(env, policy, seed, k, gen)
             episode.meta.update(group=seed, rollout=k)
             out.append(episode)
     return out
