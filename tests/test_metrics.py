@@ -240,6 +240,10 @@ def test_within_group_closeness_spearman_hand_computed():
     # group B: returns [-1, -3, -2] ranks [3, 1, 2]; closeness [-.1, -.2, -.3] ranks [3, 2, 1] -> 0.5
     assert score.groups == 3
     assert score.value == pytest.approx((1.0 + 0.5 + 0.0) / 3)
+    # a least spread: group E's failures are 0.6 apart, A's and B's 0.2: at 0.3 only E counts
+    wide = within_group_closeness_spearman(groups, returns, successes, closeness, min_spread=0.3)
+    assert wide.groups == 1 and wide.value == 0.0
+    assert within_group_closeness_spearman(groups, returns, successes, closeness, min_spread=0.15) == score
 
 
 def test_within_group_closeness_spearman_properties():

@@ -223,14 +223,15 @@ def within_group_tau_a(group_ids: Sequence[Hashable], returns: Sequence[float] |
 
 
 def within_group_closeness_spearman(group_ids: Sequence[Hashable], returns: Sequence[float] | np.ndarray,
-                                    successes: Sequence[bool],
-                                    closeness: Sequence[float] | np.ndarray) -> GroupScore:
+                                    successes: Sequence[bool], closeness: Sequence[float] | np.ndarray,
+                                    min_spread: float = 0.0) -> GroupScore:
     """Among each group's failures, tie-aware Spearman of the episode return with the environment's own
     closeness signal (larger = closer to success: pass ``−obj_to_target`` for a distance, or MetaWorld's
     ``in_place_reward``), averaged over the groups that counted.
 
     A group counts when it has at least two failures whose closeness is not all equal (otherwise there
-    is no order to match). Returns that are all equal score 0 (a reward that cannot tell near misses from
+    is no order to match), and spreads over at least ``min_spread`` (closeness differences below the
+    signal's resolution are noise to order). Returns that are all equal score 0 (a reward that cannot tell near misses from
     far ones), as :func:`spearman` scores a constant side.
     """
     r = _as_1d(returns, "within-group returns")
@@ -239,7 +240,7 @@ def within_group_closeness_spearman(group_ids: Sequence[Hashable], returns: Sequ
     scores = []
     for rows in _groups(group_ids, r, s, c).values():
         failed = rows[~s[rows]]
-        if len(failed) >= 2 and np.ptp(c[failed]) > 0:
+        if len(failed) >= 2 and np.ptp(c[failed]) > 0 and np.ptp(c[failed]) >= min_spread:
             scores.append(spearman(r[failed], c[failed]))
     return GroupScore(nanmean(scores), len(scores))
 

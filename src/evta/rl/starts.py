@@ -36,22 +36,18 @@ def group_statistics(episodes: Sequence[Episode], group_of: Callable[[Episode], 
     """Outcome structure of grouped rollouts: stochastic success, the fractions of groups that are mixed,
     all-failure and all-success, and ``closeness_groups``: groups holding two failures whose closeness
     differs by at least ``resolution`` (where a failure ordering can be measured)."""
-    from evta.rl.grpo import closeness_of
-
     groups: dict[Hashable, list[Episode]] = {}
     for ep in episodes:
         groups.setdefault(group_of(ep), []).append(ep)
     if not groups:
         raise ValueError("group_statistics: no episodes")
-    mixed = all_fail = all_success = ordered = 0
+    mixed = all_fail = all_success = 0
     for members in groups.values():
         wins = sum(bool(ep.success) for ep in members)
         mixed += 0 < wins < len(members)
         all_fail += wins == 0
         all_success += wins == len(members)
-        closeness = [closeness_of(ep) for ep in members if not ep.success]
-        closeness = [c for c in closeness if c is not None]
-        ordered += len(closeness) >= 2 and float(np.ptp(closeness)) >= resolution
+    ordered = failure_ordering(episodes, np.zeros(len(episodes)), group_of, resolution)["groups"]
     n = len(groups)
     return {"groups": n, "episodes": len(episodes),
             "stochastic_success": float(np.mean([bool(ep.success) for ep in episodes])),
@@ -188,16 +184,12 @@ def failure_ordering(episodes: Sequence[Episode], returns: Sequence[float],
 def ordering_of_failures(group_ids: Sequence[Hashable], returns: Sequence[float], successes: Sequence[bool],
                          closeness: Sequence[float | None], resolution: float = CLOSENESS_RESOLUTION
                          ) -> dict[str, Any]:
-    """:func:`failure_ordering` on columns (one entry per episode; a closeness of None leaves the episode out)."""
-    from evta.eval.metrics import spearman
+    """:func:`failure_ordering` on columns (one entry per episode; a closeness of None leaves the episode out):
+    :func:`evta.eval.metrics.within_group_closeness_spearman` at the closeness resolution."""
+    from evta.eval.metrics import within_group_closeness_spearman
 
-    groups: dict[Hashable, list[tuple[float, float]]] = {}
-    for g, ret, ok, c in zip(group_ids, returns, successes, closeness):
-        if not ok and c is not None:
-            groups.setdefault(g, []).append((float(ret), float(c)))
-    scores = []
-    for pairs in groups.values():
-        r, c = np.asarray(pairs).T
-        if len(pairs) >= 2 and float(np.ptp(c)) >= resolution:
-            scores.append(spearman(r, c))
-    return {"value": float(np.mean(scores)) if scores else None, "groups": len(scores)}
+    rows = [i for i, c in enumerate(closeness) if c is not None]
+    score = within_group_closeness_spearman([group_ids[i] for i in rows], [float(returns[i]) for i in rows],
+                                            [bool(successes[i]) for i in rows], [float(closeness[i]) for i in rows],
+                                            min_spread=resolution)
+    return {"value": float(score.value) if score.groups else None, "groups": score.groups}
