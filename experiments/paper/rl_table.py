@@ -292,13 +292,16 @@ def reward_quality(spec, episodes: list, max_steps: int) -> dict[str, Any]:
     return out
 
 
+GATE_SUMMARY = ("groups", "mixed_fraction", "stochastic_success")  # what a prepared set records at its top level
+
+
 def mixed_fraction(episodes: list) -> dict[str, Any]:
-    by_group: dict[int, list[bool]] = {}
-    for ep in episodes:
-        by_group.setdefault(int(ep.meta["seed"]), []).append(bool(ep.success))
-    mixed = [0 < sum(v) < len(v) for v in by_group.values()]
-    return {"groups": len(mixed), "mixed_fraction": float(np.mean(mixed)),
-            "stochastic_success": float(np.mean([ep.success for ep in episodes]))}
+    """The groups (by layout seed), the fraction of them with both outcomes, and the stochastic success: the
+    prepared set's summary of :func:`evta.rl.starts.group_statistics`."""
+    from evta.rl.starts import group_statistics
+
+    stats = group_statistics(episodes)
+    return {k: stats[k] for k in GATE_SUMMARY}
 
 
 def train_reward(reward: str, data: list, obs_set: str, out: Path, args: TableConfig) -> dict[str, Any]:
@@ -356,10 +359,12 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: TableConfig) -> d
     t0 = time.time()
     gate = grouped_rollouts(root / "gate", task, explore, cameras, GATE_SEED, args.gate_groups, args.group_size,
                             args.max_steps, layouts=args.eval_layouts)  # held out with the evaluation
+    stats = group_statistics(gate)
     info: dict[str, Any] = {"task": task, "obs_set": obs_set, "sigma": args.sigma,
                             "bc_success": bc_meta["eval"]["success_rate"], "bc_num_demos": bc_meta["key"]["num_demos"],
-                            **mixed_fraction(gate), "gate_layouts": args.eval_layouts, "gate_threshold": args.gate,
-                            "gate_statistics": group_statistics(gate), "rewards": {}}
+                            **{k: stats[k] for k in GATE_SUMMARY},
+                            "gate_layouts": args.eval_layouts, "gate_threshold": args.gate, "gate_statistics": stats,
+                            "rewards": {}}
     log(f"{task} [{obs_set}]: BC {info['bc_success']:.2f}, at sigma {args.sigma} stochastic success "
         f"{info['stochastic_success']:.2f}, mixed groups {info['mixed_fraction']:.2f} ({time.time() - t0:.0f} s)")
     model_rewards = [r for r in rewards if r in MODEL_METHOD]
