@@ -61,14 +61,13 @@ class IQLStartConfig:
 def start_and_data(cfg: IQLStartConfig):
     """The BC start, its demos' transitions and ``cfg.rollouts`` rollouts of it at ``cfg.sigma``."""
     from evta.envs.metaworld import make_env
-    from evta.rl.bc import BCConfig, collect_demos, train_bc, transitions
+    from evta.rl.bc import BCConfig, clone_demos, collect_demos
     from evta.rl.starts import grouped_rollouts
 
     env = make_env(cfg.task, cameras=(), max_steps=cfg.max_steps)
     try:
         demos = collect_demos(cfg.task, cfg.num_demos, max_steps=cfg.max_steps, env=env)
-        states, actions = transitions([d for d in demos if d.success] or demos)
-        start, _ = train_bc(states, actions, BCConfig(epochs=cfg.bc_epochs))
+        start, _ = clone_demos(demos, BCConfig(epochs=cfg.bc_epochs))
         data = grouped_rollouts(env, start.with_std(cfg.sigma), 7_000_000, cfg.rollouts, 1)
     finally:
         env.close()

@@ -99,16 +99,14 @@ def train_policy(task: str, entry: BCEntry):
     """The task's cloned policy (:class:`evta.rl.policies.GaussianPolicy`, exploring with ``entry.sigma``)."""
     import torch
 
-    from evta.rl.bc import BCConfig, collect_demos, train_bc, transitions
+    from evta.rl.bc import BCConfig, clone_demos, collect_demos
 
     demos = collect_demos(task, entry.num_demos, seed=entry.demo_seed, max_steps=entry.max_steps,
                           layout_seed=entry.demo_layout_seed)
-    kept = [d for d in demos if d.success] or demos
-    states, actions = transitions(kept)
     before = torch.get_num_threads()
     torch.set_num_threads(1)  # the same weights whatever the machine's default thread count
     try:
-        policy, _ = train_bc(states, actions, BCConfig(epochs=entry.bc_epochs, seed=entry.demo_seed))
+        policy, _ = clone_demos(demos, BCConfig(epochs=entry.bc_epochs, seed=entry.demo_seed))
     finally:
         torch.set_num_threads(before)
     return policy.with_std(entry.sigma)

@@ -99,13 +99,18 @@ def collect_demos(task: str, num_demos: int, seed: int = 0, max_steps: int | Non
             env.close()
 
 
+def clone_demos(demos: Sequence[Episode], cfg: BCConfig | None = None) -> tuple[GaussianPolicy, dict]:
+    """BC on the successful demos (on all of them when none succeeded), with how many transitions it saw
+    and its last epoch's loss."""
+    states, actions = transitions([d for d in demos if d.success] or demos)
+    policy, history = train_bc(states, actions, cfg)
+    return policy, {"transitions": int(len(states)), "final_loss": history[-1]}
+
+
 def bc_policy(task: str, num_demos: int, cfg: BCConfig | None = None, demo_seed: int = 0,
               max_steps: int | None = None, env=None) -> tuple[GaussianPolicy, dict]:
     """The few-shot start policy for a MetaWorld task, with what it was trained on."""
     demos = collect_demos(task, num_demos, seed=demo_seed, max_steps=max_steps, env=env)
-    demos_ok = [d for d in demos if d.success] or demos
-    states, actions = transitions(demos_ok)
-    policy, history = train_bc(states, actions, cfg)
-    info = {"num_demos": num_demos, "demo_successes": sum(d.success for d in demos),
-            "transitions": int(len(states)), "final_loss": history[-1], "demo_seed": demo_seed}
+    policy, fit = clone_demos(demos, cfg)
+    info = {"num_demos": num_demos, "demo_successes": sum(d.success for d in demos), **fit, "demo_seed": demo_seed}
     return policy, info
