@@ -542,7 +542,7 @@ class RLERRun:
             model = previous
             out.update(train_episodes=0, train_steps=0, frozen=True)
         elif self.cfg.reward_schedule == "given":
-            model = self.load_reward(k)
+            model = previous if previous is not None else self.load_reward(k)  # one model for every round
             out.update(train_episodes=0, train_steps=0, given=str(self.cfg.reward_model))
         else:
             ids = self.reward_ids(k, self.cfg.reward_data)
