@@ -401,7 +401,7 @@ class ServeConfig:
     image_size: int = same_as(BenchOptions, "size")
     text_encoder: str = opt("hash", "task-text encoder of the bench's model", choices=("hash", "minilm"))
     max_batch: int = opt(64, "windows per model call at most (the server's batcher)")
-    threads: int = opt(2, "torch threads")
+    threads: int = same_as(BenchOptions, "threads")
     bad_every: int = opt(10, "every n-th request is malformed/unauthenticated")
     hostile: int = opt(2, "hostile clients of each kind per workload")
     hostile_kinds: list[str] = opt(list(HOSTILE_KINDS), "which hostile kinds run (e.g. only unauth_large, to read the memory they cost)", nargs="+", choices=HOSTILE_KINDS)
