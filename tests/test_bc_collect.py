@@ -98,9 +98,9 @@ def test_calibration_takes_the_first_count_in_the_band_and_records_a_fresh_measu
     fresh = {(3, 0.1): 0.3, (5, 0.1): 0.8, (5, 0.2): 0.7, (5, 0.4): 0.2, (5, 0.2828): 0.5}
     calls = []
 
-    def measured(task, policy, seeds, layout_seed, max_steps):
+    def measured(task, policy, seeds, layout_seed, max_steps, layouts="mt1"):
         key = (policy.entry.num_demos, policy.entry.sigma)
-        calls.append((*key, seeds.start, layout_seed))
+        calls.append((*key, seeds.start, layout_seed, layouts))
         return fresh[key] if seeds.start >= 10 else curve[key[0]]
 
     monkeypatch.setattr(bc, "stochastic_success", measured)
@@ -112,11 +112,34 @@ def test_calibration_takes_the_first_count_in_the_band_and_records_a_fresh_measu
     # and is bisected between the two: sigma 0.2828 gives 0.50, kept
     assert [c[:3] for c in calls] == [(1, 0.1, 0), (2, 0.1, 0), (3, 0.1, 0), (3, 0.1, 10), (5, 0.1, 20),
                                       (5, 0.2, 30), (5, 0.4, 40), (5, 0.2828, 50)]
-    assert {c[3] for c in calls} == {2000}
+    assert {c[3:] for c in calls} == {(2000, "mt1")}
     assert (entry["num_demos"], entry["sigma"], entry["success_rate"], entry["in_band"]) == (5, 0.2828, 0.5, True)
     assert entry["tried"] == [{"num_demos": n, "sigma": 0.1, "success_rate": curve[n]} for n in (1, 2, 3)]
     path = bc.write_schedule({TASK: entry}, tmp_path / "out.json")
     assert (bc.bc_entry(TASK, path).num_demos, bc.bc_entry(TASK, path).sigma) == (5, 0.2828)
+
+
+def test_calibration_on_fresh_layouts_measures_every_rollout_on_its_own_layout(monkeypatch):
+    """--calibration-layouts fresh: the calibration env draws a new layout from each episode seed, and the
+    schedule entry records which layouts its rate is of."""
+    from evta.envs import metaworld
+
+    built = []
+    real = metaworld.make_env
+
+    def make_env(*args, **kwargs):
+        built.append(kwargs.get("layouts"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(metaworld, "make_env", make_env)
+    entry = bc.calibrate_task(TASK, candidates=(1,), episodes=2, bc_epochs=5, max_steps=20, attempts=1,
+                              calibration_layouts="fresh", log=lambda *_: None)
+    # two measurements (the scan, the fresh seeds); the other envs record the demos, on MT1's layouts
+    assert built.count("fresh") == 2 and set(built) <= {"fresh", None} and entry["calibration_layouts"] == "fresh"
+    env = real(TASK, cameras=(), max_steps=20, layouts="fresh")
+    starts = {tuple(np.round(env.reset(seed=s)[0]["state"][4:7], 4)) for s in range(4)}
+    env.close()
+    assert len(starts) == 4  # each episode seed its own object position
 
 
 class _Net:

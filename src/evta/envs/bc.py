@@ -157,12 +157,14 @@ def make_bc_policy(task: str, path: str | Path | None = None) -> BCPolicy:
 
 
 # ---------------------------------------------------------------------- calibration
-def stochastic_success(task: str, policy: BCPolicy, seeds: range, layout_seed: int, max_steps: int) -> float:
-    """Success rate of ``policy`` over state-only rollouts with episode seeds ``seeds``."""
+def stochastic_success(task: str, policy: BCPolicy, seeds: range, layout_seed: int, max_steps: int,
+                       layouts: str = "mt1") -> float:
+    """Success rate of ``policy`` over state-only rollouts with episode seeds ``seeds``, on MT1's layouts for
+    construction seed ``layout_seed`` or (``layouts="fresh"``) a new layout drawn from each episode seed."""
     from evta.envs.metaworld import make_env
     from evta.envs.policies import rollout
 
-    env = make_env(task, cameras=(), max_steps=max_steps, seed=layout_seed)
+    env = make_env(task, cameras=(), max_steps=max_steps, seed=layout_seed, layouts=layouts)
     try:
         return float(np.mean([rollout(env, policy, seed=s).success for s in seeds]))
     finally:
@@ -173,14 +175,18 @@ def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 8
                    sigma: float = 0.1, episodes: int = 40, band: tuple[float, float] = (0.35, 0.65),
                    bc_epochs: int = 200, demo_seed: int = 0, demo_layout_seed: int = 1000,
                    calibration_layout_seed: int = 2000, max_steps: int | None = None, attempts: int = 6,
-                   log=print) -> dict[str, Any]:
+                   calibration_layouts: str = "mt1", log=print) -> dict[str, Any]:
     """Try ``candidates`` demo counts in order; take the first whose stochastic success over ``episodes``
     rollouts lies in ``band`` (else the one closest to the band's middle), then measure it again on as many
     fresh episode seeds: that independent measurement is what the schedule records. A fresh measurement
     above the band widens the exploration (σ × 2, which lowers success without another count: success often
     jumps between neighbouring counts), and once widened, σ is bisected geometrically between a setting
     above the band and one below it; a measurement below the band before any widening moves to the next
-    larger count. Each step is measured on new seeds, at most ``attempts`` times."""
+    larger count. Each step is measured on new seeds, at most ``attempts`` times.
+
+    ``calibration_layouts="fresh"`` measures every rollout on its own layout (drawn from its episode seed), so
+    the rate is that of the task's layout distribution rather than of one construction seed's 50 layouts
+    (which can differ a lot: a collection draws its own 50)."""
     from evta.envs.policies import load_schedule
 
     if max_steps is None:
@@ -191,7 +197,7 @@ def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 8
         entry = BCEntry(num_demos=int(n), sigma=float(sd), bc_epochs=bc_epochs, demo_seed=demo_seed,
                         demo_layout_seed=demo_layout_seed, max_steps=int(max_steps))
         return entry, stochastic_success(task, BCPolicy(task, train_policy(task, entry), entry), seeds,
-                                         calibration_layout_seed, max_steps)
+                                         calibration_layout_seed, max_steps, calibration_layouts)
 
     tried = []
     for n in candidates:
@@ -223,7 +229,8 @@ def calibrate_task(task: str, candidates: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 8
             n = larger[0]
         sd = round(sd, 4)
     return {**dataclasses.asdict(entry), "success_rate": again, "in_band": bool(band[0] <= again <= band[1]),
-            "episodes": episodes, "calibration_layout_seed": calibration_layout_seed, "band": list(band),
+            "episodes": episodes, "calibration_layout_seed": calibration_layout_seed,
+            "calibration_layouts": calibration_layouts, "band": list(band),
             "tried": tried}
 
 
@@ -255,6 +262,10 @@ class BCCalibrateConfig:
     demo_seed: int = opt(0, "first episode seed of the demonstrations (and the BC seed)")
     demo_layout_seed: int = opt(1000, "MT1 construction seed of the demonstrations' layouts")
     calibration_layout_seed: int = opt(2000, "MT1 construction seed of the calibration rollouts' layouts")
+    calibration_layouts: str = opt("mt1", "layouts of the calibration rollouts: mt1 (the 50 of "
+                                          "--calibration-layout-seed) or fresh (a new one every rollout, so the rate "
+                                          "is the task's over its whole layout distribution)",
+                                   choices=["mt1", "fresh"])
     max_steps: int | None = opt(None, "episode cap (default: each task's calibrated cap in the noise schedule)")
     attempts: int = opt(6, "fresh measurements after the scan (each moves the count or sigma towards the band)")
 
@@ -267,6 +278,7 @@ def calibrate_bc(cfg: BCCalibrateConfig, log=print) -> dict[str, dict[str, Any]]
     for task in resolve_tasks(list(cfg.tasks)):
         entries[task] = calibrate_task(task, tuple(cfg.candidates), cfg.sigma, cfg.episodes, tuple(cfg.band),
                                        cfg.bc_epochs, cfg.demo_seed, cfg.demo_layout_seed,
-                                       cfg.calibration_layout_seed, cfg.max_steps, cfg.attempts, log=log)
+                                       cfg.calibration_layout_seed, cfg.max_steps, cfg.attempts,
+                                       cfg.calibration_layouts, log=log)
     write_schedule(entries, cfg.out, cfg.schedule)
     return entries
