@@ -141,7 +141,7 @@ def test_augment_store_writes_new_store_and_report(tmp_path):
     assert [r["provenance"]["seed"] for r in out.records] == [0, 1, 2, 10, 11, 12, 13]
 
     saved = json.loads((tmp_path / "dst" / "augment-report.json").read_text())
-    assert saved["options"] == {"encoder": "pixels:8", "obs_set": "cameras+proprio", "eps": 0.5, "min_samples": 2,
+    assert saved["options"] == {"encoder": "pixels:8", "obs_set": "cameras+proprio", "distance": "mean", "eps": 0.5, "min_samples": 2,
                                 "scale": 0.6, "temperature": 10.0, "center": 0.5}
     rows = saved["assignments"]
     assert [r["id"] for r in rows] == list(range(7))
@@ -213,3 +213,67 @@ def test_episodes_whose_embeddings_differ_in_size_are_named(tmp_path):
     with pytest.raises(ValueError, match=r"episodes/.* \(episode 2\): embedding has"):
         augment_store(store, tmp_path / "dst", encoder="state", obs_set="cameras+proprio")
     assert not (tmp_path / "dst" / "evta-store.json").exists()  # nothing written
+
+
+def _path_episode(points, success, seed=0):
+    """An episode whose ``proprio`` visits ``points`` in order (one frame each)."""
+    return Episode(task="reach", observations={"proprio": np.asarray(points, np.float32)}, success=success,
+                   name=f"path-{seed}")
+
+
+def test_closest_distance_sees_a_near_miss_that_the_mean_misses():
+    """Successes end at (1, 1). ``near`` passes through (1, 1) for one frame and spends the rest of the episode
+    at the origin; ``far`` stays at (0.5, 0.5) the whole time, nearer on average. The mean distance ranks
+    ``far`` closer; the closest approach to the successes' last frames ranks ``near`` closer, with its
+    distance the least over its frames."""
+    from evta.training.augment import embed_episodes, soft_target_episodes
+
+    successes = [_path_episode([[0.0, 0.0], [0.5, 0.5], [1.0, 1.0], [1.0, 1.0]], True, seed=s) for s in range(3)]
+    near = _path_episode([[0.0, 0.0], [0.0, 0.0], [1.0, 1.01], [0.0, 0.0]], False, seed=10)
+    far = _path_episode([[0.5, 0.5]] * 4, False, seed=11)
+    mid = _path_episode([[0.0, 0.0], [0.2, 0.2], [0.7, 0.7], [0.2, 0.2]], False, seed=12)
+    episodes = [*successes, near, far, mid]
+    by_mean, _ = soft_target_episodes(episodes, "state", "privileged")
+    by_closest, summary = soft_target_episodes(episodes, "state", "privileged", distance="closest")
+    assert by_mean[3].target < by_mean[4].target  # the mean puts the near miss farther than the far failure
+    assert by_closest[3].target > by_closest[5].target > by_closest[4].target
+    assert [ep.target for ep in by_closest[:3]] == [1.0, 1.0, 1.0]
+    # the centre is the successes' last frame (1, 1): the distances are the failures' least over their frames
+    embeddings, _, _, _, frames = embed_episodes(
+        episodes, get_encoder("state"), "privileged", distance="closest")
+    assert embeddings[0].tolist() == [1.0, 1.0] and frames[0] is None and frames[3].shape == (4, 2)
+    _, details, _ = soft_targets(embeddings, ["reach"] * 6, [True] * 3 + [False] * 3, frames=frames)
+    assert details[3]["distance"] == pytest.approx(0.01, abs=1e-6)
+    assert details[4]["distance"] == pytest.approx(np.hypot(0.5, 0.5), abs=1e-6)
+    assert details[5]["distance"] == pytest.approx(np.hypot(0.3, 0.3), abs=1e-6)
+    assert summary["reach"]["n_failure"] == 3
+
+
+def test_closest_distance_errors_name_the_episode():
+    emb = np.array([[1.0, 1.0], [0.0, 0.0]])
+    with pytest.raises(ValueError, match="episode 1 .*frame embeddings"):
+        soft_targets(emb, ["t", "t"], [True, False], frames=[None, None])
+    with pytest.raises(ValueError, match="episode 1 .*frame embeddings"):
+        soft_targets(emb, ["t", "t"], [True, False], frames=[None, np.zeros((3, 5))])
+    with pytest.raises(ValueError, match="2 episodes"):
+        soft_targets(emb, ["t", "t"], [True, False], frames=[None])
+    from evta.training.augment import embed_episodes
+
+    class MeanOnly:
+        name = "mean-only"
+
+        def __call__(self, episode):
+            return episode.observations["proprio"].mean(axis=0)
+
+    with pytest.raises(ValueError, match="mean-only.*per-frame"):
+        embed_episodes([_path_episode([[0.0, 0.0]], False)], MeanOnly(), "privileged", distance="closest")
+    with pytest.raises(ValueError, match="one of"):
+        embed_episodes([_path_episode([[0.0, 0.0]], False)], MeanOnly(), "privileged", distance="nearest")
+
+
+def test_pixel_encoder_frames_average_to_the_trajectory_embedding():
+    ep = _episode([0.3, -0.2], False, frames=5)
+    enc = PixelEncoder(size=4)
+    frames = enc.frames(ep)
+    assert frames.shape == (5, 4 * 4 + 2)
+    np.testing.assert_allclose(frames.mean(axis=0), enc(ep))

@@ -9,6 +9,20 @@
    normalised over that task's failures, and ``z = scale · sigmoid(temperature · (center − d))``
    (defaults 0.6, 10, 0.5). Successes stay 1.0.
 
+``distance`` (an argument of :func:`augment_store` and :func:`soft_target_episodes`; ``evta augment`` keeps
+``mean``) says what a failure's distance measures:
+
+* ``mean`` (default, as released): steps 1–3 above. A trajectory's mean embedding says where the arm and
+  objects spent the episode, so a failure that came close for a few steps and then fell back is as far
+  as one that never came close.
+* ``closest``: how close the failure came to where successes end. The centres are those of step 2 on the
+  successes' **last-frame** embeddings, and a failure's ``d`` is its closest approach to them: the least,
+  over its frames, of the distance of the frame's embedding to the nearest centre (same encoder, same
+  keys, same normalisation and mapping). Nothing beyond the observation set is read: no task-specific
+  signal and no label other than the outcome. Encoders give per-frame embeddings through
+  ``frames(episode) -> [F, D]``; the ``pixels`` and ``state`` encoders embed every stored frame, ``hf:`` the
+  ``max_frames`` evenly spaced frames it already embeds (the last one always among them).
+
 Edge cases (per task):
 
 * no successes: there is nothing to be close to; failures get the hard target 0.0.
@@ -95,20 +109,24 @@ class PixelEncoder:
         self.size, self.images, self.vectors = size, images, vectors
         self.name = f"pixels:{size}" if images and vectors else ("state" if vectors else f"images:{size}")
 
-    def __call__(self, episode: Episode) -> np.ndarray:
+    def frames(self, episode: Episode) -> np.ndarray:
+        """Per stored frame, ``[T, D]``: its thumbnails and state vectors (the trajectory embedding is their mean)."""
         parts = []
         if self.images:
             for key in episode.image_keys:
                 gray = (episode.observations[key] @ self.LUMA) / np.float32(255.0)
-                parts.append(_block_mean(gray, self.size).reshape(gray.shape[0], -1).mean(axis=0))
+                parts.append(_block_mean(gray, self.size).reshape(gray.shape[0], -1).astype(np.float64))
         if self.vectors:
             for key in episode.vector_keys:
-                parts.append(episode.observations[key].astype(np.float64).mean(axis=0))
+                parts.append(episode.observations[key].astype(np.float64).reshape(episode.num_frames, -1))
         if not parts:
             wanted = "camera images" if not self.vectors else ("state vectors" if not self.images else "observations")
             raise ValueError(f"episode {episode.name or episode.meta.get('episode_id')!r}: encoder {self.name!r} "
                              f"found no {wanted} to embed (keys: {sorted(episode.observations)})")
-        return np.concatenate(parts)
+        return np.concatenate(parts, axis=1)
+
+    def __call__(self, episode: Episode) -> np.ndarray:
+        return self.frames(episode).mean(axis=0)
 
 
 class HFVisionEncoder:
@@ -151,14 +169,19 @@ class HFVisionEncoder:
                 out.append(pooled.float().cpu().numpy())
         return np.concatenate(out).astype(np.float64)
 
-    def __call__(self, episode: Episode) -> np.ndarray:
+    def frames(self, episode: Episode) -> np.ndarray:
+        """Per embedded frame (up to ``max_frames`` evenly spaced, the first and last among them), ``[F, D]``:
+        the cameras' pooled outputs concatenated."""
         if not episode.image_keys:
             raise ValueError(f"episode {episode.name or episode.meta.get('episode_id')!r}: encoder {self.name!r} "
                              f"needs camera images; the episode has only {episode.vector_keys}")
         picks = np.unique(np.linspace(0, episode.num_frames - 1, min(self.max_frames, episode.num_frames))
                           .round().astype(np.int64))
-        return np.concatenate([self._embed_frames(episode.observations[k][picks]).mean(axis=0)
-                               for k in episode.image_keys])
+        return np.concatenate([self._embed_frames(episode.observations[k][picks]) for k in episode.image_keys],
+                              axis=1)
+
+    def __call__(self, episode: Episode) -> np.ndarray:
+        return self.frames(episode).mean(axis=0)
 
 
 def _pixels(arg: str | None, **_: Any) -> TrajectoryEncoder:
@@ -227,10 +250,20 @@ def success_centres(success_embeddings: np.ndarray, eps: float = 0.5, min_sample
     return np.stack([success_embeddings[labels == c].mean(axis=0) for c in clusters]), len(clusters)
 
 
+DISTANCES = ("mean", "closest")
+"""What a failure's distance to the successes measures (the module docstring's ``--distance``)."""
+
+
 def soft_targets(embeddings: np.ndarray, tasks: Sequence[str], successes: Sequence[bool], eps: float = 0.5,
                  min_samples: int = 2, scale: float = 0.6, temperature: float = 10.0, center: float = 0.5,
+                 frames: Sequence[np.ndarray | None] | None = None,
                  ) -> tuple[np.ndarray, list[dict[str, Any]], dict[str, dict[str, Any]]]:
     """Targets for ``N`` trajectories from their embeddings ``[N, D]``.
+
+    ``frames`` (the ``closest`` distance): per episode, its frames' embeddings ``[F_i, D]`` (needed for the
+    failures; None is fine for a success). Then ``embeddings`` holds what the success centres are made of
+    (``closest``: each episode's last frame) and a failure's distance is the least over its frames of the
+    distance to the nearest centre; without ``frames`` it is the distance of its own ``embeddings`` row.
 
     Returns ``(targets [N], per-episode details, per-task summary)``; details hold ``distance``,
     ``normalised_distance`` (None for successes and for failures of a task without successes),
@@ -245,6 +278,18 @@ def soft_targets(embeddings: np.ndarray, tasks: Sequence[str], successes: Sequen
                          f"{len(task_list)} tasks do not line up")
     if not np.isfinite(embeddings).all():
         raise ValueError("soft_targets: an embedding contains NaN or inf")
+    if frames is not None:
+        if len(frames) != len(success):
+            raise ValueError(f"soft_targets: {len(frames)} frame embeddings for {len(success)} episodes")
+        for i, f in enumerate(frames):
+            if success[i] and f is None:
+                continue
+            f = np.asarray(f, dtype=np.float64) if f is not None else None
+            if f is None or f.ndim != 2 or not len(f) or f.shape[1] != embeddings.shape[1]:
+                raise ValueError(f"soft_targets: episode {i} (a failure) needs frame embeddings [F >= 1, "
+                                 f"{embeddings.shape[1]}], got {None if f is None else f.shape}")
+            if not np.isfinite(f).all():
+                raise ValueError(f"soft_targets: episode {i}: a frame embedding contains NaN or inf")
     targets = success.astype(np.float64)
     details: list[dict[str, Any]] = [{"distance": None, "normalised_distance": None, "target": float(t),
                                       "clusters": None} for t in targets]
@@ -267,8 +312,12 @@ def soft_targets(embeddings: np.ndarray, tasks: Sequence[str], successes: Sequen
         info["clusters"] = clusters
         if clusters == 0:
             info["note"] = "DBSCAN found no cluster: the mean of all successes is the centre"
-        diff = embeddings[f_idx][:, None, :] - centres[None, :, :]
-        distance = np.sqrt((diff ** 2).sum(axis=-1)).min(axis=1)
+        if frames is None:
+            diff = embeddings[f_idx][:, None, :] - centres[None, :, :]
+            distance = np.sqrt((diff ** 2).sum(axis=-1)).min(axis=1)
+        else:  # closest approach: the least over a failure's frames of the distance to the nearest centre
+            distance = np.array([np.sqrt(((np.asarray(frames[i], np.float64)[:, None, :] - centres[None, :, :]) ** 2)
+                                         .sum(axis=-1)).min() for i in f_idx])
         low, high = distance.min(), distance.max()
         if high > low:
             normalised = (distance - low) / (high - low)
@@ -291,14 +340,31 @@ def _task_key(episode: Episode) -> str:
     return str(episode.meta.get("env_name") or episode.task)
 
 
-def embed_episodes(episodes: Any, encoder: TrajectoryEncoder, obs_set: str,
-                   where: Any = None) -> tuple[np.ndarray, list[str], list[bool], list[str]]:
+def embed_episodes(episodes: Any, encoder: TrajectoryEncoder, obs_set: str, where: Any = None,
+                   distance: str = "mean") -> tuple[np.ndarray, list[str], list[bool], list[str],
+                                                    list[np.ndarray | None] | None]:
     """One embedding per episode (of ``obs_set``'s keys), streamed: ``(embeddings [N, D], task keys, outcomes,
-    names)``. ``where(i)`` names episode ``i`` in errors (its file in a store)."""
-    embeddings, tasks, successes, names = [], [], [], []
+    names, frames)``. ``distance="mean"``: the trajectory embeddings, ``frames`` None; ``"closest"``: each
+    episode's last-frame embedding, and ``frames`` the failures' per-frame embeddings (None for successes).
+    ``where(i)`` names episode ``i`` in errors (its file in a store)."""
+    if distance not in DISTANCES:
+        raise ValueError(f"soft-target distance: one of {DISTANCES}, got {distance!r}")
+    if distance == "closest" and not callable(getattr(encoder, "frames", None)):
+        raise ValueError(f"encoder {getattr(encoder, 'name', encoder)!r} gives no per-frame embeddings (a "
+                         "frames(episode) method): the closest distance needs them")
+    embeddings, tasks, successes, names, frames = [], [], [], [], []
     for i, episode in enumerate(episodes):
         place = where(i) if where is not None else None
-        vector = np.asarray(encoder(select_observations(episode, obs_set, place)), dtype=np.float64).reshape(-1)
+        selected = select_observations(episode, obs_set, place)
+        if distance == "closest":
+            per_frame = np.asarray(encoder.frames(selected), dtype=np.float64)
+            if per_frame.ndim != 2 or not len(per_frame):
+                raise ValueError(f"{place or episode._where()}: encoder {encoder.name!r} gave frame embeddings of "
+                                 f"shape {per_frame.shape}, not [frames, D]")
+            vector = per_frame[-1]
+            frames.append(None if episode.success else per_frame)
+        else:
+            vector = np.asarray(encoder(selected), dtype=np.float64).reshape(-1)
         place = place or episode._where()
         if embeddings and vector.shape != embeddings[0].shape:
             raise ValueError(f"{place}: embedding has {vector.size} values but the first episode's has "
@@ -307,18 +373,21 @@ def embed_episodes(episodes: Any, encoder: TrajectoryEncoder, obs_set: str,
         tasks.append(_task_key(episode))
         successes.append(bool(episode.success))
         names.append(episode.name)
-    return np.stack(embeddings), tasks, successes, names
+    return np.stack(embeddings), tasks, successes, names, (frames if distance == "closest" else None)
 
 
 def soft_target_episodes(episodes: Sequence[Episode], encoder: str | TrajectoryEncoder = "pixels",
-                         obs_set: str = DEFAULT_OBS_SET, **options: Any) -> tuple[list[Episode], dict[str, Any]]:
+                         obs_set: str = DEFAULT_OBS_SET, distance: str = "mean",
+                         **options: Any) -> tuple[list[Episode], dict[str, Any]]:
     """In-memory :func:`augment_store`: copies of ``episodes`` whose failures carry soft targets, and the
-    per-task summary. ``options``: ``eps``, ``min_samples``, ``scale``, ``temperature``, ``center``."""
+    per-task summary. ``distance``: ``mean`` or ``closest`` (module docstring). ``options``: ``eps``,
+    ``min_samples``, ``scale``, ``temperature``, ``center``."""
     check_obs_set(obs_set)
     if not episodes:
         raise ValueError("soft_target_episodes: no episodes given")
-    embeddings, tasks, successes, _ = embed_episodes(episodes, get_encoder(encoder), obs_set)
-    targets, _, summary = soft_targets(embeddings, tasks, successes, **options)
+    embeddings, tasks, successes, _, frames = embed_episodes(episodes, get_encoder(encoder), obs_set,
+                                                             distance=distance)
+    targets, _, summary = soft_targets(embeddings, tasks, successes, frames=frames, **options)
     out = [ep if ep.success else dataclasses.replace(ep, target=float(t)) for ep, t in zip(episodes, targets)]
     return out, summary
 
@@ -327,7 +396,7 @@ def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,
                   encoder: str | TrajectoryEncoder = "pixels", eps: float = 0.5, min_samples: int = 2,
                   scale: float = 0.6, temperature: float = 10.0, center: float = 0.5,
                   report_path: str | os.PathLike | None = None, max_frames: int = 16,
-                  obs_set: str = DEFAULT_OBS_SET) -> dict[str, Any]:
+                  obs_set: str = DEFAULT_OBS_SET, distance: str = "mean") -> dict[str, Any]:
     """Write a NEW store at ``dst`` with soft targets for failures; ``src`` is only read.
 
     Each trajectory is embedded from the keys of ``obs_set`` only (the store keeps every key).
@@ -348,17 +417,17 @@ def augment_store(src: str | os.PathLike | EpisodeStore, dst: str | os.PathLike,
     if not len(source):
         raise ValueError(f"{source.root}: the source store holds no episodes")
     enc = get_encoder(encoder, max_frames=max_frames)
-    embeddings, tasks, successes, names = embed_episodes(  # streamed: one episode in memory at a time
+    embeddings, tasks, successes, names, frames = embed_episodes(  # streamed: one episode in memory at a time
         (source[i] for i in range(len(source))), enc, obs_set,
-        where=lambda i: f"{source.root / 'episodes' / source.record(i)['file']} (episode {i})")
+        where=lambda i: f"{source.root / 'episodes' / source.record(i)['file']} (episode {i})", distance=distance)
     targets, details, summary = soft_targets(embeddings, tasks, successes, eps=eps,
                                              min_samples=min_samples, scale=scale, temperature=temperature,
-                                             center=center)
+                                             center=center, frames=frames)
     new_targets = {i: float(targets[i]) for i in range(len(targets)) if not successes[i]}
     copy_with_targets(source, dst, new_targets)
     report = {
         "source": str(source.root), "output": str(dst),
-        "options": {"encoder": enc.name, "obs_set": obs_set, "eps": eps, "min_samples": min_samples, "scale": scale,
+        "options": {"encoder": enc.name, "obs_set": obs_set, "distance": distance, "eps": eps, "min_samples": min_samples, "scale": scale,
                     "temperature": temperature, "center": center},
         "tasks": summary,
         "assignments": [{"id": i, "name": names[i], "task": tasks[i], "success": bool(successes[i]), **details[i]}
@@ -389,3 +458,4 @@ class AugmentConfig:
     temperature: float = opt(10.0, "sigmoid temperature")
     center: float = opt(0.5, "normalised distance mapped to scale/2")
     max_frames: int = opt(16, "frames per episode for hf: encoders")
+
