@@ -18,8 +18,12 @@ class Model:
         return np.asarray(ep.meta["p"])
 
 
-def ep(group, success, last, seed=None, closeness=None):
-    meta = {"group": group, "p": [0.5, 0.5, last], "obj_to_target": 1.0 - last if closeness is None else -closeness}
+def ep(group, success, last, seed=None, closeness=None, end=None):
+    """``closeness``: how close it came (−closest obj_to_target); ``end``: −obj_to_target at the end (default:
+    the same)."""
+    closest = 1.0 - last if closeness is None else -closeness
+    meta = {"group": group, "p": [0.5, 0.5, last], "closest_obj_to_target": closest,
+            "obj_to_target": closest if end is None else -end}
     if seed is not None:
         meta = {k: v for k, v in meta.items() if k != "group"} | {"seed": seed}
     return types.SimpleNamespace(task="t", success=success, target=float(success), num_frames=3, frame_skip=1,
@@ -53,3 +57,12 @@ def test_an_episode_return_alone_and_closeness_among_failures():
     with pytest.raises(ValueError, match="needs a model or an episode_return"):
         reward_quality(episodes)
     assert reward_quality([], Model()) == {"n": 0}
+
+
+def test_closeness_measure_closest_approach_or_end():
+    """The closest approach orders these failures with the terminal p̂, their end values against it."""
+    episodes = [ep(1, False, 0.2, closeness=-0.5, end=-0.1), ep(1, False, 0.1, closeness=-0.6, end=-0.05)]
+    assert reward_quality(episodes, Model())["group_closeness_spearman"] == pytest.approx(1.0)
+    assert reward_quality(episodes, Model(), closeness="end")["group_closeness_spearman"] == pytest.approx(-1.0)
+    with pytest.raises(ValueError, match="one of"):
+        reward_quality(episodes, Model(), closeness="final")

@@ -1,6 +1,7 @@
 """The reward table's few-shot regime on the real simulator, tiny budgets: reward data from the calibrated BC
 policy beside the start's own rollouts, the gate set on held-out layouts, the failure ordering reported."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -27,7 +28,8 @@ def test_prepare_trains_on_bc_policy_and_start_rollouts(tmp_path):
     args = _args(tmp_path, "--rm-data", "bc+start", "--rm-bc-rollouts", "3", "--gate-ordering", "0.3")
     info = rl_table.prepare("drawer-close-v3", "privileged", ["sparse", "evta"], args)
     root = rl_table.obs_root(args, "drawer-close-v3", "privileged")
-    assert root.name == "obs-privileged-d1-fresh-rmbcstart3"  # the start, layouts and data mix name the set
+    # the start, layouts, data mix and a non-default count of start layouts name the set
+    assert root.name == "obs-privileged-d1-fresh-rmbcstart3-rml1"
     assert info["rm_data"] == "bc+start" and info["rm_bc_rollouts"] == 3 and info["rm_rollouts"] == 2
     assert info["gate_layouts"] == "fresh" and info["gate_statistics"]["groups"] == 2
 
@@ -40,6 +42,10 @@ def test_prepare_trains_on_bc_policy_and_start_rollouts(tmp_path):
     evta = info["rewards"]["evta"]
     assert evta["train_episodes"] + evta["val_episodes"] == 5  # 3 BC-policy + 2 start rollouts
     assert "failure_ordering" in evta and "failure_ordering_groups" in evta
+    # both closeness measures, the documented one (closest approach) repeated as failure_ordering
+    assert set(evta["failure_ordering_by"]) == {"closest", "end"} and evta["closeness"] == "closest"
+    assert evta["failure_ordering"] == evta["failure_ordering_by"]["closest"]["value"]
+    assert info["gate_statistics"]["closeness"] == "closest" and info["gate_statistics_end"]["closeness"] == "end"
     # the ordering gate counts: a model without a measurable ordering cannot pass it
     assert evta["gate_pass"] is (evta["heldout_tau_a"] >= 0.8 and evta["failure_ordering"] is not None
                                  and evta["failure_ordering"] >= 0.3)
@@ -48,6 +54,23 @@ def test_prepare_trains_on_bc_policy_and_start_rollouts(tmp_path):
     train = {layout_key(EpisodeStore(root / name)[i]) for name in ("rm_rollouts", "rm_bc_rollouts")
              for i in range(len(EpisodeStore(root / name)))}
     assert not train & {layout_key(gate[i]) for i in range(len(gate))}
+    assert all(gate[i].meta["closest_obj_to_target"] <= gate[i].meta["obj_to_target"] for i in range(len(gate)))
+    # asking a prepared set for evta_soft on the closest distance trains only that model, beside the others
+    soft = _args(tmp_path, "--rm-data", "bc+start", "--rm-bc-rollouts", "3", "--gate-ordering", "0.3",
+                 "--soft-distance", "closest")
+    again = rl_table.prepare("drawer-close-v3", "privileged", ["sparse", "evta", "evta_soft"], soft)
+    assert json.dumps(again["rewards"]["evta"]) == json.dumps(info["rewards"]["evta"])  # kept (NaN-safe compare)
+    assert again["rewards"]["evta_soft"]["dir"] == str(root / "rm_evta_soft-closest")
+    assert again["rewards"]["evta_soft"]["soft_distance"] == "closest"
+    assert (root / "rm_evta_soft-closest").is_dir() and not (root / "rm_evta_soft").exists()
+    assert json.dumps(rl_table.prepare("drawer-close-v3", "privileged", ["sparse", "evta"], args)) == \
+        json.dumps(again)  # everything asked for is there: nothing re-measured
+    # --remeasure measures the gate again with the models as trained (none retrained: same epochs, same numbers)
+    re = rl_table.prepare("drawer-close-v3", "privileged", ["sparse", "evta"],
+                          _args(tmp_path, "--rm-data", "bc+start", "--rm-bc-rollouts", "3", "--gate-ordering", "0.3",
+                                "--remeasure"))
+    assert json.dumps(re["rewards"]["evta"]) == json.dumps(info["rewards"]["evta"])
+    assert json.dumps(re["rewards"]["evta_soft"]) == json.dumps(again["rewards"]["evta_soft"])  # not asked: kept
 
 
 @pytest.mark.slow
@@ -71,3 +94,22 @@ def test_dynamics_average_iterations_over_seeds():
     assert d["all_failure_fraction"] == pytest.approx([0.75, 0.5])
     assert d["failure_ordering"] == pytest.approx([0.4, 0.2])  # an iteration without an ordering is left out
     assert rl_table.dynamics(cells, "t", "privileged", "sparse") == {}
+
+
+def test_gate_table_reports_both_closeness_measures(tmp_path):
+    """The gate table has a column per closeness measure; an entry prepared before the closest approach was
+    recorded shows its one (end) ordering and a dash for the other; evta_soft's model names its distance."""
+    args = _args(tmp_path, "--soft-distance", "closest")
+    assert rl_table.model_dir(args, "t", "privileged", "evta_soft").name == "rm_evta_soft-closest"
+    assert rl_table.model_dir(args, "t", "privileged", "evta").name == "rm_evta"
+    assert rl_table.model_dir(_args(tmp_path), "t", "privileged", "evta_soft").name == "rm_evta_soft"
+    new = {"heldout_tau_a": 0.9, "heldout_mse": 0.05, "group_tau_a": 1.0, "group_tau_a_groups": 4,
+           "failure_ordering": 0.4, "failure_ordering_by": {"closest": {"value": 0.4, "groups": 8, "se": 0.125},
+                                                            "end": {"value": -0.1, "groups": 11, "se": None}},
+           "soft_distance": "closest", "gate_pass": True}
+    old = {"heldout_tau_a": 0.9, "heldout_mse": 0.05, "group_tau_a": 1.0, "group_tau_a_groups": 4,
+           "failure_ordering": 0.12, "failure_ordering_groups": 15, "gate_pass": True}
+    md = rl_table.gate_markdown({("t", "privileged"): {"rewards": {"evta_soft": new, "evta": old}}})
+    assert "failure ordering (closest) | failure ordering (end)" in md
+    assert "| evta_soft (closest) |" in md and "| 0.40 ± 0.12 (n=8) | -0.10 (n=11) |" in md
+    assert "| evta |" in md and "| — | 0.12 (n=15) |" in md

@@ -7,10 +7,12 @@ from evta.data.episode import Episode
 from evta.rl.starts import CLOSENESS_RESOLUTION, StartRule, StartScan, group_statistics, scan_starts
 
 
-def _ep(seed: int, success: bool, obj_to_target: float | None = None) -> Episode:
+def _ep(seed: int, success: bool, obj_to_target: float | None = None, closest: float | None = None) -> Episode:
+    """An episode ending ``obj_to_target`` from the goal, at its closest ``closest`` (default: the end)."""
     meta = {"seed": seed}
     if obj_to_target is not None:
         meta["obj_to_target"] = obj_to_target
+        meta["closest_obj_to_target"] = obj_to_target if closest is None else closest
     return Episode(task="t", observations={"state": np.zeros((3, 2), np.float32)}, success=success,
                    actions=np.zeros((2, 4), np.float32), meta=meta)
 
@@ -93,8 +95,65 @@ def test_failure_ordering_by_hand():
     returns = [-3.0, -2.0, -1.0, 0.0, -1.0, -0.5, -2.0, -1.0]
     out = failure_ordering(eps, returns)
     assert out["groups"] == 2 and out["value"] == pytest.approx(0.0)
+    assert out["se"] == pytest.approx(1.0)  # groups at +1 and -1: spread sqrt(2) over sqrt(2) groups
     flat = failure_ordering(eps, [-1.0] * len(eps))  # one return for every failure: 0, not missing
     assert flat["value"] == 0.0 and flat["groups"] == 2
     only0 = failure_ordering(eps[:4], returns[:4])
     assert only0["value"] == pytest.approx(1.0)
-    assert failure_ordering(eps[6:], returns[6:]) == {"value": None, "groups": 0}
+    assert failure_ordering(eps[6:], returns[6:]) == {"value": None, "groups": 0, "se": None}
+    assert failure_ordering(eps[:4], returns[:4])["se"] is None  # one group: no spread to measure
+
+
+def test_failure_ordering_by_closest_approach_and_by_end():
+    """The closest approach is the documented closeness; the end value stays available. A failure that came
+    within 2 cm and ended 30 cm away is the closest of its group by the one and the farthest by the other."""
+    from evta.rl.grpo import CLOSENESS, closeness_of
+    from evta.rl.starts import failure_ordering
+
+    assert CLOSENESS == "closest"
+    dropped = _ep(0, False, 0.30, closest=0.02)
+    eps = [dropped, _ep(0, False, 0.20, closest=0.15), _ep(0, False, 0.10, closest=0.10)]
+    assert closeness_of(dropped) == pytest.approx(-0.02) and closeness_of(dropped, "end") == pytest.approx(-0.30)
+    returns = [-1.0, -3.0, -2.0]  # the reward puts the dropped object first
+    assert failure_ordering(eps, returns)["value"] == pytest.approx(1.0)
+    assert failure_ordering(eps, returns, closeness="end")["value"] == pytest.approx(-0.5)
+    # the closeness groups count differing failures under the measure asked for
+    flat_end = [_ep(1, False, 0.20, closest=0.05), _ep(1, False, 0.20, closest=0.15)]
+    assert group_statistics(flat_end)["closeness_groups"] == 1
+    assert group_statistics(flat_end, closeness="end")["closeness_groups"] == 0
+    with pytest.raises(ValueError, match="one of"):
+        closeness_of(dropped, "final")
+
+
+def test_closest_asked_of_an_episode_recorded_without_it_names_the_episode():
+    from evta.rl.grpo import closeness_of
+    from evta.rl.starts import failure_ordering
+
+    old = Episode(task="t", observations={"state": np.zeros((3, 2), np.float32)}, success=False,
+                  actions=np.zeros((2, 4), np.float32), meta={"seed": 7, "obj_to_target": 0.2}, name="gate-000007")
+    assert closeness_of(old, "end") == pytest.approx(-0.2)
+    with pytest.raises(ValueError, match="gate-000007.*closest_obj_to_target"):
+        failure_ordering([old, old], [0.0, 0.0])
+
+
+def test_rollouts_record_the_closest_approach_over_their_steps():
+    """On the real simulator: ``closest_obj_to_target`` is the least ``obj_to_target`` the env reported over the
+    episode's steps (replayed from the same seed with the stored actions), the end value is the last one."""
+    import torch
+
+    from evta.envs.metaworld import make_env
+    from evta.rl.grpo import group_rollout
+    from evta.rl.policies import GaussianPolicy, PolicyConfig
+
+    torch.manual_seed(0)
+    policy = GaussianPolicy(PolicyConfig(obs_dim=39, act_dim=4, init_log_std=0.0))
+    env = make_env("pick-place-v3", cameras=(), max_steps=30)
+    try:
+        episode, _ = group_rollout(env, policy, 123, 0, torch.Generator())
+        env.reset(seed=123)
+        seen = [float(env.step(a)[4]["obj_to_target"]) for a in episode.actions]
+    finally:
+        env.close()
+    assert len(seen) == 30 and np.ptp(seen) > 0  # the random arm moved the puck, or at least the env's reading
+    assert episode.meta["closest_obj_to_target"] == pytest.approx(min(seen), abs=0)
+    assert episode.meta["obj_to_target"] == pytest.approx(seen[-1], abs=0)

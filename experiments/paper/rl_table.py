@@ -118,7 +118,8 @@ class TableConfig:
     gate_ordering: float | None = opt(None, "least failure ordering (Spearman with closeness among a group's "
                                             "failures) a reward model must also reach on the gate set (default: "
                                             "not gated on it)")
-    rm_layouts: int = opt(32, "layouts of the reward models' training rollouts")
+    rm_layouts: int = opt(32, "layouts of the reward models' training rollouts (the start's own; another count than "
+                              "32 names its own obs root, -rmlN)")
     rm_demos: int = opt(20, "expert demos for the progress reward")
     rm_epochs: int = same_as(TrainConfig, "epochs", default=60, help="epoch cap of reward-model training")
     rm_patience: int = same_as(TrainConfig, "patience", default=8, help="early-stopping patience (epochs)")
@@ -140,8 +141,14 @@ class TableConfig:
     pilot: bool = opt(False, "only the start rule: per task, BC starts from --pilot-demos demos measured on gate sets")
     pilot_demos: list[int] = opt([1, 2, 3, 5, 8], "demo counts the pilot tries, in order, up to the first that "
                                                   "passes the start rule", nargs="+")
+    remeasure: bool = opt(False, "measure every reward asked for on the gate set again, also where a prepared set "
+                                 "has it (trained models are reused, not retrained)")
     prepare_only: bool = opt(False, "prepare every task (start, gate set, reward models and their gate results) and "
                                     "stop: the reward's failure ordering is measured before any cell runs")
+    soft_distance: str = opt("mean", "evta_soft's failure distance (evta.training.augment): mean (the trajectory's "
+                                     "mean embedding to the success centres) or closest (the failure's closest "
+                                     "frame to the centres of the successes' last frames); another than mean trains "
+                                     "rm_evta_soft-<distance>", choices=["mean", "closest"])
     rm_data: str = opt("start", "reward models' training rollouts: the start's own at σ (--rm-layouts × "
                                 "--group-size), or with them --rm-bc-rollouts of the calibrated BC policy (35-65 % "
                                 "success)", choices=["start", "bc+start"])
@@ -197,7 +204,17 @@ def task_root(args: TableConfig, task: str) -> Path:
 def obs_root(args: TableConfig, task: str, obs_set: str) -> Path:
     """A task's gate set, reward data and models for one start, observation set and reward-data mix."""
     data = "" if args.rm_data == "start" else f"-rm{args.rm_data.replace('+', '')}{args.rm_bc_rollouts}"
-    return task_root(args, task) / f"obs-{obs_set}{start_tag(args, task)}{data}"
+    layouts = "" if args.rm_layouts == 32 else f"-rml{args.rm_layouts}"
+    return task_root(args, task) / f"obs-{obs_set}{start_tag(args, task)}{data}{layouts}"
+
+
+def model_dir(args: TableConfig, task: str, obs_set: str, reward: str) -> Path:
+    """A reward model's directory in its obs root: ``rm_<reward>``, and for ``evta_soft`` with another
+    ``--soft-distance`` than mean ``rm_evta_soft-<distance>``."""
+    name = f"rm_{reward}"
+    if reward == "evta_soft" and getattr(args, "soft_distance", "mean") != "mean":
+        name += f"-{args.soft_distance}"
+    return obs_root(args, task, obs_set) / name
 
 
 def base_cell(args: TableConfig, task: str):
@@ -274,16 +291,20 @@ def bc_policy_rollouts(store_path: Path, task: str, args: TableConfig, cameras: 
 # ----------------------------------------------------------------------------------- reward quality
 def reward_quality(spec, episodes: list, max_steps: int) -> dict[str, Any]:
     """How a reward reads the gate set (:func:`evta.eval.quality.reward_quality`, groups by layout seed): the
-    within-group ranking of its episode returns and, for model rewards, the terminal quality."""
+    within-group ranking of its episode returns and, for model rewards, the terminal quality. The failure
+    ordering is measured under both closeness measures (``failure_ordering_by``: ``closest``, the documented
+    one that ``failure_ordering`` repeats, and ``end``)."""
     from evta.eval.quality import reward_quality as quality
+    from evta.rl.grpo import CLOSENESS, CLOSENESS_MEASURES
     from evta.rl.starts import failure_ordering
 
     returns = [float(np.sum(spec.episode(ep))) for ep in episodes]
     by_episode = dict(zip(map(id, episodes), returns))
     q = quality(episodes, spec.model, episode_return=lambda ep: by_episode[id(ep)], group_of=lambda ep: ep.meta["seed"])
-    order = failure_ordering(episodes, returns)
+    by = {m: failure_ordering(episodes, returns, closeness=m) for m in CLOSENESS_MEASURES}
     out: dict[str, Any] = {"group_tau_a": q.get("group_tau_a_return"), "group_tau_a_groups": q["group_tau_a_groups"],
-                           "failure_ordering": order["value"], "failure_ordering_groups": order["groups"]}
+                           "closeness": CLOSENESS, "failure_ordering": by[CLOSENESS]["value"],
+                           "failure_ordering_groups": by[CLOSENESS]["groups"], "failure_ordering_by": by}
     if "group_closeness_groups" in q:
         out.update(group_closeness_spearman=q["group_closeness_spearman_return"],
                    group_closeness_groups=q["group_closeness_groups"])
@@ -350,8 +371,15 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: TableConfig) -> d
     torch.set_num_threads(1)
     root = obs_root(args, task, obs_set)
     info_path = root / "prepared.json"
-    if info_path.exists():
-        return json.loads(info_path.read_text())
+    done = json.loads(info_path.read_text()) if info_path.exists() else None
+    wanted = {r: model_dir(args, task, obs_set, r) if r in MODEL_METHOD else None for r in rewards}
+    def kept(reward: str, entry: dict[str, Any]) -> bool:  # a prepared entry of the model asked for
+        if getattr(args, "remeasure", False) and reward in wanted:
+            return False
+        return wanted.get(reward) is None or Path(entry.get("dir", "")).resolve() == wanted[reward].resolve()
+
+    if done is not None and all(r in done["rewards"] and kept(r, done["rewards"][r]) for r in rewards):
+        return done
     root.mkdir(parents=True, exist_ok=True)
     bc, bc_meta = load_or_train_bc(base_cell(args, task))
     explore = bc.with_std(args.sigma)
@@ -364,10 +392,12 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: TableConfig) -> d
                             "bc_success": bc_meta["eval"]["success_rate"], "bc_num_demos": bc_meta["key"]["num_demos"],
                             **{k: stats[k] for k in GATE_SUMMARY},
                             "gate_layouts": args.eval_layouts, "gate_threshold": args.gate, "gate_statistics": stats,
-                            "rewards": {}}
+                            "gate_statistics_end": group_statistics(gate, closeness="end"), "rewards": {}}
+    if done is not None:  # a prepared set asked for more rewards (or another evta_soft model): keep what it has
+        info["rewards"] = {r: e for r, e in done["rewards"].items() if kept(r, e)}
     log(f"{task} [{obs_set}]: BC {info['bc_success']:.2f}, at sigma {args.sigma} stochastic success "
         f"{info['stochastic_success']:.2f}, mixed groups {info['mixed_fraction']:.2f} ({time.time() - t0:.0f} s)")
-    model_rewards = [r for r in rewards if r in MODEL_METHOD]
+    model_rewards = [r for r in rewards if r in MODEL_METHOD and r != "progress" and r not in info["rewards"]]
     if model_rewards:
         rollouts = grouped_rollouts(root / "rm_rollouts", task, explore, cameras, RM_SEED, args.rm_layouts,
                                     args.group_size, args.max_steps)
@@ -379,10 +409,15 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: TableConfig) -> d
                         rm_bc_rollout_success=float(np.mean([ep.success for ep in bc_rollouts])))
             rollouts = bc_rollouts + rollouts
         info["rm_data"] = args.rm_data
+    elif done is not None:
+        info.update({k: done[k] for k in ("rm_rollouts", "rm_rollout_success", "rm_bc_rollouts",
+                                          "rm_bc_rollout_success", "rm_data") if k in done})
     for reward in rewards:
-        model_dir = None
+        if reward in info["rewards"]:
+            continue
+        model = wanted[reward]
         entry: dict[str, Any] = {}
-        if reward in MODEL_METHOD:
+        if model is not None:
             if reward == "progress":
                 from evta.envs.metaworld import make_env
 
@@ -390,15 +425,13 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: TableConfig) -> d
                 data = collect_demos(task, args.rm_demos, seed=DEMO_SEED, max_steps=args.max_steps, env=env)
                 env.close()
             elif reward == "evta_soft":
-                data, summary = soft_target_episodes(rollouts, "pixels", obs_set)
-                entry["soft_targets"] = summary
+                data, summary = soft_target_episodes(rollouts, "pixels", obs_set, distance=args.soft_distance)
+                entry.update(soft_targets=summary, soft_distance=args.soft_distance)
             else:
                 data = rollouts
-            model_dir = root / f"rm_{reward}"
-            entry.update(train_reward(reward, data, obs_set, model_dir, args))
-            entry["dir"] = str(model_dir)
-        spec = RewardSpec(reward, args.max_steps, str(model_dir) if model_dir else None,
-                          obs_set if model_dir else None)
+            entry.update(train_reward(reward, data, obs_set, model, args))
+            entry["dir"] = str(model)
+        spec = RewardSpec(reward, args.max_steps, str(model) if model else None, obs_set if model else None)
         entry.update(reward_quality(spec, gate, args.max_steps))
         if "heldout_tau_a" in entry:
             order = entry.get("failure_ordering")
@@ -407,7 +440,8 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: TableConfig) -> d
         info["rewards"][reward] = entry
         log(f"{task} [{obs_set}] {reward}: " + ", ".join(
             f"{k} {v:.2f}" for k, v in entry.items() if isinstance(v, float) and k != "seconds"))
-    info["seconds"] = time.time() - t0
+    info["rewards"] = {r: info["rewards"][r] for r in [*rewards, *[r for r in info["rewards"] if r not in rewards]]}
+    info["seconds"] = time.time() - t0 + (done or {}).get("seconds", 0.0)
     if rewards:  # a pilot (no rewards) leaves the task to be prepared in full later
         write_json(info_path, info)
     return info
@@ -439,9 +473,9 @@ def run_one_cell(task: str, obs_set: str, reward: str, seed: int, args: TableCon
     out = cell_dir(args, task, obs_set, reward, seed)
     if (out / "metrics.json").exists():
         return json.loads((out / "metrics.json").read_text())
-    model_dir = obs_root(args, task, obs_set) / f"rm_{reward}" if reward in MODEL_METHOD else None
+    model = model_dir(args, task, obs_set, reward) if reward in MODEL_METHOD else None
     cfg = CellConfig(task=task, reward=reward, algo=args.algo, episodes=args.episodes, seed=seed, out=str(out),
-                     reward_model=str(model_dir) if model_dir else None, obs_set=obs_set if model_dir else None,
+                     reward_model=str(model) if model else None, obs_set=obs_set if model else None,
                      bc_dir=str(bc_dir(args, task)), max_steps=args.max_steps,
                      eval_episodes=args.eval_episodes, curve_points=args.curve_points,
                      curve_eval_episodes=args.curve_eval_episodes, sigma=args.sigma, eval_layouts=args.eval_layouts,
@@ -565,24 +599,44 @@ def fmt(v: float | None, digits: int = 2) -> str:
     return "—" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
+def ordering_by(entry: dict[str, Any]) -> dict[str, tuple[float | None, int, float | None] | None]:
+    """A gate entry's failure ordering ``(value, groups, standard error over groups)`` per closeness measure
+    (None: not measured; an entry prepared before the closest approach was recorded has only the end value)."""
+    if "failure_ordering_by" in entry:
+        return {m: (v["value"], v["groups"], v.get("se")) for m, v in entry["failure_ordering_by"].items()}
+    end = (entry.get("failure_ordering", entry.get("group_closeness_spearman")),
+           entry.get("failure_ordering_groups", entry.get("group_closeness_groups", 0)), None)
+    return {"closest": None, "end": end}
+
+
+def fmt_ordering(v: tuple[float | None, int, float | None] | None) -> str:
+    if v is None:
+        return "—"
+    value, groups, se = v
+    return f"{fmt(value)}" + ("" if se is None or value is None else f" ± {se:.2f}") + f" (n={groups})"
+
+
 def gate_markdown(prepared: dict[tuple, Any]) -> str:
     """Each reward's quality on its task's gate set (held-out rollouts of the start at the RL σ, grouped by
-    layout): terminal τ_a and MSE, the within-group ranking by outcome and the ordering of failures by closeness."""
+    layout): terminal τ_a and MSE, the within-group ranking by outcome and the ordering of failures by
+    closeness, under the closest approach (the documented measure) and the end value."""
     lines = ["Reward quality on the gate set (the start's rollouts at the RL σ, grouped by layout; failure ordering: "
              "Spearman of the return with the closeness among a group's failures, over the groups whose failures "
-             "differ by ≥ 1 cm):", "",
-             "| task | obs set | reward | held-out τ_a | held-out MSE | within-group τ_a | failure ordering | "
-             "epochs (best / run / cap) | gate |", "|---" * 9 + "|"]
+             "differ by ≥ 1 cm, ± its standard error over those groups; closeness = the object's closest approach "
+             "to its goal over the episode, or its distance at the end):", "",
+             "| task | obs set | reward | held-out τ_a | held-out MSE | within-group τ_a | failure ordering (closest) | "
+             "failure ordering (end) | epochs (best / run / cap) | gate |", "|---" * 10 + "|"]
     for (task, obs_set), prep in sorted(prepared.items()):
         for reward, e in prep.get("rewards", {}).items():
             epochs = (f"{e['best_epoch']} / {e['epochs_run']} / {e['epoch_cap']}" if e.get("epochs_run") is not None
                       else "—")
             gate = {True: "pass", False: "**missed**", None: "—"}[e.get("gate_pass")]
-            order = e.get("failure_ordering", e.get("group_closeness_spearman"))
-            groups = e.get("failure_ordering_groups", e.get("group_closeness_groups", 0))
-            lines.append(f"| {task} | {obs_set} | {reward} | {fmt(e.get('heldout_tau_a'))} | {fmt(e.get('heldout_mse'), 3)} | "
-                         f"{fmt(e.get('group_tau_a'))} (n={e.get('group_tau_a_groups', 0)}) | "
-                         f"{fmt(order)} (n={groups}) | {epochs} | {gate} |")
+            by = ordering_by(e)
+            order = " | ".join(fmt_ordering(by.get(m)) for m in ("closest", "end"))
+            name = reward + (f" ({e['soft_distance']})" if e.get("soft_distance", "mean") != "mean" else "")
+            lines.append(f"| {task} | {obs_set} | {name} | {fmt(e.get('heldout_tau_a'))} | {fmt(e.get('heldout_mse'), 3)} | "
+                         f"{fmt(e.get('group_tau_a'))} (n={e.get('group_tau_a_groups', 0)}) | {order} | {epochs} | "
+                         f"{gate} |")
     return "\n".join(lines)
 
 

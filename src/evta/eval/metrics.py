@@ -19,7 +19,8 @@ Within a group of rollouts from the same initial layout (what GRPO ranks), :clas
 * :func:`within_group_tau_a` — τ_a between each rollout's episode return under the reward and its outcome,
   averaged over the groups with both outcomes;
 * :func:`within_group_closeness_spearman` — among a group's failures, Spearman of the return with the
-  environment's own closeness signal (e.g. MetaWorld's final ``obj_to_target``, negated), averaged over
+  environment's own closeness signal (e.g. MetaWorld's ``obj_to_target`` at its closest over the episode,
+  negated: :func:`evta.rl.grpo.closeness_of`), averaged over
   the groups with at least two failures.
 
 Beyond the paper: :func:`brier`, :func:`expected_calibration_error` (+ :func:`reliability_curve` for the

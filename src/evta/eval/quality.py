@@ -13,7 +13,8 @@ Keys (each only where it can be computed):
 * with groups: ``group_tau_a`` (τ_a of the terminal p̂ against the outcome inside each group; without a
   model, of the episode return) and ``group_tau_a_return`` (of the episode return, what GRPO ranks),
   ``group_tau_a_groups`` (groups with both outcomes), ``groups``;
-* with groups and the env's closeness in every episode (:func:`evta.rl.grpo.closeness_of`): among each
+* with groups and the env's closeness in every episode (:func:`evta.rl.grpo.closeness_of`; ``closeness``
+  picks the measure: ``closest``, how close the episode came, the default, or ``end``): among each
   group's failures, Spearman of the terminal p̂ (``group_closeness_spearman``; without a model, of the
   return) and of the return (``group_closeness_spearman_return``) with the closeness.
 """
@@ -35,7 +36,7 @@ from evta.eval.metrics import (
     within_group_closeness_spearman,
     within_group_tau_a,
 )
-from evta.rl.grpo import closeness_of
+from evta.rl.grpo import CLOSENESS, closeness_of
 from evta.rl.reward import dense_reward, success_step_of
 
 
@@ -46,7 +47,8 @@ def layout_group(episode: Episode) -> Hashable | None:
 
 def reward_quality(episodes: Iterable[Episode], model: Any = None,
                    episode_return: Callable[[Episode], float] | None = None,
-                   group_of: Callable[[Episode], Hashable | None] = layout_group) -> dict[str, Any]:
+                   group_of: Callable[[Episode], Hashable | None] = layout_group,
+                   closeness: str = CLOSENESS) -> dict[str, Any]:
     """The metrics of the module docstring for ``episodes`` under ``model`` (a success model: its reward is
     ``p̂ − 1``) and/or ``episode_return`` (an episode's return under any reward; default: the model's dense
     return). Groups come from ``group_of``; within-group metrics need every episode to have one.
@@ -54,6 +56,7 @@ def reward_quality(episodes: Iterable[Episode], model: Any = None,
     Streams: one episode in memory at a time (only its predictions are kept)."""
     if model is None and episode_return is None:
         raise ValueError("reward_quality needs a model or an episode_return")
+    measure = closeness
     preds, tasks, successes, targets, groups, returns, closeness = [], [], [], [], [], [], []
     for ep in episodes:
         p = model.predict(ep) if model is not None else None
@@ -67,7 +70,7 @@ def reward_quality(episodes: Iterable[Episode], model: Any = None,
             returns.append(float(episode_return(ep)))
         else:
             returns.append(float(dense_reward(p[1:], success_step_of(ep)).sum()) if len(p) > 1 else math.nan)
-        closeness.append(closeness_of(ep))
+        closeness.append(closeness_of(ep, measure))
     if not successes:
         return {"n": 0}
     out: dict[str, Any] = {"n": len(successes), "n_success": int(sum(successes))}

@@ -36,6 +36,14 @@ from evta.rl.policies import GaussianPolicy
 
 RewardFn = Callable[[Episode], np.ndarray]
 CLOSENESS_KEYS = ("obj_to_target", "in_place_reward")
+CLOSEST_KEY = "closest_obj_to_target"
+"""Episode meta: the least ``obj_to_target`` over the episode's steps (how close it came), beside the end value."""
+CLOSENESS_MEASURES = ("closest", "end")
+CLOSENESS = "closest"
+"""The documented closeness measure: the closest approach over the episode. An episode of MetaWorld ends at its
+first step within the success radius of ``obj_to_target``, so success is a closest-approach criterion and a
+failure's closest approach is by how much it missed it; the end value misses a failure that carried the object
+near the goal and dropped it."""
 
 
 @dataclasses.dataclass
@@ -144,6 +152,7 @@ def sample_episode(env: Any, policy: GaussianPolicy, seed: int, generator: torch
     obs, _ = env.reset(seed=int(seed))
     frames: dict[str, list[np.ndarray]] = {k: [v] for k, v in obs.items()}
     raw_actions, success, done = [], False, False
+    closest = np.inf
     while not done:
         raw = policy.sample(np.asarray(obs[key], np.float32)[None], deterministic, generator)[0]
         obs, _, terminated, truncated, info = env.step(np.clip(raw, -1, 1))
@@ -151,12 +160,16 @@ def sample_episode(env: Any, policy: GaussianPolicy, seed: int, generator: torch
             frames[k].append(v)
         raw_actions.append(raw)
         success = bool(info.get("success", False))
+        if "obj_to_target" in info:
+            closest = min(closest, float(info["obj_to_target"]))
         done = terminated or truncated or success
     raw_actions = np.asarray(raw_actions, np.float32)
     task = getattr(env.unwrapped, "instruction", None) or getattr(env.unwrapped, "task", "task")
     meta: dict[str, Any] = {"seed": int(seed), "policy": "grpo"}
     if raw_actions.size:  # the env's own closeness signals at the end (MetaWorld), for within-group metrics
         meta.update({k: float(info[k]) for k in CLOSENESS_KEYS if k in info})
+        if np.isfinite(closest):  # and how close the episode came: the least obj_to_target over its steps
+            meta[CLOSEST_KEY] = closest
     episode = Episode(task=task, observations={k: np.stack(v) for k, v in frames.items()}, success=success,
                       actions=np.clip(raw_actions, -1, 1), meta=meta)
     return episode, raw_actions
@@ -171,11 +184,23 @@ def group_rollout(env: Any, policy: GaussianPolicy, seed: int, k: int, generator
     return sample_episode(env, policy, int(seed), generator)
 
 
-def closeness_of(episode: Episode) -> float | None:
-    """The env's closeness at an episode's end, larger = closer: ``−obj_to_target`` (MetaWorld), else
-    ``in_place_reward``; None when the env reports neither."""
+def closeness_of(episode: Episode, measure: str = CLOSENESS) -> float | None:
+    """The env's closeness of an episode, larger = closer. ``measure="closest"`` (:data:`CLOSENESS`): how close
+    it came, ``−closest_obj_to_target`` (the least MetaWorld ``obj_to_target`` over its steps); ``"end"``:
+    ``−obj_to_target`` at its end. Without ``obj_to_target`` either way: ``in_place_reward`` at the end, else
+    None (the env reports no closeness). An episode that has the end value but not the closest one was recorded
+    before the closest approach was kept: asking it for ``"closest"`` is an error, not the end value."""
+    if measure not in CLOSENESS_MEASURES:
+        raise ValueError(f"closeness measure: one of {CLOSENESS_MEASURES}, got {measure!r}")
     if "obj_to_target" in episode.meta:
-        return -float(episode.meta["obj_to_target"])
+        if measure == "end":
+            return -float(episode.meta["obj_to_target"])
+        if CLOSEST_KEY not in episode.meta:
+            where = episode._where() if hasattr(episode, "_where") else f"episode {episode.meta.get('seed')!r}"
+            raise ValueError(f"{where}: meta has 'obj_to_target' (the end value) but no '{CLOSEST_KEY}' "
+                             "(recorded before the closest approach was kept): re-collect it, or ask for "
+                             "closeness 'end'")
+        return -float(episode.meta[CLOSEST_KEY])
     if "in_place_reward" in episode.meta:
         return float(episode.meta["in_place_reward"])
     return None
@@ -192,9 +217,11 @@ def train_grpo(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg: GRPOC
 
     Each history row also says how the reward ranked the iteration's groups (what GRPO acts on):
     ``group_tau_a`` (:func:`evta.eval.metrics.within_group_tau_a` of returns against outcomes) and, where the env
-    reports a closeness signal, ``group_closeness_spearman`` among each group's failures, with the number
-    of groups that counted (None where no group counted), and ``failure_ordering`` the same over the groups whose
-    failures differ by at least 1 cm (:func:`evta.rl.starts.ordering_of_failures`); ``all_failure_fraction``: the iteration's groups
+    reports a closeness signal (:func:`closeness_of`, the closest approach), ``group_closeness_spearman`` among each
+    group's failures, with the number of groups that counted (None where no group counted), and
+    ``failure_ordering`` the same over the groups whose failures differ by at least 1 cm
+    (:func:`evta.rl.starts.ordering_of_failures`; ``failure_ordering_end`` by the end value instead);
+    ``all_failure_fraction``: the iteration's groups
     whose rollouts all failed (where the sparse outcome gives no signal)."""
     torch.manual_seed(cfg.seed)
     policy = policy.copy()
@@ -232,6 +259,7 @@ class _Iteration:
     returns: list[float]
     group_ids: list[int]
     closeness: list[float | None]
+    closeness_end: list[float | None]
 
     def group_metrics(self, group_size: int) -> dict[str, Any]:
         from evta.eval.metrics import within_group_closeness_spearman, within_group_tau_a
@@ -247,6 +275,11 @@ class _Iteration:
             order = ordering_of_failures(self.group_ids, self.returns, self.successes, self.closeness)
             out.update(group_closeness_spearman=rho.value if rho.groups else None, group_closeness_groups=rho.groups,
                        failure_ordering=order["value"], failure_ordering_groups=order["groups"])
+        if all(c is not None for c in self.closeness_end):
+            from evta.rl.starts import ordering_of_failures
+
+            end = ordering_of_failures(self.group_ids, self.returns, self.successes, self.closeness_end)
+            out.update(failure_ordering_end=end["value"], failure_ordering_end_groups=end["groups"])
         return out
 
 
@@ -254,7 +287,7 @@ def _sample_iteration(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg
                       noise: torch.Generator, on_group: Callable[[int, list[Episode]], None] | None) -> _Iteration:
     """Every group of one iteration: its rollouts, their rewards and each step's advantage."""
     key = policy.config.obs_key
-    states, actions, advs, successes, returns_all, group_ids, closeness = [], [], [], [], [], [], []
+    states, actions, advs, successes, returns_all, group_ids, closeness, closeness_end = [], [], [], [], [], [], [], []
     for seed in seeds:
         group = []
         for k in range(cfg.group_size):
@@ -274,11 +307,12 @@ def _sample_iteration(env: Any, policy: GaussianPolicy, reward_fn: RewardFn, cfg
             successes.append(ep.success)
             group_ids.append(seed)
             closeness.append(closeness_of(ep))
+            closeness_end.append(closeness_of(ep, "end"))
         returns_all.extend(returns.tolist())
     return _Iteration(torch.as_tensor(np.concatenate(states), dtype=torch.float32),
                       torch.as_tensor(np.concatenate(actions), dtype=torch.float32),
                       torch.as_tensor(np.concatenate(advs), dtype=torch.float32),
-                      successes, returns_all, group_ids, closeness)
+                      successes, returns_all, group_ids, closeness, closeness_end)
 
 
 def _update(policy: GaussianPolicy, params: list[torch.Tensor], optimizer: torch.optim.Optimizer,

@@ -7,8 +7,10 @@ writes that down; :func:`scan_starts` clones a BC start from 1, 2, 3, … expert
 on a gate set (``groups`` fresh layouts × ``group_size`` stochastic rollouts at the RL's exploration σ)
 until one passes.
 
-Closeness of an episode is the environment's own signal at its end (:func:`evta.rl.grpo.closeness_of`:
-MetaWorld's ``−obj_to_target``, the object's distance to its goal, negated). Two failures *differ* in
+Closeness of an episode is how close it came (:func:`evta.rl.grpo.closeness_of`, :data:`evta.rl.grpo.CLOSENESS`:
+MetaWorld's ``obj_to_target``, the object's distance to its goal, at its least over the episode, negated; an
+episode succeeds at its first step within the success radius, so this is by how much a failure missed). Every
+function here also takes ``closeness="end"``: the distance at the episode's end. Two failures *differ* in
 closeness when their closeness is at least :data:`CLOSENESS_RESOLUTION` apart (1 cm): objects that the
 policy never touched still jitter by micrometres, and ordering those is ordering noise.
 """
@@ -22,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from evta.data.episode import Episode
+from evta.rl.grpo import CLOSENESS
 
 CLOSENESS_RESOLUTION = 0.01
 """Least difference of closeness (metres of ``obj_to_target``) that counts two failures as differing."""
@@ -32,10 +35,11 @@ def _seed_group(episode: Episode) -> Hashable:
 
 
 def group_statistics(episodes: Sequence[Episode], group_of: Callable[[Episode], Hashable] = _seed_group,
-                     resolution: float = CLOSENESS_RESOLUTION) -> dict[str, Any]:
+                     resolution: float = CLOSENESS_RESOLUTION, closeness: str = CLOSENESS) -> dict[str, Any]:
     """Outcome structure of grouped rollouts: stochastic success, the fractions of groups that are mixed,
     all-failure and all-success, and ``closeness_groups``: groups holding two failures whose closeness
-    differs by at least ``resolution`` (where a failure ordering can be measured)."""
+    (``closeness``, a measure of :func:`evta.rl.grpo.closeness_of`) differs by at least ``resolution`` (where
+    a failure ordering can be measured)."""
     groups: dict[Hashable, list[Episode]] = {}
     for ep in episodes:
         groups.setdefault(group_of(ep), []).append(ep)
@@ -47,13 +51,13 @@ def group_statistics(episodes: Sequence[Episode], group_of: Callable[[Episode], 
         mixed += 0 < wins < len(members)
         all_fail += wins == 0
         all_success += wins == len(members)
-    ordered = failure_ordering(episodes, np.zeros(len(episodes)), group_of, resolution)["groups"]
+    ordered = failure_ordering(episodes, np.zeros(len(episodes)), group_of, resolution, closeness)["groups"]
     n = len(groups)
     return {"groups": n, "episodes": len(episodes),
             "stochastic_success": float(np.mean([bool(ep.success) for ep in episodes])),
             "mixed_fraction": mixed / n, "all_failure_fraction": all_fail / n,
             "all_success_fraction": all_success / n, "closeness_groups": int(ordered),
-            "closeness_resolution": resolution}
+            "closeness_resolution": resolution, "closeness": closeness}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,28 +172,38 @@ def scan_starts(scan: StartScan, counts: Sequence[int] = (1, 2, 3, 5, 8), rule: 
 
 def failure_ordering(episodes: Sequence[Episode], returns: Sequence[float],
                      group_of: Callable[[Episode], Hashable] = _seed_group,
-                     resolution: float = CLOSENESS_RESOLUTION) -> dict[str, Any]:
+                     resolution: float = CLOSENESS_RESOLUTION, closeness: str = CLOSENESS) -> dict[str, Any]:
     """How a reward orders failures by how close they came: among each group's failures, Spearman of the
-    episode returns with the closeness, averaged over the groups whose failures differ in closeness by at
-    least ``resolution`` (the groups :func:`group_statistics` counts); ``value`` None where no group counts.
-    A reward that gives every failure of a group the same return scores 0 there."""
+    episode returns with the closeness (``closeness``: ``"closest"``, the closest approach over the episode,
+    or ``"end"``, the end value; :func:`evta.rl.grpo.closeness_of`), averaged over the groups whose failures
+    differ in closeness by at least ``resolution`` (the groups :func:`group_statistics` counts); ``value``
+    None where no group counts. A reward that gives every failure of a group the same return scores 0 there."""
     from evta.rl.grpo import closeness_of
 
     if len(returns) != len(episodes):
         raise ValueError(f"failure_ordering: {len(episodes)} episodes but {len(returns)} returns")
     return ordering_of_failures([group_of(ep) for ep in episodes], returns, [bool(ep.success) for ep in episodes],
-                                [closeness_of(ep) for ep in episodes], resolution)
+                                [closeness_of(ep, closeness) for ep in episodes], resolution)
 
 
 def ordering_of_failures(group_ids: Sequence[Hashable], returns: Sequence[float], successes: Sequence[bool],
                          closeness: Sequence[float | None], resolution: float = CLOSENESS_RESOLUTION
                          ) -> dict[str, Any]:
     """:func:`failure_ordering` on columns (one entry per episode; a closeness of None leaves the episode out):
-    :func:`evta.eval.metrics.within_group_closeness_spearman` at the closeness resolution."""
+    :func:`evta.eval.metrics.within_group_closeness_spearman` at the closeness resolution. ``se``: the standard
+    error of the mean over the counted groups (their spread over √groups; None below two groups)."""
     from evta.eval.metrics import within_group_closeness_spearman
 
     rows = [i for i, c in enumerate(closeness) if c is not None]
-    score = within_group_closeness_spearman([group_ids[i] for i in rows], [float(returns[i]) for i in rows],
-                                            [bool(successes[i]) for i in rows], [float(closeness[i]) for i in rows],
-                                            min_spread=resolution)
-    return {"value": float(score.value) if score.groups else None, "groups": score.groups}
+    ids = [group_ids[i] for i in rows]
+    cols = ([float(returns[i]) for i in rows], [bool(successes[i]) for i in rows], [float(closeness[i]) for i in rows])
+    score = within_group_closeness_spearman(ids, *cols, min_spread=resolution)
+    per_group = []
+    for g in dict.fromkeys(ids):
+        mine = [j for j, x in enumerate(ids) if x == g]
+        one = within_group_closeness_spearman([g] * len(mine), *[[c[j] for j in mine] for c in cols],
+                                              min_spread=resolution)
+        if one.groups:
+            per_group.append(float(one.value))
+    se = float(np.std(per_group, ddof=1) / np.sqrt(len(per_group))) if len(per_group) > 1 else None
+    return {"value": float(score.value) if score.groups else None, "groups": score.groups, "se": se}
