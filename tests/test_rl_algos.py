@@ -228,6 +228,32 @@ def test_iql_return_scale_hand_computed():
     assert return_scale(dataclasses.replace(data, rewards=np.zeros(3, np.float32)), 0.5) == 1.0
 
 
+def test_iql_actor_only_transitions_train_the_actor_not_the_critics():
+    """Transitions marked actor_only (expert demos added to rollouts) leave the value and Q losses as they
+    are without them, enter the actor's AWR loss, and are left out of the reward scale; concat_transitions
+    keeps episodes apart and marks a whole part."""
+    from evta.rl.iql import concat_transitions, return_scale
+
+    rollouts, demos = tiny_transitions(n=32, seed=2), tiny_transitions(n=8, seed=3)
+    demos = dataclasses.replace(demos, rewards=demos.rewards + 5.0)  # very different rewards: would move the critics
+    joined = concat_transitions([rollouts, demos], actor_only=[False, True])
+    assert len(joined) == 40 and joined.actor_only.tolist() == [False] * 32 + [True] * 8
+    assert len(set(joined.episodes[:32]) & set(joined.episodes[32:])) == 0  # each transition its own episode
+    np.testing.assert_array_equal(joined.critic_part().states, rollouts.states)
+    assert concat_transitions([rollouts, demos]).actor_only is None  # unmarked parts: every loss
+    learner = IQL(GaussianPolicy(PolicyConfig(obs_dim=3, act_dim=2, hidden=(16,))), IQLConfig(hidden=(16,)))
+    both, alone = learner.losses(_batch(joined, np.arange(40))), learner.losses(_batch(rollouts, np.arange(32)))
+    for key in ("value", "q"):
+        torch.testing.assert_close(both[key], alone[key])
+    assert float(both["actor"].detach()) != pytest.approx(float(alone["actor"].detach()))  # the demos are in the actor's loss
+    unmarked = learner.losses(_batch(concat_transitions([rollouts, demos]), np.arange(40)))
+    assert float(unmarked["q"].detach()) != pytest.approx(float(alone["q"].detach()))  # "all": the critics see the demos
+    _, history, learner = train_iql(joined, learner.actor, IQLConfig(steps=2, hidden=(16,), gamma=0.9))
+    assert learner.reward_scale == pytest.approx(return_scale(rollouts, 0.9))
+    with pytest.raises(ValueError, match="actor_only"):
+        train_iql(concat_transitions([demos], actor_only=[True]), learner.actor, IQLConfig(steps=1, hidden=(16,)))
+
+
 def test_iql_run_does_not_depend_on_the_reward_units():
     """RECAP-sized rewards (hundredths) and ``p̂ − 1``-sized ones (tens) give the same IQL run, and with
     the default β it leaves behaviour cloning for the better action."""

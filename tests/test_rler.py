@@ -194,7 +194,9 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config(tmp_path: Path) -
                   bc_epochs=7, eval_episodes=4, ood="layouts:3", reward_method="mc", reward_epochs=2, reward_lr=1e-3,
                   window=3, stride=1, text_encoder="minilm", d_model=32, n_layers=1, reward_schedule="given",
                   reward_model=str(tmp_path), sigma=0.2, heldout_episodes=8, group_size=4, collect_group_size=3, iql_steps=10, iql_batch=16,
-                  iql_beta=1.0, policy_episodes=8, policy_lr=1e-4, threads=2, baseline="none", stop_after="r1.policy")
+                  iql_beta=1.0, iql_gamma=1.0, iql_critic_lr=1e-4, iql_demos="none", policy_episodes=8,
+                  eval_layouts="fresh",
+                  policy_lr=1e-4, threads=2, baseline="none", stop_after="r1.policy")
     (tmp_path / "config.json").write_text("{}")  # where --reward-model looks for a model
     assert set(values) == {f.name for _, f, _, _ in option_fields(RLERConfig)}  # the reward training's too
     argv = []
@@ -206,6 +208,11 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config(tmp_path: Path) -
                                                "--cameras", "corner", "topview"])).cameras == ("corner", "topview")
     with pytest.raises(ValueError, match="--obs 'state' was renamed"):  # the old names get their hint, not argparse's
         config_from_args(parser.parse_args(["--task", "push-v3", "--out", "o", "--obs", "state"]))
+    # --iql-demos goes with the offline algorithm only (the values above use grpo)
+    assert config_from_args(parser.parse_args(["--task", "push-v3", "--out", "o", "--iql-demos", "actor"])
+                            ).iql_demos == "actor"
+    with pytest.raises(ValueError, match="--iql-demos all: .*offline"):
+        RLERConfig(task="push-v3", out="o", algo="grpo", iql_demos="all")
 
 
 def test_shifted_layouts_move_object_and_goal() -> None:
@@ -221,6 +228,26 @@ def test_shifted_layouts_move_object_and_goal() -> None:
     finally:
         id_env.close()
         ood_env.close()
+
+
+def test_fresh_evaluation_layouts_are_held_out_and_shifted() -> None:
+    """--eval-layouts fresh: evaluation resets draw layouts that are not MT1's 50 (which the demos and
+    rollouts draw from), and the OOD env moves those fresh layouts by the shift."""
+    from evta.pipelines.rler import make_split_env
+
+    cfg = RLERConfig(out="x", **{**TINY, "ood": "shift-x:0.1", "eval_layouts": "fresh"})
+    mt1, fresh, shifted = (make_split_env(cfg, "id"), make_split_env(cfg, "id", (), "fresh"),
+                           make_split_env(cfg, "ood", (), "fresh"))
+    try:
+        seen = {tuple(np.round(mt1.reset(seed=s)[0]["state"][4:7], 4)) for s in range(400)}
+        assert len(seen) <= 50  # MT1's layouts repeat
+        for seed in range(10_000, 10_005):
+            a, b = fresh.reset(seed=seed)[0]["state"], shifted.reset(seed=seed)[0]["state"]
+            assert tuple(np.round(a[4:7], 4)) not in seen
+            assert b[4] == pytest.approx(a[4] + 0.1, abs=1e-4) and b[5] == pytest.approx(a[5], abs=1e-4)
+    finally:
+        for env in (mt1, fresh, shifted):
+            env.close()
 
 
 def test_online_grpo_rounds_and_matched_interaction_budget(arms: Path) -> None:
@@ -454,6 +481,10 @@ def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
     fixed = arms / "push-v3-grpo/seed3/A/fixed/reward/model"
     assert (cfg.reward_schedule, cfg.reward_model) == ("given", str(fixed))
     assert cfg.key() == RLERConfig(out="x", **GRPO_TINY, reward_schedule="given", reward_model=str(fixed)).key()
+    iql = driver.build_parser().parse_args(DRIVER_ARGS[:7] + ["iql", "--iql-demos", "actor", "--iql-gamma", "1",
+                                                              "--eval-layouts", "fresh"])
+    cfg = config_from_args(build_parser(only="rler").parse_args(driver.rler_command(iql, 3, "B")[3:]))
+    assert (cfg.algo, cfg.iql_demos, cfg.iql_gamma, cfg.eval_layouts) == ("iql", "actor", 1.0, "fresh")
     every.arms = ["A", "Cp"]  # C′ needs C's model even when C itself is not asked for
     assert driver.rler_command(every, 3, "A")[-2:] == ["--baseline", "fixed"]
     summary = driver.write_summary(args, [], 1.0)
@@ -515,3 +546,78 @@ def test_iql_beta_and_sparse_relabel(reference: Path, tmp_path: Path, monkeypatc
         RLERConfig(out="x", **{**TINY, "reward_schedule": "frozen"})
     with pytest.raises(ValueError, match="--heldout-episodes"):
         RLERConfig(out="x", **{**GRPO_TINY, "heldout_episodes": 3})
+
+
+def test_iql_demos_join_the_loops_and_the_fixed_arms_data(tmp_path: Path, monkeypatch) -> None:
+    """--iql-demos: the start's expert demos are stored once, relabelled with the rollouts and in every IQL
+    data set, the loop's rounds' and the fixed arm's (actor: marked the actor's only; all: unmarked); a
+    stopped and resumed run with the option ends as the uninterrupted one."""
+    import evta.rl.iql as iql
+    from evta.pipelines.rler import RLERRun
+    from evta.rl.relabel import load_rewards
+
+    seen = []
+    real = iql.train_iql
+
+    def recording(data, start, cfg, **kwargs):
+        seen.append(data)
+        return real(data, start, cfg, **kwargs)
+
+    monkeypatch.setattr(iql, "train_iql", recording)
+    cfg = {**TINY, "num_demos": 2, "iql_demos": "actor", "iql_gamma": 1.0, "iql_critic_lr": 1e-4}
+    out = tmp_path / "demos"
+    run_rler(RLERConfig(out=str(out), **cfg))
+    store = open_store(out / "store")
+    demos = [i for i, r in enumerate(store.records) if r["provenance"]["source"] == "demo"]
+    assert [store.records[i]["provenance"]["seed"] for i in demos] == [0, 1]  # the BC start's demo seeds, once
+    assert all(store.records[i]["provenance"]["policy"] == "expert" for i in demos)
+    # the start was cloned from these demos: the same expert episodes bc_policy collects
+    from evta.envs.metaworld import make_env
+    from evta.rl.bc import collect_demos
+
+    env = make_env("push-v3", cameras=(), max_steps=20, seed=0)
+    fresh = collect_demos("push-v3", 2, max_steps=20, env=env)
+    env.close()
+    for i, ep in zip(demos, fresh):
+        np.testing.assert_array_equal(store[i].actions, ep.actions)
+    used = [i for i in demos if store.records[i]["success"]] or demos
+    demo_steps = sum(len(store[i].actions) for i in used)
+    assert demo_steps > 0
+    state = json.loads((out / "state.json").read_text())["steps"]
+    assert len(seen) == 3  # rounds 0, 1 and the fixed arm
+    for data, step, rounds in zip(seen, ("r0.policy", "r1.policy", "fixed.policy"), ([0], [0, 1], [0, 1])):
+        rollouts = [i for i, r in enumerate(store.records) if r["provenance"]["source"] == "rollout"
+                    and r["provenance"]["round"] in rounds]
+        assert len(data) == sum(len(store[i].actions) for i in rollouts) + demo_steps
+        assert data.actor_only is not None and int(data.actor_only.sum()) == demo_steps
+        demo_states = np.concatenate([store[i].observations["state"][:-1] for i in used])
+        np.testing.assert_array_equal(data.states[data.actor_only], demo_states)  # the demos' transitions
+        assert not data.actor_only[:len(data) - demo_steps].any()  # the rollouts train the critics
+        assert state[step]["demo_transitions"] == demo_steps and state[step]["demos"] == "actor"
+    for rewards in ("rounds/0/rewards.jsonl", "rounds/1/rewards.jsonl", "fixed/rewards.jsonl"):
+        table = load_rewards(out / rewards)
+        assert all(int(store.records[i]["id"]) in table for i in used)
+    assert "expert demos (actor)" in (out / "REPORT.md").read_text()
+
+    # "all": the same demo transitions, trained on by the critics too (no mark)
+    both = RLERRun(RLERConfig(out=str(tmp_path / "all"), **{**cfg, "iql_demos": "all"}))
+    both.store = store
+    ids = [i for i, r in enumerate(store.records) if r["provenance"]["source"] == "rollout"
+           and r["provenance"]["round"] == 0]
+    data = both.iql_data(ids, out / "rounds/0/rewards.jsonl")
+    assert data.actor_only is None and len(data) == len(seen[0])
+    np.testing.assert_array_equal(data.states, seen[0].states)
+    none = RLERRun(RLERConfig(out=str(tmp_path / "none"), **{**cfg, "iql_demos": "none"}))
+    none.store = store
+    assert none.demo_ids() == [] and len(none.iql_data(ids, out / "rounds/0/rewards.jsonl")) == len(data) - demo_steps
+
+    # stopped after round 0's relabelling (the demos stored and relabelled) and resumed: the same run
+    resumed = tmp_path / "resumed"
+    with pytest.raises(StopRequested):
+        run_rler(RLERConfig(out=str(resumed), stop_after="r0.relabel", **cfg))
+    run_rler(RLERConfig(out=str(resumed), **cfg))
+    assert _final(resumed) == _final(out)
+    for name in ("p1", "p2", "fixed"):
+        a = _weights(resumed / "policies" / name / "policy.safetensors")
+        b = _weights(out / "policies" / name / "policy.safetensors")
+        assert all(np.array_equal(a[k], b[k]) for k in a)

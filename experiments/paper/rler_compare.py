@@ -87,6 +87,10 @@ class CompareConfig:
     reward_data: str = same_as(RLERConfig, "reward_data")
     iql_steps: int = same_as(RLERConfig, "iql_steps")
     iql_beta: float = same_as(RLERConfig, "iql_beta")
+    iql_demos: str = same_as(RLERConfig, "iql_demos")
+    iql_gamma: float = same_as(RLERConfig, "iql_gamma")
+    iql_critic_lr: float = same_as(RLERConfig, "iql_critic_lr")
+    eval_layouts: str = same_as(RLERConfig, "eval_layouts")
     obs: str = same_as(RLERConfig, "obs", default="privileged",
                        help="reward-model observation set (privileged: the simulator state, as the RL table's main "
                             "cells)")
@@ -120,7 +124,9 @@ def common_args(args: CompareConfig) -> list[str]:
            "--heldout-episodes", str(args.heldout_episodes), "--eval-episodes", str(args.eval_episodes),
            "--reward-epochs", str(args.reward_epochs), "--reward-data", args.reward_data,
            "--policy-episodes", str(args.policy_episodes), "--iql-steps", str(args.iql_steps),
-           "--iql-beta", str(args.iql_beta), "--obs", args.obs, "--ood", args.ood, "--threads", "1"]
+           "--iql-beta", str(args.iql_beta), "--iql-demos", args.iql_demos, "--iql-gamma", str(args.iql_gamma),
+           "--iql-critic-lr", str(args.iql_critic_lr), "--eval-layouts", args.eval_layouts,
+           "--obs", args.obs, "--ood", args.ood, "--threads", "1"]
     if args.sigma is not None:
         out += ["--sigma", str(args.sigma)]
     return out + list(args.rler_args)

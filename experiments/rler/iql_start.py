@@ -5,11 +5,14 @@ on hammer-v3 ended far below the start (0.27 → 0.05). This experiment takes on
 the start at exploration ``--sigma``, on MT1's layouts) and trains IQL from the start under arms that change
 one thing each: the AWR temperature β (β = 0 makes the actor loss behaviour cloning on the same data, which
 must not lose the start's success), the actor's step size and update count, whether the actor also fits the
-exploration std, γ, and whether the start's own expert demos join the actor's data. Every arm's final policy
+exploration std, γ, and whether the start's own expert demos join the data (the critics' and the actor's, or
+the actor's only), alone and with the paper's settings. Every arm's final policy
 is evaluated with deterministic actions on ``--eval-episodes`` fresh layouts (no other step sees them), the
 start on the same episodes, so differences are paired.
 
     .venv/bin/python experiments/rler/iql_start.py --task hammer-v3 --out runs/experiments/iql_start.json
+    .venv/bin/python experiments/rler/iql_start.py --arms "beta 0" "beta 0, + demos" "+ demos" "paper" \
+        "paper + demos" --seeds 0 1 2 --out runs/experiments/iql_start_seeds.json
 """
 
 from __future__ import annotations
@@ -26,16 +29,25 @@ from evta.results import Column, parse_config, print_table, write_result
 
 # One change at a time against "as run" (the settings RLER used); "paper" is the eVTA paper's IQL settings
 # (γ 1, expectile 0.7, β 0.3, max weight 20, policy lr 1e-6, value and critic lr 1e-4, 30 epochs).
+# "demos": the start's successful expert demos join the data, "all" (critics and actor) or "actor" (the
+# actor's AWR data only: the critics learn from the rollouts alone and give the demos' advantages).
+PAPER = {"gamma": 1.0, "actor_lr": 1e-6, "critic_lr": 1e-4, "value_lr": 1e-4, "epochs": 30}
+PAPER_CRITICS = {"gamma": 1.0, "critic_lr": 1e-4, "value_lr": 1e-4}
 ARMS: dict[str, dict[str, Any]] = {
     "as run": {},
     "beta 0": {"beta": 0.0},
     "beta 0, std fixed": {"beta": 0.0, "learn_log_std": False},
-    "beta 0, + demos": {"beta": 0.0, "demos": True},
+    "beta 0, + demos": {"beta": 0.0, "demos": "all"},
     "std fixed": {"learn_log_std": False},
     "actor lr 1e-5": {"actor_lr": 1e-5},
     "gamma 1": {"gamma": 1.0},
-    "+ demos": {"demos": True},
-    "paper": {"gamma": 1.0, "actor_lr": 1e-6, "critic_lr": 1e-4, "value_lr": 1e-4, "epochs": 30},
+    "+ demos": {"demos": "all"},
+    "+ demos, actor only": {"demos": "actor"},
+    "paper": PAPER,
+    "paper + demos": {**PAPER, "demos": "all"},
+    "paper + demos, actor only": {**PAPER, "demos": "actor"},
+    "paper critics + demos": {**PAPER_CRITICS, "demos": "all"},
+    "paper critics + demos, actor only": {**PAPER_CRITICS, "demos": "actor"},
 }
 
 
@@ -75,14 +87,17 @@ def start_and_data(cfg: IQLStartConfig):
 
 
 def run_arm(name: str, seed: int, start, demos, data, cfg: IQLStartConfig) -> tuple[Any, dict[str, Any]]:
-    from evta.rl.iql import IQLConfig, episodes_to_transitions, train_iql
+    from evta.rl.iql import IQLConfig, concat_transitions, episodes_to_transitions, train_iql
     from evta.rl.reward import RewardSpec
 
     arm = dict(ARMS[name])
-    with_demos, epochs = arm.pop("demos", False), arm.pop("epochs", None)
-    episodes = data + ([d for d in demos if d.success] if with_demos else [])
+    with_demos, epochs = arm.pop("demos", None), arm.pop("epochs", None)
     spec = RewardSpec(cfg.reward, cfg.max_steps)
-    transitions = episodes_to_transitions(episodes, [spec.episode(ep) for ep in episodes])
+    transitions = episodes_to_transitions(data, [spec.episode(ep) for ep in data])
+    if with_demos:
+        good = [d for d in demos if d.success]
+        expert = episodes_to_transitions(good, [spec.episode(ep) for ep in good])
+        transitions = concat_transitions([transitions, expert], actor_only=[False, with_demos == "actor"])
     base = IQLConfig(seed=seed)
     steps = cfg.steps if epochs is None else max(1, epochs * len(transitions) // base.batch_size)
     iql_cfg = dataclasses.replace(base, steps=steps, **arm)
@@ -118,10 +133,22 @@ def main(argv: list[str] | None = None) -> None:
                Column("wins", "episodes won"), Column("losses", "episodes lost"), Column("steps", "updates"),
                Column("final_std", "std", ".3f")]
     print_table(rows, columns)
+    arms = {}
+    for name in cfg.arms:
+        mine = [r for r in rows if r["arm"] == name]
+        diffs = [r["diff"] for r in mine]
+        arms[name] = {"seeds": [r["seed"] for r in mine], "success": [r["success"] for r in mine],
+                      "mean_success": float(np.mean([r["success"] for r in mine])),
+                      "mean_diff": float(np.mean(diffs)),
+                      "sd_diff": float(np.std(diffs, ddof=1)) if len(diffs) > 1 else None,
+                      "seeds_at_or_above_start": int(sum(d >= 0 for d in diffs))}
+        print(f"{name}: mean {arms[name]['mean_success']:.3f} ({arms[name]['mean_diff']:+.3f} vs start), "
+              f"per seed {', '.join(f'{v:.2f}' for v in arms[name]['success'])}")
     beta0 = [r for r in rows if r["arm"] == "beta 0"]
     write_result(cfg.out, "iql_start", kind="experiment", config=cfg, columns=columns, rows=rows,
                  summary={"start_success": base["success_rate"], "start_layouts": base["layouts"],
-                          "data_success": float(np.mean([ep.success for ep in data])), "data_rollouts": len(data)},
+                          "data_success": float(np.mean([ep.success for ep in data])), "data_rollouts": len(data),
+                          "demo_successes": int(sum(d.success for d in demos)), "arms": arms},
                  goal="IQL with beta 0 (behaviour cloning on the same data) ends at or above the start",
                  goal_met=bool(beta0) and all(r["diff"] >= 0 for r in beta0) if beta0 else None,
                  headline=f"start {base['success_rate']:.2f} on {base['layouts']} fresh layouts; "

@@ -17,7 +17,9 @@ The loop (policy ``π_0`` = few-shot BC from expert demos; round ``k = 0 … R�
    ``D_k`` and on ``π_k``'s held-out rollouts, and after it ``M_k`` on the same held-out rollouts;
 3. ``relabel``: step rewards ``p̂ − 1`` of ``M_k`` on the policy's training data (IQL only);
 4. ``policy``: ``π_{k+1}`` = ``π_k`` improved with ``M_k``'s reward: IQL offline on ``D_0 … D_k``
-   (``--policy-data all``, default) or ``D_k``; or PPO / GRPO online for ``--policy-episodes``. GRPO's
+   (``--policy-data all``, default) or ``D_k``, with ``--iql-demos actor / all`` also on the BC start's
+   expert demos (stored once, ``source="demo"``, relabelled with the rollouts; the fixed arm gets them
+   too); or PPO / GRPO online for ``--policy-episodes``. GRPO's
    rollouts (``--group-size`` per layout) are kept in the store (``source="grpo", policy="grpo-k"``);
 5. ``eval``: ``π_{k+1}`` on fixed in-distribution and out-of-distribution episodes (deterministic
    actions), stored too (``source="eval-id"`` / ``"eval-ood"``); without held-out rollouts, ``M_k`` is
@@ -62,7 +64,7 @@ from evta.config import flat_dict, flat_fields, nested, opt, option_fields, requ
 from evta.data.collect import episode_seed
 from evta.data.observations import DEFAULT_OBS_SET, OBS_SETS, RENAMED
 from evta.data.store import EpisodeStore, write_atomic
-from evta.envs.metaworld import make_env
+from evta.envs.metaworld import LAYOUTS, make_env
 from evta.envs.policies import rollout
 from evta.eval.quality import reward_quality
 from evta.models.factory import load_model
@@ -80,9 +82,10 @@ from evta.training.trainer import train
 
 STATE_FORMAT = "evta-rler-state"
 STATE_VERSION = 1
-ROLLOUT, HELDOUT, GRPO_ROLLOUT = "rollout", "heldout", "grpo"
+ROLLOUT, HELDOUT, GRPO_ROLLOUT, DEMO = "rollout", "heldout", "grpo", "demo"
 EVAL_ID, EVAL_OOD = "eval-id", "eval-ood"
 SCHEDULES = ("evolve", "frozen", "given", "sparse")
+IQL_DEMOS = ("none", "actor", "all")
 HELDOUT_SEED = 3_000_000  # held-out layouts: apart from evaluation (10 000 …) and GRPO (1 000 000 …) seeds
 COLLECT_SEED = 4_000_000  # grouped collection layouts
 DRIFT_MSE = 0.03
@@ -136,6 +139,10 @@ class RLERConfig:
     bc_epochs: int = opt(100, "epochs of the BC start policy")
     eval_episodes: int = opt(20, "fixed evaluation episodes, per split (in and out of distribution)")
     ood: str = opt("shift-x:0.1", "out-of-distribution variant: shift-x:D or layouts:S")
+    eval_layouts: str = opt("mt1", "layouts of the evaluation episodes, in and out of distribution: mt1 (MT1's 50 "
+                                   "layouts of the construction seed, which the demos and rollouts also draw "
+                                   "from) or fresh (a new layout at every reset: held out from every training "
+                                   "episode)", choices=LAYOUTS)
     reward: TrainConfig = nested(_reward_training, only=REWARD_OPTIONS, rename=REWARD_RENAMED, options={
         "method": {"help": "reward-model objective: td (eVTA) or mc (Monte-Carlo regression)",
                    "choices": reward_methods},
@@ -167,6 +174,12 @@ class RLERConfig:
     iql_beta: float = opt(0.3, "IQL's advantage inverse temperature β in exp(β·A/σ_A): larger leaves the behaviour "
                                "data further (0.3: the paper's value read as an inverse temperature; 1/0.3 ≈ 3.3: "
                                "read as a temperature)")
+    iql_demos: str = opt("none", "the BC start's expert demos (those it was cloned from) in every IQL round's data "
+                                 "and the fixed arm's: none, actor (the actor's AWR data only; the critics learn "
+                                 "from the rollouts and give the demos' advantages) or all (critics and actor)",
+                         choices=IQL_DEMOS)
+    iql_gamma: float = opt(0.99, "IQL discount (the paper's real-world runs: 1.0)")
+    iql_critic_lr: float = opt(3e-4, "IQL step size of the critics and the value function (the paper: 1e-4)")
     policy_episodes: int = opt(64, "online (ppo/grpo) interaction episodes per round (the fixed baseline gets R "
                                    "times as many)")
     policy_lr: float | None = opt(None, "policy learning rate (default: per algorithm)")
@@ -183,7 +196,7 @@ class RLERConfig:
                              f"{', '.join(OBS_SETS)}; the default {DEFAULT_OBS_SET} reads the cameras and proprio)")
         choices = {"algo": tuple(names()), "reward_data": ("new", "all"), "policy_data": ("new", "all"),
                    "obs": OBS_SETS, "baseline": ("none", "fixed"), "reward_method": reward_methods(),
-                   "reward_schedule": SCHEDULES}
+                   "reward_schedule": SCHEDULES, "iql_demos": IQL_DEMOS, "eval_layouts": LAYOUTS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{name.replace('_', '-')}: unknown {getattr(self, name)!r}; choose from {allowed}")
@@ -196,6 +209,13 @@ class RLERConfig:
             raise ValueError(f"--sigma must be a positive number, got {self.sigma}")
         if not 0 <= self.iql_beta < math.inf:
             raise ValueError(f"--iql-beta must be >= 0, got {self.iql_beta}")
+        if not 0 <= self.iql_gamma <= 1:
+            raise ValueError(f"--iql-gamma must be in [0, 1], got {self.iql_gamma}")
+        if not (math.isfinite(self.iql_critic_lr) and self.iql_critic_lr > 0):
+            raise ValueError(f"--iql-critic-lr must be a positive number, got {self.iql_critic_lr}")
+        if self.iql_demos != "none" and get_algorithm(self.algo).online:
+            raise ValueError(f"--iql-demos {self.iql_demos}: the demos join an offline algorithm's data (--algo iql), "
+                             f"not {self.algo}'s")
         if not 2 <= self.group_size <= 1000:
             raise ValueError(f"--group-size must be in [2, 1000], got {self.group_size}")
         if self.collect_group_size < 1 or self.episodes_per_round % self.collect_group_size:
@@ -268,13 +288,18 @@ def shift_layouts(env: Any, dx: float) -> Any:
     return env
 
 
-def make_split_env(cfg: RLERConfig, split: str, cameras: tuple[str, ...] = ()) -> Any:
+def make_split_env(cfg: RLERConfig, split: str, cameras: tuple[str, ...] = (), layouts: str = "mt1") -> Any:
+    """The env of a split (``id`` or ``ood``) with ``layouts`` (``mt1`` or ``fresh``, :mod:`evta.envs.metaworld`);
+    ``--ood shift-x:D`` moves the layouts it draws, ``layouts:S`` draws from construction seed ``S``."""
+    def make(seed: int) -> Any:
+        return make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=seed, layouts=layouts)
+
     if split == "id":
-        return make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=0)
+        return make(0)
     kind, value = parse_ood(cfg.ood)
     if kind == "layouts":
-        return make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=int(value))
-    return shift_layouts(make_env(cfg.task, cameras=cameras, size=cfg.size, max_steps=cfg.max_steps, seed=0), value)
+        return make(int(value))
+    return shift_layouts(make(0), value)
 
 
 def _gap(worse: float | None, better: float | None) -> float | None:
@@ -357,11 +382,11 @@ class RLERRun:
         return self.result(name)
 
     # ------------------------------------------------------------------ helpers
-    def env(self, split: str, cameras: tuple[str, ...] | None = None) -> Any:
+    def env(self, split: str, cameras: tuple[str, ...] | None = None, layouts: str = "mt1") -> Any:
         cameras = self.cfg.env_cameras if cameras is None else tuple(cameras)
-        if (split, cameras) not in self._envs:
-            self._envs[(split, cameras)] = make_split_env(self.cfg, split, cameras)
-        return self._envs[(split, cameras)]
+        if (split, cameras, layouts) not in self._envs:
+            self._envs[(split, cameras, layouts)] = make_split_env(self.cfg, split, cameras, layouts)
+        return self._envs[(split, cameras, layouts)]
 
     @property
     def eval_cameras(self) -> tuple[str, ...]:
@@ -459,6 +484,39 @@ class RLERRun:
     def layouts(self, namespace: str, count: int) -> list[int]:
         return [episode_seed(self.cfg.seed, self.cfg.task, i, namespace=f"rler/{namespace}") for i in range(count)]
 
+    def demo_ids(self) -> list[int]:
+        """With ``--iql-demos``: the BC start's expert demos in the store (``source="demo", policy="expert"``),
+        the ones it was cloned from (its successful demos; all of them when none succeeded, as
+        :func:`evta.rl.bc.clone_demos` does); stored the first time they are asked for, rendered with the
+        reward model's cameras so that its relabelling reads them. Without the option: none."""
+        if self.cfg.iql_demos == "none":
+            return []
+        from evta.envs.policies import ExpertPolicy
+
+        # the start's demos: the expert on the ID env's layouts, episode seeds 0 … num_demos − 1 (bc_policy)
+        have = self._stored()
+        expert = ExpertPolicy(self.cfg.task)
+        ids = []
+        for seed in range(self.cfg.num_demos):
+            key = (DEMO, seed, "expert")
+            if key not in have:
+                ep = rollout(self.env("id"), expert, seed=seed, max_steps=self.cfg.max_steps)
+                have[key] = self.store.append(ep, source=DEMO, policy="expert", round=0, seed=seed)
+            ids.append(have[key])
+        return [i for i in ids if self.store.record(i)["success"]] or ids
+
+    def iql_data(self, ids: list[int], rewards: Path) -> Any:
+        """The offline data of a policy step: the rollouts ``ids`` and, with ``--iql-demos``, the start's demos
+        (marked the actor's only for ``actor``), with the rewards the relabel step wrote to ``rewards``."""
+        from evta.rl.iql import concat_transitions, transitions_from_store
+
+        data = transitions_from_store(self.store, str(rewards), ids=ids)
+        demos = self.demo_ids()
+        if not demos:
+            return data
+        expert = transitions_from_store(self.store, str(rewards), ids=demos)
+        return concat_transitions([data, expert], actor_only=[False, self.cfg.iql_demos == "actor"])
+
     # ------------------------------------------------------------------ steps
     def start(self) -> dict[str, Any]:
         policy, info = bc_policy(self.cfg.task, self.cfg.num_demos, BCConfig(epochs=self.cfg.bc_epochs),
@@ -470,7 +528,7 @@ class RLERRun:
         seeds = list(range(EVAL_SEED, EVAL_SEED + self.cfg.eval_episodes))
         out: dict[str, Any] = {}
         for split, source in (("id", EVAL_ID), ("ood", EVAL_OOD)):
-            ids = self._rollouts(self.env(split, self.eval_cameras),
+            ids = self._rollouts(self.env(split, self.eval_cameras, self.cfg.eval_layouts),
                                  policy.as_env_policy(deterministic=True, name=name), seeds, source, name, round_)
             outcomes = [bool(self.store.record(i)["success"]) for i in ids]
             out[f"success_{split}"] = float(np.mean(outcomes))
@@ -576,7 +634,7 @@ class RLERRun:
     def relabel(self, k: int) -> dict[str, Any]:
         if self.algorithm.online:
             return {"skipped": f"{self.cfg.algo} is online: the reward enters per step"}
-        return self._relabel(k, self.policy_ids(k), self.out / f"rounds/{k}/rewards.jsonl")
+        return self._relabel(k, self.policy_ids(k) + self.demo_ids(), self.out / f"rounds/{k}/rewards.jsonl")
 
     def round_budget(self) -> int:
         """What one round's policy optimisation uses: updates (offline), or interaction episodes (whole
@@ -606,10 +664,13 @@ class RLERRun:
                         first_episode=first_round * self.round_budget())
         callbacks = Callbacks(marks=pending, on_rollouts=on_group,
                               on_mark=lambda progress, policy: policy.save_pretrained(checkpoints[pending.pop(0)]))
+        demo_info: dict[str, Any] = {}
         if not algorithm.online:
-            from evta.rl.iql import transitions_from_store
-
-            data = transitions_from_store(self.store, str(rewards), ids=ids)  # relabelled by the relabel step
+            data = self.iql_data(ids, rewards)  # relabelled by the relabel step
+            if self.cfg.iql_demos != "none":
+                demos = self.demo_ids()
+                demo_info = {"demos": self.cfg.iql_demos, "demo_episodes": len(demos),
+                             "demo_transitions": int(sum(self.store.record(i)["num_frames"] - 1 for i in demos))}
             result = algorithm.train(start, None, None, budget, callbacks, data=data)
         else:
             reward = self.reward_spec(model_key)
@@ -619,7 +680,7 @@ class RLERRun:
                                      max_steps=self.cfg.max_steps)
 
             result = algorithm.train(self.explorer(start), reward, make_train_env, budget, callbacks)
-        info = {"algo": algorithm.name, **result.record}
+        info = {"algo": algorithm.name, **result.record, **demo_info}
         if result.history:
             info["history"] = result.history[-3:]
         return result.policy, info
@@ -666,7 +727,8 @@ class RLERRun:
     def fixed_relabel(self) -> dict[str, Any]:
         if self.algorithm.online:
             return {"skipped": f"{self.cfg.algo} is online"}
-        return self._relabel("fixed", self.ids(ROLLOUT, range(self.cfg.rounds)), self.out / "fixed/rewards.jsonl")
+        return self._relabel("fixed", self.ids(ROLLOUT, range(self.cfg.rounds)) + self.demo_ids(),
+                             self.out / "fixed/rewards.jsonl")
 
     def fixed_policy(self) -> dict[str, Any]:
         r = self.cfg.rounds
@@ -724,13 +786,15 @@ class RLERRun:
 
 def configured_algorithm(cfg: RLERConfig) -> Algorithm:
     """``cfg.algo`` with the loop's options for it: ``--group-size`` for an algorithm that rolls out in groups
-    per layout, ``--iql-batch`` / ``--iql-beta`` for an offline one (each where its config has the field)."""
+    per layout, ``--iql-batch`` / ``--iql-beta`` / ``--iql-gamma`` / ``--iql-critic-lr`` for an offline one (each
+    where its config has the field)."""
     algorithm = get_algorithm(cfg.algo)
     options: dict[str, Any] = {}
     if algorithm.groups_rollouts:
         options["group_size"] = cfg.group_size
     if not algorithm.online:
-        options.update(batch_size=cfg.iql_batch, beta=cfg.iql_beta)
+        options.update(batch_size=cfg.iql_batch, beta=cfg.iql_beta, gamma=cfg.iql_gamma, critic_lr=cfg.iql_critic_lr,
+                       value_lr=cfg.iql_critic_lr)
     have = {f.name for f in dataclasses.fields(algorithm.config)}
     return algorithm.with_options(**{k: v for k, v in options.items() if k in have})
 
@@ -815,9 +879,11 @@ def write_report(run: RLERRun) -> dict[str, Any]:
               "frozen": f"{cfg.reward_method} on {cfg.obs}, round 0's model for every round",
               "given": f"the model {cfg.reward_model} for every round",
               "sparse": "sparse (1 at success)"}[cfg.reward_schedule]
+    demos = "" if cfg.iql_demos == "none" else f" + the start's expert demos ({cfg.iql_demos})"
     lines = [f"# RLER on {cfg.task} (seed {cfg.seed}, reward schedule {cfg.reward_schedule})", "",
              f"{cfg.rounds} rounds, policy: {run.algorithm.describe()} ({data['round_budget']} "
-             f"{run.algorithm.budget_unit} per round{'' if run.algorithm.online else ', data ' + cfg.policy_data}), "
+             f"{run.algorithm.budget_unit} per round{'' if run.algorithm.online else ', data ' + cfg.policy_data}"
+             f"{demos}), "
              "exploration σ "
              f"{'of the policy' if cfg.sigma is None else cfg.sigma}, reward: {reward}. Success over "
              f"{cfg.eval_episodes} fixed episodes per split (OOD: {cfg.ood}), deterministic actions.", "",

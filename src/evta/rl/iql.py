@@ -85,10 +85,16 @@ class IQLConfig:
             raise ValueError(f"IQLConfig.reward_scale: 'returns' or 'none', got {self.reward_scale!r}")
 
 
-def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
-    """``mean(|τ − 1(u < 0)|·u²)`` of ``u = target − prediction``."""
+def expectile_loss(diff: torch.Tensor, expectile: float, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``mean(|τ − 1(u < 0)|·u²)`` of ``u = target − prediction`` (over the entries where ``mask`` is 1)."""
     weight = torch.where(diff < 0, 1.0 - expectile, expectile)
-    return (weight * diff.pow(2)).mean()
+    return _masked_mean(weight * diff.pow(2), mask)
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    if mask is None:
+        return values.mean()
+    return (values * mask).sum() / mask.sum().clamp_min(1.0)
 
 
 def _mlp(inp: int, hidden: Sequence[int], out: int) -> nn.Sequential:
@@ -109,9 +115,42 @@ class Transitions:
     dones: np.ndarray
     episodes: np.ndarray | None = None
     """Index of each transition's episode (transitions of an episode contiguous, in order); None: unknown."""
+    actor_only: np.ndarray | None = None
+    """Per transition, True where only the actor learns from it (AWR, weighted by the critics' advantage
+    there) and the value and Q losses leave it out, e.g. expert demos added to the policy's own rollouts;
+    None: every transition trains all three."""
 
     def __len__(self) -> int:
         return len(self.states)
+
+    def critic_part(self) -> Transitions:
+        """The transitions the critics learn from (all of them without :attr:`actor_only`)."""
+        if self.actor_only is None:
+            return self
+        keep = ~self.actor_only
+        return Transitions(self.states[keep], self.actions[keep], self.rewards[keep], self.next_states[keep],
+                           self.dones[keep], None if self.episodes is None else self.episodes[keep])
+
+
+def concat_transitions(parts: Sequence[Transitions], actor_only: Sequence[bool] | None = None) -> Transitions:
+    """One data set of several, episode indices renumbered so that episodes stay apart; ``actor_only[i]``
+    marks every transition of ``parts[i]`` as the actor's only (:attr:`Transitions.actor_only`; None: each
+    part keeps its own marks)."""
+    if not parts:
+        raise ValueError("concat_transitions: no parts")
+    episodes, offset = [], 0
+    for part in parts:
+        own = part.episodes if part.episodes is not None else np.arange(len(part))
+        episodes.append(np.asarray(own, np.int64) + offset)
+        offset = int(episodes[-1].max()) + 1 if len(part) else offset
+    if actor_only is not None and len(actor_only) != len(parts):
+        raise ValueError(f"concat_transitions: {len(actor_only)} actor_only flags for {len(parts)} parts")
+    marks = [np.full(len(p), bool(actor_only[i]), bool) if actor_only is not None else
+             (p.actor_only if p.actor_only is not None else np.zeros(len(p), bool)) for i, p in enumerate(parts)]
+    joined = np.concatenate(marks)
+    return Transitions(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                         ("states", "actions", "rewards", "next_states", "dones")), np.concatenate(episodes),
+                       joined if joined.any() else None)
 
 
 def return_scale(data: Transitions, gamma: float) -> float:
@@ -198,14 +237,15 @@ class IQL(nn.Module):
     def losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The three named losses on one batch (``value``, ``q``, ``actor``) plus diagnostics."""
         s, a, r, s2, d = batch["s"], batch["a"], batch["r"], batch["s2"], batch["d"]
+        critic = batch.get("critic")  # 1 where the critics learn from the transition (None: everywhere)
         with torch.no_grad():
             q_target = torch.minimum(*self.q_values(s, a, target=True))
             next_v = self.v(s2)
         v = self.v(s)
-        value_loss = expectile_loss(q_target - v, self.cfg.expectile)
+        value_loss = expectile_loss(q_target - v, self.cfg.expectile, critic)
         q_backup = r + self.cfg.gamma * (1.0 - d) * next_v
         q1, q2 = self.q_values(s, a)
-        q_loss = ((q1 - q_backup) ** 2).mean() + ((q2 - q_backup) ** 2).mean()
+        q_loss = _masked_mean((q1 - q_backup) ** 2, critic) + _masked_mean((q2 - q_backup) ** 2, critic)
         advantage = (q_target - v.detach())
         weight = self.awr_weights(advantage)
         actor_loss = -(weight * self.actor.log_prob(s, a)).mean()
@@ -229,9 +269,12 @@ class IQL(nn.Module):
 
 
 def _batch(data: Transitions, idx: np.ndarray) -> dict[str, torch.Tensor]:
-    return {"s": torch.from_numpy(data.states[idx]), "a": torch.from_numpy(data.actions[idx]),
-            "r": torch.from_numpy(data.rewards[idx]), "s2": torch.from_numpy(data.next_states[idx]),
-            "d": torch.from_numpy(data.dones[idx])}
+    batch = {"s": torch.from_numpy(data.states[idx]), "a": torch.from_numpy(data.actions[idx]),
+             "r": torch.from_numpy(data.rewards[idx]), "s2": torch.from_numpy(data.next_states[idx]),
+             "d": torch.from_numpy(data.dones[idx])}
+    if data.actor_only is not None:
+        batch["critic"] = torch.from_numpy((~data.actor_only[idx]).astype(np.float32))
+    return batch
 
 
 def train_iql(data: Transitions, actor: GaussianPolicy, cfg: IQLConfig, log_every: int = 100,
@@ -240,12 +283,15 @@ def train_iql(data: Transitions, actor: GaussianPolicy, cfg: IQLConfig, log_ever
     """Run ``cfg.steps`` IQL updates from the BC actor; returns the new actor, the loss history, the learner.
 
     With ``cfg.reward_scale="returns"`` the rewards are first divided by :func:`return_scale` (recorded as
-    ``learner.reward_scale`` and in the history; the critics' values are in those units).
+    ``learner.reward_scale`` and in the history; the critics' values are in those units), computed on the
+    transitions the critics learn from (:meth:`Transitions.critic_part`).
 
     ``callback(steps_done, actor)`` runs after each number of updates listed in ``callback_steps``."""
     if len(data) == 0:
         raise ValueError("IQL: no transitions")
-    scale = return_scale(data, cfg.gamma) if cfg.reward_scale == "returns" else 1.0
+    if data.actor_only is not None and data.actor_only.all():
+        raise ValueError("IQL: every transition is marked actor_only; the critics have nothing to learn from")
+    scale = return_scale(data.critic_part(), cfg.gamma) if cfg.reward_scale == "returns" else 1.0
     if scale != 1.0:
         data = dataclasses.replace(data, rewards=(data.rewards / scale).astype(np.float32))
     learner = IQL(actor, cfg)
@@ -273,14 +319,11 @@ def transitions_from_store(store: Any, rewards: dict[int, np.ndarray] | str | An
     table = rewards if isinstance(rewards, dict) else load_rewards(rewards)
     ids = range(len(store)) if ids is None else ids
     parts = []
-    for index, i in enumerate(ids):
+    for i in ids:
         eid = int(store.record(i)["id"])
         if eid not in table:
             raise ValueError(f"{store.root}: episode {eid} has no rewards (relabel the store first)")
-        part = episodes_to_transitions([store[i]], [table[eid]], obs_key)
-        part.episodes = np.full(len(part), index, np.int64)
-        parts.append(part)
+        parts.append(episodes_to_transitions([store[i]], [table[eid]], obs_key))  # concat numbers the episodes
     if not parts:
         raise ValueError(f"{store.root}: no episodes selected")
-    return Transitions(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                         ("states", "actions", "rewards", "next_states", "dones", "episodes")))
+    return concat_transitions(parts)
