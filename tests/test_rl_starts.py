@@ -157,3 +157,28 @@ def test_rollouts_record_the_closest_approach_over_their_steps():
     assert len(seen) == 30 and np.ptp(seen) > 0  # the random arm moved the puck, or at least the env's reading
     assert episode.meta["closest_obj_to_target"] == pytest.approx(min(seen), abs=0)
     assert episode.meta["obj_to_target"] == pytest.approx(seen[-1], abs=0)
+
+
+def test_failures_within_the_resolution_tie_inside_a_group():
+    """Five failures never touched the puck (closest approach 30 cm, micrometres apart) and one came within
+    5 cm. A reward that gives the near miss the highest return orders the group; how it orders the five
+    untouched ones is jitter. Untied, that jitter decides the score; tied, it does not."""
+    from evta.eval.metrics import resolution_levels
+    from evta.rl.starts import failure_ordering
+
+    untouched = [0.300001, 0.300004, 0.300002, 0.300005, 0.300003]
+    eps = [_ep(0, False, 0.3, closest=d) for d in untouched] + [_ep(0, False, 0.3, closest=0.05)]
+    returns = [-5.0, -4.0, -3.0, -2.0, -1.0, 0.0]  # the near miss first; the others against their jitter
+    tied = failure_ordering(eps, returns)
+    untied = failure_ordering(eps, returns, ties=False)
+    # tied: ranks of closeness 1,1,1,1,1 (average 3) and 6; the returns' ranks 1..6 -> Pearson of those
+    closeness_ranks = np.array([3.0] * 5 + [6.0])
+    expected = np.corrcoef(closeness_ranks, np.arange(1, 7))[0, 1]
+    assert tied["groups"] == untied["groups"] == 1
+    assert tied["value"] == pytest.approx(expected)
+    assert untied["value"] < tied["value"]  # the jitter, ordered against the returns, pulls the untied score down
+    # levels link gaps below the resolution (transitively) and start a new one at a gap of at least it
+    assert resolution_levels([0.10, 0.105, 0.112, 0.13, 0.5], 0.01).tolist() == [0, 0, 0, 1, 2]
+    assert resolution_levels([0.3, 0.1, 0.2], 0.0).tolist() == [2, 0, 1]
+    with pytest.raises(ValueError, match="resolution"):
+        resolution_levels([0.1], -1.0)

@@ -293,7 +293,8 @@ def reward_quality(spec, episodes: list, max_steps: int) -> dict[str, Any]:
     """How a reward reads the gate set (:func:`evta.eval.quality.reward_quality`, groups by layout seed): the
     within-group ranking of its episode returns and, for model rewards, the terminal quality. The failure
     ordering is measured under both closeness measures (``failure_ordering_by``: ``closest``, the documented
-    one that ``failure_ordering`` repeats, and ``end``)."""
+    one that ``failure_ordering`` repeats, and ``end``), failures within the closeness resolution tied, and
+    untied (``closest_untied``, ``end_untied``: every failure ranked by its exact closeness)."""
     from evta.eval.quality import reward_quality as quality
     from evta.rl.grpo import CLOSENESS, CLOSENESS_MEASURES
     from evta.rl.starts import failure_ordering
@@ -302,6 +303,7 @@ def reward_quality(spec, episodes: list, max_steps: int) -> dict[str, Any]:
     by_episode = dict(zip(map(id, episodes), returns))
     q = quality(episodes, spec.model, episode_return=lambda ep: by_episode[id(ep)], group_of=lambda ep: ep.meta["seed"])
     by = {m: failure_ordering(episodes, returns, closeness=m) for m in CLOSENESS_MEASURES}
+    by.update({f"{m}_untied": failure_ordering(episodes, returns, closeness=m, ties=False) for m in CLOSENESS_MEASURES})
     out: dict[str, Any] = {"group_tau_a": q.get("group_tau_a_return"), "group_tau_a_groups": q["group_tau_a_groups"],
                            "closeness": CLOSENESS, "failure_ordering": by[CLOSENESS]["value"],
                            "failure_ordering_groups": by[CLOSENESS]["groups"], "failure_ordering_by": by}
@@ -622,8 +624,9 @@ def gate_markdown(prepared: dict[tuple, Any]) -> str:
     closeness, under the closest approach (the documented measure) and the end value."""
     lines = ["Reward quality on the gate set (the start's rollouts at the RL σ, grouped by layout; failure ordering: "
              "Spearman of the return with the closeness among a group's failures, over the groups whose failures "
-             "differ by ≥ 1 cm, ± its standard error over those groups; closeness = the object's closest approach "
-             "to its goal over the episode, or its distance at the end):", "",
+             "differ by ≥ 1 cm, failures less than 1 cm apart tied, ± its standard error over those groups; "
+             "closeness = the object's closest approach to its goal over the episode, or its distance at the end):",
+             "",
              "| task | obs set | reward | held-out τ_a | held-out MSE | within-group τ_a | failure ordering (closest) | "
              "failure ordering (end) | epochs (best / run / cap) | gate |", "|---" * 10 + "|"]
     for (task, obs_set), prep in sorted(prepared.items()):

@@ -46,7 +46,7 @@ except ImportError:  # pragma: no cover - exercised only where scipy is missing
 
 __all__ = [
     "spearman", "voc", "vroc", "terminal_mse", "terminal_mse_parts", "kendall_tau_a", "kendall_tau_a_per_task",
-    "GroupScore", "within_group_tau_a", "within_group_closeness_spearman", "brier",
+    "GroupScore", "within_group_tau_a", "within_group_closeness_spearman", "resolution_levels", "brier",
     "expected_calibration_error", "reliability_curve", "temporal_consistency_residual", "nanmean",
 ]
 
@@ -223,17 +223,34 @@ def within_group_tau_a(group_ids: Sequence[Hashable], returns: Sequence[float] |
     return GroupScore(nanmean(scores), len(scores))
 
 
+def resolution_levels(values: Sequence[float] | np.ndarray, resolution: float) -> np.ndarray:
+    """Rank levels of ``values`` at a resolution: sorted, a new level starts where the gap to the previous
+    value is at least ``resolution``, so values linked by smaller gaps share a level (0, 1, …; in the input's
+    order). ``resolution`` 0 gives every distinct value its own level."""
+    v = _as_1d(values, "resolution values")
+    if resolution < 0:
+        raise ValueError(f"resolution_levels: resolution must be >= 0, got {resolution}")
+    order = np.argsort(v, kind="stable")
+    gaps = np.diff(v[order])
+    steps = (gaps >= resolution) & (gaps > 0)
+    levels = np.empty(len(v), dtype=np.int64)
+    levels[order] = np.concatenate([[0], np.cumsum(steps)]) if len(v) else []
+    return levels
+
+
 def within_group_closeness_spearman(group_ids: Sequence[Hashable], returns: Sequence[float] | np.ndarray,
                                     successes: Sequence[bool], closeness: Sequence[float] | np.ndarray,
-                                    min_spread: float = 0.0) -> GroupScore:
+                                    min_spread: float = 0.0, tie_below: float = 0.0) -> GroupScore:
     """Among each group's failures, tie-aware Spearman of the episode return with the environment's own
     closeness signal (larger = closer to success: pass ``−obj_to_target`` for a distance, or MetaWorld's
     ``in_place_reward``), averaged over the groups that counted.
 
     A group counts when it has at least two failures whose closeness is not all equal (otherwise there
     is no order to match), and spreads over at least ``min_spread`` (closeness differences below the
-    signal's resolution are noise to order). Returns that are all equal score 0 (a reward that cannot tell near misses from
-    far ones), as :func:`spearman` scores a constant side.
+    signal's resolution are noise to order). With ``tie_below`` > 0 the failures' closeness is ranked at
+    that resolution (:func:`resolution_levels`): failures linked by smaller gaps tie, so the jitter among
+    them is not ordered either. Returns that are all equal score 0 (a reward that cannot tell near misses
+    from far ones), as :func:`spearman` scores a constant side.
     """
     r = _as_1d(returns, "within-group returns")
     c = _as_1d(closeness, "within-group closeness")
@@ -242,7 +259,8 @@ def within_group_closeness_spearman(group_ids: Sequence[Hashable], returns: Sequ
     for rows in _groups(group_ids, r, s, c).values():
         failed = rows[~s[rows]]
         if len(failed) >= 2 and np.ptp(c[failed]) > 0 and np.ptp(c[failed]) >= min_spread:
-            scores.append(spearman(r[failed], c[failed]))
+            near = resolution_levels(c[failed], tie_below) if tie_below > 0 else c[failed]
+            scores.append(spearman(r[failed], near))
     return GroupScore(nanmean(scores), len(scores))
 
 

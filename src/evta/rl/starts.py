@@ -172,37 +172,43 @@ def scan_starts(scan: StartScan, counts: Sequence[int] = (1, 2, 3, 5, 8), rule: 
 
 def failure_ordering(episodes: Sequence[Episode], returns: Sequence[float],
                      group_of: Callable[[Episode], Hashable] = _seed_group,
-                     resolution: float = CLOSENESS_RESOLUTION, closeness: str = CLOSENESS) -> dict[str, Any]:
+                     resolution: float = CLOSENESS_RESOLUTION, closeness: str = CLOSENESS,
+                     ties: bool = True) -> dict[str, Any]:
     """How a reward orders failures by how close they came: among each group's failures, Spearman of the
     episode returns with the closeness (``closeness``: ``"closest"``, the closest approach over the episode,
     or ``"end"``, the end value; :func:`evta.rl.grpo.closeness_of`), averaged over the groups whose failures
     differ in closeness by at least ``resolution`` (the groups :func:`group_statistics` counts); ``value``
-    None where no group counts. A reward that gives every failure of a group the same return scores 0 there."""
+    None where no group counts. A reward that gives every failure of a group the same return scores 0 there.
+    ``ties`` (the default): inside a group, failures whose closeness values are linked by gaps below
+    ``resolution`` share a rank (they do not differ, so their jitter is not ordered); False ranks every
+    failure by its exact closeness."""
     from evta.rl.grpo import closeness_of
 
     if len(returns) != len(episodes):
         raise ValueError(f"failure_ordering: {len(episodes)} episodes but {len(returns)} returns")
     return ordering_of_failures([group_of(ep) for ep in episodes], returns, [bool(ep.success) for ep in episodes],
-                                [closeness_of(ep, closeness) for ep in episodes], resolution)
+                                [closeness_of(ep, closeness) for ep in episodes], resolution, ties)
 
 
 def ordering_of_failures(group_ids: Sequence[Hashable], returns: Sequence[float], successes: Sequence[bool],
-                         closeness: Sequence[float | None], resolution: float = CLOSENESS_RESOLUTION
-                         ) -> dict[str, Any]:
+                         closeness: Sequence[float | None], resolution: float = CLOSENESS_RESOLUTION,
+                         ties: bool = True) -> dict[str, Any]:
     """:func:`failure_ordering` on columns (one entry per episode; a closeness of None leaves the episode out):
-    :func:`evta.eval.metrics.within_group_closeness_spearman` at the closeness resolution. ``se``: the standard
-    error of the mean over the counted groups (their spread over √groups; None below two groups)."""
+    :func:`evta.eval.metrics.within_group_closeness_spearman` at the closeness resolution (with ``ties``, also
+    its ``tie_below``). ``se``: the standard error of the mean over the counted groups (their spread over
+    √groups; None below two groups)."""
     from evta.eval.metrics import within_group_closeness_spearman
 
     rows = [i for i, c in enumerate(closeness) if c is not None]
     ids = [group_ids[i] for i in rows]
     cols = ([float(returns[i]) for i in rows], [bool(successes[i]) for i in rows], [float(closeness[i]) for i in rows])
-    score = within_group_closeness_spearman(ids, *cols, min_spread=resolution)
+    tie_below = resolution if ties else 0.0
+    score = within_group_closeness_spearman(ids, *cols, min_spread=resolution, tie_below=tie_below)
     per_group = []
     for g in dict.fromkeys(ids):
         mine = [j for j, x in enumerate(ids) if x == g]
         one = within_group_closeness_spearman([g] * len(mine), *[[c[j] for j in mine] for c in cols],
-                                              min_spread=resolution)
+                                              min_spread=resolution, tie_below=tie_below)
         if one.groups:
             per_group.append(float(one.value))
     se = float(np.std(per_group, ddof=1) / np.sqrt(len(per_group))) if len(per_group) > 1 else None
