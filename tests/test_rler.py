@@ -477,6 +477,7 @@ def test_driver_summary_commands_and_pilot_gain(arms: Path) -> None:
     every = driver.build_parser().parse_args(DRIVER_ARGS + ["--out-dir", str(arms)])
     every.rler_args = DRIVER_EXTRA
     assert every.arms == list(driver.ARMS) and driver.jobs(every, after_a=True) == [(3, "Cp")]
+    assert driver.schedule(every) == ([(3, "A"), (3, "B"), (3, "D"), (3, "Cp")], {(3, "Cp"): (3, "A")})
     cfg = config_from_args(build_parser(only="rler").parse_args(driver.rler_command(every, 3, "Cp")[3:]))
     fixed = arms / "push-v3-grpo/seed3/A/fixed/reward/model"
     assert (cfg.reward_schedule, cfg.reward_model) == ("given", str(fixed))
@@ -621,3 +622,20 @@ def test_iql_demos_join_the_loops_and_the_fixed_arms_data(tmp_path: Path, monkey
         a = _weights(resumed / "policies" / name / "policy.safetensors")
         b = _weights(out / "policies" / name / "policy.safetensors")
         assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_driver_runs_a_dependent_after_its_run_and_not_after_a_failure(tmp_path: Path) -> None:
+    """run_all: a command named in ``after`` starts only once the one it waits for has finished, and never
+    when that one failed; the others run regardless."""
+    driver = _driver()
+
+    def writes(name: str, code: int = 0, wait: str = "") -> list[str]:
+        check = f"assert __import__('os').path.exists({str(tmp_path / wait)!r}); " if wait else ""
+        return [sys.executable, "-c", f"import sys, time; time.sleep(0.5); {check}"
+                f"open({str(tmp_path / name)!r}, 'w'); sys.exit({code})"]
+
+    commands = {"A": writes("A"), "Cp": writes("Cp", wait="A"), "A2": writes("A2", code=1), "Cp2": writes("Cp2"),
+                "B": writes("B")}
+    failed = driver.run_all(commands, 2, after={"Cp": "A", "Cp2": "A2"})
+    assert failed == ["A2"]
+    assert {p.name for p in tmp_path.iterdir()} == {"A", "Cp", "A2", "B"}  # Cp ran after A; Cp2 never

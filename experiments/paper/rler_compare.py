@@ -13,7 +13,8 @@ noise, the same held-out and evaluation episodes, and the same interaction budge
   steps, then the start policy optimised once with the whole budget (``--baseline fixed`` of arm A's run);
 * ``Cp`` (C′) the fixed reward under the loop's rounds: C's model for every round, with A's rounds,
   exploration resets and optimiser restarts (``--reward-schedule given --reward-model A/fixed/reward/model``),
-  so that A − C′ differs in the evolving reward alone; it runs once arm A's run (with C) has finished;
+  so that A − C′ differs in the evolving reward alone; it starts as soon as its seed's arm A run (with C)
+  has finished, so that whole seeds finish first;
 * ``D`` sparse: 1 at success, no model (``--reward-schedule sparse``).
 
 Each (seed, arm) is one ``evta rler`` run in ``OUT/<task>-<algo>/seed<S>/<A|B|Cp|D>`` (C lives in A's
@@ -154,6 +155,14 @@ def jobs(args: CompareConfig, after_a: bool = False) -> list[tuple[int, str]]:
     return [(seed, run) for seed in args.seeds for run in runs]
 
 
+def schedule(args: CompareConfig) -> tuple[list[tuple[int, str]], dict[tuple[int, str], tuple[int, str]]]:
+    """Every (seed, run) in the order they start, seed by seed (a seed's C′ right after its A), and what each
+    waits for: ``{(seed, "Cp"): (seed, "A")}`` (C′ reads A's finished fixed model)."""
+    first, later = jobs(args), jobs(args, after_a=True)
+    order = [key for seed in args.seeds for key in first + later if key[0] == seed]
+    return order, {key: (key[0], "A") for key in later}
+
+
 def rler_command(args: CompareConfig, seed: int, job: str) -> list[str]:
     cmd = [sys.executable, "-m", "evta.cli", "rler", "--task", args.task, "--seed", str(seed),
            "--reward-schedule", SCHEDULE[job], *common_args(args), "--out", str(run_dir(args, seed, job))]
@@ -177,14 +186,25 @@ def pilot_command(args: CompareConfig, task: str) -> list[str]:
             "--out", str(pilot_dir(args, task))]
 
 
-def run_all(commands: dict[Any, list[str]], parallel: int, on_done: Any = None) -> list[Any]:
-    """Run the commands, ``parallel`` at a time; returns the keys whose command failed."""
+def run_all(commands: dict[Any, list[str]], parallel: int, on_done: Any = None,
+            after: dict[Any, Any] | None = None) -> list[Any]:
+    """Run the commands in their order, ``parallel`` at a time, each one named in ``after`` only once the
+    command it waits for has finished (and not at all when that one failed); returns the keys whose command
+    failed."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT / "src")}
-    pending, running, failed = list(commands), {}, []
+    after = {k: v for k, v in (after or {}).items() if v in commands}
+    pending, running, failed, finished = list(commands), {}, [], set()
     start = time.time()
     while pending or running:
-        while pending and len(running) < parallel:
-            key = pending.pop(0)
+        for key in [k for k in pending if after.get(k) in failed]:
+            pending.remove(key)
+            log(f"{key}: not run, {after[key]} failed")
+        while len(running) < parallel:
+            ready = [k for k in pending if k not in after or after[k] in finished]
+            if not ready:
+                break
+            key = ready[0]
+            pending.remove(key)
             log(f"{key}: {' '.join(commands[key])}")
             running[key] = subprocess.Popen(commands[key], env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
         time.sleep(1)
@@ -194,8 +214,10 @@ def run_all(commands: dict[Any, list[str]], parallel: int, on_done: Any = None) 
                 log(f"{key}: exit {proc.returncode} ({time.time() - start:.0f} s since start)")
                 if proc.returncode:
                     failed.append(key)
-                elif on_done is not None:
-                    on_done()
+                else:
+                    finished.add(key)
+                    if on_done is not None:
+                        on_done()
     return failed
 
 
@@ -446,10 +468,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.pilot:
         return pilot(args)
     start = time.time()
-    commands = {key: rler_command(args, *key) for key in jobs(args)}
-    failed = run_all(commands, args.parallel, on_done=lambda: write_summary(args, [], time.time() - start))
-    later = {key: rler_command(args, *key) for key in jobs(args, after_a=True) if (key[0], "A") not in failed}
-    failed += run_all(later, args.parallel, on_done=lambda: write_summary(args, [], time.time() - start))
+    order, after = schedule(args)
+    commands = {key: rler_command(args, *key) for key in order}
+    failed = run_all(commands, args.parallel, on_done=lambda: write_summary(args, [], time.time() - start),
+                     after=after)
     summary = write_summary(args, failed, time.time() - start)
     print((experiment_dir(args) / "summary.md").read_text())
     return 1 if failed or not summary["results"].get("A") else 0

@@ -7,8 +7,10 @@ about a third or less out of distribution (Pick Carrot 32/50 overall, 8/25 OOD).
 * out-of-distribution deterministic success ≤ ``--ood-high`` (default 0.3) under a stated shift
   (``--shifts``, the ``--ood`` variants of ``evta rler``: ``shift-x:D`` moves every object and goal by D m
   along x), where
-* the scripted expert still succeeds under that shift on at least ``--expert-low`` of ``--expert-episodes``
-  episodes (the start's failures there are the start's, not an impossible task).
+* the shifted task is solvable: the scripted expert (``--expert-episodes`` episodes) or one of the task's
+  starts in the pilot succeeds under that shift on at least ``--solvable`` of its episodes (the start's
+  failures there are the start's, not an impossible task; MetaWorld's scripted experts themselves fail on
+  some shifted layouts that a cloned policy solves).
 
 For each task × demo count the start is built exactly as ``evta rler --task T --num-demos N --bc-epochs E``
 builds it (the expert on MT1's layouts of construction seed 0, episode seeds 0 … N−1; behaviour cloning on
@@ -55,7 +57,8 @@ class StartRuleConfig:
     id_low: float = opt(0.5, "least in-distribution success of an accepted start")
     id_high: float = opt(0.8, "most in-distribution success of an accepted start")
     ood_high: float = opt(0.3, "most out-of-distribution success of an accepted start")
-    expert_low: float = opt(0.8, "least expert success under the shift for the shift to count")
+    solvable: float = opt(0.7, "least success of the expert or of one of the task's starts under a shift for "
+                               "the shift to count (the shifted task is solvable)")
     threads: int = opt(1, "torch threads")
     out: str = opt("runs/experiments/start_rule.json", "JSON written here (rows already in it are skipped)")
 
@@ -81,15 +84,22 @@ def ood_env(task: str, spec: str, max_steps: int, layouts: str = "fresh") -> Any
     return shift_layouts(make_env(task, cameras=(), max_steps=max_steps, seed=0, layouts=layouts), value)
 
 
-def verdict(row: dict[str, Any], cfg: StartRuleConfig) -> tuple[list[str], list[str]]:
-    """(shifts under which the start is accepted, reasons it is not under the others)."""
+def best_under_shift(rows: list[dict[str, Any]], task: str, spec: str) -> float:
+    """The best success under a shift of the expert or any of the task's starts in ``rows``."""
+    mine = [r for r in rows if r["task"] == task]
+    return max([r[f"expert_{spec}"] for r in mine] + [r[f"success_{spec}"] for r in mine], default=0.0)
+
+
+def verdict(row: dict[str, Any], cfg: StartRuleConfig, rows: list[dict[str, Any]]) -> tuple[list[str], list[str]]:
+    """(shifts under which the start is accepted, reasons it is not under the others); ``rows``: every row
+    measured, for whether a shifted task is solvable."""
     accepted, reasons = [], []
     if not cfg.id_low <= row["success_id"] <= cfg.id_high:
         return [], [f"ID {row['success_id']:.2f} outside [{cfg.id_low}, {cfg.id_high}]"]
     for spec in cfg.shifts:
-        ood, expert = row[f"success_{spec}"], row[f"expert_{spec}"]
-        if expert < cfg.expert_low:
-            reasons.append(f"{spec}: expert {expert:.2f} < {cfg.expert_low}")
+        ood, best = row[f"success_{spec}"], best_under_shift(rows, row["task"], spec)
+        if best < cfg.solvable:
+            reasons.append(f"{spec}: not solvable (best of expert and starts {best:.2f} < {cfg.solvable})")
         elif ood > cfg.ood_high:
             reasons.append(f"{spec}: OOD {ood:.2f} > {cfg.ood_high}")
         else:
@@ -128,11 +138,8 @@ def task_rows(task: str, cfg: StartRuleConfig, done: set[tuple[str, int]]) -> It
                 ev = evaluate_policy(envs[spec], policy, seeds)
                 row[f"success_{spec}"] = ev["success_rate"]
                 row[f"expert_{spec}"] = experts[spec]
-            accepted, reasons = verdict(row, cfg)
-            row.update(accepted=accepted, reasons=reasons)
             print(f"{task} {n} demos: ID {row['success_id']:.2f}, "
-                  + ", ".join(f"{s} {row[f'success_{s}']:.2f} (expert {experts[s]:.2f})" for s in cfg.shifts)
-                  + f" -> {'accepted under ' + ', '.join(accepted) if accepted else 'no: ' + '; '.join(reasons)}",
+                  + ", ".join(f"{s} {row[f'success_{s}']:.2f} (expert {experts[s]:.2f})" for s in cfg.shifts),
                   flush=True)
             yield row
     finally:
@@ -159,13 +166,14 @@ def main(argv: list[str] | None = None) -> None:
 
     def write() -> None:
         for r in rows:
+            r["accepted"], r["reasons"] = verdict(r, cfg, rows)
             r["accepted_text"] = ", ".join(r["accepted"]) or "no"
         accepted = [r for r in rows if r["accepted"]]
         write_result(cfg.out, "start_rule", kind="experiment", config=cfg, columns=columns, rows=rows,
                      summary={"accepted": [{"task": r["task"], "demos": r["demos"], "shifts": r["accepted"]}
                                            for r in accepted]},
                      goal=f"a start with ID success in [{cfg.id_low}, {cfg.id_high}] and OOD success <= "
-                          f"{cfg.ood_high} under a shift the expert solves", goal_met=bool(accepted),
+                          f"{cfg.ood_high} under a solvable shift", goal_met=bool(accepted),
                      headline="accepted: " + (", ".join(f"{r['task']} {r['demos']} demos ({', '.join(r['accepted'])})"
                                                         for r in accepted) or "none"))
 
