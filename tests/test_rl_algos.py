@@ -254,6 +254,23 @@ def test_iql_actor_only_transitions_train_the_actor_not_the_critics():
         train_iql(concat_transitions([demos], actor_only=[True]), learner.actor, IQLConfig(steps=1, hidden=(16,)))
 
 
+def test_iql_demo_share_draws_that_fraction_of_each_batch_from_the_demos():
+    from evta.rl.iql import _sampler, concat_transitions
+
+    joined = concat_transitions([tiny_transitions(n=200, seed=2), tiny_transitions(n=10, seed=3)], demo=[False, True])
+    assert joined.demo.sum() == 10 and joined.actor_only is None
+    draw = _sampler(joined, IQLConfig(batch_size=64, demo_share=0.25), np.random.default_rng(0))
+    for _ in range(5):
+        idx = draw()
+        assert len(idx) == 64 and int(joined.demo[idx].sum()) == 16
+    uniform = _sampler(joined, IQLConfig(batch_size=64), np.random.default_rng(0))
+    assert np.mean([joined.demo[uniform()].mean() for _ in range(50)]) < 0.1  # about 10/210 without a share
+    with pytest.raises(ValueError, match="demo_share"):
+        _sampler(tiny_transitions(), IQLConfig(demo_share=0.5), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="demo_share"):
+        IQLConfig(demo_share=1.0)
+
+
 def test_iql_run_does_not_depend_on_the_reward_units():
     """RECAP-sized rewards (hundredths) and ``p̂ − 1``-sized ones (tens) give the same IQL run, and with
     the default β it leaves behaviour cloning for the better action."""

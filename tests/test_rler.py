@@ -194,7 +194,7 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config(tmp_path: Path) -
                   bc_epochs=7, eval_episodes=4, ood="layouts:3", reward_method="mc", reward_epochs=2, reward_lr=1e-3,
                   window=3, stride=1, text_encoder="minilm", d_model=32, n_layers=1, reward_schedule="given",
                   reward_model=str(tmp_path), sigma=0.2, heldout_episodes=8, group_size=4, collect_group_size=3, iql_steps=10, iql_batch=16,
-                  iql_beta=1.0, iql_gamma=1.0, iql_critic_lr=1e-4, iql_demos="none", policy_episodes=8,
+                  iql_beta=1.0, iql_gamma=1.0, iql_critic_lr=1e-4, iql_demos="none", iql_demo_share=0.0, policy_episodes=8,
                   eval_layouts="fresh",
                   policy_lr=1e-4, threads=2, baseline="none", stop_after="r1.policy")
     (tmp_path / "config.json").write_text("{}")  # where --reward-model looks for a model
@@ -213,6 +213,10 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config(tmp_path: Path) -
                             ).iql_demos == "actor"
     with pytest.raises(ValueError, match="--iql-demos all: .*offline"):
         RLERConfig(task="push-v3", out="o", algo="grpo", iql_demos="all")
+    assert config_from_args(parser.parse_args(["--task", "push-v3", "--out", "o", "--iql-demos", "all",
+                                               "--iql-demo-share", "0.5"])).iql_demo_share == 0.5
+    with pytest.raises(ValueError, match="--iql-demo-share"):
+        RLERConfig(task="push-v3", out="o", iql_demo_share=0.5)  # no demos to draw
 
 
 def test_shifted_layouts_move_object_and_goal() -> None:
@@ -607,6 +611,7 @@ def test_iql_demos_join_the_loops_and_the_fixed_arms_data(tmp_path: Path, monkey
            and r["provenance"]["round"] == 0]
     data = both.iql_data(ids, out / "rounds/0/rewards.jsonl")
     assert data.actor_only is None and len(data) == len(seen[0])
+    np.testing.assert_array_equal(data.demo, seen[0].actor_only)  # the demos are marked for --iql-demo-share
     np.testing.assert_array_equal(data.states, seen[0].states)
     none = RLERRun(RLERConfig(out=str(tmp_path / "none"), **{**cfg, "iql_demos": "none"}))
     none.store = store

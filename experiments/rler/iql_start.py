@@ -30,7 +30,8 @@ from evta.results import Column, parse_config, print_table, write_result
 # One change at a time against "as run" (the settings RLER used); "paper" is the eVTA paper's IQL settings
 # (γ 1, expectile 0.7, β 0.3, max weight 20, policy lr 1e-6, value and critic lr 1e-4, 30 epochs).
 # "demos": the start's successful expert demos join the data, "all" (critics and actor) or "actor" (the
-# actor's AWR data only: the critics learn from the rollouts alone and give the demos' advantages).
+# actor's AWR data only: the critics learn from the rollouts alone and give the demos' advantages);
+# "demo_share": that fraction of each batch drawn from the demos (default: uniformly over the union).
 PAPER = {"gamma": 1.0, "actor_lr": 1e-6, "critic_lr": 1e-4, "value_lr": 1e-4, "epochs": 30}
 PAPER_CRITICS = {"gamma": 1.0, "critic_lr": 1e-4, "value_lr": 1e-4}
 ARMS: dict[str, dict[str, Any]] = {
@@ -48,6 +49,10 @@ ARMS: dict[str, dict[str, Any]] = {
     "paper + demos, actor only": {**PAPER, "demos": "actor"},
     "paper critics + demos": {**PAPER_CRITICS, "demos": "all"},
     "paper critics + demos, actor only": {**PAPER_CRITICS, "demos": "actor"},
+    "beta 0, + demos, share 0.5": {"beta": 0.0, "demos": "all", "demo_share": 0.5},
+    "+ demos, share 0.25": {"demos": "all", "demo_share": 0.25},
+    "+ demos, share 0.5": {"demos": "all", "demo_share": 0.5},
+    "paper critics + demos, share 0.5": {**PAPER_CRITICS, "demos": "all", "demo_share": 0.5},
 }
 
 
@@ -60,6 +65,8 @@ class IQLStartConfig:
     bc_epochs: int = opt(100, "BC epochs of the start")
     max_steps: int = opt(150, "episode cap")
     sigma: float = opt(0.1, "exploration std of the start's rollouts (the data)")
+    ood: str | None = opt(None, "also evaluate every policy out of distribution (evta rler's --ood, e.g. "
+                                "shift-x:0.3), on as many fresh layouts")
     rollouts: int = opt(50, "rollouts of the start in the data (the paper's round: 50)")
     reward: str = opt("sparse", "reward of the critics (a baseline reward: sparse or recap)", choices=["sparse", "recap"])
     steps: int = opt(2000, "IQL updates of an arm without its own epoch count (RLER's per-round default)")
@@ -97,7 +104,8 @@ def run_arm(name: str, seed: int, start, demos, data, cfg: IQLStartConfig) -> tu
     if with_demos:
         good = [d for d in demos if d.success]
         expert = episodes_to_transitions(good, [spec.episode(ep) for ep in good])
-        transitions = concat_transitions([transitions, expert], actor_only=[False, with_demos == "actor"])
+        transitions = concat_transitions([transitions, expert], actor_only=[False, with_demos == "actor"],
+                                         demo=[False, True])
     base = IQLConfig(seed=seed)
     steps = cfg.steps if epochs is None else max(1, epochs * len(transitions) // base.batch_size)
     iql_cfg = dataclasses.replace(base, steps=steps, **arm)
@@ -117,9 +125,20 @@ def main(argv: list[str] | None = None) -> None:
     start, demos, data = start_and_data(cfg)
     seeds = range(10_000, 10_000 + cfg.eval_episodes)
     env = make_env(cfg.task, cameras=(), max_steps=cfg.max_steps, layouts="fresh")
+    ood = None
+    if cfg.ood:
+        from evta.pipelines.rler import parse_ood, shift_layouts
+
+        kind, value = parse_ood(cfg.ood)
+        ood = (make_env(cfg.task, cameras=(), max_steps=cfg.max_steps, seed=int(value), layouts="fresh")
+               if kind == "layouts" else
+               shift_layouts(make_env(cfg.task, cameras=(), max_steps=cfg.max_steps, layouts="fresh"), value))
     base = evaluate_policy(env, start, seeds)
+    base_ood = evaluate_policy(ood, start, seeds) if ood is not None else None
     rows = [{"arm": "start (BC)", "seed": None, "success": base["success_rate"], "diff": 0.0, "wins": 0,
              "losses": 0, "steps": 0}]
+    if base_ood is not None:
+        rows[0].update(success_ood=base_ood["success_rate"], diff_ood=0.0)
     for name in cfg.arms:
         for seed in cfg.seeds:
             policy, info = run_arm(name, seed, start, demos, data, cfg)
@@ -127,11 +146,21 @@ def main(argv: list[str] | None = None) -> None:
             a, b = np.asarray(res["outcomes"]), np.asarray(base["outcomes"])
             rows.append({"arm": name, "seed": seed, "success": res["success_rate"], "diff": float(a.mean() - b.mean()),
                          "wins": int((a & ~b).sum()), "losses": int((~a & b).sum()), **info})
-            print(f"{name} seed {seed}: {res['success_rate']:.2f} (start {base['success_rate']:.2f})", flush=True)
+            if ood is not None:
+                res_ood = evaluate_policy(ood, policy, seeds)
+                rows[-1].update(success_ood=res_ood["success_rate"],
+                                diff_ood=res_ood["success_rate"] - base_ood["success_rate"])
+            print(f"{name} seed {seed}: {res['success_rate']:.2f} (start {base['success_rate']:.2f})"
+                  + (f", OOD {rows[-1]['success_ood']:.2f} (start {base_ood['success_rate']:.2f})" if ood else ""),
+                  flush=True)
     env.close()
+    if ood is not None:
+        ood.close()
     columns = [Column("arm"), Column("seed"), Column("success", spec=".2f"), Column("diff", "vs start", "+.2f"),
                Column("wins", "episodes won"), Column("losses", "episodes lost"), Column("steps", "updates"),
                Column("final_std", "std", ".3f")]
+    if ood is not None:
+        columns[4:4] = [Column("success_ood", "OOD", ".2f"), Column("diff_ood", "OOD vs start", "+.2f")]
     print_table(rows, columns)
     arms = {}
     for name in cfg.arms:
@@ -142,11 +171,16 @@ def main(argv: list[str] | None = None) -> None:
                       "mean_diff": float(np.mean(diffs)),
                       "sd_diff": float(np.std(diffs, ddof=1)) if len(diffs) > 1 else None,
                       "seeds_at_or_above_start": int(sum(d >= 0 for d in diffs))}
+        if ood is not None:
+            arms[name].update(success_ood=[r["success_ood"] for r in mine],
+                              mean_success_ood=float(np.mean([r["success_ood"] for r in mine])),
+                              mean_diff_ood=float(np.mean([r["diff_ood"] for r in mine])))
         print(f"{name}: mean {arms[name]['mean_success']:.3f} ({arms[name]['mean_diff']:+.3f} vs start), "
               f"per seed {', '.join(f'{v:.2f}' for v in arms[name]['success'])}")
     beta0 = [r for r in rows if r["arm"] == "beta 0"]
     write_result(cfg.out, "iql_start", kind="experiment", config=cfg, columns=columns, rows=rows,
                  summary={"start_success": base["success_rate"], "start_layouts": base["layouts"],
+                          "start_success_ood": None if base_ood is None else base_ood["success_rate"],
                           "data_success": float(np.mean([ep.success for ep in data])), "data_rollouts": len(data),
                           "demo_successes": int(sum(d.success for d in demos)), "arms": arms},
                  goal="IQL with beta 0 (behaviour cloning on the same data) ends at or above the start",

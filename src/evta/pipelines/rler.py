@@ -178,6 +178,8 @@ class RLERConfig:
                                  "and the fixed arm's: none, actor (the actor's AWR data only; the critics learn "
                                  "from the rollouts and give the demos' advantages) or all (critics and actor)",
                          choices=IQL_DEMOS)
+    iql_demo_share: float = opt(0.0, "with --iql-demos: the fraction of each IQL batch drawn from the demos (0: "
+                                     "every transition, rollout or demo, equally likely)")
     iql_gamma: float = opt(0.99, "IQL discount (the paper's real-world runs: 1.0)")
     iql_critic_lr: float = opt(3e-4, "IQL step size of the critics and the value function (the paper: 1e-4)")
     policy_episodes: int = opt(64, "online (ppo/grpo) interaction episodes per round (the fixed baseline gets R "
@@ -213,6 +215,8 @@ class RLERConfig:
             raise ValueError(f"--iql-gamma must be in [0, 1], got {self.iql_gamma}")
         if not (math.isfinite(self.iql_critic_lr) and self.iql_critic_lr > 0):
             raise ValueError(f"--iql-critic-lr must be a positive number, got {self.iql_critic_lr}")
+        if not 0 <= self.iql_demo_share < 1 or (self.iql_demo_share and self.iql_demos == "none"):
+            raise ValueError(f"--iql-demo-share {self.iql_demo_share}: a fraction in [0, 1), with --iql-demos")
         if self.iql_demos != "none" and get_algorithm(self.algo).online:
             raise ValueError(f"--iql-demos {self.iql_demos}: the demos join an offline algorithm's data (--algo iql), "
                              f"not {self.algo}'s")
@@ -515,7 +519,8 @@ class RLERRun:
         if not demos:
             return data
         expert = transitions_from_store(self.store, str(rewards), ids=demos)
-        return concat_transitions([data, expert], actor_only=[False, self.cfg.iql_demos == "actor"])
+        return concat_transitions([data, expert], actor_only=[False, self.cfg.iql_demos == "actor"],
+                                  demo=[False, True])
 
     # ------------------------------------------------------------------ steps
     def start(self) -> dict[str, Any]:
@@ -794,7 +799,7 @@ def configured_algorithm(cfg: RLERConfig) -> Algorithm:
         options["group_size"] = cfg.group_size
     if not algorithm.online:
         options.update(batch_size=cfg.iql_batch, beta=cfg.iql_beta, gamma=cfg.iql_gamma, critic_lr=cfg.iql_critic_lr,
-                       value_lr=cfg.iql_critic_lr)
+                       value_lr=cfg.iql_critic_lr, demo_share=cfg.iql_demo_share)
     have = {f.name for f in dataclasses.fields(algorithm.config)}
     return algorithm.with_options(**{k: v for k, v in options.items() if k in have})
 

@@ -66,6 +66,8 @@ class IQLConfig:
     actor_lr: float = opt(1e-4, "IQL actor step size")
     critic_lr: float = opt(3e-4, "IQL critics' step size")
     value_lr: float = opt(3e-4, "IQL value step size")
+    demo_share: float = opt(0.0, "IQL: fraction of each batch drawn from the transitions marked as demos "
+                                 "(Transitions.demo), the rest from the others (0: every transition equally likely)")
     learn_log_std: bool = opt(True, "IQL: the actor's AWR loss also fits the exploration std (off: the std stays "
                                     "the start's, only the mean moves)")
     steps: int = 2000
@@ -83,6 +85,8 @@ class IQLConfig:
             raise ValueError(f"IQLConfig.advantage_scale: 'std' or 'none', got {self.advantage_scale!r}")
         if self.reward_scale not in ("returns", "none"):
             raise ValueError(f"IQLConfig.reward_scale: 'returns' or 'none', got {self.reward_scale!r}")
+        if not 0.0 <= self.demo_share < 1.0:
+            raise ValueError(f"IQLConfig.demo_share must be in [0, 1), got {self.demo_share}")
 
 
 def expectile_loss(diff: torch.Tensor, expectile: float, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -119,6 +123,8 @@ class Transitions:
     """Per transition, True where only the actor learns from it (AWR, weighted by the critics' advantage
     there) and the value and Q losses leave it out, e.g. expert demos added to the policy's own rollouts;
     None: every transition trains all three."""
+    demo: np.ndarray | None = None
+    """Per transition, True for an expert demo's (what ``IQLConfig.demo_share`` draws from); None: none."""
 
     def __len__(self) -> int:
         return len(self.states)
@@ -129,13 +135,15 @@ class Transitions:
             return self
         keep = ~self.actor_only
         return Transitions(self.states[keep], self.actions[keep], self.rewards[keep], self.next_states[keep],
-                           self.dones[keep], None if self.episodes is None else self.episodes[keep])
+                           self.dones[keep], None if self.episodes is None else self.episodes[keep],
+                           None, None if self.demo is None else self.demo[keep])
 
 
-def concat_transitions(parts: Sequence[Transitions], actor_only: Sequence[bool] | None = None) -> Transitions:
+def concat_transitions(parts: Sequence[Transitions], actor_only: Sequence[bool] | None = None,
+                       demo: Sequence[bool] | None = None) -> Transitions:
     """One data set of several, episode indices renumbered so that episodes stay apart; ``actor_only[i]``
-    marks every transition of ``parts[i]`` as the actor's only (:attr:`Transitions.actor_only`; None: each
-    part keeps its own marks)."""
+    (``demo[i]``) marks every transition of ``parts[i]`` as the actor's only (a demo's):
+    :attr:`Transitions.actor_only`, :attr:`Transitions.demo`; None: each part keeps its own marks."""
     if not parts:
         raise ValueError("concat_transitions: no parts")
     episodes, offset = [], 0
@@ -143,14 +151,17 @@ def concat_transitions(parts: Sequence[Transitions], actor_only: Sequence[bool] 
         own = part.episodes if part.episodes is not None else np.arange(len(part))
         episodes.append(np.asarray(own, np.int64) + offset)
         offset = int(episodes[-1].max()) + 1 if len(part) else offset
-    if actor_only is not None and len(actor_only) != len(parts):
-        raise ValueError(f"concat_transitions: {len(actor_only)} actor_only flags for {len(parts)} parts")
-    marks = [np.full(len(p), bool(actor_only[i]), bool) if actor_only is not None else
-             (p.actor_only if p.actor_only is not None else np.zeros(len(p), bool)) for i, p in enumerate(parts)]
-    joined = np.concatenate(marks)
+    def joined(field: str, flags: Sequence[bool] | None) -> np.ndarray | None:
+        if flags is not None and len(flags) != len(parts):
+            raise ValueError(f"concat_transitions: {len(flags)} {field} flags for {len(parts)} parts")
+        marks = np.concatenate([np.full(len(p), bool(flags[i]), bool) if flags is not None else
+                                (getattr(p, field) if getattr(p, field) is not None else np.zeros(len(p), bool))
+                                for i, p in enumerate(parts)])
+        return marks if marks.any() else None
+
     return Transitions(*(np.concatenate([getattr(p, f) for p in parts]) for f in
                          ("states", "actions", "rewards", "next_states", "dones")), np.concatenate(episodes),
-                       joined if joined.any() else None)
+                       joined("actor_only", actor_only), joined("demo", demo))
 
 
 def return_scale(data: Transitions, gamma: float) -> float:
@@ -277,6 +288,18 @@ def _batch(data: Transitions, idx: np.ndarray) -> dict[str, torch.Tensor]:
     return batch
 
 
+def _sampler(data: Transitions, cfg: IQLConfig, rng: np.random.Generator) -> Any:
+    """Batch indices: uniform over the data, or with ``cfg.demo_share`` that fraction from the demos."""
+    if cfg.demo_share == 0.0:
+        return lambda: rng.integers(0, len(data), cfg.batch_size)
+    if data.demo is None or data.demo.all():
+        raise ValueError("IQL: demo_share needs transitions marked as demos (Transitions.demo) and others")
+    demos, others = np.flatnonzero(data.demo), np.flatnonzero(~data.demo)
+    k = max(1, round(cfg.demo_share * cfg.batch_size))
+    return lambda: np.concatenate([demos[rng.integers(0, len(demos), k)],
+                                   others[rng.integers(0, len(others), cfg.batch_size - k)]])
+
+
 def train_iql(data: Transitions, actor: GaussianPolicy, cfg: IQLConfig, log_every: int = 100,
               callback_steps: Sequence[int] = (), callback: Any = None
               ) -> tuple[GaussianPolicy, list[dict[str, Any]], IQL]:
@@ -299,8 +322,9 @@ def train_iql(data: Transitions, actor: GaussianPolicy, cfg: IQLConfig, log_ever
     rng = np.random.default_rng(cfg.seed)
     history = []
     marks = set(int(s) for s in callback_steps)
+    draw = _sampler(data, cfg, rng)
     for step in range(cfg.steps):
-        stats = learner.update(_batch(data, rng.integers(0, len(data), cfg.batch_size)))
+        stats = learner.update(_batch(data, draw()))
         if step % log_every == 0 or step == cfg.steps - 1:
             history.append({"step": step, **stats, "reward_scale": scale})
         if callback is not None and step + 1 in marks:
