@@ -246,13 +246,14 @@ def test_a_second_demonstrator_gets_its_own_voc_and_vroc_columns(tmp_path):
 
 
 def test_the_packaged_schedule_covers_the_demo_tasks_in_the_band():
-    """What `evta calibrate-bc --tasks demo` measured: every task of the `demo` (and `policy`) preset has an
-    entry whose fresh-seed success lies in 35-65 %, on the demos' and the calibration's own layout seeds."""
+    """What `evta calibrate-bc --tasks demo --calibration-layouts fresh --episodes 80` measured: every task of the
+    `demo` (and `policy`) preset has an entry whose fresh-seed success lies in 35-65 %, each calibration
+    rollout on its own layout (the rate of the task's layout distribution, not of one construction seed's 50)."""
     from evta.envs.tasks import resolve_tasks
 
     data = json.loads(bc.BC_SCHEDULE_PATH.read_text())["tasks"]
     for task in resolve_tasks(["demo"]):
         entry = bc.bc_entry(task)
         raw = data[task]
-        assert 0.35 <= raw["success_rate"] <= 0.65 and raw["in_band"] and raw["episodes"] == 40, task
-        assert (entry.demo_layout_seed, raw["calibration_layout_seed"]) == (1000, 2000)
+        assert 0.35 <= raw["success_rate"] <= 0.65 and raw["in_band"] and raw["episodes"] == 80, task
+        assert (entry.demo_layout_seed, raw["calibration_layouts"]) == (1000, "fresh"), task
