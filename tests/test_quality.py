@@ -66,3 +66,9 @@ def test_closeness_measure_closest_approach_or_end():
     assert reward_quality(episodes, Model(), closeness="end")["group_closeness_spearman"] == pytest.approx(-1.0)
     with pytest.raises(ValueError, match="one of"):
         reward_quality(episodes, Model(), closeness="final")
+    # an episode recorded before the closest approach was kept: no closest-approach metrics, counted as missing
+    old = ep(1, False, 0.3)
+    del old.meta["closest_obj_to_target"]
+    q = reward_quality([*episodes, old], Model())
+    assert q["closeness_missing"] == 1 and "group_closeness_spearman" not in q
+    assert reward_quality([*episodes, old], Model(), closeness="end")["group_closeness_groups"] == 1

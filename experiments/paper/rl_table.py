@@ -7,10 +7,12 @@ Per task (prepared once, shared by every cell of the task):
    at the exploration ``--sigma`` of the RL runs. It measures the fraction of groups with mixed outcomes
    (what GRPO can learn from) and every reward's quality on the policy's own data: held-out τ_a of the
    terminal p̂ against the outcome, and the within-group τ_a and closeness Spearman of episode returns
-   (:mod:`evta.eval.metrics`);
+   (:mod:`evta.eval.metrics`), and the failure ordering by closeness under the closest approach and the end
+   value (:func:`evta.rl.starts.failure_ordering`);
 3. reward models trained on ``--rm-layouts`` × ``--group-size`` further rollouts of the same policy at the
    same σ (``progress`` on expert demonstrations): ``mc``, ``evta`` (TD) and ``evta_soft`` (TD on soft
-   targets from :func:`evta.training.augment.soft_target_episodes`), each with early stopping on a validation split
+   targets from :func:`evta.training.augment.soft_target_episodes`, ``--soft-distance`` the failures' distance),
+   each with early stopping on a validation split
    of its training rollouts (``--rm-epochs`` cap, ``--rm-patience``; TD's target network updated every
    ``--rm-ema-every`` steps). A model whose held-out τ_a is below
    ``--gate`` is reported as missing the gate; its cells are run and marked, never silently pooled.

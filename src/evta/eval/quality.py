@@ -16,7 +16,9 @@ Keys (each only where it can be computed):
 * with groups and the env's closeness in every episode (:func:`evta.rl.grpo.closeness_of`; ``closeness``
   picks the measure: ``closest``, how close the episode came, the default, or ``end``): among each
   group's failures, Spearman of the terminal p̂ (``group_closeness_spearman``; without a model, of the
-  return) and of the return (``group_closeness_spearman_return``) with the closeness.
+  return) and of the return (``group_closeness_spearman_return``) with the closeness. Episodes recorded
+  before rollouts kept their closest approach have only the end value: asked for ``closest``, those
+  metrics are left out and ``closeness_missing`` counts the episodes that lack it (ask for ``end``).
 """
 
 from __future__ import annotations
@@ -36,8 +38,18 @@ from evta.eval.metrics import (
     within_group_closeness_spearman,
     within_group_tau_a,
 )
-from evta.rl.grpo import CLOSENESS, closeness_of
+from evta.rl.grpo import CLOSENESS, CLOSEST_KEY, closeness_of
 from evta.rl.reward import dense_reward, success_step_of
+
+_MISSING = object()
+
+
+def _closeness(episode: Episode, measure: str) -> Any:
+    """:func:`closeness_of`, or ``_MISSING`` for an episode recorded before its closest approach was kept."""
+    meta = episode.meta
+    if measure == "closest" and "obj_to_target" in meta and CLOSEST_KEY not in meta:
+        return _MISSING
+    return closeness_of(episode, measure)
 
 
 def layout_group(episode: Episode) -> Hashable | None:
@@ -70,7 +82,7 @@ def reward_quality(episodes: Iterable[Episode], model: Any = None,
             returns.append(float(episode_return(ep)))
         else:
             returns.append(float(dense_reward(p[1:], success_step_of(ep)).sum()) if len(p) > 1 else math.nan)
-        closeness.append(closeness_of(ep, measure))
+        closeness.append(_closeness(ep, measure))
     if not successes:
         return {"n": 0}
     out: dict[str, Any] = {"n": len(successes), "n_success": int(sum(successes))}
@@ -88,7 +100,10 @@ def reward_quality(episodes: Iterable[Episode], model: Any = None,
         out.update(group_tau_a=tau.value if tau.groups else None,
                    group_tau_a_return=tau_return.value if tau_return.groups else None,
                    group_tau_a_groups=tau.groups, groups=len(set(groups)))
-        if all(c is not None for c in closeness):
+        missing = sum(c is _MISSING for c in closeness)
+        if missing:
+            out["closeness_missing"] = missing
+        elif all(c is not None for c in closeness):
             rho = within_group_closeness_spearman(groups, scores, successes, closeness)
             rho_return = within_group_closeness_spearman(groups, returns, successes, closeness)
             out.update(group_closeness_spearman=rho.value if rho.groups else None,
