@@ -195,7 +195,8 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config(tmp_path: Path) -
                   window=3, stride=1, text_encoder="minilm", d_model=32, n_layers=1, reward_schedule="given",
                   reward_model=str(tmp_path), sigma=0.2, heldout_episodes=8, group_size=4, collect_group_size=3, iql_steps=10, iql_batch=16,
                   iql_beta=1.0, iql_gamma=1.0, iql_critic_lr=1e-4, iql_demos="none", iql_demo_share=0.0, policy_episodes=8,
-                  eval_layouts="fresh",
+                  eval_layouts="fresh", reward_val_fraction=0.2, reward_patience=2, reward_patience_steps=50,
+                  reward_min_steps=-1, reward_weight_average=0.99, fixed_reward_steps="converged",
                   policy_lr=1e-4, threads=2, baseline="none", stop_after="r1.policy")
     (tmp_path / "config.json").write_text("{}")  # where --reward-model looks for a model
     assert set(values) == {f.name for _, f, _, _ in option_fields(RLERConfig)}  # the reward training's too
@@ -217,6 +218,55 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config(tmp_path: Path) -
                                                "--iql-demo-share", "0.5"])).iql_demo_share == 0.5
     with pytest.raises(ValueError, match="--iql-demo-share"):
         RLERConfig(task="push-v3", out="o", iql_demo_share=0.5)  # no demos to draw
+
+
+def _best_of(history: list[dict]) -> dict:
+    scored = [h for h in history if "val_score" in h]
+    return min(scored, key=lambda h: h["val_score"])
+
+
+def test_every_reward_model_early_stops_and_the_fixed_arm_converges_or_matches(tmp_path: Path) -> None:
+    """--reward-val-fraction/--reward-patience: every round's reward model (M_0 included) holds out part of its
+    training rollouts and returns the weights of its best validation score, reported per round; the fixed arm
+    trains to its own early stop (converged) or, matched, for exactly the loop's steps on every rollout."""
+    early = {**TINY, "episodes_per_round": 6, "reward_epochs": 30, "reward_lr": 3e-2, "reward_val_fraction": 0.34,
+             "reward_patience": 1}
+    out = tmp_path / "converged"
+    run_rler(RLERConfig(out=str(out), **early, fixed_reward_steps="converged"))
+    state = json.loads((out / "state.json").read_text())["steps"]
+    rows = json.loads((out / "rounds.json").read_text())
+    for where, step in (("rounds/0", "r0.reward"), ("rounds/1", "r1.reward"), ("fixed", "fixed.reward")):
+        log = json.loads((out / where / "reward" / "train_log.json").read_text())
+        assert log["config"]["val_fraction"] == 0.34 and log["config"]["patience"] == 1
+        best = _best_of(log["history"])
+        got = state[step]
+        assert got["val_episodes"] == log["val_episodes"] > 0
+        assert (got["best_step"], got["best_epoch"]) == (best["step"], best["epoch"])
+        assert got["best_val_score"] == pytest.approx(best["val_score"])
+        assert got["train_steps"] == log["step"] >= got["best_step"]
+        assert got["stopped_early"] == (got["epochs_run"] < 30)
+        if got["stopped_early"]:  # patience 1: one epoch past the best
+            assert got["epochs_run"] == got["best_epoch"] + 2
+    assert any(state[step]["stopped_early"] for step in ("r0.reward", "r1.reward", "fixed.reward"))
+    assert state["fixed.reward"]["steps_rule"] == "converged" and state["fixed.reward"]["train_episodes"] == 12
+    assert [r["reward_training"]["best_step"] for r in rows["rounds"]] == [state["r0.reward"]["best_step"],
+                                                                          state["r1.reward"]["best_step"]]
+    assert rows["fixed"]["reward_steps_rule"] == "converged"
+    report = (out / "REPORT.md").read_text()
+    assert "early stopping on 34% of each round's rollouts" in report
+    assert f"round 0: best at step {state['r0.reward']['best_step']}" in report and "fixed: best at step" in report
+
+    # matched: the fixed arm trains for the loop's total steps on all 12 rollouts, with no validation split
+    matched = tmp_path / "matched"
+    run_rler(RLERConfig(out=str(matched), **early))
+    steps = json.loads((matched / "state.json").read_text())["steps"]
+    assert steps["r0.reward"] == {**state["r0.reward"], "finished": steps["r0.reward"]["finished"]}  # same round 0
+    log = json.loads((matched / "fixed" / "reward" / "train_log.json").read_text())
+    assert log["config"]["val_fraction"] == 0.0 and log["val_episodes"] == 0 and log["train_episodes"] == 12
+    loop = steps["r0.reward"]["train_steps"] + steps["r1.reward"]["train_steps"]
+    assert steps["fixed.reward"]["train_steps"] == loop and "best_step" not in steps["fixed.reward"]
+    with pytest.raises(ValueError, match="--fixed-reward-steps converged"):
+        RLERConfig(out="x", **TINY, fixed_reward_steps="converged")  # no validation split to stop on
 
 
 def test_shifted_layouts_move_object_and_goal() -> None:

@@ -103,8 +103,13 @@ FIXED_STEPS = ("reward", "relabel", "policy", "eval")
 
 
 #: The reward-model training settings ``evta rler`` takes, and the names it gives some of them.
-REWARD_OPTIONS = ("method", "epochs", "lr", "window", "stride", "text_encoder", "d_model", "n_layers")
-REWARD_RENAMED = {"method": "reward_method", "epochs": "reward_epochs", "lr": "reward_lr"}
+REWARD_OPTIONS = ("method", "epochs", "lr", "window", "stride", "text_encoder", "d_model", "n_layers",
+                  "val_fraction", "patience", "patience_steps", "min_steps", "weight_average")
+REWARD_RENAMED = {"method": "reward_method", "epochs": "reward_epochs", "lr": "reward_lr",
+                  **{name: f"reward_{name}" for name in ("val_fraction", "patience", "patience_steps", "min_steps",
+                                                         "weight_average")}}
+#: How the fixed baseline's reward model is trained: for the loop's total step count, or to its own early stop.
+FIXED_REWARD_STEPS = ("matched", "converged")
 
 
 def _reward_training() -> TrainConfig:
@@ -152,9 +157,20 @@ class RLERConfig:
         "stride": {"help": "reward-model environment steps between the frames of a window"},
         "text_encoder": {"help": "reward-model text encoder of the task string", "choices": ("hash", "minilm")},
         "d_model": {"help": "reward-model width"},
-        "n_layers": {"help": "reward-model temporal transformer layers"}})
+        "n_layers": {"help": "reward-model temporal transformer layers"},
+        "val_fraction": {"help": "fraction of each reward model's training rollouts held out for its early "
+                                 "stopping (0: none, every round trains --reward-epochs)"},
+        "patience": {"help": "reward-model early stopping: epochs without a better validation score"},
+        "patience_steps": {"help": "reward-model early stopping: optimizer steps since the best validation score"},
+        "min_steps": {"help": "reward-model early stopping: no stop and no best epoch before this many steps "
+                              "(-1: TD's propagation floor)"},
+        "weight_average": {"help": "reward-model weight averaging decay per optimizer step (0: none)"}})
     """How each round's reward model is trained (the options named above; the rest are TrainConfig's defaults,
     the observation set is ``obs``, and each round sets its seed, epochs and output directory)."""
+    fixed_reward_steps: str = opt("matched", "how long the fixed baseline's reward model trains: matched (the loop's "
+                                             "total reward-training steps, without a validation split) or "
+                                             "converged (the rounds' early-stopping rule, to its own stop)",
+                                  choices=FIXED_REWARD_STEPS)
     reward_schedule: str = opt("evolve", "the reward the rounds optimise: evolve (RLER: adapted every round), "
                                          "frozen (round 0's model for every round), given (--reward-model for "
                                          "every round) or sparse (1 at success, no model)", choices=SCHEDULES)
@@ -198,7 +214,8 @@ class RLERConfig:
                              f"{', '.join(OBS_SETS)}; the default {DEFAULT_OBS_SET} reads the cameras and proprio)")
         choices = {"algo": tuple(names()), "reward_data": ("new", "all"), "policy_data": ("new", "all"),
                    "obs": OBS_SETS, "baseline": ("none", "fixed"), "reward_method": reward_methods(),
-                   "reward_schedule": SCHEDULES, "iql_demos": IQL_DEMOS, "eval_layouts": LAYOUTS}
+                   "reward_schedule": SCHEDULES, "iql_demos": IQL_DEMOS, "eval_layouts": LAYOUTS,
+                   "fixed_reward_steps": FIXED_REWARD_STEPS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{name.replace('_', '-')}: unknown {getattr(self, name)!r}; choose from {allowed}")
@@ -207,6 +224,10 @@ class RLERConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.reward_epochs < 1:
             raise ValueError(f"--reward-epochs must be >= 1, got {self.reward_epochs}")
+        if self.fixed_reward_steps == "converged" and not self.reward.early_stopping:
+            raise ValueError("--fixed-reward-steps converged trains to the rounds' early stop: give a validation "
+                             "split and a patience (--reward-val-fraction with --reward-patience or "
+                             "--reward-patience-steps)")
         if self.sigma is not None and not (math.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"--sigma must be a positive number, got {self.sigma}")
         if not 0 <= self.iql_beta < math.inf:
@@ -571,13 +592,18 @@ class RLERRun:
         return out
 
     def _train_reward(self, ids: list[int], out_dir: Path, init: Any, seed: int, epochs: int,
-                      max_steps: int = 0) -> Any:
-
+                      max_steps: int = 0, early_stopping: bool = True) -> Any:
+        """A reward model on ``ids``: with the configured early stopping (``early_stopping``), the weights of its
+        best validation score; without, every epoch (or ``max_steps``) on every rollout."""
         # the policy needs the state in every stored observation; the reward model reads its set's keys only
         tcfg = dataclasses.replace(self.cfg.reward, epochs=epochs, seed=seed, obs_set=self.cfg.obs,
                                    max_steps=max_steps, out_dir=str(out_dir))
+        if not early_stopping:
+            tcfg = dataclasses.replace(tcfg, val_fraction=0.0, patience=0, patience_steps=0, min_steps=0)
         model = train(self.store.subset(ids), tcfg, model=init)
-        model.save_pretrained(out_dir / "model")  # also when stopped at max_steps (train saves only full runs)
+        # also when stopped at max_steps (train saves only full runs)
+        model.save_pretrained(out_dir / "model")
+        write_json(out_dir / "train_log.json", model.training_log, indent=2)
         return model
 
     def reward_ids(self, k: int, which: str) -> list[int]:
@@ -611,7 +637,7 @@ class RLERRun:
             ids = self.reward_ids(k, self.cfg.reward_data)
             model = self._train_reward(ids, self.reward_dir(k), previous, self.cfg.seed * 1000 + k,
                                        self.cfg.reward_epochs)
-            out.update(train_episodes=len(ids), train_steps=int(model.training_log["step"]))
+            out.update(train_episodes=len(ids), **training_summary(model.training_log))
         if held:
             after = reward_quality((self.store[i] for i in held), model)
             out.update(heldout_before=before, heldout_after=after)
@@ -723,11 +749,15 @@ class RLERRun:
     def fixed_reward(self) -> dict[str, Any]:
         budget = sum(self.result(f"r{k}.reward")["train_steps"] for k in range(self.cfg.rounds))
         ids = self.fixed_reward_ids()
-        # as many epochs as the budget could need; training stops at exactly the loop's total step count.
         # Round 0's seed: the fixed model starts from the initialisation the loop's first model had.
-        model = self._train_reward(ids, self.reward_dir("fixed"), None, self.cfg.seed * 1000,
-                                   epochs=10_000, max_steps=budget)
-        return {"train_episodes": len(ids), "train_steps": int(model.training_log["step"]), "budget": budget}
+        if self.cfg.fixed_reward_steps == "converged":  # the rounds' early-stopping rule, to its own stop
+            model = self._train_reward(ids, self.reward_dir("fixed"), None, self.cfg.seed * 1000,
+                                       self.cfg.reward_epochs)
+        else:  # as many epochs as the budget could need; training stops at exactly the loop's total step count
+            model = self._train_reward(ids, self.reward_dir("fixed"), None, self.cfg.seed * 1000,
+                                       epochs=10_000, max_steps=budget, early_stopping=False)
+        return {"train_episodes": len(ids), **training_summary(model.training_log), "budget": budget,
+                "steps_rule": self.cfg.fixed_reward_steps}
 
     def fixed_relabel(self) -> dict[str, Any]:
         if self.algorithm.online:
@@ -810,6 +840,20 @@ def run_rler(cfg: RLERConfig) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- report
+TRAINING_KEYS = ("val_episodes", "best_step", "best_epoch", "best_val_score", "stopped_early", "epochs_run")
+
+
+def training_summary(log: dict[str, Any]) -> dict[str, Any]:
+    """What a round reports of its reward model's training: the steps it ran and, with early stopping, where
+    its best validation score was, whether it stopped there (converged) or ran out of epochs, and that score."""
+    out: dict[str, Any] = {"train_steps": int(log["step"])}
+    if log.get("val_episodes"):
+        out.update(val_episodes=int(log["val_episodes"]), best_step=log.get("best_step"),
+                   best_epoch=log.get("best_epoch"), best_val_score=log.get("best_score"),
+                   stopped_early=bool(log.get("stopped_early")), epochs_run=int(log["epoch"]))
+    return out
+
+
 def _policy_update(result: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in result.items() if k not in ("history", "finished")}
 
@@ -828,7 +872,7 @@ def summary(run: RLERRun) -> dict[str, Any]:
         if get(f"r{k}.reward"):
             rw = get(f"r{k}.reward")
             row.update(reward_train_episodes=rw["train_episodes"], reward_train_steps=rw["train_steps"],
-                       drift=rw["drift"])
+                       drift=rw["drift"], reward_training={k: rw[k] for k in TRAINING_KEYS if k in rw})
             for key in ("heldout_before", "heldout_after", "drift_gate", "shift_gate"):
                 if key in rw:
                     row[key] = rw[key]
@@ -850,8 +894,11 @@ def summary(run: RLERRun) -> dict[str, Any]:
     fixed = None
     if get("fixed.eval"):
         ev = get("fixed.eval")
+        fr = get("fixed.reward")
         fixed = {"success_id": ev["success_id"], "success_ood": ev["success_ood"], "quality": ev["quality"],
-                 "quality_final": ev["quality_final"], "reward_train_steps": get("fixed.reward")["train_steps"],
+                 "quality_final": ev["quality_final"], "reward_train_steps": fr["train_steps"],
+                 "reward_steps_rule": fr.get("steps_rule", "matched"),
+                 "reward_training": {k: fr[k] for k in TRAINING_KEYS if k in fr},
                  "policy_update": _policy_update(get("fixed.policy")),
                  "curve": curve[:1] + [{"budget": c["round"] * budget, "policy": "fixed" if c["round"] == cfg.rounds
                                         else f"fixed-{c['round']}", "success_id": c["success_id"],
@@ -879,8 +926,9 @@ def write_report(run: RLERRun) -> dict[str, Any]:
     out = run.out
     write_json(out / "rounds.json", data, indent=2)
     cfg = run.cfg
-    reward = {"evolve": f"{cfg.reward_method} on {cfg.obs}, adapted on {cfg.reward_data} data, {cfg.reward_epochs} "
-                        "epochs per round",
+    per_round = (f"early stopping on {cfg.reward_val_fraction:.0%} of each round's rollouts"
+                 if cfg.reward.early_stopping else f"{cfg.reward_epochs} epochs per round")
+    reward = {"evolve": f"{cfg.reward_method} on {cfg.obs}, adapted on {cfg.reward_data} data, {per_round}",
               "frozen": f"{cfg.reward_method} on {cfg.obs}, round 0's model for every round",
               "given": f"the model {cfg.reward_model} for every round",
               "sparse": "sparse (1 at success)"}[cfg.reward_schedule]
@@ -921,9 +969,19 @@ def write_report(run: RLERRun) -> dict[str, Any]:
               "row's reward columns: its model on π_0's rollouts.", ""]
     if data["fixed"]:
         fx = data["fixed"]
-        lines.append(f"Matched budgets: fixed reward model {fx['reward_train_steps']} optimizer steps (the loop's "
+        rule = "to its own early stop" if fx["reward_steps_rule"] == "converged" else "matched"
+        lines.append(f"Budgets: fixed reward model {fx['reward_train_steps']} optimizer steps ({rule}; the loop's "
                      f"total: {sum(r.get('reward_train_steps', 0) for r in data['rounds'])}); policy "
                      f"{ {k: v for k, v in fx['policy_update'].items() if k not in ('train_success', 'group_tau_a')} }.")
+    stops = [(f"round {r['round']}", r.get("reward_training") or {}) for r in data["rounds"]]
+    if data["fixed"]:
+        stops.append(("fixed", data["fixed"]["reward_training"]))
+    stops = [(name, t) for name, t in stops if t.get("val_episodes")]
+    if stops:
+        lines += ["", "Reward-model early stopping (validation split of each model's own training rollouts): " +
+                  "; ".join(f"{name}: best at step {t['best_step']} (epoch {t['best_epoch']}, validation score "
+                            f"{_f(t['best_val_score'], 4)}), {'stopped there' if t['stopped_early'] else 'ran out of epochs'}"
+                            f" after {t['epochs_run']} epochs" for name, t in stops) + "."]
     lines += ["", "![rounds](rounds.png)", ""]
     write_atomic(out / "REPORT.md", "\n".join(lines).encode())
     plot_rounds(data, out / "rounds.png")
