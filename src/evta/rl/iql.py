@@ -134,9 +134,9 @@ class Transitions:
         if self.actor_only is None:
             return self
         keep = ~self.actor_only
-        return Transitions(self.states[keep], self.actions[keep], self.rewards[keep], self.next_states[keep],
-                           self.dones[keep], None if self.episodes is None else self.episodes[keep],
-                           None, None if self.demo is None else self.demo[keep])
+        parts = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return Transitions(**{name: None if value is None or name == "actor_only" else value[keep]
+                              for name, value in parts.items()})
 
 
 def concat_transitions(parts: Sequence[Transitions], actor_only: Sequence[bool] | None = None,
@@ -152,11 +152,13 @@ def concat_transitions(parts: Sequence[Transitions], actor_only: Sequence[bool] 
         episodes.append(np.asarray(own, np.int64) + offset)
         offset = int(episodes[-1].max()) + 1 if len(part) else offset
     def joined(field: str, flags: Sequence[bool] | None) -> np.ndarray | None:
-        if flags is not None and len(flags) != len(parts):
+        """One mark array for ``field``: each part's own marks, or ``flags[i]`` over all of part ``i``."""
+        if flags is None:
+            flags = [None] * len(parts)
+        elif len(flags) != len(parts):
             raise ValueError(f"concat_transitions: {len(flags)} {field} flags for {len(parts)} parts")
-        marks = np.concatenate([np.full(len(p), bool(flags[i]), bool) if flags is not None else
-                                (getattr(p, field) if getattr(p, field) is not None else np.zeros(len(p), bool))
-                                for i, p in enumerate(parts)])
+        marks = np.concatenate([np.full(len(p), bool(flag), bool) if flag is not None or getattr(p, field) is None
+                                else getattr(p, field) for flag, p in zip(flags, parts)])
         return marks if marks.any() else None
 
     return Transitions(*(np.concatenate([getattr(p, f) for p in parts]) for f in

@@ -233,6 +233,11 @@ def _check_options(eps: float, min_samples: int, scale: float, temperature: floa
         raise ValueError(f"temperature must be > 0, got {temperature}")
 
 
+def _nearest_centre(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Per row of ``points`` ``[N, D]``, its Euclidean distance to the nearest of ``centres`` ``[C, D]``."""
+    return np.sqrt(((points[:, None, :] - centres[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
+
+
 def success_centres(success_embeddings: np.ndarray, eps: float = 0.5, min_samples: int = 2) -> tuple[np.ndarray, int]:
     """DBSCAN centres of standardised success embeddings, in the original space; ``(centres, clusters)``.
 
@@ -313,11 +318,9 @@ def soft_targets(embeddings: np.ndarray, tasks: Sequence[str], successes: Sequen
         if clusters == 0:
             info["note"] = "DBSCAN found no cluster: the mean of all successes is the centre"
         if frames is None:
-            diff = embeddings[f_idx][:, None, :] - centres[None, :, :]
-            distance = np.sqrt((diff ** 2).sum(axis=-1)).min(axis=1)
+            distance = _nearest_centre(embeddings[f_idx], centres)
         else:  # closest approach: the least over a failure's frames of the distance to the nearest centre
-            distance = np.array([np.sqrt(((np.asarray(frames[i], np.float64)[:, None, :] - centres[None, :, :]) ** 2)
-                                         .sum(axis=-1)).min() for i in f_idx])
+            distance = np.array([_nearest_centre(np.asarray(frames[i], np.float64), centres).min() for i in f_idx])
         low, high = distance.min(), distance.max()
         if high > low:
             normalised = (distance - low) / (high - low)
