@@ -257,3 +257,28 @@ def test_the_data_table_has_one_cell_per_column_with_and_without_training_demos(
         assert len(rows) == len(tasks)
         assert all(r.count("|") == header.count("|") for r in rows), (header, rows)
         assert ("not collected" in rows[0]) == ("train_demos" not in splits)
+
+
+def test_goal_lines_follow_the_preset_and_count_the_metrics_ahead_of_the_baseline():
+    """The policy preset checks eVTA (TD) against its own goals (the paper's protocol) and against being ahead
+    of MC on at least 3 of the 4 metrics; the demo preset (and any preset without goals of its own) against
+    the demo goals, with the count but no goal on it."""
+    from evta.pipelines.benchmark import POLICY_GOALS, goal_lines
+
+    td = {"average": {"voc": 0.87, "vroc": 0.82, "mse": 0.055, "tau_a": 0.92}}
+    mc = {"average": {"voc": 0.90, "vroc": 0.80, "mse": 0.060, "tau_a": 0.91}}
+    policy = goal_lines({"evta": td, "mc": mc}, "policy")
+    assert policy == [
+        "- voc: 0.870 (goal >= 0.85) — met; does not beat MC regression (0.900)",
+        "- vroc: 0.820 (goal >= 0.8) — met; beats MC regression (0.800)",
+        "- mse: 0.055 (goal <= 0.06) — met; beats MC regression (0.060)",
+        "- tau_a: 0.920 (goal >= 0.93) — MISSED; beats MC regression (0.910)",
+        "- ahead of MC regression on 3 of 4 metrics (goal >= 3) — met"]
+    assert [g[0] for g in POLICY_GOALS] == ["voc", "vroc", "mse", "tau_a"]
+    worse = goal_lines({"evta": td, "mc": {"average": {**mc["average"], "mse": 0.05}}}, "policy")
+    assert worse[-1] == "- ahead of MC regression on 2 of 4 metrics (goal >= 3) — MISSED"
+    for preset in ("demo", "full", None):
+        lines = goal_lines({"evta": td, "mc": mc}, preset)
+        assert lines[0] == "- voc: 0.870 (goal >= 0.9) — MISSED; does not beat MC regression (0.900)"
+        assert lines[-1] == "- ahead of MC regression on 3 of 4 metrics"
+    assert goal_lines({"evta": td}, "policy")[-1].startswith("- tau_a")  # no baseline run: no count

@@ -68,6 +68,10 @@ SOFT_SPLIT = "train_rollouts_soft"
 #: Goals for eVTA (TD) on the demo preset: (metric, comparison, threshold).
 GOALS: tuple[tuple[str, str, float], ...] = (("voc", ">=", 0.90), ("vroc", ">=", 0.85), ("mse", "<=", 0.05),
                                             ("tau_a", ">=", 0.95))
+#: Goals for eVTA (TD) on the policy preset (the paper's protocol; its MetaWorld row is 0.80 / 0.44 / 0.04 / 0.94),
+#: and on how many of those metrics it must be ahead of each baseline (the paper's TD-vs-MC claim).
+POLICY_GOALS: tuple[tuple[str, str, float], ...] = (("voc", ">=", 0.85), ("vroc", ">=", 0.80), ("mse", "<=", 0.06),
+                                                   ("tau_a", ">=", 0.93))
 
 
 class BenchmarkMethod(NamedTuple):
@@ -86,6 +90,15 @@ class BenchmarkMethod(NamedTuple):
     processes first, so that with ``--jobs 2`` the short ones fill in behind them."""
     goals: tuple[tuple[str, str, float], ...] = ()
     """``(metric, comparison, threshold)`` the report checks it against."""
+    preset_goals: Mapping[str, tuple[tuple[str, str, float], ...]] | None = None
+    """Goals of particular presets, in place of :attr:`goals` there."""
+    ahead_of_baselines: Mapping[str, int] | None = None
+    """Per preset, on at least how many of its goal metrics it must be ahead of each baseline."""
+
+    def goals_for(self, preset: str | None) -> tuple[str, tuple[tuple[str, str, float], ...]]:
+        """The preset whose goals apply (``preset`` where it has its own, else ``demo``) and those goals."""
+        own = self.preset_goals or {}
+        return (preset, own[preset]) if preset in own else ("demo", self.goals)
     goal_baseline: bool = False
     """Whether the goal lines compare the goal methods with it."""
     failures_option: str | None = None
@@ -104,7 +117,8 @@ def register_method(name: str, method: BenchmarkMethod) -> BenchmarkMethod:
 
 
 # Costs: per-method wall times of the `demo` main job, docs/PERFORMANCE.md; the progress baseline must not start last.
-register_method("td", BenchmarkMethod("evta", "eVTA (TD)", "td", "train_rollouts", cost=14, goals=GOALS))
+register_method("td", BenchmarkMethod("evta", "eVTA (TD)", "td", "train_rollouts", cost=14, goals=GOALS,
+                                      preset_goals={"policy": POLICY_GOALS}, ahead_of_baselines={"policy": 3}))
 register_method("td_soft", BenchmarkMethod("evta_soft", "eVTA (TD) + soft targets", "td", SOFT_SPLIT, cost=10))
 register_method("mc", BenchmarkMethod("mc", "MC regression", "mc", "train_rollouts", cost=4.6, goal_baseline=True))
 register_method("progress", BenchmarkMethod("progress", "progress from demos", "progress", "train_demos", cost=8.5,
@@ -590,33 +604,39 @@ def goal_methods() -> list[BenchmarkMethod]:
     return [m for m in METHODS.values() if m.goals]
 
 
-def goal_lines(results_by_method: Mapping[str, Any]) -> list[str]:
-    """The goals of each method that has them (eVTA (TD)), checked against the measured averages and compared
-    with the baselines (:attr:`BenchmarkMethod.goal_baseline`)."""
+def goal_lines(results_by_method: Mapping[str, Any], preset: str | None = None) -> list[str]:
+    """The goals of each method that has them (eVTA (TD)) for ``preset`` (:meth:`BenchmarkMethod.goals_for`),
+    checked against the measured averages and compared with the baselines (:attr:`BenchmarkMethod.goal_baseline`),
+    with the count of metrics on which it is ahead of each and, where the preset sets one, that count's goal."""
     lines = []
     for method in goal_methods():
-        lines += _goal_lines_of(method, results_by_method)
+        lines += _goal_lines_of(method, results_by_method, preset)
     return lines
 
 
-def _goal_lines_of(method: BenchmarkMethod, results_by_method: Mapping[str, Any]) -> list[str]:
+def _goal_lines_of(method: BenchmarkMethod, results_by_method: Mapping[str, Any], preset: str | None) -> list[str]:
     measured = results_by_method.get(method.result_name)
     if measured is None:
         return [f"{method.label} was not run: no goal check."]
-    baselines = [m.result_name for m in METHODS.values() if m.goal_baseline]
-    lines = []
-    for key, op, threshold in method.goals:
+    baselines = [m.result_name for m in METHODS.values() if m.goal_baseline and m.result_name in results_by_method]
+    _, goals = method.goals_for(preset)
+    lines, ahead = [], dict.fromkeys(baselines, 0)
+    for key, op, threshold in goals:
         value = _num(measured["average"].get(key))
         met = (value >= threshold) if op == ">=" else (value <= threshold)
         beats = []
         for other in baselines:
-            if other in results_by_method:
-                o = _num(results_by_method[other]["average"].get(key))
-                better = value > o if op == ">=" else value < o
-                beats.append(f"{'beats' if better else 'does not beat'} {label_of(other)} ({o:.3f})")
+            o = _num(results_by_method[other]["average"].get(key))
+            better = value > o if op == ">=" else value < o
+            ahead[other] += bool(better)
+            beats.append(f"{'beats' if better else 'does not beat'} {label_of(other)} ({o:.3f})")
         status = "met" if met else "MISSED"
         lines.append(f"- {key}: {value:.3f} (goal {op} {threshold}) — {status}" + (f"; {', '.join(beats)}"
                                                                                  if beats else ""))
+    need = (method.ahead_of_baselines or {}).get(preset)
+    for other, count in ahead.items():
+        goal = "" if need is None else f" (goal >= {need}) — {'met' if count >= need else 'MISSED'}"
+        lines.append(f"- ahead of {label_of(other)} on {count} of {len(goals)} metrics{goal}")
     return lines
 
 
@@ -737,8 +757,9 @@ def report_markdown(results_by_method: Mapping[str, Any], info: Mapping[str, Any
         report.method_comparison_markdown(labelled, metrics=("voc", "vroc", "mse", "tau_a", "brier", "ece", *cross)),
         "Seeds: " + (f"mean ± sample std over {len(seeds)} seeds." if len(seeds) > 1 else "one seed (no spread)."),
         "",
-        f"{h2} Goals for {', '.join(m.label for m in goal_methods())} (set for the `demo` preset)\n",
-        "\n".join(goal_lines(results_by_method)) + "\n",
+        f"{h2} Goals for {', '.join(m.label for m in goal_methods())} (set for the "
+        f"`{goal_methods()[0].goals_for(cfg['preset'])[0] if goal_methods() else 'demo'}` preset)\n",
+        "\n".join(goal_lines(results_by_method, cfg["preset"])) + "\n",
         f"{h2} Where the terminal MSE comes from\n",
         report.terminal_breakdown_markdown(labelled)
         or "Not in these results (written before the split existed).\n",
