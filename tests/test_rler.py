@@ -196,7 +196,7 @@ def test_every_config_field_is_a_flag_and_parses_to_the_config(tmp_path: Path) -
                   reward_model=str(tmp_path), sigma=0.2, heldout_episodes=8, group_size=4, collect_group_size=3, iql_steps=10, iql_batch=16,
                   iql_beta=1.0, iql_gamma=1.0, iql_critic_lr=1e-4, iql_demos="none", iql_demo_share=0.0, policy_episodes=8,
                   eval_layouts="fresh", reward_val_fraction=0.2, reward_patience=2, reward_patience_steps=50,
-                  reward_min_steps=-1, reward_weight_average=0.99, fixed_reward_steps="converged",
+                  reward_min_steps=-1, reward_weight_average=0.99, fixed_reward_steps="converged", collect_ood=0.25,
                   policy_lr=1e-4, threads=2, baseline="none", stop_after="r1.policy")
     (tmp_path / "config.json").write_text("{}")  # where --reward-model looks for a model
     assert set(values) == {f.name for _, f, _, _ in option_fields(RLERConfig)}  # the reward training's too
@@ -267,6 +267,52 @@ def test_every_reward_model_early_stops_and_the_fixed_arm_converges_or_matches(t
     assert steps["fixed.reward"]["train_steps"] == loop and "best_step" not in steps["fixed.reward"]
     with pytest.raises(ValueError, match="--fixed-reward-steps converged"):
         RLERConfig(out="x", **TINY, fixed_reward_steps="converged")  # no validation split to stop on
+
+
+def test_collect_ood_draws_part_of_each_collection_and_held_out_set_under_the_shift(tmp_path: Path) -> None:
+    """--collect-ood F: that fraction of every round's collection and held-out rollouts comes from the shifted
+    env (marked meta["split"] = "ood", on their own layouts), the rest as before; the reward step scores the
+    OOD part alone before and after adaptation, and the evaluation must be on fresh layouts."""
+    from evta.pipelines.rler import make_split_env
+
+    cfg = {**TINY, "episodes_per_round": 4, "group_size": 2, "heldout_episodes": 4, "collect_ood": 0.5,
+           "eval_layouts": "fresh", "baseline": "none"}
+    out = tmp_path / "ood"
+    run_rler(RLERConfig(out=str(out), **cfg))
+    store = open_store(out / "store")
+    ood_env, id_env = make_split_env(RLERConfig(out="x", **cfg), "ood"), make_split_env(RLERConfig(out="x", **cfg), "id")
+    try:
+        for source, per_round in (("rollout", 4), ("heldout", 4)):
+            for k in (0, 1):
+                ids = [i for i, r in enumerate(store.records) if r["provenance"]["source"] == source
+                       and r["provenance"]["round"] == k]
+                assert len(ids) == per_round
+                splits = [store[i].meta.get("split") for i in ids]
+                assert splits.count("ood") == per_round // 2 and splits.count(None) == per_round // 2
+                for i in ids:  # the stored start is the reset of the env its split names, at its layout
+                    ep = store[i]
+                    env = ood_env if ep.meta.get("split") == "ood" else id_env
+                    start = env.reset(seed=int(ep.meta["group"]))[0]["state"] if "group" in ep.meta else None
+                    if start is not None:
+                        np.testing.assert_allclose(ep.observations["state"][0][4:7], start[4:7], atol=1e-5)
+    finally:
+        ood_env.close()
+        id_env.close()
+    state = json.loads((out / "state.json").read_text())["steps"]
+    assert state["r0.collect"]["episodes_ood"] == 2 and state["r0.collect"]["episodes"] == 4
+    outcomes = {i: r["success"] for i, r in enumerate(store.records)}
+    held1_ood = [i for i, r in enumerate(store.records) if r["provenance"]["source"] == "heldout"
+                 and r["provenance"]["round"] == 1 and store[i].meta.get("split") == "ood"]
+    assert state["r1.collect"]["heldout_success_ood"] == pytest.approx(np.mean([outcomes[i] for i in held1_ood]))
+    rw = state["r1.reward"]
+    assert rw["heldout_after_ood"]["n"] == rw["heldout_before_ood"]["n"] == 2 and rw["heldout_after"]["n"] == 4
+    assert "present" in rw["drift_gate_ood"] and "heldout_after_ood" in state["r0.reward"]
+    assert "drift_gate_ood" not in state["r0.reward"]  # no previous model to drift
+    assert "Their out-of-distribution part alone" in (out / "REPORT.md").read_text()
+    with pytest.raises(ValueError, match="--eval-layouts fresh"):
+        RLERConfig(out="x", **{**cfg, "eval_layouts": "mt1"})
+    with pytest.raises(ValueError, match="--collect-ood 1.5"):
+        RLERConfig(out="x", **{**cfg, "collect_ood": 1.5})
 
 
 def test_shifted_layouts_move_object_and_goal() -> None:

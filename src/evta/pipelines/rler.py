@@ -185,6 +185,10 @@ class RLERConfig:
                                    "reward model is then scored on evaluation rollouts)")
     group_size: int = opt(8, "rollouts per initial layout of GRPO and of the held-out rollouts")
     collect_group_size: int = opt(1, "rollouts per initial layout of each round's collection (1: one per layout)")
+    collect_ood: float = opt(0.0, "fraction of each round's collection and of its held-out rollouts drawn out of "
+                                  "distribution (--ood on MT1's layouts; the evaluation's are fresh, so this needs "
+                                  "--eval-layouts fresh): the loop's reward then sees the policy's attempts under "
+                                  "the shift; 0: in distribution only")
     iql_steps: int = opt(2000, "IQL gradient steps per round (the fixed baseline gets R times as many)")
     iql_batch: int = opt(256, "IQL batch size")
     iql_beta: float = opt(0.3, "IQL's advantage inverse temperature β in exp(β·A/σ_A): larger leaves the behaviour "
@@ -246,6 +250,11 @@ class RLERConfig:
         if self.collect_group_size < 1 or self.episodes_per_round % self.collect_group_size:
             raise ValueError(f"--collect-group-size {self.collect_group_size} must be >= 1 and divide "
                              f"--episodes-per-round {self.episodes_per_round}")
+        if not 0 <= self.collect_ood <= 1:
+            raise ValueError(f"--collect-ood {self.collect_ood}: a fraction in [0, 1]")
+        if self.collect_ood and self.eval_layouts != "fresh":
+            raise ValueError("--collect-ood collects out of distribution on MT1's shifted layouts, which the "
+                             "evaluation would reuse: add --eval-layouts fresh")
         if self.heldout_episodes < 0 or self.heldout_episodes % self.group_size:
             raise ValueError(f"--heldout-episodes {self.heldout_episodes} must be a multiple of --group-size "
                              f"{self.group_size} (whole groups per layout)")
@@ -468,8 +477,10 @@ class RLERRun:
         return {(r["provenance"].get("source"), r["provenance"].get("seed"), r["provenance"].get("policy")): i
                 for i, r in enumerate(self.store.records)}
 
-    def _rollouts(self, env: Any, actor: Any, seeds: list[int], source: str, name: str, round_: int) -> list[int]:
-        """Roll ``actor`` out on ``seeds`` into the store, skipping seeds already stored (resume)."""
+    def _rollouts(self, env: Any, actor: Any, seeds: list[int], source: str, name: str, round_: int,
+                  split: str | None = None) -> list[int]:
+        """Roll ``actor`` out on ``seeds`` into the store, skipping seeds already stored (resume); ``split="ood"``
+        marks out-of-distribution rollouts (``meta["split"]``)."""
 
         have = self._stored()
         ids = []
@@ -477,21 +488,22 @@ class RLERRun:
             key = (source, int(seed), name)
             if key not in have:
                 ep = rollout(env, actor, seed=int(seed))
-                have[key] = self.store.append(ep, source=source, policy=name, round=round_, seed=int(seed))
+                have[key] = self.store.append(ep, source=source, policy=name, round=round_, seed=int(seed), split=split)
             ids.append(have[key])
         return ids
 
-    def _store_rollout(self, have: dict, layout: int, j: int, ep: Any, source: str, name: str, round_: int) -> int:
+    def _store_rollout(self, have: dict, layout: int, j: int, ep: Any, source: str, name: str, round_: int,
+                       split: str | None = None) -> int:
         """Rollout ``j`` of a group (its noise drawn from ``layout·1000 + j``, GRPO's convention): stored with
         that noise seed as its seed and ``meta["group"]`` = the layout; one already stored is kept."""
         key = (source, int(layout) * 1000 + j, name)
         if key not in have:
             have[key] = self.store.append(ep, source=source, policy=name, round=round_, seed=key[1],
-                                          group=int(layout), rollout=j)
+                                          group=int(layout), rollout=j, split=split)
         return have[key]
 
     def _group_rollouts(self, env: Any, policy: Any, layouts: list[int], source: str, name: str,
-                        round_: int, group_size: int) -> list[int]:
+                        round_: int, group_size: int, split: str | None = None) -> list[int]:
         """``group_size`` stochastic rollouts of ``policy`` from each layout into the store (resumable)."""
         import torch
 
@@ -502,7 +514,7 @@ class RLERRun:
             for j in range(group_size):
                 if (source, int(layout) * 1000 + j, name) not in have:
                     self._store_rollout(have, layout, j, group_rollout(env, policy, layout, j, noise)[0],
-                                        source, name, round_)
+                                        source, name, round_, split)
                 ids.append(have[(source, int(layout) * 1000 + j, name)])
         return ids
 
@@ -565,30 +577,53 @@ class RLERRun:
         """Whether round ``k`` collects new data (GRPO's later rounds train on the previous GRPO rollouts)."""
         return not self.algorithm.groups_rollouts or k == 0
 
+    def ood_share(self, units: int) -> int:
+        """How many of ``units`` (episodes or groups) a collection draws out of distribution (``--collect-ood``)."""
+        return int(round(self.cfg.collect_ood * units))
+
+    def _success(self, ids: list[int]) -> float | None:
+        return float(np.mean([self.store.record(i)["success"] for i in ids])) if ids else None
+
     def collect(self, k: int) -> dict[str, Any]:
         name = policy_name(k)
         policy = self.explorer(self.load_policy(k))
         out: dict[str, Any] = {}
+        ood: list[int] = []
         if not self.collects(k):
             out["skipped"] = f"the new data are round {k - 1}'s GRPO rollouts"
         elif self.cfg.collect_group_size == 1:
-            seeds = [episode_seed(self.cfg.seed, self.cfg.task, i, namespace=f"rler/{k}")
-                     for i in range(self.cfg.episodes_per_round)]
-            ids = self._rollouts(self.env("id"), policy.as_env_policy(deterministic=False, name=name), seeds,
-                                 ROLLOUT, name, k)
+            n_ood = self.ood_share(self.cfg.episodes_per_round)
+            actor = policy.as_env_policy(deterministic=False, name=name)
+            ids = self._rollouts(self.env("id"), actor, [episode_seed(self.cfg.seed, self.cfg.task, i, namespace=f"rler/{k}")
+                                                         for i in range(self.cfg.episodes_per_round - n_ood)], ROLLOUT, name, k)
+            if n_ood:
+                ood = self._rollouts(self.env("ood"), actor, [episode_seed(self.cfg.seed, self.cfg.task, i,
+                                                                           namespace=f"rler/{k}/ood") for i in range(n_ood)],
+                                     ROLLOUT, name, k, split="ood")
         else:
             g = self.cfg.collect_group_size
-            ids = self._group_rollouts(self.env("id"), policy, self.layouts(f"{k}/groups", self.cfg.episodes_per_round // g),
+            groups = self.cfg.episodes_per_round // g
+            n_ood = self.ood_share(groups)
+            ids = self._group_rollouts(self.env("id"), policy, self.layouts(f"{k}/groups", groups - n_ood),
                                        ROLLOUT, name, k, g)
+            if n_ood:
+                ood = self._group_rollouts(self.env("ood"), policy, self.layouts(f"{k}/groups-ood", n_ood),
+                                           ROLLOUT, name, k, g, split="ood")
         if self.collects(k):
-            out.update(episodes=len(ids), data_success=float(np.mean([self.store.record(i)["success"] for i in ids])))
+            out.update(episodes=len(ids) + len(ood), data_success=self._success(ids + ood))
+            if self.cfg.collect_ood:
+                out.update(episodes_ood=len(ood), data_success_id=self._success(ids), data_success_ood=self._success(ood))
         if self.cfg.heldout_episodes:
             # the same layouts and noise seeds every round (and in every run of this seed): only the policy differs
-            held = self._group_rollouts(self.env("id"), policy,
-                                        self.layouts("heldout", self.cfg.heldout_episodes // self.cfg.group_size),
+            groups = self.cfg.heldout_episodes // self.cfg.group_size
+            n_ood = self.ood_share(groups)
+            held = self._group_rollouts(self.env("id"), policy, self.layouts("heldout", groups - n_ood),
                                         HELDOUT, name, k, self.cfg.group_size)
-            out.update(heldout=len(held),
-                       heldout_success=float(np.mean([self.store.record(i)["success"] for i in held])))
+            held_ood = self._group_rollouts(self.env("ood"), policy, self.layouts("heldout-ood", n_ood),
+                                            HELDOUT, name, k, self.cfg.group_size, split="ood") if n_ood else []
+            out.update(heldout=len(held) + len(held_ood), heldout_success=self._success(held + held_ood))
+            if self.cfg.collect_ood:
+                out.update(heldout_success_id=self._success(held), heldout_success_ood=self._success(held_ood))
         return out
 
     def _train_reward(self, ids: list[int], out_dir: Path, init: Any, seed: int, epochs: int,
@@ -638,6 +673,14 @@ class RLERRun:
             model = self._train_reward(ids, self.reward_dir(k), previous, self.cfg.seed * 1000 + k,
                                        self.cfg.reward_epochs)
             out.update(train_episodes=len(ids), **training_summary(model.training_log))
+        if held and self.cfg.collect_ood:  # the out-of-distribution part alone, where the policy's attempts move most
+            ood = [i for i in held if self.store[i].meta.get("split") == "ood"]
+            if ood:
+                after_ood = reward_quality((self.store[i] for i in ood), model)
+                out.update(heldout_after_ood=after_ood)
+                if previous is not None:
+                    before_ood = reward_quality((self.store[i] for i in ood), previous)
+                    out.update(heldout_before_ood=before_ood, drift_gate_ood=drift_verdict(before_ood, after_ood))
         if held:
             after = reward_quality((self.store[i] for i in held), model)
             out.update(heldout_before=before, heldout_after=after)
@@ -868,16 +911,20 @@ def summary(run: RLERRun) -> dict[str, Any]:
                                "budget": (k + 1) * budget}
         if get(f"r{k}.collect"):
             co = get(f"r{k}.collect")
-            row.update({key: co[key] for key in ("data_success", "heldout_success") if key in co})
+            row.update({key: co[key] for key in ("data_success", "heldout_success", "data_success_id",
+                                                 "data_success_ood", "heldout_success_id", "heldout_success_ood")
+                        if key in co})
         if get(f"r{k}.reward"):
             rw = get(f"r{k}.reward")
             row.update(reward_train_episodes=rw["train_episodes"], reward_train_steps=rw["train_steps"],
                        drift=rw["drift"], reward_training={k: rw[k] for k in TRAINING_KEYS if k in rw})
-            for key in ("heldout_before", "heldout_after", "drift_gate", "shift_gate"):
+            for key in ("heldout_before", "heldout_after", "drift_gate", "shift_gate", "heldout_before_ood",
+                        "heldout_after_ood", "drift_gate_ood"):
                 if key in rw:
                     row[key] = rw[key]
             row["drift_present"] = rw["drift_gate"]["present"] if "drift_gate" in rw else None
             row["previous_degraded"] = rw["shift_gate"]["present"] if "shift_gate" in rw else None
+            row["drift_present_ood"] = rw["drift_gate_ood"]["present"] if "drift_gate_ood" in rw else None
         if get(f"r{k}.policy"):
             row["policy_update"] = _policy_update(get(f"r{k}.policy"))
         if get(f"r{k}.eval"):
@@ -973,6 +1020,16 @@ def write_report(run: RLERRun) -> dict[str, Any]:
         lines.append(f"Budgets: fixed reward model {fx['reward_train_steps']} optimizer steps ({rule}; the loop's "
                      f"total: {sum(r.get('reward_train_steps', 0) for r in data['rounds'])}); policy "
                      f"{ {k: v for k, v in fx['policy_update'].items() if k not in ('train_success', 'group_tau_a')} }.")
+    if cfg.collect_ood:
+        lines += ["", f"Collection and held-out rollouts: {cfg.collect_ood:.0%} out of distribution ({cfg.ood} on MT1's "
+                  "layouts; evaluation on fresh ones). Their out-of-distribution part alone:", "",
+                  "| round | data success OOD | held-out success OOD | M_k MSE | M_k group τ_a | M_{k−1} MSE | "
+                  "M_{k−1} group τ_a | drift present |", "|---|---|---|---|---|---|---|---|"]
+        for row in data["rounds"]:
+            a, b = row.get("heldout_after_ood") or {}, row.get("heldout_before_ood") or {}
+            lines.append(f"| {row['round']} | {_f(row.get('data_success_ood'))} | {_f(row.get('heldout_success_ood'))} "
+                         f"| {_f(a.get('mse'), 3)} | {_f(a.get('group_tau_a'))} | {_f(b.get('mse'), 3)} "
+                         f"| {_f(b.get('group_tau_a'))} | {_yes(row.get('drift_present_ood'))} |")
     stops = [(f"round {r['round']}", r.get("reward_training") or {}) for r in data["rounds"]]
     if data["fixed"]:
         stops.append(("fixed", data["fixed"]["reward_training"]))
