@@ -154,6 +154,24 @@ def test_patience_stops_training_and_keeps_the_best_epoch(walks, tmp_path):
     assert [h["epoch"] for h in again["history"]] == epochs
 
 
+def test_val_metric_terminal_mse_selects_the_epoch_by_the_terminal_error(walks, tmp_path):
+    """val_metric="terminal_mse": the epoch kept is the one with the least validation terminal MSE (the
+    all-anchor Brier score logged beside it as val_brier), on the same training trajectory as the default."""
+    base = dict(epochs=12, val_fraction=0.25, lr=0.01)
+    brier = train(walks, _cfg(**base)).training_log
+    terminal = train(walks, _cfg(**base, val_metric="terminal_mse")).training_log
+    for a, b in zip(brier["history"], terminal["history"]):  # the same weights epoch by epoch
+        assert b["val_terminal_mse"] == pytest.approx(a["val_terminal_mse"], abs=1e-6)
+        assert b["val_score"] == pytest.approx(a["val_terminal_mse"], abs=1e-6)
+        assert b["val_brier"] == pytest.approx(a["val_score"], abs=1e-6)
+    by_terminal = min(range(len(brier["history"])), key=lambda e: brier["history"][e]["val_terminal_mse"])
+    by_brier = min(range(len(brier["history"])), key=lambda e: brier["history"][e]["val_score"])
+    assert terminal["best_epoch"] == by_terminal and brier["best_epoch"] == by_brier
+    assert by_terminal != by_brier  # the two scores pick different epochs here, so the option matters
+    with pytest.raises(ValueError, match="val_metric"):
+        _cfg(val_metric="auc")
+
+
 def test_patience_needs_a_validation_split():
     with pytest.raises(ValueError, match="patience needs a validation split"):
         _cfg(patience=3)

@@ -282,3 +282,11 @@ def test_goal_lines_follow_the_preset_and_count_the_metrics_ahead_of_the_baselin
         assert lines[0] == "- voc: 0.870 (goal >= 0.9) — MISSED; does not beat MC regression (0.900)"
         assert lines[-1] == "- ahead of MC regression on 3 of 4 metrics"
     assert goal_lines({"evta": td}, "policy")[-1].startswith("- tau_a")  # no baseline run: no count
+
+
+def test_terminal_val_metric_reaches_td_and_mc_and_progress_keeps_its_own(tmp_path):
+    from evta.pipelines.benchmark import train_config
+
+    cfg = preset_config("smoke", val_metric="terminal_mse")
+    assert [train_config(cfg, m, 0, tmp_path).val_metric for m in ("td", "mc", "progress")] == \
+        ["terminal_mse", "terminal_mse", "brier"]

@@ -147,7 +147,7 @@ SPLITS: dict[str, tuple[str, int]] = {
 CROSS_SPLIT, CROSS_OFFSET = "eval_cross_demos", 4
 
 #: The training settings ``evta demo`` takes (the rest are TrainConfig's defaults, and each method's own).
-TRAIN_OPTIONS = ("epochs", "threads", "window", "stride", "val_fraction", "val_split", "lr", "ema_every", "batch_size",
+TRAIN_OPTIONS = ("epochs", "threads", "window", "stride", "val_fraction", "val_split", "val_metric", "lr", "ema_every", "batch_size",
                  "chunk", "anchor_every", "terminal_weight", "context", "long_windows", "shift_pixels",
                  "weight_average", "precision", "patience", "patience_steps", "min_steps", "d_model", "n_layers",
                  "conv_channels", "image_encoder", "text_encoder", "obs_set", "cache_episodes")
@@ -391,6 +391,8 @@ def train_config(cfg: BenchmarkConfig, method: str, seed: int, out_dir: Path) ->
               for name in other.options if name not in objective.options}
     values.update(method=spec.objective, seed=seed, progress_bar=cfg.progress_bar, out_dir=str(out_dir),
                   include_failures=bool(spec.failures_option and getattr(cfg, spec.failures_option)))
+    if not objective.reports_outcome:  # no outcome to score a terminal error on: its own validation score
+        values["val_metric"] = defaults.val_metric
     return dataclasses.replace(cfg.train, **values)
 
 

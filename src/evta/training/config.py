@@ -15,6 +15,8 @@ from evta.training.objectives import get_objective, objective_names
 
 PRECISIONS = ("fp32", "bf16-target", "bf16")
 VAL_SPLITS = ("episode", "layout")
+#: What early stopping minimises on the validation split (:func:`evta.training.validation.validation_metrics`).
+VAL_METRICS = ("brier", "terminal_mse")
 CONTEXTS = ("window", "all")
 
 
@@ -78,7 +80,7 @@ class ModelOptions:
 NOT_RESUME_KEY = ("progress_bar", "out_dir", "max_steps", "cache_episodes", "checkpoint_every", "threads", "epochs")
 #: What a logged config without a field trained with (the field did not exist yet).
 LOGGED_DEFAULTS = {"conv_channels": CONV_CHANNELS, "shift_pixels": 0, "val_split": "episode", "weight_average": 0.0,
-                   "patience_steps": 0, "min_steps": 0, "image_encoder": "conv"}
+                   "patience_steps": 0, "min_steps": 0, "image_encoder": "conv", "val_metric": "brier"}
 
 
 @flat_fields
@@ -126,6 +128,9 @@ class TrainConfig:
     val_split: str = opt("episode", "how the validation split is drawn: episode (per task and outcome) or layout "
                                     "(whole initial object/goal layouts per task, so none of them is trained on; "
                                     "MetaWorld's is read from the stored simulator state)", choices=list(VAL_SPLITS))
+    val_metric: str = opt("brier", "what early stopping minimises on the validation split: brier (the Brier score of "
+                                   "p̂ at every anchor against the outcome) or terminal_mse (of the terminal p̂ only; "
+                                   "TD and MC)", choices=list(VAL_METRICS))
     seed: int = opt(0, "seed for initialisation, data order and the validation split")
     threads: int = opt(0, "torch CPU threads (0: leave torch's default)")
     checkpoint_every: int = opt(200, "optimizer steps between resumable checkpoints (needs out_dir)")
@@ -152,6 +157,8 @@ class TrainConfig:
         get_objective(self.method).check_config(self)
         if not 0.0 <= self.long_windows <= 1.0:
             raise ValueError(f"TrainConfig.long_windows must be in [0, 1], got {self.long_windows}")
+        if self.val_metric not in VAL_METRICS:
+            raise ValueError(f"TrainConfig.val_metric must be one of {VAL_METRICS}, got {self.val_metric!r}")
         if self.val_split not in VAL_SPLITS:
             raise ValueError(f"TrainConfig.val_split must be one of {VAL_SPLITS}, got {self.val_split!r}")
         if self.precision not in PRECISIONS:

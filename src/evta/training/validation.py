@@ -70,7 +70,8 @@ def validation_metrics(model: SuccessModel, source: EpisodeSource, episodes: Seq
                        cfg: TrainConfig) -> dict[str, float]:
     """The validation split scored with the current weights. ``val_score`` (lower is better) chooses the
     epoch: for TD/MC the Brier score of p̂ at every anchor against the outcome (a proper scoring rule,
-    minimised by the true success probability), for progress the MSE against normalised time on
+    minimised by the true success probability; with ``cfg.val_metric="terminal_mse"`` the terminal MSE
+    instead, the Brier score then kept as ``val_brier``), for progress the MSE against normalised time on
     successes. TD/MC also report, for reading the curves only, the terminal MSE of ``p̂(x_T)`` against
     the outcome (``val_terminal_mse``) and Kendall's τ_a of ``p̂(x_T)`` per task (``val_tau_a``)."""
     objective = make_objective(cfg)
@@ -92,6 +93,11 @@ def validation_metrics(model: SuccessModel, source: EpisodeSource, episodes: Seq
         tau = kendall_tau_a(tasks, outcome, final)
         if not math.isnan(tau):
             out["val_tau_a"] = tau
+    if cfg.val_metric == "terminal_mse":
+        if not objective.reports_outcome:
+            raise ValueError(f"val_metric 'terminal_mse' needs an objective that predicts the outcome (TD, MC), "
+                             f"not {cfg.method!r}")
+        out["val_brier"], out["val_score"] = out["val_score"], out.get("val_terminal_mse", math.nan)
     return out
 
 
