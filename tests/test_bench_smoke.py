@@ -130,6 +130,8 @@ SMOKE: dict[str, Smoke] = {
     "bc_layout_rates": Smoke(lambda t, r: ["--tasks", "drawer-close-v3", "--fresh", "2", "--mt1", "1",
                                            "--construction-seeds", "0", "--out", str(t / "out.json")],
                              needs=("metaworld",), marks=METAWORLD),
+    "demo_dips": Smoke(lambda t, r: ["--data", str(r / "data/seed0"), "--out", str(t / "out.json"), str(r / "train/td")],
+                       reads_run=True),
     "layout_gap": Smoke(lambda t, r: ["--data", str(r / "data/seed0"), "--out", str(t / "out.json"), str(r / "train/td"),
                                       "--goal-pixels", "drawer-close-v3"], reads_run=True),
     "rl_table": Smoke(lambda t, r: ["--summary-only", "--out-dir", str(t / "table")], "table/table.json"),

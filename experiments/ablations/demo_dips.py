@@ -1,0 +1,99 @@
+"""How far a model's p̂ falls below its running maximum along held-out demonstrations, per task.
+
+VOC / VROC reward a p̂ that rises along a successful demonstration. A model can rise on the whole and still
+lose both where it drops for a few frames and recovers. Per demonstration this takes the deepest drop of p̂
+below its running maximum (0: p̂ never falls), where in the demonstration it happens (a fraction of its
+length), and, when the training rollouts store the simulator state, whether the state at the drop looks
+like where the training rollouts fail. That last check takes the 20 nearest training frames by hand and
+object position (``state[0:7]``) and reports the share of them that belong to failed rollouts, beside the
+failure share of all training rollouts.
+
+    .venv/bin/python experiments/ablations/demo_dips.py --data runs/policy/data/seed0 \
+        runs/policy/runs/seed0/td runs/policy/runs/seed0/mc
+
+Nothing here is timed. Prints a table and writes runs/experiments/demo_dips.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from evta.config import opt, required
+from evta.data.store import open_store
+from evta.models.factory import load_model
+from evta.results import Column, parse_config, print_table, write_result
+
+NEIGHBOURS = 20
+
+
+@dataclasses.dataclass
+class DemoDipsConfig:
+    """The options of ``demo_dips.py``."""
+
+    data: str = required("an `evta demo` seed's data directory (eval_demos, train_rollouts)")
+    out: str = opt("runs/experiments/demo_dips.json", "JSON written here")
+    runs: list[str] = opt([], "run directories holding model/ (an `evta demo` method's or `evta train --out`)",
+                          positional=True, nargs="+")
+
+
+def deepest_drop(p: np.ndarray) -> tuple[float, int]:
+    """The largest ``max(p[:t+1]) − p[t]`` over ``t``, and the first ``t`` where it is reached."""
+    drop = np.maximum.accumulate(p) - p
+    t = int(drop.argmax())
+    return float(drop[t]), t
+
+
+def _positions(ep) -> np.ndarray | None:
+    state = ep.observations.get("state")
+    return None if state is None or state.shape[-1] < 7 else np.asarray(state[:, :7], np.float64)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_config(DemoDipsConfig, __doc__, argv)
+    demos = open_store(Path(args.data) / "eval_demos")
+    rollouts = open_store(Path(args.data) / "train_rollouts")
+    frames: dict[str, list[np.ndarray]] = {}
+    failed: dict[str, list[np.ndarray]] = {}
+    for i, record in enumerate(rollouts.records):
+        positions = _positions(rollouts[i])
+        if positions is not None:
+            frames.setdefault(record["task"], []).append(positions)
+            failed.setdefault(record["task"], []).append(np.full(len(positions), not record["success"]))
+    pooled = {task: (np.concatenate(frames[task]), np.concatenate(failed[task])) for task in frames}
+    fail_rate = {task: float(np.mean([not r["success"] for r in rollouts.records if r["task"] == task]))
+                 for task in {r["task"] for r in rollouts.records}}
+    rows = []
+    for run in args.runs:
+        model = load_model(Path(run) / "model").eval()
+        per_task: dict[str, list[tuple[float, float, float]]] = {}
+        for i, record in enumerate(demos.records):
+            ep = demos[i]
+            p = model.predict(ep)
+            depth, t = deepest_drop(p)
+            near = np.nan
+            positions = _positions(ep)
+            if positions is not None and record["task"] in pooled:
+                where, fails = pooled[record["task"]]
+                nearest = np.argsort(np.linalg.norm(where - positions[t], axis=1))[:NEIGHBOURS]
+                near = float(fails[nearest].mean())
+            per_task.setdefault(record["task"], []).append((depth, t / max(len(p) - 1, 1), near))
+        for task, values in per_task.items():
+            depth, at, near = np.array(values, np.float64).T
+            rows.append({"run": run, "task": task, "demos": len(values), "drop": float(depth.mean()),
+                         "drop_max": float(depth.max()), "at": float(np.median(at)),
+                         "near_failures": float(np.nanmean(near)) if np.isfinite(near).any() else None,
+                         "failure_rate": fail_rate.get(task)})
+    columns = [Column("run"), Column("task"), Column("demos"), Column("drop", "mean deepest drop", ".2f"),
+               Column("drop_max", "largest", ".2f"), Column("at", "where (median fraction)", ".2f"),
+               Column("near_failures", f"{NEIGHBOURS} nearest training frames: failed share", ".2f"),
+               Column("failure_rate", "training failure rate", ".2f")]
+    print_table(rows, columns, title="")
+    write_result(args.out, "demo_dips", kind="experiment", config=args, rows=rows, columns=columns,
+                 headline="; ".join(f"{Path(r['run']).name} {r['task']}: {r['drop']:.2f}" for r in rows))
+
+
+if __name__ == "__main__":
+    main()
