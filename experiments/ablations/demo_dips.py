@@ -4,9 +4,11 @@ VOC / VROC reward a p̂ that rises along a successful demonstration. A model can
 lose both where it drops for a few frames and recovers. Per demonstration this takes the deepest drop of p̂
 below its running maximum (0: p̂ never falls), where in the demonstration it happens (a fraction of its
 length), and, when the training rollouts store the simulator state, whether the state at the drop looks
-like where the training rollouts fail. That last check takes the 20 nearest training frames by hand and
+like where the training rollouts fail. That check takes the 20 nearest training frames by hand and
 object position (``state[0:7]``) and reports the share of them that belong to failed rollouts, beside the
-failure share of all training rollouts.
+failure share of all training rollouts. With ``proprio`` stored, it also gives the largest hand step
+between stored frames in the 5 frames before the drop (median over demos), beside the training rollouts'
+99th percentile of hand steps: whether the demonstrator moves faster there than the training data ever does.
 
     .venv/bin/python experiments/ablations/demo_dips.py --data runs/policy/data/seed0 \
         runs/policy/runs/seed0/td runs/policy/runs/seed0/mc
@@ -46,6 +48,11 @@ def deepest_drop(p: np.ndarray) -> tuple[float, int]:
     return float(drop[t]), t
 
 
+def _hand_steps(ep) -> np.ndarray | None:
+    proprio = ep.observations.get("proprio")
+    return None if proprio is None else np.linalg.norm(np.diff(np.asarray(proprio[:, :3], np.float64), axis=0), axis=1)
+
+
 def _positions(ep) -> np.ndarray | None:
     state = ep.observations.get("state")
     return None if state is None or state.shape[-1] < 7 else np.asarray(state[:, :7], np.float64)
@@ -57,18 +64,23 @@ def main(argv: list[str] | None = None) -> None:
     rollouts = open_store(Path(args.data) / "train_rollouts")
     frames: dict[str, list[np.ndarray]] = {}
     failed: dict[str, list[np.ndarray]] = {}
+    steps: dict[str, list[np.ndarray]] = {}
     for i, record in enumerate(rollouts.records):
+        hand = _hand_steps(rollouts[i])
+        if hand is not None and len(hand):
+            steps.setdefault(record["task"], []).append(hand)
         positions = _positions(rollouts[i])
         if positions is not None:
             frames.setdefault(record["task"], []).append(positions)
             failed.setdefault(record["task"], []).append(np.full(len(positions), not record["success"]))
     pooled = {task: (np.concatenate(frames[task]), np.concatenate(failed[task])) for task in frames}
+    step_p99 = {task: float(np.quantile(np.concatenate(v), 0.99)) for task, v in steps.items()}
     fail_rate = {task: float(np.mean([not r["success"] for r in rollouts.records if r["task"] == task]))
                  for task in {r["task"] for r in rollouts.records}}
     rows = []
     for run in args.runs:
         model = load_model(Path(run) / "model").eval()
-        per_task: dict[str, list[tuple[float, float, float]]] = {}
+        per_task: dict[str, list[tuple[float, float, float, float]]] = {}
         for i, record in enumerate(demos.records):
             ep = demos[i]
             p = model.predict(ep)
@@ -79,17 +91,24 @@ def main(argv: list[str] | None = None) -> None:
                 where, fails = pooled[record["task"]]
                 nearest = np.argsort(np.linalg.norm(where - positions[t], axis=1))[:NEIGHBOURS]
                 near = float(fails[nearest].mean())
-            per_task.setdefault(record["task"], []).append((depth, t / max(len(p) - 1, 1), near))
+            hand = _hand_steps(ep)
+            before = hand[max(0, t - 5):t] if hand is not None else None
+            fast = float(before.max()) if before is not None and len(before) else np.nan
+            per_task.setdefault(record["task"], []).append((depth, t / max(len(p) - 1, 1), near, fast))
         for task, values in per_task.items():
-            depth, at, near = np.array(values, np.float64).T
+            depth, at, near, fast = np.array(values, np.float64).T
             rows.append({"run": run, "task": task, "demos": len(values), "drop": float(depth.mean()),
                          "drop_max": float(depth.max()), "at": float(np.median(at)),
                          "near_failures": float(np.nanmean(near)) if np.isfinite(near).any() else None,
-                         "failure_rate": fail_rate.get(task)})
+                         "failure_rate": fail_rate.get(task),
+                         "hand_step": float(np.nanmedian(fast)) if np.isfinite(fast).any() else None,
+                         "hand_step_p99": step_p99.get(task)})
     columns = [Column("run"), Column("task"), Column("demos"), Column("drop", "mean deepest drop", ".2f"),
                Column("drop_max", "largest", ".2f"), Column("at", "where (median fraction)", ".2f"),
                Column("near_failures", f"{NEIGHBOURS} nearest training frames: failed share", ".2f"),
-               Column("failure_rate", "training failure rate", ".2f")]
+               Column("failure_rate", "training failure rate", ".2f"),
+               Column("hand_step", "hand step before the drop", ".4f"),
+               Column("hand_step_p99", "training hand steps, 99th pct", ".4f")]
     print_table(rows, columns, title="")
     write_result(args.out, "demo_dips", kind="experiment", config=args, rows=rows, columns=columns,
                  headline="; ".join(f"{Path(r['run']).name} {r['task']}: {r['drop']:.2f}" for r in rows))
