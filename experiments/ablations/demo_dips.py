@@ -8,7 +8,9 @@ like where the training rollouts fail. That check takes the 20 nearest training 
 object position (``state[0:7]``) and reports the share of them that belong to failed rollouts, beside the
 failure share of all training rollouts. With ``proprio`` stored, it also gives the largest hand step
 between stored frames in the 5 frames before the drop (median over demos), beside the training rollouts'
-99th percentile of hand steps: whether the demonstrator moves faster there than the training data ever does.
+99th percentile of hand steps: whether the demonstrator moves faster there than the training data ever does;
+and, with the state, how many stored frames the drop comes after the object first moves (by > 1 mm from
+where it started; median over demos): whether it is tied to the moment of contact.
 
     .venv/bin/python experiments/ablations/demo_dips.py --data runs/policy/data/seed0 \
         runs/policy/runs/seed0/td runs/policy/runs/seed0/mc
@@ -53,6 +55,15 @@ def _hand_steps(ep) -> np.ndarray | None:
     return None if proprio is None else np.linalg.norm(np.diff(np.asarray(proprio[:, :3], np.float64), axis=0), axis=1)
 
 
+def first_motion(ep) -> int | None:
+    """The first stored frame whose object position (``state[4:7]``) is more than 1 mm from its start."""
+    positions = _positions(ep)
+    if positions is None:
+        return None
+    moved = np.flatnonzero(np.linalg.norm(positions[:, 4:7] - positions[0, 4:7], axis=1) > 1e-3)
+    return int(moved[0]) if len(moved) else None
+
+
 def _positions(ep) -> np.ndarray | None:
     state = ep.observations.get("state")
     return None if state is None or state.shape[-1] < 7 else np.asarray(state[:, :7], np.float64)
@@ -80,7 +91,7 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for run in args.runs:
         model = load_model(Path(run) / "model").eval()
-        per_task: dict[str, list[tuple[float, float, float, float]]] = {}
+        per_task: dict[str, list[tuple[float, float, float, float, float]]] = {}
         for i, record in enumerate(demos.records):
             ep = demos[i]
             p = model.predict(ep)
@@ -94,21 +105,25 @@ def main(argv: list[str] | None = None) -> None:
             hand = _hand_steps(ep)
             before = hand[max(0, t - 5):t] if hand is not None else None
             fast = float(before.max()) if before is not None and len(before) else np.nan
-            per_task.setdefault(record["task"], []).append((depth, t / max(len(p) - 1, 1), near, fast))
+            contact = first_motion(ep)
+            after = float(t - contact) if contact is not None else np.nan
+            per_task.setdefault(record["task"], []).append((depth, t / max(len(p) - 1, 1), near, fast, after))
         for task, values in per_task.items():
-            depth, at, near, fast = np.array(values, np.float64).T
+            depth, at, near, fast, after = np.array(values, np.float64).T
             rows.append({"run": run, "task": task, "demos": len(values), "drop": float(depth.mean()),
                          "drop_max": float(depth.max()), "at": float(np.median(at)),
                          "near_failures": float(np.nanmean(near)) if np.isfinite(near).any() else None,
                          "failure_rate": fail_rate.get(task),
                          "hand_step": float(np.nanmedian(fast)) if np.isfinite(fast).any() else None,
-                         "hand_step_p99": step_p99.get(task)})
+                         "hand_step_p99": step_p99.get(task),
+                         "after_contact": float(np.nanmedian(after)) if np.isfinite(after).any() else None})
     columns = [Column("run"), Column("task"), Column("demos"), Column("drop", "mean deepest drop", ".2f"),
                Column("drop_max", "largest", ".2f"), Column("at", "where (median fraction)", ".2f"),
                Column("near_failures", f"{NEIGHBOURS} nearest training frames: failed share", ".2f"),
                Column("failure_rate", "training failure rate", ".2f"),
                Column("hand_step", "hand step before the drop", ".4f"),
-               Column("hand_step_p99", "training hand steps, 99th pct", ".4f")]
+               Column("hand_step_p99", "training hand steps, 99th pct", ".4f"),
+               Column("after_contact", "frames after the object first moves", ".0f")]
     print_table(rows, columns, title="")
     write_result(args.out, "demo_dips", kind="experiment", config=args, rows=rows, columns=columns,
                  headline="; ".join(f"{Path(r['run']).name} {r['task']}: {r['drop']:.2f}" for r in rows))
