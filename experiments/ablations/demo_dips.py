@@ -10,7 +10,9 @@ failure share of all training rollouts. With ``proprio`` stored, it also gives t
 between stored frames in the 5 frames before the drop (median over demos), beside the training rollouts'
 99th percentile of hand steps: whether the demonstrator moves faster there than the training data ever does;
 and, with the state, how many stored frames the drop comes after the object first moves (by > 1 mm from
-where it started; median over demos): whether it is tied to the moment of contact.
+where it started; median over demos): whether it is tied to the moment of contact. Beside it, the same
+mean deepest drop on the training rollouts' successes: a drop the model also makes on its own training
+successes is not the demonstrator's doing.
 
     .venv/bin/python experiments/ablations/demo_dips.py --data runs/policy/data/seed0 \
         runs/policy/runs/seed0/td runs/policy/runs/seed0/mc
@@ -108,6 +110,10 @@ def main(argv: list[str] | None = None) -> None:
             contact = first_motion(ep)
             after = float(t - contact) if contact is not None else np.nan
             per_task.setdefault(record["task"], []).append((depth, t / max(len(p) - 1, 1), near, fast, after))
+        own: dict[str, list[float]] = {}
+        for i, record in enumerate(rollouts.records):
+            if record["success"]:
+                own.setdefault(record["task"], []).append(deepest_drop(model.predict(rollouts[i]))[0])
         for task, values in per_task.items():
             depth, at, near, fast, after = np.array(values, np.float64).T
             rows.append({"run": run, "task": task, "demos": len(values), "drop": float(depth.mean()),
@@ -116,14 +122,16 @@ def main(argv: list[str] | None = None) -> None:
                          "failure_rate": fail_rate.get(task),
                          "hand_step": float(np.nanmedian(fast)) if np.isfinite(fast).any() else None,
                          "hand_step_p99": step_p99.get(task),
-                         "after_contact": float(np.nanmedian(after)) if np.isfinite(after).any() else None})
+                         "after_contact": float(np.nanmedian(after)) if np.isfinite(after).any() else None,
+                         "train_success_drop": float(np.mean(own[task])) if own.get(task) else None})
     columns = [Column("run"), Column("task"), Column("demos"), Column("drop", "mean deepest drop", ".2f"),
                Column("drop_max", "largest", ".2f"), Column("at", "where (median fraction)", ".2f"),
                Column("near_failures", f"{NEIGHBOURS} nearest training frames: failed share", ".2f"),
                Column("failure_rate", "training failure rate", ".2f"),
                Column("hand_step", "hand step before the drop", ".4f"),
                Column("hand_step_p99", "training hand steps, 99th pct", ".4f"),
-               Column("after_contact", "frames after the object first moves", ".0f")]
+               Column("after_contact", "frames after the object first moves", ".0f"),
+               Column("train_success_drop", "same on training successes", ".2f")]
     print_table(rows, columns, title="")
     write_result(args.out, "demo_dips", kind="experiment", config=args, rows=rows, columns=columns,
                  headline="; ".join(f"{Path(r['run']).name} {r['task']}: {r['drop']:.2f}" for r in rows))
