@@ -170,6 +170,8 @@ def test_val_metric_terminal_mse_selects_the_epoch_by_the_terminal_error(walks, 
     assert by_terminal != by_brier  # the two scores pick different epochs here, so the option matters
     with pytest.raises(ValueError, match="val_metric"):
         _cfg(val_metric="auc")
+    with pytest.raises(ValueError, match="'terminal_mse' needs an objective that predicts the outcome"):
+        _cfg(method="progress", val_metric="terminal_mse")  # refused when configured, not after an epoch
 
 
 def test_patience_needs_a_validation_split():

@@ -94,15 +94,15 @@ class BenchmarkMethod(NamedTuple):
     """Goals of particular presets, in place of :attr:`goals` there."""
     ahead_of_baselines: Mapping[str, int] | None = None
     """Per preset, on at least how many of its goal metrics it must be ahead of each baseline."""
+    goal_baseline: bool = False
+    """Whether the goal lines compare the goal methods with it."""
+    failures_option: str | None = None
+    """A :class:`BenchmarkConfig` flag that adds the training rollouts' failures to its data (``include_failures``)."""
 
     def goals_for(self, preset: str | None) -> tuple[str, tuple[tuple[str, str, float], ...]]:
         """The preset whose goals apply (``preset`` where it has its own, else ``demo``) and those goals."""
         own = self.preset_goals or {}
         return (preset, own[preset]) if preset in own else ("demo", self.goals)
-    goal_baseline: bool = False
-    """Whether the goal lines compare the goal methods with it."""
-    failures_option: str | None = None
-    """A :class:`BenchmarkConfig` flag that adds the training rollouts' failures to its data (``include_failures``)."""
 
 
 #: method id -> :class:`BenchmarkMethod`, in registration order (:func:`register_method`).

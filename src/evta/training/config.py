@@ -159,6 +159,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.long_windows must be in [0, 1], got {self.long_windows}")
         if self.val_metric not in VAL_METRICS:
             raise ValueError(f"TrainConfig.val_metric must be one of {VAL_METRICS}, got {self.val_metric!r}")
+        if self.val_metric == "terminal_mse" and not get_objective(self.method).reports_outcome:
+            raise ValueError(f"TrainConfig.val_metric 'terminal_mse' needs an objective that predicts the outcome "
+                             f"(TD, MC), not {self.method!r}")
         if self.val_split not in VAL_SPLITS:
             raise ValueError(f"TrainConfig.val_split must be one of {VAL_SPLITS}, got {self.val_split!r}")
         if self.precision not in PRECISIONS:

@@ -93,10 +93,7 @@ def validation_metrics(model: SuccessModel, source: EpisodeSource, episodes: Seq
         tau = kendall_tau_a(tasks, outcome, final)
         if not math.isnan(tau):
             out["val_tau_a"] = tau
-    if cfg.val_metric == "terminal_mse":
-        if not objective.reports_outcome:
-            raise ValueError(f"val_metric 'terminal_mse' needs an objective that predicts the outcome (TD, MC), "
-                             f"not {cfg.method!r}")
+    if cfg.val_metric == "terminal_mse":  # TrainConfig allows it only where the outcome is predicted
         out["val_brier"], out["val_score"] = out["val_score"], out.get("val_terminal_mse", math.nan)
     return out
 
