@@ -581,6 +581,12 @@ class RLERRun:
         """How many of ``units`` (episodes or groups) a collection draws out of distribution (``--collect-ood``)."""
         return int(round(self.cfg.collect_ood * units))
 
+    def heldout_layouts(self, split: str) -> list[int]:
+        """The held-out rollouts' layouts of a split (``id`` or ``ood``), the same every round."""
+        groups = self.cfg.heldout_episodes // self.cfg.group_size
+        n_ood = self.ood_share(groups)
+        return self.layouts("heldout", groups - n_ood) if split == "id" else self.layouts("heldout-ood", n_ood)
+
     def _success(self, ids: list[int]) -> float | None:
         return float(np.mean([self.store.record(i)["success"] for i in ids])) if ids else None
 
@@ -615,12 +621,11 @@ class RLERRun:
                 out.update(episodes_ood=len(ood), data_success_id=self._success(ids), data_success_ood=self._success(ood))
         if self.cfg.heldout_episodes:
             # the same layouts and noise seeds every round (and in every run of this seed): only the policy differs
-            groups = self.cfg.heldout_episodes // self.cfg.group_size
-            n_ood = self.ood_share(groups)
-            held = self._group_rollouts(self.env("id"), policy, self.layouts("heldout", groups - n_ood),
-                                        HELDOUT, name, k, self.cfg.group_size)
-            held_ood = self._group_rollouts(self.env("ood"), policy, self.layouts("heldout-ood", n_ood),
-                                            HELDOUT, name, k, self.cfg.group_size, split="ood") if n_ood else []
+            held = self._group_rollouts(self.env("id"), policy, self.heldout_layouts("id"), HELDOUT, name, k,
+                                        self.cfg.group_size)
+            ood_layouts = self.heldout_layouts("ood")
+            held_ood = self._group_rollouts(self.env("ood"), policy, ood_layouts, HELDOUT, name, k,
+                                            self.cfg.group_size, split="ood") if ood_layouts else []
             out.update(heldout=len(held) + len(held_ood), heldout_success=self._success(held + held_ood))
             if self.cfg.collect_ood:
                 out.update(heldout_success_id=self._success(held), heldout_success_ood=self._success(held_ood))
@@ -674,7 +679,9 @@ class RLERRun:
                                        self.cfg.reward_epochs)
             out.update(train_episodes=len(ids), **training_summary(model.training_log))
         if held and self.cfg.collect_ood:  # the out-of-distribution part alone, where the policy's attempts move most
-            ood = [i for i in held if self.store[i].meta.get("split") == "ood"]
+            # the OOD part by its layouts (a group rollout's seed is its layout · 1000 + j): nothing is loaded
+            layouts = set(self.heldout_layouts("ood"))
+            ood = [i for i in held if self.store.record(i)["provenance"]["seed"] // 1000 in layouts]
             if ood:
                 after_ood = reward_quality((self.store[i] for i in ood), model)
                 out.update(heldout_after_ood=after_ood)
