@@ -57,9 +57,9 @@ def _hand_steps(ep) -> np.ndarray | None:
     return None if proprio is None else np.linalg.norm(np.diff(np.asarray(proprio[:, :3], np.float64), axis=0), axis=1)
 
 
-def first_motion(ep) -> int | None:
-    """The first stored frame whose object position (``state[4:7]``) is more than 1 mm from its start."""
-    positions = _positions(ep)
+def first_motion(positions: np.ndarray | None) -> int | None:
+    """The first stored frame whose object position (``state[4:7]`` of :func:`_positions`) is more than 1 mm
+    from its start."""
     if positions is None:
         return None
     moved = np.flatnonzero(np.linalg.norm(positions[:, 4:7] - positions[0, 4:7], axis=1) > 1e-3)
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
             hand = _hand_steps(ep)
             before = hand[max(0, t - 5):t] if hand is not None else None
             fast = float(before.max()) if before is not None and len(before) else np.nan
-            contact = first_motion(ep)
+            contact = first_motion(positions)
             after = float(t - contact) if contact is not None else np.nan
             per_task.setdefault(record["task"], []).append((depth, t / max(len(p) - 1, 1), near, fast, after))
         own: dict[str, list[float]] = {}
