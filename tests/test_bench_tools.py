@@ -305,3 +305,30 @@ def test_script_options_come_from_typed_configs(monkeypatch):
     assert args.out.endswith("bench/out/bench_scoring.json")
     fields = bench_scoring.ScoringConfig.__dataclass_fields__
     assert fields["size"].metadata["help"] == _common.BenchOptions.__dataclass_fields__["size"].metadata["help"]
+
+
+@pytest.mark.metaworld
+def test_demo_dips_replays_expert_demos_and_noises_only_the_gripper(tmp_path):
+    """``demo_dips.py --gripper-noise`` replays each stored expert demo exactly (same expert, seed and
+    layout), then changes only the gripper action; a store that is not expert demos is refused by name."""
+    import demo_dips
+    from evta.data.collect import collect
+
+    small = {"cameras": ("corner", "gripperPOV"), "size": 16, "frame_skip": 2, "progress": False}
+    demos = collect(tmp_path / "demos", ["button-press-v3"], policy="expert", episodes_per_task=1, workers=1,
+                    **small)
+    demo, envs = demos[0], {}
+    replayed = demo_dips.replay(demos, 0, 0.5, envs)
+    quiet = demo_dips.replay(demos, 0, 0.0, envs)
+    for env in envs.values():
+        env.close()
+    assert all(np.array_equal(quiet.observations[k], v) for k, v in demo.observations.items())
+    n = min(len(demo.actions), len(replayed.actions))
+    assert not np.allclose(replayed.actions[:n, 3], demo.actions[:n, 3])
+    # Until the gripper's own motion moves anything, the hand follows the same path.
+    np.testing.assert_allclose(replayed.actions[0, :3], demo.actions[0, :3])
+    assert replayed.observations["proprio"][:, 3].min() < demo.observations["proprio"][:, 3].min()
+    noisy = collect(tmp_path / "noisy", ["button-press-v3"], policy="noisy", episodes_per_task=1, workers=1,
+                    max_steps=10, **small)
+    with pytest.raises(ValueError, match=r"noisy: episode .*field 'meta'.*policy 'noisy-expert'"):
+        demo_dips.replay(noisy, 0, 0.5, {})
