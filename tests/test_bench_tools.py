@@ -332,3 +332,20 @@ def test_demo_dips_replays_expert_demos_and_noises_only_the_gripper(tmp_path):
                     max_steps=10, **small)
     with pytest.raises(ValueError, match=r"noisy: episode .*field 'meta'.*policy 'noisy-expert'"):
         demo_dips.replay(noisy, 0, 0.5, {})
+
+
+def test_demo_dips_voc_without_the_deepest_drop_leaves_out_that_anchor_only():
+    import demo_dips
+    from evta.data.episode import Episode
+
+    curve = np.array([0.1, 0.2, 0.9, 0.05, 0.95, 0.3, 0.99])  # deepest drop 0.85 at index 3, another at 5
+
+    class Model:
+        def predict(self, episode, anchors):
+            assert np.array_equal(anchors, [3, 6, 9, 12, 15, 18, 21])
+            return curve
+
+    episode = Episode("t", {"state": np.zeros((24, 2), np.float32)}, success=True)
+    kept = np.delete(curve, 3)
+    assert demo_dips.voc_without_deepest_drop(Model(), episode, 3) == pytest.approx(demo_dips.voc(kept))
+    assert demo_dips.voc(curve) < demo_dips.voc(kept) < 1.0  # the other drop still counts

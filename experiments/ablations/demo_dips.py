@@ -14,6 +14,9 @@ where it started; median over demos): whether it is tied to the moment of contac
 mean deepest drop on the training rollouts' successes: a drop the model also makes on its own training
 successes is not the demonstrator's doing.
 
+VOC / VROC per task at the benchmark's anchors (``--every``), with VOC again without the one anchor of the deepest
+drop, and how many of the demos are distinct (on layouts that repeat a deterministic expert repeats itself).
+
 Which input the drop comes from: the same mean deepest drop on the demos with one input replaced, at every
 frame, by its mean over the task's training rollouts (one column per observation key the model reads), and
 with single-frame windows (every frame of a window the anchor's own: a drop that stays is read from one
@@ -35,6 +38,7 @@ Nothing here is timed. Prints a table and writes runs/experiments/demo_dips.json
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +46,9 @@ import torch
 
 from evta.config import opt, required
 from evta.data.store import open_store
+from evta.data.windows import eval_anchors
 from evta.eval.evaluate import evaluate
+from evta.eval.metrics import voc
 from evta.models.factory import load_model
 from evta.results import Column, parse_config, print_table, write_result
 
@@ -166,6 +172,21 @@ def _least_opening(store, task: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
+def voc_without_deepest_drop(model, episode, every: int) -> float:
+    """VOC at the benchmark's anchors with the one anchor of the deepest drop left out: how much of the VOC
+    one short drop costs."""
+    p = model.predict(episode, eval_anchors(episode.num_frames, every))
+    depth, t = deepest_drop(p)
+    return voc(np.delete(p, t)) if depth > 0 else voc(p)
+
+
+def _distinct(store, indices: list[int]) -> int:
+    """How many of the episodes hold different observations (a deterministic demonstrator on a layout that
+    repeats stores the same episode again)."""
+    return len({hashlib.sha1(b"".join(np.ascontiguousarray(v).tobytes() for _, v in sorted(store[i].observations.items())))
+                .hexdigest() for i in indices})
+
+
 def _voc_vroc(model, episodes: list, every: int) -> tuple[float, float]:
     task = next(iter(evaluate(model, episodes, [], every=every)["tasks"].values()))
     return task["voc"], task["vroc"]
@@ -216,6 +237,7 @@ def main(argv: list[str] | None = None) -> None:
         means = _mean_inputs(rollouts, keys)
         per_task: dict[str, list[tuple[float, float, float, float, float]]] = {}
         ablations: dict[str, list[dict[str, float]]] = {}
+        voc_cut: dict[str, list[float]] = {}
         for i, record in enumerate(demos.records):
             ep = demos[i]
             p = model.predict(ep)
@@ -232,6 +254,7 @@ def main(argv: list[str] | None = None) -> None:
             contact = first_motion(positions)
             after = float(t - contact) if contact is not None else np.nan
             per_task.setdefault(record["task"], []).append((depth, t / max(len(p) - 1, 1), near, fast, after))
+            voc_cut.setdefault(record["task"], []).append(voc_without_deepest_drop(model, ep, args.every))
             if record["task"] in means:
                 ablations.setdefault(record["task"], []).append(ablated_drops(model, ep, means[record["task"]]))
         own: dict[str, list[float]] = {}
@@ -240,9 +263,10 @@ def main(argv: list[str] | None = None) -> None:
                 own.setdefault(record["task"], []).append(deepest_drop(model.predict(rollouts[i]))[0])
         for task, values in per_task.items():
             depth, at, near, fast, after = np.array(values, np.float64).T
-            voc, vroc = _voc_vroc(model, [demos[i] for i, r in enumerate(demos.records) if r["task"] == task],
-                                  args.every)
-            rows.append({"run": run, "task": task, "demos": len(values), "voc": voc, "vroc": vroc,
+            indices = [i for i, r in enumerate(demos.records) if r["task"] == task]
+            voc_all, vroc = _voc_vroc(model, [demos[i] for i in indices], args.every)
+            rows.append({"run": run, "task": task, "demos": len(values), "distinct": _distinct(demos, indices),
+                         "voc": voc_all, "voc_without_drop": float(np.mean(voc_cut[task])), "vroc": vroc,
                          "drop": float(depth.mean()),
                          "drop_max": float(depth.max()), "at": float(np.median(at)),
                          "near_failures": float(np.nanmean(near)) if np.isfinite(near).any() else None,
@@ -256,7 +280,8 @@ def main(argv: list[str] | None = None) -> None:
                          "demo_opening": _least_opening(demos, task),
                          "train_opening": _least_opening(rollouts, task),
                          **_replayed_row(model, replayed.get(task), args.every)})
-    columns = [Column("run"), Column("task"), Column("demos"), Column("voc", "VOC", ".2f"),
+    columns = [Column("run"), Column("task"), Column("demos"), Column("distinct", "distinct demos"),
+               Column("voc", "VOC", ".2f"), Column("voc_without_drop", "VOC without the drop's anchor", ".2f"),
                Column("vroc", "VROC", ".2f"), Column("drop", "mean deepest drop", ".2f"),
                Column("drop_max", "largest", ".2f"), Column("at", "where (median fraction)", ".2f"),
                Column("near_failures", f"{NEIGHBOURS} nearest training frames: failed share", ".2f"),
