@@ -347,5 +347,30 @@ def test_demo_dips_voc_without_the_deepest_drop_leaves_out_that_anchor_only():
 
     episode = Episode("t", {"state": np.zeros((24, 2), np.float32)}, success=True)
     kept = np.delete(curve, 3)
-    assert demo_dips.voc_without_deepest_drop(Model(), episode, 3) == pytest.approx(demo_dips.voc(kept))
+    assert demo_dips.voc_without_deepest_drop(Model(), episode, 3) == pytest.approx((demo_dips.voc(curve), demo_dips.voc(kept)))
     assert demo_dips.voc(curve) < demo_dips.voc(kept) < 1.0  # the other drop still counts
+
+
+def test_demo_dips_layout_success_reads_the_training_outcomes_nearest_each_demos_layout():
+    import demo_dips
+    from evta.data.episode import Episode
+
+    def episode(x: float, success: bool) -> Episode:
+        state = np.zeros((3, 39), np.float32)
+        state[:, 4], state[:, 36] = x, 1.0  # the object's x; the goal fixed
+        return Episode("t", {"state": state}, success=success)
+
+    class Store(list):
+        @property
+        def records(self):
+            return [{"task": ep.task, "success": ep.success} for ep in self]
+
+    # Training: failures only at x ≤ 0.05, successes only at x ≥ 1.0; five of each.
+    train = Store([episode(0.01 * i, False) for i in range(5)] + [episode(1.0 + 0.01 * i, True) for i in range(5)])
+    train.append(episode(0.9, False))  # one failure among the successes' neighbours
+    demos = Store([episode(0.02, True), episode(1.04, True), episode(0.96, True)])
+    np.testing.assert_allclose(demo_dips.layout_success(train, demos, "t"), [0.0, 1.0, 0.8])
+    shares = np.array([0.0, 1.0, 0.8])
+    row = demo_dips._layout_row(shares, [-0.5, 0.9, 0.4])
+    assert row["hopeless_demos"] == 1 and row["voc_hopeless"] == -0.5
+    assert row["voc_elsewhere"] == pytest.approx(0.65) and row["layout_voc_corr"] > 0.9

@@ -16,6 +16,11 @@ successes is not the demonstrator's doing.
 
 VOC / VROC per task at the benchmark's anchors (``--every``), with VOC again without the one anchor of the deepest
 drop, and how many of the demos are distinct (on layouts that repeat a deterministic expert repeats itself).
+Whether a demo's VOC follows where the training policy succeeds: per demo, the success share of the training
+rollouts on its 5 nearest layouts (object and goal at the start, ``state[4:7]`` and ``state[36:39]``); the
+demos where that share is 0 and their VOC beside the others', and the correlation of that share with VOC. A
+p̂ learned from one policy's rollouts is that policy's success probability; a demonstrator that succeeds
+where the policy never does runs against it.
 
 Which input the drop comes from: the same mean deepest drop on the demos with one input replaced, at every
 frame, by its mean over the task's training rollouts (one column per observation key the model reads), and
@@ -53,6 +58,7 @@ from evta.models.factory import load_model
 from evta.results import Column, parse_config, print_table, write_result
 
 NEIGHBOURS = 20
+LAYOUT_NEIGHBOURS = 5
 
 
 @dataclasses.dataclass
@@ -172,12 +178,46 @@ def _least_opening(store, task: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def voc_without_deepest_drop(model, episode, every: int) -> float:
-    """VOC at the benchmark's anchors with the one anchor of the deepest drop left out: how much of the VOC
-    one short drop costs."""
+def voc_without_deepest_drop(model, episode, every: int) -> tuple[float, float]:
+    """VOC at the benchmark's anchors, and again with the one anchor of the deepest drop left out: how much of
+    the VOC one short drop costs."""
     p = model.predict(episode, eval_anchors(episode.num_frames, every))
     depth, t = deepest_drop(p)
-    return voc(np.delete(p, t)) if depth > 0 else voc(p)
+    return voc(p), (voc(np.delete(p, t)) if depth > 0 else voc(p))
+
+
+def _layout(ep) -> np.ndarray | None:
+    """An episode's layout: the object's and the goal's position at the start (``state[4:7]``, ``state[36:39]``)."""
+    state = ep.observations.get("state")
+    return None if state is None or state.shape[-1] < 39 else np.concatenate([state[0, 4:7], state[0, 36:39]])
+
+
+def layout_success(rollouts, demos, task: str) -> np.ndarray | None:
+    """Per demo of ``task``, the success share of the training rollouts on the 5 nearest layouts: how often the
+    policy that produced the training data succeeds where the demo is. ``None`` without the simulator state."""
+    train = [(_layout(rollouts[i]), r["success"]) for i, r in enumerate(rollouts.records) if r["task"] == task]
+    if not train or train[0][0] is None:
+        return None
+    where = np.array([w for w, _ in train])
+    success = np.array([ok for _, ok in train], np.float64)
+    shares = []
+    for i, record in enumerate(demos.records):
+        if record["task"] == task:
+            nearest = np.argsort(np.linalg.norm(where - _layout(demos[i]), axis=1))[:LAYOUT_NEIGHBOURS]
+            shares.append(success[nearest].mean())
+    return np.array(shares)
+
+
+def _layout_row(shares: np.ndarray | None, vocs: list[float]) -> dict[str, float | int | None]:
+    if shares is None:
+        return {}
+    vocs_ = np.asarray(vocs, np.float64)
+    hopeless = shares == 0
+    spread = shares.std() > 0 and vocs_.std() > 0
+    return {"hopeless_demos": int(hopeless.sum()),
+            "voc_hopeless": float(vocs_[hopeless].mean()) if hopeless.any() else None,
+            "voc_elsewhere": float(vocs_[~hopeless].mean()) if (~hopeless).any() else None,
+            "layout_voc_corr": float(np.corrcoef(shares, vocs_)[0, 1]) if spread else None}
 
 
 def _distinct(store, indices: list[int]) -> int:
@@ -266,7 +306,9 @@ def main(argv: list[str] | None = None) -> None:
             indices = [i for i, r in enumerate(demos.records) if r["task"] == task]
             voc_all, vroc = _voc_vroc(model, [demos[i] for i in indices], args.every)
             rows.append({"run": run, "task": task, "demos": len(values), "distinct": _distinct(demos, indices),
-                         "voc": voc_all, "voc_without_drop": float(np.mean(voc_cut[task])), "vroc": vroc,
+                         "voc": voc_all, "voc_without_drop": float(np.mean([c for _, c in voc_cut[task]])),
+                         "vroc": vroc,
+                         **_layout_row(layout_success(rollouts, demos, task), [v for v, _ in voc_cut[task]]),
                          "drop": float(depth.mean()),
                          "drop_max": float(depth.max()), "at": float(np.median(at)),
                          "near_failures": float(np.nanmean(near)) if np.isfinite(near).any() else None,
@@ -282,6 +324,9 @@ def main(argv: list[str] | None = None) -> None:
                          **_replayed_row(model, replayed.get(task), args.every)})
     columns = [Column("run"), Column("task"), Column("demos"), Column("distinct", "distinct demos"),
                Column("voc", "VOC", ".2f"), Column("voc_without_drop", "VOC without the drop's anchor", ".2f"),
+               Column("hopeless_demos", f"demos whose {LAYOUT_NEIGHBOURS} nearest training layouts all failed"),
+               Column("voc_hopeless", "their VOC", ".2f"), Column("voc_elsewhere", "the others' VOC", ".2f"),
+               Column("layout_voc_corr", "corr(training success near the layout, VOC)", ".2f"),
                Column("vroc", "VROC", ".2f"), Column("drop", "mean deepest drop", ".2f"),
                Column("drop_max", "largest", ".2f"), Column("at", "where (median fraction)", ".2f"),
                Column("near_failures", f"{NEIGHBOURS} nearest training frames: failed share", ".2f"),
