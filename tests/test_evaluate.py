@@ -292,3 +292,26 @@ def test_terminal_predictions_and_mse_parts_are_reported(tmp_path):
     md = (tmp_path / "results.md").read_text()
     line = next(x for x in md.splitlines() if x.startswith("| walk |") and "ep.)" in x)
     assert f"{0.72 ** 2 / 4:.3f} (1 ep.)" in line
+
+
+def test_distinct_layouts_are_counted_per_task_and_unknown_where_unreadable():
+    """Episodes on a layout already scored do not add one (a deterministic demonstrator repeats itself on a
+    repeated layout); the average sums the tasks' counts; a task whose episodes carry no layout says so."""
+    demos, rollouts = _data()
+    for ep, layout in zip(demos, (0, 1, 0, 5, 5)):
+        ep.meta["layout"] = layout
+    for ep, layout in zip(rollouts, (0, 0, 7)):
+        ep.meta["layout"] = [layout, "goal"]  # as a store's JSON header gives a tuple back
+    res = evaluate(MeanProgressModel(), demos, rollouts)
+    tasks = res["tasks"]
+    assert (tasks["A"]["n_demos"], tasks["A"]["n_demo_layouts"]) == (3, 2)
+    assert (tasks["B"]["n_demos"], tasks["B"]["n_demo_layouts"]) == (1, 1)  # the failed demo is skipped
+    assert (tasks["A"]["n_rollout_layouts"], tasks["B"]["n_rollout_layouts"]) == (1, 1)
+    assert (res["average"]["n_demo_layouts"], res["average"]["n_rollout_layouts"]) == (3, 2)
+    table = report.results_table_markdown({"m": res})
+    assert "layouts (demos/rollouts)" in table and "| A | m |" in table and "| 3 | 1/1 | 2/1 |" in table
+    del rollouts[2].meta["layout"]  # a 2-d state is not MetaWorld's: B's rollout layouts are unknown
+    res = evaluate(MeanProgressModel(), demos, rollouts)
+    assert res["tasks"]["B"]["n_rollout_layouts"] is None and res["tasks"]["A"]["n_rollout_layouts"] == 1
+    assert res["average"]["n_rollout_layouts"] is None
+    assert "| 1 | 1/0 | 1/n/a |" in report.results_table_markdown({"m": res})

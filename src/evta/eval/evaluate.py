@@ -33,6 +33,7 @@ import numpy as np
 
 from evta.config import opt, required, same_as
 from evta.data.episode import Episode
+from evta.data.layouts import episode_layout
 from evta.data.windows import eval_anchors, index_stride, reversed_anchors
 from evta.eval import metrics
 from evta.eval.score import ScoreConfig
@@ -62,6 +63,19 @@ class _TaskAccumulator:
     demo_curves: list[dict[str, list[float]]] = dataclasses.field(default_factory=list)
     success_curves: list[list[float]] = dataclasses.field(default_factory=list)
     failure_curves: list[list[float]] = dataclasses.field(default_factory=list)
+    demo_layouts: set | None = dataclasses.field(default_factory=set)
+    rollout_layouts: set | None = dataclasses.field(default_factory=set)
+    """The distinct layouts scored (:func:`evta.data.layouts.episode_layout`); ``None`` once an episode's
+    layout cannot be read (no ``meta["layout"]`` and no MetaWorld state)."""
+
+    def add_layout(self, episode: Episode, kind: str) -> None:
+        seen = getattr(self, f"{kind}_layouts")
+        if seen is None:
+            return
+        try:
+            seen.add(episode_layout(episode)[1])
+        except ValueError:
+            setattr(self, f"{kind}_layouts", None)
 
     def summary(self, bins: int) -> dict[str, Any]:
         outcomes = np.asarray(self.outcomes, dtype=bool)
@@ -84,6 +98,9 @@ class _TaskAccumulator:
             "n_success": n_s,
             "n_failure": n_f,
             "n_anchors": len(anchor_p),
+            "n_demo_layouts": len(self.demo_layouts) if self.demo_layouts is not None and self.voc else None,
+            "n_rollout_layouts": (len(self.rollout_layouts) if self.rollout_layouts is not None and len(preds)
+                                  else None),
             "suite": self.suite,
             **metrics.terminal_mse_parts(preds, outcomes),
         }
@@ -148,6 +165,9 @@ def _averages(tasks: dict[str, dict[str, Any]]) -> tuple[dict[str, Any], dict[st
     def average(names: list[str]) -> dict[str, Any]:
         out: dict[str, Any] = {k: metrics.nanmean(tasks[n][k] for n in names) for k in metric_keys}
         out.update({k: int(sum(tasks[n][k] for n in names)) for k in count_keys})
+        for k in ("n_demo_layouts", "n_rollout_layouts"):  # tasks' layouts are their own: the sum is distinct
+            values = [tasks[n][k] for n in names]
+            out[k] = int(sum(values)) if all(v is not None for v in values) else None
         out["n_tasks"] = len(names)
         return out
 
@@ -186,8 +206,11 @@ def evaluate(model: Any, demos: Iterable[Episode], rollouts: Iterable[Episode], 
             acc.failed_demos_skipped += 1
             continue
         _score_demo(model, demo, acc, every, max_curves)
+        acc.add_layout(demo, "demo")
     for rollout in rollouts:
-        _score_rollout(model, rollout, acc_for(rollout), every, max_curves)
+        acc = acc_for(rollout)
+        _score_rollout(model, rollout, acc, every, max_curves)
+        acc.add_layout(rollout, "rollout")
     if not per_task:
         raise ValueError("evaluate: no demonstrations and no rollouts were given")
 

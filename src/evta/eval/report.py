@@ -3,7 +3,8 @@
 A *results* dict is what :func:`evta.eval.evaluate.evaluate` returns::
 
     {"average": {voc, vroc, mse, tau_a, brier, ece, residual, ...},
-     "tasks":   {task: {voc, ..., n_demos, n_rollouts, n_success, n_failure, suite}},
+     "tasks":   {task: {voc, ..., n_demos, n_rollouts, n_success, n_failure, n_demo_layouts,
+                         n_rollout_layouts, suite}},
      "suites":  {suite: {voc, ..., "tasks": [...]}},
      "reliability": {edges, count, mean_pred, frac_pos},          # pooled over tasks
      "curves": {"rollouts": {task: {"success": [[p̂...]], "failure": [...]}},
@@ -50,7 +51,7 @@ METRICS: tuple[tuple[str, str, str], ...] = (
 )
 CROSS_KEYS = ("voc_cross", "vroc_cross")
 METRIC_KEYS = tuple(k for k, _, _ in METRICS if k not in CROSS_KEYS)
-COUNT_KEYS = ("n_demos", "n_rollouts", "n_success", "n_failure")
+COUNT_KEYS = ("n_demos", "n_rollouts", "n_success", "n_failure", "n_demo_layouts", "n_rollout_layouts")
 
 #: The paper's MetaWorld average for eVTA₀ (Qwen3-VL-4B; tables "VOC/VROC" and "MSE/τ_a").
 PAPER_METAWORLD: dict[str, Any] = {
@@ -204,7 +205,7 @@ def results_table_markdown(results_by_method: Mapping[str, Mapping[str, Any]], p
         names = dict.fromkeys(n for res in results_by_method.values() for n in res.get(level, {}))
         if not wanted or not names:
             continue
-        extra = ["demos", "rollouts (succ/fail)"] if level == "tasks" else []
+        extra = ["demos", "rollouts (succ/fail)", "layouts (demos/rollouts)"] if level == "tasks" else []
         lines += ["", f"Per {title}:", "",
                   f"| {title} | method | " + " | ".join(_headers(metrics) + extra) + " |",
                   "|---|---|" + "---:|" * (len(metrics) + len(extra))]
@@ -218,7 +219,9 @@ def results_table_markdown(results_by_method: Mapping[str, Mapping[str, Any]], p
                 if level == "tasks":
                     cells += [format_value(values.get("n_demos"), digits=0),
                               f"{format_value(values.get('n_success'), digits=0)}/"
-                              f"{format_value(values.get('n_failure'), digits=0)}"]
+                              f"{format_value(values.get('n_failure'), digits=0)}",
+                              f"{format_value(values.get('n_demo_layouts'), digits=0)}/"
+                              f"{format_value(values.get('n_rollout_layouts'), digits=0)}"]
                 lines.append(_row(cells))
     return "\n".join(lines) + "\n"
 

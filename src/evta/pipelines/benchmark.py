@@ -477,7 +477,8 @@ def evaluate_method(cfg: BenchmarkConfig, method: str, seed: int, model, paths: 
                     run_dir: Path, timings: Timings) -> dict[str, Any]:
 
     path = run_dir / method / "eval.json"
-    key = {"version": 2, "every": cfg.every, "train_log_mtime": _mtime(run_dir / method / "train_log.json"),
+    # version 3: the results count each task's distinct demo and rollout layouts
+    key = {"version": 3, "every": cfg.every, "train_log_mtime": _mtime(run_dir / method / "train_log.json"),
            "demos": len(open_store(paths["eval_demos"])), "rollouts": len(open_store(paths["eval_rollouts"]))}
     if CROSS_SPLIT in paths:
         key["cross_demos"] = len(open_store(paths[CROSS_SPLIT]))
