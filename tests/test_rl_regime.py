@@ -42,8 +42,8 @@ def test_prepare_trains_on_bc_policy_and_start_rollouts(tmp_path):
     evta = info["rewards"]["evta"]
     assert evta["train_episodes"] + evta["val_episodes"] == 5  # 3 BC-policy + 2 start rollouts
     assert "failure_ordering" in evta and "failure_ordering_groups" in evta
-    # both closeness measures, the documented one (closest approach) repeated as failure_ordering
-    assert set(evta["failure_ordering_by"]) == {"closest", "end", "closest_untied", "end_untied"}
+    # every closeness measure, the documented one (closest approach) repeated as failure_ordering
+    assert set(evta["failure_ordering_by"]) == {"closest", "end", "lift", "closest_untied", "end_untied", "lift_untied"}
     assert evta["closeness"] == "closest"
     assert evta["failure_ordering"] == evta["failure_ordering_by"]["closest"]["value"]
     assert info["gate_statistics"]["closeness"] == "closest" and info["gate_statistics_end"]["closeness"] == "end"

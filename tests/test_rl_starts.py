@@ -182,3 +182,32 @@ def test_failures_within_the_resolution_tie_inside_a_group():
     assert resolution_levels([0.3, 0.1, 0.2], 0.0).tolist() == [2, 0, 1]
     with pytest.raises(ValueError, match="resolution"):
         resolution_levels([0.1], -1.0)
+
+
+def test_lift_is_the_objects_greatest_height_above_its_start_and_the_rule_can_ask_for_it():
+    """``lift`` orders failures by the stage they reached (the object lifted or not), wherever they ended; a rule
+    asking for failures that differ in lift counts them under that measure, and refuses statistics of another."""
+    from evta.rl.grpo import LIFT_HEIGHT, closeness_of
+    from evta.rl.starts import failure_ordering
+
+    def lifted(seed: int, heights, end: float) -> Episode:
+        state = np.zeros((len(heights), 39), np.float32)
+        state[:, LIFT_HEIGHT] = heights
+        return Episode(task="t", observations={"state": state}, success=False, actions=np.zeros((len(heights) - 1, 4),
+                       np.float32), meta={"seed": seed, "obj_to_target": end, "closest_obj_to_target": end})
+
+    carried = lifted(0, [0.02, 0.10, 0.02], 0.30)  # lifted 8 cm, dropped, ended far
+    never = lifted(0, [0.02, 0.021, 0.02], 0.20)  # never lifted, ended nearer
+    assert closeness_of(carried, "lift") == pytest.approx(0.08) and closeness_of(never, "lift") == pytest.approx(0.001)
+    assert closeness_of(_ep(0, False, 0.1), "lift") is None  # a 2-d state is not MetaWorld's
+    returns = [-1.0, -2.0]  # the reward puts the lifted one first
+    assert failure_ordering([carried, never], returns, closeness="lift")["value"] == pytest.approx(1.0)
+    assert failure_ordering([carried, never], returns)["value"] == pytest.approx(-1.0)  # by the closest approach
+    flat = [lifted(1, [0.02, 0.025, 0.02], 0.10), lifted(1, [0.02, 0.02, 0.02], 0.30)]  # 20 cm apart, lifts 5 mm
+    rule = StartRule(success=(0.0, 1.0), all_failure=0.0, closeness_groups=2, closeness="lift")
+    stats = group_statistics([carried, never, *flat], closeness="lift")
+    assert stats["closeness_groups"] == 1 and group_statistics([carried, never, *flat])["closeness_groups"] == 2
+    assert rule.failures(stats) == ["groups with failures of differing closeness (lift) 1 < 2"]
+    assert "differing closeness (lift)" in rule.describe()
+    with pytest.raises(ValueError, match="'closest'.*'lift'"):
+        rule.failures(group_statistics([carried, never]))

@@ -143,6 +143,9 @@ class TableConfig:
     pilot: bool = opt(False, "only the start rule: per task, BC starts from --pilot-demos demos measured on gate sets")
     pilot_demos: list[int] = opt([1, 2, 3, 5, 8], "demo counts the pilot tries, in order, up to the first that "
                                                   "passes the start rule", nargs="+")
+    pilot_closeness: str = opt("closest", "what the start rule's failures must differ in: closest (the object's "
+                                          "closest approach to its goal) or lift (how high it was lifted: the "
+                                          "stage a pick task's failure reached)", choices=["closest", "lift"])
     remeasure: bool = opt(False, "measure every reward asked for on the gate set again, also where a prepared set "
                                  "has it (trained models are reused, not retrained)")
     prepare_only: bool = opt(False, "prepare every task (start, gate set, reward models and their gate results) and "
@@ -294,9 +297,9 @@ def bc_policy_rollouts(store_path: Path, task: str, args: TableConfig, cameras: 
 def reward_quality(spec, episodes: list, max_steps: int) -> dict[str, Any]:
     """How a reward reads the gate set (:func:`evta.eval.quality.reward_quality`, groups by layout seed): the
     within-group ranking of its episode returns and, for model rewards, the terminal quality. The failure
-    ordering is measured under both closeness measures (``failure_ordering_by``: ``closest``, the documented
-    one that ``failure_ordering`` repeats, and ``end``), failures within the closeness resolution tied, and
-    untied (``closest_untied``, ``end_untied``: every failure ranked by its exact closeness)."""
+    ordering is measured under every closeness measure (``failure_ordering_by``: ``closest``, the documented
+    one that ``failure_ordering`` repeats, ``end`` and ``lift``), failures within the closeness resolution
+    tied, and untied (``closest_untied``, …: every failure ranked by its exact closeness)."""
     from evta.eval.quality import reward_quality as quality
     from evta.rl.grpo import CLOSENESS, CLOSENESS_MEASURES
     from evta.rl.starts import failure_ordering
@@ -806,14 +809,15 @@ def scan_task(task: str, args: TableConfig) -> dict[str, Any]:
     from evta.rl.starts import StartRule, StartScan, scan_starts
 
     torch.set_num_threads(1)
-    path = task_root(args, task) / f"start_scan_s{args.sigma}.json"
+    by = "" if args.pilot_closeness == "closest" else f"_{args.pilot_closeness}"
+    path = task_root(args, task) / f"start_scan_s{args.sigma}{by}.json"
     if path.exists():
         return json.loads(path.read_text())
     path.parent.mkdir(parents=True, exist_ok=True)
     scan = StartScan(task=task, sigma=args.sigma, gate_groups=args.gate_groups, group_size=args.group_size,
                      max_steps=args.max_steps, gate_seed=GATE_SEED, eval_episodes=args.eval_episodes,
                      layouts=args.eval_layouts)
-    result = scan_starts(scan, args.pilot_demos, StartRule(), log=log)
+    result = scan_starts(scan, args.pilot_demos, StartRule(closeness=args.pilot_closeness), log=log)
     write_json(path, result)
     return result
 
@@ -824,7 +828,7 @@ def pilot(args: TableConfig) -> None:
     from evta.rl.starts import StartRule
 
     results = run_jobs([("scan", (task, args)) for task in args.tasks], args.workers)
-    lines = [f"Start rule: {StartRule().describe()}; gate set {args.gate_groups} layouts × {args.group_size} rollouts "
+    lines = [f"Start rule: {StartRule(closeness=args.pilot_closeness).describe()}; gate set {args.gate_groups} layouts × {args.group_size} rollouts "
              f"at σ {args.sigma} ({args.eval_layouts} layouts), deterministic success on {args.eval_episodes} "
              "evaluation episodes.", "",
              "| task | demos | deterministic success | stochastic success | all-failure groups | mixed groups | "

@@ -38,12 +38,16 @@ RewardFn = Callable[[Episode], np.ndarray]
 CLOSENESS_KEYS = ("obj_to_target", "in_place_reward")
 CLOSEST_KEY = "closest_obj_to_target"
 """Episode meta: the least ``obj_to_target`` over the episode's steps (how close it came), beside the end value."""
-CLOSENESS_MEASURES = ("closest", "end")
+CLOSENESS_MEASURES = ("closest", "end", "lift")
 CLOSENESS = "closest"
 """The documented closeness measure: the closest approach over the episode. An episode of MetaWorld ends at its
 first step within the success radius of ``obj_to_target``, so success is a closest-approach criterion and a
 failure's closest approach is by how much it missed it; the end value misses a failure that carried the object
-near the goal and dropped it."""
+near the goal and dropped it. ``"lift"`` is a stage measure for tasks that pick an object up: how high the
+first object rose above where it started (MetaWorld's ``state[:, 6]``, its height): a failure that lifted
+the object reached a later stage than one that never did, wherever either ended."""
+LIFT_HEIGHT = 6
+"""The first object's height in MetaWorld's 39-d state."""
 
 
 @dataclasses.dataclass
@@ -189,9 +193,17 @@ def closeness_of(episode: Episode, measure: str = CLOSENESS) -> float | None:
     it came, ``−closest_obj_to_target`` (the least MetaWorld ``obj_to_target`` over its steps); ``"end"``:
     ``−obj_to_target`` at its end. Without ``obj_to_target`` either way: ``in_place_reward`` at the end, else
     None (the env reports no closeness). An episode that has the end value but not the closest one was recorded
-    before the closest approach was kept: asking it for ``"closest"`` is an error, not the end value."""
+    before the closest approach was kept: asking it for ``"closest"`` is an error, not the end value.
+    ``"lift"``: the first object's greatest height above its start, from the stored MetaWorld ``state``
+    (None without one: an episode that stores cameras only)."""
     if measure not in CLOSENESS_MEASURES:
         raise ValueError(f"closeness measure: one of {CLOSENESS_MEASURES}, got {measure!r}")
+    if measure == "lift":
+        state = episode.observations.get("state")
+        if state is None or state.ndim != 2 or state.shape[-1] <= LIFT_HEIGHT:
+            return None
+        height = np.asarray(state[:, LIFT_HEIGHT], np.float64)
+        return float(height.max() - height[0])
     if "obj_to_target" in episode.meta:
         if measure == "end":
             return -float(episode.meta["obj_to_target"])

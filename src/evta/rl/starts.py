@@ -70,6 +70,10 @@ class StartRule:
     """Least fraction of the gate's groups whose rollouts all fail."""
     closeness_groups: int = 10
     """Least number of the gate's groups holding two failures of differing closeness."""
+    closeness: str = CLOSENESS
+    """The closeness measure the failures must differ in (:data:`evta.rl.grpo.CLOSENESS_MEASURES`): the closest
+    approach (the default), or ``"lift"``, a stage measure for pick tasks (failures that lifted the object and
+    failures that never did)."""
 
     def failures(self, stats: dict[str, Any]) -> list[str]:
         """Why ``stats`` (of :func:`group_statistics`) misses the rule; empty when it passes."""
@@ -79,15 +83,22 @@ class StartRule:
             out.append(f"stochastic success {stats['stochastic_success']:.3f} outside [{lo}, {hi}]")
         if stats["all_failure_fraction"] < self.all_failure:
             out.append(f"all-failure groups {stats['all_failure_fraction']:.2f} < {self.all_failure}")
+        if stats.get("closeness", CLOSENESS) != self.closeness:
+            raise ValueError(f"StartRule: the statistics count failures differing in {stats.get('closeness')!r}, "
+                             f"the rule asks for {self.closeness!r}")
         if stats["closeness_groups"] < self.closeness_groups:
-            out.append(f"groups with failures of differing closeness {stats['closeness_groups']} < "
+            out.append(f"groups with failures of differing {self._measure} {stats['closeness_groups']} < "
                        f"{self.closeness_groups}")
         return out
+
+    @property
+    def _measure(self) -> str:
+        return "closeness" if self.closeness == CLOSENESS else f"closeness ({self.closeness})"
 
     def describe(self) -> str:
         lo, hi = self.success
         return (f"stochastic success in [{lo:.0%}, {hi:.0%}], at least {self.all_failure:.0%} of groups all-failure, "
-                f"at least {self.closeness_groups} groups with two failures of differing closeness "
+                f"at least {self.closeness_groups} groups with two failures of differing {self._measure} "
                 f"(≥ {CLOSENESS_RESOLUTION * 100:.0f} cm apart)")
 
 
@@ -144,7 +155,7 @@ def measure_start(scan: StartScan, num_demos: int, rule: StartRule = StartRule()
     finally:
         env.close()
         demo_env.close()
-    stats = group_statistics(gate)
+    stats = group_statistics(gate, closeness=rule.closeness)
     reasons = rule.failures(stats)
     return {"task": scan.task, "num_demos": num_demos, "demo_successes": info["demo_successes"],
             "deterministic_success": det["success_rate"], "eval_layouts": det["layouts"], **stats,
