@@ -67,6 +67,8 @@ class DemoDipsConfig:
 
     data: str = required("an `evta demo` seed's data directory (eval_demos, train_rollouts)")
     out: str = opt("runs/experiments/demo_dips.json", "JSON written here")
+    demos: str = opt("eval_demos", "the split of --data whose successes are read as demonstrations (e.g. "
+                                   "eval_cross_demos, the second demonstrator's)")
     every: int = opt(3, "VOC / VROC anchor spacing in stored frames (the benchmark's --every)")
     gripper_noise: float = opt(0.0, "replay the MetaWorld expert demos with N(0, σ²) on the gripper action "
                                     "(0: no replay)")
@@ -244,7 +246,7 @@ def _replayed_row(model, episodes: list | None, every: int) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_config(DemoDipsConfig, __doc__, argv)
-    demos = open_store(Path(args.data) / "eval_demos")
+    demos = open_store(Path(args.data) / args.demos)
     rollouts = open_store(Path(args.data) / "train_rollouts")
     frames: dict[str, list[np.ndarray]] = {}
     failed: dict[str, list[np.ndarray]] = {}
