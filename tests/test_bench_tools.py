@@ -374,3 +374,21 @@ def test_demo_dips_layout_success_reads_the_training_outcomes_nearest_each_demos
     row = demo_dips._layout_row(shares, [-0.5, 0.9, 0.4])
     assert row["hopeless_demos"] == 1 and row["voc_hopeless"] == -0.5
     assert row["voc_elsewhere"] == pytest.approx(0.65) and row["layout_voc_corr"] > 0.9
+
+
+def test_demo_dips_reads_only_the_successes_of_a_demo_split(tmp_path):
+    """A second demonstrator's split holds its failures too; VOC / VROC (and every figure of the script) read
+    its successes only, as the benchmark's evaluation does."""
+    import demo_dips
+    from evta.data.store import EpisodeStore
+    from evta.envs.synthetic import make_dataset
+
+    episodes = make_dataset(12, seed=3)[0]
+    store = EpisodeStore(tmp_path / "cross")
+    for i, ep in enumerate(episodes):
+        store.append(ep, source="synthetic", task=ep.task, seed=i)
+    wins = demo_dips.Successes(store)
+    assert 0 < len(wins) < len(store) and all(r["success"] for r in wins.records)
+    assert [wins[i].success for i in range(len(wins))] == [True] * len(wins)
+    assert np.array_equal(wins[0].observations["state"],
+                          store[[r["success"] for r in store.records].index(True)].observations["state"])

@@ -14,6 +14,7 @@ where it started; median over demos): whether it is tied to the moment of contac
 mean deepest drop on the training rollouts' successes: a drop the model also makes on its own training
 successes is not the demonstrator's doing.
 
+Demonstrations are the successful episodes of ``--demos`` (a failed one is skipped, as the benchmark does).
 VOC / VROC per task at the benchmark's anchors (``--every``), with VOC again without the one anchor of the deepest
 drop, and how many of the demos are distinct (on layouts that repeat a deterministic expert repeats itself).
 Whether a demo's VOC follows where the training policy succeeds: per demo, the success share of the training
@@ -188,6 +189,22 @@ def voc_without_deepest_drop(model, episode, every: int) -> tuple[float, float]:
     return voc(p), (voc(np.delete(p, t)) if depth > 0 else voc(p))
 
 
+class Successes:
+    """The successful episodes of a store, indexed from 0 (``records``, ``[i]``, ``root``): the demonstrations,
+    as the benchmark's VOC / VROC read them (a failed one is skipped)."""
+
+    def __init__(self, store):
+        self.store, self.root = store, store.root
+        self._index = [i for i, r in enumerate(store.records) if r["success"]]
+        self.records = [store.records[i] for i in self._index]
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __getitem__(self, i: int):
+        return self.store[self._index[i]]
+
+
 def _layout(ep) -> np.ndarray | None:
     """An episode's layout: the object's and the goal's position at the start (``state[4:7]``, ``state[36:39]``)."""
     state = ep.observations.get("state")
@@ -246,7 +263,7 @@ def _replayed_row(model, episodes: list | None, every: int) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_config(DemoDipsConfig, __doc__, argv)
-    demos = open_store(Path(args.data) / args.demos)
+    demos = Successes(open_store(Path(args.data) / args.demos))
     rollouts = open_store(Path(args.data) / "train_rollouts")
     frames: dict[str, list[np.ndarray]] = {}
     failed: dict[str, list[np.ndarray]] = {}
