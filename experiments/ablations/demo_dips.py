@@ -51,6 +51,7 @@ import numpy as np
 import torch
 
 from evta.config import opt, required
+from evta.data.layouts import METAWORLD_GOAL, METAWORLD_OBJECT, METAWORLD_STATE_DIM
 from evta.data.store import open_store
 from evta.data.windows import eval_anchors
 from evta.eval.evaluate import evaluate
@@ -206,9 +207,11 @@ class Successes:
 
 
 def _layout(ep) -> np.ndarray | None:
-    """An episode's layout: the object's and the goal's position at the start (``state[4:7]``, ``state[36:39]``)."""
+    """An episode's layout: the object's and the goal's position at the start (:mod:`evta.data.layouts`)."""
     state = ep.observations.get("state")
-    return None if state is None or state.shape[-1] < 39 else np.concatenate([state[0, 4:7], state[0, 36:39]])
+    if state is None or state.shape[-1] != METAWORLD_STATE_DIM:
+        return None
+    return np.concatenate([state[0, METAWORLD_OBJECT], state[0, METAWORLD_GOAL]])
 
 
 def layout_success(rollouts, demos, task: str) -> np.ndarray | None:
@@ -287,13 +290,21 @@ def main(argv: list[str] | None = None) -> None:
             replayed.setdefault(record["task"], []).append(replay(demos, i, args.gripper_noise, envs))
         for env in envs.values():
             env.close()
+    tasks = dict.fromkeys(r["task"] for r in demos.records)
+    indices = {task: [i for i, r in enumerate(demos.records) if r["task"] == task] for task in tasks}
+    data_rows = {task: {"distinct": _distinct(demos, indices[task]), "demo_opening": _least_opening(demos, task),
+                        "train_opening": _least_opening(rollouts, task)} for task in tasks}
+    shares = {task: layout_success(rollouts, demos, task) for task in tasks}
+    mean_inputs: dict[tuple[str, ...], dict[str, dict[str, np.ndarray]]] = {}
     rows = []
     ablated_keys: list[str] = []
     for run in args.runs:
         model = load_model(Path(run) / "model").eval()
         keys = [key for key in model.observation_keys if key in rollouts[0].observations]
         ablated_keys += [key for key in keys if key not in ablated_keys]
-        means = _mean_inputs(rollouts, keys)
+        if tuple(keys) not in mean_inputs:
+            mean_inputs[tuple(keys)] = _mean_inputs(rollouts, keys)
+        means = mean_inputs[tuple(keys)]
         per_task: dict[str, list[tuple[float, float, float, float, float]]] = {}
         ablations: dict[str, list[dict[str, float]]] = {}
         voc_cut: dict[str, list[float]] = {}
@@ -322,12 +333,10 @@ def main(argv: list[str] | None = None) -> None:
                 own.setdefault(record["task"], []).append(deepest_drop(model.predict(rollouts[i]))[0])
         for task, values in per_task.items():
             depth, at, near, fast, after = np.array(values, np.float64).T
-            indices = [i for i, r in enumerate(demos.records) if r["task"] == task]
-            voc_all, vroc = _voc_vroc(model, [demos[i] for i in indices], args.every)
-            rows.append({"run": run, "task": task, "demos": len(values), "distinct": _distinct(demos, indices),
+            voc_all, vroc = _voc_vroc(model, [demos[i] for i in indices[task]], args.every)
+            rows.append({"run": run, "task": task, "demos": len(values), "distinct": data_rows[task]["distinct"],
                          "voc": voc_all, "voc_without_drop": float(np.mean([c for _, c in voc_cut[task]])),
-                         "vroc": vroc,
-                         **_layout_row(layout_success(rollouts, demos, task), [v for v, _ in voc_cut[task]]),
+                         "vroc": vroc, **_layout_row(shares[task], [v for v, _ in voc_cut[task]]),
                          "drop": float(depth.mean()),
                          "drop_max": float(depth.max()), "at": float(np.median(at)),
                          "near_failures": float(np.nanmean(near)) if np.isfinite(near).any() else None,
@@ -338,8 +347,8 @@ def main(argv: list[str] | None = None) -> None:
                          "train_success_drop": float(np.mean(own[task])) if own.get(task) else None,
                          **{f"without_{key}": float(np.mean([a[key] for a in ablations[task]]))
                             for key in (ablations[task][0] if ablations.get(task) else {})},
-                         "demo_opening": _least_opening(demos, task),
-                         "train_opening": _least_opening(rollouts, task),
+                         "demo_opening": data_rows[task]["demo_opening"],
+                         "train_opening": data_rows[task]["train_opening"],
                          **_replayed_row(model, replayed.get(task), args.every)})
     columns = [Column("run"), Column("task"), Column("demos"), Column("distinct", "distinct demos"),
                Column("voc", "VOC", ".2f"), Column("voc_without_drop", "VOC without the drop's anchor", ".2f"),
