@@ -63,19 +63,20 @@ class _TaskAccumulator:
     demo_curves: list[dict[str, list[float]]] = dataclasses.field(default_factory=list)
     success_curves: list[list[float]] = dataclasses.field(default_factory=list)
     failure_curves: list[list[float]] = dataclasses.field(default_factory=list)
-    demo_layouts: set | None = dataclasses.field(default_factory=set)
-    rollout_layouts: set | None = dataclasses.field(default_factory=set)
-    """The distinct layouts scored (:func:`evta.data.layouts.episode_layout`); ``None`` once an episode's
-    layout cannot be read (no ``meta["layout"]`` and no MetaWorld state)."""
+    layouts: dict[str, set | None] = dataclasses.field(default_factory=lambda: {"demo": set(), "rollout": set()})
+    """Per kind (``demo``, ``rollout``), the distinct layouts scored (:func:`evta.data.layouts.episode_layout`);
+    ``None`` once an episode's layout cannot be read (no ``meta["layout"]`` and no MetaWorld state)."""
 
     def add_layout(self, episode: Episode, kind: str) -> None:
-        seen = getattr(self, f"{kind}_layouts")
-        if seen is None:
+        if self.layouts[kind] is None:
             return
         try:
-            seen.add(episode_layout(episode)[1])
+            self.layouts[kind].add(episode_layout(episode)[1])
         except ValueError:
-            setattr(self, f"{kind}_layouts", None)
+            self.layouts[kind] = None
+
+    def _layout_count(self, kind: str, scored: int) -> int | None:
+        return len(self.layouts[kind]) if self.layouts[kind] is not None and scored else None
 
     def summary(self, bins: int) -> dict[str, Any]:
         outcomes = np.asarray(self.outcomes, dtype=bool)
@@ -98,9 +99,8 @@ class _TaskAccumulator:
             "n_success": n_s,
             "n_failure": n_f,
             "n_anchors": len(anchor_p),
-            "n_demo_layouts": len(self.demo_layouts) if self.demo_layouts is not None and self.voc else None,
-            "n_rollout_layouts": (len(self.rollout_layouts) if self.rollout_layouts is not None and len(preds)
-                                  else None),
+            "n_demo_layouts": self._layout_count("demo", len(self.voc)),
+            "n_rollout_layouts": self._layout_count("rollout", len(preds)),
             "suite": self.suite,
             **metrics.terminal_mse_parts(preds, outcomes),
         }
