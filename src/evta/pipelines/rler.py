@@ -71,7 +71,7 @@ from evta.models.factory import load_model
 from evta.results import write_json
 from evta.rl.algorithms import Algorithm, Budget, Callbacks, get_algorithm, names
 from evta.rl.bc import BCConfig, bc_policy
-from evta.rl.grpo import group_rollout
+from evta.rl.grpo import GROUP_NOISE_STRIDE, group_rollout, noise_seed
 from evta.rl.policies import GaussianPolicy
 from evta.rl.relabel import relabel, relabel_with
 from evta.rl.reward import RewardSpec
@@ -245,8 +245,8 @@ class RLERConfig:
         if self.iql_demos != "none" and get_algorithm(self.algo).online:
             raise ValueError(f"--iql-demos {self.iql_demos}: the demos join an offline algorithm's data (--algo iql), "
                              f"not {self.algo}'s")
-        if not 2 <= self.group_size <= 1000:
-            raise ValueError(f"--group-size must be in [2, 1000], got {self.group_size}")
+        if not 2 <= self.group_size <= GROUP_NOISE_STRIDE:
+            raise ValueError(f"--group-size must be in [2, {GROUP_NOISE_STRIDE}], got {self.group_size}")
         if self.collect_group_size < 1 or self.episodes_per_round % self.collect_group_size:
             raise ValueError(f"--collect-group-size {self.collect_group_size} must be >= 1 and divide "
                              f"--episodes-per-round {self.episodes_per_round}")
@@ -496,7 +496,7 @@ class RLERRun:
                        split: str | None = None) -> int:
         """Rollout ``j`` of a group (its noise drawn from ``layout·1000 + j``, GRPO's convention): stored with
         that noise seed as its seed and ``meta["group"]`` = the layout; one already stored is kept."""
-        key = (source, int(layout) * 1000 + j, name)
+        key = (source, noise_seed(layout, j), name)
         if key not in have:
             have[key] = self.store.append(ep, source=source, policy=name, round=round_, seed=key[1],
                                           group=int(layout), rollout=j, split=split)
@@ -512,10 +512,11 @@ class RLERRun:
         ids = []
         for layout in layouts:
             for j in range(group_size):
-                if (source, int(layout) * 1000 + j, name) not in have:
+                key = (source, noise_seed(layout, j), name)
+                if key not in have:
                     self._store_rollout(have, layout, j, group_rollout(env, policy, layout, j, noise)[0],
                                         source, name, round_, split)
-                ids.append(have[(source, int(layout) * 1000 + j, name)])
+                ids.append(have[key])
         return ids
 
     def layouts(self, namespace: str, count: int) -> list[int]:
@@ -679,9 +680,9 @@ class RLERRun:
                                        self.cfg.reward_epochs)
             out.update(train_episodes=len(ids), **training_summary(model.training_log))
         if held and self.cfg.collect_ood:  # the out-of-distribution part alone, where the policy's attempts move most
-            # the OOD part by its layouts (a group rollout's seed is its layout · 1000 + j): nothing is loaded
+            # the OOD part by its layouts (a group rollout's stored seed is its noise seed): nothing is loaded
             layouts = set(self.heldout_layouts("ood"))
-            ood = [i for i in held if self.store.record(i)["provenance"]["seed"] // 1000 in layouts]
+            ood = [i for i in held if self.store.record(i)["provenance"]["seed"] // GROUP_NOISE_STRIDE in layouts]
             if ood:
                 after_ood = reward_quality((self.store[i] for i in ood), model)
                 out.update(heldout_after_ood=after_ood)

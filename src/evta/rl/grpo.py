@@ -179,12 +179,23 @@ def sample_episode(env: Any, policy: GaussianPolicy, seed: int, generator: torch
     return episode, raw_actions
 
 
+GROUP_NOISE_STRIDE = 1_000
+"""Rollout ``k`` of the group on layout seed ``seed`` draws its noise from ``seed·1000 + k`` (so ``k`` < 1000)."""
+
+
+def noise_seed(seed: int, k: int) -> int:
+    """The noise seed of rollout ``k`` of the group that resets with episode seed ``seed``; the group's seed is
+    ``noise_seed(seed, k) // GROUP_NOISE_STRIDE``."""
+    return int(seed) * GROUP_NOISE_STRIDE + k
+
+
 def group_rollout(env: Any, policy: GaussianPolicy, seed: int, k: int, generator: torch.Generator
                   ) -> tuple[Episode, np.ndarray]:
     """Rollout ``k`` of the group that resets with episode seed ``seed``: its exploration noise comes from
-    ``generator`` reseeded ``seed·1000 + k``, so every consumer of grouped rollouts (GRPO, the reward table's
-    gate and reward data, RLER's collections) draws the same trajectory for the same (seed, k, policy)."""
-    generator.manual_seed(int(seed) * 1_000 + k)
+    ``generator`` reseeded :func:`noise_seed` ``(seed, k)``, so every consumer of grouped rollouts (GRPO, the
+    reward table's gate and reward data, RLER's collections) draws the same trajectory for the same (seed, k,
+    policy)."""
+    generator.manual_seed(noise_seed(seed, k))
     return sample_episode(env, policy, int(seed), generator)
 
 
