@@ -5,6 +5,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,6 +73,35 @@ def test_prepare_trains_on_bc_policy_and_start_rollouts(tmp_path):
                                 "--remeasure"))
     assert json.dumps(re["rewards"]["evta"]) == json.dumps(info["rewards"]["evta"])
     assert json.dumps(re["rewards"]["evta_soft"]) == json.dumps(again["rewards"]["evta_soft"])  # not asked: kept
+
+
+@pytest.mark.slow
+def test_reward_data_on_fresh_layouts(tmp_path):
+    """--rm-data-layouts fresh: each BC-policy rollout on its own layout, each group of start rollouts on one of
+    its own, none of them MT1's (the default's) and none the gate's."""
+    from evta.data.store import EpisodeStore
+    from evta.envs.metaworld import make_env
+    from evta.rl.policies import layout_key
+
+    args = _args(tmp_path, "--rm-data", "bc+start", "--rm-bc-rollouts", "3", "--rm-layouts", "2",
+                 "--rm-data-layouts", "fresh")
+    info = rl_table.prepare("drawer-close-v3", "privileged", ["sparse", "evta"], args)
+    root = rl_table.obs_root(args, "drawer-close-v3", "privileged")
+    assert root.name == "obs-privileged-d1-fresh-rmbcstart3-rml2-rmfresh" and info["rm_data_layouts"] == "fresh"
+    layouts = {name: [layout_key(s[i]) for i in range(len(s))] for name in ("rm_bc_rollouts", "rm_rollouts", "gate")
+               for s in [EpisodeStore(root / name)]}
+    bc, start = layouts["rm_bc_rollouts"], layouts["rm_rollouts"]
+    assert len(set(bc)) == 3  # one layout per BC-policy rollout
+    assert start[0] == start[1] and start[2] == start[3] and start[0] != start[2]  # one per group of 2
+    assert not (set(bc) | set(start)) & set(layouts["gate"])
+    env = make_env("drawer-close-v3", max_steps=2, seed=rl_table.BC_LAYOUT_SEED)  # the default's 50 layouts
+    mt1 = set()
+    for seed in range(400):  # every one of MT1's 50 layouts, drawn at random per reset
+        state = np.asarray(env.reset(seed=seed)[0]["state"], dtype=np.float64)
+        mt1.add(tuple(np.round(np.concatenate([state[4:18], state[36:39]]), 4)))
+    env.close()
+    assert len(mt1) == 50
+    assert not set(bc) & mt1
 
 
 @pytest.mark.slow

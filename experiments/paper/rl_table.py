@@ -158,6 +158,11 @@ class TableConfig:
                                 "--group-size), or with them --rm-bc-rollouts of the calibrated BC policy (35-65 % "
                                 "success)", choices=["start", "bc+start"])
     rm_bc_rollouts: int = opt(160, "BC-policy rollouts of --rm-data bc+start")
+    rm_data_layouts: str = opt("mt1", "layouts of the reward models' training rollouts: mt1 (MetaWorld's 50 fixed "
+                                      "ones: the start's of construction seed 0, the BC policy's of seed 3000) or "
+                                      "fresh (a new layout per group of start rollouts and per BC-policy rollout, "
+                                      "from seeds no gate, evaluation or GRPO episode uses; names the set -rmfresh)",
+                               choices=["mt1", "fresh"])
     rm_bc_schedule: str | None = same_as(CollectConfig, "bc_schedule",
                                          help="BC schedule JSON of --rm-data bc+start, from `evta calibrate-bc` "
                                               "(default: the packaged one)")
@@ -210,7 +215,8 @@ def obs_root(args: TableConfig, task: str, obs_set: str) -> Path:
     """A task's gate set, reward data and models for one start, observation set and reward-data mix."""
     data = "" if args.rm_data == "start" else f"-rm{args.rm_data.replace('+', '')}{args.rm_bc_rollouts}"
     layouts = "" if args.rm_layouts == 32 else f"-rml{args.rm_layouts}"
-    return task_root(args, task) / f"obs-{obs_set}{start_tag(args, task)}{data}{layouts}"
+    fresh = "-rmfresh" if getattr(args, "rm_data_layouts", "mt1") == "fresh" else ""
+    return task_root(args, task) / f"obs-{obs_set}{start_tag(args, task)}{data}{layouts}{fresh}"
 
 
 def model_dir(args: TableConfig, task: str, obs_set: str, reward: str) -> Path:
@@ -274,8 +280,8 @@ def grouped_rollouts(store_path: Path, task: str, policy, cameras: tuple[str, ..
 
 def bc_policy_rollouts(store_path: Path, task: str, args: TableConfig, cameras: tuple[str, ...]) -> list:
     """``--rm-bc-rollouts`` rollouts of the task's calibrated BC policy (``--rm-bc-schedule``; 35–65 % success,
-    cloned from other demos than the start), on MT1's layouts of construction seed ``BC_LAYOUT_SEED``, episode
-    seeds from ``RM_BC_SEED`` (resumed by count)."""
+    cloned from other demos than the start), on MT1's layouts of construction seed ``BC_LAYOUT_SEED`` (or, with
+    ``--rm-data-layouts fresh``, each on its own layout), episode seeds from ``RM_BC_SEED`` (resumed by count)."""
     from evta.data.store import EpisodeStore
     from evta.envs.bc import bc_entry, make_bc_policy
     from evta.envs.policies import rollout
@@ -285,7 +291,8 @@ def bc_policy_rollouts(store_path: Path, task: str, args: TableConfig, cameras: 
     if len(store) < args.rm_bc_rollouts:
         entry = bc_entry(task, args.rm_bc_schedule)
         policy = make_bc_policy(task, args.rm_bc_schedule)
-        env = make_task_env(task, cameras=cameras, max_steps=entry.max_steps, layout_seed=BC_LAYOUT_SEED)
+        env = make_task_env(task, cameras=cameras, max_steps=entry.max_steps, layout_seed=BC_LAYOUT_SEED,
+                            layouts=args.rm_data_layouts)
         for n in range(len(store), args.rm_bc_rollouts):
             episode = rollout(env, policy, seed=RM_BC_SEED + n)
             store.append(episode, source="rollout", policy=policy.name, seed=RM_BC_SEED + n, **policy.params())
@@ -407,7 +414,7 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: TableConfig) -> d
     model_rewards = [r for r in rewards if r in MODEL_METHOD and r != "progress" and r not in info["rewards"]]
     if model_rewards:
         rollouts = grouped_rollouts(root / "rm_rollouts", task, explore, cameras, RM_SEED, args.rm_layouts,
-                                    args.group_size, args.max_steps)
+                                    args.group_size, args.max_steps, layouts=args.rm_data_layouts)
         info["rm_rollouts"] = len(rollouts)
         info["rm_rollout_success"] = float(np.mean([ep.success for ep in rollouts]))
         if args.rm_data == "bc+start":  # the calibrated BC policy's rollouts beside the start's own
@@ -416,9 +423,10 @@ def prepare(task: str, obs_set: str, rewards: list[str], args: TableConfig) -> d
                         rm_bc_rollout_success=float(np.mean([ep.success for ep in bc_rollouts])))
             rollouts = bc_rollouts + rollouts
         info["rm_data"] = args.rm_data
+        info["rm_data_layouts"] = args.rm_data_layouts
     elif done is not None:
         info.update({k: done[k] for k in ("rm_rollouts", "rm_rollout_success", "rm_bc_rollouts",
-                                          "rm_bc_rollout_success", "rm_data") if k in done})
+                                          "rm_bc_rollout_success", "rm_data", "rm_data_layouts") if k in done})
     for reward in rewards:
         if reward in info["rewards"]:
             continue
