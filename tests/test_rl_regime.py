@@ -129,18 +129,19 @@ def test_dynamics_average_iterations_over_seeds():
 
 def test_gate_table_reports_both_closeness_measures(tmp_path):
     """The gate table has a column per closeness measure; an entry prepared before the closest approach was
-    recorded shows its one (end) ordering and a dash for the other; evta_soft's model names its distance."""
+    recorded shows its one (end) ordering and a dash for the others; evta_soft's model names its distance."""
     args = _args(tmp_path, "--soft-distance", "closest")
     assert rl_table.model_dir(args, "t", "privileged", "evta_soft").name == "rm_evta_soft-closest"
     assert rl_table.model_dir(args, "t", "privileged", "evta").name == "rm_evta"
     assert rl_table.model_dir(_args(tmp_path), "t", "privileged", "evta_soft").name == "rm_evta_soft"
     new = {"heldout_tau_a": 0.9, "heldout_mse": 0.05, "group_tau_a": 1.0, "group_tau_a_groups": 4,
            "failure_ordering": 0.4, "failure_ordering_by": {"closest": {"value": 0.4, "groups": 8, "se": 0.125},
-                                                            "end": {"value": -0.1, "groups": 11, "se": None}},
+                                                            "end": {"value": -0.1, "groups": 11, "se": None},
+                                                            "lift": {"value": 0.63, "groups": 5, "se": 0.06}},
            "soft_distance": "closest", "gate_pass": True}
     old = {"heldout_tau_a": 0.9, "heldout_mse": 0.05, "group_tau_a": 1.0, "group_tau_a_groups": 4,
            "failure_ordering": 0.12, "failure_ordering_groups": 15, "gate_pass": True}
     md = rl_table.gate_markdown({("t", "privileged"): {"rewards": {"evta_soft": new, "evta": old}}})
-    assert "failure ordering (closest) | failure ordering (end)" in md
-    assert "| evta_soft (closest) |" in md and "| 0.40 ± 0.12 (n=8) | -0.10 (n=11) |" in md
-    assert "| evta |" in md and "| — | 0.12 (n=15) |" in md
+    assert "failure ordering (closest) | failure ordering (end) | failure ordering (lift)" in md
+    assert "| evta_soft (closest) |" in md and "| 0.40 ± 0.12 (n=8) | -0.10 (n=11) | 0.63 ± 0.06 (n=5) |" in md
+    assert "| evta |" in md and "| — | 0.12 (n=15) | — |" in md

@@ -634,21 +634,22 @@ def fmt_ordering(v: tuple[float | None, int, float | None] | None) -> str:
 def gate_markdown(prepared: dict[tuple, Any]) -> str:
     """Each reward's quality on its task's gate set (held-out rollouts of the start at the RL σ, grouped by
     layout): terminal τ_a and MSE, the within-group ranking by outcome and the ordering of failures by
-    closeness, under the closest approach (the documented measure) and the end value."""
+    closeness, under the closest approach (the documented measure), the end value and the lift."""
     lines = ["Reward quality on the gate set (the start's rollouts at the RL σ, grouped by layout; failure ordering: "
              "Spearman of the return with the closeness among a group's failures, over the groups whose failures "
              "differ by ≥ 1 cm, failures less than 1 cm apart tied, ± its standard error over those groups; "
-             "closeness = the object's closest approach to its goal over the episode, or its distance at the end):",
+             "closeness = the object's closest approach to its goal over the episode, its distance at the end, or how "
+             "high it was lifted):",
              "",
              "| task | obs set | reward | held-out τ_a | held-out MSE | within-group τ_a | failure ordering (closest) | "
-             "failure ordering (end) | epochs (best / run / cap) | gate |", "|---" * 10 + "|"]
+             "failure ordering (end) | failure ordering (lift) | epochs (best / run / cap) | gate |", "|---" * 11 + "|"]
     for (task, obs_set), prep in sorted(prepared.items()):
         for reward, e in prep.get("rewards", {}).items():
             epochs = (f"{e['best_epoch']} / {e['epochs_run']} / {e['epoch_cap']}" if e.get("epochs_run") is not None
                       else "—")
             gate = {True: "pass", False: "**missed**", None: "—"}[e.get("gate_pass")]
             by = ordering_by(e)
-            order = " | ".join(fmt_ordering(by.get(m)) for m in ("closest", "end"))
+            order = " | ".join(fmt_ordering(by.get(m)) for m in ("closest", "end", "lift"))
             name = reward + (f" ({e['soft_distance']})" if e.get("soft_distance", "mean") != "mean" else "")
             lines.append(f"| {task} | {obs_set} | {name} | {fmt(e.get('heldout_tau_a'))} | {fmt(e.get('heldout_mse'), 3)} | "
                          f"{fmt(e.get('group_tau_a'))} (n={e.get('group_tau_a_groups', 0)}) | {order} | {epochs} | "
