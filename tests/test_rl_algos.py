@@ -542,3 +542,25 @@ def test_every_rl_cell_option_comes_from_its_config():
         parser.parse_args(["--task", "push-v3"])
     with _pytest.raises(ValueError, match="curve-eval-episodes"):
         rl_run.CellConfig(task="push-v3", reward="sparse", algo="grpo", out="x", eval_episodes=4, curve_eval_episodes=5)
+
+
+def test_bc_cache_is_shared_not_overwritten(tmp_path):
+    """A shared --bc-dir: another evaluation of the same start reuses it and leaves it as stored; another start
+    (demos, BC epochs, episode cap) is refused by name, and nothing stored changes."""
+    from evta.rl import run as rl_run
+
+    def cfg(**kw):
+        base = dict(task="reach-v3", reward="sparse", algo="grpo", out=str(tmp_path / "cell"), num_demos=1,
+                    bc_epochs=2, max_steps=20, eval_episodes=2, bc_dir=str(tmp_path / "bc"))
+        return rl_run.CellConfig(**{**base, **kw})
+
+    _, meta = rl_run.load_or_train_bc(cfg())
+    stored = {p.name: p.read_bytes() for p in (tmp_path / "bc").iterdir()}
+    assert meta["eval"]["episodes"] == 2
+    _, other = rl_run.load_or_train_bc(cfg(eval_episodes=3))  # the same start, evaluated on 3 seeds
+    assert other["eval"]["episodes"] == 3 and other["key"]["eval_episodes"] == 3 and other["train"] == meta["train"]
+    assert {p.name: p.read_bytes() for p in (tmp_path / "bc").iterdir()} == stored
+    with pytest.raises(ValueError, match=r"bc\.json.*bc_epochs 2 there, 3 asked"):
+        rl_run.load_or_train_bc(cfg(bc_epochs=3))
+    assert {p.name: p.read_bytes() for p in (tmp_path / "bc").iterdir()} == stored
+    assert json.loads((tmp_path / "bc" / "bc.json").read_text())["key"]["eval_episodes"] == 2

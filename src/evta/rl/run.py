@@ -12,7 +12,8 @@ collected once, relabelled, then IQL); each one's options are ``--<algo>-<field>
 (``--ppo-gamma``, ``--grpo-advantage``).
 
 The BC start policy depends only on the task and the BC options, so every cell of a table shares it:
-``--bc-dir`` caches it (trained once, loaded afterwards). Success is measured with deterministic actions
+``--bc-dir`` caches it (trained once, loaded afterwards; a cache of another start is refused, not
+overwritten). Success is measured with deterministic actions
 over fixed evaluation seeds (``--eval-episodes`` seeds from 10000), at the start and along training.
 """
 
@@ -107,8 +108,15 @@ def make_task_env(task: str, cameras: tuple[str, ...] = (), size: int = 64, max_
     return make_env(task, cameras=cameras, size=size, max_steps=max_steps, seed=layout_seed, layouts=layouts)
 
 
+TRAIN_KEY = ("task", "num_demos", "bc_epochs", "max_steps")
+
+
 def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, Any]]:
-    """The shared start policy (cached in ``bc_dir``) and its evaluation on the fixed seeds."""
+    """The shared start policy (cached in ``bc_dir``) and its evaluation on the fixed seeds.
+
+    A cache holding the same start (task, demos, BC epochs, episode cap) under another evaluation is loaded and
+    evaluated anew, the stored start and its record left as they are; one holding another start is refused with
+    the fields that differ, never retrained over (other cells may share it)."""
 
     key = {"task": cfg.task, "num_demos": cfg.num_demos, "bc_epochs": cfg.bc_epochs, "max_steps": cfg.max_steps,
            "eval_episodes": cfg.eval_episodes}
@@ -116,11 +124,24 @@ def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, A
         key["eval_layouts"] = cfg.eval_layouts
     bc_dir = Path(cfg.bc_dir) if cfg.bc_dir else Path(cfg.out) / "bc"
     meta_path = bc_dir / "bc.json"
+    own = env is None
     if meta_path.exists():
         meta = json.loads(meta_path.read_text())
-        if meta.get("key") == key:
+        stored = meta.get("key", {})
+        if stored == key:
             return GaussianPolicy.from_pretrained(bc_dir), meta
-    own = env is None
+        differ = {k: (stored.get(k), key[k]) for k in TRAIN_KEY if stored.get(k) != key[k]}
+        if differ:
+            raise ValueError(f"{meta_path}: this BC cache holds another start ("
+                             + ", ".join(f"{k} {a} there, {b} asked" for k, (a, b) in differ.items())
+                             + "); pass another --bc-dir or the same settings (the stored start is kept)")
+        policy = GaussianPolicy.from_pretrained(bc_dir)
+        env = make_task_env(cfg.task, max_steps=cfg.max_steps, layouts=cfg.eval_layouts) if own else env
+        result = evaluate_policy(env, policy, eval_seeds(cfg))
+        if own:
+            env.close()
+        return policy, {"key": key, "train": meta.get("train"),
+                        "eval": {k: v for k, v in result.items() if k != "outcomes"}}
     env = make_task_env(cfg.task, max_steps=cfg.max_steps, layouts=cfg.eval_layouts) if own else env
     demo_env = env if cfg.eval_layouts == "mt1" else None  # the demos stay on MT1's layouts
     policy, info = bc_policy(cfg.task, cfg.num_demos, BCConfig(epochs=cfg.bc_epochs), max_steps=cfg.max_steps,
