@@ -116,7 +116,7 @@ def test_pilot_scans_demo_counts(tmp_path, capsys):
 def test_dynamics_average_iterations_over_seeds():
     def cell(seed, rows):
         return {"task": "t", "obs_set": "privileged", "reward": "evta", "seed": seed,
-                "dynamics": [{"episodes": 16 * (i + 1), "train_success": 0.1, "all_failure_fraction": a,
+                "dynamics": [{"episodes": 16 * (i + 1), "train_success": 0.1 * (i + 1), "all_failure_fraction": a,
                               "failure_ordering": o, "failure_ordering_groups": 1} for i, (a, o) in enumerate(rows)]}
 
     cells = [cell(0, [(1.0, 0.5), (0.5, None), (0.0, 0.1)]), cell(1, [(0.5, 0.3), (0.5, 0.2)])]
@@ -125,6 +125,10 @@ def test_dynamics_average_iterations_over_seeds():
     assert d["all_failure_fraction"] == pytest.approx([0.75, 0.5])
     assert d["failure_ordering"] == pytest.approx([0.4, 0.2])  # an iteration without an ordering is left out
     assert rl_table.dynamics(cells, "t", "privileged", "sparse") == {}
+    md = "\n".join(rl_table.dynamics_markdown({"t/privileged/evta": d, "t/privileged/sparse": {}}))
+    # all-failure (0.75 + 0.5) / 2, ordering (0.4 + 0.2) / 2, training success of the first and last quarter
+    assert "| t | privileged | evta | 2 | 0.62 | 0.30 | 0.100 → 0.200 |" in md and "| sparse |" not in md
+    assert rl_table.dynamics_markdown({}) == []
 
 
 def test_gate_table_reports_both_closeness_measures(tmp_path):

@@ -695,6 +695,7 @@ def markdown(args: TableConfig, summary: dict[str, Any], prepared: dict[tuple, A
             lines.append(f"| {other} | {v['n']} | {v['mean']:+.3f} | [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}] | "
                          f"{v['wins']} / {v['ties']} / {v['losses']} | {fmt_p(v['p'])} | {fmt_p(v['p_holm'])} | "
                          f"{'yes' if v['significant'] else 'no'} |")
+    lines += dynamics_markdown(summary.get("dynamics", {}))
     lines += ["", gate_markdown(prepared)]
     if extra:
         lines += ["", f"Reward models reading `{extra['obs_set']}` on {extra['task']} (same seeds, same rollouts):", "",
@@ -783,6 +784,34 @@ def dynamics(cells: list[dict[str, Any]], task: str, obs_set: str, reward: str) 
     return {"episodes": [rows[0][i]["episodes"] for i in range(n)], "seeds": len(rows),
             **{key: [mean(key, i) for i in range(n)] for key in ("train_success", "all_failure_fraction",
                                                                    "failure_ordering")}}
+
+
+def dynamics_markdown(dyn: dict[str, dict[str, list]]) -> list[str]:
+    """What reached the optimiser along training, per ``task/obs set/reward`` of :func:`dynamics`: the share of
+    all-failure groups and the reward's failure ordering inside the groups (means over iterations, an
+    iteration without a measurable ordering left out), and the training success of the first and last
+    quarter of the iterations."""
+    rows = []
+    for name, d in dyn.items():
+        if not d:
+            continue
+        task, obs_set, reward = name.split("/")
+
+        def mean(values: list) -> float | None:
+            vals = [v for v in values if v is not None]
+            return float(np.mean(vals)) if vals else None
+
+        q = max(1, len(d["train_success"]) // 4)
+        rows.append(f"| {task} | {obs_set} | {reward} | {d['seeds']} | {fmt(mean(d['all_failure_fraction']))} | "
+                    f"{fmt(mean(d['failure_ordering']))} | {fmt(mean(d['train_success'][:q]), 3)} → "
+                    f"{fmt(mean(d['train_success'][-q:]), 3)} |")
+    if not rows:
+        return []
+    return ["", "Along training (means over seeds and iterations): the share of GRPO groups whose rollouts all "
+            "failed, the reward's failure ordering inside the groups (where measurable), and the training success "
+            "of the first and the last quarter of the iterations:", "",
+            "| task | obs set | reward | seeds | all-failure groups | failure ordering in the groups | "
+            "training success, first → last quarter |", "|---" * 7 + "|", *rows]
 
 
 def plot_dynamics(cells: list[dict[str, Any]], task: str, obs_set: str, rewards: list[str], path: Path) -> None:
