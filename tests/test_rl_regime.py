@@ -4,8 +4,8 @@ policy beside the start's own rollouts, the gate set on held-out layouts, the fa
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,8 +97,8 @@ def test_reward_data_on_fresh_layouts(tmp_path):
     env = make_env("drawer-close-v3", max_steps=2, seed=rl_table.BC_LAYOUT_SEED)  # the default's 50 layouts
     mt1 = set()
     for seed in range(400):  # every one of MT1's 50 layouts, drawn at random per reset
-        state = np.asarray(env.reset(seed=seed)[0]["state"], dtype=np.float64)
-        mt1.add(tuple(np.round(np.concatenate([state[4:18], state[36:39]]), 4)))
+        first = SimpleNamespace(observations={"state": env.reset(seed=seed)[0]["state"][None]})
+        mt1.add(layout_key(first))
     env.close()
     assert len(mt1) == 50
     assert not set(bc) & mt1

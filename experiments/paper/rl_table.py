@@ -215,7 +215,7 @@ def obs_root(args: TableConfig, task: str, obs_set: str) -> Path:
     """A task's gate set, reward data and models for one start, observation set and reward-data mix."""
     data = "" if args.rm_data == "start" else f"-rm{args.rm_data.replace('+', '')}{args.rm_bc_rollouts}"
     layouts = "" if args.rm_layouts == 32 else f"-rml{args.rm_layouts}"
-    fresh = "-rmfresh" if getattr(args, "rm_data_layouts", "mt1") == "fresh" else ""
+    fresh = "-rmfresh" if args.rm_data_layouts == "fresh" else ""
     return task_root(args, task) / f"obs-{obs_set}{start_tag(args, task)}{data}{layouts}{fresh}"
 
 
@@ -791,16 +791,15 @@ def dynamics_markdown(dyn: dict[str, dict[str, list]]) -> list[str]:
     all-failure groups and the reward's failure ordering inside the groups (means over iterations, an
     iteration without a measurable ordering left out), and the training success of the first and last
     quarter of the iterations."""
+    def mean(values: list) -> float | None:
+        vals = [v for v in values if v is not None]
+        return float(np.mean(vals)) if vals else None
+
     rows = []
     for name, d in dyn.items():
         if not d:
             continue
         task, obs_set, reward = name.split("/")
-
-        def mean(values: list) -> float | None:
-            vals = [v for v in values if v is not None]
-            return float(np.mean(vals)) if vals else None
-
         q = max(1, len(d["train_success"]) // 4)
         rows.append(f"| {task} | {obs_set} | {reward} | {d['seeds']} | {fmt(mean(d['all_failure_fraction']))} | "
                     f"{fmt(mean(d['failure_ordering']))} | {fmt(mean(d['train_success'][:q]), 3)} → "

@@ -124,34 +124,31 @@ def load_or_train_bc(cfg: CellConfig, env: Any = None) -> tuple[Any, dict[str, A
         key["eval_layouts"] = cfg.eval_layouts
     bc_dir = Path(cfg.bc_dir) if cfg.bc_dir else Path(cfg.out) / "bc"
     meta_path = bc_dir / "bc.json"
-    own = env is None
-    if meta_path.exists():
-        meta = json.loads(meta_path.read_text())
-        stored = meta.get("key", {})
+    cached = json.loads(meta_path.read_text()) if meta_path.exists() else None
+    if cached is not None:
+        stored = cached.get("key", {})
         if stored == key:
-            return GaussianPolicy.from_pretrained(bc_dir), meta
+            return GaussianPolicy.from_pretrained(bc_dir), cached
         differ = {k: (stored.get(k), key[k]) for k in TRAIN_KEY if stored.get(k) != key[k]}
         if differ:
             raise ValueError(f"{meta_path}: this BC cache holds another start ("
                              + ", ".join(f"{k} {a} there, {b} asked" for k, (a, b) in differ.items())
                              + "); pass another --bc-dir or the same settings (the stored start is kept)")
-        policy = GaussianPolicy.from_pretrained(bc_dir)
-        env = make_task_env(cfg.task, max_steps=cfg.max_steps, layouts=cfg.eval_layouts) if own else env
-        result = evaluate_policy(env, policy, eval_seeds(cfg))
-        if own:
-            env.close()
-        return policy, {"key": key, "train": meta.get("train"),
-                        "eval": {k: v for k, v in result.items() if k != "outcomes"}}
+    own = env is None
     env = make_task_env(cfg.task, max_steps=cfg.max_steps, layouts=cfg.eval_layouts) if own else env
-    demo_env = env if cfg.eval_layouts == "mt1" else None  # the demos stay on MT1's layouts
-    policy, info = bc_policy(cfg.task, cfg.num_demos, BCConfig(epochs=cfg.bc_epochs), max_steps=cfg.max_steps,
-                             env=demo_env)
+    if cached is not None:  # the same start under another evaluation: evaluated anew, the cache left as stored
+        policy, info = GaussianPolicy.from_pretrained(bc_dir), cached.get("train")
+    else:
+        demo_env = env if cfg.eval_layouts == "mt1" else None  # the demos stay on MT1's layouts
+        policy, info = bc_policy(cfg.task, cfg.num_demos, BCConfig(epochs=cfg.bc_epochs), max_steps=cfg.max_steps,
+                                 env=demo_env)
     result = evaluate_policy(env, policy, eval_seeds(cfg))
     if own:
         env.close()
     meta = {"key": key, "train": info, "eval": {k: v for k, v in result.items() if k != "outcomes"}}
-    policy.save_pretrained(bc_dir, extra={"bc": key})
-    write_json(meta_path, meta, indent=2)
+    if cached is None:
+        policy.save_pretrained(bc_dir, extra={"bc": key})
+        write_json(meta_path, meta, indent=2)
     return policy, meta
 
 
